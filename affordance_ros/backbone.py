@@ -1,0 +1,268 @@
+"""The frozen DINOv2 backbone: loading any spec, preprocessing with its geometry, features.
+
+Per image the backbone yields, on the patch grid: the final-layer patch tokens, the
+class-to-patch attention of the last layer averaged over heads (the objectness signal of the
+paper, section 3.2) and the L2 norm of each token (the DINO-norm baseline). The backbone is
+never trained: eval mode, no gradients, ``torch.inference_mode``.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from urllib.parse import urlparse
+
+import cv2
+import numpy as np
+import torch
+
+from . import embedded
+from .geometry import FrameGeometry, plan_geometry
+
+IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
+IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
+DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
+#: dtype=auto picks a reduced precision only if every patch token keeps this cosine to float32.
+AUTO_DTYPE_MIN_COSINE = 0.999
+HUB_PROBE_TIMEOUT_S = 3.0
+
+
+class BackboneError(RuntimeError):
+    """A backbone that cannot be loaded or run; the message names the spec and the fix."""
+
+
+@dataclass
+class Features:
+    """One image's backbone outputs on its patch grid (rows x cols)."""
+
+    tokens: np.ndarray      # (rows, cols, D) float32, final layer (layer-normed)
+    objectness: np.ndarray  # (rows, cols) float32, CLS->patch attention, heads averaged
+    norms: np.ndarray       # (rows, cols) float32, L2 norm of each token
+    geometry: FrameGeometry
+
+    @property
+    def grid(self) -> tuple[int, int]:
+        return self.tokens.shape[:2]
+
+
+def resolve_device(device: str) -> torch.device:
+    """``auto`` = CUDA when available; an explicit CUDA device without one is an error."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        resolved = torch.device(device)
+    except RuntimeError as exc:
+        raise BackboneError(f"device {device!r} is not auto, cpu or cuda[:N]") from exc
+    if resolved.type == "cuda":
+        if not torch.cuda.is_available():
+            raise BackboneError(f"device {device!r} requested but no CUDA GPU is available")
+        if resolved.index is not None and resolved.index >= torch.cuda.device_count():
+            raise BackboneError(f"device {device!r}: only {torch.cuda.device_count()} GPU(s)")
+    elif resolved.type != "cpu":
+        raise BackboneError(f"device {device!r} is not auto, cpu or cuda[:N]")
+    return resolved
+
+
+def _hub_reachable() -> bool:
+    """A quick TCP probe of the hub, so an offline machine fails in seconds, not minutes."""
+    url = urlparse(os.environ.get("HF_ENDPOINT", "https://huggingface.co"))
+    host, port = url.hostname or "huggingface.co", url.port or 443
+    result: list[bool] = []
+
+    def probe() -> None:
+        try:
+            with socket.create_connection((host, port), timeout=HUB_PROBE_TIMEOUT_S):
+                result.append(True)
+        except OSError:
+            result.append(False)
+
+    thread = threading.Thread(target=probe, daemon=True)
+    thread.start()
+    thread.join(HUB_PROBE_TIMEOUT_S + 0.5)
+    return bool(result and result[0])
+
+
+def load_model(spec: str):
+    """An HF DINOv2 model for ``spec``: ``embedded``, a local HF directory or a hub id."""
+    from transformers import AutoModel
+    from transformers.utils import logging as hf_logging
+
+    hf_logging.set_verbosity_error()
+    hf_logging.disable_progress_bar()
+    if spec == "embedded":
+        try:
+            source = str(embedded.prepare())
+        except embedded.EmbeddedModelError as exc:
+            raise BackboneError(str(exc)) from exc
+        return AutoModel.from_pretrained(source, local_files_only=True)
+    path = Path(spec).expanduser()
+    if path.exists():
+        if not (path / "config.json").is_file():
+            raise BackboneError(f"backbone {spec!r}: directory has no config.json (HF format)")
+        try:
+            return AutoModel.from_pretrained(str(path), local_files_only=True)
+        except (OSError, ValueError) as exc:
+            raise BackboneError(f"backbone {spec!r}: cannot load: {exc}".splitlines()[0]) from exc
+    try:
+        return AutoModel.from_pretrained(spec, local_files_only=True)
+    except (OSError, ValueError):
+        pass
+    hint = (f"backbone {spec!r} is not cached locally and the Hugging Face hub is unreachable; "
+            f"download it on a connected machine (huggingface-cli download {spec}) and pass "
+            "its directory, or use backbone 'embedded'")
+    if os.environ.get("HF_HUB_OFFLINE") or not _hub_reachable():
+        raise BackboneError(hint)
+    try:
+        return AutoModel.from_pretrained(spec)
+    except (OSError, ValueError) as exc:
+        raise BackboneError(f"backbone {spec!r}: {exc}".splitlines()[0]) from exc
+
+
+def _query_key(layer) -> tuple[torch.nn.Module, torch.nn.Module]:
+    """The last layer's query/key projections, across transformers versions."""
+    attention = layer.attention
+    if hasattr(attention, "q_proj"):
+        return attention.q_proj, attention.k_proj
+    return attention.attention.query, attention.attention.key
+
+
+class Backbone:
+    """A frozen DINOv2 ViT with its preprocessing; call :meth:`features` on RGB frames."""
+
+    def __init__(self, spec: str = "embedded", device: str = "auto", dtype: str = "auto",
+                 mode: str = "crop", input_size: int = 224, batch_size: int = 8) -> None:
+        self.spec = spec
+        self.device = resolve_device(device)
+        model = load_model(spec)
+        config = model.config
+        if getattr(config, "model_type", "") not in ("dinov2", "dinov2_with_registers"):
+            raise BackboneError(f"backbone {spec!r} is a {config.model_type!r}, not a DINOv2")
+        self.patch_size = int(config.patch_size)
+        self.feature_dim = int(config.hidden_size)
+        self.num_heads = int(config.num_attention_heads)
+        self.num_registers = int(getattr(config, "num_register_tokens", 0) or 0)
+        self.mode = mode
+        self.input_size = int(input_size)
+        plan_geometry(self.input_size, self.input_size, mode, self.input_size, self.patch_size)
+        self.batch_size = batch_size
+        model.requires_grad_(False)
+        self.model = model.eval().to(self.device)
+        self._captured: list[torch.Tensor] = []
+        last = self.model.encoder.layer[-1]
+        self._query, self._key = _query_key(last)
+        last.norm1.register_forward_hook(lambda _m, _i, out: self._captured.append(out))
+        self.dtype_name = self._choose_dtype(dtype)
+        self.dtype = DTYPES[self.dtype_name]
+        self.model.to(self.dtype)
+
+    # -- preprocessing ---------------------------------------------------------------------
+    def geometry(self, height: int, width: int) -> FrameGeometry:
+        return plan_geometry(height, width, self.mode, self.input_size, self.patch_size)
+
+    def preprocess(self, rgb: np.ndarray) -> tuple[np.ndarray, FrameGeometry]:
+        """Resize (and crop) an HxWx3 uint8 RGB frame; return CHW float32 and its geometry."""
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+            raise ValueError(f"expected HxWx3 uint8 RGB, got {rgb.shape} {rgb.dtype}")
+        geo = self.geometry(rgb.shape[0], rgb.shape[1])
+        new_h, new_w = geo.resized_size
+        shrink = new_h * new_w < rgb.shape[0] * rgb.shape[1]
+        resized = cv2.resize(rgb, (new_w, new_h),
+                             interpolation=cv2.INTER_AREA if shrink else cv2.INTER_CUBIC)
+        crop = resized[geo.offset_y:geo.offset_y + geo.input_height,
+                       geo.offset_x:geo.offset_x + geo.input_width]
+        pixels = (crop.astype(np.float32) / 255.0 - IMAGENET_MEAN) / IMAGENET_STD
+        return np.ascontiguousarray(pixels.transpose(2, 0, 1)), geo
+
+    # -- inference -------------------------------------------------------------------------
+    @torch.inference_mode()
+    def forward(self, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B,3,H,W) normalised pixels -> patch tokens (B,N,D) and CLS->patch attention (B,N)."""
+        self._captured.clear()
+        out = self.model(pixel_values=pixels.to(self.device, self.dtype)).last_hidden_state
+        start = 1 + self.num_registers
+        tokens = out[:, start:].float()
+        normed = self._captured[-1]
+        self._captured.clear()
+        batch, seq, dim = normed.shape
+        head_dim = dim // self.num_heads
+        query = self._query(normed[:, :1]).view(batch, 1, self.num_heads, head_dim)
+        key = self._key(normed).view(batch, seq, self.num_heads, head_dim)
+        logits = torch.einsum("bqhd,bkhd->bhqk", query.float(), key.float()) / head_dim**0.5
+        attention = logits.softmax(dim=-1)[:, :, 0, start:].mean(dim=1)
+        return tokens, attention
+
+    def features(self, images: Sequence[np.ndarray]) -> list[Features]:
+        """Features for RGB frames (any sizes), batched ``batch_size`` at a time."""
+        results: list[Features] = []
+        for first in range(0, len(images), self.batch_size):
+            prepared = [self.preprocess(img) for img in images[first:first + self.batch_size]]
+            batch = torch.from_numpy(np.stack([p for p, _ in prepared]))
+            tokens, attention = self.forward(batch)
+            tokens_np = tokens.cpu().numpy()
+            attention_np = attention.cpu().numpy()
+            for i, (_, geo) in enumerate(prepared):
+                rows, cols = geo.grid
+                grid_tokens = tokens_np[i].reshape(rows, cols, -1)
+                results.append(Features(
+                    tokens=grid_tokens,
+                    objectness=attention_np[i].reshape(rows, cols),
+                    norms=np.linalg.norm(grid_tokens, axis=-1).astype(np.float32),
+                    geometry=geo,
+                ))
+        return results
+
+    def describe(self) -> str:
+        return (f"{self.spec} (D={self.feature_dim}, {self.mode} {self.input_size}px, "
+                f"{self.device}, {self.dtype_name})")
+
+    # -- dtype -----------------------------------------------------------------------------
+    def _choose_dtype(self, dtype: str) -> str:
+        """Resolve ``auto``: bfloat16 only where it is supported, faster, and keeps every
+        patch token within ``AUTO_DTYPE_MIN_COSINE`` of float32 on a probe image."""
+        if dtype != "auto":
+            if dtype not in DTYPES:
+                raise BackboneError(f"dtype {dtype!r} is not auto, {', '.join(DTYPES)}")
+            return dtype
+        if self.device.type == "cuda":
+            supported = torch.cuda.is_bf16_supported()
+        else:
+            supported = "AVX512" in torch.backends.cpu.get_cpu_capability().upper() and \
+                _cpu_has_bf16()
+        if not supported:
+            return "float32"
+        probe = torch.from_numpy(self.preprocess(_probe_image())[0][None])
+        self.model.float()
+        self.dtype = torch.float32
+        start = time.perf_counter()
+        ref, _ = self.forward(probe)
+        ref_s = time.perf_counter() - start
+        self.model.to(torch.bfloat16)
+        self.dtype = torch.bfloat16
+        self.forward(probe)  # warm-up
+        start = time.perf_counter()
+        low, _ = self.forward(probe)
+        low_s = time.perf_counter() - start
+        self.model.float()
+        cosine = torch.nn.functional.cosine_similarity(ref[0], low[0], dim=-1).min().item()
+        return "bfloat16" if cosine >= AUTO_DTYPE_MIN_COSINE and low_s < ref_s else "float32"
+
+
+def _cpu_has_bf16() -> bool:
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "avx512_bf16" in flags or "amx_bf16" in flags
+
+
+def _probe_image() -> np.ndarray:
+    """A deterministic textured frame for the dtype probe (no data files needed)."""
+    yy, xx = np.mgrid[0:240, 0:320].astype(np.float32)
+    rgb = np.stack([np.sin(xx / 9) * 120 + 128, np.cos(yy / 7) * 120 + 128,
+                    ((xx + yy) % 64) * 4], axis=-1)
+    return np.clip(rgb, 0, 255).astype(np.uint8)

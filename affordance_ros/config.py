@@ -1,0 +1,99 @@
+"""Parameter defaults (from ``config/affordance.yaml``) and their descriptions and ranges.
+
+The YAML file is the one source of default values; the node declares each parameter with
+the description and range below, and the CLI uses the same values as option defaults.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import yaml
+
+NODE_NAME = "affordance"
+CONFIG_NAME = "affordance.yaml"
+
+
+class ConfigError(ValueError):
+    """A parameters file that is missing or malformed."""
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """How a parameter is described to ROS: text, numeric range, allowed choices."""
+
+    description: str
+    low: float | None = None
+    high: float | None = None
+    step: float = 0.0
+    choices: tuple[str, ...] = ()
+    read_only: bool = False
+
+
+PARAMETERS: dict[str, ParamSpec] = {
+    "backbone": ParamSpec("DINOv2 spec: 'embedded' (offline ViT-S/14), a Hugging Face id such "
+                          "as facebook/dinov2-base, or a local HF directory", read_only=True),
+    "head": ParamSpec("Path of a safetensors preference head; empty = DINO feature-norm "
+                      "baseline. Settable at run time (validated hot swap)"),
+    "device": ParamSpec("Inference device: auto, cpu, cuda or cuda:N", read_only=True),
+    "dtype": ParamSpec("Backbone precision", choices=("auto", "float32", "bfloat16", "float16"),
+                       read_only=True),
+    "mode": ParamSpec("Preprocessing: full (whole frame resized) or crop (paper)",
+                      choices=("full", "crop"), read_only=True),
+    "input_size": ParamSpec("Model input side in pixels, multiple of 14", 112, 1120, 14,
+                            read_only=True),
+    "top_k": ParamSpec("Number of grasp points per frame", 1, 100, 1),
+    "min_separation": ParamSpec("Minimum distance between picks in pixels (0 = none)", 0.0,
+                                1000.0),
+    "publish_overlay": ParamSpec("Publish ~/overlay (only computed while subscribed)"),
+    "overlay_alpha": ParamSpec("Heatmap weight in the overlay", 0.0, 1.0),
+    "image_reliability": ParamSpec("QoS reliability of the image subscriptions",
+                                   choices=("best_effort", "reliable"), read_only=True),
+    "use_compressed": ParamSpec("Subscribe to image/compressed (jpeg/png) instead of image",
+                                read_only=True),
+    "use_depth": ParamSpec("Subscribe to depth and camera_info, deproject top-K to 3D",
+                           read_only=True),
+    "depth_slop": ParamSpec("Max stamp difference between colour and depth frames (s)", 0.0,
+                            10.0),
+    "max_pixels": ParamSpec("Reject frames with more pixels than this", 1, 1 << 28, 1),
+    "diagnostics_period": ParamSpec("Seconds between /diagnostics messages", 0.1, 60.0,
+                                    read_only=True),
+}
+
+
+def default_config_path() -> Path:
+    """The installed (ament share or pip prefix) or source-tree ``affordance.yaml``."""
+    candidates = [Path(__file__).resolve().parents[1] / "config" / CONFIG_NAME,
+                  Path(sys.prefix) / "share" / "affordance" / "config" / CONFIG_NAME]
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        candidates.insert(0, Path(get_package_share_directory("affordance")) / "config"
+                          / CONFIG_NAME)
+    except Exception:
+        pass
+    for path in candidates:
+        if path.is_file():
+            return path
+    raise ConfigError(f"{CONFIG_NAME} not found; looked in: {', '.join(map(str, candidates))}")
+
+
+def load_defaults(path: str | Path | None = None) -> dict:
+    """The ``/affordance: ros__parameters:`` mapping of a parameters file, checked against
+    :data:`PARAMETERS`."""
+    path = Path(path) if path else default_config_path()
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise ConfigError(f"{path}: cannot read parameters ({exc})".splitlines()[0]) from exc
+    try:
+        params = dict(data[f"/{NODE_NAME}"]["ros__parameters"])
+    except (KeyError, TypeError) as exc:
+        raise ConfigError(f"{path}: expected '/{NODE_NAME}: ros__parameters:'") from exc
+    unknown = sorted(set(params) - set(PARAMETERS))
+    missing = sorted(set(PARAMETERS) - set(params))
+    if unknown or missing:
+        raise ConfigError(f"{path}: unknown parameters {unknown}, missing {missing}")
+    return params

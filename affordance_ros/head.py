@@ -1,0 +1,158 @@
+"""The graspability scorer on frozen patch tokens, its Bradley-Terry loss and its file format.
+
+The paper's head is linear, g(z) = w.z + b; a small MLP is optional. Heads are saved as
+safetensors (never pickle) with JSON metadata naming the backbone, feature dim,
+preprocessing and grid they were trained with, so a mismatched head is refused at load.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+KINDS = ("linear", "mlp")
+METADATA_KEY = "affordance"
+FORMAT_VERSION = 1
+
+
+class HeadError(ValueError):
+    """A head file that cannot be used; the message names the file and the reason."""
+
+
+@dataclass
+class HeadInfo:
+    """What a head was trained on; stored beside the weights."""
+
+    backbone: str
+    feature_dim: int
+    kind: str = "linear"
+    hidden: int = 0
+    mode: str = "crop"
+    input_size: int = 224
+    grid: tuple[int, int] = (16, 16)
+    training: dict = field(default_factory=dict)
+
+    def to_json(self) -> str:
+        data = dict(self.__dict__, grid=list(self.grid), format_version=FORMAT_VERSION)
+        return json.dumps(data, sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> HeadInfo:
+        data = json.loads(text)
+        data.pop("format_version", None)
+        data["grid"] = tuple(data.get("grid", (16, 16)))
+        return cls(**data)
+
+
+class ScoringHead(nn.Module):
+    """g(z): one scalar graspability score per patch token."""
+
+    def __init__(self, feature_dim: int, kind: str = "linear", hidden: int = 0) -> None:
+        super().__init__()
+        if kind not in KINDS:
+            raise HeadError(f"head kind must be one of {KINDS}, got {kind!r}")
+        if kind == "mlp" and hidden <= 0:
+            raise HeadError("an mlp head needs hidden > 0")
+        self.kind = kind
+        self.feature_dim = feature_dim
+        self.hidden = hidden if kind == "mlp" else 0
+        if kind == "linear":
+            self.net = nn.Linear(feature_dim, 1)
+        else:
+            self.net = nn.Sequential(nn.Linear(feature_dim, hidden), nn.GELU(),
+                                     nn.Linear(hidden, 1))
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        return self.net(tokens).squeeze(-1)
+
+    @torch.inference_mode()
+    def score(self, tokens: np.ndarray) -> np.ndarray:
+        """Scores for tokens of shape (..., D) as float32 of shape (...)."""
+        if tokens.shape[-1] != self.feature_dim:
+            raise HeadError(f"head expects {self.feature_dim}-d tokens, got {tokens.shape[-1]}")
+        return self(torch.from_numpy(np.ascontiguousarray(tokens, np.float32))).numpy()
+
+
+def bt_loss(score_i: torch.Tensor, score_j: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
+    """Bradley-Terry loss, mean of -log sigmoid(g_w - g_l); label 1 = patch i preferred."""
+    sign = label.float() * 2 - 1
+    return nn.functional.softplus(-sign * (score_i - score_j)).mean()
+
+
+@dataclass
+class Head:
+    """A scoring head with its metadata; ``source`` is where it was loaded from."""
+
+    module: ScoringHead
+    info: HeadInfo
+    source: str = ""
+
+    def score(self, tokens: np.ndarray) -> np.ndarray:
+        return self.module.score(tokens)
+
+    def check_compatible(self, backbone_spec: str, feature_dim: int) -> None:
+        """Refuse a head trained on another backbone or feature size, naming both."""
+        where = self.source or "head"
+        if self.info.feature_dim != feature_dim:
+            raise HeadError(f"{where}: head has feature dim {self.info.feature_dim} but backbone "
+                            f"{backbone_spec!r} gives {feature_dim}")
+        if self.info.backbone != backbone_spec:
+            raise HeadError(f"{where}: head was trained on backbone {self.info.backbone!r}, "
+                            f"not {backbone_spec!r}")
+
+    def preprocessing_differs(self, mode: str, input_size: int) -> bool:
+        return (self.info.mode, self.info.input_size) != (mode, input_size)
+
+
+def save_head(head: Head, path: str | Path) -> Path:
+    """Write weights + metadata atomically (temp file in the same directory, then rename)."""
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().contiguous().cpu() for k, v in head.module.state_dict().items()}
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        save_file(tensors, tmp, metadata={METADATA_KEY: head.info.to_json()})
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def load_head(path: str | Path) -> Head:
+    """Read a head file; any problem is a one-line HeadError naming the file."""
+    from safetensors import SafetensorError, safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        raise HeadError(f"{path}: no such head file")
+    try:
+        with safe_open(str(path), framework="pt") as handle:
+            meta = handle.metadata() or {}
+            tensors = {k: handle.get_tensor(k) for k in handle.keys()}
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise HeadError(f"{path}: not a safetensors head file ({exc})".splitlines()[0]) from exc
+    if METADATA_KEY not in meta:
+        raise HeadError(f"{path}: safetensors file has no '{METADATA_KEY}' metadata")
+    try:
+        info = HeadInfo.from_json(meta[METADATA_KEY])
+    except (ValueError, TypeError) as exc:
+        raise HeadError(f"{path}: unreadable head metadata ({exc})") from exc
+    module = ScoringHead(info.feature_dim, info.kind, info.hidden)
+    try:
+        module.load_state_dict(tensors)
+    except RuntimeError as exc:
+        raise HeadError(f"{path}: weights do not match a {info.kind} head of dim "
+                        f"{info.feature_dim}") from exc
+    module.eval()
+    return Head(module, info, str(path))

@@ -1,0 +1,112 @@
+"""``process_frame``: the one function every door (node, bag replay, CLI) calls.
+
+Doors only translate messages or files into an RGB frame (plus optional depth and
+intrinsics) and the :class:`FrameResult` back out; everything in between happens here, so
+live and replayed frames take exactly one code path.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import heatmap as hm
+from .backbone import Backbone, Features
+from .geometry import Intrinsics, deproject
+from .head import Head
+
+
+@dataclass
+class FrameResult:
+    """Everything one frame produces."""
+
+    heatmap: np.ndarray             # (H, W) float32 in [0, 1], original frame size
+    scores: np.ndarray              # (rows, cols) raw scores of the scorer in use
+    picks: list[hm.GraspPoint]      # best first
+    points: np.ndarray              # (K, 3) float32 camera-frame metres; NaN without depth
+    features: Features
+    overlay: np.ndarray | None = None   # RGB uint8, only when asked for
+    timings: dict[str, float] = field(default_factory=dict)  # seconds per stage
+
+
+def score_features(features: Features, head: Head | None) -> np.ndarray:
+    """Patch scores from the head, or the DINO feature-norm baseline when there is none."""
+    return features.norms if head is None else head.score(features.tokens)
+
+
+class Pipeline:
+    """A backbone, a scorer and the output settings; thread-safe head swaps."""
+
+    def __init__(self, backbone: Backbone, head: Head | None = None, top_k: int = 5,
+                 min_separation: float = 0.0, overlay_alpha: float = 0.5) -> None:
+        self.backbone = backbone
+        self.top_k = top_k
+        self.min_separation = min_separation
+        self.overlay_alpha = overlay_alpha
+        self._lock = threading.Lock()
+        self._head: Head | None = None
+        self.set_head(head)
+
+    @property
+    def head(self) -> Head | None:
+        return self._head
+
+    def set_head(self, head: Head | None) -> None:
+        """Swap the scorer after checking it fits the backbone (raises HeadError if not)."""
+        if head is not None:
+            head.check_compatible(self.backbone.spec, self.backbone.feature_dim)
+        with self._lock:
+            self._head = head
+
+    def scorer_name(self) -> str:
+        head = self._head
+        return "dino-norm baseline" if head is None else (head.source or "head")
+
+    def process_frame(self, rgb: np.ndarray, depth_m: np.ndarray | None = None,
+                      intrinsics: Intrinsics | None = None,
+                      want_overlay: bool = False) -> FrameResult:
+        """Heatmap, top-K picks (and 3D points when depth is given) for one RGB frame."""
+        start = time.perf_counter()
+        features = self.backbone.features([rgb])[0]
+        after_backbone = time.perf_counter()
+        return self.finish(rgb, features, depth_m, intrinsics, want_overlay,
+                           {"backbone": after_backbone - start})
+
+    def finish(self, rgb: np.ndarray, features: Features, depth_m: np.ndarray | None = None,
+               intrinsics: Intrinsics | None = None, want_overlay: bool = False,
+               timings: dict[str, float] | None = None) -> FrameResult:
+        """Everything after the backbone; split out so batched callers share it."""
+        start = time.perf_counter()
+        with self._lock:
+            head = self._head
+        scores = score_features(features, head)
+        geo = features.geometry
+        heat = hm.heatmap(scores, geo)
+        picks = hm.top_k(scores, geo, self.top_k, self.min_separation)
+        points = deproject(np.array([p.u for p in picks], dtype=int),
+                           np.array([p.v for p in picks], dtype=int),
+                           depth_m, intrinsics, rgb.shape[:2])
+        image = None
+        if want_overlay:
+            image = hm.draw_picks(hm.overlay(rgb, heat, self.overlay_alpha), picks)
+        timings = dict(timings or {})
+        timings["post"] = time.perf_counter() - start
+        return FrameResult(heat, scores, picks, points, features, image, timings)
+
+
+def build_pipeline(settings: dict, warn=None) -> Pipeline:
+    """A pipeline from parameter settings (the keys of ``config/affordance.yaml``)."""
+    from .head import load_head
+
+    backbone = Backbone(settings["backbone"], settings["device"], settings["dtype"],
+                        settings["mode"], int(settings["input_size"]))
+    head = load_head(settings["head"]) if settings.get("head") else None
+    if head is not None and warn and head.preprocessing_differs(backbone.mode,
+                                                                backbone.input_size):
+        warn(f"head {head.source} was trained with {head.info.mode} {head.info.input_size}px, "
+             f"running with {backbone.mode} {backbone.input_size}px")
+    return Pipeline(backbone, head, int(settings["top_k"]), float(settings["min_separation"]),
+                    float(settings["overlay_alpha"]))

@@ -1,0 +1,21 @@
+# Default parameters of the affordance node, and the option defaults of the `affordance` CLI.
+# This file is the single source of defaults: the node reads it as ROS parameters, the CLI
+# as option defaults. Descriptions and ranges live in affordance_ros/config.py.
+/affordance:
+  ros__parameters:
+    backbone: embedded        # embedded | facebook/dinov2-{small,base,large,giant}[-with-registers] | HF dir
+    head: ""                  # safetensors head; empty = DINO feature-norm baseline (warned)
+    device: auto              # auto | cpu | cuda | cuda:N
+    dtype: auto               # auto | float32 | bfloat16 | float16
+    mode: full                # full = whole frame resized; crop = paper (short edge 256, crop 224)
+    input_size: 224           # model input side, multiple of 14 (224 -> 16x16 patches)
+    top_k: 5                  # grasp points published per frame
+    min_separation: 20.0      # minimum pixel distance between top-K picks (0 = none)
+    publish_overlay: true     # compute ~/overlay while someone subscribes
+    overlay_alpha: 0.5        # heatmap weight in the overlay
+    image_reliability: best_effort  # best_effort | reliable (image subscriptions)
+    use_compressed: false     # subscribe to image/compressed instead of image
+    use_depth: false          # subscribe to depth + camera_info and deproject top-K
+    depth_slop: 0.05          # max |stamp difference| (s) between a colour and a depth frame
+    max_pixels: 16777216      # frames above this many pixels are rejected
+    diagnostics_period: 1.0   # seconds between /diagnostics messages
