@@ -1,0 +1,119 @@
+"""One camera message (with optional depth and camera_info) through the pipeline to output
+messages: the frame path shared by the live node and the bag replay.
+
+Works on duck-typed messages (rclpy or rosbags), so a replayed frame takes exactly the
+code path of a live one. The path has three stages, :func:`decode_frame`,
+:func:`frame_features` (the backbone) and :func:`finish_frame`, composed by
+:func:`process_message`; the node runs the same stages in two threads so decoding and
+output building stay off the backbone's critical path.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .backbone import Features
+from .encodings import EncodingError, compressed_to_rgb, depth_to_metres, image_to_rgb
+from .geometry import Intrinsics
+from .messages import MessageTypes, Outputs, build_outputs
+from .pipeline import FrameResult, Pipeline
+
+
+def stamp_seconds(header: Any) -> float:
+    """A std_msgs/Header stamp as float seconds."""
+    return float(header.stamp.sec) + float(header.stamp.nanosec) * 1e-9
+
+
+def intrinsics_from_info(msg: Any) -> Intrinsics:
+    """Pinhole intrinsics from a sensor_msgs/CameraInfo-like message (its ``k``)."""
+    try:
+        return Intrinsics.from_k(msg.k)
+    except (AttributeError, TypeError, ValueError) as exc:
+        raise EncodingError(f"camera_info: {exc}") from exc
+
+
+@dataclass
+class Frame:
+    """A decoded input frame; ``depth_error`` says why given depth was not used."""
+
+    header: Any
+    rgb: np.ndarray
+    depth_m: np.ndarray | None = None
+    intrinsics: Intrinsics | None = None
+    depth_error: str | None = None
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def decode_frame(image_msg: Any, *, compressed: bool = False, depth_msg: Any = None,
+                 intrinsics: Intrinsics | None = None,
+                 max_pixels: int | None = None) -> Frame:
+    """Decode a colour message (raises EncodingError) and its depth (never raises: a bad
+    depth frame only makes the points NaN, and ``depth_error`` says why)."""
+    start = time.perf_counter()
+    decode = compressed_to_rgb if compressed else image_to_rgb
+    rgb = decode(image_msg, max_pixels)
+    depth_m, depth_error = None, None
+    if depth_msg is not None:
+        try:
+            depth_m = depth_to_metres(depth_msg, max_pixels)
+        except EncodingError as exc:
+            depth_error = str(exc)
+        else:
+            if depth_m.shape != rgb.shape[:2]:
+                depth_error = (f"depth is {depth_m.shape[1]}x{depth_m.shape[0]}, colour is "
+                               f"{rgb.shape[1]}x{rgb.shape[0]}")
+    return Frame(image_msg.header, rgb, depth_m, intrinsics, depth_error,
+                 {"decode": time.perf_counter() - start})
+
+
+def frame_features(pipeline: Pipeline, frame: Frame) -> Features:
+    """The backbone stage (the only expensive one)."""
+    start = time.perf_counter()
+    features = pipeline.backbone.features([frame.rgb])[0]
+    frame.timings["backbone"] = time.perf_counter() - start
+    return features
+
+
+def finish_frame(pipeline: Pipeline, frame: Frame, features: Features, types: MessageTypes,
+                 want_overlay: bool = False) -> tuple[FrameResult, Outputs]:
+    """Scores, heatmap, picks, points and the output messages (input header unchanged)."""
+    result = pipeline.finish(frame.rgb, features, frame.depth_m, frame.intrinsics,
+                             want_overlay, frame.timings)
+    start = time.perf_counter()
+    outputs = build_outputs(result, frame.header, types)
+    result.timings["messages"] = time.perf_counter() - start
+    return result, outputs
+
+
+def process_message(pipeline: Pipeline, image_msg: Any, types: MessageTypes, *,
+                    compressed: bool = False, depth_msg: Any = None,
+                    intrinsics: Intrinsics | None = None, want_overlay: bool = False,
+                    max_pixels: int | None = None) -> tuple[FrameResult, Outputs]:
+    """One image message (plus the depth frame matched to it) -> result and outputs."""
+    frame = decode_frame(image_msg, compressed=compressed, depth_msg=depth_msg,
+                         intrinsics=intrinsics, max_pixels=max_pixels)
+    return finish_frame(pipeline, frame, frame_features(pipeline, frame), types, want_overlay)
+
+
+class DepthBuffer:
+    """The last few depth messages, to pair a colour frame with the nearest one by stamp."""
+
+    def __init__(self, size: int = 8) -> None:
+        self._items: deque[tuple[float, Any]] = deque(maxlen=size)
+        self._lock = threading.Lock()  # filled by a subscription, read by the worker
+
+    def add(self, msg: Any) -> None:
+        with self._lock:
+            self._items.append((stamp_seconds(msg.header), msg))
+
+    def nearest(self, stamp: float, slop: float) -> Any | None:
+        """The depth message closest to ``stamp`` if within ``slop`` seconds, else None."""
+        with self._lock:
+            best = min(self._items, key=lambda item: abs(item[0] - stamp), default=None)
+        return best[1] if best is not None and abs(best[0] - stamp) <= slop else None
