@@ -10,7 +10,9 @@ A data directory holds::
 The CSVs store PATCH-GRID coordinates (row, col), so a data directory is tied to one grid:
 the grid of the preprocessing it was annotated with (16x16 for crop or full at 224 px,
 32x32 at 448). Nothing in the files records it; callers pass the grid of the preprocessing
-in use, and readers reject coordinates outside it.
+in use, and readers reject coordinates outside it. Tools that know the preprocessing
+(``import-umd``) also record it in ``preprocessing.json`` ({"mode", "input_size"}), which
+:meth:`DataDir.check_preprocessing` compares with the one in use.
 
 Readers reject bad input with a one-line :class:`DataError` ``"<file>:<line>: <what>"``.
 Writers never leave a half-written file (:func:`write_csv_atomic`), and annotation logs
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 import math
 import os
 import re
@@ -42,6 +45,8 @@ IMAGES_DIR = "images"
 SPLIT_FILE = "object_split.csv"
 PREFERENCES_FILE = "preferences_train.csv"
 LABELS_FILE = "affordance_eval_allobjects.csv"
+#: Optional record of the preprocessing the grid coordinates refer to (written by import-umd).
+PREPROCESSING_FILE = "preprocessing.json"
 #: The grid of the default preprocessing (224 px input, patch 14); pass yours otherwise.
 DEFAULT_GRID = (16, 16)
 UNLABELLED = -1
@@ -277,6 +282,7 @@ class DataDir:
         self.split_path = self.root / SPLIT_FILE
         self.preferences_path = self.root / PREFERENCES_FILE
         self.labels_path = self.root / LABELS_FILE
+        self.preprocessing_path = self.root / PREPROCESSING_FILE
         self._label_memo: tuple[tuple, dict[str, list[PatchLabel]]] | None = None
 
     object_id = staticmethod(parse_object_id)
@@ -295,6 +301,37 @@ class DataDir:
 
     def splits(self) -> dict[str, str]:
         return read_splits(self.split_path)
+
+    def preprocessing(self) -> dict | None:
+        """The recorded {"mode", "input_size"}, or None when nothing is recorded."""
+        if not self.preprocessing_path.is_file():
+            return None
+        try:
+            data = json.loads(self.preprocessing_path.read_text())
+            return {"mode": str(data["mode"]), "input_size": int(data["input_size"])}
+        except (ValueError, KeyError, TypeError) as exc:
+            raise _error(self.preprocessing_path, None, f"unreadable ({exc})") from None
+
+    def check_preprocessing(self, mode: str, input_size: int) -> None:
+        """Refuse a preprocessing other than the recorded one (the grid would not match)."""
+        recorded = self.preprocessing()
+        if recorded and (recorded["mode"], recorded["input_size"]) != (mode, int(input_size)):
+            raise _error(self.preprocessing_path, None,
+                         f"data was annotated with {recorded['mode']} "
+                         f"{recorded['input_size']}px, not {mode} {input_size}px")
+
+    def record_preprocessing(self, mode: str, input_size: int) -> None:
+        """Record the preprocessing (atomically); a different recorded one is an error."""
+        self.check_preprocessing(mode, input_size)
+        self.root.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{PREPROCESSING_FILE}.", dir=self.root)
+        try:
+            with os.fdopen(fd, "w") as handle:
+                json.dump({"mode": mode, "input_size": int(input_size)}, handle)
+            os.replace(tmp, self.preprocessing_path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
 
     def split_of(self, image_path: str) -> str:
         """The split of an image's object; an object missing from object_split.csv is an

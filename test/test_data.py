@@ -223,3 +223,17 @@ def test_atomic_write_leaves_old_file_on_failure(tmp_path):
     assert path.read_text() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s.csv"]   # no temp left
     assert read_splits(path) == {"a_1": "train"}
+
+
+def test_preprocessing_record(tmp_path):
+    data = DataDir(tmp_path / "d")
+    assert data.preprocessing() is None
+    data.check_preprocessing("crop", 448)   # nothing recorded: anything goes
+    data.record_preprocessing("full", 224)
+    assert DataDir(data.root).preprocessing() == {"mode": "full", "input_size": 224}
+    data.record_preprocessing("full", 224)
+    with pytest.raises(DataError, match=r"preprocessing.json: data was annotated with full "
+                                        r"224px, not crop 224px"):
+        data.check_preprocessing("crop", 224)
+    with pytest.raises(DataError, match="not full 448px"):
+        data.record_preprocessing("full", 448)
