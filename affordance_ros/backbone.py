@@ -148,7 +148,11 @@ class Backbone:
         self.num_registers = int(getattr(config, "num_register_tokens", 0) or 0)
         self.mode = mode
         self.input_size = int(input_size)
-        plan_geometry(self.input_size, self.input_size, mode, self.input_size, self.patch_size)
+        try:
+            plan_geometry(self.input_size, self.input_size, mode, self.input_size,
+                          self.patch_size)
+        except ValueError as exc:
+            raise BackboneError(f"backbone {spec!r}: {exc}") from exc
         self.batch_size = batch_size
         model.requires_grad_(False)
         self.model = model.eval().to(self.device)
