@@ -1,0 +1,95 @@
+"""Thread-safe counters behind the node's ``/diagnostics``: rates, drops, rejects, latency.
+
+Pure Python (no ROS), so the arithmetic is tested on its own; the node only turns a
+:meth:`FrameStats.snapshot` into a diagnostic_msgs/DiagnosticStatus.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+LATENCY_WINDOW = 200  # frames the latency percentiles are taken over
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """The figures of one diagnostics period."""
+
+    input_hz: float
+    output_hz: float
+    received: int
+    published: int
+    dropped: int
+    rejected: int
+    latency_p50_ms: float
+    latency_p99_ms: float
+    last_rejection: str
+
+    def as_pairs(self) -> list[tuple[str, str]]:
+        """(key, value) strings, the form of diagnostic_msgs/KeyValue."""
+        return [
+            ("input rate (Hz)", f"{self.input_hz:.2f}"),
+            ("output rate (Hz)", f"{self.output_hz:.2f}"),
+            ("frames received", str(self.received)),
+            ("frames published", str(self.published)),
+            ("dropped frames", str(self.dropped)),
+            ("rejected messages", str(self.rejected)),
+            ("latency p50 (ms)", f"{self.latency_p50_ms:.1f}"),
+            ("latency p99 (ms)", f"{self.latency_p99_ms:.1f}"),
+            ("last rejection", self.last_rejection),
+        ]
+
+
+class FrameStats:
+    """Counts what the node received, dropped, rejected and published, and how long frames
+    took from arrival to publication; rates are over the time since the last snapshot."""
+
+    def __init__(self, clock=time.monotonic) -> None:
+        self._clock = clock
+        self._lock = threading.Lock()
+        self.received = 0
+        self.published = 0
+        self.dropped = 0
+        self.rejected = 0
+        self.last_rejection = ""
+        self._latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
+        self._mark = (clock(), 0, 0)
+
+    def on_received(self) -> None:
+        with self._lock:
+            self.received += 1
+
+    def on_dropped(self) -> None:
+        """A frame replaced by a newer one before the worker took it."""
+        with self._lock:
+            self.dropped += 1
+
+    def on_rejected(self, reason: str) -> None:
+        with self._lock:
+            self.rejected += 1
+            self.last_rejection = reason
+
+    def on_published(self, latency_s: float) -> None:
+        with self._lock:
+            self.published += 1
+            self._latencies.append(latency_s)
+
+    def snapshot(self) -> Snapshot:
+        """Figures since the previous snapshot (rates) and over the latency window."""
+        with self._lock:
+            now = self._clock()
+            then, received, published = self._mark
+            self._mark = (now, self.received, self.published)
+            elapsed = max(now - then, 1e-9)
+            latencies = np.array(self._latencies) * 1000.0
+            p50, p99 = (np.percentile(latencies, [50, 99]) if latencies.size
+                        else (float("nan"), float("nan")))
+            return Snapshot((self.received - received) / elapsed,
+                            (self.published - published) / elapsed, self.received,
+                            self.published, self.dropped, self.rejected, float(p50), float(p99),
+                            self.last_rejection)

@@ -1,0 +1,382 @@
+"""The rclpy node ``affordance``: a camera topic in, a heatmap and top-K grasp points out.
+
+A thin shell over :mod:`affordance_ros.frames` (the frame path the bag replay also runs).
+Subscriptions only keep the newest message; a backbone thread decodes and runs the model
+on it, an output thread builds and publishes the messages, so a slow model drops stale
+frames (counted) instead of building a backlog, and output work overlaps the next forward.
+"""
+
+from __future__ import annotations
+
+import queue
+import sys
+import threading
+import time
+from typing import Any
+
+import geometry_msgs.msg
+import rclpy
+import sensor_msgs.msg
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    SetParametersResult,
+)
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSPolicyKind,
+    QoSProfile,
+    ReliabilityPolicy,
+)
+
+from .backbone import BackboneError
+from .config import NODE_NAME, PARAMETERS, ConfigError, ParamSpec, load_defaults
+from .diagnostics import FrameStats
+from .encodings import EncodingError
+from .frames import (
+    DepthBuffer,
+    Frame,
+    decode_frame,
+    finish_frame,
+    frame_features,
+    intrinsics_from_info,
+    stamp_seconds,
+)
+from .head import HeadError, load_head
+from .messages import OUTPUT_TYPES, MessageTypes
+from .pipeline import build_pipeline
+
+WARN_THROTTLE_S = 5.0
+OUTPUT_DEPTH = 2
+DEPTH_RING = 8
+_RELIABILITY = {"best_effort": ReliabilityPolicy.BEST_EFFORT,
+                "reliable": ReliabilityPolicy.RELIABLE}
+_OUTPUT_CLASSES = {"sensor_msgs/msg/Image": sensor_msgs.msg.Image,
+                   "sensor_msgs/msg/PointCloud2": sensor_msgs.msg.PointCloud2,
+                   "geometry_msgs/msg/PoseArray": geometry_msgs.msg.PoseArray}
+
+
+class NodeError(ValueError):
+    """A node setting that cannot work (bad choice value, unusable parameter)."""
+
+
+def descriptor(name: str, spec: ParamSpec, default: Any) -> ParameterDescriptor:
+    """The ROS descriptor of a parameter: description (with choices), range, read-only."""
+    text = spec.description
+    if spec.choices:
+        text += f" (one of: {', '.join(spec.choices)})"
+    result = ParameterDescriptor(name=name, description=text, read_only=spec.read_only)
+    if spec.low is not None and not isinstance(default, bool):
+        if isinstance(default, int):
+            result.integer_range = [IntegerRange(from_value=int(spec.low),
+                                                 to_value=int(spec.high),
+                                                 step=int(spec.step))]
+        else:
+            result.floating_point_range = [FloatingPointRange(from_value=float(spec.low),
+                                                              to_value=float(spec.high),
+                                                              step=float(spec.step))]
+    return result
+
+
+class AffordanceNode(Node):
+    """Parameters, QoS, the newest-frame worker threads, outputs and diagnostics."""
+
+    def __init__(self, **node_kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **node_kwargs)
+        defaults = load_defaults()
+        for name, spec in PARAMETERS.items():
+            self.declare_parameter(name, defaults[name], descriptor(name, spec, defaults[name]))
+        settings = {name: self.get_parameter(name).value for name in PARAMETERS}
+        for name, spec in PARAMETERS.items():
+            if spec.choices and settings[name] not in spec.choices:
+                raise NodeError(f"parameter {name}={settings[name]!r} is not one of "
+                                f"{', '.join(spec.choices)}")
+        if not settings["head"]:
+            self._warn_baseline()
+        self.pipeline = build_pipeline(settings, self.get_logger().warning)
+        self.stats = FrameStats()
+        self.qos_incompatible: set[str] = set()
+        self._types = MessageTypes.from_modules(sensor_msgs.msg, geometry_msgs.msg)
+        self._publish_overlay = bool(settings["publish_overlay"])
+        self._max_pixels = int(settings["max_pixels"])
+        self._depth_slop = float(settings["depth_slop"])
+        self._compressed = bool(settings["use_compressed"])
+        self._use_depth = bool(settings["use_depth"])
+        self._depth = DepthBuffer(DEPTH_RING)
+        self._intrinsics = None
+        self._pending: tuple[Any, float] | None = None
+        self._cond = threading.Condition()
+        self._stop = threading.Event()
+        self._handoff: queue.Queue = queue.Queue(maxsize=1)
+
+        self._make_publishers()
+        self._make_subscriptions(_RELIABILITY[settings["image_reliability"]])
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.create_timer(float(settings["diagnostics_period"]), self._publish_diagnostics)
+        self._threads = [threading.Thread(target=self._backbone_loop, name="affordance-backbone",
+                                          daemon=True),
+                         threading.Thread(target=self._output_loop, name="affordance-output",
+                                          daemon=True)]
+        for thread in self._threads:
+            thread.start()
+        self.get_logger().info(f"backbone {self.pipeline.backbone.describe()}; scorer "
+                               f"{self.pipeline.scorer_name()}; listening on "
+                               f"{self._image_sub.topic_name}")
+
+    # -- wiring ------------------------------------------------------------------------------
+    def _make_publishers(self) -> None:
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=OUTPUT_DEPTH,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+        self._publishers_by_output = {
+            name: self.create_publisher(
+                _OUTPUT_CLASSES[kind], f"~/{name}", qos,
+                event_callbacks=PublisherEventCallbacks(
+                    incompatible_qos=lambda event, n=name: self._incompatible(
+                        f"~/{n}", event, "publisher (reliable, volatile)")))
+            for name, kind in OUTPUT_TYPES.items()}
+        self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+
+    def _make_subscriptions(self, reliability: ReliabilityPolicy) -> None:
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=reliability,
+                         durability=DurabilityPolicy.VOLATILE)
+        what = f"subscription ({reliability.name.lower()}, depth 1)"
+
+        def events(topic: str) -> SubscriptionEventCallbacks:
+            return SubscriptionEventCallbacks(
+                incompatible_qos=lambda event: self._incompatible(topic, event, what))
+
+        if self._compressed:
+            self._image_sub = self.create_subscription(
+                sensor_msgs.msg.CompressedImage, "image/compressed", self._on_image, qos,
+                event_callbacks=events("image/compressed"))
+        else:
+            self._image_sub = self.create_subscription(
+                sensor_msgs.msg.Image, "image", self._on_image, qos,
+                event_callbacks=events("image"))
+        if self._use_depth:
+            self.create_subscription(sensor_msgs.msg.Image, "depth", self._on_depth, qos,
+                                     event_callbacks=events("depth"))
+            self.create_subscription(sensor_msgs.msg.CameraInfo, "camera_info",
+                                     self._on_camera_info, qos,
+                                     event_callbacks=events("camera_info"))
+
+    def _incompatible(self, topic: str, event: Any, what: str) -> None:
+        """Log an incompatible-QoS pairing once per topic, saying which policy and the fix."""
+        if topic in self.qos_incompatible:
+            return
+        self.qos_incompatible.add(topic)
+        try:
+            policy = QoSPolicyKind(event.last_policy_kind).name
+        except ValueError:
+            policy = str(event.last_policy_kind)
+        hint = ("; set image_reliability:=best_effort to match any camera driver"
+                if what.startswith("subscription (reliable") else "")
+        self.get_logger().error(f"incompatible QoS on {topic}: this {what} cannot be "
+                                f"matched with a peer (policy {policy}){hint}")
+
+    # -- callbacks (executor thread: keep them trivial) -------------------------------------
+    def _on_image(self, msg: Any) -> None:
+        self.stats.on_received()
+        with self._cond:
+            if self._pending is not None:
+                self.stats.on_dropped()
+            self._pending = (msg, time.monotonic())
+            self._cond.notify()
+
+    def _on_depth(self, msg: Any) -> None:
+        self._depth.add(msg)
+
+    def _on_camera_info(self, msg: Any) -> None:
+        try:
+            self._intrinsics = intrinsics_from_info(msg)
+        except EncodingError as exc:
+            self._reject(str(exc))
+
+    def _reject(self, reason: str) -> None:
+        self.stats.on_rejected(reason)
+        self.get_logger().warning(f"rejected message: {reason}",
+                                  throttle_duration_sec=WARN_THROTTLE_S)
+
+    # -- worker threads ----------------------------------------------------------------------
+    def _next_message(self) -> tuple[Any, float] | None:
+        with self._cond:
+            while self._pending is None and not self._stop.is_set():
+                self._cond.wait(0.5)
+            item, self._pending = self._pending, None
+            return None if self._stop.is_set() else item
+
+    def _decode(self, msg: Any) -> Frame:
+        depth_msg = None
+        if self._use_depth:
+            depth_msg = self._depth.nearest(stamp_seconds(msg.header), self._depth_slop)
+        frame = decode_frame(msg, compressed=self._compressed, depth_msg=depth_msg,
+                             intrinsics=self._intrinsics, max_pixels=self._max_pixels)
+        if frame.depth_error:
+            self._reject(f"depth: {frame.depth_error}")
+        return frame
+
+    def _backbone_loop(self) -> None:
+        while (item := self._next_message()) is not None:
+            msg, received = item
+            try:
+                frame = self._decode(msg)
+            except EncodingError as exc:
+                self._reject(str(exc))
+                continue
+            try:
+                features = frame_features(self.pipeline, frame)
+            except Exception as exc:  # never let one frame stop the node
+                self._frame_failed(exc)
+                continue
+            while not self._stop.is_set():
+                try:
+                    self._handoff.put((frame, features, received), timeout=0.5)
+                    break
+                except queue.Full:
+                    continue
+
+    def _output_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                frame, features, received = self._handoff.get(timeout=0.5)
+            except queue.Empty:
+                continue
+            try:
+                _, outputs = finish_frame(self.pipeline, frame, features, self._types,
+                                          self.overlay_wanted())
+                for name, msg in outputs.items():
+                    self._publishers_by_output[name].publish(msg)
+            except Exception as exc:  # never let one frame stop the node
+                self._frame_failed(exc)
+                continue
+            self.stats.on_published(time.monotonic() - received)
+
+    def _frame_failed(self, exc: Exception) -> None:
+        self.stats.on_rejected(f"processing failed: {exc}")
+        self.get_logger().error(f"frame processing failed: {type(exc).__name__}: {exc}",
+                                throttle_duration_sec=WARN_THROTTLE_S)
+
+    def overlay_wanted(self) -> bool:
+        """Overlay enabled and subscribed to (it costs a colour map and a blend)."""
+        return self._publish_overlay and \
+            self._publishers_by_output["overlay"].get_subscription_count() > 0
+
+    # -- parameters --------------------------------------------------------------------------
+    def _warn_baseline(self) -> None:
+        self.get_logger().warning("no head set: publishing the DINO feature-norm baseline "
+                                  "(set -p head:=/path/head.safetensors)")
+
+    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        """Validate every change first (loading a new head), then apply them all."""
+        changes: dict[str, Any] = {}
+        head = None
+        for param in params:
+            spec = PARAMETERS.get(param.name)
+            if spec is None:
+                continue
+            if spec.choices and param.value not in spec.choices:
+                return SetParametersResult(
+                    successful=False,
+                    reason=f"{param.name} must be one of {', '.join(spec.choices)}")
+            if param.name == "head" and param.value:
+                try:
+                    head = load_head(param.value)
+                    head.check_compatible(self.pipeline.backbone.spec,
+                                          self.pipeline.backbone.feature_dim)
+                except HeadError as exc:
+                    return SetParametersResult(successful=False,
+                                               reason=f"head kept: {exc}")
+                backbone = self.pipeline.backbone
+                if head.preprocessing_differs(backbone.mode, backbone.input_size):
+                    self.get_logger().warning(
+                        f"head {head.source} was trained with {head.info.mode} "
+                        f"{head.info.input_size}px, running with {backbone.mode} "
+                        f"{backbone.input_size}px")
+            changes[param.name] = param.value
+        if "head" in changes:
+            self.pipeline.set_head(head)
+            if head is None:
+                self._warn_baseline()
+            else:
+                self.get_logger().info(f"head swapped: now {self.pipeline.scorer_name()}")
+        self._apply(changes)
+        return SetParametersResult(successful=True)
+
+    def _apply(self, changes: dict[str, Any]) -> None:
+        if "top_k" in changes:
+            self.pipeline.top_k = int(changes["top_k"])
+        if "min_separation" in changes:
+            self.pipeline.min_separation = float(changes["min_separation"])
+        if "overlay_alpha" in changes:
+            self.pipeline.overlay_alpha = float(changes["overlay_alpha"])
+        if "publish_overlay" in changes:
+            self._publish_overlay = bool(changes["publish_overlay"])
+        if "max_pixels" in changes:
+            self._max_pixels = int(changes["max_pixels"])
+        if "depth_slop" in changes:
+            self._depth_slop = float(changes["depth_slop"])
+
+    # -- diagnostics -------------------------------------------------------------------------
+    def _publish_diagnostics(self) -> None:
+        snap = self.stats.snapshot()
+        backbone = self.pipeline.backbone
+        values = [*snap.as_pairs(),
+                  ("device", str(backbone.device)), ("dtype", backbone.dtype_name),
+                  ("backbone", backbone.spec),
+                  ("preprocessing", f"{backbone.mode} {backbone.input_size}px"),
+                  ("head", self.pipeline.scorer_name())]
+        level = DiagnosticStatus.OK if snap.output_hz > 0 or snap.input_hz == 0 \
+            else DiagnosticStatus.WARN
+        status = DiagnosticStatus(
+            level=level, name=f"{self.get_fully_qualified_name().lstrip('/')}: frames",
+            hardware_id=str(backbone.device),
+            message=f"{snap.output_hz:.1f} Hz out of {snap.input_hz:.1f} Hz in, "
+                    f"{snap.dropped} dropped, {snap.rejected} rejected",
+            values=[KeyValue(key=k, value=v) for k, v in values])
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self._diagnostics_pub.publish(array)
+
+    def destroy_node(self) -> None:
+        """Stop and join the worker threads before the node's handles go away."""
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
+        for thread in self._threads:
+            thread.join()
+        super().destroy_node()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the node until Ctrl-C; ``argv`` as ``sys.argv`` (ROS arguments after --ros-args)."""
+    argv = sys.argv if argv is None else argv
+    rclpy.init(args=argv)
+    node = None
+    try:
+        node = AffordanceNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ConfigError, BackboneError, HeadError, NodeError, ParameterException) as exc:
+        print(f"affordance node: error: {exc}".splitlines()[0], file=sys.stderr)
+        return 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
