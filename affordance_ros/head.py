@@ -46,9 +46,16 @@ class HeadInfo:
     @classmethod
     def from_json(cls, text: str) -> HeadInfo:
         data = json.loads(text)
+        if not isinstance(data, dict):
+            raise ValueError("metadata is not a JSON object")
         data.pop("format_version", None)
         data["grid"] = tuple(data.get("grid", (16, 16)))
-        return cls(**data)
+        info = cls(**data)
+        for name, least in (("feature_dim", 1), ("hidden", 0)):
+            value = getattr(info, name)
+            if not isinstance(value, int) or value < least:
+                raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
+        return info
 
 
 class ScoringHead(nn.Module):
@@ -148,7 +155,10 @@ def load_head(path: str | Path) -> Head:
         info = HeadInfo.from_json(meta[METADATA_KEY])
     except (ValueError, TypeError) as exc:
         raise HeadError(f"{path}: unreadable head metadata ({exc})") from exc
-    module = ScoringHead(info.feature_dim, info.kind, info.hidden)
+    try:
+        module = ScoringHead(info.feature_dim, info.kind, info.hidden)
+    except HeadError as exc:
+        raise HeadError(f"{path}: {exc}") from exc
     try:
         module.load_state_dict(tensors)
     except RuntimeError as exc:
