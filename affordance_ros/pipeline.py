@@ -101,9 +101,11 @@ def build_pipeline(settings: dict, warn=None) -> Pipeline:
     """A pipeline from parameter settings (the keys of ``config/affordance.yaml``)."""
     from .head import load_head
 
+    head = load_head(settings["head"]) if settings.get("head") else None  # fail before loading
     backbone = Backbone(settings["backbone"], settings["device"], settings["dtype"],
                         settings["mode"], int(settings["input_size"]))
-    head = load_head(settings["head"]) if settings.get("head") else None
+    if head is not None:
+        head.check_compatible(backbone.spec, backbone.feature_dim)  # before any warning
     if head is not None and warn and head.preprocessing_differs(backbone.mode,
                                                                 backbone.input_size):
         warn(f"head {head.source} was trained with {head.info.mode} {head.info.input_size}px, "
