@@ -16,19 +16,43 @@ from .config import ConfigError, load_defaults
 EXIT_USAGE = 2
 
 
-def add_pipeline_options(parser: argparse.ArgumentParser, defaults: dict) -> None:
-    """Backbone, head and preprocessing options shared by every frame-processing command."""
-    group = parser.add_argument_group("pipeline (defaults from config/affordance.yaml)")
+def add_backbone_options(group, defaults: dict, preprocessing_from_data: bool = False) -> None:
+    """Backbone and preprocessing options; with ``preprocessing_from_data`` the mode and input
+    size default to what the data directory recorded (see :func:`data_preprocessing`)."""
     group.add_argument("--backbone", default=defaults["backbone"],
                        help="embedded, HF id (facebook/dinov2-base) or HF dir")
-    group.add_argument("--head", default=defaults["head"] or None,
-                       help="safetensors head; none = DINO-norm baseline only")
     group.add_argument("--device", default=defaults["device"], help="auto|cpu|cuda[:N]")
     group.add_argument("--dtype", default=defaults["dtype"],
                        choices=("auto", "float32", "bfloat16", "float16"))
-    group.add_argument("--mode", default=defaults["mode"], choices=("crop", "full"))
-    group.add_argument("--input-size", type=int, default=defaults["input_size"],
-                       help="model input side, multiple of 14 (default: %(default)s)")
+    recorded = " (default: recorded in DATA_DIR, else %s)" if preprocessing_from_data else \
+        " (default: %s)"
+    group.add_argument("--mode", default=None if preprocessing_from_data else defaults["mode"],
+                       choices=("crop", "full"), help="preprocessing" + recorded % defaults["mode"])
+    group.add_argument("--input-size", type=int,
+                       default=None if preprocessing_from_data else defaults["input_size"],
+                       help="model input side, multiple of 14" +
+                       recorded % defaults["input_size"])
+
+
+def data_preprocessing(args: argparse.Namespace, defaults: dict):
+    """The DataDir of ``args.data_dir`` for --mode/--input-size, defaulting to the recorded
+    preprocessing, then the config; an explicit one that contradicts the record is refused."""
+    from .data import DataDir, grid_for
+
+    recorded = DataDir(args.data_dir).preprocessing() or {}
+    args.mode = args.mode or recorded.get("mode") or defaults["mode"]
+    args.input_size = args.input_size or recorded.get("input_size") or defaults["input_size"]
+    data = DataDir(args.data_dir, grid_for(args.input_size))
+    data.check_preprocessing(args.mode, args.input_size)
+    return data
+
+
+def add_pipeline_options(parser: argparse.ArgumentParser, defaults: dict) -> None:
+    """Backbone, head and preprocessing options shared by every frame-processing command."""
+    group = parser.add_argument_group("pipeline (defaults from config/affordance.yaml)")
+    add_backbone_options(group, defaults)
+    group.add_argument("--head", default=defaults["head"] or None,
+                       help="safetensors head; none = DINO-norm baseline only")
     group.add_argument("--top-k", type=int, default=defaults["top_k"])
     group.add_argument("--min-separation", type=float, default=defaults["min_separation"],
                        help="pixels between top-K picks")
@@ -200,37 +224,154 @@ def _run_record(args: argparse.Namespace, defaults: dict) -> int:
     return 0
 
 
-# -- node ------------------------------------------------------------------------------------
-def _add_node(sub, defaults: dict) -> None:
+# -- import-umd ------------------------------------------------------------------------------
+def _add_import_umd(sub, defaults: dict) -> None:
     parser = sub.add_parser(
-        "node", help="run the ROS 2 node (what `ros2 run affordance node` starts)",
-        description="Run the affordance node until Ctrl-C. Parameters default to "
-                    "config/affordance.yaml; ROS arguments follow --ros-args, e.g. "
-                    "--ros-args -r image:=/camera/color/image_raw -p head:=head.safetensors "
-                    "--params-file affordance.yaml")
-    parser.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[],
-                        metavar="ARG", help="remaps (-r), parameters (-p), --params-file")
-    parser.set_defaults(run=_run_node)
+        "import-umd", help="import UMD-i object folders with ground-truth patch labels",
+        description="Copy UMD-i style <category>_<nn>/ folders into DATA_DIR (images, split, "
+                    "patch labels of the primary grasp region, rater umd_gt). Importing into "
+                    "an existing DATA_DIR adds objects; an id already there is an error.")
+    parser.add_argument("source", type=Path, metavar="SRC")
+    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR")
+    parser.add_argument("--split", required=True, choices=("train", "eval", "auto"),
+                        help="split of every imported object, or auto: stratified by "
+                             "category, about one third eval")
+    parser.add_argument("--grid-size", type=int, default=defaults["input_size"],
+                        metavar="PX", help="model input size the patch grid is for "
+                                           "(default: %(default)s -> 16x16)")
+    parser.add_argument("--mode", default=defaults["mode"], choices=("crop", "full"),
+                        help="preprocessing the patch labels follow (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="auto split seed")
+    parser.set_defaults(run=_run_import_umd)
 
 
-def _run_node(args: argparse.Namespace, defaults: dict) -> int:
-    from .node import main as node_main
+def _run_import_umd(args: argparse.Namespace, defaults: dict) -> int:
+    from .umd import import_umd
 
-    return node_main(["affordance node", "--ros-args", *args.ros_args])
+    report = import_umd(args.source, args.data_dir, args.split, args.mode, args.grid_size,
+                        args.seed)
+    print(report.summary())
+    return 0
 
 
-COMMANDS: list[Callable] = [_add_heatmap, _add_backbone, _add_node, _add_replay, _add_play,
-                            _add_record]
+# -- train -----------------------------------------------------------------------------------
+def _add_train(sub, defaults: dict) -> None:
+    from .training import TrainConfig
+
+    base = TrainConfig()
+    parser = sub.add_parser(
+        "train", help="train the scoring head on pairwise preferences",
+        description="Bradley-Terry training of a fresh head on DATA_DIR's preferences (Adam, "
+                    "shuffled pairs, best epoch on held-out pairs); features come from the "
+                    "feature cache.")
+    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR")
+    parser.add_argument("--prefs", type=Path, metavar="CSV",
+                        help="preferences CSV (default: DATA_DIR/preferences_train.csv)")
+    parser.add_argument("--raters", metavar="A,B", help="only these raters' answers")
+    parser.add_argument("--head", dest="kind", choices=("linear", "mlp"), default=base.kind,
+                        help="head kind (default: %(default)s)")
+    parser.add_argument("--hidden", type=int, default=base.hidden,
+                        help="MLP hidden units (default: %(default)s)")
+    parser.add_argument("-o", "--output", type=Path,
+                        default=Path("results") / "pref_head.safetensors", metavar="HEAD",
+                        help="head file to write (default: %(default)s)")
+    parser.add_argument("--epochs", type=int, default=base.epochs)
+    parser.add_argument("--lr", type=float, default=base.lr)
+    parser.add_argument("--batch-size", type=int, default=base.batch_size)
+    parser.add_argument("--val-fraction", type=float, default=base.val_fraction,
+                        help="held-out fraction of pairs (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=base.seed)
+    parser.add_argument("--cache-dir", type=Path, metavar="DIR",
+                        help="feature cache (default: DATA_DIR/.cache/features)")
+    add_backbone_options(parser.add_argument_group("backbone"), defaults,
+                         preprocessing_from_data=True)
+    parser.set_defaults(run=_run_train)
+
+
+def _run_train(args: argparse.Namespace, defaults: dict) -> int:
+    from .cache import BackboneSettings, FeatureCache, default_cache_dir
+    from .head import save_head
+    from .training import TrainConfig, train_data_dir
+
+    data = data_preprocessing(args, defaults)
+    cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
+        args.backbone, args.dtype, args.mode, args.input_size, args.device))
+    config = TrainConfig(args.kind, args.hidden, args.epochs, args.lr, args.batch_size,
+                         args.val_fraction, args.seed)
+    raters = set(args.raters.split(",")) if args.raters else None
+    head, summary = train_data_dir(data, cache, config, raters, args.prefs)
+    path = save_head(head, args.output)
+    val = summary["val_accuracy"]
+    print(f"{config.kind} head on {summary['n_pairs']} pairs ({summary['n_val']} held out) of "
+          f"{', '.join(summary['raters'])}: best epoch {summary['best_epoch']}/{config.epochs}"
+          + (f", val accuracy {val:.3f}, val BT loss {summary['val_loss']:.3f}"
+             if val is not None else "") + f" -> {path}")
+    return 0
+
+
+# -- evaluate --------------------------------------------------------------------------------
+def _add_evaluate(sub, defaults: dict) -> None:
+    parser = sub.add_parser(
+        "evaluate", help="tables 1-2: head vs DINO-norm baseline, agreement, panels",
+        description="Pairwise accuracy and BT loss on the preferences; per split score gap, "
+                    "top-5/10 precision and AUROC on the patch labels; inter-rater agreement. "
+                    "The backbone and preprocessing are the head's.")
+    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR")
+    parser.add_argument("--head", type=Path, required=True, metavar="HEAD")
+    parser.add_argument("--json", type=Path, metavar="OUT.json", help="write the report")
+    parser.add_argument("--vis", type=Path, metavar="DIR",
+                        help="write RGB | baseline | head panels and composite.png")
+    parser.add_argument("--prefs", type=Path, metavar="CSV",
+                        help="preferences CSV (default: DATA_DIR/preferences_train.csv)")
+    parser.add_argument("--raters", metavar="A,B", help="only these raters' answers")
+    parser.add_argument("--device", default=defaults["device"], help="auto|cpu|cuda[:N]")
+    parser.add_argument("--dtype", choices=("auto", "float32", "bfloat16", "float16"),
+                        help="backbone dtype (default: the one the head was trained with)")
+    parser.add_argument("--cache-dir", type=Path, metavar="DIR",
+                        help="feature cache (default: DATA_DIR/.cache/features)")
+    parser.set_defaults(run=_run_evaluate)
+
+
+def _run_evaluate(args: argparse.Namespace, defaults: dict) -> int:
+    from . import evaluation
+    from .cache import BackboneSettings, FeatureCache, default_cache_dir
+    from .data import DataDir
+    from .head import load_head
+
+    head = load_head(args.head)
+    info = head.info
+    data = DataDir(args.data_dir, info.grid)
+    data.check_preprocessing(info.mode, info.input_size)
+    dtype = args.dtype or info.training.get("dtype") or defaults["dtype"]
+    cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
+        info.backbone, dtype, info.mode, info.input_size, args.device))
+    raters = set(args.raters.split(",")) if args.raters else None
+    result = evaluation.evaluate_data_dir(data, cache, head, args.prefs, raters)
+    print(evaluation.format_report(result.report))
+    if args.json:
+        print(f"report -> {evaluation.write_json(args.json, result.report)}")
+    if args.vis:
+        written = evaluation.write_panels(data, result.splits, result.features, head,
+                                          args.vis, result.per_image)
+        print(f"{len(written)} figures -> {args.vis}")
+    return 0
+
+
+COMMANDS: list[Callable] = [_add_heatmap, _add_backbone, _add_replay, _add_play, _add_record,
+                            _add_import_umd, _add_train, _add_evaluate]
 
 
 def user_errors() -> tuple[type[BaseException], ...]:
     """The core's error classes: each becomes one line and exit 2, never a traceback."""
     from .backbone import BackboneError
     from .bags import BagError
+    from .data import DataError
     from .head import HeadError
     from .images import ImageFileError
+    from .training import TrainingError
 
-    return (ConfigError, BackboneError, BagError, HeadError, ImageFileError)
+    return (ConfigError, BackboneError, BagError, HeadError, ImageFileError,
+            DataError, TrainingError)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -115,6 +115,11 @@ def grid_for(input_size: int, patch_size: int = 14) -> tuple[int, int]:
     return input_size // patch_size, input_size // patch_size
 
 
+def category_of(object_id: str) -> str:
+    """``mug_01`` -> ``mug``; ``wrap_tool_03`` -> ``wrap_tool``."""
+    return object_id.rsplit("_", 1)[0]
+
+
 def parse_object_id(image_path: str) -> str:
     """``images/mug_01_view0.jpg`` -> ``mug_01``; a name not in the layout is a DataError."""
     name = Path(image_path).name

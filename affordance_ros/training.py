@@ -15,13 +15,15 @@ import math
 import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, replace
+from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
 from .backbone import Features
-from .data import Preference
+from .cache import FeatureCache, data_features
+from .data import DataDir, Preference
 from .head import Head, HeadInfo, ScoringHead, bt_loss
 from .metrics import mean_bt_loss, pairwise_accuracy
 
@@ -156,3 +158,24 @@ def train_head(zi: np.ndarray, zj: np.ndarray, label: np.ndarray,
 
 def _finite(value: float) -> float | None:
     return None if value is None or not math.isfinite(value) else float(value)
+
+
+def train_data_dir(data: DataDir, cache: FeatureCache, config: TrainConfig | None = None,
+                   raters: set[str] | None = None, preferences_path: str | Path | None = None,
+                   progress: bool = True) -> tuple[Head, dict]:
+    """Train a head on a data directory's preferences (features through the cache); the
+    head's metadata names the backbone settings, the grid and the raters used."""
+    prefs = data.preferences(raters, path=preferences_path)
+    if not prefs:
+        who = f" of rater(s) {', '.join(sorted(raters))}" if raters else ""
+        raise TrainingError(f"{preferences_path or data.preferences_path}: no preferences{who}")
+    features = data_features(data, cache, {p.image_path for p in prefs}, progress=progress)
+    zi, zj, label = pair_arrays(prefs, features)
+    settings = cache.settings
+    info = HeadInfo(backbone=settings.spec, feature_dim=zi.shape[1], mode=settings.mode,
+                    input_size=settings.input_size, grid=data.grid,
+                    training={"dtype": settings.dtype,
+                              "raters": sorted({p.rater_id for p in prefs}),
+                              "preferences": str(preferences_path or data.preferences_path)})
+    head, _ = train_head(zi, zj, label, config, info, progress)
+    return head, head.info.training

@@ -41,6 +41,7 @@ from .data import (
     DataDir,
     DataError,
     PatchLabel,
+    category_of,
     grid_for,
     parse_object_id,
     write_csv_atomic,
@@ -94,11 +95,6 @@ class ImportReport:
                   for why, objs in by_reason.items()]
         lines += self.notes
         return "\n".join(lines)
-
-
-def category_of(object_id: str) -> str:
-    """``mug_01`` -> ``mug``; ``wrap_tool_03`` -> ``wrap_tool``."""
-    return object_id.rsplit("_", 1)[0]
 
 
 def scan(source: str | Path) -> list[UmdFrame]:
