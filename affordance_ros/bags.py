@@ -169,20 +169,22 @@ class BagWriter:
             raise BagError(f"{self.path}: cannot create bag ({exc})") from exc
         return self
 
-    def connection(self, topic: str, msgtype: str, like: Connection | None = None) -> Connection:
-        """The connection for (topic, type), added on first use; ``like`` copies an input
-        connection's message definition, hash and QoS (types outside the typestore too)."""
+    def connection(self, topic: str, msgtype: str, like: Connection | None = None,
+                   msgdef: str | None = None, rihs01: str | None = None) -> Connection:
+        """The connection for (topic, type), added on first use. The message definition
+        comes from ``msgdef`` + ``rihs01``, else from ``like`` (an input connection, whose QoS
+        is copied too: types outside the typestore survive), else from the typestore."""
         key = (topic, msgtype)
         if key not in self._connections:
             assert self._writer is not None
-            kwargs: dict[str, Any] = {}
-            if like is not None and like.msgdef.data and like.digest:
-                kwargs = {"msgdef": like.msgdef.data, "rihs01": like.digest}
-            elif msgtype in TYPESTORE.types:
+            if msgdef is None and like is not None and like.msgdef.data and like.digest:
+                msgdef, rihs01 = like.msgdef.data, like.digest
+            kwargs: dict[str, Any] = {"msgdef": msgdef, "rihs01": rihs01}
+            if msgdef is None or rihs01 is None:
+                if msgtype not in TYPESTORE.types:
+                    raise BagError(f"topic {topic}: message type {msgtype} is unknown to the "
+                                   f"ROS 2 Jazzy typestore and no definition was given")
                 kwargs = {"typestore": TYPESTORE}
-            else:
-                raise BagError(f"topic {topic}: message type {msgtype} is unknown to the ROS 2 "
-                               f"Jazzy typestore and the input carries no definition")
             qos = like.ext.offered_qos_profiles if like is not None else []
             self._connections[key] = self._writer.add_connection(
                 topic, msgtype, offered_qos_profiles=qos, **kwargs)

@@ -569,9 +569,11 @@ def _sensor_depth(depth_m: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     and holes where the surface jumps (edges give no return)."""
     valid = depth_m > 0
     mm = depth_m * 1000.0 + rng.normal(0.0, 1.0, depth_m.shape) * (depth_m ** 2) * 1.5
-    grad = np.maximum(np.abs(cv2.Sobel(depth_m, cv2.CV_64F, 1, 0, ksize=3)),
-                      np.abs(cv2.Sobel(depth_m, cv2.CV_64F, 0, 1, ksize=3)))
-    holes = (grad > 0.04) & (rng.random(depth_m.shape) < 0.6)
+    padded = np.pad(depth_m, 1, mode="edge")
+    jump = np.max([np.abs(depth_m - padded[1 + dy:padded.shape[0] - 1 + dy,
+                                          1 + dx:padded.shape[1] - 1 + dx])
+                   for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1))], axis=0)
+    holes = (jump > 0.02) & (rng.random(depth_m.shape) < 0.6)
     out = np.where(valid & ~holes, np.round(mm), 0)
     return np.clip(out, 0, 65535).astype(np.uint16)
 

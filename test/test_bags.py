@@ -1,0 +1,296 @@
+"""Bag replay offline: round trips in both storages, bad bags, interrupted replays, the demo bag."""
+
+from __future__ import annotations
+
+import importlib.util
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from affordance_ros import bags, cli, scenes
+from affordance_ros.encodings import rgb_to_fields, scalar_to_fields
+from affordance_ros.geometry import Intrinsics, deproject
+from affordance_ros.messages import CLOUD_FIELDS
+from affordance_ros.pipeline import Pipeline
+
+Msg = bags.TYPESTORE.types
+REPO = Path(__file__).resolve().parents[1]
+IMAGE, DEPTH, INFO, LABELS = "/cam/image", "/cam/depth", "/cam/info", "/cam/graspable"
+START_NS = 1_700_000_000 * 10**9
+CLOUD_DTYPE = np.dtype([(name, "<f4") for name in CLOUD_FIELDS])
+
+
+def _header(stamp_ns: int, frame_id: str = "cam_optical"):
+    return Msg["std_msgs/msg/Header"](
+        stamp=Msg["builtin_interfaces/msg/Time"](sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9),
+        frame_id=frame_id)
+
+
+def _image(fields, stamp_ns: int):
+    return Msg["sensor_msgs/msg/Image"](header=_header(stamp_ns), **fields.as_dict())
+
+
+def _info(frame: scenes.SceneFrame, stamp_ns: int):
+    cam = frame.camera
+    roi = Msg["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0,
+                                                  do_rectify=False)
+    return Msg["sensor_msgs/msg/CameraInfo"](
+        header=_header(stamp_ns), height=cam.height, width=cam.width, distortion_model="",
+        d=np.zeros(0), k=np.array(cam.k), r=np.eye(3).ravel(), p=np.zeros(12), binning_x=0,
+        binning_y=0, roi=roi)
+
+
+@pytest.fixture(scope="module")
+def scene_frames() -> list[scenes.SceneFrame]:
+    return list(scenes.sequence(5, n_scenes=1, frames_per_scene=3, width=128, height=96))
+
+
+def write_scene_bag(path: Path, frames, storage: str = "mcap") -> list[int]:
+    """Image (rgb8), depth (stamped 2 ms later), camera_info and labels per frame, plus a
+    custom-type topic; returns the image receive times."""
+    log_times = []
+    with bags.BagWriter(path, storage) as writer:
+        custom = writer.connection("/custom", "my_pkg/msg/Blob", msgdef="int32 x",
+                                   rihs01="RIHS01_" + "ab" * 32)
+        for i, frame in enumerate(frames):
+            stamp = START_NS + i * 200_000_000
+            log = stamp + 10_000_000
+            log_times.append(log)
+            writer.write_message(IMAGE, "sensor_msgs/msg/Image", log,
+                                 _image(rgb_to_fields(frame.rgb), stamp))
+            writer.write_message(DEPTH, "sensor_msgs/msg/Image", log + 5_000_000,
+                                 _image(scalar_to_fields(frame.depth_mm), stamp + 2_000_000))
+            writer.write_message(INFO, "sensor_msgs/msg/CameraInfo", log, _info(frame, stamp))
+            writer.write_message(LABELS, "sensor_msgs/msg/Image", log,
+                                 _image(scalar_to_fields(frame.mask), stamp))
+            writer.write(custom, log, b"\x00\x01\x00\x00\x2a\x00\x00\x00")
+    return log_times
+
+
+def read_bag(path: Path) -> dict[str, list[tuple[int, object]]]:
+    out: dict[str, list[tuple[int, object]]] = {}
+    with bags.open_bag(path) as reader:
+        for conn, log_time, raw in bags.messages(reader, path):
+            msg = bags.deserialize(raw, conn.msgtype, conn.topic) \
+                if conn.msgtype in bags.TYPESTORE.types else bytes(raw)
+            out.setdefault(conn.topic, []).append((log_time, msg))
+    return out
+
+
+def _replay(src: Path, dst: Path, pipeline: Pipeline, **kwargs) -> bags.ReplayResult:
+    return bags.replay(src, dst, pipeline, image_topic=IMAGE, depth_topic=DEPTH,
+                       camera_info_topic=INFO, labels_topic=LABELS, progress=False, **kwargs)
+
+
+@pytest.fixture(scope="module")
+def pipeline(tiny_backbone) -> Pipeline:
+    return Pipeline(tiny_backbone, None, top_k=5, min_separation=10.0)
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_round_trip_counts_headers_encodings_values(tmp_path, scene_frames, pipeline, storage):
+    src, dst = tmp_path / "in", tmp_path / "out"
+    log_times = write_scene_bag(src, scene_frames, storage)
+    result = _replay(src, dst, pipeline, storage=storage, png_dir=tmp_path / "png")
+    assert (dst / f"out.{'mcap' if storage == 'mcap' else 'db3'}").is_file()
+    assert not result.interrupted and not result.rejected and len(result.frames) == 3
+    out = read_bag(dst)
+    inputs = read_bag(src)
+    assert set(out) == set(inputs) | {f"/affordance/{n}" for n in
+                                      ("heatmap", "overlay", "top_k", "top_k_poses")}
+    for topic, items in inputs.items():  # input topics copied as they were
+        assert [t for t, _ in out[topic]] == [t for t, _ in items]
+    assert out["/custom"][0][1] == inputs["/custom"][0][1]
+    for i, frame in enumerate(scene_frames):
+        image_header = inputs[IMAGE][i][1].header
+        outputs = {name: out[f"/affordance/{name}"][i] for name in
+                   ("heatmap", "overlay", "top_k", "top_k_poses")}
+        for log_time, msg in outputs.values():
+            assert log_time == log_times[i]
+            assert msg.header == image_header
+        heat, overlay = outputs["heatmap"][1], outputs["overlay"][1]
+        assert (heat.encoding, heat.height, heat.width) == ("32FC1", 96, 128)
+        assert (overlay.encoding, overlay.step) == ("bgr8", 128 * 3)
+        expected = pipeline.process_frame(frame.rgb)
+        values = np.frombuffer(heat.data.tobytes(), "<f4").reshape(96, 128)
+        np.testing.assert_array_equal(values, expected.heatmap)
+        cloud = outputs["top_k"][1]
+        assert [f.name for f in cloud.fields] == list(CLOUD_FIELDS) and not cloud.is_dense
+        points = np.frombuffer(cloud.data.tobytes(), CLOUD_DTYPE)
+        assert [(p.u, p.v) for p in expected.picks] == list(zip(points["u"], points["v"],
+                                                               strict=True))
+        assert np.all(np.diff(points["score"]) <= 0)
+        depth_m = frame.depth_mm.astype(np.float32) / 1000
+        depth_m[frame.depth_mm == 0] = np.nan
+        xyz = deproject(points["u"].astype(int), points["v"].astype(int), depth_m,
+                        Intrinsics.from_k(frame.camera.k), (96, 128))
+        np.testing.assert_allclose(np.c_[points["x"], points["y"], points["z"]], xyz, rtol=1e-6)
+        poses = outputs["top_k_poses"][1].poses
+        np.testing.assert_allclose([[p.position.x, p.position.y, p.position.z] for p in poses],
+                                   xyz, rtol=1e-6)
+    assert all(f.depth_used for f in result.frames)
+    baseline = result.metric_means()["baseline"]
+    assert baseline["n_frames"] == 3 and 0.0 <= baseline["auroc"] <= 1.0
+    assert sorted(p.name for p in (tmp_path / "png").iterdir()) == \
+        ["frame_0000.png", "frame_0001.png", "frame_0002.png"]
+
+
+def test_report_has_timing_and_metrics(tmp_path, scene_frames, pipeline):
+    write_scene_bag(tmp_path / "in", scene_frames)
+    result = _replay(tmp_path / "in", tmp_path / "out", pipeline)
+    bags.write_report(result, tmp_path / "r.md", tmp_path / "r.json")
+    text = (tmp_path / "r.md").read_text()
+    assert "| backbone |" in text and "DINO-norm baseline" in text and "AUROC" in text
+    summary = result.summary()
+    assert len(summary["per_frame"]) == 3 and summary["timing_ms"]["total"]["mean"] > 0
+
+
+def test_labels_score_against_patch_fractions(scene_frames, pipeline):
+    """Patch labels from a mask use the 30% pixel-fraction rule of the UMD import."""
+    frame = scene_frames[0]
+    result = pipeline.process_frame(frame.rgb)
+    msg = _image(scalar_to_fields(frame.mask), 0)
+    labels = bags.patch_labels(msg, result)
+    fraction = result.features.geometry.patch_pixel_fraction(frame.mask == 255)
+    assert np.array_equal(labels, (fraction >= 0.3).astype(int)) and labels.sum() > 0
+    perfect = bags.frame_metrics(labels.astype(float), labels)
+    assert perfect["auroc"] == 1.0 and perfect["score_gap"] == 1.0
+
+
+def test_interrupted_replay_leaves_a_valid_bag(tmp_path, scene_frames, pipeline):
+    write_scene_bag(tmp_path / "in", scene_frames)
+
+    def stop_after_two(record):
+        if record.index == 1:
+            raise KeyboardInterrupt
+
+    result = _replay(tmp_path / "in", tmp_path / "out", pipeline, on_frame=stop_after_two)
+    assert result.interrupted and len(result.frames) == 2
+    out = read_bag(tmp_path / "out")
+    assert len(out["/affordance/heatmap"]) == len(out["/affordance/top_k"]) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in", "out"]  # no temp dir left
+
+
+def test_failed_replay_leaves_nothing(tmp_path, scene_frames, pipeline):
+    write_scene_bag(tmp_path / "in", scene_frames)
+
+    def fail(record):
+        raise RuntimeError("boom")
+
+    with pytest.raises(RuntimeError):
+        _replay(tmp_path / "in", tmp_path / "out", pipeline, on_frame=fail)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in"]
+
+
+def _cli(capsys, *argv) -> tuple[int, str]:
+    code = cli.main(list(map(str, argv)))
+    return code, capsys.readouterr().err.strip()
+
+
+def _truncate(path: Path, keep: float) -> None:
+    data = path.read_bytes()
+    path.write_bytes(data[: int(len(data) * keep)])
+
+
+@pytest.mark.parametrize("storage,suffix", [("mcap", "mcap"), ("sqlite3", "db3")])
+def test_truncated_and_corrupt_bags_are_one_line_exit_2(tmp_path, scene_frames, capsys,
+                                                        tiny_dinov2_dir, storage, suffix):
+    src = tmp_path / "in"
+    write_scene_bag(src, scene_frames, storage)
+    for name, damage in (("truncated", lambda p: _truncate(p, 0.5)),
+                         ("garbage", lambda p: p.write_bytes(b"\x13\x37" * 5000))):
+        bag = tmp_path / name
+        shutil.copytree(src, bag)
+        damage(bag / f"in.{suffix}")
+        with pytest.raises(bags.BagError, match=str(bag)):
+            with bags.open_bag(bag) as reader:
+                list(bags.messages(reader, bag))
+        code, err = _cli(capsys, "replay", bag, "-o", tmp_path / f"{name}_out",
+                         "--image-topic", IMAGE, "--backbone", tiny_dinov2_dir,
+                         "--dtype", "float32")
+        assert code == 2 and len(err.splitlines()) == 1 and "bag" in err, err
+        assert not (tmp_path / f"{name}_out").exists()
+
+
+def test_missing_and_malformed_bags(tmp_path, capsys):
+    code, err = _cli(capsys, "replay", tmp_path / "nope", "-o", tmp_path / "out")
+    assert code == 2 and err.endswith("no such bag")
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "metadata.yaml").write_text("rosbag2_bagfile_information: {version: 9}\n")
+    code, err = _cli(capsys, "replay", bad, "-o", tmp_path / "out")
+    assert code == 2 and "not a readable rosbag2 bag" in err and len(err.splitlines()) == 1
+    code, err = _cli(capsys, "play", tmp_path / "nope")
+    assert code == 2 and err.endswith("no such bag")
+
+
+def test_topic_choice_errors(tmp_path, scene_frames):
+    write_scene_bag(tmp_path / "in", scene_frames[:1])
+    with bags.open_bag(tmp_path / "in") as reader:
+        types = bags.topic_types(reader)
+    with pytest.raises(bags.BagError, match=r"several image topics.*/cam/depth.*/cam/image"):
+        bags.choose_topics(types)
+    assert bags.choose_topics(types, depth=DEPTH, labels=LABELS,
+                              camera_info=INFO).image == IMAGE
+    with pytest.raises(bags.BagError, match="/cam/nope is not in the bag"):
+        bags.choose_topics(types, image="/cam/nope")
+    with pytest.raises(bags.BagError, match="is sensor_msgs/msg/CameraInfo, expected"):
+        bags.choose_topics(types, image=INFO)
+    with pytest.raises(bags.BagError, match="my_pkg/msg/Blob, expected"):
+        bags.choose_topics(types, image="/custom")
+    with pytest.raises(bags.BagError, match="needs both"):
+        bags.choose_topics(types, image=IMAGE, depth=DEPTH)
+
+
+def test_unknown_types_and_empty_topics(tmp_path, pipeline):
+    with pytest.raises(bags.BagError, match="my_pkg/msg/Blob is unknown"):
+        bags.deserialize(b"\x00\x01\x00\x00", "my_pkg/msg/Blob", "/custom")
+    with pytest.raises(bags.BagError, match="could not be decoded"):
+        bags.deserialize(b"\x00\x01\x00\x00\x05", "sensor_msgs/msg/Image", "/cam/image")
+    with pytest.raises(bags.BagError, match="not installed"):
+        bags.message_class("my_pkg/msg/Blob")
+    with bags.BagWriter(tmp_path / "empty") as writer:
+        writer.connection(IMAGE, "sensor_msgs/msg/Image")
+    with pytest.raises(bags.BagError, match="has no messages"):
+        bags.replay(tmp_path / "empty", tmp_path / "out", pipeline, progress=False)
+    with pytest.raises(bags.BagError, match="exists already"):
+        bags.BagWriter(tmp_path / "empty")
+
+
+def _load_script():
+    spec = importlib.util.spec_from_file_location("make_demo_bag",
+                                                  REPO / "bags" / "make_demo_bag.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["make_demo_bag"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_demo_bag_content_and_regeneration(tmp_path):
+    """The committed bag holds 30 frames of 4 topics and is what the script makes: the first
+    frames regenerated here are byte-identical (the full check: make_demo_bag.py --check)."""
+    script = _load_script()
+    committed = read_raw(script.BAG)
+    assert {t: len(v) for t, v in committed.items()} == {
+        script.COLOUR_TOPIC: 30, script.INFO_TOPIC: 30, script.DEPTH_TOPIC: 30,
+        script.MASK_TOPIC: 30}
+    size = sum(p.stat().st_size for p in script.BAG.rglob("*") if p.is_file())
+    assert size < 4e6
+    fresh = read_raw(script.write_demo_bag(tmp_path / "demo", count=2))
+    for topic, items in fresh.items():
+        assert items == committed[topic][:2], topic
+    mask = bags.deserialize(committed[script.MASK_TOPIC][0][1], "sensor_msgs/msg/Image", "m")
+    depth = bags.deserialize(committed[script.DEPTH_TOPIC][0][1], "sensor_msgs/msg/Image", "d")
+    assert (mask.encoding, depth.encoding) == ("mono8", "16UC1")
+    assert 255 in mask.data
+
+
+def read_raw(path: Path) -> dict[str, list[tuple[int, bytes]]]:
+    out: dict[str, list[tuple[int, bytes]]] = {}
+    with bags.open_bag(path) as reader:
+        for conn, log_time, raw in bags.messages(reader, path):
+            out.setdefault(conn.topic, []).append((log_time, bytes(raw)))
+    return out
