@@ -281,6 +281,8 @@ def _add_train(sub, defaults: dict) -> None:
     parser.add_argument("--val-fraction", type=float, default=base.val_fraction,
                         help="held-out fraction of pairs (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=base.seed)
+    parser.add_argument("--weight-decay", type=float, default=base.weight_decay,
+                        help="Adam L2 penalty (default: %(default)s, the paper's)")
     parser.add_argument("--cache-dir", type=Path, metavar="DIR",
                         help="feature cache (default: DATA_DIR/.cache/features)")
     add_backbone_options(parser.add_argument_group("backbone"), defaults,
@@ -297,7 +299,7 @@ def _run_train(args: argparse.Namespace, defaults: dict) -> int:
     cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
         args.backbone, args.dtype, args.mode, args.input_size, args.device))
     config = TrainConfig(args.kind, args.hidden, args.epochs, args.lr, args.batch_size,
-                         args.val_fraction, args.seed)
+                         args.val_fraction, args.seed, args.weight_decay)
     raters = set(args.raters.split(",")) if args.raters else None
     head, summary = train_data_dir(data, cache, config, raters, args.prefs)
     path = save_head(head, args.output)

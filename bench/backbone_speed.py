@@ -1,0 +1,173 @@
+"""Backbone forward time, bfloat16 fidelity and the pipeline's own overhead on this machine.
+
+For one 640x480 frame (skimage's coffee photo resized, or --image): the median backbone
+forward (after warm-up) of the embedded ViT-S/14 and of a random dinov2-base-sized model
+(built here, nothing downloaded) in float32 and bfloat16; per-token cosine of bfloat16 to
+float32; what ``dtype=auto`` picks; and the time the pipeline spends around the backbone
+(preprocess + head + upsample + overlay + top-K), against the goal of <= 10% of the backbone.
+
+Run: ``python bench/backbone_speed.py`` (about two minutes on two cores). Prints only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from affordance_ros import heatmap as hm
+from affordance_ros.backbone import AUTO_DTYPE_MIN_COSINE, Backbone, _cpu_has_bf16
+from affordance_ros.geometry import Intrinsics
+from affordance_ros.head import Head, HeadInfo, ScoringHead
+from affordance_ros.images import read_rgb
+from affordance_ros.pipeline import Pipeline
+
+OVERHEAD_GOAL = 0.10
+BASE_SIZE = dict(hidden_size=768, num_hidden_layers=12, num_attention_heads=12,
+                 intermediate_size=3072, patch_size=14, image_size=518)
+
+
+def median_ms(run: Callable[[], object], repeats: int, warmup: int) -> float:
+    for _ in range(warmup):
+        run()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        run()
+        times.append(time.perf_counter() - start)
+    return 1000 * statistics.median(times)
+
+
+def frame(path: Path | None) -> np.ndarray:
+    if path is not None:
+        rgb = read_rgb(path)
+    else:
+        from skimage import data
+
+        rgb = data.coffee()
+    return cv2.resize(rgb, (640, 480), interpolation=cv2.INTER_AREA)
+
+
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def forward_row(name: str, spec: str, input_size: int, rgb: np.ndarray, args) -> dict:
+    """Median forward ms in both dtypes and the bf16-vs-fp32 per-token cosine."""
+    row: dict = {"model": name, "input": input_size}
+    tokens = {}
+    for dtype in ("float32", "bfloat16"):
+        bb = Backbone(spec, device="cpu", dtype=dtype, mode="full", input_size=input_size)
+        pixels = torch.from_numpy(bb.preprocess(rgb)[0][None])
+        repeats = max(3, args.repeats // (2 if input_size > 224 else 1))
+        row[dtype] = median_ms(lambda bb=bb, px=pixels: bb.forward(px), repeats, args.warmup)
+        tokens[dtype] = bb.forward(pixels)[0][0]
+        row["tokens"] = tokens[dtype].shape[0]
+        del bb
+    cosine = torch.nn.functional.cosine_similarity(tokens["float32"], tokens["bfloat16"], dim=-1)
+    row["cos_min"], row["cos_mean"] = cosine.min().item(), cosine.mean().item()
+    return row
+
+
+def overhead_rows(rgb: np.ndarray, args) -> list[dict]:
+    """Per-stage ms of everything the pipeline does besides the backbone forward."""
+    rows = []
+    depth = np.full(rgb.shape[:2], 1.2, np.float32)
+    intrinsics = Intrinsics(525.0, 525.0, 319.5, 239.5)
+    for mode in ("full", "crop"):
+        bb = Backbone("embedded", device="cpu", dtype="float32", mode=mode, input_size=224)
+        torch.manual_seed(0)
+        info = HeadInfo("embedded", bb.feature_dim, mode=mode, input_size=224)
+        pipeline = Pipeline(bb, Head(ScoringHead(bb.feature_dim).eval(), info), top_k=5,
+                            min_separation=20.0)
+        features = bb.features([rgb])[0]
+        geo = features.geometry
+        scores = pipeline.head.score(features.tokens)
+        heat = hm.heatmap(scores, geo)
+        picks = hm.top_k(scores, geo, 5, 20.0)
+        n, w = args.repeats * 5, args.warmup
+        stages = {
+            "preprocess": median_ms(lambda bb=bb: bb.preprocess(rgb), n, w),
+            "head": median_ms(lambda p=pipeline, f=features: p.head.score(f.tokens), n, w),
+            "upsample": median_ms(lambda s=scores, g=geo: hm.heatmap(s, g), n, w),
+            "top-K": median_ms(lambda s=scores, g=geo: hm.top_k(s, g, 5, 20.0), n, w),
+            "overlay": median_ms(
+                lambda h=heat, p=picks: hm.draw_picks(hm.overlay(rgb, h), p), n, w),
+        }
+        # The real code path after the backbone (head, heatmap, top-K, deproject, overlay).
+        finish = median_ms(lambda p=pipeline, f=features: p.finish(
+            rgb, f, depth, intrinsics, want_overlay=True), n, w)
+        rows.append({"mode": mode, **stages, "total": stages["preprocess"] + finish})
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=10, help="timed runs per figure")
+    parser.add_argument("--warmup", type=int, default=3, help="untimed runs first")
+    parser.add_argument("--image", type=Path, help="image file (default: skimage coffee)")
+    args = parser.parse_args()
+    rgb = frame(args.image)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"affordance bench: {rgb.shape[1]}x{rgb.shape[0]} frame, {cpu_name()}, "
+          f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
+          f"load average {load:.1f} at start")
+
+    rows = [forward_row("embedded ViT-S/14 (D=384)", "embedded", 224, rgb, args),
+            forward_row("embedded ViT-S/14 (D=384)", "embedded", 448, rgb, args)]
+    with tempfile.TemporaryDirectory() as tmp:
+        from transformers import Dinov2Config, Dinov2Model
+
+        torch.manual_seed(0)
+        Dinov2Model(Dinov2Config(**BASE_SIZE)).eval().save_pretrained(tmp)
+        rows.append(forward_row("random dinov2-base size (D=768)", tmp, 224, rgb, args))
+
+    print(f"\nbackbone forward, ms (median of {args.repeats} after {args.warmup} warm-up; "
+          f"448 rows median of {max(3, args.repeats // 2)}); cosine = bf16 vs fp32 per token")
+    print(f"{'model':34} {'input':>5} {'tokens':>6} {'float32':>8} {'bfloat16':>8} "
+          f"{'bf16 x':>6} {'cos min':>8} {'cos mean':>8}")
+    for r in rows:
+        print(f"{r['model']:34} {r['input']:>5} {r['tokens']:>6} {r['float32']:>8.1f} "
+              f"{r['bfloat16']:>8.1f} {r['float32'] / r['bfloat16']:>6.2f} "
+              f"{r['cos_min']:>8.5f} {r['cos_mean']:>8.5f}")
+
+    capability = torch.backends.cpu.get_cpu_capability()
+    auto = Backbone("embedded", device="cpu", dtype="auto", mode="full", input_size=224)
+    print(f"\ndtype=auto: CPU capability {capability}, avx512_bf16/amx_bf16 in /proc/cpuinfo: "
+          f"{'yes' if _cpu_has_bf16() else 'no'}; the probe needs every token's cosine >= "
+          f"{AUTO_DTYPE_MIN_COSINE} and bf16 faster -> embedded picks {auto.dtype_name} here")
+    del auto
+
+    fp32 = rows[0]["float32"]
+    fastest = min(rows[0]["float32"], rows[0]["bfloat16"])
+    print("\npipeline overhead per frame besides the backbone, ms (embedded 224, linear head, "
+          "top-5, 20 px separation, overlay with picks, depth deprojection)")
+    stages = ("preprocess", "head", "upsample", "top-K", "overlay")
+    print(f"{'mode':5} " + " ".join(f"{s:>10}" for s in stages)
+          + f" {'total':>7} {'% fp32':>7} {'% fastest':>9}")
+    for r in overhead_rows(rgb, args):
+        share, worst = r["total"] / fp32, r["total"] / fastest
+        print(f"{r['mode']:5} " + " ".join(f"{r[s]:>10.2f}" for s in stages)
+              + f" {r['total']:>7.2f} {100 * share:>6.1f}% {100 * worst:>8.1f}%")
+    print(f"(total = preprocess + Pipeline.finish; % of the ViT-S 224 forward in float32 "
+          f"({fp32:.0f} ms) and in the faster dtype ({fastest:.0f} ms); goal <= "
+          f"{100 * OVERHEAD_GOAL:.0f}%)")
+
+
+if __name__ == "__main__":
+    main()
