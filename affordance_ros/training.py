@@ -43,6 +43,7 @@ class TrainConfig:
     batch_size: int = 32
     val_fraction: float = 0.1
     seed: int = 0
+    weight_decay: float = 0.0   # Adam L2 penalty; 0 = the paper's plain Adam
 
 
 def pair_arrays(preferences: Sequence[Preference], features: Mapping[str, Features]
@@ -72,8 +73,9 @@ def bt_step(module: ScoringHead, optimizer: torch.optim.Optimizer, zi: torch.Ten
     return float(loss.detach())
 
 
-def make_optimizer(module: ScoringHead, lr: float = TrainConfig.lr) -> torch.optim.Optimizer:
-    return torch.optim.Adam(module.parameters(), lr=lr)
+def make_optimizer(module: ScoringHead, lr: float = TrainConfig.lr,
+                   weight_decay: float = 0.0) -> torch.optim.Optimizer:
+    return torch.optim.Adam(module.parameters(), lr=lr, weight_decay=weight_decay)
 
 
 @torch.no_grad()
@@ -118,7 +120,7 @@ def train_head(zi: np.ndarray, zj: np.ndarray, label: np.ndarray,
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.seed)
         module = ScoringHead(zi.shape[1], config.kind, config.hidden)
-    optimizer = make_optimizer(module, config.lr)
+    optimizer = make_optimizer(module, config.lr, config.weight_decay)
     best: tuple[float, float] | None = None
     best_state, best_epoch, best_val = None, 0, (math.nan, math.nan)
     train_loss = math.nan

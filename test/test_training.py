@@ -106,3 +106,11 @@ def test_pair_arrays_and_errors(rng):
         train_head(*pair_arrays([], feats))
     with pytest.raises(TrainingError, match="labels must be 0 or 1"):
         train_head(zi, zj, np.array([2]))
+
+
+def test_weight_decay_shrinks_the_weights(rng):
+    zi, zj, label, _ = synthetic_pairs(rng, n=400, flip=0.1)
+    plain, _ = train_head(zi, zj, label, TrainConfig(epochs=20))
+    decayed, summary = train_head(zi, zj, label, TrainConfig(epochs=20, weight_decay=1.0))
+    assert decayed.module.net.weight.norm() < 0.5 * plain.module.net.weight.norm()
+    assert summary["weight_decay"] == 1.0 and decayed.info.training["weight_decay"] == 1.0
