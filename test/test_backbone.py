@@ -161,8 +161,7 @@ def test_bad_preprocessing_is_a_backbone_error(tiny_dinov2_dir, mode, input_size
                  input_size=input_size)
 
 
-def test_unknown_hub_id_offline_fails_naming_the_spec(offline, monkeypatch, tmp_path):
-    monkeypatch.setenv("HF_HOME", str(tmp_path))  # an empty hub cache
+def test_unknown_hub_id_offline_fails_naming_the_spec(offline):
     spec = "facebook/dinov2-no-such-model"
     with pytest.raises(BackboneError) as info:
         Backbone(spec, device="cpu")
@@ -171,9 +170,8 @@ def test_unknown_hub_id_offline_fails_naming_the_spec(offline, monkeypatch, tmp_
     assert "\n" not in message
 
 
-def test_unreachable_hub_fails_without_downloading(monkeypatch, tmp_path):
+def test_unreachable_hub_fails_without_downloading(monkeypatch):
     monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
-    monkeypatch.setenv("HF_HOME", str(tmp_path))
     monkeypatch.setattr(backbone_module, "_hub_reachable", lambda: False)
     with pytest.raises(BackboneError, match="hub is unreachable"):
         Backbone("facebook/dinov2-no-such-model", device="cpu")
