@@ -179,6 +179,10 @@ def import_umd(source: str | Path, destination: str | Path, split: str = "auto",
     """
     if split not in SPLIT_CHOICES:
         raise DataError(f"split {split!r} is not one of {', '.join(SPLIT_CHOICES)}")
+    try:
+        plan_geometry(input_size, input_size, mode, input_size)
+    except ValueError as exc:
+        raise DataError(f"import-umd: {exc}") from None
     grid = grid_for(input_size)
     data = DataDir(destination, grid)
     data.check_preprocessing(mode, input_size)

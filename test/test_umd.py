@@ -106,6 +106,10 @@ def test_scan_errors(tmp_path):
         scan(tmp_path)
     with pytest.raises(DataError, match="split 'test' is not one of train, eval, auto"):
         import_umd(tmp_path, tmp_path / "d", split="test")
+    with pytest.raises(DataError, match="input_size must be a positive multiple of 14"):
+        import_umd(tmp_path, tmp_path / "d", input_size=100)
+    with pytest.raises(DataError, match="mode must be one of"):
+        import_umd(tmp_path, tmp_path / "d", mode="stretch")
 
 
 def test_auto_split_is_stratified_and_deterministic():
