@@ -100,9 +100,20 @@ def train_head(zi: np.ndarray, zj: np.ndarray, label: np.ndarray,
 
     ``info`` supplies backbone, mode, input size and grid for the head's metadata; kind,
     hidden, feature dim and the training summary are filled in here. Deterministic for a
-    given seed on the CPU; the global torch RNG is left as it was.
+    given seed on the CPU whatever the core count: it runs on one thread (the matrices are
+    small, so that is also the fastest: 6 s against 36 s on two busy cores for 900 pairs).
+    The global torch RNG and thread count are left as they were.
     """
-    config = config or TrainConfig()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _train(zi, zj, label, config or TrainConfig(), info, progress)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(zi: np.ndarray, zj: np.ndarray, label: np.ndarray, config: TrainConfig,
+           info: HeadInfo | None, progress: bool) -> tuple[Head, dict]:
     zi, zj = np.asarray(zi, np.float32), np.asarray(zj, np.float32)
     label = np.asarray(label).astype(int).ravel()
     if zi.ndim != 2 or zi.shape != zj.shape or zi.shape[0] != label.size:

@@ -60,6 +60,15 @@ def test_training_is_deterministic_and_leaves_global_rng(rng):
     first, s1 = train_head(zi, zj, label, config)
     second, s2 = train_head(zi, zj, label, config)
     assert torch.rand(1) == before
+    threads = torch.get_num_threads()
+    other = 3 if threads != 3 else 2   # the result must not depend on the thread count
+    torch.set_num_threads(other)
+    try:
+        other_threads, _ = train_head(zi, zj, label, config)
+        assert torch.get_num_threads() == other
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(other_threads.module.net[0].weight, first.module.net[0].weight)
     assert s1 == s2
     for a, b in zip(first.module.state_dict().values(), second.module.state_dict().values(),
                     strict=True):
