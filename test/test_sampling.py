@@ -23,6 +23,7 @@ from affordance_ros.sampling import (
     pair_probability,
     pair_uncertainty,
     regime_patches,
+    regime_probabilities,
 )
 
 DIM = 8
@@ -91,39 +92,48 @@ def test_each_regime_satisfies_its_definition(rng):
     scores = rng.normal(size=(8, 8))
     mask = np.zeros((8, 8), bool)
     mask[2:6, 2:6] = True
-    sets = {k: set(v.tolist()) for k, v in regime_patches(scores, mask).items()}
-    pairs, regimes = draw_pool(scores, mask, (1, 1, 1), 600, rng)
-    assert pairs.shape == (600, 2)
-    assert set(regimes.tolist()) == {0, 1, 2}
-    partner = {0: sets["high"], 1: sets["mid"], 2: sets["background"]}
-    for (i, j), regime in zip(pairs.tolist(), regimes.tolist(), strict=True):
-        assert i in sets["high"]
-        assert j in partner[regime]
-        assert i != j
+    sets = regime_patches(scores, mask)
+    high = set(sets["high"].tolist())
+    partner = {0: high, 1: set(sets["mid"].tolist()), 2: set(sets["background"].tolist())}
+    for regime in range(3):
+        pairs = draw_pool(sets, regime, 300, rng)
+        assert pairs.shape == (300, 2)
+        for i, j in pairs.tolist():
+            assert i in high and j in partner[regime] and i != j
+        assert len(set(pairs[:, 1].tolist())) == len(partner[regime])   # all partners drawn
 
 
-def test_regime_weights_set_the_mix(rng):
-    scores = rng.normal(size=(8, 8))
-    mask = np.zeros((8, 8), bool)
-    mask[2:6, 2:6] = True
-    _, regimes = draw_pool(scores, mask, (0, 0, 1), 200, rng)
-    assert set(regimes.tolist()) == {2}
-    _, regimes = draw_pool(scores, mask, (0.25, 0.25, 0.5), 4000, rng)
-    shares = np.bincount(regimes, minlength=3) / 4000
-    assert shares == pytest.approx([0.25, 0.25, 0.5], abs=0.03)
+def test_regime_weights_set_the_mix_of_shown_pairs(rng):
+    objectness = np.zeros((8, 8), np.float32)
+    objectness[:4] = 1                                          # 32 object patches
+    features = {f"images/a_0{k}_view0.png": synthetic_features(rng, objectness=objectness)
+                for k in range(5)}
+    sampler = ActiveSampler(first_coordinate_head(), pool_size=50, weights=(0.2, 0.2, 0.6))
+    regimes = [sampler.next_pair(features).regime for _ in range(500)]
+    shares = [regimes.count(r) / 500 for r in sampling.REGIMES]
+    assert shares == pytest.approx([0.2, 0.2, 0.6], abs=0.05)
+    only_hb = ActiveSampler(first_coordinate_head(), pool_size=20, weights=(0, 0, 1))
+    assert {only_hb.next_pair(features).regime for _ in range(50)} == {"hb"}
 
 
-def test_empty_regime_gives_its_weight_away(rng):
+def test_missing_regime_gives_its_weight_away(rng):
     scores = rng.normal(size=(4, 4))
-    everything = np.ones((4, 4), bool)                       # no background
-    _, regimes = draw_pool(scores, everything, (0, 0, 1), 100, rng)
-    assert 2 not in regimes and len(regimes) == 100
+    everything = regime_patches(scores, np.ones((4, 4), bool))     # no background
+    assert regime_probabilities(everything, (0.2, 0.2, 0.6)) == pytest.approx([0.5, 0.5, 0])
+    assert regime_probabilities(everything, (0, 0, 1)) == pytest.approx([0.5, 0.5, 0])
+    two = np.zeros((4, 4), bool)
+    two.flat[[0, 1]] = True                                           # one high, one mid
+    assert regime_probabilities(regime_patches(scores, two), (1, 1, 1)) == \
+        pytest.approx([0, 0.5, 0.5])
 
 
 @pytest.mark.parametrize("weights", [(1, 1), (-1, 1, 1), (0, 0, 0), (1, math.inf, 1)])
-def test_bad_regime_weights(weights, rng):
+def test_bad_regime_weights(weights):
+    sets = regime_patches(np.zeros((2, 2)), np.ones((2, 2), bool))
     with pytest.raises(SamplingError, match="regime weights"):
-        draw_pool(np.zeros((2, 2)), np.ones((2, 2), bool), weights, 10, rng)
+        regime_probabilities(sets, weights)
+    with pytest.raises(SamplingError, match="regime weights"):
+        ActiveSampler(first_coordinate_head(), weights=weights)
 
 
 def test_active_sampler_shows_most_uncertain_pool_pair(rng, monkeypatch):
@@ -138,7 +148,7 @@ def test_active_sampler_shows_most_uncertain_pool_pair(rng, monkeypatch):
     monkeypatch.setattr(sampling, "draw_pool", recording_draw_pool)
     sampler = ActiveSampler(first_coordinate_head(), pool_size=50, seed=3)
     query = sampler.next_pair(features)
-    pairs, _ = pools[0]
+    pairs = pools[0]
     flat = features["images/a_01_view0.png"].tokens[..., 0].ravel()
     u = pair_uncertainty(flat[pairs[:, 0]], flat[pairs[:, 1]])
     assert query.pair_uncertainty == pytest.approx(u.max(), rel=1e-5)
@@ -154,7 +164,8 @@ def test_active_sampler_never_repeats_a_pair_and_shuffles_sides(rng):
                 "images/b_01_view0.png": synthetic_features(rng)}
     sampler = ActiveSampler(first_coordinate_head(), pool_size=300, seed=0)
     queries = [sampler.next_pair(features) for _ in range(60)]
-    assert len({q.unordered_pair for q in queries}) == 60
+    assert len({q.unordered_pair for q in queries}) == 60      # 6 hh pairs per image: used up
+    assert {q.regime for q in queries} == set(sampling.REGIMES)
     assert {q.image_path for q in queries} == set(features)
     scores = {k: f.tokens[..., 0] for k, f in features.items()}
     i_higher = [scores[q.image_path][q.row_i, q.col_i] > scores[q.image_path][q.row_j, q.col_j]
