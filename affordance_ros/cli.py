@@ -134,6 +134,142 @@ def _run_backbone(args: argparse.Namespace, defaults: dict) -> int:
     return 0
 
 
+# -- collect ---------------------------------------------------------------------------------
+def _add_collect(sub, defaults: dict) -> None:
+    from .sampling import (
+        DEFAULT_OBJECTNESS_RATIO,
+        DEFAULT_ONLINE_LR,
+        DEFAULT_ONLINE_STEPS,
+        DEFAULT_POOL_SIZE,
+        DEFAULT_REGIME_WEIGHTS,
+        SAMPLERS,
+    )
+
+    parser = sub.add_parser(
+        "collect", help="collect pairwise preferences (GUI, or a simulated rater)",
+        description="Show pairs of patches and append each answer to "
+                    "DATA_DIR/preferences_train.csv; a rater's next session resumes. With "
+                    "--simulate-from, a simulated rater answers from patch labels (no GUI).")
+    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR")
+    parser.add_argument("--rater-id", required=True, metavar="NAME",
+                        help="who answers; simulated raters must be sim_*")
+    parser.add_argument("--sampler", choices=SAMPLERS, default="active",
+                        help="active (paper 3.4) or uniform random pairs (default: %(default)s)")
+    parser.add_argument("--split", choices=("train", "eval"), default="train",
+                        help="images of the objects in this split (default: %(default)s)")
+    parser.add_argument("--pairs", type=int, metavar="N",
+                        help="stop after N answers (GUI default: until q; required simulated)")
+    parser.add_argument("--seed", type=int, default=0, help="sampler and rater seed")
+    sim = parser.add_argument_group("simulated rater")
+    sim.add_argument("--simulate-from", type=Path, metavar="LABELS_CSV",
+                     help="answer from these patch labels instead of opening the GUI")
+    sim.add_argument("--flip", type=float, default=0.0, metavar="P",
+                     help="flip each simulated answer with probability P (default: 0)")
+    overlap = parser.add_argument_group("inter-rater overlap")
+    overlap.add_argument("--overlap-from", metavar="RATER",
+                         help="also show pairs this rater answered, spread over the session")
+    overlap.add_argument("--overlap", type=int, default=100, metavar="N",
+                         help="how many of --overlap-from's pairs (default: %(default)s)")
+    act = parser.add_argument_group("active sampler")
+    act.add_argument("--pool-size", type=int, default=DEFAULT_POOL_SIZE,
+                     help="candidate pairs per query (default: %(default)s)")
+    act.add_argument("--regimes", default=",".join(f"{w:g}" for w in DEFAULT_REGIME_WEIGHTS),
+                     metavar="HH,HM,HB", help="weights of the high-vs-high, high-vs-mid and "
+                     "high-vs-background regimes (default: %(default)s)")
+    act.add_argument("--objectness-ratio", type=float, default=DEFAULT_OBJECTNESS_RATIO,
+                     help="object patches: attention above this x the image mean "
+                          "(default: %(default)s)")
+    act.add_argument("--online-steps", type=int, default=DEFAULT_ONLINE_STEPS,
+                     help="online head Adam steps per answer (default: %(default)s)")
+    act.add_argument("--online-lr", type=float, default=DEFAULT_ONLINE_LR,
+                     help="online head learning rate (default: %(default)s)")
+    act.add_argument("--head", help="start the online head from this head file (default: a "
+                                    "fresh linear head)")
+    backbone = parser.add_argument_group("backbone")
+    add_backbone_options(backbone, defaults, preprocessing_from_data=True)
+    backbone.add_argument("--cache-dir", type=Path, metavar="DIR",
+                          help="feature cache (default: DATA_DIR/.cache/features)")
+    parser.set_defaults(run=_run_collect)
+
+
+def _run_collect(args: argparse.Namespace, defaults: dict) -> int:
+    from . import collect
+    from .cache import BackboneSettings, FeatureCache, default_cache_dir
+    from .data import read_labels
+    from .head import load_head
+    from .rater import SimulatedRater, graspable_grids
+
+    try:
+        weights = tuple(float(w) for w in args.regimes.split(","))
+    except ValueError:
+        raise collect.CollectError(f"--regimes {args.regimes!r} is not HH,HM,HB numbers"
+                                   ) from None
+    data = data_preprocessing(args, defaults)
+    options = collect.CollectOptions(args.sampler, args.split, args.pairs, args.seed,
+                                     args.pool_size, weights, args.objectness_ratio,
+                                     args.online_steps, args.online_lr, args.overlap_from,
+                                     args.overlap)
+    rater = None
+    if args.simulate_from:
+        if not args.pairs:
+            raise collect.CollectError("--simulate-from needs --pairs N")
+        labels = read_labels(args.simulate_from, data.grid, set(data.image_paths()))
+        rater = SimulatedRater(graspable_grids(labels, data.grid), args.flip, args.seed)
+    cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
+        args.backbone, args.dtype, args.mode, args.input_size, args.device))
+    initial = load_head(args.head) if args.head else None
+    session = collect.start_session(data, cache, args.rater_id, options, initial, rater)
+    if session.summary.resumed_from:
+        print(f"{args.rater_id}: resuming at query_index {session.summary.resumed_from}")
+    if rater is not None:
+        summary = collect.run(session, rater.answer)
+    else:
+        from .gui import show
+        from .gui.collector import CollectorWindow
+
+        window = CollectorWindow(session, data)
+        show()
+        summary = window.session.summary
+    print(f"{args.rater_id}: {summary.answered} answers, {summary.skipped} skipped "
+          f"({summary.stopped or 'closed'}) -> {data.preferences_path}")
+    if rater is not None and rater.answered:
+        print(f"{args.rater_id}: {rater.flipped} of {rater.answered} answers flipped "
+              f"({100 * rater.flipped / rater.answered:.1f}%)")
+    return 0
+
+
+# -- paint -----------------------------------------------------------------------------------
+def _add_paint(sub, defaults: dict) -> None:
+    parser = sub.add_parser(
+        "paint", help="paint graspable patches (GUI)",
+        description="Mark each image's graspable patches; one row per patch goes to "
+                    "DATA_DIR/affordance_eval_allobjects.csv when you move on. Resumable.")
+    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR")
+    parser.add_argument("--rater-id", required=True, metavar="NAME")
+    parser.add_argument("--split", choices=("train", "eval", "all"), default="all",
+                        help="images of these objects (default: %(default)s)")
+    parser.add_argument("--mode", choices=("crop", "full"),
+                        help="preprocessing whose patch grid is painted (default: recorded in "
+                             f"DATA_DIR, else {defaults['mode']})")
+    parser.add_argument("--input-size", type=int, help="model input side (default: recorded "
+                        f"in DATA_DIR, else {defaults['input_size']})")
+    parser.set_defaults(run=_run_paint)
+
+
+def _run_paint(args: argparse.Namespace, defaults: dict) -> int:
+    from .collect import check_rater_id, split_images
+    from .gui import show
+    from .gui.painter import PainterWindow
+
+    check_rater_id(args.rater_id, simulated=False)
+    data = data_preprocessing(args, defaults)
+    images = data.image_paths() if args.split == "all" else split_images(data, args.split)
+    window = PainterWindow(data, args.rater_id, images, args.mode, args.input_size)
+    show()
+    print(f"{args.rater_id}: labels in {data.labels_path} (last image {window.image_path})")
+    return 0
+
+
 # -- bags: replay, play, record --------------------------------------------------------------
 def _add_replay(sub, defaults: dict) -> None:
     parser = sub.add_parser(
@@ -359,21 +495,25 @@ def _run_evaluate(args: argparse.Namespace, defaults: dict) -> int:
     return 0
 
 
-COMMANDS: list[Callable] = [_add_heatmap, _add_backbone, _add_replay, _add_play, _add_record,
-                            _add_import_umd, _add_train, _add_evaluate]
+COMMANDS: list[Callable] = [_add_heatmap, _add_backbone, _add_collect, _add_paint, _add_replay,
+                            _add_play, _add_record, _add_import_umd, _add_train, _add_evaluate]
 
 
 def user_errors() -> tuple[type[BaseException], ...]:
     """The core's error classes: each becomes one line and exit 2, never a traceback."""
     from .backbone import BackboneError
     from .bags import BagError
+    from .collect import CollectError
     from .data import DataError
+    from .gui import GuiError
     from .head import HeadError
     from .images import ImageFileError
+    from .rater import RaterError
+    from .sampling import SamplingError
     from .training import TrainingError
 
     return (ConfigError, BackboneError, BagError, HeadError, ImageFileError,
-            DataError, TrainingError)
+            DataError, TrainingError, CollectError, GuiError, RaterError, SamplingError)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,50 @@
+"""Annotation windows (matplotlib): the pairwise collector and the patch painter.
+
+Both are thin: they draw, turn key and mouse events into calls on ``collect.Session`` or
+``data`` writers, and redraw. They run headless (Agg) in the tests, which send real
+matplotlib events to the canvas; :func:`show` refuses a non-interactive backend.
+"""
+
+from __future__ import annotations
+
+import matplotlib
+import numpy as np
+
+from ..geometry import FrameGeometry
+
+#: Backends that cannot open a window.
+NON_INTERACTIVE = ("agg", "pdf", "ps", "svg", "pgf", "cairo", "template")
+
+
+class GuiError(RuntimeError):
+    """A window that cannot be opened (no display, no interactive matplotlib backend)."""
+
+
+def patch_box(geo: FrameGeometry, row: int, col: int) -> tuple[float, float, float, float]:
+    """(x, y, width, height) of patch (row, col) in the axes coordinates of ``imshow`` of the
+    original image (pixel index i centred at i, so continuous coordinates minus 0.5)."""
+    size = geo.patch_size
+    x0, y0 = geo.input_to_original(col * size, row * size)
+    x1, y1 = geo.input_to_original((col + 1) * size, (row + 1) * size)
+    return float(x0) - 0.5, float(y0) - 0.5, float(x1 - x0), float(y1 - y0)
+
+
+def event_patch(geo: FrameGeometry, xdata: float, ydata: float) -> tuple[int, int] | None:
+    """The patch (row, col) under a mouse position in ``imshow`` axes coordinates, or None
+    outside the grid (the cropped-off border in crop mode, or outside the image)."""
+    u, v = np.floor(xdata + 0.5), np.floor(ydata + 0.5)
+    if not (0 <= u < geo.width and 0 <= v < geo.height):
+        return None
+    row, col, inside = geo.pixel_to_patch(int(u), int(v))
+    return (int(row), int(col)) if inside else None
+
+
+def show() -> None:
+    """Open the pyplot windows and block until they are closed."""
+    import matplotlib.pyplot as plt
+
+    backend = matplotlib.get_backend().lower()
+    if backend.split("_")[0].removeprefix("module://") in NON_INTERACTIVE:
+        raise GuiError(f"matplotlib backend {backend!r} cannot open a window; run on a "
+                       "desktop (DISPLAY set) or choose one with MPLBACKEND=TkAgg or QtAgg")
+    plt.show(block=True)
