@@ -40,9 +40,10 @@ INFO_TOPIC = "/camera/color/camera_info"
 DEPTH_TOPIC = "/camera/aligned_depth_to_color/image_raw"
 MASK_TOPIC = "/ground_truth/graspable_mask"
 #: topic -> (stamp offset, receive delay) in ns: depth is stamped 3 ms after its colour
-#: frame (so replay exercises nearest-stamp matching), every topic arrives a little later.
-TIMING_NS = {COLOUR_TOPIC: (0, 15_000_000), INFO_TOPIC: (0, 15_500_000),
-             DEPTH_TOPIC: (3_000_000, 22_000_000), MASK_TOPIC: (0, 16_000_000)}
+#: frame (so pairing is by nearest stamp, not equality); camera_info and depth arrive just
+#: before the colour frame (as a live node, which pairs on arrival, needs them).
+TIMING_NS = {INFO_TOPIC: (0, 11_000_000), DEPTH_TOPIC: (3_000_000, 12_000_000),
+             COLOUR_TOPIC: (0, 15_000_000), MASK_TOPIC: (0, 16_000_000)}
 
 Msg = TYPESTORE.types
 
@@ -92,8 +93,8 @@ def write_demo_bag(path: Path, count: int | None = None, storage: str = "mcap") 
         for index, frame in enumerate(demo_frames(count)):
             base = START_S * 1_000_000_000 + round(index * 1e9 / RATE_HZ)
             messages = {
-                COLOUR_TOPIC: ("sensor_msgs/msg/CompressedImage", _compressed),
                 INFO_TOPIC: ("sensor_msgs/msg/CameraInfo", _camera_info),
+                COLOUR_TOPIC: ("sensor_msgs/msg/CompressedImage", _compressed),
                 DEPTH_TOPIC: ("sensor_msgs/msg/Image",
                               lambda f, s: _image(scalar_to_fields(f.depth_mm), s)),
                 MASK_TOPIC: ("sensor_msgs/msg/Image",

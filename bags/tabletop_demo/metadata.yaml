@@ -3,30 +3,22 @@ rosbag2_bagfile_information:
   compression_mode: ''
   custom_data: null
   duration:
-    nanoseconds: 5810000000
+    nanoseconds: 5805000000
   files:
   - duration:
-      nanoseconds: 5810000000
+      nanoseconds: 5805000000
     message_count: 120
     path: tabletop_demo.mcap
     starting_time:
-      nanoseconds_since_epoch: 1767225600015000000
+      nanoseconds_since_epoch: 1767225600011000000
   message_count: 120
   relative_file_paths:
   - tabletop_demo.mcap
   ros_distro: rosbags
   starting_time:
-    nanoseconds_since_epoch: 1767225600015000000
+    nanoseconds_since_epoch: 1767225600011000000
   storage_identifier: mcap
   topics_with_message_count:
-  - message_count: 30
-    topic_metadata:
-      name: /camera/color/image_raw/compressed
-      offered_qos_profiles: []
-      serialization_format: cdr
-      type: sensor_msgs/msg/CompressedImage
-      type_description_hash: 
-        RIHS01_15640771531571185e2efc8a100baf923961a4d15d5569652e6cb6691e8e371a
   - message_count: 30
     topic_metadata:
       name: /camera/color/camera_info
@@ -35,6 +27,14 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/CameraInfo
       type_description_hash: 
         RIHS01_b3dfd68ff46c9d56c80fd3bd4ed22c7a4ddce8c8348f2f59c299e73118e7e275
+  - message_count: 30
+    topic_metadata:
+      name: /camera/color/image_raw/compressed
+      offered_qos_profiles: []
+      serialization_format: cdr
+      type: sensor_msgs/msg/CompressedImage
+      type_description_hash: 
+        RIHS01_15640771531571185e2efc8a100baf923961a4d15d5569652e6cb6691e8e371a
   - message_count: 30
     topic_metadata:
       name: /camera/aligned_depth_to_color/image_raw

@@ -1,0 +1,102 @@
+"""Replay throughput: `affordance replay` on the demo bag vs the backbone alone.
+
+Both sides use the embedded ViT-S/14 with the default preprocessing on the same 30 frames
+of ``bags/tabletop_demo``:
+
+- backbone only: ``Backbone.features([rgb])`` per frame on frames decoded beforehand
+  (preprocessing + forward, nothing else);
+- replay: ``bags.replay`` of the whole bag (reading and copying all four input topics,
+  JPEG decoding, depth pairing, head scoring, heatmap, overlay, top-K, label metrics and
+  writing the output bag), frames / wall time.
+
+Runs are interleaved (backbone, replay, backbone, ...) because the CPU is shared with other
+work; the best run of each (least disturbed, as ``timeit`` reports) is compared, with the
+medians beside it: goal replay >= 0.85 x backbone-only. The load average is printed.
+
+Run: ``python bench/replay_throughput.py [--repeats 5] [--head HEAD]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from affordance_ros import bags
+from affordance_ros.backbone import Backbone
+from affordance_ros.config import load_defaults
+from affordance_ros.encodings import compressed_to_rgb
+from affordance_ros.head import Head, HeadInfo, ScoringHead, load_head
+from affordance_ros.pipeline import Pipeline
+
+REPO = Path(__file__).resolve().parents[1]
+BAG = REPO / "bags" / "tabletop_demo"
+TOPICS = {"image_topic": "/camera/color/image_raw/compressed",
+          "depth_topic": "/camera/aligned_depth_to_color/image_raw",
+          "camera_info_topic": "/camera/color/camera_info",
+          "labels_topic": "/ground_truth/graspable_mask"}
+GOAL = 0.85
+
+
+def bag_frames() -> list:
+    with bags.open_bag(BAG) as reader:
+        conns = [c for c in reader.connections if c.topic == TOPICS["image_topic"]]
+        return [compressed_to_rgb(bags.deserialize(raw, c.msgtype, c.topic))
+                for c, _, raw in bags.messages(reader, BAG, conns)]
+
+
+def backbone_fps(backbone: Backbone, frames: list) -> float:
+    start = time.perf_counter()
+    for rgb in frames:
+        backbone.features([rgb])
+    return len(frames) / (time.perf_counter() - start)
+
+
+def replay_fps(pipeline: Pipeline, workdir: Path, run: int) -> float:
+    result = bags.replay(BAG, workdir / f"out{run}", pipeline, progress=False, **TOPICS)
+    return result.fps()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--head", help="a trained head (default: a seeded random linear one)")
+    args = parser.parse_args()
+    defaults = load_defaults()
+    backbone = Backbone("embedded", "cpu", "float32", defaults["mode"],
+                        int(defaults["input_size"]))
+    if args.head:
+        head = load_head(args.head)
+    else:
+        torch.manual_seed(0)
+        head = Head(ScoringHead(backbone.feature_dim).eval(),
+                    HeadInfo(backbone="embedded", feature_dim=backbone.feature_dim,
+                             mode=backbone.mode, input_size=backbone.input_size), "random")
+    pipeline = Pipeline(backbone, head, int(defaults["top_k"]), float(defaults["min_separation"]),
+                        float(defaults["overlay_alpha"]))
+    frames = bag_frames()
+    print(f"{len(frames)} frames {frames[0].shape[1]}x{frames[0].shape[0]} from {BAG.name}; "
+          f"{backbone.describe()}; torch threads {torch.get_num_threads()}")
+    backbone_fps(backbone, frames[:3])  # warm-up
+    alone, replayed = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for run in range(args.repeats):
+            alone.append(backbone_fps(backbone, frames))
+            replayed.append(replay_fps(pipeline, Path(tmp), run))
+            print(f"run {run + 1}: backbone only {alone[-1]:.2f} fps, replay "
+                  f"{replayed[-1]:.2f} fps (load {os.getloadavg()[0]:.1f})", flush=True)
+    a, r = max(alone), max(replayed)
+    print(f"\n| | fps, best of {args.repeats} | ms/frame | fps, median |\n|---|---|---|---|\n"
+          f"| backbone only | {a:.2f} | {1000 / a:.0f} | {statistics.median(alone):.2f} |\n"
+          f"| replay | {r:.2f} | {1000 / r:.0f} | {statistics.median(replayed):.2f} |")
+    print(f"replay / backbone-only = {r / a:.3f} best, "
+          f"{statistics.median(replayed) / statistics.median(alone):.3f} median "
+          f"(goal >= {GOAL}): {'met' if r / a >= GOAL else 'NOT met'}")
+
+if __name__ == "__main__":
+    main()
