@@ -25,9 +25,11 @@ class Snapshot:
     received: int
     published: int
     dropped: int
+    lost: int
     rejected: int
     latency_p50_ms: float
     latency_p99_ms: float
+    backbone_p50_ms: float
     last_rejection: str
 
     def as_pairs(self) -> list[tuple[str, str]]:
@@ -38,16 +40,19 @@ class Snapshot:
             ("frames received", str(self.received)),
             ("frames published", str(self.published)),
             ("dropped frames", str(self.dropped)),
+            ("frames lost in transport", str(self.lost)),
             ("rejected messages", str(self.rejected)),
             ("latency p50 (ms)", f"{self.latency_p50_ms:.1f}"),
             ("latency p99 (ms)", f"{self.latency_p99_ms:.1f}"),
+            ("backbone p50 (ms)", f"{self.backbone_p50_ms:.1f}"),
             ("last rejection", self.last_rejection),
         ]
 
 
 class FrameStats:
-    """Counts what the node received, dropped, rejected and published, and how long frames
-    took from arrival to publication; rates are over the time since the last snapshot."""
+    """Counts what the node received, dropped, lost, rejected and published, how long frames
+    took from arrival to publication and in the backbone; rates are over the time since the
+    last snapshot, percentiles over the last :data:`LATENCY_WINDOW` frames."""
 
     def __init__(self, clock=time.monotonic) -> None:
         self._clock = clock
@@ -55,9 +60,11 @@ class FrameStats:
         self.received = 0
         self.published = 0
         self.dropped = 0
+        self.lost = 0
         self.rejected = 0
         self.last_rejection = ""
         self._latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
+        self._backbone: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self._mark = (clock(), 0, 0)
 
     def on_received(self) -> None:
@@ -69,15 +76,21 @@ class FrameStats:
         with self._lock:
             self.dropped += 1
 
+    def on_lost(self, count: int) -> None:
+        """Frames the middleware reports lost before they reached the node."""
+        with self._lock:
+            self.lost += count
+
     def on_rejected(self, reason: str) -> None:
         with self._lock:
             self.rejected += 1
             self.last_rejection = reason
 
-    def on_published(self, latency_s: float) -> None:
+    def on_published(self, latency_s: float, backbone_s: float) -> None:
         with self._lock:
             self.published += 1
             self._latencies.append(latency_s)
+            self._backbone.append(backbone_s)
 
     def snapshot(self) -> Snapshot:
         """Figures since the previous snapshot (rates) and over the latency window."""
@@ -89,7 +102,9 @@ class FrameStats:
             latencies = np.array(self._latencies) * 1000.0
             p50, p99 = (np.percentile(latencies, [50, 99]) if latencies.size
                         else (float("nan"), float("nan")))
+            backbone = float(np.median(self._backbone)) * 1000.0 if self._backbone \
+                else float("nan")
             return Snapshot((self.received - received) / elapsed,
                             (self.published - published) / elapsed, self.received,
-                            self.published, self.dropped, self.rejected, float(p50), float(p99),
-                            self.last_rejection)
+                            self.published, self.dropped, self.lost, self.rejected, float(p50),
+                            float(p99), backbone, self.last_rejection)

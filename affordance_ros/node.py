@@ -8,6 +8,7 @@ frames (counted) instead of building a backlog, and output work overlaps the nex
 
 from __future__ import annotations
 
+import os
 import queue
 import sys
 import threading
@@ -17,6 +18,7 @@ from typing import Any
 import geometry_msgs.msg
 import rclpy
 import sensor_msgs.msg
+import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import (
     FloatingPointRange,
@@ -64,6 +66,20 @@ _OUTPUT_CLASSES = {"sensor_msgs/msg/Image": sensor_msgs.msg.Image,
                    "geometry_msgs/msg/PoseArray": geometry_msgs.msg.PoseArray}
 
 
+def set_backbone_threads() -> int:
+    """Give torch all cores but one, unless OMP_NUM_THREADS is set; returns the count.
+
+    Called by :func:`main` (a process-wide setting, so not by the node class itself).
+
+    The spare core receives, decodes and publishes while the backbone runs: with every core
+    in torch's team, each of those wake-ups stalls the whole team at its next barrier (on
+    two cores that made the forward slower than with one thread).
+    """
+    if "OMP_NUM_THREADS" not in os.environ:
+        torch.set_num_threads(max(1, len(os.sched_getaffinity(0)) - 1))
+    return torch.get_num_threads()
+
+
 class NodeError(ValueError):
     """A node setting that cannot work (bad choice value, unusable parameter)."""
 
@@ -101,6 +117,7 @@ class AffordanceNode(Node):
                                 f"{', '.join(spec.choices)}")
         if not settings["head"]:
             self._warn_baseline()
+        self.torch_threads = torch.get_num_threads()
         self.pipeline = build_pipeline(settings, self.get_logger().warning)
         self.stats = FrameStats()
         self.qos_incompatible: set[str] = set()
@@ -127,7 +144,8 @@ class AffordanceNode(Node):
                                           daemon=True)]
         for thread in self._threads:
             thread.start()
-        self.get_logger().info(f"backbone {self.pipeline.backbone.describe()}; scorer "
+        self.get_logger().info(f"backbone {self.pipeline.backbone.describe()}, "
+                               f"{self.torch_threads} torch threads; scorer "
                                f"{self.pipeline.scorer_name()}; listening on "
                                f"{self._image_sub.topic_name}")
 
@@ -152,7 +170,8 @@ class AffordanceNode(Node):
 
         def events(topic: str) -> SubscriptionEventCallbacks:
             return SubscriptionEventCallbacks(
-                incompatible_qos=lambda event: self._incompatible(topic, event, what))
+                incompatible_qos=lambda event: self._incompatible(topic, event, what),
+                message_lost=self._on_lost if topic.startswith("image") else None)
 
         if self._compressed:
             self._image_sub = self.create_subscription(
@@ -191,6 +210,14 @@ class AffordanceNode(Node):
                 self.stats.on_dropped()
             self._pending = (msg, time.monotonic())
             self._cond.notify()
+
+    def _on_lost(self, event: Any) -> None:
+        self.stats.on_lost(event.total_count_change)
+        self.get_logger().warning(
+            f"{event.total_count} frames lost in transport so far: large best-effort frames "
+            "over UDP lose fragments; use image_reliability:=reliable or a Fast DDS profile "
+            "with a shared-memory segment larger than a frame",
+            throttle_duration_sec=WARN_THROTTLE_S)
 
     def _on_depth(self, msg: Any) -> None:
         self._depth.add(msg)
@@ -251,14 +278,14 @@ class AffordanceNode(Node):
             except queue.Empty:
                 continue
             try:
-                _, outputs = finish_frame(self.pipeline, frame, features, self._types,
-                                          self.overlay_wanted())
+                result, outputs = finish_frame(self.pipeline, frame, features, self._types,
+                                               self.overlay_wanted())
                 for name, msg in outputs.items():
                     self._publishers_by_output[name].publish(msg)
             except Exception as exc:  # never let one frame stop the node
                 self._frame_failed(exc)
                 continue
-            self.stats.on_published(time.monotonic() - received)
+            self.stats.on_published(time.monotonic() - received, result.timings["backbone"])
 
     def _frame_failed(self, exc: Exception) -> None:
         self.stats.on_rejected(f"processing failed: {exc}")
@@ -331,6 +358,7 @@ class AffordanceNode(Node):
         backbone = self.pipeline.backbone
         values = [*snap.as_pairs(),
                   ("device", str(backbone.device)), ("dtype", backbone.dtype_name),
+                  ("torch threads", str(self.torch_threads)),
                   ("backbone", backbone.spec),
                   ("preprocessing", f"{backbone.mode} {backbone.input_size}px"),
                   ("head", self.pipeline.scorer_name())]
@@ -359,6 +387,7 @@ class AffordanceNode(Node):
 def main(argv: list[str] | None = None) -> int:
     """Run the node until Ctrl-C; ``argv`` as ``sys.argv`` (ROS arguments after --ros-args)."""
     argv = sys.argv if argv is None else argv
+    set_backbone_threads()
     rclpy.init(args=argv)
     node = None
     try:

@@ -314,6 +314,8 @@ def test_diagnostics_report_rates_rejections_and_setup(live, frame, tiny_dinov2_
     assert values["preprocessing"] == "full 224px"
     assert "head" in values and int(values["dropped frames"]) >= 0
     assert float(values["latency p99 (ms)"]) >= float(values["latency p50 (ms)"]) > 0
+    assert float(values["backbone p50 (ms)"]) > 0
+    assert int(values["frames lost in transport"]) >= 0 and int(values["torch threads"]) >= 1
     for key in ("input rate (Hz)", "output rate (Hz)"):
         assert float(values[key]) >= 0
 
