@@ -48,8 +48,12 @@ def _site_packages(prefix: Path) -> Path:
     return prefix / relative
 
 
-def test_ros2_run_equivalent_receives_a_heatmap(workspace, tiny_dinov2_dir, monkeypatch):
+def test_ros2_run_equivalent_receives_a_heatmap(workspace, tiny_dinov2_dir, monkeypatch,
+                                               tmp_path):
+    import torch
     from ament_index_python.packages import get_package_prefix, get_package_share_directory
+
+    from affordance_ros.head import Head, HeadInfo, ScoringHead, save_head
 
     monkeypatch.setenv("AMENT_PREFIX_PATH", str(workspace / "install" / "affordance"))
     prefix = Path(get_package_prefix("affordance"))
@@ -66,9 +70,13 @@ def test_ros2_run_equivalent_receives_a_heatmap(workspace, tiny_dinov2_dir, monk
                            capture_output=True, text=True, check=True).stdout
     assert where.startswith(str(prefix)), where  # the installed copy, not the source tree
 
+    torch.manual_seed(0)
+    head = save_head(Head(ScoringHead(32), HeadInfo(str(tiny_dinov2_dir), 32, mode="full")),
+                     tmp_path / "head.safetensors")
+    # --params-file first: a later source overrides an earlier one, as in `ros2 run`.
     command = [str(executable), "--ros-args", "-r", "image:=/cam/image_raw",
                "--params-file", str(params), "-p", f"backbone:={tiny_dinov2_dir}",
-               "-p", "dtype:=float32", "-p", "device:=cpu"]
+               "-p", "dtype:=float32", "-p", "device:=cpu", "-p", f"head:={head}"]
     process = subprocess.Popen(command, env=env, cwd=workspace, stdout=subprocess.PIPE,
                                stderr=subprocess.STDOUT, text=True)
     try:
@@ -86,6 +94,10 @@ def test_ros2_run_equivalent_receives_a_heatmap(workspace, tiny_dinov2_dir, monk
             heat = got["heatmap"]
             assert (heat.height, heat.width, heat.encoding) == (30, 40, "32FC1")
             assert heat.header.frame_id == "colcon_cam"
+            values = collector.wait_diagnostics(
+                lambda v: int(v["frames published"]) >= 1, "affordance: frames")
+            assert values["head"] == str(head) and values["torch threads"] == str(
+                max(1, len(os.sched_getaffinity(0)) - 1))
     finally:
         process.send_signal(signal.SIGINT)
         try:
@@ -96,6 +108,16 @@ def test_ros2_run_equivalent_receives_a_heatmap(workspace, tiny_dinov2_dir, monk
             pytest.fail(f"node did not stop on SIGINT:\n{output[-2000:]}")
     assert process.returncode == 0, output[-2000:]
     assert "listening on /cam/image_raw" in output
+
+
+def test_cli_node_reports_a_bad_parameter_in_one_line():
+    done = subprocess.run([sys.executable, "-m", "affordance_ros.cli", "node", "--ros-args",
+                           "-p", "top_k:=0"], env=dict(os.environ, **ros_environment()),
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("affordance node: error:")
+    assert "top_k" in lines[0] and "out of range" in lines[0]
 
 
 def test_pip_layout_has_no_generic_node_executable():
