@@ -18,7 +18,8 @@ queries), so a learning curve compares pair selection only.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -199,7 +200,8 @@ class OnlineHead:
         return len(self._labels)
 
     def score(self, tokens: np.ndarray) -> np.ndarray:
-        return self.module.score(tokens)
+        with _one_thread():
+            return self.module.score(tokens)
 
     def add(self, z_i: np.ndarray, z_j: np.ndarray, label: int) -> float:
         """Record one answer (label 1 = i preferred) and train; returns the last BT loss."""
@@ -213,10 +215,26 @@ class OnlineHead:
         z_i_all = torch.from_numpy(np.stack(self._z_i))
         z_j_all = torch.from_numpy(np.stack(self._z_j))
         labels = torch.tensor(self._labels)
-        for _ in range(self.steps):
-            loss = bt_step(self.module, self.optimizer, z_i_all, z_j_all, labels)
+        with _one_thread():
+            for _ in range(self.steps):
+                loss = bt_step(self.module, self.optimizer, z_i_all, z_j_all, labels)
         self.module.eval()
         return loss
+
+
+@contextmanager
+def _one_thread() -> Iterator[None]:
+    """Run torch on one thread: the online head's matrices are tiny, and on busy cores
+    thread hand-offs cost more than the arithmetic (measured: 7 ms per forward of 900 pairs
+    on two shared cores). The caller's thread count is restored."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 # -- samplers --------------------------------------------------------------------------------
