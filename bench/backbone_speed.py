@@ -6,7 +6,7 @@ forward (after warm-up) of the embedded ViT-S/14 and of a random dinov2-base-siz
 float32; what ``dtype=auto`` picks; and the time the pipeline spends around the backbone
 (preprocess + head + upsample + overlay + top-K), against the goal of <= 10% of the backbone.
 
-Run: ``python bench/backbone_speed.py`` (about two minutes on two cores). Prints only.
+Run: ``python bench/backbone_speed.py`` (a few minutes on two busy cores). Prints only.
 """
 
 from __future__ import annotations
@@ -84,35 +84,55 @@ def forward_row(name: str, spec: str, input_size: int, rgb: np.ndarray, args) ->
     return row
 
 
+class StageTimer:
+    """Calls a stage and, unless warming up, appends its ms to ``times[stage]``."""
+
+    def __init__(self, times: dict[str, list[float]], keep: bool) -> None:
+        self.times, self.keep = times, keep
+
+    def __call__(self, stage: str, run: Callable[[], object]):
+        start = time.perf_counter()
+        out = run()
+        if self.keep:
+            self.times.setdefault(stage, []).append(1000 * (time.perf_counter() - start))
+        return out
+
+
 def overhead_rows(rgb: np.ndarray, args) -> list[dict]:
-    """Per-stage ms of everything the pipeline does besides the backbone forward."""
+    """Per-stage ms of everything the pipeline does besides the backbone forward, measured
+    frame by frame in the pipeline's own order (small torch ops right after a forward, as in
+    ``process_frame``), with that frame's backbone time for the share."""
     rows = []
     depth = np.full(rgb.shape[:2], 1.2, np.float32)
     intrinsics = Intrinsics(525.0, 525.0, 319.5, 239.5)
-    for mode in ("full", "crop"):
-        bb = Backbone("embedded", device="cpu", dtype="float32", mode=mode, input_size=224)
+    for mode, dtype in (("full", "float32"), ("full", "bfloat16"), ("crop", "bfloat16")):
+        bb = Backbone("embedded", device="cpu", dtype=dtype, mode=mode, input_size=224)
         torch.manual_seed(0)
         info = HeadInfo("embedded", bb.feature_dim, mode=mode, input_size=224)
         pipeline = Pipeline(bb, Head(ScoringHead(bb.feature_dim).eval(), info), top_k=5,
                             min_separation=20.0)
-        features = bb.features([rgb])[0]
-        geo = features.geometry
-        scores = pipeline.head.score(features.tokens)
-        heat = hm.heatmap(scores, geo)
-        picks = hm.top_k(scores, geo, 5, 20.0)
-        n, w = args.repeats * 5, args.warmup
-        stages = {
-            "preprocess": median_ms(lambda bb=bb: bb.preprocess(rgb), n, w),
-            "head": median_ms(lambda p=pipeline, f=features: p.head.score(f.tokens), n, w),
-            "upsample": median_ms(lambda s=scores, g=geo: hm.heatmap(s, g), n, w),
-            "top-K": median_ms(lambda s=scores, g=geo: hm.top_k(s, g, 5, 20.0), n, w),
-            "overlay": median_ms(
-                lambda h=heat, p=picks: hm.draw_picks(hm.overlay(rgb, h), p), n, w),
-        }
-        # The real code path after the backbone (head, heatmap, top-K, deproject, overlay).
-        finish = median_ms(lambda p=pipeline, f=features: p.finish(
-            rgb, f, depth, intrinsics, want_overlay=True), n, w)
-        rows.append({"mode": mode, **stages, "total": stages["preprocess"] + finish})
+        times: dict[str, list[float]] = {}
+        # Even frames time the stages one by one, odd frames Pipeline.finish as a whole; each
+        # right after that frame's backbone call, as in process_frame.
+        for i in range(2 * (args.warmup + args.repeats)):
+            timed = StageTimer(times, keep=i >= 2 * args.warmup)
+            timed("preprocess", lambda bb=bb: bb.preprocess(rgb))
+            feats = timed("features", lambda bb=bb: bb.features([rgb])[0])
+            if i % 2:
+                timed("finish", lambda p=pipeline, f=feats: p.finish(
+                    rgb, f, depth, intrinsics, want_overlay=True))
+                continue
+            geo = feats.geometry
+            scores = timed("head", lambda p=pipeline, f=feats: p.head.score(f.tokens))
+            heat = timed("upsample", lambda s=scores, g=geo: hm.heatmap(s, g))
+            picks = timed("top-K", lambda s=scores, g=geo: hm.top_k(s, g, 5, 20.0))
+            timed("overlay", lambda h=heat, p=picks: hm.draw_picks(hm.overlay(rgb, h), p))
+        row = {"mode": mode, "dtype": dtype, **{k: statistics.median(v) for k, v in times.items()}}
+        row["total"] = row["preprocess"] + row["finish"]
+        row["forward"] = statistics.median(
+            f - p for f, p in zip(times["features"], times["preprocess"], strict=True))
+        rows.append(row)
+        del bb, pipeline
     return rows
 
 
@@ -121,7 +141,10 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=10, help="timed runs per figure")
     parser.add_argument("--warmup", type=int, default=3, help="untimed runs first")
     parser.add_argument("--image", type=Path, help="image file (default: skimage coffee)")
+    parser.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's)")
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     rgb = frame(args.image)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"affordance bench: {rgb.shape[1]}x{rgb.shape[0]} frame, {cpu_name()}, "
@@ -153,21 +176,19 @@ def main() -> None:
           f"{AUTO_DTYPE_MIN_COSINE} and bf16 faster -> embedded picks {auto.dtype_name} here")
     del auto
 
-    fp32 = rows[0]["float32"]
-    fastest = min(rows[0]["float32"], rows[0]["bfloat16"])
-    print("\npipeline overhead per frame besides the backbone, ms (embedded 224, linear head, "
-          "top-5, 20 px separation, overlay with picks, depth deprojection)")
+    print(f"\npipeline overhead per frame besides the backbone, ms (embedded 224, linear head, "
+          f"top-5, 20 px separation, overlay with picks, depth deprojection; median of "
+          f"2x{args.repeats} frames after 2x{args.warmup}, timed in pipeline order)")
     stages = ("preprocess", "head", "upsample", "top-K", "overlay")
-    print(f"{'mode':5} " + " ".join(f"{s:>10}" for s in stages)
-          + f" {'total':>7} {'% fp32':>7} {'% fastest':>9}")
+    print(f"{'mode':5} {'dtype':9} " + " ".join(f"{s:>10}" for s in stages)
+          + f" {'total':>7} {'forward':>8} {'share':>6}")
     for r in overhead_rows(rgb, args):
-        share, worst = r["total"] / fp32, r["total"] / fastest
-        print(f"{r['mode']:5} " + " ".join(f"{r[s]:>10.2f}" for s in stages)
-              + f" {r['total']:>7.2f} {100 * share:>6.1f}% {100 * worst:>8.1f}%")
-    print(f"(total = preprocess + Pipeline.finish; % of the ViT-S 224 forward in float32 "
-          f"({fp32:.0f} ms) and in the faster dtype ({fastest:.0f} ms); goal <= "
-          f"{100 * OVERHEAD_GOAL:.0f}%)")
-
+        share = r["total"] / r["forward"]
+        verdict = "ok" if share <= OVERHEAD_GOAL else "MISSED"
+        print(f"{r['mode']:5} {r['dtype']:9} " + " ".join(f"{r[s]:>10.2f}" for s in stages)
+              + f" {r['total']:>7.2f} {r['forward']:>8.1f} {100 * share:>5.1f}% {verdict}")
+    print(f"(total = preprocess + Pipeline.finish; forward = the same frames' backbone call "
+          f"less preprocess; share = total / forward, goal <= {100 * OVERHEAD_GOAL:.0f}%)")
 
 if __name__ == "__main__":
     main()
