@@ -4,11 +4,11 @@ A thin shell over :mod:`affordance_ros.frames` (the frame path the bag replay al
 Subscriptions only keep the newest message; a backbone thread decodes and runs the model
 on it, an output thread builds and publishes the messages, so a slow model drops stale
 frames (counted) instead of building a backlog, and output work overlaps the next forward.
+torch keeps its default thread count (set OMP_NUM_THREADS to change it).
 """
 
 from __future__ import annotations
 
-import os
 import queue
 import sys
 import threading
@@ -64,20 +64,6 @@ _RELIABILITY = {"best_effort": ReliabilityPolicy.BEST_EFFORT,
 _OUTPUT_CLASSES = {"sensor_msgs/msg/Image": sensor_msgs.msg.Image,
                    "sensor_msgs/msg/PointCloud2": sensor_msgs.msg.PointCloud2,
                    "geometry_msgs/msg/PoseArray": geometry_msgs.msg.PoseArray}
-
-
-def set_backbone_threads() -> int:
-    """Give torch all cores but one, unless OMP_NUM_THREADS is set; returns the count.
-
-    Called by :func:`main` (a process-wide setting, so not by the node class itself).
-
-    The spare core receives, decodes and publishes while the backbone runs: with every core
-    in torch's team, each of those wake-ups stalls the whole team at its next barrier (on
-    two cores that made the forward slower than with one thread).
-    """
-    if "OMP_NUM_THREADS" not in os.environ:
-        torch.set_num_threads(max(1, len(os.sched_getaffinity(0)) - 1))
-    return torch.get_num_threads()
 
 
 class NodeError(ValueError):
@@ -387,7 +373,6 @@ class AffordanceNode(Node):
 def main(argv: list[str] | None = None) -> int:
     """Run the node until Ctrl-C; ``argv`` as ``sys.argv`` (ROS arguments after --ros-args)."""
     argv = sys.argv if argv is None else argv
-    set_backbone_threads()
     rclpy.init(args=argv)
     node = None
     try:

@@ -40,7 +40,6 @@ from sensor_msgs.msg import Image
 
 from affordance_ros.backbone import Backbone
 from affordance_ros.encodings import rgb_to_fields
-from affordance_ros.node import set_backbone_threads
 
 RATE_GOAL = 0.9
 P99_FACTOR, P99_SLACK_S = 2.0, 0.020
@@ -160,11 +159,8 @@ def main() -> int:
     rgb = test_frame(args.height, args.width)
     backbone = Backbone(args.backbone, "cpu", args.dtype, "full", 224)
     dtype = backbone.dtype_name
-    all_cores = torch.get_num_threads()
-    forward_all_cores = statistics.median(forward_samples(backbone, rgb, args.repeats))
-    threads = set_backbone_threads()  # what the node does
-    print(f"backbone {backbone.describe()}; the node uses {threads} torch threads "
-          f"(forward with {all_cores}: {1000 * forward_all_cores:.1f} ms)", flush=True)
+    threads = torch.get_num_threads()  # the node's too (OMP_NUM_THREADS sets both)
+    print(f"backbone {backbone.describe()}, {threads} torch threads", flush=True)
 
     domain = os.getpid() % 200 + 20
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")

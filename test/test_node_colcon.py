@@ -96,8 +96,7 @@ def test_ros2_run_equivalent_receives_a_heatmap(workspace, tiny_dinov2_dir, monk
             assert heat.header.frame_id == "colcon_cam"
             values = collector.wait_diagnostics(
                 lambda v: int(v["frames published"]) >= 1, "affordance: frames")
-            assert values["head"] == str(head) and values["torch threads"] == str(
-                max(1, len(os.sched_getaffinity(0)) - 1))
+            assert values["head"] == str(head)
     finally:
         process.send_signal(signal.SIGINT)
         try:
