@@ -232,7 +232,9 @@ def main() -> int:
           f"{PROFILE.name if args.large_frames_shm else 'Fast DDS default'}")
     print(f"forward alone ({threads} thread(s), {dtype}, {len(forward)} runs interleaved with "
           f"the windows): median {1000 * median:.1f} ms, mean "
-          f"{1000 * statistics.mean(forward):.1f} ms; in the node: median "
+          f"{1000 * statistics.mean(forward):.1f} ms, p90 "
+          f"{1000 * np.percentile(forward, 90):.1f} ms, p99 "
+          f"{1000 * np.percentile(forward, 99):.1f} ms; in the node: median "
           f"{1000 * in_node:.1f} ms (its last 200 frames)")
     print(f"output rate: {rate:.2f} Hz ({outputs} heatmaps)")
     print(f"latency stamp -> received: p50 {p50:.1f} ms, p99 {p99:.1f} ms")
