@@ -201,8 +201,9 @@ class AffordanceNode(Node):
         self.stats.on_lost(event.total_count_change)
         self.get_logger().warning(
             f"{event.total_count} frames lost in transport so far: large best-effort frames "
-            "over UDP lose fragments; use image_reliability:=reliable or a Fast DDS profile "
-            "with a shared-memory segment larger than a frame",
+            "over UDP lose fragments; use image_reliability:=reliable (with a reliable "
+            "publisher) or give every process a Fast DDS profile whose shared-memory segment "
+            "holds a frame (FASTRTPS_DEFAULT_PROFILES_FILE)",
             throttle_duration_sec=WARN_THROTTLE_S)
 
     def _on_depth(self, msg: Any) -> None:
