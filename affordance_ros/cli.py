@@ -215,6 +215,10 @@ def _run_collect(args: argparse.Namespace, defaults: dict) -> int:
             raise collect.CollectError("--simulate-from needs --pairs N")
         labels = read_labels(args.simulate_from, data.grid, set(data.image_paths()))
         rater = SimulatedRater(graspable_grids(labels, data.grid), args.flip, args.seed)
+    else:
+        from .gui import check_interactive
+
+        check_interactive()   # before the features are computed
     cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
         args.backbone, args.dtype, args.mode, args.input_size, args.device))
     initial = load_head(args.head) if args.head else None
@@ -258,9 +262,10 @@ def _add_paint(sub, defaults: dict) -> None:
 
 def _run_paint(args: argparse.Namespace, defaults: dict) -> int:
     from .collect import check_rater_id, split_images
-    from .gui import show
+    from .gui import check_interactive, show
     from .gui.painter import PainterWindow
 
+    check_interactive()
     check_rater_id(args.rater_id, simulated=False)
     data = data_preprocessing(args, defaults)
     images = data.image_paths() if args.split == "all" else split_images(data, args.split)

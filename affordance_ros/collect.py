@@ -97,10 +97,11 @@ class Session:
         self.rater_id = rater_id
         self.pairs = pairs
         self.max_queries = max_queries
+        # Opening the log first cuts off a row half-written by a crash, before it is read.
+        self._log = CsvAppender(data.preferences_path, PREFERENCE_COLUMNS)
         self.next_index = next_query_index(data.preferences_path, rater_id)
         self.summary = Summary(resumed_from=self.next_index)
         self._resume()
-        self._log = CsvAppender(data.preferences_path, PREFERENCE_COLUMNS)
         self.current: Query | None = None
         self._advance()
 

@@ -260,3 +260,30 @@ def test_cli_collect_errors_are_one_line(data, tiny_dinov2_dir, capsys):
     assert cli.main(["collect", *common, "--rater-id", "sim_a", "--simulate-from",
                      str(data.labels_path), "--pairs", "3", "--regimes", "1,x,1"]) == 2
     assert "--regimes" in capsys.readouterr().err
+
+
+def test_a_row_cut_by_a_crash_is_dropped_and_the_session_resumes(data, cache):
+    simulate(data, cache, pairs=3)
+    with open(data.preferences_path, "a") as handle:
+        handle.write("images/mug_01_view0.png,mug_01,3,4")        # killed mid-row
+    rater = graded_rater()
+    session = start_session(data, cache, "sim_a", CollectOptions(pairs=2), rater=rater)
+    assert session.summary.resumed_from == 3
+    collect.run(session, rater.answer)
+    assert [p.query_index for p in data.preferences()] == [0, 1, 2, 3, 4]
+
+
+def test_online_head_can_start_from_a_head_file_head(data, cache):
+    import torch
+
+    from affordance_ros.head import Head, HeadError, HeadInfo, ScoringHead
+
+    module = ScoringHead(32)
+    with torch.no_grad():
+        module.net.weight.fill_(0.5)
+    initial = Head(module, HeadInfo(backbone=cache.settings.spec, feature_dim=32))
+    session = start_session(data, cache, "ann", CollectOptions(), initial)
+    assert torch.equal(session.sampler.head.module.net.weight, module.net.weight)
+    other = Head(module, HeadInfo(backbone="facebook/dinov2-base", feature_dim=32))
+    with pytest.raises(HeadError, match="dinov2-base"):
+        start_session(data, cache, "ann", CollectOptions(), other)

@@ -199,3 +199,13 @@ def test_event_patch_maps_pixels_and_crop_borders():
     assert event_patch(geo, -5.0, 50.0) is None     # outside the image
     x, y, w, h = patch_box(geo, 3, 4)
     assert x < u < x + w and y < v < y + h
+
+
+def test_cli_gui_commands_need_a_display(data, tiny_dinov2_dir, capsys):
+    from affordance_ros import cli
+
+    assert cli.main(["paint", str(data.root), "--rater-id", "bob"]) == 2
+    assert "cannot open a window" in capsys.readouterr().err
+    assert cli.main(["collect", str(data.root), "--rater-id", "bob", "--backbone",
+                     str(tiny_dinov2_dir), "--device", "cpu", "--dtype", "float32"]) == 2
+    assert "cannot open a window" in capsys.readouterr().err

@@ -39,12 +39,17 @@ def event_patch(geo: FrameGeometry, xdata: float, ydata: float) -> tuple[int, in
     return (int(row), int(col)) if inside else None
 
 
-def show() -> None:
-    """Open the pyplot windows and block until they are closed."""
-    import matplotlib.pyplot as plt
-
+def check_interactive() -> None:
+    """Refuse, before any work, a matplotlib backend that cannot open a window."""
     backend = matplotlib.get_backend().lower()
     if backend.split("_")[0].removeprefix("module://") in NON_INTERACTIVE:
         raise GuiError(f"matplotlib backend {backend!r} cannot open a window; run on a "
                        "desktop (DISPLAY set) or choose one with MPLBACKEND=TkAgg or QtAgg")
+
+
+def show() -> None:
+    """Open the pyplot windows and block until they are closed."""
+    import matplotlib.pyplot as plt
+
+    check_interactive()
     plt.show(block=True)
