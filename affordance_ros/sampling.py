@@ -299,7 +299,9 @@ class ActiveSampler(_Sampler):
     most queries whatever the weights: measured on UMD-i (embedded ViT-S, full 224, 400
     simulated answers with 15% flips, 3 seeds), the pooled variant showed 64% hh pairs and
     reached eval AUROC 0.93 / top-5 0.82; regime-first with weights (0.2, 0.2, 0.6) reached
-    0.97 / 0.83, random pairs 0.94 / 0.45.
+    0.97 / 0.83, random pairs 0.94 / 0.45. Eval top-5 at 100 / 200 / 400 / 900 answers:
+    active 0.73 / 0.73 / 0.83 / 0.78, random 0.37 / 0.47 / 0.45 / 0.48. Pool sizes 50 and
+    1000, 20 online steps, lr 1e-2 and objectness ratio 0.5 were each no better.
     """
 
     def __init__(self, head: OnlineHead, pool_size: int = DEFAULT_POOL_SIZE,
@@ -404,7 +406,6 @@ Sampler = RandomSampler | ActiveSampler | OverlapSampler
 def _pair(image: str, a: int, b: int, cols: int) -> Pair:
     first, second = sorted([(int(a // cols), int(a % cols)), (int(b // cols), int(b % cols))])
     return image, first, second
-
 
 
 def build_sampler(kind: str, feature_dim: int, seed: int = 0,
