@@ -8,7 +8,8 @@ the node's RSS after warm-up and at the end, and the backbone forward time measu
 (in this process, in the node's thread setup, interleaved with the streaming windows while
 the node idles, so both see the same load from whatever else shares the CPU), then checks:
 
-- output rate >= 0.9 x (1 / median forward time)
+- output rate >= 0.9 x (1 / forward time), against the median and against the mean (a rate
+  is one over the mean time per frame; on a shared CPU the forward time is heavy-tailed)
 - p99 latency <= 2 x median forward time + 20 ms
 - RSS growth < 20 MB over the run
 
@@ -219,7 +220,7 @@ def main() -> int:
     def grew(key: str) -> int:
         return int(last.get(key, 0)) - int(first.get(key, 0))
 
-    median = statistics.median(forward)
+    median, mean = statistics.median(forward), statistics.mean(forward)
     rate = outputs / elapsed
     p50, p99 = (np.percentile(np.array(latencies) * 1000, [50, 99]) if latencies
                 else (float("nan"), float("nan")))
@@ -231,8 +232,7 @@ def main() -> int:
           f"{args.overlay}; image QoS {args.reliability}; transport: "
           f"{PROFILE.name if args.large_frames_shm else 'Fast DDS default'}")
     print(f"forward alone ({threads} thread(s), {dtype}, {len(forward)} runs interleaved with "
-          f"the windows): median {1000 * median:.1f} ms, mean "
-          f"{1000 * statistics.mean(forward):.1f} ms, p90 "
+          f"the windows): median {1000 * median:.1f} ms, mean {1000 * mean:.1f} ms, p90 "
           f"{1000 * np.percentile(forward, 90):.1f} ms, p99 "
           f"{1000 * np.percentile(forward, 99):.1f} ms; in the node: median "
           f"{1000 * in_node:.1f} ms (its last 200 frames)")
@@ -246,8 +246,10 @@ def main() -> int:
     print(f"node RSS: {rss_start:.1f} MB after warm-up, {rss_end:.1f} MB at the end "
           f"({growth:+.1f} MB)")
     goals = [
-        ("output rate >= 0.9 / forward", rate >= RATE_GOAL / median,
+        ("output rate >= 0.9 / median forward", rate >= RATE_GOAL / median,
          f"{rate:.2f} Hz vs {RATE_GOAL / median:.2f} Hz"),
+        ("output rate >= 0.9 / mean forward", rate >= RATE_GOAL / mean,
+         f"{rate:.2f} Hz vs {RATE_GOAL / mean:.2f} Hz"),
         ("p99 <= 2 x forward + 20 ms", p99 <= 1000 * (P99_FACTOR * median + P99_SLACK_S),
          f"{p99:.1f} ms vs {1000 * (P99_FACTOR * median + P99_SLACK_S):.1f} ms"),
         ("RSS growth < 20 MB", growth < RSS_GOAL_MB, f"{growth:+.1f} MB"),
