@@ -11,7 +11,7 @@ earlier answers are replayed into the sampler (same online head, no pair shown t
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 from .backbone import Features
@@ -59,12 +59,6 @@ def split_images(data: DataDir, split: str) -> list[str]:
         raise CollectError(f"{data.root}: no images of split {split!r} (images/ and "
                            f"{data.split_path.name})")
     return images
-
-
-def image_features(data: DataDir, image_paths: Sequence[str], cache: FeatureCache
-                   ) -> dict[str, Features]:
-    """Features of the images, through the feature cache (one backbone pass per image)."""
-    return data_features(data, cache, image_paths)
 
 
 def as_query(preference: Preference) -> Query:
@@ -212,7 +206,7 @@ def start_session(data: DataDir, cache: FeatureCache, rater_id: str, options: Co
         if not images:
             raise CollectError(f"the simulated rater has labels for no {options.split!r} "
                                "image")
-    features = image_features(data, images, cache)
+    features = data_features(data, cache, images)
     if rater is not None:
         for image, f in features.items():
             if rater.graspable[image].shape != f.grid:

@@ -13,7 +13,7 @@ import pytest
 from annotation_data import GRID, OBJECTS, graded_truth, image_names, make_data_dir
 
 from affordance_ros import cli, collect
-from affordance_ros.cache import FeatureCache
+from affordance_ros.cache import FeatureCache, data_features
 from affordance_ros.collect import CollectError, CollectOptions, Session, start_session
 from affordance_ros.data import DataDir, next_query_index, read_labels
 from affordance_ros.rater import RaterError, SimulatedRater, graspable_grids
@@ -104,8 +104,8 @@ def test_resume_continues_query_index_and_replays_answers(data, cache):
 
 def test_killed_session_loses_no_answer(data, cache, tiny_dinov2_dir):
     """SIGKILL after 7 answers: 7 complete rows on disk, and the next session resumes."""
-    data_features = collect.image_features(data, collect.split_images(data, "train"), cache)
-    assert data_features  # cached now: the child reads features without a backbone
+    cached = data_features(data, cache, collect.split_images(data, "train"))
+    assert cached  # cached now: the child reads features without a backbone
     script = textwrap.dedent(f"""
         import os, signal
         from affordance_ros.cache import BackboneSettings, FeatureCache
@@ -132,7 +132,7 @@ def test_killed_session_loses_no_answer(data, cache, tiny_dinov2_dir):
 
 
 def test_skip_and_quit_write_nothing(data, cache):
-    features = collect.image_features(data, collect.split_images(data, "train"), cache)
+    features = data_features(data, cache, collect.split_images(data, "train"))
     session = Session(data, features, RandomSampler(seed=0), "ann")
     first = session.current
     second = session.submit("skip")
@@ -148,7 +148,7 @@ def test_skip_and_quit_write_nothing(data, cache):
 
 
 def test_bad_answers_and_settings_are_refused(data, cache):
-    features = collect.image_features(data, collect.split_images(data, "train"), cache)
+    features = data_features(data, cache, collect.split_images(data, "train"))
     session = Session(data, features, RandomSampler(), "ann")
     with pytest.raises(CollectError, match="answer must be one of"):
         session.submit("3")

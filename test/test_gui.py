@@ -14,7 +14,7 @@ from matplotlib.backend_bases import KeyEvent, MouseEvent
 from matplotlib.patches import Rectangle
 
 from affordance_ros import collect
-from affordance_ros.cache import FeatureCache
+from affordance_ros.cache import FeatureCache, data_features
 from affordance_ros.data import DataDir, DataError
 from affordance_ros.geometry import plan_geometry
 from affordance_ros.gui import GuiError, event_patch, patch_box, show
@@ -61,7 +61,7 @@ def drag(window, cells: list[tuple[int, int]], button: int) -> None:
 @pytest.fixture
 def session(data, tmp_path, tiny_backbone):
     cache = FeatureCache(tmp_path / "features", backbone=tiny_backbone)
-    features = collect.image_features(data, collect.split_images(data, "train"), cache)
+    features = data_features(data, cache, collect.split_images(data, "train"))
     return collect.Session(data, features, RandomSampler(seed=0), "alice", pairs=3)
 
 
