@@ -167,7 +167,8 @@ def _add_collect(sub, defaults: dict) -> None:
                      help="flip each simulated answer with probability P (default: 0)")
     overlap = parser.add_argument_group("inter-rater overlap")
     overlap.add_argument("--overlap-from", metavar="RATER",
-                         help="also show pairs this rater answered, spread over the session")
+                         help="also show pairs this rater answered, spread evenly over the "
+                              "--pairs N answers (without --pairs: first)")
     overlap.add_argument("--overlap", type=int, default=100, metavar="N",
                          help="how many of --overlap-from's pairs (default: %(default)s)")
     act = parser.add_argument_group("active sampler")
