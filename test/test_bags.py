@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import importlib.util
+import os
 import shutil
+import signal
 import sys
 from pathlib import Path
 
@@ -172,6 +174,22 @@ def test_interrupted_replay_leaves_a_valid_bag(tmp_path, scene_frames, pipeline)
     out = read_bag(tmp_path / "out")
     assert len(out["/affordance/heatmap"]) == len(out["/affordance/top_k"]) == 2
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in", "out"]  # no temp dir left
+
+
+def test_sigint_stops_after_the_frame_and_finishes_the_bag(tmp_path, scene_frames, pipeline):
+    """A real Ctrl-C (SIGINT to this process) mid-replay: the frame in hand is completed,
+    the bag is closed and renamed into place, nothing half-written remains."""
+    write_scene_bag(tmp_path / "in", scene_frames)
+
+    def ctrl_c(record):
+        if record.index == 0:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    result = _replay(tmp_path / "in", tmp_path / "out", pipeline, on_frame=ctrl_c)
+    assert result.interrupted and 1 <= len(result.frames) < 3
+    assert len(read_bag(tmp_path / "out")["/affordance/heatmap"]) == len(result.frames)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in", "out"]
 
 
 def test_failed_replay_leaves_nothing(tmp_path, scene_frames, pipeline):
