@@ -238,6 +238,7 @@ def plot_curve(result: Mapping, labels: Sequence[int], path: Path, title: str) -
         axis.plot(labels, means, marker=marker, label=sampler)
         axis.fill_between(labels, means - sds, means + sds, alpha=0.2)
     axis.set_xscale("log")
+    axis.minorticks_off()
     axis.set_xticks(list(labels), [str(n) for n in labels])
     axis.set_xlabel("preference labels")
     axis.set_ylabel("eval top-5 precision")
@@ -253,6 +254,16 @@ def plot_curve(result: Mapping, labels: Sequence[int], path: Path, title: str) -
     return path
 
 
+def bench_settings(dtype: str) -> BackboneSettings:
+    """The pipeline defaults (config/affordance.yaml) with an explicit dtype: ``auto`` picks
+    bfloat16 only when a timing probe finds it faster, which on busy cores varies from run
+    to run (tokens then differ at cosine ~0.9994, enough to move a 16-image top-5 by a few
+    hundredths), so the benchmark pins float32 unless told otherwise."""
+    defaults = load_defaults()
+    return BackboneSettings(defaults["backbone"], dtype, defaults["mode"],
+                            int(defaults["input_size"]), defaults["device"])
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--source", type=Path, default=UMD_DEV, help="UMD-i folders")
@@ -262,12 +273,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                              "so a kept one saves the backbone passes of a re-run)")
     parser.add_argument("--output", type=Path, default=REPO / "results" / "reproduce_tables")
     parser.add_argument("--seed", type=int, default=0, help="first seed (default: 0)")
+    parser.add_argument("--dtype", default="float32",
+                        choices=("auto", "float32", "bfloat16", "float16"),
+                        help="backbone dtype (default: %(default)s, for run-to-run "
+                             "reproducibility; see bench_settings)")
     parser.add_argument("--quick", action="store_true",
                         help="one seed, curve at 100 and 400 labels, 400 table pairs")
     args = parser.parse_args(argv)
-    defaults = load_defaults()
-    settings = BackboneSettings(defaults["backbone"], defaults["dtype"], defaults["mode"],
-                                int(defaults["input_size"]), defaults["device"])
+    settings = bench_settings(args.dtype)
     n_seeds, labels, pairs = (1, (100, 400), 400) if args.quick else \
         (CURVE_SEEDS, CURVE_LABELS, TABLE_PAIRS)
     seeds = list(range(args.seed, args.seed + n_seeds))
@@ -284,7 +297,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     wall = time.perf_counter() - _START
     train_n = sum(s == "train" for s in setup.splits.values())
     print(f"UMD-i dev, {settings.spec} backbone, {settings.mode} {settings.input_size}px "
-          f"(grid {setup.data.grid[0]}x{setup.data.grid[1]}), {len(setup.splits)} images "
+          f"{settings.dtype} (grid {setup.data.grid[0]}x{setup.data.grid[1]}), "
+          f"{len(setup.splits)} images "
           f"({train_n} train, {len(setup.splits) - train_n} eval objects); {config.kind} head, "
           f"TrainConfig defaults; {FLIP:.0%} flipped answers; seed {args.seed}")
     print(f"\nTables 1-2: {pairs} preferences on train objects (sim_a {pairs // 2}, sim_b "

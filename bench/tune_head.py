@@ -20,7 +20,8 @@ Caveat printed with the tables: 16 eval images, so one image moves a mean top-5 
 0.06; read differences below about 0.05 as noise. Choosing a default on the eval objects
 also makes the reported eval number optimistic.
 
-Run: ``python bench/tune_head.py [--only heads,fusion] [--seeds 3] [--cache-dir DIR]``.
+Run: ``python bench/tune_head.py [--only heads,fusion] [--seeds 3] [--first-seed 0]
+[--mixes 0.2/0.2/0.6,0.4/0.2/0.4] [--cache-dir DIR]``.
 """
 
 from __future__ import annotations
@@ -37,9 +38,8 @@ import numpy as np
 import torch
 
 from affordance_ros.backbone import Features
-from affordance_ros.cache import BackboneSettings
-from affordance_ros.config import load_defaults
 from affordance_ros.images import read_rgb
+from affordance_ros.sampling import DEFAULT_REGIME_WEIGHTS
 from affordance_ros.training import TrainConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -47,6 +47,7 @@ from reproduce_tables import (  # a sibling script, not a package
     CURVE_LABELS,
     UMD_DEV,
     Setup,
+    bench_settings,
     curve,
     eval_metrics,
     first_answers,
@@ -76,9 +77,10 @@ HEADS = {
 }
 FUSIONS = {"last layer": ("mean", 1), "mean last 2": ("mean", 2), "mean last 4": ("mean", 4),
            "concat last 2": ("concat", 2), "concat last 4": ("concat", 4)}
-REGIME_MIXES = {"0.2/0.2/0.6 (default)": (0.2, 0.2, 0.6), "0/0/1": (0.0, 0.0, 1.0),
+REGIME_MIXES = {"0.2/0.2/0.6": (0.2, 0.2, 0.6), "0/0/1": (0.0, 0.0, 1.0),
                 "0.1/0.1/0.8": (0.1, 0.1, 0.8), "1/3 each": (1 / 3, 1 / 3, 1 / 3),
-                "0.4/0.2/0.4": (0.4, 0.2, 0.4), "0.5/0.25/0.25": (0.5, 0.25, 0.25)}
+                "0.4/0.2/0.4": (0.4, 0.2, 0.4), "0.5/0.25/0.25": (0.5, 0.25, 0.25),
+                "0.25/0.5/0.25": (0.25, 0.5, 0.25), "0.6/0.2/0.2": (0.6, 0.2, 0.2)}
 
 
 def runs(setup: Setup, work: Path, sampler: str, seeds: Sequence[int], tag: str = ""):
@@ -169,28 +171,35 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--source", type=Path, default=UMD_DEV)
     parser.add_argument("--only", default=",".join(SECTIONS),
                         help=f"comma-separated sections of {','.join(SECTIONS)}")
-    parser.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 (default: 3)")
+    parser.add_argument("--seeds", type=int, default=3, help="how many seeds (default: 3)")
+    parser.add_argument("--first-seed", type=int, default=0, help="seeds from (default: 0)")
+    parser.add_argument("--mixes", default=",".join(REGIME_MIXES),
+                        help=f"regime mixes to run, of {','.join(REGIME_MIXES)}")
     parser.add_argument("--workdir", type=Path, help="default: a temp dir")
     parser.add_argument("--cache-dir", type=Path, help="feature cache (default: in workdir)")
+    parser.add_argument("--dtype", default="float32", help="backbone dtype (default: "
+                        "%(default)s, as bench/reproduce_tables)")
     args = parser.parse_args(argv)
     sections = args.only.split(",")
     unknown = set(sections) - set(SECTIONS)
     if unknown:
         parser.error(f"unknown section(s) {', '.join(sorted(unknown))}")
-    defaults = load_defaults()
-    seeds = list(range(args.seeds))
+    unknown = set(args.mixes.split(",")) - set(REGIME_MIXES)
+    if unknown:
+        parser.error(f"unknown mix(es) {', '.join(sorted(unknown))}")
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     started = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="tune_head.") as tmp:
         work = args.workdir or Path(tmp)
         cache_dir = args.cache_dir or work / "cache"
-        size = int(defaults["input_size"])
-        settings = BackboneSettings(defaults["backbone"], defaults["dtype"], defaults["mode"],
-                                    size, defaults["device"])
+        settings = bench_settings(args.dtype)
+        size = settings.input_size
         setup = prepare(args.source, work / f"data{size}", settings.mode, size, settings,
                         cache_dir)
         threads = torch.get_num_threads()
         torch.set_num_threads(1)
-        print(f"UMD-i dev, {settings.spec} {settings.mode} {size}px, {len(setup.splits)} images "
+        print(f"UMD-i dev, {settings.spec} {settings.mode} {size}px {settings.dtype}, "
+              f"{len(setup.splits)} images "
               f"({sum(s == 'eval' for s in setup.splits.values())} eval objects); "
               f"{PAIRS} simulated answers per run, seeds {seeds}; mean±sd over seeds.\n"
               "Caveat: 16 eval images; differences below ~0.05 top-5 are noise.\n")
@@ -219,9 +228,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(flush=True)
         if "regimes" in sections:
             results = {}
-            for name, weights in REGIME_MIXES.items():
-                results[name] = curve(setup, work, seeds, CURVE_LABELS, TrainConfig(),
-                                      ("active",), weights, tag=f"_mix{len(results)}")["active"]
+            for name in args.mixes.split(","):
+                weights = REGIME_MIXES[name]
+                mark = " (default)" if np.allclose(weights, DEFAULT_REGIME_WEIGHTS) else ""
+                results[name + mark] = curve(setup, work, seeds, CURVE_LABELS, TrainConfig(),
+                                             ("active",), weights,
+                                             tag=f"_mix{len(results)}")["active"]
             results["random pairs"] = curve(setup, work, seeds, CURVE_LABELS, TrainConfig(),
                                             ("random",), tag="_mixr")["random"]
             print(curve_table("Regime mix (hh/hm/hb), active sampler, linear head, 224 px",
