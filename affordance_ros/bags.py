@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import os
-import queue
 import shutil
 import signal
 import sqlite3
@@ -47,11 +46,9 @@ from rosbags.typesys import Stores, get_typestore
 
 from . import heatmap as hm
 from . import metrics
-from .backbone import Features
 from .encodings import EncodingError, image_to_rgb
 from .frames import (
     DepthBuffer,
-    Frame,
     decode_frame,
     finish_frame,
     frame_features,
@@ -71,8 +68,6 @@ CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
 LABEL_PATCH_FRACTION = 0.3
 #: Images held back at most while waiting for a later depth / label frame to pair with.
 MAX_PENDING = 64
-#: Frames between decoding and output building: one in the backbone, one being finished.
-IN_FLIGHT = 2
 _BAG_FAILURES = (ReaderError, WriterError, sqlite3.Error, OSError, struct.error, EOFError,
                  KeyError, IndexError, ValueError, AssertionError)
 
@@ -158,6 +153,10 @@ class BagWriter:
         self.counts: dict[str, int] = {}
 
     def __enter__(self) -> BagWriter:
+        return self.open()
+
+    def open(self) -> BagWriter:
+        """Create the temporary bag (in the thread that will write it: sqlite3 needs that)."""
         parent = self.path.parent
         try:
             parent.mkdir(parents=True, exist_ok=True)
@@ -208,15 +207,20 @@ class BagWriter:
 
     def __exit__(self, exc_type, exc, tb) -> bool:
         if exc_type is None or issubclass(exc_type, KeyboardInterrupt):
-            self._finish()
+            self.close()
         else:
-            if self._writer is not None:
-                with suppress(Exception):
-                    self._writer.abort()
-            self._cleanup()
+            self.abort()
         return False
 
-    def _finish(self) -> None:
+    def abort(self) -> None:
+        """Drop the temporary bag: nothing appears at the target path."""
+        if self._writer is not None:
+            with suppress(Exception):
+                self._writer.abort()
+        self._cleanup()
+
+    def close(self) -> None:
+        """Finish the bag and rename it into place."""
         assert self._writer is not None and self._tmp is not None
         try:
             self._writer.close()
@@ -430,54 +434,6 @@ def frame_metrics(scores: np.ndarray, labels: np.ndarray) -> dict[str, float]:
             "auroc": metrics.auroc(scores, labels)}
 
 
-@dataclass
-class _Job:
-    """A decoded image on its way through the backbone, with what it was paired with."""
-
-    log_time: int
-    stamp: float
-    frame: Frame
-    depth_used: bool
-    label_msg: Any
-
-
-class _BackboneStage:
-    """The backbone in a thread of its own, as in the node: reading, decoding and output
-    building of neighbouring frames overlap the forward pass. Frames come back in order."""
-
-    def __init__(self, pipeline: Pipeline) -> None:
-        self._pipeline = pipeline
-        self._jobs: queue.Queue[_Job | None] = queue.Queue()
-        self._done: queue.Queue[tuple[_Job, Features | None, BaseException | None]] = \
-            queue.Queue()
-        self.in_flight = 0
-        self._thread = threading.Thread(target=self._run, name="replay-backbone", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        while (job := self._jobs.get()) is not None:
-            try:
-                self._done.put((job, frame_features(self._pipeline, job.frame), None))
-            except BaseException as exc:  # handed to the main thread, raised there
-                self._done.put((job, None, exc))
-
-    def submit(self, job: _Job) -> None:
-        self._jobs.put(job)
-        self.in_flight += 1
-
-    def result(self) -> tuple[_Job, Features]:
-        job, features, error = self._done.get()
-        self.in_flight -= 1
-        if error is not None:
-            raise error
-        assert features is not None
-        return job, features
-
-    def close(self) -> None:
-        self._jobs.put(None)
-        self._thread.join()
-
-
 def replay(in_bag: str | Path, out_bag: str | Path, pipeline: Pipeline, *,
            image_topic: str | None = None, depth_topic: str | None = None,
            camera_info_topic: str | None = None, labels_topic: str | None = None,
@@ -513,56 +469,41 @@ def replay(in_bag: str | Path, out_bag: str | Path, pipeline: Pipeline, *,
         def ready(stamp: float) -> bool:
             return all(seen[t] >= counts[t] or latest[t] > stamp + depth_slop for t in buffers)
 
-        def prepare(log_time: int, msg: Any) -> _Job | None:
-            """Pair and decode an image (process_message's first stage); None if rejected."""
+        def process(log_time: int, msg: Any) -> None:
             stamp = stamp_seconds(msg.header)
             depth_msg = buffers[topics.depth].nearest(stamp, depth_slop) if topics.depth else None
-            label_msg = (buffers[topics.labels].nearest(stamp, depth_slop)
-                         if topics.labels else None)
-            try:
+            try:  # process_message's stages, keeping the decoded frame for the PNG panels
                 frame = decode_frame(msg, compressed=topics.compressed, depth_msg=depth_msg,
                                      intrinsics=intrinsics, max_pixels=max_pixels)
             except EncodingError as exc:
                 result.rejected.append(f"stamp {stamp:.3f}: {exc}")
                 bar.update(1)
-                return None
-            return _Job(log_time, stamp, frame, depth_msg is not None and intrinsics is not None,
-                        label_msg)
-
-        def complete(job: _Job, features: Features) -> None:
-            """The last stage (scores, heatmap, outputs) and what the report needs."""
-            frame_result, outputs = finish_frame(pipeline, job.frame, features, types,
-                                                 want_overlay=True)
+                return
+            frame_result, outputs = finish_frame(pipeline, frame, frame_features(pipeline, frame),
+                                                 types, want_overlay=True)
             for name, out in outputs.items():
-                writer.write_message(output_topic(name), OUTPUT_TYPES[name], job.log_time, out)
-            record = FrameRecord(len(result.frames), job.stamp,
+                writer.write_message(output_topic(name), OUTPUT_TYPES[name], log_time, out)
+            record = FrameRecord(len(result.frames), stamp,
                                  {k: 1000 * v for k, v in frame_result.timings.items()},
                                  (frame_result.picks[0].u, frame_result.picks[0].v)
-                                 if frame_result.picks else None, job.depth_used)
-            if job.label_msg is not None:
-                labels = patch_labels(job.label_msg, frame_result)
+                                 if frame_result.picks else None,
+                                 depth_msg is not None and intrinsics is not None)
+            label_msg = (buffers[topics.labels].nearest(stamp, depth_slop)
+                         if topics.labels else None)
+            if label_msg is not None:
+                labels = patch_labels(label_msg, frame_result)
                 record.metrics["baseline"] = frame_metrics(
                     score_features(frame_result.features, None), labels)
                 if pipeline.head is not None:
                     record.metrics["head"] = frame_metrics(frame_result.scores, labels)
             if png_dir is not None:
-                _write_panel(Path(png_dir), record.index, pipeline, job.frame.rgb, frame_result,
-                             job.label_msg)
+                _write_panel(Path(png_dir), record.index, pipeline, frame.rgb, frame_result,
+                             label_msg)
             result.frames.append(record)
             bar.update(1)
             if on_frame is not None:
                 on_frame(record)
 
-        def feed(log_time: int, msg: Any, stop: StopRequest) -> None:
-            job = prepare(log_time, msg)
-            if job is not None:
-                stage.submit(job)
-            while stage.in_flight >= IN_FLIGHT:
-                complete(*stage.result())
-            if stop.requested:
-                raise KeyboardInterrupt
-
-        stage = _BackboneStage(pipeline)
         try:
             with StopRequest() as stop, BagWriter(out_bag, storage) as writer:
                 try:
@@ -586,16 +527,17 @@ def replay(in_bag: str | Path, out_bag: str | Path, pipeline: Pipeline, *,
                             seen[conn.topic] += 1
                         while pending and (len(pending) > MAX_PENDING or ready(
                                 stamp_seconds(pending[0][1].header))):
-                            feed(*pending.popleft(), stop)
+                            process(*pending.popleft())
+                            if stop.requested:
+                                raise KeyboardInterrupt
                     while pending:
-                        feed(*pending.popleft(), stop)
-                    while stage.in_flight:
-                        complete(*stage.result())
+                        process(*pending.popleft())
+                        if stop.requested:
+                            raise KeyboardInterrupt
                 except KeyboardInterrupt:
-                    result.interrupted = True  # frames still in the backbone are dropped
+                    result.interrupted = True
                 result.counts = dict(writer.counts)
         finally:
-            stage.close()
             bar.close()
         result.wall_s = time.perf_counter() - start
     return result

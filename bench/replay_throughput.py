@@ -4,9 +4,7 @@ Both sides use the embedded ViT-S/14 with the default preprocessing on the same 
 of ``bags/tabletop_demo``:
 
 - backbone only: ``Backbone.features([rgb])`` per frame on frames decoded beforehand
-  (preprocessing + forward, nothing else), both in the main thread and in a worker thread
-  (where replay and the node run it; on a loaded CPU the two differ a lot), the faster of
-  the two being the baseline;
+  (preprocessing + forward, nothing else), in the main thread as replay runs it;
 - replay: ``bags.replay`` of the whole bag (reading and copying all four input topics,
   JPEG decoding, depth pairing, head scoring, heatmap, overlay, top-K, label metrics and
   writing the output bag), frames / wall time.
@@ -24,7 +22,6 @@ import argparse
 import os
 import statistics
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -53,21 +50,11 @@ def bag_frames() -> list:
                 for c, _, raw in bags.messages(reader, BAG, conns)]
 
 
-def backbone_fps(backbone: Backbone, frames: list, in_thread: bool = False) -> float:
-    def run() -> None:
-        start = time.perf_counter()
-        for rgb in frames:
-            backbone.features([rgb])
-        took.append(time.perf_counter() - start)
-
-    took: list[float] = []
-    if in_thread:
-        worker = threading.Thread(target=run)
-        worker.start()
-        worker.join()
-    else:
-        run()
-    return len(frames) / took[0]
+def backbone_fps(backbone: Backbone, frames: list) -> float:
+    start = time.perf_counter()
+    for rgb in frames:
+        backbone.features([rgb])
+    return len(frames) / (time.perf_counter() - start)
 
 
 def replay_fps(pipeline: Pipeline, workdir: Path, run: int) -> float:
@@ -99,13 +86,10 @@ def main() -> None:
     alone, replayed = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for run in range(args.repeats):
-            main_thread = backbone_fps(backbone, frames)
-            worker = backbone_fps(backbone, frames, in_thread=True)
-            alone.append(max(main_thread, worker))
+            alone.append(backbone_fps(backbone, frames))
             replayed.append(replay_fps(pipeline, Path(tmp), run))
-            print(f"run {run + 1}: backbone only {main_thread:.2f} fps (main thread), "
-                  f"{worker:.2f} fps (worker thread); replay {replayed[-1]:.2f} fps "
-                  f"(load {os.getloadavg()[0]:.1f})", flush=True)
+            print(f"run {run + 1}: backbone only {alone[-1]:.2f} fps, replay "
+                  f"{replayed[-1]:.2f} fps (load {os.getloadavg()[0]:.1f})", flush=True)
     a, r = max(alone), max(replayed)
     print(f"\n| | fps, best of {args.repeats} | ms/frame | fps, median |\n|---|---|---|---|\n"
           f"| backbone only | {a:.2f} | {1000 / a:.0f} | {statistics.median(alone):.2f} |\n"
