@@ -2,11 +2,11 @@
 
 Reading and writing use the pure-Python ``rosbags`` library with the ROS 2 Jazzy typestore,
 both storage formats (sqlite3 ``.db3`` and ``.mcap``), and no DDS: :func:`replay` runs every
-image of a bag through :func:`frames.process_message`, the function the live node calls, and
-writes a bag with the input topics plus the node's four outputs, each with the input header
-and the input's receive time. :func:`play` and :func:`record` are the live doors
-(``ros2 bag play`` / ``ros2 bag record`` for machines without ros2cli); only they import
-rclpy, inside the functions.
+image of a bag through the stages of :func:`frames.process_message` (decode, backbone,
+finish), the frame path the live node runs, and writes a bag with the input topics plus the
+node's four outputs, each with the input header and the input's receive time.
+:func:`play` and :func:`record` are the live doors (``ros2 bag play`` / ``ros2 bag record``
+for machines without ros2cli); only they import rclpy, inside the functions.
 
 Output bags are written into a hidden temporary directory beside the target and renamed
 into place when complete, so a bag at the target path is always whole. Ctrl-C (SIGINT or
@@ -31,6 +31,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import apsw
 import numpy as np
 from rosbags.interfaces import Connection
 from rosbags.rosbag2 import (
@@ -43,6 +44,11 @@ from rosbags.rosbag2 import (
     WriterError,
 )
 from rosbags.typesys import Stores, get_typestore
+
+try:  # the zstd rosbags decompresses with: stdlib from Python 3.14, else the backport
+    from compression.zstd import ZstdError
+except ImportError:
+    from backports.zstd import ZstdError
 
 from . import heatmap as hm
 from . import metrics
@@ -68,8 +74,9 @@ CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
 LABEL_PATCH_FRACTION = 0.3
 #: Images held back at most while waiting for a later depth / label frame to pair with.
 MAX_PENDING = 64
-_BAG_FAILURES = (ReaderError, WriterError, sqlite3.Error, OSError, struct.error, EOFError,
-                 KeyError, IndexError, ValueError, AssertionError)
+#: What rosbags raises on damaged files (its sqlite3 storage reads through apsw).
+_BAG_FAILURES = (ReaderError, WriterError, ZstdError, apsw.Error, sqlite3.Error, OSError,
+                 struct.error, EOFError, KeyError, IndexError, ValueError, AssertionError)
 
 
 class BagError(RuntimeError):
