@@ -11,7 +11,6 @@ from __future__ import annotations
 import os
 import socket
 import threading
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -226,8 +225,10 @@ class Backbone:
 
     # -- dtype -----------------------------------------------------------------------------
     def _choose_dtype(self, dtype: str) -> str:
-        """Resolve ``auto``: bfloat16 only where it is supported, faster, and keeps every
-        patch token within ``AUTO_DTYPE_MIN_COSINE`` of float32 on a probe image."""
+        """Resolve ``auto``: bfloat16 only on hardware with native bf16 (CUDA, or a CPU with
+        AVX512-BF16/AMX, where bench/backbone_speed.py measured it 1.6-3.8x faster) and only if
+        every patch token of a fixed probe image keeps ``AUTO_DTYPE_MIN_COSINE`` to float32.
+        Deterministic: no timing enters the decision."""
         if dtype != "auto":
             if dtype not in DTYPES:
                 raise BackboneError(f"dtype {dtype!r} is not auto, {', '.join(DTYPES)}")
@@ -242,19 +243,13 @@ class Backbone:
         probe = torch.from_numpy(self.preprocess(_probe_image())[0][None])
         self.model.float()
         self.dtype = torch.float32
-        start = time.perf_counter()
         ref, _ = self.forward(probe)
-        ref_s = time.perf_counter() - start
         self.model.to(torch.bfloat16)
         self.dtype = torch.bfloat16
-        self.forward(probe)  # warm-up
-        start = time.perf_counter()
         low, _ = self.forward(probe)
-        low_s = time.perf_counter() - start
         self.model.float()
         cosine = torch.nn.functional.cosine_similarity(ref[0], low[0], dim=-1).min().item()
-        return "bfloat16" if cosine >= AUTO_DTYPE_MIN_COSINE and low_s < ref_s else "float32"
-
+        return "bfloat16" if cosine >= AUTO_DTYPE_MIN_COSINE else "float32"
 
 def _cpu_has_bf16() -> bool:
     try:

@@ -173,7 +173,7 @@ def main() -> None:
     auto = Backbone("embedded", device="cpu", dtype="auto", mode="full", input_size=224)
     print(f"\ndtype=auto: CPU capability {capability}, avx512_bf16/amx_bf16 in /proc/cpuinfo: "
           f"{'yes' if _cpu_has_bf16() else 'no'}; the probe needs every token's cosine >= "
-          f"{AUTO_DTYPE_MIN_COSINE} and bf16 faster -> embedded picks {auto.dtype_name} here")
+          f"{AUTO_DTYPE_MIN_COSINE} -> embedded picks {auto.dtype_name} here")
     del auto
 
     print(f"\npipeline overhead per frame besides the backbone, ms (embedded 224, linear head, "
