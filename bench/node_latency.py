@@ -14,7 +14,7 @@ the node idles, so both see the same load from whatever else shares the CPU), th
 - RSS growth < 20 MB over the run
 
 Run: ``python bench/node_latency.py`` (60 s of streaming; ``--seconds 20`` for a quick look;
-``--large-frames-shm`` uses ``bench/fastdds_large_frames.xml``, without which Fast DDS sends
+``--large-frames-shm`` uses ``config/fastdds_large_frames.xml``, without which Fast DDS sends
 frames larger than its 512 KiB shared-memory segment as UDP fragments and best-effort
 readers lose many). The load average is printed with the figures.
 """
@@ -47,7 +47,7 @@ P99_FACTOR, P99_SLACK_S = 2.0, 0.020
 RSS_GOAL_MB = 20.0
 WARMUP_OUTPUTS = 5
 DRAIN_S = 0.5
-PROFILE = Path(__file__).with_name("fastdds_large_frames.xml")
+PROFILE = Path(__file__).resolve().parents[1] / "config" / "fastdds_large_frames.xml"
 
 
 def parse_args() -> argparse.Namespace:
