@@ -15,9 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import sys
-import tempfile
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -25,6 +23,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from .atomic import atomic_path
 from .backbone import Backbone, Features
 from .data import DataDir, DataError
 from .geometry import plan_geometry
@@ -115,19 +114,12 @@ class FeatureCache:
         return Features(tokens, objectness, norms, geo)
 
     def _write(self, entry: Path, features: Features) -> None:
-        entry.parent.mkdir(parents=True, exist_ok=True)
         geo = features.geometry
-        fd, tmp = tempfile.mkstemp(prefix=f".{entry.stem}.", suffix=".npz", dir=entry.parent)
-        os.close(fd)
-        try:
+        with atomic_path(entry, suffix=".npz") as tmp:
             np.savez(tmp, tokens=features.tokens, objectness=features.objectness,
                      norms=features.norms,
                      frame=np.array([geo.height, geo.width, geo.patch_size]),
                      settings=np.array(json.dumps(asdict(self.settings))))
-            os.replace(tmp, entry)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
 
     def features(self, image_files: Iterable[str | Path], progress: bool = True,
                  desc: str = "features") -> list[Features]:

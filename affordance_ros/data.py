@@ -27,13 +27,14 @@ import json
 import math
 import os
 import re
-import tempfile
 from collections import defaultdict
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from .atomic import atomic_open, write_text
 
 PREFERENCE_COLUMNS = ("image_path", "object_id", "row_i", "col_i", "row_j", "col_j", "label",
                       "rater_id", "query_index", "pair_uncertainty", "pool_mean_uncertainty")
@@ -328,15 +329,8 @@ class DataDir:
     def record_preprocessing(self, mode: str, input_size: int) -> None:
         """Record the preprocessing (atomically); a different recorded one is an error."""
         self.check_preprocessing(mode, input_size)
-        self.root.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{PREPROCESSING_FILE}.", dir=self.root)
-        try:
-            with os.fdopen(fd, "w") as handle:
-                json.dump({"mode": mode, "input_size": int(input_size)}, handle)
-            os.replace(tmp, self.preprocessing_path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        write_text(self.preprocessing_path,
+                   json.dumps({"mode": mode, "input_size": int(input_size)}))
 
     def split_of(self, image_path: str) -> str:
         """The split of an image's object; an object missing from object_split.csv is an
@@ -471,20 +465,11 @@ def write_csv_atomic(path: str | Path, columns: Iterable[str], rows: Iterable[di
     """Write a whole CSV via a temp file in the same directory and ``os.replace``."""
     path = Path(path)
     columns = tuple(columns)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", newline="", encoding="utf-8") as handle:
-            writer = csv.writer(handle, lineterminator="\n")
-            writer.writerow(columns)
-            for row in rows:
-                writer.writerow(_as_row(row, columns))
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_open(path, "w", newline="", encoding="utf-8") as handle:
+        writer = csv.writer(handle, lineterminator="\n")
+        writer.writerow(columns)
+        for row in rows:
+            writer.writerow(_as_row(row, columns))
     return path
 
 

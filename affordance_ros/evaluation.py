@@ -17,9 +17,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
-import os
 import sys
-import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +27,7 @@ from tqdm import tqdm
 
 from . import heatmap as hm
 from . import metrics
+from .atomic import atomic_path, write_text
 from .backbone import Features
 from .cache import FeatureCache, data_features
 from .data import SPLITS, DataDir, Preference, category_of, parse_object_id
@@ -173,18 +172,7 @@ def _clean(value):
 
 def write_json(path: str | Path, report: dict) -> Path:
     """The report as JSON (NaN -> null), written atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as handle:
-            json.dump(_clean(report), handle, indent=2, allow_nan=False)
-            handle.write("\n")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    return write_text(path, json.dumps(_clean(report), indent=2, allow_nan=False) + "\n")
 
 
 def _fmt(value, digits: int = 3) -> str:
@@ -285,13 +273,6 @@ def _composite(path: Path, chosen: list, splits: Mapping[str, str], titles: list
             axis.set_title(f"{title}{detail}" if col else
                            f"{Path(image).stem} ({splits[image]})", fontsize=8)
     figure.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path, suffix=".png") as tmp:
         figure.savefig(tmp, format="png")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path

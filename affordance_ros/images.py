@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from .atomic import write_bytes
 
 
 class ImageFileError(ValueError):
@@ -30,20 +30,11 @@ def read_rgb(path: str | Path) -> np.ndarray:
 def write_png(path: str | Path, rgb: np.ndarray) -> Path:
     """Write an RGB (or single-channel) image as PNG via a temp file and rename."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     image = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR) if rgb.ndim == 3 else rgb
     ok, encoded = cv2.imencode(".png", image)
     if not ok:
         raise ImageFileError(f"{path}: PNG encoding failed")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(encoded.tobytes())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    return write_bytes(path, encoded.tobytes())
 
 
 def panel(images: Sequence[np.ndarray], titles: Sequence[str], height: int = 320) -> np.ndarray:

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import shutil
 import sys
-import tempfile
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,6 +33,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from .atomic import atomic_path
 from .data import (
     LABEL_COLUMNS,
     SPLIT_COLUMNS,
@@ -158,15 +158,8 @@ def auto_split(object_ids: list[str], eval_fraction: float = EVAL_FRACTION,
 
 
 def _copy(source: Path, target: Path) -> None:
-    target.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile(prefix=f".{target.name}.", dir=target.parent,
-                                     delete=False) as handle:
-        tmp = Path(handle.name)
-    try:
+    with atomic_path(target) as tmp:
         shutil.copyfile(source, tmp)
-        tmp.replace(target)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def import_umd(source: str | Path, destination: str | Path, split: str = "auto",
