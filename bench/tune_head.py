@@ -20,6 +20,14 @@ Caveat printed with the tables: 16 eval images, so one image moves a mean top-5 
 0.06; read differences below about 0.05 as noise. Choosing a default on the eval objects
 also makes the reported eval number optimistic.
 
+Measured 2026-12-12 (2 shared cores, float32, seeds 0-2, regimes also 3-5): on the active
+sampler's pairs nothing beat the linear head beyond noise (MLP 64 + wd 0.1 top-5 +0.03);
+weight decay 1.0 helps random pairs (top-5 0.57 vs 0.48) but hurts active ones (0.74 vs
+0.78); last-layers fusion (mean or concat of 2 or 4) was no better (top-5 0.68-0.76 vs
+0.78); 448 px matched 224 (900 labels: 0.79 / AUROC 0.97 both) with 4x the patch
+tokens; no regime mix beat (0.2, 0.2, 0.6) over six seeds. Hence the defaults stay: linear
+head, no weight decay, last layer, 224 px, regime mix (0.2, 0.2, 0.6).
+
 Run: ``python bench/tune_head.py [--only heads,fusion] [--seeds 3] [--first-seed 0]
 [--mixes 0.2/0.2/0.6,0.4/0.2/0.4] [--cache-dir DIR]``.
 """
