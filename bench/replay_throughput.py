@@ -6,8 +6,10 @@ of ``bags/tabletop_demo``:
 - backbone only: ``Backbone.features([rgb])`` per frame on frames decoded beforehand
   (preprocessing + forward, nothing else), in the main thread as replay runs it;
 - replay: ``bags.replay`` of the whole bag (reading and copying all four input topics,
-  JPEG decoding, depth pairing, head scoring, heatmap, overlay, top-K, label metrics and
-  writing the output bag), frames / wall time.
+  JPEG decoding, depth pairing, head scoring, heatmap, overlay, top-K and writing the
+  output bag), frames / wall time; once as a node would see the bag (colour, depth,
+  camera_info) and once also scoring every frame against the ground-truth mask topic
+  (patch labels, top-k precision, score gap, AUROC for head and baseline).
 
 Runs are interleaved (backbone, replay, backbone, ...) because the CPU is shared with other
 work; the best run of each (least disturbed, as ``timeit`` reports) is compared, with the
@@ -57,8 +59,9 @@ def backbone_fps(backbone: Backbone, frames: list) -> float:
     return len(frames) / (time.perf_counter() - start)
 
 
-def replay_fps(pipeline: Pipeline, workdir: Path, run: int) -> float:
-    result = bags.replay(BAG, workdir / f"out{run}", pipeline, progress=False, **TOPICS)
+def replay_fps(pipeline: Pipeline, workdir: Path, name: str, labels: bool) -> float:
+    topics = TOPICS if labels else {k: v for k, v in TOPICS.items() if k != "labels_topic"}
+    result = bags.replay(BAG, workdir / name, pipeline, progress=False, **topics)
     return result.fps()
 
 
@@ -83,20 +86,27 @@ def main() -> None:
     print(f"{len(frames)} frames {frames[0].shape[1]}x{frames[0].shape[0]} from {BAG.name}; "
           f"{backbone.describe()}; torch threads {torch.get_num_threads()}")
     backbone_fps(backbone, frames[:3])  # warm-up
-    alone, replayed = [], []
+    alone, plain, scored = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         for run in range(args.repeats):
             alone.append(backbone_fps(backbone, frames))
-            replayed.append(replay_fps(pipeline, Path(tmp), run))
-            print(f"run {run + 1}: backbone only {alone[-1]:.2f} fps, replay "
-                  f"{replayed[-1]:.2f} fps (load {os.getloadavg()[0]:.1f})", flush=True)
-    a, r = max(alone), max(replayed)
-    print(f"\n| | fps, best of {args.repeats} | ms/frame | fps, median |\n|---|---|---|---|\n"
-          f"| backbone only | {a:.2f} | {1000 / a:.0f} | {statistics.median(alone):.2f} |\n"
-          f"| replay | {r:.2f} | {1000 / r:.0f} | {statistics.median(replayed):.2f} |")
-    print(f"replay / backbone-only = {r / a:.3f} best, "
-          f"{statistics.median(replayed) / statistics.median(alone):.3f} median "
-          f"(goal >= {GOAL}): {'met' if r / a >= GOAL else 'NOT met'}")
+            plain.append(replay_fps(pipeline, Path(tmp), f"plain{run}", labels=False))
+            scored.append(replay_fps(pipeline, Path(tmp), f"scored{run}", labels=True))
+            print(f"run {run + 1}: backbone only {alone[-1]:.2f} fps, replay {plain[-1]:.2f} "
+                  f"fps, replay + label scoring {scored[-1]:.2f} fps "
+                  f"(load {os.getloadavg()[0]:.1f})", flush=True)
+    a = max(alone)
+    print(f"\n| | fps, best of {args.repeats} | ms/frame | fps, median | vs backbone (best) |"
+          f"\n|---|---|---|---|---|")
+    for name, values in (("backbone only", alone), ("replay", plain),
+                         ("replay + label scoring", scored)):
+        best = max(values)
+        print(f"| {name} | {best:.2f} | {1000 / best:.0f} | {statistics.median(values):.2f} | "
+              f"{best / a:.3f} |")
+    for name, values in (("replay", plain), ("replay + label scoring", scored)):
+        ratio = max(values) / a
+        print(f"{name} / backbone-only = {ratio:.3f} (goal >= {GOAL}): "
+              f"{'met' if ratio >= GOAL else 'NOT met'}")
 
 if __name__ == "__main__":
     main()
