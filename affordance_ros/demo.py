@@ -41,8 +41,8 @@ TOPICS = {"image_topic": "/camera/color/image_raw/compressed",
           "camera_info_topic": "/camera/color/camera_info",
           "labels_topic": "/ground_truth/graspable_mask"}
 #: Training scenes: a different seed from the bag's (bags/make_demo_bag.py uses 2026).
-TRAIN_SEED, TRAIN_SCENES, TRAIN_VIEWS = 7, 16, 3
-PAIRS, FLIP, RATER = 600, 0.1, "sim_demo"
+TRAIN_SEED, TRAIN_SCENES, TRAIN_VIEWS = 7, 24, 3
+PAIRS, FLIP, RATER = 900, 0.1, "sim_demo"  # 900 pairs, as in the paper
 LABEL_RATER = "scene_truth"
 JPEG_QUALITY = 90
 
