@@ -23,7 +23,7 @@ from pathlib import Path
 
 import cv2
 
-from . import bags, collect, embedded, scenes
+from . import atomic, bags, collect, embedded, scenes
 from .backbone import Backbone
 from .cache import FeatureCache, default_cache_dir
 from .config import load_defaults
@@ -68,7 +68,7 @@ def make_scene_data(root: Path, mode: str, input_size: int, seed: int = TRAIN_SE
         ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR),
                                 [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
         assert ok, "JPEG encoding failed"
-        data.image_file(image_path).write_bytes(jpeg.tobytes())
+        atomic.write_bytes(data.image_file(image_path), jpeg.tobytes())
         grid = patch_labels(frame.mask == 255, mode, input_size)
         labels += [PatchLabel(image_path, object_id, "train", r, c, int(grid[r, c]),
                               LABEL_RATER)
