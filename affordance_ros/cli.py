@@ -276,96 +276,6 @@ def _run_paint(args: argparse.Namespace, defaults: dict) -> int:
     return 0
 
 
-# -- bags: replay, play, record --------------------------------------------------------------
-def _add_replay(sub, defaults: dict) -> None:
-    parser = sub.add_parser(
-        "replay", help="run a rosbag2 bag through the node's frame path, offline",
-        description="Replay every image of a bag (sqlite3 or mcap) through the node's frame "
-                    "path without DDS; write a bag with the input topics plus /affordance/"
-                    "{heatmap,overlay,top_k,top_k_poses} (input headers and receive times), "
-                    "and a report.")
-    parser.add_argument("bag", type=Path, metavar="IN_BAG")
-    parser.add_argument("-o", "--output", type=Path, required=True, metavar="OUT_BAG")
-    parser.add_argument("--image-topic", help="Image or CompressedImage topic (default: the "
-                        "only one in the bag)")
-    parser.add_argument("--depth-topic", help="aligned depth (16UC1 mm or 32FC1 m)")
-    parser.add_argument("--camera-info-topic", help="CameraInfo for deprojecting top-K")
-    parser.add_argument("--labels-topic", help="mono8 ground-truth masks (255 = graspable): "
-                        "report top-5/10 precision, score gap, AUROC")
-    parser.add_argument("--depth-slop", type=float, default=defaults["depth_slop"],
-                        help="max stamp difference to pair depth / labels (s)")
-    parser.add_argument("--report", type=Path, metavar="R.md", help="Markdown report")
-    parser.add_argument("--json", type=Path, metavar="R.json", help="JSON report")
-    parser.add_argument("--png-dir", type=Path, metavar="DIR", help="panel PNG per frame")
-    parser.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
-    add_pipeline_options(parser, defaults)
-    parser.set_defaults(run=_run_replay)
-
-
-def _run_replay(args: argparse.Namespace, defaults: dict) -> int:
-    from . import bags
-    from .pipeline import build_pipeline
-
-    with bags.open_bag(args.bag) as reader:  # a bad bag fails before the model loads
-        bags.choose_topics(bags.topic_types(reader), args.image_topic, args.depth_topic,
-                           args.camera_info_topic, args.labels_topic)
-    if args.output.exists():
-        raise bags.BagError(f"{args.output} exists already; remove it or choose another output")
-    pipeline = build_pipeline(pipeline_settings(args, defaults), warn)
-    print(f"backbone: {pipeline.backbone.describe()}; scorer: {pipeline.scorer_name()}")
-    result = bags.replay(args.bag, args.output, pipeline, image_topic=args.image_topic,
-                         depth_topic=args.depth_topic, camera_info_topic=args.camera_info_topic,
-                         labels_topic=args.labels_topic, storage=args.storage,
-                         depth_slop=args.depth_slop, max_pixels=defaults["max_pixels"],
-                         png_dir=args.png_dir)
-    bags.write_report(result, args.report, args.json)
-    print(f"{len(result.frames)} frames in {result.wall_s:.1f} s ({result.fps():.2f} fps) -> "
-          f"{args.output}" + (" (interrupted, bag finished)" if result.interrupted else ""))
-    for line in result.rejected:
-        warn(f"rejected {line}")
-    for scorer, row in result.metric_means().items():
-        print(f"{scorer}: " + ", ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}"
-                                        for k, v in row.items()))
-    return 130 if result.interrupted else 0
-
-
-def _add_play(sub, defaults: dict) -> None:
-    parser = sub.add_parser("play", help="publish a bag's messages over DDS (ros2 bag play)")
-    parser.add_argument("bag", type=Path, metavar="IN_BAG")
-    parser.add_argument("--rate", type=float, default=1.0, help="speed factor")
-    parser.add_argument("--loop", action="store_true", help="start over at the end")
-    parser.add_argument("--delay", type=float, default=0.5,
-                        help="seconds to wait for subscribers before the first message")
-    parser.add_argument("--topics", nargs="+", metavar="TOPIC", help="only these topics")
-    parser.set_defaults(run=_run_play)
-
-
-def _run_play(args: argparse.Namespace, defaults: dict) -> int:
-    from . import bags
-
-    count = bags.play(args.bag, args.rate, args.loop, args.delay, args.topics)
-    print(f"published {count} messages")
-    return 0
-
-
-def _add_record(sub, defaults: dict) -> None:
-    parser = sub.add_parser("record", help="write topics arriving over DDS to a bag "
-                                           "(ros2 bag record)")
-    parser.add_argument("topics", nargs="+", metavar="TOPIC")
-    parser.add_argument("-o", "--output", type=Path, required=True, metavar="OUT_BAG")
-    parser.add_argument("--duration", type=float, help="seconds (default: until Ctrl-C)")
-    parser.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
-    parser.set_defaults(run=_run_record)
-
-
-def _run_record(args: argparse.Namespace, defaults: dict) -> int:
-    from . import bags
-
-    counts = bags.record(args.output, args.topics, args.duration, args.storage)
-    print(f"{args.output}: " + ", ".join(f"{t} {n}" for t, n in counts.items()))
-    return 0
-
-
 # -- import-umd ------------------------------------------------------------------------------
 def _add_import_umd(sub, defaults: dict) -> None:
     parser = sub.add_parser(
@@ -501,8 +411,118 @@ def _run_evaluate(args: argparse.Namespace, defaults: dict) -> int:
     return 0
 
 
-COMMANDS: list[Callable] = [_add_heatmap, _add_backbone, _add_collect, _add_paint, _add_replay,
-                            _add_play, _add_record, _add_import_umd, _add_train, _add_evaluate]
+# -- node ------------------------------------------------------------------------------------
+def _add_node(sub, defaults: dict) -> None:
+    parser = sub.add_parser(
+        "node", help="run the ROS 2 node (what `ros2 run affordance node` starts)",
+        description="Run the affordance node until Ctrl-C. Parameters default to "
+                    "config/affordance.yaml; ROS arguments follow --ros-args, e.g. "
+                    "--ros-args -r image:=/camera/color/image_raw -p head:=head.safetensors "
+                    "--params-file affordance.yaml")
+    parser.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[],
+                        metavar="ARG", help="remaps (-r), parameters (-p), --params-file")
+    parser.set_defaults(run=_run_node)
+
+
+def _run_node(args: argparse.Namespace, defaults: dict) -> int:
+    from .node import main as node_main
+
+    return node_main(["affordance node", "--ros-args", *args.ros_args])
+
+
+# -- bags: replay, play, record --------------------------------------------------------------
+def _add_replay(sub, defaults: dict) -> None:
+    parser = sub.add_parser(
+        "replay", help="run a rosbag2 bag through the node's frame path, offline",
+        description="Replay every image of a bag (sqlite3 or mcap) through the node's frame "
+                    "path without DDS; write a bag with the input topics plus /affordance/"
+                    "{heatmap,overlay,top_k,top_k_poses} (input headers and receive times), "
+                    "and a report.")
+    parser.add_argument("bag", type=Path, metavar="IN_BAG")
+    parser.add_argument("-o", "--output", type=Path, required=True, metavar="OUT_BAG")
+    parser.add_argument("--image-topic", help="Image or CompressedImage topic (default: the "
+                        "only one in the bag)")
+    parser.add_argument("--depth-topic", help="aligned depth (16UC1 mm or 32FC1 m)")
+    parser.add_argument("--camera-info-topic", help="CameraInfo for deprojecting top-K")
+    parser.add_argument("--labels-topic", help="mono8 ground-truth masks (255 = graspable): "
+                        "report top-5/10 precision, score gap, AUROC")
+    parser.add_argument("--depth-slop", type=float, default=defaults["depth_slop"],
+                        help="max stamp difference to pair depth / labels (s)")
+    parser.add_argument("--report", type=Path, metavar="R.md", help="Markdown report")
+    parser.add_argument("--json", type=Path, metavar="R.json", help="JSON report")
+    parser.add_argument("--png-dir", type=Path, metavar="DIR", help="panel PNG per frame")
+    parser.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
+    add_pipeline_options(parser, defaults)
+    parser.set_defaults(run=_run_replay)
+
+
+def _run_replay(args: argparse.Namespace, defaults: dict) -> int:
+    from . import bags
+    from .pipeline import build_pipeline
+
+    with bags.open_bag(args.bag) as reader:  # a bad bag fails before the model loads
+        bags.choose_topics(bags.topic_types(reader), args.image_topic, args.depth_topic,
+                           args.camera_info_topic, args.labels_topic)
+    if args.output.exists():
+        raise bags.BagError(f"{args.output} exists already; remove it or choose another output")
+    pipeline = build_pipeline(pipeline_settings(args, defaults), warn)
+    print(f"backbone: {pipeline.backbone.describe()}; scorer: {pipeline.scorer_name()}")
+    result = bags.replay(args.bag, args.output, pipeline, image_topic=args.image_topic,
+                         depth_topic=args.depth_topic, camera_info_topic=args.camera_info_topic,
+                         labels_topic=args.labels_topic, storage=args.storage,
+                         depth_slop=args.depth_slop, max_pixels=defaults["max_pixels"],
+                         png_dir=args.png_dir)
+    bags.write_report(result, args.report, args.json)
+    print(f"{len(result.frames)} frames in {result.wall_s:.1f} s ({result.fps():.2f} fps) -> "
+          f"{args.output}" + (" (interrupted, bag finished)" if result.interrupted else ""))
+    for line in result.rejected:
+        warn(f"rejected {line}")
+    for scorer, row in result.metric_means().items():
+        print(f"{scorer}: " + ", ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}"
+                                        for k, v in row.items()))
+    return 130 if result.interrupted else 0
+
+
+def _add_play(sub, defaults: dict) -> None:
+    parser = sub.add_parser("play", help="publish a bag's messages over DDS (ros2 bag play)")
+    parser.add_argument("bag", type=Path, metavar="IN_BAG")
+    parser.add_argument("--rate", type=float, default=1.0, help="speed factor")
+    parser.add_argument("--loop", action="store_true", help="start over at the end")
+    parser.add_argument("--delay", type=float, default=0.5,
+                        help="seconds to wait for subscribers before the first message")
+    parser.add_argument("--topics", nargs="+", metavar="TOPIC", help="only these topics")
+    parser.set_defaults(run=_run_play)
+
+
+def _run_play(args: argparse.Namespace, defaults: dict) -> int:
+    from . import bags
+
+    count = bags.play(args.bag, args.rate, args.loop, args.delay, args.topics)
+    print(f"published {count} messages")
+    return 0
+
+
+def _add_record(sub, defaults: dict) -> None:
+    parser = sub.add_parser("record", help="write topics arriving over DDS to a bag "
+                                           "(ros2 bag record)")
+    parser.add_argument("topics", nargs="+", metavar="TOPIC")
+    parser.add_argument("-o", "--output", type=Path, required=True, metavar="OUT_BAG")
+    parser.add_argument("--duration", type=float, help="seconds (default: until Ctrl-C)")
+    parser.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
+    parser.set_defaults(run=_run_record)
+
+
+def _run_record(args: argparse.Namespace, defaults: dict) -> int:
+    from . import bags
+
+    counts = bags.record(args.output, args.topics, args.duration, args.storage)
+    print(f"{args.output}: " + ", ".join(f"{t} {n}" for t, n in counts.items()))
+    return 0
+
+
+COMMANDS: list[Callable] = [_add_heatmap, _add_backbone, _add_collect, _add_paint,
+                            _add_import_umd, _add_train, _add_evaluate,
+                            _add_node, _add_replay, _add_play, _add_record]
 
 
 def user_errors() -> tuple[type[BaseException], ...]:
@@ -519,7 +539,8 @@ def user_errors() -> tuple[type[BaseException], ...]:
     from .training import TrainingError
 
     return (ConfigError, BackboneError, BagError, HeadError, ImageFileError,
-            DataError, TrainingError, CollectError, GuiError, RaterError, SamplingError)
+            CollectError, GuiError, RaterError, SamplingError,
+            DataError, TrainingError)
 
 
 def main(argv: list[str] | None = None) -> int:
