@@ -57,19 +57,29 @@ def decode_frame(image_msg: Any, *, compressed: bool = False, depth_msg: Any = N
     depth frame only makes the points NaN, and ``depth_error`` says why)."""
     start = time.perf_counter()
     decode = compressed_to_rgb if compressed else image_to_rgb
-    rgb = decode(image_msg, max_pixels)
-    depth_m, depth_error = None, None
-    if depth_msg is not None:
-        try:
-            depth_m = depth_to_metres(depth_msg, max_pixels)
-        except EncodingError as exc:
-            depth_error = str(exc)
-        else:
-            if depth_m.shape != rgb.shape[:2]:
-                depth_error = (f"depth is {depth_m.shape[1]}x{depth_m.shape[0]}, colour is "
-                               f"{rgb.shape[1]}x{rgb.shape[0]}")
-    return Frame(image_msg.header, rgb, depth_m, intrinsics, depth_error,
-                 {"decode": time.perf_counter() - start})
+    frame = Frame(image_msg.header, decode(image_msg, max_pixels), intrinsics=intrinsics)
+    attach_depth(frame, depth_msg, max_pixels)
+    frame.timings["decode"] = time.perf_counter() - start
+    return frame
+
+
+def attach_depth(frame: Frame, depth_msg: Any, max_pixels: int | None = None) -> Frame:
+    """Decode the depth message matched to ``frame`` into it; separate from decoding the
+    colour so a live caller can match depth late, after the backbone, when a depth frame
+    published just after its colour frame has had time to arrive."""
+    if depth_msg is None:
+        return frame
+    try:
+        depth_m = depth_to_metres(depth_msg, max_pixels)
+    except EncodingError as exc:
+        frame.depth_error = str(exc)
+        return frame
+    if depth_m.shape != frame.rgb.shape[:2]:
+        frame.depth_error = (f"depth is {depth_m.shape[1]}x{depth_m.shape[0]}, colour is "
+                             f"{frame.rgb.shape[1]}x{frame.rgb.shape[0]}")
+    else:
+        frame.depth_m = depth_m
+    return frame
 
 
 def frame_features(pipeline: Pipeline, frame: Frame) -> Features:

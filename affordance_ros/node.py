@@ -46,6 +46,7 @@ from .encodings import EncodingError
 from .frames import (
     DepthBuffer,
     Frame,
+    attach_depth,
     decode_frame,
     finish_frame,
     frame_features,
@@ -229,14 +230,20 @@ class AffordanceNode(Node):
             return None if self._stop.is_set() else item
 
     def _decode(self, msg: Any) -> Frame:
-        depth_msg = None
-        if self._use_depth:
-            depth_msg = self._depth.nearest(stamp_seconds(msg.header), self._depth_slop)
-        frame = decode_frame(msg, compressed=self._compressed, depth_msg=depth_msg,
-                             intrinsics=self._intrinsics, max_pixels=self._max_pixels)
+        """Colour only: depth is matched after the backbone (see :meth:`_attach_depth`)."""
+        return decode_frame(msg, compressed=self._compressed, max_pixels=self._max_pixels)
+
+    def _attach_depth(self, frame: Frame) -> None:
+        """Pair the latest intrinsics and the nearest depth frame by stamp, looked up once
+        the forward pass is done so a depth frame published just after its colour frame is
+        not missed."""
+        if not self._use_depth:
+            return
+        frame.intrinsics = self._intrinsics
+        depth_msg = self._depth.nearest(stamp_seconds(frame.header), self._depth_slop)
+        attach_depth(frame, depth_msg, self._max_pixels)
         if frame.depth_error:
             self._reject(f"depth: {frame.depth_error}")
-        return frame
 
     def _backbone_loop(self) -> None:
         while (item := self._next_message()) is not None:
@@ -265,6 +272,7 @@ class AffordanceNode(Node):
             except queue.Empty:
                 continue
             try:
+                self._attach_depth(frame)
                 result, outputs = finish_frame(self.pipeline, frame, features, self._types,
                                                self.overlay_wanted())
                 for name, msg in outputs.items():

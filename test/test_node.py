@@ -260,6 +260,36 @@ def test_depth_deprojection_matches_hand_computed_points(live, frame, encoding):
     assert got["top_k"].header.frame_id == "camera_optical"
 
 
+def test_depth_published_just_after_its_colour_frame_is_used(live, frame):
+    """Drivers publish colour and depth in either order: depth is matched after the
+    backbone, so a partner arriving just after its colour frame is not missed."""
+    image_pub, depth_pub, info_pub = _depth_inputs(live)
+    fx, fy, cx, cy = K
+    info = CameraInfo(height=H, width=W, k=[fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0])
+    _, png = cv2.imencode(".png", frame[..., ::-1])
+    colour = CompressedImage(format="png", data=png.tobytes())
+    depth = _depth_message(np.ones((H, W), np.float32))
+    for _ in range(5):  # a new stamp per try: a resend would find the depth already buffered
+        sec = next(_stamps)
+        colour.header = depth.header = info.header = header(sec, 500_000_000)
+        sent: list[bool] = []
+
+        def send(sent: list[bool] = sent) -> None:
+            if not sent:
+                sent.append(True)
+                info_pub.publish(info)
+                image_pub.publish(colour)
+                depth_pub.publish(depth)
+
+        try:
+            got = live.depth_out.wait((sec, 500_000_000), ("top_k",), send, timeout=5)
+        except AssertionError:
+            continue  # best-effort input lost in transport; try again
+        assert _finite(got)
+        return
+    pytest.fail("no colour frame got through in 5 tries")
+
+
 def test_depth_out_of_slop_wrong_size_or_invalid_gives_nan(live, frame):
     ones = np.ones((H, W), np.float32)
     assert _finite(_send_with_depth(live, frame, _depth_message(ones), ready=_finite))
