@@ -25,6 +25,8 @@ from .geometry import FrameGeometry, plan_geometry
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
+_PIXEL_SCALE = (1.0 / (255.0 * IMAGENET_STD)).astype(np.float32)
+_PIXEL_OFFSET = (-IMAGENET_MEAN / IMAGENET_STD).astype(np.float32)
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 #: dtype=auto picks a reduced precision only if every patch token keeps this cosine to float32.
 AUTO_DTYPE_MIN_COSINE = 0.999
@@ -178,8 +180,13 @@ class Backbone:
                              interpolation=cv2.INTER_AREA if shrink else cv2.INTER_CUBIC)
         crop = resized[geo.offset_y:geo.offset_y + geo.input_height,
                        geo.offset_x:geo.offset_x + geo.input_width]
-        pixels = (crop.astype(np.float32) / 255.0 - IMAGENET_MEAN) / IMAGENET_STD
-        return np.ascontiguousarray(pixels.transpose(2, 0, 1)), geo
+        # (x / 255 - mean) / std as one multiply-add per channel, written straight into CHW.
+        pixels = np.empty((3, geo.input_height, geo.input_width), np.float32)
+        for channel in range(3):
+            np.multiply(crop[..., channel], _PIXEL_SCALE[channel], out=pixels[channel],
+                        dtype=np.float32)
+            pixels[channel] += _PIXEL_OFFSET[channel]
+        return pixels, geo
 
     # -- inference -------------------------------------------------------------------------
     @torch.inference_mode()

@@ -9,6 +9,10 @@ import numpy as np
 
 from .geometry import FrameGeometry
 
+#: OpenCV's jet colour map as a 256-entry RGB lookup table (red = high, blue = low).
+_JET_RGB = cv2.cvtColor(cv2.applyColorMap(np.arange(256, dtype=np.uint8).reshape(256, 1),
+                                          cv2.COLORMAP_JET), cv2.COLOR_BGR2RGB)
+
 
 @dataclass(frozen=True)
 class GraspPoint:
@@ -51,15 +55,16 @@ def upsample(grid_scores: np.ndarray, geo: FrameGeometry) -> np.ndarray:
 
 def heatmap(grid_scores: np.ndarray, geo: FrameGeometry) -> np.ndarray:
     """Dense (H, W) float32 heatmap in [0, 1] for the original frame."""
-    return np.clip(upsample(normalise(grid_scores), geo), 0.0, 1.0)
+    heat = upsample(normalise(grid_scores), geo)
+    return np.clip(heat, 0.0, 1.0, out=heat)  # bilinear of [0, 1] values: rounding only
 
 
 def overlay(rgb: np.ndarray, heat: np.ndarray, alpha: float = 0.5) -> np.ndarray:
     """RGB uint8 blend of the frame with a jet colour map (red = high, blue = low)."""
     if rgb.shape[:2] != heat.shape:
         raise ValueError(f"frame is {rgb.shape[:2]}, heatmap is {heat.shape}")
-    colours = cv2.applyColorMap((np.clip(heat, 0, 1) * 255).astype(np.uint8), cv2.COLORMAP_JET)
-    colours = cv2.cvtColor(colours, cv2.COLOR_BGR2RGB)
+    levels = cv2.convertScaleAbs(cv2.max(heat, 0.0), alpha=255.0)  # clip to [0, 1] -> uint8
+    colours = cv2.applyColorMap(levels, _JET_RGB)
     return cv2.addWeighted(rgb, 1.0 - alpha, colours, alpha, 0.0)
 
 
