@@ -32,16 +32,12 @@ import torch
 from affordance_ros import bags
 from affordance_ros.backbone import Backbone
 from affordance_ros.config import load_defaults
+from affordance_ros.demo import DEMO_BAG as BAG
+from affordance_ros.demo import TOPICS
 from affordance_ros.encodings import compressed_to_rgb
 from affordance_ros.head import Head, HeadInfo, ScoringHead, load_head
 from affordance_ros.pipeline import Pipeline
 
-REPO = Path(__file__).resolve().parents[1]
-BAG = REPO / "bags" / "tabletop_demo"
-TOPICS = {"image_topic": "/camera/color/image_raw/compressed",
-          "depth_topic": "/camera/aligned_depth_to_color/image_raw",
-          "camera_info_topic": "/camera/color/camera_info",
-          "labels_topic": "/ground_truth/graspable_mask"}
 GOAL = 0.85
 
 
