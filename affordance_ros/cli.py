@@ -80,24 +80,15 @@ def _add_heatmap(sub, defaults: dict) -> None:
 
 
 def _run_heatmap(args: argparse.Namespace, defaults: dict) -> int:
-    from . import heatmap as hm
-    from .images import panel, read_rgb, write_png
-    from .pipeline import build_pipeline, score_features
+    from .images import read_rgb, write_png
+    from .pipeline import build_pipeline, heatmap_panel
 
     frames = [read_rgb(path) for path in args.images]  # fail on a bad file before loading
     pipeline = build_pipeline(pipeline_settings(args, defaults), warn)
     print(f"backbone: {pipeline.backbone.describe()}; scorer: {pipeline.scorer_name()}")
     for path, rgb in zip(args.images, frames, strict=True):
-        result = pipeline.process_frame(rgb, want_overlay=True)
-        geo = result.features.geometry
-        tiles, titles = [rgb], ["RGB"]
-        if pipeline.head is not None:
-            baseline = hm.heatmap(score_features(result.features, None), geo)
-            tiles.append(hm.overlay(rgb, baseline))
-            titles.append("DINO-norm baseline")
-        tiles.append(result.overlay)
-        titles.append("head" if pipeline.head is not None else "DINO-norm baseline")
-        out = write_png(args.output / f"{path.stem}_heatmap.png", panel(tiles, titles))
+        image, result = heatmap_panel(pipeline, rgb)
+        out = write_png(args.output / f"{path.stem}_heatmap.png", image)
         best = result.picks[0] if result.picks else None
         where = f" best (u,v)=({best.u},{best.v})" if best else ""
         print(f"{path} -> {out} [{rgb.shape[1]}x{rgb.shape[0]}, "

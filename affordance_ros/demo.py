@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import shutil
 import sys
 import time
@@ -29,7 +30,8 @@ from .cache import FeatureCache, default_cache_dir
 from .config import load_defaults
 from .data import LABEL_COLUMNS, SPLIT_COLUMNS, DataDir, PatchLabel, grid_for, write_csv_atomic
 from .head import save_head
-from .pipeline import Pipeline
+from .images import read_rgb, write_png
+from .pipeline import Pipeline, heatmap_panel
 from .rater import SimulatedRater, graspable_grids
 from .training import TrainConfig, train_data_dir
 from .umd import patch_labels
@@ -43,6 +45,9 @@ TOPICS = {"image_topic": "/camera/color/image_raw/compressed",
 #: Training scenes: a different seed from the bag's (bags/make_demo_bag.py uses 2026).
 TRAIN_SEED, TRAIN_SCENES, TRAIN_VIEWS = 7, 24, 3
 PAIRS, FLIP, RATER = 900, 0.1, "sim_demo"  # 900 pairs, as in the paper
+#: Real photos (CC0, shipped inside scikit-image) for heatmaps beyond the synthetic scenes.
+PHOTOS = tuple(Path(importlib.util.find_spec("skimage").origin).parent / "data" / name
+               for name in ("coffee.png", "chelsea.png"))
 LABEL_RATER = "scene_truth"
 JPEG_QUALITY = 90
 
@@ -124,6 +129,9 @@ def run(output: Path, pairs: int = PAIRS, progress: bool = True) -> bags.ReplayR
     bags.write_report(result, output / "report.md", output / "report.json")
     log(f"replayed {len(result.frames)} frames at {result.fps():.2f} fps -> "
         f"{output / 'replay_bag'}; report {output / 'report.md'}")
+    for photo in PHOTOS:
+        image, _ = heatmap_panel(pipeline, read_rgb(photo))
+        log(f"real photo {photo.name} -> {write_png(output / 'photos' / photo.name, image)}")
     _print_summary(result, time.perf_counter() - t0)
     return result
 

@@ -112,3 +112,19 @@ def build_pipeline(settings: dict, warn=None) -> Pipeline:
              f"running with {backbone.mode} {backbone.input_size}px")
     return Pipeline(backbone, head, int(settings["top_k"]), float(settings["min_separation"]),
                     float(settings["overlay_alpha"]))
+
+
+def heatmap_panel(pipeline: Pipeline, rgb: np.ndarray) -> tuple[np.ndarray, FrameResult]:
+    """RGB | DINO-norm baseline | head (the baseline once when there is no head), side by
+    side, for people who would rather look than read; with the frame's result."""
+    from .images import panel
+
+    result = pipeline.process_frame(rgb, want_overlay=True)
+    tiles, titles = [rgb], ["RGB"]
+    if pipeline.head is not None:
+        baseline = hm.heatmap(score_features(result.features, None), result.features.geometry)
+        tiles.append(hm.overlay(rgb, baseline, pipeline.overlay_alpha))
+        titles.append("DINO-norm baseline")
+    tiles.append(result.overlay)
+    titles.append("head" if pipeline.head is not None else "DINO-norm baseline")
+    return panel(tiles, titles), result
