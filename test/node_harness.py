@@ -16,8 +16,7 @@ import rclpy
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, ShutdownException
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.executors import MultiThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image, PointCloud2
 from std_msgs.msg import Header
@@ -148,19 +147,6 @@ class Session:
         self.executor, self.thread = executor, thread
 
 
-def _spin(executor, context, stop: threading.Event) -> None:
-    """Spin until the session ends. A test that destroys one of its own subscriptions while
-    the executor waits on it makes rclpy raise InvalidHandle once; that must not stop the
-    executor (and with it every node of the session) for the tests that follow."""
-    while not stop.is_set() and context.ok():
-        try:
-            executor.spin_once(timeout_sec=0.1)
-        except _rclpy.InvalidHandle:
-            continue
-        except (ExternalShutdownException, ShutdownException):
-            return
-
-
 @contextmanager
 def ros_session(make_nodes: Callable[[Any], list]) -> Iterator[Session]:
     """Start a private-domain context with ``make_nodes(context)`` and a client node;
@@ -171,7 +157,6 @@ def ros_session(make_nodes: Callable[[Any], list]) -> Iterator[Session]:
     nodes: list = []
     executor = None
     thread = None
-    stop = threading.Event()
     try:
         nodes = make_nodes(context)
         client = rclpy.create_node("affordance_test_client", context=context)
@@ -179,12 +164,10 @@ def ros_session(make_nodes: Callable[[Any], list]) -> Iterator[Session]:
         executor = MultiThreadedExecutor(num_threads=2, context=context)
         for node in nodes:
             executor.add_node(node)
-        thread = threading.Thread(target=_spin, args=(executor, context, stop),
-                                  name="test-executor", daemon=True)
+        thread = threading.Thread(target=executor.spin, name="test-executor", daemon=True)
         thread.start()
         yield Session(context, nodes[:-1], client, executor, thread)
     finally:
-        stop.set()
         if executor is not None:
             executor.shutdown()
         if thread is not None:
