@@ -21,11 +21,8 @@ $(STAMP): requirements.txt setup.py package.xml
 demo: setup
 	$(PY) -m affordance_ros.demo --output $(RESULTS)/demo
 
-# The live node tests run in a process of their own: after some earlier test modules they
-# have been seen to lose every output in a fresh clone (under investigation, see the notes).
 test: setup
-	$(PY) -m pytest -q test/test_node.py
-	$(PY) -m pytest -q test --ignore=test/test_node.py
+	$(PY) -m pytest -q test
 
 lint: setup
 	$(VENV)/bin/ruff check .

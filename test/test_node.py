@@ -189,15 +189,12 @@ def test_parameters_ranges_read_only_and_run_time_changes(live, frame):
 def test_overlay_only_computed_while_someone_subscribes(live, frame):
     node = live.depthcam
     assert not node.overlay_wanted()
-    sub = live.client.create_subscription(Image, "/depthcam/affordance/overlay",
-                                          lambda _: None, 10)
-    try:
-        deadline = time.monotonic() + 10
-        while not node.overlay_wanted() and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert node.overlay_wanted()
-    finally:
-        live.client.destroy_subscription(sub)
+    # Kept until the session ends (see test_incompatible_qos_is_reported_once_per_topic).
+    live.client.create_subscription(Image, "/depthcam/affordance/overlay", lambda _: None, 10)
+    deadline = time.monotonic() + 10
+    while not node.overlay_wanted() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert node.overlay_wanted()
 
 
 def _depth_inputs(live):
@@ -313,20 +310,18 @@ def test_incompatible_qos_is_reported_once_per_topic(live):
     transient = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                            durability=DurabilityPolicy.TRANSIENT_LOCAL)
     best_effort = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
-    sub = live.client.create_subscription(Image, "/affordance/heatmap", lambda _: None,
-                                          transient)
-    pub = live.client.create_publisher(Image, "/depthcam/depth", best_effort)
-    try:
-        deadline = time.monotonic() + 15
-        while time.monotonic() < deadline and not (
-                "~/heatmap" in live.main.qos_incompatible
-                and "depth" in live.depthcam.qos_incompatible):
-            time.sleep(0.1)
-        assert "~/heatmap" in live.main.qos_incompatible
-        assert "depth" in live.depthcam.qos_incompatible
-    finally:
-        live.client.destroy_subscription(sub)
-        live.client.destroy_publisher(pub)
+    # Both stay until the session ends: destroying an entity while the shared executor
+    # waits on it makes rclpy raise InvalidHandle in the executor thread, which then stops
+    # serving every node of the session (the later tests saw no outputs at all).
+    live.client.create_subscription(Image, "/affordance/heatmap", lambda _: None, transient)
+    live.client.create_publisher(Image, "/depthcam/depth", best_effort)
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline and not (
+            "~/heatmap" in live.main.qos_incompatible
+            and "depth" in live.depthcam.qos_incompatible):
+        time.sleep(0.1)
+    assert "~/heatmap" in live.main.qos_incompatible
+    assert "depth" in live.depthcam.qos_incompatible
 
 
 def test_diagnostics_report_rates_rejections_and_setup(live, frame, tiny_dinov2_dir):
