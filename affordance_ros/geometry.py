@@ -8,6 +8,7 @@ pixels of the ORIGINAL image and back. Coordinates are continuous with pixel cen
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -74,15 +75,24 @@ class FrameGeometry:
         """Fraction of each patch's original pixels for which ``mask`` is true (rows x cols)."""
         if mask.shape[:2] != (self.height, self.width):
             raise ValueError(f"mask is {mask.shape[:2]}, frame is {(self.height, self.width)}")
-        vv, uu = np.mgrid[0:self.height, 0:self.width]
-        row, col, inside = self.pixel_to_patch(uu, vv)
+        flat, inside, total = _patch_index(self)
         rows, cols = self.grid
-        flat = (row * cols + col)[inside]
-        total = np.bincount(flat, minlength=rows * cols).astype(float)
         hits = np.bincount(flat, weights=mask[inside].astype(float), minlength=rows * cols)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            frac = np.where(total > 0, hits / np.maximum(total, 1), 0.0)
-        return frac.reshape(rows, cols)
+        return np.where(total > 0, hits / np.maximum(total, 1), 0.0).reshape(rows, cols)
+
+
+@functools.lru_cache(maxsize=16)
+def _patch_index(geo: FrameGeometry) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per geometry, once: each covered pixel's flat patch index, which pixels the grid
+    covers, and each patch's pixel count (a stream of same-size frames reuses them)."""
+    vv, uu = np.mgrid[0:geo.height, 0:geo.width]
+    row, col, inside = geo.pixel_to_patch(uu, vv)
+    rows, cols = geo.grid
+    flat = (row * cols + col)[inside]
+    total = np.bincount(flat, minlength=rows * cols).astype(float)
+    for array in (flat, inside, total):
+        array.flags.writeable = False  # shared between callers
+    return flat, inside, total
 
 
 def plan_geometry(height: int, width: int, mode: str, input_size: int,
