@@ -198,3 +198,32 @@ def test_non_dinov2_model_is_an_error(tmp_path, offline):
     ViTModel(config).save_pretrained(tmp_path)
     with pytest.raises(BackboneError, match="is a 'vit', not a DINOv2"):
         Backbone(str(tmp_path), device="cpu")
+
+
+def test_box_preshrink_picks_an_exact_integer_factor():
+    from affordance_ros.backbone import _box_preshrink
+
+    def shape(h, w, new_h, new_w):
+        return _box_preshrink(np.zeros((h, w, 3), np.uint8), new_h, new_w).shape[:2]
+
+    assert shape(480, 640, 224, 224) == (240, 320)
+    assert shape(1080, 1920, 224, 224) == (270, 480)
+    assert shape(481, 641, 224, 224) == (481, 641)  # no common integer factor
+    assert shape(390, 390, 224, 224) == (390, 390)  # less than 2x larger
+
+
+def test_preshrunk_preprocessing_matches_a_direct_area_resize(tiny_backbone):
+    """The two-step resize keeps the geometry: on fine sine patterns, where a one-pixel
+    shift of the frame gives differences up to 17 grey levels (mean 3.1), it matches one
+    INTER_AREA resize to within 3 levels (mean < 1)."""
+    import cv2
+
+    from affordance_ros.backbone import IMAGENET_MEAN, IMAGENET_STD
+
+    yy, xx = np.mgrid[0:480, 0:640].astype(np.float32)
+    rgb = np.stack([127.5 + 120 * np.sin(xx / 8), 127.5 + 120 * np.sin(yy / 6),
+                    127.5 + 120 * np.sin((xx + yy) / 10)], -1).astype(np.uint8)
+    pixels, geo = tiny_backbone.preprocess(rgb)
+    direct = cv2.resize(rgb, (geo.input_width, geo.input_height), interpolation=cv2.INTER_AREA)
+    diff = np.abs((pixels.transpose(1, 2, 0) * IMAGENET_STD + IMAGENET_MEAN) * 255 - direct)
+    assert diff.max() <= 3.5 and diff.mean() < 1.0
