@@ -433,14 +433,6 @@ def patch_labels(mask_msg: Any, result: FrameResult) -> np.ndarray:
             >= LABEL_PATCH_FRACTION).astype(int)
 
 
-def frame_metrics(scores: np.ndarray, labels: np.ndarray) -> dict[str, float]:
-    """Top-5/top-10 precision, score gap (normalised scores) and AUROC of one frame."""
-    return {"top5": metrics.top_k_precision(scores, labels, 5),
-            "top10": metrics.top_k_precision(scores, labels, 10),
-            "score_gap": metrics.score_gap(hm.normalise(scores), labels),
-            "auroc": metrics.auroc(scores, labels)}
-
-
 def replay(in_bag: str | Path, out_bag: str | Path, pipeline: Pipeline, *,
            image_topic: str | None = None, depth_topic: str | None = None,
            camera_info_topic: str | None = None, labels_topic: str | None = None,
@@ -499,10 +491,10 @@ def replay(in_bag: str | Path, out_bag: str | Path, pipeline: Pipeline, *,
                          if topics.labels else None)
             if label_msg is not None:
                 labels = patch_labels(label_msg, frame_result)
-                record.metrics["baseline"] = frame_metrics(
+                record.metrics["baseline"] = metrics.patch_metrics(
                     score_features(frame_result.features, None), labels)
                 if pipeline.head is not None:
-                    record.metrics["head"] = frame_metrics(frame_result.scores, labels)
+                    record.metrics["head"] = metrics.patch_metrics(frame_result.scores, labels)
             if png_dir is not None:
                 _write_panel(Path(png_dir), record.index, pipeline, frame.rgb, frame_result,
                              label_msg)
@@ -558,8 +550,8 @@ def _write_panel(directory: Path, index: int, pipeline: Pipeline, frame: np.ndar
     geo = result.features.geometry
     tiles, titles = [frame], ["RGB"]
     baseline = score_features(result.features, None)
-    tiles.append(hm.draw_picks(hm.overlay(frame, hm.heatmap(baseline, geo)),
-                               hm.top_k(baseline, geo, pipeline.top_k, pipeline.min_separation)))
+    tiles.append(hm.scored_overlay(frame, baseline, geo, pipeline.top_k,
+                                   pipeline.min_separation))
     titles.append("DINO-norm baseline")
     if pipeline.head is not None:
         tiles.append(result.overlay)

@@ -50,14 +50,6 @@ def scorers_for(head: Head) -> dict[str, Scorer]:
             "head": lambda f: score_features(f, head)}
 
 
-def image_metrics(scores: np.ndarray, labels: np.ndarray) -> dict[str, float]:
-    """One image's patch metrics (labels: 1, 0, -1 = unlabelled)."""
-    return {"score_gap": metrics.score_gap(hm.normalise(scores), labels),
-            "top5": metrics.top_k_precision(scores, labels, 5),
-            "top10": metrics.top_k_precision(scores, labels, 10),
-            "auroc": metrics.auroc(scores, labels)}
-
-
 def _mean(values: Sequence[float]) -> float:
     finite = [v for v in values if math.isfinite(v)]
     return float(np.mean(finite)) if finite else math.nan
@@ -82,7 +74,7 @@ def patch_report(label_grids: Mapping[str, np.ndarray], splits: Mapping[str, str
                  ) -> tuple[dict, dict[str, dict[str, dict[str, float]]]]:
     """{split: {scorer: {metric..., n_images}}} averaged over each split's annotated images,
     and the per-image metrics ({scorer: {image: {metric: value}}})."""
-    per_image = {name: {image: image_metrics(scorer(features[image]), grid)
+    per_image = {name: {image: metrics.patch_metrics(scorer(features[image]), grid)
                         for image, grid in label_grids.items()}
                  for name, scorer in scorers.items()}
     out: dict = {}
@@ -205,10 +197,7 @@ def _tiles(rgb: np.ndarray, features: Features, scorers: Mapping[str, Scorer],
            top_k: int) -> list[np.ndarray]:
     tiles = [rgb]
     for scorer in scorers.values():
-        scores = scorer(features)
-        picks = hm.top_k(scores, features.geometry, top_k)
-        tiles.append(hm.draw_picks(hm.overlay(rgb, hm.heatmap(scores, features.geometry)),
-                                   picks))
+        tiles.append(hm.scored_overlay(rgb, scorer(features), features.geometry, top_k))
     return tiles
 
 

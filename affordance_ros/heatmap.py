@@ -90,6 +90,13 @@ def top_k(grid_scores: np.ndarray, geo: FrameGeometry, k: int,
     return picks
 
 
+def scored_overlay(rgb: np.ndarray, scores: np.ndarray, geo: FrameGeometry, k: int,
+                   min_separation_px: float = 0.0, alpha: float = 0.5) -> np.ndarray:
+    """One scorer's heatmap over the frame with its own top-K picks (comparison panels)."""
+    return draw_picks(overlay(rgb, heatmap(scores, geo), alpha),
+                      top_k(scores, geo, k, min_separation_px))
+
+
 def draw_picks(rgb: np.ndarray, picks: list[GraspPoint]) -> np.ndarray:
     """Mark picks on an RGB image (white ring, rank number) for overlays and panels."""
     out = rgb.copy()

@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from .head import bt_loss
+from .heatmap import normalise
 
 
 def _pairs(score_i, score_j, label) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -108,3 +109,12 @@ def cohen_kappa(a, b) -> float:
     if chance >= 1.0:
         return float("nan")
     return (observed - chance) / (1.0 - chance)
+
+
+def patch_metrics(scores, labels) -> dict[str, float]:
+    """One image's patch metrics (labels 1, 0, -1 = unlabelled): score gap on min-max
+    normalised scores, so a norm and a logit share one scale, top-5/10 precision, AUROC."""
+    return {"score_gap": score_gap(normalise(scores), labels),
+            "top5": top_k_precision(scores, labels, 5),
+            "top10": top_k_precision(scores, labels, 10),
+            "auroc": auroc(scores, labels)}

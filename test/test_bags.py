@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from affordance_ros import bags, cli, scenes
+from affordance_ros import bags, cli, metrics, scenes
 from affordance_ros.encodings import rgb_to_fields, scalar_to_fields
 from affordance_ros.geometry import Intrinsics, deproject
 from affordance_ros.messages import CLOUD_FIELDS
@@ -159,7 +159,7 @@ def test_labels_score_against_patch_fractions(scene_frames, pipeline):
     labels = bags.patch_labels(msg, result)
     fraction = result.features.geometry.patch_pixel_fraction(frame.mask == 255)
     assert np.array_equal(labels, (fraction >= 0.3).astype(int)) and labels.sum() > 0
-    perfect = bags.frame_metrics(labels.astype(float), labels)
+    perfect = metrics.patch_metrics(labels.astype(float), labels)
     assert perfect["auroc"] == 1.0 and perfect["score_gap"] == 1.0
 
 
