@@ -70,8 +70,6 @@ STORAGES: dict[str, StoragePlugin] = {"mcap": StoragePlugin.MCAP,
 IMAGE_TYPE = "sensor_msgs/msg/Image"
 COMPRESSED_TYPE = "sensor_msgs/msg/CompressedImage"
 CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
-#: A patch counts as graspable when this fraction of its pixels is in the mask (as UMD import).
-LABEL_PATCH_FRACTION = 0.3
 #: Images held back at most while waiting for a later depth / label frame to pair with.
 MAX_PENDING = 64
 #: What rosbags raises on damaged files (its sqlite3 storage reads through apsw).
@@ -429,8 +427,7 @@ def _fmt(value: float | None) -> str:
 def patch_labels(mask_msg: Any, result: FrameResult) -> np.ndarray:
     """(rows, cols) 1/0 patch labels from a mono8 mask message (255 = graspable)."""
     mask = image_to_rgb(mask_msg)[..., 0] >= 128
-    return (result.features.geometry.patch_pixel_fraction(mask)
-            >= LABEL_PATCH_FRACTION).astype(int)
+    return result.features.geometry.graspable_patches(mask)
 
 
 def replay(in_bag: str | Path, out_bag: str | Path, pipeline: Pipeline, *,

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 
 MODES = ("crop", "full")
+#: A patch counts as graspable when this share of its pixels is in the graspable region.
+GRASPABLE_FRACTION = 0.30
 
 
 @dataclass(frozen=True)
@@ -70,6 +72,12 @@ class FrameGeometry:
         rows, cols = self.grid
         inside = (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
         return np.clip(row, 0, rows - 1), np.clip(col, 0, cols - 1), inside
+
+    def graspable_patches(self, mask: np.ndarray) -> np.ndarray:
+        """(rows, cols) 0/1 patch labels from a pixel mask: 1 where at least
+        ``GRASPABLE_FRACTION`` of the patch's original pixels are in it (the UMD-i import and
+        the bag replay's ground truth use this one rule)."""
+        return (self.patch_pixel_fraction(mask) >= GRASPABLE_FRACTION).astype(int)
 
     def patch_pixel_fraction(self, mask: np.ndarray) -> np.ndarray:
         """Fraction of each patch's original pixels for which ``mask`` is true (rows x cols)."""

@@ -50,7 +50,6 @@ from .geometry import plan_geometry
 from .images import read_rgb
 
 RATER_ID = "umd_gt"
-GRASPABLE_FRACTION = 0.30
 #: label_rank.npy channel order of UMD-i.
 AFFORDANCES = ("grasp", "cut", "scoop", "contain", "pound", "support", "wrap-grasp")
 GRASP, WRAP_GRASP = 0, 6
@@ -135,10 +134,10 @@ def grasp_region(label_rank: np.ndarray) -> np.ndarray | None:
 
 
 def patch_labels(region: np.ndarray, mode: str, input_size: int) -> np.ndarray:
-    """(rows, cols) 0/1: 1 where >= GRASPABLE_FRACTION of the patch's original pixels are in
-    the region, under the backbone's preprocessing geometry."""
-    geo = plan_geometry(region.shape[0], region.shape[1], mode, input_size)
-    return (geo.patch_pixel_fraction(region) >= GRASPABLE_FRACTION).astype(int)
+    """(rows, cols) 0/1 graspable patches of the region under the backbone's preprocessing
+    geometry (FrameGeometry.graspable_patches)."""
+    return plan_geometry(region.shape[0], region.shape[1], mode,
+                         input_size).graspable_patches(region)
 
 
 def auto_split(object_ids: list[str], eval_fraction: float = EVAL_FRACTION,
