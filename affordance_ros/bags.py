@@ -57,8 +57,8 @@ from .frames import (
     DepthBuffer,
     decode_frame,
     finish_frame,
-    frame_features,
     intrinsics_from_info,
+    run_model,
     stamp_seconds,
 )
 from .messages import OUTPUT_TYPES, MessageTypes, output_topic
@@ -475,7 +475,7 @@ def replay(in_bag: str | Path, out_bag: str | Path, pipeline: Pipeline, *,
                 result.rejected.append(f"stamp {stamp:.3f}: {exc}")
                 bar.update(1)
                 return
-            frame_result, outputs = finish_frame(pipeline, frame, frame_features(pipeline, frame),
+            frame_result, outputs = finish_frame(pipeline, frame, *run_model(pipeline, frame),
                                                  types, want_overlay=True)
             for name, out in outputs.items():
                 writer.write_message(output_topic(name), OUTPUT_TYPES[name], log_time, out)

@@ -3,9 +3,12 @@ messages: the frame path shared by the live node and the bag replay.
 
 Works on duck-typed messages (rclpy or rosbags), so a replayed frame takes exactly the
 code path of a live one. The path has three stages, :func:`decode_frame`,
-:func:`frame_features` (the backbone) and :func:`finish_frame`, composed by
-:func:`process_message`; the node runs the same stages in two threads so decoding and
-output building stay off the backbone's critical path.
+:func:`run_model` (the backbone and the scorer: all the torch work) and :func:`finish_frame`
+(numpy and OpenCV only), composed by :func:`process_message`. The node runs the model stage
+on one thread and output building on another: torch must stay on one thread, because
+OpenMP gives every thread that runs a parallel region its own worker pool, and with two
+pools on a 2-core CPU their spin-waits are throttled to futex sleeps (bench/node_latency.py:
+a 224 px forward took 65 ms on a second thread against 30 ms on one).
 """
 
 from __future__ import annotations
@@ -82,18 +85,20 @@ def attach_depth(frame: Frame, depth_msg: Any, max_pixels: int | None = None) ->
     return frame
 
 
-def frame_features(pipeline: Pipeline, frame: Frame) -> Features:
-    """The backbone stage (the only expensive one)."""
+def run_model(pipeline: Pipeline, frame: Frame) -> tuple[Features, np.ndarray]:
+    """The model stage (the only expensive one): backbone features and the patch scores."""
     start = time.perf_counter()
     features = pipeline.backbone.features([frame.rgb])[0]
+    scores = pipeline.score(features)
     frame.timings["backbone"] = time.perf_counter() - start
-    return features
+    return features, scores
 
 
-def finish_frame(pipeline: Pipeline, frame: Frame, features: Features, types: MessageTypes,
+def finish_frame(pipeline: Pipeline, frame: Frame, features: Features, scores: np.ndarray,
+                 types: MessageTypes,
                  want_overlay: bool = False) -> tuple[FrameResult, Outputs]:
-    """Scores, heatmap, picks, points and the output messages (input header unchanged)."""
-    result = pipeline.finish(frame.rgb, features, frame.depth_m, frame.intrinsics,
+    """Heatmap, picks, points and the output messages (input header unchanged)."""
+    result = pipeline.finish(frame.rgb, features, scores, frame.depth_m, frame.intrinsics,
                              want_overlay, frame.timings)
     start = time.perf_counter()
     outputs = build_outputs(result, frame.header, types)
@@ -108,7 +113,7 @@ def process_message(pipeline: Pipeline, image_msg: Any, types: MessageTypes, *,
     """One image message (plus the depth frame matched to it) -> result and outputs."""
     frame = decode_frame(image_msg, compressed=compressed, depth_msg=depth_msg,
                          intrinsics=intrinsics, max_pixels=max_pixels)
-    return finish_frame(pipeline, frame, frame_features(pipeline, frame), types, want_overlay)
+    return finish_frame(pipeline, frame, *run_model(pipeline, frame), types, want_overlay)
 
 
 class DepthBuffer:

@@ -1,10 +1,13 @@
 """The rclpy node ``affordance``: a camera topic in, a heatmap and top-K grasp points out.
 
 A thin shell over :mod:`affordance_ros.frames` (the frame path the bag replay also runs).
-Subscriptions only keep the newest message; a backbone thread decodes and runs the model
-on it, an output thread builds and publishes the messages, so a slow model drops stale
-frames (counted) instead of building a backlog, and output work overlaps the next forward.
-torch keeps its default thread count (set OMP_NUM_THREADS to change it).
+Subscriptions only keep the newest message; a model thread decodes it and runs the
+backbone and the head on it, an output thread builds and publishes the messages, so a slow
+model drops stale frames (counted) instead of building a backlog, and output work overlaps
+the next forward. Every torch call of the node (loading the model, the dtype probe, each
+forward, loading a hot-swapped head) runs on the model thread: a second thread running
+torch doubles the forward time on a 2-core CPU (see :mod:`affordance_ros.frames`). torch
+keeps its default thread count (set OMP_NUM_THREADS to change it).
 """
 
 from __future__ import annotations
@@ -13,6 +16,9 @@ import queue
 import sys
 import threading
 import time
+from collections import deque
+from collections.abc import Callable
+from concurrent.futures import Future
 from typing import Any
 
 import geometry_msgs.msg
@@ -49,13 +55,13 @@ from .frames import (
     attach_depth,
     decode_frame,
     finish_frame,
-    frame_features,
     intrinsics_from_info,
+    run_model,
     stamp_seconds,
 )
-from .head import HeadError, load_head
+from .head import Head, HeadError, load_head
 from .messages import OUTPUT_TYPES, MessageTypes
-from .pipeline import build_pipeline
+from .pipeline import Pipeline, build_pipeline
 
 WARN_THROTTLE_S = 5.0
 OUTPUT_DEPTH = 2
@@ -105,7 +111,22 @@ class AffordanceNode(Node):
         if not settings["head"]:
             self._warn_baseline()
         self.torch_threads = torch.get_num_threads()
-        self.pipeline = build_pipeline(settings, self.get_logger().warning)
+        self._cond = threading.Condition()
+        self._stop = threading.Event()
+        self._pending: tuple[Any, float] | None = None
+        self._jobs: deque[tuple[Callable[[], Any], Future]] = deque()
+        self._handoff: queue.Queue = queue.Queue(maxsize=1)
+        self._threads = [threading.Thread(target=self._model_loop, name="affordance-model",
+                                          daemon=True),
+                         threading.Thread(target=self._output_loop, name="affordance-output",
+                                          daemon=True)]
+        self._threads[0].start()
+        try:
+            self.pipeline: Pipeline = self._on_model_thread(
+                build_pipeline, settings, self.get_logger().warning)
+        except BaseException:
+            self._stop_threads()
+            raise
         self.stats = FrameStats()
         self.qos_incompatible: set[str] = set()
         self._types = MessageTypes.from_modules(sensor_msgs.msg, geometry_msgs.msg)
@@ -116,21 +137,12 @@ class AffordanceNode(Node):
         self._use_depth = bool(settings["use_depth"])
         self._depth = DepthBuffer(DEPTH_RING)
         self._intrinsics = None
-        self._pending: tuple[Any, float] | None = None
-        self._cond = threading.Condition()
-        self._stop = threading.Event()
-        self._handoff: queue.Queue = queue.Queue(maxsize=1)
 
         self._make_publishers()
         self._make_subscriptions(_RELIABILITY[settings["image_reliability"]])
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.create_timer(float(settings["diagnostics_period"]), self._publish_diagnostics)
-        self._threads = [threading.Thread(target=self._backbone_loop, name="affordance-backbone",
-                                          daemon=True),
-                         threading.Thread(target=self._output_loop, name="affordance-output",
-                                          daemon=True)]
-        for thread in self._threads:
-            thread.start()
+        self._threads[1].start()
         self.get_logger().info(f"backbone {self.pipeline.backbone.describe()}, "
                                f"{self.torch_threads} torch threads; scorer "
                                f"{self.pipeline.scorer_name()}; listening on "
@@ -222,12 +234,28 @@ class AffordanceNode(Node):
                                   throttle_duration_sec=WARN_THROTTLE_S)
 
     # -- worker threads ----------------------------------------------------------------------
-    def _next_message(self) -> tuple[Any, float] | None:
+    def _on_model_thread(self, fn: Callable[..., Any], *args: Any) -> Any:
+        """Run ``fn(*args)`` on the model thread between frames; return its result or raise
+        its error here. Waits at most for the frame in progress."""
+        future: Future = Future()
         with self._cond:
-            while self._pending is None and not self._stop.is_set():
+            if self._stop.is_set():
+                raise NodeError("the node is shutting down")
+            self._jobs.append((lambda: fn(*args), future))
+            self._cond.notify()
+        return future.result()
+
+    def _next_work(self) -> tuple[Callable[[], Any], Future] | tuple[Any, float] | None:
+        """A job (run first) or the newest message; None once the node stops."""
+        with self._cond:
+            while self._pending is None and not self._jobs and not self._stop.is_set():
                 self._cond.wait(0.5)
+            if self._stop.is_set():
+                return None
+            if self._jobs:
+                return self._jobs.popleft()
             item, self._pending = self._pending, None
-            return None if self._stop.is_set() else item
+            return item
 
     def _decode(self, msg: Any) -> Frame:
         """Colour only: depth is matched after the backbone (see :meth:`_attach_depth`)."""
@@ -245,8 +273,15 @@ class AffordanceNode(Node):
         if frame.depth_error:
             self._reject(f"depth: {frame.depth_error}")
 
-    def _backbone_loop(self) -> None:
-        while (item := self._next_message()) is not None:
+    def _model_loop(self) -> None:
+        while (item := self._next_work()) is not None:
+            if isinstance(item[1], Future):
+                job, future = item
+                try:
+                    future.set_result(job())
+                except BaseException as exc:  # the caller re-raises it
+                    future.set_exception(exc)
+                continue
             msg, received = item
             try:
                 frame = self._decode(msg)
@@ -254,27 +289,31 @@ class AffordanceNode(Node):
                 self._reject(str(exc))
                 continue
             try:
-                features = frame_features(self.pipeline, frame)
+                features, scores = run_model(self.pipeline, frame)
             except Exception as exc:  # never let one frame stop the node
                 self._frame_failed(exc)
                 continue
             while not self._stop.is_set():
                 try:
-                    self._handoff.put((frame, features, received), timeout=0.5)
+                    self._handoff.put((frame, features, scores, received), timeout=0.5)
                     break
                 except queue.Full:
                     continue
+        with self._cond:
+            for _, future in self._jobs:
+                future.set_exception(NodeError("the node is shutting down"))
+            self._jobs.clear()
 
     def _output_loop(self) -> None:
         while not self._stop.is_set():
             try:
-                frame, features, received = self._handoff.get(timeout=0.5)
+                frame, features, scores, received = self._handoff.get(timeout=0.5)
             except queue.Empty:
                 continue
             try:
                 self._attach_depth(frame)
-                result, outputs = finish_frame(self.pipeline, frame, features, self._types,
-                                               self.overlay_wanted())
+                result, outputs = finish_frame(self.pipeline, frame, features, scores,
+                                               self._types, self.overlay_wanted())
                 for name, msg in outputs.items():
                     self._publishers_by_output[name].publish(msg)
             except Exception as exc:  # never let one frame stop the node
@@ -311,10 +350,8 @@ class AffordanceNode(Node):
                     reason=f"{param.name} must be one of {', '.join(spec.choices)}")
             if param.name == "head" and param.value:
                 try:
-                    head = load_head(param.value)
-                    head.check_compatible(self.pipeline.backbone.spec,
-                                          self.pipeline.backbone.feature_dim)
-                except HeadError as exc:
+                    head = self._on_model_thread(self._load_head, param.value)
+                except (HeadError, NodeError) as exc:
                     return SetParametersResult(successful=False,
                                                reason=f"head kept: {exc}")
                 backbone = self.pipeline.backbone
@@ -332,6 +369,11 @@ class AffordanceNode(Node):
                 self.get_logger().info(f"head swapped: now {self.pipeline.scorer_name()}")
         self._apply(changes)
         return SetParametersResult(successful=True)
+
+    def _load_head(self, path: str) -> Head:
+        head = load_head(path)
+        head.check_compatible(self.pipeline.backbone.spec, self.pipeline.backbone.feature_dim)
+        return head
 
     def _apply(self, changes: dict[str, Any]) -> None:
         if "top_k" in changes:
@@ -369,13 +411,17 @@ class AffordanceNode(Node):
         array.header.stamp = self.get_clock().now().to_msg()
         self._diagnostics_pub.publish(array)
 
-    def destroy_node(self) -> None:
-        """Stop and join the worker threads before the node's handles go away."""
-        self._stop.set()
+    def _stop_threads(self) -> None:
         with self._cond:
+            self._stop.set()
             self._cond.notify_all()
         for thread in self._threads:
-            thread.join()
+            if thread.is_alive():
+                thread.join()
+
+    def destroy_node(self) -> None:
+        """Stop and join the worker threads before the node's handles go away."""
+        self._stop_threads()
         super().destroy_node()
 
 

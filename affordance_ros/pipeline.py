@@ -71,18 +71,24 @@ class Pipeline:
         """Heatmap, top-K picks (and 3D points when depth is given) for one RGB frame."""
         start = time.perf_counter()
         features = self.backbone.features([rgb])[0]
-        after_backbone = time.perf_counter()
-        return self.finish(rgb, features, depth_m, intrinsics, want_overlay,
-                           {"backbone": after_backbone - start})
+        scores = self.score(features)
+        after_model = time.perf_counter()
+        return self.finish(rgb, features, scores, depth_m, intrinsics, want_overlay,
+                           {"backbone": after_model - start})
 
-    def finish(self, rgb: np.ndarray, features: Features, depth_m: np.ndarray | None = None,
-               intrinsics: Intrinsics | None = None, want_overlay: bool = False,
-               timings: dict[str, float] | None = None) -> FrameResult:
-        """Everything after the backbone; split out so batched callers share it."""
-        start = time.perf_counter()
+    def score(self, features: Features) -> np.ndarray:
+        """Patch scores of the scorer in use (the head runs torch: see :mod:`.frames`)."""
         with self._lock:
             head = self._head
-        scores = score_features(features, head)
+        return score_features(features, head)
+
+    def finish(self, rgb: np.ndarray, features: Features, scores: np.ndarray,
+               depth_m: np.ndarray | None = None, intrinsics: Intrinsics | None = None,
+               want_overlay: bool = False,
+               timings: dict[str, float] | None = None) -> FrameResult:
+        """Everything after the model (numpy and OpenCV only); split out so batched callers
+        and the node's output thread share it."""
+        start = time.perf_counter()
         geo = features.geometry
         heat = hm.heatmap(scores, geo)
         picks = hm.top_k(scores, geo, self.top_k, self.min_separation)

@@ -120,7 +120,7 @@ def overhead_rows(rgb: np.ndarray, args) -> list[dict]:
             feats = timed("features", lambda bb=bb: bb.features([rgb])[0])
             if i % 2:
                 timed("finish", lambda p=pipeline, f=feats: p.finish(
-                    rgb, f, depth, intrinsics, want_overlay=True))
+                    rgb, f, p.score(f), depth, intrinsics, want_overlay=True))
                 continue
             geo = feats.geometry
             scores = timed("head", lambda p=pipeline, f=feats: p.head.score(f.tokens))

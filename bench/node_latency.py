@@ -79,21 +79,15 @@ def test_frame(height: int, width: int) -> np.ndarray:
 
 
 def forward_samples(backbone: Backbone, rgb: np.ndarray, repeats: int) -> list[float]:
-    """Times of ``backbone.features`` on one frame, after a warm-up call, run in a worker
-    thread as the node runs it (on a loaded CPU, torch driven from the main thread is many
-    times slower, which would flatter the goals)."""
+    """Times of ``backbone.features`` on one frame, after a warm-up call, on the thread that
+    built the backbone (as the node runs it: torch on any second thread gets its own OpenMP
+    pool, and two pools on a 2-core CPU double the forward time)."""
+    backbone.features([rgb])
     times: list[float] = []
-
-    def run() -> None:
+    for _ in range(repeats):
+        start = time.perf_counter()
         backbone.features([rgb])
-        for _ in range(repeats):
-            start = time.perf_counter()
-            backbone.features([rgb])
-            times.append(time.perf_counter() - start)
-
-    worker = threading.Thread(target=run)
-    worker.start()
-    worker.join()
+        times.append(time.perf_counter() - start)
     return times
 
 

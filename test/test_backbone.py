@@ -227,3 +227,36 @@ def test_preshrunk_preprocessing_matches_a_direct_area_resize(tiny_backbone):
     direct = cv2.resize(rgb, (geo.input_width, geo.input_height), interpolation=cv2.INTER_AREA)
     diff = np.abs((pixels.transpose(1, 2, 0) * IMAGENET_STD + IMAGENET_MEAN) * 255 - direct)
     assert diff.max() <= 3.5 and diff.mean() < 1.0
+
+
+def test_traced_forward_matches_eager_per_shape(tiny_backbone):
+    """The traced forward is the eager one, bit for bit, with one trace per input shape."""
+    import torch
+
+    tiny_backbone._traces.clear()
+    for shape in ((1, 3, 224, 224), (2, 3, 224, 224), (1, 3, 98, 140)):
+        pixels = torch.randn(shape, generator=torch.Generator().manual_seed(shape[0]))
+        tokens, attention = tiny_backbone.forward(pixels)
+        with torch.inference_mode():
+            eager_tokens, eager_attention = tiny_backbone._net(pixels)
+        assert torch.equal(tokens, eager_tokens) and torch.equal(attention, eager_attention)
+        assert tokens.shape == (shape[0], (shape[2] // 14) * (shape[3] // 14), 32)
+    assert all(trace is not None for trace in tiny_backbone._traces.values())
+    assert len(tiny_backbone._traces) == 3
+
+
+def test_untraceable_model_runs_eagerly_with_a_warning(tiny_backbone, monkeypatch, caplog):
+    import torch
+
+    def fail(*_args, **_kwargs):
+        raise RuntimeError("cannot trace this")
+
+    monkeypatch.setattr(torch.jit, "trace", fail)
+    tiny_backbone._traces.clear()
+    pixels = torch.randn(1, 3, 224, 224)
+    with caplog.at_level("WARNING", logger="affordance_ros.backbone"):
+        tokens, _ = tiny_backbone.forward(pixels)
+    assert "cannot trace the forward (RuntimeError: cannot trace this)" in caplog.text
+    with torch.inference_mode():
+        assert torch.equal(tokens, tiny_backbone._net(pixels)[0])
+    tiny_backbone._traces.clear()

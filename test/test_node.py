@@ -364,3 +364,48 @@ def test_parameter_values_are_the_yaml_defaults(live):
     node = live.embedded
     for name in ("mode", "input_size", "publish_overlay", "depth_slop", "max_pixels"):
         assert node.get_parameter(name).value == defaults[name]
+
+
+def test_every_torch_call_runs_on_the_model_thread(frame, tiny_dinov2_dir, tmp_path,
+                                                   monkeypatch):
+    """Loading, the dtype probe, each forward, the head's scores and a hot-swapped head's
+    loading all run on one thread: torch on a second thread gets a second OpenMP pool, and
+    two pools on a 2-core CPU double the forward time."""
+    import threading
+
+    from affordance_ros import backbone, head, node
+
+    calls: list[tuple[str, str]] = []
+
+    def recorded(what, fn):
+        def wrapper(*args, **kwargs):
+            calls.append((what, threading.current_thread().name))
+            return fn(*args, **kwargs)
+        return wrapper
+
+    monkeypatch.setattr(node, "build_pipeline", recorded("build", node.build_pipeline))
+    monkeypatch.setattr(node, "load_head", recorded("load head", node.load_head))
+    monkeypatch.setattr(backbone.Backbone, "_choose_dtype",
+                        recorded("dtype probe", backbone.Backbone._choose_dtype))
+    monkeypatch.setattr(backbone.Backbone, "forward",
+                        recorded("forward", backbone.Backbone.forward))
+    monkeypatch.setattr(head.Head, "score", recorded("head score", head.Head.score))
+    tiny = str(tiny_dinov2_dir)
+    first = _head(tmp_path / "first.safetensors", tiny, 32, seed=4)
+    second = _head(tmp_path / "second.safetensors", tiny, 32, seed=5)
+
+    def make(context):
+        return [AffordanceNode(context=context, namespace="/threads", parameter_overrides=[
+            *_overrides(tiny, head=first), Parameter("dtype", value="auto")])]
+
+    with ros_session(make) as session:
+        out = Collector(session.client, "/threads/affordance", outputs=("heatmap",))
+        publisher = session.client.create_publisher(Image, "/threads/image", 10)
+        msg = image_msg(frame, "rgb8", header(1))
+        out.wait((1, 0), ("heatmap",), lambda: publisher.publish(msg))
+        assert session.nodes[0].set_parameters([Parameter("head", value=second)])[0].successful
+        msg.header = header(2)
+        out.wait((2, 0), ("heatmap",), lambda: publisher.publish(msg))
+    assert {what for what, _ in calls} == {"build", "dtype probe", "forward", "head score",
+                                           "load head"}
+    assert {thread for _, thread in calls} == {"affordance-model"}, calls
