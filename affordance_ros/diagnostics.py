@@ -9,11 +9,14 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 LATENCY_WINDOW = 200  # frames the latency percentiles are taken over
+#: Where a frame's latency goes, in order: waiting for the model thread, decoding, the
+#: backbone and head, building and publishing the outputs.
+STAGES = ("queue", "decode", "backbone", "output")
 
 
 @dataclass(frozen=True)
@@ -31,6 +34,7 @@ class Snapshot:
     latency_p99_ms: float
     backbone_p50_ms: float
     last_rejection: str
+    stage_p50_ms: dict[str, float] = field(default_factory=dict)
 
     def as_pairs(self) -> list[tuple[str, str]]:
         """(key, value) strings, the form of diagnostic_msgs/KeyValue."""
@@ -45,6 +49,8 @@ class Snapshot:
             ("latency p50 (ms)", f"{self.latency_p50_ms:.1f}"),
             ("latency p99 (ms)", f"{self.latency_p99_ms:.1f}"),
             ("backbone p50 (ms)", f"{self.backbone_p50_ms:.1f}"),
+            *((f"{stage} p50 (ms)", f"{ms:.1f}") for stage, ms in self.stage_p50_ms.items()
+              if stage != "backbone"),
             ("last rejection", self.last_rejection),
         ]
 
@@ -64,7 +70,7 @@ class FrameStats:
         self.rejected = 0
         self.last_rejection = ""
         self._latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
-        self._backbone: deque[float] = deque(maxlen=LATENCY_WINDOW)
+        self._stages = {stage: deque(maxlen=LATENCY_WINDOW) for stage in STAGES}
         self._mark = (clock(), 0, 0)
 
     def on_received(self) -> None:
@@ -86,11 +92,14 @@ class FrameStats:
             self.rejected += 1
             self.last_rejection = reason
 
-    def on_published(self, latency_s: float, backbone_s: float) -> None:
+    def on_published(self, latency_s: float, stages_s: dict[str, float]) -> None:
+        """A frame out, with its seconds per stage (any of :data:`STAGES`)."""
         with self._lock:
             self.published += 1
             self._latencies.append(latency_s)
-            self._backbone.append(backbone_s)
+            for stage, seconds in stages_s.items():
+                if stage in self._stages:
+                    self._stages[stage].append(seconds)
 
     def snapshot(self) -> Snapshot:
         """Figures since the previous snapshot (rates) and over the latency window."""
@@ -102,9 +111,9 @@ class FrameStats:
             latencies = np.array(self._latencies) * 1000.0
             p50, p99 = (np.percentile(latencies, [50, 99]) if latencies.size
                         else (float("nan"), float("nan")))
-            backbone = float(np.median(self._backbone)) * 1000.0 if self._backbone \
-                else float("nan")
+            stages = {stage: float(np.median(times)) * 1000.0 if times else float("nan")
+                      for stage, times in self._stages.items()}
             return Snapshot((self.received - received) / elapsed,
                             (self.published - published) / elapsed, self.received,
                             self.published, self.dropped, self.lost, self.rejected, float(p50),
-                            float(p99), backbone, self.last_rejection)
+                            float(p99), stages["backbone"], self.last_rejection, stages)

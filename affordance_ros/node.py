@@ -283,6 +283,7 @@ class AffordanceNode(Node):
                     future.set_exception(exc)
                 continue
             msg, received = item
+            frame_start = time.monotonic()
             try:
                 frame = self._decode(msg)
             except EncodingError as exc:
@@ -293,6 +294,7 @@ class AffordanceNode(Node):
             except Exception as exc:  # never let one frame stop the node
                 self._frame_failed(exc)
                 continue
+            frame.timings["queue"] = frame_start - received
             while not self._stop.is_set():
                 try:
                     self._handoff.put((frame, features, scores, received), timeout=0.5)
@@ -310,6 +312,7 @@ class AffordanceNode(Node):
                 frame, features, scores, received = self._handoff.get(timeout=0.5)
             except queue.Empty:
                 continue
+            output_start = time.monotonic()
             try:
                 self._attach_depth(frame)
                 result, outputs = finish_frame(self.pipeline, frame, features, scores,
@@ -319,7 +322,9 @@ class AffordanceNode(Node):
             except Exception as exc:  # never let one frame stop the node
                 self._frame_failed(exc)
                 continue
-            self.stats.on_published(time.monotonic() - received, result.timings["backbone"])
+            done = time.monotonic()
+            self.stats.on_published(done - received,
+                                    {**result.timings, "output": done - output_start})
 
     def _frame_failed(self, exc: Exception) -> None:
         self.stats.on_rejected(f"processing failed: {exc}")

@@ -25,6 +25,7 @@ import argparse
 import os
 import signal
 import statistics
+import struct
 import subprocess
 import sys
 import threading
@@ -37,9 +38,11 @@ import torch
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Image
 
 from affordance_ros.backbone import Backbone
+from affordance_ros.diagnostics import STAGES
 from affordance_ros.encodings import rgb_to_fields
 
 RATE_GOAL = 0.9
@@ -47,6 +50,7 @@ P99_FACTOR, P99_SLACK_S = 2.0, 0.020
 RSS_GOAL_MB = 20.0
 WARMUP_OUTPUTS = 5
 DRAIN_S = 0.5
+STAMP_OFFSET = 4  # after the XCDR1 encapsulation header
 PROFILE = Path(__file__).resolve().parents[1] / "config" / "fastdds_large_frames.xml"
 
 
@@ -91,6 +95,12 @@ def forward_samples(backbone: Backbone, rgb: np.ndarray, repeats: int) -> list[f
     return times
 
 
+def cpu_and_faults(pid: int) -> tuple[float, int]:
+    """CPU seconds (user + system) and minor page faults of a process so far."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK"), int(fields[7])
+
+
 def rss_mb(pid: int) -> float:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
@@ -98,8 +108,19 @@ def rss_mb(pid: int) -> float:
     raise RuntimeError(f"no VmRSS for pid {pid}")
 
 
+def cdr_stamp(data: bytes) -> float:
+    """The header stamp of a serialized message with a std_msgs/Header first (XCDR1)."""
+    order = "<" if data[1] & 1 else ">"
+    sec, nanosec = struct.unpack_from(order + "iI", data, STAMP_OFFSET)
+    return sec + nanosec * 1e-9
+
+
 class Probe:
-    """Publishes stamped frames; records heatmap arrival latency and the node's diagnostics."""
+    """Publishes stamped frames; records heatmap arrival latency and the node's diagnostics.
+
+    Frames go out serialized once, with only the stamp rewritten, and heatmaps come in
+    serialized, with only the stamp read: like a C++ camera driver and planner, the
+    harness then costs the shared CPU little, and the figures are the node's."""
 
     def __init__(self, node, rgb: np.ndarray, overlay: bool) -> None:
         self.node = node
@@ -107,25 +128,28 @@ class Probe:
         self.diagnostics: dict[str, str] = {}
         self._lock = threading.Lock()
         qos = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
-        node.create_subscription(Image, "/affordance/heatmap", self._on_heatmap, qos)
+        node.create_subscription(Image, "/affordance/heatmap", self._on_heatmap, qos, raw=True)
         if overlay:
-            node.create_subscription(Image, "/affordance/overlay", lambda _: None, qos)
+            node.create_subscription(Image, "/affordance/overlay", lambda _: None, qos,
+                                     raw=True)
         node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 10)
         self.publisher = node.create_publisher(Image, "/image", 10)
-        self.frame = Image()
-        rgb_to_fields(rgb).fill(self.frame)
+        frame = Image()
+        rgb_to_fields(rgb).fill(frame)
+        self.frame = bytearray(serialize_message(frame))
         self.published = 0
 
     def publish(self) -> None:
         now = time.time()
-        self.frame.header.stamp.sec = int(now)
-        self.frame.header.stamp.nanosec = int((now % 1) * 1e9)
-        self.publisher.publish(self.frame)
+        order = "<" if self.frame[1] & 1 else ">"
+        struct.pack_into(order + "iI", self.frame, STAMP_OFFSET, int(now),
+                         int((now % 1) * 1e9))
+        self.publisher.publish(bytes(self.frame))
         self.published += 1
 
-    def _on_heatmap(self, msg: Image) -> None:
+    def _on_heatmap(self, data: bytes) -> None:
         now = time.time()
-        stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+        stamp = cdr_stamp(data)
         with self._lock:
             self.latencies.append((time.monotonic(), now - stamp))
 
@@ -179,6 +203,7 @@ def main() -> int:
     forward: list[float] = []
     windows = max(1, round(args.seconds / args.window))
     elapsed, outputs, latencies = 0.0, 0, []
+    node_cpu, node_faults, received = 0.0, 0, 0
     try:
         publish_for(probe, 180.0, args.rate,
                     until=lambda: len(probe.outputs_since(0.0)) >= WARMUP_OUTPUTS)
@@ -194,9 +219,15 @@ def main() -> int:
             # interleaved, so both see the same load from whatever else shares the CPU.
             forward += forward_samples(backbone, rgb, args.repeats)
             start = time.monotonic()
+            cpu_before, faults_before = cpu_and_faults(node_process.pid)
+            published_before = probe.published
             publish_for(probe, args.seconds / windows, args.rate)
             elapsed += time.monotonic() - start
             time.sleep(DRAIN_S)  # the last frame's outputs
+            cpu_after, faults_after = cpu_and_faults(node_process.pid)
+            node_cpu += cpu_after - cpu_before
+            node_faults += faults_after - faults_before
+            received += probe.published - published_before
             window = probe.outputs_since(start)
             outputs += len(window)
             latencies += window
@@ -237,6 +268,11 @@ def main() -> int:
           f"{grew('dropped frames')} stale ones, rejected {grew('rejected messages')}; "
           f"receive -> publish p50 {last.get('latency p50 (ms)')} ms, p99 "
           f"{last.get('latency p99 (ms)')} ms (its last 200 frames)")
+    print("node stages p50 (ms, its last 200 frames): " + ", ".join(
+        f"{stage} {last.get(f'{stage} p50 (ms)')}" for stage in STAGES))
+    print(f"node CPU: {100 * node_cpu / elapsed:.0f}% of one core, "
+          f"{1000 * node_cpu / max(outputs, 1):.1f} ms per heatmap; "
+          f"{node_faults / max(received, 1):.0f} page faults per input frame")
     print(f"node RSS: {rss_start:.1f} MB after warm-up, {rss_end:.1f} MB at the end "
           f"({growth:+.1f} MB)")
     goals = [

@@ -26,7 +26,8 @@ def test_rates_counts_and_percentiles():
         if i % 2:
             stats.on_dropped()
     for latency in range(1, 11):
-        stats.on_published(latency / 1000.0, 0.05)
+        stats.on_published(latency / 1000.0, {"queue": latency / 2000.0, "backbone": 0.05,
+                                              "decode": 0.001, "post": 0.002})
     stats.on_lost(3)
     stats.on_rejected("bad encoding 'x'")
     clock.now += 2.0
@@ -39,6 +40,8 @@ def test_rates_counts_and_percentiles():
     assert snap.last_rejection == "bad encoding 'x'"
     pairs = dict(snap.as_pairs())
     assert pairs["dropped frames"] == "10" and pairs["latency p50 (ms)"] == "5.5"
+    assert (pairs["queue p50 (ms)"], pairs["decode p50 (ms)"]) == ("2.8", "1.0")
+    assert pairs["output p50 (ms)"] == "nan" and "post p50 (ms)" not in pairs
     clock.now += 1.0
     later = stats.snapshot()  # rates restart from the previous snapshot
     assert later.input_hz == 0.0 and later.received == 20
@@ -47,9 +50,9 @@ def test_rates_counts_and_percentiles():
 def test_latency_window_keeps_only_recent_frames():
     stats = FrameStats(_Clock())
     for _ in range(LATENCY_WINDOW):
-        stats.on_published(1.0, 1.0)
+        stats.on_published(1.0, {"backbone": 1.0})
     for _ in range(LATENCY_WINDOW):
-        stats.on_published(0.001, 0.002)
+        stats.on_published(0.001, {"backbone": 0.002})
     snap = stats.snapshot()
     assert snap.latency_p99_ms == 1.0 and snap.backbone_p50_ms == 2.0
     assert snap.published == 2 * LATENCY_WINDOW
