@@ -245,10 +245,13 @@ class AffordanceNode(Node):
             self._cond.notify()
         return future.result()
 
-    def _next_work(self) -> tuple[Callable[[], Any], Future] | tuple[Any, float] | None:
-        """A job (run first) or the newest message; None once the node stops."""
+    def _next_work(self, wait: bool = True
+                   ) -> tuple[Callable[[], Any], Future] | tuple[Any, float] | None:
+        """A job (run first) or the newest message; None once the node stops, or at once
+        when there is neither and ``wait`` is false."""
         with self._cond:
-            while self._pending is None and not self._jobs and not self._stop.is_set():
+            while wait and self._pending is None and not self._jobs and \
+                    not self._stop.is_set():
                 self._cond.wait(0.5)
             if self._stop.is_set():
                 return None
@@ -274,37 +277,54 @@ class AffordanceNode(Node):
             self._reject(f"depth: {frame.depth_error}")
 
     def _model_loop(self) -> None:
-        while (item := self._next_work()) is not None:
-            if isinstance(item[1], Future):
-                job, future = item
+        """Jobs, then frames: decode, backbone and head, hand-off to the output thread. A
+        frame's result is handed off only after the next pending frame (if any) is decoded,
+        so the output thread, once woken, does not compete with that decode."""
+        done: tuple | None = None  # a result not handed off yet
+        while (item := self._next_work(wait=done is None)) is not None or done is not None:
+            if item is not None and isinstance(item[1], Future):
+                self._hand_off(done)
+                done = None
+                self._run_job(*item)
+                continue
+            frame = self._take_frame(*item) if item is not None else None
+            self._hand_off(done)
+            done = None
+            if frame is not None:
                 try:
-                    future.set_result(job())
-                except BaseException as exc:  # the caller re-raises it
-                    future.set_exception(exc)
-                continue
-            msg, received = item
-            frame_start = time.monotonic()
-            try:
-                frame = self._decode(msg)
-            except EncodingError as exc:
-                self._reject(str(exc))
-                continue
-            try:
-                features, scores = run_model(self.pipeline, frame)
-            except Exception as exc:  # never let one frame stop the node
-                self._frame_failed(exc)
-                continue
-            frame.timings["queue"] = frame_start - received
-            while not self._stop.is_set():
-                try:
-                    self._handoff.put((frame, features, scores, received), timeout=0.5)
-                    break
-                except queue.Full:
-                    continue
+                    done = (frame, *run_model(self.pipeline, frame), item[1])
+                except Exception as exc:  # never let one frame stop the node
+                    self._frame_failed(exc)
         with self._cond:
             for _, future in self._jobs:
                 future.set_exception(NodeError("the node is shutting down"))
             self._jobs.clear()
+
+    @staticmethod
+    def _run_job(job: Callable[[], Any], future: Future) -> None:
+        try:
+            future.set_result(job())
+        except BaseException as exc:  # the caller re-raises it
+            future.set_exception(exc)
+
+    def _take_frame(self, msg: Any, received: float) -> Frame | None:
+        """The decoded message (None if rejected), with how long it waited."""
+        start = time.monotonic()
+        try:
+            frame = self._decode(msg)
+        except EncodingError as exc:
+            self._reject(str(exc))
+            return None
+        frame.timings["queue"] = start - received
+        return frame
+
+    def _hand_off(self, done: tuple | None) -> None:
+        while done is not None and not self._stop.is_set():
+            try:
+                self._handoff.put(done, timeout=0.5)
+                return
+            except queue.Full:
+                continue
 
     def _output_loop(self) -> None:
         while not self._stop.is_set():

@@ -9,7 +9,9 @@ the node's RSS after warm-up and at the end, and the backbone forward time measu
 the node idles, so both see the same load from whatever else shares the CPU), then checks:
 
 - output rate >= 0.9 x (1 / forward time), against the median and against the mean (a rate
-  is one over the mean time per frame; on a shared CPU the forward time is heavy-tailed)
+  is one over the mean time per frame; on a shared CPU the forward time is heavy-tailed),
+  and against 0.9 x the input rate where that is lower (no node outputs more frames than it
+  gets: with a 29 ms forward the first form asks for 31 Hz out of 30 Hz in)
 - p99 latency <= 2 x median forward time + 20 ms
 - RSS growth < 20 MB over the run
 
@@ -280,6 +282,10 @@ def main() -> int:
          f"{rate:.2f} Hz vs {RATE_GOAL / median:.2f} Hz"),
         ("output rate >= 0.9 / mean forward", rate >= RATE_GOAL / mean,
          f"{rate:.2f} Hz vs {RATE_GOAL / mean:.2f} Hz"),
+        ("output rate >= 0.9 x min(input rate, 1 / median forward) (the rate above, "
+         "where the forward is faster than the camera)",
+         rate >= RATE_GOAL * min(published / elapsed, 1 / median),
+         f"{rate:.2f} Hz vs {RATE_GOAL * min(published / elapsed, 1 / median):.2f} Hz"),
         ("p99 <= 2 x forward + 20 ms", p99 <= 1000 * (P99_FACTOR * median + P99_SLACK_S),
          f"{p99:.1f} ms vs {1000 * (P99_FACTOR * median + P99_SLACK_S):.1f} ms"),
         ("RSS growth < 20 MB", growth < RSS_GOAL_MB, f"{growth:+.1f} MB"),
