@@ -7,8 +7,8 @@ code path of a live one. The path has three stages, :func:`decode_frame`,
 (numpy and OpenCV only), composed by :func:`process_message`. The node runs the model stage
 on one thread and output building on another: torch must stay on one thread, because
 OpenMP gives every thread that runs a parallel region its own worker pool, and with two
-pools on a 2-core CPU their spin-waits are throttled to futex sleeps (bench/node_latency.py:
-a 224 px forward took 65 ms on a second thread against 30 ms on one).
+pools on a 2-core CPU their spin-waits are throttled to futex sleeps (measured here: a 224 px
+bfloat16 forward took 65 ms on a second thread against 30 ms with torch on one thread).
 """
 
 from __future__ import annotations

@@ -3,10 +3,12 @@
 Starts the node as a subprocess (what `ros2 run affordance node` runs), publishes frames
 stamped with the wall clock from this process, and on each ``~/heatmap`` that comes back
 measures stamp -> received. Prints the output rate, p50/p99 end-to-end latency, what the
-node received, lost in transport, dropped as stale and rejected (from its /diagnostics),
-the node's RSS after warm-up and at the end, and the backbone forward time measured alone
-(in this process, in the node's thread setup, interleaved with the streaming windows while
-the node idles, so both see the same load from whatever else shares the CPU), then checks:
+node received, lost in transport, dropped as stale and rejected, where its latency goes
+(queue, decode, backbone, output: from its /diagnostics), its CPU share and page faults,
+its RSS after warm-up and at the end, and the backbone forward time measured alone (in this
+process, on the thread that built the backbone as in the node, interleaved with the
+streaming windows while the node idles, so both see the same load from whatever else
+shares the CPU), then checks:
 
 - output rate >= 0.9 x (1 / forward time), against the median and against the mean (a rate
   is one over the mean time per frame; on a shared CPU the forward time is heavy-tailed),
