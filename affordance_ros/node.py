@@ -116,11 +116,12 @@ class AffordanceNode(Node):
         self._pending: tuple[Any, float] | None = None
         self._jobs: deque[tuple[Callable[[], Any], Future]] = deque()
         self._handoff: queue.Queue = queue.Queue(maxsize=1)
-        self._threads = [threading.Thread(target=self._model_loop, name="affordance-model",
-                                          daemon=True),
-                         threading.Thread(target=self._output_loop, name="affordance-output",
-                                          daemon=True)]
-        self._threads[0].start()
+        model_thread = threading.Thread(target=self._model_loop, name="affordance-model",
+                                        daemon=True)
+        output_thread = threading.Thread(target=self._output_loop, name="affordance-output",
+                                         daemon=True)
+        self._threads = [model_thread, output_thread]
+        model_thread.start()  # builds the pipeline: torch stays on this thread
         try:
             self.pipeline: Pipeline = self._on_model_thread(
                 build_pipeline, settings, self.get_logger().warning)
@@ -142,7 +143,7 @@ class AffordanceNode(Node):
         self._make_subscriptions(_RELIABILITY[settings["image_reliability"]])
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.create_timer(float(settings["diagnostics_period"]), self._publish_diagnostics)
-        self._threads[1].start()
+        output_thread.start()
         self.get_logger().info(f"backbone {self.pipeline.backbone.describe()}, "
                                f"{self.torch_threads} torch threads; scorer "
                                f"{self.pipeline.scorer_name()}; listening on "
