@@ -85,6 +85,7 @@ def test_register_tokens_are_dropped(registers_dir, offline, rng):
     assert tokens.shape == (256, 32)
     np.testing.assert_allclose(feats.tokens.reshape(256, 32), tokens, atol=1e-5)
     np.testing.assert_allclose(feats.objectness.ravel(), attention, atol=1e-6)
+    assert bb._traces and all(trace is not None for trace in bb._traces.values())
 
 
 @pytest.mark.parametrize("which", ("plain", "registers"))
