@@ -246,8 +246,9 @@ class Backbone:
     def _trace(self, pixels: torch.Tensor) -> torch.jit.ScriptModule | None:
         """A trace of the forward for this input shape, or None (run eagerly) if the model
         does not trace. Its warnings are expected: the graph is only ever run on the shape
-        it was traced for, and ``torch.jit.trace`` is deprecated in favour of compilers
-        that this CPU-only, compiler-free deployment cannot rely on."""
+        it was traced for, and ``torch.jit.trace`` is deprecated in favour of
+        ``torch.compile``, which needs a C++ compiler and took 32 s to build a forward that
+        was no faster here (29-31 against 28-31 ms)."""
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
