@@ -87,11 +87,7 @@ def attach_depth(frame: Frame, depth_msg: Any, max_pixels: int | None = None) ->
 
 def run_model(pipeline: Pipeline, frame: Frame) -> tuple[Features, np.ndarray]:
     """The model stage (the only expensive one): backbone features and the patch scores."""
-    start = time.perf_counter()
-    features = pipeline.backbone.features([frame.rgb])[0]
-    scores = pipeline.score(features)
-    frame.timings["backbone"] = time.perf_counter() - start
-    return features, scores
+    return pipeline.run_model(frame.rgb, frame.timings)
 
 
 def finish_frame(pipeline: Pipeline, frame: Frame, features: Features, scores: np.ndarray,

@@ -69,15 +69,22 @@ class Pipeline:
                       intrinsics: Intrinsics | None = None,
                       want_overlay: bool = False) -> FrameResult:
         """Heatmap, top-K picks (and 3D points when depth is given) for one RGB frame."""
+        timings: dict[str, float] = {}
+        features, scores = self.run_model(rgb, timings)
+        return self.finish(rgb, features, scores, depth_m, intrinsics, want_overlay, timings)
+
+    def run_model(self, rgb: np.ndarray,
+                  timings: dict[str, float]) -> tuple[Features, np.ndarray]:
+        """The model stage, all the torch work (see :mod:`.frames`): backbone features and
+        the patch scores of the scorer in use; its seconds go to ``timings["backbone"]``."""
         start = time.perf_counter()
         features = self.backbone.features([rgb])[0]
         scores = self.score(features)
-        after_model = time.perf_counter()
-        return self.finish(rgb, features, scores, depth_m, intrinsics, want_overlay,
-                           {"backbone": after_model - start})
+        timings["backbone"] = time.perf_counter() - start
+        return features, scores
 
     def score(self, features: Features) -> np.ndarray:
-        """Patch scores of the scorer in use (the head runs torch: see :mod:`.frames`)."""
+        """Patch scores of the scorer in use."""
         with self._lock:
             head = self._head
         return score_features(features, head)
