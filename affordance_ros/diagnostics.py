@@ -32,9 +32,12 @@ class Snapshot:
     rejected: int
     latency_p50_ms: float
     latency_p99_ms: float
-    backbone_p50_ms: float
     last_rejection: str
-    stage_p50_ms: dict[str, float] = field(default_factory=dict)
+    stage_p50_ms: dict[str, float] = field(default_factory=dict)  # every one of STAGES
+
+    @property
+    def backbone_p50_ms(self) -> float:
+        return self.stage_p50_ms.get("backbone", float("nan"))
 
     def as_pairs(self) -> list[tuple[str, str]]:
         """(key, value) strings, the form of diagnostic_msgs/KeyValue."""
@@ -48,9 +51,7 @@ class Snapshot:
             ("rejected messages", str(self.rejected)),
             ("latency p50 (ms)", f"{self.latency_p50_ms:.1f}"),
             ("latency p99 (ms)", f"{self.latency_p99_ms:.1f}"),
-            ("backbone p50 (ms)", f"{self.backbone_p50_ms:.1f}"),
-            *((f"{stage} p50 (ms)", f"{ms:.1f}") for stage, ms in self.stage_p50_ms.items()
-              if stage != "backbone"),
+            *((f"{stage} p50 (ms)", f"{ms:.1f}") for stage, ms in self.stage_p50_ms.items()),
             ("last rejection", self.last_rejection),
         ]
 
@@ -116,4 +117,4 @@ class FrameStats:
             return Snapshot((self.received - received) / elapsed,
                             (self.published - published) / elapsed, self.received,
                             self.published, self.dropped, self.lost, self.rejected, float(p50),
-                            float(p99), stages["backbone"], self.last_rejection, stages)
+                            float(p99), self.last_rejection, stages)
