@@ -395,8 +395,8 @@ def test_every_torch_call_runs_on_the_model_thread(frame, tiny_dinov2_dir, tmp_p
     second = _head(tmp_path / "second.safetensors", tiny, 32, seed=5)
 
     def make(context):
-        return [AffordanceNode(context=context, namespace="/threads", parameter_overrides=[
-            *_overrides(tiny, head=first), Parameter("dtype", value="auto")])]
+        return [AffordanceNode(context=context, namespace="/threads",
+                               parameter_overrides=_overrides(tiny, head=first, dtype="auto"))]
 
     with ros_session(make) as session:
         out = Collector(session.client, "/threads/affordance", outputs=("heatmap",))
