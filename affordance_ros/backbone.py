@@ -41,6 +41,7 @@ AUTO_DTYPE_MIN_COSINE = 0.999
 HUB_PROBE_TIMEOUT_S = 3.0
 #: Traced forwards kept, one per (batch, channels, height, width) and dtype.
 MAX_TRACES = 8
+_UNTRACED = object()
 _log = logging.getLogger(__name__)
 
 
@@ -155,15 +156,17 @@ class _FeatureNet(torch.nn.Module):
         self.num_heads = num_heads
         last = model.encoder.layer[-1]
         self.query, self.key = _query_key(last)
-        self._captured: list[torch.Tensor] = []
-        last.norm1.register_forward_hook(lambda _m, _i, out: self._captured.append(out))
+        self._captured = threading.local()  # per thread: the node runs forwards in parallel
+        last.norm1.register_forward_hook(self._capture)
+
+    def _capture(self, _module: torch.nn.Module, _inputs: object, out: torch.Tensor) -> None:
+        self._captured.normed = out
 
     def forward(self, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        self._captured.clear()
+        self._captured.normed = None
         out = self.model(pixel_values=pixels).last_hidden_state
         tokens = out[:, self.start:].float()
-        normed = self._captured.pop()
-        self._captured.clear()
+        normed, self._captured.normed = self._captured.normed, None
         batch, seq, dim = normed.shape
         head_dim = dim // self.num_heads
         query = self.query(normed[:, :1]).view(batch, 1, self.num_heads, head_dim)
@@ -200,6 +203,7 @@ class Backbone:
         self.model = model.eval().to(self.device)
         self._net = _FeatureNet(self.model, self.num_registers, self.num_heads)
         self._traces: dict[tuple, torch.jit.ScriptModule | None] = {}
+        self._trace_lock = threading.Lock()  # one trace per shape, whichever thread asks
         self.dtype_name = self._choose_dtype(dtype)
         self.dtype = DTYPES[self.dtype_name]
         self.model.to(self.dtype)
@@ -236,11 +240,12 @@ class Backbone:
         through the trace for this shape (traced on first use)."""
         pixels = pixels.to(self.device, self.dtype)
         key = (*pixels.shape, self.dtype)
-        if key not in self._traces:
-            if len(self._traces) >= MAX_TRACES:
-                del self._traces[next(iter(self._traces))]
-            self._traces[key] = self._trace(pixels)
-        traced = self._traces[key]
+        if (traced := self._traces.get(key, _UNTRACED)) is _UNTRACED:
+            with self._trace_lock:
+                if (traced := self._traces.get(key, _UNTRACED)) is _UNTRACED:
+                    if len(self._traces) >= MAX_TRACES:
+                        del self._traces[next(iter(self._traces))]
+                    traced = self._traces[key] = self._trace(pixels)
         return (traced or self._net)(pixels)
 
     def _trace(self, pixels: torch.Tensor) -> torch.jit.ScriptModule | None:

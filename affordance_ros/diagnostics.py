@@ -79,7 +79,8 @@ class FrameStats:
             self.received += 1
 
     def on_dropped(self) -> None:
-        """A frame replaced by a newer one before the worker took it."""
+        """A frame replaced by a newer one before a worker took it, or whose result came
+        after a newer frame's."""
         with self._lock:
             self.dropped += 1
 

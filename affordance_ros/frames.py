@@ -5,10 +5,8 @@ Works on duck-typed messages (rclpy or rosbags), so a replayed frame takes exact
 code path of a live one. The path has three stages, :func:`decode_frame`,
 :func:`run_model` (the backbone and the scorer: all the torch work) and :func:`finish_frame`
 (numpy and OpenCV only), composed by :func:`process_message`. The node runs the model stage
-on one thread and output building on another: torch must stay on one thread, because
-OpenMP gives every thread that runs a parallel region its own worker pool, and with two
-pools on a 2-core CPU their spin-waits are throttled to futex sleeps (measured here: a 224 px
-bfloat16 forward took 65 ms on a second thread against 30 ms with torch on one thread).
+on its model workers and output building on another thread, so that torch runs only on
+threads whose OpenMP pools together fit the cores (:mod:`affordance_ros.workers`).
 """
 
 from __future__ import annotations

@@ -1,13 +1,15 @@
 """The rclpy node ``affordance``: a camera topic in, a heatmap and top-K grasp points out.
 
 A thin shell over :mod:`affordance_ros.frames` (the frame path the bag replay also runs).
-Subscriptions only keep the newest message; a model thread decodes it and runs the
-backbone and the head on it, an output thread builds and publishes the messages, so a slow
-model drops stale frames (counted) instead of building a backlog, and output work overlaps
-the next forward. Every torch call of the node (loading the model, the dtype probe, each
-forward, loading a hot-swapped head) runs on the model thread: a second thread running
-torch doubles the forward time on a 2-core CPU (see :mod:`affordance_ros.frames`). torch
-keeps its default thread count (set OMP_NUM_THREADS to change it).
+Subscriptions only keep the newest message. Model worker threads (two on a CPU, one on a
+GPU: :mod:`affordance_ros.workers`) each take the newest message when free, decode it and
+run the backbone and the head on it; an output thread builds and publishes the messages. So
+a slow model drops stale frames (counted) instead of building a backlog, and output work
+overlaps the forwards. Every torch call of the node (loading the model, the dtype probe,
+each forward, loading a hot-swapped head) runs on a model worker, whose torch threads are
+its share of the cores: torch on any other thread would start one more OpenMP pool than
+there are cores (see :mod:`affordance_ros.workers`). The core count is torch's default
+(set OMP_NUM_THREADS to change it).
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ from rclpy.qos import (
     ReliabilityPolicy,
 )
 
-from .backbone import BackboneError
+from .backbone import BackboneError, resolve_device
 from .config import NODE_NAME, PARAMETERS, ConfigError, ParamSpec, load_defaults
 from .diagnostics import FrameStats
 from .encodings import EncodingError
@@ -62,6 +64,7 @@ from .frames import (
 from .head import Head, HeadError, load_head
 from .messages import OUTPUT_TYPES, MessageTypes
 from .pipeline import Pipeline, build_pipeline
+from .workers import WorkerPlan, plan_workers
 
 WARN_THROTTLE_S = 5.0
 OUTPUT_DEPTH = 2
@@ -96,7 +99,7 @@ def descriptor(name: str, spec: ParamSpec, default: Any) -> ParameterDescriptor:
 
 
 class AffordanceNode(Node):
-    """Parameters, QoS, the newest-frame worker threads, outputs and diagnostics."""
+    """Parameters, QoS, the newest-frame model workers, outputs and diagnostics."""
 
     def __init__(self, **node_kwargs: Any) -> None:
         super().__init__(NODE_NAME, **node_kwargs)
@@ -110,18 +113,27 @@ class AffordanceNode(Node):
                                 f"{', '.join(spec.choices)}")
         if not settings["head"]:
             self._warn_baseline()
-        self.torch_threads = torch.get_num_threads()
+        self._cores = torch.get_num_threads()
+        try:
+            self.workers: WorkerPlan = plan_workers(int(settings["model_workers"]),
+                                                    resolve_device(settings["device"]),
+                                                    self._cores)
+        except ValueError as exc:
+            raise NodeError(str(exc)) from exc
+        torch.set_num_threads(self.workers.threads)  # inherited by each model worker
         self._cond = threading.Condition()
         self._stop = threading.Event()
         self._pending: tuple[Any, float] | None = None
         self._jobs: deque[tuple[Callable[[], Any], Future]] = deque()
-        self._handoff: queue.Queue = queue.Queue(maxsize=1)
-        model_thread = threading.Thread(target=self._model_loop, name="affordance-model",
-                                        daemon=True)
+        self._handoff: queue.Queue = queue.Queue(maxsize=self.workers.workers)
+        self._newest_published = float("-inf")  # arrival time of the last frame published
+        model_threads = [threading.Thread(target=self._model_loop, name=f"affordance-model-{i}",
+                                          daemon=True) for i in range(self.workers.workers)]
         output_thread = threading.Thread(target=self._output_loop, name="affordance-output",
                                          daemon=True)
-        self._threads = [model_thread, output_thread]
-        model_thread.start()  # builds the pipeline: torch stays on this thread
+        self._threads = [*model_threads, output_thread]
+        for thread in model_threads:  # one of them builds the pipeline: torch stays on them
+            thread.start()
         try:
             self.pipeline: Pipeline = self._on_model_thread(
                 build_pipeline, settings, self.get_logger().warning)
@@ -145,7 +157,7 @@ class AffordanceNode(Node):
         self.create_timer(float(settings["diagnostics_period"]), self._publish_diagnostics)
         output_thread.start()
         self.get_logger().info(f"backbone {self.pipeline.backbone.describe()}, "
-                               f"{self.torch_threads} torch threads; scorer "
+                               f"{self.workers.describe()}; scorer "
                                f"{self.pipeline.scorer_name()}; listening on "
                                f"{self._image_sub.topic_name}")
 
@@ -236,8 +248,8 @@ class AffordanceNode(Node):
 
     # -- worker threads ----------------------------------------------------------------------
     def _on_model_thread(self, fn: Callable[..., Any], *args: Any) -> Any:
-        """Run ``fn(*args)`` on the model thread between frames; return its result or raise
-        its error here. Waits at most for the frame in progress."""
+        """Run ``fn(*args)`` on a model worker between frames; return its result or raise
+        its error here. Waits at most for a frame in progress."""
         future: Future = Future()
         with self._cond:
             if self._stop.is_set():
@@ -278,9 +290,10 @@ class AffordanceNode(Node):
             self._reject(f"depth: {frame.depth_error}")
 
     def _model_loop(self) -> None:
-        """Jobs, then frames: decode, backbone and head, hand-off to the output thread. A
-        frame's result is handed off only after the next pending frame (if any) is decoded,
-        so the output thread, once woken, does not compete with that decode."""
+        """One model worker. Jobs, then frames: decode, backbone and head, hand-off to the
+        output thread. A frame's result is handed off only after the next pending frame (if
+        any) is decoded, so the output thread, once woken, does not compete with that
+        decode."""
         done: tuple | None = None  # a result not handed off yet
         while (item := self._next_work(wait=done is None)) is not None or done is not None:
             if item is not None and isinstance(item[1], Future):
@@ -328,11 +341,18 @@ class AffordanceNode(Node):
                 continue
 
     def _output_loop(self) -> None:
+        """Depth, heatmap, picks, messages; in arrival order: a result that comes after a
+        newer frame's (its worker was slowed down) is dropped as stale, so output stamps
+        never go back."""
         while not self._stop.is_set():
             try:
                 frame, features, scores, received = self._handoff.get(timeout=0.5)
             except queue.Empty:
                 continue
+            if received < self._newest_published:  # a newer frame's worker finished first
+                self.stats.on_dropped()
+                continue
+            self._newest_published = received
             output_start = time.monotonic()
             try:
                 self._attach_depth(frame)
@@ -421,7 +441,8 @@ class AffordanceNode(Node):
         backbone = self.pipeline.backbone
         values = [*snap.as_pairs(),
                   ("device", str(backbone.device)), ("dtype", backbone.dtype_name),
-                  ("torch threads", str(self.torch_threads)),
+                  ("model workers", str(self.workers.workers)),
+                  ("torch threads", str(self.workers.threads)),
                   ("backbone", backbone.spec),
                   ("preprocessing", f"{backbone.mode} {backbone.input_size}px"),
                   ("head", self.pipeline.scorer_name())]
@@ -444,6 +465,7 @@ class AffordanceNode(Node):
         for thread in self._threads:
             if thread.is_alive():
                 thread.join()
+        torch.set_num_threads(self._cores)
 
     def destroy_node(self) -> None:
         """Stop and join the worker threads before the node's handles go away."""

@@ -71,6 +71,8 @@ def parse_args() -> argparse.Namespace:
                         help="seconds of streaming between forward-alone measurements")
     parser.add_argument("--repeats", type=int, default=10,
                         help="forward-alone runs before each window")
+    parser.add_argument("--model-workers", type=int, default=0,
+                        help="the node's model_workers (0 = its auto choice)")
     parser.add_argument("--reliability", choices=("best_effort", "reliable"),
                         default="best_effort", help="the node's image_reliability")
     parser.add_argument("--large-frames-shm", action="store_true",
@@ -193,7 +195,8 @@ def main() -> int:
     command = [sys.executable, "-m", "affordance_ros.cli", "node", "--ros-args",
                "-p", f"backbone:={args.backbone}", "-p", f"dtype:={dtype}", "-p", "device:=cpu",
                "-p", "mode:=full", "-p", "input_size:=224",
-               "-p", f"image_reliability:={args.reliability}"]
+               "-p", f"image_reliability:={args.reliability}",
+               "-p", f"model_workers:={args.model_workers}"]
     node_process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL,
                                     stderr=subprocess.STDOUT)
     context = rclpy.Context()

@@ -152,7 +152,6 @@ def layer_tokens(setup: Setup, depth: int) -> dict[str, np.ndarray]:
         pixels, geo = backbone.preprocess(read_rgb(setup.data.image_file(image)))
         hidden = model(pixel_values=torch.from_numpy(pixels[None]).to(
             backbone.device, backbone.dtype), output_hidden_states=True).hidden_states
-        backbone._captured.clear()   # the objectness hook fired; nothing to keep
         rows, cols = geo.grid
         layers = [model.layernorm(h)[0, start:].float().cpu().numpy().reshape(rows, cols, -1)
                   for h in hidden[-depth:]]

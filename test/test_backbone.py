@@ -261,3 +261,40 @@ def test_untraceable_model_runs_eagerly_with_a_warning(tiny_backbone, monkeypatc
     with torch.inference_mode():
         assert torch.equal(tokens, tiny_backbone._net(pixels)[0])
     tiny_backbone._traces.clear()
+
+
+@pytest.mark.parametrize("traced", [True, False])
+def test_concurrent_forwards_match_sequential_ones(tiny_backbone, monkeypatch, traced):
+    """The node's model workers share one backbone: forwards from several threads at once
+    (the first ones racing to trace the shape) give each thread its own frame's result."""
+    import threading
+
+    import torch
+
+    if not traced:
+        monkeypatch.setattr(torch.jit, "trace", lambda *_a, **_k: 1 / 0)
+    tiny_backbone._traces.clear()
+    inputs = [torch.randn(1, 3, 224, 224, generator=torch.Generator().manual_seed(i))
+              for i in range(4)]
+    with torch.inference_mode():
+        expected = [tiny_backbone._net(pixels) for pixels in inputs]
+    got: dict[int, list] = {i: [] for i in range(len(inputs))}
+    start = threading.Barrier(len(inputs))
+
+    def work(i: int) -> None:
+        start.wait()
+        for _ in range(5):
+            got[i].append(tiny_backbone.forward(inputs[i]))
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(len(inputs))]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    for i, (tokens, attention) in enumerate(expected):
+        assert len(got[i]) == 5
+        for got_tokens, got_attention in got[i]:
+            assert torch.equal(got_tokens, tokens) and torch.equal(got_attention, attention)
+    assert len(tiny_backbone._traces) == 1
+    assert (next(iter(tiny_backbone._traces.values())) is not None) == traced
+    tiny_backbone._traces.clear()

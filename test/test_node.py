@@ -340,7 +340,8 @@ def test_diagnostics_report_rates_rejections_and_setup(live, frame, tiny_dinov2_
     assert "head" in values and int(values["dropped frames"]) >= 0
     assert float(values["latency p99 (ms)"]) >= float(values["latency p50 (ms)"]) > 0
     assert float(values["backbone p50 (ms)"]) > 0
-    assert int(values["frames lost in transport"]) >= 0 and int(values["torch threads"]) >= 1
+    assert int(values["frames lost in transport"]) >= 0
+    assert int(values["model workers"]) >= 1 and int(values["torch threads"]) >= 1
     for key in ("input rate (Hz)", "output rate (Hz)"):
         assert float(values[key]) >= 0
 
@@ -366,11 +367,11 @@ def test_parameter_values_are_the_yaml_defaults(live):
         assert node.get_parameter(name).value == defaults[name]
 
 
-def test_every_torch_call_runs_on_the_model_thread(frame, tiny_dinov2_dir, tmp_path,
-                                                   monkeypatch):
+def test_every_torch_call_runs_on_a_model_worker(frame, tiny_dinov2_dir, tmp_path,
+                                                 monkeypatch):
     """Loading, the dtype probe, each forward, the head's scores and a hot-swapped head's
-    loading all run on one thread: torch on a second thread gets a second OpenMP pool, and
-    two pools on a 2-core CPU double the forward time."""
+    loading all run on the model workers: torch on any other thread gets one more OpenMP
+    pool than there are cores, and on a 2-core CPU that doubled the forward time."""
     import threading
 
     from affordance_ros import backbone, head, node
@@ -396,7 +397,8 @@ def test_every_torch_call_runs_on_the_model_thread(frame, tiny_dinov2_dir, tmp_p
 
     def make(context):
         return [AffordanceNode(context=context, namespace="/threads",
-                               parameter_overrides=_overrides(tiny, head=first, dtype="auto"))]
+                               parameter_overrides=_overrides(tiny, head=first, dtype="auto",
+                                                              model_workers=2))]
 
     with ros_session(make) as session:
         out = Collector(session.client, "/threads/affordance", outputs=("heatmap",))
@@ -408,4 +410,32 @@ def test_every_torch_call_runs_on_the_model_thread(frame, tiny_dinov2_dir, tmp_p
         out.wait((2, 0), ("heatmap",), lambda: publisher.publish(msg))
     assert {what for what, _ in calls} == {"build", "dtype probe", "forward", "head score",
                                            "load head"}
-    assert {thread for _, thread in calls} == {"affordance-model"}, calls
+    workers = {"affordance-model-0", "affordance-model-1"}
+    assert {thread for _, thread in calls} <= workers, calls
+
+
+def test_a_result_behind_a_newer_frame_is_dropped(frame, tiny_dinov2_dir):
+    """With two workers a slowed one can finish after a newer frame: its result is dropped
+    (counted), so output stamps keep arrival order."""
+    from affordance_ros.frames import decode_frame, run_model
+
+    tiny = str(tiny_dinov2_dir)
+
+    def make(context):
+        return [AffordanceNode(context=context, namespace="/order",
+                               parameter_overrides=_overrides(tiny, model_workers=2))]
+
+    with ros_session(make) as session:
+        node = session.nodes[0]
+        out = Collector(session.client, "/order/affordance", outputs=("heatmap",))
+
+        def result(sec: int, received: float) -> tuple:
+            decoded = decode_frame(image_msg(frame, "rgb8", header(sec)))
+            return (decoded, *run_model(node.pipeline, decoded), received)
+
+        now = time.monotonic()
+        for sec, received in ((2, now + 2), (1, now + 1), (3, now + 3)):
+            node._handoff.put(result(sec, received))
+        out.wait((3, 0), ("heatmap",), lambda: None)
+        assert (2, 0) in out.by_stamp and (1, 0) not in out.by_stamp
+        assert node.stats.dropped == 1
