@@ -14,6 +14,7 @@ there are cores (see :mod:`affordance_ros.workers`). The core count is torch's d
 
 from __future__ import annotations
 
+import os
 import queue
 import sys
 import threading
@@ -64,7 +65,7 @@ from .frames import (
 from .head import Head, HeadError, load_head
 from .messages import OUTPUT_TYPES, MessageTypes
 from .pipeline import Pipeline, build_pipeline
-from .workers import WorkerPlan, plan_workers
+from .workers import WorkerPlan, pin_current_thread, plan_workers
 
 WARN_THROTTLE_S = 5.0
 OUTPUT_DEPTH = 2
@@ -115,9 +116,9 @@ class AffordanceNode(Node):
             self._warn_baseline()
         self._cores = torch.get_num_threads()
         try:
-            self.workers: WorkerPlan = plan_workers(int(settings["model_workers"]),
-                                                    resolve_device(settings["device"]),
-                                                    self._cores)
+            self.workers: WorkerPlan = plan_workers(
+                int(settings["model_workers"]), resolve_device(settings["device"]),
+                self._cores, os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else ())
         except ValueError as exc:
             raise NodeError(str(exc)) from exc
         torch.set_num_threads(self.workers.threads)  # inherited by each model worker
@@ -127,8 +128,9 @@ class AffordanceNode(Node):
         self._jobs: deque[tuple[Callable[[], Any], Future]] = deque()
         self._handoff: queue.Queue = queue.Queue(maxsize=self.workers.workers)
         self._newest_published = float("-inf")  # arrival time of the last frame published
-        model_threads = [threading.Thread(target=self._model_loop, name=f"affordance-model-{i}",
-                                          daemon=True) for i in range(self.workers.workers)]
+        model_threads = [threading.Thread(target=self._model_loop, args=(i,),
+                                          name=f"affordance-model-{i}", daemon=True)
+                         for i in range(self.workers.workers)]
         output_thread = threading.Thread(target=self._output_loop, name="affordance-output",
                                          daemon=True)
         self._threads = [*model_threads, output_thread]
@@ -289,11 +291,13 @@ class AffordanceNode(Node):
         if frame.depth_error:
             self._reject(f"depth: {frame.depth_error}")
 
-    def _model_loop(self) -> None:
-        """One model worker. Jobs, then frames: decode, backbone and head, hand-off to the
-        output thread. A frame's result is handed off only after the next pending frame (if
-        any) is decoded, so the output thread, once woken, does not compete with that
-        decode."""
+    def _model_loop(self, worker: int) -> None:
+        """One model worker, on its CPUs. Jobs, then frames: decode, backbone and head,
+        hand-off to the output thread. A frame's result is handed off only after the next
+        pending frame (if any) is decoded, so the output thread, once woken, does not
+        compete with that decode."""
+        if problem := pin_current_thread(self.workers.cpus_of(worker)):
+            self.get_logger().warning(f"model worker {worker} not pinned: {problem}")
         done: tuple | None = None  # a result not handed off yet
         while (item := self._next_work(wait=done is None)) is not None or done is not None:
             if item is not None and isinstance(item[1], Future):

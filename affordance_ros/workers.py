@@ -11,11 +11,17 @@ the GPU does the work: one worker.
 
 Every worker thread that runs torch gets its own OpenMP pool, so workers x threads is kept
 at the core count: more pools than cores throttle each other's spin-waits into futex sleeps
-(a second, idle pool doubled the forward time here).
+(a second, idle pool doubled the forward time here). Where the workers' threads cover
+exactly the CPUs the process may use, each worker is pinned to its own slice of them, so
+the scheduler never stacks both forwards on one core while the camera and output threads
+take the other: in 4 interleaved pairs of 30 s ``bench/node_latency.py`` runs here, pinned
+workers gave p99 79-107 ms against 89-128 ms, and 29.5-29.9 against 28.8-29.7 Hz.
 """
 
 from __future__ import annotations
 
+import os
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import torch
@@ -26,23 +32,51 @@ AUTO_CPU_WORKERS = 2
 
 @dataclass(frozen=True)
 class WorkerPlan:
-    """Model worker threads, and the torch intra-op threads each one runs on."""
+    """Model worker threads, the torch intra-op threads each one runs on, and the CPUs each
+    is pinned to (none: left to the scheduler)."""
 
     workers: int
     threads: int
+    cpus: tuple[frozenset[int], ...] = ()
+
+    def cpus_of(self, worker: int) -> frozenset[int]:
+        return self.cpus[worker] if self.cpus else frozenset()
 
     def describe(self) -> str:
+        sets = " | ".join(",".join(map(str, sorted(cpus))) for cpus in self.cpus)
+        pinned = f", pinned to CPUs {sets}" if sets else ""
         return f"{self.workers} model worker{'s' * (self.workers != 1)} x " \
-               f"{self.threads} torch thread{'s' * (self.threads != 1)}"
+               f"{self.threads} torch thread{'s' * (self.threads != 1)}{pinned}"
 
 
-def plan_workers(requested: int, device: torch.device, cores: int) -> WorkerPlan:
+def plan_workers(requested: int, device: torch.device, cores: int,
+                 allowed_cpus: Iterable[int] = ()) -> WorkerPlan:
     """``requested`` workers (0 = auto: 1 on a GPU, up to :data:`AUTO_CPU_WORKERS` on a CPU),
-    with the ``cores`` shared out among them on a CPU."""
+    with the ``cores`` shared out among them on a CPU, each pinned to its slice of
+    ``allowed_cpus`` (the process's affinity) if several workers cover them exactly."""
     if requested < 0:
         raise ValueError(f"model_workers must be >= 0 (0 = auto), got {requested}")
     cores = max(1, cores)
     if device.type != "cpu":
         return WorkerPlan(requested or 1, cores)
     workers = requested or min(AUTO_CPU_WORKERS, cores)
-    return WorkerPlan(workers, max(1, cores // workers))
+    threads = max(1, cores // workers)
+    allowed = sorted(allowed_cpus)
+    if workers == 1 or len(allowed) != workers * threads:
+        return WorkerPlan(workers, threads)
+    return WorkerPlan(workers, threads, tuple(
+        frozenset(allowed[i * threads:(i + 1) * threads]) for i in range(workers)))
+
+
+def pin_current_thread(cpus: frozenset[int]) -> str | None:
+    """Pin the calling thread (and the OpenMP pool it starts later) to ``cpus``; the reason
+    if that cannot be done here, None once done or when there is nothing to pin."""
+    if not cpus:
+        return None
+    if not hasattr(os, "sched_setaffinity"):
+        return "this platform cannot pin threads"
+    try:
+        os.sched_setaffinity(0, cpus)  # 0: the calling thread, on Linux
+    except OSError as exc:
+        return f"cannot pin to CPUs {sorted(cpus)}: {exc}"
+    return None
