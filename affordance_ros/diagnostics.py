@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 LATENCY_WINDOW = 200  # frames the latency percentiles are taken over
-#: Where a frame's latency goes, in order: waiting for the model thread, decoding, the
+#: Where a frame's latency goes, in order: waiting for a model worker, decoding, the
 #: backbone and head, building and publishing the outputs.
 STAGES = ("queue", "decode", "backbone", "output")
 
