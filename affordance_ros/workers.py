@@ -4,8 +4,8 @@ A small ViT's forward parallelises poorly inside one frame: each of its ~250 ops
 OpenMP barrier, and on a shared CPU a late thread stalls the others at every one. Frames,
 though, are independent. So on a CPU the node runs two model workers, each forwarding its
 own frame on its share of the cores. ``bench/model_workers.py`` measures the plans; on
-this 2-core CPU (224 px bfloat16 ViT-S/14, 3 rounds) one worker on both cores did 28-33
-forwards/s at 29-31 ms a forward, two workers on one core each did 48-53 at 36-39 ms. A
+this 2-core CPU (224 px bfloat16 ViT-S/14, 3 rounds) one worker on both cores did 28-32
+forwards/s at 28-33 ms a forward, two workers on one core each did 45-51 at 36-42 ms. A
 30 Hz camera then loses no frames to the model, and each frame waits for no other. On CUDA
 the GPU does the work: one worker.
 
