@@ -121,7 +121,9 @@ class AffordanceNode(Node):
                 self._cores, os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else ())
         except ValueError as exc:
             raise NodeError(str(exc)) from exc
-        torch.set_num_threads(self.workers.threads)  # inherited by each model worker
+        # Process-wide (torch has one count, which each new thread takes up when it first
+        # runs torch): the model workers start with it; restored when the node stops.
+        torch.set_num_threads(self.workers.threads)
         self._cond = threading.Condition()
         self._stop = threading.Event()
         self._pending: tuple[Any, float] | None = None
