@@ -34,6 +34,7 @@ class Snapshot:
     latency_p99_ms: float
     last_rejection: str
     stage_p50_ms: dict[str, float] = field(default_factory=dict)  # every one of STAGES
+    stage_p99_ms: dict[str, float] = field(default_factory=dict)  # where the tail comes from
 
     @property
     def backbone_p50_ms(self) -> float:
@@ -51,14 +52,16 @@ class Snapshot:
             ("rejected messages", str(self.rejected)),
             ("latency p50 (ms)", f"{self.latency_p50_ms:.1f}"),
             ("latency p99 (ms)", f"{self.latency_p99_ms:.1f}"),
-            *((f"{stage} p50 (ms)", f"{ms:.1f}") for stage, ms in self.stage_p50_ms.items()),
+            *((f"{stage} {name} (ms)", f"{ms:.1f}") for stage in self.stage_p50_ms
+              for name, ms in (("p50", self.stage_p50_ms[stage]),
+                               ("p99", self.stage_p99_ms.get(stage, float("nan"))))),
             ("last rejection", self.last_rejection),
         ]
 
 
 class FrameStats:
     """Counts what the node received, dropped, lost, rejected and published, how long frames
-    took from arrival to publication and in the backbone; rates are over the time since the
+    took from arrival to publication and in each stage; rates are over the time since the
     last snapshot, percentiles over the last :data:`LATENCY_WINDOW` frames."""
 
     def __init__(self, clock=time.monotonic) -> None:
@@ -113,9 +116,11 @@ class FrameStats:
             latencies = np.array(self._latencies) * 1000.0
             p50, p99 = (np.percentile(latencies, [50, 99]) if latencies.size
                         else (float("nan"), float("nan")))
-            stages = {stage: float(np.median(times)) * 1000.0 if times else float("nan")
-                      for stage, times in self._stages.items()}
+            stages = {stage: np.percentile(np.array(times) * 1000.0, [50, 99]) if times
+                      else (float("nan"), float("nan")) for stage, times in self._stages.items()}
             return Snapshot((self.received - received) / elapsed,
                             (self.published - published) / elapsed, self.received,
                             self.published, self.dropped, self.lost, self.rejected, float(p50),
-                            float(p99), self.last_rejection, stages)
+                            float(p99), self.last_rejection,
+                            {stage: float(p[0]) for stage, p in stages.items()},
+                            {stage: float(p[1]) for stage, p in stages.items()})

@@ -4,11 +4,11 @@ Starts the node as a subprocess (what `ros2 run affordance node` runs), publishe
 stamped with the wall clock from this process, and on each ``~/heatmap`` that comes back
 measures stamp -> received. Prints the output rate, p50/p99 end-to-end latency, what the
 node received, lost in transport, dropped as stale and rejected, where its latency goes
-(queue, decode, backbone, output: from its /diagnostics), its CPU share and page faults,
-its RSS after warm-up and at the end, and the backbone forward time measured alone (in this
-process, on the thread that built the backbone as in the node, interleaved with the
-streaming windows while the node idles, so both see the same load from whatever else
-shares the CPU), then checks:
+(p50 and p99 of queue, decode, backbone, output: from its /diagnostics), its CPU share
+and page faults, its RSS after warm-up and at the end, and the backbone forward time
+measured alone (in this process, on all cores, on the thread that built the backbone,
+interleaved with the streaming windows while the node idles, so both see the same load
+from whatever else shares the CPU), then checks:
 
 - output rate >= 0.9 x (1 / forward time), against the median and against the mean (a rate
   is one over the mean time per frame; on a shared CPU the forward time is heavy-tailed),
@@ -90,8 +90,11 @@ def test_frame(height: int, width: int) -> np.ndarray:
 
 def forward_samples(backbone: Backbone, rgb: np.ndarray, repeats: int) -> list[float]:
     """Times of ``backbone.features`` on one frame, after a warm-up call, on the thread that
-    built the backbone (as the node runs it: torch on any second thread gets its own OpenMP
-    pool, and two pools on a 2-core CPU double the forward time)."""
+    built the backbone (torch on any second thread gets its own OpenMP pool, and two pools
+    on a 2-core CPU double the forward time) with all the cores: the fastest one forward
+    runs here, so the goals are held to the strictest forward time. The node forwards each
+    frame on its worker's share of the cores (``model_workers``), more slowly but two at
+    once; its backbone stage is printed beside this."""
     backbone.features([rgb])
     times: list[float] = []
     for _ in range(repeats):
@@ -275,8 +278,9 @@ def main() -> int:
           f"{grew('dropped frames')} stale ones, rejected {grew('rejected messages')}; "
           f"receive -> publish p50 {last.get('latency p50 (ms)')} ms, p99 "
           f"{last.get('latency p99 (ms)')} ms (its last 200 frames)")
-    print("node stages p50 (ms, its last 200 frames): " + ", ".join(
-        f"{stage} {last.get(f'{stage} p50 (ms)')}" for stage in STAGES))
+    print("node stages p50 / p99 (ms, its last 200 frames): " + ", ".join(
+        f"{stage} {last.get(f'{stage} p50 (ms)')} / {last.get(f'{stage} p99 (ms)')}"
+        for stage in STAGES))
     print(f"node CPU: {100 * node_cpu / elapsed:.0f}% of one core, "
           f"{1000 * node_cpu / max(outputs, 1):.1f} ms per heatmap; "
           f"{node_faults / max(received, 1):.0f} page faults per input frame")

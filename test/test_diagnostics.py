@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from affordance_ros.diagnostics import LATENCY_WINDOW, FrameStats
+from affordance_ros.diagnostics import LATENCY_WINDOW, STAGES, FrameStats
 
 
 class _Clock:
@@ -41,7 +41,12 @@ def test_rates_counts_and_percentiles():
     pairs = dict(snap.as_pairs())
     assert pairs["dropped frames"] == "10" and pairs["latency p50 (ms)"] == "5.5"
     assert (pairs["queue p50 (ms)"], pairs["decode p50 (ms)"]) == ("2.8", "1.0")
-    assert pairs["output p50 (ms)"] == "nan" and "post p50 (ms)" not in pairs
+    assert (pairs["queue p99 (ms)"], pairs["backbone p99 (ms)"]) == ("5.0", "50.0")
+    assert pairs["output p50 (ms)"] == pairs["output p99 (ms)"] == "nan"
+    assert "post p50 (ms)" not in pairs
+    assert [key for key, _ in snap.as_pairs() if key.split()[0] in STAGES
+            and key.endswith("(ms)")] == \
+        [f"{stage} {p} (ms)" for stage in STAGES for p in ("p50", "p99")]
     clock.now += 1.0
     later = stats.snapshot()  # rates restart from the previous snapshot
     assert later.input_hz == 0.0 and later.received == 20
