@@ -301,6 +301,9 @@ def main() -> int:
     ]
     for name, ok, detail in goals:
         print(f"goal {name}: {'PASS' if ok else 'FAIL'} ({detail})")
+    print(f"for scale: the forward alone, with nothing around it, has a p99 of "
+          f"{1000 * np.percentile(forward, 99):.1f} ms against the "
+          f"{1000 * (P99_FACTOR * median + P99_SLACK_S):.1f} ms the p99 goal allows end to end")
     return 0
 
 
