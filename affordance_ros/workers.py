@@ -5,9 +5,9 @@ OpenMP barrier, and on a shared CPU a late thread stalls the others at every one
 though, are independent. So on a CPU the node runs two model workers, each forwarding its
 own frame on its share of the cores. ``bench/model_workers.py`` measures the plans; on
 this 2-core CPU (224 px bfloat16 ViT-S/14, 3 rounds) one worker on both cores did 28-32
-forwards/s at 28-33 ms a forward, two workers on one core each did 45-51 at 36-42 ms. A
-30 Hz camera then loses no frames to the model, and each frame waits for no other. On CUDA
-the GPU does the work: one worker.
+forwards/s at 28-33 ms a forward, two workers on one core each did 45-51 at 36-42 ms. Of a
+30 Hz camera's frames the node then publishes 0.97-0.99x, where one worker published
+0.78-0.82x (``bench/node_latency.py``). On CUDA the GPU does the work: one worker.
 
 Every worker thread that runs torch gets its own OpenMP pool, so workers x threads is kept
 at the core count: more pools than cores throttle each other's spin-waits into futex sleeps
