@@ -297,12 +297,7 @@ class Backbone:
             if dtype not in DTYPES:
                 raise BackboneError(f"dtype {dtype!r} is not auto, {', '.join(DTYPES)}")
             return dtype
-        if self.device.type == "cuda":
-            supported = torch.cuda.is_bf16_supported()
-        else:
-            supported = "AVX512" in torch.backends.cpu.get_cpu_capability().upper() and \
-                _cpu_has_bf16()
-        if not supported:
+        if not native_bfloat16(self.device):
             return "float32"
         probe = torch.from_numpy(self.preprocess(_probe_image())[0][None])
         with torch.inference_mode():  # eagerly: traces are made once the dtype is settled
@@ -327,6 +322,14 @@ def _box_preshrink(rgb: np.ndarray, new_h: int, new_w: int) -> np.ndarray:
     if k < 2:
         return rgb
     return cv2.resize(rgb, (width // k, height // k), interpolation=cv2.INTER_AREA)
+
+
+def native_bfloat16(device: torch.device) -> bool:
+    """Whether ``device`` computes in bfloat16 natively (CUDA with bf16, or a CPU with
+    AVX512-BF16/AMX): where ``dtype=auto`` may pick it."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return "AVX512" in torch.backends.cpu.get_cpu_capability().upper() and _cpu_has_bf16()
 
 
 def _cpu_has_bf16() -> bool:

@@ -41,8 +41,8 @@ PARAMETERS: dict[str, ParamSpec] = {
     "dtype": ParamSpec("Backbone precision", choices=("auto", "float32", "bfloat16", "float16"),
                        read_only=True),
     "model_workers": ParamSpec("Model worker threads, each forwarding its own frame on its "
-                               "share of the CPU cores; 0 = auto (1 on a GPU, 2 on a CPU)",
-                               0, 16, 1, read_only=True),
+                               "share of the CPU cores; 0 = auto (2 on a CPU with a bfloat16 "
+                               "forward, else 1)", 0, 16, 1, read_only=True),
     "mode": ParamSpec("Preprocessing: full (whole frame resized) or crop (paper)",
                       choices=("full", "crop"), read_only=True),
     "input_size": ParamSpec("Model input side in pixels, multiple of 14", 112, 1120, 14,

@@ -1,15 +1,15 @@
 """The rclpy node ``affordance``: a camera topic in, a heatmap and top-K grasp points out.
 
 A thin shell over :mod:`affordance_ros.frames` (the frame path the bag replay also runs).
-Subscriptions only keep the newest message. Model worker threads (two on a CPU, one on a
-GPU: :mod:`affordance_ros.workers`) each take the newest message when free, decode it and
-run the backbone and the head on it; an output thread builds and publishes the messages. So
-a slow model drops stale frames (counted) instead of building a backlog, and output work
-overlaps the forwards. Every torch call of the node (loading the model, the dtype probe,
-each forward, loading a hot-swapped head) runs on a model worker, whose torch threads are
-its share of the cores: torch on any other thread would start one more OpenMP pool than
-there are cores (see :mod:`affordance_ros.workers`). The core count is torch's default
-(set OMP_NUM_THREADS to change it).
+Subscriptions only keep the newest message. Model worker threads (two on a CPU with a
+bfloat16 forward, else one: :mod:`affordance_ros.workers`) each take the newest message
+when free, decode it and run the backbone and the head on it; an output thread builds and
+publishes the messages. So a slow model drops stale frames (counted) instead of building a
+backlog, and output work overlaps the forwards. Every torch call of the node (loading the
+model, the dtype probe, each forward, loading a hot-swapped head) runs on a model worker,
+whose torch threads are its share of the cores: torch on any other thread would start one
+more OpenMP pool than there are cores (see :mod:`affordance_ros.workers`). The core count
+is torch's default (set OMP_NUM_THREADS to change it).
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ from rclpy.qos import (
     ReliabilityPolicy,
 )
 
-from .backbone import BackboneError, resolve_device
+from .backbone import BackboneError, native_bfloat16, resolve_device
 from .config import NODE_NAME, PARAMETERS, ConfigError, ParamSpec, load_defaults
 from .diagnostics import FrameStats
 from .encodings import EncodingError
@@ -115,10 +115,16 @@ class AffordanceNode(Node):
         if not settings["head"]:
             self._warn_baseline()
         self._cores = torch.get_num_threads()
+        device = resolve_device(settings["device"])
+        # Planned before any torch work (every pool must fit the cores), so from the dtype
+        # asked for: auto becomes bfloat16 where it is native, unless the probe refuses it.
+        bfloat16 = settings["dtype"] == "bfloat16" or (
+            settings["dtype"] == "auto" and native_bfloat16(device))
         try:
             self.workers: WorkerPlan = plan_workers(
-                int(settings["model_workers"]), resolve_device(settings["device"]),
-                self._cores, os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else ())
+                int(settings["model_workers"]), device, self._cores,
+                os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else (),
+                bfloat16)
         except ValueError as exc:
             raise NodeError(str(exc)) from exc
         # Process-wide (torch has one count, which each new thread takes up when it first
@@ -144,6 +150,12 @@ class AffordanceNode(Node):
         except BaseException:
             self._stop_threads()
             raise
+        if bfloat16 and self.pipeline.backbone.dtype_name != "bfloat16" and \
+                self.workers.workers > 1:
+            self.get_logger().warning(
+                f"the forward runs in {self.pipeline.backbone.dtype_name}, not the bfloat16 "
+                f"the {self.workers.describe()} were planned for; one worker on all the "
+                "cores gives lower latency in float32 (model_workers:=1)")
         self.stats = FrameStats()
         self.qos_incompatible: set[str] = set()
         self._types = MessageTypes.from_modules(sensor_msgs.msg, geometry_msgs.msg)

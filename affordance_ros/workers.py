@@ -1,13 +1,17 @@
 """How the node spreads the model over the CPU: how many model workers, torch threads each.
 
-A small ViT's forward parallelises poorly inside one frame: each of its ~250 ops ends in an
-OpenMP barrier, and on a shared CPU a late thread stalls the others at every one. Frames,
-though, are independent. So on a CPU the node runs two model workers, each forwarding its
-own frame on its share of the cores. ``bench/model_workers.py`` measures the plans; on
-this 2-core CPU (224 px bfloat16 ViT-S/14, 3 rounds) one worker on both cores did 28-32
-forwards/s at 28-33 ms a forward, two workers on one core each did 45-51 at 36-42 ms. Of a
-30 Hz camera's frames the node then publishes 0.97-0.99x, where one worker published
-0.78-0.82x (``bench/node_latency.py``). On CUDA the GPU does the work: one worker.
+A small ViT's bfloat16 forward parallelises poorly inside one frame: each of its ~250 ops
+ends in an OpenMP barrier, and its bfloat16 kernels are short, so a late thread stalls the
+others at every one. Frames, though, are independent. So on a CPU that runs the forward in
+bfloat16 the node runs two model workers, each forwarding its own frame on its share of the
+cores. ``bench/model_workers.py`` measures the plans; on this 2-core CPU (224 px ViT-S/14,
+3 rounds) one bfloat16 worker on both cores did 28-32 forwards/s at 28-33 ms a forward, two
+workers on one core each 45-51 at 36-42 ms; of a 30 Hz camera's frames the node then
+publishes 0.97-0.99x, where one worker published 0.78-0.82x (``bench/node_latency.py``).
+float32 scales with threads far better: one worker did 15.7-16.5 forwards/s at 59 ms, two
+17.8-19.5 at 99-107 ms, and in the node two workers bought 6-22% more frames for 39-54 ms
+more p50 latency (p99 221-232 against 149-155 ms), so a float32 forward keeps one worker
+on all the cores. On CUDA the GPU does the work: one worker.
 
 Every worker thread that runs torch gets its own OpenMP pool, so workers x threads is kept
 at the core count: more pools than cores throttle each other's spin-waits into futex sleeps
@@ -26,7 +30,8 @@ from dataclasses import dataclass
 
 import torch
 
-#: Model workers on a CPU when ``model_workers`` is 0 (auto), if there are as many cores.
+#: Model workers on a CPU with a bfloat16 forward when ``model_workers`` is 0 (auto), if
+#: there are as many cores.
 AUTO_CPU_WORKERS = 2
 
 
@@ -50,16 +55,17 @@ class WorkerPlan:
 
 
 def plan_workers(requested: int, device: torch.device, cores: int,
-                 allowed_cpus: Iterable[int] = ()) -> WorkerPlan:
-    """``requested`` workers (0 = auto: 1 on a GPU, up to :data:`AUTO_CPU_WORKERS` on a CPU),
-    with the ``cores`` shared out among them on a CPU, each pinned to its slice of
-    ``allowed_cpus`` (the process's affinity) if several workers cover them exactly."""
+                 allowed_cpus: Iterable[int] = (), bfloat16: bool = False) -> WorkerPlan:
+    """``requested`` workers (0 = auto: up to :data:`AUTO_CPU_WORKERS` on a CPU whose forward
+    runs in ``bfloat16``, else 1), with the ``cores`` shared out among them on a CPU, each
+    pinned to its slice of ``allowed_cpus`` (the process's affinity) if several workers
+    cover them exactly."""
     if requested < 0:
         raise ValueError(f"model_workers must be >= 0 (0 = auto), got {requested}")
     cores = max(1, cores)
     if device.type != "cpu":
         return WorkerPlan(requested or 1, cores)
-    workers = requested or min(AUTO_CPU_WORKERS, cores)
+    workers = requested or (min(AUTO_CPU_WORKERS, cores) if bfloat16 else 1)
     threads = max(1, cores // workers)
     allowed = sorted(allowed_cpus)
     if workers == 1 or len(allowed) != workers * threads:

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from node_latency import test_frame  # bench/ is on sys.path when run as a script
 
-from affordance_ros.backbone import Backbone
+from affordance_ros.backbone import Backbone, native_bfloat16
 from affordance_ros.workers import pin_current_thread, plan_workers
 
 
@@ -84,8 +84,11 @@ def main() -> int:
         print(json.dumps(run_plan(args.plan, args.seconds, args.dtype, not args.unpinned)))
         return 0
     cores = torch.get_num_threads()
-    print(f"{cores} cores (torch threads); the node's auto plan is the one with "
-          f"{plan_workers(0, torch.device('cpu'), cores).workers} workers")
+    cpu = torch.device("cpu")
+    bfloat16 = args.dtype == "bfloat16" or (args.dtype == "auto" and native_bfloat16(cpu))
+    print(f"{cores} cores (torch threads); the node's auto plan for a "
+          f"{'bfloat16' if bfloat16 else 'float32'} forward is the one with "
+          f"{plan_workers(0, cpu, cores, bfloat16=bfloat16).workers} worker(s)")
     print(f"{'round':>5} {'forwards/s':>10} {'median ms':>9} {'p90 ms':>7} {'p99 ms':>7}  plan")
     counts = [w for w in range(1, cores + 1) if cores % w == 0]
     runs = [(w, True) for w in counts] + [(w, False) for w in counts if w > 1]

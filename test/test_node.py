@@ -439,3 +439,28 @@ def test_a_result_behind_a_newer_frame_is_dropped(frame, tiny_dinov2_dir):
         out.wait((3, 0), ("heatmap",), lambda: None)
         assert (2, 0) in out.by_stamp and (1, 0) not in out.by_stamp
         assert node.stats.dropped == 1
+
+
+def test_workers_planned_for_bfloat16_warn_when_the_probe_keeps_float32(
+        tiny_dinov2_dir, monkeypatch, capfd):
+    """dtype=auto plans two CPU workers where bfloat16 is native; if the probe then keeps
+    float32 (which scales with threads), the node says how to get the lower latency."""
+    from affordance_ros import backbone, node
+
+    monkeypatch.setattr(node, "native_bfloat16", lambda _device: True)
+    monkeypatch.setattr(backbone, "native_bfloat16", lambda _device: True)
+    monkeypatch.setattr(backbone, "AUTO_DTYPE_MIN_COSINE", 2.0)  # no cosine reaches it
+    tiny = str(tiny_dinov2_dir)
+
+    def make(context):
+        return [AffordanceNode(context=context, namespace="/planned",
+                               parameter_overrides=_overrides(tiny, dtype="auto"))]
+
+    with ros_session(make) as session:
+        planned = session.nodes[0]
+        assert planned.pipeline.backbone.dtype_name == "float32"
+        several = planned.workers.workers > 1
+    assert several == (min(2, planned._cores) == 2)
+    err = capfd.readouterr().err
+    assert ("not the bfloat16 the 2 model workers" in err) == several, err
+    assert ("model_workers:=1" in err) == several

@@ -10,19 +10,22 @@ from affordance_ros.workers import WorkerPlan, pin_current_thread, plan_workers
 CPU, GPU = torch.device("cpu"), torch.device("cuda")
 
 
-@pytest.mark.parametrize(("requested", "device", "cores", "plan"), [
-    (0, CPU, 2, WorkerPlan(2, 1)),   # this machine: two workers on a core each
-    (0, CPU, 1, WorkerPlan(1, 1)),
-    (0, CPU, 8, WorkerPlan(2, 4)),
-    (0, CPU, 7, WorkerPlan(2, 3)),   # never more torch threads than cores
-    (0, GPU, 8, WorkerPlan(1, 8)),   # the GPU does the work: one worker
-    (1, CPU, 2, WorkerPlan(1, 2)),   # one worker on every core
-    (3, CPU, 2, WorkerPlan(3, 1)),   # asked for: at least one thread each
-    (2, GPU, 4, WorkerPlan(2, 4)),
-    (0, CPU, 0, WorkerPlan(1, 1)),
+@pytest.mark.parametrize(("requested", "device", "cores", "bf16", "plan"), [
+    (0, CPU, 2, True, WorkerPlan(2, 1)),    # this machine: two workers on a core each
+    (0, CPU, 2, False, WorkerPlan(1, 2)),   # float32 scales with threads: one worker
+    (0, CPU, 1, True, WorkerPlan(1, 1)),
+    (0, CPU, 8, True, WorkerPlan(2, 4)),
+    (0, CPU, 8, False, WorkerPlan(1, 8)),
+    (0, CPU, 7, True, WorkerPlan(2, 3)),    # never more torch threads than cores
+    (0, GPU, 8, True, WorkerPlan(1, 8)),    # the GPU does the work: one worker
+    (1, CPU, 2, True, WorkerPlan(1, 2)),    # one worker on every core
+    (2, CPU, 2, False, WorkerPlan(2, 1)),   # asked for, in any dtype
+    (3, CPU, 2, True, WorkerPlan(3, 1)),    # at least one thread each
+    (2, GPU, 4, False, WorkerPlan(2, 4)),
+    (0, CPU, 0, True, WorkerPlan(1, 1)),
 ])
-def test_plan(requested, device, cores, plan):
-    assert plan_workers(requested, device, cores) == plan
+def test_plan(requested, device, cores, bf16, plan):
+    assert plan_workers(requested, device, cores, bfloat16=bf16) == plan
 
 
 @pytest.mark.parametrize(("requested", "cores", "allowed", "cpus"), [
@@ -35,14 +38,15 @@ def test_plan(requested, device, cores, plan):
     (3, 2, {0, 1}, ()),                      # three on two CPUs: cannot be kept apart
 ])
 def test_pinning(requested, cores, allowed, cpus):
-    plan = plan_workers(requested, CPU, cores, allowed)
+    plan = plan_workers(requested, CPU, cores, allowed, bfloat16=True)
     assert plan.cpus == tuple(frozenset(c) for c in cpus)
     expected = [frozenset(c) for c in cpus] or [frozenset()] * plan.workers
     assert [plan.cpus_of(i) for i in range(plan.workers)] == expected
 
 
 def test_a_gpu_plan_is_not_pinned():
-    assert plan_workers(0, GPU, 2, {0, 1}).cpus == ()
+    assert plan_workers(0, GPU, 2, {0, 1}, bfloat16=True).cpus == ()
+    assert plan_workers(0, CPU, 2, {0, 1}).cpus == ()  # float32: one worker, nothing to pin
 
 
 def test_pin_current_thread_pins_only_that_thread():
