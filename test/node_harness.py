@@ -17,6 +17,7 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray
 from rclpy.executors import MultiThreadedExecutor
+from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image, PointCloud2
 from std_msgs.msg import Header
@@ -32,6 +33,12 @@ OUTPUT_CLASSES = {"heatmap": Image, "overlay": Image, "top_k": PointCloud2,
 def ros_environment() -> dict[str, str]:
     """Environment for this run's DDS traffic: private domain, loopback discovery only."""
     return {"ROS_DOMAIN_ID": str(DOMAIN_ID), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+
+
+def overrides(backbone: str, **values: Any) -> list[Parameter]:
+    """Parameters of a node under test: ``backbone`` on the CPU in float32, then ``values``."""
+    values = {"backbone": backbone, "device": "cpu", "dtype": "float32", **values}
+    return [Parameter(name, value=value) for name, value in values.items()]
 
 
 def header(sec: int, nanosec: int = 0, frame_id: str = "camera_optical") -> Header:

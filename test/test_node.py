@@ -3,12 +3,13 @@ encoding, hot-swapping heads, parameters, depth deprojection, QoS events, diagno
 
 from __future__ import annotations
 
+import functools
 import time
 
 import cv2
 import numpy as np
 import pytest
-from node_harness import Collector, header, image_msg, ros_session
+from node_harness import Collector, header, image_msg, overrides, ros_session
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -24,10 +25,7 @@ K = (80.0, 90.0, 30.0, 22.0)  # fx, fy, cx, cy of the depth camera
 H, W = 48, 64
 
 
-def _overrides(backbone: str, **extra) -> list[Parameter]:
-    values = {"backbone": backbone, "device": "cpu", "dtype": "float32", "top_k": 3,
-              "min_separation": 0.0, **extra}
-    return [Parameter(name, value=value) for name, value in values.items()]
+_overrides = functools.partial(overrides, top_k=3, min_separation=0.0)
 
 
 @pytest.fixture(scope="module")

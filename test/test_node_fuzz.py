@@ -3,14 +3,14 @@ and the node still publishes the right heatmap afterwards."""
 
 from __future__ import annotations
 
+import functools
 import time
 
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from node_harness import Collector, header, image_msg, ros_session
-from rclpy.parameter import Parameter
+from node_harness import Collector, header, image_msg, overrides, ros_session
 from sensor_msgs.msg import CompressedImage, Image
 
 from affordance_ros.encodings import COLOUR_ENCODINGS
@@ -25,10 +25,7 @@ assert set(PIXEL_BYTES) == set(COLOUR_ENCODINGS)
 UINT32 = 2**32 - 1
 
 
-def _overrides(backbone: str, **extra) -> list[Parameter]:
-    values = {"backbone": backbone, "device": "cpu", "dtype": "float32",
-              "image_reliability": "reliable", "max_pixels": MAX_PIXELS, **extra}
-    return [Parameter(name, value=value) for name, value in values.items()]
+_overrides = functools.partial(overrides, image_reliability="reliable", max_pixels=MAX_PIXELS)
 
 
 @pytest.fixture(scope="module")
