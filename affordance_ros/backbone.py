@@ -293,12 +293,9 @@ class Backbone:
         AVX512-BF16/AMX, where bench/backbone_speed.py measured it 1.6-3.8x faster) and only if
         every patch token of a fixed probe image keeps ``AUTO_DTYPE_MIN_COSINE`` to float32.
         Deterministic: no timing enters the decision."""
-        if dtype != "auto":
-            if dtype not in DTYPES:
-                raise BackboneError(f"dtype {dtype!r} is not auto, {', '.join(DTYPES)}")
-            return dtype
-        if not native_bfloat16(self.device):
-            return "float32"
+        candidate = candidate_dtype(dtype, self.device)
+        if dtype != "auto" or candidate != "bfloat16":
+            return candidate
         probe = torch.from_numpy(self.preprocess(_probe_image())[0][None])
         with torch.inference_mode():  # eagerly: traces are made once the dtype is settled
             self.model.float()
@@ -308,6 +305,18 @@ class Backbone:
             self.model.float()
         cosine = torch.nn.functional.cosine_similarity(ref[0], low[0], dim=-1).min().item()
         return "bfloat16" if cosine >= AUTO_DTYPE_MIN_COSINE else "float32"
+
+
+def candidate_dtype(dtype: str, device: torch.device) -> str:
+    """What ``dtype`` resolves to before the probe of ``auto``: an explicit dtype as it is,
+    ``auto`` bfloat16 where ``device`` computes it natively, else float32. The node plans
+    its workers from this, before any torch work."""
+    if dtype == "auto":
+        return "bfloat16" if native_bfloat16(device) else "float32"
+    if dtype not in DTYPES:
+        raise BackboneError(f"dtype {dtype!r} is not auto, {', '.join(DTYPES)}")
+    return dtype
+
 
 def _box_preshrink(rgb: np.ndarray, new_h: int, new_w: int) -> np.ndarray:
     """Shrink by the largest integer factor k that divides both sides and stays at or above

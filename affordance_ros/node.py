@@ -14,7 +14,6 @@ is torch's default (set OMP_NUM_THREADS to change it).
 
 from __future__ import annotations
 
-import os
 import queue
 import sys
 import threading
@@ -48,7 +47,7 @@ from rclpy.qos import (
     ReliabilityPolicy,
 )
 
-from .backbone import BackboneError, native_bfloat16, resolve_device
+from .backbone import BackboneError, candidate_dtype, resolve_device
 from .config import NODE_NAME, PARAMETERS, ConfigError, ParamSpec, load_defaults
 from .diagnostics import FrameStats
 from .encodings import EncodingError
@@ -65,7 +64,7 @@ from .frames import (
 from .head import Head, HeadError, load_head
 from .messages import OUTPUT_TYPES, MessageTypes
 from .pipeline import Pipeline, build_pipeline
-from .workers import WorkerPlan, pin_current_thread, plan_workers
+from .workers import WorkerPlan, pin_current_thread, plan_workers, process_cpus
 
 WARN_THROTTLE_S = 5.0
 OUTPUT_DEPTH = 2
@@ -117,14 +116,11 @@ class AffordanceNode(Node):
         self._cores = torch.get_num_threads()
         device = resolve_device(settings["device"])
         # Planned before any torch work (every pool must fit the cores), so from the dtype
-        # asked for: auto becomes bfloat16 where it is native, unless the probe refuses it.
-        bfloat16 = settings["dtype"] == "bfloat16" or (
-            settings["dtype"] == "auto" and native_bfloat16(device))
+        # asked for: auto counts as bfloat16 where it is native, unless the probe refuses it.
+        bfloat16 = candidate_dtype(settings["dtype"], device) == "bfloat16"
         try:
             self.workers: WorkerPlan = plan_workers(
-                int(settings["model_workers"]), device, self._cores,
-                os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else (),
-                bfloat16)
+                int(settings["model_workers"]), device, self._cores, process_cpus(), bfloat16)
         except ValueError as exc:
             raise NodeError(str(exc)) from exc
         # Process-wide (torch has one count, which each new thread takes up when it first

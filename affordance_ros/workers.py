@@ -74,6 +74,12 @@ def plan_workers(requested: int, device: torch.device, cores: int,
         frozenset(allowed[i * threads:(i + 1) * threads]) for i in range(workers)))
 
 
+def process_cpus() -> frozenset[int]:
+    """The CPUs this process may run on (empty where the platform does not say)."""
+    return frozenset(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") \
+        else frozenset()
+
+
 def pin_current_thread(cpus: frozenset[int]) -> str | None:
     """Pin the calling thread (and the OpenMP pool it starts later) to ``cpus``; the reason
     if that cannot be done here, None once done or when there is nothing to pin."""

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import threading
@@ -25,14 +24,14 @@ import numpy as np
 import torch
 from node_latency import test_frame  # bench/ is on sys.path when run as a script
 
-from affordance_ros.backbone import Backbone, native_bfloat16
-from affordance_ros.workers import pin_current_thread, plan_workers
+from affordance_ros.backbone import Backbone, candidate_dtype
+from affordance_ros.workers import pin_current_thread, plan_workers, process_cpus
 
 
 def run_plan(workers: int, seconds: float, dtype: str, pin: bool) -> dict:
     """Forwards of ``workers`` threads, planned (and pinned, if ``pin``) as the node does,
     for ``seconds``: {"rate": per s, "times": [s, ...], "dtype": ..., "plan": ...}."""
-    allowed = os.sched_getaffinity(0) if pin and hasattr(os, "sched_getaffinity") else ()
+    allowed = process_cpus() if pin else ()
     plan = plan_workers(workers, torch.device("cpu"), torch.get_num_threads(), allowed)
     torch.set_num_threads(plan.threads)
     rgb = test_frame(480, 640)  # the frame bench/node_latency.py streams
@@ -85,7 +84,7 @@ def main() -> int:
         return 0
     cores = torch.get_num_threads()
     cpu = torch.device("cpu")
-    bfloat16 = args.dtype == "bfloat16" or (args.dtype == "auto" and native_bfloat16(cpu))
+    bfloat16 = candidate_dtype(args.dtype, cpu) == "bfloat16"
     print(f"{cores} cores (torch threads); the node's auto plan for a "
           f"{'bfloat16' if bfloat16 else 'float32'} forward is the one with "
           f"{plan_workers(0, cpu, cores, bfloat16=bfloat16).workers} worker(s)")

@@ -298,3 +298,18 @@ def test_concurrent_forwards_match_sequential_ones(tiny_backbone, monkeypatch, t
     assert len(tiny_backbone._traces) == 1
     assert (next(iter(tiny_backbone._traces.values())) is not None) == traced
     tiny_backbone._traces.clear()
+
+
+def test_candidate_dtype_is_the_choice_before_the_probe(monkeypatch):
+    import torch
+
+    from affordance_ros import backbone
+
+    cpu = torch.device("cpu")
+    assert backbone.candidate_dtype("float16", cpu) == "float16"
+    for native, expected in ((True, "bfloat16"), (False, "float32")):
+        monkeypatch.setattr(backbone, "native_bfloat16", lambda _device, n=native: n)
+        assert backbone.candidate_dtype("auto", cpu) == expected
+        assert backbone.candidate_dtype("float32", cpu) == "float32"
+    with pytest.raises(backbone.BackboneError, match="dtype 'int8' is not auto"):
+        backbone.candidate_dtype("int8", cpu)

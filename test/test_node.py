@@ -443,9 +443,8 @@ def test_workers_planned_for_bfloat16_warn_when_the_probe_keeps_float32(
         tiny_dinov2_dir, monkeypatch, capfd):
     """dtype=auto plans two CPU workers where bfloat16 is native; if the probe then keeps
     float32 (which scales with threads), the node says how to get the lower latency."""
-    from affordance_ros import backbone, node
+    from affordance_ros import backbone
 
-    monkeypatch.setattr(node, "native_bfloat16", lambda _device: True)
     monkeypatch.setattr(backbone, "native_bfloat16", lambda _device: True)
     monkeypatch.setattr(backbone, "AUTO_DTYPE_MIN_COSINE", 2.0)  # no cosine reaches it
     tiny = str(tiny_dinov2_dir)
