@@ -117,10 +117,14 @@ def rss_mb(pid: int) -> float:
     raise RuntimeError(f"no VmRSS for pid {pid}")
 
 
+def cdr_order(data: bytes | bytearray) -> str:
+    """The struct byte order of a serialized message, from its encapsulation header."""
+    return "<" if data[1] & 1 else ">"
+
+
 def cdr_stamp(data: bytes) -> float:
     """The header stamp of a serialized message with a std_msgs/Header first (XCDR1)."""
-    order = "<" if data[1] & 1 else ">"
-    sec, nanosec = struct.unpack_from(order + "iI", data, STAMP_OFFSET)
+    sec, nanosec = struct.unpack_from(cdr_order(data) + "iI", data, STAMP_OFFSET)
     return sec + nanosec * 1e-9
 
 
@@ -150,8 +154,7 @@ class Probe:
 
     def publish(self) -> None:
         now = time.time()
-        order = "<" if self.frame[1] & 1 else ">"
-        struct.pack_into(order + "iI", self.frame, STAMP_OFFSET, int(now),
+        struct.pack_into(cdr_order(self.frame) + "iI", self.frame, STAMP_OFFSET, int(now),
                          int((now % 1) * 1e9))
         self.publisher.publish(bytes(self.frame))
         self.published += 1
@@ -286,24 +289,25 @@ def main() -> int:
           f"{node_faults / max(received, 1):.0f} page faults per input frame")
     print(f"node RSS: {rss_start:.1f} MB after warm-up, {rss_end:.1f} MB at the end "
           f"({growth:+.1f} MB)")
+    rate_goal_hz = RATE_GOAL * min(published / elapsed, 1 / median)
+    p99_goal_ms = 1000 * (P99_FACTOR * median + P99_SLACK_S)
     goals = [
         ("output rate >= 0.9 / median forward", rate >= RATE_GOAL / median,
          f"{rate:.2f} Hz vs {RATE_GOAL / median:.2f} Hz"),
         ("output rate >= 0.9 / mean forward", rate >= RATE_GOAL / mean,
          f"{rate:.2f} Hz vs {RATE_GOAL / mean:.2f} Hz"),
         ("output rate >= 0.9 x min(input rate, 1 / median forward) (the rate above, "
-         "where the forward is faster than the camera)",
-         rate >= RATE_GOAL * min(published / elapsed, 1 / median),
-         f"{rate:.2f} Hz vs {RATE_GOAL * min(published / elapsed, 1 / median):.2f} Hz"),
-        ("p99 <= 2 x forward + 20 ms", p99 <= 1000 * (P99_FACTOR * median + P99_SLACK_S),
-         f"{p99:.1f} ms vs {1000 * (P99_FACTOR * median + P99_SLACK_S):.1f} ms"),
+         "where the forward is faster than the camera)", rate >= rate_goal_hz,
+         f"{rate:.2f} Hz vs {rate_goal_hz:.2f} Hz"),
+        ("p99 <= 2 x forward + 20 ms", p99 <= p99_goal_ms,
+         f"{p99:.1f} ms vs {p99_goal_ms:.1f} ms"),
         ("RSS growth < 20 MB", growth < RSS_GOAL_MB, f"{growth:+.1f} MB"),
     ]
     for name, ok, detail in goals:
         print(f"goal {name}: {'PASS' if ok else 'FAIL'} ({detail})")
     print(f"for scale: the forward alone, with nothing around it, has a p99 of "
-          f"{1000 * np.percentile(forward, 99):.1f} ms against the "
-          f"{1000 * (P99_FACTOR * median + P99_SLACK_S):.1f} ms the p99 goal allows end to end")
+          f"{1000 * np.percentile(forward, 99):.1f} ms against the {p99_goal_ms:.1f} ms "
+          f"the p99 goal allows end to end")
     return 0
 
 
