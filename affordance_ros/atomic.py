@@ -1,30 +1,89 @@
 """Atomic file writes: a reader, or a crash mid-write, never sees a half-written file.
 
 Everything is written to a temporary file in the target's directory (same filesystem),
-flushed, and renamed over the target with ``os.replace``; on any error the temporary file
-is removed and the old target, if any, is left untouched.
+flushed, fsynced and renamed over the target with ``os.replace``, then the directory is
+fsynced (best effort) so the rename itself survives a power loss; on any error the
+temporary file is removed and the old target, if any, is left untouched.
+
+The file gets the mode a plain ``open(path, "w")`` would leave: an existing target's mode,
+else ``0o666 & ~umask`` (``mkstemp`` alone would make every file 0600, unreadable to a node
+running as another user).
 """
 
 from __future__ import annotations
 
 import os
+import stat
 import tempfile
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import IO
 
+#: Where Linux (4.7+) reports the umask without changing it.
+_PROC_STATUS = "/proc/self/status"
+_umask_lock = threading.Lock()
+
+
+def current_umask() -> int:
+    """The process umask, read from /proc when possible: ``os.umask`` can only be read by
+    setting it, which briefly changes it for every thread."""
+    try:
+        with open(_PROC_STATUS, encoding="ascii") as handle:
+            for line in handle:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    with _umask_lock:
+        mask = os.umask(0o077)
+        os.umask(mask)
+    return mask
+
+
+def _new_file_mode(path: Path) -> int:
+    """The mode ``open(path, "w")`` would give: the existing file's, else 0o666 & ~umask."""
+    try:
+        return stat.S_IMODE(os.stat(path).st_mode) & 0o777
+    except FileNotFoundError:
+        return 0o666 & ~current_umask()
+
+
+def _fsync_dir(directory: Path) -> None:
+    """Persist a rename in ``directory``; best effort (some filesystems refuse it)."""
+    try:
+        fd = os.open(directory, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
 
 @contextmanager
 def atomic_path(path: str | Path, suffix: str = ".tmp") -> Iterator[Path]:
-    """Yield a temporary path to write; it replaces ``path`` when the block succeeds."""
+    """Yield a temporary path to write; fsynced and renamed over ``path`` when the block
+    succeeds. Whatever the block opens on it must be closed by the end of the block."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
-    os.close(fd)
+    try:
+        os.fchmod(fd, _new_file_mode(path))
+    finally:
+        os.close(fd)
     try:
         yield Path(tmp)
+        fd = os.open(tmp, os.O_RDONLY)   # the writer may have replaced the file: reopen
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
         os.replace(tmp, path)
+        _fsync_dir(path.parent)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
@@ -32,11 +91,10 @@ def atomic_path(path: str | Path, suffix: str = ".tmp") -> Iterator[Path]:
 
 @contextmanager
 def atomic_open(path: str | Path, mode: str = "w", **kwargs) -> Iterator[IO]:
-    """Open a temporary file for writing; flushed, fsynced and renamed over ``path``."""
+    """Open a temporary file for writing; closed, then fsynced and renamed over ``path``
+    by :func:`atomic_path`."""
     with atomic_path(path) as tmp, open(tmp, mode, **kwargs) as handle:
         yield handle
-        handle.flush()
-        os.fsync(handle.fileno())
 
 
 def write_bytes(path: str | Path, data: bytes) -> Path:
