@@ -93,6 +93,17 @@ _RGB_ORDERED: frozenset[str] = frozenset({"rgb8", "rgba8", "rgb16", "rgba16"})
 # Keep the pixels as sent: rotating by EXIF orientation would break camera calibration.
 _IMDECODE_FLAGS: int = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+_JPEG_SOI = b"\xff\xd8\xff"  # start of image, then the first marker's FF
+# Signatures named in the error when the data is not the declared codec.
+_SIGNATURES: tuple[tuple[bytes, str], ...] = (
+    (_PNG_MAGIC, "PNG"),
+    (_JPEG_SOI, "JPEG"),
+    (b"RIFF", "RIFF (WebP)"),
+    (b"BM", "BMP"),
+    (b"GIF8", "GIF"),
+    (b"II*\x00", "TIFF"),
+    (b"MM\x00*", "TIFF"),
+)
 # JPEG start-of-frame markers (C0-CF except DHT C4, JPG C8, DAC CC) carry the frame size.
 _JPEG_SOF: frozenset[int] = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
 
@@ -186,23 +197,22 @@ def compressed_to_rgb(msg: object, max_pixels: int | None = None) -> np.ndarray:
     buf = _as_uint8(_attr(msg, "data"), fmt)
     if buf.size == 0:
         raise EncodingError(f"compressed {codec} ({_short(fmt)}) has no data")
+    what = f"compressed {codec} ({_short(fmt)}, {buf.size} bytes)"
+    # Read the size from the declared codec's header before decoding, so a tiny file cannot
+    # allocate a huge frame (imdecode would decode any format, whatever ``format`` says).
+    height, width = _compressed_size(buf, codec, what)
     if max_pixels is not None:
-        # Check the header before decoding so a tiny file cannot allocate a huge frame.
-        size = _compressed_size(buf)
-        if size is not None:
-            _check_pixels(size[0], size[1], max_pixels, f"compressed {codec}")
+        _check_pixels(height, width, max_pixels, f"compressed {codec}")
     try:
         bgr = cv2.imdecode(buf, _IMDECODE_FLAGS)
     except cv2.error as exc:
-        raise EncodingError(
-            f"compressed {codec} ({_short(fmt)}, {buf.size} bytes) could not be decoded: {exc}"
-        ) from exc
+        raise EncodingError(f"{what} could not be decoded: {exc}") from exc
     if bgr is None or bgr.ndim != 3 or bgr.shape[2] != 3 or bgr.size == 0:
+        raise EncodingError(f"{what} could not be decoded")
+    if bgr.shape[:2] != (height, width):  # the size checked above must be what was decoded
         raise EncodingError(
-            f"compressed {codec} ({_short(fmt)}, {buf.size} bytes) could not be decoded"
+            f"{what} decoded to {bgr.shape[1]}x{bgr.shape[0]}, its header says {width}x{height}"
         )
-    if max_pixels is not None:
-        _check_pixels(bgr.shape[0], bgr.shape[1], max_pixels, f"compressed {codec}")
     if bgr.dtype != np.uint8:  # defensive: IMREAD_COLOR already reduces to 8 bit
         bgr = (bgr >> 8).astype(np.uint8) if bgr.dtype == np.uint16 else bgr.astype(np.uint8)
     rgb = bgr if rgb_ordered else cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
@@ -369,13 +379,32 @@ def _compressed_format(fmt: str) -> tuple[str, bool]:
     return codec, bool(after) and after[0] in _RGB_ORDERED
 
 
-def _compressed_size(buf: np.ndarray) -> tuple[int, int] | None:
-    """(height, width) from a PNG or JPEG header, or None if it cannot be read cheaply."""
+def _compressed_size(buf: np.ndarray, codec: str, what: str) -> tuple[int, int]:
+    """(height, width) from the header of the declared codec, without decoding.
+
+    The data must start with that codec's signature: imdecode picks its decoder from the
+    bytes, so a WebP or BMP declared as jpeg/png would otherwise skip this size check.
+    """
     raw = memoryview(np.ascontiguousarray(buf))
-    if raw[:8] == _PNG_MAGIC and len(raw) >= 24 and raw[12:16] == b"IHDR":
-        return int.from_bytes(raw[20:24], "big"), int.from_bytes(raw[16:20], "big")
-    if raw[:2] != b"\xff\xd8":
-        return None
+    if codec == "png":
+        if raw[:8] != _PNG_MAGIC:
+            raise EncodingError(f"{what}: data is {_sniff(raw)}, not PNG (no PNG signature)")
+        if len(raw) < 24 or raw[12:16] != b"IHDR":
+            raise EncodingError(f"{what}: no IHDR chunk to read the image size from")
+        size = int.from_bytes(raw[20:24], "big"), int.from_bytes(raw[16:20], "big")
+    else:
+        if raw[:3] != _JPEG_SOI:
+            raise EncodingError(f"{what}: data is {_sniff(raw)}, not JPEG (no FFD8FF start)")
+        size = _jpeg_size(raw)
+        if size is None:
+            raise EncodingError(f"{what}: no JPEG frame header (SOF) to read the image size from")
+    if size[0] == 0 or size[1] == 0:
+        raise EncodingError(f"{what}: header declares an empty {size[1]}x{size[0]} image")
+    return size
+
+
+def _jpeg_size(raw: memoryview) -> tuple[int, int] | None:
+    """(height, width) from the first JPEG start-of-frame marker, None if there is none."""
     i = 2
     while i + 9 <= len(raw):
         if raw[i] != 0xFF:
@@ -395,6 +424,13 @@ def _compressed_size(buf: np.ndarray) -> tuple[int, int] | None:
         else:
             i += 2 + int.from_bytes(raw[i + 2 : i + 4], "big")
     return None
+
+
+def _sniff(raw: memoryview) -> str:
+    """What the data looks like, for the error message: a format name or its first bytes."""
+    head = bytes(raw[:8])
+    name = next((name for magic, name in _SIGNATURES if head.startswith(magic)), None)
+    return name or f"unknown (starts {head[:4].hex(' ')})"
 
 
 def _check_pixels(height: int, width: int, max_pixels: int, what: str) -> None:

@@ -388,8 +388,12 @@ def test_compressed_numpy_data():
 @pytest.mark.parametrize(
     ("fmt", "data", "message"),
     [
-        ("jpeg", b"garbage, not a jpeg", "could not be decoded"),
-        ("png", b"\x89PNG\r\n\x1a\n" + bytes(40), "could not be decoded"),
+        ("jpeg", b"garbage, not a jpeg", r"data is unknown \(starts 67 61 72 62\), not JPEG"),
+        ("jpeg", b"\xff\xd8\xff\xda\x00\x02" + bytes(40), "no JPEG frame header"),
+        ("png", b"\x89PNG\r\n\x1a\n" + bytes(40), "no IHDR chunk"),
+        ("png", b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR" + bytes(30), "empty 0x0 image"),
+        ("png", b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR" + b"\x00\x00\x00\x01" * 2 + b"junk",
+         "could not be decoded"),
         ("png", b"", "has no data"),
         ("tiff", b"II*\x00", "unsupported compressed format 'tiff'"),
         ("", b"\xff\xd8", "unsupported compressed format ''"),
@@ -417,6 +421,31 @@ def test_compressed_max_pixels_checked_from_header(ext, monkeypatch):
     monkeypatch.setattr(cv2, "imdecode", must_not_decode)
     with pytest.raises(EncodingError, match="20x10 = 200 pixels exceeds max_pixels=199"):
         compressed_to_rgb(msg, max_pixels=199)
+
+
+@pytest.mark.parametrize(
+    ("fmt", "ext", "message"),
+    [
+        ("jpeg", ".webp", r"data is RIFF \(WebP\), not JPEG"),
+        ("rgb8; jpeg compressed bgr8", ".png", "data is PNG, not JPEG"),
+        ("png", ".bmp", "data is BMP, not PNG"),
+        ("png", ".jpg", "data is JPEG, not PNG"),
+    ],
+)
+def test_compressed_data_must_be_the_declared_codec(fmt, ext, message, monkeypatch):
+    """imdecode decodes any format it knows, so a 4000x4000 WebP of a few hundred bytes
+    declared as jpeg would skip the header size check; the codec must match the bytes."""
+    ok, buf = cv2.imencode(ext, np.zeros((4000, 4000, 3), np.uint8))
+    assert ok
+
+    def must_not_decode(*_args):
+        raise AssertionError("imdecode called for data of another format")
+
+    monkeypatch.setattr(cv2, "imdecode", must_not_decode)
+    for max_pixels in (None, 640 * 480):
+        with pytest.raises(EncodingError, match=message) as info:
+            compressed_to_rgb(SimpleNamespace(format=fmt, data=buf.tobytes()), max_pixels)
+        assert "\n" not in str(info.value) and f"{buf.size} bytes" in str(info.value)
 
 
 # --------------------------------------------------------------------------- encoding
