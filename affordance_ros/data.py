@@ -144,9 +144,12 @@ def _rows(path: Path, columns: tuple[str, ...]) -> Iterator[tuple[int, dict[str,
         if missing:
             raise _error(path, 1, f"missing column(s) {', '.join(missing)}")
         for row in reader:
-            if None in row or any(row[c] is None for c in columns):
+            # DictReader files extra fields under None and fills missing ones with None:
+            # either is a row of the wrong length, even where the column is not required.
+            if None in row or None in row.values():
+                got = len(header) + len(row.get(None, ())) - list(row.values()).count(None)
                 raise _error(path, reader.line_num,
-                             f"expected {len(header)} fields, got a different number")
+                             f"expected {len(header)} fields, got {got}")
             yield reader.line_num, {k: v.strip() for k, v in row.items()}
 
 

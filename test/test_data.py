@@ -210,6 +210,21 @@ def test_appender_cuts_a_partial_line_and_checks_header(tmp_path):
         log.append({"image_path": "x"})
 
 
+def test_short_row_is_an_error_naming_the_line(tmp_path):
+    path = tmp_path / "object_split.csv"
+    path.write_text("object_id,split,notes\nmug_01,train,round\nmug_02,eval\n")
+    with pytest.raises(DataError, match=r"object_split.csv:3: expected 3 fields, got 2$"):
+        read_splits(path)
+    path.write_text("object_id,split,notes\nmug_01\n")   # a required value missing too
+    with pytest.raises(DataError, match=r"object_split.csv:2: expected 3 fields, got 1$"):
+        read_splits(path)
+    path.write_text("object_id,split\nmug_01,train,a,b\n")
+    with pytest.raises(DataError, match=r":2: expected 2 fields, got 4$"):
+        read_splits(path)
+    path.write_text("object_id,split,notes\nmug_01,train,\n")   # an empty optional cell
+    assert read_splits(path) == {"mug_01": "train"}
+
+
 def test_atomic_write_leaves_old_file_on_failure(tmp_path):
     path = write(tmp_path / "s.csv", SPLIT_COLUMNS, [{"object_id": "a_1", "split": "train"}])
     before = path.read_text()
