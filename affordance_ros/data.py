@@ -24,6 +24,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import logging
 import math
 import os
 import re
@@ -51,6 +52,8 @@ PREPROCESSING_FILE = "preprocessing.json"
 #: The grid of the default preprocessing (224 px input, patch 14); pass yours otherwise.
 DEFAULT_GRID = (16, 16)
 UNLABELLED = -1
+
+_log = logging.getLogger(__name__)
 
 _IMAGE_NAME = re.compile(r"^(?P<object>[A-Za-z0-9-]+(?:_[A-Za-z0-9-]+)*_[0-9A-Za-z-]+)"
                          r"_view(?P<view>\d+)\.(?:jpg|jpeg|png)$", re.IGNORECASE)
@@ -413,8 +416,10 @@ def _as_row(row: dict | object, columns: tuple[str, ...]) -> list[str]:
 class CsvAppender:
     """Append rows to a CSV, flushing and fsyncing each row so a crash loses none.
 
-    A new or empty file gets the header; an existing file must have the same header. A
-    trailing partial line (a crash in the middle of a write) is cut off before appending.
+    A new or empty file gets the header; an existing file must have the same header. A last
+    line without newline that holds every column (a file saved by an editor) gets its
+    newline; one that does not (a crash in the middle of a write) is cut off, with a
+    warning naming the file, line and dropped bytes.
     """
 
     def __init__(self, path: str | Path, columns: Iterable[str]) -> None:
@@ -429,19 +434,36 @@ class CsvAppender:
         if fresh:
             self._write(list(self.columns))
 
+    def _is_full_row(self, tail: bytes) -> bool:
+        """Whether a last line without newline is a whole row (an editor's save), not a
+        write cut short by a crash."""
+        try:
+            fields = next(csv.reader([tail.decode("utf-8")], strict=True), [])
+        except (UnicodeDecodeError, csv.Error):
+            return False
+        return len(fields) == len(self.columns)
+
     def _check_and_repair(self) -> None:
+        """Check the header, then end the file with a newline: complete a whole last row,
+        cut off a partial one."""
         with open(self.path, "rb+") as handle:
             data = handle.read()
-            if not data.endswith(b"\n"):
-                cut = data.rfind(b"\n") + 1
-                if cut == 0:
-                    raise _error(self.path, 1, "header line is incomplete")
+            cut = data.rfind(b"\n") + 1
+            tail = data[cut:]   # empty when the file ends with a newline
+            partial = bool(tail) and not self._is_full_row(tail)
+            if partial and cut == 0:
+                raise _error(self.path, 1, "header line is incomplete")
+            first = data.split(b"\n", 1)[0].decode("utf-8")
+            header = next(csv.reader([first]), [])
+            if tuple(h.strip() for h in header) != self.columns:
+                raise _error(self.path, 1, f"header {','.join(header)} is not "
+                                           f"{','.join(self.columns)}")
+            if partial:
+                _log.warning("%s:%d: dropped an incomplete last line (%d bytes: %r)",
+                             self.path, data.count(b"\n") + 1, len(tail), tail)
                 handle.truncate(cut)
-                data = data[:cut]
-        header = next(csv.reader([data.split(b"\n", 1)[0].decode("utf-8")]), [])
-        if tuple(h.strip() for h in header) != self.columns:
-            raise _error(self.path, 1, f"header {','.join(header)} is not "
-                                       f"{','.join(self.columns)}")
+            elif tail:
+                handle.write(b"\n")   # read() left the position at the end
 
     def _write(self, values: list[str]) -> None:
         self._writer.writerow(values)

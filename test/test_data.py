@@ -210,6 +210,43 @@ def test_appender_cuts_a_partial_line_and_checks_header(tmp_path):
         log.append({"image_path": "x"})
 
 
+def test_appender_keeps_a_whole_last_row_without_newline(tmp_path, caplog):
+    path = tmp_path / "object_split.csv"
+    path.write_text("object_id,split\nmug_01,train\nmug_02,eval")   # an editor's save
+    with caplog.at_level("WARNING", logger="affordance_ros.data"), \
+            CsvAppender(path, SPLIT_COLUMNS) as log:
+        log.append({"object_id": "knife_03", "split": "train"})
+    assert read_splits(path) == {"mug_01": "train", "mug_02": "eval", "knife_03": "train"}
+    assert caplog.text == ""
+    header_only = tmp_path / "header.csv"
+    header_only.write_text("object_id,split")
+    with CsvAppender(header_only, SPLIT_COLUMNS) as log:
+        log.append({"object_id": "mug_01", "split": "eval"})
+    assert header_only.read_text() == "object_id,split\nmug_01,eval\n"
+
+
+def test_appender_warns_naming_the_dropped_bytes(tmp_path, caplog):
+    path = tmp_path / "object_split.csv"
+    path.write_text('object_id,split\nmug_01,train\nmug_02')
+    with caplog.at_level("WARNING", logger="affordance_ros.data"), \
+            CsvAppender(path, SPLIT_COLUMNS) as log:
+        log.append({"object_id": "knife_03", "split": "train"})
+    assert read_splits(path) == {"mug_01": "train", "knife_03": "train"}
+    assert f"{path}:3: dropped an incomplete last line (6 bytes: b'mug_02')" in caplog.text
+    path.write_text('object_id,split\nmug_01,"tr')   # two fields, but a quote left open
+    with caplog.at_level("WARNING", logger="affordance_ros.data"), \
+            CsvAppender(path, SPLIT_COLUMNS):
+        pass
+    assert path.read_text() == "object_id,split\n" and ":2: dropped" in caplog.text
+    path.write_text("object_i")
+    with pytest.raises(DataError, match=r"object_split.csv:1: header line is incomplete"):
+        CsvAppender(path, SPLIT_COLUMNS)
+    path.write_text("image_path,label")   # a whole line, but the wrong header: untouched
+    with pytest.raises(DataError, match=r":1: header image_path,label is not"):
+        CsvAppender(path, SPLIT_COLUMNS)
+    assert path.read_text() == "image_path,label"
+
+
 def test_short_row_is_an_error_naming_the_line(tmp_path):
     path = tmp_path / "object_split.csv"
     path.write_text("object_id,split,notes\nmug_01,train,round\nmug_02,eval\n")
