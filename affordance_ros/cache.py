@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import json
 import sys
+import zipfile
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -106,8 +107,9 @@ class FeatureCache:
                 tokens = stored["tokens"].astype(np.float32)
                 objectness = stored["objectness"]
                 norms = stored["norms"]
-        except (OSError, KeyError, ValueError):
-            return None   # unreadable entry: recompute and overwrite
+        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
+            # Unreadable entry (a truncated zip, an empty file, ...): recompute, overwrite.
+            return None
         geo = plan_geometry(h, w, self.settings.mode, self.settings.input_size, patch)
         if tokens.shape[:2] != geo.grid:
             return None

@@ -84,6 +84,24 @@ def test_corrupt_entry_is_recomputed(tmp_path, rng, tiny_backbone):
     assert counting.images == 2
 
 
+@pytest.mark.parametrize("keep", [0.5, 0.0])
+def test_truncated_entry_is_recomputed(tmp_path, rng, tiny_backbone, keep):
+    """A real entry cut short (half of it: a zip without its directory; nothing: empty)."""
+    files = images(tmp_path, rng, 1)
+    counting = Counting(tiny_backbone)
+    cache = FeatureCache(tmp_path / "c", backbone=counting)
+    first = cache.features(files, progress=False)[0]
+    entry = next((tmp_path / "c").rglob("*.npz"))
+    whole = entry.read_bytes()
+    entry.write_bytes(whole[:int(len(whole) * keep)])
+    again = cache.features(files, progress=False)[0]
+    assert counting.images == 2
+    np.testing.assert_allclose(again.tokens, first.tokens, atol=1e-5)
+    assert entry.stat().st_size == len(whole)   # rewritten whole
+    assert cache.features(files, progress=False)[0].geometry == first.geometry
+    assert counting.images == 2
+
+
 def test_data_features_for_named_images_and_grid_check(tmp_path, rng, tiny_backbone):
     files = images(tmp_path, rng)
     data = DataDir(tmp_path)
