@@ -52,8 +52,9 @@ PARAMETERS: dict[str, ParamSpec] = {
                                 1000.0),
     "publish_overlay": ParamSpec("Publish ~/overlay (only computed while subscribed)"),
     "overlay_alpha": ParamSpec("Heatmap weight in the overlay", 0.0, 1.0),
-    "image_reliability": ParamSpec("QoS reliability of the image subscriptions",
-                                   choices=("best_effort", "reliable"), read_only=True),
+    "image_reliability": ParamSpec(
+        "QoS reliability of the image, depth and camera_info subscriptions",
+        choices=("best_effort", "reliable"), read_only=True),
     "use_compressed": ParamSpec("Subscribe to image/compressed (jpeg/png) instead of image",
                                 read_only=True),
     "use_depth": ParamSpec("Subscribe to depth and camera_info, deproject top-K to 3D",

@@ -30,15 +30,12 @@ class Snapshot:
     dropped: int
     lost: int
     rejected: int
+    without_depth: int  # depth configured, but no depth frame within the slop or no K yet
     latency_p50_ms: float
     latency_p99_ms: float
     last_rejection: str
     stage_p50_ms: dict[str, float] = field(default_factory=dict)  # every one of STAGES
     stage_p99_ms: dict[str, float] = field(default_factory=dict)  # where the tail comes from
-
-    @property
-    def backbone_p50_ms(self) -> float:
-        return self.stage_p50_ms.get("backbone", float("nan"))
 
     def as_pairs(self) -> list[tuple[str, str]]:
         """(key, value) strings, the form of diagnostic_msgs/KeyValue."""
@@ -50,6 +47,7 @@ class Snapshot:
             ("dropped frames", str(self.dropped)),
             ("frames lost in transport", str(self.lost)),
             ("rejected messages", str(self.rejected)),
+            ("frames without depth", str(self.without_depth)),
             ("latency p50 (ms)", f"{self.latency_p50_ms:.1f}"),
             ("latency p99 (ms)", f"{self.latency_p99_ms:.1f}"),
             *((f"{stage} {name} (ms)", f"{ms:.1f}") for stage in self.stage_p50_ms
@@ -72,6 +70,7 @@ class FrameStats:
         self.dropped = 0
         self.lost = 0
         self.rejected = 0
+        self.without_depth = 0
         self.last_rejection = ""
         self._latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self._stages = {stage: deque(maxlen=LATENCY_WINDOW) for stage in STAGES}
@@ -97,6 +96,12 @@ class FrameStats:
             self.rejected += 1
             self.last_rejection = reason
 
+    def on_without_depth(self) -> None:
+        """A frame published with NaN points: no depth frame within the slop, or no
+        camera_info yet."""
+        with self._lock:
+            self.without_depth += 1
+
     def on_published(self, latency_s: float, stages_s: dict[str, float]) -> None:
         """A frame out, with its seconds per stage (any of :data:`STAGES`)."""
         with self._lock:
@@ -118,9 +123,12 @@ class FrameStats:
                         else (float("nan"), float("nan")))
             stages = {stage: np.percentile(np.array(times) * 1000.0, [50, 99]) if times
                       else (float("nan"), float("nan")) for stage, times in self._stages.items()}
-            return Snapshot((self.received - received) / elapsed,
-                            (self.published - published) / elapsed, self.received,
-                            self.published, self.dropped, self.lost, self.rejected, float(p50),
-                            float(p99), self.last_rejection,
-                            {stage: float(p[0]) for stage, p in stages.items()},
-                            {stage: float(p[1]) for stage, p in stages.items()})
+            return Snapshot(
+                input_hz=(self.received - received) / elapsed,
+                output_hz=(self.published - published) / elapsed, received=self.received,
+                published=self.published, dropped=self.dropped, lost=self.lost,
+                rejected=self.rejected, without_depth=self.without_depth,
+                latency_p50_ms=float(p50), latency_p99_ms=float(p99),
+                last_rejection=self.last_rejection,
+                stage_p50_ms={stage: float(p[0]) for stage, p in stages.items()},
+                stage_p99_ms={stage: float(p[1]) for stage, p in stages.items()})

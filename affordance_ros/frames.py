@@ -4,16 +4,17 @@ messages: the frame path shared by the live node and the bag replay.
 Works on duck-typed messages (rclpy or rosbags), so a replayed frame takes exactly the
 code path of a live one. The path has three stages, :func:`decode_frame`,
 :func:`run_model` (the backbone and the scorer: all the torch work) and :func:`finish_frame`
-(numpy and OpenCV only), composed by :func:`process_message`. The node runs the model stage
-on its model workers and output building on another thread, so that torch runs only on
-threads whose OpenMP pools together fit the cores (:mod:`affordance_ros.workers`).
+(numpy and OpenCV only); :func:`process_message` runs the three in a row. The node runs
+the model stage on its model workers and output building on another thread, so that torch
+runs only on threads whose OpenMP pools together fit the cores
+(:mod:`affordance_ros.workers`).
 """
 
 from __future__ import annotations
 
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -111,18 +112,48 @@ def process_message(pipeline: Pipeline, image_msg: Any, types: MessageTypes, *,
 
 
 class DepthBuffer:
-    """The last few depth messages, to pair a colour frame with the nearest one by stamp."""
+    """Depth messages, to pair a colour frame with the nearest one by stamp.
 
-    def __init__(self, size: int = 8) -> None:
-        self._items: deque[tuple[float, Any]] = deque(maxlen=size)
-        self._lock = threading.Lock()  # filled by a subscription, read by the worker
+    Keeps the newest ``size`` and, beyond them (up to ``limit``), any older one that a colour
+    frame announced with :meth:`expect` may still pair with, so a slow forward does not lose
+    its partner to newer depth frames. Without announcements it is a plain ring."""
+
+    def __init__(self, size: int = 8, limit: int = 64) -> None:
+        self._items: deque[tuple[float, Any]] = deque()
+        self._size, self._limit = size, max(size, limit)
+        self._expected: Counter[float] = Counter()  # stamps of colour frames in flight
+        self._lock = threading.Lock()  # filled by a subscription, read by the workers
 
     def add(self, msg: Any) -> None:
         with self._lock:
             self._items.append((stamp_seconds(msg.header), msg))
+            self._prune()
+
+    def expect(self, stamp: float) -> None:
+        """A colour frame stamped ``stamp`` will ask for its partner: keep what it may pair
+        with until :meth:`release`."""
+        with self._lock:
+            self._expected[stamp] += 1
+
+    def release(self, stamp: float) -> None:
+        """The colour frame stamped ``stamp`` is paired, dropped or rejected."""
+        with self._lock:
+            self._expected[stamp] -= 1
+            if self._expected[stamp] <= 0:
+                del self._expected[stamp]
+            self._prune()
 
     def nearest(self, stamp: float, slop: float) -> Any | None:
         """The depth message closest to ``stamp`` if within ``slop`` seconds, else None."""
         with self._lock:
             best = min(self._items, key=lambda item: abs(item[0] - stamp), default=None)
         return best[1] if best is not None and abs(best[0] - stamp) <= slop else None
+
+    def _prune(self) -> None:
+        """Drop the oldest message while more than ``size`` are kept and the next one is at
+        least as near to every expected stamp."""
+        while len(self._items) > self._size and (
+                len(self._items) > self._limit or all(
+                    abs(self._items[1][0] - s) <= abs(self._items[0][0] - s)
+                    for s in self._expected)):
+            self._items.popleft()

@@ -21,6 +21,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future
+from concurrent.futures import TimeoutError as FutureTimeout
 from typing import Any
 
 import geometry_msgs.msg
@@ -67,6 +68,9 @@ from .pipeline import Pipeline, build_pipeline
 from .workers import WorkerPlan, pin_current_thread, plan_workers, process_cpus
 
 WARN_THROTTLE_S = 5.0
+#: torch's thread count when this module loaded (OMP_NUM_THREADS, else the cores): what a
+#: node shares out among its workers, even after another node in the process changed it.
+TORCH_THREADS = torch.get_num_threads()
 OUTPUT_DEPTH = 2
 DEPTH_RING = 8
 _RELIABILITY = {"best_effort": ReliabilityPolicy.BEST_EFFORT,
@@ -113,16 +117,21 @@ class AffordanceNode(Node):
                                 f"{', '.join(spec.choices)}")
         if not settings["head"]:
             self._warn_baseline()
-        self._cores = torch.get_num_threads()
+        self._threads_before = torch.get_num_threads()
         device = resolve_device(settings["device"])
         # Planned before any torch work (every pool must fit the cores), so from the dtype
         # asked for: auto counts as bfloat16 where it is native, unless the probe refuses it.
         bfloat16 = candidate_dtype(settings["dtype"], device) == "bfloat16"
         try:
             self.workers: WorkerPlan = plan_workers(
-                int(settings["model_workers"]), device, self._cores, process_cpus(), bfloat16)
+                int(settings["model_workers"]), device, TORCH_THREADS, process_cpus(),
+                bfloat16)
         except ValueError as exc:
             raise NodeError(str(exc)) from exc
+        if self.workers.oversubscribes(device, TORCH_THREADS):
+            self.get_logger().warning(
+                f"{self.workers.describe()} on {TORCH_THREADS} cores: more torch threads "
+                "than cores slow every forward down (model_workers:=0 plans for the cores)")
         # Process-wide (torch has one count, which each new thread takes up when it first
         # runs torch): the model workers start with it; restored when the node stops.
         torch.set_num_threads(self.workers.threads)
@@ -132,20 +141,29 @@ class AffordanceNode(Node):
         self._jobs: deque[tuple[Callable[[], Any], Future]] = deque()
         self._handoff: queue.Queue = queue.Queue(maxsize=self.workers.workers)
         self._newest_published = float("-inf")  # arrival time of the last frame published
-        model_threads = [threading.Thread(target=self._model_loop, args=(i,),
-                                          name=f"affordance-model-{i}", daemon=True)
-                         for i in range(self.workers.workers)]
+        self._model_threads = [threading.Thread(target=self._model_loop, args=(i,),
+                                                name=f"affordance-model-{i}", daemon=True)
+                               for i in range(self.workers.workers)]
         output_thread = threading.Thread(target=self._output_loop, name="affordance-output",
                                          daemon=True)
-        self._threads = [*model_threads, output_thread]
-        for thread in model_threads:  # one of them builds the pipeline: torch stays on them
+        self._threads = [*self._model_threads, output_thread]
+        for thread in self._model_threads:  # one builds the pipeline: torch stays on them
             thread.start()
         try:
-            self.pipeline: Pipeline = self._on_model_thread(
-                build_pipeline, settings, self.get_logger().warning)
-        except BaseException:
+            self._set_up(settings, bfloat16)
+        except BaseException:  # no worker may outlive a node that failed to start
             self._stop_threads()
             raise
+        output_thread.start()
+        self.get_logger().info(f"backbone {self.pipeline.backbone.describe()}, "
+                               f"{self.workers.describe()}; scorer "
+                               f"{self.pipeline.scorer_name()}; listening on "
+                               f"{self._image_sub.topic_name}")
+
+    def _set_up(self, settings: dict[str, Any], bfloat16: bool) -> None:
+        """The pipeline (built on a model worker), the state and the ROS entities."""
+        self.pipeline: Pipeline = self._on_model_thread(
+            build_pipeline, settings, self.get_logger().warning)
         if bfloat16 and self.pipeline.backbone.dtype_name != "bfloat16" and \
                 self.workers.workers > 1:
             self.get_logger().warning(
@@ -167,11 +185,6 @@ class AffordanceNode(Node):
         self._make_subscriptions(_RELIABILITY[settings["image_reliability"]])
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.create_timer(float(settings["diagnostics_period"]), self._publish_diagnostics)
-        output_thread.start()
-        self.get_logger().info(f"backbone {self.pipeline.backbone.describe()}, "
-                               f"{self.workers.describe()}; scorer "
-                               f"{self.pipeline.scorer_name()}; listening on "
-                               f"{self._image_sub.topic_name}")
 
     # -- wiring ------------------------------------------------------------------------------
     def _make_publishers(self) -> None:
@@ -229,11 +242,19 @@ class AffordanceNode(Node):
     # -- callbacks (executor thread: keep them trivial) -------------------------------------
     def _on_image(self, msg: Any) -> None:
         self.stats.on_received()
+        if self._use_depth:
+            self._depth.expect(stamp_seconds(msg.header))
         with self._cond:
-            if self._pending is not None:
-                self.stats.on_dropped()
-            self._pending = (msg, time.monotonic())
+            replaced, self._pending = self._pending, (msg, time.monotonic())
             self._cond.notify()
+        if replaced is not None:
+            self.stats.on_dropped()
+            self._forget(replaced[0].header)
+
+    def _forget(self, header: Any) -> None:
+        """A colour frame leaves without being paired: its depth partner need not be kept."""
+        if self._use_depth:
+            self._depth.release(stamp_seconds(header))
 
     def _on_lost(self, event: Any) -> None:
         self.stats.on_lost(event.total_count_change)
@@ -268,7 +289,13 @@ class AffordanceNode(Node):
                 raise NodeError("the node is shutting down")
             self._jobs.append((lambda: fn(*args), future))
             self._cond.notify()
-        return future.result()
+        while True:
+            try:
+                return future.result(timeout=0.5)
+            except FutureTimeout:  # a job waits for a frame at most, unless no worker runs
+                if not any(thread.is_alive() for thread in self._model_threads):
+                    raise NodeError("no model worker is running (see the errors above)"
+                                    ) from None
 
     def _next_work(self, wait: bool = True
                    ) -> tuple[Callable[[], Any], Future] | tuple[Any, float] | None:
@@ -295,11 +322,17 @@ class AffordanceNode(Node):
         not missed."""
         if not self._use_depth:
             return
+        stamp = stamp_seconds(frame.header)
+        try:
+            depth_msg = self._depth.nearest(stamp, self._depth_slop)
+        finally:
+            self._depth.release(stamp)
         frame.intrinsics = self._intrinsics
-        depth_msg = self._depth.nearest(stamp_seconds(frame.header), self._depth_slop)
         attach_depth(frame, depth_msg, self._max_pixels)
         if frame.depth_error:
             self._reject(f"depth: {frame.depth_error}")
+        elif depth_msg is None or frame.intrinsics is None:
+            self.stats.on_without_depth()
 
     def _model_loop(self, worker: int) -> None:
         """One model worker, on its CPUs. Jobs, then frames: decode, backbone and head,
@@ -322,6 +355,7 @@ class AffordanceNode(Node):
                 try:
                     done = (frame, *run_model(self.pipeline, frame), item[1])
                 except Exception as exc:  # never let one frame stop the node
+                    self._forget(frame.header)
                     self._frame_failed(exc)
         with self._cond:
             for _, future in self._jobs:
@@ -340,8 +374,12 @@ class AffordanceNode(Node):
         start = time.monotonic()
         try:
             frame = self._decode(msg)
-        except EncodingError as exc:
-            self._reject(str(exc))
+        except Exception as exc:  # a worker must outlive any message
+            self._forget(msg.header)
+            if isinstance(exc, EncodingError):
+                self._reject(str(exc))
+            else:
+                self._frame_failed(exc)
             return None
         frame.timings["queue"] = start - received
         return frame
@@ -365,6 +403,7 @@ class AffordanceNode(Node):
                 continue
             if received < self._newest_published:  # a newer frame's worker finished first
                 self.stats.on_dropped()
+                self._forget(frame.header)
                 continue
             self._newest_published = received
             output_start = time.monotonic()
@@ -479,7 +518,7 @@ class AffordanceNode(Node):
         for thread in self._threads:
             if thread.is_alive():
                 thread.join()
-        torch.set_num_threads(self._cores)
+        torch.set_num_threads(self._threads_before)
 
     def destroy_node(self) -> None:
         """Stop and join the worker threads before the node's handles go away."""

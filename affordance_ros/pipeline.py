@@ -1,13 +1,15 @@
-"""``process_frame``: the one function every door (node, bag replay, CLI) calls.
+"""The frame path every door shares: :meth:`Pipeline.run_model` (backbone and scorer, all
+the torch work), then :meth:`Pipeline.finish` (heatmap, picks, points, overlay).
 
 Doors only translate messages or files into an RGB frame (plus optional depth and
 intrinsics) and the :class:`FrameResult` back out; everything in between happens here, so
-live and replayed frames take exactly one code path.
+live and replayed frames take exactly one code path. The node and the bag replay run the
+two stages through :mod:`.frames` (the node on different threads); a single image takes
+:meth:`Pipeline.process_frame`, the two in one call.
 """
 
 from __future__ import annotations
 
-import threading
 import time
 from dataclasses import dataclass, field
 
@@ -38,7 +40,8 @@ def score_features(features: Features, head: Head | None) -> np.ndarray:
 
 
 class Pipeline:
-    """A backbone, a scorer and the output settings; thread-safe head swaps."""
+    """A backbone, a scorer and the output settings. A head swap is one attribute
+    assignment, so a frame in flight scores with the old head or the new one, never a mix."""
 
     def __init__(self, backbone: Backbone, head: Head | None = None, top_k: int = 5,
                  min_separation: float = 0.0, overlay_alpha: float = 0.5) -> None:
@@ -46,7 +49,6 @@ class Pipeline:
         self.top_k = top_k
         self.min_separation = min_separation
         self.overlay_alpha = overlay_alpha
-        self._lock = threading.Lock()
         self._head: Head | None = None
         self.set_head(head)
 
@@ -58,8 +60,7 @@ class Pipeline:
         """Swap the scorer after checking it fits the backbone (raises HeadError if not)."""
         if head is not None:
             head.check_compatible(self.backbone.spec, self.backbone.feature_dim)
-        with self._lock:
-            self._head = head
+        self._head = head
 
     def scorer_name(self) -> str:
         head = self._head
@@ -85,9 +86,7 @@ class Pipeline:
 
     def score(self, features: Features) -> np.ndarray:
         """Patch scores of the scorer in use."""
-        with self._lock:
-            head = self._head
-        return score_features(features, head)
+        return score_features(features, self._head)
 
     def finish(self, rgb: np.ndarray, features: Features, scores: np.ndarray,
                depth_m: np.ndarray | None = None, intrinsics: Intrinsics | None = None,

@@ -13,9 +13,11 @@ float32 scales with threads far better: one worker did 15.7-16.5 forwards/s at 5
 more p50 latency (p99 221-232 against 149-155 ms), so a float32 forward keeps one worker
 on all the cores. On CUDA the GPU does the work: one worker.
 
-Every worker thread that runs torch gets its own OpenMP pool, so workers x threads is kept
-at the core count: more pools than cores throttle each other's spin-waits into futex sleeps
-(a second, idle pool doubled the forward time here). Where the workers' threads cover
+Every worker thread that runs torch gets its own OpenMP pool, so the cores are shared out
+among the workers (workers x threads = the cores where they divide evenly): more pools than
+cores throttle each other's spin-waits into futex sleeps (a second, idle pool doubled the
+forward time here). Asking for more workers than cores still gives each one thread, and
+the node warns that they oversubscribe the CPU. Where the workers' threads cover
 exactly the CPUs the process may use, each worker is pinned to its own slice of them, so
 the scheduler never stacks both forwards on one core while the camera and output threads
 take the other: in 4 interleaved pairs of 30 s ``bench/node_latency.py`` runs here, pinned
@@ -46,6 +48,10 @@ class WorkerPlan:
 
     def cpus_of(self, worker: int) -> frozenset[int]:
         return self.cpus[worker] if self.cpus else frozenset()
+
+    def oversubscribes(self, device: torch.device, cores: int) -> bool:
+        """More torch threads on a CPU than ``cores``: the pools will throttle each other."""
+        return device.type == "cpu" and self.workers * self.threads > max(1, cores)
 
     def describe(self) -> str:
         sets = " | ".join(",".join(map(str, sorted(cpus))) for cpus in self.cpus)

@@ -163,3 +163,33 @@ def test_depth_buffer_nearest_within_slop():
     assert buffer.nearest(1.0, 0.2) is None  # (1, 0) fell out of the ring
     assert stamp_seconds(buffer.nearest(3.04, 0.05).header) == 3.0
     assert buffer.nearest(3.1, 0.05) is None
+
+
+def _depth_at(seconds: float):
+    header = _rclpy_header()
+    header.stamp.sec, header.stamp.nanosec = int(seconds), round(seconds % 1 * 1e9)
+    return type("M", (), {"header": header})()
+
+
+def test_depth_buffer_keeps_the_partner_of_a_frame_in_flight():
+    # A colour frame at 1.0 s is announced, then 20 newer depth frames arrive during its
+    # slow forward: its partner must survive them, and go once the frame is released.
+    buffer = DepthBuffer(size=3, limit=64)
+    buffer.add(_depth_at(0.9))
+    buffer.add(_depth_at(1.01))
+    buffer.expect(1.0)
+    for i in range(20):
+        buffer.add(_depth_at(1.1 + 0.033 * i))
+    assert stamp_seconds(buffer.nearest(1.0, 0.05).header) == pytest.approx(1.01)
+    assert buffer.nearest(0.9, 0.01) is None  # 1.01 is nearer to every frame in flight
+    buffer.release(1.0)
+    assert buffer.nearest(1.0, 0.05) is None
+    assert len(buffer._items) == 3
+
+
+def test_depth_buffer_limit_bounds_a_frame_never_released():
+    buffer = DepthBuffer(size=2, limit=5)
+    buffer.expect(0.0)
+    for i in range(50):
+        buffer.add(_depth_at(0.01 * i))
+    assert len(buffer._items) == 5

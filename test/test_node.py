@@ -4,6 +4,7 @@ encoding, hot-swapping heads, parameters, depth deprojection, QoS events, diagno
 from __future__ import annotations
 
 import functools
+import threading
 import time
 
 import cv2
@@ -17,7 +18,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
 from affordance_ros.encodings import COLOUR_ENCODINGS, scalar_to_fields
 from affordance_ros.head import Head, HeadInfo, ScoringHead, save_head
-from affordance_ros.node import AffordanceNode
+from affordance_ros.node import TORCH_THREADS, AffordanceNode, NodeError
 from affordance_ros.pipeline import Pipeline
 
 ALL = ("heatmap", "overlay", "top_k", "top_k_poses")
@@ -288,12 +289,19 @@ def test_depth_published_just_after_its_colour_frame_is_used(live, frame):
 def test_depth_out_of_slop_wrong_size_or_invalid_gives_nan(live, frame):
     ones = np.ones((H, W), np.float32)
     assert _finite(_send_with_depth(live, frame, _depth_message(ones), ready=_finite))
+    stats = live.depthcam.stats
     for depth_msg, offset in ((_depth_message(ones), 1.0),
                               (_depth_message(np.ones((H // 2, W), np.float32)), 0.0),
                               (_depth_message(np.zeros((H, W), np.uint16)), 0.0)):
+        without, rejected = stats.without_depth, stats.rejected
         got = _send_with_depth(live, frame, depth_msg, depth_offset_s=offset)
         assert np.isnan(_cloud(got["top_k"])[:, :3]).all()
         assert all(np.isnan(p.position.z) for p in got["top_k_poses"].poses)
+        # out of slop: counted as without depth; wrong size: rejected; zeros: neither
+        assert (stats.without_depth - without, stats.rejected - rejected) == \
+            {1.0: (1, 0)}.get(offset, (0, int(depth_msg.height != H)))
+    # every colour frame let go of its depth partner: nothing is kept for it
+    assert not live.depthcam._depth._expected
 
 
 def test_jpeg_input_is_accepted(live, frame):
@@ -457,7 +465,77 @@ def test_workers_planned_for_bfloat16_warn_when_the_probe_keeps_float32(
         planned = session.nodes[0]
         assert planned.pipeline.backbone.dtype_name == "float32"
         several = planned.workers.workers > 1
-    assert several == (min(2, planned._cores) == 2)
+    assert several == (min(2, TORCH_THREADS) == 2)
     err = capfd.readouterr().err
     assert ("not the bfloat16 the 2 model workers" in err) == several, err
     assert ("model_workers:=1" in err) == several
+
+
+def test_a_node_that_fails_to_start_leaves_no_worker_running(tiny_dinov2_dir, monkeypatch):
+    import rclpy
+    import torch
+
+    def broken(_self) -> None:
+        raise RuntimeError("no publishers today")
+
+    monkeypatch.setattr(AffordanceNode, "_make_publishers", broken)
+    threads, before = torch.get_num_threads(), set(threading.enumerate())
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=0)
+    try:
+        with pytest.raises(RuntimeError, match="no publishers today"):
+            AffordanceNode(context=context, namespace="/broken",
+                           parameter_overrides=_overrides(str(tiny_dinov2_dir),
+                                                          model_workers=2))
+    finally:
+        rclpy.try_shutdown(context=context)
+    assert not [t for t in set(threading.enumerate()) - before
+                if t.name.startswith("affordance-model")]
+    assert torch.get_num_threads() == threads
+
+
+def test_a_worker_outlives_any_decode_error_and_a_job_never_hangs(frame, tiny_dinov2_dir):
+    tiny = str(tiny_dinov2_dir)
+
+    def make(context):
+        return [AffordanceNode(context=context, namespace="/sturdy",
+                               parameter_overrides=_overrides(tiny))]
+
+    with ros_session(make) as session:
+        node = session.nodes[0]
+        out = Collector(session.client, "/sturdy/affordance", outputs=("heatmap",))
+        publisher = session.client.create_publisher(Image, "/sturdy/image", 10)
+        decode, failures = node._decode, []
+
+        def flaky(msg):
+            if not failures:
+                failures.append(msg)
+                raise MemoryError("no room for this frame")
+            return decode(msg)
+
+        node._decode = flaky
+        bad = image_msg(frame, "rgb8", header(1))
+        deadline = time.monotonic() + 10
+        while not failures and time.monotonic() < deadline:
+            publisher.publish(bad)
+            time.sleep(0.1)
+        assert failures
+        msg = image_msg(frame, "rgb8", header(2))
+        out.wait((2, 0), ("heatmap",), lambda: publisher.publish(msg))
+        assert "no room for this frame" in node.stats.last_rejection
+        assert all(thread.is_alive() for thread in node._model_threads)
+        # With every worker gone, a job (a head swap, say) fails instead of waiting forever.
+        node._stop_threads()
+        node._stop.clear()
+        answer: list = []
+
+        def job() -> None:
+            try:
+                node._on_model_thread(lambda: 1)
+            except NodeError as exc:
+                answer.append(str(exc))
+
+        waiter = threading.Thread(target=job, daemon=True)
+        waiter.start()
+        waiter.join(5)
+        assert answer == ["no model worker is running (see the errors above)"]

@@ -82,3 +82,11 @@ def test_describe():
     assert WorkerPlan(2, 1, (frozenset({0}), frozenset({1}))).describe() == \
         "2 model workers x 1 torch thread, pinned to CPUs 0 | 1"
     assert WorkerPlan(1, 4).describe() == "1 model worker x 4 torch threads"
+
+
+def test_more_workers_than_cores_oversubscribe_a_cpu_only():
+    cpu, gpu = torch.device("cpu"), torch.device("cuda")
+    assert plan_workers(3, cpu, 2).oversubscribes(cpu, 2)
+    assert not plan_workers(2, cpu, 2).oversubscribes(cpu, 2)
+    assert not plan_workers(0, cpu, 4, bfloat16=True).oversubscribes(cpu, 4)
+    assert not plan_workers(3, gpu, 2).oversubscribes(gpu, 2)
