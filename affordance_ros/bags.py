@@ -424,10 +424,21 @@ def _fmt(value: float | None) -> str:
     return "n/a" if value is None else f"{value:.3f}"
 
 
+def label_mask(mask_msg: Any, shape: tuple[int, int], max_pixels: int | None = None
+               ) -> np.ndarray:
+    """HxW bool graspable mask (>= 128) from a mono8 mask message; EncodingError unless it
+    decodes to the colour frame's ``shape``, so scoring and the panel can index with it."""
+    mask = image_to_rgb(mask_msg, max_pixels)[..., 0] >= 128
+    if mask.shape != shape:
+        raise EncodingError(f"label mask is {mask.shape[1]}x{mask.shape[0]}, colour is "
+                            f"{shape[1]}x{shape[0]}")
+    return mask
+
+
 def patch_labels(mask_msg: Any, result: FrameResult) -> np.ndarray:
     """(rows, cols) 1/0 patch labels from a mono8 mask message (255 = graspable)."""
-    mask = image_to_rgb(mask_msg)[..., 0] >= 128
-    return result.features.geometry.graspable_patches(mask)
+    geo = result.features.geometry
+    return geo.graspable_patches(label_mask(mask_msg, (geo.height, geo.width)))
 
 
 def replay(in_bag: str | Path, out_bag: str | Path, pipeline: Pipeline, *,
@@ -472,7 +483,7 @@ def replay(in_bag: str | Path, out_bag: str | Path, pipeline: Pipeline, *,
                 frame = decode_frame(msg, compressed=topics.compressed, depth_msg=depth_msg,
                                      intrinsics=intrinsics, max_pixels=max_pixels)
             except EncodingError as exc:
-                result.rejected.append(f"stamp {stamp:.3f}: {exc}")
+                result.rejected.append(f"{topics.image} stamp {stamp:.3f}: {exc}")
                 bar.update(1)
                 return
             frame_result, outputs = finish_frame(pipeline, frame, *run_model(pipeline, frame),
@@ -484,17 +495,24 @@ def replay(in_bag: str | Path, out_bag: str | Path, pipeline: Pipeline, *,
                                  (frame_result.picks[0].u, frame_result.picks[0].v)
                                  if frame_result.picks else None,
                                  depth_msg is not None and intrinsics is not None)
+            where = f"stamp {stamp:.3f} (frame {record.index})"
             label_msg = (buffers[topics.labels].nearest(stamp, depth_slop)
                          if topics.labels else None)
+            mask = None
             if label_msg is not None:
-                labels = patch_labels(label_msg, frame_result)
+                try:  # a bad mask loses this frame's metrics, not the replay
+                    mask = label_mask(label_msg, frame.rgb.shape[:2], max_pixels)
+                except EncodingError as exc:
+                    result.rejected.append(f"{topics.labels} {where}: {exc}")
+            if mask is not None:
+                labels = frame_result.features.geometry.graspable_patches(mask)
                 record.metrics["baseline"] = metrics.patch_metrics(
                     score_features(frame_result.features, None), labels)
                 if pipeline.head is not None:
                     record.metrics["head"] = metrics.patch_metrics(frame_result.scores, labels)
             if png_dir is not None:
                 _write_panel(Path(png_dir), record.index, pipeline, frame.rgb, frame_result,
-                             label_msg)
+                             mask)
             result.frames.append(record)
             bar.update(1)
             if on_frame is not None:
@@ -540,8 +558,9 @@ def replay(in_bag: str | Path, out_bag: str | Path, pipeline: Pipeline, *,
 
 
 def _write_panel(directory: Path, index: int, pipeline: Pipeline, frame: np.ndarray,
-                 result: FrameResult, label_msg: Any) -> None:
-    """RGB | norm baseline | head (| ground truth) with the picks, one PNG per frame."""
+                 result: FrameResult, mask: np.ndarray | None) -> None:
+    """RGB | norm baseline | head (| ground truth ``mask``, frame-sized) with the picks, one
+    PNG per frame."""
     from .images import panel, write_png
 
     geo = result.features.geometry
@@ -553,8 +572,7 @@ def _write_panel(directory: Path, index: int, pipeline: Pipeline, frame: np.ndar
     if pipeline.head is not None:
         tiles.append(result.overlay)
         titles.append("head")
-    if label_msg is not None:
-        mask = image_to_rgb(label_msg)[..., 0] >= 128
+    if mask is not None:
         truth = frame.copy()
         truth[mask] = (0.4 * truth[mask] + 0.6 * np.array([0, 255, 0])).astype(np.uint8)
         tiles.append(truth)

@@ -517,11 +517,13 @@ COMMANDS: list[Callable] = [_add_heatmap, _add_backbone, _add_collect, _add_pain
 
 
 def user_errors() -> tuple[type[BaseException], ...]:
-    """The core's error classes: each becomes one line and exit 2, never a traceback."""
+    """The core's error classes, and OSError (an unwritable -o DIR, a missing file): each
+    becomes one line and exit 2, never a traceback."""
     from .backbone import BackboneError
     from .bags import BagError
     from .collect import CollectError
     from .data import DataError
+    from .encodings import EncodingError
     from .gui import GuiError
     from .head import HeadError
     from .images import ImageFileError
@@ -529,9 +531,9 @@ def user_errors() -> tuple[type[BaseException], ...]:
     from .sampling import SamplingError
     from .training import TrainingError
 
-    return (ConfigError, BackboneError, BagError, HeadError, ImageFileError,
+    return (ConfigError, BackboneError, BagError, EncodingError, HeadError, ImageFileError,
             CollectError, GuiError, RaterError, SamplingError,
-            DataError, TrainingError)
+            DataError, TrainingError, OSError)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from affordance_ros import bags, cli, metrics, scenes
-from affordance_ros.encodings import rgb_to_fields, scalar_to_fields
+from affordance_ros.encodings import EncodingError, ImageFields, rgb_to_fields, scalar_to_fields
 from affordance_ros.geometry import Intrinsics, deproject
 from affordance_ros.messages import CLOUD_FIELDS
 from affordance_ros.pipeline import Pipeline
@@ -50,10 +50,12 @@ def scene_frames() -> list[scenes.SceneFrame]:
     return list(scenes.sequence(5, n_scenes=1, frames_per_scene=3, width=128, height=96))
 
 
-def write_scene_bag(path: Path, frames, storage: str = "mcap", compress: bool = False
-                    ) -> list[int]:
+def write_scene_bag(path: Path, frames, storage: str = "mcap", compress: bool = False,
+                    replace: dict[tuple[str, int], ImageFields] | None = None) -> list[int]:
     """Image (rgb8), depth (stamped 2 ms later), camera_info and labels per frame, plus a
-    custom-type topic; returns the image receive times."""
+    custom-type topic; ``replace`` swaps in other fields for (topic, frame index). Returns
+    the image receive times."""
+    replace = replace or {}
     log_times = []
     with bags.BagWriter(path, storage, compress) as writer:
         custom = writer.connection("/custom", "my_pkg/msg/Blob", msgdef="int32 x",
@@ -64,11 +66,12 @@ def write_scene_bag(path: Path, frames, storage: str = "mcap", compress: bool = 
             log_times.append(log)
             writer.write_message(IMAGE, "sensor_msgs/msg/Image", log,
                                  _image(rgb_to_fields(frame.rgb), stamp))
+            depth = replace.get((DEPTH, i), scalar_to_fields(frame.depth_mm))
             writer.write_message(DEPTH, "sensor_msgs/msg/Image", log + 5_000_000,
-                                 _image(scalar_to_fields(frame.depth_mm), stamp + 2_000_000))
+                                 _image(depth, stamp + 2_000_000))
             writer.write_message(INFO, "sensor_msgs/msg/CameraInfo", log, _info(frame, stamp))
-            writer.write_message(LABELS, "sensor_msgs/msg/Image", log,
-                                 _image(scalar_to_fields(frame.mask), stamp))
+            labels = replace.get((LABELS, i), scalar_to_fields(frame.mask))
+            writer.write_message(LABELS, "sensor_msgs/msg/Image", log, _image(labels, stamp))
             writer.write(custom, log, b"\x00\x01\x00\x00\x2a\x00\x00\x00")
     return log_times
 
@@ -161,6 +164,76 @@ def test_labels_score_against_patch_fractions(scene_frames, pipeline):
     assert np.array_equal(labels, (fraction >= 0.3).astype(int)) and labels.sum() > 0
     perfect = metrics.patch_metrics(labels.astype(float), labels)
     assert perfect["auroc"] == 1.0 and perfect["score_gap"] == 1.0
+
+
+def _stamp(i: int) -> str:
+    """A frame's stamp as the replay report writes it."""
+    return f"stamp {(START_NS + i * 200_000_000) / 1e9:.3f}"
+
+
+def test_bad_label_frames_are_rejected_and_the_replay_goes_on(tmp_path, scene_frames,
+                                                               pipeline):
+    """A wrong-size mask (would fail patch labels and the panel) and a depth-encoded mask
+    are each one rejection naming the label topic and frame; the other frames are scored
+    and the output bag is whole."""
+    half = scene_frames[1].mask[:48]
+    write_scene_bag(tmp_path / "in", scene_frames, replace={
+        (LABELS, 1): scalar_to_fields(half),
+        (LABELS, 2): scalar_to_fields(scene_frames[2].mask.astype(np.float32))})
+    result = _replay(tmp_path / "in", tmp_path / "out", pipeline, png_dir=tmp_path / "png")
+    assert len(result.frames) == 3 and not result.interrupted
+    assert len(result.rejected) == 2, result.rejected
+    wrong_size, wrong_encoding = result.rejected
+    assert wrong_size.startswith(f"{LABELS} {_stamp(1)} (frame 1): ")
+    assert "mask is 128x48, colour is 128x96" in wrong_size
+    assert wrong_encoding.startswith(f"{LABELS} {_stamp(2)} (frame 2): ")
+    assert "32FC1" in wrong_encoding
+    assert [sorted(f.metrics) for f in result.frames] == [["baseline"], [], []]
+    assert result.metric_means()["baseline"]["n_frames"] == 1
+    assert len(read_bag(tmp_path / "out")["/affordance/heatmap"]) == 3
+    assert len(list((tmp_path / "png").iterdir())) == 3
+    assert "## Rejected frames" in result.markdown()
+
+
+def test_cli_replay_reports_a_bad_label_frame_and_finishes(tmp_path, scene_frames, capsys,
+                                                          tiny_dinov2_dir):
+    write_scene_bag(tmp_path / "in", scene_frames,
+                    replace={(LABELS, 0): scalar_to_fields(scene_frames[0].mask[:, :64])})
+    code = cli.main(list(map(str, [
+        "replay", tmp_path / "in", "-o", tmp_path / "out", "--image-topic", IMAGE,
+        "--labels-topic", LABELS, "--png-dir", tmp_path / "png", "--backbone",
+        tiny_dinov2_dir, "--dtype", "float32", "--mode", "full", "--input-size", "224"])))
+    err = capsys.readouterr().err
+    assert code == 0, err
+    assert f"affordance: warning: rejected {LABELS} {_stamp(0)} (frame 0): " in err
+    assert "Traceback" not in err and (tmp_path / "out").is_dir()
+
+
+def test_cli_replay_unwritable_report_is_one_line_exit_2(tmp_path, scene_frames, capsys,
+                                                        tiny_dinov2_dir):
+    """An OSError (here: the report's directory is a file) is one line, not a traceback."""
+    write_scene_bag(tmp_path / "in", scene_frames[:1])
+    (tmp_path / "file").write_text("")
+    code, err = _cli(capsys, "replay", tmp_path / "in", "-o", tmp_path / "out",
+                     "--image-topic", IMAGE, "--report", tmp_path / "file" / "r.md",
+                     "--backbone", tiny_dinov2_dir, "--dtype", "float32")
+    errors = [line for line in err.splitlines() if "error" in line]  # not the tqdm bar
+    assert code == 2 and len(errors) == 1 and err.endswith(errors[0]), err
+    assert errors[0].startswith("affordance replay: error: ") and str(tmp_path / "file") in err
+
+
+def test_encoding_errors_are_user_errors(tmp_path, scene_frames, capsys, tiny_dinov2_dir,
+                                         monkeypatch):
+    def undecodable(*_args, **_kwargs):
+        raise EncodingError("compressed jpeg ('jpeg', 9 bytes): data is BMP, not JPEG")
+
+    write_scene_bag(tmp_path / "in", scene_frames[:1])
+    monkeypatch.setattr(bags, "replay", undecodable)
+    code, err = _cli(capsys, "replay", tmp_path / "in", "-o", tmp_path / "out",
+                     "--image-topic", IMAGE, "--backbone", tiny_dinov2_dir, "--dtype", "float32")
+    assert code == 2
+    assert err == "affordance replay: error: compressed jpeg ('jpeg', 9 bytes): data is BMP, " \
+                  "not JPEG"
 
 
 def test_interrupted_replay_leaves_a_valid_bag(tmp_path, scene_frames, pipeline):

@@ -8,7 +8,7 @@ import torch
 
 from affordance_ros.cli import main
 from affordance_ros.head import Head, HeadInfo, ScoringHead, save_head
-from affordance_ros.images import read_rgb
+from affordance_ros.images import read_rgb, write_png
 
 FAST = ["--device", "cpu", "--dtype", "float32"]
 
@@ -114,3 +114,13 @@ def test_bad_input_size(two_umd_images, tiny_dinov2_dir, tmp_path, capsys):
             "--input-size", "230", "-o", str(tmp_path), *FAST]
     assert main(argv) == 2
     assert "multiple of 14" in error_line(capsys)
+
+
+def test_unwritable_output_dir(tmp_path, capsys):
+    """An OSError writing -o DIR (here DIR is under a file) is one line and exit 2."""
+    image = write_png(tmp_path / "flat.png", np.full((32, 48, 3), 128, np.uint8))
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert main(["heatmap", str(image), "-o", str(blocker / "out"), *FAST]) == 2
+    line = error_line(capsys)
+    assert line.startswith("affordance heatmap: error:") and str(blocker) in line
