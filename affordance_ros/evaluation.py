@@ -35,7 +35,6 @@ from .head import Head
 from .images import panel, read_rgb, write_png
 from .pipeline import score_features
 
-SCORERS = ("baseline", "head")
 SCORER_TITLES = {"baseline": "DINO-norm baseline", "head": "head"}
 PATCH_METRICS = ("score_gap", "top5", "top10", "auroc")
 REPORT_SPLITS = (*SPLITS, "overall")

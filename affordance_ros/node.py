@@ -439,14 +439,9 @@ class AffordanceNode(Node):
         """Validate every change first (loading a new head), then apply them all."""
         changes: dict[str, Any] = {}
         head = None
-        for param in params:
-            spec = PARAMETERS.get(param.name)
-            if spec is None:
+        for param in params:  # choices need no check: every parameter with them is read-only
+            if param.name not in PARAMETERS:
                 continue
-            if spec.choices and param.value not in spec.choices:
-                return SetParametersResult(
-                    successful=False,
-                    reason=f"{param.name} must be one of {', '.join(spec.choices)}")
             if param.name == "head" and param.value:
                 try:
                     head = self._on_model_thread(self._load_head, param.value)

@@ -32,7 +32,8 @@ def test_model_workers_compares_the_plans():
 def test_node_latency_streams_to_the_node_and_checks_every_goal():
     out = _run("node_latency.py", "--seconds", "2", "--window", "1", "--repeats", "2",
                "--large-frames-shm")
-    assert re.search(r"^output rate: [\d.]+ Hz \((\d+) heatmaps\)", out, re.MULTILINE), out
+    heatmaps = re.search(r"^output rate: [\d.]+ Hz \((\d+) heatmaps\)", out, re.MULTILINE)
+    assert heatmaps and int(heatmaps.group(1)) > 0, out
     assert "node stages p50 / p99" in out and "lost in transport" in out
     goals = re.findall(r"^goal (.+): (PASS|FAIL)", out, re.MULTILINE)
     assert len(goals) == 5, out

@@ -1,0 +1,54 @@
+"""One source of defaults: config/affordance.yaml, the node's parameter descriptions and the
+README's parameter table must agree (a circular check against load_defaults cannot)."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from affordance_ros.config import PARAMETERS, load_defaults
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def _readme_parameters() -> dict[str, list[str]]:
+    """Rows of the README table headed | parameter | default | ...: name -> cells."""
+    lines = README.read_text(encoding="utf-8").splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("| parameter | default"))
+    rows = {}
+    for line in lines[start + 2:]:
+        if not line.startswith("|"):
+            break
+        cells = [cell.strip() for cell in line.strip("|").split("|")]
+        rows[cells[0].strip("`")] = cells[1:]
+    return rows
+
+
+def _yaml_text(value: object) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return '""' if value == "" else str(value)
+
+
+def _number(value: float) -> str:
+    return str(int(value)) if float(value).is_integer() else str(value)
+
+
+def test_readme_table_lists_every_parameter_with_its_default_range_and_mutability():
+    rows, defaults = _readme_parameters(), load_defaults()
+    assert list(rows) == list(PARAMETERS)
+    for name, (default, limits, run_time, _description) in rows.items():
+        spec = PARAMETERS[name]
+        assert default == f"`{_yaml_text(defaults[name])}`", name
+        assert run_time == ("read-only" if spec.read_only else "settable"), name
+        if spec.choices:
+            assert limits == ", ".join(spec.choices), name
+        elif spec.low is not None:
+            expected = f"{_number(spec.low)} .. {_number(spec.high)}"
+            step = f", step {_number(spec.step)}" if spec.step > 1 else ""
+            assert re.sub(r"\s+", " ", limits) in (expected, expected + step), name
+
+
+def test_parameters_with_choices_are_read_only():
+    """The node checks choices at start-up only; rclpy refuses to set read-only ones."""
+    assert all(spec.read_only for spec in PARAMETERS.values() if spec.choices)
