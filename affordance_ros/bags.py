@@ -494,8 +494,10 @@ def replay(in_bag: str | Path, out_bag: str | Path, pipeline: Pipeline, *,
                                  {k: 1000 * v for k, v in frame_result.timings.items()},
                                  (frame_result.picks[0].u, frame_result.picks[0].v)
                                  if frame_result.picks else None,
-                                 depth_msg is not None and intrinsics is not None)
+                                 frame.depth_m is not None and frame.intrinsics is not None)
             where = f"stamp {stamp:.3f} (frame {record.index})"
+            if frame.depth_error:  # the points are NaN; the node counts this as a rejection
+                result.rejected.append(f"{topics.depth} {where}: {frame.depth_error}")
             label_msg = (buffers[topics.labels].nearest(stamp, depth_slop)
                          if topics.labels else None)
             mask = None

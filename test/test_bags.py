@@ -195,6 +195,25 @@ def test_bad_label_frames_are_rejected_and_the_replay_goes_on(tmp_path, scene_fr
     assert "## Rejected frames" in result.markdown()
 
 
+def test_rejected_depth_is_not_used_and_is_reported(tmp_path, scene_frames, pipeline):
+    """Depth that attach_depth refuses (wrong size, a colour encoding) leaves the points NaN:
+    the frame says depth was not used and the rejection is reported, as the node counts it."""
+    write_scene_bag(tmp_path / "in", scene_frames, replace={
+        (DEPTH, 1): scalar_to_fields(scene_frames[1].depth_mm[:48]),
+        (DEPTH, 2): scalar_to_fields(scene_frames[2].mask)})  # mono8
+    result = _replay(tmp_path / "in", tmp_path / "out", pipeline)
+    assert [f.depth_used for f in result.frames] == [True, False, False]
+    assert len(result.rejected) == 2, result.rejected
+    wrong_size, wrong_encoding = result.rejected
+    assert wrong_size == f"{DEPTH} {_stamp(1)} (frame 1): depth is 128x48, colour is 128x96"
+    assert wrong_encoding.startswith(f"{DEPTH} {_stamp(2)} (frame 2): ")
+    assert "colour encoding 'mono8' on a depth input" in wrong_encoding
+    clouds = read_bag(tmp_path / "out")["/affordance/top_k"]
+    for (_, cloud), used in zip(clouds, (True, False, False), strict=True):
+        points = np.frombuffer(cloud.data.tobytes(), CLOUD_DTYPE)
+        assert np.isnan(np.c_[points["x"], points["y"], points["z"]]).all() != used
+
+
 def test_cli_replay_reports_a_bad_label_frame_and_finishes(tmp_path, scene_frames, capsys,
                                                           tiny_dinov2_dir):
     write_scene_bag(tmp_path / "in", scene_frames,
