@@ -276,9 +276,6 @@ class ReplayTopics:
     camera_info: str | None = None
     labels: str | None = None
 
-    def aux(self) -> list[str]:
-        return [t for t in (self.depth, self.camera_info, self.labels) if t]
-
 
 def choose_topics(types: dict[str, str], image: str | None = None, depth: str | None = None,
                   camera_info: str | None = None, labels: str | None = None) -> ReplayTopics:
