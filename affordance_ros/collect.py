@@ -93,11 +93,15 @@ class Session:
         self.max_queries = max_queries
         # Opening the log first cuts off a row half-written by a crash, before it is read.
         self._log = CsvAppender(data.preferences_path, PREFERENCE_COLUMNS)
-        self.next_index = next_query_index(data.preferences_path, rater_id)
-        self.summary = Summary(resumed_from=self.next_index)
-        self._resume()
-        self.current: Query | None = None
-        self._advance()
+        try:
+            self.next_index = next_query_index(data.preferences_path, rater_id)
+            self.summary = Summary(resumed_from=self.next_index)
+            self._resume()
+            self.current: Query | None = None
+            self._advance()
+        except BaseException:  # a session that cannot start leaves no open log behind
+            self._log.close()
+            raise
 
     def _resume(self) -> None:
         """Replay this rater's earlier answers (on these images) into the sampler."""

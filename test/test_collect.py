@@ -147,6 +147,20 @@ def test_skip_and_quit_write_nothing(data, cache):
         session.submit(1)
 
 
+def test_a_session_that_cannot_start_closes_its_log(data, cache, monkeypatch):
+    from affordance_ros.data import CsvAppender
+
+    closed: list[bool] = []
+    close = CsvAppender.close
+    monkeypatch.setattr(CsvAppender, "close", lambda self: (closed.append(True), close(self)))
+    features = data_features(data, cache, collect.split_images(data, "train"))
+    sampler = RandomSampler(seed=0)
+    monkeypatch.setattr(sampler, "next_pair", lambda _features: 1 / 0)
+    with pytest.raises(ZeroDivisionError):
+        Session(data, features, sampler, "ann")
+    assert closed == [True]
+
+
 def test_bad_answers_and_settings_are_refused(data, cache):
     features = data_features(data, cache, collect.split_images(data, "train"))
     session = Session(data, features, RandomSampler(), "ann")

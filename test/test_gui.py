@@ -186,6 +186,15 @@ def test_painter_saves_on_close_and_ignores_clicks_outside(data):
     assert label_grid_of(data, first)[15, 15] == 1
 
 
+def test_painter_refuses_an_image_without_a_split_before_opening(data):
+    first = data.image_file(data.image_paths()[0])
+    (data.images_dir / f"kettle_01_view0{first.suffix}").write_bytes(first.read_bytes())
+    figures = plt.get_fignums()
+    with pytest.raises(DataError, match=r"kettle_01.*no split"):
+        PainterWindow(data, "bob", data.image_paths(), "full", 224)
+    assert plt.get_fignums() == figures
+
+
 def test_painter_refuses_another_grid(data):
     with pytest.raises(DataError, match="grid"):
         PainterWindow(data, "bob", data.image_paths(), "full", 448)

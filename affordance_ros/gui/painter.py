@@ -73,6 +73,8 @@ class PainterWindow:
         self.image_paths = list(image_paths)
         self.mode, self.input_size, self.patch_size = mode, input_size, patch_size
         data.check_preprocessing(mode, input_size)
+        for path in self.image_paths:  # now, not in a save callback where strokes are lost
+            data.split_of(path)
         done = [painted_grid(data, p, rater_id) is not None for p in self.image_paths]
         self.index = done.index(False) if False in done else 0
         self.figure = plt.figure(figsize=(8, 8.5))
