@@ -311,7 +311,7 @@ def _add_train(sub, defaults: dict) -> None:
     parser.add_argument("--prefs", type=Path, metavar="CSV",
                         help="preferences CSV (default: DATA_DIR/preferences_train.csv)")
     parser.add_argument("--raters", metavar="A,B", help="only these raters' answers")
-    parser.add_argument("--head", dest="kind", choices=("linear", "mlp"), default=base.kind,
+    parser.add_argument("--kind", choices=("linear", "mlp"), default=base.kind,
                         help="head kind (default: %(default)s)")
     parser.add_argument("--hidden", type=int, default=base.hidden,
                         help="MLP hidden units (default: %(default)s)")

@@ -169,7 +169,7 @@ def test_train_and_evaluate_commands(tmp_path, rng, tiny_dinov2_dir, capsys):
     backbone = ["--backbone", str(tiny_dinov2_dir), "--device", "cpu", "--dtype", "float32"]
     head_path = tmp_path / "head.safetensors"
     assert main(["train", str(data.root), *backbone, "--mode", "full", "--epochs", "20",
-                 "--head", "mlp", "--hidden", "8", "-o", str(head_path)]) == 0
+                 "--kind", "mlp", "--hidden", "8", "-o", str(head_path)]) == 0
     out = capsys.readouterr().out
     assert "mlp head on 160 pairs (16 held out) of sim_a: best epoch" in out
     head = load_head(head_path)
