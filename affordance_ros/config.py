@@ -20,9 +20,13 @@ class ConfigError(ValueError):
     """A parameters file that is missing or malformed."""
 
 
+_KIND_NAMES = {str: "a string", int: "an integer", float: "a number", bool: "true or false"}
+
+
 @dataclass(frozen=True)
 class ParamSpec:
-    """How a parameter is described to ROS: text, numeric range, allowed choices."""
+    """How a parameter is described to ROS: text, type, numeric range, allowed choices. The
+    type is stated, not taken from the YAML value, so ``depth_slop: 0`` stays a float."""
 
     description: str
     low: float | None = None
@@ -30,6 +34,21 @@ class ParamSpec:
     step: float = 0.0
     choices: tuple[str, ...] = ()
     read_only: bool = False
+    kind: type = str
+
+    def check(self, value: object) -> object:
+        """``value`` as this parameter's type; ValueError saying what is wrong with it."""
+        if self.kind is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if type(value) is not self.kind:
+            raise ValueError(f"{value!r} is not {_KIND_NAMES[self.kind]}")
+        if self.choices and value not in self.choices:
+            raise ValueError(f"{value!r} is not one of {', '.join(self.choices)}")
+        if self.low is not None and not self.low <= value <= self.high:
+            raise ValueError(f"{value!r} is outside {self.low:g} .. {self.high:g}")
+        if self.kind is int and self.step > 1 and (value - self.low) % self.step:
+            raise ValueError(f"{value!r} is not {self.low:g} + a multiple of {self.step:g}")
+        return value
 
 
 PARAMETERS: dict[str, ParamSpec] = {
@@ -42,28 +61,28 @@ PARAMETERS: dict[str, ParamSpec] = {
                        read_only=True),
     "model_workers": ParamSpec("Model worker threads, each forwarding its own frame on its "
                                "share of the CPU cores; 0 = auto (2 on a CPU with a bfloat16 "
-                               "forward, else 1)", 0, 16, 1, read_only=True),
+                               "forward, else 1)", 0, 16, 1, read_only=True, kind=int),
     "mode": ParamSpec("Preprocessing: full (whole frame resized) or crop (paper)",
                       choices=("full", "crop"), read_only=True),
     "input_size": ParamSpec("Model input side in pixels, multiple of 14", 112, 1120, 14,
-                            read_only=True),
-    "top_k": ParamSpec("Number of grasp points per frame", 1, 100, 1),
+                            read_only=True, kind=int),
+    "top_k": ParamSpec("Number of grasp points per frame", 1, 100, 1, kind=int),
     "min_separation": ParamSpec("Minimum distance between picks in pixels (0 = none)", 0.0,
-                                1000.0),
-    "publish_overlay": ParamSpec("Publish ~/overlay (only computed while subscribed)"),
-    "overlay_alpha": ParamSpec("Heatmap weight in the overlay", 0.0, 1.0),
+                                1000.0, kind=float),
+    "publish_overlay": ParamSpec("Publish ~/overlay (only computed while subscribed)", kind=bool),
+    "overlay_alpha": ParamSpec("Heatmap weight in the overlay", 0.0, 1.0, kind=float),
     "image_reliability": ParamSpec(
         "QoS reliability of the image, depth and camera_info subscriptions",
         choices=("best_effort", "reliable"), read_only=True),
     "use_compressed": ParamSpec("Subscribe to image/compressed (jpeg/png) instead of image",
-                                read_only=True),
+                                read_only=True, kind=bool),
     "use_depth": ParamSpec("Subscribe to depth and camera_info, deproject top-K to 3D",
-                           read_only=True),
+                           read_only=True, kind=bool),
     "depth_slop": ParamSpec("Max stamp difference between colour and depth frames (s)", 0.0,
-                            10.0),
-    "max_pixels": ParamSpec("Reject frames with more pixels than this", 1, 1 << 28, 1),
+                            10.0, kind=float),
+    "max_pixels": ParamSpec("Reject frames with more pixels than this", 1, 1 << 28, 1, kind=int),
     "diagnostics_period": ParamSpec("Seconds between /diagnostics messages", 0.1, 60.0,
-                                    read_only=True),
+                                    read_only=True, kind=float),
 }
 
 
@@ -100,4 +119,10 @@ def load_defaults(path: str | Path | None = None) -> dict:
     missing = sorted(set(PARAMETERS) - set(params))
     if unknown or missing:
         raise ConfigError(f"{path}: unknown parameters {unknown}, missing {missing}")
-    return params
+    checked = {}
+    for name, spec in PARAMETERS.items():
+        try:
+            checked[name] = spec.check(params[name])
+        except ValueError as exc:
+            raise ConfigError(f"{path}: parameter {name}: {exc}") from None
+    return checked

@@ -84,14 +84,14 @@ class NodeError(ValueError):
     """A node setting that cannot work (bad choice value, unusable parameter)."""
 
 
-def descriptor(name: str, spec: ParamSpec, default: Any) -> ParameterDescriptor:
+def descriptor(name: str, spec: ParamSpec) -> ParameterDescriptor:
     """The ROS descriptor of a parameter: description (with choices), range, read-only."""
     text = spec.description
     if spec.choices:
         text += f" (one of: {', '.join(spec.choices)})"
     result = ParameterDescriptor(name=name, description=text, read_only=spec.read_only)
-    if spec.low is not None and not isinstance(default, bool):
-        if isinstance(default, int):
+    if spec.low is not None:
+        if spec.kind is int:
             result.integer_range = [IntegerRange(from_value=int(spec.low),
                                                  to_value=int(spec.high),
                                                  step=int(spec.step))]
@@ -109,12 +109,13 @@ class AffordanceNode(Node):
         super().__init__(NODE_NAME, **node_kwargs)
         defaults = load_defaults()
         for name, spec in PARAMETERS.items():
-            self.declare_parameter(name, defaults[name], descriptor(name, spec, defaults[name]))
+            self.declare_parameter(name, defaults[name], descriptor(name, spec))
         settings = {name: self.get_parameter(name).value for name in PARAMETERS}
-        for name, spec in PARAMETERS.items():
-            if spec.choices and settings[name] not in spec.choices:
-                raise NodeError(f"parameter {name}={settings[name]!r} is not one of "
-                                f"{', '.join(spec.choices)}")
+        for name, spec in PARAMETERS.items():  # what descriptors cannot say: choices, step
+            try:
+                spec.check(settings[name])
+            except ValueError as exc:
+                raise NodeError(f"parameter {name}: {exc}") from None
         if not settings["head"]:
             self._warn_baseline()
         self._threads_before = torch.get_num_threads()

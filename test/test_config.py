@@ -6,7 +6,9 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from affordance_ros.config import PARAMETERS, load_defaults
+import pytest
+
+from affordance_ros.config import PARAMETERS, ConfigError, default_config_path, load_defaults
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
@@ -52,3 +54,25 @@ def test_readme_table_lists_every_parameter_with_its_default_range_and_mutabilit
 def test_parameters_with_choices_are_read_only():
     """The node checks choices at start-up only; rclpy refuses to set read-only ones."""
     assert all(spec.read_only for spec in PARAMETERS.values() if spec.choices)
+
+
+@pytest.mark.parametrize("line, value, problem", [
+    ("depth_slop: 0.05", "depth_slop: 0", None),  # an integer where a float goes is a float
+    ("input_size: 224", "input_size: 230", "not 112 + a multiple of 14"),
+    ("top_k: 5", "top_k: 0", "outside 1 .. 100"),
+    ("mode: full", "mode: tiles", "not one of full, crop"),
+    ("use_depth: false", "use_depth: 'no'", "'no' is not true or false"),
+    ("top_k: 5", "top_k: 5.0", "5.0 is not an integer"),
+])
+def test_load_defaults_checks_types_ranges_and_choices(tmp_path, line, value, problem):
+    path = tmp_path / "affordance.yaml"
+    text = default_config_path().read_text(encoding="utf-8")
+    assert line in text
+    path.write_text(text.replace(line, value), encoding="utf-8")
+    if problem is None:
+        assert load_defaults(path)["depth_slop"] == 0.0
+        assert isinstance(load_defaults(path)["depth_slop"], float)
+    else:
+        expected = f"{re.escape(str(path))}: parameter .*{re.escape(problem)}"
+        with pytest.raises(ConfigError, match=expected):
+            load_defaults(path)
