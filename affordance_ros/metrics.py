@@ -10,19 +10,21 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from numpy.typing import ArrayLike
 
 from .head import bt_loss
 from .heatmap import normalise
 
 
-def _pairs(score_i, score_j, label) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _pairs(score_i: ArrayLike, score_j: ArrayLike, label: ArrayLike) -> tuple[np.ndarray,
+           np.ndarray, np.ndarray]:
     si, sj, y = (np.asarray(a, dtype=np.float64).ravel() for a in (score_i, score_j, label))
     if not si.shape == sj.shape == y.shape:
         raise ValueError(f"pair arrays differ in length: {si.size}, {sj.size}, {y.size}")
     return si, sj, y
 
 
-def pairwise_accuracy(score_i, score_j, label) -> float:
+def pairwise_accuracy(score_i: ArrayLike, score_j: ArrayLike, label: ArrayLike) -> float:
     """Fraction of pairs ordered as labelled; a tie counts half (the scorer cannot tell)."""
     si, sj, y = _pairs(score_i, score_j, label)
     if not y.size:
@@ -32,7 +34,7 @@ def pairwise_accuracy(score_i, score_j, label) -> float:
     return float(correct.mean())
 
 
-def mean_bt_loss(score_i, score_j, label) -> float:
+def mean_bt_loss(score_i: ArrayLike, score_j: ArrayLike, label: ArrayLike) -> float:
     """The Bradley-Terry loss the head is trained with (head.bt_loss), on raw scores."""
     si, sj, y = _pairs(score_i, score_j, label)
     if not y.size:
@@ -40,7 +42,7 @@ def mean_bt_loss(score_i, score_j, label) -> float:
     return float(bt_loss(torch.from_numpy(si), torch.from_numpy(sj), torch.from_numpy(y)))
 
 
-def _labelled(scores, labels) -> tuple[np.ndarray, np.ndarray]:
+def _labelled(scores: ArrayLike, labels: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     scores = np.asarray(scores, dtype=np.float64)
     labels = np.asarray(labels)
     if scores.shape != labels.shape:
@@ -49,7 +51,7 @@ def _labelled(scores, labels) -> tuple[np.ndarray, np.ndarray]:
     return scores[keep], labels[keep].astype(int)
 
 
-def score_gap(scores, labels) -> float:
+def score_gap(scores: ArrayLike, labels: ArrayLike) -> float:
     """Mean score on graspable patches minus mean score on non-graspable ones."""
     s, y = _labelled(scores, labels)
     if not (y == 1).any() or not (y == 0).any():
@@ -57,7 +59,7 @@ def score_gap(scores, labels) -> float:
     return float(s[y == 1].mean() - s[y == 0].mean())
 
 
-def top_k_precision(scores, labels, k: int) -> float:
+def top_k_precision(scores: ArrayLike, labels: ArrayLike, k: int) -> float:
     """Fraction of the k highest-scoring LABELLED patches that are graspable (all of them
     when fewer than k are labelled); NaN when the image has no graspable patch."""
     s, y = _labelled(scores, labels)
@@ -67,7 +69,7 @@ def top_k_precision(scores, labels, k: int) -> float:
     return float(y[order].mean())
 
 
-def average_ranks(values) -> np.ndarray:
+def average_ranks(values: ArrayLike) -> np.ndarray:
     """1-based ranks with ties given their average rank."""
     values = np.asarray(values, dtype=np.float64)
     order = np.argsort(values, kind="stable")
@@ -79,7 +81,7 @@ def average_ranks(values) -> np.ndarray:
     return ranks
 
 
-def auroc(scores, labels) -> float:
+def auroc(scores: ArrayLike, labels: ArrayLike) -> float:
     """Area under the ROC curve of graspable vs not (Mann-Whitney U, ties averaged)."""
     s, y = _labelled(scores, labels)
     positives, negatives = int((y == 1).sum()), int((y == 0).sum())
@@ -89,7 +91,7 @@ def auroc(scores, labels) -> float:
     return float((rank_sum - positives * (positives + 1) / 2) / (positives * negatives))
 
 
-def raw_agreement(a, b) -> float:
+def raw_agreement(a: ArrayLike, b: ArrayLike) -> float:
     """Fraction of items on which two raters gave the same answer."""
     a, b = np.asarray(a), np.asarray(b)
     if a.shape != b.shape:
@@ -97,7 +99,7 @@ def raw_agreement(a, b) -> float:
     return float((a == b).mean()) if a.size else float("nan")
 
 
-def cohen_kappa(a, b) -> float:
+def cohen_kappa(a: ArrayLike, b: ArrayLike) -> float:
     """Cohen's kappa of two raters' answers (any categories); NaN when undefined (no items,
     or chance agreement is 1 because both always gave the same single answer)."""
     a, b = np.asarray(a), np.asarray(b)
@@ -111,7 +113,7 @@ def cohen_kappa(a, b) -> float:
     return (observed - chance) / (1.0 - chance)
 
 
-def patch_metrics(scores, labels) -> dict[str, float]:
+def patch_metrics(scores: ArrayLike, labels: ArrayLike) -> dict[str, float]:
     """One image's patch metrics (labels 1, 0, -1 = unlabelled): score gap on min-max
     normalised scores, so a norm and a logit share one scale, top-5/10 precision, AUROC."""
     return {"score_gap": score_gap(normalise(scores), labels),
