@@ -51,7 +51,6 @@ except ImportError:
     from backports.zstd import ZstdError
 
 from . import atomic, metrics
-from . import heatmap as hm
 from .encodings import EncodingError, image_to_rgb
 from .frames import (
     DepthBuffer,
@@ -62,7 +61,7 @@ from .frames import (
     stamp_seconds,
 )
 from .messages import OUTPUT_TYPES, MessageTypes, output_topic
-from .pipeline import FrameResult, Pipeline, score_features
+from .pipeline import FrameResult, Pipeline, comparison_tiles, score_features
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 STORAGES: dict[str, StoragePlugin] = {"mcap": StoragePlugin.MCAP,
@@ -342,7 +341,7 @@ class ReplayResult:
         for scorer in ("baseline", "head"):
             rows = [f.metrics[scorer] for f in self.frames if scorer in f.metrics]
             if rows:
-                out[scorer] = {name: _finite(np.nanmean([r[name] for r in rows]))
+                out[scorer] = {name: metrics.finite_or_none(np.nanmean([r[name] for r in rows]))
                                if any(np.isfinite(r[name]) for r in rows) else None
                                for name in rows[0]}
                 out[scorer]["n_frames"] = len(rows)
@@ -391,7 +390,8 @@ class ReplayResult:
                       "|---|---|---|---|---|"]
             names = {"baseline": "DINO-norm baseline", "head": self.scorer}
             for scorer, row in means.items():
-                cells = " | ".join(_fmt(row[m]) for m in ("top5", "top10", "score_gap", "auroc"))
+                cells = " | ".join(metrics.format_metric(row[m])
+                                   for m in ("top5", "top10", "score_gap", "auroc"))
                 lines.append(f"| {names[scorer]} | {cells} |")
             lines.append("")
         stats = self.timing_stats()
@@ -411,14 +411,6 @@ class ReplayResult:
         if self.rejected:
             lines += ["", "## Rejected frames", ""] + [f"- {r}" for r in self.rejected]
         return "\n".join(lines) + "\n"
-
-
-def _finite(value: float) -> float | None:
-    return float(value) if np.isfinite(value) else None
-
-
-def _fmt(value: float | None) -> str:
-    return "n/a" if value is None else f"{value:.3f}"
 
 
 def label_mask(mask_msg: Any, shape: tuple[int, int], max_pixels: int | None = None
@@ -562,15 +554,7 @@ def _write_panel(directory: Path, index: int, pipeline: Pipeline, frame: np.ndar
     PNG per frame."""
     from .images import panel, write_png
 
-    geo = result.features.geometry
-    tiles, titles = [frame], ["RGB"]
-    baseline = score_features(result.features, None)
-    tiles.append(hm.scored_overlay(frame, baseline, geo, pipeline.top_k,
-                                   pipeline.min_separation))
-    titles.append("DINO-norm baseline")
-    if pipeline.head is not None:
-        tiles.append(result.overlay)
-        titles.append("head")
+    tiles, titles = comparison_tiles(pipeline, frame, result)
     if mask is not None:
         truth = frame.copy()
         truth[mask] = (0.4 * truth[mask] + 0.6 * np.array([0, 255, 0])).astype(np.uint8)

@@ -397,7 +397,8 @@ def _run_evaluate(args: argparse.Namespace, defaults: dict) -> int:
         print(f"report -> {evaluation.write_json(args.json, result.report)}")
     if args.vis:
         written = evaluation.write_panels(data, result.splits, result.features, head,
-                                          args.vis, result.per_image)
+                                          args.vis, result.per_image, defaults["top_k"],
+                                          defaults["min_separation"])
         print(f"{len(written)} figures -> {args.vis}")
     return 0
 

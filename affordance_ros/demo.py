@@ -31,6 +31,7 @@ from .config import load_defaults
 from .data import LABEL_COLUMNS, SPLIT_COLUMNS, DataDir, PatchLabel, grid_for, write_csv_atomic
 from .head import save_head
 from .images import read_rgb, write_png
+from .metrics import format_metric
 from .pipeline import Pipeline, heatmap_panel
 from .rater import SimulatedRater, graspable_grids
 from .training import TrainConfig, train_data_dir
@@ -143,7 +144,7 @@ def _print_summary(result: bags.ReplayResult, seconds: float) -> None:
     for scorer, name in (("baseline", "DINO-norm baseline"), ("head", "preference head")):
         row = means.get(scorer)
         if row:
-            cells = "".join(f"{row[m]:>8.3f}" if row[m] is not None else f"{'n/a':>8}"
+            cells = "".join(f"{format_metric(row[m]):>8}"
                             for m in ("top5", "top10", "score_gap", "auroc"))
             print(f"{name:<22}{cells}")
     total = result.timing_stats().get("total", {})

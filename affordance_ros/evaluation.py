@@ -33,6 +33,7 @@ from .cache import FeatureCache, data_features
 from .data import SPLITS, DataDir, Preference, category_of, parse_object_id
 from .head import Head
 from .images import panel, read_rgb, write_png
+from .metrics import format_metric as fmt
 from .pipeline import score_features
 
 SCORER_TITLES = {"baseline": "DINO-norm baseline", "head": "head"}
@@ -166,45 +167,43 @@ def write_json(path: str | Path, report: dict) -> Path:
     return write_text(path, json.dumps(_clean(report), indent=2, allow_nan=False) + "\n")
 
 
-def _fmt(value, digits: int = 3) -> str:
-    return "-" if value is None or (isinstance(value, float) and not math.isfinite(value)) \
-        else f"{value:.{digits}f}"
-
-
 def format_report(report: dict) -> str:
     """The report as readable tables (table 1: pairs, table 2: patches, agreement)."""
     pairwise = report["pairwise"]
     lines = [f"Pairwise preferences ({pairwise['head']['n']} pairs)",
              f"  {'scorer':<20} {'accuracy':>9} {'BT loss':>9}"]
-    lines += [f"  {SCORER_TITLES[name]:<20} {_fmt(row['accuracy']):>9} "
-              f"{_fmt(row['bt_loss']):>9}" for name, row in pairwise.items()]
+    lines += [f"  {SCORER_TITLES[name]:<20} {fmt(row['accuracy']):>9} "
+              f"{fmt(row['bt_loss']):>9}" for name, row in pairwise.items()]
     lines += ["", "Patch labels (mean over annotated images)",
               f"  {'split':<8} {'scorer':<20} {'images':>6} {'gap':>7} {'top-5':>7} "
               f"{'top-10':>7} {'AUROC':>7}"]
     for split, rows in report["patch"].items():
         for name, row in rows.items():
             lines.append(f"  {split:<8} {SCORER_TITLES[name]:<20} {row['n_images']:>6} "
-                         f"{_fmt(row['score_gap']):>7} {_fmt(row['top5']):>7} "
-                         f"{_fmt(row['top10']):>7} {_fmt(row['auroc']):>7}")
+                         f"{fmt(row['score_gap']):>7} {fmt(row['top5']):>7} "
+                         f"{fmt(row['top10']):>7} {fmt(row['auroc']):>7}")
     agreement = report["agreement"]
     lines += ["", f"Inter-rater agreement: {agreement['n_pairs']} pairs shown to two raters, "
-                  f"raw {_fmt(agreement['raw'])}, kappa {_fmt(agreement['kappa'])}"]
+                  f"raw {fmt(agreement['raw'])}, kappa {fmt(agreement['kappa'])}"]
     return "\n".join(lines)
 
 
 def _tiles(rgb: np.ndarray, features: Features, scorers: Mapping[str, Scorer],
-           top_k: int) -> list[np.ndarray]:
+           top_k: int, min_separation: float) -> list[np.ndarray]:
     tiles = [rgb]
     for scorer in scorers.values():
-        tiles.append(hm.scored_overlay(rgb, scorer(features), features.geometry, top_k))
+        tiles.append(hm.scored_overlay(rgb, scorer(features), features.geometry, top_k,
+                                       min_separation))
     return tiles
 
 
 def write_panels(data: DataDir, splits: Mapping[str, str], features: Mapping[str, Features],
                  head: Head, out_dir: str | Path, per_image: Mapping | None = None,
-                 top_k: int = 5, progress: bool = True) -> list[Path]:
+                 top_k: int = 5, min_separation: float = 0.0,
+                 progress: bool = True) -> list[Path]:
     """RGB | norm baseline | head panels under ``out_dir/<split>/`` and one composite
-    figure ``out_dir/composite.png`` (the first images of each split)."""
+    figure ``out_dir/composite.png`` (the first images of each split); each scorer with
+    its own ``top_k`` picks (the CLI passes the node's settings)."""
     out_dir = Path(out_dir)
     scorers = scorers_for(head)
     titles = ["RGB", *(SCORER_TITLES[n] for n in scorers)]
@@ -214,7 +213,7 @@ def write_panels(data: DataDir, splits: Mapping[str, str], features: Mapping[str
     for image in tqdm(sorted(splits), desc="panels", unit="img", file=sys.stderr,
                       disable=not progress):
         rgb = read_rgb(data.image_file(image))
-        tiles = _tiles(rgb, features[image], scorers, top_k)
+        tiles = _tiles(rgb, features[image], scorers, top_k, min_separation)
         written.append(write_png(out_dir / splits[image] / f"{Path(image).stem}.png",
                                  panel(tiles, titles)))
         if image in shown:
@@ -257,7 +256,7 @@ def _composite(path: Path, chosen: list, splits: Mapping[str, str], titles: list
             detail = ""
             if name and image in per_image.get(name, {}):
                 m = per_image[name][image]
-                detail = f"\ntop-5 {_fmt(m['top5'], 2)}  AUROC {_fmt(m['auroc'], 2)}"
+                detail = f"\ntop-5 {fmt(m['top5'], 2)}  AUROC {fmt(m['auroc'], 2)}"
             axis.set_title(f"{title}{detail}" if col else
                            f"{Path(image).stem} ({splits[image]})", fontsize=8)
     figure.tight_layout()

@@ -8,6 +8,8 @@ so callers can average with ``nanmean`` and report null.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 from numpy.typing import ArrayLike
@@ -120,3 +122,14 @@ def patch_metrics(scores: ArrayLike, labels: ArrayLike) -> dict[str, float]:
             "top5": top_k_precision(scores, labels, 5),
             "top10": top_k_precision(scores, labels, 10),
             "auroc": auroc(scores, labels)}
+
+
+def finite_or_none(value: float | None) -> float | None:
+    """An undefined metric (NaN, inf or None) as None, which JSON can hold; else a float."""
+    return None if value is None or not math.isfinite(value) else float(value)
+
+
+def format_metric(value: float | None, digits: int = 3) -> str:
+    """A metric for a report table; an undefined one (NaN, inf, None) as "n/a"."""
+    value = finite_or_none(value)
+    return "n/a" if value is None else f"{value:.{digits}f}"

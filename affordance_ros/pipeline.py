@@ -126,17 +126,28 @@ def build_pipeline(settings: dict, warn=None) -> Pipeline:
                     float(settings["overlay_alpha"]))
 
 
+def comparison_tiles(pipeline: Pipeline, rgb: np.ndarray,
+                     result: FrameResult) -> tuple[list[np.ndarray], list[str]]:
+    """RGB | DINO-norm baseline | head (when there is one), each scorer's heatmap with its own
+    top-K picks under the pipeline's settings, as the node would publish them."""
+    geo = result.features.geometry
+
+    def tile(scores: np.ndarray) -> np.ndarray:
+        return hm.scored_overlay(rgb, scores, geo, pipeline.top_k, pipeline.min_separation,
+                                 pipeline.overlay_alpha)
+
+    tiles = [rgb, tile(score_features(result.features, None))]
+    titles = ["RGB", "DINO-norm baseline"]
+    if pipeline.head is not None:
+        tiles.append(result.overlay if result.overlay is not None else tile(result.scores))
+        titles.append("head")
+    return tiles, titles
+
+
 def heatmap_panel(pipeline: Pipeline, rgb: np.ndarray) -> tuple[np.ndarray, FrameResult]:
-    """RGB | DINO-norm baseline | head (the baseline once when there is no head), side by
-    side, for people who would rather look than read; with the frame's result."""
+    """:func:`comparison_tiles` side by side, for people who would rather look than read;
+    with the frame's result."""
     from .images import panel
 
     result = pipeline.process_frame(rgb, want_overlay=True)
-    tiles, titles = [rgb], ["RGB"]
-    if pipeline.head is not None:
-        baseline = hm.heatmap(score_features(result.features, None), result.features.geometry)
-        tiles.append(hm.overlay(rgb, baseline, pipeline.overlay_alpha))
-        titles.append("DINO-norm baseline")
-    tiles.append(result.overlay)
-    titles.append("head" if pipeline.head is not None else "DINO-norm baseline")
-    return panel(tiles, titles), result
+    return panel(*comparison_tiles(pipeline, rgb, result)), result

@@ -25,7 +25,7 @@ from .backbone import Features
 from .cache import FeatureCache, data_features
 from .data import DataDir, Preference
 from .head import Head, HeadInfo, ScoringHead, bt_loss
-from .metrics import mean_bt_loss, pairwise_accuracy
+from .metrics import finite_or_none, mean_bt_loss, pairwise_accuracy
 
 
 class TrainingError(ValueError):
@@ -158,19 +158,15 @@ def _train(zi: np.ndarray, zj: np.ndarray, label: np.ndarray, config: TrainConfi
     summary = {
         "n_pairs": int(label.size), "n_train": int(train_idx.size), "n_val": int(val_idx.size),
         "epochs": config.epochs, "best_epoch": best_epoch,
-        "val_accuracy": _finite(best_val[0]), "val_loss": _finite(best_val[1]),
-        "train_accuracy": _finite(train_acc), "train_loss": _finite(train_bt),
-        "last_epoch_loss": _finite(train_loss),
+        "val_accuracy": finite_or_none(best_val[0]), "val_loss": finite_or_none(best_val[1]),
+        "train_accuracy": finite_or_none(train_acc), "train_loss": finite_or_none(train_bt),
+        "last_epoch_loss": finite_or_none(train_loss),
         **{k: v for k, v in asdict(config).items() if k not in ("kind", "hidden")},
     }
     base = info or HeadInfo(backbone="", feature_dim=zi.shape[1])
     head_info = replace(base, feature_dim=int(zi.shape[1]), kind=config.kind,
                         hidden=module.hidden, training={**base.training, **summary})
     return Head(module, head_info), summary
-
-
-def _finite(value: float) -> float | None:
-    return None if value is None or not math.isfinite(value) else float(value)
 
 
 def train_data_dir(data: DataDir, cache: FeatureCache, config: TrainConfig | None = None,

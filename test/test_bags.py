@@ -16,7 +16,7 @@ from affordance_ros import bags, cli, metrics, scenes
 from affordance_ros.encodings import EncodingError, ImageFields, rgb_to_fields, scalar_to_fields
 from affordance_ros.geometry import Intrinsics, deproject
 from affordance_ros.messages import CLOUD_FIELDS
-from affordance_ros.pipeline import Pipeline
+from affordance_ros.pipeline import Pipeline, comparison_tiles
 
 Msg = bags.TYPESTORE.types
 REPO = Path(__file__).resolve().parents[1]
@@ -94,6 +94,30 @@ def _replay(src: Path, dst: Path, pipeline: Pipeline, **kwargs) -> bags.ReplayRe
 @pytest.fixture(scope="module")
 def pipeline(tiny_backbone) -> Pipeline:
     return Pipeline(tiny_backbone, None, top_k=5, min_separation=10.0)
+
+
+def test_panel_tiles_show_each_scorer_with_the_picks_the_node_publishes(pipeline,
+                                                                       scene_frames):
+    """Replay panels, `affordance heatmap` panels: one function, the node's top-K settings."""
+    import torch
+
+    from affordance_ros.head import Head, HeadInfo, ScoringHead
+
+    rgb = scene_frames[0].rgb
+    result = pipeline.process_frame(rgb, want_overlay=True)
+    tiles, titles = comparison_tiles(pipeline, rgb, result)
+    assert titles == ["RGB", "DINO-norm baseline"]
+    np.testing.assert_array_equal(tiles[1], result.overlay)  # the baseline is the scorer
+    torch.manual_seed(0)
+    backbone = pipeline.backbone
+    head = Head(ScoringHead(backbone.feature_dim).eval(),
+                HeadInfo(backbone=backbone.spec, feature_dim=backbone.feature_dim))
+    with_head = Pipeline(backbone, head, pipeline.top_k, pipeline.min_separation)
+    scored = with_head.process_frame(rgb, want_overlay=True)
+    tiles, titles = comparison_tiles(with_head, rgb, scored)
+    assert titles == ["RGB", "DINO-norm baseline", "head"]
+    np.testing.assert_array_equal(tiles[1], result.overlay)
+    np.testing.assert_array_equal(tiles[2], scored.overlay)
 
 
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
