@@ -424,12 +424,6 @@ def label_mask(mask_msg: Any, shape: tuple[int, int], max_pixels: int | None = N
     return mask
 
 
-def patch_labels(mask_msg: Any, result: FrameResult) -> np.ndarray:
-    """(rows, cols) 1/0 patch labels from a mono8 mask message (255 = graspable)."""
-    geo = result.features.geometry
-    return geo.graspable_patches(label_mask(mask_msg, (geo.height, geo.width)))
-
-
 def replay(in_bag: str | Path, out_bag: str | Path, pipeline: Pipeline, *,
            image_topic: str | None = None, depth_topic: str | None = None,
            camera_info_topic: str | None = None, labels_topic: str | None = None,

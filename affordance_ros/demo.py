@@ -29,13 +29,13 @@ from .backbone import Backbone
 from .cache import FeatureCache, default_cache_dir
 from .config import load_defaults
 from .data import LABEL_COLUMNS, SPLIT_COLUMNS, DataDir, PatchLabel, grid_for, write_csv_atomic
+from .geometry import patch_labels
 from .head import save_head
 from .images import read_rgb, write_png
 from .metrics import format_metric
 from .pipeline import Pipeline, heatmap_panel
 from .rater import SimulatedRater, graspable_grids
 from .training import TrainConfig, train_data_dir
-from .umd import patch_labels
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO_BAG = REPO / "bags" / "tabletop_demo"

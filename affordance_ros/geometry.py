@@ -158,3 +158,8 @@ def deproject(u: np.ndarray, v: np.ndarray, depth_m: np.ndarray | None,
     points[ok, 2] = z[ok]
     return points
 
+
+def patch_labels(mask: np.ndarray, mode: str, input_size: int) -> np.ndarray:
+    """(rows, cols) 0/1 graspable patches of a frame-sized pixel ``mask`` under the
+    backbone's preprocessing (:meth:`FrameGeometry.graspable_patches`)."""
+    return plan_geometry(mask.shape[0], mask.shape[1], mode, input_size).graspable_patches(mask)

@@ -18,7 +18,9 @@ The folder name is the object id (``mug_01``; a category may itself contain unde
 - ``object_split.csv``: the given split, or ``auto`` (:func:`auto_split`);
 - ``affordance_eval_allobjects.csv``: one row per patch of the grid, rater ``umd_gt``: a
   patch is graspable when at least 30% of its ORIGINAL pixels lie in the object's primary
-  grasp region (grasp rank 1, else wrap-grasp rank 1). Objects with neither are skipped;
+  grasp region (grasp rank 1, else wrap-grasp rank 1). An object with a frame that has
+  neither is skipped whole, with the reason in the report (its other views are not imported
+  either, so every imported object has ground truth in every view);
 - ``preprocessing.json``: the mode and input size the patch labels were computed for.
 """
 
@@ -46,7 +48,7 @@ from .data import (
     parse_object_id,
     write_csv_atomic,
 )
-from .geometry import plan_geometry
+from .geometry import patch_labels, plan_geometry
 from .images import read_rgb
 
 RATER_ID = "umd_gt"
@@ -131,13 +133,6 @@ def grasp_region(label_rank: np.ndarray) -> np.ndarray | None:
         if region.any():
             return region
     return None
-
-
-def patch_labels(region: np.ndarray, mode: str, input_size: int) -> np.ndarray:
-    """(rows, cols) 0/1 graspable patches of the region under the backbone's preprocessing
-    geometry (FrameGeometry.graspable_patches)."""
-    return plan_geometry(region.shape[0], region.shape[1], mode,
-                         input_size).graspable_patches(region)
 
 
 def auto_split(object_ids: list[str], eval_fraction: float = EVAL_FRACTION,

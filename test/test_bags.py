@@ -183,7 +183,8 @@ def test_labels_score_against_patch_fractions(scene_frames, pipeline):
     frame = scene_frames[0]
     result = pipeline.process_frame(frame.rgb)
     msg = _image(scalar_to_fields(frame.mask), 0)
-    labels = bags.patch_labels(msg, result)
+    geo = result.features.geometry
+    labels = geo.graspable_patches(bags.label_mask(msg, (geo.height, geo.width)))
     fraction = result.features.geometry.patch_pixel_fraction(frame.mask == 255)
     assert np.array_equal(labels, (fraction >= 0.3).astype(int)) and labels.sum() > 0
     perfect = metrics.patch_metrics(labels.astype(float), labels)

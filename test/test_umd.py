@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from affordance_ros.data import DataDir, DataError
+from affordance_ros.geometry import patch_labels
 from affordance_ros.images import write_png
-from affordance_ros.umd import GRASP, WRAP_GRASP, auto_split, import_umd, patch_labels, scan
+from affordance_ros.umd import GRASP, WRAP_GRASP, auto_split, import_umd, scan
 
 SIDE = 28   # at input 28, mode full, a 28x28 frame is a 2x2 grid of 14x14-pixel patches
 
