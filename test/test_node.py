@@ -185,15 +185,34 @@ def test_parameters_ranges_read_only_and_run_time_changes(live, frame):
     assert separation.floating_point_range[0].to_value == 1000.0 and not separation.read_only
 
 
-def test_overlay_only_computed_while_someone_subscribes(live, frame):
+def test_overlay_only_computed_while_someone_subscribes(live, frame, monkeypatch):
     node = live.depthcam
+    finish, overlays = node.pipeline.finish, []
+
+    def recorded(*args, **kwargs):
+        result = finish(*args, **kwargs)
+        overlays.append(result.overlay is not None)
+        return result
+
+    monkeypatch.setattr(node.pipeline, "finish", recorded)
+    image_pub, _, _ = _depth_inputs(live)
+    _, png = cv2.imencode(".png", frame[..., ::-1])
+
+    def send_frame() -> None:
+        _send(live, CompressedImage(format="png", data=png.tobytes()), image_pub,
+              live.depth_out, names=("heatmap",))
+
     assert not node.overlay_wanted()
+    send_frame()
+    assert overlays == [False]
     # Kept until the session ends (see test_incompatible_qos_is_reported_once_per_topic).
     live.client.create_subscription(Image, "/depthcam/affordance/overlay", lambda _: None, 10)
     deadline = time.monotonic() + 10
     while not node.overlay_wanted() and time.monotonic() < deadline:
         time.sleep(0.05)
     assert node.overlay_wanted()
+    send_frame()
+    assert overlays == [False, True]
 
 
 def _depth_inputs(live):
