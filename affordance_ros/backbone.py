@@ -100,7 +100,7 @@ def _hub_reachable() -> bool:
     return bool(result and result[0])
 
 
-def load_model(spec: str):
+def load_model(spec: str) -> torch.nn.Module:
     """An HF DINOv2 model for ``spec``: ``embedded``, a local HF directory or a hub id."""
     from transformers import AutoModel
     from transformers.utils import logging as hf_logging

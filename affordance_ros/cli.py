@@ -10,13 +10,18 @@ import argparse
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from .config import ConfigError, load_defaults
+
+if TYPE_CHECKING:  # each subcommand imports what it needs, so `--help` stays fast
+    from .data import DataDir
 
 EXIT_USAGE = 2
 
 
-def add_backbone_options(group, defaults: dict, preprocessing_from_data: bool = False) -> None:
+def add_backbone_options(group: argparse._ActionsContainer, defaults: dict,
+                         preprocessing_from_data: bool = False) -> None:
     """Backbone and preprocessing options; with ``preprocessing_from_data`` the mode and input
     size default to what the data directory recorded (see :func:`data_preprocessing`)."""
     group.add_argument("--backbone", default=defaults["backbone"],
@@ -34,7 +39,7 @@ def add_backbone_options(group, defaults: dict, preprocessing_from_data: bool = 
                        recorded % defaults["input_size"])
 
 
-def data_preprocessing(args: argparse.Namespace, defaults: dict):
+def data_preprocessing(args: argparse.Namespace, defaults: dict) -> DataDir:
     """The DataDir of ``args.data_dir`` for --mode/--input-size, defaulting to the recorded
     preprocessing, then the config; an explicit one that contradicts the record is refused."""
     from .data import DataDir, grid_for

@@ -9,9 +9,11 @@ pixels of the ORIGINAL image and back. Coordinates are continuous with pixel cen
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 MODES = ("crop", "full")
 #: A patch counts as graspable when this share of its pixels is in the graspable region.
@@ -45,17 +47,19 @@ class FrameGeometry:
         """(height, width) of the resized image, before any crop."""
         return round(self.height * self.scale_y), round(self.width * self.scale_x)
 
-    def input_to_original(self, x: np.ndarray | float, y: np.ndarray | float):
+    def input_to_original(self, x: np.ndarray | float, y: np.ndarray | float
+                          ) -> tuple[np.ndarray, np.ndarray]:
         """Continuous model-input coordinates -> continuous original-image coordinates."""
         return (np.asarray(x) + self.offset_x) / self.scale_x, \
             (np.asarray(y) + self.offset_y) / self.scale_y
 
-    def original_to_input(self, u: np.ndarray | float, v: np.ndarray | float):
+    def original_to_input(self, u: np.ndarray | float, v: np.ndarray | float
+                          ) -> tuple[np.ndarray, np.ndarray]:
         """Continuous original-image coordinates -> continuous model-input coordinates."""
         return np.asarray(u) * self.scale_x - self.offset_x, \
             np.asarray(v) * self.scale_y - self.offset_y
 
-    def patch_centre(self, row, col) -> tuple[np.ndarray, np.ndarray]:
+    def patch_centre(self, row: ArrayLike, col: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """Pixel index (u, v) in the original image of the centre of patch (row, col)."""
         half = self.patch_size / 2
         x, y = self.input_to_original(np.asarray(col) * self.patch_size + half,
@@ -64,7 +68,8 @@ class FrameGeometry:
         v = np.clip(np.floor(y), 0, self.height - 1).astype(int)
         return u, v
 
-    def pixel_to_patch(self, u, v) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def pixel_to_patch(self, u: ArrayLike, v: ArrayLike
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Patch (row, col) that covers original pixel (u, v), and whether it is inside the grid."""
         x, y = self.original_to_input(np.asarray(u) + 0.5, np.asarray(v) + 0.5)
         col = np.floor(x / self.patch_size).astype(int)
@@ -135,7 +140,7 @@ class Intrinsics:
     cy: float
 
     @classmethod
-    def from_k(cls, k) -> Intrinsics:
+    def from_k(cls, k: Sequence[float]) -> Intrinsics:
         k = list(k)
         if len(k) != 9 or not k[0] or not k[4]:
             raise ValueError("camera_info K must be 9 values with non-zero fx, fy")

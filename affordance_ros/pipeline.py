@@ -11,6 +11,7 @@ two stages through :mod:`.frames` (the node on different threads); a single imag
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -109,7 +110,8 @@ class Pipeline:
         return FrameResult(heat, scores, picks, points, features, image, timings)
 
 
-def build_pipeline(settings: dict, warn=None) -> Pipeline:
+def build_pipeline(settings: dict,
+                   warn: Callable[[str], object] | None = None) -> Pipeline:
     """A pipeline from parameter settings (the keys of ``config/affordance.yaml``)."""
     from .head import load_head
 
