@@ -2,8 +2,8 @@
 
 Reading and writing use the pure-Python ``rosbags`` library with the ROS 2 Jazzy typestore,
 both storage formats (sqlite3 ``.db3`` and ``.mcap``), and no DDS: :func:`replay` runs every
-image of a bag through the stages of :func:`frames.process_message` (decode, backbone,
-finish), the frame path the live node runs, and writes a bag with the input topics plus the
+image of a bag through :func:`frames.process_message` (decode, backbone, finish: the
+stages the live node runs on its threads), and writes a bag with the input topics plus the
 node's four outputs, each with the input header and the input's receive time.
 :func:`play` and :func:`record` are the live doors (``ros2 bag play`` / ``ros2 bag record``
 for machines without ros2cli); only they import rclpy, inside the functions.
@@ -52,14 +52,7 @@ except ImportError:
 
 from . import atomic, metrics
 from .encodings import EncodingError, image_to_rgb
-from .frames import (
-    DepthBuffer,
-    decode_frame,
-    finish_frame,
-    intrinsics_from_info,
-    run_model,
-    stamp_seconds,
-)
+from .frames import DepthBuffer, intrinsics_from_info, process_message, stamp_seconds
 from .messages import OUTPUT_TYPES, MessageTypes, output_topic
 from .pipeline import FrameResult, Pipeline, comparison_tiles, score_features
 
@@ -462,15 +455,14 @@ def replay(in_bag: str | Path, out_bag: str | Path, pipeline: Pipeline, *,
         def process(log_time: int, msg: Any) -> None:
             stamp = stamp_seconds(msg.header)
             depth_msg = buffers[topics.depth].nearest(stamp, depth_slop) if topics.depth else None
-            try:  # process_message's stages, keeping the decoded frame for the PNG panels
-                frame = decode_frame(msg, compressed=topics.compressed, depth_msg=depth_msg,
-                                     intrinsics=intrinsics, max_pixels=max_pixels)
+            try:
+                frame, frame_result, outputs = process_message(
+                    pipeline, msg, types, compressed=topics.compressed, depth_msg=depth_msg,
+                    intrinsics=intrinsics, want_overlay=True, max_pixels=max_pixels)
             except EncodingError as exc:
                 result.rejected.append(f"{topics.image} stamp {stamp:.3f}: {exc}")
                 bar.update(1)
                 return
-            frame_result, outputs = finish_frame(pipeline, frame, *run_model(pipeline, frame),
-                                                 types, want_overlay=True)
             for name, out in outputs.items():
                 writer.write_message(output_topic(name), OUTPUT_TYPES[name], log_time, out)
             record = FrameRecord(len(result.frames), stamp,

@@ -104,11 +104,13 @@ def finish_frame(pipeline: Pipeline, frame: Frame, features: Features, scores: n
 def process_message(pipeline: Pipeline, image_msg: Any, types: MessageTypes, *,
                     compressed: bool = False, depth_msg: Any = None,
                     intrinsics: Intrinsics | None = None, want_overlay: bool = False,
-                    max_pixels: int | None = None) -> tuple[FrameResult, Outputs]:
-    """One image message (plus the depth frame matched to it) -> result and outputs."""
+                    max_pixels: int | None = None) -> tuple[Frame, FrameResult, Outputs]:
+    """One image message (plus the depth frame matched to it) -> the decoded frame, its
+    result and the output messages; EncodingError if the colour cannot be decoded."""
     frame = decode_frame(image_msg, compressed=compressed, depth_msg=depth_msg,
                          intrinsics=intrinsics, max_pixels=max_pixels)
-    return finish_frame(pipeline, frame, *run_model(pipeline, frame), types, want_overlay)
+    return frame, *finish_frame(pipeline, frame, *run_model(pipeline, frame), types,
+                                want_overlay)
 
 
 class DepthBuffer:

@@ -120,7 +120,7 @@ def test_process_message_same_outputs_for_rclpy_and_rosbags(tiny_backbone, rng):
     results = []
     for msg, types in ((live, RCLPY_TYPES), (bag, BAG_TYPES)):
         depth_msg = _Depth(depth)
-        result, out = process_message(pipeline, msg, types, depth_msg=depth_msg, intrinsics=k,
+        _, result, out = process_message(pipeline, msg, types, depth_msg=depth_msg, intrinsics=k,
                                       want_overlay=True)
         results.append((result, out))
         assert out.heatmap.header is msg.header
@@ -147,7 +147,7 @@ def test_depth_mismatch_gives_nan_points_and_a_reason(tiny_backbone, rng):
     pipeline = Pipeline(tiny_backbone, top_k=2)
     msg = sensor_msgs.msg.Image(header=_rclpy_header())
     rgb_to_fields(rng.integers(0, 256, (30, 40, 3), dtype=np.uint8)).fill(msg)
-    result, _ = process_message(pipeline, msg, RCLPY_TYPES,
+    _, result, _ = process_message(pipeline, msg, RCLPY_TYPES,
                                 depth_msg=_Depth(np.ones((10, 10), np.float32)),
                                 intrinsics=Intrinsics(1, 1, 0, 0))
     assert np.isnan(result.points).all()
