@@ -237,19 +237,3 @@ def _preprocessor_config() -> dict:
         "do_normalize": True, "image_mean": [0.485, 0.456, 0.406],
         "image_std": [0.229, 0.224, 0.225], "do_convert_rgb": True,
     }
-
-
-def onnx_encoder_output(onnx_path: Path, pixel_values: np.ndarray) -> np.ndarray:
-    """Run the ONNX graph up to the encoder's final layernorm (for verifying the conversion)."""
-    import onnx
-    import onnxruntime
-
-    model = onnx.load(str(onnx_path))
-    graph = model.graph
-    mul = next(n for n in graph.node if "backbone.layernorm.weight" in n.input)
-    add = next(n for n in graph.node if mul.output[0] in n.input and n.op_type == "Add")
-    graph.output.insert(0, onnx.helper.make_tensor_value_info(
-        add.output[0], onnx.TensorProto.FLOAT, None))
-    session = onnxruntime.InferenceSession(model.SerializeToString(),
-                                           providers=["CPUExecutionProvider"])
-    return session.run([add.output[0]], {graph.input[0].name: pixel_values.astype(np.float32)})[0]

@@ -94,10 +94,26 @@ def test_auroc_by_hand():
     assert auroc([5, 5, 5, 5], [0, 1, 0, 1]) == 0.5
 
 
+def _onnx_encoder_output(onnx_path: Path, pixel_values: np.ndarray) -> np.ndarray:
+    """The ONNX graph run up to the encoder's final layernorm: what the conversion must match."""
+    import onnx
+    import onnxruntime
+
+    model = onnx.load(str(onnx_path))
+    graph = model.graph
+    mul = next(n for n in graph.node if "backbone.layernorm.weight" in n.input)
+    add = next(n for n in graph.node if mul.output[0] in n.input and n.op_type == "Add")
+    graph.output.insert(0, onnx.helper.make_tensor_value_info(
+        add.output[0], onnx.TensorProto.FLOAT, None))
+    session = onnxruntime.InferenceSession(model.SerializeToString(),
+                                           providers=["CPUExecutionProvider"])
+    return session.run([add.output[0]], {graph.input[0].name: pixel_values.astype(np.float32)})[0]
+
+
 def test_converted_model_matches_onnx_encoder(embedded_backbone):
     pixels, geo = embedded_backbone.preprocess(skdata.coffee())
     assert pixels.shape == (3, 224, 224) and geo.grid == (16, 16)
-    reference = embedded.onnx_encoder_output(embedded.find_onnx(), pixels[None])
+    reference = _onnx_encoder_output(embedded.find_onnx(), pixels[None])
     assert reference.shape == (1, 257, 384)
     with torch.inference_mode():
         hidden = embedded_backbone.model(pixel_values=torch.from_numpy(pixels[None]))
