@@ -107,3 +107,22 @@ def write_text(path: str | Path, text: str) -> Path:
     with atomic_open(path, "w", encoding="utf-8") as handle:
         handle.write(text)
     return Path(path)
+
+
+@contextmanager
+def exclusive(path: str | Path) -> Iterator[None]:
+    """Hold an advisory lock on ``<path>.lock`` (created beside it) for a read-modify-write
+    of ``path``: two writers that each rewrite the whole file would otherwise lose each
+    other's rows. Where the platform has no ``fcntl`` it does not lock."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX
+        yield
+        return
+    lock = Path(f"{path}.lock")
+    with open(lock, "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)

@@ -159,6 +159,35 @@ def test_painter_rewrites_an_image_instead_of_duplicating(data):
     assert len(data.labels()) == 2 * GRID[0] * GRID[1]   # image 2 saved (empty) by "p"
 
 
+def test_two_painters_saving_at_once_lose_nothing(data, monkeypatch):
+    """Each save rewrites the whole labels file: without the lock, the second of two
+    overlapping saves drops the first one's rows."""
+    import threading
+    import time
+
+    from affordance_ros.gui.painter import save_image_labels
+
+    first, second, third = data.image_paths()[:3]
+    marked = np.ones(data.grid, bool)
+    save_image_labels(data, third, "dave", marked)
+    read = DataDir.labels
+
+    def slow(self):
+        rows = read(self)
+        time.sleep(0.3)  # the other painter reads the same rows meanwhile
+        return rows
+
+    monkeypatch.setattr(DataDir, "labels", slow)
+    painters = [threading.Thread(target=save_image_labels, args=(data, image, rater, marked))
+                for image, rater in ((first, "bob"), (second, "carol"))]
+    for thread in painters:
+        thread.start()
+    for thread in painters:
+        thread.join()
+    saved = {(label.image_path, label.rater_id) for label in read(data)}
+    assert saved == {(first, "bob"), (second, "carol"), (third, "dave")}
+
+
 def test_painter_resumes_at_the_first_unpainted_image(data):
     window = painter(data)
     drag(window, [(1, 1)], button=1)

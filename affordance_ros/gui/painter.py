@@ -6,7 +6,9 @@ next / previous one, ``q`` (or closing the window) saves and ends.
 Saving writes one row per patch of the image (label 0 or 1) for this rater. Rows of the
 same image and rater already in the labels file are REPLACED, never duplicated: the whole
 labels file is rewritten atomically (:func:`data.write_csv_atomic`) with that image's rows
-swapped, so the file is always either the old or the new version. It is small (one row per
+swapped, so the file is always either the old or the new version; two painters saving
+into one data directory take turns on a lock file beside it (``<labels>.lock``), so
+neither drops the other's rows. It is small (one row per
 patch; 64 images x 256 patches is 16k rows), so a rewrite per image is cheap, and a crash
 loses at most the strokes on the image being painted. Resuming: the rater's saved labels
 are shown, and the painter opens at the first image that rater has not painted yet. The
@@ -21,6 +23,7 @@ from collections.abc import Sequence
 import matplotlib.pyplot as plt
 import numpy as np
 
+from ..atomic import exclusive
 from ..data import LABEL_COLUMNS, DataDir, DataError, PatchLabel, write_csv_atomic
 from ..geometry import FrameGeometry, plan_geometry
 from ..images import read_rgb
@@ -52,13 +55,14 @@ def save_image_labels(data: DataDir, image_path: str, rater_id: str, marked: np.
                         f"directory's {data.grid}")
     object_id = data.object_id(image_path)
     split = data.split_of(image_path)
-    existing = data.labels() if data.labels_path.is_file() else []
-    keep = [label for label in existing
-            if (label.image_path, label.rater_id) != (image_path, rater_id)]
     rows, cols = marked.shape
     new = [PatchLabel(image_path, object_id, split, r, c, int(marked[r, c]), rater_id)
            for r in range(rows) for c in range(cols)]
-    write_csv_atomic(data.labels_path, LABEL_COLUMNS, keep + new)
+    with exclusive(data.labels_path):  # another painter may be saving into the same file
+        existing = data.labels() if data.labels_path.is_file() else []
+        keep = [label for label in existing
+                if (label.image_path, label.rater_id) != (image_path, rater_id)]
+        write_csv_atomic(data.labels_path, LABEL_COLUMNS, keep + new)
 
 
 class PainterWindow:
