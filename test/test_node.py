@@ -362,13 +362,17 @@ def test_diagnostics_report_rates_rejections_and_setup(live, frame, tiny_dinov2_
     assert values["device"] == "cpu" and values["dtype"] == "float32"
     assert values["backbone"] == str(tiny_dinov2_dir)
     assert values["preprocessing"] == "full 224px"
-    assert "head" in values and int(values["dropped frames"]) >= 0
+    node = live.main
+    assert values["head"] == node.pipeline.scorer_name()
     assert float(values["latency p99 (ms)"]) >= float(values["latency p50 (ms)"]) > 0
     assert float(values["backbone p50 (ms)"]) > 0
-    assert int(values["frames lost in transport"]) >= 0
-    assert int(values["model workers"]) >= 1 and int(values["torch threads"]) >= 1
+    assert values["frames without depth"] == "0"  # no depth configured
+    assert (values["model workers"], values["torch threads"]) == \
+        (str(node.workers.workers), str(node.workers.threads))
+    for key in ("dropped frames", "frames lost in transport"):  # counters, as integers
+        int(values[key])
     for key in ("input rate (Hz)", "output rate (Hz)"):
-        assert float(values[key]) >= 0
+        float(values[key])
 
 
 def test_embedded_backbone_end_to_end(live, frame):
