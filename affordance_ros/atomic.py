@@ -70,15 +70,16 @@ def atomic_path(path: str | Path, suffix: str = ".tmp") -> Iterator[Path]:
     succeeds. Whatever the block opens on it must be closed by the end of the block."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    mode = _new_file_mode(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
-    try:
-        os.fchmod(fd, _new_file_mode(path))
-    finally:
-        os.close(fd)
+    os.close(fd)
     try:
         yield Path(tmp)
-        fd = os.open(tmp, os.O_RDONLY)   # the writer may have replaced the file: reopen
+        # Reopened: the writer may have replaced the file (safetensors' save_file does, as
+        # a new 0600 file), so the mode is set on what will be renamed, not on mkstemp's.
+        fd = os.open(tmp, os.O_RDONLY)
         try:
+            os.fchmod(fd, mode)
             os.fsync(fd)
         finally:
             os.close(fd)

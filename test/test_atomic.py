@@ -40,6 +40,21 @@ def test_new_files_get_the_mode_a_plain_open_gives(tmp_path, umask):
     assert atomic.current_umask() == 0o027
 
 
+def test_a_writer_that_replaces_the_temp_file_still_gets_the_mode(tmp_path, umask):
+    """safetensors' save_file writes a new 0600 file in place of the temp file: a head
+    written by training must still be readable by a node running as another user."""
+    from affordance_ros.head import Head, HeadInfo, ScoringHead, save_head
+
+    umask(0o022)
+    head = Head(ScoringHead(8).eval(), HeadInfo(backbone="tiny", feature_dim=8))
+    assert mode(save_head(head, tmp_path / "head.safetensors")) == 0o644
+    with atomic.atomic_path(tmp_path / "swapped.bin") as tmp:
+        tmp.unlink()
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT, 0o600)
+        os.close(fd)
+    assert mode(tmp_path / "swapped.bin") == 0o644
+
+
 def test_an_existing_target_keeps_its_mode(tmp_path, umask):
     umask(0o022)
     path = atomic.write_text(tmp_path / "secret.txt", "old")
