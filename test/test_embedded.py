@@ -248,6 +248,23 @@ def _made_by(target: Path) -> str:
     return json.loads((target / "config.json").read_text())["by"]
 
 
+def test_prepared_checkpoint_is_readable_by_other_users(fake_conversion):
+    import stat
+
+    old = os.umask(0o022)
+    try:
+        def private_weights() -> None:  # as safetensors writes them
+            tmp = next(embedded.embedded_dir().parent.glob(".tmp-*"))
+            (tmp / "model.safetensors").chmod(0o600)
+
+        fake_conversion.during_save = private_weights
+        target = embedded.prepare(log=lambda _msg: None)
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(target.stat().st_mode) == 0o755
+    assert {stat.S_IMODE(f.stat().st_mode) for f in target.iterdir()} == {0o644}
+
+
 def test_prepare_keeps_a_checkpoint_another_process_finished_meanwhile(fake_conversion):
     target = embedded.embedded_dir()
     fake_conversion.during_save = lambda: _write_checkpoint(target, "them")
