@@ -109,6 +109,15 @@ class AffordanceNode(Node):
         super().__init__(NODE_NAME, **node_kwargs)
         defaults = load_defaults()
         for name, spec in PARAMETERS.items():
+            # `depth_slop: 0` in a params file (or `-p min_separation:=5`) is an integer, which
+            # rclpy refuses for a double: it is taken as the float it means. (Overrides have
+            # no public getter in rclpy; a test pins this.)
+            given = self._parameter_overrides.get(name)
+            if spec.kind is float and given is not None and \
+                    given.type_ == Parameter.Type.INTEGER:
+                self.declare_parameter(name, float(given.value), descriptor(name, spec),
+                                       ignore_override=True)
+                continue
             self.declare_parameter(name, defaults[name], descriptor(name, spec))
         settings = {name: self.get_parameter(name).value for name in PARAMETERS}
         for name, spec in PARAMETERS.items():  # what descriptors cannot say: choices, step

@@ -562,3 +562,22 @@ def test_a_worker_outlives_any_decode_error_and_a_job_never_hangs(frame, tiny_di
         waiter.start()
         waiter.join(5)
         assert answer == ["no model worker is running (see the errors above)"]
+
+
+def test_an_integer_given_for_a_float_parameter_is_taken_as_that_float(tiny_dinov2_dir):
+    """`depth_slop: 0` in a params file, `-p min_separation:=5`: rclpy would refuse them."""
+    import rclpy
+
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=0)
+    node = None
+    try:
+        node = AffordanceNode(context=context, namespace="/ints", parameter_overrides=overrides(
+            str(tiny_dinov2_dir), depth_slop=0, min_separation=5))
+        assert node.get_parameter("depth_slop").value == 0.0
+        assert node.get_parameter("min_separation").value == 5.0
+        assert node.pipeline.min_separation == 5.0
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)
