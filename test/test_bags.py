@@ -220,6 +220,33 @@ def test_bad_label_frames_are_rejected_and_the_replay_goes_on(tmp_path, scene_fr
     assert "## Rejected frames" in result.markdown()
 
 
+def test_label_masks_that_are_not_mono8_are_rejected_and_the_replay_goes_on(
+        tmp_path, scene_frames, pipeline):
+    """Channel 0 of an rgb8 mask or the 0/255 values of a mono16 one are not a graspable
+    mask: each frame is one rejection naming the encoding, the other frames are scored."""
+    rgb = np.repeat(scene_frames[1].mask[..., None], 3, axis=2)
+    mono16 = scene_frames[2].mask.astype("<u2")
+    write_scene_bag(tmp_path / "in", scene_frames, replace={
+        (LABELS, 1): rgb_to_fields(rgb),
+        (LABELS, 2): ImageFields(96, 128, "mono16", 0, 128 * 2, mono16.tobytes())})
+    result = _replay(tmp_path / "in", tmp_path / "out", pipeline)
+    assert len(result.frames) == 3 and not result.interrupted
+    assert result.rejected == [
+        f"{LABELS} {_stamp(1)} (frame 1): label mask encoding 'rgb8': expected mono8 or 8UC1",
+        f"{LABELS} {_stamp(2)} (frame 2): label mask encoding 'mono16': expected mono8 or "
+        f"8UC1"]
+    assert [sorted(f.metrics) for f in result.frames] == [["baseline"], [], []]
+    assert len(read_bag(tmp_path / "out")["/affordance/heatmap"]) == 3
+
+
+def test_an_8uc1_label_mask_is_read_as_mono8(scene_frames):
+    mask = scene_frames[0].mask
+    mono8 = scalar_to_fields(mask)
+    generic = ImageFields(mono8.height, mono8.width, "8UC1", 0, mono8.step, mono8.data)
+    np.testing.assert_array_equal(bags.label_mask(_image(generic, 0), mask.shape),
+                                  mask >= 128)
+
+
 def test_rejected_depth_is_not_used_and_is_reported(tmp_path, scene_frames, pipeline):
     """Depth that attach_depth refuses (wrong size, a colour encoding) leaves the points NaN:
     the frame says depth was not used and the rejection is reported, as the node counts it."""
