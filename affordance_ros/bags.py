@@ -359,12 +359,16 @@ class ReplayResult:
         return len(self.frames) / self.wall_s if self.wall_s > 0 else float("nan")
 
     def summary(self) -> dict:
+        """The JSON report; undefined values (a frame's metrics, fps) are None, so it stays
+        valid JSON."""
         return {"input": self.input, "output": self.output, "topics": asdict(self.topics),
                 "backbone": self.backbone, "scorer": self.scorer,
                 "frames": len(self.frames), "rejected": self.rejected,
-                "interrupted": self.interrupted, "wall_s": self.wall_s, "fps": self.fps(),
+                "interrupted": self.interrupted, "wall_s": self.wall_s,
+                "fps": metrics.finite_or_none(self.fps()),
                 "output_counts": self.counts, "timing_ms": self.timing_stats(),
-                "metrics": self.metric_means(), "per_frame": [asdict(f) for f in self.frames]}
+                "metrics": self.metric_means(),
+                "per_frame": [_frame_summary(f) for f in self.frames]}
 
     def markdown(self) -> str:
         lines = [f"# Replay of `{self.input}`", "",
@@ -418,6 +422,14 @@ class _Mono8View:
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._msg, name)
+
+
+def _frame_summary(frame: FrameRecord) -> dict:
+    """One frame of the JSON report, an undefined metric as None."""
+    row = asdict(frame)
+    row["metrics"] = {scorer: {name: metrics.finite_or_none(value) for name, value in m.items()}
+                      for scorer, m in frame.metrics.items()}
+    return row
 
 
 def label_mask(mask_msg: Any, shape: tuple[int, int], max_pixels: int | None = None
@@ -572,9 +584,11 @@ def _write_panel(directory: Path, index: int, pipeline: Pipeline, frame: np.ndar
 
 def write_report(result: ReplayResult, markdown: str | Path | None = None,
                  json_path: str | Path | None = None) -> None:
-    """The replay report as Markdown and / or JSON, each written atomically."""
+    """The replay report as Markdown and / or JSON (strict: no NaN tokens), each written
+    atomically."""
     for path, text in ((markdown, result.markdown()),
-                       (json_path, json.dumps(result.summary(), indent=2) + "\n")):
+                       (json_path, json.dumps(result.summary(), indent=2, allow_nan=False)
+                        + "\n")):
         if path is not None:
             atomic.write_text(path, text)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 import shutil
 import signal
@@ -176,6 +177,28 @@ def test_report_has_timing_and_metrics(tmp_path, scene_frames, pipeline):
     assert "| backbone |" in text and "DINO-norm baseline" in text and "AUROC" in text
     summary = result.summary()
     assert len(summary["per_frame"]) == 3 and summary["timing_ms"]["total"]["mean"] > 0
+
+
+def _reject_constant(token: str) -> None:
+    raise ValueError(f"not JSON: {token}")
+
+
+def write_ungraspable_bag(path: Path, frames) -> None:
+    """A scene bag whose masks mark nothing graspable: every patch metric is undefined."""
+    empty = scalar_to_fields(np.zeros_like(frames[0].mask))
+    write_scene_bag(path, frames, replace={(LABELS, i): empty for i in range(len(frames))})
+
+
+def test_json_report_of_undefined_metrics_is_strict_json_with_null(tmp_path, scene_frames,
+                                                                   pipeline):
+    write_ungraspable_bag(tmp_path / "in", scene_frames)
+    result = _replay(tmp_path / "in", tmp_path / "out", pipeline)
+    bags.write_report(result, json_path=tmp_path / "r.json")
+    report = json.loads((tmp_path / "r.json").read_text(), parse_constant=_reject_constant)
+    names = ["score_gap", "top5", "top10", "auroc"]
+    assert report["metrics"]["baseline"] == {**dict.fromkeys(names), "n_frames": 3}
+    assert [f["metrics"] for f in report["per_frame"]] == \
+        [{"baseline": dict.fromkeys(names)}] * 3
 
 
 def test_labels_score_against_patch_fractions(scene_frames, pipeline):
