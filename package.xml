@@ -24,6 +24,8 @@
   <exec_depend>python3-transformers-pip</exec_depend>
   <exec_depend>python3-safetensors-pip</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
+  <exec_depend>python3-apsw</exec_depend>
+  <exec_depend>python3-onnx-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>
