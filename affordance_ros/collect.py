@@ -71,13 +71,14 @@ class Session:
     """One rater's collection session over ``features`` (image_path -> Features).
 
     ``pairs`` answers end it (None: only "quit" or the query limit does); ``max_queries``
-    bounds the pairs shown (None: unbounded). Call :meth:`submit` with each answer to
-    :attr:`current`; it is None once the session is over.
+    bounds the pairs shown (None: unbounded). ``log`` is the preferences appender when the
+    caller opened it already (the session closes it); else the session opens its own. Call
+    :meth:`submit` with each answer to :attr:`current`; it is None once the session is over.
     """
 
     def __init__(self, data: DataDir, features: Mapping[str, Features], sampler: Sampler,
-                 rater_id: str, pairs: int | None = None, max_queries: int | None = None
-                 ) -> None:
+                 rater_id: str, pairs: int | None = None, max_queries: int | None = None,
+                 log: CsvAppender | None = None) -> None:
         if not rater_id or "," in rater_id or rater_id.strip() != rater_id:
             raise CollectError(f"rater id {rater_id!r} must be non-empty, without commas or "
                                "surrounding spaces")
@@ -92,7 +93,8 @@ class Session:
         self.pairs = pairs
         self.max_queries = max_queries
         # Opening the log first cuts off a row half-written by a crash, before it is read.
-        self._log = CsvAppender(data.preferences_path, PREFERENCE_COLUMNS)
+        self._log = log if log is not None else CsvAppender(data.preferences_path,
+                                                            PREFERENCE_COLUMNS)
         try:
             self.next_index = next_query_index(data.preferences_path, rater_id)
             self.summary = Summary(resumed_from=self.next_index)
@@ -223,15 +225,22 @@ def start_session(data: DataDir, cache: FeatureCache, rater_id: str, options: Co
         options.sampler, dim, options.seed, options.pool_size, options.weights,
         options.objectness_ratio, options.online_steps, options.online_lr,
         initial.module if initial is not None else None)
-    if options.overlap_from:
-        replay = [as_query(p) for p in data.preferences(raters={options.overlap_from})
-                  if p.image_path in features] if data.preferences_path.is_file() else []
-        if not replay:
-            raise CollectError(f"rater {options.overlap_from!r} has no pairs on these images "
-                               f"in {data.preferences_path}")
-        sampler = OverlapSampler(sampler, replay, options.overlap,
-                                 options.pairs or options.overlap, options.seed)
     max_queries = None
     if rater is not None and options.pairs:
         max_queries = options.pairs * MAX_QUERIES_PER_ANSWER
-    return Session(data, features, sampler, rater_id, options.pairs, max_queries)
+    # The session's log, opened before the overlap rater's rows are read: it cuts off a
+    # row half-written by a crash, which would otherwise fail that read.
+    log = CsvAppender(data.preferences_path, PREFERENCE_COLUMNS)
+    try:
+        if options.overlap_from:
+            replay = [as_query(p) for p in data.preferences(raters={options.overlap_from})
+                      if p.image_path in features]
+            if not replay:
+                raise CollectError(f"rater {options.overlap_from!r} has no pairs on these "
+                                   f"images in {data.preferences_path}")
+            sampler = OverlapSampler(sampler, replay, options.overlap,
+                                     options.pairs or options.overlap, options.seed)
+        return Session(data, features, sampler, rater_id, options.pairs, max_queries, log)
+    except BaseException:  # a session that cannot start leaves no open log behind
+        log.close()
+        raise

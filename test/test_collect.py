@@ -238,9 +238,15 @@ def test_two_simulated_raters_share_pairs(data, cache):
     assert all(a[k] == b[k] for k in shared)        # no flips: the raters agree
 
 
-def test_overlap_needs_the_other_raters_pairs(data, cache):
+def test_overlap_needs_the_other_raters_pairs(data, cache, monkeypatch):
+    from affordance_ros.data import CsvAppender
+
+    closed: list[bool] = []
+    close = CsvAppender.close
+    monkeypatch.setattr(CsvAppender, "close", lambda self: (closed.append(True), close(self)))
     with pytest.raises(CollectError, match="'sim_z' has no pairs"):
         simulate(data, cache, "sim_b", pairs=5, overlap_from="sim_z")
+    assert closed == [True]   # the log opened before the read is not left open
 
 
 def test_simulated_labels_must_be_on_the_feature_grid(data, cache):
@@ -285,6 +291,21 @@ def test_a_row_cut_by_a_crash_is_dropped_and_the_session_resumes(data, cache):
     assert session.summary.resumed_from == 3
     collect.run(session, rater.answer)
     assert [p.query_index for p in data.preferences()] == [0, 1, 2, 3, 4]
+
+
+def test_overlap_reads_the_preferences_after_a_crash_cut_row_is_dropped(data, cache):
+    """--overlap-from reads the other rater's rows: the log is repaired before that read."""
+    simulate(data, cache, "sim_a", pairs=6)
+    earlier = data.preferences_path.read_text()
+    with open(data.preferences_path, "a") as handle:
+        handle.write("images/mug_01_view0.png,mug_01,3,4")        # killed mid-row
+    summary = simulate(data, cache, "sim_b", pairs=4, seed=1, overlap_from="sim_a",
+                       overlap=2)
+    assert summary.answered == 4
+    text = data.preferences_path.read_text()
+    assert text.startswith(earlier) and "mug_01,3,4\n" not in text
+    assert [p.query_index for p in data.preferences({"sim_a"})] == list(range(6))
+    assert [p.query_index for p in data.preferences({"sim_b"})] == list(range(4))
 
 
 def test_online_head_can_start_from_a_head_file_head(data, cache):
