@@ -455,6 +455,7 @@ def _add_replay(sub, defaults: dict) -> None:
 
 def _run_replay(args: argparse.Namespace, defaults: dict) -> int:
     from . import bags
+    from .metrics import format_metric
     from .pipeline import build_pipeline
 
     with bags.open_bag(args.bag) as reader:  # a bad bag fails before the model loads
@@ -475,8 +476,8 @@ def _run_replay(args: argparse.Namespace, defaults: dict) -> int:
     for line in result.rejected:
         warn(f"rejected {line}")
     for scorer, row in result.metric_means().items():
-        print(f"{scorer}: " + ", ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}"
-                                        for k, v in row.items()))
+        print(f"{scorer}: " + ", ".join(f"{k}={v}" if k == "n_frames"
+                                        else f"{k}={format_metric(v)}" for k, v in row.items()))
     return 130 if result.interrupted else 0
 
 

@@ -303,6 +303,19 @@ def test_cli_replay_reports_a_bad_label_frame_and_finishes(tmp_path, scene_frame
     assert "Traceback" not in err and (tmp_path / "out").is_dir()
 
 
+def test_cli_replay_prints_undefined_metrics_as_n_a(tmp_path, scene_frames, capsys,
+                                                    tiny_dinov2_dir):
+    write_ungraspable_bag(tmp_path / "in", scene_frames)
+    code = cli.main(list(map(str, [
+        "replay", tmp_path / "in", "-o", tmp_path / "out", "--image-topic", IMAGE,
+        "--labels-topic", LABELS, "--backbone", tiny_dinov2_dir, "--dtype", "float32",
+        "--mode", "full", "--input-size", "224"])))
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    assert "baseline: score_gap=n/a, top5=n/a, top10=n/a, auroc=n/a, n_frames=3\n" in \
+        captured.out
+
+
 def test_cli_replay_unwritable_report_is_one_line_exit_2(tmp_path, scene_frames, capsys,
                                                         tiny_dinov2_dir):
     """An OSError (here: the report's directory is a file) is one line, not a traceback."""
