@@ -119,8 +119,7 @@ def run(output: Path, pairs: int = PAIRS, progress: bool = True) -> bags.ReplayR
 
     head, train = train_data_dir(data, cache, TrainConfig(), progress=progress)
     head_path = save_head(head, output / "head.safetensors")
-    log(f"linear head: {train['n_pairs']} pairs, val accuracy {train['val_accuracy']:.3f} "
-        f"-> {head_path}")
+    log(training_line(train, head_path))
 
     pipeline = Pipeline(backbone, head, int(defaults["top_k"]),
                         float(defaults["min_separation"]), float(defaults["overlay_alpha"]))
@@ -135,6 +134,13 @@ def run(output: Path, pairs: int = PAIRS, progress: bool = True) -> bags.ReplayR
         log(f"real photo {photo.name} -> {write_png(output / 'photos' / photo.name, image)}")
     _print_summary(result, time.perf_counter() - t0)
     return result
+
+
+def training_line(train: dict, head_path: Path) -> str:
+    """The log line of the trained head; its val accuracy is None (n/a) when so few pairs
+    were collected that none was held out."""
+    return (f"linear head: {train['n_pairs']} pairs, val accuracy "
+            f"{format_metric(train['val_accuracy'])} -> {head_path}")
 
 
 def _print_summary(result: bags.ReplayResult, seconds: float) -> None:
