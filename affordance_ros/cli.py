@@ -12,12 +12,16 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from .config import ConfigError, load_defaults
+from .config import PARAMETERS, ConfigError, load_defaults
 
 if TYPE_CHECKING:  # each subcommand imports what it needs, so `--help` stays fast
     from .data import DataDir
 
 EXIT_USAGE = 2
+
+
+class OptionError(ValueError):
+    """A command-line option value the command cannot use; the message names the option."""
 
 
 def add_backbone_options(group: argparse._ActionsContainer, defaults: dict,
@@ -64,10 +68,18 @@ def add_pipeline_options(parser: argparse.ArgumentParser, defaults: dict) -> Non
 
 
 def pipeline_settings(args: argparse.Namespace, defaults: dict) -> dict:
-    """The parameter dict ``build_pipeline`` takes, from parsed options over the defaults."""
-    return dict(defaults, backbone=args.backbone, head=args.head or "", device=args.device,
-                dtype=args.dtype, mode=args.mode, input_size=args.input_size,
-                top_k=args.top_k, min_separation=args.min_separation)
+    """The parameter dict ``build_pipeline`` takes, from parsed options over the defaults;
+    each option is checked against the node parameter's range, so ``--top-k 0`` is refused
+    rather than silently used."""
+    options = {"backbone": args.backbone, "head": args.head or "", "device": args.device,
+               "dtype": args.dtype, "mode": args.mode, "input_size": args.input_size,
+               "top_k": args.top_k, "min_separation": args.min_separation}
+    for name, value in options.items():
+        try:
+            options[name] = PARAMETERS[name].check(value)
+        except ValueError as exc:
+            raise OptionError(f"--{name.replace('_', '-')}: {exc}") from None
+    return dict(defaults, **options)
 
 
 def warn(message: str) -> None:
@@ -538,8 +550,8 @@ def user_errors() -> tuple[type[BaseException], ...]:
     from .sampling import SamplingError
     from .training import TrainingError
 
-    return (ConfigError, BackboneError, BagError, EncodingError, HeadError, ImageFileError,
-            CollectError, GuiError, RaterError, SamplingError,
+    return (ConfigError, OptionError, BackboneError, BagError, EncodingError, HeadError,
+            ImageFileError, CollectError, GuiError, RaterError, SamplingError,
             DataError, TrainingError, OSError)
 
 

@@ -329,6 +329,14 @@ def test_cli_replay_unwritable_report_is_one_line_exit_2(tmp_path, scene_frames,
     assert errors[0].startswith("affordance replay: error: ") and str(tmp_path / "file") in err
 
 
+def test_cli_replay_refuses_top_k_outside_the_node_range(tmp_path, scene_frames, capsys):
+    write_scene_bag(tmp_path / "in", scene_frames[:1])
+    code, err = _cli(capsys, "replay", tmp_path / "in", "-o", tmp_path / "out",
+                     "--image-topic", IMAGE, "--top-k", "0")
+    assert (code, err) == (2, "affordance replay: error: --top-k: 0 is outside 1 .. 100")
+    assert not (tmp_path / "out").exists()
+
+
 def test_encoding_errors_are_user_errors(tmp_path, scene_frames, capsys, tiny_dinov2_dir,
                                          monkeypatch):
     def undecodable(*_args, **_kwargs):

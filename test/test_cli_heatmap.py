@@ -124,3 +124,16 @@ def test_unwritable_output_dir(tmp_path, capsys):
     assert main(["heatmap", str(image), "-o", str(blocker / "out"), *FAST]) == 2
     line = error_line(capsys)
     assert line.startswith("affordance heatmap: error:") and str(blocker) in line
+
+
+@pytest.mark.parametrize("option,value,message", [
+    ("--top-k", "0", "--top-k: 0 is outside 1 .. 100"),
+    ("--top-k", "-3", "--top-k: -3 is outside 1 .. 100"),
+    ("--min-separation", "-5", "--min-separation: -5.0 is outside 0 .. 1000")])
+def test_pipeline_options_outside_the_node_ranges(tmp_path, capsys, option, value, message):
+    """The node's parameter ranges hold for the CLI's options too: one line and exit 2."""
+    image = write_png(tmp_path / "flat.png", np.full((32, 48, 3), 128, np.uint8))
+    assert main(["heatmap", str(image), "-o", str(tmp_path / "out"), option, value,
+                 *FAST]) == 2
+    assert error_line(capsys) == f"affordance heatmap: error: {message}"
+    assert not (tmp_path / "out").exists()
