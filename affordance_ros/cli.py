@@ -465,6 +465,25 @@ def _add_replay(sub, defaults: dict) -> None:
     parser.set_defaults(run=_run_replay)
 
 
+def check_writable(option: str, path: Path | None, directory: bool = False) -> None:
+    """Refuse now, naming the option, an output that could only fail after the whole bag is
+    replayed: the nearest existing ancestor of the directory it goes in (``path`` itself
+    when ``directory``; missing ones are made) must be a directory a file can be made in."""
+    import tempfile
+
+    if path is None:
+        return
+    where = path if directory else path.parent
+    while not where.exists() and where != where.parent:
+        where = where.parent
+    if not where.is_dir():
+        raise OptionError(f"{option} {path}: {where} is not a directory")
+    try:  # a probe, not os.access: root passes access() where making a file fails
+        tempfile.TemporaryFile(dir=where).close()
+    except OSError:
+        raise OptionError(f"{option} {path}: {where} is not writable") from None
+
+
 def _run_replay(args: argparse.Namespace, defaults: dict) -> int:
     from . import bags
     from .metrics import format_metric
@@ -475,6 +494,9 @@ def _run_replay(args: argparse.Namespace, defaults: dict) -> int:
                            args.camera_info_topic, args.labels_topic)
     if args.output.exists():
         raise bags.BagError(f"{args.output} exists already; remove it or choose another output")
+    check_writable("--report", args.report)
+    check_writable("--json", args.json)
+    check_writable("--png-dir", args.png_dir, directory=True)
     pipeline = build_pipeline(pipeline_settings(args, defaults), warn)
     print(f"backbone: {pipeline.backbone.describe()}; scorer: {pipeline.scorer_name()}")
     result = bags.replay(args.bag, args.output, pipeline, image_topic=args.image_topic,

@@ -316,17 +316,39 @@ def test_cli_replay_prints_undefined_metrics_as_n_a(tmp_path, scene_frames, caps
         captured.out
 
 
-def test_cli_replay_unwritable_report_is_one_line_exit_2(tmp_path, scene_frames, capsys,
-                                                        tiny_dinov2_dir):
-    """An OSError (here: the report's directory is a file) is one line, not a traceback."""
+@pytest.mark.parametrize("option,target,problem", [
+    ("--report", "/proc/x/r.md", "/proc is not writable"),
+    ("--report", "{file}/r.md", "{file} is not a directory"),
+    ("--json", "{file}/reports/r.json", "{file} is not a directory"),
+    ("--png-dir", "{file}/png", "{file} is not a directory"),
+    ("--png-dir", "/proc/x/png", "/proc is not writable")])
+def test_cli_replay_refuses_unwritable_outputs_before_replaying(
+        tmp_path, scene_frames, capsys, option, target, problem):
+    """A report or panel that could not be written fails before the model loads or the bag
+    is replayed (it failed at the end, leaving the output bag): one line naming both."""
     write_scene_bag(tmp_path / "in", scene_frames[:1])
     (tmp_path / "file").write_text("")
+    target, problem = (text.format(file=tmp_path / "file") for text in (target, problem))
+    code = cli.main(list(map(str, ["replay", tmp_path / "in", "-o", tmp_path / "out",
+                                   "--image-topic", IMAGE, option, target])))
+    captured = capsys.readouterr()
+    assert code == 2 and captured.out == "", captured.out   # no "backbone: ..." line
+    assert captured.err.startswith(f"affordance replay: error: {option} {target}: {problem}")
+    assert len(captured.err.splitlines()) == 1, captured.err
+    assert not (tmp_path / "out").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "in"]
+
+
+def test_cli_replay_makes_missing_output_directories(tmp_path, scene_frames, capsys,
+                                                     tiny_dinov2_dir):
+    write_scene_bag(tmp_path / "in", scene_frames[:1])
+    new = tmp_path / "new" / "deeper"
     code, err = _cli(capsys, "replay", tmp_path / "in", "-o", tmp_path / "out",
-                     "--image-topic", IMAGE, "--report", tmp_path / "file" / "r.md",
-                     "--backbone", tiny_dinov2_dir, "--dtype", "float32")
-    errors = [line for line in err.splitlines() if "error" in line]  # not the tqdm bar
-    assert code == 2 and len(errors) == 1 and err.endswith(errors[0]), err
-    assert errors[0].startswith("affordance replay: error: ") and str(tmp_path / "file") in err
+                     "--image-topic", IMAGE, "--report", new / "r.md", "--json", new / "r.json",
+                     "--png-dir", new / "png", "--backbone", tiny_dinov2_dir, "--dtype",
+                     "float32", "--mode", "full", "--input-size", "224")
+    assert code == 0, err
+    assert sorted(p.name for p in new.iterdir()) == ["png", "r.json", "r.md"]
 
 
 def test_cli_replay_refuses_top_k_outside_the_node_range(tmp_path, scene_frames, capsys):
