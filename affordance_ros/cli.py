@@ -453,7 +453,8 @@ def _add_replay(sub, defaults: dict) -> None:
                         "only one in the bag)")
     parser.add_argument("--depth-topic", help="aligned depth (16UC1 mm or 32FC1 m)")
     parser.add_argument("--camera-info-topic", help="CameraInfo for deprojecting top-K")
-    parser.add_argument("--labels-topic", help="mono8 ground-truth masks (255 = graspable): "
+    parser.add_argument("--labels-topic", help="mono8 (or 8UC1) ground-truth masks (255 = "
+                        "graspable): "
                         "report top-5/10 precision, score gap, AUROC")
     parser.add_argument("--depth-slop", type=float, default=defaults["depth_slop"],
                         help="max stamp difference to pair depth / labels (s)")
