@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -59,13 +60,17 @@ def heatmap(grid_scores: np.ndarray, geo: FrameGeometry) -> np.ndarray:
     return np.clip(heat, 0.0, 1.0, out=heat)  # bilinear of [0, 1] values: rounding only
 
 
-def overlay(rgb: np.ndarray, heat: np.ndarray, alpha: float = 0.5) -> np.ndarray:
-    """RGB uint8 blend of the frame with a jet colour map (red = high, blue = low)."""
+def overlay(rgb: np.ndarray, heat: np.ndarray, alpha: float = 0.5,
+            picks: Sequence[GraspPoint] = ()) -> np.ndarray:
+    """RGB uint8 blend of the frame with a jet colour map (red = high, blue = low), with
+    ``picks`` marked; blended and marked in the colour map's own new array (no copies: the
+    node computes this per frame while someone subscribes)."""
     if rgb.shape[:2] != heat.shape:
         raise ValueError(f"frame is {rgb.shape[:2]}, heatmap is {heat.shape}")
     levels = cv2.convertScaleAbs(cv2.max(heat, 0.0), alpha=255.0)  # clip to [0, 1] -> uint8
     colours = cv2.applyColorMap(levels, _JET_RGB)
-    return cv2.addWeighted(rgb, 1.0 - alpha, colours, alpha, 0.0)
+    cv2.addWeighted(rgb, 1.0 - alpha, colours, alpha, 0.0, dst=colours)
+    return _mark(colours, picks)
 
 
 def top_k(grid_scores: np.ndarray, geo: FrameGeometry, k: int,
@@ -93,14 +98,12 @@ def top_k(grid_scores: np.ndarray, geo: FrameGeometry, k: int,
 def scored_overlay(rgb: np.ndarray, scores: np.ndarray, geo: FrameGeometry, k: int,
                    min_separation_px: float = 0.0, alpha: float = 0.5) -> np.ndarray:
     """One scorer's heatmap over the frame with its own top-K picks (comparison panels)."""
-    return draw_picks(overlay(rgb, heatmap(scores, geo), alpha),
-                      top_k(scores, geo, k, min_separation_px))
+    return overlay(rgb, heatmap(scores, geo), alpha, top_k(scores, geo, k, min_separation_px))
 
 
-def draw_picks(rgb: np.ndarray, picks: list[GraspPoint]) -> np.ndarray:
-    """Mark picks on an RGB image (white ring, rank number) for overlays and panels."""
-    out = rgb.copy()
-    radius = max(3, min(rgb.shape[:2]) // 60)
+def _mark(out: np.ndarray, picks: Sequence[GraspPoint]) -> np.ndarray:
+    """Mark the picks on ``out`` itself (white ring, rank number)."""
+    radius = max(3, min(out.shape[:2]) // 60)
     for rank, pick in enumerate(picks, start=1):
         cv2.circle(out, (pick.u, pick.v), radius, (255, 255, 255), 2, cv2.LINE_AA)
         cv2.putText(out, str(rank), (pick.u + radius, pick.v - radius),

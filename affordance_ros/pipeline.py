@@ -104,7 +104,7 @@ class Pipeline:
                            depth_m, intrinsics, rgb.shape[:2])
         image = None
         if want_overlay:
-            image = hm.draw_picks(hm.overlay(rgb, heat, self.overlay_alpha), picks)
+            image = hm.overlay(rgb, heat, self.overlay_alpha, picks)
         timings = dict(timings or {})
         timings["post"] = time.perf_counter() - start
         return FrameResult(heat, scores, picks, points, features, image, timings)

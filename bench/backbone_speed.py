@@ -126,7 +126,7 @@ def overhead_rows(rgb: np.ndarray, args) -> list[dict]:
             scores = timed("head", lambda p=pipeline, f=feats: p.head.score(f.tokens))
             heat = timed("upsample", lambda s=scores, g=geo: hm.heatmap(s, g))
             picks = timed("top-K", lambda s=scores, g=geo: hm.top_k(s, g, 5, 20.0))
-            timed("overlay", lambda h=heat, p=picks: hm.draw_picks(hm.overlay(rgb, h), p))
+            timed("overlay", lambda h=heat, p=picks: hm.overlay(rgb, h, picks=p))
         row = {"mode": mode, "dtype": dtype, **{k: statistics.median(v) for k, v in times.items()}}
         row["total"] = row["preprocess"] + row["finish"]
         row["forward"] = statistics.median(

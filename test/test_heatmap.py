@@ -127,14 +127,18 @@ def test_overlay_rejects_size_mismatch():
         hm.overlay(np.zeros((37, 53, 3), np.uint8), np.zeros((53, 37), np.float32))
 
 
-def test_draw_picks_marks_a_copy(rng):
+def test_overlay_marks_the_picks_and_leaves_the_frame_alone(rng):
     rgb = np.zeros((481, 641, 3), np.uint8)
     geo = plan_geometry(481, 641, "full", 224)
     picks = hm.top_k(distinct_scores(rng, *geo.grid), geo, 3)
-    out = hm.draw_picks(rgb, picks)
+    out = hm.overlay(rgb, np.zeros((481, 641), np.float32), alpha=0.0, picks=picks)
     assert out.shape == rgb.shape and out.dtype == np.uint8 and not rgb.any()
+    marked = np.zeros(rgb.shape[:2], bool)
     for pick in picks:
-        assert out[max(0, pick.v - 12): pick.v + 12, max(0, pick.u - 12): pick.u + 12].any()
+        box = np.s_[max(0, pick.v - 24): pick.v + 24, max(0, pick.u - 24): pick.u + 24]
+        assert out[box].any()
+        marked[box] = True
+    assert not out[~marked].any()  # nothing but the marks on the black frame
 
 
 # -- top-K ----------------------------------------------------------------------------------
