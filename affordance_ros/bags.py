@@ -51,7 +51,7 @@ except ImportError:
     from backports.zstd import ZstdError
 
 from . import atomic, metrics
-from .encodings import EncodingError, image_to_rgb
+from .encodings import EncodingError, mask_to_uint8
 from .frames import DepthBuffer, intrinsics_from_info, process_message, stamp_seconds
 from .messages import OUTPUT_TYPES, MessageTypes, output_topic
 from .pipeline import FrameResult, Pipeline, comparison_tiles, score_features
@@ -62,8 +62,6 @@ STORAGES: dict[str, StoragePlugin] = {"mcap": StoragePlugin.MCAP,
 IMAGE_TYPE = "sensor_msgs/msg/Image"
 COMPRESSED_TYPE = "sensor_msgs/msg/CompressedImage"
 CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
-#: Label mask encodings: one byte per pixel, >= 128 graspable (what --labels-topic documents).
-LABEL_ENCODINGS = ("mono8", "8UC1")
 #: Images held back at most while waiting for a later depth / label frame to pair with.
 MAX_PENDING = 64
 #: What rosbags raises on damaged files (its sqlite3 storage reads through apsw).
@@ -412,18 +410,6 @@ class ReplayResult:
         return "\n".join(lines) + "\n"
 
 
-class _Mono8View:
-    """An 8UC1 message read as mono8 (the same bytes): image_to_rgb decodes colour names only."""
-
-    encoding = "mono8"
-
-    def __init__(self, msg: Any) -> None:
-        self._msg = msg
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._msg, name)
-
-
 def _frame_summary(frame: FrameRecord) -> dict:
     """One frame of the JSON report, an undefined metric as None."""
     row = asdict(frame)
@@ -434,16 +420,10 @@ def _frame_summary(frame: FrameRecord) -> dict:
 
 def label_mask(mask_msg: Any, shape: tuple[int, int], max_pixels: int | None = None
                ) -> np.ndarray:
-    """HxW bool graspable mask (>= 128) from a mono8 / 8UC1 mask message; EncodingError for
-    any other encoding (channel 0 of an rgb8 or mono16 image is not the mask), and unless it
-    decodes to the colour frame's ``shape``, so scoring and the panel can index with it."""
-    encoding = getattr(mask_msg, "encoding", None)
-    if encoding not in LABEL_ENCODINGS:
-        raise EncodingError(f"label mask encoding {encoding!r}: expected "
-                            f"{' or '.join(LABEL_ENCODINGS)}")
-    if encoding == "8UC1":
-        mask_msg = _Mono8View(mask_msg)
-    mask = image_to_rgb(mask_msg, max_pixels)[..., 0] >= 128
+    """HxW bool graspable mask (>= 128) from a mono8 / 8UC1 mask message
+    (:func:`encodings.mask_to_uint8`); EncodingError unless it is the colour frame's
+    ``shape``, so scoring and the panel can index with it."""
+    mask = mask_to_uint8(mask_msg, max_pixels) >= 128
     if mask.shape != shape:
         raise EncodingError(f"label mask is {mask.shape[1]}x{mask.shape[0]}, colour is "
                             f"{shape[1]}x{shape[0]}")

@@ -63,6 +63,8 @@ _DEPTH_LAYOUT: dict[str, tuple[str, int]] = {
 
 COLOUR_ENCODINGS: tuple[str, ...] = tuple(_COLOUR_LAYOUT)
 DEPTH_ENCODINGS: tuple[str, ...] = tuple(_DEPTH_LAYOUT)
+#: One byte per pixel: the encodings of a label mask (neither colour nor depth).
+MASK_ENCODINGS: tuple[str, ...] = ("mono8", "8UC1")
 
 # OpenCV names Bayer patterns by the 2x2 block starting at (1, 1), ROS by the one at (0, 0),
 # so each ROS pattern maps to the "diagonally opposite" cv2 name (verified by the tests).
@@ -243,6 +245,17 @@ def depth_to_metres(msg: object, max_pixels: int | None = None) -> np.ndarray:
         metres = values.astype(np.float32)  # always a copy, in native byte order
     metres[~(np.isfinite(metres) & (metres > 0))] = np.nan
     return metres
+
+
+def mask_to_uint8(msg: object, max_pixels: int | None = None) -> np.ndarray:
+    """HxW uint8 from a mono8 / 8UC1 label mask; any other encoding is an EncodingError
+    (channel 0 of an rgb8 image, or the high byte of a mono16 one, is not the mask)."""
+    encoding = _encoding(msg, "encoding")
+    if encoding not in MASK_ENCODINGS:
+        raise EncodingError(f"label mask encoding {encoding!r}: expected "
+                            f"{' or '.join(MASK_ENCODINGS)}")
+    pixels, _ = _pixels(msg, encoding, ("u1", 1), max_pixels)
+    return pixels[..., 0]
 
 
 def rgb_to_fields(rgb: np.ndarray, encoding: str = "rgb8") -> ImageFields:
