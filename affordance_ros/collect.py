@@ -240,7 +240,7 @@ def start_session(data: DataDir, cache: FeatureCache, rater_id: str, options: Co
                                    f"images in {data.preferences_path}")
             sampler = OverlapSampler(sampler, replay, options.overlap,
                                      options.pairs or options.overlap, options.seed)
-        return Session(data, features, sampler, rater_id, options.pairs, max_queries, log)
     except BaseException:  # a session that cannot start leaves no open log behind
         log.close()
         raise
+    return Session(data, features, sampler, rater_id, options.pairs, max_queries, log)
