@@ -359,14 +359,13 @@ class ReplayResult:
     def summary(self) -> dict:
         """The JSON report; undefined values (a frame's metrics, fps) are None, so it stays
         valid JSON."""
-        return {"input": self.input, "output": self.output, "topics": asdict(self.topics),
-                "backbone": self.backbone, "scorer": self.scorer,
-                "frames": len(self.frames), "rejected": self.rejected,
-                "interrupted": self.interrupted, "wall_s": self.wall_s,
-                "fps": metrics.finite_or_none(self.fps()),
-                "output_counts": self.counts, "timing_ms": self.timing_stats(),
-                "metrics": self.metric_means(),
-                "per_frame": [_frame_summary(f) for f in self.frames]}
+        return metrics.json_ready({
+            "input": self.input, "output": self.output, "topics": asdict(self.topics),
+            "backbone": self.backbone, "scorer": self.scorer,
+            "frames": len(self.frames), "rejected": self.rejected,
+            "interrupted": self.interrupted, "wall_s": self.wall_s, "fps": self.fps(),
+            "output_counts": self.counts, "timing_ms": self.timing_stats(),
+            "metrics": self.metric_means(), "per_frame": [asdict(f) for f in self.frames]})
 
     def markdown(self) -> str:
         lines = [f"# Replay of `{self.input}`", "",
@@ -408,14 +407,6 @@ class ReplayResult:
         if self.rejected:
             lines += ["", "## Rejected frames", ""] + [f"- {r}" for r in self.rejected]
         return "\n".join(lines) + "\n"
-
-
-def _frame_summary(frame: FrameRecord) -> dict:
-    """One frame of the JSON report, an undefined metric as None."""
-    row = asdict(frame)
-    row["metrics"] = {scorer: {name: metrics.finite_or_none(value) for name, value in m.items()}
-                      for scorer, m in frame.metrics.items()}
-    return row
 
 
 def label_mask(mask_msg: Any, shape: tuple[int, int], max_pixels: int | None = None

@@ -154,17 +154,10 @@ def evaluate_data_dir(data: DataDir, cache: FeatureCache, head: Head,
 
 
 # -- output ----------------------------------------------------------------------------------
-def _clean(value):
-    if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
 def write_json(path: str | Path, report: dict) -> Path:
     """The report as JSON (NaN -> null), written atomically."""
-    return write_text(path, json.dumps(_clean(report), indent=2, allow_nan=False) + "\n")
+    text = json.dumps(metrics.json_ready(report), indent=2, allow_nan=False)
+    return write_text(path, text + "\n")
 
 
 def format_report(report: dict) -> str:

@@ -129,6 +129,18 @@ def finite_or_none(value: float | None) -> float | None:
     return None if value is None or not math.isfinite(value) else float(value)
 
 
+def json_ready(value: object) -> object:
+    """``value`` with every non-finite float inside its dicts and lists as None, so a report
+    dumps as strict JSON (``allow_nan=False``)."""
+    if isinstance(value, dict):
+        return {key: json_ready(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_ready(item) for item in value]
+    if isinstance(value, float):
+        return finite_or_none(value)
+    return value
+
+
 def format_metric(value: float | None, digits: int = 3) -> str:
     """A metric for a report table; an undefined one (NaN, inf, None) as "n/a"."""
     value = finite_or_none(value)
