@@ -19,7 +19,7 @@ $(STAMP): requirements.txt setup.py package.xml
 	touch $@
 
 demo: setup
-	$(PY) -m affordance_ros.demo --output $(RESULTS)/demo
+	$(PY) -m affordance_ros.synthetic.demo --output $(RESULTS)/demo
 
 test: setup
 	$(PY) -m pytest -q test

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 from .config import PARAMETERS, ConfigError, load_defaults
 
 if TYPE_CHECKING:  # each subcommand imports what it needs, so `--help` stays fast
-    from .data import DataDir
+    from .learn.data import DataDir
 
 EXIT_USAGE = 2
 
@@ -46,7 +46,7 @@ def add_backbone_options(group: argparse._ActionsContainer, defaults: dict,
 def data_preprocessing(args: argparse.Namespace, defaults: dict) -> DataDir:
     """The DataDir of ``args.data_dir`` for --mode/--input-size, defaulting to the recorded
     preprocessing, then the config; an explicit one that contradicts the record is refused."""
-    from .data import DataDir, grid_for
+    from .learn.data import DataDir, grid_for
 
     recorded = DataDir(args.data_dir).preprocessing() or {}
     args.mode = args.mode or recorded.get("mode") or defaults["mode"]
@@ -97,8 +97,8 @@ def _add_heatmap(sub, defaults: dict) -> None:
 
 
 def _run_heatmap(args: argparse.Namespace, defaults: dict) -> int:
-    from .images import read_rgb, write_png
-    from .pipeline import build_pipeline, heatmap_panel
+    from .core.images import read_rgb, write_png
+    from .core.pipeline import build_pipeline, heatmap_panel
 
     frames = [read_rgb(path) for path in args.images]  # fail on a bad file before loading
     pipeline = build_pipeline(pipeline_settings(args, defaults), warn)
@@ -127,8 +127,8 @@ def _add_backbone(sub, defaults: dict) -> None:
 
 
 def _run_backbone(args: argparse.Namespace, defaults: dict) -> int:
-    from . import embedded
-    from .backbone import Backbone, BackboneError
+    from .core import embedded
+    from .core.backbone import Backbone, BackboneError
 
     if args.action == "prepare":
         try:
@@ -144,7 +144,7 @@ def _run_backbone(args: argparse.Namespace, defaults: dict) -> int:
 
 # -- collect ---------------------------------------------------------------------------------
 def _add_collect(sub, defaults: dict) -> None:
-    from .sampling import (
+    from .learn.sampling import (
         DEFAULT_OBJECTNESS_RATIO,
         DEFAULT_ONLINE_LR,
         DEFAULT_ONLINE_STEPS,
@@ -202,11 +202,11 @@ def _add_collect(sub, defaults: dict) -> None:
 
 
 def _run_collect(args: argparse.Namespace, defaults: dict) -> int:
-    from . import collect
-    from .cache import BackboneSettings, FeatureCache, default_cache_dir
-    from .data import read_labels
-    from .head import load_head
-    from .rater import SimulatedRater, graspable_grids
+    from .core.head import load_head
+    from .learn import collect
+    from .learn.cache import BackboneSettings, FeatureCache, default_cache_dir
+    from .learn.data import read_labels
+    from .learn.rater import SimulatedRater, graspable_grids
 
     try:
         weights = tuple(float(w) for w in args.regimes.split(","))
@@ -270,9 +270,9 @@ def _add_paint(sub, defaults: dict) -> None:
 
 
 def _run_paint(args: argparse.Namespace, defaults: dict) -> int:
-    from .collect import check_rater_id, split_images
     from .gui import check_interactive, show
     from .gui.painter import PainterWindow
+    from .learn.collect import check_rater_id, split_images
 
     check_interactive()
     check_rater_id(args.rater_id, simulated=False)
@@ -306,7 +306,7 @@ def _add_import_umd(sub, defaults: dict) -> None:
 
 
 def _run_import_umd(args: argparse.Namespace, defaults: dict) -> int:
-    from .umd import import_umd
+    from .learn.umd import import_umd
 
     report = import_umd(args.source, args.data_dir, args.split, args.mode, args.grid_size,
                         args.seed)
@@ -316,7 +316,7 @@ def _run_import_umd(args: argparse.Namespace, defaults: dict) -> int:
 
 # -- train -----------------------------------------------------------------------------------
 def _add_train(sub, defaults: dict) -> None:
-    from .training import TrainConfig
+    from .learn.training import TrainConfig
 
     base = TrainConfig()
     parser = sub.add_parser(
@@ -351,9 +351,9 @@ def _add_train(sub, defaults: dict) -> None:
 
 
 def _run_train(args: argparse.Namespace, defaults: dict) -> int:
-    from .cache import BackboneSettings, FeatureCache, default_cache_dir
-    from .head import save_head
-    from .training import TrainConfig, train_data_dir
+    from .core.head import save_head
+    from .learn.cache import BackboneSettings, FeatureCache, default_cache_dir
+    from .learn.training import TrainConfig, train_data_dir
 
     data = data_preprocessing(args, defaults)
     cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
@@ -395,10 +395,10 @@ def _add_evaluate(sub, defaults: dict) -> None:
 
 
 def _run_evaluate(args: argparse.Namespace, defaults: dict) -> int:
-    from . import evaluation
-    from .cache import BackboneSettings, FeatureCache, default_cache_dir
-    from .data import DataDir
-    from .head import load_head
+    from .core.head import load_head
+    from .learn import evaluation
+    from .learn.cache import BackboneSettings, FeatureCache, default_cache_dir
+    from .learn.data import DataDir
 
     head = load_head(args.head)
     info = head.info
@@ -434,7 +434,7 @@ def _add_node(sub, defaults: dict) -> None:
 
 
 def _run_node(args: argparse.Namespace, defaults: dict) -> int:
-    from .node import main as node_main
+    from .ros.node import main as node_main
 
     return node_main(["affordance node", "--ros-args", *args.ros_args])
 
@@ -486,9 +486,9 @@ def check_writable(option: str, path: Path | None, directory: bool = False) -> N
 
 
 def _run_replay(args: argparse.Namespace, defaults: dict) -> int:
-    from . import bags
-    from .metrics import format_metric
-    from .pipeline import build_pipeline
+    from .core.pipeline import build_pipeline
+    from .learn.metrics import format_metric
+    from .rosbag import bags
 
     with bags.open_bag(args.bag) as reader:  # a bad bag fails before the model loads
         bags.choose_topics(bags.topic_types(reader), args.image_topic, args.depth_topic,
@@ -528,7 +528,7 @@ def _add_play(sub, defaults: dict) -> None:
 
 
 def _run_play(args: argparse.Namespace, defaults: dict) -> int:
-    from . import bags
+    from .rosbag import bags
 
     count = bags.play(args.bag, args.rate, args.loop, args.delay, args.topics)
     print(f"published {count} messages")
@@ -546,7 +546,7 @@ def _add_record(sub, defaults: dict) -> None:
 
 
 def _run_record(args: argparse.Namespace, defaults: dict) -> int:
-    from . import bags
+    from .rosbag import bags
 
     counts = bags.record(args.output, args.topics, args.duration, args.storage)
     print(f"{args.output}: " + ", ".join(f"{t} {n}" for t, n in counts.items()))
@@ -561,17 +561,17 @@ COMMANDS: list[Callable] = [_add_heatmap, _add_backbone, _add_collect, _add_pain
 def user_errors() -> tuple[type[BaseException], ...]:
     """The core's error classes, and OSError (an unwritable -o DIR, a missing file): each
     becomes one line and exit 2, never a traceback."""
-    from .backbone import BackboneError
-    from .bags import BagError
-    from .collect import CollectError
-    from .data import DataError
-    from .encodings import EncodingError
+    from .core.backbone import BackboneError
+    from .core.head import HeadError
+    from .core.images import ImageFileError
     from .gui import GuiError
-    from .head import HeadError
-    from .images import ImageFileError
-    from .rater import RaterError
-    from .sampling import SamplingError
-    from .training import TrainingError
+    from .learn.collect import CollectError
+    from .learn.data import DataError
+    from .learn.rater import RaterError
+    from .learn.sampling import SamplingError
+    from .learn.training import TrainingError
+    from .ros.encodings import EncodingError
+    from .rosbag.bags import BagError
 
     return (ConfigError, OptionError, BackboneError, BagError, EncodingError, HeadError,
             ImageFileError, CollectError, GuiError, RaterError, SamplingError,

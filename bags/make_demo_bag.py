@@ -4,7 +4,7 @@
     python bags/make_demo_bag.py            # writes bags/tabletop_demo (must not exist)
     python bags/make_demo_bag.py --check    # regenerate into a temp dir, compare sha256
 
-Every pixel is drawn by ``affordance_ros.scenes`` from a fixed seed; stamps and receive
+Every pixel is drawn by ``affordance_ros.synthetic.scenes`` from a fixed seed; stamps and receive
 times are fixed numbers, never the wall clock, so the same library versions give the same
 bytes (see bags/README.md).
 """
@@ -21,9 +21,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from affordance_ros.bags import TYPESTORE, BagWriter
-from affordance_ros.encodings import scalar_to_fields
-from affordance_ros.scenes import SceneFrame, sequence
+from affordance_ros.ros.encodings import scalar_to_fields
+from affordance_ros.rosbag.bags import TYPESTORE, BagWriter
+from affordance_ros.synthetic.scenes import SceneFrame, sequence
 
 HERE = Path(__file__).resolve().parent
 BAG = HERE / "tabletop_demo"

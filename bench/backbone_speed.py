@@ -24,12 +24,12 @@ import cv2
 import numpy as np
 import torch
 
-from affordance_ros import heatmap as hm
-from affordance_ros.backbone import AUTO_DTYPE_MIN_COSINE, Backbone, _cpu_has_bf16
-from affordance_ros.geometry import Intrinsics
-from affordance_ros.head import Head, HeadInfo, ScoringHead
-from affordance_ros.images import read_rgb
-from affordance_ros.pipeline import Pipeline
+from affordance_ros.core import heatmap as hm
+from affordance_ros.core.backbone import AUTO_DTYPE_MIN_COSINE, Backbone, _cpu_has_bf16
+from affordance_ros.core.geometry import Intrinsics
+from affordance_ros.core.head import Head, HeadInfo, ScoringHead
+from affordance_ros.core.images import read_rgb
+from affordance_ros.core.pipeline import Pipeline
 
 OVERHEAD_GOAL = 0.10
 BASE_SIZE = dict(hidden_size=768, num_hidden_layers=12, num_attention_heads=12,

@@ -24,8 +24,8 @@ import numpy as np
 import torch
 from node_latency import test_frame  # bench/ is on sys.path when run as a script
 
-from affordance_ros.backbone import Backbone, candidate_dtype
-from affordance_ros.workers import pin_current_thread, plan_workers, process_cpus
+from affordance_ros.core.backbone import Backbone, candidate_dtype
+from affordance_ros.ros.workers import pin_current_thread, plan_workers, process_cpus
 
 
 def run_plan(workers: int, seconds: float, dtype: str, pin: bool) -> dict:

@@ -29,14 +29,14 @@ from pathlib import Path
 
 import torch
 
-from affordance_ros import bags
-from affordance_ros.backbone import Backbone
 from affordance_ros.config import load_defaults
-from affordance_ros.demo import DEMO_BAG as BAG
-from affordance_ros.demo import TOPICS
-from affordance_ros.encodings import compressed_to_rgb
-from affordance_ros.head import Head, HeadInfo, ScoringHead, load_head
-from affordance_ros.pipeline import Pipeline
+from affordance_ros.core.backbone import Backbone
+from affordance_ros.core.head import Head, HeadInfo, ScoringHead, load_head
+from affordance_ros.core.pipeline import Pipeline
+from affordance_ros.ros.encodings import compressed_to_rgb
+from affordance_ros.rosbag import bags
+from affordance_ros.synthetic.demo import DEMO_BAG as BAG
+from affordance_ros.synthetic.demo import TOPICS
 
 GOAL = 0.85
 

@@ -43,16 +43,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from affordance_ros import collect, evaluation
-from affordance_ros.backbone import Features
-from affordance_ros.cache import BackboneSettings, FeatureCache, data_features
 from affordance_ros.config import load_defaults
-from affordance_ros.data import PREPROCESSING_FILE, SPLIT_FILE, DataDir, grid_for
-from affordance_ros.head import Head, HeadInfo
-from affordance_ros.rater import SimulatedRater, graspable_grids
-from affordance_ros.sampling import DEFAULT_REGIME_WEIGHTS
-from affordance_ros.training import TrainConfig, pair_arrays, train_data_dir, train_head
-from affordance_ros.umd import import_umd
+from affordance_ros.core.backbone import Features
+from affordance_ros.core.head import Head, HeadInfo
+from affordance_ros.learn import collect, evaluation
+from affordance_ros.learn.cache import BackboneSettings, FeatureCache, data_features
+from affordance_ros.learn.data import PREPROCESSING_FILE, SPLIT_FILE, DataDir, grid_for
+from affordance_ros.learn.rater import SimulatedRater, graspable_grids
+from affordance_ros.learn.sampling import DEFAULT_REGIME_WEIGHTS
+from affordance_ros.learn.training import TrainConfig, pair_arrays, train_data_dir, train_head
+from affordance_ros.learn.umd import import_umd
 
 REPO = Path(__file__).resolve().parents[1]
 UMD_DEV = REPO.parent / "shared" / "data" / "umd_i_dev"

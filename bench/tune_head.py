@@ -45,10 +45,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from affordance_ros.backbone import Features
-from affordance_ros.images import read_rgb
-from affordance_ros.sampling import DEFAULT_REGIME_WEIGHTS
-from affordance_ros.training import TrainConfig
+from affordance_ros.core.backbone import Features
+from affordance_ros.core.images import read_rgb
+from affordance_ros.learn.sampling import DEFAULT_REGIME_WEIGHTS
+from affordance_ros.learn.training import TrainConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from reproduce_tables import (  # a sibling script, not a package

@@ -23,7 +23,7 @@ def umd_dir() -> Path:
 @pytest.fixture(scope="session")
 def embedded_backbone():
     """The real embedded ViT-S/14 (converted once into the user cache), crop 224, float32."""
-    from affordance_ros.backbone import Backbone
+    from affordance_ros.core.backbone import Backbone
 
     return Backbone("embedded", device="cpu", dtype="float32", mode="crop", input_size=224)
 
@@ -44,7 +44,7 @@ def tiny_dinov2_dir(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def tiny_backbone(tiny_dinov2_dir):
-    from affordance_ros.backbone import Backbone
+    from affordance_ros.core.backbone import Backbone
 
     return Backbone(str(tiny_dinov2_dir), device="cpu", dtype="float32", mode="full",
                     input_size=224)

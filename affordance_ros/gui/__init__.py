@@ -10,7 +10,7 @@ from __future__ import annotations
 import matplotlib
 import numpy as np
 
-from ..geometry import FrameGeometry
+from ..core.geometry import FrameGeometry
 
 #: Backends that cannot open a window.
 NON_INTERACTIVE = ("agg", "pdf", "ps", "svg", "pgf", "cairo", "template")

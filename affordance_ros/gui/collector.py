@@ -11,10 +11,10 @@ import math
 import matplotlib.pyplot as plt
 from matplotlib.patches import Rectangle
 
-from ..collect import Session
-from ..data import DataDir
-from ..images import read_rgb
-from ..sampling import Query
+from ..core.images import read_rgb
+from ..learn.collect import Session
+from ..learn.data import DataDir
+from ..learn.sampling import Query
 from . import patch_box
 
 KEYS = {"1": 1, "2": 2, "k": "skip", "q": "quit"}

@@ -23,10 +23,10 @@ from collections.abc import Sequence
 import matplotlib.pyplot as plt
 import numpy as np
 
-from ..atomic import exclusive
-from ..data import LABEL_COLUMNS, DataDir, DataError, PatchLabel, write_csv_atomic
-from ..geometry import FrameGeometry, plan_geometry
-from ..images import read_rgb
+from ..core.atomic import exclusive
+from ..core.geometry import FrameGeometry, plan_geometry
+from ..core.images import read_rgb
+from ..learn.data import LABEL_COLUMNS, DataDir, DataError, PatchLabel, write_csv_atomic
 from . import event_patch, patch_box
 
 MARK_RGBA = (0.1, 0.9, 0.2, 0.45)

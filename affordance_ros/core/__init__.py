@@ -1,0 +1,1 @@
+"""The frame path's core: backbone, head, geometry, heatmap, pipeline; no rclpy."""

@@ -1,0 +1,1 @@
+"""Learning from people: data directory, collection, training, evaluation; no rclpy."""

@@ -1,0 +1,510 @@
+"""The data directory and its CSV formats (paper appendix A): validated readers, safe writers.
+
+A data directory holds::
+
+    images/<category>_<id>_view<k>.jpg   object id '<category>_<id>' parsed from the name
+    object_split.csv                     object_id,split (train|eval); every view inherits it
+    preferences_train.csv                one row per answered pair (PREFERENCE_COLUMNS)
+    affordance_eval_allobjects.csv       one row per painted patch (LABEL_COLUMNS)
+
+The CSVs store PATCH-GRID coordinates (row, col), so a data directory is tied to one grid:
+the grid of the preprocessing it was annotated with (16x16 for crop or full at 224 px,
+32x32 at 448). Nothing in the files records it; callers pass the grid of the preprocessing
+in use, and readers reject coordinates outside it. Tools that know the preprocessing
+(``import-umd``) also record it in ``preprocessing.json`` ({"mode", "input_size"}), which
+:meth:`DataDir.check_preprocessing` compares with the one in use.
+
+Readers reject bad input with a one-line :class:`DataError` ``"<file>:<line>: <what>"``.
+Writers never leave a half-written file (:func:`write_csv_atomic`), and annotation logs
+append, flush and fsync row by row (:class:`CsvAppender`) so a crash loses no answer.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import logging
+import math
+import os
+import re
+from collections import defaultdict
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..core.atomic import atomic_open, write_text
+
+PREFERENCE_COLUMNS = ("image_path", "object_id", "row_i", "col_i", "row_j", "col_j", "label",
+                      "rater_id", "query_index", "pair_uncertainty", "pool_mean_uncertainty")
+LABEL_COLUMNS = ("image_path", "object_id", "split", "row", "col", "label", "rater_id")
+SPLIT_COLUMNS = ("object_id", "split")
+SPLITS = ("train", "eval")
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+IMAGES_DIR = "images"
+SPLIT_FILE = "object_split.csv"
+PREFERENCES_FILE = "preferences_train.csv"
+LABELS_FILE = "affordance_eval_allobjects.csv"
+#: Optional record of the preprocessing the grid coordinates refer to (written by import-umd).
+PREPROCESSING_FILE = "preprocessing.json"
+#: The grid of the default preprocessing (224 px input, patch 14); pass yours otherwise.
+DEFAULT_GRID = (16, 16)
+UNLABELLED = -1
+
+_log = logging.getLogger(__name__)
+
+_IMAGE_NAME = re.compile(r"^(?P<object>[A-Za-z0-9-]+(?:_[A-Za-z0-9-]+)*_[0-9A-Za-z-]+)"
+                         r"_view(?P<view>\d+)\.(?:jpg|jpeg|png)$", re.IGNORECASE)
+
+
+class DataError(ValueError):
+    """Bad data-directory content; the message is one line, ``<file>:<line>: <what>``."""
+
+
+def _error(path: Path | str, line: int | None, what: str) -> DataError:
+    where = f"{path}:{line}" if line is not None else f"{path}"
+    return DataError(f"{where}: {what}")
+
+
+@dataclass(frozen=True)
+class Preference:
+    """One answered pair; ``label`` 1 = patch i judged more graspable than patch j.
+
+    The two uncertainties are NaN where the sampler had no score (written as empty cells).
+    """
+
+    image_path: str
+    object_id: str
+    row_i: int
+    col_i: int
+    row_j: int
+    col_j: int
+    label: int
+    rater_id: str
+    query_index: int
+    pair_uncertainty: float
+    pool_mean_uncertainty: float
+
+    @property
+    def unordered_pair(self) -> tuple[str, tuple[int, int], tuple[int, int]]:
+        """(image, patch, patch) with the patches sorted: the same pair whichever was shown
+        first, for matching the answers of two raters."""
+        a, b = sorted([(self.row_i, self.col_i), (self.row_j, self.col_j)])
+        return self.image_path, a, b
+
+    @property
+    def prefers_smaller(self) -> int:
+        """1 when the rater preferred the patch that sorts first in :attr:`unordered_pair`."""
+        i_first = (self.row_i, self.col_i) < (self.row_j, self.col_j)
+        return int(self.label == 1) if i_first else int(self.label == 0)
+
+
+@dataclass(frozen=True)
+class PatchLabel:
+    """One painted patch: ``label`` 1 = graspable, 0 = not."""
+
+    image_path: str
+    object_id: str
+    split: str
+    row: int
+    col: int
+    label: int
+    rater_id: str
+
+
+def grid_for(input_size: int, patch_size: int = 14) -> tuple[int, int]:
+    """The square patch grid of a preprocessing (crop and full both give a square input)."""
+    return input_size // patch_size, input_size // patch_size
+
+
+def category_of(object_id: str) -> str:
+    """``mug_01`` -> ``mug``; ``wrap_tool_03`` -> ``wrap_tool``."""
+    return object_id.rsplit("_", 1)[0]
+
+
+def parse_object_id(image_path: str) -> str:
+    """``images/mug_01_view0.jpg`` -> ``mug_01``; a name not in the layout is a DataError."""
+    name = Path(image_path).name
+    match = _IMAGE_NAME.match(name)
+    if not match:
+        raise DataError(f"{image_path}: image name is not <category>_<id>_view<k>.jpg")
+    return match.group("object")
+
+
+# -- reading ---------------------------------------------------------------------------------
+def _rows(path: Path, columns: tuple[str, ...]) -> Iterator[tuple[int, dict[str, str]]]:
+    """(line number, row) pairs of a CSV after checking its header names ``columns``."""
+    if not path.is_file():
+        raise _error(path, None, "no such file")
+    with open(path, newline="", encoding="utf-8") as handle:
+        reader = csv.DictReader(handle)
+        header = reader.fieldnames
+        if not header:
+            raise _error(path, 1, f"empty file; expected header {','.join(columns)}")
+        missing = [c for c in columns if c not in header]
+        if missing:
+            raise _error(path, 1, f"missing column(s) {', '.join(missing)}")
+        for row in reader:
+            # DictReader files extra fields under None and fills missing ones with None:
+            # either is a row of the wrong length, even where the column is not required.
+            if None in row or None in row.values():
+                got = len(header) + len(row.get(None, ())) - list(row.values()).count(None)
+                raise _error(path, reader.line_num,
+                             f"expected {len(header)} fields, got {got}")
+            yield reader.line_num, {k: v.strip() for k, v in row.items()}
+
+
+def _int(path: Path, line: int, row: dict[str, str], column: str) -> int:
+    try:
+        return int(row[column])
+    except ValueError:
+        raise _error(path, line, f"{column} {row[column]!r} is not an integer") from None
+
+
+def _float(path: Path, line: int, row: dict[str, str], column: str) -> float:
+    text = row[column]
+    if text == "" or text.lower() == "nan":
+        return math.nan
+    try:
+        return float(text)
+    except ValueError:
+        raise _error(path, line, f"{column} {text!r} is not a number") from None
+
+
+def _check_cell(path: Path, line: int, names: tuple[str, str], cell: tuple[int, int],
+                grid: tuple[int, int]) -> None:
+    rows, cols = grid
+    if not (0 <= cell[0] < rows and 0 <= cell[1] < cols):
+        raise _error(path, line, f"patch ({names[0]},{names[1]})=({cell[0]},{cell[1]}) is "
+                                 f"outside the {rows}x{cols} grid")
+
+
+def _check_label(path: Path, line: int, text: str) -> int:
+    if text not in ("0", "1"):
+        raise _error(path, line, f"label {text!r} is not 0 or 1")
+    return int(text)
+
+
+def _check_image(path: Path, line: int, row: dict[str, str],
+                 known_images: set[str] | None) -> None:
+    image = row["image_path"]
+    if known_images is not None and image not in known_images:
+        raise _error(path, line, f"unknown image {image!r} (not in images/)")
+    try:
+        parsed = parse_object_id(image)
+    except DataError as exc:
+        raise _error(path, line, str(exc)) from None
+    if row["object_id"] != parsed:
+        raise _error(path, line, f"object_id {row['object_id']!r} does not match image "
+                                 f"{image!r} (object {parsed!r})")
+
+
+def read_preferences(path: str | Path, grid: tuple[int, int],
+                     known_images: set[str] | None = None) -> list[Preference]:
+    """All rows of a preferences CSV, validated; ``known_images`` None skips that check.
+
+    A duplicate is a second row with the same (rater_id, query_index): each rater's
+    query_index counts that rater's answers, so it names one answer.
+    """
+    path = Path(path)
+    out: list[Preference] = []
+    seen: dict[tuple[str, int], int] = {}
+    for line, row in _rows(path, PREFERENCE_COLUMNS):
+        _check_image(path, line, row, known_images)
+        ints = {c: _int(path, line, row, c)
+                for c in ("row_i", "col_i", "row_j", "col_j", "query_index")}
+        _check_cell(path, line, ("row_i", "col_i"), (ints["row_i"], ints["col_i"]), grid)
+        _check_cell(path, line, ("row_j", "col_j"), (ints["row_j"], ints["col_j"]), grid)
+        if (ints["row_i"], ints["col_i"]) == (ints["row_j"], ints["col_j"]):
+            raise _error(path, line, "pair compares a patch with itself")
+        label = _check_label(path, line, row["label"])
+        if not row["rater_id"]:
+            raise _error(path, line, "empty rater_id")
+        key = (row["rater_id"], ints["query_index"])
+        if key in seen:
+            raise _error(path, line, f"duplicate row: rater {key[0]!r} query_index {key[1]} "
+                                     f"already on line {seen[key]}")
+        seen[key] = line
+        out.append(Preference(row["image_path"], row["object_id"], ints["row_i"],
+                              ints["col_i"], ints["row_j"], ints["col_j"], label,
+                              row["rater_id"], ints["query_index"],
+                              _float(path, line, row, "pair_uncertainty"),
+                              _float(path, line, row, "pool_mean_uncertainty")))
+    return out
+
+
+def read_labels(path: str | Path, grid: tuple[int, int],
+                known_images: set[str] | None = None) -> list[PatchLabel]:
+    """All rows of a patch-label CSV, validated; a duplicate is a second row for the same
+    (image, row, col, rater_id)."""
+    path = Path(path)
+    out: list[PatchLabel] = []
+    seen: dict[tuple[str, int, int, str], int] = {}
+    for line, row in _rows(path, LABEL_COLUMNS):
+        _check_image(path, line, row, known_images)
+        if row["split"] not in SPLITS:
+            raise _error(path, line, f"split {row['split']!r} is not train or eval")
+        cell = (_int(path, line, row, "row"), _int(path, line, row, "col"))
+        _check_cell(path, line, ("row", "col"), cell, grid)
+        label = _check_label(path, line, row["label"])
+        if not row["rater_id"]:
+            raise _error(path, line, "empty rater_id")
+        key = (row["image_path"], cell[0], cell[1], row["rater_id"])
+        if key in seen:
+            raise _error(path, line, f"duplicate row: patch ({cell[0]},{cell[1]}) of "
+                                     f"{key[0]!r} by {key[3]!r} already on line {seen[key]}")
+        seen[key] = line
+        out.append(PatchLabel(row["image_path"], row["object_id"], row["split"], cell[0],
+                              cell[1], label, row["rater_id"]))
+    return out
+
+
+def read_splits(path: str | Path) -> dict[str, str]:
+    """object_id -> 'train' | 'eval', validated (one row per object)."""
+    path = Path(path)
+    out: dict[str, str] = {}
+    lines: dict[str, int] = {}
+    for line, row in _rows(path, SPLIT_COLUMNS):
+        object_id, split = row["object_id"], row["split"]
+        if not object_id:
+            raise _error(path, line, "empty object_id")
+        if split not in SPLITS:
+            raise _error(path, line, f"split {split!r} is not train or eval")
+        if object_id in out:
+            raise _error(path, line, f"duplicate row: object {object_id!r} already on line "
+                                     f"{lines[object_id]}")
+        out[object_id] = split
+        lines[object_id] = line
+    return out
+
+
+# -- the directory ---------------------------------------------------------------------------
+class DataDir:
+    """A data directory (see the module docstring) read with one patch grid.
+
+    Nothing needs to exist yet: the collector and the painter create the files.
+    """
+
+    def __init__(self, root: str | Path, grid: tuple[int, int] = DEFAULT_GRID) -> None:
+        self.root = Path(root)
+        self.grid = (int(grid[0]), int(grid[1]))
+        self.images_dir = self.root / IMAGES_DIR
+        self.split_path = self.root / SPLIT_FILE
+        self.preferences_path = self.root / PREFERENCES_FILE
+        self.labels_path = self.root / LABELS_FILE
+        self.preprocessing_path = self.root / PREPROCESSING_FILE
+        self._label_memo: tuple[tuple, dict[str, list[PatchLabel]]] | None = None
+
+    object_id = staticmethod(parse_object_id)
+
+    def image_paths(self) -> list[str]:
+        """``images/<file>`` paths (relative to the root) of every image file, sorted."""
+        if not self.images_dir.is_dir():
+            return []
+        return sorted(f"{IMAGES_DIR}/{p.name}" for p in self.images_dir.iterdir()
+                      if p.is_file() and not p.name.startswith(".")
+                      and p.suffix.lower() in IMAGE_SUFFIXES)
+
+    def image_file(self, image_path: str) -> Path:
+        """The file of a relative ``images/...`` path."""
+        return self.root / image_path
+
+    def splits(self) -> dict[str, str]:
+        return read_splits(self.split_path)
+
+    def preprocessing(self) -> dict | None:
+        """The recorded {"mode", "input_size"}, or None when nothing is recorded."""
+        if not self.preprocessing_path.is_file():
+            return None
+        try:
+            data = json.loads(self.preprocessing_path.read_text())
+            return {"mode": str(data["mode"]), "input_size": int(data["input_size"])}
+        except (ValueError, KeyError, TypeError) as exc:
+            raise _error(self.preprocessing_path, None, f"unreadable ({exc})") from None
+
+    def check_preprocessing(self, mode: str, input_size: int) -> None:
+        """Refuse a preprocessing other than the recorded one (the grid would not match)."""
+        recorded = self.preprocessing()
+        if recorded and (recorded["mode"], recorded["input_size"]) != (mode, int(input_size)):
+            raise _error(self.preprocessing_path, None,
+                         f"data was annotated with {recorded['mode']} "
+                         f"{recorded['input_size']}px, not {mode} {input_size}px")
+
+    def record_preprocessing(self, mode: str, input_size: int) -> None:
+        """Record the preprocessing (atomically); a different recorded one is an error."""
+        self.check_preprocessing(mode, input_size)
+        write_text(self.preprocessing_path,
+                   json.dumps({"mode": mode, "input_size": int(input_size)}))
+
+    def split_of(self, image_path: str) -> str:
+        """The split of an image's object; an object missing from object_split.csv is an
+        error naming both."""
+        object_id = parse_object_id(image_path)
+        split = self.splits().get(object_id)
+        if split is None:
+            raise _error(self.split_path, None, f"object {object_id!r} of {image_path!r} has "
+                                                "no split")
+        return split
+
+    def preferences(self, raters: set[str] | None = None,
+                    path: str | Path | None = None) -> list[Preference]:
+        """The validated preferences (of ``raters`` only, when given); ``path`` reads another
+        preferences CSV against this directory's images and grid."""
+        rows = read_preferences(path or self.preferences_path, self.grid,
+                                set(self.image_paths()))
+        return rows if raters is None else [p for p in rows if p.rater_id in raters]
+
+    def labels(self) -> list[PatchLabel]:
+        """The validated patch labels; a label's split must agree with object_split.csv."""
+        rows = read_labels(self.labels_path, self.grid, set(self.image_paths()))
+        if self.split_path.is_file():
+            splits = self.splits()
+            for label in rows:
+                split = splits.get(label.object_id)
+                if split is not None and split != label.split:
+                    raise _error(self.labels_path, None,
+                                 f"{label.image_path}: split {label.split!r} disagrees with "
+                                 f"{SPLIT_FILE} ({split!r})")
+        return rows
+
+    def labels_by_image(self) -> dict[str, list[PatchLabel]]:
+        """Labels grouped by image, re-read only when the file changes."""
+        stat = self.labels_path.stat() if self.labels_path.is_file() else None
+        key = (stat.st_mtime_ns, stat.st_size) if stat else None
+        if self._label_memo is None or self._label_memo[0] != key:
+            grouped: dict[str, list[PatchLabel]] = defaultdict(list)
+            if stat is not None:
+                for label in self.labels():
+                    grouped[label.image_path].append(label)
+            self._label_memo = (key, dict(grouped))
+        return self._label_memo[1]
+
+    def label_grid(self, image_path: str,
+                   grid: tuple[int, int] | None = None) -> np.ndarray | None:
+        """(rows, cols) int array: 1 graspable, 0 not, -1 unlabelled; None when the image has
+        no labels. Several raters merge by majority; a tie stays -1 (undecided)."""
+        rows, cols = grid or self.grid
+        labels = self.labels_by_image().get(image_path)
+        if not labels:
+            return None
+        votes = np.zeros((rows, cols), int)
+        counts = np.zeros((rows, cols), int)
+        for label in labels:
+            if not (0 <= label.row < rows and 0 <= label.col < cols):
+                raise _error(self.labels_path, None, f"{image_path}: patch ({label.row},"
+                                                     f"{label.col}) outside {rows}x{cols}")
+            votes[label.row, label.col] += 1 if label.label else -1
+            counts[label.row, label.col] += 1
+        out = np.full((rows, cols), UNLABELLED, int)
+        out[(counts > 0) & (votes > 0)] = 1
+        out[(counts > 0) & (votes < 0)] = 0
+        return out
+
+
+# -- writing ---------------------------------------------------------------------------------
+def _as_row(row: dict | object, columns: tuple[str, ...]) -> list[str]:
+    data = dataclasses.asdict(row) if dataclasses.is_dataclass(row) else dict(row)
+    missing = [c for c in columns if c not in data]
+    if missing:
+        raise DataError(f"row lacks column(s) {', '.join(missing)}")
+    return ["" if isinstance(data[c], float) and math.isnan(data[c]) else str(data[c])
+            for c in columns]
+
+
+class CsvAppender:
+    """Append rows to a CSV, flushing and fsyncing each row so a crash loses none.
+
+    A new or empty file gets the header; an existing file must have the same header. A last
+    line without newline that holds every column (a file saved by an editor) gets its
+    newline; one that does not (a crash in the middle of a write) is cut off, with a
+    warning naming the file, line and dropped bytes.
+    """
+
+    def __init__(self, path: str | Path, columns: Iterable[str]) -> None:
+        self.path = Path(path)
+        self.columns = tuple(columns)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fresh = not self.path.exists() or self.path.stat().st_size == 0
+        if not fresh:
+            self._check_and_repair()
+        self._handle = open(self.path, "a", newline="", encoding="utf-8")
+        self._writer = csv.writer(self._handle, lineterminator="\n")
+        if fresh:
+            self._write(list(self.columns))
+
+    def _is_full_row(self, tail: bytes) -> bool:
+        """Whether a last line without newline is a whole row (an editor's save), not a
+        write cut short by a crash."""
+        try:
+            fields = next(csv.reader([tail.decode("utf-8")], strict=True), [])
+        except (UnicodeDecodeError, csv.Error):
+            return False
+        return len(fields) == len(self.columns)
+
+    def _check_and_repair(self) -> None:
+        """Check the header, then end the file with a newline: complete a whole last row,
+        cut off a partial one."""
+        with open(self.path, "rb+") as handle:
+            data = handle.read()
+            cut = data.rfind(b"\n") + 1
+            tail = data[cut:]   # empty when the file ends with a newline
+            partial = bool(tail) and not self._is_full_row(tail)
+            if partial and cut == 0:
+                raise _error(self.path, 1, "header line is incomplete")
+            first = data.split(b"\n", 1)[0].decode("utf-8")
+            header = next(csv.reader([first]), [])
+            if tuple(h.strip() for h in header) != self.columns:
+                raise _error(self.path, 1, f"header {','.join(header)} is not "
+                                           f"{','.join(self.columns)}")
+            if partial:
+                _log.warning("%s:%d: dropped an incomplete last line (%d bytes: %r)",
+                             self.path, data.count(b"\n") + 1, len(tail), tail)
+                handle.truncate(cut)
+            elif tail:
+                handle.write(b"\n")   # read() left the position at the end
+
+    def _write(self, values: list[str]) -> None:
+        self._writer.writerow(values)
+        self._handle.flush()
+        os.fsync(self._handle.fileno())
+
+    def append(self, row: dict | object) -> None:
+        """One row (a dict or dataclass with every column), on disk before this returns."""
+        self._write(_as_row(row, self.columns))
+
+    def close(self) -> None:
+        if not self._handle.closed:
+            self._handle.close()
+
+    def __enter__(self) -> CsvAppender:
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        self.close()
+
+
+def write_csv_atomic(path: str | Path, columns: Iterable[str], rows: Iterable[dict | object]
+                     ) -> Path:
+    """Write a whole CSV via a temp file in the same directory and ``os.replace``."""
+    path = Path(path)
+    columns = tuple(columns)
+    with atomic_open(path, "w", newline="", encoding="utf-8") as handle:
+        writer = csv.writer(handle, lineterminator="\n")
+        writer.writerow(columns)
+        for row in rows:
+            writer.writerow(_as_row(row, columns))
+    return path
+
+
+def next_query_index(path: str | Path, rater_id: str) -> int:
+    """Where a rater's session resumes: max(query_index of that rater) + 1, 0 if none."""
+    path = Path(path)
+    if not path.is_file() or path.stat().st_size == 0:
+        return 0
+    indices = [_int(path, line, row, "query_index")
+               for line, row in _rows(path, ("rater_id", "query_index"))
+               if row["rater_id"] == rater_id]
+    return max(indices) + 1 if indices else 0
+

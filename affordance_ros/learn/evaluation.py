@@ -1,0 +1,258 @@
+"""The evaluation report (paper 3.5, tables 1 and 2, appendix A.4): head vs DINO-norm baseline.
+
+- pairwise: accuracy and mean BT loss of each scorer on the preference pairs (raw scores);
+- patch (per split train / eval / overall, each metric averaged over the annotated images
+  of the split): score gap, top-5 and top-10 precision, patch AUROC. The score gap is taken
+  on each image's min-max normalised scores (as the heatmap shows them), so the baseline's
+  norms and the head's logits are on one scale; the ranking metrics are scale-free anyway;
+- agreement: over pairs shown to two raters (same image, same unordered patch pair), raw
+  agreement and Cohen's kappa of their answers.
+
+Undefined values (no pairs, an image with one class) are NaN in memory and null in JSON.
+The core works on in-memory features (:func:`evaluate`), so benchmarks need no files.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import sys
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from ..core import heatmap as hm
+from ..core.atomic import atomic_path, write_text
+from ..core.backbone import Features
+from ..core.head import Head
+from ..core.images import panel, read_rgb, write_png
+from ..core.pipeline import score_features
+from . import metrics
+from .cache import FeatureCache, data_features
+from .data import SPLITS, DataDir, Preference, category_of, parse_object_id
+from .metrics import format_metric as fmt
+
+SCORER_TITLES = {"baseline": "DINO-norm baseline", "head": "head"}
+PATCH_METRICS = ("score_gap", "top5", "top10", "auroc")
+REPORT_SPLITS = (*SPLITS, "overall")
+COMPOSITE_PER_SPLIT = 4
+
+Scorer = Callable[[Features], np.ndarray]
+
+
+def scorers_for(head: Head) -> dict[str, Scorer]:
+    """The two scorers of the report: the DINO-norm baseline and the head."""
+    return {"baseline": lambda f: score_features(f, None),
+            "head": lambda f: score_features(f, head)}
+
+
+def _mean(values: Sequence[float]) -> float:
+    finite = [v for v in values if math.isfinite(v)]
+    return float(np.mean(finite)) if finite else math.nan
+
+
+def pairwise_report(preferences: Sequence[Preference], features: Mapping[str, Features],
+                    scorers: Mapping[str, Scorer]) -> dict:
+    """{scorer: {accuracy, bt_loss, n}} on the preference pairs."""
+    out = {}
+    label = np.array([p.label for p in preferences], dtype=int)
+    for name, scorer in scorers.items():
+        grids = {image: scorer(features[image]) for image in {p.image_path for p in preferences}}
+        si = np.array([grids[p.image_path][p.row_i, p.col_i] for p in preferences], float)
+        sj = np.array([grids[p.image_path][p.row_j, p.col_j] for p in preferences], float)
+        out[name] = {"accuracy": metrics.pairwise_accuracy(si, sj, label),
+                     "bt_loss": metrics.mean_bt_loss(si, sj, label), "n": len(preferences)}
+    return out
+
+
+def patch_report(label_grids: Mapping[str, np.ndarray], splits: Mapping[str, str],
+                 features: Mapping[str, Features], scorers: Mapping[str, Scorer]
+                 ) -> tuple[dict, dict[str, dict[str, dict[str, float]]]]:
+    """{split: {scorer: {metric..., n_images}}} averaged over each split's annotated images,
+    and the per-image metrics ({scorer: {image: {metric: value}}})."""
+    per_image = {name: {image: metrics.patch_metrics(scorer(features[image]), grid)
+                        for image, grid in label_grids.items()}
+                 for name, scorer in scorers.items()}
+    out: dict = {}
+    for split in REPORT_SPLITS:
+        images = [i for i in label_grids if split == "overall" or splits[i] == split]
+        out[split] = {name: {**{m: _mean([per_image[name][i][m] for i in images])
+                                for m in PATCH_METRICS}, "n_images": len(images)}
+                      for name in scorers}
+    return out, per_image
+
+
+def agreement_report(preferences: Sequence[Preference]) -> dict:
+    """Raw agreement and kappa over every (pair, two raters) where both answered the pair;
+    a rater's first answer to a pair counts."""
+    answers: dict[tuple, dict[str, int]] = {}
+    for pref in preferences:
+        answers.setdefault(pref.unordered_pair, {}).setdefault(pref.rater_id,
+                                                               pref.prefers_smaller)
+    first, second = [], []
+    for by_rater in answers.values():
+        for a, b in itertools.combinations(sorted(by_rater), 2):
+            first.append(by_rater[a])
+            second.append(by_rater[b])
+    return {"n_pairs": len(first), "raw": metrics.raw_agreement(first, second),
+            "kappa": metrics.cohen_kappa(first, second)}
+
+
+def evaluate(preferences: Sequence[Preference], label_grids: Mapping[str, np.ndarray],
+             splits: Mapping[str, str], features: Mapping[str, Features], head: Head
+             ) -> tuple[dict, dict]:
+    """The report (see the module text) and the per-image patch metrics.
+
+    ``splits`` maps each labelled image to its split; ``features`` must cover every image
+    in ``preferences`` and ``label_grids``.
+    """
+    scorers = scorers_for(head)
+    patch, per_image = patch_report(label_grids, splits, features, scorers)
+    report = {"pairwise": pairwise_report(preferences, features, scorers), "patch": patch,
+              "agreement": agreement_report(preferences)}
+    return report, per_image
+
+
+def data_inputs(data: DataDir, preferences_path: str | Path | None = None,
+                raters: set[str] | None = None
+                ) -> tuple[list[Preference], dict[str, np.ndarray], dict[str, str]]:
+    """Preferences, label grids and image splits of a data directory (each may be empty)."""
+    prefs_file = Path(preferences_path) if preferences_path else data.preferences_path
+    prefs = data.preferences(raters, path=prefs_file) if prefs_file.is_file() else []
+    grids: dict[str, np.ndarray] = {}
+    splits: dict[str, str] = {}
+    if data.labels_path.is_file():
+        for image in data.labels_by_image():
+            grids[image] = data.label_grid(image)
+            splits[image] = data.split_of(image)
+    return prefs, grids, splits
+
+
+@dataclass
+class Evaluation:
+    """A data directory's evaluation: the report and what panels need."""
+
+    report: dict
+    per_image: dict
+    features: dict[str, Features]
+    splits: dict[str, str]
+
+
+def evaluate_data_dir(data: DataDir, cache: FeatureCache, head: Head,
+                      preferences_path: str | Path | None = None,
+                      raters: set[str] | None = None, progress: bool = True) -> Evaluation:
+    """Read the data directory, get features through the cache, evaluate ``head``."""
+    prefs, grids, splits = data_inputs(data, preferences_path, raters)
+    images = {p.image_path for p in prefs} | set(grids)
+    features = data_features(data, cache, images, progress=progress)
+    report, per_image = evaluate(prefs, grids, splits, features, head)
+    return Evaluation(report, per_image, features, splits)
+
+
+# -- output ----------------------------------------------------------------------------------
+def write_json(path: str | Path, report: dict) -> Path:
+    """The report as JSON (NaN -> null), written atomically."""
+    text = json.dumps(metrics.json_ready(report), indent=2, allow_nan=False)
+    return write_text(path, text + "\n")
+
+
+def format_report(report: dict) -> str:
+    """The report as readable tables (table 1: pairs, table 2: patches, agreement)."""
+    pairwise = report["pairwise"]
+    lines = [f"Pairwise preferences ({pairwise['head']['n']} pairs)",
+             f"  {'scorer':<20} {'accuracy':>9} {'BT loss':>9}"]
+    lines += [f"  {SCORER_TITLES[name]:<20} {fmt(row['accuracy']):>9} "
+              f"{fmt(row['bt_loss']):>9}" for name, row in pairwise.items()]
+    lines += ["", "Patch labels (mean over annotated images)",
+              f"  {'split':<8} {'scorer':<20} {'images':>6} {'gap':>7} {'top-5':>7} "
+              f"{'top-10':>7} {'AUROC':>7}"]
+    for split, rows in report["patch"].items():
+        for name, row in rows.items():
+            lines.append(f"  {split:<8} {SCORER_TITLES[name]:<20} {row['n_images']:>6} "
+                         f"{fmt(row['score_gap']):>7} {fmt(row['top5']):>7} "
+                         f"{fmt(row['top10']):>7} {fmt(row['auroc']):>7}")
+    agreement = report["agreement"]
+    lines += ["", f"Inter-rater agreement: {agreement['n_pairs']} pairs shown to two raters, "
+                  f"raw {fmt(agreement['raw'])}, kappa {fmt(agreement['kappa'])}"]
+    return "\n".join(lines)
+
+
+def _tiles(rgb: np.ndarray, features: Features, scorers: Mapping[str, Scorer],
+           top_k: int, min_separation: float) -> list[np.ndarray]:
+    tiles = [rgb]
+    for scorer in scorers.values():
+        tiles.append(hm.scored_overlay(rgb, scorer(features), features.geometry, top_k,
+                                       min_separation))
+    return tiles
+
+
+def write_panels(data: DataDir, splits: Mapping[str, str], features: Mapping[str, Features],
+                 head: Head, out_dir: str | Path, per_image: Mapping | None = None,
+                 top_k: int = 5, min_separation: float = 0.0,
+                 progress: bool = True) -> list[Path]:
+    """RGB | norm baseline | head panels under ``out_dir/<split>/`` and one composite
+    figure ``out_dir/composite.png`` (the first images of each split); each scorer with
+    its own ``top_k`` picks (the CLI passes the node's settings)."""
+    out_dir = Path(out_dir)
+    scorers = scorers_for(head)
+    titles = ["RGB", *(SCORER_TITLES[n] for n in scorers)]
+    names = list(scorers)
+    shown = _composite_images(splits)
+    written, chosen = [], {}
+    for image in tqdm(sorted(splits), desc="panels", unit="img", file=sys.stderr,
+                      disable=not progress):
+        rgb = read_rgb(data.image_file(image))
+        tiles = _tiles(rgb, features[image], scorers, top_k, min_separation)
+        written.append(write_png(out_dir / splits[image] / f"{Path(image).stem}.png",
+                                 panel(tiles, titles)))
+        if image in shown:
+            chosen[image] = tiles
+    chosen = [(image, chosen[image]) for image in shown]
+    if chosen:
+        written.append(_composite(out_dir / "composite.png", chosen, splits, titles, names,
+                                  per_image or {}))
+    return written
+
+
+def _composite_images(splits: Mapping[str, str]) -> list[str]:
+    """Up to COMPOSITE_PER_SPLIT images per split (train first), one per category before
+    a second of any category."""
+    seen: dict[tuple[str, str], int] = {}
+    keyed = []
+    for image in sorted(splits):
+        group = (splits[image], category_of(parse_object_id(image)))
+        keyed.append((seen.get(group, 0), image))
+        seen[group] = seen.get(group, 0) + 1
+    ordered = [image for _, image in sorted(keyed)]
+    return [image for split in SPLITS
+            for image in [i for i in ordered if splits[i] == split][:COMPOSITE_PER_SPLIT]]
+
+
+def _composite(path: Path, chosen: list, splits: Mapping[str, str], titles: list[str],
+               names: list[str], per_image: Mapping) -> Path:
+    # A bare Figure (no pyplot) renders with Agg and needs no display.
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(3 * len(titles), 2.6 * len(chosen)), dpi=100)
+    axes = figure.subplots(len(chosen), len(titles), squeeze=False)
+    for row, (image, tiles) in enumerate(chosen):
+        for col, (tile, title) in enumerate(zip(tiles, titles, strict=True)):
+            axis = axes[row][col]
+            axis.imshow(tile)
+            axis.set_xticks([])
+            axis.set_yticks([])
+            name = names[col - 1] if col else None
+            detail = ""
+            if name and image in per_image.get(name, {}):
+                m = per_image[name][image]
+                detail = f"\ntop-5 {fmt(m['top5'], 2)}  AUROC {fmt(m['auroc'], 2)}"
+            axis.set_title(f"{title}{detail}" if col else
+                           f"{Path(image).stem} ({splits[image]})", fontsize=8)
+    figure.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        figure.savefig(tmp, format="png")
+    return path

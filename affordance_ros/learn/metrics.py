@@ -1,0 +1,147 @@
+"""Evaluation metrics of paper section 3.5 (plus patch AUROC), on plain arrays.
+
+Pairwise metrics take the scores of the two patches of each pair and the label (1 = patch i
+preferred). Patch metrics take one image's scores and its label grid (1 graspable, 0 not,
+-1 unlabelled: ignored). Each returns NaN where it is undefined (no pairs, one class only),
+so callers can average with ``nanmean`` and report null.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from numpy.typing import ArrayLike
+
+from ..core.head import bt_loss
+from ..core.heatmap import normalise
+
+
+def _pairs(score_i: ArrayLike, score_j: ArrayLike, label: ArrayLike) -> tuple[np.ndarray,
+           np.ndarray, np.ndarray]:
+    si, sj, y = (np.asarray(a, dtype=np.float64).ravel() for a in (score_i, score_j, label))
+    if not si.shape == sj.shape == y.shape:
+        raise ValueError(f"pair arrays differ in length: {si.size}, {sj.size}, {y.size}")
+    return si, sj, y
+
+
+def pairwise_accuracy(score_i: ArrayLike, score_j: ArrayLike, label: ArrayLike) -> float:
+    """Fraction of pairs ordered as labelled; a tie counts half (the scorer cannot tell)."""
+    si, sj, y = _pairs(score_i, score_j, label)
+    if not y.size:
+        return float("nan")
+    correct = np.where(y == 1, si > sj, sj > si).astype(float)
+    correct[si == sj] = 0.5
+    return float(correct.mean())
+
+
+def mean_bt_loss(score_i: ArrayLike, score_j: ArrayLike, label: ArrayLike) -> float:
+    """The Bradley-Terry loss the head is trained with (head.bt_loss), on raw scores."""
+    si, sj, y = _pairs(score_i, score_j, label)
+    if not y.size:
+        return float("nan")
+    return float(bt_loss(torch.from_numpy(si), torch.from_numpy(sj), torch.from_numpy(y)))
+
+
+def _labelled(scores: ArrayLike, labels: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+    scores = np.asarray(scores, dtype=np.float64)
+    labels = np.asarray(labels)
+    if scores.shape != labels.shape:
+        raise ValueError(f"scores are {scores.shape}, labels are {labels.shape}")
+    keep = labels >= 0
+    return scores[keep], labels[keep].astype(int)
+
+
+def score_gap(scores: ArrayLike, labels: ArrayLike) -> float:
+    """Mean score on graspable patches minus mean score on non-graspable ones."""
+    s, y = _labelled(scores, labels)
+    if not (y == 1).any() or not (y == 0).any():
+        return float("nan")
+    return float(s[y == 1].mean() - s[y == 0].mean())
+
+
+def top_k_precision(scores: ArrayLike, labels: ArrayLike, k: int) -> float:
+    """Fraction of the k highest-scoring LABELLED patches that are graspable (all of them
+    when fewer than k are labelled); NaN when the image has no graspable patch."""
+    s, y = _labelled(scores, labels)
+    if not (y == 1).any():
+        return float("nan")
+    order = np.argsort(-s, kind="stable")[:k]
+    return float(y[order].mean())
+
+
+def average_ranks(values: ArrayLike) -> np.ndarray:
+    """1-based ranks with ties given their average rank."""
+    values = np.asarray(values, dtype=np.float64)
+    order = np.argsort(values, kind="stable")
+    sorted_values = values[order]
+    starts = np.r_[0, np.flatnonzero(np.diff(sorted_values)) + 1]
+    ends = np.r_[starts[1:], values.size]
+    ranks = np.empty(values.size)
+    ranks[order] = np.repeat((starts + ends + 1) / 2.0, ends - starts)
+    return ranks
+
+
+def auroc(scores: ArrayLike, labels: ArrayLike) -> float:
+    """Area under the ROC curve of graspable vs not (Mann-Whitney U, ties averaged)."""
+    s, y = _labelled(scores, labels)
+    positives, negatives = int((y == 1).sum()), int((y == 0).sum())
+    if not positives or not negatives:
+        return float("nan")
+    rank_sum = average_ranks(s)[y == 1].sum()
+    return float((rank_sum - positives * (positives + 1) / 2) / (positives * negatives))
+
+
+def raw_agreement(a: ArrayLike, b: ArrayLike) -> float:
+    """Fraction of items on which two raters gave the same answer."""
+    a, b = np.asarray(a), np.asarray(b)
+    if a.shape != b.shape:
+        raise ValueError(f"rater answers differ in length: {a.size}, {b.size}")
+    return float((a == b).mean()) if a.size else float("nan")
+
+
+def cohen_kappa(a: ArrayLike, b: ArrayLike) -> float:
+    """Cohen's kappa of two raters' answers (any categories); NaN when undefined (no items,
+    or chance agreement is 1 because both always gave the same single answer)."""
+    a, b = np.asarray(a), np.asarray(b)
+    observed = raw_agreement(a, b)
+    if not a.size:
+        return float("nan")
+    categories = np.union1d(a, b)
+    chance = sum(float((a == c).mean() * (b == c).mean()) for c in categories)
+    if chance >= 1.0:
+        return float("nan")
+    return (observed - chance) / (1.0 - chance)
+
+
+def patch_metrics(scores: ArrayLike, labels: ArrayLike) -> dict[str, float]:
+    """One image's patch metrics (labels 1, 0, -1 = unlabelled): score gap on min-max
+    normalised scores, so a norm and a logit share one scale, top-5/10 precision, AUROC."""
+    return {"score_gap": score_gap(normalise(scores), labels),
+            "top5": top_k_precision(scores, labels, 5),
+            "top10": top_k_precision(scores, labels, 10),
+            "auroc": auroc(scores, labels)}
+
+
+def finite_or_none(value: float | None) -> float | None:
+    """An undefined metric (NaN, inf or None) as None, which JSON can hold; else a float."""
+    return None if value is None or not math.isfinite(value) else float(value)
+
+
+def json_ready(value: object) -> object:
+    """``value`` with every non-finite float inside its dicts and lists as None, so a report
+    dumps as strict JSON (``allow_nan=False``)."""
+    if isinstance(value, dict):
+        return {key: json_ready(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_ready(item) for item in value]
+    if isinstance(value, float):
+        return finite_or_none(value)
+    return value
+
+
+def format_metric(value: float | None, digits: int = 3) -> str:
+    """A metric for a report table; an undefined one (NaN, inf, None) as "n/a"."""
+    value = finite_or_none(value)
+    return "n/a" if value is None else f"{value:.{digits}f}"

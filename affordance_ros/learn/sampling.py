@@ -1,0 +1,425 @@
+"""Which pair of patches a rater sees next (paper 3.4): active selection and its baseline.
+
+The active sampler restricts candidates to object patches (CLS->patch attention above a
+threshold, :func:`objectness_mask`), picks one of three regimes over the current score of
+the online head (high vs high, high vs mid, high vs background) by the regime weights,
+draws a pool of that regime's pairs and shows the pair whose outcome the head is least
+sure of: ``p_ij = sigmoid(g(z_i) - g(z_j))``,
+``u_ij = 1 - 2|p_ij - 0.5|``. After each answer :class:`OnlineHead` takes a few
+Bradley-Terry steps on every answer so far. :class:`RandomSampler` draws uniform pairs over
+the whole image, the learning-curve baseline; :class:`OverlapSampler` mixes in pairs another
+rater answered, for inter-rater agreement. All draws come from seeded generators: the same
+inputs give the same queries.
+
+Both samplers visit images in the same seeded shuffled cycle (every image gets its share of
+queries), so a learning curve compares pair selection only.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:   # torch loads only with an online head: `affordance --help` stays fast
+    from ..core.backbone import Features
+    from ..core.head import ScoringHead
+
+REGIMES = ("hh", "hm", "hb")
+SAMPLERS = ("active", "random")
+#: Chances of high-vs-high, high-vs-mid, high-vs-background per query. Background carries
+#: most: pairs only among object patches leave the background unranked (held-out AUROC about
+#: 0.65 against 0.88 for whole-image pairs, issue 3); hh/hm pairs refine the ranking on the
+#: object. Chosen on a UMD-i learning curve (see ActiveSampler) over (0.25, 0.25, 0.5) and
+#: (0.5, 0.25, 0.25); the lead tunes it on the full curve.
+DEFAULT_REGIME_WEIGHTS = (0.2, 0.2, 0.6)
+DEFAULT_POOL_SIZE = 300
+DEFAULT_OBJECTNESS_RATIO = 1.0
+DEFAULT_HIGH_FRACTION = 1 / 3
+DEFAULT_ONLINE_STEPS = 5
+DEFAULT_ONLINE_LR = 1e-3
+MIN_MASK_PATCHES = 2
+Pair = tuple[str, tuple[int, int], tuple[int, int]]
+
+
+class SamplingError(ValueError):
+    """Sampler settings or inputs that cannot produce a pair."""
+
+
+@dataclass(frozen=True)
+class Query:
+    """One pair to show: patch i (red, "1") and patch j (blue, "2") of one image.
+
+    The uncertainties are NaN where the sampler has no score (random pairs, replays)."""
+
+    image_path: str
+    row_i: int
+    col_i: int
+    row_j: int
+    col_j: int
+    pair_uncertainty: float
+    pool_mean_uncertainty: float
+    regime: str = ""
+
+    @property
+    def unordered_pair(self) -> Pair:
+        """(image, patch, patch) with the patches sorted: the pair whichever is shown first."""
+        a, b = sorted([(self.row_i, self.col_i), (self.row_j, self.col_j)])
+        return self.image_path, a, b
+
+
+# -- formulas --------------------------------------------------------------------------------
+def objectness_mask(objectness: np.ndarray, ratio: float = DEFAULT_OBJECTNESS_RATIO
+                    ) -> np.ndarray:
+    """Object patches: CLS->patch attention above ``ratio`` x the image's mean attention.
+
+    The mean is the attention every patch would get if the class token looked nowhere in
+    particular, so "above the mean" needs no per-backbone or per-image tuning. Measured on the
+    64 UMD-i dev images (embedded ViT-S/14, full 224): the mask covers 21% of the patches
+    (objects cover 17%), has IoU 0.56 with the object masks (the best of 0.5x mean, mean,
+    median, first and third quartile) and holds 88% of object and 76% of graspable patches.
+    At least ``MIN_MASK_PATCHES`` patches (the most attended) are always kept.
+    """
+    check_ratio(ratio)
+    mask = objectness > ratio * float(objectness.mean())
+    if mask.sum() < MIN_MASK_PATCHES:
+        top = np.argsort(objectness, axis=None, kind="stable")[-MIN_MASK_PATCHES:]
+        mask = mask.copy()
+        mask.flat[top] = True
+    return mask
+
+
+def check_ratio(ratio: float) -> float:
+    if not (math.isfinite(ratio) and ratio > 0):
+        raise SamplingError(f"objectness ratio must be a positive number, got {ratio}")
+    return float(ratio)
+
+
+def check_high_fraction(high_fraction: float) -> float:
+    if not 0 < high_fraction <= 1:
+        raise SamplingError(f"high fraction must be in (0, 1], got {high_fraction}")
+    return float(high_fraction)
+
+
+def pair_probability(score_i: np.ndarray, score_j: np.ndarray) -> np.ndarray:
+    """Bradley-Terry probability that patch i is judged more graspable than patch j."""
+    return 1.0 / (1.0 + np.exp(-(np.asarray(score_i, float) - np.asarray(score_j, float))))
+
+
+def pair_uncertainty(score_i: np.ndarray, score_j: np.ndarray) -> np.ndarray:
+    """``1 - 2|p_ij - 0.5|``: 1 for a coin flip, 0 for a certain outcome."""
+    return 1.0 - 2.0 * np.abs(pair_probability(score_i, score_j) - 0.5)
+
+
+def regime_patches(scores: np.ndarray, mask: np.ndarray,
+                   high_fraction: float = DEFAULT_HIGH_FRACTION
+                   ) -> dict[str, np.ndarray]:
+    """Flat patch indices of ``high`` (the top ``high_fraction`` of object patches by score,
+    at least one), ``mid`` (the other object patches) and ``background`` (outside the mask)."""
+    check_high_fraction(high_fraction)
+    flat_scores = scores.ravel()
+    objects = np.flatnonzero(mask.ravel())
+    ranked = objects[np.argsort(-flat_scores[objects], kind="stable")]
+    n_high = max(1, math.ceil(high_fraction * ranked.size))
+    return {"high": np.sort(ranked[:n_high]), "mid": np.sort(ranked[n_high:]),
+            "background": np.flatnonzero(~mask.ravel())}
+
+
+def check_weights(weights: Sequence[float]) -> tuple[float, float, float]:
+    """Regime weights (hh, hm, hb): three non-negative numbers, not all zero."""
+    values = tuple(float(w) for w in weights)
+    if len(values) != len(REGIMES) or any(not math.isfinite(w) or w < 0 for w in values) \
+            or sum(values) <= 0:
+        raise SamplingError(f"regime weights must be 3 non-negative numbers (hh,hm,hb) with a "
+                            f"positive sum, got {list(weights)}")
+    return values  # type: ignore[return-value]
+
+
+def regime_probabilities(sets: Mapping[str, np.ndarray], weights: Sequence[float]
+                         ) -> np.ndarray:
+    """The chance of each regime (hh, hm, hb) for one image: the weights, normalised over the
+    regimes the image allows (hh needs two high patches, hm a mid one, hb background); a
+    regime the image lacks gives its weight to the others."""
+    usable = np.array([sets["high"].size >= 2, sets["mid"].size > 0,
+                       sets["background"].size > 0])
+    chances = np.asarray(check_weights(weights)) * usable
+    if chances.sum() <= 0:
+        chances = usable.astype(float)
+    return chances / chances.sum()
+
+
+def draw_pool(sets: Mapping[str, np.ndarray], regime: int, size: int,
+              rng: np.random.Generator) -> np.ndarray:
+    """``size`` candidate pairs of one regime (index into REGIMES) as flat patch indices,
+    shape (size, 2): patch i from ``high``, patch j another high patch (hh), a mid one (hm)
+    or a background one (hb)."""
+    if size < 1:
+        raise SamplingError(f"pool size must be at least 1, got {size}")
+    high = sets["high"]
+    pick_i = rng.integers(0, high.size, size)
+    if REGIMES[regime] == "hh":
+        j = high[(pick_i + rng.integers(1, high.size, size)) % high.size]
+    else:
+        j = rng.choice(sets["mid" if REGIMES[regime] == "hm" else "background"], size)
+    return np.stack([high[pick_i], j], axis=1)
+
+
+# -- the online head -------------------------------------------------------------------------
+class OnlineHead:
+    """A scoring head trained while answers arrive: after each one, ``steps`` Adam steps of
+    the Bradley-Terry loss on every answer so far. Only guides sampling; offline training
+    starts from scratch (paper 3.3)."""
+
+    def __init__(self, feature_dim: int, kind: str = "linear", hidden: int = 0,
+                 lr: float = DEFAULT_ONLINE_LR, steps: int = DEFAULT_ONLINE_STEPS,
+                 seed: int = 0, initial: ScoringHead | None = None) -> None:
+        import torch
+
+        from ..core.head import ScoringHead
+        from .training import make_optimizer
+
+        if steps < 1 or not lr > 0:
+            raise SamplingError(f"online head needs steps >= 1 and lr > 0, got {steps}, {lr}")
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            self.module = ScoringHead(feature_dim, kind, hidden)
+        if initial is not None:
+            self.module.load_state_dict(initial.state_dict())
+        self.feature_dim = feature_dim
+        self.steps = steps
+        self.optimizer = make_optimizer(self.module, lr)
+        self._z_i: list[np.ndarray] = []
+        self._z_j: list[np.ndarray] = []
+        self._labels: list[int] = []
+
+    def __len__(self) -> int:
+        return len(self._labels)
+
+    def score(self, tokens: np.ndarray) -> np.ndarray:
+        with _one_thread():
+            return self.module.score(tokens)
+
+    def add(self, z_i: np.ndarray, z_j: np.ndarray, label: int) -> float:
+        """Record one answer (label 1 = i preferred) and train; returns the last BT loss."""
+        import torch
+
+        from .training import bt_step
+
+        self._z_i.append(np.asarray(z_i, np.float32))
+        self._z_j.append(np.asarray(z_j, np.float32))
+        self._labels.append(int(label))
+        z_i_all = torch.from_numpy(np.stack(self._z_i))
+        z_j_all = torch.from_numpy(np.stack(self._z_j))
+        labels = torch.tensor(self._labels)
+        with _one_thread():
+            for _ in range(self.steps):
+                loss = bt_step(self.module, self.optimizer, z_i_all, z_j_all, labels)
+        self.module.eval()
+        return loss
+
+
+@contextmanager
+def _one_thread() -> Iterator[None]:
+    """Run torch on one thread: the online head's matrices are tiny, and on busy cores
+    thread hand-offs cost more than the arithmetic (measured: 7 ms per forward of 900 pairs
+    on two shared cores). The caller's thread count is restored."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+# -- samplers --------------------------------------------------------------------------------
+class _Sampler:
+    """Shared state: the seeded generator, the image cycle and the pairs already shown."""
+
+    def __init__(self, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+        self.shown: set[Pair] = set()
+        self._cycle: list[str] = []
+
+    def _next_image(self, features_by_image: Mapping[str, Features]) -> str:
+        if not features_by_image:
+            raise SamplingError("no images to sample pairs from")
+        if not self._cycle:
+            self._cycle = [str(p) for p in self.rng.permutation(sorted(features_by_image))]
+        image = self._cycle.pop()
+        return image if image in features_by_image else self._next_image(features_by_image)
+
+    def mark_shown(self, query: Query) -> None:
+        self.shown.add(query.unordered_pair)
+
+    def observe(self, query: Query, label: int, features_by_image: Mapping[str, Features]
+                ) -> None:
+        """An answer to ``query`` (label 1 = patch i preferred); the base learns nothing."""
+        self.mark_shown(query)
+
+    def score_pair(self, features: Features, query: Query) -> float:
+        """The uncertainty of a pair under the sampler's current scores (NaN: none)."""
+        return math.nan
+
+
+class RandomSampler(_Sampler):
+    """Uniform random pairs of distinct patches over the whole image (the baseline)."""
+
+    def __init__(self, seed: int = 0, attempts: int = 100) -> None:
+        super().__init__(seed)
+        self.attempts = attempts
+
+    def next_pair(self, features_by_image: Mapping[str, Features]) -> Query:
+        image = self._next_image(features_by_image)
+        rows, cols = features_by_image[image].grid
+        n = rows * cols
+        if n < 2:
+            raise SamplingError(f"{image}: a {rows}x{cols} grid has no pair of patches")
+        for _ in range(self.attempts):
+            i, j = self.rng.choice(n, 2, replace=False)
+            query = Query(image, int(i // cols), int(i % cols), int(j // cols),
+                          int(j % cols), math.nan, math.nan, "random")
+            if query.unordered_pair not in self.shown:
+                break
+        self.mark_shown(query)
+        return query
+
+
+class ActiveSampler(_Sampler):
+    """The paper's sampler: per query a regime drawn by the weights, then the most uncertain
+    of a pool of that regime's pairs.
+
+    Drawing the regime first makes the weights the mix of pairs SHOWN. Pooling all regimes
+    and taking the most uncertain lets high-vs-high pairs (close scores by construction) win
+    most queries whatever the weights: measured on UMD-i (embedded ViT-S, full 224, 400
+    simulated answers with 15% flips, 3 seeds), the pooled variant showed 64% hh pairs and
+    reached eval AUROC 0.93 / top-5 0.82; regime-first with weights (0.2, 0.2, 0.6) reached
+    0.97 / 0.83, random pairs 0.94 / 0.45. Eval top-5 at 100 / 200 / 400 / 900 answers:
+    active 0.73 / 0.73 / 0.83 / 0.78, random 0.37 / 0.47 / 0.45 / 0.48. Pool sizes 50 and
+    1000, 20 online steps, lr 1e-2 and objectness ratio 0.5 were each no better.
+    """
+
+    def __init__(self, head: OnlineHead, pool_size: int = DEFAULT_POOL_SIZE,
+                 weights: Sequence[float] = DEFAULT_REGIME_WEIGHTS,
+                 objectness_ratio: float = DEFAULT_OBJECTNESS_RATIO,
+                 high_fraction: float = DEFAULT_HIGH_FRACTION, seed: int = 0) -> None:
+        super().__init__(seed)
+        if pool_size < 1:
+            raise SamplingError(f"pool size must be at least 1, got {pool_size}")
+        self.head = head
+        self.pool_size = pool_size
+        self.weights = check_weights(weights)
+        self.objectness_ratio = check_ratio(objectness_ratio)
+        self.high_fraction = check_high_fraction(high_fraction)
+
+    def next_pair(self, features_by_image: Mapping[str, Features]) -> Query:
+        """The most uncertain pool pair not shown before, its patches in random order on
+        screen. A regime whose pool holds only pairs already shown (a small object has few
+        high-vs-high pairs) hands over to the next possible regime; if all do, the most
+        uncertain pair of the drawn regime is shown again."""
+        image = self._next_image(features_by_image)
+        features = features_by_image[image]
+        cols = features.grid[1]
+        scores = self.head.score(features.tokens)
+        flat = scores.ravel()
+        mask = objectness_mask(features.objectness, self.objectness_ratio)
+        sets = regime_patches(scores, mask, self.high_fraction)
+        chances = regime_probabilities(sets, self.weights)
+        drawn = int(self.rng.choice(len(REGIMES), p=chances))
+        order = [drawn] + [r for r in np.argsort(-chances, kind="stable") if r != drawn]
+        pools = []
+        for regime in [r for r in order if chances[r] > 0]:
+            pairs = draw_pool(sets, regime, self.pool_size, self.rng)
+            fresh = np.array([_pair(image, a, b, cols) not in self.shown for a, b in pairs])
+            pools.append((regime, pairs, fresh))
+            if fresh.any():
+                break
+        regime, pairs, fresh = pools[-1] if pools[-1][2].any() else pools[0]
+        uncertainty = pair_uncertainty(flat[pairs[:, 0]], flat[pairs[:, 1]])
+        candidates = np.flatnonzero(fresh) if fresh.any() else np.arange(len(pairs))
+        best = candidates[np.argmax(uncertainty[candidates])]
+        i, j = pairs[best]
+        if self.rng.random() < 0.5:
+            i, j = j, i
+        query = Query(image, int(i // cols), int(i % cols), int(j // cols), int(j % cols),
+                      float(uncertainty[best]), float(uncertainty.mean()), REGIMES[regime])
+        self.mark_shown(query)
+        return query
+
+    def observe(self, query: Query, label: int, features_by_image: Mapping[str, Features]
+                ) -> None:
+        super().observe(query, label, features_by_image)
+        tokens = features_by_image[query.image_path].tokens
+        self.head.add(tokens[query.row_i, query.col_i], tokens[query.row_j, query.col_j],
+                      label)
+
+    def score_pair(self, features: Features, query: Query) -> float:
+        s_i, s_j = self.head.score(np.stack([features.tokens[query.row_i, query.col_i],
+                                             features.tokens[query.row_j, query.col_j]]))
+        return float(pair_uncertainty(s_i, s_j))
+
+
+class OverlapSampler:
+    """Another sampler with ``count`` of ``replay`` (pairs another rater answered) spread
+    evenly over the first ``total`` queries, so two raters share about ``count`` pairs."""
+
+    def __init__(self, base: _Sampler, replay: Sequence[Query], count: int, total: int,
+                 seed: int = 0) -> None:
+        if count < 0 or total < 1:
+            raise SamplingError(f"overlap needs count >= 0 and total >= 1, got {count}, {total}")
+        self.base = base
+        order = np.random.default_rng(seed).permutation(len(replay))
+        self.replay = [replay[k] for k in order[:count]]
+        self.count = min(count, total)
+        self.total = total
+        self.issued = 0
+
+    def next_pair(self, features_by_image: Mapping[str, Features]) -> Query:
+        q = self.issued
+        self.issued += 1
+        due = (q + 1) * self.count // self.total > q * self.count // self.total
+        while due and self.replay:
+            query = self.replay.pop(0)
+            features = features_by_image.get(query.image_path)
+            if features is None or query.unordered_pair in self.base.shown:
+                continue
+            u = self.base.score_pair(features, query)
+            query = Query(query.image_path, query.row_i, query.col_i, query.row_j,
+                          query.col_j, u, math.nan, "replay")
+            self.base.mark_shown(query)
+            return query
+        return self.base.next_pair(features_by_image)
+
+    def observe(self, query: Query, label: int, features_by_image: Mapping[str, Features]
+                ) -> None:
+        self.base.observe(query, label, features_by_image)
+
+
+Sampler = RandomSampler | ActiveSampler | OverlapSampler
+
+
+def _pair(image: str, a: int, b: int, cols: int) -> Pair:
+    first, second = sorted([(int(a // cols), int(a % cols)), (int(b // cols), int(b % cols))])
+    return image, first, second
+
+
+def build_sampler(kind: str, feature_dim: int, seed: int = 0,
+                  pool_size: int = DEFAULT_POOL_SIZE,
+                  weights: Sequence[float] = DEFAULT_REGIME_WEIGHTS,
+                  objectness_ratio: float = DEFAULT_OBJECTNESS_RATIO,
+                  online_steps: int = DEFAULT_ONLINE_STEPS, online_lr: float = DEFAULT_ONLINE_LR,
+                  initial: ScoringHead | None = None) -> ActiveSampler | RandomSampler:
+    """An ``active`` sampler (with a fresh linear online head, or one starting from
+    ``initial``) or a ``random`` one, seeded."""
+    if kind == "random":
+        return RandomSampler(seed)
+    if kind != "active":
+        raise SamplingError(f"sampler must be one of {SAMPLERS}, got {kind!r}")
+    kind_, hidden = (initial.kind, initial.hidden) if initial is not None else ("linear", 0)
+    head = OnlineHead(feature_dim, kind_, hidden, online_lr, online_steps, seed, initial)
+    return ActiveSampler(head, pool_size, weights, objectness_ratio, seed=seed)

@@ -1,0 +1,190 @@
+"""Offline training of the scoring head from pairwise preferences (paper 3.3, appendix B.2).
+
+Bradley-Terry on frozen tokens: for a pair (z_i, z_j) with label 1 when i is preferred,
+minimise softplus(-(g(z_i) - g(z_j))). Adam, lr 1e-3, 100 epochs over shuffled minibatches,
+a seeded held-out fraction of the pairs for validation; the kept weights are those of the
+epoch with the best validation accuracy, ties broken by the lower validation BT loss.
+Everything works on arrays (:func:`train_head`), so benchmarks and the active sampler's
+online update share :func:`bt_step` with offline training.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..core.backbone import Features
+from ..core.head import Head, HeadInfo, ScoringHead, bt_loss
+from .cache import FeatureCache, data_features
+from .data import DataDir, Preference
+from .metrics import finite_or_none, mean_bt_loss, pairwise_accuracy
+
+
+class TrainingError(ValueError):
+    """Training that cannot run: no pairs, bad settings."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training hyper-parameters; the defaults are the paper's (batch size is ours)."""
+
+    kind: str = "linear"
+    hidden: int = 256
+    epochs: int = 100
+    lr: float = 1e-3
+    batch_size: int = 32
+    val_fraction: float = 0.1
+    seed: int = 0
+    weight_decay: float = 0.0   # Adam L2 penalty; 0 = the paper's plain Adam
+
+
+def pair_arrays(preferences: Sequence[Preference], features: Mapping[str, Features]
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(z_i, z_j, label) arrays, (N, D), (N, D), (N,), from preferences and their images'
+    features; an image without features is a TrainingError naming it."""
+    if not preferences:
+        dim = next(iter(features.values())).tokens.shape[-1] if features else 0
+        return np.zeros((0, dim), np.float32), np.zeros((0, dim), np.float32), np.zeros(0, int)
+    missing = sorted({p.image_path for p in preferences} - set(features))
+    if missing:
+        raise TrainingError(f"no features for {missing[0]} (and {len(missing) - 1} more)")
+    zi = np.stack([features[p.image_path].tokens[p.row_i, p.col_i] for p in preferences])
+    zj = np.stack([features[p.image_path].tokens[p.row_j, p.col_j] for p in preferences])
+    return zi.astype(np.float32), zj.astype(np.float32), \
+        np.array([p.label for p in preferences], dtype=int)
+
+
+def bt_step(module: ScoringHead, optimizer: torch.optim.Optimizer, zi: torch.Tensor,
+            zj: torch.Tensor, label: torch.Tensor) -> float:
+    """One optimiser step on the Bradley-Terry loss of a batch of pairs; returns the loss."""
+    module.train()
+    optimizer.zero_grad()
+    loss = bt_loss(module(zi), module(zj), label)
+    loss.backward()
+    optimizer.step()
+    return float(loss.detach())
+
+
+def make_optimizer(module: ScoringHead, lr: float = TrainConfig.lr,
+                   weight_decay: float = 0.0) -> torch.optim.Optimizer:
+    return torch.optim.Adam(module.parameters(), lr=lr, weight_decay=weight_decay)
+
+
+@torch.no_grad()
+def _evaluate(module: ScoringHead, zi: torch.Tensor, zj: torch.Tensor,
+              label: np.ndarray) -> tuple[float, float]:
+    module.eval()
+    si, sj = module(zi).numpy(), module(zj).numpy()
+    return pairwise_accuracy(si, sj, label), mean_bt_loss(si, sj, label)
+
+
+def _validation_split(n: int, fraction: float, rng: np.random.Generator
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    order = rng.permutation(n)
+    n_val = min(n - 1, round(n * fraction)) if fraction > 0 else 0
+    return np.sort(order[n_val:]), np.sort(order[:n_val])
+
+
+def train_head(zi: np.ndarray, zj: np.ndarray, label: np.ndarray,
+               config: TrainConfig | None = None, info: HeadInfo | None = None,
+               progress: bool = False) -> tuple[Head, dict]:
+    """Train a fresh head on pair arrays; returns the head (best epoch) and a summary.
+
+    ``info`` supplies backbone, mode, input size and grid for the head's metadata; kind,
+    hidden, feature dim and the training summary are filled in here. Deterministic for a
+    given seed on the CPU whatever the core count: it runs on one thread (the matrices are
+    small, so that is also the fastest: 6 s against 36 s on two busy cores for 900 pairs).
+    The global torch RNG and thread count are left as they were.
+    """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _train(zi, zj, label, config or TrainConfig(), info, progress)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(zi: np.ndarray, zj: np.ndarray, label: np.ndarray, config: TrainConfig,
+           info: HeadInfo | None, progress: bool) -> tuple[Head, dict]:
+    zi, zj = np.asarray(zi, np.float32), np.asarray(zj, np.float32)
+    label = np.asarray(label).astype(int).ravel()
+    if zi.ndim != 2 or zi.shape != zj.shape or zi.shape[0] != label.size:
+        raise TrainingError(f"pair arrays do not match: {zi.shape}, {zj.shape}, {label.shape}")
+    if label.size == 0:
+        raise TrainingError("no preference pairs to train on")
+    if not set(np.unique(label)) <= {0, 1}:
+        raise TrainingError("labels must be 0 or 1")
+    if config.epochs < 1 or config.batch_size < 1 or not 0 <= config.val_fraction < 1:
+        raise TrainingError(f"bad training settings: {config}")
+    rng = np.random.default_rng(config.seed)
+    train_idx, val_idx = _validation_split(label.size, config.val_fraction, rng)
+    ti, tj = torch.from_numpy(zi), torch.from_numpy(zj)
+    ty = torch.from_numpy(label)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(config.seed)
+        module = ScoringHead(zi.shape[1], config.kind, config.hidden)
+    optimizer = make_optimizer(module, config.lr, config.weight_decay)
+    best: tuple[float, float] | None = None
+    best_state, best_epoch, best_val = None, 0, (math.nan, math.nan)
+    train_loss = math.nan
+    for epoch in tqdm(range(1, config.epochs + 1), desc="train", unit="epoch",
+                      file=sys.stderr, disable=not progress):
+        order = train_idx[rng.permutation(train_idx.size)]
+        losses = []
+        for first in range(0, order.size, config.batch_size):
+            batch = torch.from_numpy(order[first:first + config.batch_size])
+            losses.append(bt_step(module, optimizer, ti[batch], tj[batch], ty[batch]))
+        train_loss = float(np.mean(losses))
+        if val_idx.size:
+            val = _evaluate(module, ti[val_idx], tj[val_idx], label[val_idx])
+            rank = (val[0], -val[1])
+            if best is None or rank > best:
+                best, best_state, best_epoch, best_val = rank, copy.deepcopy(
+                    module.state_dict()), epoch, val
+    if best_state is not None:
+        module.load_state_dict(best_state)
+    else:
+        best_epoch = config.epochs
+    module.eval()
+    train_acc, train_bt = _evaluate(module, ti[train_idx], tj[train_idx], label[train_idx])
+    summary = {
+        "n_pairs": int(label.size), "n_train": int(train_idx.size), "n_val": int(val_idx.size),
+        "epochs": config.epochs, "best_epoch": best_epoch,
+        "val_accuracy": finite_or_none(best_val[0]), "val_loss": finite_or_none(best_val[1]),
+        "train_accuracy": finite_or_none(train_acc), "train_loss": finite_or_none(train_bt),
+        "last_epoch_loss": finite_or_none(train_loss),
+        **{k: v for k, v in asdict(config).items() if k not in ("kind", "hidden")},
+    }
+    base = info or HeadInfo(backbone="", feature_dim=zi.shape[1])
+    head_info = replace(base, feature_dim=int(zi.shape[1]), kind=config.kind,
+                        hidden=module.hidden, training={**base.training, **summary})
+    return Head(module, head_info), summary
+
+
+def train_data_dir(data: DataDir, cache: FeatureCache, config: TrainConfig | None = None,
+                   raters: set[str] | None = None, preferences_path: str | Path | None = None,
+                   progress: bool = True) -> tuple[Head, dict]:
+    """Train a head on a data directory's preferences (features through the cache); the
+    head's metadata names the backbone settings, the grid and the raters used."""
+    prefs = data.preferences(raters, path=preferences_path)
+    if not prefs:
+        who = f" of rater(s) {', '.join(sorted(raters))}" if raters else ""
+        raise TrainingError(f"{preferences_path or data.preferences_path}: no preferences{who}")
+    features = data_features(data, cache, {p.image_path for p in prefs}, progress=progress)
+    zi, zj, label = pair_arrays(prefs, features)
+    settings = cache.settings
+    info = HeadInfo(backbone=settings.spec, feature_dim=zi.shape[1], mode=settings.mode,
+                    input_size=settings.input_size, grid=data.grid,
+                    training={"dtype": settings.dtype,
+                              "raters": sorted({p.rater_id for p in prefs}),
+                              "preferences": str(preferences_path or data.preferences_path)})
+    head, _ = train_head(zi, zj, label, config, info, progress)
+    return head, head.info.training

@@ -1,0 +1,161 @@
+"""One camera message (with optional depth and camera_info) through the pipeline to output
+messages: the frame path shared by the live node and the bag replay.
+
+Works on duck-typed messages (rclpy or rosbags), so a replayed frame takes exactly the
+code path of a live one. The path has three stages, :func:`decode_frame`,
+:func:`run_model` (the backbone and the scorer: all the torch work) and :func:`finish_frame`
+(numpy and OpenCV only); :func:`process_message` runs the three in a row. The node runs
+the model stage on its model workers and output building on another thread, so that torch
+runs only on threads whose OpenMP pools together fit the cores
+(:mod:`affordance_ros.ros.workers`).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..core.backbone import Features
+from ..core.geometry import Intrinsics
+from ..core.pipeline import FrameResult, Pipeline
+from .encodings import EncodingError, compressed_to_rgb, depth_to_metres, image_to_rgb
+from .messages import MessageTypes, Outputs, build_outputs
+
+
+def stamp_seconds(header: Any) -> float:
+    """A std_msgs/Header stamp as float seconds."""
+    return float(header.stamp.sec) + float(header.stamp.nanosec) * 1e-9
+
+
+def intrinsics_from_info(msg: Any) -> Intrinsics:
+    """Pinhole intrinsics from a sensor_msgs/CameraInfo-like message (its ``k``)."""
+    try:
+        return Intrinsics.from_k(msg.k)
+    except (AttributeError, TypeError, ValueError) as exc:
+        raise EncodingError(f"camera_info: {exc}") from exc
+
+
+@dataclass
+class Frame:
+    """A decoded input frame; ``depth_error`` says why given depth was not used."""
+
+    header: Any
+    rgb: np.ndarray
+    depth_m: np.ndarray | None = None
+    intrinsics: Intrinsics | None = None
+    depth_error: str | None = None
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def decode_frame(image_msg: Any, *, compressed: bool = False, depth_msg: Any = None,
+                 intrinsics: Intrinsics | None = None,
+                 max_pixels: int | None = None) -> Frame:
+    """Decode a colour message (raises EncodingError) and its depth (never raises: a bad
+    depth frame only makes the points NaN, and ``depth_error`` says why)."""
+    start = time.perf_counter()
+    decode = compressed_to_rgb if compressed else image_to_rgb
+    frame = Frame(image_msg.header, decode(image_msg, max_pixels), intrinsics=intrinsics)
+    attach_depth(frame, depth_msg, max_pixels)
+    frame.timings["decode"] = time.perf_counter() - start
+    return frame
+
+
+def attach_depth(frame: Frame, depth_msg: Any, max_pixels: int | None = None) -> Frame:
+    """Decode the depth message matched to ``frame`` into it; separate from decoding the
+    colour so a live caller can match depth late, after the backbone, when a depth frame
+    published just after its colour frame has had time to arrive."""
+    if depth_msg is None:
+        return frame
+    try:
+        depth_m = depth_to_metres(depth_msg, max_pixels)
+    except EncodingError as exc:
+        frame.depth_error = str(exc)
+        return frame
+    if depth_m.shape != frame.rgb.shape[:2]:
+        frame.depth_error = (f"depth is {depth_m.shape[1]}x{depth_m.shape[0]}, colour is "
+                             f"{frame.rgb.shape[1]}x{frame.rgb.shape[0]}")
+    else:
+        frame.depth_m = depth_m
+    return frame
+
+
+def run_model(pipeline: Pipeline, frame: Frame) -> tuple[Features, np.ndarray]:
+    """The model stage (the only expensive one): backbone features and the patch scores."""
+    return pipeline.run_model(frame.rgb, frame.timings)
+
+
+def finish_frame(pipeline: Pipeline, frame: Frame, features: Features, scores: np.ndarray,
+                 types: MessageTypes,
+                 want_overlay: bool = False) -> tuple[FrameResult, Outputs]:
+    """Heatmap, picks, points and the output messages (input header unchanged)."""
+    result = pipeline.finish(frame.rgb, features, scores, frame.depth_m, frame.intrinsics,
+                             want_overlay, frame.timings)
+    start = time.perf_counter()
+    outputs = build_outputs(result, frame.header, types)
+    result.timings["messages"] = time.perf_counter() - start
+    return result, outputs
+
+
+def process_message(pipeline: Pipeline, image_msg: Any, types: MessageTypes, *,
+                    compressed: bool = False, depth_msg: Any = None,
+                    intrinsics: Intrinsics | None = None, want_overlay: bool = False,
+                    max_pixels: int | None = None) -> tuple[Frame, FrameResult, Outputs]:
+    """One image message (plus the depth frame matched to it) -> the decoded frame, its
+    result and the output messages; EncodingError if the colour cannot be decoded."""
+    frame = decode_frame(image_msg, compressed=compressed, depth_msg=depth_msg,
+                         intrinsics=intrinsics, max_pixels=max_pixels)
+    return frame, *finish_frame(pipeline, frame, *run_model(pipeline, frame), types,
+                                want_overlay)
+
+
+class DepthBuffer:
+    """Depth messages, to pair a colour frame with the nearest one by stamp.
+
+    Keeps the newest ``size`` and, beyond them (up to ``limit``), any older one that a colour
+    frame announced with :meth:`expect` may still pair with, so a slow forward does not lose
+    its partner to newer depth frames. Without announcements it is a plain ring."""
+
+    def __init__(self, size: int = 8, limit: int = 64) -> None:
+        self._items: deque[tuple[float, Any]] = deque()
+        self._size, self._limit = size, max(size, limit)
+        self._expected: Counter[float] = Counter()  # stamps of colour frames in flight
+        self._lock = threading.Lock()  # filled by a subscription, read by the workers
+
+    def add(self, msg: Any) -> None:
+        with self._lock:
+            self._items.append((stamp_seconds(msg.header), msg))
+            self._prune()
+
+    def expect(self, stamp: float) -> None:
+        """A colour frame stamped ``stamp`` will ask for its partner: keep what it may pair
+        with until :meth:`release`."""
+        with self._lock:
+            self._expected[stamp] += 1
+
+    def release(self, stamp: float) -> None:
+        """The colour frame stamped ``stamp`` is paired, dropped or rejected."""
+        with self._lock:
+            self._expected[stamp] -= 1
+            if self._expected[stamp] <= 0:
+                del self._expected[stamp]
+            self._prune()
+
+    def nearest(self, stamp: float, slop: float) -> Any | None:
+        """The depth message closest to ``stamp`` if within ``slop`` seconds, else None."""
+        with self._lock:
+            best = min(self._items, key=lambda item: abs(item[0] - stamp), default=None)
+        return best[1] if best is not None and abs(best[0] - stamp) <= slop else None
+
+    def _prune(self) -> None:
+        """Drop the oldest message while more than ``size`` are kept and the next one is at
+        least as near to every expected stamp."""
+        while len(self._items) > self._size and (
+                len(self._items) > self._limit or all(
+                    abs(self._items[1][0] - s) <= abs(self._items[0][0] - s)
+                    for s in self._expected)):
+            self._items.popleft()

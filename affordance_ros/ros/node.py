@@ -1,0 +1,557 @@
+"""The rclpy node ``affordance``: a camera topic in, a heatmap and top-K grasp points out.
+
+A thin shell over :mod:`affordance_ros.ros.frames` (the frame path the bag replay also runs).
+Subscriptions only keep the newest message. Model worker threads (two on a CPU with a
+bfloat16 forward, else one: :mod:`affordance_ros.ros.workers`) each take the newest message
+when free, decode it and run the backbone and the head on it; an output thread builds and
+publishes the messages. So a slow model drops stale frames (counted) instead of building a
+backlog, and output work overlaps the forwards. Every torch call of the node (loading the
+model, the dtype probe, each forward, loading a hot-swapped head) runs on a model worker,
+whose torch threads are its share of the cores: torch on any other thread would start one
+more OpenMP pool than there are cores (see :mod:`affordance_ros.ros.workers`). The core count
+is torch's default (set OMP_NUM_THREADS to change it).
+"""
+
+from __future__ import annotations
+
+import queue
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from concurrent.futures import Future
+from concurrent.futures import TimeoutError as FutureTimeout
+from typing import Any
+
+import geometry_msgs.msg
+import rclpy
+import sensor_msgs.msg
+import torch
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    SetParametersResult,
+)
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSPolicyKind,
+    QoSProfile,
+    ReliabilityPolicy,
+)
+
+from ..config import NODE_NAME, PARAMETERS, ConfigError, ParamSpec, load_defaults
+from ..core.backbone import BackboneError, candidate_dtype, resolve_device
+from ..core.head import Head, HeadError, load_head
+from ..core.pipeline import Pipeline, build_pipeline
+from .diagnostics import FrameStats
+from .encodings import EncodingError
+from .frames import (
+    DepthBuffer,
+    Frame,
+    attach_depth,
+    decode_frame,
+    finish_frame,
+    intrinsics_from_info,
+    run_model,
+    stamp_seconds,
+)
+from .messages import OUTPUT_TYPES, MessageTypes
+from .workers import WorkerPlan, pin_current_thread, plan_workers, process_cpus
+
+WARN_THROTTLE_S = 5.0
+#: torch's thread count when this module loaded (OMP_NUM_THREADS, else the cores): what a
+#: node shares out among its workers, even after another node in the process changed it.
+TORCH_THREADS = torch.get_num_threads()
+OUTPUT_DEPTH = 2
+DEPTH_RING = 8
+_RELIABILITY = {"best_effort": ReliabilityPolicy.BEST_EFFORT,
+                "reliable": ReliabilityPolicy.RELIABLE}
+_OUTPUT_CLASSES = {"sensor_msgs/msg/Image": sensor_msgs.msg.Image,
+                   "sensor_msgs/msg/PointCloud2": sensor_msgs.msg.PointCloud2,
+                   "geometry_msgs/msg/PoseArray": geometry_msgs.msg.PoseArray}
+
+
+class NodeError(ValueError):
+    """A node setting that cannot work (bad choice value, unusable parameter)."""
+
+
+def descriptor(name: str, spec: ParamSpec) -> ParameterDescriptor:
+    """The ROS descriptor of a parameter: description (with choices), range, read-only."""
+    text = spec.description
+    if spec.choices:
+        text += f" (one of: {', '.join(spec.choices)})"
+    result = ParameterDescriptor(name=name, description=text, read_only=spec.read_only)
+    if spec.low is not None:
+        if spec.kind is int:
+            result.integer_range = [IntegerRange(from_value=int(spec.low),
+                                                 to_value=int(spec.high),
+                                                 step=int(spec.step))]
+        else:
+            result.floating_point_range = [FloatingPointRange(from_value=float(spec.low),
+                                                              to_value=float(spec.high),
+                                                              step=float(spec.step))]
+    return result
+
+
+class AffordanceNode(Node):
+    """Parameters, QoS, the newest-frame model workers, outputs and diagnostics."""
+
+    def __init__(self, **node_kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **node_kwargs)
+        defaults = load_defaults()
+        for name, spec in PARAMETERS.items():
+            # `depth_slop: 0` in a params file (or `-p min_separation:=5`) is an integer, which
+            # rclpy refuses for a double: it is taken as the float it means. (Overrides have
+            # no public getter in rclpy; a test pins this.)
+            given = self._parameter_overrides.get(name)
+            if spec.kind is float and given is not None and \
+                    given.type_ == Parameter.Type.INTEGER:
+                self.declare_parameter(name, float(given.value), descriptor(name, spec),
+                                       ignore_override=True)
+                continue
+            self.declare_parameter(name, defaults[name], descriptor(name, spec))
+        settings = {name: self.get_parameter(name).value for name in PARAMETERS}
+        for name, spec in PARAMETERS.items():  # what descriptors cannot say: choices, step
+            try:
+                spec.check(settings[name])
+            except ValueError as exc:
+                raise NodeError(f"parameter {name}: {exc}") from None
+        if not settings["head"]:
+            self._warn_baseline()
+        self._threads_before = torch.get_num_threads()
+        device = resolve_device(settings["device"])
+        # Planned before any torch work (every pool must fit the cores), so from the dtype
+        # asked for: auto counts as bfloat16 where it is native, unless the probe refuses it.
+        bfloat16 = candidate_dtype(settings["dtype"], device) == "bfloat16"
+        try:
+            self.workers: WorkerPlan = plan_workers(
+                int(settings["model_workers"]), device, TORCH_THREADS, process_cpus(),
+                bfloat16)
+        except ValueError as exc:
+            raise NodeError(str(exc)) from exc
+        if self.workers.oversubscribes(device, TORCH_THREADS):
+            self.get_logger().warning(
+                f"{self.workers.describe()} on {TORCH_THREADS} cores: more torch threads "
+                "than cores slow every forward down (model_workers:=0 plans for the cores)")
+        # Process-wide (torch has one count, which each new thread takes up when it first
+        # runs torch): the model workers start with it; restored when the node stops.
+        torch.set_num_threads(self.workers.threads)
+        self._cond = threading.Condition()
+        self._stop = threading.Event()
+        self._pending: tuple[Any, float] | None = None
+        self._jobs: deque[tuple[Callable[[], Any], Future]] = deque()
+        self._handoff: queue.Queue = queue.Queue(maxsize=self.workers.workers)
+        self._newest_published = float("-inf")  # arrival time of the last frame published
+        self._model_threads = [threading.Thread(target=self._model_loop, args=(i,),
+                                                name=f"affordance-model-{i}", daemon=True)
+                               for i in range(self.workers.workers)]
+        output_thread = threading.Thread(target=self._output_loop, name="affordance-output",
+                                         daemon=True)
+        self._threads = [*self._model_threads, output_thread]
+        for thread in self._model_threads:  # one builds the pipeline: torch stays on them
+            thread.start()
+        try:
+            self._set_up(settings, bfloat16)
+        except BaseException:  # no worker may outlive a node that failed to start
+            self._stop_threads()
+            raise
+        output_thread.start()
+        self.get_logger().info(f"backbone {self.pipeline.backbone.describe()}, "
+                               f"{self.workers.describe()}; scorer "
+                               f"{self.pipeline.scorer_name()}; listening on "
+                               f"{self._image_sub.topic_name}")
+
+    def _set_up(self, settings: dict[str, Any], bfloat16: bool) -> None:
+        """The pipeline (built on a model worker), the state and the ROS entities."""
+        self.pipeline: Pipeline = self._on_model_thread(
+            build_pipeline, settings, self.get_logger().warning)
+        if bfloat16 and self.pipeline.backbone.dtype_name != "bfloat16" and \
+                self.workers.workers > 1:
+            self.get_logger().warning(
+                f"the forward runs in {self.pipeline.backbone.dtype_name}, not the bfloat16 "
+                f"the {self.workers.describe()} were planned for; one worker on all the "
+                "cores gives lower latency in float32 (model_workers:=1)")
+        self.stats = FrameStats()
+        self.qos_incompatible: set[str] = set()
+        self._types = MessageTypes.from_modules(sensor_msgs.msg, geometry_msgs.msg)
+        self._publish_overlay = bool(settings["publish_overlay"])
+        self._max_pixels = int(settings["max_pixels"])
+        self._depth_slop = float(settings["depth_slop"])
+        self._compressed = bool(settings["use_compressed"])
+        self._use_depth = bool(settings["use_depth"])
+        self._depth = DepthBuffer(DEPTH_RING)
+        self._intrinsics = None
+
+        self._make_publishers()
+        self._make_subscriptions(_RELIABILITY[settings["image_reliability"]])
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.create_timer(float(settings["diagnostics_period"]), self._publish_diagnostics)
+
+    # -- wiring ------------------------------------------------------------------------------
+    def _make_publishers(self) -> None:
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=OUTPUT_DEPTH,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+        self._publishers_by_output = {
+            name: self.create_publisher(
+                _OUTPUT_CLASSES[kind], f"~/{name}", qos,
+                event_callbacks=PublisherEventCallbacks(
+                    incompatible_qos=lambda event, n=name: self._incompatible(
+                        f"~/{n}", event, "publisher (reliable, volatile)")))
+            for name, kind in OUTPUT_TYPES.items()}
+        self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+
+    def _make_subscriptions(self, reliability: ReliabilityPolicy) -> None:
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=reliability,
+                         durability=DurabilityPolicy.VOLATILE)
+        what = f"subscription ({reliability.name.lower()}, depth 1)"
+
+        def events(topic: str) -> SubscriptionEventCallbacks:
+            return SubscriptionEventCallbacks(
+                incompatible_qos=lambda event: self._incompatible(topic, event, what),
+                message_lost=self._on_lost if topic.startswith("image") else None)
+
+        if self._compressed:
+            self._image_sub = self.create_subscription(
+                sensor_msgs.msg.CompressedImage, "image/compressed", self._on_image, qos,
+                event_callbacks=events("image/compressed"))
+        else:
+            self._image_sub = self.create_subscription(
+                sensor_msgs.msg.Image, "image", self._on_image, qos,
+                event_callbacks=events("image"))
+        if self._use_depth:
+            self.create_subscription(sensor_msgs.msg.Image, "depth", self._on_depth, qos,
+                                     event_callbacks=events("depth"))
+            self.create_subscription(sensor_msgs.msg.CameraInfo, "camera_info",
+                                     self._on_camera_info, qos,
+                                     event_callbacks=events("camera_info"))
+
+    def _incompatible(self, topic: str, event: Any, what: str) -> None:
+        """Log an incompatible-QoS pairing once per topic, saying which policy and the fix."""
+        if topic in self.qos_incompatible:
+            return
+        self.qos_incompatible.add(topic)
+        try:
+            policy = QoSPolicyKind(event.last_policy_kind).name
+        except ValueError:
+            policy = str(event.last_policy_kind)
+        hint = ("; set image_reliability:=best_effort to match any camera driver"
+                if what.startswith("subscription (reliable") else "")
+        self.get_logger().error(f"incompatible QoS on {topic}: this {what} cannot be "
+                                f"matched with a peer (policy {policy}){hint}")
+
+    # -- callbacks (executor thread: keep them trivial) -------------------------------------
+    def _on_image(self, msg: Any) -> None:
+        self.stats.on_received()
+        if self._use_depth:
+            self._depth.expect(stamp_seconds(msg.header))
+        with self._cond:
+            replaced, self._pending = self._pending, (msg, time.monotonic())
+            self._cond.notify()
+        if replaced is not None:
+            self.stats.on_dropped()
+            self._forget(replaced[0].header)
+
+    def _forget(self, header: Any) -> None:
+        """A colour frame leaves without being paired: its depth partner need not be kept."""
+        if self._use_depth:
+            self._depth.release(stamp_seconds(header))
+
+    def _on_lost(self, event: Any) -> None:
+        self.stats.on_lost(event.total_count_change)
+        self.get_logger().warning(
+            f"{event.total_count} frames lost in transport so far: large best-effort frames "
+            "over UDP lose fragments; use image_reliability:=reliable (with a reliable "
+            "publisher) or give every process a Fast DDS profile whose shared-memory segment "
+            "holds a frame (FASTRTPS_DEFAULT_PROFILES_FILE)",
+            throttle_duration_sec=WARN_THROTTLE_S)
+
+    def _on_depth(self, msg: Any) -> None:
+        self._depth.add(msg)
+
+    def _on_camera_info(self, msg: Any) -> None:
+        try:
+            self._intrinsics = intrinsics_from_info(msg)
+        except EncodingError as exc:
+            self._reject(str(exc))
+
+    def _reject(self, reason: str) -> None:
+        self.stats.on_rejected(reason)
+        self.get_logger().warning(f"rejected message: {reason}",
+                                  throttle_duration_sec=WARN_THROTTLE_S)
+
+    # -- worker threads ----------------------------------------------------------------------
+    def _on_model_thread(self, fn: Callable[..., Any], *args: Any) -> Any:
+        """Run ``fn(*args)`` on a model worker between frames; return its result or raise
+        its error here. Waits at most for a frame in progress."""
+        future: Future = Future()
+        with self._cond:
+            if self._stop.is_set():
+                raise NodeError("the node is shutting down")
+            self._jobs.append((lambda: fn(*args), future))
+            self._cond.notify()
+        while True:
+            try:
+                return future.result(timeout=0.5)
+            except FutureTimeout:  # a job waits for a frame at most, unless no worker runs
+                if not any(thread.is_alive() for thread in self._model_threads):
+                    raise NodeError("no model worker is running (see the errors above)"
+                                    ) from None
+
+    def _next_work(self, wait: bool = True
+                   ) -> tuple[Callable[[], Any], Future] | tuple[Any, float] | None:
+        """A job (run first) or the newest message; None once the node stops, or at once
+        when there is neither and ``wait`` is false."""
+        with self._cond:
+            while wait and self._pending is None and not self._jobs and \
+                    not self._stop.is_set():
+                self._cond.wait(0.5)
+            if self._stop.is_set():
+                return None
+            if self._jobs:
+                return self._jobs.popleft()
+            item, self._pending = self._pending, None
+            return item
+
+    def _decode(self, msg: Any) -> Frame:
+        """Colour only: depth is matched after the backbone (see :meth:`_attach_depth`)."""
+        return decode_frame(msg, compressed=self._compressed, max_pixels=self._max_pixels)
+
+    def _attach_depth(self, frame: Frame) -> None:
+        """Pair the latest intrinsics and the nearest depth frame by stamp, looked up once
+        the forward pass is done so a depth frame published just after its colour frame is
+        not missed."""
+        if not self._use_depth:
+            return
+        stamp = stamp_seconds(frame.header)
+        try:
+            depth_msg = self._depth.nearest(stamp, self._depth_slop)
+        finally:
+            self._depth.release(stamp)
+        frame.intrinsics = self._intrinsics
+        attach_depth(frame, depth_msg, self._max_pixels)
+        if frame.depth_error:
+            self._reject(f"depth: {frame.depth_error}")
+        elif depth_msg is None or frame.intrinsics is None:
+            self.stats.on_without_depth()
+
+    def _model_loop(self, worker: int) -> None:
+        """One model worker, on its CPUs. Jobs, then frames: decode, backbone and head,
+        hand-off to the output thread. A frame's result is handed off only after the next
+        pending frame (if any) is decoded, so the output thread, once woken, does not
+        compete with that decode."""
+        if problem := pin_current_thread(self.workers.cpus_of(worker)):
+            self.get_logger().warning(f"model worker {worker} not pinned: {problem}")
+        done: tuple | None = None  # a result not handed off yet
+        while (item := self._next_work(wait=done is None)) is not None or done is not None:
+            if item is not None and isinstance(item[1], Future):
+                self._hand_off(done)
+                done = None
+                self._run_job(*item)
+                continue
+            frame = self._take_frame(*item) if item is not None else None
+            self._hand_off(done)
+            done = None
+            if frame is not None:
+                try:
+                    done = (frame, *run_model(self.pipeline, frame), item[1])
+                except Exception as exc:  # never let one frame stop the node
+                    self._forget(frame.header)
+                    self._frame_failed(exc)
+        with self._cond:
+            for _, future in self._jobs:
+                future.set_exception(NodeError("the node is shutting down"))
+            self._jobs.clear()
+
+    @staticmethod
+    def _run_job(job: Callable[[], Any], future: Future) -> None:
+        try:
+            future.set_result(job())
+        except BaseException as exc:  # the caller re-raises it
+            future.set_exception(exc)
+
+    def _take_frame(self, msg: Any, received: float) -> Frame | None:
+        """The decoded message (None if rejected), with how long it waited."""
+        start = time.monotonic()
+        try:
+            frame = self._decode(msg)
+        except Exception as exc:  # a worker must outlive any message
+            self._forget(msg.header)
+            if isinstance(exc, EncodingError):
+                self._reject(str(exc))
+            else:
+                self._frame_failed(exc)
+            return None
+        frame.timings["queue"] = start - received
+        return frame
+
+    def _hand_off(self, done: tuple | None) -> None:
+        while done is not None and not self._stop.is_set():
+            try:
+                self._handoff.put(done, timeout=0.5)
+                return
+            except queue.Full:
+                continue
+
+    def _output_loop(self) -> None:
+        """Depth, heatmap, picks, messages; in arrival order: a result that comes after a
+        newer frame's (its worker was slowed down) is dropped as stale, so output stamps
+        never go back."""
+        while not self._stop.is_set():
+            try:
+                frame, features, scores, received = self._handoff.get(timeout=0.5)
+            except queue.Empty:
+                continue
+            if received < self._newest_published:  # a newer frame's worker finished first
+                self.stats.on_dropped()
+                self._forget(frame.header)
+                continue
+            self._newest_published = received
+            output_start = time.monotonic()
+            try:
+                self._attach_depth(frame)
+                result, outputs = finish_frame(self.pipeline, frame, features, scores,
+                                               self._types, self.overlay_wanted())
+                for name, msg in outputs.items():
+                    self._publishers_by_output[name].publish(msg)
+            except Exception as exc:  # never let one frame stop the node
+                self._frame_failed(exc)
+                continue
+            done = time.monotonic()
+            self.stats.on_published(done - received,
+                                    {**result.timings, "output": done - output_start})
+
+    def _frame_failed(self, exc: Exception) -> None:
+        self.stats.on_rejected(f"processing failed: {exc}")
+        self.get_logger().error(f"frame processing failed: {type(exc).__name__}: {exc}",
+                                throttle_duration_sec=WARN_THROTTLE_S)
+
+    def overlay_wanted(self) -> bool:
+        """Overlay enabled and subscribed to (it costs a colour map and a blend)."""
+        return self._publish_overlay and \
+            self._publishers_by_output["overlay"].get_subscription_count() > 0
+
+    # -- parameters --------------------------------------------------------------------------
+    def _warn_baseline(self) -> None:
+        self.get_logger().warning("no head set: publishing the DINO feature-norm baseline "
+                                  "(set -p head:=/path/head.safetensors)")
+
+    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        """Validate every change first (loading a new head), then apply them all."""
+        changes: dict[str, Any] = {}
+        head = None
+        for param in params:  # choices need no check: every parameter with them is read-only
+            if param.name not in PARAMETERS:
+                continue
+            if param.name == "head" and param.value:
+                try:
+                    head = self._on_model_thread(self._load_head, param.value)
+                except (HeadError, NodeError) as exc:
+                    return SetParametersResult(successful=False,
+                                               reason=f"head kept: {exc}")
+                backbone = self.pipeline.backbone
+                if head.preprocessing_differs(backbone.mode, backbone.input_size):
+                    self.get_logger().warning(
+                        f"head {head.source} was trained with {head.info.mode} "
+                        f"{head.info.input_size}px, running with {backbone.mode} "
+                        f"{backbone.input_size}px")
+            changes[param.name] = param.value
+        if "head" in changes:
+            self.pipeline.set_head(head)
+            if head is None:
+                self._warn_baseline()
+            else:
+                self.get_logger().info(f"head swapped: now {self.pipeline.scorer_name()}")
+        self._apply(changes)
+        return SetParametersResult(successful=True)
+
+    def _load_head(self, path: str) -> Head:
+        head = load_head(path)
+        head.check_compatible(self.pipeline.backbone.spec, self.pipeline.backbone.feature_dim)
+        return head
+
+    def _apply(self, changes: dict[str, Any]) -> None:
+        if "top_k" in changes:
+            self.pipeline.top_k = int(changes["top_k"])
+        if "min_separation" in changes:
+            self.pipeline.min_separation = float(changes["min_separation"])
+        if "overlay_alpha" in changes:
+            self.pipeline.overlay_alpha = float(changes["overlay_alpha"])
+        if "publish_overlay" in changes:
+            self._publish_overlay = bool(changes["publish_overlay"])
+        if "max_pixels" in changes:
+            self._max_pixels = int(changes["max_pixels"])
+        if "depth_slop" in changes:
+            self._depth_slop = float(changes["depth_slop"])
+
+    # -- diagnostics -------------------------------------------------------------------------
+    def _publish_diagnostics(self) -> None:
+        snap = self.stats.snapshot()
+        backbone = self.pipeline.backbone
+        values = [*snap.as_pairs(),
+                  ("device", str(backbone.device)), ("dtype", backbone.dtype_name),
+                  ("model workers", str(self.workers.workers)),
+                  ("torch threads", str(self.workers.threads)),
+                  ("backbone", backbone.spec),
+                  ("preprocessing", f"{backbone.mode} {backbone.input_size}px"),
+                  ("head", self.pipeline.scorer_name())]
+        level = DiagnosticStatus.OK if snap.output_hz > 0 or snap.input_hz == 0 \
+            else DiagnosticStatus.WARN
+        status = DiagnosticStatus(
+            level=level, name=f"{self.get_fully_qualified_name().lstrip('/')}: frames",
+            hardware_id=str(backbone.device),
+            message=f"{snap.output_hz:.1f} Hz out of {snap.input_hz:.1f} Hz in, "
+                    f"{snap.dropped} dropped, {snap.rejected} rejected",
+            values=[KeyValue(key=k, value=v) for k, v in values])
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self._diagnostics_pub.publish(array)
+
+    def _stop_threads(self) -> None:
+        with self._cond:
+            self._stop.set()
+            self._cond.notify_all()
+        for thread in self._threads:
+            if thread.is_alive():
+                thread.join()
+        torch.set_num_threads(self._threads_before)
+
+    def destroy_node(self) -> None:
+        """Stop and join the worker threads before the node's handles go away."""
+        self._stop_threads()
+        super().destroy_node()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the node until Ctrl-C; ``argv`` as ``sys.argv`` (ROS arguments after --ros-args)."""
+    argv = sys.argv if argv is None else argv
+    rclpy.init(args=argv)
+    node = None
+    try:
+        node = AffordanceNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ConfigError, BackboneError, HeadError, NodeError, ParameterException) as exc:
+        print(f"affordance node: error: {exc}".splitlines()[0], file=sys.stderr)
+        return 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

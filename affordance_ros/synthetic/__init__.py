@@ -1,0 +1,1 @@
+"""Synthetic tabletop scenes and the demo built on them."""

@@ -1,0 +1,181 @@
+"""The main job (``make demo``): learn graspability from simulated preferences, replay a bag.
+
+1. prepare the embedded DINOv2 ViT-S/14 (offline conversion, cached);
+2. render training scenes (``scenes``, other seeds than the demo bag) into a data directory
+   with their ground-truth patch labels;
+3. collect pairwise preferences from the simulated rater with the active sampler, and train
+   the paper's linear head on them;
+4. replay ``bags/tabletop_demo`` (held-out scenes) through the node's frame path with that
+   head, writing the output bag, overlay panels and a report comparing the head with the
+   DINO-norm baseline against the bag's ground-truth masks.
+
+``python -m affordance_ros.synthetic.demo --output results/demo``; everything it writes is under
+``--output`` and is rebuilt on every run (deterministic on the CPU).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import cv2
+
+from ..config import load_defaults
+from ..core import atomic, embedded
+from ..core.backbone import Backbone
+from ..core.geometry import patch_labels
+from ..core.head import save_head
+from ..core.images import read_rgb, write_png
+from ..core.pipeline import Pipeline, heatmap_panel
+from ..learn import collect
+from ..learn.cache import FeatureCache, default_cache_dir
+from ..learn.data import (
+    LABEL_COLUMNS,
+    SPLIT_COLUMNS,
+    DataDir,
+    PatchLabel,
+    grid_for,
+    write_csv_atomic,
+)
+from ..learn.metrics import format_metric
+from ..learn.rater import SimulatedRater, graspable_grids
+from ..learn.training import TrainConfig, train_data_dir
+from ..rosbag import bags
+from . import scenes
+
+REPO = Path(__file__).resolve().parents[2]
+DEMO_BAG = REPO / "bags" / "tabletop_demo"
+TOPICS = {"image_topic": "/camera/color/image_raw/compressed",
+          "depth_topic": "/camera/aligned_depth_to_color/image_raw",
+          "camera_info_topic": "/camera/color/camera_info",
+          "labels_topic": "/ground_truth/graspable_mask"}
+#: Training scenes: a different seed from the bag's (bags/make_demo_bag.py uses 2026).
+TRAIN_SEED, TRAIN_SCENES, TRAIN_VIEWS = 7, 24, 3
+PAIRS, FLIP, RATER = 900, 0.1, "sim_demo"  # 900 pairs, as in the paper
+#: Real photos (CC0, shipped inside scikit-image) for heatmaps beyond the synthetic scenes.
+PHOTOS = tuple(Path(importlib.util.find_spec("skimage").origin).parent / "data" / name
+               for name in ("coffee.png", "chelsea.png"))
+LABEL_RATER = "scene_truth"
+JPEG_QUALITY = 90
+
+
+_START = time.perf_counter()
+
+
+def log(message: str) -> None:
+    print(f"[demo +{time.perf_counter() - _START:.0f}s] {message}", flush=True)
+
+
+def make_scene_data(root: Path, mode: str, input_size: int, seed: int = TRAIN_SEED,
+                    n_scenes: int = TRAIN_SCENES, views: int = TRAIN_VIEWS) -> DataDir:
+    """A data directory of rendered scenes: one object id per scene (``tabletop_NN``), its
+    views as JPEGs, patch labels from the graspable masks (30% rule), all in train."""
+    data = DataDir(root, grid_for(input_size))
+    data.images_dir.mkdir(parents=True, exist_ok=True)
+    labels: list[PatchLabel] = []
+    frames = scenes.sequence(seed, n_scenes, views, sweep=3.0)
+    for index, frame in enumerate(frames):
+        object_id = f"tabletop_{index // views:02d}"
+        image_path = f"images/{object_id}_view{index % views}.jpg"
+        ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR),
+                                [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+        assert ok, "JPEG encoding failed"
+        atomic.write_bytes(data.image_file(image_path), jpeg.tobytes())
+        grid = patch_labels(frame.mask == 255, mode, input_size)
+        labels += [PatchLabel(image_path, object_id, "train", r, c, int(grid[r, c]),
+                              LABEL_RATER)
+                   for r in range(grid.shape[0]) for c in range(grid.shape[1])]
+    write_csv_atomic(data.labels_path, LABEL_COLUMNS, labels)
+    write_csv_atomic(data.split_path, SPLIT_COLUMNS,
+                     [{"object_id": f"tabletop_{s:02d}", "split": "train"}
+                      for s in range(n_scenes)])
+    data.record_preprocessing(mode, input_size)
+    return data
+
+
+def run(output: Path, pairs: int = PAIRS, progress: bool = True) -> bags.ReplayResult:
+    """The whole job; returns the replay result (its report is also on disk)."""
+    defaults = load_defaults()
+    mode, input_size = defaults["mode"], int(defaults["input_size"])
+    for name in ("data", "replay_bag", "overlays", "head.safetensors", "report.md",
+                 "report.json"):
+        path = output / name
+        if path.is_dir():
+            shutil.rmtree(path)
+        elif path.exists():
+            path.unlink()
+    output.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+
+    log(f"embedded backbone: {embedded.prepare()}")
+    backbone = Backbone("embedded", "cpu", "float32", mode, input_size)
+    log(f"backbone: {backbone.describe()}")
+
+    data = make_scene_data(output / "data", mode, input_size)
+    log(f"training scenes: {len(data.image_paths())} views of {TRAIN_SCENES} scenes "
+        f"-> {data.root}")
+
+    cache = FeatureCache(default_cache_dir(data), backbone=backbone)
+    rater = SimulatedRater(graspable_grids(data.labels(), data.grid), FLIP, seed=0)
+    session = collect.start_session(data, cache, RATER,
+                                    collect.CollectOptions(pairs=pairs, seed=0), None, rater)
+    summary = collect.run(session, rater.answer)
+    log(f"simulated rater {RATER}: {summary.answered} answers ({rater.flipped} flipped, "
+        f"{summary.skipped} ties skipped) -> {data.preferences_path}")
+
+    head, train = train_data_dir(data, cache, TrainConfig(), progress=progress)
+    head_path = save_head(head, output / "head.safetensors")
+    log(training_line(train, head_path))
+
+    pipeline = Pipeline(backbone, head, int(defaults["top_k"]),
+                        float(defaults["min_separation"]), float(defaults["overlay_alpha"]))
+    result = bags.replay(DEMO_BAG, output / "replay_bag", pipeline, **TOPICS,
+                         depth_slop=float(defaults["depth_slop"]),
+                         png_dir=output / "overlays", progress=progress)
+    bags.write_report(result, output / "report.md", output / "report.json")
+    log(f"replayed {len(result.frames)} frames at {result.fps():.2f} fps -> "
+        f"{output / 'replay_bag'}; report {output / 'report.md'}")
+    for photo in PHOTOS:
+        image, _ = heatmap_panel(pipeline, read_rgb(photo))
+        log(f"real photo {photo.name} -> {write_png(output / 'photos' / photo.name, image)}")
+    _print_summary(result, time.perf_counter() - t0)
+    return result
+
+
+def training_line(train: dict, head_path: Path) -> str:
+    """The log line of the trained head; its val accuracy is None (n/a) when so few pairs
+    were collected that none was held out."""
+    return (f"linear head: {train['n_pairs']} pairs, val accuracy "
+            f"{format_metric(train['val_accuracy'])} -> {head_path}")
+
+
+def _print_summary(result: bags.ReplayResult, seconds: float) -> None:
+    means = result.metric_means()
+    print("\nHeld-out demo bag (30 frames of unseen scenes), patch labels from the masks:")
+    print(f"{'scorer':<22}{'top-5':>8}{'top-10':>8}{'gap':>8}{'AUROC':>8}")
+    for scorer, name in (("baseline", "DINO-norm baseline"), ("head", "preference head")):
+        row = means.get(scorer)
+        if row:
+            cells = "".join(f"{format_metric(row[m]):>8}"
+                            for m in ("top5", "top10", "score_gap", "auroc"))
+            print(f"{name:<22}{cells}")
+    total = result.timing_stats().get("total", {})
+    print(f"replay: {result.fps():.2f} fps, {total.get('mean', float('nan')):.0f} ms/frame "
+          f"mean; whole demo {seconds:.0f} s")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--output", type=Path, default=Path("results/demo"))
+    parser.add_argument("--pairs", type=int, default=PAIRS, help="simulated preferences")
+    args = parser.parse_args(argv)
+    run(args.output, args.pairs)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,229 @@
+"""Tests for affordance_ros.core.head: scorer, Bradley-Terry loss, safetensors file format."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+
+import numpy as np
+import pytest
+import safetensors.torch
+import torch
+from safetensors.torch import save_file
+
+from affordance_ros.core.head import (
+    METADATA_KEY,
+    Head,
+    HeadError,
+    HeadInfo,
+    ScoringHead,
+    bt_loss,
+    load_head,
+    save_head,
+)
+
+
+def make_head(kind: str = "linear", dim: int = 32, seed: int = 0) -> Head:
+    torch.manual_seed(seed)
+    module = ScoringHead(dim, kind, hidden=16 if kind == "mlp" else 0).eval()
+    info = HeadInfo(backbone="embedded", feature_dim=dim, kind=kind, hidden=module.hidden,
+                    mode="full", input_size=448, grid=(32, 32),
+                    training={"n_pairs": 120, "val_accuracy": 0.875, "raters": ["ana"]})
+    return Head(module, info)
+
+
+def one_line(exc: BaseException) -> bool:
+    return "\n" not in str(exc)
+
+
+@pytest.mark.parametrize("kind", ("linear", "mlp"))
+def test_save_load_round_trip(tmp_path, rng, kind):
+    head = make_head(kind)
+    path = save_head(head, tmp_path / "sub" / "head.safetensors")
+    loaded = load_head(path)
+    tokens = rng.normal(size=(7, 9, 32)).astype(np.float32)
+    scores = head.score(tokens)
+    assert scores.shape == (7, 9) and scores.dtype == np.float32
+    np.testing.assert_array_equal(loaded.score(tokens), scores)
+    assert loaded.info == head.info
+    assert loaded.info.grid == (32, 32) and loaded.info.training["raters"] == ["ana"]
+    assert loaded.source == str(path)
+    assert loaded.module.kind == kind and not loaded.module.training
+
+
+def test_file_is_safetensors_with_json_metadata(tmp_path):
+    path = save_head(make_head(), tmp_path / "head.safetensors")
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as handle:
+        meta = json.loads(handle.metadata()[METADATA_KEY])
+        assert sorted(handle.keys()) == ["net.bias", "net.weight"]
+    assert meta["backbone"] == "embedded" and meta["feature_dim"] == 32
+    assert meta["mode"] == "full" and meta["input_size"] == 448 and meta["grid"] == [32, 32]
+    assert meta["format_version"] == 1
+
+
+def test_linear_head_is_w_dot_z_plus_b(rng):
+    head = make_head()
+    tokens = rng.normal(size=(5, 32)).astype(np.float32)
+    w = head.module.net.weight.detach().numpy()[0]
+    b = head.module.net.bias.item()
+    np.testing.assert_allclose(head.score(tokens), tokens @ w + b, rtol=1e-5, atol=1e-6)
+
+
+def test_score_rejects_wrong_token_size(rng):
+    with pytest.raises(HeadError, match="expects 32-d tokens, got 31"):
+        make_head().score(rng.normal(size=(4, 31)))
+
+
+@pytest.mark.parametrize(("kind", "hidden", "match"),
+                         (("conv", 0, "kind must be one of"), ("mlp", 0, "hidden > 0")))
+def test_bad_head_kind(kind, hidden, match):
+    with pytest.raises(HeadError, match=match):
+        ScoringHead(8, kind, hidden)
+
+
+def test_bt_loss_by_hand():
+    si = torch.tensor([2.0, 2.0, 0.0, -1.0])
+    sj = torch.tensor([0.0, 0.0, 0.0, 1.0])
+    label = torch.tensor([1, 0, 1, 1])
+    # -log sigmoid(d) = log(1 + exp(-d)) with d = +-(si - sj) for label 1 / 0.
+    expected = [math.log1p(math.exp(-2.0)), math.log1p(math.exp(2.0)), math.log(2.0),
+                math.log1p(math.exp(2.0))]
+    for i, value in enumerate(expected):
+        assert bt_loss(si[i:i + 1], sj[i:i + 1], label[i:i + 1]).item() == \
+            pytest.approx(value, rel=1e-6)
+    assert bt_loss(si, sj, label).item() == pytest.approx(sum(expected) / 4, rel=1e-6)
+    assert bt_loss(si, sj, label).item() == pytest.approx(
+        bt_loss(sj, si, 1 - label).item(), rel=1e-6)  # swapping the pair changes nothing
+
+
+def test_bt_loss_is_stable_for_large_margins():
+    loss = bt_loss(torch.tensor([100.0]), torch.tensor([-100.0]), torch.tensor([0]))
+    assert loss.item() == pytest.approx(200.0)
+
+
+def test_feature_dim_mismatch_names_both(tmp_path):
+    head = load_head(save_head(make_head(dim=32), tmp_path / "h.safetensors"))
+    with pytest.raises(HeadError) as info:
+        head.check_compatible("embedded", 384)
+    message = str(info.value)
+    assert "feature dim 32" in message and "384" in message and "'embedded'" in message
+    assert str(tmp_path / "h.safetensors") in message and one_line(info.value)
+
+
+def test_backbone_mismatch_names_both(tmp_path):
+    head = load_head(save_head(make_head(dim=32), tmp_path / "h.safetensors"))
+    with pytest.raises(HeadError) as info:
+        head.check_compatible("/models/other-dinov2", 32)
+    assert "'embedded'" in str(info.value) and "'/models/other-dinov2'" in str(info.value)
+    head.check_compatible("embedded", 32)  # the matching pair passes
+
+
+def test_preprocessing_differs():
+    head = make_head()
+    assert not head.preprocessing_differs("full", 448)
+    assert head.preprocessing_differs("crop", 448) and head.preprocessing_differs("full", 224)
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(HeadError, match="no such head file"):
+        load_head(tmp_path / "absent.safetensors")
+
+
+def test_non_safetensors_file(tmp_path):
+    path = tmp_path / "head.safetensors"
+    path.write_text("this is a text file, not a head\n" * 10)
+    with pytest.raises(HeadError, match=re.escape(f"{path}: not a safetensors head file")) as info:
+        load_head(path)
+    assert one_line(info.value)
+
+
+def test_pickle_is_refused(tmp_path):
+    path = tmp_path / "head.pt"
+    torch.save(make_head().module.state_dict(), path)
+    with pytest.raises(HeadError, match="not a safetensors head file") as info:
+        load_head(path)
+    assert one_line(info.value)
+
+
+def test_truncated_file(tmp_path):
+    path = save_head(make_head(), tmp_path / "head.safetensors")
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) - 40])
+    with pytest.raises(HeadError, match="not a safetensors head file") as info:
+        load_head(path)
+    assert one_line(info.value)
+
+
+def _raw_head_file(path, metadata, tensors=None):
+    tensors = tensors or {"net.weight": torch.zeros(1, 8), "net.bias": torch.zeros(1)}
+    save_file(tensors, str(path), metadata=metadata)
+    return path
+
+
+def test_missing_metadata(tmp_path):
+    path = _raw_head_file(tmp_path / "h.safetensors", None)
+    with pytest.raises(HeadError, match="no 'affordance' metadata") as info:
+        load_head(path)
+    assert one_line(info.value)
+
+
+@pytest.mark.parametrize("metadata", (
+    "{ not json", '"a string"', "[1, 2]", '{"feature_dim": 8}',
+    '{"backbone": "embedded", "feature_dim": 8, "colour": "red"}',
+    '{"backbone": "embedded", "feature_dim": "eight"}',
+    '{"backbone": "embedded", "feature_dim": -3}',
+    '{"backbone": "embedded", "feature_dim": 8, "grid": 5}',
+))
+def test_unreadable_metadata(tmp_path, metadata):
+    path = _raw_head_file(tmp_path / "h.safetensors", {METADATA_KEY: metadata})
+    with pytest.raises(HeadError, match=re.escape(f"{path}: unreadable head metadata")) as info:
+        load_head(path)
+    assert one_line(info.value)
+
+
+def test_impossible_kind_in_metadata_names_the_file(tmp_path):
+    meta = '{"backbone": "embedded", "feature_dim": 8, "kind": "conv"}'
+    path = _raw_head_file(tmp_path / "h.safetensors", {METADATA_KEY: meta})
+    with pytest.raises(HeadError, match=re.escape(f"{path}: head kind must be one of")):
+        load_head(path)
+
+
+@pytest.mark.parametrize("tensors", (
+    {"net.weight": torch.zeros(1, 16), "net.bias": torch.zeros(1)},          # wrong shape
+    {"net.weight": torch.zeros(1, 8)},                                        # missing bias
+    {"net.weight": torch.zeros(1, 8), "net.bias": torch.zeros(1), "x": torch.zeros(1)},
+))
+def test_wrong_weights(tmp_path, tensors):
+    meta = HeadInfo(backbone="embedded", feature_dim=8).to_json()
+    path = _raw_head_file(tmp_path / "h.safetensors", {METADATA_KEY: meta}, tensors)
+    with pytest.raises(HeadError, match="weights do not match a linear head of dim 8") as info:
+        load_head(path)
+    assert one_line(info.value)
+
+
+def test_save_leaves_no_temp_files(tmp_path):
+    save_head(make_head(), tmp_path / "head.safetensors")
+    save_head(make_head(seed=1), tmp_path / "head.safetensors")  # replace an existing one
+    assert [p.name for p in tmp_path.iterdir()] == ["head.safetensors"]
+
+
+def test_failed_save_keeps_the_old_file(tmp_path, monkeypatch, rng):
+    path = save_head(make_head(seed=0), tmp_path / "head.safetensors")
+    before = path.read_bytes()
+
+    def crash(tensors, filename, metadata=None):
+        with open(filename, "wb") as handle:
+            handle.write(b"half a file")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(safetensors.torch, "save_file", crash)
+    with pytest.raises(OSError, match="disk full"):
+        save_head(make_head(seed=1), path)
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["head.safetensors"]
+    monkeypatch.undo()
+    tokens = rng.normal(size=(3, 32)).astype(np.float32)
+    np.testing.assert_array_equal(load_head(path).score(tokens), make_head(seed=0).score(tokens))

@@ -1,0 +1,204 @@
+"""Tests for affordance_ros.core.heatmap: upsampling onto the original frame, overlay, top-K."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from affordance_ros.core import heatmap as hm
+from affordance_ros.core.geometry import plan_geometry
+
+ODD_SIZES = [(37, 53), (481, 641), (200, 1000), (1000, 200)]
+MODES_SIZES = list(itertools.product(("crop", "full"), (224, 448)))
+
+
+def distinct_scores(rng, rows, cols):
+    return rng.permutation(rows * cols).reshape(rows, cols).astype(np.float32) / 7.0
+
+
+def centre_pixel_floor(geo) -> float:
+    """Bilinear value at the patch-centre pixel of a one-hot cell: that pixel's centre is at
+    most half a pixel from the cell centre, i.e. 0.5 * scale / patch of a cell per axis."""
+    return (1 - 0.5 * geo.scale_x / geo.patch_size) * (1 - 0.5 * geo.scale_y / geo.patch_size) \
+        - 0.02
+
+
+# -- normalise / upsample / heatmap ---------------------------------------------------------
+def test_normalise_range_and_constant_map(rng):
+    norm = hm.normalise(rng.normal(size=(16, 16)) * 5 + 3)
+    assert norm.dtype == np.float32 and norm.min() == 0.0 and norm.max() == pytest.approx(1.0)
+    for constant in (np.zeros((16, 16)), np.full((4, 9), 3.5)):
+        out = hm.normalise(constant)
+        assert out.shape == constant.shape and not out.any()
+
+
+@pytest.mark.parametrize(("height", "width"), ODD_SIZES)
+@pytest.mark.parametrize("mode", ("crop", "full"))
+def test_one_hot_cell_peaks_at_its_patch_centre(height, width, mode):
+    geo = plan_geometry(height, width, mode, 224)
+    rows, cols = geo.grid
+    for row, col in ((1, 1), (7, 11), (12, 3), (rows - 2, cols - 2)):
+        grid = np.zeros((rows, cols), np.float32)
+        grid[row, col] = 1.0
+        dense = hm.upsample(grid, geo)
+        assert dense.shape == (height, width) and dense.dtype == np.float32
+        v, u = np.unravel_index(np.argmax(dense), dense.shape)
+        cu, cv = geo.patch_centre(row, col)
+        assert abs(int(u) - int(cu)) <= 1 and abs(int(v) - int(cv)) <= 1, \
+            (row, col, (u, v), (cu, cv))
+        assert dense[cv, cu] >= centre_pixel_floor(geo)
+
+
+@pytest.mark.parametrize(("height", "width"), ODD_SIZES)
+@pytest.mark.parametrize("mode", ("crop", "full"))
+def test_border_cells_extend_outwards(height, width, mode):
+    """A hot corner cell is at full value at its centre and towards the frame's corner."""
+    geo = plan_geometry(height, width, mode, 224)
+    grid = np.zeros(geo.grid, np.float32)
+    grid[0, 0] = 1.0
+    dense = hm.upsample(grid, geo)
+    cu, cv = geo.patch_centre(0, 0)
+    assert cu > 0 and cv > 0
+    assert dense[cv, cu] >= centre_pixel_floor(geo)
+    np.testing.assert_allclose(dense[:cv, :cu], 1.0, atol=0.01)  # before the cell centre
+    assert dense[-1, -1] == 0.0
+
+
+@pytest.mark.parametrize(("height", "width"), [(37, 53), (481, 641)])
+@pytest.mark.parametrize(("mode", "input_size"), MODES_SIZES)
+def test_upsample_is_the_exact_affine_map(height, width, mode, input_size):
+    """A grid holding its own column index upsamples to each pixel's grid coordinate."""
+    geo = plan_geometry(height, width, mode, input_size)
+    rows, cols = geo.grid
+    grid_cols = np.tile(np.arange(cols, dtype=np.float32), (rows, 1))
+    grid_rows = np.tile(np.arange(rows, dtype=np.float32)[:, None], (1, cols))
+    uu, vv = np.meshgrid(np.arange(width), np.arange(height))
+    x, y = geo.original_to_input(uu + 0.5, vv + 0.5)
+    expected_col = np.clip(x / geo.patch_size - 0.5, 0, cols - 1)
+    expected_row = np.clip(y / geo.patch_size - 0.5, 0, rows - 1)
+    np.testing.assert_allclose(hm.upsample(grid_cols, geo), expected_col, atol=0.05)
+    np.testing.assert_allclose(hm.upsample(grid_rows, geo), expected_row, atol=0.05)
+
+
+def test_upsample_rejects_wrong_grid():
+    geo = plan_geometry(37, 53, "full", 224)
+    with pytest.raises(ValueError, match=r"\(32, 32\).*\(16, 16\)"):
+        hm.upsample(np.zeros((32, 32)), geo)
+
+
+@pytest.mark.parametrize(("height", "width"), ODD_SIZES)
+def test_heatmap_range_and_peak(rng, height, width):
+    geo = plan_geometry(height, width, "full", 448)
+    scores = rng.normal(size=geo.grid)
+    heat = hm.heatmap(scores, geo)
+    assert heat.shape == (height, width) and heat.dtype == np.float32
+    assert heat.min() >= 0.0 and heat.max() <= 1.0
+    row, col = np.unravel_index(np.argmax(scores), scores.shape)
+    u, v = geo.patch_centre(row, col)
+    assert heat[v, u] >= centre_pixel_floor(geo)
+    assert not hm.heatmap(np.full(geo.grid, 2.0), geo).any()
+
+
+# -- overlay --------------------------------------------------------------------------------
+@pytest.mark.parametrize(("height", "width"), ODD_SIZES)
+def test_overlay_shape_dtype_and_colours(height, width):
+    rgb = np.full((height, width, 3), 128, np.uint8)
+    heat = np.zeros((height, width), np.float32)
+    heat[:, : width // 2] = 1.0
+    out = hm.overlay(rgb, heat, alpha=0.5)
+    assert out.shape == (height, width, 3) and out.dtype == np.uint8
+    high, low = out[:, : width // 2].astype(int), out[:, width // 2:].astype(int)
+    assert (high[..., 0] > high[..., 2] + 50).all()   # red where high
+    assert (low[..., 2] > low[..., 0] + 50).all()     # blue where low
+
+
+def test_overlay_alpha_extremes(rng):
+    rgb = rng.integers(0, 256, (37, 53, 3), dtype=np.uint8)
+    heat = rng.random((37, 53)).astype(np.float32)
+    np.testing.assert_array_equal(hm.overlay(rgb, heat, alpha=0.0), rgb)
+    pure = hm.overlay(rgb, np.ones_like(heat), alpha=1.0)
+    assert (pure[..., 0] > 100).all() and (pure[..., 1:] == 0).all()
+
+
+def test_overlay_rejects_size_mismatch():
+    with pytest.raises(ValueError, match=r"\(37, 53\).*\(53, 37\)"):
+        hm.overlay(np.zeros((37, 53, 3), np.uint8), np.zeros((53, 37), np.float32))
+
+
+def test_overlay_marks_the_picks_and_leaves_the_frame_alone(rng):
+    rgb = np.zeros((481, 641, 3), np.uint8)
+    geo = plan_geometry(481, 641, "full", 224)
+    picks = hm.top_k(distinct_scores(rng, *geo.grid), geo, 3)
+    out = hm.overlay(rgb, np.zeros((481, 641), np.float32), alpha=0.0, picks=picks)
+    assert out.shape == rgb.shape and out.dtype == np.uint8 and not rgb.any()
+    marked = np.zeros(rgb.shape[:2], bool)
+    for pick in picks:
+        box = np.s_[max(0, pick.v - 24): pick.v + 24, max(0, pick.u - 24): pick.u + 24]
+        assert out[box].any()
+        marked[box] = True
+    assert not out[~marked].any()  # nothing but the marks on the black frame
+
+
+# -- top-K ----------------------------------------------------------------------------------
+@pytest.mark.parametrize(("height", "width"), ODD_SIZES)
+@pytest.mark.parametrize(("mode", "input_size"), MODES_SIZES)
+def test_top_k_best_first_and_distinct(rng, height, width, mode, input_size):
+    geo = plan_geometry(height, width, mode, input_size)
+    scores = distinct_scores(rng, *geo.grid)
+    picks = hm.top_k(scores, geo, 7)
+    assert len(picks) == 7
+    raw = [p.raw_score for p in picks]
+    np.testing.assert_allclose(raw, np.sort(scores, axis=None)[::-1][:7])
+    assert len({(p.row, p.col) for p in picks}) == 7
+    norm = hm.normalise(scores)
+    assert picks[0].score == pytest.approx(1.0)
+    for pick in picks:
+        assert scores[pick.row, pick.col] == pytest.approx(pick.raw_score)
+        assert pick.score == pytest.approx(norm[pick.row, pick.col])
+        assert (pick.u, pick.v) == tuple(int(a) for a in geo.patch_centre(pick.row, pick.col))
+        assert 0 <= pick.u < width and 0 <= pick.v < height
+
+
+def _check_separated_greedy(scores, geo, picks, separation):
+    """Picks are >= separation apart, and every better cell left out is too close to a pick
+    made before it (greedy in score order)."""
+    for a, b in itertools.combinations(picks, 2):
+        assert np.hypot(a.u - b.u, a.v - b.v) >= separation
+    chosen = {(p.row, p.col) for p in picks}
+    for rank, pick in enumerate(picks):
+        better = np.argwhere(scores > pick.raw_score)
+        for row, col in better:
+            if (row, col) in chosen:
+                continue
+            u, v = geo.patch_centre(row, col)
+            assert any(np.hypot(u - p.u, v - p.v) < separation for p in picks[:rank]), (row, col)
+
+
+@pytest.mark.parametrize(("height", "width"), ODD_SIZES)
+@pytest.mark.parametrize("separation", (30.0, 90.0))
+def test_top_k_min_separation(rng, height, width, separation):
+    geo = plan_geometry(height, width, "full", 224)
+    scores = distinct_scores(rng, *geo.grid)
+    picks = hm.top_k(scores, geo, 6, min_separation_px=separation)
+    assert picks and picks[0].raw_score == scores.max()
+    _check_separated_greedy(scores, geo, picks, separation)
+
+
+def test_top_k_larger_than_grid(rng):
+    geo = plan_geometry(37, 53, "crop", 224)
+    scores = distinct_scores(rng, *geo.grid)
+    picks = hm.top_k(scores, geo, 1000)
+    assert len(picks) == 256 and len({(p.row, p.col) for p in picks}) == 256
+    assert [p.raw_score for p in picks] == sorted((p.raw_score for p in picks), reverse=True)
+    spaced = hm.top_k(scores, geo, 1000, min_separation_px=10.0)
+    assert 1 < len(spaced) < 256
+    _check_separated_greedy(scores, geo, spaced, 10.0)
+
+
+def test_top_k_zero_and_constant(rng):
+    geo = plan_geometry(200, 1000, "full", 224)
+    assert hm.top_k(distinct_scores(rng, 16, 16), geo, 0) == []
+    flat = hm.top_k(np.ones((16, 16), np.float32), geo, 3)
+    assert len({(p.row, p.col) for p in flat}) == 3 and all(p.score == 0.0 for p in flat)

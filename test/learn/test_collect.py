@@ -1,0 +1,325 @@
+"""The collection loop: rows written, resume, crash safety, the simulated rater, the CLI."""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+from annotation_data import GRID, OBJECTS, graded_truth, image_names, make_data_dir
+
+from affordance_ros import cli
+from affordance_ros.learn import collect
+from affordance_ros.learn.cache import FeatureCache, data_features
+from affordance_ros.learn.collect import CollectError, CollectOptions, Session, start_session
+from affordance_ros.learn.data import DataDir, next_query_index, read_labels
+from affordance_ros.learn.rater import RaterError, SimulatedRater, graspable_grids
+from affordance_ros.learn.sampling import Query, RandomSampler
+
+
+@pytest.fixture
+def data(tmp_path) -> DataDir:
+    return make_data_dir(tmp_path / "data")
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("features")
+
+
+@pytest.fixture
+def cache(cache_dir, tiny_backbone) -> FeatureCache:
+    return FeatureCache(cache_dir, backbone=tiny_backbone)
+
+
+def ground_truth_rater(data: DataDir, flip: float = 0.0, seed: int = 0) -> SimulatedRater:
+    labels = read_labels(data.labels_path, data.grid, set(data.image_paths()))
+    return SimulatedRater(graspable_grids(labels, data.grid), flip, seed)
+
+
+def graded_rater(flip: float = 0.0, seed: int = 0) -> SimulatedRater:
+    """Answers from tie-free graded graspability (a fractional-area stand-in).
+
+    The 0/1 painted labels leave most pairs of the tiny random backbone's features tied: its
+    "objectness" avoids the bright block, so the most uncertain pairs are background ones."""
+    return SimulatedRater({name: graded_truth(k) for k, name in enumerate(image_names())},
+                          flip, seed)
+
+
+def simulate(data, cache, rater_id="sim_a", pairs=20, flip=0.0, **options) -> collect.Summary:
+    rater = graded_rater(flip)
+    session = start_session(data, cache, rater_id, CollectOptions(pairs=pairs, **options),
+                            rater=rater)
+    return collect.run(session, rater.answer)
+
+
+def truth_of(image_path: str) -> np.ndarray:
+    return graded_truth(image_names().index(image_path))
+
+
+def test_simulated_session_writes_one_full_row_per_answer(data, cache):
+    summary = simulate(data, cache, pairs=20)
+    assert summary.answered == 20 and summary.stopped == "done"
+    assert summary.shown == 20 + summary.skipped
+    rows = data.preferences()
+    assert [p.query_index for p in rows] == list(range(20))
+    for p in rows:
+        assert p.rater_id == "sim_a"
+        assert OBJECTS[p.object_id] == "train"
+        truth = truth_of(p.image_path)
+        assert p.label == int(truth[p.row_i, p.col_i] > truth[p.row_j, p.col_j])
+        assert 0 <= p.pair_uncertainty <= 1 and 0 <= p.pool_mean_uncertainty <= 1
+    assert len({p.unordered_pair for p in rows}) == 20
+
+
+def test_painted_labels_drive_the_simulated_rater(data, cache):
+    """From the labels CSV (0/1): ties skipped, answers follow the painted grid."""
+    rater = ground_truth_rater(data)
+    session = start_session(data, cache, "sim_a", CollectOptions(sampler="random", pairs=10),
+                            rater=rater)
+    summary = collect.run(session, rater.answer)
+    assert summary.answered == 10 and summary.skipped == rater.skipped > 0
+    grids = rater.graspable
+    for p in data.preferences():
+        assert p.label == int(grids[p.image_path][p.row_i, p.col_i] >
+                              grids[p.image_path][p.row_j, p.col_j])
+
+
+def test_resume_continues_query_index_and_replays_answers(data, cache):
+    simulate(data, cache, pairs=12)
+    rater = graded_rater()
+    session = start_session(data, cache, "sim_a", CollectOptions(pairs=5), rater=rater)
+    assert session.summary.resumed_from == 12
+    assert len(session.sampler.head) == 12          # earlier answers trained the online head
+    collect.run(session, rater.answer)
+    rows = data.preferences()
+    assert [p.query_index for p in rows] == list(range(17))
+    assert len({p.unordered_pair for p in rows}) == 17   # nothing shown twice across sessions
+    assert next_query_index(data.preferences_path, "sim_a") == 17
+    assert next_query_index(data.preferences_path, "sim_b") == 0
+
+
+def test_killed_session_loses_no_answer(data, cache, tiny_dinov2_dir):
+    """SIGKILL after 7 answers: 7 complete rows on disk, and the next session resumes."""
+    cached = data_features(data, cache, collect.split_images(data, "train"))
+    assert cached  # cached now: the child reads features without a backbone
+    script = textwrap.dedent(f"""
+        import os, signal
+        from affordance_ros.learn.cache import BackboneSettings, FeatureCache
+        from affordance_ros.learn.collect import CollectOptions, start_session
+        from affordance_ros.learn.data import DataDir
+        data = DataDir({str(data.root)!r}, {GRID!r})
+        cache = FeatureCache({str(cache.directory)!r}, BackboneSettings(
+            {str(tiny_dinov2_dir)!r}, "float32", "full", 224, "cpu"))
+        session = start_session(data, cache, "ann", CollectOptions(sampler="random"))
+        for n in range(100):
+            session.submit(1 + n % 2)
+            if n == 6:
+                os.kill(os.getpid(), signal.SIGKILL)
+    """)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
+    result = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
+                            text=True, timeout=120)
+    assert result.returncode == -9, result.stderr
+    rows = data.preferences()
+    assert [p.query_index for p in rows] == list(range(7))
+    assert [p.label for p in rows] == [1, 0, 1, 0, 1, 0, 1]
+    assert all(math.isnan(p.pair_uncertainty) for p in rows)   # random pairs: no score
+    assert next_query_index(data.preferences_path, "ann") == 7
+
+
+def test_skip_and_quit_write_nothing(data, cache):
+    features = data_features(data, cache, collect.split_images(data, "train"))
+    session = Session(data, features, RandomSampler(seed=0), "ann")
+    first = session.current
+    second = session.submit("skip")
+    assert second is not None and second != first
+    session.submit(2)
+    assert session.submit("quit") is None
+    assert session.summary.stopped == "quit"
+    rows = data.preferences()
+    assert len(rows) == 1 and rows[0].label == 0
+    assert (rows[0].row_i, rows[0].col_i) == (second.row_i, second.col_i)
+    with pytest.raises(CollectError, match="over"):
+        session.submit(1)
+
+
+def test_a_session_that_cannot_start_closes_its_log(data, cache, monkeypatch):
+    from affordance_ros.learn.data import CsvAppender
+
+    closed: list[bool] = []
+    close = CsvAppender.close
+    monkeypatch.setattr(CsvAppender, "close", lambda self: (closed.append(True), close(self)))
+    features = data_features(data, cache, collect.split_images(data, "train"))
+    sampler = RandomSampler(seed=0)
+    monkeypatch.setattr(sampler, "next_pair", lambda _features: 1 / 0)
+    with pytest.raises(ZeroDivisionError):
+        Session(data, features, sampler, "ann")
+    assert closed == [True]
+
+
+def test_bad_answers_and_settings_are_refused(data, cache):
+    features = data_features(data, cache, collect.split_images(data, "train"))
+    session = Session(data, features, RandomSampler(), "ann")
+    with pytest.raises(CollectError, match="answer must be one of"):
+        session.submit("3")
+    with pytest.raises(CollectError, match="rater id"):
+        Session(data, features, RandomSampler(), "a,b")
+    with pytest.raises(CollectError, match="reserved"):
+        start_session(data, cache, "sim_human", CollectOptions())
+    with pytest.raises(RaterError, match="must start with 'sim_'"):
+        start_session(data, cache, "alice", CollectOptions(pairs=3), rater=graded_rater())
+
+
+def test_only_the_chosen_split_is_shown(data, cache):
+    summary = simulate(data, cache, pairs=30, split="eval")
+    assert summary.answered == 30
+    assert {p.object_id for p in data.preferences()} == {"hammer_01"}
+    (data.root / "object_split.csv").write_text("object_id,split\nmug_01,train\n")
+    with pytest.raises(CollectError, match="no images of split 'eval'"):
+        collect.split_images(data, "eval")
+
+
+def test_rater_skips_ties_and_unlabelled_patches():
+    grid = np.array([[1.0, 0.0, np.nan], [0.5, 1.0, 0.0]])
+    rater = SimulatedRater({"images/a_01_view0.png": grid})
+
+    def ask(i, j, image="images/a_01_view0.png"):
+        return rater.answer(Query(image, *i, *j, math.nan, math.nan))
+
+    assert ask((0, 0), (0, 1)) == 1
+    assert ask((0, 1), (0, 0)) == 2
+    assert ask((1, 0), (0, 0)) == 2          # more graspable area wins (fractional grid)
+    assert ask((0, 0), (1, 1)) == "skip"     # tie
+    assert ask((0, 1), (1, 2)) == "skip"     # tie at zero
+    assert ask((0, 2), (0, 0)) == "skip"     # unlabelled
+    assert ask((0, 0), (0, 1), "images/b_01_view0.png") == "skip"
+    assert (rater.answered, rater.skipped) == (3, 4)
+
+
+def test_rater_flip_rate_matches_p():
+    grid = np.array([[1.0, 0.0]])
+    rater = SimulatedRater({"images/a_01_view0.png": grid}, flip=0.2, seed=4)
+    query = Query("images/a_01_view0.png", 0, 0, 0, 1, math.nan, math.nan)
+    answers = np.array([rater.answer(query) for _ in range(5000)])
+    assert set(answers.tolist()) == {1, 2}
+    assert np.mean(answers == 2) == pytest.approx(0.2, abs=0.02)
+    assert rater.flipped == int(np.sum(answers == 2))
+
+
+@pytest.mark.parametrize("flip", [-0.1, 1.5, math.nan])
+def test_rater_flip_must_be_a_probability(flip):
+    with pytest.raises(RaterError, match="flip probability"):
+        SimulatedRater({"images/a_01_view0.png": np.ones((2, 2))}, flip=flip)
+
+
+def test_graspable_grids_are_the_share_of_painters():
+    from affordance_ros.learn.data import PatchLabel
+
+    labels = [PatchLabel("images/a_01_view0.png", "a_01", "train", 0, 0, 1, "x"),
+              PatchLabel("images/a_01_view0.png", "a_01", "train", 0, 0, 0, "y"),
+              PatchLabel("images/a_01_view0.png", "a_01", "train", 0, 1, 1, "x")]
+    grid = graspable_grids(labels, (1, 3))["images/a_01_view0.png"]
+    assert grid[0, :2].tolist() == [0.5, 1.0] and math.isnan(grid[0, 2])
+
+
+def test_two_simulated_raters_share_pairs(data, cache):
+    simulate(data, cache, "sim_a", pairs=40)
+    summary = simulate(data, cache, "sim_b", pairs=40, seed=1, overlap_from="sim_a",
+                       overlap=15)
+    assert summary.answered == 40
+    a = {p.unordered_pair: p.prefers_smaller for p in data.preferences({"sim_a"})}
+    b = {p.unordered_pair: p.prefers_smaller for p in data.preferences({"sim_b"})}
+    shared = set(a) & set(b)
+    assert len(shared) >= 15
+    assert all(a[k] == b[k] for k in shared)        # no flips: the raters agree
+
+
+def test_overlap_needs_the_other_raters_pairs(data, cache, monkeypatch):
+    from affordance_ros.learn.data import CsvAppender
+
+    closed: list[bool] = []
+    close = CsvAppender.close
+    monkeypatch.setattr(CsvAppender, "close", lambda self: (closed.append(True), close(self)))
+    with pytest.raises(CollectError, match="'sim_z' has no pairs"):
+        simulate(data, cache, "sim_b", pairs=5, overlap_from="sim_z")
+    assert closed == [True]   # the log opened before the read is not left open
+
+
+def test_simulated_labels_must_be_on_the_feature_grid(data, cache):
+    rater = SimulatedRater({"images/mug_01_view0.png": np.ones((8, 8))})
+    with pytest.raises(CollectError, match="8, 8"):
+        start_session(data, cache, "sim_a", CollectOptions(pairs=3), rater=rater)
+
+
+def test_cli_collect_simulated(data, tiny_dinov2_dir, capsys):
+    argv = ["collect", str(data.root), "--simulate-from", str(data.labels_path),
+            "--pairs", "25", "--flip", "0.2", "--rater-id", "sim_a", "--seed", "3",
+            "--backbone", str(tiny_dinov2_dir), "--device", "cpu", "--dtype", "float32",
+            "--mode", "full", "--input-size", "224", "--sampler", "random"]
+    assert cli.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "sim_a: 25 answers" in out and "flipped" in out
+    assert cli.main(argv) == 0
+    assert "resuming at query_index 25" in capsys.readouterr().out
+    assert len(data.preferences({"sim_a"})) == 50
+
+
+def test_cli_collect_errors_are_one_line(data, tiny_dinov2_dir, capsys):
+    common = [str(data.root), "--backbone", str(tiny_dinov2_dir), "--device", "cpu",
+              "--mode", "full", "--input-size", "224"]
+    assert cli.main(["collect", *common, "--rater-id", "alice", "--simulate-from",
+                     str(data.labels_path), "--pairs", "3"]) == 2
+    assert "must start with 'sim_'" in capsys.readouterr().err
+    assert cli.main(["collect", *common, "--rater-id", "sim_a", "--simulate-from",
+                     str(data.labels_path)]) == 2
+    assert "needs --pairs" in capsys.readouterr().err
+    assert cli.main(["collect", *common, "--rater-id", "sim_a", "--simulate-from",
+                     str(data.labels_path), "--pairs", "3", "--regimes", "1,x,1"]) == 2
+    assert "--regimes" in capsys.readouterr().err
+
+
+def test_a_row_cut_by_a_crash_is_dropped_and_the_session_resumes(data, cache):
+    simulate(data, cache, pairs=3)
+    with open(data.preferences_path, "a") as handle:
+        handle.write("images/mug_01_view0.png,mug_01,3,4")        # killed mid-row
+    rater = graded_rater()
+    session = start_session(data, cache, "sim_a", CollectOptions(pairs=2), rater=rater)
+    assert session.summary.resumed_from == 3
+    collect.run(session, rater.answer)
+    assert [p.query_index for p in data.preferences()] == [0, 1, 2, 3, 4]
+
+
+def test_overlap_reads_the_preferences_after_a_crash_cut_row_is_dropped(data, cache):
+    """--overlap-from reads the other rater's rows: the log is repaired before that read."""
+    simulate(data, cache, "sim_a", pairs=6)
+    earlier = data.preferences_path.read_text()
+    with open(data.preferences_path, "a") as handle:
+        handle.write("images/mug_01_view0.png,mug_01,3,4")        # killed mid-row
+    summary = simulate(data, cache, "sim_b", pairs=4, seed=1, overlap_from="sim_a",
+                       overlap=2)
+    assert summary.answered == 4
+    text = data.preferences_path.read_text()
+    assert text.startswith(earlier) and "mug_01,3,4\n" not in text
+    assert [p.query_index for p in data.preferences({"sim_a"})] == list(range(6))
+    assert [p.query_index for p in data.preferences({"sim_b"})] == list(range(4))
+
+
+def test_online_head_can_start_from_a_head_file_head(data, cache):
+    import torch
+
+    from affordance_ros.core.head import Head, HeadError, HeadInfo, ScoringHead
+
+    module = ScoringHead(32)
+    with torch.no_grad():
+        module.net.weight.fill_(0.5)
+    initial = Head(module, HeadInfo(backbone=cache.settings.spec, feature_dim=32))
+    session = start_session(data, cache, "ann", CollectOptions(), initial)
+    assert torch.equal(session.sampler.head.module.net.weight, module.net.weight)
+    other = Head(module, HeadInfo(backbone="facebook/dinov2-base", feature_dim=32))
+    with pytest.raises(HeadError, match="dinov2-base"):
+        start_session(data, cache, "ann", CollectOptions(), other)

@@ -1,0 +1,291 @@
+"""Tests for affordance_ros.learn.data: the layout, one test per validation rule, safe writers."""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import pytest
+
+from affordance_ros.learn.data import (
+    LABEL_COLUMNS,
+    PREFERENCE_COLUMNS,
+    SPLIT_COLUMNS,
+    CsvAppender,
+    DataDir,
+    DataError,
+    PatchLabel,
+    Preference,
+    next_query_index,
+    read_labels,
+    read_preferences,
+    read_splits,
+    write_csv_atomic,
+)
+
+GRID = (16, 16)
+IMAGES = {"images/mug_01_view0.jpg", "images/knife_02_view0.jpg"}
+
+
+def pref(**changes) -> dict:
+    row = dict(image_path="images/mug_01_view0.jpg", object_id="mug_01", row_i=1, col_i=2,
+               row_j=3, col_j=4, label=1, rater_id="ann", query_index=0,
+               pair_uncertainty=0.5, pool_mean_uncertainty=0.25)
+    row.update(changes)
+    return row
+
+
+def label(**changes) -> dict:
+    row = dict(image_path="images/mug_01_view0.jpg", object_id="mug_01", split="train",
+               row=0, col=0, label=1, rater_id="ann")
+    row.update(changes)
+    return row
+
+
+def write(path: Path, columns, rows) -> Path:
+    return write_csv_atomic(path, columns, rows)
+
+
+def make_dir(root: Path) -> DataDir:
+    (root / "images").mkdir(parents=True)
+    for name in IMAGES:
+        (root / name).write_bytes(b"not decoded by data.py")
+    (root / "images" / ".hidden.jpg").write_bytes(b"")
+    (root / "images" / "notes.txt").write_text("ignored")
+    write(root / "object_split.csv", SPLIT_COLUMNS,
+          [{"object_id": "mug_01", "split": "train"}, {"object_id": "knife_02", "split": "eval"}])
+    return DataDir(root)
+
+
+def test_object_id_parsing_and_image_listing(tmp_path):
+    assert DataDir.object_id("images/mug_01_view0.jpg") == "mug_01"
+    assert DataDir.object_id("wrap_grasp_tool_07_view12.png") == "wrap_grasp_tool_07"
+    for bad in ("mug_view0.jpg", "mug_01.jpg", "mug_01_view.jpg", "mug_01_view0.gif"):
+        with pytest.raises(DataError, match="<category>_<id>_view<k>"):
+            DataDir.object_id(bad)
+    data = make_dir(tmp_path)
+    assert data.image_paths() == sorted(IMAGES)
+    assert data.splits() == {"mug_01": "train", "knife_02": "eval"}
+    assert data.split_of("images/knife_02_view0.jpg") == "eval"
+    assert DataDir(tmp_path / "nothing").image_paths() == []
+
+
+def test_round_trip_preferences_and_labels(tmp_path):
+    data = make_dir(tmp_path)
+    rows = [pref(), pref(query_index=1, label=0, pair_uncertainty=math.nan,
+                         pool_mean_uncertainty=math.nan),
+            pref(rater_id="bob", image_path="images/knife_02_view0.jpg", object_id="knife_02")]
+    write(data.preferences_path, PREFERENCE_COLUMNS, rows)
+    prefs = data.preferences()
+    assert prefs[0] == Preference(**pref())
+    assert math.isnan(prefs[1].pair_uncertainty) and prefs[1].label == 0
+    assert [p.rater_id for p in data.preferences({"bob"})] == ["bob"]
+    write(data.labels_path, LABEL_COLUMNS, [label(), label(row=5, col=6, label=0)])
+    assert data.labels()[1] == PatchLabel(**label(row=5, col=6, label=0))
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    ({"row_i": 16}, r":2: patch \(row_i,col_i\)=\(16,2\) is outside the 16x16 grid"),
+    ({"col_j": -1}, r":2: patch \(row_j,col_j\)=\(3,-1\) is outside"),
+    ({"label": 2}, r":2: label '2' is not 0 or 1"),
+    ({"image_path": "images/cup_09_view0.jpg", "object_id": "cup_09"}, r":2: unknown image"),
+    ({"row_j": "x"}, r":2: row_j 'x' is not an integer"),
+    ({"pair_uncertainty": "high"}, r":2: pair_uncertainty 'high' is not a number"),
+    ({"object_id": "knife_02"}, r":2: object_id 'knife_02' does not match image"),
+    ({"row_j": 1, "col_j": 2}, r":2: pair compares a patch with itself"),
+])
+def test_preference_rules(tmp_path, change, message):
+    path = write(tmp_path / "p.csv", PREFERENCE_COLUMNS, [pref(**change)])
+    with pytest.raises(DataError, match=message) as info:
+        read_preferences(path, GRID, IMAGES)
+    assert str(info.value).startswith(f"{path}:2: ")
+    assert "\n" not in str(info.value)
+
+
+def test_missing_columns_and_duplicates(tmp_path):
+    path = tmp_path / "p.csv"
+    path.write_text("image_path,object_id,row_i\nimages/mug_01_view0.jpg,mug_01,1\n")
+    with pytest.raises(DataError, match=r"p.csv:1: missing column\(s\) col_i, row_j"):
+        read_preferences(path, GRID, IMAGES)
+    write(path, PREFERENCE_COLUMNS, [pref(), pref(row_i=5)])
+    with pytest.raises(DataError, match=r":3: duplicate row: rater 'ann' query_index 0 "
+                                        r"already on line 2"):
+        read_preferences(path, GRID, IMAGES)
+    write(path, LABEL_COLUMNS, [label(), label(label=0)])
+    with pytest.raises(DataError, match=r":3: duplicate row: patch \(0,0\)"):
+        read_labels(path, GRID, IMAGES)
+    write(path, SPLIT_COLUMNS, [{"object_id": "a_1", "split": "eval"},
+                                {"object_id": "a_1", "split": "eval"}])
+    with pytest.raises(DataError, match=r":3: duplicate row: object 'a_1'"):
+        read_splits(path)
+    path.write_text("")
+    with pytest.raises(DataError, match=r":1: empty file"):
+        read_splits(path)
+    with pytest.raises(DataError, match=r"nope.csv: no such file"):
+        read_splits(tmp_path / "nope.csv")
+    path.write_text("object_id,split\na_1,train,extra\n")
+    with pytest.raises(DataError, match=r":2: expected 2 fields"):
+        read_splits(path)
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    ({"split": "test"}, r":2: split 'test' is not train or eval"),
+    ({"row": 40}, r":2: patch \(row,col\)=\(40,0\) is outside"),
+    ({"label": "yes"}, r":2: label 'yes' is not 0 or 1"),
+    ({"image_path": "images/bowl_03_view0.jpg", "object_id": "bowl_03"}, r":2: unknown image"),
+    ({"col": "1.5"}, r":2: col '1.5' is not an integer"),
+])
+def test_label_rules(tmp_path, change, message):
+    path = write(tmp_path / "l.csv", LABEL_COLUMNS, [label(**change)])
+    with pytest.raises(DataError, match=message):
+        read_labels(path, GRID, IMAGES)
+
+
+def test_split_rule_and_label_split_consistency(tmp_path):
+    path = write(tmp_path / "s.csv", SPLIT_COLUMNS, [{"object_id": "mug_01", "split": "val"}])
+    with pytest.raises(DataError, match=r"s.csv:2: split 'val' is not train or eval"):
+        read_splits(path)
+    data = make_dir(tmp_path / "d")
+    write(data.labels_path, LABEL_COLUMNS, [label(split="eval")])
+    with pytest.raises(DataError, match=r"split 'eval' disagrees with object_split.csv"):
+        data.labels()
+
+
+def test_grid_is_the_callers(tmp_path):
+    path = write(tmp_path / "l.csv", LABEL_COLUMNS, [label(row=20, col=31)])
+    assert read_labels(path, (32, 32), IMAGES)[0].row == 20
+    with pytest.raises(DataError, match="outside the 16x16 grid"):
+        read_labels(path, GRID, IMAGES)
+
+
+def test_label_grid_merges_raters_by_majority(tmp_path):
+    data = make_dir(tmp_path)
+    rows = [label(rater_id=r, label=v) for r, v in (("a", 1), ("b", 1), ("c", 0))]
+    rows += [label(row=1, rater_id="a", label=1), label(row=1, rater_id="b", label=0)]
+    rows += [label(row=2, rater_id="a", label=0)]
+    write(data.labels_path, LABEL_COLUMNS, rows)
+    grid = data.label_grid("images/mug_01_view0.jpg")
+    assert grid.shape == GRID and grid.dtype.kind == "i"
+    assert grid[0, 0] == 1 and grid[1, 0] == -1 and grid[2, 0] == 0
+    assert (grid[3:] == -1).all()
+    assert data.label_grid("images/knife_02_view0.jpg") is None
+    write(data.labels_path, LABEL_COLUMNS, [label(row=4, label=0)])   # re-read on change
+    os.utime(data.labels_path, ns=(1, 1))
+    assert data.label_grid("images/mug_01_view0.jpg")[4, 0] == 0
+
+
+def test_appender_header_fsync_and_resume(tmp_path, monkeypatch):
+    path = tmp_path / "sub" / "prefs.csv"
+    synced = []
+    real_fsync = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (synced.append(fd), real_fsync(fd)))
+    assert next_query_index(path, "ann") == 0
+    with CsvAppender(path, PREFERENCE_COLUMNS) as log:
+        log.append(pref())
+        log.append(Preference(**pref(query_index=1)))
+        assert len(read_preferences(path, GRID, IMAGES)) == 2   # on disk before close
+    assert len(synced) == 3   # header + one per row
+    with CsvAppender(path, PREFERENCE_COLUMNS) as log:   # existing: no second header
+        log.append(pref(rater_id="bob", query_index=7))
+    assert path.read_text().count("image_path") == 1
+    assert next_query_index(path, "ann") == 2
+    assert next_query_index(path, "bob") == 8
+    assert next_query_index(path, "carol") == 0
+
+
+def test_appender_cuts_a_partial_line_and_checks_header(tmp_path):
+    path = tmp_path / "prefs.csv"
+    with CsvAppender(path, PREFERENCE_COLUMNS) as log:
+        log.append(pref())
+    with open(path, "a") as handle:
+        handle.write("images/mug_01_view0.jpg,mug_01,1,")   # a crash mid-row
+    with CsvAppender(path, PREFERENCE_COLUMNS) as log:
+        log.append(pref(query_index=1))
+    assert [p.query_index for p in read_preferences(path, GRID, IMAGES)] == [0, 1]
+    with pytest.raises(DataError, match=r"prefs.csv:1: header .* is not"):
+        CsvAppender(path, LABEL_COLUMNS)
+    with CsvAppender(path, PREFERENCE_COLUMNS) as log, \
+            pytest.raises(DataError, match="lacks column"):
+        log.append({"image_path": "x"})
+
+
+def test_appender_keeps_a_whole_last_row_without_newline(tmp_path, caplog):
+    path = tmp_path / "object_split.csv"
+    path.write_text("object_id,split\nmug_01,train\nmug_02,eval")   # an editor's save
+    with caplog.at_level("WARNING", logger="affordance_ros.learn.data"), \
+            CsvAppender(path, SPLIT_COLUMNS) as log:
+        log.append({"object_id": "knife_03", "split": "train"})
+    assert read_splits(path) == {"mug_01": "train", "mug_02": "eval", "knife_03": "train"}
+    assert caplog.text == ""
+    header_only = tmp_path / "header.csv"
+    header_only.write_text("object_id,split")
+    with CsvAppender(header_only, SPLIT_COLUMNS) as log:
+        log.append({"object_id": "mug_01", "split": "eval"})
+    assert header_only.read_text() == "object_id,split\nmug_01,eval\n"
+
+
+def test_appender_warns_naming_the_dropped_bytes(tmp_path, caplog):
+    path = tmp_path / "object_split.csv"
+    path.write_text('object_id,split\nmug_01,train\nmug_02')
+    with caplog.at_level("WARNING", logger="affordance_ros.learn.data"), \
+            CsvAppender(path, SPLIT_COLUMNS) as log:
+        log.append({"object_id": "knife_03", "split": "train"})
+    assert read_splits(path) == {"mug_01": "train", "knife_03": "train"}
+    assert f"{path}:3: dropped an incomplete last line (6 bytes: b'mug_02')" in caplog.text
+    path.write_text('object_id,split\nmug_01,"tr')   # two fields, but a quote left open
+    with caplog.at_level("WARNING", logger="affordance_ros.learn.data"), \
+            CsvAppender(path, SPLIT_COLUMNS):
+        pass
+    assert path.read_text() == "object_id,split\n" and ":2: dropped" in caplog.text
+    path.write_text("object_i")
+    with pytest.raises(DataError, match=r"object_split.csv:1: header line is incomplete"):
+        CsvAppender(path, SPLIT_COLUMNS)
+    path.write_text("image_path,label")   # a whole line, but the wrong header: untouched
+    with pytest.raises(DataError, match=r":1: header image_path,label is not"):
+        CsvAppender(path, SPLIT_COLUMNS)
+    assert path.read_text() == "image_path,label"
+
+
+def test_short_row_is_an_error_naming_the_line(tmp_path):
+    path = tmp_path / "object_split.csv"
+    path.write_text("object_id,split,notes\nmug_01,train,round\nmug_02,eval\n")
+    with pytest.raises(DataError, match=r"object_split.csv:3: expected 3 fields, got 2$"):
+        read_splits(path)
+    path.write_text("object_id,split,notes\nmug_01\n")   # a required value missing too
+    with pytest.raises(DataError, match=r"object_split.csv:2: expected 3 fields, got 1$"):
+        read_splits(path)
+    path.write_text("object_id,split\nmug_01,train,a,b\n")
+    with pytest.raises(DataError, match=r":2: expected 2 fields, got 4$"):
+        read_splits(path)
+    path.write_text("object_id,split,notes\nmug_01,train,\n")   # an empty optional cell
+    assert read_splits(path) == {"mug_01": "train"}
+
+
+def test_atomic_write_leaves_old_file_on_failure(tmp_path):
+    path = write(tmp_path / "s.csv", SPLIT_COLUMNS, [{"object_id": "a_1", "split": "train"}])
+    before = path.read_text()
+
+    def rows():
+        yield {"object_id": "b_2", "split": "eval"}
+        raise RuntimeError("crash while writing")
+
+    with pytest.raises(RuntimeError):
+        write_csv_atomic(path, SPLIT_COLUMNS, rows())
+    assert path.read_text() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.csv"]   # no temp left
+    assert read_splits(path) == {"a_1": "train"}
+
+
+def test_preprocessing_record(tmp_path):
+    data = DataDir(tmp_path / "d")
+    assert data.preprocessing() is None
+    data.check_preprocessing("crop", 448)   # nothing recorded: anything goes
+    data.record_preprocessing("full", 224)
+    assert DataDir(data.root).preprocessing() == {"mode": "full", "input_size": 224}
+    data.record_preprocessing("full", 224)
+    with pytest.raises(DataError, match=r"preprocessing.json: data was annotated with full "
+                                        r"224px, not crop 224px"):
+        data.check_preprocessing("crop", 224)
+    with pytest.raises(DataError, match="not full 448px"):
+        data.record_preprocessing("full", 448)

@@ -1,0 +1,236 @@
+"""Tests for affordance_ros.learn.evaluation and the import-umd / train / evaluate commands."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from affordance_ros.cli import main
+from affordance_ros.core.backbone import Features
+from affordance_ros.core.geometry import plan_geometry
+from affordance_ros.core.head import Head, HeadInfo, ScoringHead, load_head
+from affordance_ros.core.images import write_png
+from affordance_ros.learn import evaluation
+from affordance_ros.learn.data import (
+    LABEL_COLUMNS,
+    PREFERENCE_COLUMNS,
+    SPLIT_COLUMNS,
+    DataDir,
+    Preference,
+    write_csv_atomic,
+)
+
+KEYS = {
+    "pairwise": {"baseline": {"accuracy", "bt_loss", "n"}, "head": {"accuracy", "bt_loss", "n"}},
+    "patch": {split: {s: {"score_gap", "top5", "top10", "auroc", "n_images"}
+                      for s in ("baseline", "head")} for split in ("train", "eval", "overall")},
+    "agreement": {"n_pairs", "raw", "kappa"},
+}
+
+
+def key_tree(report):
+    return {k: key_tree(v) if isinstance(v, dict) and isinstance(next(iter(v.values())), dict)
+            else set(v) for k, v in report.items()}
+
+
+def designed(rng):
+    """4x4 grids where feature 0 is the label and the norm is its opposite."""
+    geo = plan_geometry(56, 56, "full", 56)
+    images = {"images/mug_01_view0.jpg": "train", "images/knife_01_view0.jpg": "train",
+              "images/mug_02_view0.jpg": "eval", "images/cup_01_view0.jpg": "eval"}
+    grids, feats = {}, {}
+    for image in images:
+        grid = (rng.random((4, 4)) < 0.4).astype(int)
+        grid[0, :2] = [1, 0]   # both classes present
+        tokens = np.stack([grid.astype(np.float32), rng.normal(size=(4, 4))], -1)
+        feats[image] = Features(tokens.astype(np.float32), np.zeros((4, 4), np.float32),
+                                (1.0 - grid).astype(np.float32), geo)
+        grid[3, 3] = -1   # an unlabelled patch, whatever its score
+        grids[image] = grid
+    module = ScoringHead(2)
+    with torch.no_grad():
+        module.net.weight.copy_(torch.tensor([[1.0, 0.0]]))
+        module.net.bias.zero_()
+    head = Head(module, HeadInfo("fake", 2, mode="full", input_size=56, grid=(4, 4)))
+    return images, grids, feats, head
+
+
+def pref(image, i, j, label, rater, q):
+    return Preference(image, image.split("/")[1].rsplit("_", 1)[0], *i, *j, label, rater, q,
+                      math.nan, math.nan)
+
+
+def test_report_values_by_hand(rng):
+    splits, grids, feats, head = designed(rng)
+    mug = "images/mug_01_view0.jpg"
+    # (0,0) is graspable, (0,1) is not: three answers agree with the labels, one does not
+    prefs = [pref(mug, (0, 0), (0, 1), 1, "sim_a", 0), pref(mug, (0, 1), (0, 0), 0, "sim_a", 1),
+             pref(mug, (0, 0), (0, 1), 1, "sim_b", 0), pref(mug, (0, 1), (0, 0), 1, "sim_b", 1)]
+    report, per_image = evaluation.evaluate(prefs, grids, splits, feats, head)
+    assert key_tree(report) == KEYS
+    softplus = [math.log1p(math.exp(-1)), math.log1p(math.exp(1))]
+    assert report["pairwise"]["head"] == {"accuracy": 0.75, "n": 4, "bt_loss": pytest.approx(
+        (3 * softplus[0] + softplus[1]) / 4)}
+    assert report["pairwise"]["baseline"]["accuracy"] == 0.25
+    for split, n in (("train", 2), ("eval", 2), ("overall", 4)):
+        h, b = report["patch"][split]["head"], report["patch"][split]["baseline"]
+        assert h["n_images"] == b["n_images"] == n
+        assert h["auroc"] == 1.0 and b["auroc"] == 0.0
+        assert h["score_gap"] == pytest.approx(1.0) and b["score_gap"] == pytest.approx(-1.0)
+        assert b["top5"] == 0.0
+    expected_top5 = np.mean([min(5, (g == 1).sum()) / min(5, (g >= 0).sum())
+                             for g in grids.values()])
+    assert report["patch"]["overall"]["head"]["top5"] == pytest.approx(expected_top5)
+    assert set(per_image["head"]) == set(splits)
+    # both raters answered both orderings of the same unordered pair: the first answer of
+    # each counts (a: i preferred, b: i preferred) -> one agreeing item
+    assert report["agreement"]["n_pairs"] == 1 and report["agreement"]["raw"] == 1.0
+    assert math.isnan(report["agreement"]["kappa"])   # a single item: chance agreement is 1
+
+
+def test_agreement_kappa_over_shared_pairs():
+    image = "images/mug_01_view0.jpg"
+    cells = [((0, 0), (1, 1)), ((2, 2), (3, 3)), ((0, 1), (1, 0)), ((2, 0), (0, 2))]
+    # codes "first-sorted patch preferred": a = 1,1,0,0; b = 1,0,0,0 -> p_o .75, p_e .5, k .5
+    a = [pref(image, i, j, label, "sim_a", q) for q, ((i, j), label) in
+         enumerate(zip(cells, (1, 1, 0, 0), strict=True))]
+    b = [pref(image, j, i, label, "sim_b", q) for q, ((i, j), label) in   # shown swapped
+         enumerate(zip(cells, (0, 1, 1, 1), strict=True))]
+    solo = [pref(image, (3, 0), (0, 3), 1, "sim_c", 0)]
+    agreement = evaluation.agreement_report(a + b + solo)
+    assert agreement["n_pairs"] == 4
+    assert agreement["raw"] == pytest.approx(0.75)
+    assert agreement["kappa"] == pytest.approx(0.5)
+    none = evaluation.agreement_report(a)
+    assert none["n_pairs"] == 0 and math.isnan(none["raw"]) and math.isnan(none["kappa"])
+
+
+def test_json_nulls_table_and_panels(rng, tmp_path):
+    splits, grids, feats, head = designed(rng)
+    report, per_image = evaluation.evaluate([], grids, splits, feats, head)
+    path = evaluation.write_json(tmp_path / "out" / "report.json", report)
+    loaded = json.loads(path.read_text())
+    assert loaded["pairwise"]["head"] == {"accuracy": None, "bt_loss": None, "n": 0}
+    assert loaded["agreement"] == {"n_pairs": 0, "raw": None, "kappa": None}
+    assert [p.name for p in path.parent.iterdir()] == ["report.json"]
+    table = evaluation.format_report(report)
+    assert "Pairwise preferences (0 pairs)" in table
+    assert "  eval     head                      2   1.000" in table
+
+    data = DataDir(tmp_path / "data", grid=(4, 4))
+    for image in splits:
+        write_png(data.image_file(image), rng.integers(0, 255, (56, 56, 3), dtype=np.uint8))
+    written = evaluation.write_panels(data, splits, feats, head, tmp_path / "vis", per_image,
+                                      progress=False)
+    names = sorted(p.relative_to(tmp_path / "vis").as_posix() for p in written)
+    assert names == ["composite.png", "eval/cup_01_view0.png", "eval/mug_02_view0.png",
+                     "train/knife_01_view0.png", "train/mug_01_view0.png"]
+    assert all(p.stat().st_size > 1000 for p in written)
+
+
+def synthetic_data_dir(root, rng, n_objects=6):
+    """Images with a bright square on a dark ground; the square's patches are graspable."""
+    data = DataDir(root)
+    labels, prefs, split_rows = [], [], []
+    for k in range(n_objects):
+        object_id = f"{('mug', 'knife')[k % 2]}_{k:02d}"
+        image = f"images/{object_id}_view0.jpg"
+        split = "eval" if k % 3 == 2 else "train"
+        split_rows.append({"object_id": object_id, "split": split})
+        rgb = rng.integers(0, 40, (112, 112, 3), dtype=np.uint8)
+        top, left = rng.integers(0, 56, 2)
+        rgb[top:top + 42, left:left + 42] = (230, 200, 60)
+        write_png(data.image_file(image), rgb)
+        grid = np.zeros((16, 16), int)
+        grid[round(top / 7):round((top + 42) / 7), round(left / 7):round((left + 42) / 7)] = 1
+        labels += [dict(image_path=image, object_id=object_id, split=split, row=r, col=c,
+                        label=int(grid[r, c]), rater_id="umd_gt")
+                   for r in range(16) for c in range(16)]
+        if split == "train":
+            pos, neg = np.argwhere(grid == 1), np.argwhere(grid == 0)
+            for q in range(40):
+                i, j = pos[rng.integers(len(pos))], neg[rng.integers(len(neg))]
+                if q % 2:
+                    i, j = j, i
+                prefs.append(pref(image, tuple(i), tuple(j), int(q % 2 == 0), "sim_a",
+                                  len(prefs)))
+    write_csv_atomic(data.split_path, SPLIT_COLUMNS, split_rows)
+    write_csv_atomic(data.labels_path, LABEL_COLUMNS, labels)
+    write_csv_atomic(data.preferences_path, PREFERENCE_COLUMNS, prefs)
+    return data
+
+
+def test_train_and_evaluate_commands(tmp_path, rng, tiny_dinov2_dir, capsys):
+    data = synthetic_data_dir(tmp_path / "data", rng)
+    backbone = ["--backbone", str(tiny_dinov2_dir), "--device", "cpu", "--dtype", "float32"]
+    head_path = tmp_path / "head.safetensors"
+    assert main(["train", str(data.root), *backbone, "--mode", "full", "--epochs", "20",
+                 "--kind", "mlp", "--hidden", "8", "-o", str(head_path)]) == 0
+    out = capsys.readouterr().out
+    assert "mlp head on 160 pairs (16 held out) of sim_a: best epoch" in out
+    head = load_head(head_path)
+    assert head.info.kind == "mlp" and head.info.backbone == str(tiny_dinov2_dir)
+    assert head.info.grid == (16, 16) and head.info.training["n_pairs"] == 160
+    assert head.info.training["raters"] == ["sim_a"] and head.info.training["epochs"] == 20
+
+    report_path, vis = tmp_path / "r.json", tmp_path / "vis"
+    assert main(["evaluate", str(data.root), "--head", str(head_path), "--device", "cpu",
+                 "--json", str(report_path), "--vis", str(vis)]) == 0
+    out = capsys.readouterr().out
+    assert "Pairwise preferences (160 pairs)" in out and "Inter-rater agreement" in out
+    report = json.loads(report_path.read_text())
+    assert key_tree(report) == KEYS
+    assert report["patch"]["train"]["head"]["n_images"] == 4
+    assert report["patch"]["eval"]["head"]["n_images"] == 2
+    assert 0 <= report["pairwise"]["head"]["accuracy"] <= 1
+    assert len(list((vis / "train").glob("*.png"))) == 4 and (vis / "composite.png").is_file()
+    cached = len(list((data.root / ".cache" / "features").rglob("*.npz")))
+    assert cached == 6   # train cached 4, evaluate added only the 2 eval images
+
+
+def test_command_errors_are_one_line(tmp_path, rng, tiny_dinov2_dir, capsys):
+    data = synthetic_data_dir(tmp_path / "data", rng, n_objects=2)
+    args = ["--backbone", str(tiny_dinov2_dir), "--device", "cpu", "--dtype", "float32"]
+    assert main(["train", str(data.root), *args, "--raters", "nobody"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("affordance train: error: ") and "no preferences of rater(s) nobody" \
+        in err and err.count("\n") == 1
+    assert main(["evaluate", str(data.root), "--head", str(tmp_path / "none.safetensors")]) == 2
+    assert "no such head file" in capsys.readouterr().err
+    data.record_preprocessing("crop", 224)
+    assert main(["train", str(data.root), *args, "--mode", "full"]) == 2
+    assert "annotated with crop 224px, not full 224px" in capsys.readouterr().err
+    assert main(["import-umd", str(tmp_path / "nope"), str(tmp_path / "d"), "--split",
+                 "auto"]) == 2
+    assert "no such directory" in capsys.readouterr().err
+
+
+def test_real_umd_smoke(umd_dir, tmp_path, rng, tiny_dinov2_dir, capsys):
+    root = tmp_path / "umd"
+    assert main(["import-umd", str(umd_dir), str(root), "--split", "auto"]) == 0
+    assert "imported 54 objects (38 train, 16 eval)" in capsys.readouterr().out
+    data = DataDir(root)
+    prefs = []
+    for image in data.image_paths():
+        grid = data.label_grid(image)
+        if data.split_of(image) != "train":
+            continue
+        pos, neg = np.argwhere(grid == 1), np.argwhere(grid == 0)
+        for _ in range(5):
+            i, j = pos[rng.integers(len(pos))], neg[rng.integers(len(neg))]
+            prefs.append(pref(image, tuple(i), tuple(j), 1, "sim_a", len(prefs)))
+    write_csv_atomic(data.preferences_path, PREFERENCE_COLUMNS, prefs)
+    head_path = tmp_path / "h.safetensors"
+    assert main(["train", str(root), "--backbone", str(tiny_dinov2_dir), "--device", "cpu",
+                 "--dtype", "float32", "--epochs", "5", "-o", str(head_path)]) == 0
+    assert main(["evaluate", str(root), "--head", str(head_path), "--device", "cpu",
+                 "--json", str(tmp_path / "r.json")]) == 0
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["pairwise"]["head"]["n"] == 190
+    assert report["patch"]["eval"]["head"]["n_images"] == 16
+    assert all(0 <= report["patch"][s][k]["auroc"] <= 1 for s in ("train", "eval", "overall")
+               for k in ("baseline", "head"))

@@ -1,0 +1,273 @@
+"""Active pair selection: objectness mask, regimes, uncertainty, online head, samplers."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from affordance_ros.core.backbone import Features
+from affordance_ros.core.geometry import plan_geometry
+from affordance_ros.learn import sampling
+from affordance_ros.learn.sampling import (
+    ActiveSampler,
+    OnlineHead,
+    OverlapSampler,
+    Query,
+    RandomSampler,
+    SamplingError,
+    draw_pool,
+    objectness_mask,
+    pair_probability,
+    pair_uncertainty,
+    regime_patches,
+    regime_probabilities,
+)
+
+DIM = 8
+
+
+def synthetic_features(rng: np.random.Generator, rows: int = 8, cols: int = 8,
+                       objectness: np.ndarray | None = None) -> Features:
+    """Random tokens on a rows x cols grid; objectness high on a central block by default."""
+    tokens = rng.normal(size=(rows, cols, DIM)).astype(np.float32)
+    if objectness is None:
+        objectness = np.full((rows, cols), 0.01, np.float32)
+        objectness[2:5, 2:6] = 0.1
+    geo = plan_geometry(rows * 14, cols * 14, "full", rows * 14)
+    return Features(tokens, objectness, np.linalg.norm(tokens, axis=-1), geo)
+
+
+def first_coordinate_head(scale: float = 1.0) -> OnlineHead:
+    """An online head whose score is ``scale`` x the token's first coordinate."""
+    head = OnlineHead(DIM, seed=0)
+    with torch.no_grad():
+        head.module.net.weight.zero_()
+        head.module.net.weight[0, 0] = scale
+        head.module.net.bias.zero_()
+    return head
+
+
+def test_objectness_mask_is_attention_above_mean():
+    att = np.array([[0.0, 0.1, 0.2], [0.3, 0.4, 1.0]])   # mean 1/3
+    assert objectness_mask(att).tolist() == [[False, False, False], [False, True, True]]
+    assert objectness_mask(att, ratio=0.5).sum() == 4      # above 1/6
+    assert objectness_mask(att, ratio=2.0).sum() == 2      # only 1.0 is above 2/3: top-2 kept
+
+
+def test_objectness_mask_keeps_two_patches_when_flat():
+    mask = objectness_mask(np.full((4, 4), 0.25))
+    assert mask.sum() == sampling.MIN_MASK_PATCHES
+
+
+@pytest.mark.parametrize("ratio", [0.0, -1.0, math.nan])
+def test_objectness_ratio_must_be_positive(ratio):
+    with pytest.raises(SamplingError, match="objectness ratio"):
+        objectness_mask(np.ones((2, 2)), ratio)
+
+
+def test_uncertainty_hand_values():
+    assert pair_probability(0.0, 0.0) == pytest.approx(0.5)
+    assert pair_uncertainty(0.0, 0.0) == pytest.approx(1.0)
+    assert pair_probability(math.log(3), 0.0) == pytest.approx(0.75)
+    assert pair_uncertainty(math.log(3), 0.0) == pytest.approx(0.5)
+    assert pair_uncertainty(0.0, math.log(3)) == pytest.approx(0.5)
+    assert pair_uncertainty(2.0, 1.0) == pytest.approx(1 - 2 * abs(1 / (1 + math.exp(-1)) - .5))
+    assert pair_uncertainty(40.0, 0.0) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_regime_patches_partition_by_score():
+    scores = np.arange(12, dtype=float).reshape(3, 4)        # flat index = score
+    mask = np.zeros((3, 4), bool)
+    mask.flat[[1, 3, 5, 7, 9, 11]] = True                   # six object patches
+    sets = regime_patches(scores, mask, high_fraction=1 / 3)
+    assert sets["high"].tolist() == [9, 11]                  # top third of object patches
+    assert sets["mid"].tolist() == [1, 3, 5, 7]
+    assert sets["background"].tolist() == [0, 2, 4, 6, 8, 10]
+
+
+def test_each_regime_satisfies_its_definition(rng):
+    scores = rng.normal(size=(8, 8))
+    mask = np.zeros((8, 8), bool)
+    mask[2:6, 2:6] = True
+    sets = regime_patches(scores, mask)
+    high = set(sets["high"].tolist())
+    partner = {0: high, 1: set(sets["mid"].tolist()), 2: set(sets["background"].tolist())}
+    for regime in range(3):
+        pairs = draw_pool(sets, regime, 300, rng)
+        assert pairs.shape == (300, 2)
+        for i, j in pairs.tolist():
+            assert i in high and j in partner[regime] and i != j
+        assert len(set(pairs[:, 1].tolist())) == len(partner[regime])   # all partners drawn
+
+
+def test_regime_weights_set_the_mix_of_shown_pairs(rng):
+    objectness = np.zeros((8, 8), np.float32)
+    objectness[:4] = 1                                          # 32 object patches
+    features = {f"images/a_0{k}_view0.png": synthetic_features(rng, objectness=objectness)
+                for k in range(5)}
+    sampler = ActiveSampler(first_coordinate_head(), pool_size=50, weights=(0.2, 0.2, 0.6))
+    regimes = [sampler.next_pair(features).regime for _ in range(500)]
+    shares = [regimes.count(r) / 500 for r in sampling.REGIMES]
+    assert shares == pytest.approx([0.2, 0.2, 0.6], abs=0.05)
+    only_hb = ActiveSampler(first_coordinate_head(), pool_size=20, weights=(0, 0, 1))
+    assert {only_hb.next_pair(features).regime for _ in range(50)} == {"hb"}
+
+
+def test_missing_regime_gives_its_weight_away(rng):
+    scores = rng.normal(size=(4, 4))
+    everything = regime_patches(scores, np.ones((4, 4), bool))     # no background
+    assert regime_probabilities(everything, (0.2, 0.2, 0.6)) == pytest.approx([0.5, 0.5, 0])
+    assert regime_probabilities(everything, (0, 0, 1)) == pytest.approx([0.5, 0.5, 0])
+    two = np.zeros((4, 4), bool)
+    two.flat[[0, 1]] = True                                           # one high, one mid
+    assert regime_probabilities(regime_patches(scores, two), (1, 1, 1)) == \
+        pytest.approx([0, 0.5, 0.5])
+
+
+@pytest.mark.parametrize("weights", [(1, 1), (-1, 1, 1), (0, 0, 0), (1, math.inf, 1)])
+def test_bad_regime_weights(weights):
+    sets = regime_patches(np.zeros((2, 2)), np.ones((2, 2), bool))
+    with pytest.raises(SamplingError, match="regime weights"):
+        regime_probabilities(sets, weights)
+    with pytest.raises(SamplingError, match="regime weights"):
+        ActiveSampler(first_coordinate_head(), weights=weights)
+
+
+def test_active_sampler_shows_most_uncertain_pool_pair(rng, monkeypatch):
+    features = {"images/a_01_view0.png": synthetic_features(rng)}
+    pools = []
+
+    def recording_draw_pool(*args, **kwargs):
+        pool = draw_pool(*args, **kwargs)
+        pools.append(pool)
+        return pool
+
+    monkeypatch.setattr(sampling, "draw_pool", recording_draw_pool)
+    sampler = ActiveSampler(first_coordinate_head(), pool_size=50, seed=3)
+    query = sampler.next_pair(features)
+    pairs = pools[0]
+    flat = features["images/a_01_view0.png"].tokens[..., 0].ravel()
+    u = pair_uncertainty(flat[pairs[:, 0]], flat[pairs[:, 1]])
+    assert query.pair_uncertainty == pytest.approx(u.max(), rel=1e-5)
+    assert query.pool_mean_uncertainty == pytest.approx(u.mean(), rel=1e-5)
+    best = pairs[np.argmax(u)]
+    shown = {query.row_i * 8 + query.col_i, query.row_j * 8 + query.col_j}
+    assert shown == set(best.tolist())
+    assert query.regime in sampling.REGIMES
+
+
+def test_active_sampler_never_repeats_a_pair_and_shuffles_sides(rng):
+    features = {"images/a_01_view0.png": synthetic_features(rng),
+                "images/b_01_view0.png": synthetic_features(rng)}
+    sampler = ActiveSampler(first_coordinate_head(), pool_size=300, seed=0)
+    queries = [sampler.next_pair(features) for _ in range(60)]
+    assert len({q.unordered_pair for q in queries}) == 60      # 6 hh pairs per image: used up
+    assert {q.regime for q in queries} == set(sampling.REGIMES)
+    assert {q.image_path for q in queries} == set(features)
+    scores = {k: f.tokens[..., 0] for k, f in features.items()}
+    i_higher = [scores[q.image_path][q.row_i, q.col_i] > scores[q.image_path][q.row_j, q.col_j]
+                for q in queries]
+    assert 10 < sum(i_higher) < 50                           # the high patch is not always "1"
+
+
+def test_samplers_are_deterministic(rng):
+    features = {"images/a_01_view0.png": synthetic_features(rng)}
+
+    def run(kind, seed):
+        sampler = sampling.build_sampler(kind, DIM, seed=seed)
+        out = []
+        for _ in range(8):
+            query = sampler.next_pair(features)
+            sampler.observe(query, 1, features)
+            out.append(query)
+        return out
+
+    for kind in sampling.SAMPLERS:
+        assert run(kind, 5) == run(kind, 5)
+        assert run(kind, 5) != run(kind, 6)
+
+
+def test_online_head_moves_towards_answers(rng):
+    truth = rng.normal(size=DIM)
+    z = rng.normal(size=(300, 2, DIM)).astype(np.float32)
+    labels = (z[:, 0] @ truth > z[:, 1] @ truth).astype(int)
+    head = OnlineHead(DIM, steps=5, lr=1e-2, seed=0)
+
+    def accuracy():
+        margin = head.score(z[:, 0]) - head.score(z[:, 1])
+        return float(np.mean((margin > 0) == labels))
+
+    before = accuracy()
+    losses = [head.add(z[k, 0], z[k, 1], labels[k]) for k in range(len(z))]
+    assert len(head) == len(z)
+    assert accuracy() > 0.9 > before
+    assert losses[-1] < math.log(2)
+
+
+def test_online_head_update_raises_the_preferred_patch(rng):
+    head = OnlineHead(DIM, seed=1)
+    z_i, z_j = rng.normal(size=(2, DIM)).astype(np.float32)
+    gap = float(head.score(z_i[None])[0] - head.score(z_j[None])[0])
+    head.add(z_i, z_j, 1)
+    assert float(head.score(z_i[None])[0] - head.score(z_j[None])[0]) > gap
+
+
+def test_active_sampler_observe_trains_its_head(rng):
+    features = {"images/a_01_view0.png": synthetic_features(rng)}
+    head = OnlineHead(DIM, seed=0)
+    sampler = ActiveSampler(head, pool_size=20, seed=0)
+    query = sampler.next_pair(features)
+    sampler.observe(query, 0, features)
+    assert len(head) == 1
+
+
+def test_random_sampler_covers_the_whole_image(rng):
+    features = {"images/a_01_view0.png": synthetic_features(rng)}
+    sampler = RandomSampler(seed=0)
+    queries = [sampler.next_pair(features) for _ in range(1000)]
+    seen = np.zeros((8, 8), int)
+    for q in queries:
+        assert (q.row_i, q.col_i) != (q.row_j, q.col_j)
+        assert math.isnan(q.pair_uncertainty) and q.regime == "random"
+        seen[q.row_i, q.col_i] += 1
+        seen[q.row_j, q.col_j] += 1
+    assert (seen > 0).all()                                   # background included
+    assert len({q.unordered_pair for q in queries}) == 1000   # 2016 pairs: none repeated
+
+
+def test_overlap_sampler_replays_count_pairs_spread_evenly(rng):
+    image = "images/a_01_view0.png"
+    features = {image: synthetic_features(rng)}
+    replay = [Query(image, 0, k, 7, k, math.nan, math.nan) for k in range(8)]
+    sampler = OverlapSampler(RandomSampler(seed=1), replay, count=5, total=20, seed=0)
+    queries = [sampler.next_pair(features) for _ in range(20)]
+    positions = [n for n, q in enumerate(queries) if q.regime == "replay"]
+    assert len(positions) == 5
+    assert np.diff(positions).tolist() == [4, 4, 4, 4]
+    assert {q.unordered_pair for q in queries if q.regime == "replay"} <= \
+        {q.unordered_pair for q in replay}
+
+
+def test_overlap_replay_gets_the_active_heads_uncertainty(rng):
+    image = "images/a_01_view0.png"
+    features = {image: synthetic_features(rng)}
+    replay = [Query(image, 0, 0, 7, 7, math.nan, math.nan)]
+    base = ActiveSampler(first_coordinate_head(), pool_size=10, seed=0)
+    query = OverlapSampler(base, replay, count=1, total=1).next_pair(features)
+    tokens = features[image].tokens
+    assert query.regime == "replay"
+    assert query.pair_uncertainty == pytest.approx(
+        float(pair_uncertainty(tokens[0, 0, 0], tokens[7, 7, 0])), rel=1e-5)
+    assert query.unordered_pair in base.shown
+
+
+def test_sampler_settings_are_checked():
+    with pytest.raises(SamplingError, match="sampler"):
+        sampling.build_sampler("greedy", DIM)
+    with pytest.raises(SamplingError, match="pool size"):
+        sampling.build_sampler("active", DIM, pool_size=0)
+    with pytest.raises(SamplingError, match="no images"):
+        RandomSampler().next_pair({})

@@ -1,0 +1,125 @@
+"""Tests for affordance_ros.learn.training: BT training recovers a known scorer."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from affordance_ros.core.backbone import Features
+from affordance_ros.core.geometry import plan_geometry
+from affordance_ros.core.head import HeadInfo
+from affordance_ros.learn.data import Preference
+from affordance_ros.learn.metrics import pairwise_accuracy
+from affordance_ros.learn.training import (
+    TrainConfig,
+    TrainingError,
+    bt_step,
+    make_optimizer,
+    pair_arrays,
+    train_head,
+)
+
+
+def synthetic_pairs(rng, n=1500, dim=24, flip=0.0):
+    w_true = rng.normal(size=dim)
+    zi, zj = rng.normal(size=(n, dim)), rng.normal(size=(n, dim))
+    label = (zi @ w_true > zj @ w_true).astype(int)
+    flips = rng.random(n) < flip
+    label[flips] = 1 - label[flips]
+    return zi.astype(np.float32), zj.astype(np.float32), label, w_true
+
+
+def cosine(a, b):
+    return float(a @ b / np.linalg.norm(a) / np.linalg.norm(b))
+
+
+def test_recovers_a_known_linear_scorer(rng):
+    zi, zj, label, w_true = synthetic_pairs(rng, flip=0.1)
+    info = HeadInfo(backbone="tiny", feature_dim=0, mode="crop", input_size=448, grid=(32, 32))
+    head, summary = train_head(zi, zj, label, TrainConfig(epochs=60), info=info)
+    w = head.module.net.weight.detach().numpy().ravel()
+    assert cosine(w, w_true) > 0.95
+    fresh = np.random.default_rng(1)
+    ti, tj = fresh.normal(size=(500, 24)), fresh.normal(size=(500, 24))
+    truth = (ti @ w_true > tj @ w_true).astype(int)
+    assert pairwise_accuracy(head.score(ti), head.score(tj), truth) > 0.95
+    assert summary["n_pairs"] == 1500 and summary["n_val"] == 150 and summary["n_train"] == 1350
+    assert 1 <= summary["best_epoch"] <= 60 and summary["val_accuracy"] > 0.8
+    assert head.info.backbone == "tiny" and head.info.grid == (32, 32)
+    assert head.info.feature_dim == 24 and head.info.kind == "linear"
+    assert head.info.training["best_epoch"] == summary["best_epoch"]
+
+
+def test_training_is_deterministic_and_leaves_global_rng(rng):
+    zi, zj, label, _ = synthetic_pairs(rng, n=300, flip=0.2)
+    torch.manual_seed(123)
+    before = torch.rand(1)
+    torch.manual_seed(123)
+    config = TrainConfig(kind="mlp", hidden=16, epochs=8, seed=3)
+    first, s1 = train_head(zi, zj, label, config)
+    second, s2 = train_head(zi, zj, label, config)
+    assert torch.rand(1) == before
+    threads = torch.get_num_threads()
+    other = 3 if threads != 3 else 2   # the result must not depend on the thread count
+    torch.set_num_threads(other)
+    try:
+        other_threads, _ = train_head(zi, zj, label, config)
+        assert torch.get_num_threads() == other
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(other_threads.module.net[0].weight, first.module.net[0].weight)
+    assert s1 == s2
+    for a, b in zip(first.module.state_dict().values(), second.module.state_dict().values(),
+                    strict=True):
+        assert torch.equal(a, b)
+    third, _ = train_head(zi, zj, label, TrainConfig(kind="mlp", hidden=16, epochs=8, seed=4))
+    assert not torch.equal(third.module.net[0].weight, first.module.net[0].weight)
+
+
+def test_best_epoch_is_chosen_on_validation(rng):
+    zi, zj, label, _ = synthetic_pairs(rng, n=200, flip=0.45)   # mostly noise: overfits
+    head, summary = train_head(zi, zj, label, TrainConfig(epochs=30, val_fraction=0.3))
+    stopped, again = train_head(zi, zj, label, TrainConfig(epochs=summary["best_epoch"],
+                                                           val_fraction=0.3))
+    # the kept weights are those after best_epoch epochs: stopping there gives the same head
+    assert again["best_epoch"] == summary["best_epoch"]
+    assert again["val_accuracy"] == summary["val_accuracy"]
+    assert torch.equal(stopped.module.net.weight, head.module.net.weight)
+    _, no_val = train_head(zi, zj, label, TrainConfig(epochs=3, val_fraction=0.0))
+    assert no_val["n_val"] == 0 and no_val["best_epoch"] == 3 and no_val["val_accuracy"] is None
+
+
+def test_bt_step_lowers_the_loss(rng):
+    zi, zj, label, _ = synthetic_pairs(rng, n=64)
+    head, _ = train_head(zi, zj, label, TrainConfig(epochs=1, val_fraction=0))
+    optimizer = make_optimizer(head.module, lr=1e-2)
+    args = (torch.from_numpy(zi), torch.from_numpy(zj), torch.from_numpy(label))
+    losses = [bt_step(head.module, optimizer, *args) for _ in range(20)]
+    assert losses[-1] < losses[0]
+
+
+def test_pair_arrays_and_errors(rng):
+    geo = plan_geometry(32, 32, "full", 56)
+    tokens = rng.normal(size=(4, 4, 3)).astype(np.float32)
+    feats = {"images/a_1_view0.jpg": Features(tokens, np.zeros((4, 4)), np.zeros((4, 4)), geo)}
+    prefs = [Preference("images/a_1_view0.jpg", "a_1", 0, 1, 2, 3, 0, "r", 0, 0.5, 0.5)]
+    zi, zj, y = pair_arrays(prefs, feats)
+    np.testing.assert_array_equal(zi[0], tokens[0, 1])
+    np.testing.assert_array_equal(zj[0], tokens[2, 3])
+    assert y.tolist() == [0]
+    with pytest.raises(TrainingError, match=r"no features for images/b_2_view0\.jpg"):
+        pair_arrays([Preference("images/b_2_view0.jpg", "b_2", 0, 0, 1, 1, 1, "r", 0, 0, 0)],
+                    feats)
+    with pytest.raises(TrainingError, match="no preference pairs"):
+        train_head(*pair_arrays([], feats))
+    with pytest.raises(TrainingError, match="labels must be 0 or 1"):
+        train_head(zi, zj, np.array([2]))
+
+
+def test_weight_decay_shrinks_the_weights(rng):
+    zi, zj, label, _ = synthetic_pairs(rng, n=400, flip=0.1)
+    plain, _ = train_head(zi, zj, label, TrainConfig(epochs=20))
+    decayed, summary = train_head(zi, zj, label, TrainConfig(epochs=20, weight_decay=1.0))
+    assert decayed.module.net.weight.norm() < 0.5 * plain.module.net.weight.norm()
+    assert summary["weight_decay"] == 1.0 and decayed.info.training["weight_decay"] == 1.0

@@ -1,0 +1,195 @@
+"""Output messages from a FrameResult: fields, values, headers, for rclpy and rosbags."""
+
+from __future__ import annotations
+
+import array
+
+import geometry_msgs.msg
+import numpy as np
+import pytest
+import sensor_msgs.msg
+from rosbags.typesys import Stores, get_typestore
+
+from affordance_ros.core.geometry import Intrinsics, deproject
+from affordance_ros.core.heatmap import GraspPoint
+from affordance_ros.core.pipeline import FrameResult, Pipeline
+from affordance_ros.ros import messages
+from affordance_ros.ros.encodings import image_to_rgb, rgb_to_fields
+from affordance_ros.ros.frames import DepthBuffer, process_message, stamp_seconds
+
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+RCLPY_TYPES = messages.MessageTypes.from_modules(sensor_msgs.msg, geometry_msgs.msg)
+BAG_TYPES = messages.MessageTypes.from_typestore(TYPESTORE)
+
+
+def _result(with_overlay: bool = True, depth: bool = True) -> FrameResult:
+    rng = np.random.default_rng(1)
+    heat = rng.random((6, 8), dtype=np.float32)
+    picks = [GraspPoint(1.0, 3.0, 0, 1, 5, 2), GraspPoint(0.5, 2.0, 1, 0, 1, 4)]
+    points = np.array([[0.1, -0.2, 1.5], [np.nan, np.nan, np.nan]], dtype=np.float32)
+    if not depth:
+        points[:] = np.nan
+    overlay = rng.integers(0, 256, (6, 8, 3), dtype=np.uint8) if with_overlay else None
+    return FrameResult(heat, heat[:2, :2], picks, points, None, overlay)
+
+
+def _rclpy_header():
+    from builtin_interfaces.msg import Time
+    from std_msgs.msg import Header
+
+    return Header(stamp=Time(sec=12, nanosec=345), frame_id="cam")
+
+
+def _bag_header():
+    Header = TYPESTORE.types["std_msgs/msg/Header"]
+    Time = TYPESTORE.types["builtin_interfaces/msg/Time"]
+    return Header(stamp=Time(sec=12, nanosec=345), frame_id="cam")
+
+
+def test_field_builders_hold_the_result():
+    result = _result()
+    heat = messages.heatmap_fields(result)
+    assert (heat.encoding, heat.height, heat.width, heat.step) == ("32FC1", 6, 8, 32)
+    np.testing.assert_array_equal(np.frombuffer(heat.data, "<f4").reshape(6, 8), result.heatmap)
+    over = messages.overlay_fields(result)
+    assert over.encoding == "bgr8"
+    np.testing.assert_array_equal(image_to_rgb(_Plain(over)), result.overlay)
+    cloud = messages.cloud_fields(result)
+    assert (cloud.width, cloud.height, cloud.point_step, cloud.row_step) == (2, 1, 24, 48)
+    assert not cloud.is_dense and not cloud.is_bigendian
+    assert [f[0] for f in cloud.fields] == ["x", "y", "z", "score", "u", "v"]
+    assert [f[1] for f in cloud.fields] == [0, 4, 8, 12, 16, 20]
+    points = np.frombuffer(cloud.data, "<f4").reshape(2, 6)
+    np.testing.assert_allclose(points[0], [0.1, -0.2, 1.5, 1.0, 5, 2], rtol=1e-6)
+    assert np.isnan(points[1, :3]).all()
+    np.testing.assert_array_equal(points[1, 3:], [0.5, 1, 4])
+    assert messages.overlay_fields(_result(with_overlay=False)) is None
+
+
+class _Plain:
+    def __init__(self, fields):
+        self.__dict__.update(fields.__dict__)
+
+
+@pytest.mark.parametrize("flavour", ["rclpy", "rosbags"])
+def test_build_outputs_for_both_libraries(flavour):
+    types, header = (RCLPY_TYPES, _rclpy_header()) if flavour == "rclpy" else \
+        (BAG_TYPES, _bag_header())
+    result = _result()
+    out = messages.build_outputs(result, header, types)
+    assert [name for name, _ in out.items()] == list(messages.OUTPUT_TYPES)
+    for _, msg in out.items():
+        assert msg.header is header
+    assert out.heatmap.encoding == "32FC1" and out.overlay.encoding == "bgr8"
+    heat = np.frombuffer(bytes(out.heatmap.data), "<f4").reshape(6, 8)
+    np.testing.assert_array_equal(heat, result.heatmap)
+    container = array.array if flavour == "rclpy" else np.ndarray
+    assert isinstance(out.heatmap.data, container) and isinstance(out.top_k.data, container)
+    assert [f.name for f in out.top_k.fields] == list(messages.CLOUD_FIELDS)
+    assert all(f.datatype == messages.POINTFIELD_FLOAT32 and f.count == 1
+               for f in out.top_k.fields)
+    assert out.top_k.is_dense is False
+    poses = out.top_k_poses.poses
+    assert len(poses) == 2
+    assert (poses[0].position.x, poses[0].position.z) == pytest.approx((0.1, 1.5))
+    assert np.isnan(poses[1].position.y) and poses[1].orientation.w == 1.0
+    assert messages.build_outputs(_result(with_overlay=False), header, types).overlay is None
+
+
+def test_rosbags_outputs_serialise_round_trip():
+    out = messages.build_outputs(_result(), _bag_header(), BAG_TYPES)
+    for name, msg in out.items():
+        kind = messages.OUTPUT_TYPES[name]
+        back = TYPESTORE.deserialize_cdr(TYPESTORE.serialize_cdr(msg, kind), kind)
+        assert back.header.stamp.nanosec == 345 and back.header.frame_id == "cam"
+    assert messages.output_topic("top_k") == "/affordance/top_k"
+    with pytest.raises(KeyError):
+        messages.output_topic("nope")
+
+
+def test_process_message_same_outputs_for_rclpy_and_rosbags(tiny_backbone, rng):
+    """The frame path on an rclpy and a rosbags message gives identical bytes."""
+    pipeline = Pipeline(tiny_backbone, top_k=3)
+    rgb = rng.integers(0, 256, (30, 40, 3), dtype=np.uint8)
+    fields = rgb_to_fields(rgb, "bgr8")
+    depth = np.full((30, 40), 2.0, dtype=np.float32)
+    live = sensor_msgs.msg.Image(header=_rclpy_header())
+    fields.fill(live)
+    bag = TYPESTORE.types["sensor_msgs/msg/Image"](header=_bag_header(), **fields.as_dict())
+    k = Intrinsics(50.0, 60.0, 20.0, 15.0)
+    results = []
+    for msg, types in ((live, RCLPY_TYPES), (bag, BAG_TYPES)):
+        depth_msg = _Depth(depth)
+        _, result, out = process_message(pipeline, msg, types, depth_msg=depth_msg, intrinsics=k,
+                                      want_overlay=True)
+        results.append((result, out))
+        assert out.heatmap.header is msg.header
+    (r1, o1), (_, o2) = results
+    for name in messages.OUTPUT_TYPES:
+        if name != "top_k_poses":
+            assert bytes(getattr(o1, name).data) == bytes(getattr(o2, name).data)
+    u = np.array([p.u for p in r1.picks])
+    v = np.array([p.v for p in r1.picks])
+    np.testing.assert_allclose(r1.points, deproject(u, v, depth, k, (30, 40)))
+    assert np.isfinite(r1.points).all()
+    assert set(r1.timings) >= {"decode", "backbone", "post", "messages"}
+
+
+class _Depth:
+    def __init__(self, metres: np.ndarray) -> None:
+        from affordance_ros.ros.encodings import scalar_to_fields
+
+        self.__dict__.update(scalar_to_fields(metres).__dict__)
+        self.header = None
+
+
+def test_depth_mismatch_gives_nan_points_and_a_reason(tiny_backbone, rng):
+    pipeline = Pipeline(tiny_backbone, top_k=2)
+    msg = sensor_msgs.msg.Image(header=_rclpy_header())
+    rgb_to_fields(rng.integers(0, 256, (30, 40, 3), dtype=np.uint8)).fill(msg)
+    _, result, _ = process_message(pipeline, msg, RCLPY_TYPES,
+                                depth_msg=_Depth(np.ones((10, 10), np.float32)),
+                                intrinsics=Intrinsics(1, 1, 0, 0))
+    assert np.isnan(result.points).all()
+
+
+def test_depth_buffer_nearest_within_slop():
+    buffer = DepthBuffer(size=3)
+    for sec, nano in ((1, 0), (1, 500_000_000), (2, 0), (3, 0)):
+        header = _rclpy_header()
+        header.stamp.sec, header.stamp.nanosec = sec, nano
+        buffer.add(type("M", (), {"header": header})())
+    assert stamp_seconds(buffer.nearest(1.6, 0.2).header) == 1.5
+    assert buffer.nearest(1.0, 0.2) is None  # (1, 0) fell out of the ring
+    assert stamp_seconds(buffer.nearest(3.04, 0.05).header) == 3.0
+    assert buffer.nearest(3.1, 0.05) is None
+
+
+def _depth_at(seconds: float):
+    header = _rclpy_header()
+    header.stamp.sec, header.stamp.nanosec = int(seconds), round(seconds % 1 * 1e9)
+    return type("M", (), {"header": header})()
+
+
+def test_depth_buffer_keeps_the_partner_of_a_frame_in_flight():
+    # A colour frame at 1.0 s is announced, then 20 newer depth frames arrive during its
+    # slow forward: its partner must survive them, and go once the frame is released.
+    buffer = DepthBuffer(size=3, limit=64)
+    buffer.add(_depth_at(0.9))
+    buffer.add(_depth_at(1.01))
+    buffer.expect(1.0)
+    for i in range(20):
+        buffer.add(_depth_at(1.1 + 0.033 * i))
+    assert stamp_seconds(buffer.nearest(1.0, 0.05).header) == pytest.approx(1.01)
+    assert buffer.nearest(0.9, 0.01) is None  # 1.01 is nearer to every frame in flight
+    buffer.release(1.0)
+    assert buffer.nearest(1.0, 0.05) is None
+    assert len(buffer._items) == 3
+
+
+def test_depth_buffer_limit_bounds_a_frame_never_released():
+    buffer = DepthBuffer(size=2, limit=5)
+    buffer.expect(0.0)
+    for i in range(50):
+        buffer.add(_depth_at(0.01 * i))
+    assert len(buffer._items) == 5

@@ -1,0 +1,584 @@
+"""The live node over real DDS (loopback, a private domain): outputs and headers for every
+encoding, hot-swapping heads, parameters, depth deprojection, QoS events, diagnostics."""
+
+from __future__ import annotations
+
+import functools
+import threading
+import time
+
+import cv2
+import numpy as np
+import pytest
+from node_harness import Collector, header, image_msg, overrides, ros_session
+from rclpy.parameter import Parameter
+from rclpy.parameter_client import AsyncParameterClient
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+
+from affordance_ros.core.head import Head, HeadInfo, ScoringHead, save_head
+from affordance_ros.core.pipeline import Pipeline
+from affordance_ros.ros.encodings import COLOUR_ENCODINGS, scalar_to_fields
+from affordance_ros.ros.node import TORCH_THREADS, AffordanceNode, NodeError
+
+ALL = ("heatmap", "overlay", "top_k", "top_k_poses")
+K = (80.0, 90.0, 30.0, 22.0)  # fx, fy, cx, cy of the depth camera
+H, W = 48, 64
+
+
+_overrides = functools.partial(overrides, top_k=3, min_separation=0.0)
+
+
+@pytest.fixture(scope="module")
+def live(tiny_dinov2_dir):
+    tiny = str(tiny_dinov2_dir)
+
+    def make(context):
+        return [AffordanceNode(context=context, parameter_overrides=_overrides(tiny)),
+                AffordanceNode(context=context, namespace="/depthcam",
+                               parameter_overrides=_overrides(
+                                   tiny, use_depth=True, use_compressed=True,
+                                   image_reliability="reliable")),
+                AffordanceNode(context=context, namespace="/embedded",
+                               parameter_overrides=_overrides("embedded"))]
+
+    with ros_session(make) as session:
+        session.main, session.depthcam, session.embedded = session.nodes
+        session.out = Collector(session.client, "/affordance")
+        session.depth_out = Collector(session.client, "/depthcam/affordance",
+                                      outputs=("heatmap", "top_k", "top_k_poses"))
+        session.image_pub = session.client.create_publisher(Image, "/image", 10)
+        session.params = AsyncParameterClient(session.client, "/affordance")
+        yield session
+
+
+@pytest.fixture(scope="module")
+def frame() -> np.ndarray:
+    """A smooth colour frame (so Bayer/YUV round trips stay close to it)."""
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+    rgb = np.stack([xx * 4, yy * 5, 255 - xx * 2 - yy * 2], axis=-1)
+    return np.clip(rgb, 0, 255).astype(np.uint8)
+
+
+_stamps = iter(range(1000, 10**7, 10))  # 10 s apart: depth offsets never collide
+
+
+def _send(live, msg, publisher=None, collector=None, names=ALL, **kwargs) -> dict:
+    sec = next(_stamps)
+    msg.header = header(sec, 123, "camera_optical")
+    publisher = publisher or live.image_pub
+    return (collector or live.out).wait((sec, 123), names, lambda: publisher.publish(msg),
+                                        **kwargs)
+
+
+def _heat(msg) -> np.ndarray:
+    assert msg.encoding == "32FC1" and msg.step == msg.width * 4
+    return np.frombuffer(bytes(msg.data), "<f4").reshape(msg.height, msg.width)
+
+
+def _cloud(msg) -> np.ndarray:
+    assert [f.name for f in msg.fields] == ["x", "y", "z", "score", "u", "v"]
+    assert all(f.datatype == 7 and f.count == 1 for f in msg.fields)
+    assert msg.point_step == 24 and msg.row_step == 24 * msg.width and not msg.is_dense
+    return np.frombuffer(bytes(msg.data), "<f4").reshape(msg.width, 6)
+
+
+@pytest.mark.parametrize("encoding", COLOUR_ENCODINGS)
+def test_every_encoding_gives_all_outputs_with_the_input_header(live, frame, encoding):
+    got = _send(live, image_msg(frame, encoding, header(0)))
+    for name in ALL:
+        assert got[name].header.frame_id == "camera_optical"
+        assert got[name].header.stamp.nanosec == 123
+    heat = _heat(got["heatmap"])
+    assert heat.shape == (H, W) and 0.0 <= heat.min() and heat.max() <= 1.0
+    overlay = got["overlay"]
+    assert (overlay.encoding, overlay.height, overlay.width, overlay.step) == \
+        ("bgr8", H, W, W * 3)
+    cloud = _cloud(got["top_k"])
+    assert cloud.shape[0] == 3 and np.isnan(cloud[:, :3]).all()
+    assert list(cloud[:, 3]) == sorted(cloud[:, 3], reverse=True)
+    assert len(got["top_k_poses"].poses) == 3
+
+
+def test_colour_orders_padding_and_endianness_give_the_same_heatmap(live, frame,
+                                                                    tiny_backbone):
+    expected = Pipeline(tiny_backbone).process_frame(frame).heatmap
+    variants = [image_msg(frame, "rgb8", header(0)), image_msg(frame, "bgr8", header(0)),
+                image_msg(frame, "rgba8", header(0)), image_msg(frame, "bgra8", header(0)),
+                image_msg(frame, "rgb8", header(0), pad=5)]
+    for msg in variants:
+        np.testing.assert_allclose(_heat(_send(live, msg)["heatmap"]), expected, atol=1e-5)
+    mono = [_heat(_send(live, image_msg(frame, "mono16", header(0), bigendian=big))["heatmap"])
+            for big in (False, True)]
+    np.testing.assert_array_equal(mono[0], mono[1])
+
+
+def _head(path, backbone: str, feature_dim: int, seed: int) -> str:
+    import torch
+
+    torch.manual_seed(seed)
+    module = ScoringHead(feature_dim).eval()
+    info = HeadInfo(backbone=backbone, feature_dim=feature_dim, mode="full", input_size=224)
+    return str(save_head(Head(module, info), path))
+
+
+def _set(live, name: str, value):
+    future = live.params.set_parameters([Parameter(name, value=value)])
+    deadline = time.monotonic() + 20
+    while not future.done() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert future.done(), f"set {name} got no answer"
+    return future.result().results[0]
+
+
+def test_head_hot_swap_good_and_bad(live, frame, tiny_dinov2_dir, tiny_backbone, tmp_path):
+    assert live.params.wait_for_services(timeout_sec=20)
+    tiny = str(tiny_dinov2_dir)
+    good = _head(tmp_path / "good.safetensors", tiny, 32, seed=1)
+    result = _set(live, "head", good)
+    assert result.successful, result.reason
+    from affordance_ros.core.head import load_head
+
+    expected = Pipeline(tiny_backbone, load_head(good)).process_frame(frame).heatmap
+    baseline = Pipeline(tiny_backbone).process_frame(frame).heatmap
+    assert not np.allclose(expected, baseline, atol=1e-3)
+    heat = _heat(_send(live, image_msg(frame, "rgb8", header(0)))["heatmap"])
+    np.testing.assert_allclose(heat, expected, atol=1e-5)
+
+    garbage = tmp_path / "garbage.safetensors"
+    garbage.write_bytes(b"not a head at all")
+    bad = {
+        _head(tmp_path / "dim.safetensors", tiny, 16, seed=2): "feature dim",
+        _head(tmp_path / "other.safetensors", "facebook/dinov2-small", 32, seed=3): "backbone",
+        str(garbage): "safetensors",
+        str(tmp_path / "missing.safetensors"): "no such head file",
+    }
+    for path, why in bad.items():
+        result = _set(live, "head", path)
+        assert not result.successful and why in result.reason, (path, result.reason)
+    assert live.main.get_parameter("head").value == good
+    heat = _heat(_send(live, image_msg(frame, "rgb8", header(0)))["heatmap"])
+    np.testing.assert_allclose(heat, expected, atol=1e-5)
+
+    assert _set(live, "head", "").successful  # back to the baseline
+    heat = _heat(_send(live, image_msg(frame, "rgb8", header(0)))["heatmap"])
+    np.testing.assert_allclose(heat, baseline, atol=1e-5)
+
+
+def test_parameters_ranges_read_only_and_run_time_changes(live, frame):
+    assert live.params.wait_for_services(timeout_sec=20)
+    assert not _set(live, "backbone", "embedded").successful  # read-only
+    assert not _set(live, "top_k", 0).successful  # below the range
+    assert not _set(live, "overlay_alpha", 2.0).successful
+    assert _set(live, "top_k", 2).successful
+    try:
+        got = _send(live, image_msg(frame, "rgb8", header(0)))
+        assert _cloud(got["top_k"]).shape[0] == 2 and len(got["top_k_poses"].poses) == 2
+    finally:
+        assert _set(live, "top_k", 3).successful
+    future = live.params.describe_parameters(["input_size", "dtype", "min_separation"])
+    while not future.done():
+        time.sleep(0.02)
+    size, dtype, separation = future.result().descriptors
+    assert size.read_only and size.integer_range[0].step == 14
+    assert "float32" in dtype.description and dtype.read_only
+    assert separation.floating_point_range[0].to_value == 1000.0 and not separation.read_only
+
+
+def test_overlay_only_computed_while_someone_subscribes(live, frame, monkeypatch):
+    node = live.depthcam
+    finish, overlays = node.pipeline.finish, []
+
+    def recorded(*args, **kwargs):
+        result = finish(*args, **kwargs)
+        overlays.append(result.overlay is not None)
+        return result
+
+    monkeypatch.setattr(node.pipeline, "finish", recorded)
+    image_pub, _, _ = _depth_inputs(live)
+    _, png = cv2.imencode(".png", frame[..., ::-1])
+
+    def send_frame() -> None:
+        _send(live, CompressedImage(format="png", data=png.tobytes()), image_pub,
+              live.depth_out, names=("heatmap",))
+
+    assert not node.overlay_wanted()
+    send_frame()
+    assert overlays == [False]
+    # Kept until the session ends (see test_incompatible_qos_is_reported_once_per_topic).
+    live.client.create_subscription(Image, "/depthcam/affordance/overlay", lambda _: None, 10)
+    deadline = time.monotonic() + 10
+    while not node.overlay_wanted() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert node.overlay_wanted()
+    send_frame()
+    assert overlays == [False, True]
+
+
+def _depth_inputs(live):
+    if not hasattr(live, "depth_pubs"):
+        client = live.client
+        live.depth_pubs = (client.create_publisher(CompressedImage,
+                                                   "/depthcam/image/compressed", 10),
+                           client.create_publisher(Image, "/depthcam/depth", 10),
+                           client.create_publisher(CameraInfo, "/depthcam/camera_info", 10))
+    return live.depth_pubs
+
+
+def _send_with_depth(live, frame, depth_msg, depth_offset_s: float = 0.0, ready=None):
+    """Colour (png) + depth + camera_info; depth stamped ``depth_offset_s`` from colour."""
+    image_pub, depth_pub, info_pub = _depth_inputs(live)
+    fx, fy, cx, cy = K
+    info = CameraInfo(height=H, width=W, k=[fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0])
+    _, png = cv2.imencode(".png", frame[..., ::-1])
+    colour = CompressedImage(format="png", data=png.tobytes())
+    sec = next(_stamps)
+    colour.header = header(sec, 500_000_000)
+    depth_sec = sec + 0.5 + depth_offset_s
+    depth_msg.header = header(int(depth_sec), round((depth_sec % 1) * 1e9))
+    info.header = colour.header
+
+    def send():
+        info_pub.publish(info)
+        depth_pub.publish(depth_msg)
+        time.sleep(0.05)  # depth before colour, as a driver would interleave them
+        image_pub.publish(colour)
+
+    return live.depth_out.wait((sec, 500_000_000), ("heatmap", "top_k", "top_k_poses"), send,
+                               ready=ready or (lambda _: True))
+
+
+def _depth_message(values: np.ndarray) -> Image:
+    msg = Image()
+    scalar_to_fields(values).fill(msg)
+    return msg
+
+
+def _finite(got) -> bool:
+    return bool(np.isfinite(_cloud(got["top_k"])[:, :3]).all())
+
+
+@pytest.mark.parametrize("encoding", ["16UC1", "32FC1"])
+def test_depth_deprojection_matches_hand_computed_points(live, frame, encoding):
+    vv, uu = np.mgrid[0:H, 0:W]
+    depth_mm = (600 + 7 * uu + 3 * vv).astype(np.uint16)
+    values = depth_mm if encoding == "16UC1" else depth_mm.astype(np.float32) / 1000.0
+    got = _send_with_depth(live, frame, _depth_message(values), ready=_finite)
+    cloud = _cloud(got["top_k"])
+    fx, fy, cx, cy = K
+    for x, y, z, _, u, v in cloud:
+        depth = depth_mm[int(v), int(u)] / 1000.0
+        np.testing.assert_allclose([x, y, z], [(u - cx) * depth / fx, (v - cy) * depth / fy,
+                                               depth], rtol=1e-5)
+    positions = [(p.position.x, p.position.y, p.position.z) for p in got["top_k_poses"].poses]
+    np.testing.assert_allclose(positions, cloud[:, :3], rtol=1e-6)
+    assert got["top_k"].header.frame_id == "camera_optical"
+
+
+def test_depth_published_just_after_its_colour_frame_is_used(live, frame):
+    """Drivers publish colour and depth in either order: depth is matched after the
+    backbone, so a partner arriving just after its colour frame is not missed."""
+    image_pub, depth_pub, info_pub = _depth_inputs(live)
+    fx, fy, cx, cy = K
+    info = CameraInfo(height=H, width=W, k=[fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0])
+    _, png = cv2.imencode(".png", frame[..., ::-1])
+    colour = CompressedImage(format="png", data=png.tobytes())
+    depth = _depth_message(np.ones((H, W), np.float32))
+    for _ in range(5):  # a new stamp per try: a resend would find the depth already buffered
+        sec = next(_stamps)
+        colour.header = depth.header = info.header = header(sec, 500_000_000)
+        sent: list[bool] = []
+
+        def send(sent: list[bool] = sent) -> None:
+            if not sent:
+                sent.append(True)
+                info_pub.publish(info)
+                image_pub.publish(colour)
+                depth_pub.publish(depth)
+
+        try:
+            got = live.depth_out.wait((sec, 500_000_000), ("top_k",), send, timeout=5)
+        except AssertionError:
+            continue  # best-effort input lost in transport; try again
+        assert _finite(got)
+        return
+    pytest.fail("no colour frame got through in 5 tries")
+
+
+def test_depth_out_of_slop_wrong_size_or_invalid_gives_nan(live, frame):
+    ones = np.ones((H, W), np.float32)
+    assert _finite(_send_with_depth(live, frame, _depth_message(ones), ready=_finite))
+    stats = live.depthcam.stats
+    for depth_msg, offset in ((_depth_message(ones), 1.0),
+                              (_depth_message(np.ones((H // 2, W), np.float32)), 0.0),
+                              (_depth_message(np.zeros((H, W), np.uint16)), 0.0)):
+        without, rejected = stats.without_depth, stats.rejected
+        got = _send_with_depth(live, frame, depth_msg, depth_offset_s=offset)
+        assert np.isnan(_cloud(got["top_k"])[:, :3]).all()
+        assert all(np.isnan(p.position.z) for p in got["top_k_poses"].poses)
+        # out of slop: counted as without depth; wrong size: rejected; zeros: neither
+        assert (stats.without_depth - without, stats.rejected - rejected) == \
+            {1.0: (1, 0)}.get(offset, (0, int(depth_msg.height != H)))
+    # every colour frame let go of its depth partner: nothing is kept for it
+    assert not live.depthcam._depth._expected
+
+
+def test_jpeg_input_is_accepted(live, frame):
+    image_pub, _, _ = _depth_inputs(live)
+    _, jpeg = cv2.imencode(".jpg", frame[..., ::-1])
+    msg = CompressedImage(format="rgb8; jpeg compressed bgr8", data=jpeg.tobytes())
+    got = _send(live, msg, image_pub, live.depth_out, names=("heatmap", "top_k"))
+    assert _heat(got["heatmap"]).shape == (H, W)
+
+
+def test_incompatible_qos_is_reported_once_per_topic(live):
+    transient = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    best_effort = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
+    # Both stay until the session ends: destroying an entity while the shared executor
+    # waits on it makes rclpy raise InvalidHandle in the executor thread, which then stops
+    # serving every node of the session (the later tests saw no outputs at all).
+    live.client.create_subscription(Image, "/affordance/heatmap", lambda _: None, transient)
+    live.client.create_publisher(Image, "/depthcam/depth", best_effort)
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline and not (
+            "~/heatmap" in live.main.qos_incompatible
+            and "depth" in live.depthcam.qos_incompatible):
+        time.sleep(0.1)
+    assert "~/heatmap" in live.main.qos_incompatible
+    assert "depth" in live.depthcam.qos_incompatible
+
+
+def test_diagnostics_report_rates_rejections_and_setup(live, frame, tiny_dinov2_dir):
+    bad = Image(height=H, width=W, encoding="32FC1", step=W * 4, data=bytes(H * W * 4))
+    for _ in range(3):
+        live.image_pub.publish(bad)
+        time.sleep(0.05)
+    _send(live, image_msg(frame, "rgb8", header(0)))
+    values = live.out.wait_diagnostics(
+        lambda v: int(v["rejected messages"]) >= 1 and int(v["frames published"]) >= 1,
+        "affordance: frames")
+    assert "depth encoding '32FC1'" in values["last rejection"]
+    assert values["device"] == "cpu" and values["dtype"] == "float32"
+    assert values["backbone"] == str(tiny_dinov2_dir)
+    assert values["preprocessing"] == "full 224px"
+    node = live.main
+    assert values["head"] == node.pipeline.scorer_name()
+    assert float(values["latency p99 (ms)"]) >= float(values["latency p50 (ms)"]) > 0
+    assert float(values["backbone p50 (ms)"]) > 0
+    assert values["frames without depth"] == "0"  # no depth configured
+    assert (values["model workers"], values["torch threads"]) == \
+        (str(node.workers.workers), str(node.workers.threads))
+    for key in ("dropped frames", "frames lost in transport"):  # counters, as integers
+        int(values[key])
+    for key in ("input rate (Hz)", "output rate (Hz)"):
+        float(values[key])
+
+
+def test_embedded_backbone_end_to_end(live, frame):
+    pub = live.client.create_publisher(Image, "/embedded/image", 10)
+    collector = Collector(live.client, "/embedded/affordance", outputs=("heatmap",))
+    big = cv2.resize(frame, (160, 120))
+    got = _send(live, image_msg(big, "rgb8", header(0)), pub, collector, names=("heatmap",))
+    heat = _heat(got["heatmap"])
+    assert heat.shape == (120, 160) and 0.9 < heat.max() <= 1.0
+    values = collector.wait_diagnostics(lambda v: v["backbone"] == "embedded",
+                                        "embedded/affordance: frames")
+    assert values["head"] == "dino-norm baseline"
+
+
+def test_parameter_values_are_the_yaml_defaults(live):
+    from affordance_ros.config import load_defaults
+
+    defaults = load_defaults()
+    node = live.embedded
+    for name in ("mode", "input_size", "publish_overlay", "depth_slop", "max_pixels"):
+        assert node.get_parameter(name).value == defaults[name]
+
+
+def test_every_torch_call_runs_on_a_model_worker(frame, tiny_dinov2_dir, tmp_path,
+                                                 monkeypatch):
+    """Loading, the dtype probe, each forward, the head's scores and a hot-swapped head's
+    loading all run on the model workers: torch on any other thread gets one more OpenMP
+    pool than there are cores, and on a 2-core CPU that doubled the forward time."""
+    import threading
+
+    from affordance_ros.core import backbone, head
+    from affordance_ros.ros import node
+
+    calls: list[tuple[str, str]] = []
+
+    def recorded(what, fn):
+        def wrapper(*args, **kwargs):
+            calls.append((what, threading.current_thread().name))
+            return fn(*args, **kwargs)
+        return wrapper
+
+    monkeypatch.setattr(node, "build_pipeline", recorded("build", node.build_pipeline))
+    monkeypatch.setattr(node, "load_head", recorded("load head", node.load_head))
+    monkeypatch.setattr(backbone.Backbone, "_choose_dtype",
+                        recorded("dtype probe", backbone.Backbone._choose_dtype))
+    monkeypatch.setattr(backbone.Backbone, "forward",
+                        recorded("forward", backbone.Backbone.forward))
+    monkeypatch.setattr(head.Head, "score", recorded("head score", head.Head.score))
+    tiny = str(tiny_dinov2_dir)
+    first = _head(tmp_path / "first.safetensors", tiny, 32, seed=4)
+    second = _head(tmp_path / "second.safetensors", tiny, 32, seed=5)
+
+    def make(context):
+        return [AffordanceNode(context=context, namespace="/threads",
+                               parameter_overrides=_overrides(tiny, head=first, dtype="auto",
+                                                              model_workers=2))]
+
+    with ros_session(make) as session:
+        out = Collector(session.client, "/threads/affordance", outputs=("heatmap",))
+        publisher = session.client.create_publisher(Image, "/threads/image", 10)
+        msg = image_msg(frame, "rgb8", header(1))
+        out.wait((1, 0), ("heatmap",), lambda: publisher.publish(msg))
+        assert session.nodes[0].set_parameters([Parameter("head", value=second)])[0].successful
+        msg.header = header(2)
+        out.wait((2, 0), ("heatmap",), lambda: publisher.publish(msg))
+    assert {what for what, _ in calls} == {"build", "dtype probe", "forward", "head score",
+                                           "load head"}
+    workers = {"affordance-model-0", "affordance-model-1"}
+    assert {thread for _, thread in calls} <= workers, calls
+
+
+def test_a_result_behind_a_newer_frame_is_dropped(frame, tiny_dinov2_dir):
+    """With two workers a slowed one can finish after a newer frame: its result is dropped
+    (counted), so output stamps keep arrival order."""
+    from affordance_ros.ros.frames import decode_frame, run_model
+
+    tiny = str(tiny_dinov2_dir)
+
+    def make(context):
+        return [AffordanceNode(context=context, namespace="/order",
+                               parameter_overrides=_overrides(tiny, model_workers=2))]
+
+    with ros_session(make) as session:
+        node = session.nodes[0]
+        out = Collector(session.client, "/order/affordance", outputs=("heatmap",))
+
+        def result(sec: int, received: float) -> tuple:
+            decoded = decode_frame(image_msg(frame, "rgb8", header(sec)))
+            return (decoded, *run_model(node.pipeline, decoded), received)
+
+        now = time.monotonic()
+        for sec, received in ((2, now + 2), (1, now + 1), (3, now + 3)):
+            node._handoff.put(result(sec, received))
+        out.wait((3, 0), ("heatmap",), lambda: None)
+        assert (2, 0) in out.by_stamp and (1, 0) not in out.by_stamp
+        assert node.stats.dropped == 1
+
+
+def test_workers_planned_for_bfloat16_warn_when_the_probe_keeps_float32(
+        tiny_dinov2_dir, monkeypatch, capfd):
+    """dtype=auto plans two CPU workers where bfloat16 is native; if the probe then keeps
+    float32 (which scales with threads), the node says how to get the lower latency."""
+    from affordance_ros.core import backbone
+
+    monkeypatch.setattr(backbone, "native_bfloat16", lambda _device: True)
+    monkeypatch.setattr(backbone, "AUTO_DTYPE_MIN_COSINE", 2.0)  # no cosine reaches it
+    tiny = str(tiny_dinov2_dir)
+
+    def make(context):
+        return [AffordanceNode(context=context, namespace="/planned",
+                               parameter_overrides=_overrides(tiny, dtype="auto"))]
+
+    with ros_session(make) as session:
+        planned = session.nodes[0]
+        assert planned.pipeline.backbone.dtype_name == "float32"
+        several = planned.workers.workers > 1
+    assert several == (min(2, TORCH_THREADS) == 2)
+    err = capfd.readouterr().err
+    assert ("not the bfloat16 the 2 model workers" in err) == several, err
+    assert ("model_workers:=1" in err) == several
+
+
+def test_a_node_that_fails_to_start_leaves_no_worker_running(tiny_dinov2_dir, monkeypatch):
+    import rclpy
+    import torch
+
+    def broken(_self) -> None:
+        raise RuntimeError("no publishers today")
+
+    monkeypatch.setattr(AffordanceNode, "_make_publishers", broken)
+    threads, before = torch.get_num_threads(), set(threading.enumerate())
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=0)
+    try:
+        with pytest.raises(RuntimeError, match="no publishers today"):
+            AffordanceNode(context=context, namespace="/broken",
+                           parameter_overrides=_overrides(str(tiny_dinov2_dir),
+                                                          model_workers=2))
+    finally:
+        rclpy.try_shutdown(context=context)
+    assert not [t for t in set(threading.enumerate()) - before
+                if t.name.startswith("affordance-model")]
+    assert torch.get_num_threads() == threads
+
+
+def test_a_worker_outlives_any_decode_error_and_a_job_never_hangs(frame, tiny_dinov2_dir):
+    tiny = str(tiny_dinov2_dir)
+
+    def make(context):
+        return [AffordanceNode(context=context, namespace="/sturdy",
+                               parameter_overrides=_overrides(tiny))]
+
+    with ros_session(make) as session:
+        node = session.nodes[0]
+        out = Collector(session.client, "/sturdy/affordance", outputs=("heatmap",))
+        publisher = session.client.create_publisher(Image, "/sturdy/image", 10)
+        decode, failures = node._decode, []
+
+        def flaky(msg):
+            if not failures:
+                failures.append(msg)
+                raise MemoryError("no room for this frame")
+            return decode(msg)
+
+        node._decode = flaky
+        bad = image_msg(frame, "rgb8", header(1))
+        deadline = time.monotonic() + 10
+        while not failures and time.monotonic() < deadline:
+            publisher.publish(bad)
+            time.sleep(0.1)
+        assert failures
+        msg = image_msg(frame, "rgb8", header(2))
+        out.wait((2, 0), ("heatmap",), lambda: publisher.publish(msg))
+        assert "no room for this frame" in node.stats.last_rejection
+        assert all(thread.is_alive() for thread in node._model_threads)
+        # With every worker gone, a job (a head swap, say) fails instead of waiting forever.
+        node._stop_threads()
+        node._stop.clear()
+        answer: list = []
+
+        def job() -> None:
+            try:
+                node._on_model_thread(lambda: 1)
+            except NodeError as exc:
+                answer.append(str(exc))
+
+        waiter = threading.Thread(target=job, daemon=True)
+        waiter.start()
+        waiter.join(5)
+        assert answer == ["no model worker is running (see the errors above)"]
+
+
+def test_an_integer_given_for_a_float_parameter_is_taken_as_that_float(tiny_dinov2_dir):
+    """`depth_slop: 0` in a params file, `-p min_separation:=5`: rclpy would refuse them."""
+    import rclpy
+
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=0)
+    node = None
+    try:
+        node = AffordanceNode(context=context, namespace="/ints", parameter_overrides=overrides(
+            str(tiny_dinov2_dir), depth_slop=0, min_separation=5))
+        assert node.get_parameter("depth_slop").value == 0.0
+        assert node.get_parameter("min_separation").value == 5.0
+        assert node.pipeline.min_separation == 5.0
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)

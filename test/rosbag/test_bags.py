@@ -1,0 +1,542 @@
+"""Bag replay offline: round trips in both storages, bad bags, interrupted replays, the demo bag."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import shutil
+import signal
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from affordance_ros import cli
+from affordance_ros.core.geometry import Intrinsics, deproject
+from affordance_ros.core.pipeline import Pipeline, comparison_tiles
+from affordance_ros.learn import metrics
+from affordance_ros.ros.encodings import EncodingError, ImageFields, rgb_to_fields, scalar_to_fields
+from affordance_ros.ros.messages import CLOUD_FIELDS
+from affordance_ros.rosbag import bags
+from affordance_ros.synthetic import scenes
+
+Msg = bags.TYPESTORE.types
+REPO = Path(__file__).resolve().parents[2]
+IMAGE, DEPTH, INFO, LABELS = "/cam/image", "/cam/depth", "/cam/info", "/cam/graspable"
+START_NS = 1_700_000_000 * 10**9
+CLOUD_DTYPE = np.dtype([(name, "<f4") for name in CLOUD_FIELDS])
+
+
+def _header(stamp_ns: int, frame_id: str = "cam_optical"):
+    return Msg["std_msgs/msg/Header"](
+        stamp=Msg["builtin_interfaces/msg/Time"](sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9),
+        frame_id=frame_id)
+
+
+def _image(fields, stamp_ns: int):
+    return Msg["sensor_msgs/msg/Image"](header=_header(stamp_ns), **fields.as_dict())
+
+
+def _info(frame: scenes.SceneFrame, stamp_ns: int):
+    cam = frame.camera
+    roi = Msg["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0,
+                                                  do_rectify=False)
+    return Msg["sensor_msgs/msg/CameraInfo"](
+        header=_header(stamp_ns), height=cam.height, width=cam.width, distortion_model="",
+        d=np.zeros(0), k=np.array(cam.k), r=np.eye(3).ravel(), p=np.zeros(12), binning_x=0,
+        binning_y=0, roi=roi)
+
+
+@pytest.fixture(scope="module")
+def scene_frames() -> list[scenes.SceneFrame]:
+    return list(scenes.sequence(5, n_scenes=1, frames_per_scene=3, width=128, height=96))
+
+
+def write_scene_bag(path: Path, frames, storage: str = "mcap", compress: bool = False,
+                    replace: dict[tuple[str, int], ImageFields] | None = None) -> list[int]:
+    """Image (rgb8), depth (stamped 2 ms later), camera_info and labels per frame, plus a
+    custom-type topic; ``replace`` swaps in other fields for (topic, frame index). Returns
+    the image receive times."""
+    replace = replace or {}
+    log_times = []
+    with bags.BagWriter(path, storage, compress) as writer:
+        custom = writer.connection("/custom", "my_pkg/msg/Blob", msgdef="int32 x",
+                                   rihs01="RIHS01_" + "ab" * 32)
+        for i, frame in enumerate(frames):
+            stamp = START_NS + i * 200_000_000
+            log = stamp + 10_000_000
+            log_times.append(log)
+            writer.write_message(IMAGE, "sensor_msgs/msg/Image", log,
+                                 _image(rgb_to_fields(frame.rgb), stamp))
+            depth = replace.get((DEPTH, i), scalar_to_fields(frame.depth_mm))
+            writer.write_message(DEPTH, "sensor_msgs/msg/Image", log + 5_000_000,
+                                 _image(depth, stamp + 2_000_000))
+            writer.write_message(INFO, "sensor_msgs/msg/CameraInfo", log, _info(frame, stamp))
+            labels = replace.get((LABELS, i), scalar_to_fields(frame.mask))
+            writer.write_message(LABELS, "sensor_msgs/msg/Image", log, _image(labels, stamp))
+            writer.write(custom, log, b"\x00\x01\x00\x00\x2a\x00\x00\x00")
+    return log_times
+
+
+def read_bag(path: Path) -> dict[str, list[tuple[int, object]]]:
+    out: dict[str, list[tuple[int, object]]] = {}
+    with bags.open_bag(path) as reader:
+        for conn, log_time, raw in bags.messages(reader, path):
+            msg = bags.deserialize(raw, conn.msgtype, conn.topic) \
+                if conn.msgtype in bags.TYPESTORE.types else bytes(raw)
+            out.setdefault(conn.topic, []).append((log_time, msg))
+    return out
+
+
+def _replay(src: Path, dst: Path, pipeline: Pipeline, **kwargs) -> bags.ReplayResult:
+    return bags.replay(src, dst, pipeline, image_topic=IMAGE, depth_topic=DEPTH,
+                       camera_info_topic=INFO, labels_topic=LABELS, progress=False, **kwargs)
+
+
+@pytest.fixture(scope="module")
+def pipeline(tiny_backbone) -> Pipeline:
+    return Pipeline(tiny_backbone, None, top_k=5, min_separation=10.0)
+
+
+def test_panel_tiles_show_each_scorer_with_the_picks_the_node_publishes(pipeline,
+                                                                       scene_frames):
+    """Replay panels, `affordance heatmap` panels: one function, the node's top-K settings."""
+    import torch
+
+    from affordance_ros.core.head import Head, HeadInfo, ScoringHead
+
+    rgb = scene_frames[0].rgb
+    result = pipeline.process_frame(rgb, want_overlay=True)
+    tiles, titles = comparison_tiles(pipeline, rgb, result)
+    assert titles == ["RGB", "DINO-norm baseline"]
+    np.testing.assert_array_equal(tiles[1], result.overlay)  # the baseline is the scorer
+    torch.manual_seed(0)
+    backbone = pipeline.backbone
+    head = Head(ScoringHead(backbone.feature_dim).eval(),
+                HeadInfo(backbone=backbone.spec, feature_dim=backbone.feature_dim))
+    with_head = Pipeline(backbone, head, pipeline.top_k, pipeline.min_separation)
+    scored = with_head.process_frame(rgb, want_overlay=True)
+    tiles, titles = comparison_tiles(with_head, rgb, scored)
+    assert titles == ["RGB", "DINO-norm baseline", "head"]
+    np.testing.assert_array_equal(tiles[1], result.overlay)
+    np.testing.assert_array_equal(tiles[2], scored.overlay)
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_round_trip_counts_headers_encodings_values(tmp_path, scene_frames, pipeline, storage):
+    src, dst = tmp_path / "in", tmp_path / "out"
+    log_times = write_scene_bag(src, scene_frames, storage)
+    result = _replay(src, dst, pipeline, storage=storage, png_dir=tmp_path / "png")
+    assert (dst / f"out.{'mcap' if storage == 'mcap' else 'db3'}").is_file()
+    assert not result.interrupted and not result.rejected and len(result.frames) == 3
+    out = read_bag(dst)
+    inputs = read_bag(src)
+    assert set(out) == set(inputs) | {f"/affordance/{n}" for n in
+                                      ("heatmap", "overlay", "top_k", "top_k_poses")}
+    for topic, items in inputs.items():  # input topics copied as they were
+        assert [t for t, _ in out[topic]] == [t for t, _ in items]
+    assert out["/custom"][0][1] == inputs["/custom"][0][1]
+    for i, frame in enumerate(scene_frames):
+        image_header = inputs[IMAGE][i][1].header
+        outputs = {name: out[f"/affordance/{name}"][i] for name in
+                   ("heatmap", "overlay", "top_k", "top_k_poses")}
+        for log_time, msg in outputs.values():
+            assert log_time == log_times[i]
+            assert msg.header == image_header
+        heat, overlay = outputs["heatmap"][1], outputs["overlay"][1]
+        assert (heat.encoding, heat.height, heat.width) == ("32FC1", 96, 128)
+        assert (overlay.encoding, overlay.step) == ("bgr8", 128 * 3)
+        expected = pipeline.process_frame(frame.rgb)
+        values = np.frombuffer(heat.data.tobytes(), "<f4").reshape(96, 128)
+        np.testing.assert_array_equal(values, expected.heatmap)
+        cloud = outputs["top_k"][1]
+        assert [f.name for f in cloud.fields] == list(CLOUD_FIELDS) and not cloud.is_dense
+        points = np.frombuffer(cloud.data.tobytes(), CLOUD_DTYPE)
+        assert [(p.u, p.v) for p in expected.picks] == list(zip(points["u"], points["v"],
+                                                               strict=True))
+        assert np.all(np.diff(points["score"]) <= 0)
+        depth_m = frame.depth_mm.astype(np.float32) / 1000
+        depth_m[frame.depth_mm == 0] = np.nan
+        xyz = deproject(points["u"].astype(int), points["v"].astype(int), depth_m,
+                        Intrinsics.from_k(frame.camera.k), (96, 128))
+        np.testing.assert_allclose(np.c_[points["x"], points["y"], points["z"]], xyz, rtol=1e-6)
+        poses = outputs["top_k_poses"][1].poses
+        np.testing.assert_allclose([[p.position.x, p.position.y, p.position.z] for p in poses],
+                                   xyz, rtol=1e-6)
+    assert all(f.depth_used for f in result.frames)
+    baseline = result.metric_means()["baseline"]
+    assert baseline["n_frames"] == 3 and 0.0 <= baseline["auroc"] <= 1.0
+    assert sorted(p.name for p in (tmp_path / "png").iterdir()) == \
+        ["frame_0000.png", "frame_0001.png", "frame_0002.png"]
+
+
+def test_report_has_timing_and_metrics(tmp_path, scene_frames, pipeline):
+    write_scene_bag(tmp_path / "in", scene_frames)
+    result = _replay(tmp_path / "in", tmp_path / "out", pipeline)
+    bags.write_report(result, tmp_path / "r.md", tmp_path / "r.json")
+    text = (tmp_path / "r.md").read_text()
+    assert "| backbone |" in text and "DINO-norm baseline" in text and "AUROC" in text
+    summary = result.summary()
+    assert len(summary["per_frame"]) == 3 and summary["timing_ms"]["total"]["mean"] > 0
+
+
+def _reject_constant(token: str) -> None:
+    raise ValueError(f"not JSON: {token}")
+
+
+def write_ungraspable_bag(path: Path, frames) -> None:
+    """A scene bag whose masks mark nothing graspable: every patch metric is undefined."""
+    empty = scalar_to_fields(np.zeros_like(frames[0].mask))
+    write_scene_bag(path, frames, replace={(LABELS, i): empty for i in range(len(frames))})
+
+
+def test_json_report_of_undefined_metrics_is_strict_json_with_null(tmp_path, scene_frames,
+                                                                   pipeline):
+    write_ungraspable_bag(tmp_path / "in", scene_frames)
+    result = _replay(tmp_path / "in", tmp_path / "out", pipeline)
+    bags.write_report(result, json_path=tmp_path / "r.json")
+    report = json.loads((tmp_path / "r.json").read_text(), parse_constant=_reject_constant)
+    names = ["score_gap", "top5", "top10", "auroc"]
+    assert report["metrics"]["baseline"] == {**dict.fromkeys(names), "n_frames": 3}
+    assert [f["metrics"] for f in report["per_frame"]] == \
+        [{"baseline": dict.fromkeys(names)}] * 3
+
+
+def test_labels_score_against_patch_fractions(scene_frames, pipeline):
+    """Patch labels from a mask use the 30% pixel-fraction rule of the UMD import."""
+    frame = scene_frames[0]
+    result = pipeline.process_frame(frame.rgb)
+    msg = _image(scalar_to_fields(frame.mask), 0)
+    geo = result.features.geometry
+    labels = geo.graspable_patches(bags.label_mask(msg, (geo.height, geo.width)))
+    fraction = result.features.geometry.patch_pixel_fraction(frame.mask == 255)
+    assert np.array_equal(labels, (fraction >= 0.3).astype(int)) and labels.sum() > 0
+    perfect = metrics.patch_metrics(labels.astype(float), labels)
+    assert perfect["auroc"] == 1.0 and perfect["score_gap"] == 1.0
+
+
+def _stamp(i: int) -> str:
+    """A frame's stamp as the replay report writes it."""
+    return f"stamp {(START_NS + i * 200_000_000) / 1e9:.3f}"
+
+
+def test_bad_label_frames_are_rejected_and_the_replay_goes_on(tmp_path, scene_frames,
+                                                               pipeline):
+    """A wrong-size mask (would fail patch labels and the panel) and a depth-encoded mask
+    are each one rejection naming the label topic and frame; the other frames are scored
+    and the output bag is whole."""
+    half = scene_frames[1].mask[:48]
+    write_scene_bag(tmp_path / "in", scene_frames, replace={
+        (LABELS, 1): scalar_to_fields(half),
+        (LABELS, 2): scalar_to_fields(scene_frames[2].mask.astype(np.float32))})
+    result = _replay(tmp_path / "in", tmp_path / "out", pipeline, png_dir=tmp_path / "png")
+    assert len(result.frames) == 3 and not result.interrupted
+    assert len(result.rejected) == 2, result.rejected
+    wrong_size, wrong_encoding = result.rejected
+    assert wrong_size.startswith(f"{LABELS} {_stamp(1)} (frame 1): ")
+    assert "mask is 128x48, colour is 128x96" in wrong_size
+    assert wrong_encoding.startswith(f"{LABELS} {_stamp(2)} (frame 2): ")
+    assert "32FC1" in wrong_encoding
+    assert [sorted(f.metrics) for f in result.frames] == [["baseline"], [], []]
+    assert result.metric_means()["baseline"]["n_frames"] == 1
+    assert len(read_bag(tmp_path / "out")["/affordance/heatmap"]) == 3
+    assert len(list((tmp_path / "png").iterdir())) == 3
+    assert "## Rejected frames" in result.markdown()
+
+
+def test_label_masks_that_are_not_mono8_are_rejected_and_the_replay_goes_on(
+        tmp_path, scene_frames, pipeline):
+    """Channel 0 of an rgb8 mask or the 0/255 values of a mono16 one are not a graspable
+    mask: each frame is one rejection naming the encoding, the other frames are scored."""
+    rgb = np.repeat(scene_frames[1].mask[..., None], 3, axis=2)
+    mono16 = scene_frames[2].mask.astype("<u2")
+    write_scene_bag(tmp_path / "in", scene_frames, replace={
+        (LABELS, 1): rgb_to_fields(rgb),
+        (LABELS, 2): ImageFields(96, 128, "mono16", 0, 128 * 2, mono16.tobytes())})
+    result = _replay(tmp_path / "in", tmp_path / "out", pipeline)
+    assert len(result.frames) == 3 and not result.interrupted
+    assert result.rejected == [
+        f"{LABELS} {_stamp(1)} (frame 1): label mask encoding 'rgb8': expected mono8 or 8UC1",
+        f"{LABELS} {_stamp(2)} (frame 2): label mask encoding 'mono16': expected mono8 or "
+        f"8UC1"]
+    assert [sorted(f.metrics) for f in result.frames] == [["baseline"], [], []]
+    assert len(read_bag(tmp_path / "out")["/affordance/heatmap"]) == 3
+
+
+def test_an_8uc1_label_mask_is_read_as_mono8(scene_frames):
+    mask = scene_frames[0].mask
+    mono8 = scalar_to_fields(mask)
+    generic = ImageFields(mono8.height, mono8.width, "8UC1", 0, mono8.step, mono8.data)
+    np.testing.assert_array_equal(bags.label_mask(_image(generic, 0), mask.shape),
+                                  mask >= 128)
+
+
+def test_rejected_depth_is_not_used_and_is_reported(tmp_path, scene_frames, pipeline):
+    """Depth that attach_depth refuses (wrong size, a colour encoding) leaves the points NaN:
+    the frame says depth was not used and the rejection is reported, as the node counts it."""
+    write_scene_bag(tmp_path / "in", scene_frames, replace={
+        (DEPTH, 1): scalar_to_fields(scene_frames[1].depth_mm[:48]),
+        (DEPTH, 2): scalar_to_fields(scene_frames[2].mask)})  # mono8
+    result = _replay(tmp_path / "in", tmp_path / "out", pipeline)
+    assert [f.depth_used for f in result.frames] == [True, False, False]
+    assert len(result.rejected) == 2, result.rejected
+    wrong_size, wrong_encoding = result.rejected
+    assert wrong_size == f"{DEPTH} {_stamp(1)} (frame 1): depth is 128x48, colour is 128x96"
+    assert wrong_encoding.startswith(f"{DEPTH} {_stamp(2)} (frame 2): ")
+    assert "colour encoding 'mono8' on a depth input" in wrong_encoding
+    clouds = read_bag(tmp_path / "out")["/affordance/top_k"]
+    for (_, cloud), used in zip(clouds, (True, False, False), strict=True):
+        points = np.frombuffer(cloud.data.tobytes(), CLOUD_DTYPE)
+        assert np.isnan(np.c_[points["x"], points["y"], points["z"]]).all() != used
+
+
+def test_cli_replay_reports_a_bad_label_frame_and_finishes(tmp_path, scene_frames, capsys,
+                                                          tiny_dinov2_dir):
+    write_scene_bag(tmp_path / "in", scene_frames,
+                    replace={(LABELS, 0): scalar_to_fields(scene_frames[0].mask[:, :64])})
+    code = cli.main(list(map(str, [
+        "replay", tmp_path / "in", "-o", tmp_path / "out", "--image-topic", IMAGE,
+        "--labels-topic", LABELS, "--png-dir", tmp_path / "png", "--backbone",
+        tiny_dinov2_dir, "--dtype", "float32", "--mode", "full", "--input-size", "224"])))
+    err = capsys.readouterr().err
+    assert code == 0, err
+    assert f"affordance: warning: rejected {LABELS} {_stamp(0)} (frame 0): " in err
+    assert "Traceback" not in err and (tmp_path / "out").is_dir()
+
+
+def test_cli_replay_prints_undefined_metrics_as_n_a(tmp_path, scene_frames, capsys,
+                                                    tiny_dinov2_dir):
+    write_ungraspable_bag(tmp_path / "in", scene_frames)
+    code = cli.main(list(map(str, [
+        "replay", tmp_path / "in", "-o", tmp_path / "out", "--image-topic", IMAGE,
+        "--labels-topic", LABELS, "--backbone", tiny_dinov2_dir, "--dtype", "float32",
+        "--mode", "full", "--input-size", "224"])))
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    assert "baseline: score_gap=n/a, top5=n/a, top10=n/a, auroc=n/a, n_frames=3\n" in \
+        captured.out
+
+
+@pytest.mark.parametrize("option,target,problem", [
+    ("--report", "/proc/x/r.md", "/proc is not writable"),
+    ("--report", "{file}/r.md", "{file} is not a directory"),
+    ("--json", "{file}/reports/r.json", "{file} is not a directory"),
+    ("--png-dir", "{file}/png", "{file} is not a directory"),
+    ("--png-dir", "/proc/x/png", "/proc is not writable")])
+def test_cli_replay_refuses_unwritable_outputs_before_replaying(
+        tmp_path, scene_frames, capsys, option, target, problem):
+    """A report or panel that could not be written fails before the model loads or the bag
+    is replayed (it failed at the end, leaving the output bag): one line naming both."""
+    write_scene_bag(tmp_path / "in", scene_frames[:1])
+    (tmp_path / "file").write_text("")
+    target, problem = (text.format(file=tmp_path / "file") for text in (target, problem))
+    code = cli.main(list(map(str, ["replay", tmp_path / "in", "-o", tmp_path / "out",
+                                   "--image-topic", IMAGE, option, target])))
+    captured = capsys.readouterr()
+    assert code == 2 and captured.out == "", captured.out   # no "backbone: ..." line
+    assert captured.err.startswith(f"affordance replay: error: {option} {target}: {problem}")
+    assert len(captured.err.splitlines()) == 1, captured.err
+    assert not (tmp_path / "out").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "in"]
+
+
+def test_cli_replay_makes_missing_output_directories(tmp_path, scene_frames, capsys,
+                                                     tiny_dinov2_dir):
+    write_scene_bag(tmp_path / "in", scene_frames[:1])
+    new = tmp_path / "new" / "deeper"
+    code, err = _cli(capsys, "replay", tmp_path / "in", "-o", tmp_path / "out",
+                     "--image-topic", IMAGE, "--report", new / "r.md", "--json", new / "r.json",
+                     "--png-dir", new / "png", "--backbone", tiny_dinov2_dir, "--dtype",
+                     "float32", "--mode", "full", "--input-size", "224")
+    assert code == 0, err
+    assert sorted(p.name for p in new.iterdir()) == ["png", "r.json", "r.md"]
+
+
+def test_cli_replay_refuses_top_k_outside_the_node_range(tmp_path, scene_frames, capsys):
+    write_scene_bag(tmp_path / "in", scene_frames[:1])
+    code, err = _cli(capsys, "replay", tmp_path / "in", "-o", tmp_path / "out",
+                     "--image-topic", IMAGE, "--top-k", "0")
+    assert (code, err) == (2, "affordance replay: error: --top-k: 0 is outside 1 .. 100")
+    assert not (tmp_path / "out").exists()
+
+
+def test_encoding_errors_are_user_errors(tmp_path, scene_frames, capsys, tiny_dinov2_dir,
+                                         monkeypatch):
+    def undecodable(*_args, **_kwargs):
+        raise EncodingError("compressed jpeg ('jpeg', 9 bytes): data is BMP, not JPEG")
+
+    write_scene_bag(tmp_path / "in", scene_frames[:1])
+    monkeypatch.setattr(bags, "replay", undecodable)
+    code, err = _cli(capsys, "replay", tmp_path / "in", "-o", tmp_path / "out",
+                     "--image-topic", IMAGE, "--backbone", tiny_dinov2_dir, "--dtype", "float32")
+    assert code == 2
+    assert err == "affordance replay: error: compressed jpeg ('jpeg', 9 bytes): data is BMP, " \
+                  "not JPEG"
+
+
+def test_interrupted_replay_leaves_a_valid_bag(tmp_path, scene_frames, pipeline):
+    write_scene_bag(tmp_path / "in", scene_frames)
+
+    def stop_after_two(record):
+        if record.index == 1:
+            raise KeyboardInterrupt
+
+    result = _replay(tmp_path / "in", tmp_path / "out", pipeline, on_frame=stop_after_two)
+    assert result.interrupted and len(result.frames) == 2
+    out = read_bag(tmp_path / "out")
+    assert len(out["/affordance/heatmap"]) == len(out["/affordance/top_k"]) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in", "out"]  # no temp dir left
+
+
+def test_sigint_stops_after_the_frame_and_finishes_the_bag(tmp_path, scene_frames, pipeline):
+    """A real Ctrl-C (SIGINT to this process) mid-replay: the frame in hand is completed,
+    the bag is closed and renamed into place, nothing half-written remains."""
+    write_scene_bag(tmp_path / "in", scene_frames)
+
+    def ctrl_c(record):
+        if record.index == 0:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    result = _replay(tmp_path / "in", tmp_path / "out", pipeline, on_frame=ctrl_c)
+    assert result.interrupted and len(result.frames) >= 1
+    assert len(read_bag(tmp_path / "out")["/affordance/heatmap"]) == len(result.frames)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in", "out"]
+
+
+def test_failed_replay_leaves_nothing(tmp_path, scene_frames, pipeline):
+    write_scene_bag(tmp_path / "in", scene_frames)
+
+    def fail(record):
+        raise RuntimeError("boom")
+
+    with pytest.raises(RuntimeError):
+        _replay(tmp_path / "in", tmp_path / "out", pipeline, on_frame=fail)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in"]
+
+
+def _cli(capsys, *argv) -> tuple[int, str]:
+    code = cli.main(list(map(str, argv)))
+    return code, capsys.readouterr().err.strip()
+
+
+def _zero_middle(path: Path) -> None:
+    """Overwrite 4 kB in the middle (inside a message or a compressed chunk)."""
+    data = path.read_bytes()
+    middle = len(data) // 2
+    path.write_bytes(data[:middle] + bytes(4096) + data[middle + 4096:])
+
+
+def _truncate(path: Path, keep: float) -> None:
+    data = path.read_bytes()
+    path.write_bytes(data[: int(len(data) * keep)])
+
+
+@pytest.mark.parametrize("storage,suffix,compress", [
+    ("mcap", "mcap", False), ("mcap", "mcap", True), ("sqlite3", "db3", True)])
+def test_truncated_and_corrupt_bags_are_one_line_exit_2(tmp_path, scene_frames, capsys,
+                                                        tiny_dinov2_dir, storage, suffix,
+                                                        compress):
+    src = tmp_path / "in"
+    write_scene_bag(src, scene_frames, storage, compress)
+    damages = [("truncated", lambda p: _truncate(p, 0.5)),
+               ("garbage", lambda p: p.write_bytes(b"\x13\x37" * 5000))]
+    if compress:  # zeroed pixels in an uncompressed mcap are not detectably damaged
+        damages.append(("zeroed", _zero_middle))
+    for name, damage in damages:
+        bag = tmp_path / name
+        shutil.copytree(src, bag)
+        damage(bag / f"in.{suffix}")
+        with pytest.raises(bags.BagError, match=str(bag)):
+            with bags.open_bag(bag) as reader:
+                list(bags.messages(reader, bag))
+        code, err = _cli(capsys, "replay", bag, "-o", tmp_path / f"{name}_out",
+                         "--image-topic", IMAGE, "--backbone", tiny_dinov2_dir,
+                         "--dtype", "float32")
+        errors = [line for line in err.splitlines() if "error" in line]  # not the tqdm bar
+        assert code == 2 and len(errors) == 1 and err.endswith(errors[0]), err
+        assert f"{bag}: " in errors[0] and "bag" in errors[0]
+        assert not (tmp_path / f"{name}_out").exists()
+
+
+def test_missing_and_malformed_bags(tmp_path, capsys):
+    code, err = _cli(capsys, "replay", tmp_path / "nope", "-o", tmp_path / "out")
+    assert code == 2 and err.endswith("no such bag")
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "metadata.yaml").write_text("rosbag2_bagfile_information: {version: 9}\n")
+    code, err = _cli(capsys, "replay", bad, "-o", tmp_path / "out")
+    assert code == 2 and "not a readable rosbag2 bag" in err and len(err.splitlines()) == 1
+    code, err = _cli(capsys, "play", tmp_path / "nope")
+    assert code == 2 and err.endswith("no such bag")
+
+
+def test_topic_choice_errors(tmp_path, scene_frames):
+    write_scene_bag(tmp_path / "in", scene_frames[:1])
+    with bags.open_bag(tmp_path / "in") as reader:
+        types = bags.topic_types(reader)
+    with pytest.raises(bags.BagError, match=r"several image topics.*/cam/depth.*/cam/image"):
+        bags.choose_topics(types)
+    assert bags.choose_topics(types, depth=DEPTH, labels=LABELS,
+                              camera_info=INFO).image == IMAGE
+    with pytest.raises(bags.BagError, match="/cam/nope is not in the bag"):
+        bags.choose_topics(types, image="/cam/nope")
+    with pytest.raises(bags.BagError, match="is sensor_msgs/msg/CameraInfo, expected"):
+        bags.choose_topics(types, image=INFO)
+    with pytest.raises(bags.BagError, match="my_pkg/msg/Blob, expected"):
+        bags.choose_topics(types, image="/custom")
+    with pytest.raises(bags.BagError, match="needs both"):
+        bags.choose_topics(types, image=IMAGE, depth=DEPTH)
+
+
+def test_unknown_types_and_empty_topics(tmp_path, pipeline):
+    with pytest.raises(bags.BagError, match="my_pkg/msg/Blob is unknown"):
+        bags.deserialize(b"\x00\x01\x00\x00", "my_pkg/msg/Blob", "/custom")
+    with pytest.raises(bags.BagError, match="could not be decoded"):
+        bags.deserialize(b"\x00\x01\x00\x00\x05", "sensor_msgs/msg/Image", "/cam/image")
+    with pytest.raises(bags.BagError, match="not installed"):
+        bags.message_class("my_pkg/msg/Blob")
+    with bags.BagWriter(tmp_path / "empty") as writer:
+        writer.connection(IMAGE, "sensor_msgs/msg/Image")
+    with pytest.raises(bags.BagError, match="has no messages"):
+        bags.replay(tmp_path / "empty", tmp_path / "out", pipeline, progress=False)
+    with pytest.raises(bags.BagError, match="exists already"):
+        bags.BagWriter(tmp_path / "empty")
+
+
+def _load_script():
+    spec = importlib.util.spec_from_file_location("make_demo_bag",
+                                                  REPO / "bags" / "make_demo_bag.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["make_demo_bag"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_demo_bag_content_and_regeneration(tmp_path):
+    """The committed bag holds 30 frames of 4 topics and is what the script makes: the first
+    frames regenerated here are byte-identical (the full check: make_demo_bag.py --check)."""
+    script = _load_script()
+    committed = read_raw(script.BAG)
+    assert {t: len(v) for t, v in committed.items()} == {
+        script.COLOUR_TOPIC: 30, script.INFO_TOPIC: 30, script.DEPTH_TOPIC: 30,
+        script.MASK_TOPIC: 30}
+    size = sum(p.stat().st_size for p in script.BAG.rglob("*") if p.is_file())
+    assert size < 4e6
+    fresh = read_raw(script.write_demo_bag(tmp_path / "demo", count=2))
+    for topic, items in fresh.items():
+        assert items == committed[topic][:2], topic
+    mask = bags.deserialize(committed[script.MASK_TOPIC][0][1], "sensor_msgs/msg/Image", "m")
+    depth = bags.deserialize(committed[script.DEPTH_TOPIC][0][1], "sensor_msgs/msg/Image", "d")
+    assert (mask.encoding, depth.encoding) == ("mono8", "16UC1")
+    assert 255 in mask.data
+
+
+def read_raw(path: Path) -> dict[str, list[tuple[int, bytes]]]:
+    out: dict[str, list[tuple[int, bytes]]] = {}
+    with bags.open_bag(path) as reader:
+        for conn, log_time, raw in bags.messages(reader, path):
+            out.setdefault(conn.topic, []).append((log_time, bytes(raw)))
+    return out
