@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from .config import PARAMETERS, ConfigError, load_defaults
+from .errors import AffordanceError
 
 if TYPE_CHECKING:  # each subcommand imports what it needs, so `--help` stays fast
     from .learn.data import DataDir
@@ -20,7 +21,7 @@ if TYPE_CHECKING:  # each subcommand imports what it needs, so `--help` stays fa
 EXIT_USAGE = 2
 
 
-class OptionError(ValueError):
+class OptionError(AffordanceError, ValueError):
     """A command-line option value the command cannot use; the message names the option."""
 
 

@@ -12,11 +12,13 @@ from pathlib import Path
 
 import yaml
 
+from .errors import AffordanceError
+
 NODE_NAME = "affordance"
 CONFIG_NAME = "affordance.yaml"
 
 
-class ConfigError(ValueError):
+class ConfigError(AffordanceError, ValueError):
     """A parameters file that is missing or malformed."""
 
 

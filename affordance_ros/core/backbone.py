@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 import torch
 
+from ..errors import AffordanceError
 from . import embedded
 from .geometry import FrameGeometry, plan_geometry
 
@@ -45,7 +46,7 @@ _UNTRACED = object()
 _log = logging.getLogger(__name__)
 
 
-class BackboneError(RuntimeError):
+class BackboneError(AffordanceError, RuntimeError):
     """A backbone that cannot be loaded or run; the message names the spec and the fix."""
 
 

@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..errors import AffordanceError
 from .atomic import current_umask
 
 if TYPE_CHECKING:  # transformers loads in seconds: only when a model is built
@@ -51,7 +52,7 @@ _LEGACY_RENAMES = {
 }
 
 
-class EmbeddedModelError(RuntimeError):
+class EmbeddedModelError(AffordanceError, RuntimeError):
     """The embedded backbone cannot be found or converted; the message says how to fix it."""
 
 

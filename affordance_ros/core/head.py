@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..errors import AffordanceError
 from .atomic import atomic_path
 
 KINDS = ("linear", "mlp")
@@ -22,7 +23,7 @@ METADATA_KEY = "affordance"
 FORMAT_VERSION = 1
 
 
-class HeadError(ValueError):
+class HeadError(AffordanceError, ValueError):
     """A head file that cannot be used; the message names the file and the reason."""
 
 

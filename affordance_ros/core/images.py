@@ -8,10 +8,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..errors import AffordanceError
 from .atomic import write_bytes
 
 
-class ImageFileError(ValueError):
+class ImageFileError(AffordanceError, ValueError):
     """A path that is missing or is not a readable image."""
 
 

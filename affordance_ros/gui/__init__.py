@@ -11,12 +11,13 @@ import matplotlib
 import numpy as np
 
 from ..core.geometry import FrameGeometry
+from ..errors import AffordanceError
 
 #: Backends that cannot open a window.
 NON_INTERACTIVE = ("agg", "pdf", "ps", "svg", "pgf", "cairo", "template")
 
 
-class GuiError(RuntimeError):
+class GuiError(AffordanceError, RuntimeError):
     """A window that cannot be opened (no display, no interactive matplotlib backend)."""
 
 

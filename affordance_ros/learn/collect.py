@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 from ..core.backbone import Features
 from ..core.head import Head
+from ..errors import AffordanceError
 from .cache import FeatureCache, data_features
 from .data import PREFERENCE_COLUMNS, CsvAppender, DataDir, Preference, next_query_index
 from .rater import SIM_PREFIX, SimulatedRater, check_sim_rater_id
@@ -36,7 +37,7 @@ ANSWERS = (1, 2, "skip", "quit")
 MAX_QUERIES_PER_ANSWER = 50
 
 
-class CollectError(ValueError):
+class CollectError(AffordanceError, ValueError):
     """A collection session that cannot start or go on; the message says why."""
 
 

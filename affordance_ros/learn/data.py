@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.atomic import atomic_open, write_text
+from ..errors import AffordanceError
 
 PREFERENCE_COLUMNS = ("image_path", "object_id", "row_i", "col_i", "row_j", "col_j", "label",
                       "rater_id", "query_index", "pair_uncertainty", "pool_mean_uncertainty")
@@ -59,7 +60,7 @@ _IMAGE_NAME = re.compile(r"^(?P<object>[A-Za-z0-9-]+(?:_[A-Za-z0-9-]+)*_[0-9A-Za
                          r"_view(?P<view>\d+)\.(?:jpg|jpeg|png)$", re.IGNORECASE)
 
 
-class DataError(ValueError):
+class DataError(AffordanceError, ValueError):
     """Bad data-directory content; the message is one line, ``<file>:<line>: <what>``."""
 
 

@@ -15,6 +15,7 @@ from collections.abc import Iterable, Mapping
 
 import numpy as np
 
+from ..errors import AffordanceError
 from .data import PatchLabel
 from .sampling import Query
 
@@ -22,7 +23,7 @@ SIM_PREFIX = "sim_"
 SKIP = "skip"
 
 
-class RaterError(ValueError):
+class RaterError(AffordanceError, ValueError):
     """A simulated rater that cannot be set up (bad id, flip rate or labels)."""
 
 

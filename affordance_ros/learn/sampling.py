@@ -25,6 +25,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..errors import AffordanceError
+
 if TYPE_CHECKING:   # torch loads only with an online head: `affordance --help` stays fast
     from ..core.backbone import Features
     from ..core.head import ScoringHead
@@ -46,7 +48,7 @@ MIN_MASK_PATCHES = 2
 Pair = tuple[str, tuple[int, int], tuple[int, int]]
 
 
-class SamplingError(ValueError):
+class SamplingError(AffordanceError, ValueError):
     """Sampler settings or inputs that cannot produce a pair."""
 
 

@@ -23,12 +23,13 @@ from tqdm import tqdm
 
 from ..core.backbone import Features
 from ..core.head import Head, HeadInfo, ScoringHead, bt_loss
+from ..errors import AffordanceError
 from .cache import FeatureCache, data_features
 from .data import DataDir, Preference
 from .metrics import finite_or_none, mean_bt_loss, pairwise_accuracy
 
 
-class TrainingError(ValueError):
+class TrainingError(AffordanceError, ValueError):
     """Training that cannot run: no pairs, bad settings."""
 
 

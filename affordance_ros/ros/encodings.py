@@ -18,6 +18,8 @@ from typing import Any, TypeVar
 import cv2
 import numpy as np
 
+from ..errors import AffordanceError
+
 __all__ = [
     "COLOUR_ENCODINGS",
     "DEPTH_ENCODINGS",
@@ -33,12 +35,9 @@ __all__ = [
 _Msg = TypeVar("_Msg")
 
 
-class EncodingError(ValueError):
+class EncodingError(AffordanceError, ValueError):
     """A message that cannot be decoded; str() is one line saying what and why."""
 
-    def __init__(self, message: str) -> None:
-        # Collapse whitespace so wrapped library errors (cv2's are multi-line) stay one line.
-        super().__init__(" ".join(str(message).split()))
 
 
 # encoding -> (numpy dtype without byte order, channels): the wire layout of one pixel.

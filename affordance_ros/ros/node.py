@@ -52,6 +52,7 @@ from ..config import NODE_NAME, PARAMETERS, ConfigError, ParamSpec, load_default
 from ..core.backbone import BackboneError, candidate_dtype, resolve_device
 from ..core.head import Head, HeadError, load_head
 from ..core.pipeline import Pipeline, build_pipeline
+from ..errors import AffordanceError
 from .diagnostics import FrameStats
 from .encodings import EncodingError
 from .frames import (
@@ -80,7 +81,7 @@ _OUTPUT_CLASSES = {"sensor_msgs/msg/Image": sensor_msgs.msg.Image,
                    "geometry_msgs/msg/PoseArray": geometry_msgs.msg.PoseArray}
 
 
-class NodeError(ValueError):
+class NodeError(AffordanceError, ValueError):
     """A node setting that cannot work (bad choice value, unusable parameter)."""
 
 

@@ -45,6 +45,8 @@ from rosbags.rosbag2 import (
 )
 from rosbags.typesys import Stores, get_typestore
 
+from ..errors import AffordanceError
+
 try:  # the zstd rosbags decompresses with: stdlib from Python 3.14, else the backport
     from compression.zstd import ZstdError
 except ImportError:
@@ -70,11 +72,9 @@ _BAG_FAILURES = (ReaderError, WriterError, ZstdError, apsw.Error, sqlite3.Error,
                  struct.error, EOFError, KeyError, IndexError, ValueError, AssertionError)
 
 
-class BagError(RuntimeError):
+class BagError(AffordanceError, RuntimeError):
     """A bag that cannot be read or written, or lacks what was asked for; one line."""
 
-    def __init__(self, message: str) -> None:
-        super().__init__(" ".join(str(message).split()))
 
 
 # -- reading -----------------------------------------------------------------------------------
