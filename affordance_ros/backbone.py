@@ -115,6 +115,9 @@ def load_model(spec: str) -> torch.nn.Module:
         return AutoModel.from_pretrained(source, local_files_only=True)
     path = Path(spec).expanduser()
     if path.exists():
+        if not path.is_dir():
+            raise BackboneError(f"backbone {spec!r}: is a file, not a Hugging Face model "
+                                "directory (config.json and weights)")
         if not (path / "config.json").is_file():
             raise BackboneError(f"backbone {spec!r}: directory has no config.json (HF format)")
         try:

@@ -1,4 +1,4 @@
-"""The ``affordance`` command: thin subcommands over the core modules.
+"""The affordance command: thin subcommands over the core modules.
 
 Every subcommand takes its defaults from ``config/affordance.yaml`` and turns the core's
 error classes into one line on stderr and exit status 2.
@@ -18,6 +18,7 @@ if TYPE_CHECKING:  # each subcommand imports what it needs, so `--help` stays fa
     from .data import DataDir
 
 EXIT_USAGE = 2
+DATA_DIR_HELP = "data directory: images/ and its CSVs (README, workflow step 1)"
 
 
 class OptionError(ValueError):
@@ -29,10 +30,13 @@ def add_backbone_options(group: argparse._ActionsContainer, defaults: dict,
     """Backbone and preprocessing options; with ``preprocessing_from_data`` the mode and input
     size default to what the data directory recorded (see :func:`data_preprocessing`)."""
     group.add_argument("--backbone", default=defaults["backbone"],
-                       help="embedded, HF id (facebook/dinov2-base) or HF dir")
-    group.add_argument("--device", default=defaults["device"], help="auto|cpu|cuda[:N]")
+                       help="embedded, HF id (facebook/dinov2-base) or HF model directory "
+                            "(default: %(default)s)")
+    group.add_argument("--device", default=defaults["device"],
+                       help="auto|cpu|cuda[:N] (default: %(default)s)")
     group.add_argument("--dtype", default=defaults["dtype"],
-                       choices=("auto", "float32", "bfloat16", "float16"))
+                       choices=("auto", "float32", "bfloat16", "float16"),
+                       help="backbone dtype (default: %(default)s)")
     recorded = " (default: recorded in DATA_DIR, else %s)" if preprocessing_from_data else \
         " (default: %s)"
     group.add_argument("--mode", default=None if preprocessing_from_data else defaults["mode"],
@@ -61,10 +65,12 @@ def add_pipeline_options(parser: argparse.ArgumentParser, defaults: dict) -> Non
     group = parser.add_argument_group("pipeline (defaults from config/affordance.yaml)")
     add_backbone_options(group, defaults)
     group.add_argument("--head", default=defaults["head"] or None,
-                       help="safetensors head; none = DINO-norm baseline only")
-    group.add_argument("--top-k", type=int, default=defaults["top_k"])
+                       help="safetensors head file (default: "
+                            f"{defaults['head'] or 'none, the DINO-norm baseline only'})")
+    group.add_argument("--top-k", type=int, default=defaults["top_k"], metavar="K",
+                       help="grasp points picked per image (default: %(default)s)")
     group.add_argument("--min-separation", type=float, default=defaults["min_separation"],
-                       help="pixels between top-K picks")
+                       metavar="PX", help="pixels between top-K picks (default: %(default)s)")
 
 
 def pipeline_settings(args: argparse.Namespace, defaults: dict) -> dict:
@@ -74,12 +80,16 @@ def pipeline_settings(args: argparse.Namespace, defaults: dict) -> dict:
     options = {"backbone": args.backbone, "head": args.head or "", "device": args.device,
                "dtype": args.dtype, "mode": args.mode, "input_size": args.input_size,
                "top_k": args.top_k, "min_separation": args.min_separation}
-    for name, value in options.items():
-        try:
-            options[name] = PARAMETERS[name].check(value)
-        except ValueError as exc:
-            raise OptionError(f"--{name.replace('_', '-')}: {exc}") from None
-    return dict(defaults, **options)
+    return dict(defaults, **{name: checked_option(name, value) for name, value in
+                             options.items()})
+
+
+def checked_option(name: str, value: object) -> object:
+    """``value`` of the option for node parameter ``name``, checked against its range."""
+    try:
+        return PARAMETERS[name].check(value)
+    except ValueError as exc:
+        raise OptionError(f"--{name.replace('_', '-')}: {exc}") from None
 
 
 def warn(message: str) -> None:
@@ -88,10 +98,18 @@ def warn(message: str) -> None:
 
 # -- heatmap ---------------------------------------------------------------------------------
 def _add_heatmap(sub, defaults: dict) -> None:
-    parser = sub.add_parser("heatmap", help="heatmap PNGs for image files",
-                            description="Write RGB | DINO-norm baseline | head panels as PNGs.")
-    parser.add_argument("images", nargs="+", type=Path, metavar="IMAGE")
-    parser.add_argument("-o", "--output", type=Path, default=Path("results"), metavar="DIR")
+    parser = sub.add_parser(
+        "heatmap", help="heatmap PNGs for image files",
+        description="Write RGB | DINO-norm baseline | head panels as PNGs, DIR/NAME_heatmap.png "
+                    "for each IMAGE NAME.EXT; images that share a NAME are numbered in the "
+                    "order given (NAME_heatmap.png, NAME_2_heatmap.png, ...).")
+    parser.add_argument("images", nargs="+", type=Path, metavar="IMAGE",
+                        help="image files (any format OpenCV reads)")
+    parser.add_argument("-o", "--output", type=Path, default=Path("results"), metavar="DIR",
+                        help="folder for the PNGs (default: %(default)s)")
+    parser.add_argument("--max-pixels", type=int, default=defaults["max_pixels"], metavar="N",
+                        help="refuse images of more pixels, PNG and JPEG from their header "
+                             "before decoding (default: %(default)s)")
     add_pipeline_options(parser, defaults)
     parser.set_defaults(run=_run_heatmap)
 
@@ -100,12 +118,15 @@ def _run_heatmap(args: argparse.Namespace, defaults: dict) -> int:
     from .images import read_rgb, write_png
     from .pipeline import build_pipeline, heatmap_panel
 
-    frames = [read_rgb(path) for path in args.images]  # fail on a bad file before loading
+    check_writable("-o", args.output, directory=True)  # bad input fails before loading
+    max_pixels = checked_option("max_pixels", args.max_pixels)
+    frames = [read_rgb(path, max_pixels) for path in args.images]
+    names = heatmap_names(args.images)
     pipeline = build_pipeline(pipeline_settings(args, defaults), warn)
     print(f"backbone: {pipeline.backbone.describe()}; scorer: {pipeline.scorer_name()}")
-    for path, rgb in zip(args.images, frames, strict=True):
+    for path, rgb, name in zip(args.images, frames, names, strict=True):
         image, result = heatmap_panel(pipeline, rgb)
-        out = write_png(args.output / f"{path.stem}_heatmap.png", image)
+        out = write_png(args.output / name, image)
         best = result.picks[0] if result.picks else None
         where = f" best (u,v)=({best.u},{best.v})" if best else ""
         print(f"{path} -> {out} [{rgb.shape[1]}x{rgb.shape[0]}, "
@@ -113,16 +134,32 @@ def _run_heatmap(args: argparse.Namespace, defaults: dict) -> int:
     return 0
 
 
+def heatmap_names(images: list[Path]) -> list[str]:
+    """One PNG name per image, NAME_heatmap.png; an image whose NAME an earlier one has gets
+    the first free NAME_<n>_heatmap.png (n = 2, 3, ...), so no panel overwrites another."""
+    taken = {f"{path.stem}_heatmap.png" for path in images}
+    names: list[str] = []
+    for path in images:
+        name = f"{path.stem}_heatmap.png"
+        if name in names:
+            number = 2
+            while (name := f"{path.stem}_{number}_heatmap.png") in taken:
+                number += 1
+            taken.add(name)
+            warn(f"{path}: an earlier IMAGE has the name {path.stem} too; writing {name}")
+        names.append(name)
+    return names
+
+
 # -- backbone --------------------------------------------------------------------------------
 def _add_backbone(sub, defaults: dict) -> None:
     parser = sub.add_parser("backbone", help="prepare or inspect the backbone")
-    actions = parser.add_subparsers(dest="action", required=True)
+    actions = parser.add_subparsers(dest="action", required=True, metavar="ACTION",
+                                    help="prepare or info (ACTION --help for its options)")
     prepare = actions.add_parser("prepare", help="convert the embedded ViT-S/14 into the cache")
     prepare.add_argument("--force", action="store_true", help="convert again")
     info = actions.add_parser("info", help="load a backbone and print what it is")
-    info.add_argument("--backbone", default=defaults["backbone"])
-    info.add_argument("--device", default=defaults["device"])
-    info.add_argument("--dtype", default=defaults["dtype"])
+    add_backbone_options(info, defaults)
     parser.set_defaults(run=_run_backbone)
 
 
@@ -136,8 +173,7 @@ def _run_backbone(args: argparse.Namespace, defaults: dict) -> int:
         except embedded.EmbeddedModelError as exc:
             raise BackboneError(str(exc)) from exc
         return 0
-    backbone = Backbone(args.backbone, args.device, args.dtype, defaults["mode"],
-                        int(defaults["input_size"]))
+    backbone = Backbone(args.backbone, args.device, args.dtype, args.mode, args.input_size)
     print(backbone.describe())
     return 0
 
@@ -158,7 +194,7 @@ def _add_collect(sub, defaults: dict) -> None:
         description="Show pairs of patches and append each answer to "
                     "DATA_DIR/preferences_train.csv; a rater's next session resumes. With "
                     "--simulate-from, a simulated rater answers from patch labels (no GUI).")
-    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR")
+    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR", help=DATA_DIR_HELP)
     parser.add_argument("--rater-id", required=True, metavar="NAME",
                         help="who answers; simulated raters must be sim_*")
     parser.add_argument("--sampler", choices=SAMPLERS, default="active",
@@ -167,12 +203,14 @@ def _add_collect(sub, defaults: dict) -> None:
                         help="images of the objects in this split (default: %(default)s)")
     parser.add_argument("--pairs", type=int, metavar="N",
                         help="stop after N answers (GUI default: until q; required simulated)")
-    parser.add_argument("--seed", type=int, default=0, help="sampler and rater seed")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="sampler and rater seed (default: %(default)s)")
     sim = parser.add_argument_group("simulated rater")
     sim.add_argument("--simulate-from", type=Path, metavar="LABELS_CSV",
                      help="answer from these patch labels instead of opening the GUI")
     sim.add_argument("--flip", type=float, default=0.0, metavar="P",
-                     help="flip each simulated answer with probability P (default: 0)")
+                     help="flip each simulated answer with probability P "
+                          "(default: %(default)s)")
     overlap = parser.add_argument_group("inter-rater overlap")
     overlap.add_argument("--overlap-from", metavar="RATER",
                          help="also show pairs this rater answered, spread evenly over the "
@@ -257,8 +295,9 @@ def _add_paint(sub, defaults: dict) -> None:
         "paint", help="paint graspable patches (GUI)",
         description="Mark each image's graspable patches; one row per patch goes to "
                     "DATA_DIR/affordance_eval_allobjects.csv when you move on. Resumable.")
-    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR")
-    parser.add_argument("--rater-id", required=True, metavar="NAME")
+    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR", help=DATA_DIR_HELP)
+    parser.add_argument("--rater-id", required=True, metavar="NAME",
+                        help="whose labels these are (the CSV's rater_id column)")
     parser.add_argument("--split", choices=("train", "eval", "all"), default="all",
                         help="images of these objects (default: %(default)s)")
     parser.add_argument("--mode", choices=("crop", "full"),
@@ -291,8 +330,10 @@ def _add_import_umd(sub, defaults: dict) -> None:
         description="Copy UMD-i style <category>_<nn>/ folders into DATA_DIR (images, split, "
                     "patch labels of the primary grasp region, rater umd_gt). Importing into "
                     "an existing DATA_DIR adds objects; an id already there is an error.")
-    parser.add_argument("source", type=Path, metavar="SRC")
-    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR")
+    parser.add_argument("source", type=Path, metavar="SRC",
+                        help="folder of UMD-i <category>_<nn>/ object folders")
+    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR",
+                        help="data directory to create or add to")
     parser.add_argument("--split", required=True, choices=("train", "eval", "auto"),
                         help="split of every imported object, or auto: stratified by "
                              "category, about one third eval")
@@ -301,7 +342,8 @@ def _add_import_umd(sub, defaults: dict) -> None:
                                            "(default: %(default)s -> 16x16)")
     parser.add_argument("--mode", default=defaults["mode"], choices=("crop", "full"),
                         help="preprocessing the patch labels follow (default: %(default)s)")
-    parser.add_argument("--seed", type=int, default=0, help="auto split seed")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="auto split seed (default: %(default)s)")
     parser.set_defaults(run=_run_import_umd)
 
 
@@ -324,7 +366,7 @@ def _add_train(sub, defaults: dict) -> None:
         description="Bradley-Terry training of a fresh head on DATA_DIR's preferences (Adam, "
                     "shuffled pairs, best epoch on held-out pairs); features come from the "
                     "feature cache.")
-    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR")
+    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR", help=DATA_DIR_HELP)
     parser.add_argument("--prefs", type=Path, metavar="CSV",
                         help="preferences CSV (default: DATA_DIR/preferences_train.csv)")
     parser.add_argument("--raters", metavar="A,B", help="only these raters' answers")
@@ -335,12 +377,16 @@ def _add_train(sub, defaults: dict) -> None:
     parser.add_argument("-o", "--output", type=Path,
                         default=Path("results") / "pref_head.safetensors", metavar="HEAD",
                         help="head file to write (default: %(default)s)")
-    parser.add_argument("--epochs", type=int, default=base.epochs)
-    parser.add_argument("--lr", type=float, default=base.lr)
-    parser.add_argument("--batch-size", type=int, default=base.batch_size)
+    parser.add_argument("--epochs", type=int, default=base.epochs,
+                        help="passes over the training pairs (default: %(default)s)")
+    parser.add_argument("--lr", type=float, default=base.lr,
+                        help="Adam learning rate (default: %(default)s)")
+    parser.add_argument("--batch-size", type=int, default=base.batch_size,
+                        help="pairs per step (default: %(default)s)")
     parser.add_argument("--val-fraction", type=float, default=base.val_fraction,
                         help="held-out fraction of pairs (default: %(default)s)")
-    parser.add_argument("--seed", type=int, default=base.seed)
+    parser.add_argument("--seed", type=int, default=base.seed,
+                        help="initialisation, shuffling and split seed (default: %(default)s)")
     parser.add_argument("--weight-decay", type=float, default=base.weight_decay,
                         help="Adam L2 penalty (default: %(default)s, the paper's)")
     parser.add_argument("--cache-dir", type=Path, metavar="DIR",
@@ -378,15 +424,17 @@ def _add_evaluate(sub, defaults: dict) -> None:
         description="Pairwise accuracy and BT loss on the preferences; per split score gap, "
                     "top-5/10 precision and AUROC on the patch labels; inter-rater agreement. "
                     "The backbone and preprocessing are the head's.")
-    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR")
-    parser.add_argument("--head", type=Path, required=True, metavar="HEAD")
+    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR", help=DATA_DIR_HELP)
+    parser.add_argument("--head", type=Path, required=True, metavar="HEAD",
+                        help="safetensors head file to evaluate")
     parser.add_argument("--json", type=Path, metavar="OUT.json", help="write the report")
     parser.add_argument("--vis", type=Path, metavar="DIR",
                         help="write RGB | baseline | head panels and composite.png")
     parser.add_argument("--prefs", type=Path, metavar="CSV",
                         help="preferences CSV (default: DATA_DIR/preferences_train.csv)")
     parser.add_argument("--raters", metavar="A,B", help="only these raters' answers")
-    parser.add_argument("--device", default=defaults["device"], help="auto|cpu|cuda[:N]")
+    parser.add_argument("--device", default=defaults["device"],
+                        help="auto|cpu|cuda[:N] (default: %(default)s)")
     parser.add_argument("--dtype", choices=("auto", "float32", "bfloat16", "float16"),
                         help="backbone dtype (default: the one the head was trained with)")
     parser.add_argument("--cache-dir", type=Path, metavar="DIR",
@@ -400,6 +448,8 @@ def _run_evaluate(args: argparse.Namespace, defaults: dict) -> int:
     from .data import DataDir
     from .head import load_head
 
+    check_writable("--json", args.json)
+    check_writable("--vis", args.vis, directory=True)
     head = load_head(args.head)
     info = head.info
     data = DataDir(args.data_dir, info.grid)
@@ -423,7 +473,7 @@ def _run_evaluate(args: argparse.Namespace, defaults: dict) -> int:
 # -- node ------------------------------------------------------------------------------------
 def _add_node(sub, defaults: dict) -> None:
     parser = sub.add_parser(
-        "node", help="run the ROS 2 node (what `ros2 run affordance node` starts)",
+        "node", help="run the ROS 2 node (what ros2 run affordance node starts)",
         description="Run the affordance node until Ctrl-C. Parameters default to "
                     "config/affordance.yaml; ROS arguments follow --ros-args, e.g. "
                     "--ros-args -r image:=/camera/color/image_raw -p head:=head.safetensors "
@@ -467,13 +517,16 @@ def _add_replay(sub, defaults: dict) -> None:
 
 
 def check_writable(option: str, path: Path | None, directory: bool = False) -> None:
-    """Refuse now, naming the option, an output that could only fail after the whole bag is
-    replayed: the nearest existing ancestor of the directory it goes in (``path`` itself
-    when ``directory``; missing ones are made) must be a directory a file can be made in."""
+    """Refuse now, naming the option, an output that could only fail after all the work (a
+    whole bag replayed, a data directory evaluated): a file must not be an existing directory,
+    and the nearest existing ancestor of the directory it goes in (``path`` itself when
+    ``directory``; missing ones are made) must be a directory a file can be made in."""
     import tempfile
 
     if path is None:
         return
+    if not directory and path.is_dir():
+        raise OptionError(f"{option} {path}: is a directory")
     where = path if directory else path.parent
     while not where.exists() and where != where.parent:
         where = where.parent
@@ -578,17 +631,23 @@ def user_errors() -> tuple[type[BaseException], ...]:
             DataError, TrainingError, OSError)
 
 
+def build_parser(defaults: dict) -> argparse.ArgumentParser:
+    """The ``affordance`` parser with every subcommand, option defaults from ``defaults``."""
+    parser = argparse.ArgumentParser(prog="affordance", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
+                                help="one of these (COMMAND --help for its options)")
+    for add in COMMANDS:
+        add(sub, defaults)
+    return parser
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         defaults = load_defaults()
     except ConfigError as exc:
         print(f"affordance: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    parser = argparse.ArgumentParser(prog="affordance", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add in COMMANDS:
-        add(sub, defaults)
-    args = parser.parse_args(argv)
+    args = build_parser(defaults).parse_args(argv)
     try:
         return args.run(args, defaults)
     except user_errors() as exc:

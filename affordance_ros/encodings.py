@@ -23,7 +23,9 @@ __all__ = [
     "DEPTH_ENCODINGS",
     "EncodingError",
     "ImageFields",
+    "check_pixels",
     "compressed_to_rgb",
+    "declared_size",
     "depth_to_metres",
     "image_to_rgb",
     "rgb_to_fields",
@@ -204,7 +206,7 @@ def compressed_to_rgb(msg: object, max_pixels: int | None = None) -> np.ndarray:
     # allocate a huge frame (imdecode would decode any format, whatever ``format`` says).
     height, width = _compressed_size(buf, codec, what)
     if max_pixels is not None:
-        _check_pixels(height, width, max_pixels, f"compressed {codec}")
+        check_pixels(height, width, max_pixels, f"compressed {codec}")
     try:
         bgr = cv2.imdecode(buf, _IMDECODE_FLAGS)
     except cv2.error as exc:
@@ -319,7 +321,7 @@ def _pixels(
     if height == 0 or width == 0:
         raise EncodingError(f"{encoding} image is empty: {width}x{height}")
     if max_pixels is not None:
-        _check_pixels(height, width, max_pixels, encoding)
+        check_pixels(height, width, max_pixels, encoding)
     row_bytes = width * itemsize * channels
     if step < row_bytes:
         raise EncodingError(
@@ -416,6 +418,14 @@ def _compressed_size(buf: np.ndarray, codec: str, what: str) -> tuple[int, int]:
     return size
 
 
+def declared_size(data: np.ndarray, what: str) -> tuple[int, int] | None:
+    """(height, width) that PNG or JPEG bytes declare in their header, read without decoding
+    (the compressed-frame check, for image files); None for any other format."""
+    raw = memoryview(np.ascontiguousarray(data))
+    codec = "png" if raw[:8] == _PNG_MAGIC else "jpeg" if raw[:3] == _JPEG_SOI else None
+    return None if codec is None else _compressed_size(data, codec, what)
+
+
 def _jpeg_size(raw: memoryview) -> tuple[int, int] | None:
     """(height, width) from the first JPEG start-of-frame marker, None if there is none."""
     i = 2
@@ -446,7 +456,8 @@ def _sniff(raw: memoryview) -> str:
     return name or f"unknown (starts {head[:4].hex(' ')})"
 
 
-def _check_pixels(height: int, width: int, max_pixels: int, what: str) -> None:
+def check_pixels(height: int, width: int, max_pixels: int, what: str) -> None:
+    """Refuse a frame of more than ``max_pixels`` pixels, naming ``what`` and its size."""
     if height * width > max_pixels:
         raise EncodingError(
             f"{what} {width}x{height} = {height * width} pixels exceeds max_pixels={max_pixels}"

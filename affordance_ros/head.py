@@ -134,6 +134,8 @@ def load_head(path: str | Path) -> Head:
     from safetensors import SafetensorError, safe_open
 
     path = Path(path)
+    if path.is_dir():
+        raise HeadError(f"{path}: is a directory, not a head file")
     if not path.is_file():
         raise HeadError(f"{path}: no such head file")
     try:

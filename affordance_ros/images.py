@@ -9,19 +9,36 @@ import cv2
 import numpy as np
 
 from .atomic import write_bytes
+from .encodings import EncodingError, check_pixels, declared_size
 
 
 class ImageFileError(ValueError):
     """A path that is missing or is not a readable image."""
 
 
-def read_rgb(path: str | Path) -> np.ndarray:
-    """HxWx3 uint8 RGB from an image file (any format OpenCV reads)."""
+def read_rgb(path: str | Path, max_pixels: int | None = None) -> np.ndarray:
+    """HxWx3 uint8 RGB from an image file (any format OpenCV reads).
+
+    With ``max_pixels``, a bigger image is refused: a PNG or JPEG from its header, before
+    decoding (a tiny file can declare a frame too big to allocate), another format once decoded.
+    """
     path = Path(path)
+    if path.is_dir():
+        raise ImageFileError(f"{path}: is a directory, not an image file")
     if not path.is_file():
         raise ImageFileError(f"{path}: no such file")
     data = np.fromfile(str(path), dtype=np.uint8)
-    image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    try:
+        if max_pixels is not None and (size := declared_size(data, str(path))):
+            check_pixels(*size, max_pixels, f"{path}:")
+        image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+        if image is not None and max_pixels is not None:  # also formats with no header reader
+            check_pixels(*image.shape[:2], max_pixels, f"{path}:")
+    except EncodingError as exc:
+        raise ImageFileError(str(exc)) from None
+    except cv2.error as exc:  # OpenCV's own limits, e.g. its CV_IO_MAX_IMAGE_PIXELS
+        reason = " ".join(str(exc).split())
+        raise ImageFileError(f"{path}: not a readable image ({reason})") from None
     if image is None:
         raise ImageFileError(f"{path}: not a readable image")
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)

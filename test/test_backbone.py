@@ -184,6 +184,16 @@ def test_directory_without_config_is_an_error(tmp_path):
         Backbone(str(tmp_path), device="cpu")
 
 
+def test_a_file_given_as_backbone_is_named_a_file(tmp_path):
+    """A weights file passed where the model directory belongs: say it is a file."""
+    weights = tmp_path / "model.safetensors"
+    weights.write_bytes(b"")
+    with pytest.raises(BackboneError) as info:
+        Backbone(str(weights), device="cpu")
+    assert str(info.value) == (f"backbone {str(weights)!r}: is a file, not a Hugging Face "
+                               "model directory (config.json and weights)")
+
+
 def test_unreadable_config_is_an_error(tmp_path):
     (tmp_path / "config.json").write_text("{ not json")
     with pytest.raises(BackboneError, match=re.escape(str(tmp_path))) as info:

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import struct
+import zlib
+
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -137,3 +141,79 @@ def test_pipeline_options_outside_the_node_ranges(tmp_path, capsys, option, valu
                  *FAST]) == 2
     assert error_line(capsys) == f"affordance heatmap: error: {message}"
     assert not (tmp_path / "out").exists()
+
+
+def png_declaring(width: int, height: int) -> bytes:
+    """A few hundred bytes of PNG whose IHDR declares width x height RGB pixels."""
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        body = kind + data
+        return struct.pack(">I", len(data)) + body + struct.pack(">I", zlib.crc32(body))
+
+    return (b"\x89PNG\r\n\x1a\n"
+            + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(b"\0" * 100)) + chunk(b"IEND", b""))
+
+
+def test_png_header_beyond_max_pixels_is_refused_before_decoding(tmp_path, capsys):
+    """A tiny file whose header declares 60000x60000: refused from its header (was a
+    cv2.error traceback from imdecode)."""
+    big = tmp_path / "big.png"
+    big.write_bytes(png_declaring(60000, 60000))
+    assert main(["heatmap", str(big), "-o", str(tmp_path / "out"), *FAST]) == 2
+    assert error_line(capsys) == (f"affordance heatmap: error: {big}: 60000x60000 = "
+                                  "3600000000 pixels exceeds max_pixels=16777216")
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("suffix", [".jpg", ".png", ".bmp"])
+def test_max_pixels_option(tmp_path, capsys, suffix):
+    """--max-pixels (default from the config) holds for PNG and JPEG headers and, once
+    decoded, for formats without a header reader."""
+    image = tmp_path / f"small{suffix}"
+    assert cv2.imwrite(str(image), np.full((32, 48, 3), 128, np.uint8))
+    argv = ["heatmap", str(image), "-o", str(tmp_path / "out"), "--max-pixels", "1535", *FAST]
+    assert main(argv) == 2
+    assert error_line(capsys) == (f"affordance heatmap: error: {image}: 48x32 = 1536 pixels "
+                                  "exceeds max_pixels=1535")
+    assert main([*argv[:-len(FAST) - 1], "0", *FAST]) == 2
+    assert error_line(capsys).startswith("affordance heatmap: error: --max-pixels: 0 is outside")
+
+
+def test_opencv_size_limit_is_one_line(tmp_path, capsys):
+    """A BMP declaring 60000x60000 (no header reader here): OpenCV's own limit, one line."""
+    _, encoded = cv2.imencode(".bmp", np.zeros((4, 4, 3), np.uint8))
+    data = bytearray(encoded.tobytes())
+    data[18:26] = struct.pack("<ii", 60000, 60000)
+    big = tmp_path / "big.bmp"
+    big.write_bytes(bytes(data))
+    assert main(["heatmap", str(big), "-o", str(tmp_path), *FAST]) == 2
+    line = error_line(capsys)
+    assert line.startswith(f"affordance heatmap: error: {big}: not a readable image (OpenCV")
+
+
+def test_a_directory_as_image_or_head_is_named_a_directory(tmp_path, capsys):
+    image = write_png(tmp_path / "flat.png", np.full((32, 48, 3), 128, np.uint8))
+    assert main(["heatmap", str(tmp_path), "-o", str(tmp_path / "out"), *FAST]) == 2
+    assert error_line(capsys).endswith(f"{tmp_path}: is a directory, not an image file")
+    argv = ["heatmap", str(image), "--head", str(tmp_path), "-o", str(tmp_path / "out"), *FAST]
+    assert main(argv) == 2
+    assert error_line(capsys).endswith(f"{tmp_path}: is a directory, not a head file")
+
+
+def test_images_with_one_name_get_one_panel_each(tiny_dinov2_dir, tmp_path, capsys):
+    """a/x.png, b/x.png and x_2.png: three panels, none overwritten, the renaming said."""
+    inputs = []
+    for value, where in zip((40, 120, 200), ("a/x.png", "b/x.png", "x_2.png"), strict=True):
+        inputs.append(write_png(tmp_path / "in" / where, np.full((32, 48, 3), value, np.uint8)))
+    out = tmp_path / "dup"
+    argv = ["heatmap", *map(str, inputs), "--backbone", str(tiny_dinov2_dir), "-o", str(out),
+            *FAST]
+    assert main(argv) == 0
+    captured = capsys.readouterr()
+    names = ["x_heatmap.png", "x_3_heatmap.png", "x_2_heatmap.png"]
+    assert sorted(p.name for p in out.iterdir()) == sorted(names)
+    for image, name, value in zip(inputs, names, (40, 120, 200), strict=True):
+        assert f"{image} -> {out / name}" in captured.out
+        assert tuple(read_rgb(out / name)[100, 100]) == (value,) * 3   # the RGB tile's pixel
+    assert captured.err == (f"affordance: warning: {inputs[1]}: an earlier IMAGE has the "
+                            "name x too; writing x_3_heatmap.png\n")

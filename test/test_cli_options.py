@@ -1,10 +1,14 @@
-"""Option names mean one thing across subcommands: ``--head`` is always a head file."""
+"""Options across subcommands: ``--head`` is always a head file, every argument has a help
+text with its default, output paths are checked before the work."""
 
 from __future__ import annotations
 
+import argparse
+
 import pytest
 
-from affordance_ros.cli import main
+from affordance_ros.cli import build_parser, main
+from affordance_ros.config import load_defaults
 
 
 def _help(capsys, command: str) -> str:
@@ -25,3 +29,60 @@ def test_train_takes_the_head_kind_as_kind(capsys):
 @pytest.mark.parametrize("command", ["heatmap", "replay", "collect", "evaluate"])
 def test_head_is_a_head_file_everywhere_else(capsys, command):
     assert "--head HEAD " in _help(capsys, command)
+
+
+def _parsers(parser: argparse.ArgumentParser):
+    """``parser`` and every subcommand parser under it, depth first."""
+    yield parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in action.choices.values():
+                yield from _parsers(child)
+
+
+def _command_parsers(name: str) -> list[argparse.ArgumentParser]:
+    """The top-level parser alone for ``affordance``, else a subcommand's parsers."""
+    parser = build_parser(load_defaults())
+    if name == "affordance":
+        return [parser]
+    commands = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return list(_parsers(commands.choices[name]))
+
+
+# replay, play and record are gone over separately, with their own option work
+@pytest.mark.parametrize("command", ["affordance", "heatmap", "backbone", "collect", "paint",
+                                     "import-umd", "train", "evaluate", "node"])
+def test_every_argument_has_help_showing_its_default(command):
+    for parser in _command_parsers(command):
+        formatter = parser._get_formatter()
+        for action in parser._actions:
+            where = f"{parser.prog} {'/'.join(action.option_strings) or action.dest}"
+            assert action.help, f"{where} has no help text"
+            default = action.default
+            if not (default is None or default is False or default == []
+                    or default is argparse.SUPPRESS):
+                assert str(default) in formatter._expand_help(action), \
+                    f"{where}: help does not show the default {default}"
+
+
+def test_top_level_help_is_plain_text(capsys):
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    out = capsys.readouterr().out
+    assert "affordance command" in out and "`" not in out
+
+
+def test_evaluate_output_paths_are_checked_before_anything_is_loaded(tmp_path, capsys):
+    """--json naming an existing directory, --vis an existing file: refused first (the head
+    named here does not exist, and was what the run reached first)."""
+    missing_head = str(tmp_path / "absent.safetensors")
+    assert main(["evaluate", str(tmp_path), "--head", missing_head, "--json",
+                 str(tmp_path)]) == 2
+    assert capsys.readouterr().err == (f"affordance evaluate: error: --json {tmp_path}: "
+                                       "is a directory\n")
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert main(["evaluate", str(tmp_path), "--head", missing_head, "--vis",
+                 str(blocker)]) == 2
+    assert capsys.readouterr().err == (f"affordance evaluate: error: --vis {blocker}: "
+                                       f"{blocker} is not a directory\n")
