@@ -616,6 +616,7 @@ def user_errors() -> tuple[type[BaseException], ...]:
     """The core's error classes, and OSError (an unwritable -o DIR, a missing file): each
     becomes one line and exit 2, never a traceback."""
     from .core.backbone import BackboneError
+    from .core.encodings import EncodingError
     from .core.head import HeadError
     from .core.images import ImageFileError
     from .gui import GuiError
@@ -624,7 +625,6 @@ def user_errors() -> tuple[type[BaseException], ...]:
     from .learn.rater import RaterError
     from .learn.sampling import SamplingError
     from .learn.training import TrainingError
-    from .ros.encodings import EncodingError
     from .rosbag.bags import BagError
 
     return (ConfigError, OptionError, BackboneError, BagError, EncodingError, HeadError,

@@ -21,7 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from affordance_ros.ros.encodings import scalar_to_fields
+from affordance_ros.core.encodings import scalar_to_fields
 from affordance_ros.rosbag.bags import TYPESTORE, BagWriter
 from affordance_ros.synthetic.scenes import SceneFrame, sequence
 

@@ -46,8 +46,8 @@ from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Image
 
 from affordance_ros.core.backbone import Backbone
+from affordance_ros.core.encodings import rgb_to_fields
 from affordance_ros.ros.diagnostics import STAGES
-from affordance_ros.ros.encodings import rgb_to_fields
 
 RATE_GOAL = 0.9
 P99_FACTOR, P99_SLACK_S = 2.0, 0.020

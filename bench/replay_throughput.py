@@ -31,9 +31,9 @@ import torch
 
 from affordance_ros.config import load_defaults
 from affordance_ros.core.backbone import Backbone
+from affordance_ros.core.encodings import compressed_to_rgb
 from affordance_ros.core.head import Head, HeadInfo, ScoringHead, load_head
 from affordance_ros.core.pipeline import Pipeline
-from affordance_ros.ros.encodings import compressed_to_rgb
 from affordance_ros.rosbag import bags
 from affordance_ros.synthetic.demo import DEMO_BAG as BAG
 from affordance_ros.synthetic.demo import TOPICS

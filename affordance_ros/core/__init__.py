@@ -1,1 +1,1 @@
-"""The frame path's core: backbone, head, geometry, heatmap, pipeline; no rclpy."""
+"""The frame path's core: encodings, backbone, head, geometry, heatmap, pipeline; no rclpy."""

@@ -1,1 +1,1 @@
-"""The ROS 2 door: image encodings, messages, the frame stages, the node and its scheduler."""
+"""The ROS 2 door: messages, the frame stages, the node, its scheduler and diagnostics."""

@@ -21,9 +21,9 @@ from typing import Any
 import numpy as np
 
 from ..core.backbone import Features
+from ..core.encodings import EncodingError, compressed_to_rgb, depth_to_metres, image_to_rgb
 from ..core.geometry import Intrinsics
 from ..core.pipeline import FrameResult, Pipeline
-from .encodings import EncodingError, compressed_to_rgb, depth_to_metres, image_to_rgb
 from .messages import MessageTypes, Outputs, build_outputs
 
 

@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 
 from ..config import NODE_NAME
+from ..core.encodings import ImageFields, rgb_to_fields, scalar_to_fields
 from ..core.pipeline import FrameResult
-from .encodings import ImageFields, rgb_to_fields, scalar_to_fields
 
 #: Output name -> ROS message type, in publishing order.
 OUTPUT_TYPES: dict[str, str] = {

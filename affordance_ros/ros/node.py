@@ -50,11 +50,11 @@ from rclpy.qos import (
 
 from ..config import NODE_NAME, PARAMETERS, ConfigError, ParamSpec, load_defaults
 from ..core.backbone import BackboneError, candidate_dtype, resolve_device
+from ..core.encodings import EncodingError
 from ..core.head import Head, HeadError, load_head
 from ..core.pipeline import Pipeline, build_pipeline
 from ..errors import AffordanceError
 from .diagnostics import FrameStats
-from .encodings import EncodingError
 from .frames import (
     DepthBuffer,
     Frame,

@@ -53,9 +53,9 @@ except ImportError:
     from backports.zstd import ZstdError
 
 from ..core import atomic
+from ..core.encodings import EncodingError, mask_to_uint8
 from ..core.pipeline import FrameResult, Pipeline, comparison_tiles, score_features
 from ..learn import metrics
-from ..ros.encodings import EncodingError, mask_to_uint8
 from ..ros.frames import DepthBuffer, intrinsics_from_info, process_message, stamp_seconds
 from ..ros.messages import OUTPUT_TYPES, MessageTypes, output_topic
 

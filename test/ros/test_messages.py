@@ -10,11 +10,11 @@ import pytest
 import sensor_msgs.msg
 from rosbags.typesys import Stores, get_typestore
 
+from affordance_ros.core.encodings import image_to_rgb, rgb_to_fields
 from affordance_ros.core.geometry import Intrinsics, deproject
 from affordance_ros.core.heatmap import GraspPoint
 from affordance_ros.core.pipeline import FrameResult, Pipeline
 from affordance_ros.ros import messages
-from affordance_ros.ros.encodings import image_to_rgb, rgb_to_fields
 from affordance_ros.ros.frames import DepthBuffer, process_message, stamp_seconds
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
@@ -137,7 +137,7 @@ def test_process_message_same_outputs_for_rclpy_and_rosbags(tiny_backbone, rng):
 
 class _Depth:
     def __init__(self, metres: np.ndarray) -> None:
-        from affordance_ros.ros.encodings import scalar_to_fields
+        from affordance_ros.core.encodings import scalar_to_fields
 
         self.__dict__.update(scalar_to_fields(metres).__dict__)
         self.header = None

@@ -16,9 +16,9 @@ from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
+from affordance_ros.core.encodings import COLOUR_ENCODINGS, scalar_to_fields
 from affordance_ros.core.head import Head, HeadInfo, ScoringHead, save_head
 from affordance_ros.core.pipeline import Pipeline
-from affordance_ros.ros.encodings import COLOUR_ENCODINGS, scalar_to_fields
 from affordance_ros.ros.node import TORCH_THREADS, AffordanceNode, NodeError
 
 ALL = ("heatmap", "overlay", "top_k", "top_k_poses")

@@ -13,8 +13,8 @@ from hypothesis import strategies as st
 from node_harness import Collector, header, image_msg, overrides, ros_session
 from sensor_msgs.msg import CompressedImage, Image
 
+from affordance_ros.core.encodings import COLOUR_ENCODINGS
 from affordance_ros.core.pipeline import Pipeline
-from affordance_ros.ros.encodings import COLOUR_ENCODINGS
 from affordance_ros.ros.node import AffordanceNode
 
 MAX_PIXELS = 4096

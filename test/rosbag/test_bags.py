@@ -14,10 +14,15 @@ import numpy as np
 import pytest
 
 from affordance_ros import cli
+from affordance_ros.core.encodings import (
+    EncodingError,
+    ImageFields,
+    rgb_to_fields,
+    scalar_to_fields,
+)
 from affordance_ros.core.geometry import Intrinsics, deproject
 from affordance_ros.core.pipeline import Pipeline, comparison_tiles
 from affordance_ros.learn import metrics
-from affordance_ros.ros.encodings import EncodingError, ImageFields, rgb_to_fields, scalar_to_fields
 from affordance_ros.ros.messages import CLOUD_FIELDS
 from affordance_ros.rosbag import bags
 from affordance_ros.synthetic import scenes

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from affordance_ros.core.encodings import compressed_to_rgb
 from affordance_ros.core.pipeline import Pipeline
-from affordance_ros.ros.encodings import compressed_to_rgb
 from affordance_ros.rosbag import bags
 
 rclpy = pytest.importorskip("rclpy")

@@ -1,4 +1,4 @@
-"""Tests for affordance_ros.ros.encodings: no ROS needed except the two interop tests (skipped)."""
+"""Tests for affordance_ros.core.encodings: no ROS needed except the two interop tests (skipped)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from affordance_ros.ros.encodings import (
+from affordance_ros.core.encodings import (
     COLOUR_ENCODINGS,
     DEPTH_ENCODINGS,
     EncodingError,
