@@ -2,12 +2,15 @@
 
 The paper's head is linear, g(z) = w.z + b; a small MLP is optional. Heads are saved as
 safetensors (never pickle) with JSON metadata naming the backbone, feature dim,
-preprocessing and grid they were trained with, so a mismatched head is refused at load.
+preprocessing and grid they were trained with, so a mismatched head is refused at load, as
+is a file of a newer format or with NaN or infinite weights (it would score every patch NaN:
+a flat map, not an error).
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -48,7 +51,12 @@ class HeadInfo:
         data = json.loads(text)
         if not isinstance(data, dict):
             raise ValueError("metadata is not a JSON object")
-        data.pop("format_version", None)
+        version = data.pop("format_version", FORMAT_VERSION)
+        if not isinstance(version, int) or isinstance(version, bool) or version < 1:
+            raise ValueError(f"format_version must be an integer >= 1, got {version!r}")
+        if version > FORMAT_VERSION:
+            raise HeadError(f"head format version {version} is newer than this affordance "
+                            f"reads ({FORMAT_VERSION}); update affordance to use it")
         data["grid"] = tuple(data.get("grid", (16, 16)))
         info = cls(**data)
         for name, least in (("feature_dim", 1), ("hidden", 0)):
@@ -118,12 +126,26 @@ class Head:
         return (self.info.mode, self.info.input_size) != (mode, input_size)
 
 
+def check_finite(tensors: Mapping[str, torch.Tensor], where: str | Path) -> None:
+    """A one-line HeadError naming ``where`` and the first tensor with NaN or infinite
+    values: such a head scores every patch NaN, a flat map rather than an error."""
+    bad = {name: int((~torch.isfinite(t)).sum()) for name, t in tensors.items()
+           if t.is_floating_point() and not torch.isfinite(t).all()}
+    if bad:
+        name, count = next(iter(bad.items()))
+        more = f" (and {len(bad) - 1} more tensor(s))" if len(bad) > 1 else ""
+        raise HeadError(f"{where}: tensor {name!r} has {count} NaN or infinite value(s) of "
+                        f"{tensors[name].numel()}{more}")
+
+
 def save_head(head: Head, path: str | Path) -> Path:
-    """Write weights + metadata atomically (temp file in the same directory, then rename)."""
+    """Write weights + metadata atomically (temp file in the same directory, then rename);
+    weights that :func:`load_head` would refuse (NaN, inf) are refused here already."""
     from safetensors.torch import save_file
 
     path = Path(path)
     tensors = {k: v.detach().contiguous().cpu() for k, v in head.module.state_dict().items()}
+    check_finite(tensors, path)
     with atomic_path(path) as tmp:
         save_file(tensors, str(tmp), metadata={METADATA_KEY: head.info.to_json()})
     return path
@@ -146,6 +168,8 @@ def load_head(path: str | Path) -> Head:
         raise HeadError(f"{path}: safetensors file has no '{METADATA_KEY}' metadata")
     try:
         info = HeadInfo.from_json(meta[METADATA_KEY])
+    except HeadError as exc:
+        raise HeadError(f"{path}: {exc}") from exc
     except (ValueError, TypeError) as exc:
         raise HeadError(f"{path}: unreadable head metadata ({exc})") from exc
     try:
@@ -157,5 +181,6 @@ def load_head(path: str | Path) -> Head:
     except RuntimeError as exc:
         raise HeadError(f"{path}: weights do not match a {info.kind} head of dim "
                         f"{info.feature_dim}") from exc
+    check_finite(tensors, path)
     module.eval()
     return Head(module, info, str(path))

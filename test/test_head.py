@@ -227,3 +227,74 @@ def test_failed_save_keeps_the_old_file(tmp_path, monkeypatch, rng):
     monkeypatch.undo()
     tokens = rng.normal(size=(3, 32)).astype(np.float32)
     np.testing.assert_array_equal(load_head(path).score(tokens), make_head(seed=0).score(tokens))
+
+
+def _nan_head_file(path, value=math.nan):
+    weight = torch.zeros(1, 8)
+    weight[0, 3] = value
+    meta = HeadInfo(backbone="embedded", feature_dim=8).to_json()
+    return _raw_head_file(path, {METADATA_KEY: meta}, {"net.weight": weight,
+                                                       "net.bias": torch.zeros(1)})
+
+
+@pytest.mark.parametrize("value", (math.nan, math.inf, -math.inf))
+def test_non_finite_weights_are_refused_naming_file_and_tensor(tmp_path, value):
+    path = _nan_head_file(tmp_path / "h.safetensors", value)
+    with pytest.raises(HeadError, match=re.escape(
+            f"{path}: tensor 'net.weight' has 1 NaN or infinite value(s) of 8")) as info:
+        load_head(path)
+    assert one_line(info.value)
+
+
+def test_save_refuses_non_finite_weights(tmp_path):
+    head = make_head()
+    with torch.no_grad():
+        head.module.net.bias.fill_(math.nan)
+        head.module.net.weight[0, :2] = math.inf
+    path = tmp_path / "h.safetensors"
+    with pytest.raises(HeadError, match=r"tensor 'net.weight' has 2 .* \(and 1 more tensor"):
+        save_head(head, path)
+    assert not path.exists()
+
+
+def test_the_node_hot_swap_refuses_a_non_finite_head(tmp_path):
+    """The node's hot swap loads through load_head, so it refuses the head (and keeps the
+    old one: a HeadError is its "head kept" answer)."""
+    from types import SimpleNamespace
+
+    from affordance_ros.node import AffordanceNode
+
+    node = SimpleNamespace(pipeline=SimpleNamespace(
+        backbone=SimpleNamespace(spec="embedded", feature_dim=8)))
+    path = _nan_head_file(tmp_path / "h.safetensors")
+    with pytest.raises(HeadError, match="NaN or infinite"):
+        AffordanceNode._load_head(node, str(path))
+
+
+def test_the_heatmap_command_refuses_a_non_finite_head(tmp_path, capsys):
+    from affordance_ros.cli import main
+    from affordance_ros.images import write_png
+
+    image = write_png(tmp_path / "a.png", np.zeros((32, 32, 3), np.uint8))
+    path = _nan_head_file(tmp_path / "h.safetensors")
+    assert main(["heatmap", str(image), "--head", str(path), "-o", str(tmp_path / "out"),
+                 "--device", "cpu"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "tensor 'net.weight'" in err and str(path) in err
+
+
+@pytest.mark.parametrize(("version", "match"), (
+    (99, "head format version 99 is newer than this affordance reads (1)"),
+    ("1", "unreadable head metadata (format_version must be an integer >= 1, got '1')"),
+    (0, "unreadable head metadata (format_version must be an integer >= 1, got 0)"),
+))
+def test_format_version_newer_or_bad_is_refused(tmp_path, version, match):
+    meta = json.loads(HeadInfo(backbone="embedded", feature_dim=8).to_json())
+    meta["format_version"] = version
+    path = _raw_head_file(tmp_path / "h.safetensors", {METADATA_KEY: json.dumps(meta)})
+    with pytest.raises(HeadError, match=re.escape(f"{path}: {match}")) as info:
+        load_head(path)
+    assert one_line(info.value)
+    meta["format_version"] = 1
+    _raw_head_file(path, {METADATA_KEY: json.dumps(meta)})
+    assert load_head(path).info.feature_dim == 8
