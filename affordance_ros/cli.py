@@ -243,8 +243,7 @@ def _run_collect(args: argparse.Namespace, defaults: dict) -> int:
         window = CollectorWindow(session, data)
         show()
         summary = window.session.summary
-    print(f"{args.rater_id}: {summary.answered} answers, {summary.skipped} skipped "
-          f"({summary.stopped or 'closed'}) -> {data.preferences_path}")
+    print(f"{args.rater_id}: {summary.describe(rater is not None)} -> {data.preferences_path}")
     if rater is not None and rater.answered:
         print(f"{args.rater_id}: {rater.flipped} of {rater.answered} answers flipped "
               f"({100 * rater.flipped / rater.answered:.1f}%)")
@@ -328,6 +327,9 @@ def _add_train(sub, defaults: dict) -> None:
     parser.add_argument("--prefs", type=Path, metavar="CSV",
                         help="preferences CSV (default: DATA_DIR/preferences_train.csv)")
     parser.add_argument("--raters", metavar="A,B", help="only these raters' answers")
+    parser.add_argument("--include-eval-objects", action="store_true",
+                        help="also train on pairs of eval-split objects (left out by default, "
+                             "so the eval split stays held out)")
     parser.add_argument("--kind", choices=("linear", "mlp"), default=base.kind,
                         help="head kind (default: %(default)s)")
     parser.add_argument("--hidden", type=int, default=base.hidden,
@@ -352,16 +354,27 @@ def _add_train(sub, defaults: dict) -> None:
 
 def _run_train(args: argparse.Namespace, defaults: dict) -> int:
     from .cache import BackboneSettings, FeatureCache, default_cache_dir
+    from .data import some
     from .head import save_head
-    from .training import TrainConfig, train_data_dir
+    from .training import SettingError, TrainConfig, train_data_dir
 
+    try:
+        config = TrainConfig(args.kind, args.hidden, args.epochs, args.lr, args.batch_size,
+                             args.val_fraction, args.seed, args.weight_decay)
+    except SettingError as exc:   # the options are named as the fields
+        raise OptionError(f"--{exc.name.replace('_', '-')} {exc.value!r}: must be "
+                          f"{exc.rule}") from None
     data = data_preprocessing(args, defaults)
     cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
         args.backbone, args.dtype, args.mode, args.input_size, args.device))
-    config = TrainConfig(args.kind, args.hidden, args.epochs, args.lr, args.batch_size,
-                         args.val_fraction, args.seed, args.weight_decay)
     raters = set(args.raters.split(",")) if args.raters else None
-    head, summary = train_data_dir(data, cache, config, raters, args.prefs)
+    head, summary = train_data_dir(data, cache, config, raters, args.prefs,
+                                   include_eval=args.include_eval_objects)
+    if summary["eval_pairs_left_out"]:
+        objects = summary["eval_objects_left_out"]
+        warn(f"left out {summary['eval_pairs_left_out']} pair(s) on {len(objects)} eval "
+             f"object(s) ({some(objects)}) so the eval split stays held out; "
+             "--include-eval-objects trains on them")
     path = save_head(head, args.output)
     val = summary["val_accuracy"]
     print(f"{config.kind} head on {summary['n_pairs']} pairs ({summary['n_val']} held out) of "
@@ -410,6 +423,8 @@ def _run_evaluate(args: argparse.Namespace, defaults: dict) -> int:
     raters = set(args.raters.split(",")) if args.raters else None
     result = evaluation.evaluate_data_dir(data, cache, head, args.prefs, raters)
     print(evaluation.format_report(result.report))
+    for line in evaluation.check_warnings(result.report):   # also on stderr, to be seen
+        warn(line)
     if args.json:
         print(f"report -> {evaluation.write_json(args.json, result.report)}")
     if args.vis:

@@ -50,6 +50,17 @@ class Summary:
     resumed_from: int = 0
     stopped: str = ""   # "done" (pairs reached), "quit", "exhausted" (query limit)
 
+    def describe(self, simulated: bool) -> str:
+        """``N answers, what the skips were; why it ended``, for the session's last line."""
+        why = "ties or unlabelled patches" if simulated else "skipped by the rater (k)"
+        skips = f"{self.skipped} pair(s) not written: {why}" if self.skipped else "none skipped"
+        ended = {"done": f"done: the {self.answered} answers asked for",
+                 "quit": "ended by quit (q)",
+                 "exhausted": f"gave up after {self.shown} pairs shown "
+                              f"({MAX_QUERIES_PER_ANSWER} per answer asked for)",
+                 }.get(self.stopped, "ended: the window was closed")
+        return f"{self.answered} answers, {skips}; {ended}"
+
 
 def split_images(data: DataDir, split: str) -> list[str]:
     """The images whose object is in ``split`` per object_split.csv."""

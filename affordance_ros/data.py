@@ -21,15 +21,17 @@ append, flush and fsync row by row (:class:`CsvAppender`) so a crash loses no an
 
 from __future__ import annotations
 
+import codecs
 import csv
 import dataclasses
+import io
 import json
 import logging
 import math
 import os
 import re
-from collections import defaultdict
-from collections.abc import Iterable, Iterator
+from collections import Counter, defaultdict
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -124,6 +126,12 @@ def category_of(object_id: str) -> str:
     return object_id.rsplit("_", 1)[0]
 
 
+def some(names: Sequence[str], shown: int = 5) -> str:
+    """``a, b, c, d, e and 4 more``: a list of names short enough for a one-line message."""
+    more = f" and {len(names) - shown} more" if len(names) > shown else ""
+    return ", ".join(names[:shown]) + more
+
+
 def parse_object_id(image_path: str) -> str:
     """``images/mug_01_view0.jpg`` -> ``mug_01``; a name not in the layout is a DataError."""
     name = Path(image_path).name
@@ -134,11 +142,25 @@ def parse_object_id(image_path: str) -> str:
 
 
 # -- reading ---------------------------------------------------------------------------------
+def _decode(path: Path, data: bytes) -> str:
+    """A CSV file's text: UTF-8, after the byte order mark that spreadsheet programs write
+    (which would otherwise become part of the first column's name). Bytes that are not
+    UTF-8 are a DataError naming the line and the bytes."""
+    if data.startswith(codecs.BOM_UTF8):
+        data = data[len(codecs.BOM_UTF8):]
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise _error(path, line, f"bytes {data[exc.start:exc.end]!r} are not UTF-8 (save "
+                                 "the file as UTF-8)") from None
+
+
 def _rows(path: Path, columns: tuple[str, ...]) -> Iterator[tuple[int, dict[str, str]]]:
     """(line number, row) pairs of a CSV after checking its header names ``columns``."""
     if not path.is_file():
         raise _error(path, None, "no such file")
-    with open(path, newline="", encoding="utf-8") as handle:
+    with io.StringIO(_decode(path, path.read_bytes()), newline="") as handle:
         reader = csv.DictReader(handle)
         header = reader.fieldnames
         if not header:
@@ -381,6 +403,15 @@ class DataDir:
             self._label_memo = (key, dict(grouped))
         return self._label_memo[1]
 
+    def partly_labelled(self) -> list[tuple[str, str, int]]:
+        """(image, rater_id, patches labelled) for each image a rater labelled in part: the
+        painter and import-umd write a row for every patch of an image, so fewer rows mean
+        a cut or hand-edited file, and metrics on the rest would pass for the image's."""
+        counts = Counter((label.image_path, label.rater_id)
+                         for labels in self.labels_by_image().values() for label in labels)
+        patches = self.grid[0] * self.grid[1]
+        return sorted((image, rater, n) for (image, rater), n in counts.items() if n < patches)
+
     def label_grid(self, image_path: str,
                    grid: tuple[int, int] | None = None) -> np.ndarray | None:
         """(rows, cols) int array: 1 graspable, 0 not, -1 unlabelled; None when the image has
@@ -453,7 +484,8 @@ class CsvAppender:
             partial = bool(tail) and not self._is_full_row(tail)
             if partial and cut == 0:
                 raise _error(self.path, 1, "header line is incomplete")
-            first = data.split(b"\n", 1)[0].decode("utf-8")
+            # The whole lines must be UTF-8; a tail cut by a crash may end inside a character.
+            first = _decode(self.path, data[:cut] if cut else tail).split("\n", 1)[0]
             header = next(csv.reader([first]), [])
             if tuple(h.strip() for h in header) != self.columns:
                 raise _error(self.path, 1, f"header {','.join(header)} is not "

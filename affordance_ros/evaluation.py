@@ -6,7 +6,9 @@
   on each image's min-max normalised scores (as the heatmap shows them), so the baseline's
   norms and the head's logits are on one scale; the ranking metrics are scale-free anyway;
 - agreement: over pairs shown to two raters (same image, same unordered patch pair), raw
-  agreement and Cohen's kappa of their answers.
+  agreement and Cohen's kappa of their answers;
+- checks (of a data directory): the eval objects the head was trained on, so the eval split
+  is not held out, and the images labelled only in part.
 
 Undefined values (no pairs, an image with one class) are NaN in memory and null in JSON.
 The core works on in-memory features (:func:`evaluate`), so benchmarks need no files.
@@ -30,7 +32,7 @@ from . import metrics
 from .atomic import atomic_path, write_text
 from .backbone import Features
 from .cache import FeatureCache, data_features
-from .data import SPLITS, DataDir, Preference, category_of, parse_object_id
+from .data import SPLITS, DataDir, Preference, category_of, parse_object_id, some
 from .head import Head
 from .images import panel, read_rgb, write_png
 from .metrics import format_metric as fmt
@@ -145,12 +147,58 @@ class Evaluation:
 def evaluate_data_dir(data: DataDir, cache: FeatureCache, head: Head,
                       preferences_path: str | Path | None = None,
                       raters: set[str] | None = None, progress: bool = True) -> Evaluation:
-    """Read the data directory, get features through the cache, evaluate ``head``."""
+    """Read the data directory, get features through the cache, evaluate ``head``; the
+    report's ``checks`` say what would make its numbers mean less (:func:`data_checks`)."""
     prefs, grids, splits = data_inputs(data, preferences_path, raters)
     images = {p.image_path for p in prefs} | set(grids)
     features = data_features(data, cache, images, progress=progress)
     report, per_image = evaluate(prefs, grids, splits, features, head)
+    report["checks"] = data_checks(data, head)
     return Evaluation(report, per_image, features, splits)
+
+
+def eval_objects_trained_on(head: Head, object_splits: Mapping[str, str]) -> list[str] | None:
+    """The head's training objects that are eval objects, as recorded at training or in
+    ``object_splits`` (object -> split) now; None when the head records no objects (a head
+    file from before heads recorded them)."""
+    objects = head.info.training.get("objects")
+    if not isinstance(objects, dict):
+        return None
+    return sorted(o for o, split in objects.items()
+                  if split == "eval" or object_splits.get(o) == "eval")
+
+
+def data_checks(data: DataDir, head: Head) -> dict:
+    """{"eval_objects_in_training": the eval objects the head was trained on (None: not
+    recorded), "partly_labelled": [{image, rater_id, labelled, patches}]}."""
+    object_splits = data.splits() if data.split_path.is_file() else {}
+    patches = data.grid[0] * data.grid[1]
+    partly = [{"image": image, "rater_id": rater, "labelled": n, "patches": patches}
+              for image, rater, n in data.partly_labelled()]
+    return {"eval_objects_in_training": eval_objects_trained_on(head, object_splits),
+            "partly_labelled": partly}
+
+
+def check_warnings(report: dict) -> list[str]:
+    """One line for each of the report's checks that failed (none without ``checks``)."""
+    checks = report.get("checks")
+    if not checks:
+        return []
+    out = []
+    seen = checks["eval_objects_in_training"]
+    if seen is None:
+        out.append("the head file does not record the objects it was trained on: the eval "
+                   "split may not be held out")
+    elif seen:
+        out.append(f"the head was trained on pairs of {len(seen)} eval object(s) "
+                   f"({some(seen)}): the eval split is NOT held out")
+    partly = checks["partly_labelled"]
+    if partly:
+        out.append(f"{len(partly)} image(s) only partly labelled, their metrics use the "
+                   "labelled patches only (a cut or edited labels file?): " + some(
+                       [f"{row['image']} ({row['rater_id']}: {row['labelled']} of "
+                        f"{row['patches']} patches)" for row in partly]))
+    return out
 
 
 # -- output ----------------------------------------------------------------------------------
@@ -178,6 +226,7 @@ def format_report(report: dict) -> str:
     agreement = report["agreement"]
     lines += ["", f"Inter-rater agreement: {agreement['n_pairs']} pairs shown to two raters, "
                   f"raw {fmt(agreement['raw'])}, kappa {fmt(agreement['kappa'])}"]
+    lines += [f"warning: {line}" for line in check_warnings(report)]
     return "\n".join(lines)
 
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import copy
 import math
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -23,8 +23,8 @@ from tqdm import tqdm
 
 from .backbone import Features
 from .cache import FeatureCache, data_features
-from .data import DataDir, Preference
-from .head import Head, HeadInfo, ScoringHead, bt_loss
+from .data import DataDir, Preference, some
+from .head import KINDS, Head, HeadInfo, ScoringHead, bt_loss
 from .metrics import finite_or_none, mean_bt_loss, pairwise_accuracy
 
 
@@ -32,9 +32,44 @@ class TrainingError(ValueError):
     """Training that cannot run: no pairs, bad settings."""
 
 
+class SettingError(TrainingError):
+    """A :class:`TrainConfig` value out of its range; ``name`` is the field, so a caller can
+    name its own option for it."""
+
+    def __init__(self, name: str, value: object, rule: str) -> None:
+        super().__init__(f"{name} {value!r}: must be {rule}")
+        self.name, self.value, self.rule = name, value, rule
+
+
+def _integer(value: object, least: int) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= least
+
+
+def _number(value: object) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and \
+        math.isfinite(value)
+
+
+#: Each TrainConfig field's rule: (test, what the value must be).
+_RULES: dict[str, tuple[Callable[[object], bool], str]] = {
+    "kind": (lambda v: v in KINDS, f"one of {', '.join(KINDS)}"),
+    "hidden": (lambda v: _integer(v, 1), "an integer >= 1"),
+    "epochs": (lambda v: _integer(v, 1), "an integer >= 1"),
+    # Adam moves each weight by up to about lr a step, so an lr above 1 is a slip, not a
+    # setting; far above it, torch's float32 step overflows. The same for a weight decay
+    # far above any penalty that leaves the preferences a say.
+    "lr": (lambda v: _number(v) and 0 < v <= 1, "a number in (0, 1]"),
+    "batch_size": (lambda v: _integer(v, 1), "an integer >= 1"),
+    "val_fraction": (lambda v: _number(v) and 0 <= v < 1, "a number in [0, 1)"),
+    "seed": (lambda v: _integer(v, 0), "an integer >= 0"),
+    "weight_decay": (lambda v: _number(v) and 0 <= v <= 1000, "a number in [0, 1000]"),
+}
+
+
 @dataclass(frozen=True)
 class TrainConfig:
-    """Training hyper-parameters; the defaults are the paper's (batch size is ours)."""
+    """Training hyper-parameters; the defaults are the paper's (batch size is ours). A value
+    out of range is a :class:`SettingError` at construction, before any work."""
 
     kind: str = "linear"
     hidden: int = 256
@@ -44,6 +79,11 @@ class TrainConfig:
     val_fraction: float = 0.1
     seed: int = 0
     weight_decay: float = 0.0   # Adam L2 penalty; 0 = the paper's plain Adam
+
+    def __post_init__(self) -> None:
+        for name, (valid, rule) in _RULES.items():
+            if not valid(getattr(self, name)):
+                raise SettingError(name, getattr(self, name), rule)
 
 
 def pair_arrays(preferences: Sequence[Preference], features: Mapping[str, Features]
@@ -122,8 +162,9 @@ def _train(zi: np.ndarray, zj: np.ndarray, label: np.ndarray, config: TrainConfi
         raise TrainingError("no preference pairs to train on")
     if not set(np.unique(label)) <= {0, 1}:
         raise TrainingError("labels must be 0 or 1")
-    if config.epochs < 1 or config.batch_size < 1 or not 0 <= config.val_fraction < 1:
-        raise TrainingError(f"bad training settings: {config}")
+    bad = int(np.count_nonzero(~np.isfinite(zi)) + np.count_nonzero(~np.isfinite(zj)))
+    if bad:   # the head would learn NaN weights, which no head file may hold
+        raise TrainingError(f"pair features hold {bad} NaN or infinite value(s)")
     rng = np.random.default_rng(config.seed)
     train_idx, val_idx = _validation_split(label.size, config.val_fraction, rng)
     ti, tj = torch.from_numpy(zi), torch.from_numpy(zj)
@@ -171,20 +212,43 @@ def _train(zi: np.ndarray, zj: np.ndarray, label: np.ndarray, config: TrainConfi
 
 def train_data_dir(data: DataDir, cache: FeatureCache, config: TrainConfig | None = None,
                    raters: set[str] | None = None, preferences_path: str | Path | None = None,
-                   progress: bool = True) -> tuple[Head, dict]:
-    """Train a head on a data directory's preferences (features through the cache); the
-    head's metadata names the backbone settings, the grid and the raters used."""
+                   progress: bool = True, include_eval: bool = False) -> tuple[Head, dict]:
+    """Train a head on a data directory's preferences (features through the cache).
+
+    Pairs on objects of the eval split (per object_split.csv) are left out unless
+    ``include_eval``: a head trained on them makes the eval metrics no longer held out. The
+    summary counts them (``eval_pairs_left_out``, ``eval_objects_left_out``). The head's
+    metadata names the backbone settings with the dtype as run, the grid, the raters, and
+    each object trained on with its split, so evaluation can tell what was held out.
+    """
+    source = preferences_path or data.preferences_path
+    who = f" of rater(s) {', '.join(sorted(raters))}" if raters else ""
     prefs = data.preferences(raters, path=preferences_path)
     if not prefs:
-        who = f" of rater(s) {', '.join(sorted(raters))}" if raters else ""
-        raise TrainingError(f"{preferences_path or data.preferences_path}: no preferences{who}")
+        raise TrainingError(f"{source}: no preferences{who}")
+    splits = data.splits() if data.split_path.is_file() else {}
+    left_out = [] if include_eval else [p for p in prefs if splits.get(p.object_id) == "eval"]
+    if left_out:
+        prefs = [p for p in prefs if splits.get(p.object_id) != "eval"]
+    left_objects = sorted({p.object_id for p in left_out})
+    if not prefs:
+        raise TrainingError(f"{source}: all {len(left_out)} preferences{who} are on eval "
+                            f"objects ({some(left_objects)}); training on them leaves no "
+                            "held-out split (--include-eval-objects does it anyway)")
     features = data_features(data, cache, {p.image_path for p in prefs}, progress=progress)
     zi, zj, label = pair_arrays(prefs, features)
     settings = cache.settings
+    # "auto" resolves per machine, so the head records what it became here (which loads
+    # the backbone when every feature came from the cache).
+    dtype = cache.backbone.dtype_name if settings.dtype == "auto" else settings.dtype
+    objects = sorted({p.object_id for p in prefs})
     info = HeadInfo(backbone=settings.spec, feature_dim=zi.shape[1], mode=settings.mode,
                     input_size=settings.input_size, grid=data.grid,
-                    training={"dtype": settings.dtype,
+                    training={"dtype": dtype,
                               "raters": sorted({p.rater_id for p in prefs}),
-                              "preferences": str(preferences_path or data.preferences_path)})
+                              "preferences": str(source),
+                              "objects": {o: splits.get(o) for o in objects},
+                              "eval_pairs_left_out": len(left_out),
+                              "eval_objects_left_out": left_objects})
     head, _ = train_head(zi, zj, label, config, info, progress)
     return head, head.info.training

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import codecs
 import math
 import os
 import subprocess
@@ -322,3 +323,59 @@ def test_online_head_can_start_from_a_head_file_head(data, cache):
     other = Head(module, HeadInfo(backbone="facebook/dinov2-base", feature_dim=32))
     with pytest.raises(HeadError, match="dinov2-base"):
         start_session(data, cache, "ann", CollectOptions(), other)
+
+
+def _collect_argv(data, tiny_dinov2_dir, pairs="5"):
+    return ["collect", str(data.root), "--simulate-from", str(data.labels_path),
+            "--pairs", pairs, "--rater-id", "sim_a", "--backbone", str(tiny_dinov2_dir),
+            "--device", "cpu", "--dtype", "float32", "--mode", "full", "--sampler", "random"]
+
+
+def test_cli_collect_summary_says_what_was_skipped_and_why_it_ended(data, tiny_dinov2_dir,
+                                                                    capsys):
+    assert cli.main(_collect_argv(data, tiny_dinov2_dir, "25")) == 0
+    out = capsys.readouterr().out
+    line = next(x for x in out.splitlines() if x.startswith("sim_a: 25 answers"))
+    assert " pair(s) not written: ties or unlabelled patches; done: the 25 answers asked " \
+           f"for -> {data.preferences_path}" in line
+
+
+@pytest.mark.parametrize(("stopped", "simulated", "text"), (
+    ("done", True, "4 answers, 2 pair(s) not written: ties or unlabelled patches; done: the "
+                   "4 answers asked for"),
+    ("quit", False, "4 answers, 2 pair(s) not written: skipped by the rater (k); ended by "
+                    "quit (q)"),
+    ("exhausted", True, "4 answers, 2 pair(s) not written: ties or unlabelled patches; gave "
+                        "up after 6 pairs shown (50 per answer asked for)"),
+    ("", False, "4 answers, 2 pair(s) not written: skipped by the rater (k); ended: the "
+                "window was closed"),
+))
+def test_summary_describes_skips_and_the_end(stopped, simulated, text):
+    summary = collect.Summary(shown=6, answered=4, skipped=2, stopped=stopped)
+    assert summary.describe(simulated) == text
+    assert collect.Summary(answered=3, stopped="done").describe(False) == \
+        "3 answers, none skipped; done: the 3 answers asked for"
+
+
+@pytest.mark.parametrize("which", ["labels", "preferences", "split"])
+def test_cli_collect_non_utf8_csv_is_one_line(data, tiny_dinov2_dir, capsys, which):
+    if which == "preferences":
+        assert cli.main(_collect_argv(data, tiny_dinov2_dir)) == 0
+        capsys.readouterr()
+    path = {"labels": data.labels_path, "preferences": data.preferences_path,
+            "split": data.split_path}[which]
+    lines = path.read_bytes().split(b"\n")
+    lines[2] = lines[2] + b"\xe9"     # a Latin-1 e-acute at the end of line 3
+    path.write_bytes(b"\n".join(lines))
+    assert cli.main(_collect_argv(data, tiny_dinov2_dir)) == 2
+    assert capsys.readouterr().err == (f"affordance collect: error: {path}:3: bytes b'\\xe9' "
+                                       "are not UTF-8 (save the file as UTF-8)\n")
+
+
+def test_cli_collect_appends_to_a_csv_with_a_byte_order_mark(data, tiny_dinov2_dir, capsys):
+    assert cli.main(_collect_argv(data, tiny_dinov2_dir)) == 0
+    for path in (data.preferences_path, data.labels_path, data.split_path):
+        path.write_bytes(codecs.BOM_UTF8 + path.read_bytes())
+    assert cli.main(_collect_argv(data, tiny_dinov2_dir)) == 0
+    assert "resuming at query_index 5" in capsys.readouterr().out
+    assert [p.query_index for p in data.preferences({"sim_a"})] == list(range(10))

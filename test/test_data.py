@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import codecs
 import math
 import os
+import re
 from pathlib import Path
 
 import pytest
@@ -289,3 +291,37 @@ def test_preprocessing_record(tmp_path):
         data.check_preprocessing("crop", 224)
     with pytest.raises(DataError, match="not full 448px"):
         data.record_preprocessing("full", 448)
+
+
+def test_a_byte_order_mark_is_not_part_of_the_first_column(tmp_path):
+    path = write(tmp_path / "p.csv", PREFERENCE_COLUMNS, [pref()])
+    path.write_bytes(codecs.BOM_UTF8 + path.read_bytes())   # as spreadsheet programs save
+    assert [p.image_path for p in read_preferences(path, GRID, IMAGES)] == \
+        ["images/mug_01_view0.jpg"]
+    assert next_query_index(path, "ann") == 1
+    with CsvAppender(path, PREFERENCE_COLUMNS) as log:   # the header check sees past it
+        log.append(pref(query_index=1))
+    assert [p.query_index for p in read_preferences(path, GRID, IMAGES)] == [0, 1]
+
+
+@pytest.mark.parametrize("bom", [b"", codecs.BOM_UTF8])
+def test_bytes_that_are_not_utf8_name_the_line(tmp_path, bom):
+    path = write(tmp_path / "s.csv", SPLIT_COLUMNS, [{"object_id": "mug_01", "split": "train"},
+                                                     {"object_id": "cafe_01", "split": "eval"}])
+    path.write_bytes(bom + path.read_bytes().replace(b"cafe", b"caf\xe9"))   # Latin-1 e-acute
+    message = rf"^{re.escape(str(path))}:3: bytes b'\\xe9' are not UTF-8 \(save the file as "
+    message += r"UTF-8\)$"
+    with pytest.raises(DataError, match=message):
+        read_splits(path)
+    with pytest.raises(DataError, match=message):
+        CsvAppender(path, SPLIT_COLUMNS)
+
+
+def test_partly_labelled_images_are_listed_per_rater(tmp_path):
+    data = make_dir(tmp_path / "d")
+    full = [label(row=r, col=c, label=0) for r in range(16) for c in range(16)]
+    knife = dict(image_path="images/knife_02_view0.jpg", object_id="knife_02", split="eval")
+    cut = [label(**knife, row=r, col=c) for r in range(16) for c in range(16)][:206]
+    write(data.labels_path, LABEL_COLUMNS, [*full, label(rater_id="bob"), *cut])
+    assert data.partly_labelled() == [("images/knife_02_view0.jpg", "ann", 206),
+                                      ("images/mug_01_view0.jpg", "bob", 1)]

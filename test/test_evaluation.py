@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+import codecs
 import json
 import math
 
 import numpy as np
 import pytest
 import torch
+from annotation_data import graspable_block, image_names, make_data_dir
 
 from affordance_ros import evaluation
 from affordance_ros.backbone import Features
+from affordance_ros.cache import BackboneSettings, FeatureCache, default_cache_dir
 from affordance_ros.cli import main
 from affordance_ros.data import (
     LABEL_COLUMNS,
@@ -21,8 +24,9 @@ from affordance_ros.data import (
     write_csv_atomic,
 )
 from affordance_ros.geometry import plan_geometry
-from affordance_ros.head import Head, HeadInfo, ScoringHead, load_head
+from affordance_ros.head import Head, HeadInfo, ScoringHead, load_head, save_head
 from affordance_ros.images import write_png
+from affordance_ros.training import TrainConfig, train_data_dir
 
 KEYS = {
     "pairwise": {"baseline": {"accuracy", "bt_loss", "n"}, "head": {"accuracy", "bt_loss", "n"}},
@@ -30,6 +34,7 @@ KEYS = {
                       for s in ("baseline", "head")} for split in ("train", "eval", "overall")},
     "agreement": {"n_pairs", "raw", "kappa"},
 }
+CHECKS = {"checks": {"eval_objects_in_training", "partly_labelled"}}
 
 
 def key_tree(report):
@@ -183,7 +188,8 @@ def test_train_and_evaluate_commands(tmp_path, rng, tiny_dinov2_dir, capsys):
     out = capsys.readouterr().out
     assert "Pairwise preferences (160 pairs)" in out and "Inter-rater agreement" in out
     report = json.loads(report_path.read_text())
-    assert key_tree(report) == KEYS
+    assert key_tree(report) == KEYS | CHECKS
+    assert report["checks"] == {"eval_objects_in_training": [], "partly_labelled": []}
     assert report["patch"]["train"]["head"]["n_images"] == 4
     assert report["patch"]["eval"]["head"]["n_images"] == 2
     assert 0 <= report["pairwise"]["head"]["accuracy"] <= 1
@@ -234,3 +240,153 @@ def test_real_umd_smoke(umd_dir, tmp_path, rng, tiny_dinov2_dir, capsys):
     assert report["patch"]["eval"]["head"]["n_images"] == 16
     assert all(0 <= report["patch"][s][k]["auroc"] <= 1 for s in ("train", "eval", "overall")
                for k in ("baseline", "head"))
+
+
+# -- what a head was trained on, and labels cut short ------------------------------------------
+def block_prefs(images, rater, per_image=6):
+    """``per_image`` pairs per image of annotation_data: a block patch against a background
+    one, answered by the block."""
+    rows = []
+    for image in images:
+        k = image_names().index(image)
+        pos, neg = np.argwhere(graspable_block(k) == 1), np.argwhere(graspable_block(k) == 0)
+        for q in range(per_image):
+            rows.append(pref(image, tuple(pos[q]), tuple(neg[-1 - q]), 1, rater, len(rows)))
+    return rows
+
+
+@pytest.fixture
+def two_split_data(tmp_path):
+    """annotation_data's dir (mug_01, knife_01 train; hammer_01 eval) with pairs of rater
+    sim_z on all six images and of sim_e on the eval images only."""
+    data = make_data_dir(tmp_path / "data")
+    evals = [i for i in image_names() if i.startswith("images/hammer_01")]
+    rows = block_prefs(image_names(), "sim_z") + block_prefs(evals, "sim_e")
+    write_csv_atomic(data.preferences_path, PREFERENCE_COLUMNS, rows)
+    return data
+
+
+def tiny_args(tiny_dinov2_dir):
+    return ["--backbone", str(tiny_dinov2_dir), "--device", "cpu", "--dtype", "float32",
+            "--mode", "full"]
+
+
+def test_train_leaves_out_eval_objects_and_evaluate_says_when_it_did_not(
+        two_split_data, tmp_path, tiny_dinov2_dir, capsys):
+    data, head_path = two_split_data, tmp_path / "h.safetensors"
+    train = ["train", str(data.root), *tiny_args(tiny_dinov2_dir), "--epochs", "2",
+             "--raters", "sim_z", "-o", str(head_path)]
+    evaluate = ["evaluate", str(data.root), "--head", str(head_path), "--device", "cpu"]
+    assert main(train) == 0
+    captured = capsys.readouterr()
+    assert "affordance: warning: left out 12 pair(s) on 1 eval object(s) (hammer_01) so the " \
+           "eval split stays held out; --include-eval-objects trains on them" in captured.err
+    assert "linear head on 24 pairs" in captured.out
+    training = load_head(head_path).info.training
+    assert training["objects"] == {"knife_01": "train", "mug_01": "train"}
+    assert training["eval_pairs_left_out"] == 12
+    assert main(evaluate) == 0
+    captured = capsys.readouterr()
+    assert "warning" not in captured.out + captured.err
+
+    assert main([*train, "--include-eval-objects"]) == 0
+    assert "left out" not in capsys.readouterr().err
+    assert load_head(head_path).info.training["objects"]["hammer_01"] == "eval"
+    assert main([*evaluate, "--json", str(tmp_path / "r.json")]) == 0
+    captured = capsys.readouterr()
+    said = "the head was trained on pairs of 1 eval object(s) (hammer_01): the eval split is " \
+           "NOT held out"
+    assert f"warning: {said}" in captured.out and f"affordance: warning: {said}" in captured.err
+    checks = json.loads((tmp_path / "r.json").read_text())["checks"]
+    assert checks == {"eval_objects_in_training": ["hammer_01"], "partly_labelled": []}
+
+
+def test_an_object_moved_to_eval_after_training_is_reported(two_split_data, tmp_path,
+                                                             tiny_dinov2_dir, capsys):
+    data, head_path = two_split_data, tmp_path / "h.safetensors"
+    assert main(["train", str(data.root), *tiny_args(tiny_dinov2_dir), "--epochs", "2",
+                 "-o", str(head_path)]) == 0
+    write_csv_atomic(data.split_path, SPLIT_COLUMNS, [
+        {"object_id": "mug_01", "split": "eval"}, {"object_id": "knife_01", "split": "train"},
+        {"object_id": "hammer_01", "split": "eval"}])
+    data.labels_path.unlink()   # its splits would disagree with the new object_split.csv
+    assert main(["evaluate", str(data.root), "--head", str(head_path), "--device", "cpu"]) == 0
+    assert "eval object(s) (mug_01): the eval split is NOT held out" in capsys.readouterr().err
+
+
+def test_train_refuses_when_every_pair_is_on_eval_objects(two_split_data, tiny_dinov2_dir,
+                                                          capsys):
+    assert main(["train", str(two_split_data.root), *tiny_args(tiny_dinov2_dir),
+                 "--raters", "sim_e"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "all 12 preferences of rater(s) sim_e are on eval " \
+        "objects (hammer_01)" in err and "--include-eval-objects" in err
+
+
+def test_evaluate_says_when_the_head_does_not_record_its_objects(two_split_data, tmp_path,
+                                                                 tiny_dinov2_dir, capsys):
+    head_path = tmp_path / "h.safetensors"
+    assert main(["train", str(two_split_data.root), *tiny_args(tiny_dinov2_dir), "--epochs",
+                 "2", "-o", str(head_path)]) == 0
+    head = load_head(head_path)
+    del head.info.training["objects"]   # as heads written before they recorded them
+    save_head(head, head_path)
+    assert main(["evaluate", str(two_split_data.root), "--head", str(head_path),
+                 "--device", "cpu"]) == 0
+    assert "does not record the objects it was trained on" in capsys.readouterr().err
+
+
+def test_a_partly_labelled_image_is_named_with_its_count(two_split_data, tmp_path,
+                                                         tiny_dinov2_dir, capsys):
+    data, head_path = two_split_data, tmp_path / "h.safetensors"
+    assert main(["train", str(data.root), *tiny_args(tiny_dinov2_dir), "--epochs", "2",
+                 "-o", str(head_path)]) == 0
+    lines = data.labels_path.read_text().splitlines(keepends=True)
+    data.labels_path.write_text("".join(lines[:-50]))   # a cut file: the last image short
+    assert main(["evaluate", str(data.root), "--head", str(head_path), "--device", "cpu",
+                 "--json", str(tmp_path / "r.json")]) == 0
+    said = "1 image(s) only partly labelled, their metrics use the labelled patches only (a " \
+           "cut or edited labels file?): images/hammer_01_view1.png (gt: 206 of 256 patches)"
+    assert f"affordance: warning: {said}" in capsys.readouterr().err
+    checks = json.loads((tmp_path / "r.json").read_text())["checks"]
+    assert checks["partly_labelled"] == [{"image": "images/hammer_01_view1.png",
+                                          "rater_id": "gt", "labelled": 206, "patches": 256}]
+
+
+@pytest.mark.parametrize("command", ["train", "evaluate"])
+def test_non_utf8_csv_is_one_line_naming_file_and_line(two_split_data, tmp_path,
+                                                       tiny_dinov2_dir, capsys, command):
+    data, head_path = two_split_data, tmp_path / "h.safetensors"
+    assert main(["train", str(data.root), *tiny_args(tiny_dinov2_dir), "--epochs", "2",
+                 "-o", str(head_path)]) == 0
+    capsys.readouterr()
+    text = data.preferences_path.read_bytes().split(b"\n")
+    text[3] = text[3].replace(b"sim_z", b"sim_\xe9")    # one Latin-1 e-acute
+    data.preferences_path.write_bytes(b"\n".join(text))
+    argv = {"train": ["train", str(data.root), *tiny_args(tiny_dinov2_dir), "-o",
+                      str(head_path)],
+            "evaluate": ["evaluate", str(data.root), "--head", str(head_path),
+                         "--device", "cpu"]}[command]
+    assert main(argv) == 2
+    assert capsys.readouterr().err == (f"affordance {command}: error: {data.preferences_path}:4:"
+                                       " bytes b'\\xe9' are not UTF-8 (save the file as UTF-8)\n")
+
+
+def test_csvs_with_a_byte_order_mark_are_read(two_split_data, tmp_path, tiny_dinov2_dir):
+    data, head_path = two_split_data, tmp_path / "h.safetensors"
+    for path in (data.preferences_path, data.labels_path, data.split_path):
+        path.write_bytes(codecs.BOM_UTF8 + path.read_bytes())   # as spreadsheets save them
+    assert main(["train", str(data.root), *tiny_args(tiny_dinov2_dir), "--epochs", "2",
+                 "-o", str(head_path)]) == 0
+    assert main(["evaluate", str(data.root), "--head", str(head_path), "--device", "cpu"]) == 0
+
+
+def test_the_head_records_the_dtype_auto_became(two_split_data, tiny_dinov2_dir):
+    settings = BackboneSettings(str(tiny_dinov2_dir), "auto", "full", 224, "cpu")
+    cache = FeatureCache(default_cache_dir(two_split_data), settings)
+    head, _ = train_data_dir(two_split_data, cache, TrainConfig(epochs=1), progress=False)
+    assert head.info.training["dtype"] == cache.backbone.dtype_name
+    assert head.info.training["dtype"] in ("float32", "bfloat16")
+    cached = FeatureCache(default_cache_dir(two_split_data), settings)   # every image cached
+    again, _ = train_data_dir(two_split_data, cached, TrainConfig(epochs=1), progress=False)
+    assert cached.computed == 0 and again.info.training["dtype"] == head.info.training["dtype"]

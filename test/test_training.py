@@ -123,3 +123,40 @@ def test_weight_decay_shrinks_the_weights(rng):
     decayed, summary = train_head(zi, zj, label, TrainConfig(epochs=20, weight_decay=1.0))
     assert decayed.module.net.weight.norm() < 0.5 * plain.module.net.weight.norm()
     assert summary["weight_decay"] == 1.0 and decayed.info.training["weight_decay"] == 1.0
+
+
+@pytest.mark.parametrize(("option", "value", "rule"), (
+    ("--lr", "-1", "--lr -1.0: must be a number in (0, 1]"),
+    ("--lr", "nan", "--lr nan: must be a number in (0, 1]"),
+    ("--lr", "1e39", "--lr 1e+39: must be a number in (0, 1]"),
+    ("--weight-decay", "-5", "--weight-decay -5.0: must be a number in [0, 1000]"),
+    ("--weight-decay", "1e39", "--weight-decay 1e+39: must be a number in [0, 1000]"),
+    ("--epochs", "0", "--epochs 0: must be an integer >= 1"),
+    ("--batch-size", "0", "--batch-size 0: must be an integer >= 1"),
+    ("--val-fraction", "1", "--val-fraction 1.0: must be a number in [0, 1)"),
+    ("--hidden", "0", "--hidden 0: must be an integer >= 1"),
+    ("--seed", "-1", "--seed -1: must be an integer >= 0"),
+))
+def test_train_options_out_of_range_are_one_line_naming_the_option(tmp_path, capsys, option,
+                                                                     value, rule):
+    from affordance_ros.cli import main
+
+    assert main(["train", str(tmp_path), option, value]) == 2
+    assert capsys.readouterr().err == f"affordance train: error: {rule}\n"
+
+
+def test_train_config_names_the_bad_field():
+    from affordance_ros.training import SettingError
+
+    with pytest.raises(SettingError, match=r"^lr -0.1: must be a number in \(0, 1\]$") as info:
+        TrainConfig(lr=-0.1)
+    assert info.value.name == "lr" and info.value.value == -0.1
+    with pytest.raises(SettingError, match="kind 'conv'"):
+        TrainConfig(kind="conv")
+
+
+def test_non_finite_features_are_an_error_not_a_nan_head(rng):
+    zi, zj, label, _ = synthetic_pairs(rng, n=50)
+    zi[3, 2], zj[7, 0] = np.nan, np.inf
+    with pytest.raises(TrainingError, match=r"pair features hold 2 NaN or infinite value"):
+        train_head(zi, zj, label, TrainConfig(epochs=2))
