@@ -21,34 +21,23 @@ The folder name is the object id (``mug_01``; a category may itself contain unde
   grasp region (grasp rank 1, else wrap-grasp rank 1). An object with a frame that has
   neither is skipped whole, with the reason in the report (its other views are not imported
   either, so every imported object has ground truth in every view);
-- ``preprocessing.json``: the mode and input size the patch labels were computed for.
+- ``preprocessing.json``: the mode and input size the patch labels were computed for;
+- ``imports.csv``: each image's source file.
 """
 
 from __future__ import annotations
 
-import shutil
 import sys
 from collections import defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
-from .atomic import atomic_path
-from .data import (
-    LABEL_COLUMNS,
-    SPLIT_COLUMNS,
-    SPLITS,
-    DataDir,
-    DataError,
-    PatchLabel,
-    category_of,
-    grid_for,
-    parse_object_id,
-    write_csv_atomic,
-)
-from .geometry import patch_labels, plan_geometry
+from .data import SPLITS, DataError, category_of
+from .dataimport import DataImport, ImportReport, check_object_id
+from .geometry import patch_labels
 from .images import read_rgb
 
 RATER_ID = "umd_gt"
@@ -72,32 +61,6 @@ class UmdFrame:
     label_rank: Path
 
 
-@dataclass
-class ImportReport:
-    """What an import did: per imported object its split, and the skipped objects."""
-
-    destination: Path
-    splits: dict[str, str] = field(default_factory=dict)
-    images: int = 0
-    labels: int = 0
-    positives: int = 0
-    skipped: dict[str, str] = field(default_factory=dict)
-    notes: list[str] = field(default_factory=list)
-
-    def summary(self) -> str:
-        counts = {s: sum(v == s for v in self.splits.values()) for s in SPLITS}
-        lines = [f"imported {len(self.splits)} objects ({counts['train']} train, "
-                 f"{counts['eval']} eval), {self.images} images, {self.labels} patch labels "
-                 f"({self.positives} graspable) into {self.destination}"]
-        by_reason: dict[str, list[str]] = defaultdict(list)
-        for obj, why in sorted(self.skipped.items()):
-            by_reason[why].append(obj)
-        lines += [f"skipped {len(objs)} ({why}): {', '.join(objs)}"
-                  for why, objs in by_reason.items()]
-        lines += self.notes
-        return "\n".join(lines)
-
-
 def scan(source: str | Path) -> list[UmdFrame]:
     """Every complete frame under ``source``, sorted by object then frame."""
     source = Path(source)
@@ -113,12 +76,7 @@ def scan(source: str | Path) -> list[UmdFrame]:
             if not parts["label_rank.npy"].is_file():
                 raise DataError(f"{rgb}: missing {stem}_label_rank.npy beside it")
             extras = {k: p if p.is_file() else None for k, p in parts.items()}
-            try:
-                parsed = parse_object_id(f"{object_id}_view0.jpg")
-            except DataError:
-                parsed = None
-            if parsed != object_id:
-                raise DataError(f"{folder}: folder name is not <category>_<id>")
+            check_object_id(object_id, f"{folder}: folder name")
             frames.append(UmdFrame(object_id, category_of(object_id), rgb, extras["mask.jpg"],
                                    extras["depth.png"], parts["label_rank.npy"]))
     if not frames:
@@ -151,85 +109,61 @@ def auto_split(object_ids: list[str], eval_fraction: float = EVAL_FRACTION,
     return out
 
 
-def _copy(source: Path, target: Path) -> None:
-    with atomic_path(target) as tmp:
-        shutil.copyfile(source, tmp)
-
-
 def import_umd(source: str | Path, destination: str | Path, split: str = "auto",
                mode: str = "full", input_size: int = 224, seed: int = 0,
                progress: bool = True) -> ImportReport:
     """Import UMD-i folders into a (new or existing) data directory; see the module text.
 
-    Everything is read and checked before anything is written; an object id that already
+    Everything is read and checked before anything is written, and the data directory
+    gets all of it or nothing (:class:`dataimport.DataImport`); an object id that already
     exists in the destination is a DataError.
     """
     if split not in SPLIT_CHOICES:
         raise DataError(f"split {split!r} is not one of {', '.join(SPLIT_CHOICES)}")
-    try:
-        plan_geometry(input_size, input_size, mode, input_size)
-    except ValueError as exc:
-        raise DataError(f"import-umd: {exc}") from None
-    grid = grid_for(input_size)
-    data = DataDir(destination, grid)
-    data.check_preprocessing(mode, input_size)
-    existing_splits = data.splits() if data.split_path.is_file() else {}
-    existing_labels = data.labels() if data.labels_path.is_file() else []
-    existing_objects = set(existing_splits) | {
-        parse_object_id(p) for p in data.image_paths()}
-    report = ImportReport(Path(destination))
-
+    batch = DataImport(destination, mode, input_size)
     frames = scan(source)
-    grids: dict[UmdFrame, np.ndarray] = {}
-    for frame in tqdm(frames, desc="import-umd", unit="img", file=sys.stderr,
-                      disable=not progress):
-        if frame.object_id in existing_objects:
-            raise DataError(f"{frame.rgb}: object {frame.object_id!r} is already in "
-                            f"{data.root}")
-        rgb = read_rgb(frame.rgb)
-        try:
-            ranks = np.load(frame.label_rank)
-        except (OSError, ValueError) as exc:
-            raise DataError(f"{frame.label_rank}: unreadable ({exc})") from None
-        if ranks.ndim != 3 or ranks.shape[:2] != rgb.shape[:2] or \
-                ranks.shape[2] != len(AFFORDANCES):
-            raise DataError(f"{frame.label_rank}: shape {ranks.shape}, expected "
-                            f"{rgb.shape[0]}x{rgb.shape[1]}x{len(AFFORDANCES)}")
-        region = grasp_region(ranks)
-        if region is None:
-            report.skipped[frame.object_id] = "no grasp or wrap-grasp rank-1 region"
-            continue
-        grids[frame] = patch_labels(region, mode, input_size)
-    objects = sorted({f.object_id for f in grids} - set(report.skipped))
-    if split == "auto":
-        report.splits = auto_split(objects, seed=seed)
-    else:
-        report.splits = dict.fromkeys(objects, split)
+    skipped: dict[str, str] = {}
+    notes: list[str] = []
+    with batch:
+        grids: dict[UmdFrame, np.ndarray] = {}
+        for frame in tqdm(frames, desc="import-umd", unit="img", file=sys.stderr,
+                          disable=not progress):
+            batch.check_new(frame.object_id, frame.rgb)
+            rgb = read_rgb(frame.rgb)
+            try:
+                ranks = np.load(frame.label_rank)
+            except (OSError, ValueError) as exc:
+                raise DataError(f"{frame.label_rank}: unreadable ({exc})") from None
+            if ranks.ndim != 3 or ranks.shape[:2] != rgb.shape[:2] or \
+                    ranks.shape[2] != len(AFFORDANCES):
+                raise DataError(f"{frame.label_rank}: shape {ranks.shape}, expected "
+                                f"{rgb.shape[0]}x{rgb.shape[1]}x{len(AFFORDANCES)}")
+            region = grasp_region(ranks)
+            if region is None:
+                skipped[frame.object_id] = "no grasp or wrap-grasp rank-1 region"
+                continue
+            grids[frame] = patch_labels(region, mode, input_size)
+        objects = sorted({f.object_id for f in grids} - set(skipped))
+        splits = auto_split(objects, seed=seed) if split == "auto" else \
+            dict.fromkeys(objects, split)
 
-    views: dict[str, int] = defaultdict(int)
-    new_labels: list[PatchLabel] = []
-    for frame, labels in grids.items():
-        if frame.object_id not in report.splits:
-            continue
-        name = f"{frame.object_id}_view{views[frame.object_id]}"
-        views[frame.object_id] += 1
-        _copy(frame.rgb, data.images_dir / f"{name}.jpg")
-        for extra, folder, suffix in ((frame.depth, "depth", "png"), (frame.mask, "masks", "jpg")):
-            if extra is None:
-                report.notes.append(f"{frame.rgb.name}: no {folder} file of this frame, "
-                                    "none copied")
-            else:
-                _copy(extra, data.root / folder / f"{name}.{suffix}")
-        object_split = report.splits[frame.object_id]
-        new_labels += [PatchLabel(f"images/{name}.jpg", frame.object_id, object_split, r, c,
-                                  int(labels[r, c]), RATER_ID)
-                       for r in range(grid[0]) for c in range(grid[1])]
-        report.images += 1
-    report.labels = len(new_labels)
-    report.positives = sum(label.label for label in new_labels)
-    write_csv_atomic(data.labels_path, LABEL_COLUMNS, [*existing_labels, *new_labels])
-    merged = {**existing_splits, **report.splits}
-    write_csv_atomic(data.split_path, SPLIT_COLUMNS,
-                     [{"object_id": o, "split": s} for o, s in sorted(merged.items())])
-    data.record_preprocessing(mode, input_size)
+        views: dict[str, int] = defaultdict(int)
+        for frame, labels in grids.items():
+            if frame.object_id not in splits:
+                continue
+            partners = {}
+            for extra, folder, suffix in ((frame.depth, "depth", ".png"),
+                                          (frame.mask, "masks", ".jpg")):
+                if extra is None:
+                    notes.append(f"{frame.rgb.name}: no {folder} file of this frame, "
+                                 "none copied")
+                else:
+                    partners[folder] = (extra, suffix)
+            image_path = batch.add_view(frame.object_id, views[frame.object_id], frame.rgb,
+                                        ".jpg", str(frame.rgb), partners)
+            views[frame.object_id] += 1
+            batch.add_labels(image_path, labels, RATER_ID)
+        report = batch.commit(splits)
+    report.skipped = skipped
+    report.notes += notes
     return report
