@@ -16,6 +16,7 @@ from .config import PARAMETERS, ConfigError, load_defaults
 
 if TYPE_CHECKING:  # each subcommand imports what it needs, so `--help` stays fast
     from .data import DataDir
+    from .dataimport import ImportReport
 
 EXIT_USAGE = 2
 
@@ -314,6 +315,100 @@ def _run_import_umd(args: argparse.Namespace, defaults: dict) -> int:
     return 0
 
 
+# -- import-images, import-bag ---------------------------------------------------------------
+def _add_import_images(sub, defaults: dict) -> None:
+    parser = sub.add_parser(
+        "import-images", help="import a folder of photos, one sub-folder per object",
+        description="Copy JPEG / PNG photos (any size; EXIF orientation kept) into DATA_DIR as "
+                    "images/<category>_<id>_view<k>.jpg: each sub-folder of SRC is one object "
+                    "instance, its photos the views. Prints and records (DATA_DIR/imports.csv) "
+                    "where each image came from; all or nothing.")
+    parser.add_argument("source", type=Path, metavar="SRC")
+    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR")
+    parser.add_argument("--split", choices=("train", "eval", "auto"), default="auto",
+                        help="split of every object, or auto: stratified by category, about "
+                             "one third eval (default: %(default)s)")
+    parser.add_argument("--category", metavar="NAME",
+                        help="object ids become NAME_<folder> (default: the folder names, "
+                             "which must then be <category>_<id>)")
+    parser.add_argument("--seed", type=int, default=0, help="auto split seed")
+    parser.set_defaults(run=_run_import_images)
+
+
+def _print_import(report: ImportReport) -> None:
+    for source, image_path in report.mapping:
+        print(f"{source} -> {image_path}")
+    print(report.summary())
+
+
+def _run_import_images(args: argparse.Namespace, defaults: dict) -> int:
+    from .importers import import_images
+
+    args.mode = args.input_size = None
+    data = data_preprocessing(args, defaults)  # the grid its existing labels are read with
+    _print_import(import_images(args.source, data.root, args.split, args.category, args.seed,
+                                args.mode, args.input_size))
+    return 0
+
+
+def _add_import_bag(sub, defaults: dict) -> None:
+    from .importers import DEFAULT_MIN_CHANGE
+
+    parser = sub.add_parser(
+        "import-bag", help="import the frames of a rosbag2 bag as views of one object id",
+        description="Decode a bag's colour frames (sqlite3 or mcap, raw or compressed) into "
+                    "DATA_DIR as views of --object-id, the unit of the train / eval split (an "
+                    "object, a scene, a bin, a session), skipping near-duplicate frames; depth "
+                    "and camera_info partners go beside each frame, label masks become patch "
+                    "labels (rater bag_gt). All or nothing.")
+    parser.add_argument("bag", type=Path, metavar="BAG")
+    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR")
+    parser.add_argument("--object-id", required=True, metavar="ID",
+                        help="<category>_<id> of every imported frame (tabletop_01)")
+    parser.add_argument("--split", choices=("train", "eval"), default="train",
+                        help="split of the object (default: %(default)s)")
+    parser.add_argument("--image-topic", help="Image or CompressedImage topic (default: the "
+                        "only one in the bag)")
+    parser.add_argument("--depth-topic", help="aligned depth (16UC1 mm or 32FC1 m)")
+    parser.add_argument("--camera-info-topic", help="CameraInfo of the depth-aligned camera")
+    parser.add_argument("--labels-topic", help="mono8 (or 8UC1) masks, 255 = graspable: "
+                        "patch labels")
+    frames = parser.add_argument_group("which frames (in this order)")
+    frames.add_argument("--start", type=float, metavar="S",
+                        help="seconds after the bag's first message (receive time)")
+    frames.add_argument("--end", type=float, metavar="S", help="... up to this one, excluded")
+    thin = frames.add_mutually_exclusive_group()
+    thin.add_argument("--every", type=float, metavar="S", help="at most one frame per S seconds")
+    frames.add_argument("--min-change", type=float, default=DEFAULT_MIN_CHANGE, metavar="X",
+                        help="skip a frame whose 64x48 grey thumbnail differs from the last "
+                             "kept one by less than X (mean absolute, 0..1; default: "
+                             "%(default)s; 0 keeps every frame)")
+    thin.add_argument("--max-frames", type=int, metavar="N",
+                      help="at most N frames, spread evenly over what is left")
+    parser.add_argument("--depth-slop", type=float, default=defaults["depth_slop"],
+                        help="max stamp difference to pair depth / masks (s; default: "
+                             "%(default)s)")
+    parser.add_argument("--mode", choices=("crop", "full"),
+                        help="preprocessing the patch labels follow (default: recorded in "
+                             f"DATA_DIR, else {defaults['mode']})")
+    parser.add_argument("--input-size", type=int, help="model input side the patch grid is "
+                        f"for (default: recorded in DATA_DIR, else {defaults['input_size']})")
+    parser.set_defaults(run=_run_import_bag)
+
+
+def _run_import_bag(args: argparse.Namespace, defaults: dict) -> int:
+    from .importers import FrameChoice, import_bag
+
+    data = data_preprocessing(args, defaults)
+    choice = FrameChoice(args.start, args.end, args.every, args.max_frames, args.min_change)
+    _print_import(import_bag(
+        args.bag, data.root, args.object_id, args.split, image_topic=args.image_topic,
+        depth_topic=args.depth_topic, camera_info_topic=args.camera_info_topic,
+        labels_topic=args.labels_topic, choice=choice, depth_slop=args.depth_slop,
+        mode=args.mode, input_size=args.input_size, max_pixels=defaults["max_pixels"]))
+    return 0
+
+
 # -- train -----------------------------------------------------------------------------------
 def _add_train(sub, defaults: dict) -> None:
     from .training import TrainConfig
@@ -555,6 +650,7 @@ def _run_record(args: argparse.Namespace, defaults: dict) -> int:
 
 COMMANDS: list[Callable] = [_add_heatmap, _add_backbone, _add_collect, _add_paint,
                             _add_import_umd, _add_train, _add_evaluate,
+                            _add_import_images, _add_import_bag,
                             _add_node, _add_replay, _add_play, _add_record]
 
 

@@ -13,7 +13,8 @@ directory finishes it before anything else. An import that fails or is interrupt
 its commit leaves the directory as it was (a crash leaves only its hidden staging
 directory, which the next import removes).
 
-``imports.csv`` (``source,image_path``) says where each imported image came from. Patch
+``imports.csv`` (``source,image_path``) says where each imported image came from; a source
+already in it is refused (a bag frame imported twice, into train and eval, say). Patch
 labels record the preprocessing they follow in ``preprocessing.json``; an import without
 labels records nothing, so its images can still be painted at any input size.
 """
@@ -291,7 +292,8 @@ class DataImport:
         splits = data.splits() if data.split_path.is_file() else {}
         if data.labels_path.is_file():
             data.labels()
-        _read_csv(data.root / IMPORTS_FILE, IMPORT_COLUMNS)
+        _, imported = _read_csv(data.root / IMPORTS_FILE, IMPORT_COLUMNS)
+        self.imported = {row["source"]: row["image_path"] for row in imported}
         return set(splits) | {parse_object_id(p) for p in data.image_paths()}
 
     # -- staging ---------------------------------------------------------------------------
@@ -308,6 +310,8 @@ class DataImport:
         Returns the image path (``images/...``)."""
         assert self._staging is not None, "add_view outside the with block"
         self.check_new(object_id, source)
+        if source in self.imported:
+            raise DataError(f"{source}: already imported as {self.imported[source]}")
         if view in self._views[object_id]:
             raise DataError(f"{source}: view {view} of {object_id!r} is staged twice")
         self._views[object_id].add(view)

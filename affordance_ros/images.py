@@ -20,21 +20,31 @@ def read_rgb(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise ImageFileError(f"{path}: no such file")
-    data = np.fromfile(str(path), dtype=np.uint8)
-    image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    return decode_rgb(np.fromfile(str(path), dtype=np.uint8), path)
+
+
+def decode_rgb(data: bytes | np.ndarray, what: str | Path) -> np.ndarray:
+    """HxWx3 uint8 RGB from the bytes of an image file, as :func:`read_rgb` reads the file
+    (EXIF orientation applied); ``what`` names it in the error."""
+    buf = np.frombuffer(data, np.uint8) if isinstance(data, bytes) else data
+    image = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
     if image is None:
-        raise ImageFileError(f"{path}: not a readable image")
+        raise ImageFileError(f"{what}: not a readable image")
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def encode_png(rgb: np.ndarray, what: str | Path = "image") -> bytes:
+    """PNG bytes of an RGB (or single-channel, 8 or 16 bit) image."""
+    image = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR) if rgb.ndim == 3 else rgb
+    ok, encoded = cv2.imencode(".png", image)
+    if not ok:
+        raise ImageFileError(f"{what}: PNG encoding failed")
+    return encoded.tobytes()
 
 
 def write_png(path: str | Path, rgb: np.ndarray) -> Path:
     """Write an RGB (or single-channel) image as PNG via a temp file and rename."""
-    path = Path(path)
-    image = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR) if rgb.ndim == 3 else rgb
-    ok, encoded = cv2.imencode(".png", image)
-    if not ok:
-        raise ImageFileError(f"{path}: PNG encoding failed")
-    return write_bytes(path, encoded.tobytes())
+    return write_bytes(path, encode_png(rgb, path))
 
 
 def panel(images: Sequence[np.ndarray], titles: Sequence[str], height: int = 320) -> np.ndarray:

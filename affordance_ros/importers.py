@@ -1,0 +1,506 @@
+"""Your own images into the learning loop: a folder of photos, or the frames of a bag.
+
+:func:`import_images` (``affordance import-images``): ordinary photos (JPEG or PNG, any size
+and aspect ratio), one sub-folder per object instance with its views inside (a folder with
+no sub-folders is one object). The sub-folder name is the object id (``mug_01``); with a
+category, it is ``<category>_<folder>`` (a folder ``red mug`` of category ``mug`` becomes
+``mug_red-mug``, a folder ``mug_02`` stays ``mug_02``). Views are numbered in natural name
+order (``IMG_2`` before ``IMG_10``). Each file is copied byte for byte as
+``images/<object>_view<k>.jpg`` (``.png`` for PNG data), so a JPEG keeps its EXIF
+orientation, which every reader here applies. Refused, before anything is written: a file
+with a photo suffix that does not decode, two files with the same content (or one whose
+content is already in the data directory), two folders giving one object id, an object id
+already there.
+
+:func:`import_bag` (``affordance import-bag``): the frames of one colour topic of a rosbag2
+bag (sqlite3 or MCAP; Image in any encoding the node decodes, or CompressedImage), decoded
+by the node's own frame path (:func:`frames.decode_frame`), all as views of ONE object id:
+the unit of the train / eval split (a scene, a bin, a session). Which frames, in order:
+
+1. ``start`` / ``end``: seconds after the bag's first message, by receive time (as
+   ``ros2 bag play --start-offset`` counts); ``end`` is exclusive;
+2. ``every``: at most one frame per so many seconds (receive time);
+3. ``min_change``: a frame too like the last one kept is skipped (a camera standing still):
+   the mean absolute difference of 64x48 grey thumbnails, 0 (identical) .. 1;
+4. ``max_frames``: at most that many of what is left, spread evenly (first and last kept).
+
+A frame that does not decode is skipped with its reason, as the node would reject it. Beside
+each frame ``images/<stem>.<ext>`` (the compressed bytes themselves where they read back as
+the frame the node decodes, else a lossless PNG): ``depth/<stem>.png`` (16-bit millimetres,
+0 = no depth) of the depth frame nearest by stamp within ``depth_slop``, and
+``camera_info/<stem>.yaml`` (the ``camera_calibration_parsers`` layout) of the camera_info
+nearest by stamp. With a labels topic (mono8 / 8UC1 masks, >= 128 graspable), the mask
+nearest by stamp within ``depth_slop`` becomes ``masks/<stem>.png`` and the frame's patch
+labels (rater ``bag_gt``, the 30% rule of :func:`geometry.patch_labels`); a frame without a
+mask, or a mask of another size, is an error: the masks do not match the frames. So is a
+depth frame of another size than its colour frame, or a camera_info without a usable K.
+
+Both write through :class:`dataimport.DataImport`: the data directory gets all of an import
+or none of it, and ``imports.csv`` maps each source to its image.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import sys
+from collections import defaultdict
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import yaml
+from tqdm import tqdm
+
+from .bags import (
+    BagError,
+    ReplayTopics,
+    choose_topics,
+    deserialize,
+    label_mask,
+    messages,
+    open_bag,
+    topic_types,
+)
+from .data import SPLITS, DataError
+from .dataimport import DataImport, ImportReport, check_object_id
+from .encodings import EncodingError
+from .frames import decode_frame, intrinsics_from_info, stamp_seconds
+from .geometry import patch_labels
+from .images import ImageFileError, decode_rgb, encode_png
+from .umd import SPLIT_CHOICES, auto_split
+
+PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png")
+#: The first bytes of the two formats a data directory stores, and the suffix each gets.
+_MAGIC = {b"\xff\xd8\xff": ".jpg", b"\x89PNG\r\n\x1a\n": ".png"}
+_NAME_PART = re.compile(r"[A-Za-z0-9-]+(?:_[A-Za-z0-9-]+)*")
+#: Mean absolute grey difference (0..1) under which a frame repeats the last one kept: sensor
+#: noise averages out in the thumbnail, a camera moving over a scene changes it by more.
+DEFAULT_MIN_CHANGE = 0.01
+THUMBNAIL = (64, 48)
+BAG_RATER = "bag_gt"
+
+
+def sniff_suffix(data: bytes) -> str | None:
+    """``.jpg`` or ``.png`` from a file's first bytes; None for anything else."""
+    return next((suffix for magic, suffix in _MAGIC.items() if data.startswith(magic)), None)
+
+
+# -- photos ------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Photo:
+    """One photo to import: its file, object, and the suffix its content gets."""
+
+    path: Path
+    object_id: str
+    suffix: str
+    sha256: str
+
+
+def _natural(path: Path) -> list:
+    return [int(part) if part.isdigit() else part.lower()
+            for part in re.split(r"(\d+)", path.name)]
+
+
+def _visible(folder: Path) -> list[Path]:
+    return sorted((p for p in folder.iterdir() if not p.name.startswith(".")), key=_natural)
+
+
+def photo_object_id(folder_name: str, category: str | None, folder: Path) -> str:
+    """The object id of a photo folder (see the module docstring)."""
+    if category is None:
+        try:
+            return check_object_id(folder_name, f"{folder}: folder name")
+        except DataError as exc:
+            raise DataError(f"{exc}; rename the folder or give --category") from None
+    instance = re.sub(r"[^A-Za-z0-9-]+", "-", folder_name.removeprefix(f"{category}_"))
+    instance = instance.strip("-")
+    if not instance:
+        raise DataError(f"{folder}: folder name {folder_name!r} has no letters or digits")
+    return check_object_id(f"{category}_{instance}", f"{folder}: object id")
+
+
+def scan_photos(source: str | Path, category: str | None = None
+                ) -> tuple[dict[str, list[Path]], list[str]]:
+    """object id -> its photo files (view order), and notes on what was left out."""
+    source = Path(source)
+    if not source.is_dir():
+        raise DataError(f"{source}: no such directory")
+    if category is not None and not _NAME_PART.fullmatch(category):
+        raise DataError(f"category {category!r}: letters, digits and '-', parts joined by '_'")
+    entries = _visible(source)
+    folders = [p for p in entries if p.is_dir()]
+    loose = [p for p in entries if p.is_file()]
+    if folders:
+        stray = [p for p in loose if p.suffix.lower() in PHOTO_SUFFIXES]
+        if stray:
+            raise DataError(f"{stray[0]}: a photo outside the object sub-folders; put each "
+                            f"object's photos in its own sub-folder of {source}")
+        groups = [(folder, _visible(folder)) for folder in folders]
+        others = loose
+    else:
+        groups, others = [(source, loose)], []
+    objects: dict[str, list[Path]] = {}
+    origin: dict[str, Path] = {}
+    notes = []
+    for folder, files in groups:
+        photos = [p for p in files if p.is_file() and p.suffix.lower() in PHOTO_SUFFIXES]
+        others += [p for p in files if p not in photos]
+        if not photos:
+            notes.append(f"skipped {folder}: no photos (.jpg, .jpeg, .png) in it")
+            continue
+        object_id = photo_object_id(folder.resolve().name, category, folder)
+        if object_id in objects:
+            raise DataError(f"{folder} and {origin[object_id]} both become object "
+                            f"{object_id!r}")
+        objects[object_id], origin[object_id] = photos, folder
+    if not objects:
+        what = f"; {len(others)} other entries, such as {others[0].name}" if others else ""
+        raise DataError(f"{source}: no photos (.jpg, .jpeg, .png) in it or its sub-folders"
+                        f"{what}")
+    if others:
+        names = ", ".join(str(p.relative_to(source)) for p in others[:5])
+        notes.append(f"ignored {len(others)} entries that are not photos: {names}"
+                     + (", ..." if len(others) > 5 else ""))
+    return objects, notes
+
+
+def check_photo(path: Path, object_id: str) -> Photo:
+    """A photo file that decodes, with its stored suffix and content hash."""
+    data = path.read_bytes()
+    suffix = sniff_suffix(data)
+    if suffix is None:
+        raise ImageFileError(f"{path}: not a JPEG or PNG file")
+    decode_rgb(data, path)
+    return Photo(path, object_id, suffix, hashlib.sha256(data).hexdigest())
+
+
+def import_images(source: str | Path, destination: str | Path, split: str = "auto",
+                  category: str | None = None, seed: int = 0, mode: str = "full",
+                  input_size: int = 224, progress: bool = True) -> ImportReport:
+    """Import a folder of photos (see the module docstring); ``split`` auto is
+    :func:`umd.auto_split`. ``mode`` and ``input_size`` only read the data directory's CSVs:
+    photos come without labels, so none is recorded."""
+    if split not in SPLIT_CHOICES:
+        raise DataError(f"split {split!r} is not one of {', '.join(SPLIT_CHOICES)}")
+    batch = DataImport(destination, mode, input_size)
+    objects, notes = scan_photos(source, category)
+    photos: list[Photo] = []
+    seen: dict[str, Path] = {}
+    files = [(obj, path) for obj, paths in objects.items() for path in paths]
+    for obj, path in tqdm(files, desc="import-images", unit="img", file=sys.stderr,
+                          disable=not progress):
+        photo = check_photo(path, obj)
+        if photo.sha256 in seen:
+            raise DataError(f"{path}: the same image as {seen[photo.sha256]}")
+        seen[photo.sha256] = path
+        photos.append(photo)
+    with batch:
+        for obj in objects:
+            batch.check_new(obj, source)
+        for image_path in batch.data.image_paths():
+            path = batch.data.image_file(image_path)
+            digest = hashlib.sha256(path.read_bytes()).hexdigest()
+            if digest in seen:
+                raise DataError(f"{seen[digest]}: the same image as {path}, already in the "
+                                "data directory")
+        views: dict[str, int] = defaultdict(int)
+        for photo in photos:
+            batch.add_view(photo.object_id, views[photo.object_id], photo.path, photo.suffix,
+                           str(photo.path))
+            views[photo.object_id] += 1
+        splits = auto_split(list(objects), seed=seed) if split == "auto" else \
+            dict.fromkeys(objects, split)
+        report = batch.commit(splits)
+    report.notes += notes
+    return report
+
+
+# -- bags --------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class FrameChoice:
+    """Which frames of a bag to import (see the module docstring for the order)."""
+
+    start: float | None = None
+    end: float | None = None
+    every: float | None = None
+    max_frames: int | None = None
+    min_change: float = DEFAULT_MIN_CHANGE
+
+    def check(self) -> None:
+        if self.start is not None and self.start < 0:
+            raise DataError(f"start {self.start:g} s: must be 0 or more")
+        if self.end is not None and self.end <= (self.start or 0):
+            raise DataError(f"end {self.end:g} s: must be after start {self.start or 0:g} s")
+        if self.every is not None and self.every <= 0:
+            raise DataError(f"every {self.every:g} s: must be positive")
+        if self.max_frames is not None and self.max_frames < 1:
+            raise DataError(f"max-frames {self.max_frames}: must be at least 1")
+        if not 0 <= self.min_change <= 1:
+            raise DataError(f"min-change {self.min_change:g}: must be in 0 .. 1")
+
+    def window(self) -> str:
+        return (f"{self.start or 0:g} s .. " + (f"{self.end:g} s" if self.end is not None
+                                                 else "the end"))
+
+
+def thumbnail(rgb: np.ndarray) -> np.ndarray:
+    """The grey thumbnail (0..1) that :data:`DEFAULT_MIN_CHANGE` is measured on."""
+    grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    return cv2.resize(grey, THUMBNAIL, interpolation=cv2.INTER_AREA).astype(np.float32) / 255
+
+
+@dataclass
+class _Chosen:
+    """A chosen frame: its index in the image topic, its header stamp and view number, and
+    the partner message (topic, index in that topic) of each role."""
+
+    index: int
+    stamp: float
+    header: Any
+    view: int = 0
+    parts: dict[str, tuple[str, int]] = field(default_factory=dict)
+
+
+class _Stamps:
+    """The header stamps of one partner topic, for nearest-stamp lookups."""
+
+    def __init__(self) -> None:
+        self.values: list[float] = []
+        self._array: np.ndarray | None = None
+
+    def nearest(self, stamp: float, slop: float | None) -> int | None:
+        """Index (in the topic) of the message nearest ``stamp``; None beyond ``slop``.
+        Call it only once every stamp is in :attr:`values`."""
+        if not self.values:
+            return None
+        if self._array is None:
+            self._array = np.asarray(self.values)
+        gaps = np.abs(self._array - stamp)
+        best = int(np.argmin(gaps))
+        return best if slop is None or gaps[best] <= slop else None
+
+
+def _indexed(reader, bag: Path, topics: set[str]) -> Iterator[tuple[Any, int, bytes, int]]:
+    """(connection, receive time, raw, index of the message in its topic) in time order."""
+    counters: dict[str, int] = defaultdict(int)
+    connections = [c for c in reader.connections if c.topic in topics]
+    for conn, log_time, raw in messages(reader, bag, connections):
+        index = counters[conn.topic]
+        counters[conn.topic] += 1
+        yield conn, log_time, raw, index
+
+
+def _choose(reader, bag: Path, topics: ReplayTopics, choice: FrameChoice, depth_slop: float,
+            max_pixels: int | None, progress: bool) -> tuple[list[_Chosen], list[str]]:
+    """Pass one: the frames to import, paired with their partners, and what was left out."""
+    start_ns = reader.start_time
+    low = start_ns + round((choice.start or 0) * 1e9)
+    high = start_ns + round(choice.end * 1e9) if choice.end is not None else None
+    partners = {t: _Stamps() for t in (topics.depth, topics.camera_info, topics.labels) if t}
+    chosen: list[_Chosen] = []
+    in_window = thinned = similar = 0
+    rejected: list[str] = []
+    last_time: int | None = None
+    last_thumb: np.ndarray | None = None
+    with tqdm(total=reader.topics[topics.image].msgcount, desc="import-bag: choose",
+              unit="frame", file=sys.stderr, disable=not progress) as bar:
+        for conn, log_time, raw, index in _indexed(reader, bag, {topics.image, *partners}):
+            msg = deserialize(raw, conn.msgtype, conn.topic)
+            if conn.topic != topics.image:
+                partners[conn.topic].values.append(stamp_seconds(msg.header))
+                continue
+            bar.update(1)
+            if log_time < low or (high is not None and log_time >= high):
+                continue
+            in_window += 1
+            if choice.every and last_time is not None and \
+                    log_time - last_time < choice.every * 1e9:
+                thinned += 1
+                continue
+            stamp = stamp_seconds(msg.header)
+            try:
+                rgb = decode_frame(msg, compressed=topics.compressed, max_pixels=max_pixels).rgb
+            except EncodingError as exc:
+                rejected.append(f"stamp {stamp:.3f}: {exc}")
+                continue
+            thumb = thumbnail(rgb)
+            if last_thumb is not None and float(np.abs(thumb - last_thumb).mean()) < \
+                    choice.min_change:
+                similar += 1
+                continue
+            chosen.append(_Chosen(index, stamp, msg.header))
+            last_time, last_thumb = log_time, thumb
+    kept = len(chosen)
+    if choice.max_frames is not None and kept > choice.max_frames:
+        picks = np.unique(np.round(np.linspace(0, kept - 1, choice.max_frames)).astype(int))
+        chosen = [chosen[i] for i in picks]
+    what = [f"{topics.image}: {in_window} frames in {choice.window()}"]
+    if thinned:
+        what.append(f"{thinned} within --every {choice.every:g} s of the last kept")
+    if similar:
+        what.append(f"{similar} near-duplicates (change < {choice.min_change:g})")
+    if rejected:
+        what.append(f"{len(rejected)} undecodable")
+    if kept > len(chosen):
+        what.append(f"{kept - len(chosen)} beyond --max-frames {choice.max_frames}")
+    notes = ["; ".join(what) + f"; {len(chosen)} imported"]
+    notes += [f"rejected {topics.image} {line}" for line in rejected[:5]]
+    if not chosen:
+        raise BagError(f"{bag}: no frame of {topics.image} to import ({notes[0]})")
+    without_depth = 0
+    for view, frame in enumerate(chosen):
+        frame.view = view
+        frame.parts["image"] = (topics.image, frame.index)
+        roles = (("depth", topics.depth, depth_slop), ("camera_info", topics.camera_info, None),
+                 ("labels", topics.labels, depth_slop))
+        for role, topic, slop in roles:
+            if topic is None:
+                continue
+            found = partners[topic].nearest(frame.stamp, slop)
+            if found is not None:
+                frame.parts[role] = (topic, found)
+            elif role == "labels":
+                raise BagError(f"labels topic {topic}: no mask within {depth_slop:g} s of the "
+                               f"frame stamped {frame.stamp:.3f}; the masks do not match the "
+                               "frames")
+            elif role == "depth":
+                without_depth += 1
+            else:
+                raise BagError(f"camera_info topic {topic} has no messages")
+    if without_depth:
+        notes.append(f"{without_depth} frames without a depth frame within {depth_slop:g} s "
+                     "(no depth file)")
+    return chosen, notes
+
+
+def camera_info_yaml(info: Any) -> bytes:
+    """A CameraInfo message in the ``camera_calibration_parsers`` YAML layout."""
+    def matrix(values: Any, rows: int, cols: int) -> dict:
+        return {"rows": rows, "cols": cols, "data": [float(v) for v in values]}
+
+    distortion = list(info.d)
+    return yaml.safe_dump({
+        "image_width": int(info.width), "image_height": int(info.height),
+        "camera_name": str(info.header.frame_id),
+        "camera_matrix": matrix(info.k, 3, 3),
+        "distortion_model": str(info.distortion_model),
+        "distortion_coefficients": matrix(distortion, 1, len(distortion)),
+        "rectification_matrix": matrix(info.r, 3, 3),
+        "projection_matrix": matrix(info.p, 3, 4),
+    }, sort_keys=False).encode()
+
+
+def _colour_file(msg: Any, rgb: np.ndarray, compressed: bool) -> tuple[bytes, str]:
+    """The image file of a frame: the compressed bytes where they read back as ``rgb``
+    (what the node decoded), else a PNG of it."""
+    if compressed:
+        data = bytes(msg.data)
+        suffix = sniff_suffix(data)
+        if suffix is not None and np.array_equal(decode_rgb(data, "frame"), rgb):
+            return data, suffix
+    return encode_png(rgb), ".png"
+
+
+def _stage_frame(batch: DataImport, object_id: str, frame: _Chosen, msgs: dict[str, Any],
+                 topics: ReplayTopics, source: str, max_pixels: int | None) -> None:
+    """Decode one chosen frame with its partners and stage its files and labels."""
+    where = f"frame stamped {frame.stamp:.3f}"
+    intrinsics = None
+    if "camera_info" in msgs:
+        try:
+            intrinsics = intrinsics_from_info(msgs["camera_info"])
+        except EncodingError as exc:
+            raise BagError(f"{topics.camera_info} for the {where}: {exc}") from None
+    decoded = decode_frame(msgs["image"], compressed=topics.compressed,
+                           depth_msg=msgs.get("depth"), intrinsics=intrinsics,
+                           max_pixels=max_pixels)
+    if decoded.depth_error:
+        raise BagError(f"{topics.depth} for the {where}: {decoded.depth_error}")
+    partners: dict[str, tuple[bytes, str]] = {}
+    if decoded.depth_m is not None:
+        depth = decoded.depth_m
+        millimetres = np.where(np.isfinite(depth), np.rint(depth * 1000), 0)
+        partners["depth"] = (encode_png(np.clip(millimetres, 0, 65535).astype(np.uint16)),
+                             ".png")
+    if intrinsics is not None:
+        partners["camera_info"] = (camera_info_yaml(msgs["camera_info"]), ".yaml")
+    mask = None
+    if "labels" in msgs:
+        try:
+            mask = label_mask(msgs["labels"], decoded.rgb.shape[:2], max_pixels)
+        except EncodingError as exc:
+            raise BagError(f"labels topic {topics.labels} for the {where}: {exc}; the masks "
+                           "do not match the frames") from None
+        partners["masks"] = (encode_png(mask.astype(np.uint8) * 255), ".png")
+    content, suffix = _colour_file(msgs["image"], decoded.rgb, topics.compressed)
+    image_path = batch.add_view(object_id, frame.view, content, suffix, source, partners)
+    if mask is not None:
+        batch.add_labels(image_path, patch_labels(mask, batch.mode, batch.input_size),
+                         BAG_RATER)
+
+
+def _write(reader, bag: Path, batch: DataImport, object_id: str, topics: ReplayTopics,
+           chosen: list[_Chosen], max_pixels: int | None, progress: bool) -> None:
+    """Pass two: stage every chosen frame, holding each message it needs only until every
+    frame that uses it is staged."""
+    users: dict[tuple[str, int], list[_Chosen]] = defaultdict(list)
+    for frame in chosen:
+        for part in frame.parts.values():
+            users[part].append(frame)
+    left = {part: len(frames) for part, frames in users.items()}
+    held: dict[tuple[str, int], Any] = {}
+    with tqdm(total=len(chosen), desc="import-bag: write", unit="frame", file=sys.stderr,
+              disable=not progress) as bar:
+        for conn, _, raw, index in _indexed(reader, bag, {topic for topic, _ in users}):
+            part = (conn.topic, index)
+            if part not in users:
+                continue
+            held[part] = deserialize(raw, conn.msgtype, conn.topic)
+            for frame in users.pop(part):
+                if any(p not in held for p in frame.parts.values()):
+                    continue  # staged when its last part arrives
+                stamp = frame.header.stamp
+                source = f"{bag}:{topics.image}@{stamp.sec}.{stamp.nanosec:09d}"
+                _stage_frame(batch, object_id, frame,
+                             {role: held[p] for role, p in frame.parts.items()}, topics,
+                             source, max_pixels)
+                bar.update(1)
+                for p in frame.parts.values():
+                    left[p] -= 1
+                    if not left[p]:
+                        del held[p]
+
+
+def import_bag(bag: str | Path, destination: str | Path, object_id: str,
+               split: str = "train", *, image_topic: str | None = None,
+               depth_topic: str | None = None, camera_info_topic: str | None = None,
+               labels_topic: str | None = None, choice: FrameChoice | None = None,
+               depth_slop: float = 0.05, mode: str = "full", input_size: int = 224,
+               max_pixels: int | None = None, progress: bool = True) -> ImportReport:
+    """Import frames of a bag as views of ``object_id`` (see the module docstring)."""
+    choice = choice or FrameChoice()
+    choice.check()
+    if split not in SPLITS:
+        raise DataError(f"split {split!r} is not one of {', '.join(SPLITS)}")
+    if depth_slop < 0:
+        raise DataError(f"depth slop {depth_slop:g} s: must be 0 or more")
+    check_object_id(object_id, "object id")
+    bag = Path(bag)
+    batch = DataImport(destination, mode, input_size)
+    with open_bag(bag) as reader:
+        topics = choose_topics(topic_types(reader), image_topic, depth_topic, camera_info_topic,
+                               labels_topic)
+        if reader.topics[topics.image].msgcount == 0:
+            raise BagError(f"{bag}: image topic {topics.image} has no messages")
+        with batch:
+            batch.check_new(object_id, bag)
+            chosen, notes = _choose(reader, bag, topics, choice, depth_slop, max_pixels,
+                                    progress)
+            _write(reader, bag, batch, object_id, topics, chosen, max_pixels, progress)
+            report = batch.commit({object_id: split})
+    report.notes += notes
+    return report

@@ -1,0 +1,624 @@
+"""import-images and import-bag: photo folders and bag frames into a data directory, all or
+nothing; collect and paint on frames of any size; the whole loop on the demo bag."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import cv2
+import matplotlib.pyplot as plt
+import numpy as np
+import pytest
+import yaml
+from matplotlib.backend_bases import MouseEvent
+from matplotlib.patches import Rectangle
+from PIL import Image
+
+from affordance_ros import bags, cli, collect, dataimport, scenes
+from affordance_ros.backbone import Backbone
+from affordance_ros.cache import FeatureCache, data_features
+from affordance_ros.data import DataDir
+from affordance_ros.encodings import (
+    _COLOUR_LAYOUT,
+    ImageFields,
+    compressed_to_rgb,
+    image_to_rgb,
+    rgb_to_fields,
+    scalar_to_fields,
+)
+from affordance_ros.geometry import patch_labels
+from affordance_ros.gui.collector import CollectorWindow
+from affordance_ros.gui.painter import PainterWindow
+from affordance_ros.heatmap import top_k
+from affordance_ros.images import read_rgb
+from affordance_ros.importers import FrameChoice, import_bag, import_images
+from affordance_ros.sampling import Query, RandomSampler
+
+Msg = bags.TYPESTORE.types
+REPO = Path(__file__).resolve().parents[1]
+DEMO_BAG = REPO / "bags" / "tabletop_demo"
+IMAGE, COMPRESSED, DEPTH, INFO, LABELS = ("/cam/image", "/cam/image/compressed", "/cam/depth",
+                                          "/cam/info", "/cam/mask")
+START_NS = 1_700_000_000 * 10**9
+PERIOD_NS = 200_000_000
+SIDE = 28   # input 28, full mode: a 2x2 patch grid
+
+
+@pytest.fixture(autouse=True)
+def close_figures():
+    yield
+    plt.close("all")
+
+
+# -- helpers -----------------------------------------------------------------------------------
+def photo(path: Path, rgb: np.ndarray, fmt: str = "PNG", orientation: int | None = None
+          ) -> Path:
+    """Write ``rgb`` as a JPEG or PNG file, with an EXIF orientation tag if given."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    exif = Image.Exif()
+    if orientation is not None:
+        exif[0x0112] = orientation
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, fmt, exif=exif.tobytes(), quality=95)
+    path.write_bytes(buf.getvalue())
+    return path
+
+
+def pattern(height: int, width: int, seed: int) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 255, (height, width, 3), dtype=np.uint8)
+
+
+def snapshot(root: Path) -> dict[str, bytes]:
+    """Every file under ``root`` (lock files aside: they stay once made) and its bytes."""
+    if not root.exists():
+        return {}
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file() and not p.name.endswith(".lock")}
+
+
+def rows(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+def _header(stamp_ns: int):
+    return Msg["std_msgs/msg/Header"](
+        stamp=Msg["builtin_interfaces/msg/Time"](sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9),
+        frame_id="cam_optical")
+
+
+def image_msg(fields: ImageFields, stamp_ns: int):
+    return Msg["sensor_msgs/msg/Image"](header=_header(stamp_ns), **fields.as_dict())
+
+
+def compressed_msg(data: bytes, fmt: str, stamp_ns: int):
+    return Msg["sensor_msgs/msg/CompressedImage"](header=_header(stamp_ns), format=fmt,
+                                                  data=np.frombuffer(data, np.uint8))
+
+
+def info_msg(camera: scenes.Camera, stamp_ns: int):
+    roi = Msg["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0,
+                                                  do_rectify=False)
+    return Msg["sensor_msgs/msg/CameraInfo"](
+        header=_header(stamp_ns), height=camera.height, width=camera.width,
+        distortion_model="plumb_bob", d=np.zeros(5), k=np.array(camera.k), r=np.eye(3).ravel(),
+        p=np.zeros(12), binning_x=0, binning_y=0, roi=roi)
+
+
+def write_bag(path: Path, frames: list[scenes.SceneFrame], storage: str = "mcap",
+              colour=None, masks: dict[int, ImageFields] | None = None,
+              depths: dict[int, ImageFields] | None = None, mask_offset_ns: int = 0) -> Path:
+    """Per frame (every 200 ms): colour (``colour(i, frame)`` -> (topic, type, message) at
+    the stamp; default rgb8 on IMAGE), depth 2 ms later, camera_info and a mask;
+    ``masks`` / ``depths`` swap in other fields for frame i."""
+    masks, depths = masks or {}, depths or {}
+    with bags.BagWriter(path, storage) as writer:
+        for i, frame in enumerate(frames):
+            stamp = START_NS + i * PERIOD_NS
+            log = stamp + 10_000_000
+            topic, msgtype, msg = colour(i, frame, stamp) if colour else \
+                (IMAGE, bags.IMAGE_TYPE, image_msg(rgb_to_fields(frame.rgb), stamp))
+            writer.write_message(topic, msgtype, log, msg)
+            writer.write_message(DEPTH, bags.IMAGE_TYPE, log + 1_000_000, image_msg(
+                depths.get(i, scalar_to_fields(frame.depth_mm)), stamp + 2_000_000))
+            writer.write_message(INFO, bags.CAMERA_INFO_TYPE, log,
+                                 info_msg(frame.camera, stamp))
+            writer.write_message(LABELS, bags.IMAGE_TYPE, log + 2_000_000, image_msg(
+                masks.get(i, scalar_to_fields(frame.mask)), stamp + mask_offset_ns))
+    return path
+
+
+@pytest.fixture(scope="module")
+def frames() -> list[scenes.SceneFrame]:
+    return list(scenes.sequence(5, n_scenes=1, frames_per_scene=4, width=128, height=96,
+                                sweep=3.0))
+
+
+@pytest.fixture(scope="module")
+def scene_bag(tmp_path_factory, frames) -> Path:
+    return write_bag(tmp_path_factory.mktemp("bag") / "scene", frames)
+
+
+def bag_args(bag: Path, data: Path, *extra: str) -> list[str]:
+    return ["import-bag", str(bag), str(data), "--image-topic", IMAGE, "--depth-topic", DEPTH,
+            "--camera-info-topic", INFO, "--labels-topic", LABELS, *extra]
+
+
+def fail(capsys, argv: list[str]) -> str:
+    """Run a command that must fail: exit 2 and one error line on stderr (after any progress
+    bar), which is returned."""
+    assert cli.main(argv) == 2
+    *before, error, end = capsys.readouterr().err.split("\n")
+    assert end == "" and error.startswith(f"affordance {argv[0]}: error: "), error
+    assert not any("error" in line for line in before), before
+    return error
+
+
+# -- import-images -----------------------------------------------------------------------------
+def test_photos_become_views_in_natural_order_with_a_mapping(tmp_path, capsys):
+    src, data_dir = tmp_path / "photos", tmp_path / "data"
+    photo(src / "mug_01" / "IMG_10.jpg", pattern(30, 40, 0), "JPEG")
+    photo(src / "mug_01" / "IMG_2.JPG", pattern(50, 20, 1), "JPEG")
+    photo(src / "knife_02" / "side.png", pattern(720, 1280, 2))
+    (src / "knife_02" / "notes.txt").write_text("shot on the bench")
+    (src / "knife_02" / ".DS_Store").write_bytes(b"\0")
+    assert cli.main(["import-images", str(src), str(data_dir), "--split", "eval"]) == 0
+    out = capsys.readouterr().out
+    data = DataDir(data_dir)
+    assert data.image_paths() == ["images/knife_02_view0.png", "images/mug_01_view0.jpg",
+                                  "images/mug_01_view1.jpg"]
+    assert f"{src}/mug_01/IMG_2.JPG -> images/mug_01_view0.jpg" in out
+    assert f"{src}/mug_01/IMG_10.jpg -> images/mug_01_view1.jpg" in out
+    assert "imported 2 objects (0 train, 2 eval), 3 images into" in out
+    assert "ignored 1 entries that are not photos: knife_02/notes.txt" in out
+    assert rows(data_dir / "imports.csv") == [
+        {"source": str(src / "knife_02" / "side.png"), "image_path": "images/knife_02_view0.png"},
+        {"source": str(src / "mug_01" / "IMG_2.JPG"), "image_path": "images/mug_01_view0.jpg"},
+        {"source": str(src / "mug_01" / "IMG_10.jpg"), "image_path": "images/mug_01_view1.jpg"}]
+    assert (data_dir / "images" / "mug_01_view1.jpg").read_bytes() == \
+        (src / "mug_01" / "IMG_10.jpg").read_bytes()
+    assert data.splits() == {"knife_02": "eval", "mug_01": "eval"}
+    # photos carry no labels, so no preprocessing is recorded: they can be painted at any size
+    assert not data.labels_path.exists() and data.preprocessing() is None
+    assert not list(data_dir.glob(".import-*"))
+
+
+def test_exif_orientation_is_honoured(tmp_path):
+    landscape = np.zeros((40, 60, 3), np.uint8)
+    landscape[:, :30] = 255            # white left half; orientation 6 turns it to the top
+    photo(tmp_path / "src" / "cup_01" / "a.jpg", landscape, "JPEG", orientation=6)
+    import_images(tmp_path / "src", tmp_path / "data", "train", progress=False)
+    upright = read_rgb(tmp_path / "data" / "images" / "cup_01_view0.jpg")
+    assert upright.shape == (60, 40, 3)
+    assert upright[:25].mean() > 240 and upright[35:].mean() < 15
+
+
+def test_category_names_folders_and_a_flat_folder_is_one_object(tmp_path):
+    src = tmp_path / "src"
+    for k, name in enumerate(("red mug", "mug_02", "03")):
+        photo(src / name / "a.png", pattern(8, 8, k))
+    report = import_images(src, tmp_path / "data", "auto", category="mug", progress=False)
+    assert sorted(report.splits) == ["mug_02", "mug_03", "mug_red-mug"]
+    assert sum(s == "eval" for s in report.splits.values()) == 1   # auto: a third, per category
+    flat = tmp_path / "bottle_07"
+    photo(flat / "1.png", pattern(8, 8, 7))
+    photo(flat / "2.png", pattern(8, 8, 8))
+    report = import_images(flat, tmp_path / "data", "train", progress=False)
+    assert report.splits == {"bottle_07": "train"} and report.images == 2
+
+
+def test_duplicates_and_clashes_are_refused_before_anything_is_written(tmp_path, capsys):
+    src, data_dir = tmp_path / "src", tmp_path / "data"
+    photo(src / "mug_01" / "a.png", pattern(8, 8, 0))
+    assert cli.main(["import-images", str(src), str(data_dir), "--split", "train"]) == 0
+    before = snapshot(data_dir)
+    again = tmp_path / "again"
+    photo(again / "mug_01" / "b.png", pattern(8, 8, 1))
+    assert "object 'mug_01' is already in" in fail(capsys, ["import-images", str(again),
+                                                            str(data_dir)])
+    copy = tmp_path / "copy"
+    photo(copy / "cup_01" / "a.png", pattern(8, 8, 0))
+    assert "the same image as" in fail(capsys, ["import-images", str(copy), str(data_dir)])
+    twice = tmp_path / "twice"
+    photo(twice / "cup_01" / "a.png", pattern(8, 8, 5))
+    photo(twice / "cup_02" / "a.png", pattern(8, 8, 5))
+    assert f"{twice}/cup_02/a.png: the same image as {twice}/cup_01/a.png" in fail(
+        capsys, ["import-images", str(twice), str(data_dir)])
+    clash = tmp_path / "clash"
+    photo(clash / "red mug" / "a.png", pattern(8, 8, 6))
+    photo(clash / "red-mug" / "a.png", pattern(8, 8, 7))
+    assert "both become object 'mug_red-mug'" in fail(
+        capsys, ["import-images", str(clash), str(data_dir), "--category", "mug"])
+    assert snapshot(data_dir) == before
+
+
+def test_bad_photo_folders_answer_one_line_exit_2(tmp_path, capsys):
+    data_dir = tmp_path / "data"
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert "no photos (.jpg, .jpeg, .png)" in fail(capsys, ["import-images", str(empty),
+                                                            str(data_dir)])
+    texts = tmp_path / "texts" / "mug_01"
+    texts.mkdir(parents=True)
+    (texts / "readme.txt").write_text("hello")
+    assert "no photos" in fail(capsys, ["import-images", str(texts.parent), str(data_dir)])
+    (texts / "fake.jpg").write_text("not a picture")
+    assert f"{texts}/fake.jpg: not a JPEG or PNG file" in fail(
+        capsys, ["import-images", str(texts.parent), str(data_dir)])
+    (texts / "fake.jpg").write_bytes(b"\xff\xd8\xff\xe0" + b"\0" * 64)
+    assert "fake.jpg: not a readable image" in fail(
+        capsys, ["import-images", str(texts.parent), str(data_dir)])
+    named = tmp_path / "named"
+    photo(named / "red mug" / "a.png", pattern(8, 8, 0))
+    assert "folder name 'red mug' is not <category>_<id>" in fail(
+        capsys, ["import-images", str(named), str(data_dir)])
+    photo(named / "loose.png", pattern(8, 8, 1))
+    assert "loose.png: a photo outside the object sub-folders" in fail(
+        capsys, ["import-images", str(named), str(data_dir), "--category", "mug"])
+    assert "no such directory" in fail(capsys, ["import-images", str(tmp_path / "nope"),
+                                                str(data_dir)])
+    assert not data_dir.exists()
+
+
+# -- import-bag --------------------------------------------------------------------------------
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_bag_frames_keep_depth_camera_info_and_mask_labels(tmp_path, frames, storage, capsys):
+    bag = write_bag(tmp_path / "bag", frames, storage)
+    data_dir = tmp_path / "data"
+    assert cli.main(bag_args(bag, data_dir, "--object-id", "bench_01", "--split", "eval",
+                             "--input-size", str(SIDE))) == 0
+    out = capsys.readouterr().out
+    assert f"{bag}:{IMAGE}@1700000000.200000000 -> images/bench_01_view1.png" in out
+    assert "imported 1 objects (0 train, 1 eval), 4 images, 16 patch labels" in out
+    data = DataDir(data_dir, (2, 2))
+    assert data.preprocessing() == {"mode": "full", "input_size": SIDE}
+    for k, frame in enumerate(frames):
+        stem = f"bench_01_view{k}"
+        assert np.array_equal(read_rgb(data_dir / "images" / f"{stem}.png"), frame.rgb)
+        stored = cv2.imread(str(data_dir / "depth" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
+        assert stored.dtype == np.uint16 and np.array_equal(stored, frame.depth_mm)
+        info = yaml.safe_load((data_dir / "camera_info" / f"{stem}.yaml").read_text())
+        assert info["camera_matrix"]["data"] == pytest.approx(frame.camera.k)
+        assert (info["image_width"], info["image_height"]) == (128, 96)
+        mask = cv2.imread(str(data_dir / "masks" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
+        assert np.array_equal(mask, np.where(frame.mask >= 128, 255, 0))
+        np.testing.assert_array_equal(data.label_grid(f"images/{stem}.png"),
+                                      patch_labels(frame.mask >= 128, "full", SIDE))
+    assert {label.rater_id for label in data.labels()} == {"bag_gt"}
+    assert data.splits() == {"bench_01": "eval"}
+
+
+RAW = [e for e in _COLOUR_LAYOUT]
+COMPRESSED_FORMATS = ["jpeg", "png", "rgb8; jpeg compressed bgr8", "rgb8; jpeg compressed rgb8"]
+
+
+@pytest.mark.parametrize("encoding", RAW + COMPRESSED_FORMATS)
+def test_every_encoding_the_node_accepts_is_stored_as_the_node_decodes_it(tmp_path, frames,
+                                                                          encoding):
+    """Raw frames are random bytes of each encoding; the stored image must read back as
+    exactly what the node's decoder makes of the message."""
+    rng = np.random.default_rng(3)
+    messages = []
+
+    def colour(i, frame, stamp):
+        if encoding in _COLOUR_LAYOUT:
+            dtype, channels = _COLOUR_LAYOUT[encoding]
+            step = frame.rgb.shape[1] * np.dtype(dtype).itemsize * channels
+            data = rng.integers(0, 256, frame.rgb.shape[0] * step, dtype=np.uint8).tobytes()
+            msg = image_msg(ImageFields(frame.rgb.shape[0], frame.rgb.shape[1], encoding, 0,
+                                        step, data), stamp)
+            topic, msgtype = IMAGE, bags.IMAGE_TYPE
+        else:
+            codec = ".png" if encoding == "png" else ".jpg"
+            _, data = cv2.imencode(codec, frame.rgb[..., ::-1])
+            msg = compressed_msg(data.tobytes(), encoding, stamp)
+            topic, msgtype = COMPRESSED, bags.COMPRESSED_TYPE
+        messages.append(msg)
+        return topic, msgtype, msg
+
+    bag = write_bag(tmp_path / "bag", frames[:2], colour=colour)
+    topic = IMAGE if encoding in _COLOUR_LAYOUT else COMPRESSED
+    report = import_bag(bag, tmp_path / "data", "bench_01", image_topic=topic,
+                        choice=FrameChoice(min_change=0), progress=False)
+    for msg, (_, image_path) in zip(messages, report.mapping, strict=True):
+        node_sees = image_to_rgb(msg) if topic == IMAGE else compressed_to_rgb(msg)
+        assert np.array_equal(read_rgb(tmp_path / "data" / image_path), node_sees)
+        bytes_kept = encoding in ("jpeg", "png", "rgb8; jpeg compressed bgr8")
+        assert image_path.endswith(".png" if encoding in RAW or encoding == "png"
+                                   or not bytes_kept else ".jpg")
+        if bytes_kept:
+            assert (tmp_path / "data" / image_path).read_bytes() == bytes(msg.data)
+
+
+def test_frame_choice_window_every_near_duplicates_and_max_frames(tmp_path, frames):
+    """Frames 0-3 move, 4-7 repeat frame 3 with sensor noise (a camera standing still),
+    8-9 move again."""
+    rng = np.random.default_rng(0)
+    still = [scenes.SceneFrame(np.clip(frames[3].rgb + rng.normal(0, 3, frames[3].rgb.shape),
+                                       0, 255).astype(np.uint8), frames[3].depth_mm,
+                               frames[3].mask, frames[3].camera, frames[3].kinds)
+             for _ in range(4)]
+    moving = list(scenes.sequence(6, n_scenes=1, frames_per_scene=2, width=128, height=96))
+    bag = write_bag(tmp_path / "bag", [*frames, *still, *moving])
+
+    def chosen(choice: FrameChoice, name: str) -> list[int]:
+        report = import_bag(bag, tmp_path / name, "bench_01", image_topic=IMAGE,
+                            choice=choice, progress=False)
+        return [round((float(source.rsplit("@", 1)[1]) - START_NS / 1e9) / 0.2)
+                for source, _ in report.mapping]
+
+    assert chosen(FrameChoice(), "a") == [0, 1, 2, 3, 8, 9]
+    assert chosen(FrameChoice(min_change=0), "b") == list(range(10))
+    # receive times are 0.2 s apart from the bag's first message; end is excluded
+    assert chosen(FrameChoice(start=0.3, end=1.1, min_change=0), "c") == [2, 3, 4, 5]
+    assert chosen(FrameChoice(start=0.4, end=1.0, min_change=0), "d") == [2, 3, 4]
+    assert chosen(FrameChoice(every=0.5, min_change=0), "e") == [0, 3, 6, 9]
+    assert chosen(FrameChoice(max_frames=4), "f") == [0, 2, 3, 9]   # spread over 6 kept
+    # every first (0, 2, 4, 6, 8), then near-duplicates (6 repeats 4), then max-frames
+    assert chosen(FrameChoice(every=0.3, max_frames=3), "g") == [0, 4, 8]
+
+
+def test_bad_bag_input_answers_one_line_exit_2(tmp_path, frames, scene_bag, capsys):
+    data_dir = tmp_path / "data"
+    assert "topic /nope is not in the bag" in fail(
+        capsys, ["import-bag", str(scene_bag), str(data_dir), "--image-topic", "/nope",
+                 "--object-id", "bench_01"])
+    assert "not <category>_<id>" in fail(
+        capsys, ["import-bag", str(scene_bag), str(data_dir), "--image-topic", IMAGE,
+                 "--object-id", "bench"])
+    small = write_bag(tmp_path / "small", frames[:2], masks={
+        1: scalar_to_fields(np.zeros((48, 64), np.uint8))})
+    err = fail(capsys, bag_args(small, data_dir, "--object-id", "bench_01"))
+    assert "the masks do not match the frames" in err and "64x48" in err
+    late = write_bag(tmp_path / "late", frames[:2], mask_offset_ns=100_000_000)
+    assert "no mask within 0.05 s of the frame stamped" in fail(
+        capsys, bag_args(late, data_dir, "--object-id", "bench_01"))
+    rgb = write_bag(tmp_path / "rgbmask", frames[:1], masks={0: rgb_to_fields(frames[0].rgb)})
+    assert "label mask encoding 'rgb8'" in fail(
+        capsys, bag_args(rgb, data_dir, "--object-id", "bench_01"))
+    depth = write_bag(tmp_path / "depth", frames[:1], depths={
+        0: scalar_to_fields(np.ones((10, 10), np.uint16))})
+    assert "depth is 10x10, colour is 128x96" in fail(
+        capsys, bag_args(depth, data_dir, "--object-id", "bench_01"))
+    assert not data_dir.exists()
+
+    assert cli.main(bag_args(scene_bag, data_dir, "--object-id", "bench_01", "--end",
+                             "0.5")) == 0
+    capsys.readouterr()
+    before = snapshot(data_dir)
+    assert "annotated with full 224px, not full 448px" in fail(
+        capsys, bag_args(scene_bag, data_dir, "--object-id", "bench_02", "--input-size",
+                         "448"))
+    assert "object 'bench_01' is already in" in fail(
+        capsys, bag_args(scene_bag, data_dir, "--object-id", "bench_01"))
+    err = fail(capsys, bag_args(scene_bag, data_dir, "--object-id", "bench_02"))
+    assert f"{IMAGE}@1700000000.000000000: already imported as images/bench_01_view0.png" \
+        in err   # overlapping ranges would put one frame in two objects (train and eval)
+    assert "end 0 s: must be after start" in fail(
+        capsys, bag_args(scene_bag, data_dir, "--object-id", "bench_02", "--end", "0"))
+    assert snapshot(data_dir) == before
+
+
+# -- all or nothing ----------------------------------------------------------------------------
+@pytest.mark.parametrize("where", ["moving the images", "merging the labels"])
+def test_a_failure_in_the_middle_of_the_commit_leaves_data_as_it_was(tmp_path, scene_bag,
+                                                                     monkeypatch, where):
+    data_dir = tmp_path / "data"
+    import_bag(scene_bag, data_dir, "bench_01", image_topic=IMAGE, labels_topic=LABELS,
+               choice=FrameChoice(end=0.1), progress=False)
+    before = snapshot(data_dir)
+    real = {"_place": dataimport._place, "write_bytes": dataimport.write_bytes}
+    calls: dict[str, list] = {"_place": [], "write_bytes": []}
+    # the commit moves 3 masks, merges the splits, moves 3 images, merges the labels
+    fail_at = ("_place", 5) if where == "moving the images" else ("write_bytes", 2)
+
+    def failing(name):
+        def call(*args):
+            calls[name].append(args[0])
+            if (name, len(calls[name])) == fail_at:
+                raise OSError(28, "No space left on device")
+            return real[name](*args)
+        return call
+
+    for name in real:
+        monkeypatch.setattr(dataimport, name, failing(name))
+    with pytest.raises(OSError, match="No space left"):
+        import_bag(scene_bag, data_dir, "bench_02", image_topic=IMAGE, labels_topic=LABELS,
+                   choice=FrameChoice(start=0.1), progress=False)
+    assert len(calls["_place"]) == (5 if where == "moving the images" else 6)
+    assert snapshot(data_dir) == before
+    assert not list(data_dir.glob(".import-*"))
+
+
+def test_ctrl_c_while_staging_leaves_nothing(tmp_path, scene_bag, monkeypatch):
+    add_view = dataimport.DataImport.add_view
+    calls = []
+
+    def interrupted(self, *args, **kwargs):
+        calls.append(args)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return add_view(self, *args, **kwargs)
+
+    monkeypatch.setattr(dataimport.DataImport, "add_view", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        import_bag(scene_bag, tmp_path / "new", "bench_01", image_topic=IMAGE, progress=False)
+    assert not (tmp_path / "new").exists()   # a directory the import made goes too
+    photo(tmp_path / "src" / "mug_01" / "a.png", pattern(8, 8, 0))
+    import_images(tmp_path / "src", tmp_path / "data", progress=False)
+    before = snapshot(tmp_path / "data")
+    calls.clear()
+    with pytest.raises(KeyboardInterrupt):
+        import_bag(scene_bag, tmp_path / "data", "bench_01", image_topic=IMAGE,
+                   progress=False)
+    assert snapshot(tmp_path / "data") == before
+    assert not list((tmp_path / "data").glob(".import-*"))
+
+
+def test_a_crashed_commit_is_finished_by_the_next_import(tmp_path, scene_bag, monkeypatch,
+                                                         capsys):
+    """A crash in the middle of a commit (here: the undo fails too) keeps the journal; the
+    next import into the directory finishes that commit before its own."""
+    data_dir = tmp_path / "data"
+    place = dataimport._place
+    calls = []
+
+    def failing(staged: Path, target: Path) -> None:
+        calls.append(target)
+        if len(calls) == 8:   # 4 masks, preprocessing.json, 2 images in place
+            raise OSError(5, "Input/output error")
+        place(staged, target)
+
+    def no_undo(self) -> None:
+        raise OSError(5, "Input/output error")
+
+    photo(tmp_path / "src" / "mug_01" / "a.png", pattern(8, 8, 0))
+    import_images(tmp_path / "src", data_dir, progress=False)
+    monkeypatch.setattr(dataimport, "_place", failing)
+    monkeypatch.setattr(dataimport._Commit, "undo", no_undo)
+    with pytest.raises(OSError, match="Input/output"):
+        import_bag(scene_bag, data_dir, "bench_01", image_topic=IMAGE, labels_topic=LABELS,
+                   progress=False)
+    assert len(list(data_dir.glob(".import-*/COMMIT"))) == 1
+    assert len(DataDir(data_dir).image_paths()) == 3     # half-written
+    monkeypatch.undo()
+    stale = data_dir / ".import-stale" / "files" / "images"
+    stale.mkdir(parents=True)
+    (stale / "x_01_view0.png").write_bytes(b"never committed")
+    photo(tmp_path / "more" / "cup_01" / "a.png", pattern(8, 8, 1))
+    assert cli.main(["import-images", str(tmp_path / "more"), str(data_dir)]) == 0
+    out = capsys.readouterr().out
+    assert "finished an import that was interrupted while committing" in out
+    assert "removed an import that was interrupted before committing (.import-stale)" in out
+    data = DataDir(data_dir)
+    assert data.splits() == {"bench_01": "train", "cup_01": "train", "mug_01": "train"}
+    assert len(data.image_paths()) == 6 and len(data.labels()) == 4 * 256
+    assert len(rows(data_dir / "imports.csv")) == 6
+    assert not list(data_dir.glob(".import-*"))
+
+
+# -- collect and paint on frames of any size ---------------------------------------------------
+BLOCK = {"wide": (slice(270, 450), slice(600, 900)), "portrait": (slice(480, 660),
+                                                                    slice(220, 400))}
+
+
+def bright_cells(backbone: Backbone, rgb: np.ndarray) -> set[tuple[int, int]]:
+    """The patches of the MODEL INPUT that are entirely the bright block."""
+    pixels, geo = backbone.preprocess(rgb)
+    rows_, cols_ = geo.grid
+    p = geo.patch_size
+    cells = pixels.mean(axis=0).reshape(rows_, p, cols_, p).min(axis=(1, 3))
+    return {(int(r), int(c)) for r, c in zip(*np.nonzero(cells > 1.5), strict=True)}
+
+
+@pytest.mark.parametrize("mode", ["full", "crop"])
+def test_collect_and_paint_draw_where_the_model_sees(tmp_path, tiny_dinov2_dir, mode):
+    """A 1280x720 frame and a portrait photo (a landscape JPEG with EXIF orientation 6),
+    each with a bright block: the collector's boxes, the painter's grid and cell under the
+    mouse, and the top pick fall on the block where the model's input has it."""
+    wide = np.full((720, 1280, 3), 20, np.uint8)
+    wide[BLOCK["wide"]] = 230
+    upright = np.full((900, 600, 3), 20, np.uint8)
+    upright[BLOCK["portrait"]] = 230
+    src = tmp_path / "src"
+    photo(src / "bench_01" / "wide.png", wide)
+    photo(src / "bench_02" / "portrait.jpg", np.rot90(upright).copy(), "JPEG", orientation=6)
+    import_images(src, tmp_path / "data", "train", progress=False)
+    data = DataDir(tmp_path / "data")
+    backbone = Backbone(str(tiny_dinov2_dir), device="cpu", dtype="float32", mode=mode,
+                        input_size=224)
+    features = data_features(data, FeatureCache(tmp_path / "features", backbone=backbone),
+                             data.image_paths(), progress=False)
+    session = collect.Session(data, features, RandomSampler(seed=0), "alice", pairs=3)
+    collector = CollectorWindow(session, data)
+    painter = PainterWindow(data, "alice", data.image_paths(), mode, 224)
+    for index, (image_path, kind) in enumerate(zip(data.image_paths(), BLOCK, strict=True)):
+        rgb = read_rgb(data.image_file(image_path))
+        assert rgb.shape[:2] == ((720, 1280) if kind == "wide" else (900, 600))
+        ys, xs = BLOCK[kind]
+        inside = set(bright_cells(backbone, rgb))
+        assert len(inside) >= 4, inside
+        geo = features[image_path].geometry
+        (r, c), dark = min(inside), (geo.grid[0] - 1, 0)
+        session.current = Query(image_path, r, c, *dark, np.nan, np.nan)
+        collector.draw()
+        red, blue = [p for p in collector.axes.patches if isinstance(p, Rectangle)]
+        x, y = red.get_x() + red.get_width() / 2, red.get_y() + red.get_height() / 2
+        assert xs.start <= x < xs.stop and ys.start <= y < ys.stop
+        x, y = blue.get_x() + blue.get_width() / 2, blue.get_y() + blue.get_height() / 2
+        assert not (xs.start <= x < xs.stop and ys.start <= y < ys.stop)
+
+        painter.index = index
+        painter._load()
+        assert painter.geometry == geo
+        centre = ((xs.start + xs.stop) / 2, (ys.start + ys.stop) / 2)
+        lines = [seg for coll in painter.axes.collections if hasattr(coll, "get_segments")
+                 for seg in coll.get_segments()]
+        columns = sorted({float(s[0][0]) for s in lines if s[0][0] == s[1][0]})
+        rows_ = sorted({float(s[0][1]) for s in lines if s[0][1] == s[1][1]})
+        column = int(np.searchsorted(columns, centre[0])) - 1
+        row = int(np.searchsorted(rows_, centre[1])) - 1
+        assert (row, column) in inside       # the grid cell drawn around the block's centre
+        ax = painter.axes
+        px, py = ax.transData.transform(centre)
+        for name in ("button_press_event", "button_release_event"):
+            painter.figure.canvas.callbacks.process(
+                name, MouseEvent(name, painter.figure.canvas, px, py, button=1))
+        assert {tuple(map(int, cell)) for cell in np.argwhere(painter.marked)} == \
+            {(row, column)}
+
+        scores = np.zeros(geo.grid)
+        scores[r, c] = 1.0
+        best = top_k(scores, geo, 1)[0]
+        assert xs.start <= best.u < xs.stop and ys.start <= best.v < ys.stop
+
+
+# -- the loop on the demo bag ------------------------------------------------------------------
+DEMO_TOPICS = ["--image-topic", "/camera/color/image_raw/compressed",
+               "--depth-topic", "/camera/aligned_depth_to_color/image_raw",
+               "--camera-info-topic", "/camera/color/camera_info",
+               "--labels-topic", "/ground_truth/graspable_mask"]
+
+
+def test_demo_bag_to_a_trained_head_and_its_replay(tmp_path, tiny_dinov2_dir, capsys):
+    """README workflow, own-robot door: scenes 1-2 of the demo bag as train, scene 3 as eval,
+    simulated preferences from the mask labels, train, evaluate, replay with the head."""
+    data = tmp_path / "demo"
+    for scene, (start, end, split) in enumerate((("0", "2", "train"), ("2", "4", "train"),
+                                                 ("4", None, "eval"))):
+        window = ["--start", start] + (["--end", end] if end else [])
+        assert cli.main(["import-bag", str(DEMO_BAG), str(data), *DEMO_TOPICS, *window,
+                         "--object-id", f"tabletop_{scene:02d}", "--split", split]) == 0
+        assert "10 imported" in capsys.readouterr().out
+    images = DataDir(data).image_paths()
+    assert len(images) == 30 and all(p.endswith(".jpg") for p in images)
+    assert len(list((data / "depth").glob("*.png"))) == 30
+    backbone = ["--backbone", str(tiny_dinov2_dir), "--device", "cpu", "--dtype", "float32"]
+    head = tmp_path / "head.safetensors"
+    assert cli.main(["collect", str(data), "--simulate-from",
+                     str(data / "affordance_eval_allobjects.csv"), "--pairs", "80",
+                     "--rater-id", "sim_a", *backbone]) == 0
+    assert cli.main(["train", str(data), *backbone, "--epochs", "5", "-o", str(head)]) == 0
+    assert cli.main(["evaluate", str(data), "--head", str(head), "--device", "cpu",
+                     "--json", str(tmp_path / "eval.json")]) == 0
+    report = json.loads((tmp_path / "eval.json").read_text())
+    assert report["patch"]["eval"]["head"]["n_images"] == 10
+    assert report["patch"]["train"]["head"]["n_images"] == 20
+    assert cli.main(["replay", str(DEMO_BAG), "-o", str(tmp_path / "replay"), *DEMO_TOPICS,
+                     "--head", str(head), *backbone, "--json",
+                     str(tmp_path / "replay.json")]) == 0
+    out = capsys.readouterr().out
+    assert "baseline: score_gap=" in out and "head: score_gap=" in out
+    replay = json.loads((tmp_path / "replay.json").read_text())
+    assert replay["frames"] == 30 and not replay["rejected"]
+    assert replay["metrics"]["head"]["n_frames"] == 30
+    prefs = rows(data / "preferences_train.csv")
+    assert len(prefs) == 80 and {p["object_id"] for p in prefs} <= {"tabletop_00",
+                                                                   "tabletop_01"}
