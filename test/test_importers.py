@@ -295,7 +295,7 @@ def test_bag_frames_keep_depth_camera_info_and_mask_labels(tmp_path, frames, sto
     assert data.splits() == {"bench_01": "eval"}
 
 
-RAW = [e for e in _COLOUR_LAYOUT]
+RAW = list(_COLOUR_LAYOUT)
 COMPRESSED_FORMATS = ["jpeg", "png", "rgb8; jpeg compressed bgr8", "rgb8; jpeg compressed rgb8"]
 
 
@@ -330,9 +330,9 @@ def test_every_encoding_the_node_accepts_is_stored_as_the_node_decodes_it(tmp_pa
     for msg, (_, image_path) in zip(messages, report.mapping, strict=True):
         node_sees = image_to_rgb(msg) if topic == IMAGE else compressed_to_rgb(msg)
         assert np.array_equal(read_rgb(tmp_path / "data" / image_path), node_sees)
+        # raw frames, and JPEG bytes that read back with swapped channels, become PNGs
         bytes_kept = encoding in ("jpeg", "png", "rgb8; jpeg compressed bgr8")
-        assert image_path.endswith(".png" if encoding in RAW or encoding == "png"
-                                   or not bytes_kept else ".jpg")
+        assert image_path.endswith(".jpg" if bytes_kept and encoding != "png" else ".png")
         if bytes_kept:
             assert (tmp_path / "data" / image_path).read_bytes() == bytes(msg.data)
 
@@ -435,6 +435,31 @@ def test_a_failure_in_the_middle_of_the_commit_leaves_data_as_it_was(tmp_path, s
     assert len(calls["_place"]) == (5 if where == "moving the images" else 6)
     assert snapshot(data_dir) == before
     assert not list(data_dir.glob(".import-*"))
+
+
+def test_import_umd_commits_all_or_nothing_too(tmp_path, monkeypatch):
+    from test_umd import make_object, ranks
+
+    from affordance_ros.umd import import_umd
+
+    src = tmp_path / "src"
+    make_object(src, "knife_01", ranks(grasp={(0, 28, 0, 14): 1}), frames=("1", "2"))
+    place, calls = dataimport._place, []
+
+    def failing(staged: Path, target: Path) -> None:
+        calls.append(target)
+        if len(calls) == 4:   # both depth files and a mask in place
+            raise OSError(28, "No space left on device")
+        place(staged, target)
+
+    monkeypatch.setattr(dataimport, "_place", failing)
+    with pytest.raises(OSError, match="No space left"):
+        import_umd(src, tmp_path / "data", "train", input_size=SIDE, progress=False)
+    assert not (tmp_path / "data").exists()
+    monkeypatch.undo()
+    import_umd(src, tmp_path / "data", "train", input_size=SIDE, progress=False)
+    assert [r["source"] for r in rows(tmp_path / "data" / "imports.csv")] == [
+        str(src / "knife_01" / f"knife_01_{k}_rgb.jpg") for k in "12"]
 
 
 def test_ctrl_c_while_staging_leaves_nothing(tmp_path, scene_bag, monkeypatch):
