@@ -342,12 +342,14 @@ def _print_import(report: ImportReport) -> None:
 
 
 def _run_import_images(args: argparse.Namespace, defaults: dict) -> int:
+    from .data import DataDir
     from .importers import import_images
 
-    args.mode = args.input_size = None
-    data = data_preprocessing(args, defaults)  # the grid its existing labels are read with
-    _print_import(import_images(args.source, data.root, args.split, args.category, args.seed,
-                                args.mode, args.input_size))
+    # Photos bring no labels: the preprocessing only reads the labels already there.
+    recorded = DataDir(args.data_dir).preprocessing() or {}
+    _print_import(import_images(args.source, args.data_dir, args.split, args.category,
+                                args.seed, recorded.get("mode", defaults["mode"]),
+                                recorded.get("input_size", defaults["input_size"])))
     return 0
 
 

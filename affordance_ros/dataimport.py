@@ -95,7 +95,7 @@ class ImportReport:
         return "\n".join(lines)
 
 
-def check_preprocessing(mode: str, input_size: int) -> None:
+def check_mode_and_size(mode: str, input_size: int) -> None:
     """Refuse a mode or input size no backbone can run, as a DataError."""
     try:
         plan_geometry(input_size, input_size, mode, input_size)
@@ -243,7 +243,7 @@ class DataImport:
     """
 
     def __init__(self, root: str | Path, mode: str, input_size: int) -> None:
-        check_preprocessing(mode, input_size)
+        check_mode_and_size(mode, input_size)
         self.data = DataDir(root, grid_for(input_size))
         self.mode, self.input_size = mode, int(input_size)
         self.data.check_preprocessing(mode, input_size)

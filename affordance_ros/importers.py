@@ -53,6 +53,7 @@ from typing import Any
 import cv2
 import numpy as np
 import yaml
+from rosbags.rosbag2 import Reader
 from tqdm import tqdm
 
 from .bags import (
@@ -284,7 +285,7 @@ class _Stamps:
         return best if slop is None or gaps[best] <= slop else None
 
 
-def _indexed(reader, bag: Path, topics: set[str]) -> Iterator[tuple[Any, int, bytes, int]]:
+def _indexed(reader: Reader, bag: Path, topics: set[str]) -> Iterator[tuple[Any, int, bytes, int]]:
     """(connection, receive time, raw, index of the message in its topic) in time order."""
     counters: dict[str, int] = defaultdict(int)
     connections = [c for c in reader.connections if c.topic in topics]
@@ -294,7 +295,7 @@ def _indexed(reader, bag: Path, topics: set[str]) -> Iterator[tuple[Any, int, by
         yield conn, log_time, raw, index
 
 
-def _choose(reader, bag: Path, topics: ReplayTopics, choice: FrameChoice, depth_slop: float,
+def _choose(reader: Reader, bag: Path, topics: ReplayTopics, choice: FrameChoice, depth_slop: float,
             max_pixels: int | None, progress: bool) -> tuple[list[_Chosen], list[str]]:
     """Pass one: the frames to import, paired with their partners, and what was left out."""
     start_ns = reader.start_time
@@ -443,7 +444,7 @@ def _stage_frame(batch: DataImport, object_id: str, frame: _Chosen, msgs: dict[s
                          BAG_RATER)
 
 
-def _write(reader, bag: Path, batch: DataImport, object_id: str, topics: ReplayTopics,
+def _write(reader: Reader, bag: Path, batch: DataImport, object_id: str, topics: ReplayTopics,
            chosen: list[_Chosen], max_pixels: int | None, progress: bool) -> None:
     """Pass two: stage every chosen frame, holding each message it needs only until every
     frame that uses it is staged."""
