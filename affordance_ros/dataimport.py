@@ -248,6 +248,8 @@ class DataImport:
         self.mode, self.input_size = mode, int(input_size)
         self.data.check_preprocessing(mode, input_size)
         self.notes: list[str] = []
+        self.existing: set[str] = set()          # object ids there already (read on entry)
+        self.imported: dict[str, str] = {}       # source -> image path, from imports.csv
         self.mapping: list[tuple[str, str]] = []
         self._labels: list[tuple[str, str, np.ndarray, str]] = []
         self._views: dict[str, set[int]] = defaultdict(set)
