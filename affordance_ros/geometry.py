@@ -43,6 +43,12 @@ class FrameGeometry:
         return self.input_height // self.patch_size, self.input_width // self.patch_size
 
     @property
+    def cell_size(self) -> float:
+        """Side of one patch cell in original pixels (geometric mean of its width and
+        height), the unit of the grasp and refinement windows."""
+        return self.patch_size / float(np.sqrt(self.scale_x * self.scale_y))
+
+    @property
     def resized_size(self) -> tuple[int, int]:
         """(height, width) of the resized image, before any crop."""
         return round(self.height * self.scale_y), round(self.width * self.scale_x)

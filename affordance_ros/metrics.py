@@ -1,4 +1,5 @@
-"""Evaluation metrics of paper section 3.5 (plus patch AUROC), on plain arrays.
+"""Evaluation metrics of paper section 3.5 (plus patch AUROC), and of picks and grasps
+against ground-truth regions and parts, on plain arrays.
 
 Pairwise metrics take the scores of the two patches of each pair and the label (1 = patch i
 preferred). Patch metrics take one image's scores and its label grid (1 graspable, 0 not,
@@ -9,11 +10,15 @@ so callers can average with ``nanmean`` and report null.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
+from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import torch
 from numpy.typing import ArrayLike
 
+from .grasps import axis_difference, region_shape
 from .head import bt_loss
 from .heatmap import normalise
 
@@ -145,3 +150,129 @@ def format_metric(value: float | None, digits: int = 3) -> str:
     """A metric for a report table; an undefined one (NaN, inf, None) as "n/a"."""
     value = finite_or_none(value)
     return "n/a" if value is None else f"{value:.{digits}f}"
+
+
+# -- pixel picks and grasps ----------------------------------------------------------------------
+#: A region counts as elongated (its minor axis a closing direction to check against) from
+#: this principal-axis ratio on.
+ELONGATED_RATIO = 2.0
+#: Angles within this many degrees pass the axis and approach checks.
+ANGLE_TOLERANCE_DEG = 30.0
+
+
+def _region(region: ArrayLike, shape: tuple[int, ...] | None = None) -> np.ndarray:
+    region = np.asarray(region, dtype=bool)
+    if region.ndim != 2 or (shape is not None and region.shape != shape[:2]):
+        raise ValueError(f"region is {region.shape}, expected a 2D mask"
+                         + (f" of {shape[:2]}" if shape is not None else ""))
+    return region
+
+
+def pick_hits(picks: Sequence[tuple[int, int]], region: ArrayLike) -> np.ndarray:
+    """Per pick (u, v), in order, whether its pixel lies in ``region`` (H x W mask); a pick
+    outside the frame misses."""
+    region = _region(region)
+    height, width = region.shape
+    return np.array([0 <= u < width and 0 <= v < height and bool(region[v, u])
+                     for u, v in picks], dtype=bool)
+
+
+def top_hit_rate(picks: Sequence[tuple[int, int]], region: ArrayLike, k: int) -> float:
+    """Share of the first ``k`` picks inside ``region`` (of all of them when fewer); NaN
+    without picks or when the region is empty (an image without ground truth)."""
+    region = _region(region)
+    if not picks or not region.any():
+        return float("nan")
+    return float(pick_hits(picks[:k], region).mean())
+
+
+def pixel_auroc(heat: ArrayLike, region: ArrayLike) -> float:
+    """AUROC of the full-resolution heatmap against the region, over every pixel."""
+    heat = np.asarray(heat)
+    region = _region(region, heat.shape)
+    return auroc(heat, region.astype(int))
+
+
+def closing_axis_ok(u: int, v: int, closing_angle: float, region: ArrayLike,
+                    min_ratio: float = ELONGATED_RATIO,
+                    tolerance_deg: float = ANGLE_TOLERANCE_DEG) -> float:
+    """1.0 when the image closing direction ``closing_angle`` (radians from +u towards +v)
+    is within ``tolerance_deg`` of the minor axis of the region's connected part holding
+    pixel (u, v), 0.0 when not; NaN when (u, v) is outside the region or that part is not
+    elongated (principal-axis ratio below ``min_ratio``: no axis to close across)."""
+    region = _region(region)
+    if not pick_hits([(u, v)], region)[0]:
+        return float("nan")
+    _, labels = cv2.connectedComponents(region.astype(np.uint8), connectivity=8)
+    shape = region_shape(labels == labels[v, u])
+    if shape.elongation < min_ratio:
+        return float("nan")
+    return float(math.degrees(axis_difference(closing_angle, shape.minor_angle))
+                 <= tolerance_deg)
+
+
+def pixel_pick_metrics(heat: ArrayLike, picks: Sequence[tuple[int, int]],
+                       top1_closing_angle: float, region: ArrayLike) -> dict[str, float]:
+    """One image's pick metrics against its graspable region: top1_hit, top5_hit,
+    pixel_auroc and axis_ok (of the top-1 pick's closing direction; NaN unless it lies in an
+    elongated part of the region)."""
+    axis = (closing_axis_ok(picks[0][0], picks[0][1], top1_closing_angle, region)
+            if picks else float("nan"))
+    return {"top1_hit": top_hit_rate(picks, region, 1),
+            "top5_hit": top_hit_rate(picks, region, 5),
+            "pixel_auroc": pixel_auroc(heat, region), "axis_ok": axis}
+
+
+@dataclass(frozen=True)
+class Rod:
+    """A graspable part as a capsule (a handle, a neck): axis from ``a`` to ``b`` and radius,
+    in the camera frame, metres."""
+
+    a: tuple[float, float, float]
+    b: tuple[float, float, float]
+    radius: float
+
+    def axis(self) -> np.ndarray:
+        """Unit direction of the axis."""
+        along = np.subtract(self.b, self.a)
+        return along / np.linalg.norm(along)
+
+    def nearest_axis_point(self, point: ArrayLike) -> np.ndarray:
+        a, b = np.asarray(self.a, float), np.asarray(self.b, float)
+        along = b - a
+        t = float(np.clip((np.asarray(point, float) - a) @ along / (along @ along), 0.0, 1.0))
+        return a + t * along
+
+
+def grasp_part_checks(position: ArrayLike, approach: ArrayLike, closing: ArrayLike,
+                      width: float, parts: Sequence[Rod], gripper_max_width: float,
+                      contact_tolerance: float = 0.01,
+                      tolerance_deg: float = ANGLE_TOLERANCE_DEG) -> dict[str, float]:
+    """A 3D grasp against the graspable parts, each check 1.0 / 0.0: ``on_part`` (the
+    position is within ``contact_tolerance`` of a part's surface, or inside it); against
+    that part (NaN when on none): ``axis_ok`` (the closing axis within ``tolerance_deg`` of
+    perpendicular to its axis), ``width_ok`` (its diameter <= width <= gripper_max_width),
+    ``approach_ok`` (the approach within ``tolerance_deg`` of its inward surface normal
+    there, which points from the position to the axis). All NaN for a grasp without 3D."""
+    checks = dict.fromkeys(("on_part", "axis_ok", "width_ok", "approach_ok"), float("nan"))
+    position = np.asarray(position, dtype=float)
+    if not parts or not np.all(np.isfinite(position)) or not math.isfinite(width):
+        return checks
+    nearest = [part.nearest_axis_point(position) for part in parts]
+    gaps = [float(np.linalg.norm(position - p)) - part.radius
+            for part, p in zip(parts, nearest, strict=True)]
+    best = int(np.argmin(gaps))
+    checks["on_part"] = float(gaps[best] <= contact_tolerance)
+    if not checks["on_part"]:
+        return checks
+    part, inward = parts[best], nearest[best] - position
+    sin_tol, cos_tol = (f(math.radians(tolerance_deg)) for f in (math.sin, math.cos))
+    closing = np.asarray(closing, dtype=float)
+    checks["axis_ok"] = float(abs(closing @ part.axis()) <= sin_tol * np.linalg.norm(closing))
+    checks["width_ok"] = float(2 * part.radius <= width <= gripper_max_width)
+    distance = float(np.linalg.norm(inward))
+    if distance > 1e-9:
+        approach = np.asarray(approach, dtype=float)
+        checks["approach_ok"] = float(approach @ inward >= cos_tol * distance
+                                      * np.linalg.norm(approach))
+    return checks

@@ -1,0 +1,344 @@
+"""Pixel-precise picks and grasp proposals on analytic scenes with known answers: a capsule
+handle drawn at a known angle (closing direction, width), one ray-cast with metric depth
+(closing axis, width, approach against its true axis, radius and surface normal), tilted
+planes, missing and partial depth, picks at the frame border; the grasp frame's rotation
+and quaternion."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from affordance_ros import grasps, scenes
+from affordance_ros import heatmap as hm
+from affordance_ros.geometry import Intrinsics, plan_geometry
+from affordance_ros.grasps import (
+    Grasp,
+    frame_rotation,
+    pixel_picks,
+    propose,
+    region_shape,
+    rotation_to_quaternion,
+)
+
+GEO = plan_geometry(240, 320, "full", 224)     # cells of 20 x 15 pixels
+INTRINSICS = Intrinsics(300.0, 300.0, 160.0, 120.0)
+
+
+def _handle(angle_deg: float, thickness: int = 16, length: int = 90,
+            centre: tuple[int, int] = (160, 120)) -> tuple[np.ndarray, np.ndarray]:
+    """A capsule mask at ``angle_deg`` (from +u towards +v) and the heatmap a scorer would
+    give it: the mask blurred by a third of a cell, peak 1."""
+    mask = np.zeros((240, 320), np.uint8)
+    a = math.radians(angle_deg)
+    half = np.array([math.cos(a), math.sin(a)]) * length / 2
+    c = np.array(centre, float)
+    cv2.line(mask, tuple(np.round(c - half).astype(int)), tuple(np.round(c + half).astype(int)),
+             255, thickness, cv2.LINE_AA)
+    heat = cv2.GaussianBlur(mask.astype(np.float32) / 255, (0, 0), GEO.cell_size / 3)
+    return mask > 127, heat / heat.max()
+
+
+def _zero_scores() -> np.ndarray:
+    return np.zeros(GEO.grid)
+
+
+def _quaternion_matrix(q: tuple[float, float, float, float]) -> np.ndarray:
+    x, y, z, w = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def _check_frame(grasp: Grasp) -> None:
+    """The stated convention: right-handed orthonormal frame, x = closing, z = approach,
+    y = z x x, a unit quaternion with w >= 0 of that matrix, approach away from the camera."""
+    rotation = grasp.rotation
+    np.testing.assert_allclose(rotation.T @ rotation, np.eye(3), atol=1e-9)
+    assert np.linalg.det(rotation) == pytest.approx(1.0)
+    np.testing.assert_allclose(rotation[:, 0], grasp.closing, atol=1e-12)
+    np.testing.assert_allclose(rotation[:, 2], grasp.approach, atol=1e-12)
+    np.testing.assert_allclose(rotation[:, 1], np.cross(grasp.approach, grasp.closing),
+                               atol=1e-9)
+    assert np.linalg.norm(grasp.quaternion) == pytest.approx(1.0)
+    assert grasp.quaternion[3] >= 0
+    np.testing.assert_allclose(_quaternion_matrix(grasp.quaternion), rotation, atol=1e-9)
+    assert np.dot(grasp.approach, grasp.position) > 0   # facing away from the camera
+
+
+# -- picks -------------------------------------------------------------------------------------
+def test_picks_sit_on_the_pixel_maximum_not_the_patch_centre():
+    heat = np.zeros((240, 320), np.float32)
+    heat[57, 101] = 1.0
+    heat = cv2.GaussianBlur(heat, (0, 0), 3)
+    scores = np.arange(GEO.grid[0] * GEO.grid[1], dtype=float).reshape(GEO.grid)
+    (pick,) = pixel_picks(heat, scores, GEO, 1)
+    assert (pick.u, pick.v) == (101, 57)
+    row, col, _ = GEO.pixel_to_patch(101, 57)
+    assert (pick.row, pick.col) == (row, col) == (3, 5)
+    assert pick.raw_score == scores[3, 5]
+    assert pick.score == pytest.approx(float(heat.max()))
+    centre = hm.top_k(scores, GEO, 1)[0]   # the grid's own best cell: elsewhere
+    assert (centre.u, centre.v) != (101, 57)
+
+
+def test_picks_keep_their_distance_best_first():
+    rng = np.random.default_rng(0)
+    heat = cv2.GaussianBlur(rng.random((240, 320)).astype(np.float32), (0, 0), 8)
+    picks = pixel_picks(heat, _zero_scores(), GEO, 8, 30.0)
+    assert len(picks) == 8
+    assert [p.score for p in picks] == sorted((p.score for p in picks), reverse=True)
+    for i, p in enumerate(picks):
+        for q in picks[:i]:
+            assert math.hypot(p.u - q.u, p.v - q.v) >= 30.0
+    # without a separation, the k best pixels themselves
+    best = pixel_picks(heat, _zero_scores(), GEO, 4)
+    assert sorted(heat[p.v, p.u] for p in best) == sorted(np.sort(heat, axis=None)[-4:])
+
+
+def test_picks_end_when_the_separation_leaves_no_pixel():
+    heat = np.random.default_rng(1).random((240, 320)).astype(np.float32)
+    assert len(pixel_picks(heat, _zero_scores(), GEO, 10, 500.0)) == 1
+    assert pixel_picks(heat, _zero_scores(), GEO, 0) == []
+    with pytest.raises(ValueError, match="heatmap is"):
+        pixel_picks(heat[:100], _zero_scores(), GEO, 1)
+    with pytest.raises(ValueError, match="scores are"):
+        pixel_picks(heat, np.zeros((3, 3)), GEO, 1)
+
+
+# -- 2D grasps ----------------------------------------------------------------------------------
+@pytest.mark.parametrize("angle", [0.0, 25.0, 60.0, 90.0, 135.0])
+def test_fingers_close_across_a_capsule_handle(angle):
+    mask, heat = _handle(angle)
+    (grasp,) = propose(heat, pixel_picks(heat, _zero_scores(), GEO, 1), GEO)
+    across = grasps.wrap_angle(math.radians(angle + 90))
+    assert math.degrees(grasps.axis_difference(grasp.angle, across)) < 4.0
+    assert -math.pi / 2 < grasp.angle <= math.pi / 2
+    assert 14.0 <= grasp.width_px <= 20.0          # the handle is 16 px thick
+    assert grasp.elongation > 2.0
+    assert mask[round(grasp.v), round(grasp.u)]
+    # the centre lies on the handle's axis line
+    a = math.radians(angle)
+    offset = (grasp.u - 160) * -math.sin(a) + (grasp.v - 120) * math.cos(a)
+    assert abs(offset) < 1.5
+    assert not grasp.has_3d and math.isnan(grasp.width) and np.isnan(grasp.position).all()
+
+
+def test_the_centre_moves_to_the_middle_of_the_region():
+    """A pick off the middle of the handle's cross-section: the grasp centres between the
+    edges, along the closing direction only."""
+    _, heat = _handle(0.0, thickness=20)
+    pick = hm.GraspPoint(float(heat[115, 150]), 0.0, 7, 7, 150, 115)
+    (grasp,) = propose(heat, [pick], GEO)
+    assert grasp.u == pytest.approx(150.0, abs=1e-9)
+    assert grasp.v == pytest.approx(120.0, abs=1.0)
+    assert grasp.score == pick.score
+
+
+def test_region_shape_of_known_regions():
+    bar = np.zeros((50, 80), bool)
+    bar[20:26, 10:70] = True
+    shape = region_shape(bar)
+    assert shape.angle == pytest.approx(0.0)
+    assert shape.minor_angle == pytest.approx(math.pi / 2)
+    assert shape.elongation == pytest.approx(60 / 6, rel=0.01)
+    assert (shape.u, shape.v) == pytest.approx((39.5, 22.5))
+    dot = np.zeros((5, 5), bool)
+    dot[2, 2] = True
+    assert region_shape(dot).elongation == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="empty"):
+        region_shape(np.zeros((5, 5), bool))
+
+
+# -- 3D grasps ----------------------------------------------------------------------------------
+def _rendered_handle(yaw_deg: float, radius: float = 0.014):
+    """A capsule lying on the table at ``yaw_deg``, ray-cast at 320x240: its metric depth
+    (sensor holes at edges), mask, the camera, and the capsule in the camera frame."""
+    yaw = math.radians(yaw_deg)
+    along = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    a = np.array([0.0, 0.33, radius]) - 0.08 * along
+    b = a + 0.16 * along
+    part = scenes.Part(scenes.Capsule(tuple(a), tuple(b), radius), scenes.plain((150, 100, 60)),
+                       True)
+    scene = scenes.Scene(("hammer",), (part,), scenes.plain((220, 214, 196)))
+    camera = scenes.make_camera(320, 240)
+    frame = scenes.render(scene, camera, scenes.Lighting(np.array([0.3, 0.2, 1.0])),
+                          np.random.default_rng(0), supersample=1)
+    depth = frame.depth_mm.astype(np.float32) / 1000.0
+    in_camera = [camera.rotation @ (p - camera.centre) for p in (a, b)]
+    return depth, frame.mask > 0, Intrinsics.from_k(camera.k), in_camera
+
+
+@pytest.mark.parametrize("yaw", [10.0, 55.0, 100.0, 150.0])
+def test_a_ray_cast_handle_gives_its_axis_width_and_normal(yaw):
+    radius = 0.014
+    depth, mask, intrinsics, (a, b) = _rendered_handle(yaw, radius)
+    heat = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), GEO.cell_size / 3)
+    heat /= heat.max()
+    found = propose(heat, pixel_picks(heat, _zero_scores(), GEO, 3, 20.0), GEO, depth,
+                    intrinsics, gripper_max_width=0.08)
+    axis = (b - a) / np.linalg.norm(b - a)
+    for grasp in found:
+        assert grasp.has_3d
+        _check_frame(grasp)
+        p = np.array(grasp.position)
+        t = np.clip((p - a) @ axis, 0, np.linalg.norm(b - a))
+        to_axis = a + t * axis - p
+        assert np.linalg.norm(to_axis) == pytest.approx(radius, abs=0.004)  # on the surface
+        assert abs(np.dot(grasp.closing, axis)) < math.sin(math.radians(10))
+        inward = to_axis / np.linalg.norm(to_axis)
+        assert math.degrees(math.acos(np.clip(np.dot(grasp.approach, inward), -1, 1))) < 20
+        assert 2 * radius <= grasp.width <= 0.08
+
+
+def test_a_tilted_plane_gives_its_normal_and_the_width_in_metres():
+    """A handle region painted on a plane tilted 30 degrees about the camera x axis, depth
+    exact: the approach is the plane's inward normal; the width is the region's extent on
+    the plane plus the margin."""
+    tilt = math.radians(30)
+    normal = np.array([0.0, -math.sin(tilt), -math.cos(tilt)])   # facing the camera
+    origin = np.array([0.0, 0.0, 0.5])
+    vv, uu = np.mgrid[0:240, 0:320].astype(float)
+    rays = np.stack([(uu - INTRINSICS.cx) / INTRINSICS.fx, (vv - INTRINSICS.cy) / INTRINSICS.fy,
+                     np.ones_like(uu)], axis=-1)
+    depth = ((normal @ origin) / (rays @ normal)).astype(np.float32)
+    _, heat = _handle(0.0, thickness=16)          # along u: the fingers close along v
+    (grasp,) = propose(heat, pixel_picks(heat, _zero_scores(), GEO, 1), GEO, depth,
+                       INTRINSICS, margin=0.01)
+    _check_frame(grasp)
+    assert np.dot(grasp.approach, -normal) == pytest.approx(1.0, abs=1e-4)
+    assert grasp.position[2] == pytest.approx(float(depth[round(grasp.v), round(grasp.u)]),
+                                              abs=1e-3)
+    # the closing axis is the image v direction lifted onto the tilted plane
+    lifted = np.array([0.0, math.cos(tilt), -math.sin(tilt)])
+    assert abs(np.dot(grasp.closing, lifted)) == pytest.approx(1.0, abs=1e-3)
+    step = 0.5 / 300 / math.cos(tilt)   # metres per image row on the plane, at the centre
+    assert grasp.width == pytest.approx(grasp.width_px * step + 0.01, rel=0.08)
+
+
+def test_width_is_clipped_to_the_gripper():
+    _, heat = _handle(0.0, thickness=70)
+    depth = np.full((240, 320), 0.5, np.float32)
+    (grasp,) = propose(heat, pixel_picks(heat, _zero_scores(), GEO, 1), GEO, depth,
+                       INTRINSICS, gripper_max_width=0.05)
+    assert grasp.width == 0.05
+    with pytest.raises(ValueError, match="gripper_max_width"):
+        propose(heat, [], GEO, depth, INTRINSICS, gripper_max_width=0.0)
+
+
+def test_a_window_over_edges_reads_the_surface_not_the_background():
+    """A thin rod (3 pixels, a third of the depth window) 10 cm in front of the table, holes
+    around: the position is the rod's depth, not the background's, not a mix, not NaN."""
+    depth = np.full((240, 320), 0.60, np.float32)
+    depth[:, 157:160] = 0.50
+    rng = np.random.default_rng(0)
+    depth[rng.random(depth.shape) < 0.2] = 0.0
+    depth[rng.random(depth.shape) < 0.1] = np.nan
+    depth[120, 158] = 0.0                     # none at the pick itself
+    heat = np.zeros((240, 320), np.float32)
+    heat[:, 157:160] = 1.0
+    heat = cv2.GaussianBlur(heat, (0, 0), 3)
+    pick = hm.GraspPoint(1.0, 0.0, 8, 7, 158, 120)
+    (grasp,) = propose(heat, [pick], GEO, depth, INTRINSICS)
+    assert grasp.u == pytest.approx(158.0)
+    assert grasp.position[2] == pytest.approx(0.50, abs=1e-6)
+    _check_frame(grasp)
+    assert np.dot(grasp.approach, [0, 0, 1]) > math.cos(math.radians(10))
+
+
+def test_no_depth_all_holes_or_a_mismatched_size_leave_3d_unset_without_warnings():
+    _, heat = _handle(40.0)
+    picks = pixel_picks(heat, _zero_scores(), GEO, 3, 20.0)
+    holes = np.zeros((240, 320), np.float32)
+    holes[::2] = np.nan
+    cases = [(None, INTRINSICS), (np.full((240, 320), 0.5, np.float32), None), (holes, INTRINSICS),
+             (np.full((120, 160), 0.5, np.float32), INTRINSICS)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for depth, intrinsics in cases:
+            for grasp in propose(heat, picks, GEO, depth, intrinsics):
+                assert not grasp.has_3d
+                assert all(math.isnan(x) for x in (*grasp.position, *grasp.approach,
+                                                   *grasp.closing, *grasp.quaternion))
+                assert all(math.isfinite(x) for x in (grasp.u, grasp.v, grasp.angle,
+                                                      grasp.width_px, grasp.elongation))
+
+
+def test_a_pick_at_the_frame_border_is_nan_free():
+    heat = np.zeros((240, 320), np.float32)
+    heat[0, 319] = 1.0
+    heat[239, 0] = 0.9
+    heat = cv2.GaussianBlur(heat, (0, 0), 5)
+    picks = pixel_picks(heat, _zero_scores(), GEO, 2, 10.0)
+    assert [(p.u, p.v) for p in picks] == [(319, 0), (0, 239)]
+    assert (picks[0].row, picks[0].col) == (0, GEO.grid[1] - 1)
+    depth = np.full((240, 320), 0.4, np.float32)
+    depth[:3, -3:] = 0.0    # and no depth at the very corner
+    for grasp in propose(heat, picks, GEO, depth, INTRINSICS):
+        assert grasp.has_3d
+        _check_frame(grasp)
+        assert 0 <= grasp.u <= 319 and 0 <= grasp.v <= 239
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2 ** 32 - 1), blur=st.floats(0.5, 20.0),
+       hole_fraction=st.floats(0.0, 1.0), k=st.integers(1, 6),
+       separation=st.floats(0.0, 60.0))
+def test_any_heatmap_and_depth_give_nan_free_grasps(seed, blur, hole_fraction, k, separation):
+    rng = np.random.default_rng(seed)
+    heat = hm.normalise(cv2.GaussianBlur(rng.random((240, 320)).astype(np.float32), (0, 0),
+                                         blur))
+    depth = rng.uniform(0.3, 1.2, (240, 320)).astype(np.float32)
+    depth[rng.random(depth.shape) < hole_fraction] = np.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        found = propose(heat, pixel_picks(heat, _zero_scores(), GEO, k, separation), GEO,
+                        depth, INTRINSICS)
+    for grasp in found:
+        assert all(math.isfinite(x) for x in (grasp.u, grasp.v, grasp.angle, grasp.width_px,
+                                              grasp.elongation, grasp.score))
+        if grasp.has_3d:
+            _check_frame(grasp)
+            assert 0 < grasp.width <= grasps.GRIPPER_MAX_WIDTH
+        else:
+            assert np.isnan(grasp.position).all()
+
+
+# -- the frame convention ----------------------------------------------------------------------
+def test_frame_rotation_is_right_handed_with_x_made_perpendicular():
+    approach = np.array([0.2, -0.1, 1.0])
+    rotation = frame_rotation(approach, np.array([1.0, 0.0, 0.3]))
+    np.testing.assert_allclose(rotation.T @ rotation, np.eye(3), atol=1e-12)
+    assert np.linalg.det(rotation) == pytest.approx(1.0)
+    np.testing.assert_allclose(rotation[:, 2], approach / np.linalg.norm(approach))
+    np.testing.assert_allclose(rotation[:, 1], np.cross(rotation[:, 2], rotation[:, 0]))
+    assert rotation[:, 0] @ [1.0, 0.0, 0.3] > 0       # the closing side kept
+    parallel = frame_rotation(approach, 3 * approach)   # no closing direction left: any
+    np.testing.assert_allclose(parallel.T @ parallel, np.eye(3), atol=1e-12)
+
+
+@pytest.mark.parametrize("rotation", [
+    np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]),
+    np.diag([-1.0, -1.0, 1.0]),                     # each branch of Shepperd's method
+    frame_rotation(np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0])),
+])
+def test_quaternions_of_every_branch(rotation):
+    q = rotation_to_quaternion(rotation)
+    assert np.linalg.norm(q) == pytest.approx(1.0) and q[3] >= 0
+    np.testing.assert_allclose(_quaternion_matrix(q), rotation, atol=1e-12)
+
+
+def test_quaternions_of_random_rotations():
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        rotation = frame_rotation(rng.normal(size=3), rng.normal(size=3))
+        q = rotation_to_quaternion(rotation)
+        assert np.linalg.norm(q) == pytest.approx(1.0) and q[3] >= 0
+        np.testing.assert_allclose(_quaternion_matrix(q), rotation, atol=1e-12)

@@ -1,0 +1,87 @@
+"""Edge-aware refinement: the guided filter's formula, that it makes the heatmap stop at
+the frame's edges, and its arguments."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from affordance_ros.geometry import plan_geometry
+from affordance_ros.refine import guided_filter, refine
+
+
+def _step_frame(height: int = 120, width: int = 160, edge: int = 70) -> np.ndarray:
+    rgb = np.full((height, width, 3), 40, np.uint8)
+    rgb[:, edge:] = 200
+    return rgb
+
+
+def _reference(heat: np.ndarray, rgb: np.ndarray, radius: int, eps: float) -> np.ndarray:
+    """He et al.'s algorithm 1 at full resolution, grey guide in [0, 1]."""
+    guide = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float64) / 255.0
+    p = heat.astype(np.float64)
+
+    def mean(x: np.ndarray) -> np.ndarray:
+        return cv2.blur(x, (2 * radius + 1,) * 2, borderType=cv2.BORDER_REFLECT)
+
+    var = mean(guide * guide) - mean(guide) ** 2
+    a = (mean(guide * p) - mean(guide) * mean(p)) / (var + eps)
+    b = mean(p) - a * mean(guide)
+    return np.clip(mean(a) * guide + mean(b), 0, 1)
+
+
+def test_small_radius_is_he_et_al_at_full_resolution():
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (60, 80, 3), dtype=np.uint8)
+    heat = cv2.GaussianBlur(rng.random((60, 80)).astype(np.float32), (0, 0), 4)
+    for eps in (1e-3, 1e-2):
+        ours = guided_filter(heat, rgb, 3, eps)
+        assert ours.dtype == np.float32 and ours.shape == heat.shape
+        np.testing.assert_allclose(ours, _reference(heat, rgb, 3, eps), atol=2e-4)
+
+
+def test_the_refined_map_stops_at_the_frame_edges():
+    rgb = np.full((120, 160, 3), 40, np.uint8)
+    rgb[:, 70:90] = 200                       # a bright handle on a dark table
+    handle = np.zeros((120, 160), np.float32)
+    handle[:, 70:90] = 1.0
+    blurred = cv2.GaussianBlur(handle, (0, 0), 10)   # spills as an upsampled grid does
+    blurred /= blurred.max()
+    refined = guided_filter(blurred, rgb, 10, 1e-3)
+    assert np.flatnonzero(refined[60] >= 0.5).tolist() == list(range(70, 90))
+    assert np.flatnonzero(blurred[60] >= 0.5).tolist() != list(range(70, 90))
+    # a step across each edge, where the blur only slopes
+    assert refined[60, 71] - refined[60, 68] > 0.3 > blurred[60, 71] - blurred[60, 68]
+    assert refined[60, 88] - refined[60, 91] > 0.3 > blurred[60, 88] - blurred[60, 91]
+
+
+def test_constant_heat_stays_constant_and_values_stay_in_range():
+    rgb = np.random.default_rng(1).integers(0, 256, (90, 120, 3), dtype=np.uint8)
+    flat = np.full((90, 120), 0.25, np.float32)
+    np.testing.assert_allclose(guided_filter(flat, rgb, 20, 1e-3), 0.25, atol=1e-5)
+    spiky = (np.random.default_rng(2).random((90, 120)) > 0.5).astype(np.float32)
+    out = guided_filter(spiky, rgb, 20, 1e-4)
+    assert out.min() >= 0.0 and out.max() <= 1.0 and np.isfinite(out).all()
+
+
+def test_radius_is_in_cells_and_zero_leaves_the_map_alone():
+    geo = plan_geometry(120, 160, "full", 224)   # cells of 160/16 x 120/16 pixels
+    rgb = _step_frame()
+    heat = cv2.GaussianBlur(np.eye(120, 160, dtype=np.float32), (0, 0), 5)
+    assert refine(heat, rgb, geo, 0.0, 1e-3) is heat
+    np.testing.assert_array_equal(refine(heat, rgb, geo, 1.0, 1e-3),
+                                  guided_filter(heat, rgb, geo.cell_size, 1e-3))
+    assert geo.cell_size == pytest.approx(np.sqrt(10 * 7.5))
+
+
+@pytest.mark.parametrize("call, message", [
+    (lambda h, f: guided_filter(h, f[:10], 5, 1e-3), "frame is"),
+    (lambda h, f: guided_filter(h, f, 0.5, 1e-3), "radius"),
+    (lambda h, f: guided_filter(h, f, 5, 0.0), "eps"),
+    (lambda h, f: guided_filter(h, f[..., 0], 5, 1e-3), "RGB"),
+    (lambda h, f: refine(h, f, plan_geometry(120, 160, "full", 224), -1.0, 1e-3), "radius"),
+])
+def test_bad_arguments_say_what_is_wrong(call, message):
+    with pytest.raises(ValueError, match=message):
+        call(np.zeros((120, 160), np.float32), _step_frame())
