@@ -23,11 +23,13 @@ baseline x); GraspNet-1Billion's API orders the same axes as x = approach, y = c
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .geometry import FrameGeometry, Intrinsics
 from .heatmap import GraspPoint
@@ -43,6 +45,12 @@ WINDOW_CELLS = 1.5
 REGION_LEVEL = 0.5
 #: Depths (m) within this of the window's front count as the surface at the pick.
 DEPTH_BAND = 0.015
+#: Pixels across the window that the region's shape is measured on (the window's every
+#: n-th pixel, n as large as keeps at least this many).
+_SHAPE_SIDE = 40
+#: Likewise for the plane fit's window: its every n-th pixel, n as large as keeps this many
+#: across.
+_PLANE_SIDE = 12
 #: Fewest surface points a plane is fitted to; with fewer the normal faces the camera.
 _MIN_PLANE_POINTS = 6
 #: A ray meeting the fitted plane at a smaller cosine than this is grazing: lifted at the
@@ -77,8 +85,11 @@ class Grasp:
 
     @property
     def rotation(self) -> np.ndarray:
-        """(3, 3) grasp frame: columns x = closing, y = z x x, z = approach."""
-        return frame_rotation(np.array(self.approach), np.array(self.closing))
+        """(3, 3) grasp frame: columns x = closing, y = z x x, z = approach (NaN without
+        3D)."""
+        if not self.has_3d:
+            return np.full((3, 3), np.nan)
+        return frame_rotation(self.approach, self.closing)
 
 
 @dataclass(frozen=True)
@@ -110,7 +121,9 @@ def axis_difference(a: float, b: float) -> float:
 def region_shape(region: np.ndarray) -> RegionShape:
     """The shape of the true pixels of ``region`` (2D); each pixel counts as a unit square
     (variance 1/12 added per axis), so one pixel or a one-pixel line has a finite ratio."""
-    moments = cv2.moments(np.asarray(region, dtype=np.uint8), binaryImage=True)
+    region = np.asarray(region)
+    moments = cv2.moments(region.view(np.uint8) if region.dtype == bool
+                          else region.astype(np.uint8), binaryImage=True)
     area = moments["m00"]
     if area <= 0:
         raise ValueError("region_shape: the region is empty")
@@ -138,23 +151,32 @@ def pixel_picks(heat: np.ndarray, scores: np.ndarray, geo: FrameGeometry, k: int
         return []
     height, width = heat.shape
     work = np.array(heat, dtype=np.float32)
-    reach = max(0, math.ceil(min_separation_px) - 1)
-    dy, dx = np.mgrid[-reach:reach + 1, -reach:reach + 1]
-    disc = dx * dx + dy * dy < max(min_separation_px, 1.0) ** 2  # the pick itself at least
-    picks: list[GraspPoint] = []
-    while len(picks) < k:
-        index = int(np.argmax(work))
-        v, u = divmod(index, width)
+    reach, disc = _disc(float(min_separation_px))
+    found: list[tuple[int, int]] = []
+    while len(found) < k:
+        v, u = divmod(int(np.argmax(work)), width)
         if work[v, u] == -np.inf:
             break
-        row, col, _ = geo.pixel_to_patch(u, v)
-        picks.append(GraspPoint(float(heat[v, u]), float(scores[row, col]), int(row),
-                                int(col), u, v))
+        found.append((u, v))
         v0, v1 = max(0, v - reach), min(height, v + reach + 1)
         u0, u1 = max(0, u - reach), min(width, u + reach + 1)
         window = work[v0:v1, u0:u1]
         window[disc[v0 - v + reach:v1 - v + reach, u0 - u + reach:u1 - u + reach]] = -np.inf
-    return picks
+    us, vs = (np.array(c, dtype=int) for c in zip(*found, strict=True))
+    rows, cols, _ = geo.pixel_to_patch(us, vs)
+    return [GraspPoint(float(heat[v, u]), float(scores[r, c]), int(r), int(c), u, v)
+            for (u, v), r, c in zip(found, rows.tolist(), cols.tolist(), strict=True)]
+
+
+@functools.lru_cache(maxsize=8)
+def _disc(separation: float) -> tuple[int, np.ndarray]:
+    """Half-side and mask of the pixels closer than ``separation`` to a pick (the pick
+    itself at least), which the next picks skip."""
+    reach = max(0, math.ceil(separation) - 1)
+    dy, dx = np.mgrid[-reach:reach + 1, -reach:reach + 1]
+    disc = dx * dx + dy * dy < max(separation, 1.0) ** 2
+    disc.flags.writeable = False
+    return reach, disc
 
 
 def propose(heat: np.ndarray, picks: list[GraspPoint], geo: FrameGeometry,
@@ -192,27 +214,50 @@ def _grasp_2d(heat: np.ndarray, pick: GraspPoint, half: int) -> Grasp:
     rows, cols = _window(heat.shape, pick.u, pick.v, half)
     crop = heat[rows, cols]
     pu, pv = pick.u - cols.start, pick.v - rows.start
+    # the region's shape from every stride-th pixel (the pick's among them): a patch-sized
+    # region keeps its shape at SHAPE_SIDE pixels across the window, at a fraction of the cost
+    stride = max(1, (2 * half + 1) // _SHAPE_SIDE)
+    coarse = crop[pv % stride::stride, pu % stride::stride]
     peak = float(heat[pick.v, pick.u])
-    floor = float(crop.min())
-    above = (crop >= floor + REGION_LEVEL * (peak - floor)).astype(np.uint8)
-    _, labels = cv2.connectedComponents(above, connectivity=8)
-    region = labels == labels[pv, pu]
-    shape = region_shape(region)
+    floor = float(coarse.min())
+    level = floor + REGION_LEVEL * (peak - floor)
+    _, labels = cv2.connectedComponents((coarse >= level).view(np.uint8), connectivity=8)
+    shape = region_shape(labels == labels[pv // stride, pu // stride])
     angle = shape.minor_angle
     cos, sin = math.cos(angle), math.sin(angle)
-    ys, xs = np.nonzero(region)
-    xs, ys = xs - pu, ys - pv
-    across = xs * cos + ys * sin
-    on_line = np.abs(ys * cos - xs * sin) <= 0.75   # the pixels of the line through the pick
-    low, high = float(across[on_line].min()), float(across[on_line].max())
+    low, high = _extent(crop, pu, pv, cos, sin, level, half)
     middle = (low + high) / 2
-    return Grasp(pick, pick.u + middle * cos, pick.v + middle * sin, angle,
-                 high - low + 1.0, shape.elongation, pick.score)
+    return Grasp(pick, pick.u + middle * cos, pick.v + middle * sin, angle, high - low,
+                 shape.elongation, pick.score)
+
+
+def _extent(crop: np.ndarray, u: int, v: int, cos: float, sin: float, level: float,
+            half: int) -> tuple[float, float]:
+    """Where the line through (u, v) along (cos, sin) leaves the region at or above
+    ``level`` on either side: its crossings of ``level`` in pixels from (u, v), read from
+    the bilinear profile a pixel a step and interpolated between steps (outside ``crop``
+    counts as below)."""
+    steps = np.arange(-half, half + 1, dtype=np.float32)
+    xs = (u + steps * cos).reshape(1, -1)
+    ys = (v + steps * sin).reshape(1, -1)
+    profile = cv2.remap(crop, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                        borderValue=level - 1.0).ravel()
+    below = np.flatnonzero(profile < level) - half   # the pick itself (step 0) is above
+    ends = []
+    for side, outside in ((-1, below[below < 0]), (1, below[below > 0])):
+        if not outside.size:
+            ends.append(float(side * half))
+            continue
+        out_step = int(outside.max() if side < 0 else outside.min())
+        a, b = profile[out_step + half], profile[out_step - side + half]
+        ends.append(out_step - side * (level - a) / (b - a))   # a < level <= b
+    return ends[0], ends[1]
 
 
 def _lift(grasp: Grasp, depth_m: np.ndarray, intrinsics: Intrinsics, cell: float,
           gripper_max_width: float, margin: float) -> Grasp:
-    """``grasp`` with its 3D fields, or unchanged where no valid depth is near it."""
+    """``grasp`` with its 3D fields, or unchanged where no valid depth is near it (3-vectors
+    as plain floats: a few numpy calls per pick cost more than the arithmetic)."""
     height, width = depth_m.shape[:2]
     cu = min(max(round(grasp.u), 0), width - 1)
     cv = min(max(round(grasp.v), 0), height - 1)
@@ -221,106 +266,131 @@ def _lift(grasp: Grasp, depth_m: np.ndarray, intrinsics: Intrinsics, cell: float
         z0 = _surface_depth(depth_m[_window(depth_m.shape, cu, cv, max(3, round(cell)))])
     if z0 is None:
         return grasp
-    ray = np.array([(grasp.u - intrinsics.cx) / intrinsics.fx,
-                    (grasp.v - intrinsics.cy) / intrinsics.fy, 1.0])
-    position = ray * z0
+    ray = _ray(grasp.u, grasp.v, intrinsics)
+    position = (ray[0] * z0, ray[1] * z0, z0)
     normal = _surface_normal(depth_m, intrinsics, cu, cv, max(3, round(cell / 2)), z0, ray)
-    approach = -normal
-    direction = np.array([math.cos(grasp.angle), math.sin(grasp.angle)])
+    offset = _dot(normal, position)
+    cos, sin = math.cos(grasp.angle), math.sin(grasp.angle)
     half_px = max(grasp.width_px, 1.0) / 2
-    ends = [_on_plane(grasp.u + s * half_px * direction[0], grasp.v + s * half_px * direction[1],
-                      intrinsics, position, normal, z0) for s in (-1.0, 1.0)]
-    span = ends[1] - ends[0]
-    rotation = frame_rotation(approach, span)
-    width_m = min(abs(float(span @ rotation[:, 0])) + margin, gripper_max_width)
+    ends = []
+    for side in (-1.0, 1.0):   # the extent's ends, where their rays meet the fitted plane
+        end = _ray(grasp.u + side * half_px * cos, grasp.v + side * half_px * sin, intrinsics)
+        facing = _dot(normal, end)
+        grazing = abs(facing) < _MIN_RAY_COSINE * math.sqrt(_dot(end, end))
+        scale = z0 if grazing else offset / facing
+        ends.append((end[0] * scale, end[1] * scale, end[2] * scale))
+    span = (ends[1][0] - ends[0][0], ends[1][1] - ends[0][1], ends[1][2] - ends[0][2])
+    rotation = frame_rotation((-normal[0], -normal[1], -normal[2]), span)
+    closing = _tuple(rotation[:, 0])
+    width_m = min(abs(_dot(span, closing)) + margin, gripper_max_width)
     return Grasp(grasp.pick, grasp.u, grasp.v, grasp.angle, grasp.width_px, grasp.elongation,
-                 grasp.score, _tuple(position), _tuple(rotation[:, 2]),
-                 _tuple(rotation[:, 0]), rotation_to_quaternion(rotation), width_m)
+                 grasp.score, position, _tuple(rotation[:, 2]), closing,
+                 rotation_to_quaternion(rotation), width_m)
+
+
+Vec3 = tuple[float, float, float]
+
+
+def _ray(u: float, v: float, intrinsics: Intrinsics) -> Vec3:
+    """The ray of pixel coordinates (u, v) scaled to unit depth."""
+    return (u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy, 1.0
+
+
+def _dot(a: Vec3, b: Vec3) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
 def _surface_depth(window: np.ndarray) -> float | None:
     """Median of the valid depths of ``window`` near its front (within DEPTH_BAND of the
     nearest quarter), or None when none is valid."""
-    z = window[np.isfinite(window) & (window > 0)]
+    z = np.sort(window[(window > 0) & (window < np.inf)], axis=None)  # NaN compares false
     if not z.size:
         return None
-    front = float(np.percentile(z, 25))
-    return float(np.median(z[z <= front + DEPTH_BAND]))
+    front = z[(z.size - 1) // 4]
+    kept = int(np.searchsorted(z, front + DEPTH_BAND, side="right"))
+    return float(z[(kept - 1) // 2] + z[kept // 2]) / 2
 
 
 def _surface_normal(depth_m: np.ndarray, intrinsics: Intrinsics, u: int, v: int, half: int,
-                    z0: float, ray: np.ndarray) -> np.ndarray:
-    """Unit normal, facing the camera, of a plane fitted to the points of the window around
+                    z0: float, ray: Vec3) -> Vec3:
+    """Unit normal, facing the camera, of the plane z = a x + b y + c fitted by least
+    squares in depth (the sensor's noise is along z) to the points of the window around
     (u, v) within DEPTH_BAND of ``z0``; facing straight back along the ray when they are too
-    few or on one line."""
+    few or on one line. A surface the camera sees is a function of x, y there."""
     rows, cols = _window(depth_m.shape, u, v, half)
-    z = depth_m[rows, cols].astype(np.float64)
-    ok = np.isfinite(z) & (z > 0) & (np.abs(z - z0) <= DEPTH_BAND)
-    back = -ray / np.linalg.norm(ray)
-    if int(ok.sum()) < _MIN_PLANE_POINTS:
-        return back
+    stride = max(1, (2 * half + 1) // _PLANE_SIDE)
+    first_row = rows.start + (v - rows.start) % stride
+    first_col = cols.start + (u - cols.start) % stride
+    z = depth_m[first_row:rows.stop:stride, first_col:cols.stop:stride]
+    ok = (z > 0) & (np.abs(z - z0) <= DEPTH_BAND)   # NaN compares false
     vv, uu = np.nonzero(ok)
-    zs = z[ok]
-    points = np.stack([(uu + cols.start - intrinsics.cx) * zs / intrinsics.fx,
-                       (vv + rows.start - intrinsics.cy) * zs / intrinsics.fy, zs], axis=1)
-    centred = points - points.mean(axis=0)
-    values, vectors = np.linalg.eigh(centred.T @ centred)
-    if values[1] <= 1e-6 * max(values[2], 1e-300):  # all on one line: no plane
+    length = math.sqrt(_dot(ray, ray))
+    back = (-ray[0] / length, -ray[1] / length, -ray[2] / length)
+    if uu.size < _MIN_PLANE_POINTS:
         return back
-    normal = vectors[:, 0]
-    return -normal if normal @ ray > 0 else normal
+    zs = z[vv, uu].astype(np.float64)
+    xs = (uu * stride + (first_col - intrinsics.cx)) * (zs / intrinsics.fx)
+    ys = (vv * stride + (first_row - intrinsics.cy)) * (zs / intrinsics.fy)
+    xs -= xs.sum() / xs.size
+    ys -= ys.sum() / ys.size
+    zs -= zs.sum() / zs.size
+    sxx, syy, sxy = float(xs @ xs), float(ys @ ys), float(xs @ ys)
+    sxz, syz = float(xs @ zs), float(ys @ zs)
+    det = sxx * syy - sxy * sxy
+    if not det > 1e-9 * (sxx + syy) ** 2:   # on one line (or one point): no plane
+        return back
+    a, b = (sxz * syy - syz * sxy) / det, (syz * sxx - sxz * sxy) / det
+    norm = math.sqrt(a * a + b * b + 1.0)
+    return a / norm, b / norm, -1.0 / norm
 
 
-def _on_plane(u: float, v: float, intrinsics: Intrinsics, origin: np.ndarray,
-              normal: np.ndarray, z0: float) -> np.ndarray:
-    """Where the ray of pixel (u, v) meets the plane through ``origin`` with ``normal``; at
-    depth ``z0`` where it meets the plane at a grazing angle."""
-    ray = np.array([(u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy,
-                    1.0])
-    facing = float(normal @ ray)
-    if abs(facing) < _MIN_RAY_COSINE * float(np.linalg.norm(ray)):
-        return ray * z0
-    return ray * (float(normal @ origin) / facing)
-
-
-def frame_rotation(approach: np.ndarray, closing: np.ndarray) -> np.ndarray:
+def frame_rotation(approach: ArrayLike, closing: ArrayLike) -> np.ndarray:
     """The right-handed grasp frame as a rotation matrix: z = ``approach`` (normalised), x =
     ``closing`` made perpendicular to it (any perpendicular when it is parallel), y = z x x."""
-    z = np.asarray(approach, dtype=np.float64)
-    z = z / np.linalg.norm(z)
-    x = np.asarray(closing, dtype=np.float64)
-    x = x - (x @ z) * z
-    norm = float(np.linalg.norm(x))
-    if norm < 1e-9:
-        helper = np.eye(3)[int(np.argmin(np.abs(z)))]
-        x = np.cross(helper, z)
-        norm = float(np.linalg.norm(x))
-    x = x / norm
-    return np.column_stack([x, np.cross(z, x), z])
+    zx, zy, zz = (float(c) for c in np.ravel(approach))
+    length = math.sqrt(zx * zx + zy * zy + zz * zz)
+    if not length > 0:
+        raise ValueError(f"approach must be a non-zero vector, got {approach}")
+    zx, zy, zz = zx / length, zy / length, zz / length
+    cx, cy, cz = (float(c) for c in np.ravel(closing))
+    along = cx * zx + cy * zy + cz * zz
+    xx, xy, xz = cx - along * zx, cy - along * zy, cz - along * zz
+    norm = math.sqrt(xx * xx + xy * xy + xz * xz)
+    if not norm > 1e-9 * math.sqrt(cx * cx + cy * cy + cz * cz):
+        # parallel (or no closing direction): the camera axis least along z, crossed with it
+        helper = [0.0, 0.0, 0.0]
+        helper[int(np.argmin(np.abs([zx, zy, zz])))] = 1.0
+        xx = helper[1] * zz - helper[2] * zy
+        xy = helper[2] * zx - helper[0] * zz
+        xz = helper[0] * zy - helper[1] * zx
+        norm = math.sqrt(xx * xx + xy * xy + xz * xz)
+    xx, xy, xz = xx / norm, xy / norm, xz / norm
+    yx, yy, yz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx
+    return np.array([[xx, yx, zx], [xy, yy, zy], [xz, yz, zz]])
 
 
 def rotation_to_quaternion(rotation: np.ndarray) -> tuple[float, float, float, float]:
     """Unit quaternion (x, y, z, w), w >= 0, of a rotation matrix (Shepperd's method: the
     largest of w, x, y, z is found first, so no branch divides by a small number)."""
     m = np.asarray(rotation, dtype=np.float64)
-    trace = m[0, 0] + m[1, 1] + m[2, 2]
+    if m.shape != (3, 3):
+        raise ValueError(f"a rotation matrix is 3x3, got {m.shape}")
+    m = m.tolist()
+    trace = m[0][0] + m[1][1] + m[2][2]
     if trace > 0:
         s = 2.0 * math.sqrt(1.0 + trace)
-        q = ((m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4)
-    elif m[0, 0] >= m[1, 1] and m[0, 0] >= m[2, 2]:
-        s = 2.0 * math.sqrt(max(1.0 + m[0, 0] - m[1, 1] - m[2, 2], 1e-300))
-        q = (s / 4, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s)
-    elif m[1, 1] >= m[2, 2]:
-        s = 2.0 * math.sqrt(max(1.0 + m[1, 1] - m[0, 0] - m[2, 2], 1e-300))
-        q = ((m[0, 1] + m[1, 0]) / s, s / 4, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s)
+        q = ((m[2][1] - m[1][2]) / s, (m[0][2] - m[2][0]) / s, (m[1][0] - m[0][1]) / s, s / 4)
+    elif m[0][0] >= m[1][1] and m[0][0] >= m[2][2]:
+        s = 2.0 * math.sqrt(max(1.0 + m[0][0] - m[1][1] - m[2][2], 1e-300))
+        q = (s / 4, (m[0][1] + m[1][0]) / s, (m[0][2] + m[2][0]) / s, (m[2][1] - m[1][2]) / s)
+    elif m[1][1] >= m[2][2]:
+        s = 2.0 * math.sqrt(max(1.0 + m[1][1] - m[0][0] - m[2][2], 1e-300))
+        q = ((m[0][1] + m[1][0]) / s, s / 4, (m[1][2] + m[2][1]) / s, (m[0][2] - m[2][0]) / s)
     else:
-        s = 2.0 * math.sqrt(max(1.0 + m[2, 2] - m[0, 0] - m[1, 1], 1e-300))
-        q = ((m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, s / 4, (m[1, 0] - m[0, 1]) / s)
-    quat = np.array(q)
-    quat /= np.linalg.norm(quat)
-    if quat[3] < 0:
-        quat = -quat
-    return _tuple(quat)
+        s = 2.0 * math.sqrt(max(1.0 + m[2][2] - m[0][0] - m[1][1], 1e-300))
+        q = ((m[0][2] + m[2][0]) / s, (m[1][2] + m[2][1]) / s, s / 4, (m[1][0] - m[0][1]) / s)
+    norm = math.sqrt(sum(c * c for c in q)) * (1.0 if q[3] >= 0 else -1.0)
+    return (q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm)
 
 
 def _tuple(values: np.ndarray) -> tuple:

@@ -18,6 +18,11 @@ import numpy as np
 
 from .geometry import FrameGeometry
 
+#: Default radius (patch cells) and regulariser: of the radii 0 to 2 cells, half a cell gave
+#: the most top-1 picks inside the graspable region on the UMD-i dev images
+#: (``bench/pixel_picks.py``); two cells spread the map over neighbouring parts again.
+RADIUS_CELLS = 0.5
+EPS = 1e-3
 #: The shrunk copy's box radius aimed for: small enough to be cheap, large enough that the
 #: shrink does not blur the coefficients beyond the window they are fitted on.
 _SHRUNK_RADIUS = 4
@@ -57,8 +62,8 @@ def guided_filter(heat: np.ndarray, rgb: np.ndarray, radius_px: float,
     cv2.accumulateProduct(a_full, grey.astype(np.float32), out)  # out += a * guide
     return np.clip(out, 0.0, 1.0, out=out)
 
-def refine(heat: np.ndarray, rgb: np.ndarray, geo: FrameGeometry, radius_cells: float,
-           eps: float) -> np.ndarray:
+def refine(heat: np.ndarray, rgb: np.ndarray, geo: FrameGeometry,
+           radius_cells: float = RADIUS_CELLS, eps: float = EPS) -> np.ndarray:
     """The heatmap made to stop at the frame's edges: a guided filter whose radius is
     ``radius_cells`` patch cells of this frame (so one setting means the same at any frame
     size); ``radius_cells`` 0 returns ``heat`` itself, unrefined."""

@@ -44,3 +44,13 @@ def test_replay_throughput_compares_replay_with_the_backbone_alone():
     ratios = re.findall(r"^replay(?: \+ label scoring)? / backbone-only = ([\d.]+) \(goal",
                         out, re.MULTILINE)
     assert len(ratios) == 2 and all(0 < float(r) for r in ratios), out
+
+
+def test_grasp_cost_times_every_stage():
+    out = _run("grasp_cost.py", "--repeats", "3")
+    stages = re.findall(r"^  (refine|pixel picks|grasps 2D|grasps 3D|patch top-K)\s+([\d.]+)\s+"
+                        r"([\d.]+)$", out, re.MULTILINE)
+    assert [name for name, _, _ in stages] == ["refine", "pixel picks", "grasps 2D",
+                                                "grasps 3D", "patch top-K"], out
+    assert all(float(median) > 0 for _, median, _ in stages), out
+    assert re.search(r"^640x480, 5 picks 20 px apart, [1-5] with 3D", out, re.MULTILINE), out

@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 
 from affordance_ros import grasps, scenes
 from affordance_ros import heatmap as hm
-from affordance_ros.geometry import Intrinsics, plan_geometry
+from affordance_ros.geometry import FrameGeometry, Intrinsics, plan_geometry
 from affordance_ros.grasps import (
     Grasp,
     frame_rotation,
@@ -32,16 +32,17 @@ INTRINSICS = Intrinsics(300.0, 300.0, 160.0, 120.0)
 
 
 def _handle(angle_deg: float, thickness: int = 16, length: int = 90,
-            centre: tuple[int, int] = (160, 120)) -> tuple[np.ndarray, np.ndarray]:
+            centre: tuple[int, int] = (160, 120), geo: FrameGeometry = GEO
+            ) -> tuple[np.ndarray, np.ndarray]:
     """A capsule mask at ``angle_deg`` (from +u towards +v) and the heatmap a scorer would
     give it: the mask blurred by a third of a cell, peak 1."""
-    mask = np.zeros((240, 320), np.uint8)
+    mask = np.zeros((geo.height, geo.width), np.uint8)
     a = math.radians(angle_deg)
     half = np.array([math.cos(a), math.sin(a)]) * length / 2
     c = np.array(centre, float)
     cv2.line(mask, tuple(np.round(c - half).astype(int)), tuple(np.round(c + half).astype(int)),
              255, thickness, cv2.LINE_AA)
-    heat = cv2.GaussianBlur(mask.astype(np.float32) / 255, (0, 0), GEO.cell_size / 3)
+    heat = cv2.GaussianBlur(mask.astype(np.float32) / 255, (0, 0), geo.cell_size / 3)
     return mask > 127, heat / heat.max()
 
 
@@ -129,6 +130,18 @@ def test_fingers_close_across_a_capsule_handle(angle):
     offset = (grasp.u - 160) * -math.sin(a) + (grasp.v - 120) * math.cos(a)
     assert abs(offset) < 1.5
     assert not grasp.has_3d and math.isnan(grasp.width) and np.isnan(grasp.position).all()
+
+
+@pytest.mark.parametrize("angle", [15.0, 70.0, 120.0])
+def test_the_same_at_640x480_where_the_shape_is_read_from_every_third_pixel(angle):
+    geo = plan_geometry(480, 640, "full", 224)
+    mask, heat = _handle(angle, thickness=32, length=180, centre=(320, 240), geo=geo)
+    (grasp,) = propose(heat, pixel_picks(heat, np.zeros(geo.grid), geo, 1), geo)
+    across = grasps.wrap_angle(math.radians(angle + 90))
+    assert math.degrees(grasps.axis_difference(grasp.angle, across)) < 4.0
+    assert 30.0 <= grasp.width_px <= 40.0          # 32 px thick
+    assert grasp.elongation > 2.0
+    assert mask[round(grasp.v), round(grasp.u)]
 
 
 def test_the_centre_moves_to_the_middle_of_the_region():

@@ -1,0 +1,92 @@
+"""Per-frame cost of the heatmap refinement, the pixel picks and the grasps at 640x480.
+
+A ray-cast tabletop frame (``scenes.sequence``, with its metric depth and intrinsics) and a
+heatmap as the pipeline makes it (``heatmap.heatmap`` of a 16x16 grid: the frame's
+graspable fraction per patch plus noise, full mode 224 px). Each stage runs ``--repeats``
+times, the stages interleaved round by round so that a busy core slows all of them alike;
+printed: median and fastest per frame, in milliseconds:
+
+- ``refine``: ``refine.refine`` at its defaults (guided filter, radius half a cell);
+- ``pixel picks``: ``grasps.pixel_picks``, top-K with the node's separation;
+- ``grasps 2D`` / ``grasps 3D``: ``grasps.propose`` for those K picks without depth / with
+  depth and intrinsics;
+- for scale, ``patch top-K``: ``heatmap.top_k``, what the pipeline picks with today.
+
+Run: ``python bench/grasp_cost.py [--repeats 300] [--k 5]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from affordance_ros import grasps, refine, scenes
+from affordance_ros import heatmap as hm
+from affordance_ros.config import load_defaults
+from affordance_ros.geometry import Intrinsics, plan_geometry
+
+WIDTH, HEIGHT = 640, 480
+
+
+def frame_inputs(seed: int = 0):
+    """The frame, its depth (m, NaN = hole), intrinsics, geometry and grid scores."""
+    frame = next(scenes.sequence(seed, n_scenes=1, frames_per_scene=1, width=WIDTH,
+                                 height=HEIGHT))
+    depth = frame.depth_mm.astype(np.float32) / 1000.0
+    depth[depth == 0] = np.nan
+    geo = plan_geometry(HEIGHT, WIDTH, "full", 224)
+    rng = np.random.default_rng(seed)
+    scores = geo.patch_pixel_fraction(frame.mask > 0) + rng.normal(0.0, 0.1, geo.grid)
+    return frame.rgb, depth, Intrinsics.from_k(frame.camera.k), geo, scores
+
+
+def timed(stages: dict[str, Callable[[], object]], repeats: int) -> dict[str, list[float]]:
+    """Seconds per call of each stage, the stages taking turns each round."""
+    times: dict[str, list[float]] = {name: [] for name in stages}
+    for stage in stages.values():
+        stage()   # warm up (first-call allocations, OpenCV's thread pool)
+    for _ in range(repeats):
+        for name, stage in stages.items():
+            start = time.perf_counter()
+            stage()
+            times[name].append(time.perf_counter() - start)
+    return times
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--repeats", type=int, default=300)
+    parser.add_argument("--k", type=int, default=5, help="picks per frame (default: 5)")
+    args = parser.parse_args(argv)
+    separation = float(load_defaults()["min_separation"])
+    rgb, depth, intrinsics, geo, scores = frame_inputs()
+    heat = hm.heatmap(scores, geo)
+    refined = refine.refine(heat, rgb, geo)
+    picks = grasps.pixel_picks(refined, scores, geo, args.k, separation)
+    stages = {
+        "refine": lambda: refine.refine(heat, rgb, geo),
+        "pixel picks": lambda: grasps.pixel_picks(refined, scores, geo, args.k, separation),
+        "grasps 2D": lambda: grasps.propose(refined, picks, geo),
+        "grasps 3D": lambda: grasps.propose(refined, picks, geo, depth, intrinsics),
+        "patch top-K": lambda: hm.top_k(scores, geo, args.k, separation),
+    }
+    times = timed(stages, args.repeats)
+    found = grasps.propose(refined, picks, geo, depth, intrinsics)
+    print(f"{WIDTH}x{HEIGHT}, {len(picks)} picks {separation:g} px apart, "
+          f"{sum(g.has_3d for g in found)} with 3D; {args.repeats} rounds")
+    print(f"  {'stage':<12} {'median ms':>10} {'fastest ms':>11}")
+    for name, values in times.items():
+        print(f"  {name:<12} {1e3 * statistics.median(values):>10.3f} "
+              f"{1e3 * min(values):>11.3f}")
+    total = sum(statistics.median(times[n]) for n in ("refine", "pixel picks", "grasps 3D"))
+    print(f"refine + pixel picks + grasps 3D: {1e3 * total:.3f} ms per frame (medians)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
