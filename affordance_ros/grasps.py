@@ -237,21 +237,28 @@ def _extent(crop: np.ndarray, u: int, v: int, cos: float, sin: float, level: flo
     ``level`` on either side: its crossings of ``level`` in pixels from (u, v), read from
     the bilinear profile a pixel a step and interpolated between steps (outside ``crop``
     counts as below)."""
-    steps = np.arange(-half, half + 1, dtype=np.float32)
-    xs = (u + steps * cos).reshape(1, -1)
-    ys = (v + steps * sin).reshape(1, -1)
-    profile = cv2.remap(crop, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                        borderValue=level - 1.0).ravel()
-    below = np.flatnonzero(profile < level) - half   # the pick itself (step 0) is above
+    steps = _steps(half)
+    profile = cv2.remap(crop, u + steps * cos, v + steps * sin, cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=level - 1.0).ravel()
+    below = profile < level    # the pick itself (step 0) is not
     ends = []
-    for side, outside in ((-1, below[below < 0]), (1, below[below > 0])):
-        if not outside.size:
+    for side, run in ((-1, below[half - 1::-1]), (1, below[half + 1:])):
+        first = int(run.argmax())
+        if not run[first]:     # at or above the level to the window's edge
             ends.append(float(side * half))
             continue
-        out_step = int(outside.max() if side < 0 else outside.min())
-        a, b = profile[out_step + half], profile[out_step - side + half]
-        ends.append(out_step - side * (level - a) / (b - a))   # a < level <= b
+        out = side * (first + 1)
+        a, b = float(profile[out + half]), float(profile[out - side + half])
+        ends.append(out - side * (level - a) / (b - a))   # a < level <= b
     return ends[0], ends[1]
+
+
+@functools.lru_cache(maxsize=8)
+def _steps(half: int) -> np.ndarray:
+    """(1, 2 half + 1) steps -half .. half along a line, for cv2.remap."""
+    steps = np.arange(-half, half + 1, dtype=np.float32).reshape(1, -1)
+    steps.flags.writeable = False
+    return steps
 
 
 def _lift(grasp: Grasp, depth_m: np.ndarray, intrinsics: Intrinsics, cell: float,

@@ -45,8 +45,8 @@ def guided_filter(heat: np.ndarray, rgb: np.ndarray, radius_px: float,
     grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
     shrink = max(1, int(radius_px // _SHRUNK_RADIUS))
     small = (max(1, round(width / shrink)), max(1, round(height / shrink)))
-    i_small = cv2.resize(grey, small, interpolation=cv2.INTER_AREA).astype(np.float32)
-    p_small = cv2.resize(np.asarray(heat, np.float32), small, interpolation=cv2.INTER_AREA)
+    i_small = cv2.resize(grey, small, interpolation=cv2.INTER_LINEAR).astype(np.float32)
+    p_small = cv2.resize(np.asarray(heat, np.float32), small, interpolation=cv2.INTER_LINEAR)
     box = (2 * max(1, round(radius_px / shrink)) + 1,) * 2
 
     def mean(x: np.ndarray) -> np.ndarray:
