@@ -162,6 +162,8 @@ def pixel_picks(heat: np.ndarray, scores: np.ndarray, geo: FrameGeometry, k: int
         u0, u1 = max(0, u - reach), min(width, u + reach + 1)
         window = work[v0:v1, u0:u1]
         window[disc[v0 - v + reach:v1 - v + reach, u0 - u + reach:u1 - u + reach]] = -np.inf
+    if not found:   # a map of -inf only
+        return []
     us, vs = (np.array(c, dtype=int) for c in zip(*found, strict=True))
     rows, cols, _ = geo.pixel_to_patch(us, vs)
     return [GraspPoint(float(heat[v, u]), float(scores[r, c]), int(r), int(c), u, v)

@@ -62,6 +62,7 @@ def guided_filter(heat: np.ndarray, rgb: np.ndarray, radius_px: float,
     cv2.accumulateProduct(a_full, grey.astype(np.float32), out)  # out += a * guide
     return np.clip(out, 0.0, 1.0, out=out)
 
+
 def refine(heat: np.ndarray, rgb: np.ndarray, geo: FrameGeometry,
            radius_cells: float = RADIUS_CELLS, eps: float = EPS) -> np.ndarray:
     """The heatmap made to stop at the frame's edges: a guided filter whose radius is

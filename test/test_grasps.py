@@ -108,6 +108,7 @@ def test_picks_end_when_the_separation_leaves_no_pixel():
     heat = np.random.default_rng(1).random((240, 320)).astype(np.float32)
     assert len(pixel_picks(heat, _zero_scores(), GEO, 10, 500.0)) == 1
     assert pixel_picks(heat, _zero_scores(), GEO, 0) == []
+    assert pixel_picks(np.full_like(heat, -np.inf), _zero_scores(), GEO, 3) == []
     with pytest.raises(ValueError, match="heatmap is"):
         pixel_picks(heat[:100], _zero_scores(), GEO, 1)
     with pytest.raises(ValueError, match="scores are"):
