@@ -1,0 +1,410 @@
+"""Pixel-precise picks and parallel-jaw grasp proposals from a full-resolution heatmap.
+
+Numpy and OpenCV only (core: no rclpy, no torch). One grasp per pick:
+
+- 2D, always: the high-score region around the pick (pixels of the window around it at or
+  above half way from the window's lowest score to the pick's, connected to the pick) gives
+  the closing direction, across the region (its minor axis: fingers close across a handle),
+  the opening width in pixels (the region's extent along that direction through the pick)
+  and the grasp centre (the middle of that extent);
+- 3D, with depth and intrinsics: the position is a robust depth read at the centre (median
+  of the valid depths of a small window that lie near its front, so holes give no NaN and a
+  window over an edge does not read the background), the surface normal a plane fitted to
+  the points around it on that surface, the approach the inward normal (away from the
+  camera), the closing axis the 2D direction lifted onto the plane perpendicular to the
+  approach, the width the region's extent along it in metres plus a margin, clipped to the
+  gripper's maximum opening.
+
+Grasp frame (camera optical frame, metres): z = approach, x = closing direction (finger
+motion), y = z x x, origin at the surface point at the grasp centre; right-handed, unit
+quaternion (x, y, z, w) with w >= 0. This is Contact-GraspNet's rotation (approach z,
+baseline x); GraspNet-1Billion's API orders the same axes as x = approach, y = closing.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike
+
+from .geometry import FrameGeometry, Intrinsics
+from .heatmap import GraspPoint
+
+#: Widest opening of the gripper (m): a Franka Hand's 80 mm.
+GRIPPER_MAX_WIDTH = 0.08
+#: Added to the measured width (m), for both fingers together, so they clear the surface.
+WIDTH_MARGIN = 0.01
+#: Half-side of the square window around a pick whose region is measured, in patch cells.
+WINDOW_CELLS = 1.5
+#: The region holds the window's pixels scoring at least this far from its lowest score to
+#: the pick's (0.5: the half-maximum contour).
+REGION_LEVEL = 0.5
+#: Depths (m) within this of the window's front count as the surface at the pick.
+DEPTH_BAND = 0.015
+#: Pixels across the window that the region's shape is measured on (the window's every
+#: n-th pixel, n as large as keeps at least this many).
+_SHAPE_SIDE = 40
+#: Likewise for the plane fit's window: its every n-th pixel, n as large as keeps this many
+#: across.
+_PLANE_SIDE = 12
+#: Fewest surface points a plane is fitted to; with fewer the normal faces the camera.
+_MIN_PLANE_POINTS = 6
+#: A ray meeting the fitted plane at a smaller cosine than this is grazing: lifted at the
+#: read depth instead.
+_MIN_RAY_COSINE = 0.15
+_NAN3 = (math.nan, math.nan, math.nan)
+_NAN4 = (math.nan, math.nan, math.nan, math.nan)
+
+
+@dataclass(frozen=True)
+class Grasp:
+    """A parallel-jaw grasp for one pick. 2D fields always; 3D fields (camera optical frame,
+    metres) NaN without depth, intrinsics or valid depth near the pick."""
+
+    pick: GraspPoint
+    u: float              # grasp centre, pixel coordinates (pick.u, pick.v's units)
+    v: float
+    angle: float          # closing direction in the image: radians from +u towards +v,
+    #                       in (-pi/2, pi/2]
+    width_px: float       # opening: the region's extent along the closing direction
+    elongation: float     # the region's principal-axis ratio (>= 1; 1 = round)
+    score: float          # the heatmap's value at the pick
+    position: tuple[float, float, float] = _NAN3
+    approach: tuple[float, float, float] = _NAN3   # frame z, unit
+    closing: tuple[float, float, float] = _NAN3    # frame x, unit
+    quaternion: tuple[float, float, float, float] = _NAN4  # (x, y, z, w) of the frame
+    width: float = math.nan  # metres, margin included, at most the gripper's opening
+
+    @property
+    def has_3d(self) -> bool:
+        return math.isfinite(self.width)
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """(3, 3) grasp frame: columns x = closing, y = z x x, z = approach (NaN without
+        3D)."""
+        if not self.has_3d:
+            return np.full((3, 3), np.nan)
+        return frame_rotation(self.approach, self.closing)
+
+
+@dataclass(frozen=True)
+class RegionShape:
+    """Second-moment shape of a pixel region: centroid, major-axis angle (radians from +u
+    towards +v, in (-pi/2, pi/2]) and principal-axis ratio (>= 1)."""
+
+    u: float
+    v: float
+    angle: float
+    elongation: float
+
+    @property
+    def minor_angle(self) -> float:
+        return wrap_angle(self.angle + math.pi / 2)
+
+
+def wrap_angle(angle: float) -> float:
+    """An undirected image direction as its angle in (-pi/2, pi/2]."""
+    wrapped = math.remainder(angle, math.pi)
+    return math.pi / 2 if wrapped == -math.pi / 2 else wrapped
+
+
+def axis_difference(a: float, b: float) -> float:
+    """Angle (radians, 0 .. pi/2) between two undirected image directions."""
+    return abs(math.remainder(a - b, math.pi))
+
+
+def region_shape(region: np.ndarray) -> RegionShape:
+    """The shape of the true pixels of ``region`` (2D); each pixel counts as a unit square
+    (variance 1/12 added per axis), so one pixel or a one-pixel line has a finite ratio."""
+    region = np.asarray(region)
+    moments = cv2.moments(region.view(np.uint8) if region.dtype == bool
+                          else region.astype(np.uint8), binaryImage=True)
+    area = moments["m00"]
+    if area <= 0:
+        raise ValueError("region_shape: the region is empty")
+    c20 = moments["mu20"] / area + 1 / 12
+    c02 = moments["mu02"] / area + 1 / 12
+    c11 = moments["mu11"] / area
+    spread = math.hypot((c20 - c02) / 2, c11)
+    major, minor = (c20 + c02) / 2 + spread, (c20 + c02) / 2 - spread
+    return RegionShape(moments["m10"] / area, moments["m01"] / area,
+                       wrap_angle(0.5 * math.atan2(2 * c11, c20 - c02)),
+                       math.sqrt(major / max(minor, 1e-12)))
+
+
+def pixel_picks(heat: np.ndarray, scores: np.ndarray, geo: FrameGeometry, k: int,
+                min_separation_px: float = 0.0) -> list[GraspPoint]:
+    """The k best pixels of the full-resolution heatmap ``heat``, best first: the highest
+    pixel, then the highest outside ``min_separation_px`` of it, and so on (fewer only when
+    the separation leaves no pixel). Each reports its heatmap value, the raw score of the
+    grid cell covering it (``scores``, the grid) and that cell's row and col."""
+    if heat.shape != (geo.height, geo.width):
+        raise ValueError(f"heatmap is {heat.shape}, frame is {(geo.height, geo.width)}")
+    if scores.shape != geo.grid:
+        raise ValueError(f"scores are {scores.shape}, grid is {geo.grid}")
+    if k <= 0:
+        return []
+    height, width = heat.shape
+    work = np.array(heat, dtype=np.float32)
+    reach, disc = _disc(float(min_separation_px))
+    found: list[tuple[int, int]] = []
+    while len(found) < k:
+        v, u = divmod(int(np.argmax(work)), width)
+        if work[v, u] == -np.inf:
+            break
+        found.append((u, v))
+        v0, v1 = max(0, v - reach), min(height, v + reach + 1)
+        u0, u1 = max(0, u - reach), min(width, u + reach + 1)
+        window = work[v0:v1, u0:u1]
+        window[disc[v0 - v + reach:v1 - v + reach, u0 - u + reach:u1 - u + reach]] = -np.inf
+    if not found:   # a map of -inf only
+        return []
+    us, vs = (np.array(c, dtype=int) for c in zip(*found, strict=True))
+    rows, cols, _ = geo.pixel_to_patch(us, vs)
+    return [GraspPoint(float(heat[v, u]), float(scores[r, c]), int(r), int(c), u, v)
+            for (u, v), r, c in zip(found, rows.tolist(), cols.tolist(), strict=True)]
+
+
+@functools.lru_cache(maxsize=8)
+def _disc(separation: float) -> tuple[int, np.ndarray]:
+    """Half-side and mask of the pixels closer than ``separation`` to a pick (the pick
+    itself at least), which the next picks skip."""
+    reach = max(0, math.ceil(separation) - 1)
+    dy, dx = np.mgrid[-reach:reach + 1, -reach:reach + 1]
+    disc = dx * dx + dy * dy < max(separation, 1.0) ** 2
+    disc.flags.writeable = False
+    return reach, disc
+
+
+def propose(heat: np.ndarray, picks: list[GraspPoint], geo: FrameGeometry,
+            depth_m: np.ndarray | None = None, intrinsics: Intrinsics | None = None, *,
+            gripper_max_width: float = GRIPPER_MAX_WIDTH, margin: float = WIDTH_MARGIN,
+            window_cells: float = WINDOW_CELLS) -> list[Grasp]:
+    """One grasp per pick (see the module text). ``depth_m`` (H, W) metres along the optical
+    axis, NaN or <= 0 where there is none; 3D fields stay NaN without it, without
+    ``intrinsics``, when its size differs from the heatmap's, or with no valid depth near a
+    pick."""
+    if heat.shape != (geo.height, geo.width):
+        raise ValueError(f"heatmap is {heat.shape}, frame is {(geo.height, geo.width)}")
+    if gripper_max_width <= 0:
+        raise ValueError(f"gripper_max_width must be positive, got {gripper_max_width:g}")
+    use_depth = (depth_m is not None and intrinsics is not None
+                 and depth_m.shape[:2] == heat.shape)
+    half = max(2, round(window_cells * geo.cell_size))
+    out = []
+    for pick in picks:
+        grasp = _grasp_2d(heat, pick, half)
+        if use_depth:
+            grasp = _lift(grasp, depth_m, intrinsics, geo.cell_size, gripper_max_width,
+                          margin)
+        out.append(grasp)
+    return out
+
+
+def _window(shape: tuple[int, ...], u: int, v: int, half: int) -> tuple[slice, slice]:
+    """The rows and columns of the square of half-side ``half`` around (u, v), in frame."""
+    return (slice(max(0, v - half), min(shape[0], v + half + 1)),
+            slice(max(0, u - half), min(shape[1], u + half + 1)))
+
+
+def _grasp_2d(heat: np.ndarray, pick: GraspPoint, half: int) -> Grasp:
+    rows, cols = _window(heat.shape, pick.u, pick.v, half)
+    crop = heat[rows, cols]
+    pu, pv = pick.u - cols.start, pick.v - rows.start
+    # the region's shape from every stride-th pixel (the pick's among them): a patch-sized
+    # region keeps its shape at SHAPE_SIDE pixels across the window, at a fraction of the cost
+    stride = max(1, (2 * half + 1) // _SHAPE_SIDE)
+    coarse = crop[pv % stride::stride, pu % stride::stride]
+    peak = float(heat[pick.v, pick.u])
+    floor = float(coarse.min())
+    level = floor + REGION_LEVEL * (peak - floor)
+    _, labels = cv2.connectedComponents((coarse >= level).view(np.uint8), connectivity=8)
+    shape = region_shape(labels == labels[pv // stride, pu // stride])
+    angle = shape.minor_angle
+    cos, sin = math.cos(angle), math.sin(angle)
+    low, high = _extent(crop, pu, pv, cos, sin, level, half)
+    middle = (low + high) / 2
+    return Grasp(pick, pick.u + middle * cos, pick.v + middle * sin, angle, high - low,
+                 shape.elongation, pick.score)
+
+
+def _extent(crop: np.ndarray, u: int, v: int, cos: float, sin: float, level: float,
+            half: int) -> tuple[float, float]:
+    """Where the line through (u, v) along (cos, sin) leaves the region at or above
+    ``level`` on either side: its crossings of ``level`` in pixels from (u, v), read from
+    the bilinear profile a pixel a step and interpolated between steps (outside ``crop``
+    counts as below)."""
+    steps = _steps(half)
+    profile = cv2.remap(crop, u + steps * cos, v + steps * sin, cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=level - 1.0).ravel()
+    below = profile < level    # the pick itself (step 0) is not
+    ends = []
+    for side, run in ((-1, below[half - 1::-1]), (1, below[half + 1:])):
+        first = int(run.argmax())
+        if not run[first]:     # at or above the level to the window's edge
+            ends.append(float(side * half))
+            continue
+        out = side * (first + 1)
+        a, b = float(profile[out + half]), float(profile[out - side + half])
+        ends.append(out - side * (level - a) / (b - a))   # a < level <= b
+    return ends[0], ends[1]
+
+
+@functools.lru_cache(maxsize=8)
+def _steps(half: int) -> np.ndarray:
+    """(1, 2 half + 1) steps -half .. half along a line, for cv2.remap."""
+    steps = np.arange(-half, half + 1, dtype=np.float32).reshape(1, -1)
+    steps.flags.writeable = False
+    return steps
+
+
+def _lift(grasp: Grasp, depth_m: np.ndarray, intrinsics: Intrinsics, cell: float,
+          gripper_max_width: float, margin: float) -> Grasp:
+    """``grasp`` with its 3D fields, or unchanged where no valid depth is near it (3-vectors
+    as plain floats: a few numpy calls per pick cost more than the arithmetic)."""
+    height, width = depth_m.shape[:2]
+    cu = min(max(round(grasp.u), 0), width - 1)
+    cv = min(max(round(grasp.v), 0), height - 1)
+    z0 = _surface_depth(depth_m[_window(depth_m.shape, cu, cv, max(2, round(cell / 4)))])
+    if z0 is None:
+        z0 = _surface_depth(depth_m[_window(depth_m.shape, cu, cv, max(3, round(cell)))])
+    if z0 is None:
+        return grasp
+    ray = _ray(grasp.u, grasp.v, intrinsics)
+    position = (ray[0] * z0, ray[1] * z0, z0)
+    normal = _surface_normal(depth_m, intrinsics, cu, cv, max(3, round(cell / 2)), z0, ray)
+    offset = _dot(normal, position)
+    cos, sin = math.cos(grasp.angle), math.sin(grasp.angle)
+    half_px = max(grasp.width_px, 1.0) / 2
+    ends = []
+    for side in (-1.0, 1.0):   # the extent's ends, where their rays meet the fitted plane
+        end = _ray(grasp.u + side * half_px * cos, grasp.v + side * half_px * sin, intrinsics)
+        facing = _dot(normal, end)
+        grazing = abs(facing) < _MIN_RAY_COSINE * math.sqrt(_dot(end, end))
+        scale = z0 if grazing else offset / facing
+        ends.append((end[0] * scale, end[1] * scale, end[2] * scale))
+    span = (ends[1][0] - ends[0][0], ends[1][1] - ends[0][1], ends[1][2] - ends[0][2])
+    rotation = frame_rotation((-normal[0], -normal[1], -normal[2]), span)
+    closing = _tuple(rotation[:, 0])
+    width_m = min(abs(_dot(span, closing)) + margin, gripper_max_width)
+    return Grasp(grasp.pick, grasp.u, grasp.v, grasp.angle, grasp.width_px, grasp.elongation,
+                 grasp.score, position, _tuple(rotation[:, 2]), closing,
+                 rotation_to_quaternion(rotation), width_m)
+
+
+Vec3 = tuple[float, float, float]
+
+
+def _ray(u: float, v: float, intrinsics: Intrinsics) -> Vec3:
+    """The ray of pixel coordinates (u, v) scaled to unit depth."""
+    return (u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy, 1.0
+
+
+def _dot(a: Vec3, b: Vec3) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _surface_depth(window: np.ndarray) -> float | None:
+    """Median of the valid depths of ``window`` near its front (within DEPTH_BAND of the
+    nearest quarter), or None when none is valid."""
+    z = np.sort(window[(window > 0) & (window < np.inf)], axis=None)  # NaN compares false
+    if not z.size:
+        return None
+    front = z[(z.size - 1) // 4]
+    kept = int(np.searchsorted(z, front + DEPTH_BAND, side="right"))
+    return float(z[(kept - 1) // 2] + z[kept // 2]) / 2
+
+
+def _surface_normal(depth_m: np.ndarray, intrinsics: Intrinsics, u: int, v: int, half: int,
+                    z0: float, ray: Vec3) -> Vec3:
+    """Unit normal, facing the camera, of the plane z = a x + b y + c fitted by least
+    squares in depth (the sensor's noise is along z) to the points of the window around
+    (u, v) within DEPTH_BAND of ``z0``; facing straight back along the ray when they are too
+    few, on one line, or give a plane the ray meets edge-on or from behind (the approach
+    must point away from the camera). A surface the camera sees is a function of x, y."""
+    rows, cols = _window(depth_m.shape, u, v, half)
+    stride = max(1, (2 * half + 1) // _PLANE_SIDE)
+    first_row = rows.start + (v - rows.start) % stride
+    first_col = cols.start + (u - cols.start) % stride
+    z = depth_m[first_row:rows.stop:stride, first_col:cols.stop:stride]
+    ok = (z > 0) & (np.abs(z - z0) <= DEPTH_BAND)   # NaN compares false
+    vv, uu = np.nonzero(ok)
+    length = math.sqrt(_dot(ray, ray))
+    back = (-ray[0] / length, -ray[1] / length, -ray[2] / length)
+    if uu.size < _MIN_PLANE_POINTS:
+        return back
+    zs = z[vv, uu].astype(np.float64)
+    xs = (uu * stride + (first_col - intrinsics.cx)) * (zs / intrinsics.fx)
+    ys = (vv * stride + (first_row - intrinsics.cy)) * (zs / intrinsics.fy)
+    xs -= xs.sum() / xs.size
+    ys -= ys.sum() / ys.size
+    zs -= zs.sum() / zs.size
+    sxx, syy, sxy = float(xs @ xs), float(ys @ ys), float(xs @ ys)
+    sxz, syz = float(xs @ zs), float(ys @ zs)
+    det = sxx * syy - sxy * sxy
+    if not det > 1e-9 * (sxx + syy) ** 2:   # on one line (or one point): no plane
+        return back
+    a, b = (sxz * syy - syz * sxy) / det, (syz * sxx - sxz * sxy) / det
+    norm = math.sqrt(a * a + b * b + 1.0)
+    normal = a / norm, b / norm, -1.0 / norm
+    if -_dot(normal, ray) < _MIN_RAY_COSINE * length:   # seen edge-on or from behind:
+        return back                                      # noise, not a surface to approach
+    return normal
+
+
+def frame_rotation(approach: ArrayLike, closing: ArrayLike) -> np.ndarray:
+    """The right-handed grasp frame as a rotation matrix: z = ``approach`` (normalised), x =
+    ``closing`` made perpendicular to it (any perpendicular when it is parallel), y = z x x."""
+    zx, zy, zz = (float(c) for c in np.ravel(approach))
+    length = math.sqrt(zx * zx + zy * zy + zz * zz)
+    if not length > 0:
+        raise ValueError(f"approach must be a non-zero vector, got {approach}")
+    zx, zy, zz = zx / length, zy / length, zz / length
+    cx, cy, cz = (float(c) for c in np.ravel(closing))
+    along = cx * zx + cy * zy + cz * zz
+    xx, xy, xz = cx - along * zx, cy - along * zy, cz - along * zz
+    norm = math.sqrt(xx * xx + xy * xy + xz * xz)
+    if not norm > 1e-9 * math.sqrt(cx * cx + cy * cy + cz * cz):
+        # parallel (or no closing direction): the camera axis least along z, crossed with it
+        helper = [0.0, 0.0, 0.0]
+        helper[int(np.argmin(np.abs([zx, zy, zz])))] = 1.0
+        xx = helper[1] * zz - helper[2] * zy
+        xy = helper[2] * zx - helper[0] * zz
+        xz = helper[0] * zy - helper[1] * zx
+        norm = math.sqrt(xx * xx + xy * xy + xz * xz)
+    xx, xy, xz = xx / norm, xy / norm, xz / norm
+    yx, yy, yz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx
+    return np.array([[xx, yx, zx], [xy, yy, zy], [xz, yz, zz]])
+
+
+def rotation_to_quaternion(rotation: np.ndarray) -> tuple[float, float, float, float]:
+    """Unit quaternion (x, y, z, w), w >= 0, of a rotation matrix (Shepperd's method: the
+    largest of w, x, y, z is found first, so no branch divides by a small number)."""
+    m = np.asarray(rotation, dtype=np.float64)
+    if m.shape != (3, 3):
+        raise ValueError(f"a rotation matrix is 3x3, got {m.shape}")
+    m = m.tolist()
+    trace = m[0][0] + m[1][1] + m[2][2]
+    if trace > 0:
+        s = 2.0 * math.sqrt(1.0 + trace)
+        q = ((m[2][1] - m[1][2]) / s, (m[0][2] - m[2][0]) / s, (m[1][0] - m[0][1]) / s, s / 4)
+    elif m[0][0] >= m[1][1] and m[0][0] >= m[2][2]:
+        s = 2.0 * math.sqrt(max(1.0 + m[0][0] - m[1][1] - m[2][2], 1e-300))
+        q = (s / 4, (m[0][1] + m[1][0]) / s, (m[0][2] + m[2][0]) / s, (m[2][1] - m[1][2]) / s)
+    elif m[1][1] >= m[2][2]:
+        s = 2.0 * math.sqrt(max(1.0 + m[1][1] - m[0][0] - m[2][2], 1e-300))
+        q = ((m[0][1] + m[1][0]) / s, s / 4, (m[1][2] + m[2][1]) / s, (m[0][2] - m[2][0]) / s)
+    else:
+        s = 2.0 * math.sqrt(max(1.0 + m[2][2] - m[0][0] - m[1][1], 1e-300))
+        q = ((m[0][2] + m[2][0]) / s, (m[1][2] + m[2][1]) / s, s / 4, (m[1][0] - m[0][1]) / s)
+    norm = math.sqrt(sum(c * c for c in q)) * (1.0 if q[3] >= 0 else -1.0)
+    return (q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm)
+
+
+def _tuple(values: np.ndarray) -> tuple:
+    return tuple(float(x) for x in values)
