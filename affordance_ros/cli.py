@@ -251,6 +251,72 @@ def _run_collect(args: argparse.Namespace, defaults: dict) -> int:
     return 0
 
 
+# -- serve -----------------------------------------------------------------------------------
+def _add_serve(sub, defaults: dict) -> None:
+    from .sampling import SAMPLERS
+
+    parser = sub.add_parser(
+        "serve", help="collect pairwise preferences from many raters in their browsers",
+        description="Serve the pairwise collector as a web page; print one secret URL per "
+                    "rater. Every answer is appended to DATA_DIR/preferences_train.csv "
+                    "(flushed) before the page gets the next pair; raters resume where "
+                    "they stopped, across restarts.")
+    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR")
+    parser.add_argument("--raters", required=True, metavar="A,B,...",
+                        help="who answers: one URL (and token) each")
+    parser.add_argument("--host", default="127.0.0.1",
+                        help="address to bind (default: %(default)s; any other warns)")
+    parser.add_argument("--port", type=int, default=8080, help="0 = any free port "
+                        "(default: %(default)s)")
+    parser.add_argument("--sampler", choices=SAMPLERS, default="active",
+                        help="active (paper 3.4) or uniform random pairs (default: %(default)s)")
+    parser.add_argument("--split", choices=("train", "eval"), default="train",
+                        help="images of the objects in this split (default: %(default)s)")
+    parser.add_argument("--target", type=int, metavar="PAIRS",
+                        help="answers wanted from each rater (default: no limit)")
+    parser.add_argument("--overlap", type=int, default=0, metavar="N",
+                        help="show each rater first N pairs other raters answered, for "
+                             "agreement (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="sampler seed (each rater's "
+                        "is derived from it and the rater id)")
+    parser.add_argument("--head", help="start each online head from this head file")
+    parser.add_argument("--new-tokens", action="store_true",
+                        help="issue new tokens (and URLs) for these raters; old ones stop "
+                             "working")
+    backbone = parser.add_argument_group("backbone")
+    add_backbone_options(backbone, defaults, preprocessing_from_data=True)
+    backbone.add_argument("--cache-dir", type=Path, metavar="DIR",
+                          help="feature cache (default: DATA_DIR/.cache/features)")
+    parser.set_defaults(run=_run_serve)
+
+
+def _run_serve(args: argparse.Namespace, defaults: dict) -> int:
+    from . import collect
+    from .cache import BackboneSettings, FeatureCache, default_cache_dir
+    from .gui import web
+    from .head import load_head
+
+    if not 0 <= args.port <= 65535:
+        raise OptionError(f"--port {args.port}: not in 0..65535")
+    names = web.parse_raters(args.raters)
+    data = data_preprocessing(args, defaults)
+    cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
+        args.backbone, args.dtype, args.mode, args.input_size, args.device))
+    initial = load_head(args.head) if args.head else None
+    options = collect.CollectOptions(args.sampler, args.split, seed=args.seed)
+    tokens = web.load_tokens(data, names, args.new_tokens)
+    collection = web.open_collection(data, cache, tokens, options, args.target, args.overlap,
+                                     initial)
+    try:
+        web.serve(collection, args.host, args.port, warn=warn)
+    finally:
+        collection.close()
+    for name, rater in collection.raters.items():
+        answered = rater.session.next_index if rater.session is not None else rater.answered
+        print(f"{name}: {answered} answers -> {data.preferences_path}")
+    return 0
+
+
 # -- paint -----------------------------------------------------------------------------------
 def _add_paint(sub, defaults: dict) -> None:
     parser = sub.add_parser(
@@ -553,7 +619,7 @@ def _run_record(args: argparse.Namespace, defaults: dict) -> int:
     return 0
 
 
-COMMANDS: list[Callable] = [_add_heatmap, _add_backbone, _add_collect, _add_paint,
+COMMANDS: list[Callable] = [_add_heatmap, _add_backbone, _add_collect, _add_serve, _add_paint,
                             _add_import_umd, _add_train, _add_evaluate,
                             _add_node, _add_replay, _add_play, _add_record]
 
@@ -567,6 +633,7 @@ def user_errors() -> tuple[type[BaseException], ...]:
     from .data import DataError
     from .encodings import EncodingError
     from .gui import GuiError
+    from .gui.web import WebError
     from .head import HeadError
     from .images import ImageFileError
     from .rater import RaterError
@@ -575,7 +642,7 @@ def user_errors() -> tuple[type[BaseException], ...]:
 
     return (ConfigError, OptionError, BackboneError, BagError, EncodingError, HeadError,
             ImageFileError, CollectError, GuiError, RaterError, SamplingError,
-            DataError, TrainingError, OSError)
+            DataError, TrainingError, WebError, OSError)
 
 
 def main(argv: list[str] | None = None) -> int:

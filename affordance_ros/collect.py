@@ -25,8 +25,10 @@ from .sampling import (
     DEFAULT_ONLINE_STEPS,
     DEFAULT_POOL_SIZE,
     DEFAULT_REGIME_WEIGHTS,
+    ActiveSampler,
     OverlapSampler,
     Query,
+    RandomSampler,
     Sampler,
     build_sampler,
 )
@@ -188,6 +190,15 @@ class CollectOptions:
     overlap_from: str | None = None
     overlap: int = 100
 
+    def new_sampler(self, feature_dim: int, initial: Head | None = None,
+                    seed: int | None = None) -> ActiveSampler | RandomSampler:
+        """A fresh sampler of these options (``seed`` overrides :attr:`seed`), its online head
+        starting from ``initial`` when given."""
+        return build_sampler(self.sampler, feature_dim, self.seed if seed is None else seed,
+                             self.pool_size, self.weights, self.objectness_ratio,
+                             self.online_steps, self.online_lr,
+                             initial.module if initial is not None else None)
+
 
 def check_rater_id(rater_id: str, simulated: bool) -> str:
     """Simulated raters are ``sim_*``; humans may not use that prefix."""
@@ -221,10 +232,7 @@ def start_session(data: DataDir, cache: FeatureCache, rater_id: str, options: Co
     dim = next(iter(features.values())).tokens.shape[-1]
     if initial is not None:
         initial.check_compatible(cache.settings.spec, dim)
-    sampler: Sampler = build_sampler(
-        options.sampler, dim, options.seed, options.pool_size, options.weights,
-        options.objectness_ratio, options.online_steps, options.online_lr,
-        initial.module if initial is not None else None)
+    sampler: Sampler = options.new_sampler(dim, initial)
     max_queries = None
     if rater is not None and options.pairs:
         max_queries = options.pairs * MAX_QUERIES_PER_ANSWER

@@ -266,6 +266,19 @@ class _Sampler:
         """The uncertainty of a pair under the sampler's current scores (NaN: none)."""
         return math.nan
 
+    def replayed(self, query: Query, features_by_image: Mapping[str, Features]
+                 ) -> Query | None:
+        """A pair another rater answered, as this sampler shows it (scored by its current
+        head, marked shown); None when its image is not sampled here or the pair was shown
+        already."""
+        features = features_by_image.get(query.image_path)
+        if features is None or query.unordered_pair in self.shown:
+            return None
+        replay = Query(query.image_path, query.row_i, query.col_i, query.row_j, query.col_j,
+                       self.score_pair(features, query), math.nan, "replay")
+        self.mark_shown(replay)
+        return replay
+
 
 class RandomSampler(_Sampler):
     """Uniform random pairs of distinct patches over the whole image (the baseline)."""
@@ -384,15 +397,9 @@ class OverlapSampler:
         self.issued += 1
         due = (q + 1) * self.count // self.total > q * self.count // self.total
         while due and self.replay:
-            query = self.replay.pop(0)
-            features = features_by_image.get(query.image_path)
-            if features is None or query.unordered_pair in self.base.shown:
-                continue
-            u = self.base.score_pair(features, query)
-            query = Query(query.image_path, query.row_i, query.col_i, query.row_j,
-                          query.col_j, u, math.nan, "replay")
-            self.base.mark_shown(query)
-            return query
+            query = self.base.replayed(self.replay.pop(0), features_by_image)
+            if query is not None:
+                return query
         return self.base.next_pair(features_by_image)
 
     def observe(self, query: Query, label: int, features_by_image: Mapping[str, Features]

@@ -7,10 +7,15 @@ matplotlib events to the canvas; :func:`show` refuses a non-interactive backend.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import matplotlib
 import numpy as np
 
 from ..geometry import FrameGeometry
+
+if TYPE_CHECKING:
+    from ..sampling import Query
 
 #: Backends that cannot open a window.
 NON_INTERACTIVE = ("agg", "pdf", "ps", "svg", "pgf", "cairo", "template")
@@ -27,6 +32,19 @@ def patch_box(geo: FrameGeometry, row: int, col: int) -> tuple[float, float, flo
     x0, y0 = geo.input_to_original(col * size, row * size)
     x1, y1 = geo.input_to_original((col + 1) * size, (row + 1) * size)
     return float(x0) - 0.5, float(y0) - 0.5, float(x1 - x0), float(y1 - y0)
+
+
+#: How a pair is marked, patch i then patch j: its label and colour.
+PAIR_MARKS = (("1", "red"), ("2", "blue"))
+
+
+def pair_boxes(geo: FrameGeometry, query: Query
+               ) -> list[tuple[str, str, tuple[float, float, float, float]]]:
+    """(label, colour, :func:`patch_box`) of the two patches of a pair, as the desktop and
+    the web collector both draw them: patch i is the red "1", patch j the blue "2"."""
+    cells = ((query.row_i, query.col_i), (query.row_j, query.col_j))
+    return [(label, colour, patch_box(geo, row, col))
+            for (label, colour), (row, col) in zip(PAIR_MARKS, cells, strict=True)]
 
 
 def event_patch(geo: FrameGeometry, xdata: float, ydata: float) -> tuple[int, int] | None:

@@ -15,10 +15,9 @@ from ..collect import Session
 from ..data import DataDir
 from ..images import read_rgb
 from ..sampling import Query
-from . import patch_box
+from . import pair_boxes
 
 KEYS = {"1": 1, "2": 2, "k": "skip", "q": "quit"}
-COLOURS = ("red", "blue")
 
 
 class CollectorWindow:
@@ -58,10 +57,7 @@ class CollectorWindow:
         ax.imshow(self._image)
         ax.set_axis_off()
         geo = self.session.features[query.image_path].geometry
-        for (row, col), colour, name in zip(((query.row_i, query.col_i),
-                                             (query.row_j, query.col_j)), COLOURS, "12",
-                                            strict=True):
-            x, y, w, h = patch_box(geo, row, col)
+        for name, colour, (x, y, w, h) in pair_boxes(geo, query):
             ax.add_patch(Rectangle((x, y), w, h, fill=False, edgecolor=colour, linewidth=2.5))
             ax.text(x + w / 2, y - 2, name, color=colour, fontsize=14, fontweight="bold",
                     ha="center", va="bottom")

@@ -1,0 +1,183 @@
+"use strict";
+// The web collector's page (affordance_ros/gui/web.py): draws the rater's current pair as
+// the server describes it (image size, the red "1" and blue "2" boxes in image pixels) and
+// posts answers. The rater's token is the URL fragment (#TOKEN): it is sent only as a Bearer
+// header, never in a URL. An answer names the pair it answers, so a retry or a second click
+// is harmless: the server takes one answer per pair.
+(() => {
+  const SVG = "http://www.w3.org/2000/svg";
+  const KEYS = { "1": "1", "2": "2", "k": "skip", "q": "quit" };
+  // The desktop collector's marks: 2.5 pt lines, 14 pt bold labels, centred 2 px above the box.
+  const LINE_PX = 3.5;
+  const LABEL_PX = 19;
+  const LABEL_GAP = 2;
+  const token = decodeURIComponent(location.hash.slice(1));
+  const $ = (id) => document.getElementById(id);
+  let state = null;       // the last state the server sent
+  let busy = false;       // a request is in flight: answers wait for its reply
+  let shownPair = "";     // the id of the pair on screen
+  let imageUrl = null;
+
+  const sleep = (ms) => new Promise((done) => setTimeout(done, ms));
+
+  function message(text, error = false) {
+    $("message").textContent = text;
+    $("message").className = error ? "error" : "";
+  }
+
+  // One API call; network errors and 5xx replies are retried with the same request until a
+  // reply comes (answers are idempotent by pair id).
+  async function call(method, path, body) {
+    const headers = { "Authorization": `Bearer ${token}` };
+    if (body !== undefined) headers["Content-Type"] = "application/json";
+    for (let wait = 500; ; wait = Math.min(2 * wait, 8000)) {
+      let response = null;
+      try {
+        response = await fetch(path, { method, headers, cache: "no-store",
+          body: body === undefined ? undefined : JSON.stringify(body) });
+      } catch (error) {
+        response = null;
+      }
+      if (response !== null && response.status < 500) return response;
+      message(`the server did not answer (${response ? response.status : "no connection"}); ` +
+              "retrying...", true);
+      await sleep(wait);
+    }
+  }
+
+  async function handle(response) {
+    let body = {};
+    try { body = await response.json(); } catch (error) { body = {}; }
+    if (response.status === 200 || response.status === 409) {
+      render(body);
+      message(response.status === 409 ? "that pair was no longer yours to answer; here is " +
+                                        "your current one" : "");
+    } else if (response.status === 401 || response.status === 403) {
+      state = null;
+      setControls();
+      message(`${body.error || "not allowed"}: open the URL the server printed for you`, true);
+    } else {
+      message(body.error || `error ${response.status}`, true);
+    }
+  }
+
+  function render(next) {
+    state = next;
+    document.body.dataset.status = next.status;
+    $("rater").textContent = next.rater;
+    const target = next.target;
+    $("progress").hidden = target === null;
+    if (target !== null) {
+      $("progress").max = target;
+      $("progress").value = Math.min(next.answered, target);
+    }
+    $("count").textContent = `${next.answered}${target === null ? "" : " / " + target} ` +
+                             `answered, ${next.skipped} skipped`;
+    if (next.pair) drawPair(next.pair);
+    $("view").style.display = next.pair ? "" : "none";
+    $("question").hidden = !next.pair;
+    if (next.status === "stopped") {
+      message(`stopped: your ${next.answered} answers are saved; continue when you like`);
+    } else if (next.status === "done") {
+      message(`done: ${next.answered} answers saved, thank you`);
+    }
+    setControls();
+  }
+
+  function drawPair(pair) {
+    if (pair.id === shownPair) return;
+    shownPair = pair.id;
+    const view = $("view");
+    view.dataset.pair = pair.id;
+    view.setAttribute("viewBox", `0 0 ${pair.width} ${pair.height}`);
+    const picture = $("picture");
+    picture.setAttribute("width", pair.width);
+    picture.setAttribute("height", pair.height);
+    picture.removeAttribute("href");
+    const group = $("boxes");
+    group.replaceChildren();
+    for (const box of pair.boxes) {
+      const rect = document.createElementNS(SVG, "rect");
+      for (const [name, value] of Object.entries({ x: box.x, y: box.y, width: box.w,
+        height: box.h, fill: "none", stroke: box.colour, "stroke-width": LINE_PX,
+        "vector-effect": "non-scaling-stroke" })) rect.setAttribute(name, value);
+      const label = document.createElementNS(SVG, "text");
+      label.setAttribute("x", box.x + box.w / 2);
+      label.setAttribute("y", box.y - LABEL_GAP);
+      label.setAttribute("text-anchor", "middle");
+      label.setAttribute("fill", box.colour);
+      label.textContent = box.label;
+      group.append(rect, label);
+    }
+    sizeLabels();
+    loadImage(pair.id);
+  }
+
+  // Labels keep the desktop's size on screen whatever the image is scaled to.
+  function sizeLabels() {
+    const view = $("view");
+    const shown = view.getBoundingClientRect().width;
+    const box = view.viewBox.baseVal;
+    if (!shown || !box || !box.width) return;
+    const scale = Math.max(box.width / shown, box.height / view.getBoundingClientRect().height);
+    for (const label of $("boxes").querySelectorAll("text")) {
+      label.setAttribute("font-size", LABEL_PX * scale);
+    }
+  }
+
+  async function loadImage(id) {
+    const response = await call("GET", `/api/image/${encodeURIComponent(id)}`);
+    if (id !== shownPair) return;
+    if (!response.ok) { await refresh(); return; }
+    const url = URL.createObjectURL(await response.blob());
+    if (id !== shownPair) { URL.revokeObjectURL(url); return; }
+    if (imageUrl) URL.revokeObjectURL(imageUrl);
+    imageUrl = url;
+    $("picture").setAttribute("href", url);
+    $("view").dataset.loaded = id;
+  }
+
+  function setControls() {
+    const open = state !== null && state.status === "open" && state.pair !== null;
+    for (const id of ["b1", "b2", "bk", "bq"]) $(id).disabled = busy || !open;
+    $("resume").hidden = state === null || state.status !== "stopped";
+    $("resume").disabled = busy;
+    document.body.dataset.busy = busy ? "1" : "";
+  }
+
+  async function send(method, path, body) {
+    busy = true;
+    setControls();
+    try {
+      await handle(await call(method, path, body));
+    } finally {
+      busy = false;
+      setControls();
+    }
+  }
+
+  function answer(value) {
+    if (busy || state === null || state.status !== "open" || !state.pair) return;
+    send("POST", "/api/answer", { pair: state.pair.id, answer: value });
+  }
+
+  const refresh = () => send("GET", "/api/state");
+
+  document.addEventListener("keydown", (event) => {
+    if (event.repeat || event.ctrlKey || event.altKey || event.metaKey) return;
+    const value = KEYS[event.key];
+    if (value !== undefined) { event.preventDefault(); answer(value); }
+  });
+  for (const button of document.querySelectorAll("button[data-answer]")) {
+    button.addEventListener("click", () => answer(button.dataset.answer));
+  }
+  $("resume").addEventListener("click", () => send("POST", "/api/resume"));
+  window.addEventListener("resize", sizeLabels);
+
+  if (!token) {
+    message("no rater token in this URL: open the URL the server printed for you", true);
+    setControls();
+  } else {
+    refresh();
+  }
+})();

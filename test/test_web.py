@@ -1,0 +1,482 @@
+"""`affordance serve`: the web collector's sessions, durability, idempotency and security
+over HTTP (Starlette's TestClient, and a real server process for kill -9)."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import stat
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from annotation_data import make_data_dir
+from starlette.testclient import TestClient
+
+from affordance_ros import cli
+from affordance_ros.cache import FeatureCache
+from affordance_ros.collect import CollectError, CollectOptions
+from affordance_ros.data import PREFERENCE_COLUMNS, DataDir, read_preferences
+from affordance_ros.gui import pair_boxes, web
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def data(tmp_path) -> DataDir:
+    return make_data_dir(tmp_path / "data", labels=False)
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("features")
+
+
+@pytest.fixture
+def cache(cache_dir, tiny_backbone) -> FeatureCache:
+    return FeatureCache(cache_dir, backbone=tiny_backbone)
+
+
+@pytest.fixture
+def open_web(data, cache):
+    """open_web(raters, **options) -> (Collection, TestClient); closed at the end."""
+    opened = []
+
+    def open_(raters=("alice", "bob"), target=None, overlap=0, sampler="active"):
+        tokens = web.load_tokens(data, raters)
+        collection = web.open_collection(data, cache, tokens, CollectOptions(sampler),
+                                         target, overlap)
+        client = TestClient(web.create_app(collection))
+        client.__enter__()
+        opened.append(client)
+        return collection, client
+
+    yield open_
+    for client in opened:
+        client.__exit__(None, None, None)
+
+
+def auth(collection, name: str) -> dict[str, str]:
+    return {"Authorization": f"Bearer {collection.raters[name].token}"}
+
+
+def state(client, collection, name: str) -> dict:
+    response = client.get("/api/state", headers=auth(collection, name))
+    assert response.status_code == 200, response.text
+    return response.json()
+
+
+def answer(client, collection, name: str, value: str, pair: str | None = None):
+    pair = pair or state(client, collection, name)["pair"]["id"]
+    return client.post("/api/answer", headers=auth(collection, name),
+                       json={"pair": pair, "answer": value})
+
+
+# -- security --------------------------------------------------------------------------------
+def test_every_request_but_the_static_page_needs_a_valid_token(open_web):
+    _, client = open_web()
+    assert client.get("/").status_code == 200
+    assert client.get("/static/collect.js").status_code == 200
+    for method, path in [("get", "/api/state"), ("post", "/api/answer"),
+                         ("post", "/api/resume"), ("get", "/api/image/x")]:
+        missing = getattr(client, method)(path)
+        assert missing.status_code == 401, path
+        assert missing.headers["www-authenticate"] == "Bearer"
+        wrong = getattr(client, method)(path, headers={"Authorization": "Bearer " + "a" * 22})
+        assert wrong.status_code == 403, path
+        assert "error" in wrong.json()
+    assert client.get("/api/state", headers={"Authorization": "Basic xyz"}).status_code == 401
+
+
+def test_a_rater_cannot_answer_or_see_another_raters_pair(open_web):
+    collection, client = open_web()
+    bob_pair = state(client, collection, "bob")["pair"]["id"]
+    stolen = answer(client, collection, "alice", "1", pair=bob_pair)
+    assert stolen.status_code == 409
+    assert stolen.json()["rater"] == "alice" and stolen.json()["pair"]["id"] != bob_pair
+    image = client.get(f"/api/image/{bob_pair}", headers=auth(collection, "alice"))
+    assert image.status_code == 409
+    assert state(client, collection, "bob")["pair"]["id"] == bob_pair
+    assert read_preferences(collection.data.preferences_path, collection.data.grid) == []
+
+
+def test_request_bodies_are_limited_and_checked(open_web):
+    collection, client = open_web()
+    headers = auth(collection, "alice")
+    big = client.post("/api/answer", headers=headers, content=b"{" + b" " * web.MAX_BODY_BYTES)
+    assert big.status_code == 413
+    assert client.post("/api/answer", headers=headers, content=b"not json").status_code == 400
+    pair = state(client, collection, "alice")["pair"]["id"]
+    for body in [{"pair": pair, "answer": "3"}, {"pair": pair}, {"pair": 7, "answer": "1"},
+                 {"pair": "x" * 65, "answer": "1"}, ["1"]]:
+        assert client.post("/api/answer", headers=headers, json=body).status_code == 400
+    assert state(client, collection, "alice")["answered"] == 0
+
+
+def test_responses_carry_the_security_headers(open_web):
+    _, client = open_web()
+    page = client.get("/")
+    assert "script-src 'self'" in page.headers["content-security-policy"]
+    assert page.headers["x-content-type-options"] == "nosniff"
+    assert page.headers["referrer-policy"] == "no-referrer"
+
+
+def test_images_come_only_from_the_current_pair_and_the_images_directory(open_web, tmp_path):
+    collection, client = open_web()
+    pair = state(client, collection, "alice")["pair"]
+    response = client.get(f"/api/image/{pair['id']}", headers=auth(collection, "alice"))
+    assert response.status_code == 200 and response.headers["content-type"] == "image/jpeg"
+    decoded = cv2.imdecode(np.frombuffer(response.content, np.uint8), cv2.IMREAD_COLOR)
+    assert decoded.shape[:2] == (pair["height"], pair["width"])
+    outside = tmp_path / "secret.png"
+    outside.write_bytes(collection.data.image_file(pair["image"]).read_bytes())
+    (collection.data.images_dir / "evil_01_view0.png").symlink_to(outside)
+    assert collection.jpeg("images/evil_01_view0.png") is None
+    assert collection.jpeg("images/../../secret.png") is None
+
+
+def test_tokens_persist_privately_and_can_be_renewed(data):
+    first = web.load_tokens(data, ["alice", "bob"])
+    assert all(re.fullmatch(r"[A-Za-z0-9_-]{16,}", t) for t in first.values())
+    assert len(set(first.values())) == 2
+    path = data.root / web.TOKENS_FILE
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600
+    assert web.load_tokens(data, ["bob", "alice"]) == first       # a restart keeps the URLs
+    assert web.load_tokens(data, ["alice", "carol"])["alice"] == first["alice"]
+    renewed = web.load_tokens(data, ["alice"], renew=True)
+    assert renewed["alice"] != first["alice"]
+    assert json.loads(path.read_text())["bob"] == first["bob"]
+    path.write_text(json.dumps({"alice": "short"}))
+    with pytest.raises(web.WebError, match="URL-safe"):
+        web.load_tokens(data, ["alice"])
+    path.write_text("[")
+    with pytest.raises(web.WebError, match="not JSON"):
+        web.load_tokens(data, ["alice"])
+
+
+def test_serve_binds_loopback_by_default_and_warns_for_another_host(open_web, monkeypatch):
+    import uvicorn
+
+    collection, _ = open_web()
+    ran = []
+    monkeypatch.setattr(uvicorn.Server, "run", lambda self, sockets: ran.append(sockets))
+    lines, warnings = [], []
+    web.serve(collection, "127.0.0.1", 0, lines.append, warnings.append)
+    sock = ran[-1][0]
+    assert sock.getsockname()[0] == "127.0.0.1"
+    port = sock.getsockname()[1]
+    sock.close()
+    assert warnings == []
+    assert lines == [f"{name}: http://127.0.0.1:{port}/#{rater.token}"
+                     for name, rater in collection.raters.items()]
+    monkeypatch.setattr(web, "bind", lambda host, port: _FakeSocket())
+    web.serve(collection, "0.0.0.0", 8080, lines.append, warnings.append)
+    assert len(warnings) == 1 and "0.0.0.0" in warnings[0] and "unencrypted" in warnings[0]
+    assert web.is_loopback("localhost") and web.is_loopback("::1")
+    assert not web.is_loopback("192.0.2.1") and not web.is_loopback("example.org")
+
+
+class _FakeSocket:
+    def getsockname(self):
+        return ("0.0.0.0", 8080)
+
+
+def test_cli_serve_defaults_and_bad_raters(data, capsys):
+    parser_defaults = {}
+
+    def grab(args, defaults):
+        parser_defaults.update(vars(args))
+        return 0
+
+    original = cli._run_serve
+    try:
+        cli._run_serve = grab
+        assert cli.main(["serve", str(data.root), "--raters", "alice"]) == 0
+    finally:
+        cli._run_serve = original
+    assert parser_defaults["host"] == "127.0.0.1" and parser_defaults["port"] == 8080
+    for raters, what in [("alice,alice", "named twice"), ("alice,,bob", "empty rater id"),
+                         ("sim_a", "reserved for simulated raters")]:
+        assert cli.main(["serve", str(data.root), "--raters", raters]) == 2
+        err = capsys.readouterr().err.strip()
+        assert what in err and err.count("\n") == 0, err
+    assert not (data.root / web.TOKENS_FILE).exists()
+
+
+# -- sessions, answers, resume ---------------------------------------------------------------
+def test_state_boxes_are_the_desktop_collectors(open_web):
+    collection, client = open_web()
+    pair = state(client, collection, "alice")["pair"]
+    query = collection.raters["alice"].session.current
+    geo = collection.features[query.image_path].geometry
+    assert pair["image"] == query.image_path
+    assert (pair["width"], pair["height"]) == (geo.width, geo.height)
+    expected = [(label, colour, (x + 0.5, y + 0.5, w, h))
+                for label, colour, (x, y, w, h) in pair_boxes(geo, query)]
+    got = [(b["label"], b["colour"], (b["x"], b["y"], b["w"], b["h"])) for b in pair["boxes"]]
+    assert [g[:2] for g in got] == [e[:2] for e in expected] == [("1", "red"), ("2", "blue")]
+    for g, e in zip(got, expected, strict=True):
+        assert g[2] == pytest.approx(e[2])
+    cell = 224 // 16   # full mode at 224 px: a patch is 14 original pixels
+    assert pair["boxes"][0]["x"] == query.col_i * cell and pair["boxes"][0]["w"] == cell
+
+
+def test_answers_are_rows_and_a_repeated_answer_writes_nothing(open_web):
+    collection, client = open_web()
+    first = state(client, collection, "alice")["pair"]
+    assert answer(client, collection, "alice", "1", first["id"]).json()["answered"] == 1
+    again = answer(client, collection, "alice", "2", first["id"])    # double click / retry
+    assert again.status_code == 200 and again.json()["answered"] == 1
+    second = again.json()["pair"]
+    assert second["id"] != first["id"]
+    assert answer(client, collection, "alice", "skip").json()["skipped"] == 1
+    assert answer(client, collection, "alice", "2").json()["answered"] == 2
+    rows = collection.data.preferences()
+    assert [(r.rater_id, r.query_index, r.label) for r in rows] == \
+        [("alice", 0, 1), ("alice", 1, 0)]
+    assert (rows[0].image_path, rows[0].row_i, rows[0].col_i) == \
+        (first["image"], *_cell(first["boxes"][0]))
+
+
+def _cell(box: dict) -> tuple[int, int]:
+    return int(box["y"] // box["h"]), int(box["x"] // box["w"])
+
+
+def test_target_ends_a_rater_and_a_restart_resumes(open_web):
+    collection, client = open_web(target=3)
+    for _ in range(2):
+        answer(client, collection, "alice", "1")
+    pair = state(client, collection, "alice")["pair"]
+    assert state(client, collection, "alice")["answered"] == 2
+    collection.close()
+
+    again, client2 = open_web(target=3)
+    resumed = state(client2, again, "alice")
+    assert resumed["answered"] == 2 and resumed["status"] == "open"
+    assert resumed["pair"]["id"] != pair["id"]
+    assert answer(client2, again, "alice", "2").json()["status"] == "done"
+    done = state(client2, again, "alice")
+    assert done["pair"] is None and done["answered"] == 3
+    assert answer(client2, again, "alice", "1", "whatever").status_code == 409
+    again.close()
+    final, client3 = open_web(target=3)
+    assert state(client3, final, "alice")["status"] == "done"
+    assert [r.query_index for r in final.data.preferences(raters={"alice"})] == [0, 1, 2]
+
+
+def test_quit_stops_and_resume_opens_a_new_session(open_web):
+    collection, client = open_web()
+    answer(client, collection, "alice", "1")
+    stopped = answer(client, collection, "alice", "quit").json()
+    assert stopped["status"] == "stopped" and stopped["pair"] is None
+    assert collection.raters["alice"].session.summary.stopped == "quit"
+    resumed = client.post("/api/resume", headers=auth(collection, "alice")).json()
+    assert resumed["status"] == "open" and resumed["answered"] == 1
+    assert answer(client, collection, "alice", "2").json()["answered"] == 2
+    assert [r.query_index for r in collection.data.preferences()] == [0, 1]
+
+
+def test_a_pair_id_from_before_a_restart_gets_the_current_pair(open_web):
+    collection, client = open_web()
+    old = state(client, collection, "alice")["pair"]["id"]
+    collection.close()
+    again, client2 = open_web()
+    stale = answer(client2, again, "alice", "1", old)
+    assert stale.status_code == 409 and stale.json()["pair"]["id"] != old
+    assert again.data.preferences() == []
+
+
+def test_overlap_shows_pairs_other_raters_answered_first(open_web):
+    collection, client = open_web(raters=("bob",))
+    bob = []
+    for _ in range(3):
+        bob.append(state(client, collection, "bob")["pair"])
+        answer(client, collection, "bob", "1")
+    collection.close()
+
+    def key(pair):
+        return pair["image"], tuple(sorted([_cell(b) for b in pair["boxes"]]))
+
+    collection, client = open_web(raters=("alice", "bob"), overlap=2)
+    shown = []
+    for value in ["1", "skip", "2", "1"]:
+        shown.append(state(client, collection, "alice")["pair"])
+        answer(client, collection, "alice", value)
+    bob_pairs = [key(p) for p in bob]
+    # the skipped replay does not count: three replays shown, two answered
+    assert [key(p) for p in shown[:3]] == bob_pairs
+    assert key(shown[3]) not in bob_pairs
+    collection.close()
+    # a restart counts the overlap already answered: none is left for alice
+    collection, client = open_web(raters=("alice", "bob"), overlap=3)
+    assert collection.raters["alice"].session.sampler.remaining == 1
+
+
+def test_overlap_picks_up_answers_given_while_serving(open_web):
+    collection, client = open_web(raters=("alice", "bob"), overlap=5)
+    bob_first = state(client, collection, "bob")["pair"]
+    answer(client, collection, "bob", "1")
+    answer(client, collection, "alice", "1")    # her first pair was drawn at the start
+    assert state(client, collection, "alice")["pair"]["boxes"] == bob_first["boxes"]
+
+
+def test_concurrent_raters_lose_and_duplicate_nothing(data, cache):
+    """Eight raters answering at once from threads, each answer sent twice."""
+    names = [f"r{k}" for k in range(8)]
+    collection = web.open_collection(data, cache, web.load_tokens(data, names),
+                                     CollectOptions("random"))
+    locks = {name: threading.Lock() for name in names}   # the app's per-rater lock
+    acked = {name: 0 for name in names}
+
+    def rater(name: str) -> None:
+        for _ in range(15):
+            with locks[name]:
+                pair = collection.raters[name].pair_id
+            for _ in range(2):
+                with locks[name]:
+                    status, body = collection.answer(collection.raters[name], pair, "1")
+                assert status == 200
+            acked[name] = body["answered"]
+
+    threads = [threading.Thread(target=rater, args=(n,)) for n in names]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    collection.close()
+    rows = read_preferences(data.preferences_path, data.grid)
+    assert len(rows) == 8 * 15 and set(acked.values()) == {15}
+    for name in names:
+        assert [r.query_index for r in rows if r.rater_id == name] == list(range(15))
+
+
+def test_shared_appender_writes_one_row_at_a_time(tmp_path, monkeypatch):
+    """Two threads appending at once never have a write in flight together."""
+    log = web.SharedAppender(tmp_path / "p.csv", PREFERENCE_COLUMNS)
+    inside, overlaps = [0], []
+    real_fsync = os.fsync
+
+    def slow_fsync(fd):
+        inside[0] += 1
+        overlaps.append(inside[0])
+        time.sleep(0.002)
+        real_fsync(fd)
+        inside[0] -= 1
+
+    monkeypatch.setattr(os, "fsync", slow_fsync)
+    row = dict.fromkeys(PREFERENCE_COLUMNS, "1")
+    threads = [threading.Thread(target=lambda: [log.append(row) for _ in range(20)])
+               for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    log.close()                       # a session ending leaves the file open
+    log.append(row)
+    log.close_shared()
+    assert max(overlaps) == 1
+    assert len((tmp_path / "p.csv").read_text().splitlines()) == 1 + 81
+
+
+def test_a_collection_that_cannot_start_says_why(data, cache):
+    with pytest.raises(web.WebError, match="--target"):
+        web.open_collection(data, cache, {"alice": "a" * 22}, CollectOptions(), target=0)
+    with pytest.raises(web.WebError, match="no raters"):
+        web.open_collection(data, cache, {}, CollectOptions())
+    with pytest.raises(CollectError, match="rater id"):
+        web.open_collection(data, cache, {"al ice ": "a" * 22}, CollectOptions())
+
+
+# -- a real server: kill -9 and restart ------------------------------------------------------
+def start_server(data: DataDir, tiny_dinov2_dir: Path, cache_dir: Path, *extra: str):
+    """`affordance serve` on a free port; returns (process, {rater: url})."""
+    command = [sys.executable, "-m", "affordance_ros.cli", "serve", str(data.root),
+               "--raters", "alice,bob", "--port", "0", "--backbone", str(tiny_dinov2_dir),
+               "--mode", "full", "--cache-dir", str(cache_dir), *extra]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True, cwd=REPO)
+    urls = {}
+    deadline = time.monotonic() + 60
+    while len(urls) < 2 and time.monotonic() < deadline:
+        line = process.stdout.readline()
+        if not line:
+            break
+        match = re.match(r"^(\w+): (http://\S+)$", line.strip())
+        if match:
+            urls[match.group(1)] = match.group(2)
+    if len(urls) < 2:
+        process.kill()
+        raise AssertionError(f"server did not start: {process.stderr.read()[-2000:]}")
+    return process, urls
+
+
+def test_kill_9_loses_no_acknowledged_answer_and_a_restart_resumes(data, tiny_dinov2_dir,
+                                                                   tmp_path):
+    import httpx
+
+    process, urls = start_server(data, tiny_dinov2_dir, tmp_path / "features")
+    try:
+        base, token = urls["alice"].split("/#")
+        headers = {"Authorization": f"Bearer {token}"}
+        with httpx.Client(base_url=base, headers=headers, timeout=10) as client:
+            for _ in range(5):
+                pair = client.get("/api/state").json()["pair"]["id"]
+                assert client.post("/api/answer", json={"pair": pair, "answer": "1"}
+                                   ).json()["answered"] >= 1
+            last = client.get("/api/state").json()["pair"]["id"]
+            sender = threading.Thread(target=_post_quietly,
+                                      args=(client, {"pair": last, "answer": "2"}))
+            sender.start()
+            time.sleep(0.005)
+            process.send_signal(signal.SIGKILL)
+            process.wait(10)
+            sender.join(10)
+    finally:
+        process.kill()
+        process.wait(10)
+    rows = read_preferences(data.preferences_path, data.grid)   # whole rows, no duplicate
+    assert [r.query_index for r in rows] in ([0, 1, 2, 3, 4], [0, 1, 2, 3, 4, 5])
+
+    process, again = start_server(data, tiny_dinov2_dir, tmp_path / "features")
+    try:
+        base, same = again["alice"].split("/#")
+        assert same == token                                   # the same URL (but the port)
+        with httpx.Client(base_url=base, headers=headers, timeout=10) as client:
+            resumed = client.get("/api/state").json()
+            assert resumed["answered"] == len(rows)
+            retry = client.post("/api/answer", json={"pair": last, "answer": "2"})
+            assert retry.status_code == 409                   # written or not, never twice
+    finally:
+        process.terminate()
+        process.wait(10)
+    assert len(read_preferences(data.preferences_path, data.grid)) == len(rows)
+    assert "alice: " in process.stdout.read()
+
+
+def _post_quietly(client, body) -> None:
+    import httpx
+
+    try:
+        client.post("/api/answer", json=body)
+    except httpx.HTTPError:   # the server is being killed under it
+        pass
+
+
+def test_web_load_bench_runs(tiny_dinov2_dir):
+    """bench/web_load.py for 2 s (the README's figures come from its full 30 s run)."""
+    done = subprocess.run([sys.executable, str(REPO / "bench" / "web_load.py"), "--seconds",
+                           "2", "--raters", "4", "--images", "2", "--backbone",
+                           str(tiny_dinov2_dir)], cwd=REPO, capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    assert re.search(r"^answer -> next pair: p50 [\d.]+ ms, p99 [\d.]+ ms", done.stdout,
+                     re.MULTILINE), done.stdout
+    assert re.search(r"^rows: (\d+) written = (\1) acknowledged, 0 duplicated", done.stdout,
+                     re.MULTILINE), done.stdout
