@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 RESULTS ?= results
 
-.PHONY: setup demo test lint bench clean
+.PHONY: setup browser demo test lint bench clean
 
 setup: $(STAMP)
 
@@ -21,7 +21,15 @@ $(STAMP): requirements.txt setup.py package.xml
 demo: setup
 	$(PY) -m affordance_ros.demo --output $(RESULTS)/demo
 
-test: setup
+# Debian's chromium for test/test_web_browser.py: installed with apt-get when it is missing
+# and this runs as root (CI); elsewhere, or if apt fails, the browser tests skip saying why.
+browser:
+	@command -v chromium >/dev/null 2>&1 || \
+	  { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 && \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; } || \
+	  echo "make: chromium is not installed (needs root and apt-get); the browser tests will skip"
+
+test: setup browser
 	$(PY) -m pytest -q test
 
 lint: setup

@@ -52,6 +52,7 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(include=["affordance_ros", "affordance_ros.*"]),
+    package_data={"affordance_ros.gui": ["static/*.html", "static/*.js", "static/*.css"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 from annotation_data import make_data_dir
 from starlette.testclient import TestClient
+from web_harness import serving
 
 from affordance_ros import cli
 from affordance_ros.cache import FeatureCache
@@ -357,6 +358,31 @@ def test_concurrent_raters_lose_and_duplicate_nothing(data, cache):
         assert [r.query_index for r in rows if r.rater_id == name] == list(range(15))
 
 
+def test_one_answer_per_pair_however_many_arrive_at_once(data, cache):
+    """Twelve copies of one answer sent at once over HTTP: one row (the app takes a rater's
+    requests one at a time; its answers run in worker threads)."""
+    import httpx
+
+    collection = web.open_collection(data, cache, web.load_tokens(data, ["alice"]),
+                                     CollectOptions())
+    headers = auth(collection, "alice")
+    body = {"pair": collection.raters["alice"].pair_id, "answer": "1"}
+    replies = []
+    with serving(collection) as base:
+        def send() -> None:
+            with httpx.Client(base_url=base, headers=headers, timeout=30) as client:
+                replies.append(client.post("/api/answer", json=body))
+
+        threads = [threading.Thread(target=send) for _ in range(12)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    assert [r.status_code for r in replies] == [200] * 12
+    assert {r.json()["answered"] for r in replies} == {1}
+    assert len(read_preferences(data.preferences_path, data.grid)) == 1
+
+
 def test_shared_appender_writes_one_row_at_a_time(tmp_path, monkeypatch):
     """Two threads appending at once never have a write in flight together."""
     log = web.SharedAppender(tmp_path / "p.csv", PREFERENCE_COLUMNS)
@@ -480,3 +506,11 @@ def test_web_load_bench_runs(tiny_dinov2_dir):
                      re.MULTILINE), done.stdout
     assert re.search(r"^rows: (\d+) written = (\1) acknowledged, 0 duplicated", done.stdout,
                      re.MULTILINE), done.stdout
+
+
+def test_the_page_is_installed_with_the_package(tmp_path):
+    subprocess.run([sys.executable, "setup.py", "-q", "build_py", "--build-lib", str(tmp_path)],
+                   cwd=REPO, check=True, capture_output=True)
+    static = tmp_path / "affordance_ros" / "gui" / "static"
+    assert sorted(p.name for p in static.iterdir()) == sorted(
+        p.name for p in web.STATIC_DIR.iterdir())

@@ -49,9 +49,9 @@
     let body = {};
     try { body = await response.json(); } catch (error) { body = {}; }
     if (response.status === 200 || response.status === 409) {
-      render(body);
       message(response.status === 409 ? "that pair was no longer yours to answer; here is " +
                                         "your current one" : "");
+      render(body);
     } else if (response.status === 401 || response.status === 403) {
       state = null;
       setControls();

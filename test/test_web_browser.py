@@ -1,0 +1,173 @@
+"""The web collector's page in a real browser: Debian's chromium driven by playwright.
+
+`make test` installs chromium with apt-get when it runs as root (as CI does); where chromium
+or playwright is missing these tests skip, saying which. Run as a script, this module writes
+the README's screenshot: ``python test/test_web_browser.py docs/web_collector.png``.
+"""
+
+from __future__ import annotations
+
+import shutil
+import sys
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from web_harness import serving
+
+from affordance_ros.cache import FeatureCache
+from affordance_ros.collect import CollectOptions
+from affordance_ros.gui import web
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+#: Headless without a network: without these chromium waits on connections it cannot make.
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+VIEWPORT = {"width": 900, "height": 820}
+
+
+@contextmanager
+def chromium() -> Iterator:
+    """A headless chromium page (playwright, Debian's browser; a fresh profile)."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            # playwright's waits evaluate strings, which the page's CSP (no eval) refuses
+            yield browser.new_page(viewport=VIEWPORT, bypass_csp=True)
+        finally:
+            browser.close()
+
+
+@pytest.fixture(scope="module")
+def browser_available() -> None:
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        pytest.skip("playwright (python) is not installed: pip install -r requirements.txt")
+    if not Path(CHROMIUM).is_file():
+        pytest.skip("Debian's chromium is not installed: `apt-get install chromium` (make "
+                    "test does it when run as root)")
+
+
+@pytest.fixture
+def collection(tmp_path, tiny_backbone, browser_available):
+    from annotation_data import make_data_dir
+
+    data = make_data_dir(tmp_path / "data", labels=False)
+    cache = FeatureCache(tmp_path / "features", backbone=tiny_backbone)
+    opened = web.open_collection(data, cache, web.load_tokens(data, ["alice"]),
+                                 CollectOptions(), target=6)
+    yield opened
+    opened.close()
+
+
+def wait_idle(page) -> None:
+    page.wait_for_function("document.body.dataset.busy === '' && "
+                           "document.body.dataset.status !== undefined")
+
+
+def wait_new_pair(page, old: str) -> str:
+    page.wait_for_function("old => document.getElementById('view').dataset.loaded && "
+                           "document.getElementById('view').dataset.loaded !== old", arg=old)
+    wait_idle(page)
+    return page.get_attribute("#view", "data-pair")
+
+
+def test_a_rater_answers_with_keys_and_clicks_and_a_reload_resumes(collection, tmp_path):
+    alice = collection.raters["alice"]
+    with serving(collection) as base, chromium() as page:
+        page.goto(f"{base}/#{alice.token}")
+        first = wait_new_pair(page, "")
+        assert first == alice.pair_id
+        assert page.text_content("#rater") == "alice"
+        assert page.text_content("#count") == "0 / 6 answered, 0 skipped"
+        expected = collection.state(alice)["pair"]["boxes"]
+        rects = page.eval_on_selector_all("#boxes rect", "rs => rs.map(r => [r.getAttribute("
+                                          "'stroke'), +r.getAttribute('x'), "
+                                          "+r.getAttribute('y'), +r.getAttribute('width')])")
+        assert rects == [[b["colour"], b["x"], b["y"], b["w"]] for b in expected]
+        assert page.eval_on_selector_all("#boxes text", "ts => ts.map(t => t.textContent)") \
+            == ["1", "2"]
+        shot = tmp_path / "page.png"
+        page.screenshot(path=str(shot))
+        assert_red_and_blue_boxes(shot)
+
+        second = (page.keyboard.press("1"), wait_new_pair(page, first))[1]
+        page.click("#b2")
+        third = wait_new_pair(page, second)
+        page.keyboard.press("k")
+        fourth = wait_new_pair(page, third)
+        assert page.text_content("#count") == "2 / 6 answered, 1 skipped"
+        page.dblclick("#b1")                     # one answer, however many clicks
+        fifth = wait_new_pair(page, fourth)
+        page.wait_for_timeout(200)
+        assert page.text_content("#count") == "3 / 6 answered, 1 skipped"
+
+        page.reload()
+        assert wait_new_pair(page, "") == fifth  # the same pair, the same progress
+        assert page.text_content("#count").startswith("3 / 6 answered")
+        assert page.eval_on_selector("#progress", "p => [p.value, p.max]") == [3, 6]
+
+        page.keyboard.press("q")
+        page.wait_for_function("document.body.dataset.status === 'stopped'")
+        assert "your 3 answers are saved" in page.text_content("#message")
+        assert page.is_disabled("#b1")
+        page.click("#resume")
+        wait_new_pair(page, fifth)
+        assert page.text_content("#count").startswith("3 / 6 answered")
+    rows = collection.data.preferences()
+    assert [(r.query_index, r.label) for r in rows] == [(0, 1), (1, 0), (2, 1)]
+
+
+def test_a_page_without_a_valid_token_says_so(collection):
+    with serving(collection) as base, chromium() as page:
+        page.goto(f"{base}/#{'x' * 22}")
+        page.wait_for_function("document.getElementById('message').textContent !== ''")
+        assert "not valid" in page.text_content("#message")
+        assert page.is_disabled("#b1")
+        page.goto(f"{base}/")
+        page.reload()
+        assert "no rater token" in page.text_content("#message")
+
+
+def assert_red_and_blue_boxes(png: Path) -> None:
+    """The screenshot shows pure red and pure blue box outlines."""
+    bgr = cv2.imread(str(png)).astype(int)
+    b, g, r = bgr[..., 0], bgr[..., 1], bgr[..., 2]
+    assert ((r > 200) & (g < 60) & (b < 60)).sum() > 40, "no red box on the page"
+    assert ((b > 200) & (g < 60) & (r < 60)).sum() > 40, "no blue box on the page"
+
+
+def write_screenshot(path: Path) -> None:
+    """The README's picture: rendered tabletop scenes, the embedded backbone, one rater a
+    few answers in."""
+    from affordance_ros.backbone import Backbone
+    from affordance_ros.demo import make_scene_data
+
+    with tempfile.TemporaryDirectory() as tmp:
+        data = make_scene_data(Path(tmp) / "data", "full", 224, n_scenes=2, views=2)
+        cache = FeatureCache(Path(tmp) / "features",
+                             backbone=Backbone("embedded", "cpu", "float32", "full", 224))
+        collection = web.open_collection(data, cache, web.load_tokens(data, ["alice"]),
+                                         CollectOptions(), target=100)
+        alice = collection.raters["alice"]
+        for value in ["1", "2", "1", "skip", "2", "1"]:
+            collection.answer(alice, alice.pair_id, value)
+        try:
+            with serving(collection) as base, chromium() as page:
+                page.goto(f"{base}/#{alice.token}")
+                wait_new_pair(page, "")
+                page.screenshot(path=str(path))
+        finally:
+            collection.close()
+    print(f"-> {path} ({np.prod(cv2.imread(str(path)).shape[:2])} pixels)")
+
+
+if __name__ == "__main__":
+    write_screenshot(Path(sys.argv[1]))
