@@ -116,7 +116,7 @@ def test_request_bodies_are_limited_and_checked(open_web):
     assert client.post("/api/answer", headers=headers, content=b"not json").status_code == 400
     pair = state(client, collection, "alice")["pair"]["id"]
     for body in [{"pair": pair, "answer": "3"}, {"pair": pair}, {"pair": 7, "answer": "1"},
-                 {"pair": "x" * 65, "answer": "1"}, ["1"]]:
+                 {"pair": "x" * 65, "answer": "1"}, {"pair": pair, "answer": ["1"]}, ["1"]]:
         assert client.post("/api/answer", headers=headers, json=body).status_code == 400
     assert state(client, collection, "alice")["answered"] == 0
 
@@ -160,6 +160,11 @@ def test_tokens_persist_privately_and_can_be_renewed(data):
     path.write_text("[")
     with pytest.raises(web.WebError, match="not JSON"):
         web.load_tokens(data, ["alice"])
+    path.write_text(json.dumps({"alice": "a" * 22, "bob": "a" * 22}))
+    with pytest.raises(web.WebError, match="same token"):
+        web.load_tokens(data, ["alice", "bob"])
+    with pytest.raises(web.WebError, match="no such data directory"):
+        web.load_tokens(DataDir(data.root / "missing"), ["alice"])
 
 
 def test_serve_binds_loopback_by_default_and_warns_for_another_host(open_web, monkeypatch):

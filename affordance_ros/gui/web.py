@@ -46,7 +46,7 @@ import socket
 import sys
 import threading
 import zlib
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from contextlib import asynccontextmanager, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -102,9 +102,11 @@ def parse_raters(text: str) -> list[str]:
     return names
 
 
-def load_tokens(data: DataDir, raters: Iterable[str], renew: bool = False) -> dict[str, str]:
+def load_tokens(data: DataDir, raters: Sequence[str], renew: bool = False) -> dict[str, str]:
     """rater -> secret token: the ones in ``TOKENS_FILE`` (unless ``renew``), new ones for
     raters without; written back (mode 0600) when anything changed."""
+    if not data.root.is_dir():
+        raise WebError(f"{data.root}: no such data directory")
     path = data.root / TOKENS_FILE
     stored: dict[str, str] = {}
     if path.is_file():
@@ -122,6 +124,8 @@ def load_tokens(data: DataDir, raters: Iterable[str], renew: bool = False) -> di
             raise WebError(f"{path}: the token of {name!r} is not {MIN_TOKEN_CHARS}+ URL-safe "
                            "characters; fix it or serve with --new-tokens")
         tokens[name] = token or secrets.token_urlsafe(TOKEN_BYTES)
+    if len({tokens[name] for name in raters}) < len(set(raters)):
+        raise WebError(f"{path}: two raters have the same token; serve with --new-tokens")
     if tokens != stored:
         if not path.exists():  # created private: atomic writes keep an existing file's mode
             os.close(os.open(path, os.O_WRONLY | os.O_CREAT, 0o600))
@@ -131,7 +135,7 @@ def load_tokens(data: DataDir, raters: Iterable[str], renew: bool = False) -> di
 
 def _digest(token: str) -> bytes:
     """Tokens are looked up by hash, so the lookup time tells nothing about a token."""
-    return hashlib.sha256(token.encode("utf-8", "surrogatepass")).digest()
+    return hashlib.sha256(token.encode()).digest()
 
 
 # -- the shared log and the pairs answered so far --------------------------------------------
@@ -446,7 +450,7 @@ def create_app(collection: Collection):
             raise HTTPException(400, "the body is not JSON") from None
         if not (isinstance(body, dict) and isinstance(body.get("pair"), str)
                 and 0 < len(body["pair"]) <= MAX_PAIR_ID_CHARS
-                and body.get("answer") in ANSWERS):
+                and isinstance(body.get("answer"), str) and body["answer"] in ANSWERS):
             raise HTTPException(400, 'expected {"pair": ID, "answer": "1" | "2" | "skip" | '
                                      '"quit"}')
         async with locks[rater.name]:
