@@ -308,7 +308,8 @@ def _run_serve(args: argparse.Namespace, defaults: dict) -> int:
     collection = web.open_collection(data, cache, tokens, options, args.target, args.overlap,
                                      initial)
     try:
-        web.serve(collection, args.host, args.port, warn=warn)
+        web.serve(collection, args.host, args.port,
+                  web.Painting(data, args.mode, args.input_size), warn=warn)
     finally:
         collection.close()
     for name, rater in collection.raters.items():

@@ -25,6 +25,7 @@ from affordance_ros import cli
 from affordance_ros.cache import FeatureCache
 from affordance_ros.collect import CollectError, CollectOptions
 from affordance_ros.data import PREFERENCE_COLUMNS, DataDir, read_preferences
+from affordance_ros.geometry import plan_geometry
 from affordance_ros.gui import pair_boxes, web
 
 REPO = Path(__file__).resolve().parents[1]
@@ -54,7 +55,7 @@ def open_web(data, cache):
         tokens = web.load_tokens(data, raters)
         collection = web.open_collection(data, cache, tokens, CollectOptions(sampler),
                                          target, overlap)
-        client = TestClient(web.create_app(collection))
+        client = TestClient(web.create_app(collection, web.Painting(data, "full", 224)))
         client.__enter__()
         opened.append(client)
         return collection, client
@@ -85,8 +86,11 @@ def test_every_request_but_the_static_page_needs_a_valid_token(open_web):
     _, client = open_web()
     assert client.get("/").status_code == 200
     assert client.get("/static/collect.js").status_code == 200
+    assert client.get("/paint").status_code == 200
     for method, path in [("get", "/api/state"), ("post", "/api/answer"),
-                         ("post", "/api/resume"), ("get", "/api/image/x")]:
+                         ("post", "/api/resume"), ("get", "/api/image/x"),
+                         ("get", "/api/paint/state"), ("post", "/api/paint/save"),
+                         ("get", "/api/paint/image/0")]:
         missing = getattr(client, method)(path)
         assert missing.status_code == 401, path
         assert missing.headers["www-authenticate"] == "Bearer"
@@ -174,7 +178,7 @@ def test_serve_binds_loopback_by_default_and_warns_for_another_host(open_web, mo
     ran = []
     monkeypatch.setattr(uvicorn.Server, "run", lambda self, sockets: ran.append(sockets))
     lines, warnings = [], []
-    web.serve(collection, "127.0.0.1", 0, lines.append, warnings.append)
+    web.serve(collection, "127.0.0.1", 0, None, lines.append, warnings.append)
     sock = ran[-1][0]
     assert sock.getsockname()[0] == "127.0.0.1"
     port = sock.getsockname()[1]
@@ -183,7 +187,7 @@ def test_serve_binds_loopback_by_default_and_warns_for_another_host(open_web, mo
     assert lines == [f"{name}: http://127.0.0.1:{port}/#{rater.token}"
                      for name, rater in collection.raters.items()]
     monkeypatch.setattr(web, "bind", lambda host, port: _FakeSocket())
-    web.serve(collection, "0.0.0.0", 8080, lines.append, warnings.append)
+    web.serve(collection, "0.0.0.0", 8080, None, lines.append, warnings.append)
     assert len(warnings) == 1 and "0.0.0.0" in warnings[0] and "unencrypted" in warnings[0]
     assert web.is_loopback("localhost") and web.is_loopback("::1")
     assert not web.is_loopback("192.0.2.1") and not web.is_loopback("example.org")
@@ -423,6 +427,56 @@ def test_a_collection_that_cannot_start_says_why(data, cache):
         web.open_collection(data, cache, {}, CollectOptions())
     with pytest.raises(CollectError, match="rater id"):
         web.open_collection(data, cache, {"al ice ": "a" * 22}, CollectOptions())
+
+
+# -- the painter -----------------------------------------------------------------------------
+def paint_state(client, collection, name, index=None) -> dict:
+    query = "" if index is None else f"?index={index}"
+    response = client.get(f"/api/paint/state{query}", headers=auth(collection, name))
+    assert response.status_code == 200, response.text
+    return response.json()
+
+
+def test_the_web_painter_saves_what_the_desktop_painter_saves(open_web):
+    from affordance_ros.gui.painter import painted_grid
+
+    collection, client = open_web()
+    data = collection.data
+    first = paint_state(client, collection, "alice")
+    assert (first["index"], first["count"], first["marked"]) == (0, 6, "")
+    assert (first["rows"], first["cols"]) == data.grid and len(first["cells"]) == 256
+    x, y, w, h = web.patch_box(plan_geometry(224, 224, "full", 224), 2, 3)
+    assert first["cells"][2 * 16 + 3] == pytest.approx([x + 0.5, y + 0.5, w, h])
+    marks = np.zeros(data.grid, bool)
+    marks[2, 3:6] = True
+    text = "".join("1" if v else "0" for v in marks.ravel())
+    for _ in range(2):   # a second save replaces the rows, as the desktop painter does
+        saved = client.post("/api/paint/save", headers=auth(collection, "alice"),
+                            json={"index": 0, "marked": text})
+        assert saved.status_code == 200 and saved.json()["marked"] == text
+    assert (painted_grid(data, first["image"], "alice") == marks).all()
+    assert len([r for r in data.labels() if r.rater_id == "alice"]) == 256
+    assert data.preprocessing() == {"mode": "full", "input_size": 224}
+    assert paint_state(client, collection, "alice")["index"] == 1   # resumes after it
+    assert paint_state(client, collection, "bob")["index"] == 0     # another rater's own
+    assert paint_state(client, collection, "bob", 0)["marked"] == ""
+    image = client.get("/api/paint/image/5", headers=auth(collection, "bob"))
+    assert image.status_code == 200 and image.headers["content-type"] == "image/jpeg"
+
+
+def test_the_web_painter_refuses_bad_marks_and_indices(open_web):
+    collection, client = open_web()
+    headers = auth(collection, "alice")
+    for body in [{"index": 0, "marked": "1" * 255}, {"index": 0, "marked": "2" * 256},
+                 {"index": 6, "marked": "0" * 256}, {"index": -1, "marked": "0" * 256},
+                 {"index": "0", "marked": "0" * 256}, {"marked": "0" * 256}]:
+        assert client.post("/api/paint/save", headers=headers, json=body).status_code in \
+            (400, 404), body
+    for index in ["6", "-1", "x", "../0"]:
+        assert client.get(f"/api/paint/state?index={index}", headers=headers
+                          ).status_code == 404
+    assert client.get("/api/paint/image/99", headers=headers).status_code == 404
+    assert not collection.data.labels_path.exists()
 
 
 # -- a real server: kill -9 and restart ------------------------------------------------------

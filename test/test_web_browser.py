@@ -136,6 +136,45 @@ def test_a_page_without_a_valid_token_says_so(collection):
         assert "no rater token" in page.text_content("#message")
 
 
+def cell_centre(page, row: int, col: int, cols: int = 16) -> tuple[float, float]:
+    box = page.locator(f'#cells rect[data-cell="{row * cols + col}"]').bounding_box()
+    return box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+
+
+def drag(page, cells: list[tuple[int, int]], button: str) -> None:
+    """Press on the first cell's centre, move over the others, release."""
+    points = [cell_centre(page, r, c) for r, c in cells]
+    page.mouse.move(*points[0])
+    page.mouse.down(button=button)
+    for point in points[1:]:
+        page.mouse.move(*point, steps=4)
+    page.mouse.up(button=button)
+
+
+def test_the_painter_page_marks_erases_and_saves(collection):
+    from affordance_ros.gui.painter import painted_grid
+
+    alice = collection.raters["alice"]
+    painting = web.Painting(collection.data, "full", 224)
+    with serving(collection, painting) as base, chromium() as page:
+        page.goto(f"{base}/paint#{alice.token}")
+        page.wait_for_function("document.getElementById('view').dataset.loaded === '0'")
+        assert page.text_content("#where").startswith("image 1 / 6")
+        drag(page, [(2, 3), (2, 4), (2, 5), (3, 5)], "left")
+        drag(page, [(2, 4)], "right")
+        assert page.locator("#cells rect.marked").count() == 3
+        assert page.text_content("#count") == "3 patches marked graspable (unsaved)"
+        page.click("#next")
+        page.wait_for_function("document.getElementById('view').dataset.loaded === '1'")
+        page.keyboard.press("p")
+        page.wait_for_function("document.getElementById('view').dataset.loaded === '0'")
+        assert page.locator("#cells rect.marked").count() == 3
+        assert page.text_content("#count") == "3 patches marked graspable (saved)"
+    grid = painted_grid(collection.data, painting.images[0], "alice")
+    assert sorted(zip(*np.nonzero(grid), strict=True)) == [(2, 3), (2, 5), (3, 5)]
+    assert painted_grid(collection.data, painting.images[1], "alice").sum() == 0
+
+
 def assert_red_and_blue_boxes(png: Path) -> None:
     """The screenshot shows pure red and pure blue box outlines."""
     bgr = cv2.imread(str(png)).astype(int)

@@ -10,13 +10,14 @@ from affordance_ros.gui import web
 
 
 @contextmanager
-def serving(collection: web.Collection) -> Iterator[str]:
+def serving(collection: web.Collection, painting: web.Painting | None = None
+            ) -> Iterator[str]:
     """The app on a free loopback port in a thread; yields its base URL."""
     import uvicorn
 
     sock = web.bind("127.0.0.1", 0)
-    server = uvicorn.Server(uvicorn.Config(web.create_app(collection), log_level="warning",
-                                           access_log=False))
+    app = web.create_app(collection, painting)
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False))
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
     thread.start()
     try:

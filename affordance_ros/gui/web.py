@@ -13,6 +13,12 @@ rater can neither read nor write another rater's session.
     POST /api/resume        after "quit": a new session of the rater (it resumes) -> state
     GET  /api/image/ID      the image of the rater's current pair ID, as JPEG
 
+    GET  /paint             the patch painter's page (static)
+    GET  /api/paint/state   image K (?index=K; default: the rater's first unpainted one)
+                            with its grid cells and the rater's saved marks
+    POST /api/paint/save    {"index": K, "marked": "0110..."} (row-major, one per patch)
+    GET  /api/paint/image/K the image, as JPEG
+
 Each rater's server-side session is a :class:`collect.Session`, the one the desktop
 collector and the simulated rater use: active (or random) sampler, online head, resume.
 Answers run in a worker thread (the online head update and the next pair), one at a time
@@ -26,8 +32,13 @@ state; an id the server does not know (a stale tab, another server run) gets 409
 current pair. So a kill -9 loses at most answers not yet acknowledged, and a restart
 resumes each rater where the CSV stops.
 
+The painter (:class:`Painting`) writes what the desktop painter writes, with its functions:
+one row per patch of the image for the rater, replacing that image's rows (atomically,
+under the labels file's lock).
+
 Images are read only through the data directory's own image list (the client sends pair
-ids, never a path), re-encoded as JPEG from the pixels the patch geometry was computed on.
+ids or image indices, never a path), re-encoded as JPEG from the pixels the patch geometry
+was computed on.
 """
 
 from __future__ import annotations
@@ -57,18 +68,26 @@ from ..atomic import write_text
 from ..backbone import Features
 from ..cache import FeatureCache, data_features
 from ..collect import CollectOptions, Session, check_rater_id, split_images
-from ..data import PREFERENCE_COLUMNS, CsvAppender, DataDir, Preference, next_query_index
+from ..data import (
+    PREFERENCE_COLUMNS,
+    CsvAppender,
+    DataDir,
+    DataError,
+    Preference,
+    next_query_index,
+)
+from ..geometry import FrameGeometry, plan_geometry
 from ..head import Head
 from ..images import read_rgb
 from ..sampling import ActiveSampler, Pair, Query, RandomSampler
-from . import pair_boxes
+from . import pair_boxes, patch_box
 
 STATIC_DIR = Path(__file__).parent / "static"
 #: Beside the CSVs: rater -> token, so a restarted server keeps every rater's URL.
 TOKENS_FILE = ".serve_tokens.json"
 TOKEN_BYTES = 16            # secrets.token_urlsafe(16): 22 URL-safe characters
 MIN_TOKEN_CHARS = 16
-MAX_BODY_BYTES = 4096       # an answer is about 60 bytes
+MAX_BODY_BYTES = 8192       # an answer is about 60 bytes; painted marks one byte a patch
 MAX_PAIR_ID_CHARS = 64
 JPEG_QUALITY = 92
 IMAGE_CACHE = 256           # encoded images kept in memory
@@ -392,6 +411,71 @@ class Collection:
         self.log.close_shared()
 
 
+class Painting:
+    """The patch painter over HTTP for the collection's raters: every image of the data
+    directory on the preprocessing's grid, saved with the desktop painter's functions."""
+
+    def __init__(self, data: DataDir, mode: str, input_size: int, patch_size: int = 14
+                 ) -> None:
+        self.data = data
+        self.mode, self.input_size, self.patch_size = mode, input_size, patch_size
+        self.images = data.image_paths()
+        if not self.images:
+            raise WebError(f"{data.images_dir}: no images to paint")
+        self._geometry = functools.lru_cache(maxsize=IMAGE_CACHE)(self._plan)
+
+    def _plan(self, image_path: str) -> FrameGeometry:
+        rgb = read_rgb(self.data.image_file(image_path))
+        geo = plan_geometry(rgb.shape[0], rgb.shape[1], self.mode, self.input_size,
+                            self.patch_size)
+        if geo.grid != self.data.grid:
+            raise DataError(f"{image_path}: grid {geo.grid} of {self.mode} {self.input_size}px "
+                            f"is not the data directory's {self.data.grid}")
+        return geo
+
+    def first_unpainted(self, rater: str) -> int:
+        """Where the rater resumes: the first image without saved marks (else the first)."""
+        from .painter import painted_grid
+
+        for index, image in enumerate(self.images):
+            if painted_grid(self.data, image, rater) is None:
+                return index
+        return 0
+
+    def state(self, rater: str, index: int) -> dict:
+        """Image ``index``: its size, every grid cell's box (row-major, in pixels as the
+        collector's boxes) and the rater's saved marks ("0"/"1" a patch, "" if unsaved)."""
+        from .painter import painted_grid
+
+        image = self.images[index]
+        geo = self._geometry(image)
+        rows, cols = geo.grid
+        cells = []
+        for row in range(rows):
+            for col in range(cols):
+                x, y, w, h = patch_box(geo, row, col)
+                cells.append([x + 0.5, y + 0.5, w, h])
+        saved = painted_grid(self.data, image, rater)
+        return {"rater": rater, "index": index, "count": len(self.images), "image": image,
+                "width": geo.width, "height": geo.height, "rows": rows, "cols": cols,
+                "cells": cells, "marked": "" if saved is None else
+                "".join("1" if v else "0" for v in saved.ravel())}
+
+    def save(self, rater: str, index: int, marked: str) -> dict:
+        """Replace the rater's rows of image ``index`` by these marks; the saved state."""
+        import numpy as np
+
+        from .painter import save_image_labels
+
+        grid = self.data.grid
+        if len(marked) != grid[0] * grid[1] or marked.strip("01"):
+            raise WebError(f"marked must be {grid[0] * grid[1]} characters 0 or 1")
+        self.data.record_preprocessing(self.mode, self.input_size)
+        save_image_labels(self.data, self.images[index], rater,
+                          np.frombuffer(marked.encode(), np.uint8).reshape(grid) == ord("1"))
+        return self.state(rater, index)
+
+
 def open_collection(data: DataDir, cache: FeatureCache, tokens: Mapping[str, str],
                     options: CollectOptions, target: int | None = None, overlap: int = 0,
                     initial: Head | None = None) -> Collection:
@@ -408,8 +492,9 @@ def open_collection(data: DataDir, cache: FeatureCache, tokens: Mapping[str, str
 
 
 # -- HTTP ------------------------------------------------------------------------------------
-def create_app(collection: Collection):
-    """The Starlette app over ``collection`` (which it closes at shutdown)."""
+def create_app(collection: Collection, painting: Painting | None = None):
+    """The Starlette app over ``collection`` (which it closes at shutdown), with the
+    painter's page and API when ``painting`` is given."""
     from starlette.applications import Starlette
     from starlette.concurrency import run_in_threadpool
     from starlette.exceptions import HTTPException
@@ -434,8 +519,16 @@ def create_app(collection: Collection):
     def reply(body: dict, status: int = 200) -> Response:
         return JSONResponse(body, status, headers={"cache-control": "no-store"})
 
-    async def page(_request: Request) -> Response:
-        return FileResponse(STATIC_DIR / "collect.html", headers={"cache-control": "no-cache"})
+    def static_page(name: str):
+        async def page(_request: Request) -> Response:
+            return FileResponse(STATIC_DIR / name, headers={"cache-control": "no-cache"})
+        return page
+
+    async def json_body(request: Request) -> object:
+        try:
+            return await request.json()
+        except ValueError:
+            raise HTTPException(400, "the body is not JSON") from None
 
     async def state(request: Request) -> Response:
         rater = rater_of(request)
@@ -444,10 +537,7 @@ def create_app(collection: Collection):
 
     async def answer(request: Request) -> Response:
         rater = rater_of(request)
-        try:
-            body = await request.json()
-        except ValueError:
-            raise HTTPException(400, "the body is not JSON") from None
+        body = await json_body(request)
         if not (isinstance(body, dict) and isinstance(body.get("pair"), str)
                 and 0 < len(body["pair"]) <= MAX_PAIR_ID_CHARS
                 and isinstance(body.get("answer"), str) and body["answer"] in ANSWERS):
@@ -472,10 +562,46 @@ def create_app(collection: Collection):
             path = collection.image_path(rater, request.path_params["pair"])
         if path is None:
             raise HTTPException(409, "not the rater's current pair")
-        jpeg = await run_in_threadpool(collection.jpeg, path)
-        if jpeg is None:
+        return await jpeg(path)
+
+    async def jpeg(image_path: str) -> Response:
+        encoded = await run_in_threadpool(collection.jpeg, image_path)
+        if encoded is None:
             raise HTTPException(404, "image outside the data directory's images/")
-        return Response(jpeg, media_type="image/jpeg", headers={"cache-control": "no-store"})
+        return Response(encoded, media_type="image/jpeg", headers={"cache-control": "no-store"})
+
+    def image_index(text: str) -> int:
+        if not (text.isdecimal() and int(text) < len(painting.images)):
+            raise HTTPException(404, f"no image {text!r} (0..{len(painting.images) - 1})")
+        return int(text)
+
+    async def paint_state(request: Request) -> Response:
+        rater = rater_of(request)
+        text = request.query_params.get("index")
+        async with locks[rater.name]:
+            index = await run_in_threadpool(painting.first_unpainted, rater.name) \
+                if text is None else image_index(text)
+            return reply(await run_in_threadpool(painting.state, rater.name, index))
+
+    async def paint_save(request: Request) -> Response:
+        rater = rater_of(request)
+        body = await json_body(request)
+        if not (isinstance(body, dict) and isinstance(body.get("index"), int)
+                and isinstance(body.get("marked"), str)):
+            raise HTTPException(400, 'expected {"index": K, "marked": "0110..."}')
+        index = image_index(str(body["index"]))
+        async with locks[rater.name]:
+            try:
+                out = await run_in_threadpool(painting.save, rater.name, index, body["marked"])
+            except (WebError, DataError) as exc:
+                raise HTTPException(400, str(exc)) from None
+            except OSError as exc:  # nothing replaced: the page keeps the marks and retries
+                raise HTTPException(503, f"the marks could not be saved: {exc}") from None
+        return reply(out)
+
+    async def paint_image(request: Request) -> Response:
+        rater_of(request)
+        return await jpeg(painting.images[image_index(request.path_params["index"])])
 
     async def error(_request: Request, exc: Exception) -> Response:
         assert isinstance(exc, HTTPException)
@@ -486,15 +612,21 @@ def create_app(collection: Collection):
         yield
         collection.close()
 
-    app = Starlette(routes=[
-        Route("/", page),
+    routes = [
+        Route("/", static_page("collect.html")),
         Route("/api/state", state),
         Route("/api/answer", answer, methods=["POST"]),
         Route("/api/resume", resume, methods=["POST"]),
         Route("/api/image/{pair}", image),
         Mount("/static", StaticFiles(directory=STATIC_DIR)),
-    ], exception_handlers={HTTPException: error}, lifespan=lifespan,
-        max_body_size=MAX_BODY_BYTES)
+    ]
+    if painting is not None:
+        routes += [Route("/paint", static_page("paint.html")),
+                   Route("/api/paint/state", paint_state),
+                   Route("/api/paint/save", paint_save, methods=["POST"]),
+                   Route("/api/paint/image/{index}", paint_image)]
+    app = Starlette(routes=routes, exception_handlers={HTTPException: error},
+                    lifespan=lifespan, max_body_size=MAX_BODY_BYTES)
     return SecurityHeaders(app)
 
 
@@ -550,7 +682,7 @@ def _print(line: str) -> None:
     print(line, flush=True)   # at once, also into a pipe: a script waits for the URLs
 
 
-def serve(collection: Collection, host: str, port: int,
+def serve(collection: Collection, host: str, port: int, painting: Painting | None = None,
           out: Callable[[str], None] = _print,
           warn: Callable[[str], None] = lambda m: print(m, file=sys.stderr)) -> None:
     """Serve until Ctrl-C / SIGTERM, printing each rater's URL first (the socket listens
@@ -569,8 +701,10 @@ def serve(collection: Collection, host: str, port: int,
              "an SSH tunnel or a TLS proxy")
     for name, url in rater_urls(collection, host, port).items():
         out(f"{name}: {url}")
-    config = uvicorn.Config(create_app(collection), log_level="warning", access_log=False,
-                            timeout_graceful_shutdown=5)
+    if painting is not None:
+        out("the patch painter: the same URLs with /paint before the #")
+    config = uvicorn.Config(create_app(collection, painting), log_level="warning",
+                            access_log=False, timeout_graceful_shutdown=5)
     with _stop_quietly():
         uvicorn.Server(config).run(sockets=[sock])
 

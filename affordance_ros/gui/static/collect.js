@@ -11,43 +11,13 @@
   const LINE_PX = 3.5;
   const LABEL_PX = 19;
   const LABEL_GAP = 2;
-  const token = decodeURIComponent(location.hash.slice(1));
-  const $ = (id) => document.getElementById(id);
+  const { token, $, message, call, reply, showImage, frame } = affordance;
   let state = null;       // the last state the server sent
   let busy = false;       // a request is in flight: answers wait for its reply
   let shownPair = "";     // the id of the pair on screen
-  let imageUrl = null;
-
-  const sleep = (ms) => new Promise((done) => setTimeout(done, ms));
-
-  function message(text, error = false) {
-    $("message").textContent = text;
-    $("message").className = error ? "error" : "";
-  }
-
-  // One API call; network errors and 5xx replies are retried with the same request until a
-  // reply comes (answers are idempotent by pair id).
-  async function call(method, path, body) {
-    const headers = { "Authorization": `Bearer ${token}` };
-    if (body !== undefined) headers["Content-Type"] = "application/json";
-    for (let wait = 500; ; wait = Math.min(2 * wait, 8000)) {
-      let response = null;
-      try {
-        response = await fetch(path, { method, headers, cache: "no-store",
-          body: body === undefined ? undefined : JSON.stringify(body) });
-      } catch (error) {
-        response = null;
-      }
-      if (response !== null && response.status < 500) return response;
-      message(`the server did not answer (${response ? response.status : "no connection"}); ` +
-              "retrying...", true);
-      await sleep(wait);
-    }
-  }
 
   async function handle(response) {
-    let body = {};
-    try { body = await response.json(); } catch (error) { body = {}; }
+    const body = await reply(response);
     if (response.status === 200 || response.status === 409) {
       message(response.status === 409 ? "that pair was no longer yours to answer; here is " +
                                         "your current one" : "");
@@ -55,7 +25,6 @@
     } else if (response.status === 401 || response.status === 403) {
       state = null;
       setControls();
-      message(`${body.error || "not allowed"}: open the URL the server printed for you`, true);
     } else {
       message(body.error || `error ${response.status}`, true);
     }
@@ -89,11 +58,7 @@
     shownPair = pair.id;
     const view = $("view");
     view.dataset.pair = pair.id;
-    view.setAttribute("viewBox", `0 0 ${pair.width} ${pair.height}`);
-    const picture = $("picture");
-    picture.setAttribute("width", pair.width);
-    picture.setAttribute("height", pair.height);
-    picture.removeAttribute("href");
+    frame(view, $("picture"), pair.width, pair.height);
     const group = $("boxes");
     group.replaceChildren();
     for (const box of pair.boxes) {
@@ -126,15 +91,12 @@
   }
 
   async function loadImage(id) {
-    const response = await call("GET", `/api/image/${encodeURIComponent(id)}`);
-    if (id !== shownPair) return;
-    if (!response.ok) { await refresh(); return; }
-    const url = URL.createObjectURL(await response.blob());
-    if (id !== shownPair) { URL.revokeObjectURL(url); return; }
-    if (imageUrl) URL.revokeObjectURL(imageUrl);
-    imageUrl = url;
-    $("picture").setAttribute("href", url);
-    $("view").dataset.loaded = id;
+    const wanted = () => id === shownPair;
+    if (!await showImage(`/api/image/${encodeURIComponent(id)}`, $("picture"), wanted)) {
+      if (wanted()) await refresh();   // no longer the current pair
+    } else if (wanted()) {
+      $("view").dataset.loaded = id;
+    }
   }
 
   function setControls() {
@@ -174,10 +136,5 @@
   $("resume").addEventListener("click", () => send("POST", "/api/resume"));
   window.addEventListener("resize", sizeLabels);
 
-  if (!token) {
-    message("no rater token in this URL: open the URL the server printed for you", true);
-    setControls();
-  } else {
-    refresh();
-  }
+  if (token) refresh(); else setControls();
 })();
