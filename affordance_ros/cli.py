@@ -299,6 +299,7 @@ def _run_serve(args: argparse.Namespace, defaults: dict) -> int:
     if not 0 <= args.port <= 65535:
         raise OptionError(f"--port {args.port}: not in 0..65535")
     names = web.parse_raters(args.raters)
+    web.check_counts(args.target, args.overlap)   # before tokens are written for the raters
     data = data_preprocessing(args, defaults)
     cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
         args.backbone, args.dtype, args.mode, args.input_size, args.device))
@@ -313,8 +314,7 @@ def _run_serve(args: argparse.Namespace, defaults: dict) -> int:
     finally:
         collection.close()
     for name, rater in collection.raters.items():
-        answered = rater.session.next_index if rater.session is not None else rater.answered
-        print(f"{name}: {answered} answers -> {data.preferences_path}")
+        print(f"{name}: {collection.answers(rater)} answers -> {data.preferences_path}")
     return 0
 
 

@@ -198,25 +198,20 @@ class _FakeSocket:
         return ("0.0.0.0", 8080)
 
 
-def test_cli_serve_defaults_and_bad_raters(data, capsys):
-    parser_defaults = {}
-
-    def grab(args, defaults):
-        parser_defaults.update(vars(args))
-        return 0
-
-    original = cli._run_serve
-    try:
-        cli._run_serve = grab
-        assert cli.main(["serve", str(data.root), "--raters", "alice"]) == 0
-    finally:
-        cli._run_serve = original
-    assert parser_defaults["host"] == "127.0.0.1" and parser_defaults["port"] == 8080
+def test_cli_serve_defaults_and_bad_raters(data, capsys, monkeypatch):
+    parsed = {}
+    with monkeypatch.context() as patch:
+        patch.setattr(cli, "_run_serve", lambda args, defaults: parsed.update(vars(args)))
+        cli.main(["serve", str(data.root), "--raters", "alice"])
+    assert parsed["host"] == "127.0.0.1" and parsed["port"] == 8080
     for raters, what in [("alice,alice", "named twice"), ("alice,,bob", "empty rater id"),
                          ("sim_a", "reserved for simulated raters")]:
         assert cli.main(["serve", str(data.root), "--raters", raters]) == 2
         err = capsys.readouterr().err.strip()
         assert what in err and err.count("\n") == 0, err
+    assert not (data.root / web.TOKENS_FILE).exists()
+    assert cli.main(["serve", str(data.root), "--raters", "alice", "--target", "0"]) == 2
+    assert "--target must be at least 1" in capsys.readouterr().err
     assert not (data.root / web.TOKENS_FILE).exists()
 
 

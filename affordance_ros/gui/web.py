@@ -1,9 +1,9 @@
 """``affordance serve``: the pairwise collector in a browser, for many raters at once.
 
-One ASGI app (Starlette, served by uvicorn) and one static page (``static/collect.html``
-with its script and style; no build step). Each rater has a secret URL
-``http://HOST:PORT/#<token>``: the fragment never reaches the server, its logs or a
-Referer; the page sends it as ``Authorization: Bearer <token>`` with every API call, so a
+One ASGI app (Starlette, served by uvicorn) and static pages (``static/collect.html``, and
+``paint.html`` for the painter, with their scripts and style; no build step). Each rater
+has a secret URL ``http://HOST:PORT/#<token>``: the fragment never reaches the server, its
+logs or a Referer; the page sends it as ``Authorization: Bearer <token>`` with every API call, so a
 cross-site form can post nothing. The token decides the rater: no request names one, so a
 rater can neither read nor write another rater's session.
 
@@ -272,6 +272,13 @@ class Rater:
     done_ids: set[str] = field(default_factory=set)
 
 
+def check_counts(target: int | None, overlap: int) -> None:
+    if target is not None and target < 1:
+        raise WebError(f"--target must be at least 1, got {target}")
+    if overlap < 0:
+        raise WebError(f"--overlap must be at least 0, got {overlap}")
+
+
 def rater_seed(seed: int, name: str) -> int:
     """Each rater's sampler seed: raters with the same --seed still see different pairs,
     and a rater sees the same ones after a restart."""
@@ -286,10 +293,7 @@ class Collection:
     def __init__(self, data: DataDir, features: Mapping[str, Features], tokens: Mapping[str, str],
                  options: CollectOptions, target: int | None = None, overlap: int = 0,
                  initial: Head | None = None) -> None:
-        if target is not None and target < 1:
-            raise WebError(f"--target must be at least 1, got {target}")
-        if overlap < 0:
-            raise WebError(f"--overlap must be at least 0, got {overlap}")
+        check_counts(target, overlap)
         self.data = data
         self.features = features
         self.options = options
@@ -339,11 +343,16 @@ class Collection:
             return "open"
         return "stopped" if session.summary.stopped == "quit" else "done"
 
+    @staticmethod
+    def answers(rater: Rater) -> int:
+        """The rater's answers so far, all sessions together."""
+        return rater.session.next_index if rater.session is not None else rater.answered
+
     def state(self, rater: Rater) -> dict:
         """What the page shows: progress and the current pair with the collector's boxes."""
         session = rater.session
         out = {"rater": rater.name, "target": self.target, "status": self.status(rater),
-               "answered": session.next_index if session is not None else rater.answered,
+               "answered": self.answers(rater),
                "skipped": session.summary.skipped if session is not None else 0,
                "pair": None}
         query = session.current if session is not None else None
@@ -377,7 +386,9 @@ class Collection:
         return 200, self.state(rater)
 
     def resume(self, rater: Rater) -> dict:
-        """After quit: a new session of the rater, resuming after its last answer."""
+        """After quit: a new session of the rater, resuming after its last answer. It reads
+        the CSV while other raters append: each row goes in with one write, and a read that
+        caught one half-written fails this call (the page retries it)."""
         if self.status(rater) == "stopped":
             self._open(rater)
         return self.state(rater)
@@ -483,6 +494,7 @@ def open_collection(data: DataDir, cache: FeatureCache, tokens: Mapping[str, str
     once, shared by all)."""
     if not tokens:
         raise WebError("no raters: give --raters NAME,NAME,...")
+    check_counts(target, overlap)   # before the features, which may take a while
     data.check_preprocessing(cache.settings.mode, cache.settings.input_size)
     features = data_features(data, cache, split_images(data, options.split))
     if initial is not None:
