@@ -8,15 +8,21 @@ node's four outputs, each with the input header and the input's receive time.
 :func:`play` and :func:`record` are the live doors (``ros2 bag play`` / ``ros2 bag record``
 for machines without ros2cli); only they import rclpy, inside the functions.
 
-Output bags are written into a hidden temporary directory beside the target and renamed
-into place when complete, so a bag at the target path is always whole. Ctrl-C (SIGINT or
-KeyboardInterrupt) finishes the bag with what was processed; any other failure removes it.
+Replay output bags are written into a hidden temporary directory beside the target and
+renamed into place when complete, so a bag at the target path is always whole. Ctrl-C
+(SIGINT, KeyboardInterrupt) or SIGTERM finishes the bag with what was processed; any other
+failure removes it. :func:`record` writes its bag in place as it grows (``rosbag2`` does the
+same), handing what arrived to the storage file every :data:`FLUSH_PERIOD_S`: a recorder
+killed outright (SIGKILL, a crash) leaves a bag without ``metadata.yaml`` that
+:func:`reindex` (``affordance bag-reindex``) rebuilds from what was flushed.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
+import re
 import shutil
 import signal
 import sqlite3
@@ -26,14 +32,15 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager, suppress
+from contextlib import closing, contextmanager, suppress
 from dataclasses import asdict, dataclass, field
+from io import BytesIO
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import apsw
 import numpy as np
-from rosbags.interfaces import Connection
+from rosbags.interfaces import Connection, ConnectionExtRosbag2
 from rosbags.rosbag2 import (
     CompressionFormat,
     CompressionMode,
@@ -43,15 +50,25 @@ from rosbags.rosbag2 import (
     Writer,
     WriterError,
 )
+from rosbags.rosbag2.storage_mcap import (
+    McapWriter,
+    Schema,
+    decompress,
+    get_msgdef,
+    get_qos,
+    read_bytes,
+    read_sized,
+    read_string,
+)
 from rosbags.typesys import Stores, get_typestore
 
 try:  # the zstd rosbags decompresses with: stdlib from Python 3.14, else the backport
-    from compression.zstd import ZstdError
+    from compression import zstd
 except ImportError:
-    from backports.zstd import ZstdError
+    from backports import zstd
 
 from . import atomic, metrics
-from .encodings import EncodingError, mask_to_uint8
+from .encodings import DEPTH_ENCODINGS, EncodingError, mask_to_uint8
 from .frames import DepthBuffer, intrinsics_from_info, process_message, stamp_seconds
 from .messages import OUTPUT_TYPES, MessageTypes, output_topic
 from .pipeline import FrameResult, Pipeline, comparison_tiles, score_features
@@ -59,13 +76,22 @@ from .pipeline import FrameResult, Pipeline, comparison_tiles, score_features
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 STORAGES: dict[str, StoragePlugin] = {"mcap": StoragePlugin.MCAP,
                                       "sqlite3": StoragePlugin.SQLITE3}
+#: The storage file suffix of each storage.
+SUFFIXES: dict[str, str] = {".mcap": "mcap", ".db3": "sqlite3"}
+#: The names in a rosbag2 bag directory.
+_BAG_ENTRY = re.compile(r"metadata\.yaml|.+\.(mcap|db3|db3-journal|db3-wal|db3-shm|zstd)")
 IMAGE_TYPE = "sensor_msgs/msg/Image"
 COMPRESSED_TYPE = "sensor_msgs/msg/CompressedImage"
 CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
 #: Images held back at most while waiting for a later depth / label frame to pair with.
 MAX_PENDING = 64
+#: Seconds between a recorder's flushes: what a killed recorder loses at most.
+FLUSH_PERIOD_S = 1.0
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+#: How a zstd frame begins; CDR data begins with its encapsulation kind, 00 00 to 00 03.
+ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
 #: What rosbags raises on damaged files (its sqlite3 storage reads through apsw).
-_BAG_FAILURES = (ReaderError, WriterError, ZstdError, apsw.Error, sqlite3.Error, OSError,
+_BAG_FAILURES = (ReaderError, WriterError, zstd.ZstdError, apsw.Error, sqlite3.Error, OSError,
                  struct.error, EOFError, KeyError, IndexError, ValueError, AssertionError)
 
 
@@ -83,6 +109,10 @@ def open_bag(path: str | Path) -> Iterator[Reader]:
     path = Path(path)
     if not path.exists():
         raise BagError(f"{path}: no such bag")
+    if path.is_dir() and not (path / "metadata.yaml").exists() and storage_files(path):
+        raise BagError(f"{path}: an unfinished bag, {storage_files(path)[0].name} without "
+                       f"metadata.yaml (a killed recorder leaves one); run affordance "
+                       f"bag-reindex {path} to rebuild it")
     try:
         reader = Reader(path)
         reader.open()
@@ -128,37 +158,86 @@ def deserialize(raw: bytes | memoryview, msgtype: str, topic: str) -> Any:
 
 
 # -- writing -----------------------------------------------------------------------------------
-class BagWriter:
-    """A rosbag2 writer that only ever leaves a complete bag at ``path``.
+def storage_files(path: Path) -> list[Path]:
+    """The .mcap and .db3 files of a bag directory, sorted; none for anything else."""
+    if not path.is_dir():
+        return []
+    return sorted(p for p in path.iterdir() if p.suffix in SUFFIXES and p.is_file())
 
-    Writes into ``.<name>.partial-*/<name>`` beside the target (so the storage file inside
-    carries the final name) and renames it into place on close. Leaving the ``with`` block
-    normally or by KeyboardInterrupt finishes the bag; any other exception removes it.
+
+def foreign_entries(path: Path) -> list[str]:
+    """What in the directory ``path`` is no part of a rosbag2 bag (metadata.yaml, storage
+    files, sqlite3 journals, zstd-compressed files); all of it for anything but a directory
+    with a bag in it. A bag is replaced or rebuilt only when this is empty."""
+    if path.is_symlink() or not path.is_dir():
+        return [path.name]
+    names = sorted(p.name for p in path.iterdir())
+    if "metadata.yaml" not in names and not storage_files(path):
+        return names or ["(empty)"]
+    return [n for n in names if not _BAG_ENTRY.fullmatch(n)]
+
+
+def check_output(path: Path, overwrite: bool = False, hint: str = "") -> None:
+    """Refuse an output bag path that exists, unless ``overwrite`` and it is a bag (see
+    :func:`foreign_entries`): nothing else is ever replaced. ``hint`` ends the refusal (how
+    to allow it)."""
+    if not os.path.lexists(path):
+        return
+    if not overwrite:
+        raise BagError(f"{path} exists already; remove it or choose another output{hint}")
+    if foreign := foreign_entries(path):
+        raise BagError(f"{path} exists and is not a rosbag2 bag directory (it holds "
+                       f"{_some(foreign)}); only a bag is overwritten")
+
+
+def _some(names: list[str]) -> str:
+    """The first three names, for a one-line message."""
+    return ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
+
+
+class BagWriter:
+    """A rosbag2 writer that never leaves a half-written bag unnoticed.
+
+    By default it writes into ``.<name>.partial-*/<name>`` beside the target (so the storage
+    file inside carries the final name) and renames it into place on close, over the old bag
+    with ``overwrite``, which is kept until then. Leaving the ``with`` block normally or by
+    KeyboardInterrupt finishes the bag; any other exception removes it.
+
+    ``incremental`` (for recording) writes at ``path`` itself, :meth:`flush` hands what was
+    written to the storage file, and an exception after the first message finishes the bag
+    too: a process killed outright leaves what it flushed, for :func:`reindex`.
     """
 
-    def __init__(self, path: str | Path, storage: str = "mcap", compress: bool = False) -> None:
+    def __init__(self, path: str | Path, storage: str = "mcap", compress: bool = False, *,
+                 overwrite: bool = False, incremental: bool = False) -> None:
         self.path = Path(path)
         self.compress = compress
         if storage not in STORAGES:
             raise BagError(f"storage {storage!r}: expected one of {', '.join(STORAGES)}")
-        if self.path.exists():
-            raise BagError(f"{self.path} exists already; remove it or choose another output")
+        check_output(self.path, overwrite and not incremental)
         self.storage = storage
+        self.overwrite = overwrite
+        self.incremental = incremental
         self._tmp: Path | None = None
         self._writer: Writer | None = None
         self._connections: dict[tuple[str, str], Connection] = {}
+        self._unflushed = 0
         self.counts: dict[str, int] = {}
 
     def __enter__(self) -> BagWriter:
         return self.open()
 
     def open(self) -> BagWriter:
-        """Create the temporary bag (in the thread that will write it: sqlite3 needs that)."""
+        """Create the bag (in the thread that will write it: sqlite3 needs that)."""
         parent = self.path.parent
         try:
             parent.mkdir(parents=True, exist_ok=True)
-            self._tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.partial-", dir=parent))
-            self._writer = Writer(self._tmp / self.path.name, version=Writer.VERSION_LATEST,
+            target = self.path
+            if not self.incremental:
+                self._tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.partial-",
+                                                  dir=parent))
+                target = self._tmp / self.path.name
+            self._writer = Writer(target, version=Writer.VERSION_LATEST,
                                   storage_plugin=STORAGES[self.storage])
             if self.compress:  # zstd chunks in mcap, zstd messages in sqlite3
                 self._writer.set_compression(
@@ -196,36 +275,74 @@ class BagWriter:
         assert self._writer is not None
         self._writer.write(connection, int(log_time_ns), raw)
         self.counts[connection.topic] += 1
+        self._unflushed += 1
 
     def write_message(self, topic: str, msgtype: str, log_time_ns: int, msg: Any) -> None:
         """Serialise a rosbags message and write it."""
         self.write(self.connection(topic, msgtype), log_time_ns,
                    TYPESTORE.serialize_cdr(msg, msgtype))
 
+    def flush(self) -> None:
+        """Hand the messages written since the last flush to the storage file (mcap: the
+        pending chunk, whole, to the file; sqlite3: a commit), so that a process killed later
+        leaves them readable by :func:`salvage`. Not fsync: a power cut may lose them."""
+        assert self._writer is not None
+        if not self._unflushed:
+            return
+        storage = self._writer.storage
+        try:
+            if isinstance(storage, McapWriter):
+                storage.close_chunk()
+                storage.bio.flush()
+            else:
+                storage.conn.commit()
+        except (OSError, sqlite3.Error) as exc:
+            raise BagError(f"{self.path}: cannot write bag ({exc})") from exc
+        self._unflushed = 0
+
     def __exit__(self, exc_type, exc, tb) -> bool:
-        if exc_type is None or issubclass(exc_type, KeyboardInterrupt):
+        if exc_type is None or issubclass(exc_type, KeyboardInterrupt) or (
+                self.incremental and any(self.counts.values())):
             self.close()
         else:
             self.abort()
         return False
 
     def abort(self) -> None:
-        """Drop the temporary bag: nothing appears at the target path."""
+        """Drop the bag: nothing new appears at the target path."""
         if self._writer is not None:
             with suppress(Exception):
                 self._writer.abort()
+            if self.incremental:
+                shutil.rmtree(self.path, ignore_errors=True)
         self._cleanup()
 
     def close(self) -> None:
         """Finish the bag and rename it into place."""
-        assert self._writer is not None and self._tmp is not None
+        assert self._writer is not None
         try:
             self._writer.close()
-            os.replace(self._tmp / self.path.name, self.path)
+            if self._tmp is not None:
+                self._move_into_place(self._tmp / self.path.name)
         except (OSError, WriterError) as exc:
             self._cleanup()
             raise BagError(f"{self.path}: cannot finish bag ({exc})") from exc
         self._cleanup()
+
+    def _move_into_place(self, finished: Path) -> None:
+        """Rename ``finished`` to the target; an old bag there (``overwrite``) is moved into
+        the temporary directory first, and back if the rename fails."""
+        assert self._tmp is not None
+        if not (self.overwrite and os.path.lexists(self.path)):
+            os.replace(finished, self.path)
+            return
+        old = self._tmp / "replaced"
+        os.replace(self.path, old)
+        try:
+            os.replace(finished, self.path)
+        except OSError:
+            os.replace(old, self.path)
+            raise
 
     def _cleanup(self) -> None:
         if self._tmp is not None:
@@ -233,17 +350,22 @@ class BagWriter:
             self._tmp = None
 
 
+#: What ends a recording or replay politely: Ctrl-C, and what timeout, systemd, docker and
+#: launch send.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
 class StopRequest:
-    """Turns the first SIGINT into a polite request (checked between frames or messages);
-    a second one interrupts at once. A no-op outside the main thread."""
+    """Turns the first SIGINT or SIGTERM into a polite request (checked between frames or
+    messages); a second one interrupts at once. A no-op outside the main thread."""
 
     def __init__(self) -> None:
         self.requested = False
-        self._previous: Any = None
+        self._previous: dict[int, Any] = {}
 
     def __enter__(self) -> StopRequest:
         if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, self._handle)
+            self._previous = {s: signal.signal(s, self._handle) for s in STOP_SIGNALS}
         return self
 
     def _handle(self, signum, frame) -> None:
@@ -252,8 +374,8 @@ class StopRequest:
         self.requested = True
 
     def __exit__(self, *exc) -> bool:
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
         return False
 
 
@@ -299,6 +421,34 @@ def choose_topics(types: dict[str, str], image: str | None = None, depth: str | 
     if bool(depth) != bool(camera_info):
         raise BagError("depth needs both --depth-topic and --camera-info-topic")
     return ReplayTopics(image, types[image] == COMPRESSED_TYPE, depth, camera_info, labels)
+
+
+def is_depth_encoding(encoding: str) -> bool:
+    """Whether an Image encoding or a CompressedImage format is depth: 16UC1 or 32FC1, alone
+    or before a ';' ("16UC1; compressedDepth png"), or any compressedDepth format."""
+    return (encoding.split(";")[0].strip() in DEPTH_ENCODINGS
+            or "compresseddepth" in encoding.lower())
+
+
+def replay_topics(reader: Reader, path: str | Path, image: str | None = None,
+                  depth: str | None = None, camera_info: str | None = None,
+                  labels: str | None = None) -> ReplayTopics:
+    """:func:`choose_topics` for replaying the open bag at ``path``, whose image topic must
+    also hold colour images: depth there is refused, by name, before any frame is run (it
+    would be every frame rejected)."""
+    topics = choose_topics(topic_types(reader), image, depth, camera_info, labels)
+    connections = [c for c in reader.connections if c.topic == topics.image]
+    if sum(c.msgcount for c in connections) == 0:
+        raise BagError(f"{path}: image topic {topics.image} has no messages")
+    with closing(messages(reader, path, connections)) as stream:
+        conn, _, raw = next(stream)
+    first = deserialize(raw, conn.msgtype, conn.topic)
+    encoding = first.format if topics.compressed else first.encoding
+    if is_depth_encoding(encoding):
+        raise BagError(f"topic {topics.image} holds depth images ({encoding}), not colour: "
+                       f"give it as --depth-topic (with --camera-info-topic) and a colour "
+                       f"topic as --image-topic")
+    return topics
 
 
 @dataclass
@@ -425,9 +575,10 @@ def replay(in_bag: str | Path, out_bag: str | Path, pipeline: Pipeline, *,
            image_topic: str | None = None, depth_topic: str | None = None,
            camera_info_topic: str | None = None, labels_topic: str | None = None,
            storage: str = "mcap", depth_slop: float = 0.05, max_pixels: int | None = None,
-           png_dir: str | Path | None = None, progress: bool = True,
+           png_dir: str | Path | None = None, progress: bool = True, overwrite: bool = False,
            on_frame: Callable[[FrameRecord], None] | None = None) -> ReplayResult:
-    """Replay a bag through the node's frame path into ``out_bag``.
+    """Replay a bag through the node's frame path into ``out_bag`` (an old bag there is
+    replaced with ``overwrite``, once the new one is finished).
 
     Images wait (at most :data:`MAX_PENDING`) until the depth and label topics have moved
     past their stamp plus ``depth_slop``, so the nearest partner by stamp is found as the
@@ -438,11 +589,9 @@ def replay(in_bag: str | Path, out_bag: str | Path, pipeline: Pipeline, *,
 
     types = MessageTypes.from_typestore(TYPESTORE)
     with open_bag(in_bag) as reader:
-        topics = choose_topics(topic_types(reader), image_topic, depth_topic, camera_info_topic,
+        topics = replay_topics(reader, in_bag, image_topic, depth_topic, camera_info_topic,
                                labels_topic)
         counts = {t: info.msgcount for t, info in reader.topics.items()}
-        if counts[topics.image] == 0:
-            raise BagError(f"{in_bag}: image topic {topics.image} has no messages")
         result = ReplayResult(str(in_bag), str(out_bag), topics, pipeline.backbone.describe(),
                               pipeline.scorer_name())
         buffers = {t: DepthBuffer(size=32) for t in (topics.depth, topics.labels) if t}
@@ -500,7 +649,8 @@ def replay(in_bag: str | Path, out_bag: str | Path, pipeline: Pipeline, *,
                 on_frame(record)
 
         try:
-            with StopRequest() as stop, BagWriter(out_bag, storage) as writer:
+            with StopRequest() as stop, BagWriter(out_bag, storage,
+                                                     overwrite=overwrite) as writer:
                 try:
                     for conn, log_time, raw in messages(reader, in_bag):
                         writer.write(writer.connection(conn.topic, conn.msgtype, conn),
@@ -564,6 +714,119 @@ def write_report(result: ReplayResult, markdown: str | Path | None = None,
             atomic.write_text(path, text)
 
 
+# -- recovery: a bag whose writer was killed -------------------------------------------------
+def salvage(path: Path) -> tuple[list[Connection], Iterator[tuple[Connection, int, bytes]]]:
+    """The connections and the messages (connection, receive time ns, raw CDR) a storage file
+    holds, read without the index and metadata its writer adds on close: every whole MCAP
+    chunk up to where the file is cut or damaged, every committed sqlite3 transaction (an
+    interrupted one is rolled back first). The MCAP list fills as the messages are read."""
+    if path.suffix == ".db3":
+        return _salvage_sqlite3(path)
+    connections: list[Connection] = []
+    return connections, _salvage_mcap(path, connections)
+
+
+def _salvage_sqlite3(path: Path
+                     ) -> tuple[list[Connection], Iterator[tuple[Connection, int, bytes]]]:
+    try:  # a plain open rolls back the transaction a killed writer left in its journal
+        with closing(sqlite3.connect(path)) as db:
+            db.execute("SELECT count(*) FROM messages").fetchone()
+        reader = Reader(path)
+        reader.open()
+    except _BAG_FAILURES as exc:
+        raise BagError(f"{path}: not a readable sqlite3 bag file ({exc})") from exc
+
+    def read() -> Iterator[tuple[Connection, int, bytes]]:
+        try:  # without metadata.yaml, compressed messages are known by their zstd frames
+            for conn, log_time, raw in messages(reader, path):
+                yield conn, log_time, zstd.decompress(raw) if raw[:4] == ZSTD_MAGIC else raw
+        finally:
+            reader.close()
+
+    return list(reader.connections), read()
+
+
+def _mcap_records(bio: BinaryIO, end: int) -> Iterator[tuple[int, bytes]]:
+    """(opcode, content) of each whole MCAP record from here to ``end``; stops at a cut one."""
+    while bio.tell() + 9 <= end:
+        opcode, size = struct.unpack("<BQ", bio.read(9))
+        if bio.tell() + size > end:
+            return
+        yield opcode, bio.read(size)
+
+
+def _salvage_mcap(path: Path, connections: list[Connection]
+                  ) -> Iterator[tuple[Connection, int, bytes]]:
+    """The messages of :func:`salvage` for an MCAP file (as rosbags and rosbag2 write it:
+    schemas, channels and messages in chunks, then the summary section, which is skipped)."""
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Connection] = {}
+
+    def parse(opcode: int, body: bytes) -> Iterator[tuple[Connection, int, bytes]]:
+        rec = BytesIO(body)
+        if opcode == 0x06:  # chunk
+            size, crc = struct.unpack("<16xQI", rec.read(28))
+            compression = read_string(rec)
+            data = decompress(read_sized(rec), compression, size, crc)
+            for inner in _mcap_records(BytesIO(data), len(data)):
+                yield from parse(*inner)
+        elif opcode == 0x03:  # schema
+            (key,) = struct.unpack("<H", rec.read(2))
+            schemas[key] = Schema(key, read_string(rec), read_string(rec), read_string(rec))
+        elif opcode == 0x04:  # channel
+            key, schema_id = struct.unpack("<HH", rec.read(4))
+            schema = schemas[schema_id]
+            topic, encoding = read_string(rec), read_string(rec)
+            channels[key] = Connection(key, topic, schema.name, get_msgdef(schema), "", 0,
+                                       ConnectionExtRosbag2(encoding, get_qos(read_bytes(rec))),
+                                       None)
+            connections.append(channels[key])
+        elif opcode == 0x05:  # message: channel, sequence, log time, publish time, data
+            key, _, log_time, _ = struct.unpack("<HIQQ", rec.read(22))
+            yield channels[key], log_time, rec.read()
+
+    try:
+        bio = path.open("rb")
+    except OSError as exc:
+        raise BagError(f"{path}: cannot read ({exc})") from exc
+    with bio:
+        if bio.read(8) != MCAP_MAGIC:
+            raise BagError(f"{path}: not an MCAP file")
+        for opcode, body in _mcap_records(bio, os.fstat(bio.fileno()).st_size):
+            if opcode in (0x0F, 0x02):  # data end, footer: the summary section follows
+                return
+            try:  # a record that does not parse is damage: what follows is not trusted
+                found = list(parse(opcode, body))
+            except (*_BAG_FAILURES, RuntimeError):  # lz4 raises RuntimeErrors
+                return
+            yield from found
+
+
+def reindex(path: str | Path) -> dict[str, int]:
+    """Rebuild the bag directory ``path`` from its storage file, as ``ros2 bag reindex``
+    does, for a recording whose writer was killed (no metadata.yaml; an MCAP file without
+    its summary) or a bag whose metadata.yaml was lost: what :func:`salvage` reads goes into
+    a new bag of the same storage, uncompressed, which replaces the old one once finished.
+    Returns the message count per topic."""
+    path = Path(path)
+    if not path.is_dir():
+        raise BagError(f"{path}: no such bag directory")
+    if foreign := foreign_entries(path):
+        raise BagError(f"{path}: not a bag directory (it holds {_some(foreign)}); only a "
+                       f"bag is rebuilt")
+    files = storage_files(path)
+    if len(files) != 1:
+        raise BagError(f"{path}: expected one .mcap or .db3 file, found "
+                       f"{', '.join(f.name for f in files) or 'none'}")
+    connections, stream = salvage(files[0])
+    with BagWriter(path, SUFFIXES[files[0].suffix], overwrite=True) as writer:
+        for conn, log_time, raw in stream:
+            writer.write(writer.connection(conn.topic, conn.msgtype, conn), log_time, raw)
+        for conn in connections:  # topics that had no message yet
+            writer.connection(conn.topic, conn.msgtype, conn)
+    return writer.counts
+
+
 # -- live: play and record over DDS (the only rclpy users here) --------------------------------
 def message_class(msgtype: str) -> type:
     """The installed rclpy message class of ``pkg/msg/Name``."""
@@ -618,8 +881,10 @@ def play(in_bag: str | Path, rate: float = 1.0, loop: bool = False, delay: float
     qos_module = _rclpy().qos
     QoSProfile, ReliabilityPolicy = qos_module.QoSProfile, qos_module.ReliabilityPolicy
 
-    if rate <= 0:
-        raise BagError(f"rate must be positive, got {rate}")
+    if not (math.isfinite(rate) and rate > 0):
+        raise BagError(f"rate must be a positive number, got {rate}")
+    if not (math.isfinite(delay) and delay >= 0):
+        raise BagError(f"delay must be a number of seconds >= 0, got {delay}")
     with open_bag(in_bag) as reader:
         connections = [c for c in reader.connections if not topics or c.topic in topics]
         missing = sorted(set(topics or ()) - {c.topic for c in connections})
@@ -653,19 +918,25 @@ def play(in_bag: str | Path, rate: float = 1.0, loop: bool = False, delay: float
 def record(out_bag: str | Path, topics: list[str], duration: float | None = None,
            storage: str = "mcap", log: Callable[[str], None] = print) -> dict[str, int]:
     """Subscribe to ``topics`` (types found by discovery) and write every message that
-    arrives, stamped with its receive time, until ``duration`` seconds or Ctrl-C."""
+    arrives, stamped with its receive time, until ``duration`` seconds, Ctrl-C or SIGTERM.
+    The bag grows in place and is flushed every :data:`FLUSH_PERIOD_S` (see
+    :class:`BagWriter` ``incremental``)."""
     qos_module = _rclpy().qos
     QoSProfile, ReliabilityPolicy = qos_module.QoSProfile, qos_module.ReliabilityPolicy
 
     if not topics:
         raise BagError("record needs at least one topic")
+    if duration is not None and not (math.isfinite(duration) and duration > 0):
+        raise BagError(f"duration must be a positive number of seconds, got {duration}")
     wanted = [t if t.startswith("/") else f"/{t}" for t in topics]
     subscriptions: dict[str, Any] = {}
+    check_output(Path(out_bag))  # before starting ROS
     with _ros_node("affordance_record") as (node, executor), StopRequest() as stop, \
-            BagWriter(out_bag, storage) as writer:
+            BagWriter(out_bag, storage, incremental=True) as writer:
         log(f"recording {', '.join(wanted)} -> {out_bag}"
             + (f" for {duration} s" if duration else " until Ctrl-C"))
         end = time.monotonic() + duration if duration else float("inf")
+        next_flush = time.monotonic() + FLUSH_PERIOD_S
         clock = node.get_clock()
 
         def store(topic: str, msgtype: str) -> Callable[[bytes], None]:
@@ -690,6 +961,9 @@ def record(out_bag: str | Path, topics: list[str], duration: float | None = None
                     subscriptions[topic] = node.create_subscription(
                         message_class(msgtype), topic, store(topic, msgtype), qos, raw=True)
             executor.spin_once(timeout_sec=0.05)
+            if time.monotonic() >= next_flush:
+                writer.flush()
+                next_flush = time.monotonic() + FLUSH_PERIOD_S
         silent = [t for t in wanted if t not in subscriptions]
         if silent:
             log(f"warning: never saw a publisher on {', '.join(silent)}")

@@ -74,12 +74,16 @@ def pipeline_settings(args: argparse.Namespace, defaults: dict) -> dict:
     options = {"backbone": args.backbone, "head": args.head or "", "device": args.device,
                "dtype": args.dtype, "mode": args.mode, "input_size": args.input_size,
                "top_k": args.top_k, "min_separation": args.min_separation}
-    for name, value in options.items():
-        try:
-            options[name] = PARAMETERS[name].check(value)
-        except ValueError as exc:
-            raise OptionError(f"--{name.replace('_', '-')}: {exc}") from None
-    return dict(defaults, **options)
+    return dict(defaults, **{name: checked_option(name, value) for name, value in
+                             options.items()})
+
+
+def checked_option(name: str, value: object) -> object:
+    """``value`` of the option for node parameter ``name``, checked against its range."""
+    try:
+        return PARAMETERS[name].check(value)
+    except ValueError as exc:
+        raise OptionError(f"--{name.replace('_', '-')}: {exc}") from None
 
 
 def warn(message: str) -> None:
@@ -439,25 +443,31 @@ def _run_node(args: argparse.Namespace, defaults: dict) -> int:
     return node_main(["affordance node", "--ros-args", *args.ros_args])
 
 
-# -- bags: replay, play, record --------------------------------------------------------------
+# -- bags: replay, play, record, bag-reindex -------------------------------------------------
 def _add_replay(sub, defaults: dict) -> None:
     parser = sub.add_parser(
         "replay", help="run a rosbag2 bag through the node's frame path, offline",
         description="Replay every image of a bag (sqlite3 or mcap) through the node's frame "
                     "path without DDS; write a bag with the input topics plus /affordance/"
                     "{heatmap,overlay,top_k,top_k_poses} (input headers and receive times), "
-                    "and a report.")
+                    "and a report. Ctrl-C or SIGTERM stops after the frame in hand and "
+                    "finishes the bag.")
     parser.add_argument("bag", type=Path, metavar="IN_BAG")
     parser.add_argument("-o", "--output", type=Path, required=True, metavar="OUT_BAG")
-    parser.add_argument("--image-topic", help="Image or CompressedImage topic (default: the "
-                        "only one in the bag)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace OUT_BAG if it is a bag already (once the new one is "
+                             "finished)")
+    parser.add_argument("--image-topic", help="Image or CompressedImage colour topic "
+                        "(default: the only one in the bag)")
     parser.add_argument("--depth-topic", help="aligned depth (16UC1 mm or 32FC1 m)")
     parser.add_argument("--camera-info-topic", help="CameraInfo for deprojecting top-K")
     parser.add_argument("--labels-topic", help="mono8 (or 8UC1) ground-truth masks (255 = "
                         "graspable): "
                         "report top-5/10 precision, score gap, AUROC")
+    slop = PARAMETERS["depth_slop"]
     parser.add_argument("--depth-slop", type=float, default=defaults["depth_slop"],
-                        help="max stamp difference to pair depth / labels (s)")
+                        help=f"max stamp difference to pair depth / labels (s, {slop.low:g} .. "
+                             f"{slop.high:g}; default: %(default)s)")
     parser.add_argument("--report", type=Path, metavar="R.md", help="Markdown report")
     parser.add_argument("--json", type=Path, metavar="R.json", help="JSON report")
     parser.add_argument("--png-dir", type=Path, metavar="DIR", help="panel PNG per frame")
@@ -467,13 +477,16 @@ def _add_replay(sub, defaults: dict) -> None:
 
 
 def check_writable(option: str, path: Path | None, directory: bool = False) -> None:
-    """Refuse now, naming the option, an output that could only fail after the whole bag is
-    replayed: the nearest existing ancestor of the directory it goes in (``path`` itself
-    when ``directory``; missing ones are made) must be a directory a file can be made in."""
+    """Refuse now, naming the option, an output that could only fail after all the work (a
+    whole bag replayed, a data directory evaluated): a file must not be an existing directory,
+    and the nearest existing ancestor of the directory it goes in (``path`` itself when
+    ``directory``; missing ones are made) must be a directory a file can be made in."""
     import tempfile
 
     if path is None:
         return
+    if not directory and path.is_dir():
+        raise OptionError(f"{option} {path}: is a directory")
     where = path if directory else path.parent
     while not where.exists() and where != where.parent:
         where = where.parent
@@ -491,20 +504,20 @@ def _run_replay(args: argparse.Namespace, defaults: dict) -> int:
     from .pipeline import build_pipeline
 
     with bags.open_bag(args.bag) as reader:  # a bad bag fails before the model loads
-        bags.choose_topics(bags.topic_types(reader), args.image_topic, args.depth_topic,
+        bags.replay_topics(reader, args.bag, args.image_topic, args.depth_topic,
                            args.camera_info_topic, args.labels_topic)
-    if args.output.exists():
-        raise bags.BagError(f"{args.output} exists already; remove it or choose another output")
+    bags.check_output(args.output, args.overwrite, hint=", or add --overwrite")
     check_writable("--report", args.report)
     check_writable("--json", args.json)
     check_writable("--png-dir", args.png_dir, directory=True)
+    depth_slop = checked_option("depth_slop", args.depth_slop)
     pipeline = build_pipeline(pipeline_settings(args, defaults), warn)
     print(f"backbone: {pipeline.backbone.describe()}; scorer: {pipeline.scorer_name()}")
     result = bags.replay(args.bag, args.output, pipeline, image_topic=args.image_topic,
                          depth_topic=args.depth_topic, camera_info_topic=args.camera_info_topic,
                          labels_topic=args.labels_topic, storage=args.storage,
-                         depth_slop=args.depth_slop, max_pixels=defaults["max_pixels"],
-                         png_dir=args.png_dir)
+                         depth_slop=depth_slop, max_pixels=defaults["max_pixels"],
+                         png_dir=args.png_dir, overwrite=args.overwrite)
     bags.write_report(result, args.report, args.json)
     print(f"{len(result.frames)} frames in {result.wall_s:.1f} s ({result.fps():.2f} fps) -> "
           f"{args.output}" + (" (interrupted, bag finished)" if result.interrupted else ""))
@@ -517,13 +530,21 @@ def _run_replay(args: argparse.Namespace, defaults: dict) -> int:
 
 
 def _add_play(sub, defaults: dict) -> None:
-    parser = sub.add_parser("play", help="publish a bag's messages over DDS (ros2 bag play)")
+    parser = sub.add_parser(
+        "play", help="publish a bag's messages over DDS (ros2 bag play)",
+        description="Publish the messages of IN_BAG (sqlite3 or mcap) on their topics, as "
+                    "stored, at their recorded timing scaled by --rate, with reliable QoS; "
+                    "what ros2 bag play does, for machines without ros2cli. Ctrl-C or "
+                    "SIGTERM stops.")
     parser.add_argument("bag", type=Path, metavar="IN_BAG")
-    parser.add_argument("--rate", type=float, default=1.0, help="speed factor")
+    parser.add_argument("--rate", type=float, default=1.0,
+                        help="speed factor, > 0 (default: %(default)s)")
     parser.add_argument("--loop", action="store_true", help="start over at the end")
     parser.add_argument("--delay", type=float, default=0.5,
-                        help="seconds to wait for subscribers before the first message")
-    parser.add_argument("--topics", nargs="+", metavar="TOPIC", help="only these topics")
+                        help="seconds to wait for subscribers before the first message "
+                             "(default: %(default)s)")
+    parser.add_argument("--topics", nargs="+", metavar="TOPIC",
+                        help="only these topics (default: all)")
     parser.set_defaults(run=_run_play)
 
 
@@ -536,12 +557,21 @@ def _run_play(args: argparse.Namespace, defaults: dict) -> int:
 
 
 def _add_record(sub, defaults: dict) -> None:
-    parser = sub.add_parser("record", help="write topics arriving over DDS to a bag "
-                                           "(ros2 bag record)")
+    parser = sub.add_parser(
+        "record", help="write topics arriving over DDS to a bag (ros2 bag record)",
+        description="Subscribe to each TOPIC once a publisher of it appears (its type from "
+                    "discovery; reliable QoS when every publisher is reliable) and write "
+                    "every message, stamped with its receive time, to OUT_BAG; what ros2 bag "
+                    "record does, for machines without ros2cli. Ctrl-C or SIGTERM (timeout, "
+                    "systemd, docker, launch) finishes the bag. The bag grows in place, "
+                    "flushed to its file about every second: after a SIGKILL or a crash, "
+                    "affordance bag-reindex OUT_BAG rebuilds it from what was flushed.")
     parser.add_argument("topics", nargs="+", metavar="TOPIC")
-    parser.add_argument("-o", "--output", type=Path, required=True, metavar="OUT_BAG")
+    parser.add_argument("-o", "--output", type=Path, required=True, metavar="OUT_BAG",
+                        help="bag directory to create")
     parser.add_argument("--duration", type=float, help="seconds (default: until Ctrl-C)")
-    parser.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
+    parser.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap",
+                        help="storage format (default: %(default)s)")
     parser.set_defaults(run=_run_record)
 
 
@@ -553,9 +583,30 @@ def _run_record(args: argparse.Namespace, defaults: dict) -> int:
     return 0
 
 
+def _add_bag_reindex(sub, defaults: dict) -> None:
+    parser = sub.add_parser(
+        "bag-reindex", help="rebuild a killed recording's bag (ros2 bag reindex)",
+        description="Rebuild BAG from its one .mcap or .db3 file, for a recording whose "
+                    "recorder was killed (no metadata.yaml; an MCAP file without its index) "
+                    "or a bag whose metadata.yaml was lost: every whole MCAP chunk up to "
+                    "where the file is cut, every committed sqlite3 batch. The rebuilt bag "
+                    "(same storage, uncompressed) replaces BAG once it is finished.")
+    parser.add_argument("bag", type=Path, metavar="BAG")
+    parser.set_defaults(run=_run_bag_reindex)
+
+
+def _run_bag_reindex(args: argparse.Namespace, defaults: dict) -> int:
+    from . import bags
+
+    counts = bags.reindex(args.bag)
+    print(f"{args.bag}: " + (", ".join(f"{t} {n}" for t, n in counts.items())
+                             or "no messages"))
+    return 0
+
+
 COMMANDS: list[Callable] = [_add_heatmap, _add_backbone, _add_collect, _add_paint,
                             _add_import_umd, _add_train, _add_evaluate,
-                            _add_node, _add_replay, _add_play, _add_record]
+                            _add_node, _add_replay, _add_play, _add_record, _add_bag_reindex]
 
 
 def user_errors() -> tuple[type[BaseException], ...]:

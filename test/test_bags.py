@@ -5,8 +5,10 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import re
 import shutil
 import signal
+import subprocess
 import sys
 from pathlib import Path
 
@@ -359,6 +361,95 @@ def test_cli_replay_refuses_top_k_outside_the_node_range(tmp_path, scene_frames,
     assert not (tmp_path / "out").exists()
 
 
+def test_cli_replay_refuses_depth_slop_outside_the_node_range(tmp_path, scene_frames, capsys):
+    """The node refuses depth_slop -1; so does replay, which would then pair nothing."""
+    write_scene_bag(tmp_path / "in", scene_frames[:1])
+    code, err = _cli(capsys, "replay", tmp_path / "in", "-o", tmp_path / "out",
+                     "--image-topic", IMAGE, "--depth-slop", "-1")
+    assert (code, err) == (2, "affordance replay: error: --depth-slop: -1.0 is outside 0 .. 10")
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_cli_replay_refuses_a_depth_topic_as_the_image_topic(tmp_path, scene_frames, capsys,
+                                                              storage):
+    """Not every frame rejected, "0 frames", exit 0: one line that says the topic is depth
+    and which option takes it, before the model loads."""
+    write_scene_bag(tmp_path / "in", scene_frames[:2], storage)
+    code = cli.main(list(map(str, ["replay", tmp_path / "in", "-o", tmp_path / "out",
+                                   "--image-topic", DEPTH])))
+    captured = capsys.readouterr()
+    assert code == 2 and captured.out == "", captured.out
+    assert captured.err == (f"affordance replay: error: topic {DEPTH} holds depth images "
+                            f"(16UC1), not colour: give it as --depth-topic (with "
+                            f"--camera-info-topic) and a colour topic as --image-topic\n")
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("encoding,depth", [
+    ("16UC1", True), ("32FC1", True), ("16UC1; compressedDepth png", True),
+    ("32FC1; compressedDepth rvl", True), ("compressedDepth", True), ("rgb8", False),
+    ("mono16", False), ("jpeg", False), ("rgb8; jpeg compressed bgr8", False)])
+def test_depth_encodings_and_formats(encoding, depth):
+    assert bags.is_depth_encoding(encoding) is depth
+
+
+def test_cli_replay_refuses_a_report_path_that_is_a_directory(tmp_path, scene_frames, capsys):
+    """It failed after the whole replay, leaving the output bag (a rerun: "exists")."""
+    write_scene_bag(tmp_path / "in", scene_frames[:1])
+    (tmp_path / "reports").mkdir()
+    for option in ("--json", "--report"):
+        code, err = _cli(capsys, "replay", tmp_path / "in", "-o", tmp_path / "out",
+                         "--image-topic", IMAGE, option, tmp_path / "reports")
+        assert (code, err) == (2, f"affordance replay: error: {option} {tmp_path / 'reports'}: "
+                                  f"is a directory")
+        assert not (tmp_path / "out").exists()
+
+
+def test_cli_replay_overwrite_replaces_a_bag_and_nothing_else(tmp_path, scene_frames, capsys,
+                                                              tiny_dinov2_dir):
+    write_scene_bag(tmp_path / "in", scene_frames[:2])
+    out = tmp_path / "out"
+    shutil.copytree(tmp_path / "in", out)  # an old bag at the output
+    (out / "in.mcap").rename(out / "out.mcap")
+    argv = ["replay", tmp_path / "in", "-o", out, "--image-topic", IMAGE, "--backbone",
+            tiny_dinov2_dir, "--dtype", "float32", "--mode", "full", "--input-size", "224"]
+    code, err = _cli(capsys, *argv)
+    assert (code, err) == (2, f"affordance replay: error: {out} exists already; remove it or "
+                              f"choose another output, or add --overwrite")
+    code, err = _cli(capsys, *argv, "--overwrite")
+    assert code == 0, err
+    assert len(read_bag(out)["/affordance/heatmap"]) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in", "out"]
+    (tmp_path / "notes").mkdir()
+    (tmp_path / "notes.txt").write_text("keep")
+    shutil.copytree(out, tmp_path / "mixed")
+    (tmp_path / "mixed" / "thesis.tex").write_text("keep")
+    for not_a_bag, holds in [("notes", "(empty)"), ("notes.txt", "notes.txt"),
+                             ("mixed", "thesis.tex")]:
+        code, err = _cli(capsys, *argv[:3], tmp_path / not_a_bag, *argv[4:], "--overwrite")
+        assert (code, err) == (2, f"affordance replay: error: {tmp_path / not_a_bag} exists "
+                                  f"and is not a rosbag2 bag directory (it holds {holds}); "
+                                  f"only a bag is overwritten")
+    assert (tmp_path / "notes").is_dir() and (tmp_path / "notes.txt").read_text() == "keep"
+    assert (tmp_path / "mixed" / "thesis.tex").read_text() == "keep"
+
+
+def test_overwrite_keeps_the_old_bag_until_the_new_one_is_finished(tmp_path, scene_frames,
+                                                                   pipeline):
+    write_scene_bag(tmp_path / "in", scene_frames)
+    _replay(tmp_path / "in", tmp_path / "out", pipeline)
+    before = read_raw(tmp_path / "out")
+
+    def fail(record):
+        raise RuntimeError("boom")
+
+    with pytest.raises(RuntimeError):
+        _replay(tmp_path / "in", tmp_path / "out", pipeline, overwrite=True, on_frame=fail)
+    assert read_raw(tmp_path / "out") == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in", "out"]
+
+
 def test_encoding_errors_are_user_errors(tmp_path, scene_frames, capsys, tiny_dinov2_dir,
                                          monkeypatch):
     def undecodable(*_args, **_kwargs):
@@ -387,19 +478,23 @@ def test_interrupted_replay_leaves_a_valid_bag(tmp_path, scene_frames, pipeline)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in", "out"]  # no temp dir left
 
 
-def test_sigint_stops_after_the_frame_and_finishes_the_bag(tmp_path, scene_frames, pipeline):
-    """A real Ctrl-C (SIGINT to this process) mid-replay: the frame in hand is completed,
-    the bag is closed and renamed into place, nothing half-written remains."""
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_a_stop_signal_stops_after_the_frame_and_finishes_the_bag(tmp_path, scene_frames,
+                                                                  pipeline, signum):
+    """A real Ctrl-C (SIGINT to this process) or SIGTERM (what timeout, systemd, docker and
+    launch send) mid-replay: the frame in hand is completed, the bag is closed and renamed
+    into place, nothing half-written remains."""
     write_scene_bag(tmp_path / "in", scene_frames)
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
 
-    def ctrl_c(record):
+    def stop(record):
         if record.index == 0:
-            os.kill(os.getpid(), signal.SIGINT)
+            os.kill(os.getpid(), signum)
 
-    result = _replay(tmp_path / "in", tmp_path / "out", pipeline, on_frame=ctrl_c)
+    result = _replay(tmp_path / "in", tmp_path / "out", pipeline, on_frame=stop)
     assert result.interrupted and len(result.frames) >= 1
     assert len(read_bag(tmp_path / "out")["/affordance/heatmap"]) == len(result.frames)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+    assert {s: signal.getsignal(s) for s in handlers} == handlers  # restored
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in", "out"]
 
 
@@ -537,3 +632,162 @@ def read_raw(path: Path) -> dict[str, list[tuple[int, bytes]]]:
         for conn, log_time, raw in bags.messages(reader, path):
             out.setdefault(conn.topic, []).append((log_time, bytes(raw)))
     return out
+
+
+# -- a writer killed outright: flushed messages survive, bag-reindex rebuilds the bag ----------
+CHATTER = "/chatter"
+KILLED_WRITER = """
+import os, signal, sys
+from affordance_ros import bags
+
+path, storage, flushed, total, size = sys.argv[1], sys.argv[2], *map(int, sys.argv[3:])
+String = bags.TYPESTORE.types["std_msgs/msg/String"]
+writer = bags.BagWriter(path, storage, incremental=True).open()
+for i in range(total):
+    writer.write_message("/chatter", "std_msgs/msg/String", i, String(data=f"{i} " + "x" * size))
+    if i + 1 == flushed:
+        writer.flush()
+os.kill(os.getpid(), signal.SIGKILL)
+"""
+
+
+def _chatter(path: Path) -> list[int]:
+    """The message numbers of a bag's (or a storage file's) /chatter topic, in order."""
+    if path.is_file():
+        return [int(bags.deserialize(raw, "std_msgs/msg/String", CHATTER).data.split()[0])
+                for _, _, raw in bags.salvage(path)[1]]
+    return [int(m.data.split()[0]) for _, m in read_bag(path).get(CHATTER, [])]
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_bag_reindex_rebuilds_what_a_killed_writer_flushed(tmp_path, capsys, storage):
+    """Killed with 3 MB written after its last flush: sqlite3 rolls that transaction back
+    (its journal is hot), mcap keeps the chunks that filled and cuts off the pending one;
+    every flushed message is in the rebuilt bag, and only whole ones."""
+    bag = tmp_path / "killed"
+    run = subprocess.run([sys.executable, "-c", KILLED_WRITER, str(bag), storage, "30", "180",
+                          "20000"], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert run.returncode == -signal.SIGKILL, run.stderr
+    names = sorted(p.name for p in bag.iterdir())
+    assert "metadata.yaml" not in names
+    if storage == "sqlite3":
+        assert names == ["killed.db3", "killed.db3-journal"]
+    with pytest.raises(bags.BagError, match=re.escape(
+            f"{bag}: an unfinished bag, killed.{'mcap' if storage == 'mcap' else 'db3'} "
+            f"without metadata.yaml (a killed recorder leaves one); run affordance "
+            f"bag-reindex {bag} to rebuild it")):
+        read_bag(bag)
+    code, err = _cli(capsys, "replay", bag, "-o", tmp_path / "out")
+    assert code == 2 and "bag-reindex" in err and len(err.splitlines()) == 1
+    assert cli.main(["bag-reindex", str(bag)]) == 0
+    numbers = _chatter(bag)
+    assert numbers == list(range(len(numbers)))
+    assert len(numbers) == 30 if storage == "sqlite3" else 30 < len(numbers) < 180
+    assert capsys.readouterr().out == f"{bag}: {CHATTER} {len(numbers)}\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["killed"]
+    assert sorted(p.name for p in bag.iterdir()) == sorted(
+        ["metadata.yaml", f"killed.{'mcap' if storage == 'mcap' else 'db3'}"])
+
+
+def test_an_incremental_writer_keeps_what_it_wrote_when_it_fails(tmp_path):
+    """A recording that fails (a later topic of an unknown type) keeps the messages it has;
+    one that fails before any message leaves nothing to block a rerun."""
+    String = bags.TYPESTORE.types["std_msgs/msg/String"]
+    for path, count in ((tmp_path / "some", 2), (tmp_path / "none", 0)):
+        with pytest.raises(bags.BagError, match="unknown"):
+            with bags.BagWriter(path, incremental=True) as writer:
+                for i in range(count):
+                    writer.write_message(CHATTER, "std_msgs/msg/String", i, String(data=f"{i}"))
+                writer.connection("/custom", "my_pkg/msg/Blob")
+    assert _chatter(tmp_path / "some") == [0, 1]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["some"]
+
+
+def test_salvage_reads_the_whole_messages_before_any_cut(tmp_path):
+    """An MCAP file cut anywhere (a writer killed mid-write) gives the messages of its whole
+    chunks, in order, never an error; the whole file gives them all, once."""
+    bag = tmp_path / "bag"
+    String = bags.TYPESTORE.types["std_msgs/msg/String"]
+    with bags.BagWriter(bag) as writer:
+        for i in range(40):
+            writer.write_message(CHATTER, "std_msgs/msg/String", i, String(data=f"{i} x"))
+            if i % 10 == 9:
+                writer.flush()
+    data = (bag / "bag.mcap").read_bytes()
+    cut = tmp_path / "cut.mcap"
+    seen = set()
+    for end in range(0, len(data), 7):
+        cut.write_bytes(data[:end])
+        numbers = _chatter(cut) if end >= 8 else []
+        assert numbers == list(range(len(numbers))), end
+        seen.add(len(numbers))
+    assert seen == {0, 10, 20, 30, 40}
+    assert _chatter(bag / "bag.mcap") == list(range(40))
+
+
+def test_bag_reindex_keeps_topics_without_messages_and_rebuilds_a_whole_bag(tmp_path, capsys):
+    bag = tmp_path / "bag"
+    write_scene_bag(bag, list(scenes.sequence(1, n_scenes=1, frames_per_scene=2, width=32,
+                                              height=24)), "sqlite3", compress=True)
+    with bags.BagWriter(tmp_path / "empty", "mcap") as writer:
+        writer.connection(IMAGE, "sensor_msgs/msg/Image")
+    before = read_raw(bag)
+    (bag / "metadata.yaml").unlink()  # compressed messages are known by their zstd frames
+    assert bags.reindex(bag) == {t: len(v) for t, v in before.items()}
+    assert read_raw(bag) == before
+    assert bags.reindex(tmp_path / "empty") == {IMAGE: 0}
+    with bags.open_bag(tmp_path / "empty") as reader:
+        assert bags.topic_types(reader) == {IMAGE: "sensor_msgs/msg/Image"}
+
+
+def test_bag_reindex_errors_are_one_line_exit_2(tmp_path, capsys):
+    (tmp_path / "two").mkdir()
+    for name in ("a.mcap", "b.db3"):
+        (tmp_path / "two" / name).write_bytes(b"")
+    (tmp_path / "garbage").mkdir()
+    (tmp_path / "garbage" / "garbage.mcap").write_bytes(b"\x13\x37" * 100)
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "junk.db3").write_bytes(b"\x13\x37" * 100)
+    (tmp_path / "home").mkdir()
+    for name in ("home.db3", "a.txt", "b.txt", "c.txt", "d.txt"):
+        (tmp_path / "home" / name).write_text("keep")
+    for bag, problem in [
+            ("nope", "no such bag directory"),
+            ("home", "not a bag directory (it holds a.txt, b.txt, c.txt, ...); only a bag is "
+                     "rebuilt"),
+            ("two", "expected one .mcap or .db3 file, found a.mcap, b.db3"),
+            ("garbage", "garbage.mcap: not an MCAP file"),
+            ("junk", "junk.db3: not a readable sqlite3 bag file (file is not a database)")]:
+        code, err = _cli(capsys, "bag-reindex", tmp_path / bag)
+        assert code == 2 and err.startswith("affordance bag-reindex: error: ") and \
+            problem in err and len(err.splitlines()) == 1, err
+    assert (tmp_path / "garbage" / "garbage.mcap").read_bytes() == b"\x13\x37" * 100
+    assert len(list((tmp_path / "home").iterdir())) == 5
+
+
+@pytest.mark.parametrize("command", ["play", "record", "bag-reindex"])
+def test_bag_commands_describe_themselves(command, capsys):
+    with pytest.raises(SystemExit):
+        cli.main([command, "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert {"play": "Publish the messages of IN_BAG",
+            "record": "Ctrl-C or SIGTERM (timeout, systemd, docker, launch) finishes the bag",
+            "bag-reindex": "Rebuild BAG from its one .mcap or .db3 file"}[command] in text
+
+
+@pytest.mark.parametrize("argv,problem", [
+    (["record", "/x", "-o", "{out}", "--duration", "-1"],
+     "duration must be a positive number of seconds, got -1.0"),
+    (["record", "/x", "-o", "{out}", "--duration", "nan"],
+     "duration must be a positive number of seconds, got nan"),
+    (["record", "/x", "-o", "{out}", "--duration", "0"],
+     "duration must be a positive number of seconds, got 0.0"),
+    (["play", "{bag}", "--rate", "nan"], "rate must be a positive number, got nan"),
+    (["play", "{bag}", "--delay", "-1"], "delay must be a number of seconds >= 0, got -1.0")])
+def test_play_and_record_refuse_bad_numbers(tmp_path, scene_frames, capsys, argv, problem):
+    pytest.importorskip("rclpy")
+    write_scene_bag(tmp_path / "bag", scene_frames[:1])
+    argv = [a.format(out=tmp_path / "out", bag=tmp_path / "bag") for a in argv]
+    code, err = _cli(capsys, *argv)
+    assert (code, err) == (2, f"affordance {argv[0]}: error: {problem}")
+    assert not (tmp_path / "out").exists()

@@ -5,15 +5,17 @@ from __future__ import annotations
 
 import os
 import signal
+import sqlite3
 import subprocess
 import sys
 import time
+from contextlib import closing
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from affordance_ros import bags
+from affordance_ros import bags, cli
 from affordance_ros.encodings import compressed_to_rgb
 from affordance_ros.pipeline import Pipeline
 
@@ -119,3 +121,95 @@ def test_play_feeds_the_node_and_record_captures_its_output(tmp_path, ros_env,
     xyz = [np.frombuffer(c.data.tobytes(), "<f4").reshape(-1, 6)[:, :3] for c in clouds]
     # depth and camera_info paired live too (a best-effort depth frame may be lost)
     assert any(np.isfinite(points).all() for points in xyz)
+
+
+CHATTER = "/bags_live/chatter"
+N_SENT = 120
+#: How long a recorder may take to put the messages it received into its bag's file.
+FLUSH_WAIT_S = 20.0
+
+
+def _flushed(bag: Path, storage: str) -> int:
+    """Messages a killed recorder would leave readable in ``bag``'s storage file now."""
+    if storage == "sqlite3":
+        try:
+            with closing(sqlite3.connect(f"file:{bag / bag.name}.db3?mode=ro", uri=True)) as db:
+                return db.execute("SELECT count(*) FROM messages").fetchone()[0]
+        except sqlite3.Error:
+            return 0
+    try:
+        return sum(1 for _ in bags.salvage(bag / f"{bag.name}.mcap")[1])
+    except bags.BagError:
+        return 0
+
+
+@pytest.fixture
+def chatter(ros_env):
+    """A reliable std_msgs/String publisher on CHATTER in this process (domain DOMAIN_ID)."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import String
+
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=DOMAIN_ID)
+    node = rclpy.create_node("bags_live_chatter", context=context)
+    yield node.create_publisher(String, CHATTER, QoSProfile(
+        depth=N_SENT, reliability=ReliabilityPolicy.RELIABLE)), String
+    node.destroy_node()
+    context.try_shutdown()
+
+
+def _record_chatter(out: Path, storage: str, chatter, env) -> subprocess.Popen:
+    """`affordance record CHATTER` fed N_SENT messages; returns once they are all in the
+    bag's file, which a recorder flushes as it goes (so a SIGKILL leaves them readable)."""
+    publisher, string = chatter
+    recorder = _affordance("record", CHATTER, "-o", str(out), "--storage", storage, env=env)
+    try:
+        _wait_for("the recorder", lambda: publisher.get_subscription_count() > 0, [recorder])
+        for i in range(N_SENT):
+            publisher.publish(string(data=f"message {i}"))
+            time.sleep(0.004)
+        deadline = time.monotonic() + FLUSH_WAIT_S
+        while (flushed := _flushed(out, storage)) < N_SENT:
+            if recorder.poll() is not None or time.monotonic() > deadline:
+                pytest.fail(f"{flushed} of {N_SENT} messages in {out}'s file")
+            time.sleep(0.1)
+    except BaseException:
+        recorder.kill()
+        print(recorder.communicate()[0])
+        raise
+    return recorder
+
+
+def _chatter_in(bag: Path) -> list[str]:
+    with bags.open_bag(bag) as reader:
+        return [bags.deserialize(raw, c.msgtype, c.topic).data
+                for c, _, raw in bags.messages(reader, bag)]
+
+
+def test_sigterm_finishes_the_recording_like_ctrl_c(tmp_path, ros_env, chatter):
+    """What timeout, systemd, docker and launch send: the bag is finished in place."""
+    out = tmp_path / "recorded"
+    recorder = _record_chatter(out, "mcap", chatter, ros_env)
+    recorder.terminate()
+    log = recorder.communicate(timeout=WAIT_S)[0]
+    assert recorder.returncode == 0, log
+    assert f"{out}: {CHATTER} {N_SENT}" in log
+    assert _chatter_in(out) == [f"message {i}" for i in range(N_SENT)]
+    assert [p.name for p in tmp_path.iterdir()] == ["recorded"]   # no hidden leftovers
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_a_killed_recording_is_rebuilt_by_bag_reindex(tmp_path, ros_env, chatter, capsys,
+                                                       storage):
+    """SIGKILL: what was flushed is in the bag's file; reading says how to rebuild it, and
+    `affordance bag-reindex` makes it a whole bag again, with every message."""
+    out = tmp_path / "recorded"
+    recorder = _record_chatter(out, storage, chatter, ros_env)
+    recorder.kill()
+    recorder.communicate(timeout=WAIT_S)
+    with pytest.raises(bags.BagError, match=f"affordance bag-reindex {out}"):
+        bags.open_bag(out).__enter__()
+    assert cli.main(["bag-reindex", str(out)]) == 0
+    assert capsys.readouterr().out.endswith(f"{CHATTER} {N_SENT}\n")
+    assert _chatter_in(out) == [f"message {i}" for i in range(N_SENT)]
+    assert [p.name for p in tmp_path.iterdir()] == ["recorded"]
