@@ -506,6 +506,8 @@ def _run_replay(args: argparse.Namespace, defaults: dict) -> int:
     with bags.open_bag(args.bag) as reader:  # a bad bag fails before the model loads
         bags.replay_topics(reader, args.bag, args.image_topic, args.depth_topic,
                            args.camera_info_topic, args.labels_topic)
+    if args.output.resolve() == args.bag.resolve():
+        raise OptionError(f"-o {args.output}: that is IN_BAG; choose another output")
     bags.check_output(args.output, args.overwrite, hint=", or add --overwrite")
     check_writable("--report", args.report)
     check_writable("--json", args.json)

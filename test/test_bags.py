@@ -417,6 +417,9 @@ def test_cli_replay_overwrite_replaces_a_bag_and_nothing_else(tmp_path, scene_fr
     code, err = _cli(capsys, *argv)
     assert (code, err) == (2, f"affordance replay: error: {out} exists already; remove it or "
                               f"choose another output, or add --overwrite")
+    code, err = _cli(capsys, *argv[:3], tmp_path / "in", *argv[4:], "--overwrite")
+    assert (code, err) == (2, f"affordance replay: error: -o {tmp_path / 'in'}: that is "
+                              f"IN_BAG; choose another output")
     code, err = _cli(capsys, *argv, "--overwrite")
     assert code == 0, err
     assert len(read_bag(out)["/affordance/heatmap"]) == 2

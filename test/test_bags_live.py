@@ -1,5 +1,7 @@
 """`affordance play` feeds the running node over DDS and `affordance record` captures its
-output: the same heatmaps, with the bag's headers, as replaying the frames offline."""
+output: the same heatmaps, with the bag's headers, as replaying the frames offline. A
+recorder stopped by SIGTERM finishes its bag; one killed by SIGKILL leaves what it flushed,
+which `affordance bag-reindex` makes a whole bag again."""
 
 from __future__ import annotations
 
@@ -124,7 +126,8 @@ def test_play_feeds_the_node_and_record_captures_its_output(tmp_path, ros_env,
 
 
 CHATTER = "/bags_live/chatter"
-N_SENT = 120
+#: Fewer than the recorder's subscription queue (100), so a stalled recorder loses none.
+N_SENT = 60
 #: How long a recorder may take to put the messages it received into its bag's file.
 FLUSH_WAIT_S = 20.0
 
@@ -167,7 +170,7 @@ def _record_chatter(out: Path, storage: str, chatter, env) -> subprocess.Popen:
         _wait_for("the recorder", lambda: publisher.get_subscription_count() > 0, [recorder])
         for i in range(N_SENT):
             publisher.publish(string(data=f"message {i}"))
-            time.sleep(0.004)
+            time.sleep(0.005)
         deadline = time.monotonic() + FLUSH_WAIT_S
         while (flushed := _flushed(out, storage)) < N_SENT:
             if recorder.poll() is not None or time.monotonic() > deadline:
