@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
+from import_data import rows
 
 from affordance_ros.core.geometry import patch_labels
 from affordance_ros.core.images import write_png
+from affordance_ros.learn import dataimport
 from affordance_ros.learn.data import DataDir, DataError
 from affordance_ros.learn.umd import GRASP, WRAP_GRASP, auto_split, import_umd, scan
 
@@ -135,3 +139,24 @@ def test_real_umd_import(umd_dir, tmp_path):
     for path in ("images/hammer_01_view0.jpg", "images/mug_01_view0.jpg"):
         grid = data.label_grid(path)
         assert 0 < (grid == 1).sum() < 128 and (grid >= 0).all()
+
+
+def test_import_umd_commits_all_or_nothing_too(tmp_path, monkeypatch):
+    src = tmp_path / "src"
+    make_object(src, "knife_01", ranks(grasp={(0, 28, 0, 14): 1}), frames=("1", "2"))
+    place, calls = dataimport._place, []
+
+    def failing(staged: Path, target: Path) -> None:
+        calls.append(target)
+        if len(calls) == 4:   # both depth files and a mask in place
+            raise OSError(28, "No space left on device")
+        place(staged, target)
+
+    monkeypatch.setattr(dataimport, "_place", failing)
+    with pytest.raises(OSError, match="No space left"):
+        import_umd(src, tmp_path / "data", "train", input_size=28, progress=False)
+    assert not (tmp_path / "data").exists()
+    monkeypatch.undo()
+    import_umd(src, tmp_path / "data", "train", input_size=28, progress=False)
+    assert [r["source"] for r in rows(tmp_path / "data" / "imports.csv")] == [
+        str(src / "knife_01" / f"knife_01_{k}_rgb.jpg") for k in "12"]

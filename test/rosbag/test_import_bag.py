@@ -277,31 +277,6 @@ def test_a_failure_in_the_middle_of_the_commit_leaves_data_as_it_was(tmp_path, s
     assert not list(data_dir.glob(".import-*"))
 
 
-def test_import_umd_commits_all_or_nothing_too(tmp_path, monkeypatch):
-    from test_umd import make_object, ranks
-
-    from affordance_ros.learn.umd import import_umd
-
-    src = tmp_path / "src"
-    make_object(src, "knife_01", ranks(grasp={(0, 28, 0, 14): 1}), frames=("1", "2"))
-    place, calls = dataimport._place, []
-
-    def failing(staged: Path, target: Path) -> None:
-        calls.append(target)
-        if len(calls) == 4:   # both depth files and a mask in place
-            raise OSError(28, "No space left on device")
-        place(staged, target)
-
-    monkeypatch.setattr(dataimport, "_place", failing)
-    with pytest.raises(OSError, match="No space left"):
-        import_umd(src, tmp_path / "data", "train", input_size=SIDE, progress=False)
-    assert not (tmp_path / "data").exists()
-    monkeypatch.undo()
-    import_umd(src, tmp_path / "data", "train", input_size=SIDE, progress=False)
-    assert [r["source"] for r in rows(tmp_path / "data" / "imports.csv")] == [
-        str(src / "knife_01" / f"knife_01_{k}_rgb.jpg") for k in "12"]
-
-
 def test_ctrl_c_while_staging_leaves_nothing(tmp_path, scene_bag, monkeypatch):
     add_view = dataimport.DataImport.add_view
     calls = []
