@@ -565,8 +565,8 @@ def _add_train(sub, defaults: dict) -> None:
 
 def _run_train(args: argparse.Namespace, defaults: dict) -> int:
     from .core.head import save_head
+    from .errors import some
     from .learn.cache import BackboneSettings, FeatureCache, default_cache_dir
-    from .learn.data import some
     from .learn.training import SettingError, TrainConfig, train_data_dir
 
     try:
@@ -727,26 +727,28 @@ def check_writable(option: str, path: Path | None, directory: bool = False) -> N
 def _run_replay(args: argparse.Namespace, defaults: dict) -> int:
     from .core.pipeline import build_pipeline
     from .learn.metrics import format_metric
-    from .rosbag import bags
+    from .rosbag import replay as bag_replay
+    from .rosbag import report as bag_report
+    from .rosbag import storage as bag_storage
 
-    with bags.open_bag(args.bag) as reader:  # a bad bag fails before the model loads
-        bags.replay_topics(reader, args.bag, args.image_topic, args.depth_topic,
+    with bag_storage.open_bag(args.bag) as reader:  # a bad bag fails before the model loads
+        bag_replay.replay_topics(reader, args.bag, args.image_topic, args.depth_topic,
                            args.camera_info_topic, args.labels_topic)
     if args.output.resolve() == args.bag.resolve():
         raise OptionError(f"-o {args.output}: that is IN_BAG; choose another output")
-    bags.check_output(args.output, args.overwrite, hint=", or add --overwrite")
+    bag_storage.check_output(args.output, args.overwrite, hint=", or add --overwrite")
     check_writable("--report", args.report)
     check_writable("--json", args.json)
     check_writable("--png-dir", args.png_dir, directory=True)
     depth_slop = checked_option("depth_slop", args.depth_slop)
     pipeline = build_pipeline(pipeline_settings(args, defaults), warn)
     print(f"backbone: {pipeline.backbone.describe()}; scorer: {pipeline.scorer_name()}")
-    result = bags.replay(args.bag, args.output, pipeline, image_topic=args.image_topic,
+    result = bag_replay.replay(args.bag, args.output, pipeline, image_topic=args.image_topic,
                          depth_topic=args.depth_topic, camera_info_topic=args.camera_info_topic,
                          labels_topic=args.labels_topic, storage=args.storage,
                          depth_slop=depth_slop, max_pixels=defaults["max_pixels"],
                          png_dir=args.png_dir, overwrite=args.overwrite)
-    bags.write_report(result, args.report, args.json)
+    bag_report.write_report(result, args.report, args.json)
     print(f"{len(result.frames)} frames in {result.wall_s:.1f} s ({result.fps():.2f} fps) -> "
           f"{args.output}" + (" (interrupted, bag finished)" if result.interrupted else ""))
     for line in result.rejected:
@@ -777,9 +779,9 @@ def _add_play(sub, defaults: dict) -> None:
 
 
 def _run_play(args: argparse.Namespace, defaults: dict) -> int:
-    from .rosbag import bags
+    from .rosbag import live as bag_live
 
-    count = bags.play(args.bag, args.rate, args.loop, args.delay, args.topics)
+    count = bag_live.play(args.bag, args.rate, args.loop, args.delay, args.topics)
     print(f"published {count} messages")
     return 0
 
@@ -804,9 +806,9 @@ def _add_record(sub, defaults: dict) -> None:
 
 
 def _run_record(args: argparse.Namespace, defaults: dict) -> int:
-    from .rosbag import bags
+    from .rosbag import live as bag_live
 
-    counts = bags.record(args.output, args.topics, args.duration, args.storage)
+    counts = bag_live.record(args.output, args.topics, args.duration, args.storage)
     print(f"{args.output}: " + ", ".join(f"{t} {n}" for t, n in counts.items()))
     return 0
 
@@ -824,9 +826,9 @@ def _add_bag_reindex(sub, defaults: dict) -> None:
 
 
 def _run_bag_reindex(args: argparse.Namespace, defaults: dict) -> int:
-    from .rosbag import bags
+    from .rosbag import reindex as bag_reindex
 
-    counts = bags.reindex(args.bag)
+    counts = bag_reindex.reindex(args.bag)
     print(f"{args.bag}: " + (", ".join(f"{t} {n}" for t, n in counts.items())
                              or "no messages"))
     return 0

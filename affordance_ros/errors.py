@@ -7,6 +7,8 @@ line; each subpackage's error class derives from it, keeping ``ValueError`` or
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 
 class AffordanceError(Exception):
     """An error whose message is one line naming what failed and where.
@@ -17,3 +19,9 @@ class AffordanceError(Exception):
 
     def __init__(self, message: object = "") -> None:
         super().__init__(" ".join(str(message).split()))
+
+
+def some(names: Sequence[str], shown: int = 5) -> str:
+    """``a, b, c, d, e and 4 more``: a list of names short enough for a one-line message."""
+    more = f" and {len(names) - shown} more" if len(names) > shown else ""
+    return ", ".join(names[:shown]) + more

@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 
 from affordance_ros.core.encodings import scalar_to_fields
-from affordance_ros.rosbag.bags import TYPESTORE, BagWriter
+from affordance_ros.rosbag.storage import TYPESTORE, BagWriter
 from affordance_ros.synthetic.scenes import SceneFrame, sequence
 
 HERE = Path(__file__).resolve().parent

@@ -5,7 +5,7 @@ of ``bags/tabletop_demo``:
 
 - backbone only: ``Backbone.features([rgb])`` per frame on frames decoded beforehand
   (preprocessing + forward, nothing else), in the main thread as replay runs it;
-- replay: ``bags.replay`` of the whole bag (reading and copying all four input topics,
+- replay: ``bag_replay.replay`` of the whole bag (reading and copying all four input topics,
   JPEG decoding, depth pairing, head scoring, heatmap, overlay, top-K and writing the
   output bag), frames / wall time; once as a node would see the bag (colour, depth,
   camera_info) and once also scoring every frame against the ground-truth mask topic
@@ -34,7 +34,8 @@ from affordance_ros.core.backbone import Backbone
 from affordance_ros.core.encodings import compressed_to_rgb
 from affordance_ros.core.head import Head, HeadInfo, ScoringHead, load_head
 from affordance_ros.core.pipeline import Pipeline
-from affordance_ros.rosbag import bags
+from affordance_ros.rosbag import replay as bag_replay
+from affordance_ros.rosbag import storage as bag_storage
 from affordance_ros.synthetic.demo import DEMO_BAG as BAG
 from affordance_ros.synthetic.demo import TOPICS
 
@@ -42,10 +43,10 @@ GOAL = 0.85
 
 
 def bag_frames() -> list:
-    with bags.open_bag(BAG) as reader:
+    with bag_storage.open_bag(BAG) as reader:
         conns = [c for c in reader.connections if c.topic == TOPICS["image_topic"]]
-        return [compressed_to_rgb(bags.deserialize(raw, c.msgtype, c.topic))
-                for c, _, raw in bags.messages(reader, BAG, conns)]
+        return [compressed_to_rgb(bag_storage.deserialize(raw, c.msgtype, c.topic))
+                for c, _, raw in bag_storage.messages(reader, BAG, conns)]
 
 
 def backbone_fps(backbone: Backbone, frames: list) -> float:
@@ -57,7 +58,7 @@ def backbone_fps(backbone: Backbone, frames: list) -> float:
 
 def replay_fps(pipeline: Pipeline, workdir: Path, name: str, labels: bool) -> float:
     topics = TOPICS if labels else {k: v for k, v in TOPICS.items() if k != "labels_topic"}
-    result = bags.replay(BAG, workdir / name, pipeline, progress=False, **topics)
+    result = bag_replay.replay(BAG, workdir / name, pipeline, progress=False, **topics)
     return result.fps()
 
 

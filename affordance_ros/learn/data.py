@@ -31,7 +31,7 @@ import math
 import os
 import re
 from collections import Counter, defaultdict
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -125,12 +125,6 @@ def grid_for(input_size: int, patch_size: int = 14) -> tuple[int, int]:
 def category_of(object_id: str) -> str:
     """``mug_01`` -> ``mug``; ``wrap_tool_03`` -> ``wrap_tool``."""
     return object_id.rsplit("_", 1)[0]
-
-
-def some(names: Sequence[str], shown: int = 5) -> str:
-    """``a, b, c, d, e and 4 more``: a list of names short enough for a one-line message."""
-    more = f" and {len(names) - shown} more" if len(names) > shown else ""
-    return ", ".join(names[:shown]) + more
 
 
 def parse_object_id(image_path: str) -> str:

@@ -33,9 +33,10 @@ from ..core.backbone import Features
 from ..core.head import Head
 from ..core.images import panel, read_rgb, write_png
 from ..core.pipeline import score_features
+from ..errors import some
 from . import metrics
 from .cache import FeatureCache, data_features
-from .data import SPLITS, DataDir, Preference, category_of, parse_object_id, some
+from .data import SPLITS, DataDir, Preference, category_of, parse_object_id
 from .metrics import format_metric as fmt
 
 SCORER_TITLES = {"baseline": "DINO-norm baseline", "head": "head"}

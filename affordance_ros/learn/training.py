@@ -23,9 +23,9 @@ from tqdm import tqdm
 
 from ..core.backbone import Features
 from ..core.head import KINDS, Head, HeadInfo, ScoringHead, bt_loss
-from ..errors import AffordanceError
+from ..errors import AffordanceError, some
 from .cache import FeatureCache, data_features
-from .data import DataDir, Preference, some
+from .data import DataDir, Preference
 from .metrics import finite_or_none, mean_bt_loss, pairwise_accuracy
 
 

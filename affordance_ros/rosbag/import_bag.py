@@ -49,16 +49,9 @@ from ..learn.data import SPLITS, DataError
 from ..learn.dataimport import DataImport, ImportReport, check_object_id
 from ..learn.import_images import sniff_suffix
 from ..ros.frames import decode_frame, intrinsics_from_info, stamp_seconds
-from .bags import (
-    BagError,
-    ReplayTopics,
-    choose_topics,
-    deserialize,
-    label_mask,
-    messages,
-    open_bag,
-    topic_types,
-)
+from .replay import choose_topics, label_mask
+from .report import ReplayTopics
+from .storage import BagError, deserialize, messages, open_bag, topic_types
 
 #: Mean absolute grey difference (0..1) under which a frame repeats the last one kept: sensor
 #: noise averages out in the thumbnail, a camera moving over a scene changes it by more.

@@ -44,7 +44,8 @@ from ..learn.data import (
 from ..learn.metrics import format_metric
 from ..learn.rater import SimulatedRater, graspable_grids
 from ..learn.training import TrainConfig, train_data_dir
-from ..rosbag import bags
+from ..rosbag.replay import replay
+from ..rosbag.report import ReplayResult, write_report
 from . import scenes
 
 REPO = Path(__file__).resolve().parents[2]
@@ -97,7 +98,7 @@ def make_scene_data(root: Path, mode: str, input_size: int, seed: int = TRAIN_SE
     return data
 
 
-def run(output: Path, pairs: int = PAIRS, progress: bool = True) -> bags.ReplayResult:
+def run(output: Path, pairs: int = PAIRS, progress: bool = True) -> ReplayResult:
     """The whole job; returns the replay result (its report is also on disk)."""
     defaults = load_defaults()
     mode, input_size = defaults["mode"], int(defaults["input_size"])
@@ -133,10 +134,10 @@ def run(output: Path, pairs: int = PAIRS, progress: bool = True) -> bags.ReplayR
 
     pipeline = Pipeline(backbone, head, int(defaults["top_k"]),
                         float(defaults["min_separation"]), float(defaults["overlay_alpha"]))
-    result = bags.replay(DEMO_BAG, output / "replay_bag", pipeline, **TOPICS,
+    result = replay(DEMO_BAG, output / "replay_bag", pipeline, **TOPICS,
                          depth_slop=float(defaults["depth_slop"]),
                          png_dir=output / "overlays", progress=progress)
-    bags.write_report(result, output / "report.md", output / "report.json")
+    write_report(result, output / "report.md", output / "report.json")
     log(f"replayed {len(result.frames)} frames at {result.fps():.2f} fps -> "
         f"{output / 'replay_bag'}; report {output / 'report.md'}")
     for photo in PHOTOS:
@@ -153,7 +154,7 @@ def training_line(train: dict, head_path: Path) -> str:
             f"{format_metric(train['val_accuracy'])} -> {head_path}")
 
 
-def _print_summary(result: bags.ReplayResult, seconds: float) -> None:
+def _print_summary(result: ReplayResult, seconds: float) -> None:
     means = result.metric_means()
     print("\nHeld-out demo bag (30 frames of unseen scenes), patch labels from the masks:")
     print(f"{'scorer':<22}{'top-5':>8}{'top-10':>8}{'gap':>8}{'AUROC':>8}")

@@ -26,10 +26,14 @@ from affordance_ros.core.geometry import Intrinsics, deproject
 from affordance_ros.core.pipeline import Pipeline, comparison_tiles
 from affordance_ros.learn import metrics
 from affordance_ros.ros.messages import CLOUD_FIELDS
-from affordance_ros.rosbag import bags
+from affordance_ros.rosbag import live as bag_live
+from affordance_ros.rosbag import reindex as bag_reindex
+from affordance_ros.rosbag import replay as bag_replay
+from affordance_ros.rosbag import report as bag_report
+from affordance_ros.rosbag import storage as bag_storage
 from affordance_ros.synthetic import scenes
 
-Msg = bags.TYPESTORE.types
+Msg = bag_storage.TYPESTORE.types
 REPO = Path(__file__).resolve().parents[2]
 IMAGE, DEPTH, INFO, LABELS = "/cam/image", "/cam/depth", "/cam/info", "/cam/graspable"
 START_NS = 1_700_000_000 * 10**9
@@ -68,7 +72,7 @@ def write_scene_bag(path: Path, frames, storage: str = "mcap", compress: bool = 
     the image receive times."""
     replace = replace or {}
     log_times = []
-    with bags.BagWriter(path, storage, compress) as writer:
+    with bag_storage.BagWriter(path, storage, compress) as writer:
         custom = writer.connection("/custom", "my_pkg/msg/Blob", msgdef="int32 x",
                                    rihs01="RIHS01_" + "ab" * 32)
         for i, frame in enumerate(frames):
@@ -89,16 +93,16 @@ def write_scene_bag(path: Path, frames, storage: str = "mcap", compress: bool = 
 
 def read_bag(path: Path) -> dict[str, list[tuple[int, object]]]:
     out: dict[str, list[tuple[int, object]]] = {}
-    with bags.open_bag(path) as reader:
-        for conn, log_time, raw in bags.messages(reader, path):
-            msg = bags.deserialize(raw, conn.msgtype, conn.topic) \
-                if conn.msgtype in bags.TYPESTORE.types else bytes(raw)
+    with bag_storage.open_bag(path) as reader:
+        for conn, log_time, raw in bag_storage.messages(reader, path):
+            msg = bag_storage.deserialize(raw, conn.msgtype, conn.topic) \
+                if conn.msgtype in bag_storage.TYPESTORE.types else bytes(raw)
             out.setdefault(conn.topic, []).append((log_time, msg))
     return out
 
 
-def _replay(src: Path, dst: Path, pipeline: Pipeline, **kwargs) -> bags.ReplayResult:
-    return bags.replay(src, dst, pipeline, image_topic=IMAGE, depth_topic=DEPTH,
+def _replay(src: Path, dst: Path, pipeline: Pipeline, **kwargs) -> bag_report.ReplayResult:
+    return bag_replay.replay(src, dst, pipeline, image_topic=IMAGE, depth_topic=DEPTH,
                        camera_info_topic=INFO, labels_topic=LABELS, progress=False, **kwargs)
 
 
@@ -182,7 +186,7 @@ def test_round_trip_counts_headers_encodings_values(tmp_path, scene_frames, pipe
 def test_report_has_timing_and_metrics(tmp_path, scene_frames, pipeline):
     write_scene_bag(tmp_path / "in", scene_frames)
     result = _replay(tmp_path / "in", tmp_path / "out", pipeline)
-    bags.write_report(result, tmp_path / "r.md", tmp_path / "r.json")
+    bag_report.write_report(result, tmp_path / "r.md", tmp_path / "r.json")
     text = (tmp_path / "r.md").read_text()
     assert "| backbone |" in text and "DINO-norm baseline" in text and "AUROC" in text
     summary = result.summary()
@@ -203,7 +207,7 @@ def test_json_report_of_undefined_metrics_is_strict_json_with_null(tmp_path, sce
                                                                    pipeline):
     write_ungraspable_bag(tmp_path / "in", scene_frames)
     result = _replay(tmp_path / "in", tmp_path / "out", pipeline)
-    bags.write_report(result, json_path=tmp_path / "r.json")
+    bag_report.write_report(result, json_path=tmp_path / "r.json")
     report = json.loads((tmp_path / "r.json").read_text(), parse_constant=_reject_constant)
     names = ["score_gap", "top5", "top10", "auroc"]
     assert report["metrics"]["baseline"] == {**dict.fromkeys(names), "n_frames": 3}
@@ -217,7 +221,7 @@ def test_labels_score_against_patch_fractions(scene_frames, pipeline):
     result = pipeline.process_frame(frame.rgb)
     msg = _image(scalar_to_fields(frame.mask), 0)
     geo = result.features.geometry
-    labels = geo.graspable_patches(bags.label_mask(msg, (geo.height, geo.width)))
+    labels = geo.graspable_patches(bag_replay.label_mask(msg, (geo.height, geo.width)))
     fraction = result.features.geometry.patch_pixel_fraction(frame.mask == 255)
     assert np.array_equal(labels, (fraction >= 0.3).astype(int)) and labels.sum() > 0
     perfect = metrics.patch_metrics(labels.astype(float), labels)
@@ -276,7 +280,7 @@ def test_an_8uc1_label_mask_is_read_as_mono8(scene_frames):
     mask = scene_frames[0].mask
     mono8 = scalar_to_fields(mask)
     generic = ImageFields(mono8.height, mono8.width, "8UC1", 0, mono8.step, mono8.data)
-    np.testing.assert_array_equal(bags.label_mask(_image(generic, 0), mask.shape),
+    np.testing.assert_array_equal(bag_replay.label_mask(_image(generic, 0), mask.shape),
                                   mask >= 128)
 
 
@@ -399,7 +403,7 @@ def test_cli_replay_refuses_a_depth_topic_as_the_image_topic(tmp_path, scene_fra
     ("32FC1; compressedDepth rvl", True), ("compressedDepth", True), ("rgb8", False),
     ("mono16", False), ("jpeg", False), ("rgb8; jpeg compressed bgr8", False)])
 def test_depth_encodings_and_formats(encoding, depth):
-    assert bags.is_depth_encoding(encoding) is depth
+    assert bag_replay.is_depth_encoding(encoding) is depth
 
 
 def test_cli_replay_refuses_a_report_path_that_is_a_directory(tmp_path, scene_frames, capsys):
@@ -467,7 +471,7 @@ def test_encoding_errors_are_user_errors(tmp_path, scene_frames, capsys, tiny_di
         raise EncodingError("compressed jpeg ('jpeg', 9 bytes): data is BMP, not JPEG")
 
     write_scene_bag(tmp_path / "in", scene_frames[:1])
-    monkeypatch.setattr(bags, "replay", undecodable)
+    monkeypatch.setattr(bag_replay, "replay", undecodable)
     code, err = _cli(capsys, "replay", tmp_path / "in", "-o", tmp_path / "out",
                      "--image-topic", IMAGE, "--backbone", tiny_dinov2_dir, "--dtype", "float32")
     assert code == 2
@@ -552,9 +556,9 @@ def test_truncated_and_corrupt_bags_are_one_line_exit_2(tmp_path, scene_frames, 
         bag = tmp_path / name
         shutil.copytree(src, bag)
         damage(bag / f"in.{suffix}")
-        with pytest.raises(bags.BagError, match=str(bag)):
-            with bags.open_bag(bag) as reader:
-                list(bags.messages(reader, bag))
+        with pytest.raises(bag_storage.BagError, match=str(bag)):
+            with bag_storage.open_bag(bag) as reader:
+                list(bag_storage.messages(reader, bag))
         code, err = _cli(capsys, "replay", bag, "-o", tmp_path / f"{name}_out",
                          "--image-topic", IMAGE, "--backbone", tiny_dinov2_dir,
                          "--dtype", "float32")
@@ -578,35 +582,35 @@ def test_missing_and_malformed_bags(tmp_path, capsys):
 
 def test_topic_choice_errors(tmp_path, scene_frames):
     write_scene_bag(tmp_path / "in", scene_frames[:1])
-    with bags.open_bag(tmp_path / "in") as reader:
-        types = bags.topic_types(reader)
-    with pytest.raises(bags.BagError, match=r"several image topics.*/cam/depth.*/cam/image"):
-        bags.choose_topics(types)
-    assert bags.choose_topics(types, depth=DEPTH, labels=LABELS,
+    with bag_storage.open_bag(tmp_path / "in") as reader:
+        types = bag_storage.topic_types(reader)
+    with pytest.raises(bag_storage.BagError, match=r"several image topics.*/cam/depth.*/cam/image"):
+        bag_replay.choose_topics(types)
+    assert bag_replay.choose_topics(types, depth=DEPTH, labels=LABELS,
                               camera_info=INFO).image == IMAGE
-    with pytest.raises(bags.BagError, match="/cam/nope is not in the bag"):
-        bags.choose_topics(types, image="/cam/nope")
-    with pytest.raises(bags.BagError, match="is sensor_msgs/msg/CameraInfo, expected"):
-        bags.choose_topics(types, image=INFO)
-    with pytest.raises(bags.BagError, match="my_pkg/msg/Blob, expected"):
-        bags.choose_topics(types, image="/custom")
-    with pytest.raises(bags.BagError, match="needs both"):
-        bags.choose_topics(types, image=IMAGE, depth=DEPTH)
+    with pytest.raises(bag_storage.BagError, match="/cam/nope is not in the bag"):
+        bag_replay.choose_topics(types, image="/cam/nope")
+    with pytest.raises(bag_storage.BagError, match="is sensor_msgs/msg/CameraInfo, expected"):
+        bag_replay.choose_topics(types, image=INFO)
+    with pytest.raises(bag_storage.BagError, match="my_pkg/msg/Blob, expected"):
+        bag_replay.choose_topics(types, image="/custom")
+    with pytest.raises(bag_storage.BagError, match="needs both"):
+        bag_replay.choose_topics(types, image=IMAGE, depth=DEPTH)
 
 
 def test_unknown_types_and_empty_topics(tmp_path, pipeline):
-    with pytest.raises(bags.BagError, match="my_pkg/msg/Blob is unknown"):
-        bags.deserialize(b"\x00\x01\x00\x00", "my_pkg/msg/Blob", "/custom")
-    with pytest.raises(bags.BagError, match="could not be decoded"):
-        bags.deserialize(b"\x00\x01\x00\x00\x05", "sensor_msgs/msg/Image", "/cam/image")
-    with pytest.raises(bags.BagError, match="not installed"):
-        bags.message_class("my_pkg/msg/Blob")
-    with bags.BagWriter(tmp_path / "empty") as writer:
+    with pytest.raises(bag_storage.BagError, match="my_pkg/msg/Blob is unknown"):
+        bag_storage.deserialize(b"\x00\x01\x00\x00", "my_pkg/msg/Blob", "/custom")
+    with pytest.raises(bag_storage.BagError, match="could not be decoded"):
+        bag_storage.deserialize(b"\x00\x01\x00\x00\x05", "sensor_msgs/msg/Image", "/cam/image")
+    with pytest.raises(bag_storage.BagError, match="not installed"):
+        bag_live.message_class("my_pkg/msg/Blob")
+    with bag_storage.BagWriter(tmp_path / "empty") as writer:
         writer.connection(IMAGE, "sensor_msgs/msg/Image")
-    with pytest.raises(bags.BagError, match="has no messages"):
-        bags.replay(tmp_path / "empty", tmp_path / "out", pipeline, progress=False)
-    with pytest.raises(bags.BagError, match="exists already"):
-        bags.BagWriter(tmp_path / "empty")
+    with pytest.raises(bag_storage.BagError, match="has no messages"):
+        bag_replay.replay(tmp_path / "empty", tmp_path / "out", pipeline, progress=False)
+    with pytest.raises(bag_storage.BagError, match="exists already"):
+        bag_storage.BagWriter(tmp_path / "empty")
 
 
 def _load_script():
@@ -631,16 +635,17 @@ def test_demo_bag_content_and_regeneration(tmp_path):
     fresh = read_raw(script.write_demo_bag(tmp_path / "demo", count=2))
     for topic, items in fresh.items():
         assert items == committed[topic][:2], topic
-    mask = bags.deserialize(committed[script.MASK_TOPIC][0][1], "sensor_msgs/msg/Image", "m")
-    depth = bags.deserialize(committed[script.DEPTH_TOPIC][0][1], "sensor_msgs/msg/Image", "d")
+    image = "sensor_msgs/msg/Image"
+    mask = bag_storage.deserialize(committed[script.MASK_TOPIC][0][1], image, "m")
+    depth = bag_storage.deserialize(committed[script.DEPTH_TOPIC][0][1], image, "d")
     assert (mask.encoding, depth.encoding) == ("mono8", "16UC1")
     assert 255 in mask.data
 
 
 def read_raw(path: Path) -> dict[str, list[tuple[int, bytes]]]:
     out: dict[str, list[tuple[int, bytes]]] = {}
-    with bags.open_bag(path) as reader:
-        for conn, log_time, raw in bags.messages(reader, path):
+    with bag_storage.open_bag(path) as reader:
+        for conn, log_time, raw in bag_storage.messages(reader, path):
             out.setdefault(conn.topic, []).append((log_time, bytes(raw)))
     return out
 
@@ -649,11 +654,11 @@ def read_raw(path: Path) -> dict[str, list[tuple[int, bytes]]]:
 CHATTER = "/chatter"
 KILLED_WRITER = """
 import os, signal, sys
-from affordance_ros.rosbag import bags
+from affordance_ros.rosbag import storage as bag_storage
 
 path, storage, flushed, total, size = sys.argv[1], sys.argv[2], *map(int, sys.argv[3:])
-String = bags.TYPESTORE.types["std_msgs/msg/String"]
-writer = bags.BagWriter(path, storage, incremental=True).open()
+String = bag_storage.TYPESTORE.types["std_msgs/msg/String"]
+writer = bag_storage.BagWriter(path, storage, incremental=True).open()
 for i in range(total):
     writer.write_message("/chatter", "std_msgs/msg/String", i, String(data=f"{i} " + "x" * size))
     if i + 1 == flushed:
@@ -665,8 +670,8 @@ os.kill(os.getpid(), signal.SIGKILL)
 def _chatter(path: Path) -> list[int]:
     """The message numbers of a bag's (or a storage file's) /chatter topic, in order."""
     if path.is_file():
-        return [int(bags.deserialize(raw, "std_msgs/msg/String", CHATTER).data.split()[0])
-                for _, _, raw in bags.salvage(path)[1]]
+        return [int(bag_storage.deserialize(raw, "std_msgs/msg/String", CHATTER).data.split()[0])
+                for _, _, raw in bag_reindex.salvage(path)[1]]
     return [int(m.data.split()[0]) for _, m in read_bag(path).get(CHATTER, [])]
 
 
@@ -683,7 +688,7 @@ def test_bag_reindex_rebuilds_what_a_killed_writer_flushed(tmp_path, capsys, sto
     assert "metadata.yaml" not in names
     if storage == "sqlite3":
         assert names == ["killed.db3", "killed.db3-journal"]
-    with pytest.raises(bags.BagError, match=re.escape(
+    with pytest.raises(bag_storage.BagError, match=re.escape(
             f"{bag}: an unfinished bag, killed.{'mcap' if storage == 'mcap' else 'db3'} "
             f"without metadata.yaml (a killed recorder leaves one); run affordance "
             f"bag-reindex {bag} to rebuild it")):
@@ -703,10 +708,10 @@ def test_bag_reindex_rebuilds_what_a_killed_writer_flushed(tmp_path, capsys, sto
 def test_an_incremental_writer_keeps_what_it_wrote_when_it_fails(tmp_path):
     """A recording that fails (a later topic of an unknown type) keeps the messages it has;
     one that fails before any message leaves nothing to block a rerun."""
-    String = bags.TYPESTORE.types["std_msgs/msg/String"]
+    String = bag_storage.TYPESTORE.types["std_msgs/msg/String"]
     for path, count in ((tmp_path / "some", 2), (tmp_path / "none", 0)):
-        with pytest.raises(bags.BagError, match="unknown"):
-            with bags.BagWriter(path, incremental=True) as writer:
+        with pytest.raises(bag_storage.BagError, match="unknown"):
+            with bag_storage.BagWriter(path, incremental=True) as writer:
                 for i in range(count):
                     writer.write_message(CHATTER, "std_msgs/msg/String", i, String(data=f"{i}"))
                 writer.connection("/custom", "my_pkg/msg/Blob")
@@ -718,8 +723,8 @@ def test_salvage_reads_the_whole_messages_before_any_cut(tmp_path):
     """An MCAP file cut anywhere (a writer killed mid-write) gives the messages of its whole
     chunks, in order, never an error; the whole file gives them all, once."""
     bag = tmp_path / "bag"
-    String = bags.TYPESTORE.types["std_msgs/msg/String"]
-    with bags.BagWriter(bag) as writer:
+    String = bag_storage.TYPESTORE.types["std_msgs/msg/String"]
+    with bag_storage.BagWriter(bag) as writer:
         for i in range(40):
             writer.write_message(CHATTER, "std_msgs/msg/String", i, String(data=f"{i} x"))
             if i % 10 == 9:
@@ -740,15 +745,15 @@ def test_bag_reindex_keeps_topics_without_messages_and_rebuilds_a_whole_bag(tmp_
     bag = tmp_path / "bag"
     write_scene_bag(bag, list(scenes.sequence(1, n_scenes=1, frames_per_scene=2, width=32,
                                               height=24)), "sqlite3", compress=True)
-    with bags.BagWriter(tmp_path / "empty", "mcap") as writer:
+    with bag_storage.BagWriter(tmp_path / "empty", "mcap") as writer:
         writer.connection(IMAGE, "sensor_msgs/msg/Image")
     before = read_raw(bag)
     (bag / "metadata.yaml").unlink()  # compressed messages are known by their zstd frames
-    assert bags.reindex(bag) == {t: len(v) for t, v in before.items()}
+    assert bag_reindex.reindex(bag) == {t: len(v) for t, v in before.items()}
     assert read_raw(bag) == before
-    assert bags.reindex(tmp_path / "empty") == {IMAGE: 0}
-    with bags.open_bag(tmp_path / "empty") as reader:
-        assert bags.topic_types(reader) == {IMAGE: "sensor_msgs/msg/Image"}
+    assert bag_reindex.reindex(tmp_path / "empty") == {IMAGE: 0}
+    with bag_storage.open_bag(tmp_path / "empty") as reader:
+        assert bag_storage.topic_types(reader) == {IMAGE: "sensor_msgs/msg/Image"}
 
 
 def test_bag_reindex_errors_are_one_line_exit_2(tmp_path, capsys):
@@ -764,7 +769,7 @@ def test_bag_reindex_errors_are_one_line_exit_2(tmp_path, capsys):
         (tmp_path / "home" / name).write_text("keep")
     for bag, problem in [
             ("nope", "no such bag directory"),
-            ("home", "not a bag directory (it holds a.txt, b.txt, c.txt, ...); only a bag is "
+            ("home", "not a bag directory (it holds a.txt, b.txt, c.txt and 1 more); only a bag is "
                      "rebuilt"),
             ("two", "expected one .mcap or .db3 file, found a.mcap, b.db3"),
             ("garbage", "garbage.mcap: not an MCAP file"),

@@ -20,7 +20,8 @@ import pytest
 from affordance_ros import cli
 from affordance_ros.core.encodings import compressed_to_rgb
 from affordance_ros.core.pipeline import Pipeline
-from affordance_ros.rosbag import bags
+from affordance_ros.rosbag import reindex as bag_reindex
+from affordance_ros.rosbag import storage as bag_storage
 
 rclpy = pytest.importorskip("rclpy")
 
@@ -104,14 +105,14 @@ def test_play_feeds_the_node_and_record_captures_its_output(tmp_path, ros_env,
         context.try_shutdown()
     assert "Traceback" not in node_log, node_log
 
-    with bags.open_bag(BAG) as reader:
+    with bag_storage.open_bag(BAG) as reader:
         sent = {(m.header.stamp.sec, m.header.stamp.nanosec): m for m in (
-            bags.deserialize(raw, c.msgtype, c.topic) for c, _, raw in bags.messages(
+            bag_storage.deserialize(raw, c.msgtype, c.topic) for c, _, raw in bag_storage.messages(
                 reader, BAG, [c for c in reader.connections if c.topic == COLOUR]))}
-    with bags.open_bag(out) as reader:
+    with bag_storage.open_bag(out) as reader:
         got: dict[str, list] = {}
-        for c, _, raw in bags.messages(reader, out):
-            got.setdefault(c.topic, []).append(bags.deserialize(raw, c.msgtype, c.topic))
+        for c, _, raw in bag_storage.messages(reader, out):
+            got.setdefault(c.topic, []).append(bag_storage.deserialize(raw, c.msgtype, c.topic))
     heatmaps, clouds = got["/affordance/heatmap"], got["/affordance/top_k"]
     assert len(heatmaps) >= 3 and len(clouds) >= 3  # a busy node drops stale frames
     pipeline = Pipeline(tiny_backbone)
@@ -142,8 +143,8 @@ def _flushed(bag: Path, storage: str) -> int:
         except sqlite3.Error:
             return 0
     try:
-        return sum(1 for _ in bags.salvage(bag / f"{bag.name}.mcap")[1])
-    except bags.BagError:
+        return sum(1 for _ in bag_reindex.salvage(bag / f"{bag.name}.mcap")[1])
+    except bag_storage.BagError:
         return 0
 
 
@@ -185,9 +186,9 @@ def _record_chatter(out: Path, storage: str, chatter, env) -> subprocess.Popen:
 
 
 def _chatter_in(bag: Path) -> list[str]:
-    with bags.open_bag(bag) as reader:
-        return [bags.deserialize(raw, c.msgtype, c.topic).data
-                for c, _, raw in bags.messages(reader, bag)]
+    with bag_storage.open_bag(bag) as reader:
+        return [bag_storage.deserialize(raw, c.msgtype, c.topic).data
+                for c, _, raw in bag_storage.messages(reader, bag)]
 
 
 def test_sigterm_finishes_the_recording_like_ctrl_c(tmp_path, ros_env, chatter):
@@ -211,8 +212,8 @@ def test_a_killed_recording_is_rebuilt_by_bag_reindex(tmp_path, ros_env, chatter
     recorder = _record_chatter(out, storage, chatter, ros_env)
     recorder.kill()
     recorder.communicate(timeout=WAIT_S)
-    with pytest.raises(bags.BagError, match=f"affordance bag-reindex {out}"):
-        bags.open_bag(out).__enter__()
+    with pytest.raises(bag_storage.BagError, match=f"affordance bag-reindex {out}"):
+        bag_storage.open_bag(out).__enter__()
     assert cli.main(["bag-reindex", str(out)]) == 0
     assert capsys.readouterr().out.endswith(f"{CHATTER} {N_SENT}\n")
     assert _chatter_in(out) == [f"message {i}" for i in range(N_SENT)]

@@ -30,11 +30,11 @@ from affordance_ros.core.images import read_rgb
 from affordance_ros.learn import dataimport
 from affordance_ros.learn.data import DataDir
 from affordance_ros.learn.import_images import import_images
-from affordance_ros.rosbag import bags
+from affordance_ros.rosbag import storage as bag_storage
 from affordance_ros.rosbag.import_bag import FrameChoice, import_bag
 from affordance_ros.synthetic import scenes
 
-Msg = bags.TYPESTORE.types
+Msg = bag_storage.TYPESTORE.types
 REPO = Path(__file__).resolve().parents[2]
 DEMO_BAG = REPO / "bags" / "tabletop_demo"
 IMAGE, COMPRESSED, DEPTH, INFO, LABELS = ("/cam/image", "/cam/image/compressed", "/cam/depth",
@@ -76,18 +76,18 @@ def write_bag(path: Path, frames: list[scenes.SceneFrame], storage: str = "mcap"
     the stamp; default rgb8 on IMAGE), depth 2 ms later, camera_info and a mask;
     ``masks`` / ``depths`` swap in other fields for frame i."""
     masks, depths = masks or {}, depths or {}
-    with bags.BagWriter(path, storage) as writer:
+    with bag_storage.BagWriter(path, storage) as writer:
         for i, frame in enumerate(frames):
             stamp = START_NS + i * PERIOD_NS
             log = stamp + 10_000_000
             topic, msgtype, msg = colour(i, frame, stamp) if colour else \
-                (IMAGE, bags.IMAGE_TYPE, image_msg(rgb_to_fields(frame.rgb), stamp))
+                (IMAGE, bag_storage.IMAGE_TYPE, image_msg(rgb_to_fields(frame.rgb), stamp))
             writer.write_message(topic, msgtype, log, msg)
-            writer.write_message(DEPTH, bags.IMAGE_TYPE, log + 1_000_000, image_msg(
+            writer.write_message(DEPTH, bag_storage.IMAGE_TYPE, log + 1_000_000, image_msg(
                 depths.get(i, scalar_to_fields(frame.depth_mm)), stamp + 2_000_000))
-            writer.write_message(INFO, bags.CAMERA_INFO_TYPE, log,
+            writer.write_message(INFO, bag_storage.CAMERA_INFO_TYPE, log,
                                  info_msg(frame.camera, stamp))
-            writer.write_message(LABELS, bags.IMAGE_TYPE, log + 2_000_000, image_msg(
+            writer.write_message(LABELS, bag_storage.IMAGE_TYPE, log + 2_000_000, image_msg(
                 masks.get(i, scalar_to_fields(frame.mask)), stamp + mask_offset_ns))
     return path
 
@@ -154,12 +154,12 @@ def test_every_encoding_the_node_accepts_is_stored_as_the_node_decodes_it(tmp_pa
             data = rng.integers(0, 256, frame.rgb.shape[0] * step, dtype=np.uint8).tobytes()
             msg = image_msg(ImageFields(frame.rgb.shape[0], frame.rgb.shape[1], encoding, 0,
                                         step, data), stamp)
-            topic, msgtype = IMAGE, bags.IMAGE_TYPE
+            topic, msgtype = IMAGE, bag_storage.IMAGE_TYPE
         else:
             codec = ".png" if encoding == "png" else ".jpg"
             _, data = cv2.imencode(codec, frame.rgb[..., ::-1])
             msg = compressed_msg(data.tobytes(), encoding, stamp)
-            topic, msgtype = COMPRESSED, bags.COMPRESSED_TYPE
+            topic, msgtype = COMPRESSED, bag_storage.COMPRESSED_TYPE
         messages.append(msg)
         return topic, msgtype, msg
 
