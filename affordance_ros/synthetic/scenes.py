@@ -363,11 +363,13 @@ _STANDING_DEPTH = 0.2
 
 @dataclass(frozen=True)
 class Scene:
-    """Objects on a table, with the table's look."""
+    """Objects on a table, with the table's look; ``owners[i]`` is the index in ``kinds`` of
+    the object that ``parts[i]`` belongs to (a simulator moves an object's parts as one)."""
 
     kinds: tuple[str, ...]
     parts: tuple[Part, ...]
     table: Albedo
+    owners: tuple[int, ...]
 
 
 def _footprint(parts: list[Part]) -> np.ndarray:
@@ -403,6 +405,7 @@ def random_scene(rng: np.random.Generator, n_objects: int = 3, tries: int = 300)
     textures and handle looks (a kind that finds no free spot is left out)."""
     kinds: list[str] = []
     parts: list[Part] = []
+    owners: list[int] = []
     placed: list[np.ndarray] = []
     x0, x1, y0, y1 = TABLE_AREA
     for kind in rng.choice(OBJECT_KINDS, n_objects, replace=False):
@@ -412,6 +415,7 @@ def random_scene(rng: np.random.Generator, n_objects: int = 3, tries: int = 300)
                                          float(rng.uniform(y0, top)))
             discs = _footprint(built)
             if _fits(discs, placed):
+                owners += [len(kinds)] * len(built)
                 kinds.append(str(kind))
                 parts += built
                 placed.append(discs)
@@ -422,7 +426,7 @@ def random_scene(rng: np.random.Generator, n_objects: int = 3, tries: int = 300)
     table = (checker(c1, c2, 18.0) if rng.random() < 0.5
              else wood(tuple(int(v * 0.8) for v in c1), rings=30.0,
                        seed=int(rng.integers(1 << 30))))
-    return Scene(tuple(kinds), tuple(parts), table)
+    return Scene(tuple(kinds), tuple(parts), table, tuple(owners))
 
 
 # -- camera and rendering ----------------------------------------------------------------------
@@ -449,11 +453,18 @@ class Camera:
         us = (np.arange(self.width * n) + 0.5) / n
         vs = (np.arange(self.height * n) + 0.5) / n
         uu, vv = np.meshgrid(us, vs)
-        cam = np.stack([(uu - self.cx) / self.fx, (vv - self.cy) / self.fy,
-                        np.ones_like(uu)], axis=-1).reshape(-1, 3)
+        dirs, zfac = self.directions(uu.reshape(-1), vv.reshape(-1))
+        return np.broadcast_to(self.centre, dirs.shape), dirs, zfac
+
+    def directions(self, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World unit directions of the rays through continuous pixel coordinates (pixel
+        ``(col, row)``'s centre is ``(col + 0.5, row + 0.5)``) and camera-z per unit
+        distance along each."""
+        u, v = np.asarray(u, dtype=np.float64), np.asarray(v, dtype=np.float64)
+        cam = np.stack([(u - self.cx) / self.fx, (v - self.cy) / self.fy, np.ones_like(u)],
+                       axis=-1).reshape(-1, 3)
         norm = np.linalg.norm(cam, axis=1, keepdims=True)
-        dirs = (cam / norm) @ self.rotation
-        return np.broadcast_to(self.centre, dirs.shape), dirs, 1.0 / norm[:, 0]
+        return (cam / norm) @ self.rotation, 1.0 / norm[:, 0]
 
 
 def make_camera(width: int, height: int, x: float = 0.0, yaw: float = 0.0,
@@ -487,6 +498,28 @@ class SceneFrame:
     mask: np.ndarray      # (H, W) uint8, 255 where a graspable part is visible
     camera: Camera
     kinds: tuple[str, ...]
+    scene: Scene | None = None  # the geometry it was drawn from
+
+
+@dataclass(frozen=True)
+class Surface:
+    """Where rays first meet the scene: world points (N, 3), unit normals (N, 3), part
+    indices (N,) (-1: the table, or nothing, where the point is NaN)."""
+
+    point: np.ndarray
+    normal: np.ndarray
+    part: np.ndarray
+
+
+def cast(scene: Scene, origins: np.ndarray, directions: np.ndarray) -> Surface:
+    """The first surfaces along rays (unit ``directions``), by the renderer's ray caster,
+    so a pixel's ray meets exactly what that pixel shows."""
+    o = np.ascontiguousarray(np.asarray(origins, dtype=np.float64).reshape(-1, 3))
+    d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+    o = np.ascontiguousarray(np.broadcast_to(o, d.shape))
+    t, index, normal, *_ = _trace(scene.parts, o, d)
+    point = np.where((t < 10.0)[:, None], o + np.minimum(t, 1e3)[:, None] * d, np.nan)
+    return Surface(point, normal, index)
 
 
 def _trace(parts: tuple[Part, ...], o: np.ndarray, d: np.ndarray
@@ -561,7 +594,7 @@ def render(scene: Scene, camera: Camera, lighting: Lighting, rng: np.random.Gene
     image *= (1.0 - 0.35 * r2)[..., None]
     image = image * 255.0 + rng.normal(0.0, noise, image.shape)
     rgb = np.clip(np.round(image), 0, 255).astype(np.uint8)
-    return SceneFrame(rgb, _sensor_depth(depth, rng), mask, camera, scene.kinds)
+    return SceneFrame(rgb, _sensor_depth(depth, rng), mask, camera, scene.kinds, scene)
 
 
 def _sensor_depth(depth_m: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -60,3 +60,31 @@ def test_depth_is_consistent_with_the_drawn_geometry(frames):
 def test_intrinsics_match_the_frame_size(frames):
     cam = frames[0].camera
     assert cam.k[2] == 80 and cam.k[5] == 60 and cam.k[0] == cam.k[4] > 0
+
+
+def test_a_frame_carries_its_scene_and_each_part_its_object(frames):
+    """The simulator needs the geometry behind a frame and which parts move together."""
+    scene = frames[0].scene
+    assert scene is not None and scene.kinds == frames[0].kinds
+    assert len(scene.owners) == len(scene.parts)
+    assert sorted(set(scene.owners)) == list(range(len(scene.kinds)))
+    for obj, kind in enumerate(scene.kinds):  # each object's parts: one of them graspable
+        parts = [p for p, o in zip(scene.parts, scene.owners, strict=True) if o == obj]
+        assert any(p.graspable for p in parts) and not all(p.graspable for p in parts), kind
+
+
+def test_cast_meets_what_each_pixel_shows(frames):
+    """A ray through a pixel centre meets the part the mask and depth say is there."""
+    frame = frames[0]
+    cam, scene = frame.camera, frame.scene
+    v, u = np.nonzero(frame.mask == 255)
+    pick = len(u) // 2
+    dirs, zfac = cam.directions(np.array([u[pick] + 0.5]), np.array([v[pick] + 0.5]))
+    hit = scenes.cast(scene, cam.centre, dirs)
+    assert scene.parts[int(hit.part[0])].graspable
+    depth = (hit.point[0] - cam.centre) @ dirs[0] * zfac[0]
+    assert depth * 1000 == pytest.approx(float(frame.depth_mm[v[pick], u[pick]]), abs=6)
+    table = scenes.cast(scene, np.array([0.0, 0.0, 1.0]), np.array([[0.0, 0.0, -1.0]]))
+    assert table.part[0] == -1 and table.point[0] == pytest.approx([0, 0, 0])
+    sky = scenes.cast(scene, np.array([0.0, 0.0, 1.0]), np.array([[0.0, 0.0, 1.0]]))
+    assert sky.part[0] == -1 and np.all(np.isnan(sky.point[0]))
