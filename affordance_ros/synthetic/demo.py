@@ -28,7 +28,7 @@ from ..config import load_defaults
 from ..core import atomic, embedded
 from ..core.backbone import Backbone
 from ..core.geometry import patch_labels
-from ..core.head import save_head
+from ..core.head import Head, save_head
 from ..core.images import read_rgb, write_png
 from ..core.pipeline import Pipeline, heatmap_panel
 from ..learn import collect
@@ -97,25 +97,24 @@ def make_scene_data(root: Path, mode: str, input_size: int, seed: int = TRAIN_SE
     return data
 
 
-def run(output: Path, pairs: int = PAIRS, progress: bool = True) -> bags.ReplayResult:
-    """The whole job; returns the replay result (its report is also on disk)."""
-    defaults = load_defaults()
-    mode, input_size = defaults["mode"], int(defaults["input_size"])
-    for name in ("data", "replay_bag", "overlays", "head.safetensors", "report.md",
-                 "report.json"):
+def _remove(output: Path, names: tuple[str, ...]) -> None:
+    """Clear what an earlier run left under ``output`` (and make sure it exists)."""
+    for name in names:
         path = output / name
         if path.is_dir():
             shutil.rmtree(path)
         elif path.exists():
             path.unlink()
     output.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
 
-    log(f"embedded backbone: {embedded.prepare()}")
-    backbone = Backbone("embedded", "cpu", "float32", mode, input_size)
-    log(f"backbone: {backbone.describe()}")
 
-    data = make_scene_data(output / "data", mode, input_size)
+def train_head(output: Path, backbone: Backbone, pairs: int = PAIRS,
+               progress: bool = True) -> Head:
+    """The demo's head, from scratch: training scenes rendered into ``output/data``,
+    ``pairs`` simulated preferences collected with the active sampler, the linear head
+    trained on them and saved as ``output/head.safetensors``."""
+    _remove(output, ("data", "head.safetensors"))
+    data = make_scene_data(output / "data", backbone.mode, backbone.input_size)
     log(f"training scenes: {len(data.image_paths())} views of {TRAIN_SCENES} scenes "
         f"-> {data.root}")
 
@@ -130,6 +129,20 @@ def run(output: Path, pairs: int = PAIRS, progress: bool = True) -> bags.ReplayR
     head, train = train_data_dir(data, cache, TrainConfig(), progress=progress)
     head_path = save_head(head, output / "head.safetensors")
     log(training_line(train, head_path))
+    return head
+
+
+def run(output: Path, pairs: int = PAIRS, progress: bool = True) -> bags.ReplayResult:
+    """The whole job; returns the replay result (its report is also on disk)."""
+    defaults = load_defaults()
+    mode, input_size = defaults["mode"], int(defaults["input_size"])
+    _remove(output, ("replay_bag", "overlays", "report.md", "report.json"))
+    t0 = time.perf_counter()
+
+    log(f"embedded backbone: {embedded.prepare()}")
+    backbone = Backbone("embedded", "cpu", "float32", mode, input_size)
+    log(f"backbone: {backbone.describe()}")
+    head = train_head(output, backbone, pairs, progress)
 
     pipeline = Pipeline(backbone, head, int(defaults["top_k"]),
                         float(defaults["min_separation"]), float(defaults["overlay_alpha"]))

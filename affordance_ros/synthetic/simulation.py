@@ -5,22 +5,24 @@ The scene's objects (``scenes.py``: frusta, capsules, boxes) become free rigid b
 the same primitives (a frustum as its convex mesh), plausible masses and friction, on the
 table plane z = 0. A parallel-jaw gripper (a palm and two box fingers on prismatic joints,
 each closed by a force-limited position actuator) rides on a free hand welded to a mocap
-body, so contacts push back on the hand. :func:`execute` runs one grasp: the hand starts
-``PRE_GRASP`` back along the approach axis with the fingers opened to the grasp's width,
-approaches, closes, lifts ``LIFT`` straight up and holds ``HOLD`` seconds. Physics only, no
-rendering (:func:`render_view` ray casts the simulated scene for pictures).
+body, so contacts push back on the hand. :meth:`GraspSimulator.execute` runs one grasp:
+the hand starts ``PRE_GRASP`` back along the approach axis with the fingers opened to the
+grasp's width, approaches, closes, lifts ``LIFT`` straight up and holds ``HOLD`` seconds.
+Physics only, no rendering (:meth:`GraspSimulator.render` ray casts the simulated scene for
+pictures).
 
 Grasp frame (as Contact-GraspNet, and ``grasps.py``): columns of the rotation are x = the
 closing direction (finger motion), y = z x x, z = the approach, pointing into the surface;
-the origin is the surface point at the grasp centre. :func:`execute` takes it in the WORLD
+the origin is the surface point at the grasp centre. ``execute`` takes it in the WORLD
 frame (z up, the table at z = 0); :func:`camera_to_world` converts a camera optical-frame
 pose with the scene camera's pose. The pads close ``DEPTH`` beyond the surface point along
 the approach, less where that would put a fingertip closer than ``TABLE_CLEARANCE`` to the
 table (the robot knows its table).
 
-:func:`pose_at_pixel` is the geometry-only grasp for a pixel (the centroid and random
-scorers, and the head's and baseline's picks until the grasp proposals feed this): top
-down, onto the top of the object column under the pick's part, closing across that part.
+:func:`pose_at_pixel` is the geometry-only grasp for a pixel, from the scene's exact
+geometry (the centroid and random planners', and the head's and baseline's picks until the
+node's grasp proposals take over): from the side on an upright part's side, else top down
+onto the top of what stands at the pick, closing across the part there.
 Deterministic: the same scene and grasp give the same outcome.
 """
 
@@ -52,6 +54,7 @@ DEPTH, TABLE_CLEARANCE = 0.012, 0.003
 MIN_LIFT, COLLISION_FORCE = 0.05, 3.0
 #: Hand speed (m/s), time to close the fingers and to let the grip settle (s).
 SPEED, CLOSE_TIME, SETTLE_TIME = 0.25, 0.3, 0.2
+#: Physics step (s): a 70 N squeeze on a 1 cm thin part stays stable at this step.
 TIMESTEP = 0.001
 #: Per object kind: mass (kg) of its non-graspable and of its graspable parts, each spread
 #: over those parts by volume (bodies are solid: hollow shells are not modelled).
@@ -99,7 +102,7 @@ class Outcome:
     held: int | None        # the object between both fingers at the end, lifted MIN_LIFT
     on_part: bool | None    # the fingers' grip is mostly (by force) on graspable parts
     lifted: float           # rise of the touched object's centre of mass (m)
-    slip: float             # how far the grasped point moved in the hand while lifted (m)
+    slip: float             # how far its centre of mass moved in the hand, lift to end (m)
 
 
 def camera_to_world(camera: scenes.Camera, position: np.ndarray,
@@ -281,6 +284,66 @@ def pose_at_pixel(scene: scenes.Scene, camera: scenes.Camera, u: float, v: float
             _, closing, width = _across(scene.parts[part].shape, point, fallback)
     rotation = np.column_stack([closing, np.cross(approach, closing), approach])
     return GraspPose(point, rotation, float(min(width + WIDTH_MARGIN, max_width)))
+
+
+def part_image(scene: scenes.Scene, camera: scenes.Camera) -> np.ndarray:
+    """(H, W) index of the part each pixel shows (-1: the table), by the renderer's rays."""
+    origins, directions, _ = camera.rays()
+    return scenes.cast(scene, origins, directions).part.reshape(camera.height, camera.width)
+
+
+def centroid_pick(scene: scenes.Scene, camera: scenes.Camera, parts: np.ndarray,
+                  max_width: float = GRIPPER_MAX_WIDTH) -> tuple[int, int] | None:
+    """The geometry-only planner's pick (u, v): the centroid of an object's visible pixels
+    (its own pixel nearest the centroid, when that falls off it), for the largest visible
+    object whose grasp there fits the gripper, else the largest (None: no object seen)."""
+    owners = np.array((*scene.owners, -1))  # index -1 (the table) -> owner -1
+    objects = owners[parts]
+    candidates = []
+    for obj in range(len(scene.kinds)):
+        vs, us = np.nonzero(objects == obj)
+        if len(us) == 0:
+            continue
+        nearest = int(np.argmin((us - us.mean()) ** 2 + (vs - vs.mean()) ** 2))
+        u, v = int(us[nearest]), int(vs[nearest])
+        fits = pose_at_pixel(scene, camera, u, v, np.inf).width <= max_width
+        candidates.append((fits, len(us), -obj, (u, v)))
+    return max(candidates)[3] if candidates else None
+
+
+def random_pick(parts: np.ndarray, rng: np.random.Generator) -> tuple[int, int] | None:
+    """A pixel drawn uniformly from those showing an object (None: no object seen)."""
+    vs, us = np.nonzero(parts >= 0)
+    if len(us) == 0:
+        return None
+    k = int(rng.integers(len(us)))
+    return int(us[k]), int(vs[k])
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a success rate (95% for z = 1.96): unlike the normal
+    approximation it stays inside [0, 1] and is not empty at 0 or n successes."""
+    if n <= 0:
+        return float("nan"), float("nan")
+    p = successes / n
+    scale = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / scale
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / scale
+    return float(max(0.0, centre - half)), float(min(1.0, centre + half))
+
+
+def summarize(outcomes: list[Outcome]) -> dict:
+    """Success rate with its 95% Wilson interval, the share of grasps whose grip was on a
+    graspable part, the median slip of the grasps that held, the count, failures by
+    cause."""
+    n = len(outcomes)
+    wins = sum(o.success for o in outcomes)
+    low, high = wilson_interval(wins, n)
+    slips = [o.slip for o in outcomes if o.held is not None]
+    return {"rate": wins / n if n else float("nan"), "ci_low": low, "ci_high": high,
+            "on_part": sum(o.on_part is True for o in outcomes) / n if n else float("nan"),
+            "slip": float(np.median(slips)) if slips else float("nan"),
+            "n": n, "causes": {c: sum(o.cause == c for o in outcomes) for c in CAUSES}}
 
 
 def _quat(rotation: np.ndarray) -> np.ndarray:

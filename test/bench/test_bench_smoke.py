@@ -44,3 +44,37 @@ def test_replay_throughput_compares_replay_with_the_backbone_alone():
     ratios = re.findall(r"^replay(?: \+ label scoring)? / backbone-only = ([\d.]+) \(goal",
                         out, re.MULTILINE)
     assert len(ratios) == 2 and all(0 < float(r) for r in ratios), out
+
+
+def test_grasp_success_runs_two_scenes_for_every_scorer(tmp_path):
+    """Two scenes, a seeded random head: the table, the picture, the per-grasp log and the
+    JSON figures the issue names, for each of the four scorers."""
+    import json
+
+    import torch
+
+    from affordance_ros.core.embedded import HIDDEN_SIZE as dim
+    from affordance_ros.core.head import Head, HeadInfo, ScoringHead, save_head
+
+    torch.manual_seed(0)
+    head = save_head(Head(ScoringHead(dim).eval(),
+                          HeadInfo(backbone="embedded", feature_dim=dim, mode="full",
+                                   input_size=224)), tmp_path / "head.safetensors")
+    out = _run("grasp_success.py", "--scenes", "2", "--head", str(head), "--pictures", "1",
+               "--output", str(tmp_path / "out"), "--json", str(tmp_path / "figures.json"))
+    figures = json.loads((tmp_path / "figures.json").read_text())
+    for scorer in ("head", "baseline", "centroid", "random"):
+        row = figures["success"][scorer]
+        assert row["n"] == 2 and 0 <= row["ci_low"] <= row["rate"] <= row["ci_high"] <= 1
+        assert 0 <= row["on_part"] <= 1
+    assert "| preference head |" in out and "Part check" in out
+    assert (tmp_path / "out" / "grasps.png").stat().st_size > 0
+    log = (tmp_path / "out" / "outcomes.csv").read_text().splitlines()
+    assert log[0].startswith("scene,scorer,u,v") and len(log) > 8
+
+
+def test_grasp_success_refuses_the_demo_seeds():
+    done = subprocess.run([sys.executable, str(REPO / "bench" / "grasp_success.py"),
+                           "--seed", "2026"], cwd=REPO, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 2 and "the demo bag" in done.stderr

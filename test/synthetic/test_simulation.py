@@ -165,3 +165,61 @@ def test_render_shows_the_objects_where_the_scene_has_them(pan_scene, pan_sim):
     like_table = np.all(np.abs(image - table) <= 2, axis=-1)
     assert image.shape == (120, 160, 3) and on_pan.mean() > 0.02
     assert like_table[~on_pan].mean() > 0.97 and like_table[on_pan].mean() < 0.03
+
+
+def test_the_centroid_planner_takes_the_largest_object_that_fits_the_gripper():
+    """The pan covers more pixels, but at its centroid it is wider than the gripper opens:
+    the planner takes the hammer's centroid."""
+    scene = _scene((scenes.pan, -0.06, 0.27), (scenes.hammer, 0.08, 0.5))
+    camera = scenes.make_camera(320, 240)
+    parts = sim.part_image(scene, camera)
+    owners = np.array((*scene.owners, -1))[parts]
+    assert (owners == 0).sum() > (owners == 1).sum()
+    u, v = sim.centroid_pick(scene, camera, parts)
+    assert owners[v, u] == 1
+    assert sim.centroid_pick(scene, camera, np.full_like(parts, -1)) is None
+
+
+def test_the_random_planner_picks_object_pixels_from_its_seed():
+    parts = np.full((20, 30), -1)
+    parts[5:8, 10:20] = 3
+    picks = [sim.random_pick(parts, np.random.default_rng(s)) for s in range(20)]
+    assert all(parts[v, u] == 3 for u, v in picks) and len(set(picks)) > 5
+    assert sim.random_pick(parts, np.random.default_rng(4)) == picks[4]
+    assert sim.random_pick(np.full((4, 4), -1), np.random.default_rng(0)) is None
+
+
+@pytest.mark.parametrize(("wins", "n", "low", "high"), [
+    (5, 10, 0.2366, 0.7634), (0, 10, 0.0, 0.2775), (10, 10, 0.7225, 1.0),
+    (24, 30, 0.6269, 0.9049)])
+def test_wilson_interval(wins, n, low, high):
+    assert sim.wilson_interval(wins, n) == pytest.approx((low, high), abs=1e-4)
+
+
+def test_summary_counts_successes_grips_on_parts_and_causes():
+    def outcome(success, cause, on_part, slip=0.0):
+        return sim.Outcome(success, cause, 0, 0, 0 if success else None, on_part, 0.0, slip)
+
+    summary = sim.summarize([outcome(True, None, True, 0.01), outcome(False, "slipped", True, 1),
+                             outcome(False, "collided", None), outcome(True, None, False, 0.03)])
+    assert summary["rate"] == 0.5 and summary["on_part"] == 0.5 and summary["n"] == 4
+    assert summary["slip"] == pytest.approx(0.02)  # of the grasps that held
+    assert summary["ci_low"] < 0.5 < summary["ci_high"]
+    assert summary["causes"] == {"missed": 0, "collided": 1, "slipped": 1, "wrong_object": 0,
+                                 "unstable": 0}
+    empty = sim.summarize([])
+    assert empty["n"] == 0 and np.isnan(empty["rate"])
+
+
+def test_a_diverged_simulation_is_a_failure_of_its_own(pan_scene, pan_sim, monkeypatch):
+    """When MuJoCo reports bad accelerations the outcome says so instead of trusting the
+    reset state it leaves behind."""
+    step = sim.mujoco.mj_step
+
+    def diverging(model, data):
+        step(model, data)
+        data.warning[sim.mujoco.mjtWarning.mjWARN_BADQACC].number = 1
+
+    monkeypatch.setattr(sim.mujoco, "mj_step", diverging)
+    outcome = pan_sim.execute(_handle_grasp(pan_scene))
+    assert (outcome.success, outcome.cause, outcome.held) == (False, "unstable", None)
