@@ -121,11 +121,13 @@ def run(args: argparse.Namespace) -> dict:
     scorers = [s for s in SCORERS if s in args.scorers]
     pipeline = None
     if "head" in scorers or "baseline" in scorers:
+        given = load_head(args.head) if args.head else None  # a bad file fails at once
         embedded.prepare()
         backbone = Backbone("embedded", "cpu", "float32", defaults["mode"],
                             int(defaults["input_size"]))
-        head: Head = (load_head(args.head) if args.head
-                      else demo.train_head(output, backbone, args.pairs, progress=False))
+        head: Head | None = given
+        if head is None and "head" in scorers:
+            head = demo.train_head(output, backbone, args.pairs, progress=False)
         pipeline = Pipeline(backbone, head, int(defaults["top_k"]),
                             float(defaults["min_separation"]))
     outcomes: dict[str, list[sim.Outcome]] = {s: [] for s in scorers}
