@@ -28,6 +28,7 @@
   <exec_depend>python3-onnx-pip</exec_depend>
   <exec_depend>python3-starlette-pip</exec_depend>
   <exec_depend>python3-uvicorn-pip</exec_depend>
+  <exec_depend>python3-mujoco-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>
