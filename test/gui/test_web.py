@@ -22,6 +22,7 @@ from starlette.testclient import TestClient
 from web_harness import serving
 
 from affordance_ros import cli
+from affordance_ros.cli import learning as cli_learning
 from affordance_ros.core.geometry import plan_geometry
 from affordance_ros.gui import pair_boxes, web
 from affordance_ros.learn.cache import FeatureCache
@@ -201,7 +202,7 @@ class _FakeSocket:
 def test_cli_serve_defaults_and_bad_raters(data, capsys, monkeypatch):
     parsed = {}
     with monkeypatch.context() as patch:
-        patch.setattr(cli, "_run_serve", lambda args, defaults: parsed.update(vars(args)))
+        patch.setattr(cli_learning, "run_serve", lambda args, defaults: parsed.update(vars(args)))
         cli.main(["serve", str(data.root), "--raters", "alice"])
     assert parsed["host"] == "127.0.0.1" and parsed["port"] == 8080
     for raters, what in [("alice,alice", "named twice"), ("alice,,bob", "empty rater id"),

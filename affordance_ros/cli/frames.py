@@ -1,0 +1,114 @@
+"""The frame-path commands: heatmap (image files), backbone, node."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from .options import (
+    add_backbone_options,
+    add_pipeline_options,
+    check_writable,
+    checked_option,
+    pipeline_settings,
+    warn,
+)
+
+if TYPE_CHECKING:
+    pass
+
+
+def add_heatmap(parser: argparse.ArgumentParser, defaults: dict) -> None:
+    parser.description = (
+        "Write RGB | DINO-norm baseline | head panels as PNGs, DIR/NAME_heatmap.png "
+        "for each IMAGE NAME.EXT; images that share a NAME are numbered in the "
+        "order given (NAME_heatmap.png, NAME_2_heatmap.png, ...).")
+    parser.add_argument("images", nargs="+", type=Path, metavar="IMAGE",
+                        help="image files (any format OpenCV reads)")
+    parser.add_argument("-o", "--output", type=Path, default=Path("results"), metavar="DIR",
+                        help="folder for the PNGs (default: %(default)s)")
+    parser.add_argument("--max-pixels", type=int, default=defaults["max_pixels"], metavar="N",
+                        help="refuse images of more pixels, PNG and JPEG from their header "
+                             "before decoding (default: %(default)s)")
+    add_pipeline_options(parser, defaults)
+    parser.set_defaults(run=run_heatmap)
+
+
+def run_heatmap(args: argparse.Namespace, defaults: dict) -> int:
+    from ..core.images import read_rgb, write_png
+    from ..core.pipeline import build_pipeline, heatmap_panel
+
+    check_writable("-o", args.output, directory=True)  # bad input fails before loading
+    max_pixels = checked_option("max_pixels", args.max_pixels)
+    frames = [read_rgb(path, max_pixels) for path in args.images]
+    names = heatmap_names(args.images)
+    pipeline = build_pipeline(pipeline_settings(args, defaults), warn)
+    print(f"backbone: {pipeline.backbone.describe()}; scorer: {pipeline.scorer_name()}")
+    for path, rgb, name in zip(args.images, frames, names, strict=True):
+        image, result = heatmap_panel(pipeline, rgb)
+        out = write_png(args.output / name, image)
+        best = result.picks[0] if result.picks else None
+        where = f" best (u,v)=({best.u},{best.v})" if best else ""
+        print(f"{path} -> {out} [{rgb.shape[1]}x{rgb.shape[0]}, "
+              f"{1000 * sum(result.timings.values()):.0f} ms]{where}")
+    return 0
+
+
+def add_backbone(parser: argparse.ArgumentParser, defaults: dict) -> None:
+    actions = parser.add_subparsers(dest="action", required=True, metavar="ACTION",
+                                    help="prepare or info (ACTION --help for its options)")
+    prepare = actions.add_parser("prepare", help="convert the embedded ViT-S/14 into the cache")
+    prepare.add_argument("--force", action="store_true", help="convert again")
+    info = actions.add_parser("info", help="load a backbone and print what it is")
+    add_backbone_options(info, defaults)
+    parser.set_defaults(run=run_backbone)
+
+
+def run_backbone(args: argparse.Namespace, defaults: dict) -> int:
+    from ..core import embedded
+    from ..core.backbone import Backbone, BackboneError
+
+    if args.action == "prepare":
+        try:
+            print(embedded.prepare(force=args.force))
+        except embedded.EmbeddedModelError as exc:
+            raise BackboneError(str(exc)) from exc
+        return 0
+    backbone = Backbone(args.backbone, args.device, args.dtype, args.mode, args.input_size)
+    print(backbone.describe())
+    return 0
+
+
+def add_node(parser: argparse.ArgumentParser, defaults: dict) -> None:
+    parser.description = (
+        "Run the affordance node until Ctrl-C. Parameters default to "
+        "config/affordance.yaml; ROS arguments follow --ros-args, e.g. "
+        "--ros-args -r image:=/camera/color/image_raw -p head:=head.safetensors "
+        "--params-file affordance.yaml")
+    parser.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[],
+                        metavar="ARG", help="remaps (-r), parameters (-p), --params-file")
+    parser.set_defaults(run=run_node)
+
+
+def run_node(args: argparse.Namespace, defaults: dict) -> int:
+    from ..ros.node import main as node_main
+
+    return node_main(["affordance node", "--ros-args", *args.ros_args])
+
+
+def heatmap_names(images: list[Path]) -> list[str]:
+    """One PNG name per image, NAME_heatmap.png; an image whose NAME an earlier one has gets
+    the first free NAME_<n>_heatmap.png (n = 2, 3, ...), so no panel overwrites another."""
+    taken = {f"{path.stem}_heatmap.png" for path in images}
+    names: list[str] = []
+    for path in images:
+        name = f"{path.stem}_heatmap.png"
+        if name in names:
+            number = 2
+            while (name := f"{path.stem}_{number}_heatmap.png") in taken:
+                number += 1
+            taken.add(name)
+            warn(f"{path}: an earlier IMAGE has the name {path.stem} too; writing {name}")
+        names.append(name)
+    return names

@@ -1,0 +1,410 @@
+"""The learning-loop commands: import-umd, import-images, paint, collect, serve, train,
+evaluate."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from .options import (
+    DATA_DIR_HELP,
+    OptionError,
+    add_backbone_options,
+    add_cache_option,
+    check_writable,
+    data_preprocessing,
+    print_import,
+    warn,
+)
+
+if TYPE_CHECKING:
+    pass
+
+
+def add_collect(parser: argparse.ArgumentParser, defaults: dict) -> None:
+    from ..learn.sampling import (
+        DEFAULT_OBJECTNESS_RATIO,
+        DEFAULT_ONLINE_LR,
+        DEFAULT_ONLINE_STEPS,
+        DEFAULT_POOL_SIZE,
+        DEFAULT_REGIME_WEIGHTS,
+        SAMPLERS,
+    )
+
+    parser.description = (
+        "Show pairs of patches and append each answer to "
+        "DATA_DIR/preferences_train.csv; a rater's next session resumes. With "
+        "--simulate-from, a simulated rater answers from patch labels (no GUI).")
+    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR", help=DATA_DIR_HELP)
+    parser.add_argument("--rater-id", required=True, metavar="NAME",
+                        help="who answers; simulated raters must be sim_*")
+    parser.add_argument("--sampler", choices=SAMPLERS, default="active",
+                        help="active (paper 3.4) or uniform random pairs (default: %(default)s)")
+    parser.add_argument("--split", choices=("train", "eval"), default="train",
+                        help="images of the objects in this split (default: %(default)s)")
+    parser.add_argument("--pairs", type=int, metavar="N",
+                        help="stop after N answers (GUI default: until q; required simulated)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="sampler and rater seed (default: %(default)s)")
+    sim = parser.add_argument_group("simulated rater")
+    sim.add_argument("--simulate-from", type=Path, metavar="LABELS_CSV",
+                     help="answer from these patch labels instead of opening the GUI")
+    sim.add_argument("--flip", type=float, default=0.0, metavar="P",
+                     help="flip each simulated answer with probability P "
+                          "(default: %(default)s)")
+    overlap = parser.add_argument_group("inter-rater overlap")
+    overlap.add_argument("--overlap-from", metavar="RATER",
+                         help="also show pairs this rater answered, spread evenly over the "
+                              "--pairs N answers (without --pairs: first)")
+    overlap.add_argument("--overlap", type=int, default=100, metavar="N",
+                         help="how many of --overlap-from's pairs (default: %(default)s)")
+    act = parser.add_argument_group("active sampler")
+    act.add_argument("--pool-size", type=int, default=DEFAULT_POOL_SIZE,
+                     help="candidate pairs per query (default: %(default)s)")
+    act.add_argument("--regimes", default=",".join(f"{w:g}" for w in DEFAULT_REGIME_WEIGHTS),
+                     metavar="HH,HM,HB", help="weights of the high-vs-high, high-vs-mid and "
+                     "high-vs-background regimes (default: %(default)s)")
+    act.add_argument("--objectness-ratio", type=float, default=DEFAULT_OBJECTNESS_RATIO,
+                     help="object patches: attention above this x the image mean "
+                          "(default: %(default)s)")
+    act.add_argument("--online-steps", type=int, default=DEFAULT_ONLINE_STEPS,
+                     help="online head Adam steps per answer (default: %(default)s)")
+    act.add_argument("--online-lr", type=float, default=DEFAULT_ONLINE_LR,
+                     help="online head learning rate (default: %(default)s)")
+    act.add_argument("--head", help="start the online head from this head file (default: a "
+                                    "fresh linear head)")
+    backbone = parser.add_argument_group("backbone")
+    add_backbone_options(backbone, defaults, preprocessing_from_data=True)
+    add_cache_option(backbone)
+    parser.set_defaults(run=run_collect)
+
+
+def run_collect(args: argparse.Namespace, defaults: dict) -> int:
+    from ..core.head import load_head
+    from ..learn import collect
+    from ..learn.cache import BackboneSettings, FeatureCache, default_cache_dir
+    from ..learn.data import read_labels
+    from ..learn.rater import SimulatedRater, graspable_grids
+
+    try:
+        weights = tuple(float(w) for w in args.regimes.split(","))
+    except ValueError:
+        raise collect.CollectError(f"--regimes {args.regimes!r} is not HH,HM,HB numbers"
+                                   ) from None
+    data = data_preprocessing(args, defaults)
+    options = collect.CollectOptions(args.sampler, args.split, args.pairs, args.seed,
+                                     args.pool_size, weights, args.objectness_ratio,
+                                     args.online_steps, args.online_lr, args.overlap_from,
+                                     args.overlap)
+    rater = None
+    if args.simulate_from:
+        if not args.pairs:
+            raise collect.CollectError("--simulate-from needs --pairs N")
+        labels = read_labels(args.simulate_from, data.grid, set(data.image_paths()))
+        rater = SimulatedRater(graspable_grids(labels, data.grid), args.flip, args.seed)
+    else:
+        from ..gui import check_interactive
+
+        check_interactive()   # before the features are computed
+    cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
+        args.backbone, args.dtype, args.mode, args.input_size, args.device))
+    initial = load_head(args.head) if args.head else None
+    session = collect.start_session(data, cache, args.rater_id, options, initial, rater)
+    if session.summary.resumed_from:
+        print(f"{args.rater_id}: resuming at query_index {session.summary.resumed_from}")
+    if rater is not None:
+        summary = collect.run(session, rater.answer)
+    else:
+        from ..gui import show
+        from ..gui.collector import CollectorWindow
+
+        window = CollectorWindow(session, data)
+        show()
+        summary = window.session.summary
+    print(f"{args.rater_id}: {summary.describe(rater is not None)} -> {data.preferences_path}")
+    if rater is not None and rater.answered:
+        print(f"{args.rater_id}: {rater.flipped} of {rater.answered} answers flipped "
+              f"({100 * rater.flipped / rater.answered:.1f}%)")
+    return 0
+
+
+def add_serve(parser: argparse.ArgumentParser, defaults: dict) -> None:
+    from ..learn.sampling import SAMPLERS
+
+    parser.description = (
+        "Serve the pairwise collector as a web page; print one secret URL per "
+        "rater. Every answer is appended to DATA_DIR/preferences_train.csv "
+        "(flushed) before the page gets the next pair; raters resume where "
+        "they stopped, across restarts.")
+    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR")
+    parser.add_argument("--raters", required=True, metavar="A,B,...",
+                        help="who answers: one URL (and token) each")
+    parser.add_argument("--host", default="127.0.0.1",
+                        help="address to bind (default: %(default)s; any other warns)")
+    parser.add_argument("--port", type=int, default=8080, help="0 = any free port "
+                        "(default: %(default)s)")
+    parser.add_argument("--sampler", choices=SAMPLERS, default="active",
+                        help="active (paper 3.4) or uniform random pairs (default: %(default)s)")
+    parser.add_argument("--split", choices=("train", "eval"), default="train",
+                        help="images of the objects in this split (default: %(default)s)")
+    parser.add_argument("--target", type=int, metavar="PAIRS",
+                        help="answers wanted from each rater (default: no limit)")
+    parser.add_argument("--overlap", type=int, default=0, metavar="N",
+                        help="show each rater first N pairs other raters answered, for "
+                             "agreement (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="sampler seed (each rater's "
+                        "is derived from it and the rater id)")
+    parser.add_argument("--head", help="start each online head from this head file")
+    parser.add_argument("--new-tokens", action="store_true",
+                        help="issue new tokens (and URLs) for these raters; old ones stop "
+                             "working")
+    backbone = parser.add_argument_group("backbone")
+    add_backbone_options(backbone, defaults, preprocessing_from_data=True)
+    add_cache_option(backbone)
+    parser.set_defaults(run=run_serve)
+
+
+def run_serve(args: argparse.Namespace, defaults: dict) -> int:
+    from ..core.head import load_head
+    from ..gui import web
+    from ..learn import collect
+    from ..learn.cache import BackboneSettings, FeatureCache, default_cache_dir
+
+    if not 0 <= args.port <= 65535:
+        raise OptionError(f"--port {args.port}: not in 0..65535")
+    names = web.parse_raters(args.raters)
+    web.check_counts(args.target, args.overlap)   # before tokens are written for the raters
+    data = data_preprocessing(args, defaults)
+    cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
+        args.backbone, args.dtype, args.mode, args.input_size, args.device))
+    initial = load_head(args.head) if args.head else None
+    options = collect.CollectOptions(args.sampler, args.split, seed=args.seed)
+    tokens = web.load_tokens(data, names, args.new_tokens)
+    collection = web.open_collection(data, cache, tokens, options, args.target, args.overlap,
+                                     initial)
+    try:
+        web.serve(collection, args.host, args.port,
+                  web.Painting(data, args.mode, args.input_size), warn=warn)
+    finally:
+        collection.close()
+    for name, rater in collection.raters.items():
+        print(f"{name}: {collection.answers(rater)} answers -> {data.preferences_path}")
+    return 0
+
+
+def add_paint(parser: argparse.ArgumentParser, defaults: dict) -> None:
+    parser.description = (
+        "Mark each image's graspable patches; one row per patch goes to "
+        "DATA_DIR/affordance_eval_allobjects.csv when you move on. Resumable.")
+    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR", help=DATA_DIR_HELP)
+    parser.add_argument("--rater-id", required=True, metavar="NAME",
+                        help="whose labels these are (the CSV's rater_id column)")
+    parser.add_argument("--split", choices=("train", "eval", "all"), default="all",
+                        help="images of these objects (default: %(default)s)")
+    parser.add_argument("--mode", choices=("crop", "full"),
+                        help="preprocessing whose patch grid is painted (default: recorded in "
+                             f"DATA_DIR, else {defaults['mode']})")
+    parser.add_argument("--input-size", type=int, help="model input side (default: recorded "
+                        f"in DATA_DIR, else {defaults['input_size']})")
+    parser.set_defaults(run=run_paint)
+
+
+def run_paint(args: argparse.Namespace, defaults: dict) -> int:
+    from ..gui import check_interactive, show
+    from ..gui.painter import PainterWindow
+    from ..learn.collect import check_rater_id, split_images
+
+    check_interactive()
+    check_rater_id(args.rater_id, simulated=False)
+    data = data_preprocessing(args, defaults)
+    images = data.image_paths() if args.split == "all" else split_images(data, args.split)
+    window = PainterWindow(data, args.rater_id, images, args.mode, args.input_size)
+    show()
+    print(f"{args.rater_id}: labels in {data.labels_path} (last image {window.image_path})")
+    return 0
+
+
+def add_import_umd(parser: argparse.ArgumentParser, defaults: dict) -> None:
+    parser.description = (
+        "Copy UMD-i style <category>_<nn>/ folders into DATA_DIR (images, split, "
+        "patch labels of the primary grasp region, rater umd_gt). Importing into "
+        "an existing DATA_DIR adds objects; an id already there is an error.")
+    parser.add_argument("source", type=Path, metavar="SRC",
+                        help="folder of UMD-i <category>_<nn>/ object folders")
+    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR",
+                        help="data directory to create or add to")
+    parser.add_argument("--split", required=True, choices=("train", "eval", "auto"),
+                        help="split of every imported object, or auto: stratified by "
+                             "category, about one third eval")
+    parser.add_argument("--grid-size", type=int, default=defaults["input_size"],
+                        metavar="PX", help="model input size the patch grid is for "
+                                           "(default: %(default)s -> 16x16)")
+    parser.add_argument("--mode", default=defaults["mode"], choices=("crop", "full"),
+                        help="preprocessing the patch labels follow (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="auto split seed (default: %(default)s)")
+    parser.set_defaults(run=run_import_umd)
+
+
+def run_import_umd(args: argparse.Namespace, defaults: dict) -> int:
+    from ..learn.umd import import_umd
+
+    report = import_umd(args.source, args.data_dir, args.split, args.mode, args.grid_size,
+                        args.seed)
+    print(report.summary())
+    return 0
+
+
+def add_import_images(parser: argparse.ArgumentParser, defaults: dict) -> None:
+    parser.description = (
+        "Copy JPEG / PNG photos (any size; EXIF orientation kept) into DATA_DIR as "
+        "images/<category>_<id>_view<k>.jpg: each sub-folder of SRC is one object "
+        "instance, its photos the views. Prints and records (DATA_DIR/imports.csv) "
+        "where each image came from; all or nothing.")
+    parser.add_argument("source", type=Path, metavar="SRC")
+    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR")
+    parser.add_argument("--split", choices=("train", "eval", "auto"), default="auto",
+                        help="split of every object, or auto: stratified by category, about "
+                             "one third eval (default: %(default)s)")
+    parser.add_argument("--category", metavar="NAME",
+                        help="object ids become NAME_<folder> (default: the folder names, "
+                             "which must then be <category>_<id>)")
+    parser.add_argument("--seed", type=int, default=0, help="auto split seed")
+    parser.set_defaults(run=run_import_images)
+
+
+def run_import_images(args: argparse.Namespace, defaults: dict) -> int:
+    from ..learn.data import DataDir
+    from ..learn.import_images import import_images
+
+    # Photos bring no labels: the preprocessing only reads the labels already there.
+    recorded = DataDir(args.data_dir).preprocessing() or {}
+    print_import(import_images(args.source, args.data_dir, args.split, args.category,
+                                args.seed, recorded.get("mode", defaults["mode"]),
+                                recorded.get("input_size", defaults["input_size"])))
+    return 0
+
+
+def add_train(parser: argparse.ArgumentParser, defaults: dict) -> None:
+    from ..learn.training import TrainConfig
+
+    base = TrainConfig()
+    parser.description = (
+        "Bradley-Terry training of a fresh head on DATA_DIR's preferences (Adam, "
+        "shuffled pairs, best epoch on held-out pairs); features come from the "
+        "feature cache.")
+    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR", help=DATA_DIR_HELP)
+    parser.add_argument("--prefs", type=Path, metavar="CSV",
+                        help="preferences CSV (default: DATA_DIR/preferences_train.csv)")
+    parser.add_argument("--raters", metavar="A,B", help="only these raters' answers")
+    parser.add_argument("--include-eval-objects", action="store_true",
+                        help="also train on pairs of eval-split objects (left out by default, "
+                             "so the eval split stays held out)")
+    parser.add_argument("--kind", choices=("linear", "mlp"), default=base.kind,
+                        help="head kind (default: %(default)s)")
+    parser.add_argument("--hidden", type=int, default=base.hidden,
+                        help="MLP hidden units (default: %(default)s)")
+    parser.add_argument("-o", "--output", type=Path,
+                        default=Path("results") / "pref_head.safetensors", metavar="HEAD",
+                        help="head file to write (default: %(default)s)")
+    parser.add_argument("--epochs", type=int, default=base.epochs,
+                        help="passes over the training pairs (default: %(default)s)")
+    parser.add_argument("--lr", type=float, default=base.lr,
+                        help="Adam learning rate (default: %(default)s)")
+    parser.add_argument("--batch-size", type=int, default=base.batch_size,
+                        help="pairs per step (default: %(default)s)")
+    parser.add_argument("--val-fraction", type=float, default=base.val_fraction,
+                        help="held-out fraction of pairs (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=base.seed,
+                        help="initialisation, shuffling and split seed (default: %(default)s)")
+    parser.add_argument("--weight-decay", type=float, default=base.weight_decay,
+                        help="Adam L2 penalty (default: %(default)s, the paper's)")
+    add_cache_option(parser)
+    add_backbone_options(parser.add_argument_group("backbone"), defaults,
+                         preprocessing_from_data=True)
+    parser.set_defaults(run=run_train)
+
+
+def run_train(args: argparse.Namespace, defaults: dict) -> int:
+    from ..core.head import save_head
+    from ..errors import some
+    from ..learn.cache import BackboneSettings, FeatureCache, default_cache_dir
+    from ..learn.training import SettingError, TrainConfig, train_data_dir
+
+    try:
+        config = TrainConfig(args.kind, args.hidden, args.epochs, args.lr, args.batch_size,
+                             args.val_fraction, args.seed, args.weight_decay)
+    except SettingError as exc:   # the options are named as the fields
+        raise OptionError(f"--{exc.name.replace('_', '-')} {exc.value!r}: must be "
+                          f"{exc.rule}") from None
+    data = data_preprocessing(args, defaults)
+    cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
+        args.backbone, args.dtype, args.mode, args.input_size, args.device))
+    raters = set(args.raters.split(",")) if args.raters else None
+    head, summary = train_data_dir(data, cache, config, raters, args.prefs,
+                                   include_eval=args.include_eval_objects)
+    if summary["eval_pairs_left_out"]:
+        objects = summary["eval_objects_left_out"]
+        warn(f"left out {summary['eval_pairs_left_out']} pair(s) on {len(objects)} eval "
+             f"object(s) ({some(objects)}) so the eval split stays held out; "
+             "--include-eval-objects trains on them")
+    path = save_head(head, args.output)
+    val = summary["val_accuracy"]
+    print(f"{config.kind} head on {summary['n_pairs']} pairs ({summary['n_val']} held out) of "
+          f"{', '.join(summary['raters'])}: best epoch {summary['best_epoch']}/{config.epochs}"
+          + (f", val accuracy {val:.3f}, val BT loss {summary['val_loss']:.3f}"
+             if val is not None else "") + f" -> {path}")
+    return 0
+
+
+def add_evaluate(parser: argparse.ArgumentParser, defaults: dict) -> None:
+    parser.description = (
+        "Pairwise accuracy and BT loss on the preferences; per split score gap, "
+        "top-5/10 precision and AUROC on the patch labels; inter-rater agreement. "
+        "The backbone and preprocessing are the head's.")
+    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR", help=DATA_DIR_HELP)
+    parser.add_argument("--head", type=Path, required=True, metavar="HEAD",
+                        help="safetensors head file to evaluate")
+    parser.add_argument("--json", type=Path, metavar="OUT.json", help="write the report")
+    parser.add_argument("--vis", type=Path, metavar="DIR",
+                        help="write RGB | baseline | head panels and composite.png")
+    parser.add_argument("--prefs", type=Path, metavar="CSV",
+                        help="preferences CSV (default: DATA_DIR/preferences_train.csv)")
+    parser.add_argument("--raters", metavar="A,B", help="only these raters' answers")
+    parser.add_argument("--device", default=defaults["device"],
+                        help="auto|cpu|cuda[:N] (default: %(default)s)")
+    parser.add_argument("--dtype", choices=("auto", "float32", "bfloat16", "float16"),
+                        help="backbone dtype (default: the one the head was trained with)")
+    add_cache_option(parser)
+    parser.set_defaults(run=run_evaluate)
+
+
+def run_evaluate(args: argparse.Namespace, defaults: dict) -> int:
+    from ..core.head import load_head
+    from ..learn import evaluation
+    from ..learn.cache import BackboneSettings, FeatureCache, default_cache_dir
+    from ..learn.data import DataDir
+
+    check_writable("--json", args.json)
+    check_writable("--vis", args.vis, directory=True)
+    head = load_head(args.head)
+    info = head.info
+    data = DataDir(args.data_dir, info.grid)
+    data.check_preprocessing(info.mode, info.input_size)
+    dtype = args.dtype or info.training.get("dtype") or defaults["dtype"]
+    cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
+        info.backbone, dtype, info.mode, info.input_size, args.device))
+    raters = set(args.raters.split(",")) if args.raters else None
+    result = evaluation.evaluate_data_dir(data, cache, head, args.prefs, raters)
+    print(evaluation.format_report(result.report))
+    for line in evaluation.check_warnings(result.report):   # also on stderr, to be seen
+        warn(line)
+    if args.json:
+        print(f"report -> {evaluation.write_json(args.json, result.report)}")
+    if args.vis:
+        written = evaluation.write_panels(data, result.splits, result.features, head,
+                                          args.vis, result.per_image, defaults["top_k"],
+                                          defaults["min_separation"])
+        print(f"{len(written)} figures -> {args.vis}")
+    return 0
