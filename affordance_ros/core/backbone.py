@@ -7,9 +7,8 @@ never trained: eval mode, no gradients, ``torch.inference_mode``.
 
 The forward runs as a TorchScript trace per input shape (the same ops, bit-identical
 outputs): no Python between the ~250 ops of a ViT-S, and the GIL is released for the whole
-forward, so the node's other threads do not stall it. On this 2-core CPU a 224 px bfloat16
-forward took 26.8 ms traced against 31.8 ms eager, and 27.9 against 34.3 ms next to a busy
-Python thread. A model that cannot be traced runs eagerly, with a warning.
+forward, so the node's other threads do not stall it; ``bench/backbone_speed.py`` compares it
+with the eager model. A model that cannot be traced runs eagerly, with a warning.
 """
 
 from __future__ import annotations
@@ -256,8 +255,8 @@ class Backbone:
         """A trace of the forward for this input shape, or None (run eagerly) if the model
         does not trace. Its warnings are expected: the graph is only ever run on the shape
         it was traced for, and ``torch.jit.trace`` is deprecated in favour of
-        ``torch.compile``, which needs a C++ compiler and took 32 s to build a forward that
-        was no faster here (29-31 against 28-31 ms)."""
+        ``torch.compile``, which needs a C++ compiler and a long first build for a forward
+        that was no faster on the CPU."""
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")

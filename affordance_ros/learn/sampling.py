@@ -80,10 +80,9 @@ def objectness_mask(objectness: np.ndarray, ratio: float = DEFAULT_OBJECTNESS_RA
     """Object patches: CLS->patch attention above ``ratio`` x the image's mean attention.
 
     The mean is the attention every patch would get if the class token looked nowhere in
-    particular, so "above the mean" needs no per-backbone or per-image tuning. Measured on the
-    64 UMD-i dev images (embedded ViT-S/14, full 224): the mask covers 21% of the patches
-    (objects cover 17%), has IoU 0.56 with the object masks (the best of 0.5x mean, mean,
-    median, first and third quartile) and holds 88% of object and 76% of graspable patches.
+    particular, so "above the mean" needs no per-backbone or per-image tuning; on the UMD-i
+    dev images it matched the object masks better than the median, the quartiles or half the
+    mean did.
     At least ``MIN_MASK_PATCHES`` patches (the most attended) are always kept.
     """
     check_ratio(ratio)
@@ -227,8 +226,7 @@ class OnlineHead:
 @contextmanager
 def _one_thread() -> Iterator[None]:
     """Run torch on one thread: the online head's matrices are tiny, and on busy cores
-    thread hand-offs cost more than the arithmetic (measured: 7 ms per forward of 900 pairs
-    on two shared cores). The caller's thread count is restored."""
+    thread hand-offs cost more than the arithmetic. The caller's thread count is restored."""
     import torch
 
     threads = torch.get_num_threads()
@@ -311,12 +309,9 @@ class ActiveSampler(_Sampler):
 
     Drawing the regime first makes the weights the mix of pairs SHOWN. Pooling all regimes
     and taking the most uncertain lets high-vs-high pairs (close scores by construction) win
-    most queries whatever the weights: measured on UMD-i (embedded ViT-S, full 224, 400
-    simulated answers with 15% flips, 3 seeds), the pooled variant showed 64% hh pairs and
-    reached eval AUROC 0.93 / top-5 0.82; regime-first with weights (0.2, 0.2, 0.6) reached
-    0.97 / 0.83, random pairs 0.94 / 0.45. Eval top-5 at 100 / 200 / 400 / 900 answers:
-    active 0.73 / 0.73 / 0.83 / 0.78, random 0.37 / 0.47 / 0.45 / 0.48. Pool sizes 50 and
-    1000, 20 online steps, lr 1e-2 and objectness ratio 0.5 were each no better.
+    most queries whatever the weights, and on UMD-i it learned no faster than regime-first
+    sampling; ``bench/tune_head.py regimes`` compares the mixes, pool sizes and online
+    settings (docs/benchmarks.md), and none beat the defaults.
     """
 
     def __init__(self, head: OnlineHead, pool_size: int = DEFAULT_POOL_SIZE,

@@ -3,25 +3,19 @@
 A small ViT's bfloat16 forward parallelises poorly inside one frame: each of its ~250 ops
 ends in an OpenMP barrier, and its bfloat16 kernels are short, so a late thread stalls the
 others at every one. Frames, though, are independent. So on a CPU that runs the forward in
-bfloat16 the node runs two model workers, each forwarding its own frame on its share of the
-cores. ``bench/model_workers.py`` measures the plans; on this 2-core CPU (224 px ViT-S/14,
-3 rounds) one bfloat16 worker on both cores did 28-32 forwards/s at 28-33 ms a forward, two
-workers on one core each 45-51 at 36-42 ms; of a 30 Hz camera's frames the node then
-publishes 0.97-0.99x, where one worker published 0.78-0.82x (``bench/node_latency.py``).
-float32 scales with threads far better: one worker did 15.7-16.5 forwards/s at 59 ms, two
-17.8-19.5 at 99-107 ms, and in the node two workers bought 6-22% more frames for 39-54 ms
-more p50 latency (p99 221-232 against 149-155 ms), so a float32 forward keeps one worker
-on all the cores. On CUDA the GPU does the work: one worker.
+bfloat16 the node runs :data:`AUTO_CPU_WORKERS` model workers, each forwarding its own frame
+on its share of the cores. A float32 forward scales with threads far better, and two workers
+cost more latency than they gain in rate: it keeps one worker on all the cores. On CUDA the
+GPU does the work: one worker. ``bench/model_workers.py`` measures the plans and
+``bench/node_latency.py`` the node (their figures: docs/benchmarks.md).
 
 Every worker thread that runs torch gets its own OpenMP pool, so the cores are shared out
 among the workers (workers x threads = the cores where they divide evenly): more pools than
-cores throttle each other's spin-waits into futex sleeps (a second, idle pool doubled the
-forward time here). Asking for more workers than cores still gives each one thread, and
-the node warns that they oversubscribe the CPU. Where the workers' threads cover
-exactly the CPUs the process may use, each worker is pinned to its own slice of them, so
-the scheduler never stacks both forwards on one core while the camera and output threads
-take the other: in 4 interleaved pairs of 30 s ``bench/node_latency.py`` runs here, pinned
-workers gave p99 79-107 ms against 89-128 ms, and 29.5-29.9 against 28.8-29.7 Hz.
+cores throttle each other's spin-waits into futex sleeps. Asking for more workers than cores
+still gives each one thread, and the node warns that they oversubscribe the CPU. Where the
+workers' threads cover exactly the CPUs the process may use, each worker is pinned to its own
+slice of them, so the kernel never stacks both forwards on one core while the camera and
+output threads take the other (docs/architecture.md).
 """
 
 from __future__ import annotations
