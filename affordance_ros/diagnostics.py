@@ -32,6 +32,7 @@ class Snapshot:
     lost: int
     rejected: int
     without_depth: int  # depth configured, but no depth frame within the slop or no K yet
+    without_picks: int  # published with an empty top-K: non-finite or constant score map
     latency_p50_ms: float
     latency_p99_ms: float
     last_rejection: str
@@ -49,6 +50,7 @@ class Snapshot:
             ("frames lost in transport", str(self.lost)),
             ("rejected messages", str(self.rejected)),
             ("frames without depth", str(self.without_depth)),
+            ("frames without picks", str(self.without_picks)),
             ("latency p50 (ms)", f"{self.latency_p50_ms:.1f}"),
             ("latency p99 (ms)", f"{self.latency_p99_ms:.1f}"),
             *((f"{stage} {name} (ms)", f"{ms:.1f}") for stage in self.stage_p50_ms
@@ -72,6 +74,7 @@ class FrameStats:
         self.lost = 0
         self.rejected = 0
         self.without_depth = 0
+        self.without_picks = 0
         self.last_rejection = ""
         self._latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self._stages = {stage: deque(maxlen=LATENCY_WINDOW) for stage in STAGES}
@@ -103,6 +106,11 @@ class FrameStats:
         with self._lock:
             self.without_depth += 1
 
+    def on_without_picks(self) -> None:
+        """A frame published with no picks: its score map was non-finite or constant."""
+        with self._lock:
+            self.without_picks += 1
+
     def on_published(self, latency_s: float, stages_s: dict[str, float]) -> None:
         """A frame out, with its seconds per stage (any of :data:`STAGES`)."""
         with self._lock:
@@ -129,6 +137,7 @@ class FrameStats:
                 output_hz=(self.published - published) / elapsed, received=self.received,
                 published=self.published, dropped=self.dropped, lost=self.lost,
                 rejected=self.rejected, without_depth=self.without_depth,
+                without_picks=self.without_picks,
                 latency_p50_ms=float(p50), latency_p99_ms=float(p99),
                 last_rejection=self.last_rejection,
                 stage_p50_ms={stage: float(p[0]) for stage, p in stages.items()},

@@ -27,13 +27,29 @@ class GraspPoint:
     v: int
 
 
+#: A score map whose values span less than this is constant: nothing in it stands out.
+FLAT_SPAN = 1e-12
+
+
 def normalise(scores: np.ndarray) -> np.ndarray:
-    """Min-max to [0, 1]; a constant map becomes all zeros (nothing stands out)."""
+    """Min-max to [0, 1]; a constant or non-finite map becomes all zeros (nothing stands out)."""
     scores = np.asarray(scores, dtype=np.float32)
     low, high = float(np.min(scores)), float(np.max(scores))
-    if not np.isfinite(low) or not np.isfinite(high) or high - low < 1e-12:
+    if not np.isfinite(low) or not np.isfinite(high) or high - low < FLAT_SPAN:
         return np.zeros_like(scores)
     return (scores - low) / (high - low)
+
+
+def no_picks_reason(grid_scores: np.ndarray) -> str:
+    """Why a score map has nothing to pick, or "" when it has: any non-finite score (a broken
+    head) or one value everywhere. Picks from such a map would be whichever cells sort first
+    (the top row), sent to a planner as if they were grasps."""
+    scores = np.asarray(grid_scores)
+    if not np.isfinite(scores).all():
+        return "non-finite scores"
+    if scores.size == 0 or float(scores.max()) - float(scores.min()) < FLAT_SPAN:
+        return "constant scores"
+    return ""
 
 
 def upsample(grid_scores: np.ndarray, geo: FrameGeometry) -> np.ndarray:
@@ -76,8 +92,9 @@ def overlay(rgb: np.ndarray, heat: np.ndarray, alpha: float = 0.5,
 def top_k(grid_scores: np.ndarray, geo: FrameGeometry, k: int,
           min_separation_px: float = 0.0) -> list[GraspPoint]:
     """The k best patches, best first; with a separation, greedily skip picks whose pixel
-    centre lies closer than ``min_separation_px`` to an earlier pick."""
-    if k <= 0:
+    centre lies closer than ``min_separation_px`` to an earlier pick. None from a map that
+    :func:`no_picks_reason` refuses."""
+    if k <= 0 or no_picks_reason(grid_scores):
         return []
     norm = normalise(grid_scores)
     order = np.argsort(-grid_scores, axis=None, kind="stable")

@@ -426,6 +426,11 @@ class AffordanceNode(Node):
             except Exception as exc:  # never let one frame stop the node
                 self._frame_failed(exc)
                 continue
+            if result.no_picks:
+                self.stats.on_without_picks()
+                self.get_logger().warning(
+                    f"no grasp points published: {result.no_picks} from "
+                    f"{self.pipeline.scorer_name()}", throttle_duration_sec=WARN_THROTTLE_S)
             done = time.monotonic()
             self.stats.on_published(done - received,
                                     {**result.timings, "output": done - output_start})

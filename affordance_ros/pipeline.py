@@ -33,6 +33,7 @@ class FrameResult:
     features: Features
     overlay: np.ndarray | None = None   # RGB uint8, only when asked for
     timings: dict[str, float] = field(default_factory=dict)  # seconds per stage
+    no_picks: str = ""              # why ``picks`` is empty: see heatmap.no_picks_reason
 
 
 def score_features(features: Features, head: Head | None) -> np.ndarray:
@@ -107,7 +108,8 @@ class Pipeline:
             image = hm.overlay(rgb, heat, self.overlay_alpha, picks)
         timings = dict(timings or {})
         timings["post"] = time.perf_counter() - start
-        return FrameResult(heat, scores, picks, points, features, image, timings)
+        return FrameResult(heat, scores, picks, points, features, image, timings,
+                           "" if picks else hm.no_picks_reason(scores))
 
 
 def build_pipeline(settings: dict,

@@ -31,6 +31,8 @@ def test_rates_counts_and_percentiles():
     stats.on_lost(3)
     stats.on_rejected("bad encoding 'x'")
     stats.on_without_depth()
+    stats.on_without_picks()
+    stats.on_without_picks()
     clock.now += 2.0
     snap = stats.snapshot()
     assert (snap.input_hz, snap.output_hz) == (10.0, 5.0)
@@ -41,7 +43,7 @@ def test_rates_counts_and_percentiles():
     assert snap.last_rejection == "bad encoding 'x'"
     pairs = dict(snap.as_pairs())
     assert pairs["dropped frames"] == "10" and pairs["latency p50 (ms)"] == "5.5"
-    assert pairs["frames without depth"] == "1"
+    assert pairs["frames without depth"] == "1" and pairs["frames without picks"] == "2"
     assert (pairs["queue p50 (ms)"], pairs["decode p50 (ms)"]) == ("2.8", "1.0")
     assert (pairs["queue p99 (ms)"], pairs["backbone p99 (ms)"]) == ("5.0", "50.0")
     assert pairs["output p50 (ms)"] == pairs["output p99 (ms)"] == "nan"

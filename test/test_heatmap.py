@@ -197,8 +197,17 @@ def test_top_k_larger_than_grid(rng):
     _check_separated_greedy(scores, geo, spaced, 10.0)
 
 
-def test_top_k_zero_and_constant(rng):
+def test_top_k_zero_and_maps_with_nothing_to_pick(rng):
+    """A constant or non-finite map (a head with NaN or infinite weights) has no best cell:
+    picks from it were the top row with score 0, sent on as grasps."""
     geo = plan_geometry(200, 1000, "full", 224)
-    assert hm.top_k(distinct_scores(rng, 16, 16), geo, 0) == []
-    flat = hm.top_k(np.ones((16, 16), np.float32), geo, 3)
-    assert len({(p.row, p.col) for p in flat}) == 3 and all(p.score == 0.0 for p in flat)
+    scores = distinct_scores(rng, 16, 16)
+    assert hm.top_k(scores, geo, 0) == [] and hm.no_picks_reason(scores) == ""
+    one_nan, one_inf = scores.copy(), scores.copy()
+    one_nan[3, 4], one_inf[5, 6] = np.nan, -np.inf
+    for grid, reason in ((np.ones((16, 16), np.float32), "constant scores"),
+                         (np.full((16, 16), np.nan, np.float32), "non-finite scores"),
+                         (np.full((16, 16), np.inf, np.float32), "non-finite scores"),
+                         (one_nan, "non-finite scores"), (one_inf, "non-finite scores")):
+        assert hm.top_k(grid, geo, 3) == [] and hm.no_picks_reason(grid) == reason
+        assert not hm.heatmap(grid, geo).any()

@@ -143,6 +143,37 @@ class _Depth:
         self.header = None
 
 
+@pytest.mark.parametrize("weight", [float("nan"), float("inf"), 0.0])
+def test_a_head_with_nothing_to_pick_gives_empty_top_k_on_every_path(tiny_backbone, rng,
+                                                                      weight):
+    """NaN or infinite weights (non-finite scores) or zero weights (one score everywhere):
+    the shared frame path publishes no picks, says why, and the comparison tiles of
+    `affordance heatmap` and the replay panels draw none."""
+    import torch
+
+    from affordance_ros.head import Head, HeadInfo, ScoringHead
+    from affordance_ros.pipeline import comparison_tiles
+
+    module = ScoringHead(tiny_backbone.feature_dim)
+    with torch.no_grad():
+        module.net.weight.fill_(weight)
+        module.net.bias.fill_(1.0)
+    head = Head(module, HeadInfo(tiny_backbone.spec, tiny_backbone.feature_dim, mode="full"))
+    pipeline = Pipeline(tiny_backbone, head, top_k=3)
+    rgb = rng.integers(0, 256, (30, 40, 3), dtype=np.uint8)
+    msg = sensor_msgs.msg.Image(height=30, width=40, encoding="rgb8", step=120,
+                                data=rgb.tobytes())
+    _, result, outputs = process_message(pipeline, msg, RCLPY_TYPES, want_overlay=True)
+    assert result.picks == [] and result.points.shape == (0, 3)
+    assert result.no_picks == ("constant scores" if weight == 0.0 else "non-finite scores")
+    assert outputs.top_k.width == 0 and outputs.top_k.data.tobytes() == b""
+    assert list(outputs.top_k_poses.poses) == []
+    assert not result.heatmap.any()
+    tiles, titles = comparison_tiles(pipeline, rgb, result)
+    assert titles[-1] == "head" and tiles[-1].shape == rgb.shape
+    assert Pipeline(tiny_backbone).process_frame(rgb).no_picks == ""  # the baseline picks
+
+
 def test_depth_mismatch_gives_nan_points_and_a_reason(tiny_backbone, rng):
     pipeline = Pipeline(tiny_backbone, top_k=2)
     msg = sensor_msgs.msg.Image(header=_rclpy_header())

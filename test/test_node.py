@@ -165,6 +165,31 @@ def test_head_hot_swap_good_and_bad(live, frame, tiny_dinov2_dir, tiny_backbone,
     np.testing.assert_allclose(heat, baseline, atol=1e-5)
 
 
+def test_a_head_with_nothing_to_pick_publishes_an_empty_top_k(live, frame):
+    """A head with NaN weights (or a constant map) swapped in: the heatmap still goes out,
+    the top-K and poses go out empty, and diagnostics count the frame."""
+    import torch
+
+    node = live.main
+    module = ScoringHead(32)
+    with torch.no_grad():
+        module.net.weight.fill_(float("nan"))
+    broken = Head(module, HeadInfo(node.pipeline.backbone.spec, 32, mode="full"), "nan.st")
+    before, kept = node.stats.without_picks, node.pipeline.head
+    node.pipeline.set_head(broken)  # as a hot swap would, had loading let the file through
+    try:
+        got = _send(live, image_msg(frame, "rgb8", header(0)))
+    finally:
+        node.pipeline.set_head(kept)
+    assert not _heat(got["heatmap"]).any()
+    assert got["top_k"].width == 0 and _cloud(got["top_k"]).shape == (0, 6)
+    assert len(got["top_k_poses"].poses) == 0
+    assert node.stats.without_picks == before + 1
+    values = live.out.wait_diagnostics(
+        lambda v: int(v["frames without picks"]) >= before + 1, "affordance: frames")
+    assert int(values["frames without picks"]) == before + 1
+
+
 def test_parameters_ranges_read_only_and_run_time_changes(live, frame):
     assert live.params.wait_for_services(timeout_sec=20)
     assert not _set(live, "backbone", "embedded").successful  # read-only
