@@ -12,7 +12,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from .config import PARAMETERS, ConfigError, load_defaults
+from .config import PARAMETERS, ConfigError, load_defaults, parameters_help
 
 if TYPE_CHECKING:  # each subcommand imports what it needs, so `--help` stays fast
     from .data import DataDir
@@ -425,9 +425,10 @@ def _add_node(sub, defaults: dict) -> None:
     parser = sub.add_parser(
         "node", help="run the ROS 2 node (what `ros2 run affordance node` starts)",
         description="Run the affordance node until Ctrl-C. Parameters default to "
-                    "config/affordance.yaml; ROS arguments follow --ros-args, e.g. "
-                    "--ros-args -r image:=/camera/color/image_raw -p head:=head.safetensors "
-                    "--params-file affordance.yaml")
+                    "config/affordance.yaml;\nROS arguments follow --ros-args, e.g. "
+                    "--ros-args --params-file affordance.yaml\n"
+                    "-r image:=/camera/color/image_raw -p head:=head.safetensors",
+        epilog=parameters_help(defaults), formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[],
                         metavar="ARG", help="remaps (-r), parameters (-p), --params-file")
     parser.set_defaults(run=_run_node)

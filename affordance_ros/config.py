@@ -7,6 +7,7 @@ the description and range below, and the CLI uses the same values as option defa
 from __future__ import annotations
 
 import sys
+import textwrap
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -86,21 +87,54 @@ PARAMETERS: dict[str, ParamSpec] = {
 }
 
 
-def default_config_path() -> Path:
-    """The installed (ament share or pip prefix) or source-tree ``affordance.yaml``."""
-    candidates = [Path(__file__).resolve().parents[1] / "config" / CONFIG_NAME,
-                  Path(sys.prefix) / "share" / "affordance" / "config" / CONFIG_NAME]
+def config_file(name: str) -> Path:
+    """The installed (ament share or pip prefix) or source-tree ``config/<name>``."""
+    candidates = [Path(__file__).resolve().parents[1] / "config" / name,
+                  Path(sys.prefix) / "share" / "affordance" / "config" / name]
     try:
         from ament_index_python.packages import get_package_share_directory
 
-        candidates.insert(0, Path(get_package_share_directory("affordance")) / "config"
-                          / CONFIG_NAME)
+        candidates.insert(0, Path(get_package_share_directory("affordance")) / "config" / name)
     except Exception:
         pass
     for path in candidates:
         if path.is_file():
             return path
-    raise ConfigError(f"{CONFIG_NAME} not found; looked in: {', '.join(map(str, candidates))}")
+    raise ConfigError(f"{name} not found; looked in: {', '.join(map(str, candidates))}")
+
+
+def default_config_path() -> Path:
+    """The installed or source-tree ``affordance.yaml``."""
+    return config_file(CONFIG_NAME)
+
+
+def yaml_text(value: object) -> str:
+    """A parameter value as it is written in ``affordance.yaml`` and after ``-p NAME:=``."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return '""' if value == "" else str(value)
+
+
+def _number(value: float) -> str:
+    return str(int(value)) if float(value).is_integer() else f"{value:g}"
+
+
+def parameters_help(defaults: dict) -> str:
+    """Every node parameter with its default, range or choices, whether it can be set at run
+    time, and what it does: the ``--help`` of ``affordance node`` and ``ros2 run``."""
+    lines = ["parameters (--ros-args -p NAME:=VALUE; defaults from config/affordance.yaml):"]
+    for name, spec in PARAMETERS.items():
+        facts = [f"default {yaml_text(defaults[name])}"]
+        if spec.choices:
+            facts.append("one of " + ", ".join(spec.choices))
+        elif spec.low is not None:
+            step = f", step {_number(spec.step)}" if spec.step > 1 else ""
+            facts.append(f"{_number(spec.low)} .. {_number(spec.high)}{step}")
+        facts.append("read-only" if spec.read_only else "settable at run time")
+        lines += [f"  {name}  ({'; '.join(facts)})",
+                  textwrap.fill(spec.description, 88, initial_indent=" " * 6,
+                                subsequent_indent=" " * 6)]
+    return "\n".join(lines)
 
 
 def load_defaults(path: str | Path | None = None) -> dict:

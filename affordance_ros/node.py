@@ -14,7 +14,9 @@ is torch's default (set OMP_NUM_THREADS to change it).
 
 from __future__ import annotations
 
+import difflib
 import queue
+import re
 import sys
 import threading
 import time
@@ -22,6 +24,8 @@ from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
+from itertools import pairwise
+from pathlib import Path
 from typing import Any
 
 import geometry_msgs.msg
@@ -38,6 +42,7 @@ from rcl_interfaces.msg import (
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import (
@@ -47,9 +52,17 @@ from rclpy.qos import (
     QoSProfile,
     ReliabilityPolicy,
 )
+from rclpy.utilities import remove_ros_args
 
 from .backbone import BackboneError, candidate_dtype, resolve_device
-from .config import NODE_NAME, PARAMETERS, ConfigError, ParamSpec, load_defaults
+from .config import (
+    NODE_NAME,
+    PARAMETERS,
+    ConfigError,
+    ParamSpec,
+    load_defaults,
+    parameters_help,
+)
 from .diagnostics import FrameStats
 from .encodings import EncodingError
 from .frames import (
@@ -78,6 +91,9 @@ _RELIABILITY = {"best_effort": ReliabilityPolicy.BEST_EFFORT,
 _OUTPUT_CLASSES = {"sensor_msgs/msg/Image": sensor_msgs.msg.Image,
                    "sensor_msgs/msg/PointCloud2": sensor_msgs.msg.PointCloud2,
                    "geometry_msgs/msg/PoseArray": geometry_msgs.msg.PoseArray}
+
+
+RCLError = _rclpy.RCLError
 
 
 class NodeError(ValueError):
@@ -119,6 +135,7 @@ class AffordanceNode(Node):
                                        ignore_override=True)
                 continue
             self.declare_parameter(name, defaults[name], descriptor(name, spec))
+        self._warn_unknown_parameters()
         settings = {name: self.get_parameter(name).value for name in PARAMETERS}
         for name, spec in PARAMETERS.items():  # what descriptors cannot say: choices, step
             try:
@@ -446,6 +463,15 @@ class AffordanceNode(Node):
             self._publishers_by_output["overlay"].get_subscription_count() > 0
 
     # -- parameters --------------------------------------------------------------------------
+    def _warn_unknown_parameters(self) -> None:
+        """rclpy ignores a given parameter (-p, --params-file) that the node does not declare:
+        name it, with the closest parameter there is (``-p topk:=10`` -> top_k)."""
+        for name in sorted(n for n in self._parameter_overrides if not self.has_parameter(n)):
+            close = difflib.get_close_matches(name, PARAMETERS, n=1)
+            hint = f"did you mean {close[0]}?" if close else \
+                "`affordance node --help` lists the parameters"
+            self.get_logger().warning(f"unknown parameter {name} ignored; {hint}")
+
     def _warn_baseline(self) -> None:
         self.get_logger().warning("no head set: publishing the DINO feature-norm baseline "
                                   "(set -p head:=/path/head.safetensors)")
@@ -536,12 +562,65 @@ class AffordanceNode(Node):
         super().destroy_node()
 
 
+USAGE = """usage: {prog} [-h] [--ros-args [-r FROM:=TO] [-p NAME:=VALUE] [--params-file FILE]]
+
+Run the affordance node until Ctrl-C: camera frames on `image` in; ~/heatmap, ~/overlay,
+~/top_k, ~/top_k_poses and /diagnostics out. Later ROS arguments override earlier ones, so
+put --params-file before -p.
+"""
+
+
+def wants_help(argv: list[str]) -> bool:
+    """``-h`` or ``--help`` among the arguments before any ROS arguments."""
+    own = argv[1:argv.index("--ros-args")] if "--ros-args" in argv else argv[1:]
+    return "-h" in own or "--help" in own
+
+
+def ros_arguments_problem(argv: list[str]) -> str | None:
+    """What is wrong with the ROS arguments, in one line, or None. A ``--params-file`` that
+    is missing or a directory is said plainly (rcl says "Error opening YAML file" or "Error
+    parsing a event near line 0"); the rest is rcl's own parse, run before ``rclpy.init``,
+    which would log a second line."""
+    for flag, path in pairwise(argv):
+        if flag == "--params-file":
+            if Path(path).is_dir():
+                return f"--params-file {path}: is a directory"
+            if not Path(path).is_file():
+                return f"--params-file {path}: no such file"
+    try:
+        remove_ros_args(argv)
+    except RCLError as exc:
+        return rcl_problem(exc)
+    return None
+
+
+def rcl_problem(exc: Exception) -> str:
+    """An rcl error as one line, without rcl's prefixes and its C source locations."""
+    text = re.sub(r",? at /\S+:\d+", "", str(exc))
+    text = re.sub(r"^(failed to initialize rcl|Failed to parse ROS arguments): ", "", text)
+    return " ".join(text.split())
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run the node until Ctrl-C; ``argv`` as ``sys.argv`` (ROS arguments after --ros-args)."""
+    """Run the node until Ctrl-C; ``argv`` as ``sys.argv`` (ROS arguments after --ros-args).
+    Bad arguments (a missing or broken params file, a malformed remap or parameter rule)
+    are one line on stderr and exit 2; ``--help`` lists the parameters."""
     argv = sys.argv if argv is None else argv
-    rclpy.init(args=argv)
+    if wants_help(argv):
+        try:
+            print(USAGE.format(prog=Path(argv[0]).name) + "\n" + parameters_help(load_defaults()))
+        except ConfigError as exc:
+            print(f"affordance node: error: {exc}", file=sys.stderr)
+            return 2
+        return 0
     node = None
     try:
+        if problem := ros_arguments_problem(argv):
+            raise NodeError(problem)
+        try:
+            rclpy.init(args=argv)
+        except RCLError as exc:
+            raise NodeError(rcl_problem(exc)) from None
         node = AffordanceNode()
         executor = SingleThreadedExecutor()
         executor.add_node(node)

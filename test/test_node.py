@@ -606,3 +606,25 @@ def test_an_integer_given_for_a_float_parameter_is_taken_as_that_float(tiny_dino
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown(context=context)
+
+
+def test_an_unknown_parameter_is_warned_with_the_closest_name(tiny_dinov2_dir, capfd):
+    """rclpy ignores `-p topk:=10` silently; the node names it and what was meant."""
+    import rclpy
+
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=0)
+    node = None
+    try:
+        node = AffordanceNode(context=context, namespace="/unknown",
+                              parameter_overrides=overrides(str(tiny_dinov2_dir), topk=10,
+                                                            zzzz=1, top_k=4))
+        assert node.get_parameter("top_k").value == 4
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)
+    err = capfd.readouterr().err
+    assert "unknown parameter topk ignored; did you mean top_k?" in err, err
+    assert "unknown parameter zzzz ignored; `affordance node --help` lists" in err, err
+    assert "unknown parameter top_k" not in err and "use_sim_time" not in err
