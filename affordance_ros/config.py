@@ -73,8 +73,9 @@ PARAMETERS: dict[str, ParamSpec] = {
     "publish_overlay": ParamSpec("Publish ~/overlay (only computed while subscribed)", kind=bool),
     "overlay_alpha": ParamSpec("Heatmap weight in the overlay", 0.0, 1.0, kind=float),
     "image_reliability": ParamSpec(
-        "QoS reliability of the image, depth and camera_info subscriptions",
-        choices=("best_effort", "reliable"), read_only=True),
+        "QoS reliability of the image, depth and camera_info subscriptions; auto = each "
+        "subscribes once its topic has publishers, reliable if they all are, else best-effort",
+        choices=("auto", "best_effort", "reliable"), read_only=True),
     "use_compressed": ParamSpec("Subscribe to image/compressed (jpeg/png) instead of image",
                                 read_only=True, kind=bool),
     "use_depth": ParamSpec("Subscribe to depth and camera_info, deproject top-K to 3D",

@@ -15,13 +15,14 @@ is torch's default (set OMP_NUM_THREADS to change it).
 from __future__ import annotations
 
 import difflib
+import os
 import queue
 import re
 import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, MutableMapping
 from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
 from itertools import pairwise
@@ -29,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import geometry_msgs.msg
+import numpy as np
 import rclpy
 import sensor_msgs.msg
 import torch
@@ -60,6 +62,7 @@ from .config import (
     PARAMETERS,
     ConfigError,
     ParamSpec,
+    config_file,
     load_defaults,
     parameters_help,
 )
@@ -85,6 +88,13 @@ WARN_THROTTLE_S = 5.0
 #: node shares out among its workers, even after another node in the process changed it.
 TORCH_THREADS = torch.get_num_threads()
 OUTPUT_DEPTH = 2
+WARM_UP_FORWARDS = 2
+PUBLISHER_POLL_S = 0.25  # image_reliability auto: how often to look for a first publisher
+LARGE_FRAMES_PROFILE = "fastdds_large_frames.xml"
+#: Where Fast DDS looks for XML profiles: the variables (2.x reads the first, 3.x the second)
+#: and the working directory.
+PROFILE_VARIABLES = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
+FASTDDS_CWD_PROFILE = "DEFAULT_FASTRTPS_PROFILES.xml"
 DEPTH_RING = 8
 _RELIABILITY = {"best_effort": ReliabilityPolicy.BEST_EFFORT,
                 "reliable": ReliabilityPolicy.RELIABLE}
@@ -94,6 +104,30 @@ _OUTPUT_CLASSES = {"sensor_msgs/msg/Image": sensor_msgs.msg.Image,
 
 
 RCLError = _rclpy.RCLError
+
+
+def matched_reliability(publishers: list[Any]) -> ReliabilityPolicy | None:
+    """The subscription reliability that matches every publisher (TopicEndpointInfo): reliable
+    only if all of them are; None while there are none."""
+    if not publishers:
+        return None
+    reliable = all(p.qos_profile.reliability == ReliabilityPolicy.RELIABLE for p in publishers)
+    return ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT
+
+
+def use_large_frame_transport(environ: MutableMapping[str, str] = os.environ) -> str | None:
+    """Point this process's Fast DDS at config/fastdds_large_frames.xml unless the user chose
+    a profile (a variable or ./DEFAULT_FASTRTPS_PROFILES.xml): the file, or None. With Fast
+    DDS's defaults a camera frame larger than the sender's 512 KiB shared-memory segment is
+    lost by a best-effort reader most of the time; the profile has the node's readers take
+    frames over UDP into a large receive buffer, whatever the camera driver's settings.
+    Read when the first node creates the process's participant, so set before that."""
+    if any(environ.get(name) for name in PROFILE_VARIABLES) or \
+            Path(FASTDDS_CWD_PROFILE).is_file():
+        return None
+    path = str(config_file(LARGE_FRAMES_PROFILE))
+    environ[PROFILE_VARIABLES[0]] = path
+    return path
 
 
 class NodeError(ValueError):
@@ -184,13 +218,13 @@ class AffordanceNode(Node):
         output_thread.start()
         self.get_logger().info(f"backbone {self.pipeline.backbone.describe()}, "
                                f"{self.workers.describe()}; scorer "
-                               f"{self.pipeline.scorer_name()}; listening on "
-                               f"{self._image_sub.topic_name}")
+                               f"{self.pipeline.scorer_name()}")
 
     def _set_up(self, settings: dict[str, Any], bfloat16: bool) -> None:
         """The pipeline (built on a model worker), the state and the ROS entities."""
         self.pipeline: Pipeline = self._on_model_thread(
             build_pipeline, settings, self.get_logger().warning)
+        self._on_model_thread(self._warm_up)
         if bfloat16 and self.pipeline.backbone.dtype_name != "bfloat16" and \
                 self.workers.workers > 1:
             self.get_logger().warning(
@@ -209,7 +243,7 @@ class AffordanceNode(Node):
         self._intrinsics = None
 
         self._make_publishers()
-        self._make_subscriptions(_RELIABILITY[settings["image_reliability"]])
+        self._make_subscriptions(settings["image_reliability"])
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.create_timer(float(settings["diagnostics_period"]), self._publish_diagnostics)
 
@@ -227,30 +261,61 @@ class AffordanceNode(Node):
             for name, kind in OUTPUT_TYPES.items()}
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
 
-    def _make_subscriptions(self, reliability: ReliabilityPolicy) -> None:
+    def _make_subscriptions(self, reliability: str) -> None:
+        """The inputs with the reliability asked for; with ``auto``, each input as soon as
+        its topic has publishers (:meth:`_subscribe_published`)."""
+        self._image_topic = "image/compressed" if self._compressed else "image"
+        inputs = [(self._image_topic, sensor_msgs.msg.CompressedImage if self._compressed
+                   else sensor_msgs.msg.Image, self._on_image)]
+        if self._use_depth:
+            inputs += [("depth", sensor_msgs.msg.Image, self._on_depth),
+                       ("camera_info", sensor_msgs.msg.CameraInfo, self._on_camera_info)]
+        self.input_qos: dict[str, str] = {}  # topic -> the reliability it was subscribed with
+        self._waiting: list[tuple[str, type, Callable[[Any], None]]] = []
+        self._publisher_poll = None
+        if reliability != "auto":
+            for topic, kind, callback in inputs:
+                self._subscribe(topic, kind, callback, _RELIABILITY[reliability], auto=False)
+            return
+        self._waiting = inputs
+        self._subscribe_published()
+        for topic, _, _ in self._waiting:
+            self.get_logger().info(f"waiting for a publisher on {self.resolve_topic_name(topic)} "
+                                   "to match its reliability (image_reliability auto)")
+        if self._waiting:
+            self._publisher_poll = self.create_timer(PUBLISHER_POLL_S,
+                                                     self._subscribe_published)
+
+    def _subscribe_published(self) -> None:
+        """``image_reliability`` auto: subscribe each waiting input once its topic has
+        publishers, reliable if every one of them is, else best-effort (what rosbag2 does: a
+        best-effort subscription to a reliable publisher makes its large frames best-effort
+        too, and a reliable one cannot match a best-effort publisher)."""
+        waiting = []
+        for topic, kind, callback in self._waiting:
+            reliability = matched_reliability(
+                self.get_publishers_info_by_topic(self.resolve_topic_name(topic)))
+            if reliability is None:
+                waiting.append((topic, kind, callback))
+            else:
+                self._subscribe(topic, kind, callback, reliability, auto=True)
+        self._waiting = waiting
+        if not waiting and self._publisher_poll is not None:
+            self._publisher_poll.cancel()
+
+    def _subscribe(self, topic: str, kind: type, callback: Callable[[Any], None],
+                   reliability: ReliabilityPolicy, auto: bool) -> None:
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=reliability,
                          durability=DurabilityPolicy.VOLATILE)
-        what = f"subscription ({reliability.name.lower()}, depth 1)"
-
-        def events(topic: str) -> SubscriptionEventCallbacks:
-            return SubscriptionEventCallbacks(
-                incompatible_qos=lambda event: self._incompatible(topic, event, what),
-                message_lost=self._on_lost if topic.startswith("image") else None)
-
-        if self._compressed:
-            self._image_sub = self.create_subscription(
-                sensor_msgs.msg.CompressedImage, "image/compressed", self._on_image, qos,
-                event_callbacks=events("image/compressed"))
-        else:
-            self._image_sub = self.create_subscription(
-                sensor_msgs.msg.Image, "image", self._on_image, qos,
-                event_callbacks=events("image"))
-        if self._use_depth:
-            self.create_subscription(sensor_msgs.msg.Image, "depth", self._on_depth, qos,
-                                     event_callbacks=events("depth"))
-            self.create_subscription(sensor_msgs.msg.CameraInfo, "camera_info",
-                                     self._on_camera_info, qos,
-                                     event_callbacks=events("camera_info"))
+        name = reliability.name.lower()
+        self.input_qos[topic] = f"{name} (auto)" if auto else name
+        what = f"subscription ({self.input_qos[topic]}, depth 1)"
+        events = SubscriptionEventCallbacks(
+            incompatible_qos=lambda event: self._incompatible(topic, event, what),
+            message_lost=self._on_lost if topic == self._image_topic else None)
+        subscription = self.create_subscription(kind, topic, callback, qos,
+                                                event_callbacks=events)
+        self.get_logger().info(f"listening on {subscription.topic_name} ({what})")
 
     def _incompatible(self, topic: str, event: Any, what: str) -> None:
         """Log an incompatible-QoS pairing once per topic, saying which policy and the fix."""
@@ -261,8 +326,12 @@ class AffordanceNode(Node):
             policy = QoSPolicyKind(event.last_policy_kind).name
         except ValueError:
             policy = str(event.last_policy_kind)
-        hint = ("; set image_reliability:=best_effort to match any camera driver"
-                if what.startswith("subscription (reliable") else "")
+        hint = ""
+        if what.startswith("subscription (reliable (auto)"):
+            hint = ("; a best-effort publisher came after the reliable ones it was matched to: "
+                    "restart the node, or set image_reliability:=best_effort")
+        elif what.startswith("subscription (reliable"):
+            hint = "; set image_reliability:=auto (or best_effort) to match any camera driver"
         self.get_logger().error(f"incompatible QoS on {topic}: this {what} cannot be "
                                 f"matched with a peer (policy {policy}){hint}")
 
@@ -286,11 +355,11 @@ class AffordanceNode(Node):
     def _on_lost(self, event: Any) -> None:
         self.stats.on_lost(event.total_count_change)
         self.get_logger().warning(
-            f"{event.total_count} frames lost in transport so far: large best-effort frames "
-            "over UDP lose fragments; use image_reliability:=reliable (with a reliable "
-            "publisher) or give every process a Fast DDS profile whose shared-memory segment "
-            "holds a frame (FASTRTPS_DEFAULT_PROFILES_FILE)",
-            throttle_duration_sec=WARN_THROTTLE_S)
+            f"{event.total_count} frames lost in transport so far: a best-effort frame is lost "
+            f"with any of its fragments; with the node's own {LARGE_FRAMES_PROFILE} they come "
+            "over UDP into a receive buffer that net.core.rmem_max may cap below a frame "
+            "(see the README), or have the camera publish reliably (image_reliability auto "
+            "then subscribes reliably)", throttle_duration_sec=WARN_THROTTLE_S)
 
     def _on_depth(self, msg: Any) -> None:
         self._depth.add(msg)
@@ -300,6 +369,16 @@ class AffordanceNode(Node):
             self._intrinsics = intrinsics_from_info(msg)
         except EncodingError as exc:
             self._reject(str(exc))
+
+    def _warm_up(self) -> None:
+        """Forwards on a blank frame before any subscription (on a model worker): the first
+        forward traces the model for its input shape, the only one it sees (every frame is
+        resized to the input size), and the second optimises the trace. A first camera frame
+        that paid for both could finish after the next one and be dropped as stale."""
+        side = self.pipeline.backbone.input_size
+        blank = np.zeros((side, side, 3), np.uint8)
+        for _ in range(WARM_UP_FORWARDS):
+            self.pipeline.run_model(blank, {})
 
     def _reject(self, reason: str) -> None:
         self.stats.on_rejected(reason)
@@ -534,7 +613,9 @@ class AffordanceNode(Node):
                   ("torch threads", str(self.workers.threads)),
                   ("backbone", backbone.spec),
                   ("preprocessing", f"{backbone.mode} {backbone.input_size}px"),
-                  ("head", self.pipeline.scorer_name())]
+                  ("head", self.pipeline.scorer_name()),
+                  ("image QoS", self.input_qos.get(self._image_topic,
+                                                   "waiting for a publisher"))]
         level = DiagnosticStatus.OK if snap.output_hz > 0 or snap.input_hz == 0 \
             else DiagnosticStatus.WARN
         status = DiagnosticStatus(
@@ -617,11 +698,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if problem := ros_arguments_problem(argv):
             raise NodeError(problem)
+        profile = use_large_frame_transport()
         try:
             rclpy.init(args=argv)
         except RCLError as exc:
             raise NodeError(rcl_problem(exc)) from None
         node = AffordanceNode()
+        node.get_logger().info(f"Fast DDS profile: {profile or 'the one set by the user'}")
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         executor.spin()

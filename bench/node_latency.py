@@ -18,9 +18,10 @@ from whatever else shares the CPU), then checks:
 - RSS growth < 20 MB over the run
 
 Run: ``python bench/node_latency.py`` (60 s of streaming; ``--seconds 20`` for a quick look;
-``--large-frames-shm`` uses ``config/fastdds_large_frames.xml``, without which Fast DDS sends
-frames larger than its 512 KiB shared-memory segment as UDP fragments and best-effort
-readers lose many). The load average is printed with the figures.
+``--large-frames-shm`` gives this process, the camera side, ``config/fastdds_large_frames.xml``
+too; the node gives it to itself either way, which is what keeps a best-effort reader from
+losing frames larger than the publisher's 512 KiB shared-memory segment). The load average is
+printed with the figures.
 """
 
 from __future__ import annotations

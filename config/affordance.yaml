@@ -14,7 +14,7 @@
     min_separation: 20.0      # minimum pixel distance between top-K picks (0 = none)
     publish_overlay: true     # compute ~/overlay while someone subscribes
     overlay_alpha: 0.5        # heatmap weight in the overlay
-    image_reliability: best_effort  # best_effort | reliable (image, depth, camera_info)
+    image_reliability: auto   # auto (as the publishers) | best_effort | reliable (image, depth, camera_info)
     use_compressed: false     # subscribe to image/compressed instead of image
     use_depth: false          # subscribe to depth + camera_info and deproject top-K
     depth_slop: 0.05          # max |stamp difference| (s) between a colour and a depth frame

@@ -628,3 +628,78 @@ def test_an_unknown_parameter_is_warned_with_the_closest_name(tiny_dinov2_dir, c
     assert "unknown parameter topk ignored; did you mean top_k?" in err, err
     assert "unknown parameter zzzz ignored; `affordance node --help` lists" in err, err
     assert "unknown parameter top_k" not in err and "use_sim_time" not in err
+
+
+def test_the_model_is_warmed_up_before_any_subscription(tiny_dinov2_dir, monkeypatch):
+    """The first forward traces the model, the second optimises the trace: both happen at
+    start-up, so the first camera frame is not the slow one (it came out after the second
+    frame's result and was dropped as stale)."""
+    from affordance_ros import backbone
+
+    events: list[str] = []
+    forward, subscribe = backbone.Backbone.forward, AffordanceNode.create_subscription
+
+    def recorded_forward(self, pixels):
+        events.append("forward")
+        return forward(self, pixels)
+
+    def recorded_subscribe(self, kind, topic, *args, **kwargs):
+        events.append(f"subscribe {topic}")
+        return subscribe(self, kind, topic, *args, **kwargs)
+
+    monkeypatch.setattr(backbone.Backbone, "forward", recorded_forward)
+    monkeypatch.setattr(AffordanceNode, "create_subscription", recorded_subscribe)
+    tiny = str(tiny_dinov2_dir)
+
+    def make(context):
+        return [AffordanceNode(context=context, namespace="/warm",
+                               parameter_overrides=_overrides(tiny, image_reliability="reliable"))]
+
+    with ros_session(make) as session:
+        first = events.index("subscribe image")
+        assert events[:first].count("forward") >= 2, events
+        assert session.nodes[0].pipeline.backbone._traces  # the frames' input shape
+
+
+def test_auto_reliability_follows_the_publishers(tiny_dinov2_dir):
+    """image_reliability auto: each input subscribes once its topic has a publisher,
+    reliable when every publisher is (a reliable camera's frames then travel reliably),
+    best-effort when any is not (a reliable subscription could not match it)."""
+    tiny = str(tiny_dinov2_dir)
+
+    def make(context):
+        return [AffordanceNode(context=context, namespace="/auto",
+                               parameter_overrides=_overrides(tiny, use_depth=True))]
+
+    with ros_session(make) as session:
+        node = session.nodes[0]
+        assert node.get_parameter("image_reliability").value == "auto"
+        assert node.input_qos == {}  # no publisher yet: nothing to match
+        client = session.client
+        client.create_publisher(Image, "/auto/image",
+                                QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE))
+        for reliability in (ReliabilityPolicy.RELIABLE, ReliabilityPolicy.BEST_EFFORT):
+            client.create_publisher(Image, "/auto/depth",
+                                    QoSProfile(depth=1, reliability=reliability))
+        deadline = time.monotonic() + 15
+        while len(node.input_qos) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert node.input_qos == {"image": "reliable (auto)", "depth": "best_effort (auto)"}
+        out = Collector(client, "/auto/affordance", outputs=())
+        values = out.wait_diagnostics(lambda v: True, "auto/affordance: frames")
+        assert values["image QoS"] == "reliable (auto)"
+
+
+def test_matched_reliability():
+    from types import SimpleNamespace
+
+    from affordance_ros.node import matched_reliability
+
+    def publishers(*policies):
+        return [SimpleNamespace(qos_profile=QoSProfile(depth=1, reliability=p))
+                for p in policies]
+
+    reliable, best_effort = ReliabilityPolicy.RELIABLE, ReliabilityPolicy.BEST_EFFORT
+    assert matched_reliability([]) is None
+    assert matched_reliability(publishers(reliable, reliable)) == reliable
+    assert matched_reliability(publishers(reliable, best_effort)) == best_effort

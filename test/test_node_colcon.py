@@ -107,6 +107,9 @@ def test_ros2_run_equivalent_receives_a_heatmap(workspace, tiny_dinov2_dir, monk
             pytest.fail(f"node did not stop on SIGINT:\n{output[-2000:]}")
     assert process.returncode == 0, output[-2000:]
     assert "listening on /cam/image_raw" in output
+    # the installed transport profile, found through the ament index
+    assert f"Fast DDS profile: {prefix}/share/affordance/config/fastdds_large_frames.xml" \
+        in output, output[-2000:]
 
 
 def test_cli_node_reports_a_bad_parameter_in_one_line():
