@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from ..config import parameters_help
 from .options import (
     add_backbone_options,
     add_pipeline_options,
@@ -83,9 +84,11 @@ def run_backbone(args: argparse.Namespace, defaults: dict) -> int:
 def add_node(parser: argparse.ArgumentParser, defaults: dict) -> None:
     parser.description = (
         "Run the affordance node until Ctrl-C. Parameters default to "
-        "config/affordance.yaml; ROS arguments follow --ros-args, e.g. "
-        "--ros-args -r image:=/camera/color/image_raw -p head:=head.safetensors "
-        "--params-file affordance.yaml")
+        "config/affordance.yaml;\nROS arguments follow --ros-args, e.g. "
+        "--ros-args --params-file affordance.yaml\n"
+        "-r image:=/camera/color/image_raw -p head:=head.safetensors")
+    parser.epilog = parameters_help(defaults)
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[],
                         metavar="ARG", help="remaps (-r), parameters (-p), --params-file")
     parser.set_defaults(run=run_node)

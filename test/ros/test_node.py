@@ -165,6 +165,31 @@ def test_head_hot_swap_good_and_bad(live, frame, tiny_dinov2_dir, tiny_backbone,
     np.testing.assert_allclose(heat, baseline, atol=1e-5)
 
 
+def test_a_head_with_nothing_to_pick_publishes_an_empty_top_k(live, frame):
+    """A head with NaN weights (or a constant map) swapped in: the heatmap still goes out,
+    the top-K and poses go out empty, and diagnostics count the frame."""
+    import torch
+
+    node = live.main
+    module = ScoringHead(32)
+    with torch.no_grad():
+        module.net.weight.fill_(float("nan"))
+    broken = Head(module, HeadInfo(node.pipeline.backbone.spec, 32, mode="full"), "nan.st")
+    before, kept = node.stats.without_picks, node.pipeline.head
+    node.pipeline.set_head(broken)  # as a hot swap would, had loading let the file through
+    try:
+        got = _send(live, image_msg(frame, "rgb8", header(0)))
+    finally:
+        node.pipeline.set_head(kept)
+    assert not _heat(got["heatmap"]).any()
+    assert got["top_k"].width == 0 and _cloud(got["top_k"]).shape == (0, 6)
+    assert len(got["top_k_poses"].poses) == 0
+    assert node.stats.without_picks == before + 1
+    values = live.out.wait_diagnostics(
+        lambda v: int(v["frames without picks"]) >= before + 1, "affordance: frames")
+    assert int(values["frames without picks"]) == before + 1
+
+
 def test_parameters_ranges_read_only_and_run_time_changes(live, frame):
     assert live.params.wait_for_services(timeout_sec=20)
     assert not _set(live, "backbone", "embedded").successful  # read-only
@@ -582,3 +607,100 @@ def test_an_integer_given_for_a_float_parameter_is_taken_as_that_float(tiny_dino
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown(context=context)
+
+
+def test_an_unknown_parameter_is_warned_with_the_closest_name(tiny_dinov2_dir, capfd):
+    """rclpy ignores `-p topk:=10` silently; the node names it and what was meant."""
+    import rclpy
+
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=0)
+    node = None
+    try:
+        node = AffordanceNode(context=context, namespace="/unknown",
+                              parameter_overrides=overrides(str(tiny_dinov2_dir), topk=10,
+                                                            zzzz=1, top_k=4))
+        assert node.get_parameter("top_k").value == 4
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)
+    err = capfd.readouterr().err
+    assert "unknown parameter topk ignored; did you mean top_k?" in err, err
+    assert "unknown parameter zzzz ignored; `affordance node --help` lists" in err, err
+    assert "unknown parameter top_k" not in err and "use_sim_time" not in err
+
+
+def test_the_model_is_warmed_up_before_any_subscription(tiny_dinov2_dir, monkeypatch):
+    """The first forward traces the model, the second optimises the trace: both happen at
+    start-up, so the first camera frame is not the slow one (it came out after the second
+    frame's result and was dropped as stale)."""
+    from affordance_ros.core import backbone
+
+    events: list[str] = []
+    forward, subscribe = backbone.Backbone.forward, AffordanceNode.create_subscription
+
+    def recorded_forward(self, pixels):
+        events.append("forward")
+        return forward(self, pixels)
+
+    def recorded_subscribe(self, kind, topic, *args, **kwargs):
+        events.append(f"subscribe {topic}")
+        return subscribe(self, kind, topic, *args, **kwargs)
+
+    monkeypatch.setattr(backbone.Backbone, "forward", recorded_forward)
+    monkeypatch.setattr(AffordanceNode, "create_subscription", recorded_subscribe)
+    tiny = str(tiny_dinov2_dir)
+
+    def make(context):
+        return [AffordanceNode(context=context, namespace="/warm",
+                               parameter_overrides=_overrides(tiny, image_reliability="reliable"))]
+
+    with ros_session(make) as session:
+        first = events.index("subscribe image")
+        assert events[:first].count("forward") >= 2, events
+        assert session.nodes[0].pipeline.backbone._traces  # the frames' input shape
+
+
+def test_auto_reliability_follows_the_publishers(tiny_dinov2_dir):
+    """image_reliability auto: each input subscribes once its topic has a publisher,
+    reliable when every publisher is (a reliable camera's frames then travel reliably),
+    best-effort when any is not (a reliable subscription could not match it)."""
+    tiny = str(tiny_dinov2_dir)
+
+    def make(context):
+        return [AffordanceNode(context=context, namespace="/auto",
+                               parameter_overrides=_overrides(tiny, use_depth=True))]
+
+    with ros_session(make) as session:
+        node = session.nodes[0]
+        assert node.get_parameter("image_reliability").value == "auto"
+        assert node.input_qos == {}  # no publisher yet: nothing to match
+        client = session.client
+        client.create_publisher(Image, "/auto/image",
+                                QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE))
+        for reliability in (ReliabilityPolicy.RELIABLE, ReliabilityPolicy.BEST_EFFORT):
+            client.create_publisher(Image, "/auto/depth",
+                                    QoSProfile(depth=1, reliability=reliability))
+        deadline = time.monotonic() + 15
+        while len(node.input_qos) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert node.input_qos == {"image": "reliable (auto)", "depth": "best_effort (auto)"}
+        out = Collector(client, "/auto/affordance", outputs=())
+        values = out.wait_diagnostics(lambda v: True, "auto/affordance: frames")
+        assert values["image QoS"] == "reliable (auto)"
+
+
+def test_matched_reliability():
+    from types import SimpleNamespace
+
+    from affordance_ros.ros.node import matched_reliability
+
+    def publishers(*policies):
+        return [SimpleNamespace(qos_profile=QoSProfile(depth=1, reliability=p))
+                for p in policies]
+
+    reliable, best_effort = ReliabilityPolicy.RELIABLE, ReliabilityPolicy.BEST_EFFORT
+    assert matched_reliability([]) is None
+    assert matched_reliability(publishers(reliable, reliable)) == reliable
+    assert matched_reliability(publishers(reliable, best_effort)) == best_effort
