@@ -1,16 +1,25 @@
-"""The graspability scorer on frozen patch tokens, its Bradley-Terry loss and its file format.
+"""The task scorers on frozen patch tokens, their Bradley-Terry loss and their file format.
 
-The paper's head is linear, g(z) = w.z + b; a small MLP is optional. Heads are saved as
+The paper's head is linear, g(z) = w.z + b; a small MLP is optional. One head scores one
+task (``graspable``, ``cut``, ...); a head file holds the heads of one or more tasks for one
+backbone and preprocessing (:class:`HeadFile`), so one forward feeds every task. Files are
 safetensors (never pickle) with JSON metadata naming the backbone, feature dim,
-preprocessing and grid they were trained with, so a mismatched head is refused at load, as
-is a file of a newer format or with NaN or infinite weights (it would score every patch NaN:
-a flat map, not an error).
+preprocessing and grid the tasks were trained with, and per task its kind, question and
+training summary, so a mismatched head is refused at load, as is a file of a newer format
+or with NaN or infinite weights (it would score every patch NaN: a flat map, not an error).
+
+Format version 2 (multi-task): tensors ``<task>.<parameter>`` (``cut.net.weight``), metadata
+``{"format_version": 2, "backbone", "feature_dim", "mode", "input_size", "grid",
+"tasks": [{"name", "question", "kind", "hidden", "training"}, ...]}`` in file order, the
+first task being the one a single-scorer caller (the node's ``~/heatmap``) uses. Version 1
+files (one head: tensors ``net.*``, the task fields at the top level) load as the task
+``graspable``.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,10 +29,15 @@ from torch import nn
 
 from ..errors import AffordanceError
 from .atomic import atomic_path
+from .tasks import DEFAULT_TASK, check_task, question_for
 
 KINDS = ("linear", "mlp")
 METADATA_KEY = "affordance"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: HeadInfo fields every task of one file shares (one backbone, one preprocessing).
+SHARED_FIELDS = ("backbone", "feature_dim", "mode", "input_size", "grid")
+#: The HeadInfo fields of one task entry in a version 2 file (besides its ``name``).
+TASK_FIELDS = ("question", "kind", "hidden", "training")
 
 
 class HeadError(AffordanceError, ValueError):
@@ -32,7 +46,8 @@ class HeadError(AffordanceError, ValueError):
 
 @dataclass
 class HeadInfo:
-    """What a head was trained on; stored beside the weights."""
+    """What one task's head was trained on; stored beside the weights. An empty
+    ``question`` is the task's own (:func:`tasks.question_for`)."""
 
     backbone: str
     feature_dim: int
@@ -42,33 +57,28 @@ class HeadInfo:
     input_size: int = 224
     grid: tuple[int, int] = (16, 16)
     training: dict = field(default_factory=dict)
+    task: str = DEFAULT_TASK
+    question: str = ""
 
-    def to_json(self) -> str:
-        data = dict(self.__dict__, grid=list(self.grid), format_version=FORMAT_VERSION)
-        return json.dumps(data, sort_keys=True)
+    def __post_init__(self) -> None:
+        try:
+            check_task(self.task)
+        except ValueError as exc:
+            raise HeadError(str(exc)) from None
+        self.question = self.question or question_for(self.task)
 
-    @classmethod
-    def from_json(cls, text: str) -> HeadInfo:
-        data = json.loads(text)
-        if not isinstance(data, dict):
-            raise ValueError("metadata is not a JSON object")
-        version = data.pop("format_version", FORMAT_VERSION)
-        if not isinstance(version, int) or isinstance(version, bool) or version < 1:
-            raise ValueError(f"format_version must be an integer >= 1, got {version!r}")
-        if version > FORMAT_VERSION:
-            raise HeadError(f"head format version {version} is newer than this affordance "
-                            f"reads ({FORMAT_VERSION}); update affordance to use it")
-        data["grid"] = tuple(data.get("grid", (16, 16)))
-        info = cls(**data)
+    def check(self) -> None:
+        """ValueError for a metadata value no head can have (read from a file)."""
         for name, least in (("feature_dim", 1), ("hidden", 0)):
-            value = getattr(info, name)
-            if not isinstance(value, int) or value < least:
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < least:
                 raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
-        return info
+        if not isinstance(self.question, str) or not isinstance(self.training, dict):
+            raise ValueError(f"task {self.task!r}: question must be text, training an object")
 
 
 class ScoringHead(nn.Module):
-    """g(z): one scalar graspability score per patch token."""
+    """g(z): one scalar score per patch token."""
 
     def __init__(self, feature_dim: int, kind: str = "linear", hidden: int = 0) -> None:
         super().__init__()
@@ -104,11 +114,15 @@ def bt_loss(score_i: torch.Tensor, score_j: torch.Tensor, label: torch.Tensor) -
 
 @dataclass
 class Head:
-    """A scoring head with its metadata; ``source`` is where it was loaded from."""
+    """One task's scoring head with its metadata; ``source`` is where it was loaded from."""
 
     module: ScoringHead
     info: HeadInfo
     source: str = ""
+
+    @property
+    def task(self) -> str:
+        return self.info.task
 
     def score(self, tokens: np.ndarray) -> np.ndarray:
         return self.module.score(tokens)
@@ -127,6 +141,85 @@ class Head:
         return (self.info.mode, self.info.input_size) != (mode, input_size)
 
 
+class HeadFile:
+    """The task heads of one head file, in file order: one backbone, one preprocessing.
+
+    The first task is the main one (what a caller that wants one scorer gets). Immutable:
+    :meth:`with_task` and :meth:`select` return new ones, so a pipeline swaps a whole file
+    with one assignment.
+    """
+
+    def __init__(self, heads: Iterable[Head], source: str = "") -> None:
+        heads = list(heads)
+        where = f"{source}: " if source else ""
+        if not heads:
+            raise HeadError(f"{where}a head file needs at least one task")
+        first = heads[0].info
+        self._heads: dict[str, Head] = {}
+        for head in heads:
+            if head.task in self._heads:
+                raise HeadError(f"{where}task {head.task!r} appears twice")
+            for name in SHARED_FIELDS:
+                mine, theirs = getattr(head.info, name), getattr(first, name)
+                if _shared(mine) != _shared(theirs):
+                    raise HeadError(f"{where}task {head.task!r} has {name} {mine!r}, task "
+                                    f"{first.task!r} has {theirs!r} (one file, one backbone "
+                                    "and preprocessing)")
+            self._heads[head.task] = head
+        self.source = source
+
+    @property
+    def tasks(self) -> tuple[str, ...]:
+        return tuple(self._heads)
+
+    @property
+    def first(self) -> Head:
+        return next(iter(self._heads.values()))
+
+    @property
+    def info(self) -> HeadInfo:
+        """The main task's metadata (its shared fields are every task's)."""
+        return self.first.info
+
+    def __iter__(self) -> Iterator[Head]:
+        return iter(self._heads.values())
+
+    def __len__(self) -> int:
+        return len(self._heads)
+
+    def __contains__(self, task: object) -> bool:
+        return task in self._heads
+
+    def head(self, task: str) -> Head:
+        """The head of ``task``; a HeadError naming the file and its tasks if it has none."""
+        if task not in self._heads:
+            raise HeadError(f"{self.source or 'head file'}: no task {task!r} (its tasks: "
+                            f"{', '.join(self._heads)})")
+        return self._heads[task]
+
+    def select(self, tasks: Sequence[str]) -> HeadFile:
+        """Only ``tasks``, in that order (the first becomes the main task)."""
+        return HeadFile([self.head(task) for task in tasks], self.source)
+
+    def with_task(self, head: Head) -> HeadFile:
+        """This file with ``head``'s task replaced in place, or added last; the other heads
+        are the same objects, so a save writes their tensors and metadata unchanged."""
+        heads = [head if h.task == head.task else h for h in self]
+        if head.task not in self._heads:
+            heads.append(head)
+        return HeadFile(heads, self.source)
+
+    def check_compatible(self, backbone_spec: str, feature_dim: int) -> None:
+        self.first.check_compatible(backbone_spec, feature_dim)
+
+    def preprocessing_differs(self, mode: str, input_size: int) -> bool:
+        return self.first.preprocessing_differs(mode, input_size)
+
+
+def _shared(value: object) -> object:
+    return tuple(value) if isinstance(value, (list, tuple)) else value
+
+
 def check_finite(tensors: Mapping[str, torch.Tensor], where: str | Path) -> None:
     """A one-line HeadError naming ``where`` and the first tensor with NaN or infinite
     values: such a head scores every patch NaN, a flat map rather than an error."""
@@ -139,21 +232,83 @@ def check_finite(tensors: Mapping[str, torch.Tensor], where: str | Path) -> None
                         f"{tensors[name].numel()}{more}")
 
 
-def save_head(head: Head, path: str | Path) -> Path:
-    """Write weights + metadata atomically (temp file in the same directory, then rename);
-    weights that :func:`load_head` would refuse (NaN, inf) are refused here already."""
+def _metadata(heads: HeadFile) -> str:
+    """The version 2 metadata of a head file (see the module text)."""
+    info = heads.info
+    shared = {name: getattr(info, name) for name in SHARED_FIELDS}
+    tasks = [{"name": head.task, **{name: getattr(head.info, name) for name in TASK_FIELDS}}
+             for head in heads]
+    return json.dumps({**shared, "grid": list(info.grid), "tasks": tasks,
+                       "format_version": FORMAT_VERSION}, sort_keys=True)
+
+
+def save_heads(heads: HeadFile, path: str | Path) -> Path:
+    """Write every task's weights + the metadata atomically (temp file in the same
+    directory, then rename); weights that :func:`load_heads` would refuse (NaN, inf) are
+    refused here already."""
     from safetensors.torch import save_file
 
     path = Path(path)
-    tensors = {k: v.detach().contiguous().cpu() for k, v in head.module.state_dict().items()}
+    tensors = {f"{head.task}.{name}": value.detach().contiguous().cpu()
+               for head in heads for name, value in head.module.state_dict().items()}
     check_finite(tensors, path)
     with atomic_path(path) as tmp:
-        save_file(tensors, str(tmp), metadata={METADATA_KEY: head.info.to_json()})
+        save_file(tensors, str(tmp), metadata={METADATA_KEY: _metadata(heads)})
     return path
 
 
-def load_head(path: str | Path) -> Head:
-    """Read a head file; any problem is a one-line HeadError naming the file."""
+def save_head(head: Head, path: str | Path) -> Path:
+    """A head file of this one task (replacing any file at ``path``; :func:`add_task` keeps
+    the other tasks of an existing file)."""
+    return save_heads(HeadFile([head]), path)
+
+
+def add_task(path: str | Path, head: Head) -> HeadFile:
+    """Add ``head``'s task to the head file at ``path`` (or replace that task there), the
+    other tasks bit-identical; a new file when there is none. A file of another backbone or
+    preprocessing is refused, naming both, and left as it is."""
+    path = Path(path)
+    if not path.exists():
+        heads = HeadFile([head], str(path))
+    else:
+        existing = load_heads(path)
+        try:
+            heads = existing.with_task(head)
+        except HeadError as exc:
+            raise HeadError(f"cannot add task {head.task!r} to {exc}") from None
+    save_heads(heads, path)
+    return load_heads(path)
+
+
+def _task_entries(meta: object) -> tuple[int, dict, list[tuple[str, dict, str]]]:
+    """(format version, shared fields, [(task, task fields, tensor prefix)]) of a file's
+    metadata object; ValueError or TypeError for a malformed one."""
+    if not isinstance(meta, dict):
+        raise ValueError("metadata is not a JSON object")
+    data = dict(meta)
+    version = data.pop("format_version", 1)
+    if not isinstance(version, int) or isinstance(version, bool) or version < 1:
+        raise ValueError(f"format_version must be an integer >= 1, got {version!r}")
+    if version > FORMAT_VERSION:
+        raise HeadError(f"head format version {version} is newer than this affordance "
+                        f"reads ({FORMAT_VERSION}); update affordance to use it")
+    if version == 1:   # one head, its fields at the top level, tensors net.*
+        shared = {k: data.pop(k) for k in SHARED_FIELDS if k in data}
+        return version, shared, [(DEFAULT_TASK, data, "")]
+    tasks = data.pop("tasks", None)
+    if not isinstance(tasks, list) or not tasks or \
+            not all(isinstance(t, dict) and "name" in t for t in tasks):
+        raise ValueError("tasks must be a non-empty list of objects with a name")
+    entries = []
+    for task in tasks:
+        fields_ = dict(task)
+        name = check_task(fields_.pop("name"), "task name")
+        entries.append((name, fields_, f"{name}."))
+    return version, data, entries
+
+
+def load_heads(path: str | Path) -> HeadFile:
+    """Read a head file, every task; any problem is a one-line HeadError naming the file."""
     from safetensors import SafetensorError, safe_open
 
     path = Path(path)
@@ -170,20 +325,44 @@ def load_head(path: str | Path) -> Head:
     if METADATA_KEY not in meta:
         raise HeadError(f"{path}: safetensors file has no '{METADATA_KEY}' metadata")
     try:
-        info = HeadInfo.from_json(meta[METADATA_KEY])
+        _, shared, entries = _task_entries(json.loads(meta[METADATA_KEY]))
+        if "grid" in shared:
+            shared["grid"] = tuple(shared["grid"])
+        infos = []
+        for task, task_fields, _ in entries:
+            unknown = set(task_fields) - set(TASK_FIELDS)
+            if unknown:
+                raise ValueError(f"task {task!r}: unknown field(s) {', '.join(sorted(unknown))}")
+            info = HeadInfo(**shared, **task_fields, task=task)
+            info.check()
+            infos.append(info)
     except HeadError as exc:
         raise HeadError(f"{path}: {exc}") from exc
     except (ValueError, TypeError) as exc:
         raise HeadError(f"{path}: unreadable head metadata ({exc})") from exc
-    try:
-        module = ScoringHead(info.feature_dim, info.kind, info.hidden)
-    except HeadError as exc:
-        raise HeadError(f"{path}: {exc}") from exc
-    try:
-        module.load_state_dict(tensors)
-    except RuntimeError as exc:
-        raise HeadError(f"{path}: weights do not match a {info.kind} head of dim "
-                        f"{info.feature_dim}") from exc
+    claimed = {name for name in tensors for _, _, prefix in entries if name.startswith(prefix)}
+    if set(tensors) - claimed:
+        stray = sorted(set(tensors) - claimed)
+        raise HeadError(f"{path}: tensor {stray[0]!r} belongs to no task of the file")
+    heads = []
+    for info, (_, _, prefix) in zip(infos, entries, strict=True):
+        own = {name[len(prefix):]: t for name, t in tensors.items() if name.startswith(prefix)}
+        where = f"{path}" if not prefix else f"{path}: task {info.task!r}"
+        try:
+            module = ScoringHead(info.feature_dim, info.kind, info.hidden)
+        except HeadError as exc:
+            raise HeadError(f"{path}: {exc}") from exc
+        try:
+            module.load_state_dict(own)
+        except RuntimeError as exc:
+            raise HeadError(f"{where}: weights do not match a {info.kind} head of dim "
+                            f"{info.feature_dim}") from exc
+        heads.append(Head(module.eval(), info, str(path)))
     check_finite(tensors, path)
-    module.eval()
-    return Head(module, info, str(path))
+    return HeadFile(heads, str(path))
+
+
+def load_head(path: str | Path, task: str | None = None) -> Head:
+    """One task's head of a head file (the first task unless ``task`` is given)."""
+    heads = load_heads(path)
+    return heads.first if task is None else heads.head(task)

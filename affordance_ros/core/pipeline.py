@@ -6,12 +6,18 @@ intrinsics) and the :class:`FrameResult` back out; everything in between happens
 live and replayed frames take exactly one code path. The node and the bag replay run the
 two stages through :mod:`.frames` (the node on different threads); a single image takes
 :meth:`Pipeline.process_frame`, the two in one call.
+
+A head file may hold several task heads (:class:`~.head.HeadFile`); one backbone forward
+feeds them all. The first task is the main one: :meth:`Pipeline.run_model` and
+:meth:`Pipeline.score` give its scores, as before tasks. :meth:`Pipeline.run_model_tasks`
+also scores the other tasks asked for, from the same file, and :meth:`Pipeline.finish`
+turns each task's scores into its heatmap and picks.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -19,7 +25,7 @@ import numpy as np
 from . import heatmap as hm
 from .backbone import Backbone, Features
 from .geometry import Intrinsics, deproject
-from .head import Head
+from .head import Head, HeadFile
 
 
 @dataclass
@@ -41,31 +47,48 @@ def score_features(features: Features, head: Head | None) -> np.ndarray:
 
 
 class Pipeline:
-    """A backbone, a scorer and the output settings. A head swap is one attribute
-    assignment, so a frame in flight scores with the old head or the new one, never a mix."""
+    """A backbone, the task heads of one head file (none: the DINO-norm baseline) and the
+    output settings. A head swap is one attribute assignment of a whole file, so a frame in
+    flight scores every task with the old file or the new one, never a mix."""
 
-    def __init__(self, backbone: Backbone, head: Head | None = None, top_k: int = 5,
+    def __init__(self, backbone: Backbone, head: Head | HeadFile | None = None, top_k: int = 5,
                  min_separation: float = 0.0, overlay_alpha: float = 0.5) -> None:
         self.backbone = backbone
         self.top_k = top_k
         self.min_separation = min_separation
         self.overlay_alpha = overlay_alpha
-        self._head: Head | None = None
+        self._heads: HeadFile | None = None
         self.set_head(head)
 
     @property
     def head(self) -> Head | None:
-        return self._head
+        """The main task's head (None: the baseline)."""
+        heads = self._heads
+        return None if heads is None else heads.first
 
-    def set_head(self, head: Head | None) -> None:
-        """Swap the scorer after checking it fits the backbone (raises HeadError if not)."""
+    @property
+    def heads(self) -> HeadFile | None:
+        return self._heads
+
+    @property
+    def tasks(self) -> tuple[str, ...]:
+        """The tasks scored, the main one first; none for the baseline."""
+        heads = self._heads
+        return () if heads is None else heads.tasks
+
+    def set_head(self, head: Head | HeadFile | None) -> None:
+        """Swap the scorer, one head or a whole head file (:meth:`HeadFile.select` picks
+        its tasks), after checking it fits the backbone (raises HeadError if not)."""
         if head is not None:
             head.check_compatible(self.backbone.spec, self.backbone.feature_dim)
-        self._head = head
+        self._heads = HeadFile([head], head.source) if isinstance(head, Head) else head
 
     def scorer_name(self) -> str:
-        head = self._head
-        return "dino-norm baseline" if head is None else (head.source or "head")
+        heads = self._heads
+        if heads is None:
+            return "dino-norm baseline"
+        name = heads.source or "head"
+        return name if len(heads) == 1 else f"{name} (tasks {', '.join(heads.tasks)})"
 
     def process_frame(self, rgb: np.ndarray, depth_m: np.ndarray | None = None,
                       intrinsics: Intrinsics | None = None,
@@ -78,16 +101,36 @@ class Pipeline:
     def run_model(self, rgb: np.ndarray,
                   timings: dict[str, float]) -> tuple[Features, np.ndarray]:
         """The model stage, all the torch work (see :mod:`.frames`): backbone features and
-        the patch scores of the scorer in use; its seconds go to ``timings["backbone"]``."""
-        start = time.perf_counter()
-        features = self.backbone.features([rgb])[0]
-        scores = self.score(features)
-        timings["backbone"] = time.perf_counter() - start
+        the patch scores of the main scorer; its seconds go to ``timings["backbone"]``."""
+        features, scores, _ = self.run_model_tasks(rgb, timings, ())
         return features, scores
 
+    def run_model_tasks(self, rgb: np.ndarray, timings: dict[str, float],
+                        tasks: Iterable[str]) -> tuple[Features, np.ndarray,
+                                                       dict[str, np.ndarray]]:
+        """:meth:`run_model` plus the scores of ``tasks`` (:meth:`score_tasks`), all from
+        one forward and one head file."""
+        start = time.perf_counter()
+        features = self.backbone.features([rgb])[0]
+        heads = self._heads
+        scores = score_features(features, None if heads is None else heads.first)
+        extra = _score_tasks(features, heads, tasks)
+        timings["backbone"] = time.perf_counter() - start
+        return features, scores, extra
+
     def score(self, features: Features) -> np.ndarray:
-        """Patch scores of the scorer in use."""
-        return score_features(features, self._head)
+        """Patch scores of the main scorer."""
+        return score_features(features, self.head)
+
+    def score_tasks(self, features: Features,
+                    tasks: Iterable[str] | None = None) -> dict[str, np.ndarray]:
+        """Raw patch scores per task, in file order: of ``tasks`` (None: every task); a
+        task the running file lacks (one swapped out meanwhile) is left out. Empty for the
+        baseline."""
+        heads = self._heads
+        if heads is None:
+            return {}
+        return _score_tasks(features, heads, heads.tasks if tasks is None else tasks)
 
     def finish(self, rgb: np.ndarray, features: Features, scores: np.ndarray,
                depth_m: np.ndarray | None = None, intrinsics: Intrinsics | None = None,
@@ -110,12 +153,23 @@ class Pipeline:
         return FrameResult(heat, scores, picks, points, features, image, timings)
 
 
-def build_pipeline(settings: dict,
-                   warn: Callable[[str], object] | None = None) -> Pipeline:
-    """A pipeline from parameter settings (the keys of ``config/affordance.yaml``)."""
-    from .head import load_head
+def _score_tasks(features: Features, heads: HeadFile | None,
+                 tasks: Iterable[str]) -> dict[str, np.ndarray]:
+    if heads is None:
+        return {}
+    wanted = set(tasks)
+    return {head.task: head.score(features.tokens) for head in heads if head.task in wanted}
 
-    head = load_head(settings["head"]) if settings.get("head") else None  # fail before loading
+
+def build_pipeline(settings: dict, warn: Callable[[str], object] | None = None,
+                   tasks: Sequence[str] | None = None) -> Pipeline:
+    """A pipeline from parameter settings (the keys of ``config/affordance.yaml``), running
+    ``tasks`` of the head file in that order (None or empty: all of them)."""
+    from .head import load_heads
+
+    head = load_heads(settings["head"]) if settings.get("head") else None  # before loading
+    if head is not None and tasks:
+        head = head.select(tasks)
     backbone = Backbone(settings["backbone"], settings["device"], settings["dtype"],
                         settings["mode"], int(settings["input_size"]))
     if head is not None:
@@ -128,28 +182,36 @@ def build_pipeline(settings: dict,
                     float(settings["overlay_alpha"]))
 
 
-def comparison_tiles(pipeline: Pipeline, rgb: np.ndarray,
-                     result: FrameResult) -> tuple[list[np.ndarray], list[str]]:
-    """RGB | DINO-norm baseline | head (when there is one), each scorer's heatmap with its own
-    top-K picks under the pipeline's settings, as the node would publish them."""
+def comparison_tiles(pipeline: Pipeline, rgb: np.ndarray, result: FrameResult,
+                     baseline: bool = True) -> tuple[list[np.ndarray], list[str]]:
+    """RGB | DINO-norm baseline | each task of the head file (when there is one), each
+    scorer's heatmap with its own top-K picks under the pipeline's settings, as the node
+    would publish them. One task beside the baseline is titled "head", as before tasks;
+    otherwise each task by its name. Without ``baseline``, a pipeline with a head shows
+    RGB | task 1 | task 2 | ..."""
     geo = result.features.geometry
 
     def tile(scores: np.ndarray) -> np.ndarray:
         return hm.scored_overlay(rgb, scores, geo, pipeline.top_k, pipeline.min_separation,
                                  pipeline.overlay_alpha)
 
-    tiles = [rgb, tile(score_features(result.features, None))]
-    titles = ["RGB", "DINO-norm baseline"]
-    if pipeline.head is not None:
-        tiles.append(result.overlay if result.overlay is not None else tile(result.scores))
-        titles.append("head")
+    tiles, titles = [rgb], ["RGB"]
+    scores = pipeline.score_tasks(result.features)
+    if baseline or not scores:
+        tiles.append(tile(score_features(result.features, None)))
+        titles.append("DINO-norm baseline")
+    for rank, (task, task_scores) in enumerate(scores.items()):
+        main = rank == 0 and result.overlay is not None
+        tiles.append(result.overlay if main else tile(task_scores))
+        titles.append("head" if baseline and len(scores) == 1 else task)
     return tiles, titles
 
 
-def heatmap_panel(pipeline: Pipeline, rgb: np.ndarray) -> tuple[np.ndarray, FrameResult]:
+def heatmap_panel(pipeline: Pipeline, rgb: np.ndarray,
+                  baseline: bool = True) -> tuple[np.ndarray, FrameResult]:
     """:func:`comparison_tiles` side by side, for people who would rather look than read;
-    with the frame's result."""
+    with the frame's result (its main task's)."""
     from .images import panel
 
     result = pipeline.process_frame(rgb, want_overlay=True)
-    return panel(*comparison_tiles(pipeline, rgb, result)), result
+    return panel(*comparison_tiles(pipeline, rgb, result, baseline)), result

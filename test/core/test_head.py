@@ -16,12 +16,17 @@ from affordance_ros.core.head import (
     METADATA_KEY,
     Head,
     HeadError,
+    HeadFile,
     HeadInfo,
     ScoringHead,
+    add_task,
     bt_loss,
     load_head,
+    load_heads,
     save_head,
+    save_heads,
 )
+from affordance_ros.core.tasks import QUESTIONS
 
 
 def make_head(kind: str = "linear", dim: int = 32, seed: int = 0) -> Head:
@@ -58,10 +63,13 @@ def test_file_is_safetensors_with_json_metadata(tmp_path):
 
     with safe_open(str(path), framework="pt") as handle:
         meta = json.loads(handle.metadata()[METADATA_KEY])
-        assert sorted(handle.keys()) == ["net.bias", "net.weight"]
+        assert sorted(handle.keys()) == ["graspable.net.bias", "graspable.net.weight"]
     assert meta["backbone"] == "embedded" and meta["feature_dim"] == 32
     assert meta["mode"] == "full" and meta["input_size"] == 448 and meta["grid"] == [32, 32]
-    assert meta["format_version"] == 1
+    assert meta["format_version"] == 2
+    assert meta["tasks"] == [{"name": "graspable", "question": "Which patch looks more graspable?",
+                              "kind": "linear", "hidden": 0, "training": {
+                                  "n_pairs": 120, "val_accuracy": 0.875, "raters": ["ana"]}}]
 
 
 def test_linear_head_is_w_dot_z_plus_b(rng):
@@ -157,6 +165,13 @@ def test_truncated_file(tmp_path):
     assert one_line(info.value)
 
 
+def v1_metadata(**fields) -> str:
+    """The metadata of a head file from before tasks (format version 1, one head)."""
+    return json.dumps({"backbone": "embedded", "feature_dim": 8, "kind": "linear", "hidden": 0,
+                       "mode": "crop", "input_size": 224, "grid": [16, 16], "training": {},
+                       "format_version": 1, **fields})
+
+
 def _raw_head_file(path, metadata, tensors=None):
     tensors = tensors or {"net.weight": torch.zeros(1, 8), "net.bias": torch.zeros(1)}
     save_file(tensors, str(path), metadata=metadata)
@@ -197,7 +212,7 @@ def test_impossible_kind_in_metadata_names_the_file(tmp_path):
     {"net.weight": torch.zeros(1, 8), "net.bias": torch.zeros(1), "x": torch.zeros(1)},
 ))
 def test_wrong_weights(tmp_path, tensors):
-    meta = HeadInfo(backbone="embedded", feature_dim=8).to_json()
+    meta = v1_metadata()
     path = _raw_head_file(tmp_path / "h.safetensors", {METADATA_KEY: meta}, tensors)
     with pytest.raises(HeadError, match="weights do not match a linear head of dim 8") as info:
         load_head(path)
@@ -232,7 +247,7 @@ def test_failed_save_keeps_the_old_file(tmp_path, monkeypatch, rng):
 def _nan_head_file(path, value=math.nan):
     weight = torch.zeros(1, 8)
     weight[0, 3] = value
-    meta = HeadInfo(backbone="embedded", feature_dim=8).to_json()
+    meta = v1_metadata()
     return _raw_head_file(path, {METADATA_KEY: meta}, {"net.weight": weight,
                                                        "net.bias": torch.zeros(1)})
 
@@ -252,7 +267,8 @@ def test_save_refuses_non_finite_weights(tmp_path):
         head.module.net.bias.fill_(math.nan)
         head.module.net.weight[0, :2] = math.inf
     path = tmp_path / "h.safetensors"
-    with pytest.raises(HeadError, match=r"tensor 'net.weight' has 2 .* \(and 1 more tensor"):
+    with pytest.raises(HeadError,
+                       match=r"tensor 'graspable.net.weight' has 2 .* \(and 1 more tensor"):
         save_head(head, path)
     assert not path.exists()
 
@@ -284,12 +300,13 @@ def test_the_heatmap_command_refuses_a_non_finite_head(tmp_path, capsys):
 
 
 @pytest.mark.parametrize(("version", "match"), (
-    (99, "head format version 99 is newer than this affordance reads (1)"),
+    (99, "head format version 99 is newer than this affordance reads (2)"),
+    (3, "head format version 3 is newer than this affordance reads (2)"),
     ("1", "unreadable head metadata (format_version must be an integer >= 1, got '1')"),
     (0, "unreadable head metadata (format_version must be an integer >= 1, got 0)"),
 ))
 def test_format_version_newer_or_bad_is_refused(tmp_path, version, match):
-    meta = json.loads(HeadInfo(backbone="embedded", feature_dim=8).to_json())
+    meta = json.loads(v1_metadata())
     meta["format_version"] = version
     path = _raw_head_file(tmp_path / "h.safetensors", {METADATA_KEY: json.dumps(meta)})
     with pytest.raises(HeadError, match=re.escape(f"{path}: {match}")) as info:
@@ -298,3 +315,124 @@ def test_format_version_newer_or_bad_is_refused(tmp_path, version, match):
     meta["format_version"] = 1
     _raw_head_file(path, {METADATA_KEY: json.dumps(meta)})
     assert load_head(path).info.feature_dim == 8
+
+
+# -- several tasks in one file ----------------------------------------------------------------
+def task_head(task: str, seed: int, kind: str = "linear", question: str = "") -> Head:
+    torch.manual_seed(seed)
+    module = ScoringHead(32, kind, hidden=16 if kind == "mlp" else 0).eval()
+    info = HeadInfo(backbone="embedded", feature_dim=32, kind=kind, hidden=module.hidden,
+                    mode="full", input_size=448, grid=(32, 32), task=task, question=question,
+                    training={"n_pairs": seed, "raters": [f"sim_{task}"]})
+    return Head(module, info)
+
+
+def _file_parts(path) -> tuple[dict[str, bytes], dict[str, dict]]:
+    """Each tensor's raw bytes and each task's metadata entry, as stored."""
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as handle:
+        tensors = {k: handle.get_tensor(k).numpy().tobytes() for k in handle.keys()}
+        meta = json.loads(handle.metadata()[METADATA_KEY])
+    return tensors, {task["name"]: task for task in meta["tasks"]}
+
+
+def test_old_single_head_file_loads_as_the_task_graspable(tmp_path, rng):
+    weight, bias = torch.from_numpy(rng.normal(size=(1, 8)).astype(np.float32)), torch.ones(1)
+    path = _raw_head_file(tmp_path / "old.safetensors",
+                          {METADATA_KEY: v1_metadata(training={"n_pairs": 9})},
+                          {"net.weight": weight, "net.bias": bias})
+    heads = load_heads(path)
+    assert heads.tasks == ("graspable",) and heads.source == str(path)
+    head = load_head(path)
+    assert head.task == "graspable" and head.info.question == QUESTIONS["graspable"]
+    assert head.info.training == {"n_pairs": 9} and head.info.grid == (16, 16)
+    tokens = rng.normal(size=(4, 8)).astype(np.float32)
+    np.testing.assert_allclose(head.score(tokens), tokens @ weight.numpy()[0] + 1, rtol=1e-5)
+
+
+def test_several_tasks_round_trip_in_file_order(tmp_path, rng):
+    heads = HeadFile([task_head("cut", 1), task_head("scoop", 2, "mlp"),
+                      task_head("my_task", 3, question="Which part would you hold?")])
+    path = save_heads(heads, tmp_path / "tasks.safetensors")
+    loaded = load_heads(path)
+    assert loaded.tasks == ("cut", "scoop", "my_task") and len(loaded) == 3
+    assert [h.info.question for h in loaded] == [
+        "Which region looks better to cut with?", "Which region looks better to scoop with?",
+        "Which part would you hold?"]
+    tokens = rng.normal(size=(3, 5, 32)).astype(np.float32)
+    for head in heads:
+        np.testing.assert_array_equal(loaded.head(head.task).score(tokens), head.score(tokens))
+        assert loaded.head(head.task).info == head.info
+    assert load_head(path).task == "cut" and load_head(path, "scoop").module.kind == "mlp"
+    with pytest.raises(HeadError, match=re.escape(
+            f"{path}: no task 'pound' (its tasks: cut, scoop, my_task)")):
+        load_head(path, "pound")
+    assert loaded.select(["my_task", "cut"]).tasks == ("my_task", "cut")
+
+
+def test_adding_a_task_leaves_the_other_tasks_bit_identical(tmp_path, rng):
+    path = tmp_path / "tasks.safetensors"
+    assert add_task(path, task_head("graspable", 1)).tasks == ("graspable",)
+    add_task(path, task_head("cut", 2))
+    tensors, entries = _file_parts(path)
+    heads = add_task(path, task_head("scoop", 3, "mlp"))
+    assert heads.tasks == ("graspable", "cut", "scoop")
+    after, after_entries = _file_parts(path)
+    assert {k: v for k, v in after.items() if not k.startswith("scoop.")} == tensors
+    assert {k: after_entries[k] for k in entries} == entries
+    # Replacing a task keeps its place and leaves the others as they were.
+    replaced = add_task(path, task_head("cut", 4))
+    assert replaced.tasks == ("graspable", "cut", "scoop")
+    final, final_entries = _file_parts(path)
+    assert {k: v for k, v in final.items() if not k.startswith("cut.")} == \
+        {k: v for k, v in after.items() if not k.startswith("cut.")}
+    assert final["cut.net.weight"] != after["cut.net.weight"]
+    assert final_entries["cut"]["training"]["n_pairs"] == 4
+    assert final_entries["scoop"] == after_entries["scoop"]
+
+
+def test_adding_a_task_of_another_backbone_is_refused_and_the_file_kept(tmp_path):
+    path = save_head(task_head("graspable", 1), tmp_path / "tasks.safetensors")
+    before = path.read_bytes()
+    other = task_head("cut", 2)
+    other.info.input_size = 224
+    with pytest.raises(HeadError, match=re.escape(
+            f"cannot add task 'cut' to {path}: task 'cut' has input_size 224, task "
+            "'graspable' has 448")) as info:
+        add_task(path, other)
+    assert one_line(info.value) and path.read_bytes() == before
+
+
+@pytest.mark.parametrize("name", ("Cut", "wrap-grasp", "2nd", "", "a.b", "x" * 65))
+def test_task_names_must_fit_ros_names_and_tensor_prefixes(name):
+    with pytest.raises(HeadError, match="is not a task name"):
+        HeadInfo(backbone="embedded", feature_dim=8, task=name)
+
+
+def test_a_file_of_one_task_twice_is_refused():
+    with pytest.raises(HeadError, match="task 'cut' appears twice"):
+        HeadFile([task_head("cut", 1), task_head("cut", 2)])
+
+
+@pytest.mark.parametrize(("tasks", "tensors", "match"), (
+    ([{"name": "cut"}], {"cut.net.weight": torch.zeros(1, 8), "cut.net.bias": torch.zeros(1),
+                         "scoop.net.bias": torch.zeros(1)},
+     "tensor 'scoop.net.bias' belongs to no task of the file"),
+    ([{"name": "cut"}], {"cut.net.weight": torch.zeros(1, 8)},
+     "task 'cut': weights do not match a linear head of dim 8"),
+    ([{"name": "cut", "colour": "red"}], None, "unknown field(s) colour"),
+    ([{"name": "Cut"}], None, "task name 'Cut' is not a task name"),
+    ([], None, "tasks must be a non-empty list"),
+    ([{"name": "cut"}, {"name": "cut"}], None, "task 'cut' appears twice"),
+))
+def test_bad_multi_task_files_are_one_line_errors(tmp_path, tasks, tensors, match):
+    meta = json.loads(v1_metadata())
+    for name in ("kind", "hidden", "training"):
+        del meta[name]
+    meta.update(format_version=2, tasks=tasks)
+    tensors = tensors or {"cut.net.weight": torch.zeros(1, 8), "cut.net.bias": torch.zeros(1)}
+    path = _raw_head_file(tmp_path / "h.safetensors", {METADATA_KEY: json.dumps(meta)}, tensors)
+    with pytest.raises(HeadError, match=re.escape(match)) as info:
+        load_heads(path)
+    assert str(path) in str(info.value) and one_line(info.value)

@@ -1,0 +1,104 @@
+"""Tests for affordance_ros.core.pipeline with head files of several tasks: one forward
+scores every task, the main task stays what single-scorer callers get, a swap is a file."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from affordance_ros.core import heatmap as hm
+from affordance_ros.core.head import Head, HeadError, HeadFile, HeadInfo, ScoringHead, save_heads
+from affordance_ros.core.pipeline import Pipeline, build_pipeline, comparison_tiles
+
+
+def heads_for(backbone, tasks, seed: int = 0) -> HeadFile:
+    out = []
+    for offset, task in enumerate(tasks):
+        torch.manual_seed(seed + offset)
+        info = HeadInfo(backbone=backbone.spec, feature_dim=backbone.feature_dim, mode="full",
+                        input_size=224, task=task)
+        out.append(Head(ScoringHead(backbone.feature_dim).eval(), info))
+    return HeadFile(out)
+
+
+@pytest.fixture
+def frame(rng) -> np.ndarray:
+    return rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
+
+
+def test_one_forward_scores_every_task_asked_for(tiny_backbone, frame, monkeypatch):
+    heads = heads_for(tiny_backbone, ("graspable", "cut", "scoop"))
+    pipeline = Pipeline(tiny_backbone, heads, top_k=3)
+    forwards = []
+    features_of = tiny_backbone.features
+    monkeypatch.setattr(tiny_backbone, "features",
+                        lambda images: forwards.append(1) or features_of(images))
+    timings: dict[str, float] = {}
+    features, main, extra = pipeline.run_model_tasks(frame, timings, ["scoop", "cut"])
+    assert len(forwards) == 1 and timings["backbone"] > 0
+    assert list(extra) == ["cut", "scoop"]   # file order
+    for head in heads:
+        expected = head.score(features.tokens)
+        np.testing.assert_array_equal(pipeline.score_tasks(features)[head.task], expected)
+        if head.task != "graspable":
+            np.testing.assert_array_equal(extra[head.task], expected)
+    np.testing.assert_array_equal(main, heads.head("graspable").score(features.tokens))
+    assert pipeline.tasks == ("graspable", "cut", "scoop")
+    assert pipeline.head is heads.first
+    # A task's own heatmap and picks are the main path's, on that task's scores.
+    result = pipeline.finish(frame, features, extra["cut"])
+    np.testing.assert_array_equal(result.heatmap, hm.heatmap(extra["cut"], features.geometry))
+    assert result.picks == hm.top_k(extra["cut"], features.geometry, 3)
+    assert pipeline.run_model(frame, {})[1].tolist() == main.tolist()
+
+
+def test_a_swap_swaps_the_whole_file_and_unknown_tasks_are_left_out(tiny_backbone, frame):
+    pipeline = Pipeline(tiny_backbone, heads_for(tiny_backbone, ("graspable", "cut")))
+    features = tiny_backbone.features([frame])[0]
+    new = heads_for(tiny_backbone, ("pound", "graspable"), seed=7)
+    pipeline.set_head(new)
+    scores = pipeline.score_tasks(features, ["cut", "graspable"])
+    assert list(scores) == ["graspable"]   # cut went with the old file
+    np.testing.assert_array_equal(scores["graspable"],
+                                  new.head("graspable").score(features.tokens))
+    np.testing.assert_array_equal(pipeline.score(features),
+                                  new.head("pound").score(features.tokens))
+    pipeline.set_head(None)
+    assert pipeline.tasks == () and pipeline.score_tasks(features) == {}
+    np.testing.assert_array_equal(pipeline.score(features), features.norms)
+    pipeline.set_head(new.head("graspable"))   # one head is a file of one task
+    assert pipeline.tasks == ("graspable",)
+
+
+def test_build_pipeline_runs_the_tasks_asked_for(tiny_backbone, tmp_path):
+    path = save_heads(heads_for(tiny_backbone, ("graspable", "cut", "scoop")),
+                      tmp_path / "tasks.safetensors")
+    settings = {"backbone": tiny_backbone.spec, "head": str(path), "device": "cpu",
+                "dtype": "float32", "mode": "full", "input_size": 224, "top_k": 5,
+                "min_separation": 0.0, "overlay_alpha": 0.5}
+    assert build_pipeline(settings).tasks == ("graspable", "cut", "scoop")
+    pipeline = build_pipeline(settings, tasks=["scoop", "graspable"])
+    assert pipeline.tasks == ("scoop", "graspable") and pipeline.head.task == "scoop"
+    assert "tasks scoop, graspable" in pipeline.scorer_name()
+    with pytest.raises(HeadError, match=r"no task 'pound' .*its tasks: graspable, cut, scoop"):
+        build_pipeline(settings, tasks=["pound"])
+
+
+def test_panels_show_the_tasks_side_by_side(tiny_backbone, frame):
+    pipeline = Pipeline(tiny_backbone, heads_for(tiny_backbone, ("graspable", "cut")))
+    result = pipeline.process_frame(frame, want_overlay=True)
+    tiles, titles = comparison_tiles(pipeline, frame, result)
+    assert titles == ["RGB", "DINO-norm baseline", "graspable", "cut"]
+    np.testing.assert_array_equal(tiles[2], result.overlay)
+    tiles, titles = comparison_tiles(pipeline, frame, result, baseline=False)
+    assert titles == ["RGB", "graspable", "cut"] and len(tiles) == 3
+    cut = pipeline.score_tasks(result.features, ["cut"])["cut"]
+    np.testing.assert_array_equal(tiles[2], hm.scored_overlay(
+        frame, cut, result.features.geometry, pipeline.top_k, pipeline.min_separation,
+        pipeline.overlay_alpha))
+    single = Pipeline(tiny_backbone, pipeline.heads.head("cut"))
+    assert comparison_tiles(single, frame, single.process_frame(frame))[1] == \
+        ["RGB", "DINO-norm baseline", "head"]
+    assert comparison_tiles(single, frame, single.process_frame(frame), False)[1] == \
+        ["RGB", "cut"]
