@@ -326,11 +326,14 @@ def _run_paint(args: argparse.Namespace, defaults: dict) -> int:
 
 # -- import-umd ------------------------------------------------------------------------------
 def _add_import_umd(sub, defaults: dict) -> None:
+    from .learn.umd import AFFORDANCE_CHOICES
+
     parser = sub.add_parser(
         "import-umd", help="import UMD-i object folders with ground-truth patch labels",
         description="Copy UMD-i style <category>_<nn>/ folders into DATA_DIR (images, split, "
-                    "patch labels of the primary grasp region, rater umd_gt). Importing into "
-                    "an existing DATA_DIR adds objects; an id already there is an error.")
+                    "patch labels of one affordance, rater umd_gt; DATA_DIR is that task's). "
+                    "Importing into an existing DATA_DIR adds objects; an id already there, "
+                    "or a DATA_DIR of another task, is an error.")
     parser.add_argument("source", type=Path, metavar="SRC",
                         help="folder of UMD-i <category>_<nn>/ object folders")
     parser.add_argument("data_dir", type=Path, metavar="DATA_DIR",
@@ -345,6 +348,14 @@ def _add_import_umd(sub, defaults: dict) -> None:
                         help="preprocessing the patch labels follow (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0,
                         help="auto split seed (default: %(default)s)")
+    parser.add_argument("--affordance", default=AFFORDANCE_CHOICES[0],
+                        choices=AFFORDANCE_CHOICES, type=lambda name: name.replace("-", "_"),
+                        help="positive region: a label_rank channel's rank-1 region, or "
+                             "graspable: grasp rank 1, else wrap-grasp rank 1 (default: "
+                             "%(default)s)")
+    parser.add_argument("--only-with-affordance", action="store_true",
+                        help="skip the objects without the affordance (default: import them "
+                             "with all-negative labels; graspable always skips them)")
     parser.set_defaults(run=_run_import_umd)
 
 
@@ -352,7 +363,8 @@ def _run_import_umd(args: argparse.Namespace, defaults: dict) -> int:
     from .learn.umd import import_umd
 
     report = import_umd(args.source, args.data_dir, args.split, args.mode, args.grid_size,
-                        args.seed)
+                        args.seed, affordance=args.affordance,
+                        only_with_affordance=args.only_with_affordance)
     print(report.summary())
     return 0
 

@@ -14,6 +14,11 @@ in use, and readers reject coordinates outside it. Tools that know the preproces
 (``import-umd``) also record it in ``preprocessing.json`` ({"mode", "input_size"}), which
 :meth:`DataDir.check_preprocessing` compares with the one in use.
 
+A data directory holds the labels and preferences of one task (``graspable``, ``cut``, ...:
+one directory per task, so the CSVs keep the paper's columns); ``task.json`` ({"task"})
+records it, and a directory without one is of the task ``graspable``, as every directory
+from before tasks.
+
 Readers reject bad input with a one-line :class:`DataError` ``"<file>:<line>: <what>"``.
 Writers never leave a half-written file (:func:`write_csv_atomic`), and annotation logs
 append, flush and fsync row by row (:class:`CsvAppender`) so a crash loses no answer.
@@ -38,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.atomic import atomic_open, write_text
+from ..core.tasks import DEFAULT_TASK, check_task
 from ..errors import AffordanceError
 
 PREFERENCE_COLUMNS = ("image_path", "object_id", "row_i", "col_i", "row_j", "col_j", "label",
@@ -52,6 +58,8 @@ PREFERENCES_FILE = "preferences_train.csv"
 LABELS_FILE = "affordance_eval_allobjects.csv"
 #: Optional record of the preprocessing the grid coordinates refer to (written by import-umd).
 PREPROCESSING_FILE = "preprocessing.json"
+#: Optional record of the task the labels and preferences are of (absent: graspable).
+TASK_FILE = "task.json"
 #: The grid of the default preprocessing (224 px input, patch 14); pass yours otherwise.
 DEFAULT_GRID = (16, 16)
 UNLABELLED = -1
@@ -318,6 +326,7 @@ class DataDir:
         self.preferences_path = self.root / PREFERENCES_FILE
         self.labels_path = self.root / LABELS_FILE
         self.preprocessing_path = self.root / PREPROCESSING_FILE
+        self.task_path = self.root / TASK_FILE
         self._label_memo: tuple[tuple, dict[str, list[PatchLabel]]] | None = None
 
     object_id = staticmethod(parse_object_id)
@@ -360,6 +369,25 @@ class DataDir:
         self.check_preprocessing(mode, input_size)
         write_text(self.preprocessing_path,
                    json.dumps({"mode": mode, "input_size": int(input_size)}))
+
+    def task(self) -> str:
+        """The task of the labels and preferences: the recorded one, else graspable."""
+        if not self.task_path.is_file():
+            return DEFAULT_TASK
+        try:
+            return check_task(json.loads(self.task_path.read_text())["task"])
+        except (ValueError, KeyError, TypeError) as exc:
+            raise _error(self.task_path, None, f"unreadable ({exc})") from None
+
+    def check_task(self, task: str) -> None:
+        """Refuse labels of ``task`` in a directory whose task is another one (recorded, or
+        graspable for labels or preferences from before tasks)."""
+        has_task = any(p.is_file() for p in (self.task_path, self.labels_path,
+                                             self.preferences_path))
+        if has_task and self.task() != task:
+            raise _error(self.task_path if self.task_path.is_file() else self.root, None,
+                         f"the data is of the task {self.task()!r}, not {task!r} (one data "
+                         "directory per task)")
 
     def split_of(self, image_path: str) -> str:
         """The split of an image's object; an object missing from object_split.csv is an

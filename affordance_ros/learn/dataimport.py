@@ -6,8 +6,8 @@ data directory (``.import-<random>/``) while it reads and checks its input, so n
 the data directory shows changes before :meth:`DataImport.commit`. The commit writes a
 journal (``COMMIT`` in the staging directory), then moves the files into place and merges
 the rows into the CSVs, in an order where every step leaves a readable directory
-(partners, ``preprocessing.json``, ``object_split.csv``, images, patch labels,
-``imports.csv``), and removes the staging directory. An exception during the commit undoes
+(partners, ``preprocessing.json`` and ``task.json``, ``object_split.csv``, images, patch
+labels, ``imports.csv``), and removes the staging directory. An exception during the commit undoes
 it; a crash during it (power loss, kill -9) leaves the journal, and the next import into the
 directory finishes it before anything else. An import that fails or is interrupted before
 its commit leaves the directory as it was (a crash leaves only its hidden staging
@@ -15,8 +15,9 @@ directory, which the next import removes).
 
 ``imports.csv`` (``source,image_path``) says where each imported image came from; a source
 already in it is refused (a bag frame imported twice, into train and eval, say). Patch
-labels record the preprocessing they follow in ``preprocessing.json``; an import without
-labels records nothing, so its images can still be painted at any input size.
+labels record the preprocessing they follow in ``preprocessing.json`` (and their task, when
+the importer names one, in ``task.json``); an import without labels records nothing, so its
+images can still be painted at any input size.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ import numpy as np
 
 from ..core.atomic import exclusive, write_bytes, write_text
 from ..core.geometry import plan_geometry
+from ..core.tasks import DEFAULT_TASK
 from .data import (
     LABEL_COLUMNS,
     LABELS_FILE,
@@ -44,6 +46,7 @@ from .data import (
     SPLIT_COLUMNS,
     SPLIT_FILE,
     SPLITS,
+    TASK_FILE,
     DataDir,
     DataError,
     grid_for,
@@ -74,6 +77,7 @@ class ImportReport:
     images: int = 0
     labels: int = 0
     positives: int = 0
+    task: str = DEFAULT_TASK   # what a positive label marks
     skipped: dict[str, str] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
     #: (source, image_path) of every imported image, in import order.
@@ -81,7 +85,7 @@ class ImportReport:
 
     def summary(self) -> str:
         counts = {s: sum(v == s for v in self.splits.values()) for s in SPLITS}
-        labels = (f", {self.labels} patch labels ({self.positives} graspable)"
+        labels = (f", {self.labels} patch labels ({self.positives} {self.task})"
                   if self.labels else "")
         lines = [f"imported {len(self.splits)} objects ({counts['train']} train, "
                  f"{counts['eval']} eval), {self.images} images{labels} into "
@@ -190,13 +194,14 @@ class _Commit:
         for folder in folders:
             if folder != "images":
                 self._move_tree(folder)
-        preprocessing = files / PREPROCESSING_FILE
-        if preprocessing.is_file():
-            target = self.root / PREPROCESSING_FILE
-            if target.is_file() and target.read_bytes() != preprocessing.read_bytes():
-                raise DataError(f"{target}: another preprocessing was recorded meanwhile")
-            _place(preprocessing, target)
-            self.moved.append((preprocessing, target))
+        for name, what in ((PREPROCESSING_FILE, "preprocessing"), (TASK_FILE, "task")):
+            record = files / name
+            if record.is_file():
+                target = self.root / name
+                if target.is_file() and target.read_bytes() != record.read_bytes():
+                    raise DataError(f"{target}: another {what} was recorded meanwhile")
+                _place(record, target)
+                self.moved.append((record, target))
         self._merge(SPLIT_FILE)
         self._move_tree("images")
         self._merge(LABELS_FILE)
@@ -242,11 +247,14 @@ class DataImport:
     view, then :meth:`commit` with the splits.
     """
 
-    def __init__(self, root: str | Path, mode: str, input_size: int) -> None:
+    def __init__(self, root: str | Path, mode: str, input_size: int,
+                 task: str | None = None) -> None:
         check_mode_and_size(mode, input_size)
         self.data = DataDir(root, grid_for(input_size))
-        self.mode, self.input_size = mode, int(input_size)
+        self.mode, self.input_size, self.task = mode, int(input_size), task
         self.data.check_preprocessing(mode, input_size)
+        if task is not None:
+            self.data.check_task(task)
         self.notes: list[str] = []
         self.existing: set[str] = set()          # object ids there already (read on entry)
         self.imported: dict[str, str] = {}       # source -> image path, from imports.csv
@@ -349,7 +357,7 @@ class DataImport:
             raise DataError(f"splits name {sorted(splits)}, the staged objects are "
                             f"{sorted(staged)}")
         report = ImportReport(self.data.root, dict(splits), notes=list(self.notes),
-                              mapping=list(self.mapping))
+                              mapping=list(self.mapping), task=self.task or DEFAULT_TASK)
         report.images = len(self.mapping)
         rows = self._staging / ROWS
         rows.mkdir()
@@ -368,6 +376,8 @@ class DataImport:
             if self.data.preprocessing() is None:
                 (self._staging / FILES / PREPROCESSING_FILE).write_text(json.dumps(
                     {"mode": self.mode, "input_size": self.input_size}))
+            if self.task is not None and not self.data.task_path.is_file():
+                (self._staging / FILES / TASK_FILE).write_text(json.dumps({"task": self.task}))
         (rows / IMPORTS_FILE).write_bytes(_csv_bytes(
             list(IMPORT_COLUMNS), [{"source": s, "image_path": p} for s, p in self.mapping]))
         with exclusive(self.data.labels_path):  # a painter rewrites the labels under it

@@ -17,12 +17,24 @@ The folder name is the object id (``mug_01``; a category may itself contain unde
   a frame without them (mug_13's depth is of another frame) is noted, not paired;
 - ``object_split.csv``: the given split, or ``auto`` (:func:`auto_split`);
 - ``affordance_eval_allobjects.csv``: one row per patch of the grid, rater ``umd_gt``: a
-  patch is graspable when at least 30% of its ORIGINAL pixels lie in the object's primary
-  grasp region (grasp rank 1, else wrap-grasp rank 1). An object with a frame that has
-  neither is skipped whole, with the reason in the report (its other views are not imported
-  either, so every imported object has ground truth in every view);
+  patch is positive when at least 30% of its ORIGINAL pixels lie in the frame's region of
+  the affordance imported (:func:`affordance_region`);
 - ``preprocessing.json``: the mode and input size the patch labels were computed for;
+- ``task.json``: the affordance, the data directory's task;
 - ``imports.csv``: each image's source file.
+
+The affordance is one of the seven ``label_rank.npy`` channels, whose region is the
+channel's rank-1 region, or ``graspable`` (the default): the primary grasp region, grasp
+rank 1, else wrap-grasp rank 1. For a channel, an object without the affordance (no rank-1
+pixel in any frame: a mug for ``cut``) is imported with all-negative labels, which a task
+head must learn to keep low, unless ``only_with_affordance`` skips it. For ``graspable``,
+an object with a frame without a grasp region is skipped whole (its other views are not
+imported either), as before tasks: UMD-i leaves the bowls' grasp unlabelled rather than
+absent, and a bowl can be grasped. Either way the skipped objects are in the report.
+
+The auto split does not depend on the affordance: the objects with a graspable region are
+split first, the others (the bowls) in a draw of their own, so one source imported for
+several tasks gives every object the same split in each task's directory.
 """
 
 from __future__ import annotations
@@ -37,13 +49,16 @@ from tqdm import tqdm
 
 from ..core.geometry import patch_labels
 from ..core.images import read_rgb
+from ..core.tasks import DEFAULT_TASK
 from .data import SPLITS, DataError, category_of
 from .dataimport import DataImport, ImportReport, check_object_id
 
 RATER_ID = "umd_gt"
-#: label_rank.npy channel order of UMD-i.
-AFFORDANCES = ("grasp", "cut", "scoop", "contain", "pound", "support", "wrap-grasp")
+#: label_rank.npy channel order of UMD-i, as task names (its README writes "wrap-grasp").
+AFFORDANCES = ("grasp", "cut", "scoop", "contain", "pound", "support", "wrap_grasp")
 GRASP, WRAP_GRASP = 0, 6
+#: What ``--affordance`` may name: the channels, or graspable (grasp, else wrap-grasp).
+AFFORDANCE_CHOICES = (DEFAULT_TASK, *AFFORDANCES)
 PRIMARY_RANK = 1
 EVAL_FRACTION = 1 / 3
 SPLIT_CHOICES = (*SPLITS, "auto")
@@ -84,9 +99,14 @@ def scan(source: str | Path) -> list[UmdFrame]:
     return frames
 
 
-def grasp_region(label_rank: np.ndarray) -> np.ndarray | None:
-    """The primary grasp region (bool H x W): grasp rank 1, else wrap-grasp rank 1, else None."""
-    for channel in (GRASP, WRAP_GRASP):
+def affordance_region(label_rank: np.ndarray, affordance: str = DEFAULT_TASK
+                      ) -> np.ndarray | None:
+    """The region of ``affordance`` (bool H x W), None where the frame has none: a channel's
+    rank-1 region; for graspable the primary grasp region, grasp rank 1, else wrap-grasp
+    rank 1."""
+    channels = (GRASP, WRAP_GRASP) if affordance == DEFAULT_TASK else \
+        (AFFORDANCES.index(affordance),)
+    for channel in channels:
         region = label_rank[..., channel] == PRIMARY_RANK
         if region.any():
             return region
@@ -111,21 +131,28 @@ def auto_split(object_ids: list[str], eval_fraction: float = EVAL_FRACTION,
 
 def import_umd(source: str | Path, destination: str | Path, split: str = "auto",
                mode: str = "full", input_size: int = 224, seed: int = 0,
-               progress: bool = True) -> ImportReport:
-    """Import UMD-i folders into a (new or existing) data directory; see the module text.
+               progress: bool = True, affordance: str = DEFAULT_TASK,
+               only_with_affordance: bool = False) -> ImportReport:
+    """Import UMD-i folders into a (new or existing) data directory of the task
+    ``affordance``; see the module text.
 
     Everything is read and checked before anything is written, and the data directory
     gets all of it or nothing (:class:`dataimport.DataImport`); an object id that already
-    exists in the destination is a DataError.
+    exists in the destination, or a destination of another task, is a DataError.
     """
     if split not in SPLIT_CHOICES:
         raise DataError(f"split {split!r} is not one of {', '.join(SPLIT_CHOICES)}")
-    batch = DataImport(destination, mode, input_size)
+    if affordance not in AFFORDANCE_CHOICES:
+        raise DataError(f"affordance {affordance!r} is not one of "
+                        f"{', '.join(AFFORDANCE_CHOICES)}")
+    batch = DataImport(destination, mode, input_size, affordance)
     frames = scan(source)
     skipped: dict[str, str] = {}
     notes: list[str] = []
     with batch:
         grids: dict[UmdFrame, np.ndarray] = {}
+        graspable: dict[str, bool] = {}   # object -> every frame has a grasp region
+        having: set[str] = set()          # objects with the affordance in some frame
         for frame in tqdm(frames, desc="import-umd", unit="img", file=sys.stderr,
                           disable=not progress):
             batch.check_new(frame.object_id, frame.rgb)
@@ -138,14 +165,28 @@ def import_umd(source: str | Path, destination: str | Path, split: str = "auto",
                     ranks.shape[2] != len(AFFORDANCES):
                 raise DataError(f"{frame.label_rank}: shape {ranks.shape}, expected "
                                 f"{rgb.shape[0]}x{rgb.shape[1]}x{len(AFFORDANCES)}")
-            region = grasp_region(ranks)
-            if region is None:
+            graspable[frame.object_id] = graspable.get(frame.object_id, True) and \
+                affordance_region(ranks) is not None
+            region = affordance_region(ranks, affordance)
+            if region is None and affordance == DEFAULT_TASK:
                 skipped[frame.object_id] = "no grasp or wrap-grasp rank-1 region"
                 continue
-            grids[frame] = patch_labels(region, mode, input_size)
-        objects = sorted({f.object_id for f in grids} - set(skipped))
-        splits = auto_split(objects, seed=seed) if split == "auto" else \
-            dict.fromkeys(objects, split)
+            if region is not None:
+                having.add(frame.object_id)
+                grids[frame] = patch_labels(region, mode, input_size)
+            else:
+                grids[frame] = np.zeros(batch.data.grid, int)
+        without = sorted({f.object_id for f in grids} - having - set(skipped))
+        if without and only_with_affordance:
+            skipped.update(dict.fromkeys(without, f"no {affordance} rank-1 region"))
+        elif without:
+            notes.append(f"{len(without)} object(s) without {affordance}, all their labels "
+                         f"negative: {', '.join(without)}")
+        splits = dict.fromkeys(graspable, split)
+        if split == "auto":   # drawn over every object of the source (module text)
+            splits = auto_split([o for o, g in graspable.items() if g], seed=seed)
+            splits.update(auto_split([o for o, g in graspable.items() if not g], seed=seed))
+        splits = {o: splits[o] for o in sorted({f.object_id for f in grids} - set(skipped))}
 
         views: dict[str, int] = defaultdict(int)
         for frame, labels in grids.items():

@@ -8,7 +8,14 @@ import pytest
 from affordance_ros.core.geometry import patch_labels
 from affordance_ros.core.images import write_png
 from affordance_ros.learn.data import DataDir, DataError
-from affordance_ros.learn.umd import GRASP, WRAP_GRASP, auto_split, import_umd, scan
+from affordance_ros.learn.umd import (
+    AFFORDANCES,
+    GRASP,
+    WRAP_GRASP,
+    auto_split,
+    import_umd,
+    scan,
+)
 
 SIDE = 28   # at input 28, mode full, a 28x28 frame is a 2x2 grid of 14x14-pixel patches
 
@@ -135,3 +142,106 @@ def test_real_umd_import(umd_dir, tmp_path):
     for path in ("images/hammer_01_view0.jpg", "images/mug_01_view0.jpg"):
         grid = data.label_grid(path)
         assert 0 < (grid == 1).sum() < 128 and (grid >= 0).all()
+
+
+def with_channel(label_rank, channel, cells):
+    out = label_rank.copy()
+    out[..., channel] = 0
+    for (r0, r1, c0, c1), rank in cells.items():
+        out[r0:r1, c0:c1, channel] = rank
+    return out
+
+
+def test_an_affordance_channel_labels_its_rank_1_region_and_others_all_negative(tmp_path):
+    src = tmp_path / "src"
+    cut = AFFORDANCES.index("cut")
+    make_object(src, "knife_01", with_channel(ranks(grasp={(0, 28, 0, 14): 1}), cut,
+                                              {(0, 14, 14, 28): 1, (14, 28, 14, 28): 2}))
+    make_object(src, "mug_02", ranks(grasp={(0, 28, 0, 28): 2}, wrap={(14, 28, 0, 28): 1}))
+    make_object(src, "bowl_03", ranks())
+    report = import_umd(src, tmp_path / "cut", split="eval", input_size=28, progress=False,
+                        affordance="cut")
+    assert report.splits == dict.fromkeys(["bowl_03", "knife_01", "mug_02"], "eval")
+    assert report.skipped == {} and report.positives == 1
+    assert "(1 cut)" in report.summary()
+    assert "2 object(s) without cut, all their labels negative: bowl_03, mug_02" in \
+        report.summary()
+    data = DataDir(tmp_path / "cut", grid=(2, 2))
+    assert data.task() == "cut"
+    np.testing.assert_array_equal(data.label_grid("images/knife_01_view0.jpg"), [[0, 1], [0, 0]])
+    for image in ("images/mug_02_view0.jpg", "images/bowl_03_view0.jpg"):
+        np.testing.assert_array_equal(data.label_grid(image), [[0, 0], [0, 0]])
+
+    only = import_umd(src, tmp_path / "only", split="eval", input_size=28, progress=False,
+                      affordance="cut", only_with_affordance=True)
+    assert list(only.splits) == ["knife_01"]
+    assert only.skipped == dict.fromkeys(["bowl_03", "mug_02"], "no cut rank-1 region")
+    # graspable keeps its rule: the bowl, without a grasp region, is skipped either way.
+    assert import_umd(src, tmp_path / "g", split="eval", input_size=28, progress=False
+                      ).skipped == {"bowl_03": "no grasp or wrap-grasp rank-1 region"}
+    assert DataDir(tmp_path / "g", grid=(2, 2)).task() == "graspable"
+
+
+def test_one_data_directory_per_task(tmp_path):
+    src, dest = tmp_path / "src", tmp_path / "data"
+    make_object(src, "knife_01", ranks(grasp={(0, 28, 0, 14): 1}))
+    make_object(tmp_path / "more", "knife_02", ranks(grasp={(0, 28, 0, 14): 1}))
+    import_umd(src, dest, split="train", input_size=28, progress=False, affordance="cut")
+    before = (dest / "affordance_eval_allobjects.csv").read_bytes()
+    with pytest.raises(DataError, match=r"the data is of the task 'cut', not 'scoop' \(one "):
+        import_umd(tmp_path / "more", dest, split="train", input_size=28, progress=False,
+                   affordance="scoop")
+    assert (dest / "affordance_eval_allobjects.csv").read_bytes() == before
+    import_umd(tmp_path / "more", dest, split="train", input_size=28, progress=False,
+               affordance="cut")
+    assert len(DataDir(dest, grid=(2, 2)).labels()) == 8
+    with pytest.raises(DataError, match="affordance 'knife' is not one of graspable, grasp"):
+        import_umd(src, tmp_path / "x", input_size=28, affordance="knife")
+
+
+def test_the_auto_split_does_not_depend_on_the_affordance(tmp_path):
+    src = tmp_path / "src"
+    scoop = AFFORDANCES.index("scoop")
+    for i in range(6):
+        make_object(src, f"bowl_{i:02d}", ranks())
+        make_object(src, f"spoon_{i:02d}", with_channel(ranks(grasp={(0, 28, 0, 14): 1}),
+                                                        scoop, {(0, 28, 14, 28): 1}))
+    splits = {affordance: import_umd(src, tmp_path / affordance, input_size=28,
+                                     progress=False, affordance=affordance,
+                                     only_with_affordance=only).splits
+              for affordance, only in (("graspable", False), ("scoop", False),
+                                       ("contain", True), ("grasp", True))}
+    assert splits["contain"] == {} and len(splits["scoop"]) == 12
+    for affordance in ("graspable", "grasp"):
+        assert splits[affordance] == {o: s for o, s in splits["scoop"].items()
+                                      if o.startswith("spoon")}
+    assert sum(s == "eval" for s in splits["scoop"].values()) == 4
+
+
+def test_cli_import_umd_affordance_options(tmp_path, capsys):
+    from affordance_ros.cli import main
+
+    src = tmp_path / "src"
+    wrap = AFFORDANCES.index("wrap_grasp")
+    make_object(src, "mug_01", ranks(grasp={(0, 28, 0, 28): 2}, wrap={(14, 28, 0, 28): 1}))
+    make_object(src, "knife_02", with_channel(ranks(grasp={(0, 28, 0, 14): 1}), wrap, {}))
+    assert main(["import-umd", str(src), str(tmp_path / "w"), "--split", "train",
+                 "--grid-size", "28", "--affordance", "wrap-grasp",
+                 "--only-with-affordance"]) == 0
+    out = capsys.readouterr().out
+    assert "imported 1 objects" in out and "(2 wrap_grasp)" in out and "knife_02" in out
+    assert DataDir(tmp_path / "w", grid=(2, 2)).task() == "wrap_grasp"
+    with pytest.raises(SystemExit) as exit_info:
+        main(["import-umd", str(src), str(tmp_path / "x"), "--split", "train",
+              "--affordance", "knife"])
+    assert exit_info.value.code == 2 and "invalid choice: 'knife'" in capsys.readouterr().err
+
+
+def test_real_umd_cut_import_keeps_the_graspable_split(umd_dir, tmp_path):
+    graspable = import_umd(umd_dir, tmp_path / "g", progress=False)
+    cut = import_umd(umd_dir, tmp_path / "cut", progress=False, affordance="cut")
+    assert len(cut.splits) == 64 and cut.skipped == {}
+    assert {o: s for o, s in cut.splits.items() if o in graspable.splits} == graspable.splits
+    data = DataDir(tmp_path / "cut")
+    having = [image for image in data.image_paths() if (data.label_grid(image) == 1).any()]
+    assert {data.object_id(image).split("_")[0] for image in having} == {"knife", "scissors", "shears"}
