@@ -474,7 +474,8 @@ def _add_train(sub, defaults: dict) -> None:
         "train", help="train the scoring head on pairwise preferences",
         description="Bradley-Terry training of a fresh head on DATA_DIR's preferences (Adam, "
                     "shuffled pairs, best epoch on held-out pairs); features come from the "
-                    "feature cache.")
+                    "feature cache. The head is DATA_DIR's task; into an existing HEAD file it "
+                    "is added, or replaces that task, the file's other tasks unchanged.")
     parser.add_argument("data_dir", type=Path, metavar="DATA_DIR", help=DATA_DIR_HELP)
     parser.add_argument("--prefs", type=Path, metavar="CSV",
                         help="preferences CSV (default: DATA_DIR/preferences_train.csv)")
@@ -488,7 +489,11 @@ def _add_train(sub, defaults: dict) -> None:
                         help="MLP hidden units (default: %(default)s)")
     parser.add_argument("-o", "--output", type=Path,
                         default=Path("results") / "pref_head.safetensors", metavar="HEAD",
-                        help="head file to write (default: %(default)s)")
+                        help="head file to write, or to add the task to (default: "
+                             "%(default)s)")
+    parser.add_argument("--task", metavar="NAME",
+                        help="the task trained (default: the one DATA_DIR records, else "
+                             "graspable; a DATA_DIR that records another is refused)")
     parser.add_argument("--epochs", type=int, default=base.epochs,
                         help="passes over the training pairs (default: %(default)s)")
     parser.add_argument("--lr", type=float, default=base.lr,
@@ -509,10 +514,10 @@ def _add_train(sub, defaults: dict) -> None:
 
 
 def _run_train(args: argparse.Namespace, defaults: dict) -> int:
-    from .core.head import save_head
+    from .core.head import add_task, load_heads
     from .learn.cache import BackboneSettings, FeatureCache, default_cache_dir
     from .learn.data import some
-    from .learn.training import SettingError, TrainConfig, train_data_dir
+    from .learn.training import SettingError, TrainConfig, data_task, train_data_dir
 
     try:
         config = TrainConfig(args.kind, args.hidden, args.epochs, args.lr, args.batch_size,
@@ -521,22 +526,29 @@ def _run_train(args: argparse.Namespace, defaults: dict) -> int:
         raise OptionError(f"--{exc.name.replace('_', '-')} {exc.value!r}: must be "
                           f"{exc.rule}") from None
     data = data_preprocessing(args, defaults)
-    cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
-        args.backbone, args.dtype, args.mode, args.input_size, args.device))
+    task = data_task(data, args.task)
+    check_writable("-o", args.output)
+    settings = BackboneSettings(args.backbone, args.dtype, args.mode, args.input_size,
+                                args.device)
+    if args.output.exists():   # a file the task cannot join fails before the work
+        load_heads(args.output).check_fits(task, backbone=settings.spec, mode=args.mode,
+                                           input_size=args.input_size, grid=data.grid)
+    cache = FeatureCache(args.cache_dir or default_cache_dir(data), settings)
     raters = set(args.raters.split(",")) if args.raters else None
     head, summary = train_data_dir(data, cache, config, raters, args.prefs,
-                                   include_eval=args.include_eval_objects)
+                                   include_eval=args.include_eval_objects, task=task)
     if summary["eval_pairs_left_out"]:
         objects = summary["eval_objects_left_out"]
         warn(f"left out {summary['eval_pairs_left_out']} pair(s) on {len(objects)} eval "
              f"object(s) ({some(objects)}) so the eval split stays held out; "
              "--include-eval-objects trains on them")
-    path = save_head(head, args.output)
+    heads = add_task(args.output, head)
     val = summary["val_accuracy"]
     print(f"{config.kind} head on {summary['n_pairs']} pairs ({summary['n_val']} held out) of "
           f"{', '.join(summary['raters'])}: best epoch {summary['best_epoch']}/{config.epochs}"
           + (f", val accuracy {val:.3f}, val BT loss {summary['val_loss']:.3f}"
-             if val is not None else "") + f" -> {path}")
+             if val is not None else "")
+          + f" -> {args.output} (task {task}; the file's tasks: {', '.join(heads.tasks)})")
     return 0
 
 

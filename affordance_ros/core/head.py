@@ -154,19 +154,14 @@ class HeadFile:
         where = f"{source}: " if source else ""
         if not heads:
             raise HeadError(f"{where}a head file needs at least one task")
-        first = heads[0].info
         self._heads: dict[str, Head] = {}
+        self.source = source
         for head in heads:
             if head.task in self._heads:
                 raise HeadError(f"{where}task {head.task!r} appears twice")
-            for name in SHARED_FIELDS:
-                mine, theirs = getattr(head.info, name), getattr(first, name)
-                if _shared(mine) != _shared(theirs):
-                    raise HeadError(f"{where}task {head.task!r} has {name} {mine!r}, task "
-                                    f"{first.task!r} has {theirs!r} (one file, one backbone "
-                                    "and preprocessing)")
+            _check_shared(heads[0].info, head.task,
+                          {name: getattr(head.info, name) for name in SHARED_FIELDS}, where)
             self._heads[head.task] = head
-        self.source = source
 
     @property
     def tasks(self) -> tuple[str, ...]:
@@ -209,11 +204,26 @@ class HeadFile:
             heads.append(head)
         return HeadFile(heads, self.source)
 
+    def check_fits(self, task: str, **shared: object) -> None:
+        """Refuse, naming the file, a head of ``task`` whose shared fields (backbone, mode,
+        input_size, grid, feature_dim: those given) are not this file's; before training
+        into it, so a mismatch fails before the work."""
+        _check_shared(self.info, task, shared, f"{self.source}: " if self.source else "")
+
     def check_compatible(self, backbone_spec: str, feature_dim: int) -> None:
         self.first.check_compatible(backbone_spec, feature_dim)
 
     def preprocessing_differs(self, mode: str, input_size: int) -> bool:
         return self.first.preprocessing_differs(mode, input_size)
+
+
+def _check_shared(first: HeadInfo, task: str, values: Mapping[str, object],
+                  where: str) -> None:
+    for name, value in values.items():
+        theirs = getattr(first, name)
+        if _shared(value) != _shared(theirs):
+            raise HeadError(f"{where}task {task!r} has {name} {value!r}, task {first.task!r} "
+                            f"has {theirs!r} (one file, one backbone and preprocessing)")
 
 
 def _shared(value: object) -> object:

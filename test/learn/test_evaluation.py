@@ -390,3 +390,63 @@ def test_the_head_records_the_dtype_auto_became(two_split_data, tiny_dinov2_dir)
     cached = FeatureCache(default_cache_dir(two_split_data), settings)   # every image cached
     again, _ = train_data_dir(two_split_data, cached, TrainConfig(epochs=1), progress=False)
     assert cached.computed == 0 and again.info.training["dtype"] == head.info.training["dtype"]
+
+
+# -- task heads ----------------------------------------------------------------------------------
+def _stored(path) -> tuple[dict[str, bytes], dict[str, dict]]:
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as handle:
+        tensors = {k: handle.get_tensor(k).numpy().tobytes() for k in handle.keys()}
+        meta = json.loads(handle.metadata()["affordance"])
+    return tensors, {task["name"]: task for task in meta.get("tasks", [])}
+
+
+def test_train_adds_a_task_to_an_old_head_file_and_replaces_one(two_split_data, tmp_path,
+                                                                tiny_dinov2_dir, capsys):
+    from safetensors.torch import save_file
+
+    data, head_path = two_split_data, tmp_path / "h.safetensors"
+    weight = torch.from_numpy(np.random.default_rng(1).normal(size=(1, 32)).astype(np.float32))
+    old = {"backbone": str(tiny_dinov2_dir), "feature_dim": 32, "kind": "linear", "hidden": 0,
+           "mode": "full", "input_size": 224, "grid": [16, 16], "training": {"n_pairs": 7},
+           "format_version": 1}   # a head file from before tasks
+    save_file({"net.weight": weight, "net.bias": torch.zeros(1)}, str(head_path),
+              metadata={"affordance": json.dumps(old)})
+    train = ["train", str(data.root), *tiny_args(tiny_dinov2_dir), "--epochs", "2", "-o",
+             str(head_path)]
+    assert main([*train, "--task", "cut"]) == 0
+    assert "(task cut; the file's tasks: graspable, cut)" in capsys.readouterr().out
+    tensors, entries = _stored(head_path)
+    assert tensors["graspable.net.weight"] == weight.numpy().tobytes()
+    assert entries["graspable"]["training"] == {"n_pairs": 7}
+    assert entries["cut"]["question"] == "Which region looks better to cut with?"
+    assert main(train) == 0   # the directory's task, graspable, replaces the old head
+    after, after_entries = _stored(head_path)
+    assert {k: v for k, v in after.items() if k.startswith("cut.")} == \
+        {k: v for k, v in tensors.items() if k.startswith("cut.")}
+    assert after_entries["cut"] == entries["cut"]
+    assert after["graspable.net.weight"] != tensors["graspable.net.weight"]
+    assert load_head(head_path).info.training["raters"] == ["sim_z"]
+
+
+def test_train_refuses_another_task_or_a_file_it_cannot_join_before_the_work(
+        two_split_data, tmp_path, tiny_dinov2_dir, capsys):
+    data, head_path = two_split_data, tmp_path / "h.safetensors"
+    cache = tmp_path / "cache"
+    train = ["train", str(data.root), *tiny_args(tiny_dinov2_dir), "--epochs", "2",
+             "--cache-dir", str(cache), "-o", str(head_path)]
+    save_head(Head(ScoringHead(32), HeadInfo("embedded", 32, mode="full", task="cut")),
+              head_path)
+    before = head_path.read_bytes()
+    assert main(train) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{head_path}: task 'graspable' has backbone " \
+        f"'{tiny_dinov2_dir}', task 'cut' has 'embedded'" in err
+    assert head_path.read_bytes() == before and not cache.exists()
+    data.task_path.write_text('{"task": "cut"}')
+    assert main([*train, "--task", "scoop"]) == 2
+    assert capsys.readouterr().err == (f"affordance train: error: {data.task_path}: the data "
+                                       "is of the task 'cut', not 'scoop'\n")
+    assert main([*train, "--task", "Cut"]) == 2
+    assert "is not a task name" in capsys.readouterr().err

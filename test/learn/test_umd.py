@@ -244,4 +244,5 @@ def test_real_umd_cut_import_keeps_the_graspable_split(umd_dir, tmp_path):
     assert {o: s for o, s in cut.splits.items() if o in graspable.splits} == graspable.splits
     data = DataDir(tmp_path / "cut")
     having = [image for image in data.image_paths() if (data.label_grid(image) == 1).any()]
-    assert {data.object_id(image).split("_")[0] for image in having} == {"knife", "scissors", "shears"}
+    assert {data.object_id(image).split("_")[0] for image in having} == \
+        {"knife", "scissors", "shears"}
