@@ -1,7 +1,8 @@
 """The pairwise collector window: one image, patch 1 in red, patch 2 in blue.
 
-Keys: ``1`` / ``2`` say which patch is more graspable, ``k`` skips the pair, ``q`` ends the
-session (closing the window does too). Everything else happens in ``collect.Session``.
+Keys: ``1`` / ``2`` answer the session's question (its data directory's task: "Which patch
+looks more graspable?", "Which region looks better to cut with?"), ``k`` skips the pair,
+``q`` ends the session (closing the window does too). Everything else happens in ``collect.Session``.
 """
 
 from __future__ import annotations
@@ -73,7 +74,7 @@ class CollectorWindow:
         target = f"/{self.session.pairs}" if self.session.pairs else ""
         return (f"{self.session.rater_id}: {summary.answered}{target} answered, "
                 f"{summary.skipped} skipped{_uncertainty_text(query)}\n{query.image_path}\n"
-                "which patch is more graspable? 1 red / 2 blue, k skip, q quit")
+                f"{self.session.question} 1 red / 2 blue, k skip, q quit")
 
 
 def _uncertainty_text(query: Query) -> str:

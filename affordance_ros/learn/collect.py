@@ -1,7 +1,9 @@
 """The preference collection loop, one for the GUI and the simulated rater alike.
 
 A :class:`Session` shows the sampler's pairs one at a time and takes answers: 1 (patch i
-more graspable), 2 (patch j), ``"skip"`` or ``"quit"``. Every accepted answer is appended
+fits the data directory's task better: :attr:`Session.question`, "Which patch looks more
+graspable?", "Which region looks better to cut with?"), 2 (patch j), ``"skip"`` or
+``"quit"``. Every accepted answer is appended
 to ``preferences_train.csv`` at once (flushed and fsynced, so a killed session loses
 nothing already answered) and then trains the sampler's online head. A new session of the
 same rater resumes: its ``query_index`` continues after the rater's last row, the rater's
@@ -16,6 +18,7 @@ from dataclasses import dataclass
 
 from ..core.backbone import Features
 from ..core.head import Head
+from ..core.tasks import question_for
 from ..errors import AffordanceError
 from .cache import FeatureCache, data_features
 from .data import PREFERENCE_COLUMNS, CsvAppender, DataDir, Preference, next_query_index
@@ -86,6 +89,7 @@ class Session:
     bounds the pairs shown (None: unbounded). ``log`` is the preferences appender when the
     caller opened it already (the session closes it); else the session opens its own. Call
     :meth:`submit` with each answer to :attr:`current`; it is None once the session is over.
+    :attr:`question` is what to ask the rater: the question of the data directory's task.
     """
 
     def __init__(self, data: DataDir, features: Mapping[str, Features], sampler: Sampler,
@@ -99,6 +103,7 @@ class Session:
         if not features:
             raise CollectError("no images to collect preferences on")
         self.data = data
+        self.question = question_for(data.task())
         self.features = features
         self.sampler = sampler
         self.rater_id = rater_id

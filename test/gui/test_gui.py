@@ -100,6 +100,20 @@ def test_collector_draws_both_patches_and_progress(data, session):
     assert "0/3 answered, 1 skipped" in window.axes.get_title()
 
 
+def test_collector_asks_the_question_of_the_data_directorys_task(data, tmp_path, tiny_backbone):
+    cache = FeatureCache(tmp_path / "features", backbone=tiny_backbone)
+    features = data_features(data, cache, collect.split_images(data, "train"))
+    window = CollectorWindow(collect.Session(data, features, RandomSampler(seed=0), "al"), data)
+    assert "Which patch looks more graspable? 1 red / 2 blue" in window.axes.get_title()
+    window.session.close()
+    data.task_path.write_text('{"task": "cut"}')
+    window = CollectorWindow(collect.Session(data, features, RandomSampler(seed=0), "al"), data)
+    assert window.session.question == "Which region looks better to cut with?"
+    assert "Which region looks better to cut with? 1 red / 2 blue, k skip, q quit" in \
+        window.axes.get_title()
+    window.session.close()
+
+
 def test_collector_q_ends_the_session(data, session):
     window = CollectorWindow(session, data)
     press(window.figure, "1")
