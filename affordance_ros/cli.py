@@ -517,7 +517,7 @@ def _run_train(args: argparse.Namespace, defaults: dict) -> int:
     from .core.head import add_task, load_heads
     from .learn.cache import BackboneSettings, FeatureCache, default_cache_dir
     from .learn.data import some
-    from .learn.training import SettingError, TrainConfig, data_task, train_data_dir
+    from .learn.training import SettingError, TrainConfig, train_data_dir
 
     try:
         config = TrainConfig(args.kind, args.hidden, args.epochs, args.lr, args.batch_size,
@@ -526,7 +526,7 @@ def _run_train(args: argparse.Namespace, defaults: dict) -> int:
         raise OptionError(f"--{exc.name.replace('_', '-')} {exc.value!r}: must be "
                           f"{exc.rule}") from None
     data = data_preprocessing(args, defaults)
-    task = data_task(data, args.task)
+    task = data.resolve_task(args.task)
     check_writable("-o", args.output)
     settings = BackboneSettings(args.backbone, args.dtype, args.mode, args.input_size,
                                 args.device)
@@ -557,16 +557,24 @@ def _add_evaluate(sub, defaults: dict) -> None:
     parser = sub.add_parser(
         "evaluate", help="tables 1-2: head vs DINO-norm baseline, agreement, panels",
         description="Pairwise accuracy and BT loss on the preferences; per split score gap, "
-                    "top-5/10 precision and AUROC on the patch labels; inter-rater agreement. "
-                    "The backbone and preprocessing are the head's.")
-    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR", help=DATA_DIR_HELP)
+                    "top-5/10 precision and AUROC on the patch labels (on the images with the "
+                    "affordance) and the AUROC pooled over every labelled image; inter-rater "
+                    "agreement. One DATA_DIR per task, each scored with the head file's head of "
+                    "its task. The backbone and preprocessing are the head's.")
+    parser.add_argument("data_dirs", type=Path, nargs="+", metavar="DATA_DIR",
+                        help=DATA_DIR_HELP + "; one per task")
     parser.add_argument("--head", type=Path, required=True, metavar="HEAD",
                         help="safetensors head file to evaluate")
+    parser.add_argument("--task", action="append", metavar="NAME",
+                        help="the task of each DATA_DIR, once per DATA_DIR in order (default: "
+                             "each one's recorded task, else graspable)")
     parser.add_argument("--json", type=Path, metavar="OUT.json", help="write the report")
     parser.add_argument("--vis", type=Path, metavar="DIR",
-                        help="write RGB | baseline | head panels and composite.png")
+                        help="write RGB | baseline | head panels and composite.png (in "
+                             "DIR/<task>/ for several tasks)")
     parser.add_argument("--prefs", type=Path, metavar="CSV",
-                        help="preferences CSV (default: DATA_DIR/preferences_train.csv)")
+                        help="preferences CSV (default: DATA_DIR/preferences_train.csv; only "
+                             "with one DATA_DIR)")
     parser.add_argument("--raters", metavar="A,B", help="only these raters' answers")
     parser.add_argument("--device", default=defaults["device"],
                         help="auto|cpu|cuda[:N] (default: %(default)s)")
@@ -578,32 +586,50 @@ def _add_evaluate(sub, defaults: dict) -> None:
 
 
 def _run_evaluate(args: argparse.Namespace, defaults: dict) -> int:
-    from .core.head import load_head
+    from .core.head import load_heads
     from .learn import evaluation
     from .learn.cache import BackboneSettings, FeatureCache, default_cache_dir
     from .learn.data import DataDir
 
     check_writable("--json", args.json)
     check_writable("--vis", args.vis, directory=True)
-    head = load_head(args.head)
-    info = head.info
-    data = DataDir(args.data_dir, info.grid)
-    data.check_preprocessing(info.mode, info.input_size)
-    dtype = args.dtype or info.training.get("dtype") or defaults["dtype"]
-    cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
-        info.backbone, dtype, info.mode, info.input_size, args.device))
+    names = args.task or [None] * len(args.data_dirs)
+    if len(names) != len(args.data_dirs):
+        raise OptionError(f"--task: give one per DATA_DIR ({len(args.data_dirs)} DATA_DIR(s), "
+                          f"{len(names)} --task)")
+    if args.prefs and len(args.data_dirs) > 1:
+        raise OptionError("--prefs: only with one DATA_DIR")
+    heads = load_heads(args.head)
+    info = heads.info
+    plans = {}   # task -> (data, head), every directory checked before any work
+    for root, name in zip(args.data_dirs, names, strict=True):
+        data = DataDir(root, info.grid)
+        data.check_preprocessing(info.mode, info.input_size)
+        task = data.resolve_task(name)
+        if task in plans:
+            raise OptionError(f"{plans[task][0].root} and {root} are both of the task {task!r}")
+        plans[task] = (data, heads.head(task))
     raters = set(args.raters.split(",")) if args.raters else None
-    result = evaluation.evaluate_data_dir(data, cache, head, args.prefs, raters)
-    print(evaluation.format_report(result.report))
-    for line in evaluation.check_warnings(result.report):   # also on stderr, to be seen
+    results = {}
+    for task, (data, head) in plans.items():
+        dtype = args.dtype or head.info.training.get("dtype") or defaults["dtype"]
+        cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
+            info.backbone, dtype, info.mode, info.input_size, args.device))
+        results[task] = evaluation.evaluate_data_dir(data, cache, head, args.prefs, raters)
+    report = evaluation.tasks_report({task: r.report for task, r in results.items()})
+    print(evaluation.format_report(report))
+    for line in evaluation.check_warnings(report):   # also on stderr, to be seen
         warn(line)
     if args.json:
-        print(f"report -> {evaluation.write_json(args.json, result.report)}")
+        print(f"report -> {evaluation.write_json(args.json, report)}")
     if args.vis:
-        written = evaluation.write_panels(data, result.splits, result.features, head,
-                                          args.vis, result.per_image, defaults["top_k"],
-                                          defaults["min_separation"])
-        print(f"{len(written)} figures -> {args.vis}")
+        for task, result in results.items():
+            data, head = plans[task]
+            out = args.vis if len(results) == 1 else args.vis / task
+            written = evaluation.write_panels(data, result.splits, result.features, head, out,
+                                              result.per_image, defaults["top_k"],
+                                              defaults["min_separation"])
+            print(f"{len(written)} figures -> {out}")
     return 0
 
 

@@ -2,7 +2,8 @@
 
 Keys: ``1`` / ``2`` answer the session's question (its data directory's task: "Which patch
 looks more graspable?", "Which region looks better to cut with?"), ``k`` skips the pair,
-``q`` ends the session (closing the window does too). Everything else happens in ``collect.Session``.
+``q`` ends the session (closing the window does too). Everything else happens in
+``collect.Session``.
 """
 
 from __future__ import annotations

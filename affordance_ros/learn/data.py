@@ -389,6 +389,21 @@ class DataDir:
                          f"the data is of the task {self.task()!r}, not {task!r} (one data "
                          "directory per task)")
 
+    def resolve_task(self, task: str | None = None) -> str:
+        """The task to train or evaluate this directory's data as: ``task``, else the
+        directory's. A task other than the one it records is a DataError (one directory per
+        task); a directory that records none (painted by hand) takes any."""
+        if task is None:
+            return self.task()
+        try:
+            check_task(task)
+        except ValueError as exc:
+            raise DataError(str(exc)) from None
+        if self.task_path.is_file() and self.task() != task:
+            raise _error(self.task_path, None, f"the data is of the task {self.task()!r}, "
+                                               f"not {task!r}")
+        return task
+
     def split_of(self, image_path: str) -> str:
         """The split of an image's object; an object missing from object_split.csv is an
         error naming both."""

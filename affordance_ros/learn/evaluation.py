@@ -1,14 +1,21 @@
 """The evaluation report (paper 3.5, tables 1 and 2, appendix A.4): head vs DINO-norm baseline.
 
 - pairwise: accuracy and mean BT loss of each scorer on the preference pairs (raw scores);
-- patch (per split train / eval / overall, each metric averaged over the annotated images
-  of the split): score gap, top-5 and top-10 precision, patch AUROC. The score gap is taken
-  on each image's min-max normalised scores (as the heatmap shows them), so the baseline's
-  norms and the head's logits are on one scale; the ranking metrics are scale-free anyway;
+- patch (per split train / eval / overall, each metric averaged over the split's images
+  that have the affordance, a positive patch: ``n_images``): score gap, top-5 and top-10
+  precision, patch AUROC. The score gap is taken on each image's min-max normalised scores
+  (as the heatmap shows them), so the baseline's norms and the head's logits are on one
+  scale; the ranking metrics are scale-free anyway. Beside them ``pooled_auroc``: the AUROC
+  of the raw scores of all the split's labelled images in one ranking
+  (``n_pooled_images``), the objects without the affordance included;
 - agreement: over pairs shown to two raters (same image, same unordered patch pair), raw
   agreement and Cohen's kappa of their answers;
 - checks (of a data directory): the eval objects the head was trained on, so the eval split
   is not held out, and the images labelled only in part.
+
+Several tasks (one data directory each, the heads of one head file): each task's report as
+above under ``tasks.<task>`` (:func:`tasks_report`), the first task's also at the top level
+as before tasks.
 
 Undefined values (no pairs, an image with one class) are NaN in memory and null in JSON.
 The core works on in-memory features (:func:`evaluate`), so benchmarks need no files.
@@ -74,16 +81,23 @@ def pairwise_report(preferences: Sequence[Preference], features: Mapping[str, Fe
 def patch_report(label_grids: Mapping[str, np.ndarray], splits: Mapping[str, str],
                  features: Mapping[str, Features], scorers: Mapping[str, Scorer]
                  ) -> tuple[dict, dict[str, dict[str, dict[str, float]]]]:
-    """{split: {scorer: {metric..., n_images}}} averaged over each split's annotated images,
-    and the per-image metrics ({scorer: {image: {metric: value}}})."""
-    per_image = {name: {image: metrics.patch_metrics(scorer(features[image]), grid)
-                        for image, grid in label_grids.items()}
-                 for name, scorer in scorers.items()}
+    """{split: {scorer: {metric..., n_images, pooled_auroc, n_pooled_images}}} (the module
+    text), and the per-image metrics ({scorer: {image: {metric: value}}})."""
+    scores = {name: {image: scorer(features[image]) for image in label_grids}
+              for name, scorer in scorers.items()}
+    per_image = {name: {image: metrics.patch_metrics(grids[image], label_grids[image])
+                        for image in label_grids}
+                 for name, grids in scores.items()}
     out: dict = {}
     for split in REPORT_SPLITS:
         images = [i for i in label_grids if split == "overall" or splits[i] == split]
-        out[split] = {name: {**{m: _mean([per_image[name][i][m] for i in images])
-                                for m in PATCH_METRICS}, "n_images": len(images)}
+        having = [i for i in images if (label_grids[i] == 1).any()]
+        out[split] = {name: {**{m: _mean([per_image[name][i][m] for i in having])
+                                for m in PATCH_METRICS}, "n_images": len(having),
+                             "pooled_auroc": metrics.pooled_auroc(
+                                 [scores[name][i] for i in images],
+                                 [label_grids[i] for i in images]),
+                             "n_pooled_images": len(images)}
                       for name in scorers}
     return out, per_image
 
@@ -157,6 +171,14 @@ def evaluate_data_dir(data: DataDir, cache: FeatureCache, head: Head,
     return Evaluation(report, per_image, features, splits)
 
 
+def tasks_report(reports: Mapping[str, dict]) -> dict:
+    """One report of several tasks ({task: its report}, the main task first): each under
+    ``tasks.<task>``, the first also at the top level, where readers from before tasks
+    look."""
+    first = next(iter(reports.values()))
+    return {**first, "tasks": dict(reports)}
+
+
 def eval_objects_trained_on(head: Head, object_splits: Mapping[str, str]) -> list[str] | None:
     """The head's training objects that are eval objects, as recorded at training or in
     ``object_splits`` (object -> split) now; None when the head records no objects (a head
@@ -180,7 +202,12 @@ def data_checks(data: DataDir, head: Head) -> dict:
 
 
 def check_warnings(report: dict) -> list[str]:
-    """One line for each of the report's checks that failed (none without ``checks``)."""
+    """One line for each of the report's checks that failed (none without ``checks``), per
+    task when it has several."""
+    tasks = report.get("tasks", {})
+    if len(tasks) > 1:
+        return [f"task {task}: {line}" for task, own in tasks.items()
+                for line in check_warnings(own)]
     checks = report.get("checks")
     if not checks:
         return []
@@ -209,13 +236,42 @@ def write_json(path: str | Path, report: dict) -> Path:
 
 
 def format_report(report: dict) -> str:
-    """The report as readable tables (table 1: pairs, table 2: patches, agreement)."""
+    """The report as readable tables (table 1: pairs, table 2: patches, agreement; for each
+    task when there are several), then the tasks' table with the pooled AUROC."""
+    tasks = report.get("tasks", {})
+    if len(tasks) > 1:
+        parts = [f"Task {task}\n{_format_tables(own)}" for task, own in tasks.items()]
+    else:
+        parts = [_format_tables(report)]
+    if tasks:
+        parts.append(_format_tasks(tasks))
+    lines = ["\n\n".join(parts)]
+    lines += [f"warning: {line}" for line in check_warnings(report)]
+    return "\n".join(lines)
+
+
+def _format_tasks(tasks: Mapping[str, dict]) -> str:
+    lines = ["Tasks (mean over the images with the affordance; pooled AUROC over every "
+             "labelled image)",
+             f"  {'task':<12} {'split':<8} {'scorer':<20} {'images':>6} {'pooled':>6} "
+             f"{'top-5':>7} {'top-10':>7} {'AUROC':>7} {'pooled AUROC':>12}"]
+    for task, own in tasks.items():
+        for split, rows in own["patch"].items():
+            for name, row in rows.items():
+                lines.append(f"  {task:<12} {split:<8} {SCORER_TITLES[name]:<20} "
+                             f"{row['n_images']:>6} {row['n_pooled_images']:>6} "
+                             f"{fmt(row['top5']):>7} {fmt(row['top10']):>7} "
+                             f"{fmt(row['auroc']):>7} {fmt(row['pooled_auroc']):>12}")
+    return "\n".join(lines)
+
+
+def _format_tables(report: dict) -> str:
     pairwise = report["pairwise"]
     lines = [f"Pairwise preferences ({pairwise['head']['n']} pairs)",
              f"  {'scorer':<20} {'accuracy':>9} {'BT loss':>9}"]
     lines += [f"  {SCORER_TITLES[name]:<20} {fmt(row['accuracy']):>9} "
               f"{fmt(row['bt_loss']):>9}" for name, row in pairwise.items()]
-    lines += ["", "Patch labels (mean over annotated images)",
+    lines += ["", "Patch labels (mean over the annotated images with the affordance)",
               f"  {'split':<8} {'scorer':<20} {'images':>6} {'gap':>7} {'top-5':>7} "
               f"{'top-10':>7} {'AUROC':>7}"]
     for split, rows in report["patch"].items():
@@ -226,7 +282,6 @@ def format_report(report: dict) -> str:
     agreement = report["agreement"]
     lines += ["", f"Inter-rater agreement: {agreement['n_pairs']} pairs shown to two raters, "
                   f"raw {fmt(agreement['raw'])}, kappa {fmt(agreement['kappa'])}"]
-    lines += [f"warning: {line}" for line in check_warnings(report)]
     return "\n".join(lines)
 
 

@@ -9,6 +9,7 @@ so callers can average with ``nanmean`` and report null.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 
 import numpy as np
 import torch
@@ -91,6 +92,17 @@ def auroc(scores: ArrayLike, labels: ArrayLike) -> float:
         return float("nan")
     rank_sum = average_ranks(s)[y == 1].sum()
     return float((rank_sum - positives * (positives + 1) / 2) / (positives * negatives))
+
+
+def pooled_auroc(scores: Iterable[ArrayLike], labels: Iterable[ArrayLike]) -> float:
+    """AUROC of the raw scores of several images pooled into one ranking: whether a scorer
+    keeps the positives of every image above the negatives of every other one (a cut head
+    staying low on a mug), which per-image AUROC cannot say."""
+    scores, labels = list(scores), list(labels)
+    if not scores:
+        return float("nan")
+    return auroc(np.concatenate([np.ravel(s) for s in scores]),
+                 np.concatenate([np.ravel(y) for y in labels]))
 
 
 def raw_agreement(a: ArrayLike, b: ArrayLike) -> float:

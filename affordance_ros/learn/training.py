@@ -23,7 +23,6 @@ from tqdm import tqdm
 
 from ..core.backbone import Features
 from ..core.head import KINDS, Head, HeadInfo, ScoringHead, bt_loss
-from ..core.tasks import check_task
 from ..errors import AffordanceError
 from .cache import FeatureCache, data_features
 from .data import DataDir, Preference, some
@@ -212,28 +211,12 @@ def _train(zi: np.ndarray, zj: np.ndarray, label: np.ndarray, config: TrainConfi
     return Head(module, head_info), summary
 
 
-def data_task(data: DataDir, task: str | None = None) -> str:
-    """The task a head trained on ``data`` is for: ``task``, else the directory's. A task
-    other than the one the directory records is a TrainingError (one directory per task);
-    a directory that records none (painted by hand) takes any."""
-    if task is None:
-        return data.task()
-    try:
-        check_task(task)
-    except ValueError as exc:
-        raise TrainingError(str(exc)) from None
-    if data.task_path.is_file() and data.task() != task:
-        raise TrainingError(f"{data.task_path}: the data is of the task {data.task()!r}, not "
-                            f"{task!r}")
-    return task
-
-
 def train_data_dir(data: DataDir, cache: FeatureCache, config: TrainConfig | None = None,
                    raters: set[str] | None = None, preferences_path: str | Path | None = None,
                    progress: bool = True, include_eval: bool = False,
                    task: str | None = None) -> tuple[Head, dict]:
-    """Train the head of ``task`` (:func:`data_task`) on a data directory's preferences
-    (features through the cache).
+    """Train the head of ``task`` (:meth:`DataDir.resolve_task`) on a data directory's
+    preferences (features through the cache).
 
     Pairs on objects of the eval split (per object_split.csv) are left out unless
     ``include_eval``: a head trained on them makes the eval metrics no longer held out. The
@@ -241,7 +224,7 @@ def train_data_dir(data: DataDir, cache: FeatureCache, config: TrainConfig | Non
     metadata names the backbone settings with the dtype as run, the grid, the raters, and
     each object trained on with its split, so evaluation can tell what was held out.
     """
-    task = data_task(data, task)
+    task = data.resolve_task(task)
     source = preferences_path or data.preferences_path
     who = f" of rater(s) {', '.join(sorted(raters))}" if raters else ""
     prefs = data.preferences(raters, path=preferences_path)

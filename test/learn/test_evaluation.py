@@ -30,7 +30,8 @@ from affordance_ros.learn.training import TrainConfig, train_data_dir
 
 KEYS = {
     "pairwise": {"baseline": {"accuracy", "bt_loss", "n"}, "head": {"accuracy", "bt_loss", "n"}},
-    "patch": {split: {s: {"score_gap", "top5", "top10", "auroc", "n_images"}
+    "patch": {split: {s: {"score_gap", "top5", "top10", "auroc", "n_images", "pooled_auroc",
+                          "n_pooled_images"}
                       for s in ("baseline", "head")} for split in ("train", "eval", "overall")},
     "agreement": {"n_pairs", "raw", "kappa"},
 }
@@ -188,7 +189,7 @@ def test_train_and_evaluate_commands(tmp_path, rng, tiny_dinov2_dir, capsys):
     out = capsys.readouterr().out
     assert "Pairwise preferences (160 pairs)" in out and "Inter-rater agreement" in out
     report = json.loads(report_path.read_text())
-    assert key_tree(report) == KEYS | CHECKS
+    assert key_tree(report) == KEYS | CHECKS | {"tasks": {"graspable": KEYS | CHECKS}}
     assert report["checks"] == {"eval_objects_in_training": [], "partly_labelled": []}
     assert report["patch"]["train"]["head"]["n_images"] == 4
     assert report["patch"]["eval"]["head"]["n_images"] == 2
@@ -450,3 +451,73 @@ def test_train_refuses_another_task_or_a_file_it_cannot_join_before_the_work(
                                        "is of the task 'cut', not 'scoop'\n")
     assert main([*train, "--task", "Cut"]) == 2
     assert "is not a task name" in capsys.readouterr().err
+
+
+def test_pooled_auroc_counts_the_images_without_the_affordance(rng):
+    geo = plan_geometry(28, 28, "full", 28)
+    grids = {"images/knife_01_view0.jpg": np.array([[1, 0], [0, -1]]),
+             "images/mug_01_view0.jpg": np.array([[0, 0], [0, 0]])}   # no affordance
+    head_scores = {"images/knife_01_view0.jpg": [[2.0, 1.0], [0.5, 9.0]],
+                   "images/mug_01_view0.jpg": [[3.0, 0.0], [0.0, 0.0]]}
+    feats = {image: Features(np.array(s, np.float32)[..., None], np.zeros((2, 2), np.float32),
+                             np.zeros((2, 2), np.float32), geo)
+             for image, s in head_scores.items()}
+    module = ScoringHead(1)
+    with torch.no_grad():
+        module.net.weight.fill_(1.0)
+        module.net.bias.zero_()
+    head = Head(module, HeadInfo("fake", 1, mode="full", input_size=28, grid=(2, 2),
+                                 task="cut"))
+    splits = dict.fromkeys(grids, "eval")
+    report, per_image = evaluation.evaluate([], grids, splits, feats, head)
+    row = report["patch"]["eval"]["head"]
+    assert row["n_images"] == 1 and row["n_pooled_images"] == 2
+    assert row["auroc"] == 1.0 and row["top5"] == pytest.approx(1 / 3)   # the knife alone
+    # pooled: the knife's positive (2) ranks above 1, 0.5, 0, 0, 0 and below the mug's 3
+    assert row["pooled_auroc"] == pytest.approx(5 / 6)
+    assert math.isnan(per_image["head"]["images/mug_01_view0.jpg"]["auroc"])
+    assert math.isnan(report["patch"]["train"]["head"]["pooled_auroc"])
+    assert report["patch"]["train"]["head"]["n_pooled_images"] == 0
+
+
+def test_evaluate_reports_every_task_of_a_head_file(two_split_data, tmp_path, tiny_dinov2_dir,
+                                                    capsys):
+    import shutil
+
+    data, head_path = two_split_data, tmp_path / "h.safetensors"
+    cut = DataDir(shutil.copytree(data.root, tmp_path / "cut"))
+    cut.task_path.write_text('{"task": "cut"}')
+    train = ["train", *tiny_args(tiny_dinov2_dir), "--epochs", "2", "-o", str(head_path)]
+    assert main([*train[:1], str(data.root), *train[1:]]) == 0
+    assert main([*train[:1], str(cut.root), *train[1:]]) == 0
+    report_path, vis = tmp_path / "r.json", tmp_path / "vis"
+    evaluate = ["evaluate", "--head", str(head_path), "--device", "cpu"]
+    assert main([*evaluate, str(data.root), str(cut.root), "--json", str(report_path),
+                 "--vis", str(vis)]) == 0
+    out = capsys.readouterr().out
+    assert "Task graspable\nPairwise preferences" in out and "Task cut\nPairwise" in out
+    assert "Tasks (mean over the images with the affordance; pooled AUROC over every " \
+           "labelled image)" in out
+    assert "  cut          eval     head                      2      2 " in out
+    report = json.loads(report_path.read_text())
+    assert list(report["tasks"]) == ["graspable", "cut"]
+    for task in ("graspable", "cut"):
+        rows = report["tasks"][task]["patch"]
+        assert set(rows) == {"train", "eval", "overall"}
+        assert set(rows["eval"]) == {"baseline", "head"}
+        assert 0 <= rows["eval"]["head"]["pooled_auroc"] <= 1
+    assert report["patch"] == report["tasks"]["graspable"]["patch"]   # as before tasks
+    assert {p.parent.parent.name for p in vis.rglob("*.png") if p.name != "composite.png"} == \
+        {"graspable", "cut"}
+
+    for argv, said in (
+            ([str(cut.root), "--task", "cut", "--task", "cut"],
+             "--task: give one per DATA_DIR (1 DATA_DIR(s), 2 --task)"),
+            ([str(cut.root), str(cut.root)], f"{cut.root} and {cut.root} are both of the task "
+                                             "'cut'"),
+            ([str(data.root), "--task", "pound"], f"{head_path}: no task 'pound' (its tasks: "
+                                                  "graspable, cut)"),
+            ([str(cut.root), "--task", "graspable"], f"{cut.task_path}: the data is of the task "
+                                                     "'cut', not 'graspable'")):
+        assert main([*evaluate, *argv]) == 2
+        assert capsys.readouterr().err == f"affordance evaluate: error: {said}\n"
