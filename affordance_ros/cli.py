@@ -102,9 +102,11 @@ def warn(message: str) -> None:
 def _add_heatmap(sub, defaults: dict) -> None:
     parser = sub.add_parser(
         "heatmap", help="heatmap PNGs for image files",
-        description="Write RGB | DINO-norm baseline | head panels as PNGs, DIR/NAME_heatmap.png "
-                    "for each IMAGE NAME.EXT; images that share a NAME are numbered in the "
-                    "order given (NAME_heatmap.png, NAME_2_heatmap.png, ...).")
+        description="Write RGB | DINO-norm baseline | head panels (a head file of several "
+                    "tasks: one tile per task; with --task: RGB | task 1 | task 2 | ...) as "
+                    "PNGs, DIR/NAME_heatmap.png for each IMAGE NAME.EXT; images that share a "
+                    "NAME are numbered in the order given (NAME_heatmap.png, "
+                    "NAME_2_heatmap.png, ...).")
     parser.add_argument("images", nargs="+", type=Path, metavar="IMAGE",
                         help="image files (any format OpenCV reads)")
     parser.add_argument("-o", "--output", type=Path, default=Path("results"), metavar="DIR",
@@ -113,6 +115,9 @@ def _add_heatmap(sub, defaults: dict) -> None:
                         help="refuse images of more pixels, PNG and JPEG from their header "
                              "before decoding (default: %(default)s)")
     add_pipeline_options(parser, defaults)
+    parser.add_argument("--task", action="append", metavar="NAME",
+                        help="a task of the --head file to show, in order (repeat for several; "
+                             "default: every task, beside the DINO-norm baseline)")
     parser.set_defaults(run=_run_heatmap)
 
 
@@ -121,13 +126,15 @@ def _run_heatmap(args: argparse.Namespace, defaults: dict) -> int:
     from .core.pipeline import build_pipeline, heatmap_panel
 
     check_writable("-o", args.output, directory=True)  # bad input fails before loading
+    if args.task and not args.head:
+        raise OptionError("--task: needs a --head file of the task")
     max_pixels = checked_option("max_pixels", args.max_pixels)
     frames = [read_rgb(path, max_pixels) for path in args.images]
     names = heatmap_names(args.images)
-    pipeline = build_pipeline(pipeline_settings(args, defaults), warn)
+    pipeline = build_pipeline(pipeline_settings(args, defaults), warn, args.task)
     print(f"backbone: {pipeline.backbone.describe()}; scorer: {pipeline.scorer_name()}")
     for path, rgb, name in zip(args.images, frames, names, strict=True):
-        image, result = heatmap_panel(pipeline, rgb)
+        image, result = heatmap_panel(pipeline, rgb, baseline=not args.task)
         out = write_png(args.output / name, image)
         best = result.picks[0] if result.picks else None
         where = f" best (u,v)=({best.u},{best.v})" if best else ""

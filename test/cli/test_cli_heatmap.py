@@ -217,3 +217,31 @@ def test_images_with_one_name_get_one_panel_each(tiny_dinov2_dir, tmp_path, caps
         assert tuple(read_rgb(out / name)[100, 100]) == (value,) * 3   # the RGB tile's pixel
     assert captured.err == (f"affordance: warning: {inputs[1]}: an earlier IMAGE has the "
                             "name x too; writing x_3_heatmap.png\n")
+
+
+def test_heatmap_panels_show_the_tasks_asked_for_side_by_side(tiny_dinov2_dir, tmp_path,
+                                                              capsys):
+    from affordance_ros.core.head import add_task
+
+    head = tmp_path / "tasks.safetensors"
+    for seed, task in enumerate(("graspable", "cut", "scoop")):
+        torch.manual_seed(seed)
+        add_task(head, Head(ScoringHead(32).eval(), HeadInfo(str(tiny_dinov2_dir), 32,
+                                                             mode="full", task=task)))
+    image = write_png(tmp_path / "a.png", np.random.default_rng(0).integers(
+        0, 255, (64, 64, 3), dtype=np.uint8))
+    base = ["heatmap", str(image), "--head", str(head), "--backbone", str(tiny_dinov2_dir),
+            "--mode", "full", "--input-size", "224", *FAST]
+    tile = 320 + 4
+    assert main([*base, "-o", str(tmp_path / "all")]) == 0
+    assert "(tasks graspable, cut, scoop)" in capsys.readouterr().out
+    assert read_rgb(tmp_path / "all" / "a_heatmap.png").shape[1] == 5 * tile - 4
+    assert main([*base, "-o", str(tmp_path / "two"), "--task", "scoop", "--task", "cut"]) == 0
+    assert "(tasks scoop, cut)" in capsys.readouterr().out
+    two = read_rgb(tmp_path / "two" / "a_heatmap.png")
+    assert two.shape[1] == 3 * tile - 4
+    assert main([*base, "-o", str(tmp_path / "x"), "--task", "pound"]) == 2
+    assert error_line(capsys) == (f"affordance heatmap: error: {head}: no task 'pound' (its "
+                                  "tasks: graspable, cut, scoop)")
+    assert main(["heatmap", str(image), "--task", "cut", "-o", str(tmp_path / "y")]) == 2
+    assert error_line(capsys).endswith("--task: needs a --head file of the task")
