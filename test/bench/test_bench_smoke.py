@@ -44,3 +44,15 @@ def test_replay_throughput_compares_replay_with_the_backbone_alone():
     ratios = re.findall(r"^replay(?: \+ label scoring)? / backbone-only = ([\d.]+) \(goal",
                         out, re.MULTILINE)
     assert len(ratios) == 2 and all(0 < float(r) for r in ratios), out
+
+
+def test_task_cost_times_each_extra_task(tiny_dinov2_dir):
+    out = _run("task_cost.py", "--backbone", str(tiny_dinov2_dir), "--tasks", "2",
+               "--repeats", "3")
+    assert "16x16 patches of 32-d tokens; linear heads" in out, out
+    rows = re.findall(r"^  torch (\d+) thread\(s\), (1 extra task \(grasp\)|2 extra tasks, per "
+                      r"task)\s+median ([\d.]+)  p90 ([\d.]+)$", out, re.MULTILINE)
+    assert {threads for threads, *_ in rows} >= {"1"} and len(rows) in (2, 4), out
+    assert all(0 < float(median) <= float(p90) for *_, median, p90 in rows), out
+    assert re.search(r"^goal per extra task <= 1.5 ms \(median, worst row\): (PASS|FAIL)", out,
+                     re.MULTILINE), out
