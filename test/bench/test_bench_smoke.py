@@ -56,3 +56,12 @@ def test_task_cost_times_each_extra_task(tiny_dinov2_dir):
     assert all(0 < float(median) <= float(p90) for *_, median, p90 in rows), out
     assert re.search(r"^goal per extra task <= 1.5 ms \(median, worst row\): (PASS|FAIL)", out,
                      re.MULTILINE), out
+
+
+def test_task_heads_imports_collects_trains_and_evaluates_a_task(umd_dir, tmp_path):
+    out = _run("task_heads.py", "--source", str(umd_dir), "--tasks", "cut", "--pairs", "10",
+               "--output", str(tmp_path))
+    row = re.search(r"^  cut\s+4\s+19\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)\s", out, re.MULTILINE)
+    assert row and all(0 <= float(v) <= 1 for v in row.groups()), out
+    assert re.search(r"^  cut\s+(PASS|FAIL)", out, re.MULTILINE), out
+    assert (tmp_path / "tasks.safetensors").is_file() and (tmp_path / "report.json").is_file()
