@@ -182,9 +182,6 @@ class HeadFile:
     def __len__(self) -> int:
         return len(self._heads)
 
-    def __contains__(self, task: object) -> bool:
-        return task in self._heads
-
     def head(self, task: str) -> Head:
         """The head of ``task``; a HeadError naming the file and its tasks if it has none."""
         if task not in self._heads:
