@@ -226,10 +226,13 @@ def run_paint(args: argparse.Namespace, defaults: dict) -> int:
 
 
 def add_import_umd(parser: argparse.ArgumentParser, defaults: dict) -> None:
+    from ..learn.umd import AFFORDANCE_CHOICES
+
     parser.description = (
         "Copy UMD-i style <category>_<nn>/ folders into DATA_DIR (images, split, "
-        "patch labels of the primary grasp region, rater umd_gt). Importing into "
-        "an existing DATA_DIR adds objects; an id already there is an error.")
+        "patch labels of one affordance, rater umd_gt; DATA_DIR is that task's). "
+        "Importing into an existing DATA_DIR adds objects; an id already there, "
+        "or a DATA_DIR of another task, is an error.")
     parser.add_argument("source", type=Path, metavar="SRC",
                         help="folder of UMD-i <category>_<nn>/ object folders")
     parser.add_argument("data_dir", type=Path, metavar="DATA_DIR",
@@ -244,6 +247,14 @@ def add_import_umd(parser: argparse.ArgumentParser, defaults: dict) -> None:
                         help="preprocessing the patch labels follow (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0,
                         help="auto split seed (default: %(default)s)")
+    parser.add_argument("--affordance", default=AFFORDANCE_CHOICES[0],
+                        choices=AFFORDANCE_CHOICES, type=lambda name: name.replace("-", "_"),
+                        help="positive region: a label_rank channel's rank-1 region, or "
+                             "graspable: grasp rank 1, else wrap-grasp rank 1 (default: "
+                             "%(default)s)")
+    parser.add_argument("--only-with-affordance", action="store_true",
+                        help="skip the objects without the affordance (default: import them "
+                             "with all-negative labels; graspable always skips them)")
     parser.set_defaults(run=run_import_umd)
 
 
@@ -251,7 +262,8 @@ def run_import_umd(args: argparse.Namespace, defaults: dict) -> int:
     from ..learn.umd import import_umd
 
     report = import_umd(args.source, args.data_dir, args.split, args.mode, args.grid_size,
-                        args.seed)
+                        args.seed, affordance=args.affordance,
+                        only_with_affordance=args.only_with_affordance)
     print(report.summary())
     return 0
 
@@ -293,7 +305,8 @@ def add_train(parser: argparse.ArgumentParser, defaults: dict) -> None:
     parser.description = (
         "Bradley-Terry training of a fresh head on DATA_DIR's preferences (Adam, "
         "shuffled pairs, best epoch on held-out pairs); features come from the "
-        "feature cache.")
+        "feature cache. The head is DATA_DIR's task; into an existing HEAD file it "
+        "is added, or replaces that task, the file's other tasks unchanged.")
     parser.add_argument("data_dir", type=Path, metavar="DATA_DIR", help=DATA_DIR_HELP)
     parser.add_argument("--prefs", type=Path, metavar="CSV",
                         help="preferences CSV (default: DATA_DIR/preferences_train.csv)")
@@ -307,7 +320,11 @@ def add_train(parser: argparse.ArgumentParser, defaults: dict) -> None:
                         help="MLP hidden units (default: %(default)s)")
     parser.add_argument("-o", "--output", type=Path,
                         default=Path("results") / "pref_head.safetensors", metavar="HEAD",
-                        help="head file to write (default: %(default)s)")
+                        help="head file to write, or to add the task to (default: "
+                             "%(default)s)")
+    parser.add_argument("--task", metavar="NAME",
+                        help="the task trained (default: the one DATA_DIR records, else "
+                             "graspable; a DATA_DIR that records another is refused)")
     parser.add_argument("--epochs", type=int, default=base.epochs,
                         help="passes over the training pairs (default: %(default)s)")
     parser.add_argument("--lr", type=float, default=base.lr,
@@ -327,7 +344,7 @@ def add_train(parser: argparse.ArgumentParser, defaults: dict) -> None:
 
 
 def run_train(args: argparse.Namespace, defaults: dict) -> int:
-    from ..core.head import save_head
+    from ..core.head import add_task, load_heads
     from ..errors import some
     from ..learn.cache import BackboneSettings, FeatureCache, default_cache_dir
     from ..learn.training import SettingError, TrainConfig, train_data_dir
@@ -339,38 +356,53 @@ def run_train(args: argparse.Namespace, defaults: dict) -> int:
         raise OptionError(f"--{exc.name.replace('_', '-')} {exc.value!r}: must be "
                           f"{exc.rule}") from None
     data = data_preprocessing(args, defaults)
-    cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
-        args.backbone, args.dtype, args.mode, args.input_size, args.device))
+    task = data.resolve_task(args.task)
+    check_writable("-o", args.output)
+    settings = BackboneSettings(args.backbone, args.dtype, args.mode, args.input_size,
+                                args.device)
+    if args.output.exists():   # a file the task cannot join fails before the work
+        load_heads(args.output).check_fits(task, backbone=settings.spec, mode=args.mode,
+                                           input_size=args.input_size, grid=data.grid)
+    cache = FeatureCache(args.cache_dir or default_cache_dir(data), settings)
     raters = set(args.raters.split(",")) if args.raters else None
     head, summary = train_data_dir(data, cache, config, raters, args.prefs,
-                                   include_eval=args.include_eval_objects)
+                                   include_eval=args.include_eval_objects, task=task)
     if summary["eval_pairs_left_out"]:
         objects = summary["eval_objects_left_out"]
         warn(f"left out {summary['eval_pairs_left_out']} pair(s) on {len(objects)} eval "
              f"object(s) ({some(objects)}) so the eval split stays held out; "
              "--include-eval-objects trains on them")
-    path = save_head(head, args.output)
+    heads = add_task(args.output, head)
     val = summary["val_accuracy"]
     print(f"{config.kind} head on {summary['n_pairs']} pairs ({summary['n_val']} held out) of "
           f"{', '.join(summary['raters'])}: best epoch {summary['best_epoch']}/{config.epochs}"
           + (f", val accuracy {val:.3f}, val BT loss {summary['val_loss']:.3f}"
-             if val is not None else "") + f" -> {path}")
+             if val is not None else "")
+          + f" -> {args.output} (task {task}; the file's tasks: {', '.join(heads.tasks)})")
     return 0
 
 
 def add_evaluate(parser: argparse.ArgumentParser, defaults: dict) -> None:
     parser.description = (
         "Pairwise accuracy and BT loss on the preferences; per split score gap, "
-        "top-5/10 precision and AUROC on the patch labels; inter-rater agreement. "
-        "The backbone and preprocessing are the head's.")
-    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR", help=DATA_DIR_HELP)
+        "top-5/10 precision and AUROC on the patch labels (on the images with the "
+        "affordance) and the AUROC pooled over every labelled image; inter-rater "
+        "agreement. One DATA_DIR per task, each scored with the head file's head of "
+        "its task. The backbone and preprocessing are the head's.")
+    parser.add_argument("data_dirs", type=Path, nargs="+", metavar="DATA_DIR",
+                        help=DATA_DIR_HELP + "; one per task")
     parser.add_argument("--head", type=Path, required=True, metavar="HEAD",
                         help="safetensors head file to evaluate")
+    parser.add_argument("--task", action="append", metavar="NAME",
+                        help="the task of each DATA_DIR, once per DATA_DIR in order (default: "
+                             "each one's recorded task, else graspable)")
     parser.add_argument("--json", type=Path, metavar="OUT.json", help="write the report")
     parser.add_argument("--vis", type=Path, metavar="DIR",
-                        help="write RGB | baseline | head panels and composite.png")
+                        help="write RGB | baseline | head panels and composite.png (in "
+                             "DIR/<task>/ for several tasks)")
     parser.add_argument("--prefs", type=Path, metavar="CSV",
-                        help="preferences CSV (default: DATA_DIR/preferences_train.csv)")
+                        help="preferences CSV (default: DATA_DIR/preferences_train.csv; only "
+                             "with one DATA_DIR)")
     parser.add_argument("--raters", metavar="A,B", help="only these raters' answers")
     parser.add_argument("--device", default=defaults["device"],
                         help="auto|cpu|cuda[:N] (default: %(default)s)")
@@ -381,30 +413,48 @@ def add_evaluate(parser: argparse.ArgumentParser, defaults: dict) -> None:
 
 
 def run_evaluate(args: argparse.Namespace, defaults: dict) -> int:
-    from ..core.head import load_head
+    from ..core.head import load_heads
     from ..learn import evaluation
     from ..learn.cache import BackboneSettings, FeatureCache, default_cache_dir
     from ..learn.data import DataDir
 
     check_writable("--json", args.json)
     check_writable("--vis", args.vis, directory=True)
-    head = load_head(args.head)
-    info = head.info
-    data = DataDir(args.data_dir, info.grid)
-    data.check_preprocessing(info.mode, info.input_size)
-    dtype = args.dtype or info.training.get("dtype") or defaults["dtype"]
-    cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
-        info.backbone, dtype, info.mode, info.input_size, args.device))
+    names = args.task or [None] * len(args.data_dirs)
+    if len(names) != len(args.data_dirs):
+        raise OptionError(f"--task: give one per DATA_DIR ({len(args.data_dirs)} DATA_DIR(s), "
+                          f"{len(names)} --task)")
+    if args.prefs and len(args.data_dirs) > 1:
+        raise OptionError("--prefs: only with one DATA_DIR")
+    heads = load_heads(args.head)
+    info = heads.info
+    plans = {}   # task -> (data, head), every directory checked before any work
+    for root, name in zip(args.data_dirs, names, strict=True):
+        data = DataDir(root, info.grid)
+        data.check_preprocessing(info.mode, info.input_size)
+        task = data.resolve_task(name)
+        if task in plans:
+            raise OptionError(f"{plans[task][0].root} and {root} are both of the task {task!r}")
+        plans[task] = (data, heads.head(task))
     raters = set(args.raters.split(",")) if args.raters else None
-    result = evaluation.evaluate_data_dir(data, cache, head, args.prefs, raters)
-    print(evaluation.format_report(result.report))
-    for line in evaluation.check_warnings(result.report):   # also on stderr, to be seen
+    results = {}
+    for task, (data, head) in plans.items():
+        dtype = args.dtype or head.info.training.get("dtype") or defaults["dtype"]
+        cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
+            info.backbone, dtype, info.mode, info.input_size, args.device))
+        results[task] = evaluation.evaluate_data_dir(data, cache, head, args.prefs, raters)
+    report = evaluation.tasks_report({task: r.report for task, r in results.items()})
+    print(evaluation.format_report(report))
+    for line in evaluation.check_warnings(report):   # also on stderr, to be seen
         warn(line)
     if args.json:
-        print(f"report -> {evaluation.write_json(args.json, result.report)}")
+        print(f"report -> {evaluation.write_json(args.json, report)}")
     if args.vis:
-        written = evaluation.write_panels(data, result.splits, result.features, head,
-                                          args.vis, result.per_image, defaults["top_k"],
-                                          defaults["min_separation"])
-        print(f"{len(written)} figures -> {args.vis}")
+        for task, result in results.items():
+            data, head = plans[task]
+            out = args.vis if len(results) == 1 else args.vis / task
+            written = evaluation.write_panels(data, result.splits, result.features, head, out,
+                                              result.per_image, defaults["top_k"],
+                                              defaults["min_separation"])
+            print(f"{len(written)} figures -> {out}")
     return 0

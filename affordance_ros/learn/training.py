@@ -213,8 +213,10 @@ def _train(zi: np.ndarray, zj: np.ndarray, label: np.ndarray, config: TrainConfi
 
 def train_data_dir(data: DataDir, cache: FeatureCache, config: TrainConfig | None = None,
                    raters: set[str] | None = None, preferences_path: str | Path | None = None,
-                   progress: bool = True, include_eval: bool = False) -> tuple[Head, dict]:
-    """Train a head on a data directory's preferences (features through the cache).
+                   progress: bool = True, include_eval: bool = False,
+                   task: str | None = None) -> tuple[Head, dict]:
+    """Train the head of ``task`` (:meth:`DataDir.resolve_task`) on a data directory's
+    preferences (features through the cache).
 
     Pairs on objects of the eval split (per object_split.csv) are left out unless
     ``include_eval``: a head trained on them makes the eval metrics no longer held out. The
@@ -222,6 +224,7 @@ def train_data_dir(data: DataDir, cache: FeatureCache, config: TrainConfig | Non
     metadata names the backbone settings with the dtype as run, the grid, the raters, and
     each object trained on with its split, so evaluation can tell what was held out.
     """
+    task = data.resolve_task(task)
     source = preferences_path or data.preferences_path
     who = f" of rater(s) {', '.join(sorted(raters))}" if raters else ""
     prefs = data.preferences(raters, path=preferences_path)
@@ -244,7 +247,7 @@ def train_data_dir(data: DataDir, cache: FeatureCache, config: TrainConfig | Non
     dtype = cache.backbone.dtype_name if settings.dtype == "auto" else settings.dtype
     objects = sorted({p.object_id for p in prefs})
     info = HeadInfo(backbone=settings.spec, feature_dim=zi.shape[1], mode=settings.mode,
-                    input_size=settings.input_size, grid=data.grid,
+                    input_size=settings.input_size, grid=data.grid, task=task,
                     training={"dtype": dtype,
                               "raters": sorted({p.rater_id for p in prefs}),
                               "preferences": str(source),

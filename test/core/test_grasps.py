@@ -182,7 +182,7 @@ def _rendered_handle(yaw_deg: float, radius: float = 0.014):
     b = a + 0.16 * along
     part = scenes.Part(scenes.Capsule(tuple(a), tuple(b), radius), scenes.plain((150, 100, 60)),
                        True)
-    scene = scenes.Scene(("hammer",), (part,), scenes.plain((220, 214, 196)))
+    scene = scenes.Scene(("hammer",), (part,), scenes.plain((220, 214, 196)), (0,))
     camera = scenes.make_camera(320, 240)
     frame = scenes.render(scene, camera, scenes.Lighting(np.array([0.3, 0.2, 1.0])),
                           np.random.default_rng(0), supersample=1)

@@ -83,8 +83,8 @@ def test_play_feeds_the_node_and_record_captures_its_output(tmp_path, ros_env,
     rclpy.init(context=context, domain_id=DOMAIN_ID)
     try:
         probe = rclpy.create_node("bags_live_probe", context=context)
-        _wait_for("the node", lambda: probe.count_publishers("/affordance/heatmap") > 0
-                  and probe.count_subscribers(COLOUR) > 0, procs)
+        # image_reliability auto: the node subscribes once play's publishers appear
+        _wait_for("the node", lambda: probe.count_publishers("/affordance/heatmap") > 0, procs)
         recorder = _affordance("record", "/affordance/heatmap", "/affordance/top_k",
                                "-o", str(out), env=ros_env)
         procs.append(recorder)
