@@ -77,7 +77,8 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--reliability", choices=("best_effort", "reliable"),
                         default="best_effort", help="the node's image_reliability")
     parser.add_argument("--large-frames-shm", action="store_true",
-                        help=f"use the Fast DDS profile {PROFILE.name} in both processes")
+                        help=f"give this process (the publisher) the Fast DDS profile "
+                             f"{PROFILE.name} too")
     return parser.parse_args()
 
 
@@ -268,7 +269,7 @@ def main() -> int:
     print(f"load average (1, 5, 15 min): {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     print(f"input: {published} frames {args.width}x{args.height} rgb8 in {elapsed:.1f} s "
           f"({published / elapsed:.1f} Hz, {windows} windows); overlay subscribed: "
-          f"{args.overlay}; image QoS {args.reliability}; transport: "
+          f"{args.overlay}; image QoS {args.reliability}; publisher's transport: "
           f"{PROFILE.name if args.large_frames_shm else 'Fast DDS default'}")
     print(f"forward alone ({threads} thread(s), {dtype}, {len(forward)} runs interleaved with "
           f"the windows): median {1000 * median:.1f} ms, mean {1000 * mean:.1f} ms, p90 "
