@@ -1,30 +1,25 @@
 """The rclpy node ``affordance``: a camera topic in, a heatmap and top-K grasp points out.
 
-A thin shell over :mod:`affordance_ros.ros.frames` (the frame path the bag replay also runs).
-Subscriptions only keep the newest message. Model worker threads (two on a CPU with a
-bfloat16 forward, else one: :mod:`affordance_ros.ros.workers`) each take the newest message
-when free, decode it and run the backbone and the head on it; an output thread builds and
-publishes the messages. So a slow model drops stale frames (counted) instead of building a
-backlog, and output work overlaps the forwards. Every torch call of the node (loading the
-model, the dtype probe, each forward, loading a hot-swapped head) runs on a model worker,
-whose torch threads are its share of the cores: torch on any other thread would start one
-more OpenMP pool than there are cores (see :mod:`affordance_ros.ros.workers`). The core count
-is torch's default (set OMP_NUM_THREADS to change it).
+A thin shell over :mod:`affordance_ros.ros.frames` (the frame path the bag replay also runs):
+parameters, QoS, publishers, subscriptions, the hot swap and diagnostics. Its threads are a
+:class:`~affordance_ros.ros.scheduler.FrameScheduler`: subscriptions hand it the newest
+message; model workers (two on a CPU with a bfloat16 forward, else one:
+:mod:`affordance_ros.ros.workers`) decode it and run the backbone and the head; an output
+thread builds and publishes the messages, so a slow model drops stale frames (counted)
+instead of building a backlog. Every torch call of the node (loading the model, the dtype
+probe, each forward, loading a hot-swapped head) runs on a model worker, whose torch threads
+are its share of the cores. The core count is torch's default (set OMP_NUM_THREADS to change
+it).
 """
 
 from __future__ import annotations
 
 import difflib
 import os
-import queue
 import re
 import sys
-import threading
 import time
-from collections import deque
 from collections.abc import Callable, MutableMapping
-from concurrent.futures import Future
-from concurrent.futures import TimeoutError as FutureTimeout
 from itertools import pairwise
 from pathlib import Path
 from typing import Any
@@ -82,6 +77,7 @@ from .frames import (
     stamp_seconds,
 )
 from .messages import OUTPUT_TYPES, MessageTypes
+from .scheduler import FrameScheduler, SchedulerError, Stages
 from .workers import WorkerPlan, pin_current_thread, plan_workers, process_cpus
 
 WARN_THROTTLE_S = 5.0
@@ -197,35 +193,25 @@ class AffordanceNode(Node):
         # Process-wide (torch has one count, which each new thread takes up when it first
         # runs torch): the model workers start with it; restored when the node stops.
         torch.set_num_threads(self.workers.threads)
-        self._cond = threading.Condition()
-        self._stop = threading.Event()
-        self._pending: tuple[Any, float] | None = None
-        self._jobs: deque[tuple[Callable[[], Any], Future]] = deque()
-        self._handoff: queue.Queue = queue.Queue(maxsize=self.workers.workers)
-        self._newest_published = float("-inf")  # arrival time of the last frame published
-        self._model_threads = [threading.Thread(target=self._model_loop, args=(i,),
-                                                name=f"affordance-model-{i}", daemon=True)
-                               for i in range(self.workers.workers)]
-        output_thread = threading.Thread(target=self._output_loop, name="affordance-output",
-                                         daemon=True)
-        self._threads = [*self._model_threads, output_thread]
-        for thread in self._model_threads:  # one builds the pipeline: torch stays on them
-            thread.start()
+        self._scheduler: FrameScheduler = FrameScheduler(Stages(
+            decode=self._take_frame, model=lambda frame: run_model(self.pipeline, frame),
+            publish=self._publish, on_dropped=self._on_dropped, on_failed=self._on_failed,
+            worker_setup=self._pin_worker), self.workers.workers, name="affordance")
+        self._scheduler.start()  # the pipeline is built on a model worker: torch stays there
         try:
             self._set_up(settings, bfloat16)
         except BaseException:  # no worker may outlive a node that failed to start
             self._stop_threads()
             raise
-        output_thread.start()
         self.get_logger().info(f"backbone {self.pipeline.backbone.describe()}, "
                                f"{self.workers.describe()}; scorer "
                                f"{self.pipeline.scorer_name()}")
 
     def _set_up(self, settings: dict[str, Any], bfloat16: bool) -> None:
         """The pipeline (built on a model worker), the state and the ROS entities."""
-        self.pipeline: Pipeline = self._on_model_thread(
+        self.pipeline: Pipeline = self._scheduler.call(
             build_pipeline, settings, self.get_logger().warning)
-        self._on_model_thread(self._warm_up)
+        self._scheduler.call(self._warm_up)
         if bfloat16 and self.pipeline.backbone.dtype_name != "bfloat16" and \
                 self.workers.workers > 1:
             self.get_logger().warning(
@@ -341,12 +327,17 @@ class AffordanceNode(Node):
         self.stats.on_received()
         if self._use_depth:
             self._depth.expect(stamp_seconds(msg.header))
-        with self._cond:
-            replaced, self._pending = self._pending, (msg, time.monotonic())
-            self._cond.notify()
-        if replaced is not None:
-            self.stats.on_dropped()
-            self._forget(replaced[0].header)
+        self._scheduler.submit(msg)
+
+    def _on_dropped(self, item: Any) -> None:
+        """A frame replaced by a newer one, or a result behind a newer frame's (the
+        scheduler's rules): counted, its depth partner let go."""
+        self.stats.on_dropped()
+        self._forget(item.header)
+
+    def _on_failed(self, item: Any, exc: Exception) -> None:
+        self._forget(item.header)
+        self._frame_failed(exc)
 
     def _forget(self, header: Any) -> None:
         """A colour frame leaves without being paired: its depth partner need not be kept."""
@@ -386,38 +377,10 @@ class AffordanceNode(Node):
         self.get_logger().warning(f"rejected message: {reason}",
                                   throttle_duration_sec=WARN_THROTTLE_S)
 
-    # -- worker threads ----------------------------------------------------------------------
-    def _on_model_thread(self, fn: Callable[..., Any], *args: Any) -> Any:
-        """Run ``fn(*args)`` on a model worker between frames; return its result or raise
-        its error here. Waits at most for a frame in progress."""
-        future: Future = Future()
-        with self._cond:
-            if self._stop.is_set():
-                raise NodeError("the node is shutting down")
-            self._jobs.append((lambda: fn(*args), future))
-            self._cond.notify()
-        while True:
-            try:
-                return future.result(timeout=0.5)
-            except FutureTimeout:  # a job waits for a frame at most, unless no worker runs
-                if not any(thread.is_alive() for thread in self._model_threads):
-                    raise NodeError("no model worker is running (see the errors above)"
-                                    ) from None
-
-    def _next_work(self, wait: bool = True
-                   ) -> tuple[Callable[[], Any], Future] | tuple[Any, float] | None:
-        """A job (run first) or the newest message; None once the node stops, or at once
-        when there is neither and ``wait`` is false."""
-        with self._cond:
-            while wait and self._pending is None and not self._jobs and \
-                    not self._stop.is_set():
-                self._cond.wait(0.5)
-            if self._stop.is_set():
-                return None
-            if self._jobs:
-                return self._jobs.popleft()
-            item, self._pending = self._pending, None
-            return item
+    # -- the stages the scheduler runs (ros.scheduler: threads and their rules) ------------
+    def _pin_worker(self, worker: int) -> None:
+        if problem := pin_current_thread(self.workers.cpus_of(worker)):
+            self.get_logger().warning(f"model worker {worker} not pinned: {problem}")
 
     def _decode(self, msg: Any) -> Frame:
         """Colour only: depth is matched after the backbone (see :meth:`_attach_depth`)."""
@@ -441,96 +404,40 @@ class AffordanceNode(Node):
         elif depth_msg is None or frame.intrinsics is None:
             self.stats.on_without_depth()
 
-    def _model_loop(self, worker: int) -> None:
-        """One model worker, on its CPUs. Jobs, then frames: decode, backbone and head,
-        hand-off to the output thread. A frame's result is handed off only after the next
-        pending frame (if any) is decoded, so the output thread, once woken, does not
-        compete with that decode."""
-        if problem := pin_current_thread(self.workers.cpus_of(worker)):
-            self.get_logger().warning(f"model worker {worker} not pinned: {problem}")
-        done: tuple | None = None  # a result not handed off yet
-        while (item := self._next_work(wait=done is None)) is not None or done is not None:
-            if item is not None and isinstance(item[1], Future):
-                self._hand_off(done)
-                done = None
-                self._run_job(*item)
-                continue
-            frame = self._take_frame(*item) if item is not None else None
-            self._hand_off(done)
-            done = None
-            if frame is not None:
-                try:
-                    done = (frame, *run_model(self.pipeline, frame), item[1])
-                except Exception as exc:  # never let one frame stop the node
-                    self._forget(frame.header)
-                    self._frame_failed(exc)
-        with self._cond:
-            for _, future in self._jobs:
-                future.set_exception(NodeError("the node is shutting down"))
-            self._jobs.clear()
-
-    @staticmethod
-    def _run_job(job: Callable[[], Any], future: Future) -> None:
-        try:
-            future.set_result(job())
-        except BaseException as exc:  # the caller re-raises it
-            future.set_exception(exc)
-
     def _take_frame(self, msg: Any, received: float) -> Frame | None:
-        """The decoded message (None if rejected), with how long it waited."""
+        """The decoded message (None if rejected), with how long it waited; any other
+        failure is the scheduler's to report (:meth:`_on_failed`)."""
         start = time.monotonic()
         try:
             frame = self._decode(msg)
-        except Exception as exc:  # a worker must outlive any message
+        except EncodingError as exc:
             self._forget(msg.header)
-            if isinstance(exc, EncodingError):
-                self._reject(str(exc))
-            else:
-                self._frame_failed(exc)
+            self._reject(str(exc))
             return None
         frame.timings["queue"] = start - received
         return frame
 
-    def _hand_off(self, done: tuple | None) -> None:
-        while done is not None and not self._stop.is_set():
-            try:
-                self._handoff.put(done, timeout=0.5)
-                return
-            except queue.Full:
-                continue
-
-    def _output_loop(self) -> None:
-        """Depth, heatmap, picks, messages; in arrival order: a result that comes after a
-        newer frame's (its worker was slowed down) is dropped as stale, so output stamps
-        never go back."""
-        while not self._stop.is_set():
-            try:
-                frame, features, scores, received = self._handoff.get(timeout=0.5)
-            except queue.Empty:
-                continue
-            if received < self._newest_published:  # a newer frame's worker finished first
-                self.stats.on_dropped()
-                self._forget(frame.header)
-                continue
-            self._newest_published = received
-            output_start = time.monotonic()
-            try:
-                self._attach_depth(frame)
-                result, outputs = finish_frame(self.pipeline, frame, features, scores,
-                                               self._types, self.overlay_wanted())
-                for name, msg in outputs.items():
-                    self._publishers_by_output[name].publish(msg)
-            except Exception as exc:  # never let one frame stop the node
-                self._frame_failed(exc)
-                continue
-            if result.no_picks:
-                self.stats.on_without_picks()
-                self.get_logger().warning(
-                    f"no grasp points published: {result.no_picks} from "
-                    f"{self.pipeline.scorer_name()}", throttle_duration_sec=WARN_THROTTLE_S)
-            done = time.monotonic()
-            self.stats.on_published(done - received,
-                                    {**result.timings, "output": done - output_start})
+    def _publish(self, frame: Frame, model_result: tuple[Any, Any], received: float) -> None:
+        """The output stage: depth, heatmap, picks and messages, published (the scheduler
+        calls it in arrival order and has already dropped stale results)."""
+        output_start = time.monotonic()
+        try:
+            self._attach_depth(frame)
+            result, outputs = finish_frame(self.pipeline, frame, *model_result, self._types,
+                                           self.overlay_wanted())
+            for name, msg in outputs.items():
+                self._publishers_by_output[name].publish(msg)
+        except Exception as exc:  # never let one frame stop the node (depth already let go)
+            self._frame_failed(exc)
+            return
+        if result.no_picks:
+            self.stats.on_without_picks()
+            self.get_logger().warning(
+                f"no grasp points published: {result.no_picks} from "
+                f"{self.pipeline.scorer_name()}", throttle_duration_sec=WARN_THROTTLE_S)
+        done = time.monotonic()
+        self.stats.on_published(done - received,
+                                {**result.timings, "output": done - output_start})
 
     def _frame_failed(self, exc: Exception) -> None:
         self.stats.on_rejected(f"processing failed: {exc}")
@@ -565,8 +472,8 @@ class AffordanceNode(Node):
                 continue
             if param.name == "head" and param.value:
                 try:
-                    head = self._on_model_thread(self._load_head, param.value)
-                except (HeadError, NodeError) as exc:
+                    head = self._scheduler.call(self._load_head, param.value)
+                except (HeadError, SchedulerError) as exc:
                     return SetParametersResult(successful=False,
                                                reason=f"head kept: {exc}")
                 backbone = self.pipeline.backbone
@@ -630,12 +537,7 @@ class AffordanceNode(Node):
         self._diagnostics_pub.publish(array)
 
     def _stop_threads(self) -> None:
-        with self._cond:
-            self._stop.set()
-            self._cond.notify_all()
-        for thread in self._threads:
-            if thread.is_alive():
-                thread.join()
+        self._scheduler.stop()
         torch.set_num_threads(self._threads_before)
 
     def destroy_node(self) -> None:

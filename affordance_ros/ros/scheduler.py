@@ -84,9 +84,14 @@ class FrameScheduler(Generic[M, F, R]):
                                         daemon=True)
 
     # -- the node's side ---------------------------------------------------------------------
+    @property
+    def threads(self) -> tuple[threading.Thread, ...]:
+        """The model workers and the output thread (alive from :meth:`start` to :meth:`stop`)."""
+        return (*self._workers, self._output)
+
     def start(self) -> None:
         """Start the model workers and the output thread."""
-        for thread in (*self._workers, self._output):
+        for thread in self.threads:
             thread.start()
 
     def submit(self, message: M) -> None:
@@ -119,7 +124,7 @@ class FrameScheduler(Generic[M, F, R]):
         with self._cond:
             self._stop.set()
             self._cond.notify_all()
-        for thread in (*self._workers, self._output):
+        for thread in self.threads:
             if thread.is_alive():
                 thread.join()
         with self._cond:

@@ -19,7 +19,8 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from affordance_ros.core.encodings import COLOUR_ENCODINGS, scalar_to_fields
 from affordance_ros.core.head import Head, HeadInfo, ScoringHead, save_head
 from affordance_ros.core.pipeline import Pipeline
-from affordance_ros.ros.node import TORCH_THREADS, AffordanceNode, NodeError
+from affordance_ros.ros.node import TORCH_THREADS, AffordanceNode
+from affordance_ros.ros.scheduler import SchedulerError
 
 ALL = ("heatmap", "overlay", "top_k", "top_k_poses")
 K = (80.0, 90.0, 30.0, 22.0)  # fx, fy, cx, cy of the depth camera
@@ -486,11 +487,11 @@ def test_a_result_behind_a_newer_frame_is_dropped(frame, tiny_dinov2_dir):
 
         def result(sec: int, received: float) -> tuple:
             decoded = decode_frame(image_msg(frame, "rgb8", header(sec)))
-            return (decoded, *run_model(node.pipeline, decoded), received)
+            return (decoded, run_model(node.pipeline, decoded), received)
 
         now = time.monotonic()
         for sec, received in ((2, now + 2), (1, now + 1), (3, now + 3)):
-            node._handoff.put(result(sec, received))
+            node._scheduler._handoff.put(result(sec, received))
         out.wait((3, 0), ("heatmap",), lambda: None)
         assert (2, 0) in out.by_stamp and (1, 0) not in out.by_stamp
         assert node.stats.dropped == 1
@@ -572,16 +573,16 @@ def test_a_worker_outlives_any_decode_error_and_a_job_never_hangs(frame, tiny_di
         msg = image_msg(frame, "rgb8", header(2))
         out.wait((2, 0), ("heatmap",), lambda: publisher.publish(msg))
         assert "no room for this frame" in node.stats.last_rejection
-        assert all(thread.is_alive() for thread in node._model_threads)
+        assert all(thread.is_alive() for thread in node._scheduler._workers)
         # With every worker gone, a job (a head swap, say) fails instead of waiting forever.
-        node._stop_threads()
-        node._stop.clear()
+        node._scheduler.stop()
+        node._scheduler._stop.clear()
         answer: list = []
 
         def job() -> None:
             try:
-                node._on_model_thread(lambda: 1)
-            except NodeError as exc:
+                node._scheduler.call(lambda: 1)
+            except SchedulerError as exc:
                 answer.append(str(exc))
 
         waiter = threading.Thread(target=job, daemon=True)

@@ -130,7 +130,7 @@ def _wait_rejected(node, count: int) -> None:
     while node.stats.rejected < count and time.monotonic() < deadline:
         time.sleep(0.002)
     assert node.stats.rejected == count, node.stats.last_rejection
-    assert all(thread.is_alive() for thread in node._threads)
+    assert all(thread.is_alive() for thread in node._scheduler.threads)
 
 
 @settings(max_examples=200, deadline=None, suppress_health_check=list(HealthCheck))
