@@ -6,6 +6,7 @@ the description and range below, and the CLI uses the same values as option defa
 
 from __future__ import annotations
 
+import functools
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -71,6 +72,15 @@ PARAMETERS: dict[str, ParamSpec] = {
     "top_k": ParamSpec("Number of grasp points per frame", 1, 100, 1, kind=int),
     "min_separation": ParamSpec("Minimum distance between picks in pixels (0 = none)", 0.0,
                                 1000.0, kind=float),
+    "refine_radius": ParamSpec("Edge-aware refinement of the heatmap (guided filter on the "
+                               "frame) before picking: box radius in patch cells, 0 = off",
+                               0.0, 8.0, read_only=True, kind=float),
+    "gripper_max_width": ParamSpec("Widest opening of the parallel-jaw gripper (m): grasp "
+                                   "widths are clipped to it", 0.005, 1.0, read_only=True,
+                                   kind=float),
+    "grasp_margin": ParamSpec("Added to each grasp's measured width (m, both fingers "
+                              "together) so the fingers clear the surface", 0.0, 0.1,
+                              read_only=True, kind=float),
     "publish_overlay": ParamSpec("Publish ~/overlay (only computed while subscribed)", kind=bool),
     "overlay_alpha": ParamSpec("Heatmap weight in the overlay", 0.0, 1.0, kind=float),
     "image_reliability": ParamSpec(
@@ -128,3 +138,14 @@ def load_defaults(path: str | Path | None = None) -> dict:
         except ValueError as exc:
             raise ConfigError(f"{path}: parameter {name}: {exc}") from None
     return checked
+
+
+@functools.lru_cache(maxsize=1)
+def _installed_defaults() -> dict:
+    return load_defaults()
+
+
+def configured(name: str) -> object:
+    """Parameter ``name``'s default in the installed ``affordance.yaml`` (read once): what
+    code that is given no settings (a ``Pipeline`` built by hand, a benchmark) runs with."""
+    return _installed_defaults()[name]

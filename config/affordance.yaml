@@ -12,6 +12,9 @@
     input_size: 224           # model input side, multiple of 14 (224 -> 16x16 patches)
     top_k: 5                  # grasp points published per frame
     min_separation: 20.0      # minimum pixel distance between top-K picks (0 = none)
+    refine_radius: 0.5        # guided-filter radius in patch cells (0 = off); bench/pixel_picks.py
+    gripper_max_width: 0.08   # widest gripper opening (m), grasp widths clipped to it (Franka Hand)
+    grasp_margin: 0.01        # added to each grasp's measured width (m) so the fingers clear it
     publish_overlay: true     # compute ~/overlay while someone subscribes
     overlay_alpha: 0.5        # heatmap weight in the overlay
     image_reliability: best_effort  # best_effort | reliable (image, depth, camera_info)

@@ -34,10 +34,6 @@ from numpy.typing import ArrayLike
 from .geometry import FrameGeometry, Intrinsics
 from .heatmap import GraspPoint
 
-#: Widest opening of the gripper (m): a Franka Hand's 80 mm.
-GRIPPER_MAX_WIDTH = 0.08
-#: Added to the measured width (m), for both fingers together, so they clear the surface.
-WIDTH_MARGIN = 0.01
 #: Half-side of the square window around a pick whose region is measured, in patch cells.
 WINDOW_CELLS = 1.5
 #: The region holds the window's pixels scoring at least this far from its lowest score to
@@ -149,25 +145,46 @@ def pixel_picks(heat: np.ndarray, scores: np.ndarray, geo: FrameGeometry, k: int
         raise ValueError(f"scores are {scores.shape}, grid is {geo.grid}")
     if k <= 0:
         return []
-    height, width = heat.shape
-    work = np.array(heat, dtype=np.float32)
+    # Greedy, through each column's best pixel outside the discs taken so far: a pick
+    # rescans only the columns its disc covers, never the whole map, and copies nothing
+    # bigger than those columns.
+    heat = np.asarray(heat, dtype=np.float32)
     reach, disc = _disc(float(min_separation_px))
     found: list[tuple[int, int]] = []
-    while len(found) < k:
-        v, u = divmod(int(np.argmax(work)), width)
-        if work[v, u] == -np.inf:
+    col_max = heat.max(axis=0)
+    while True:
+        u = int(np.argmax(col_max))
+        if col_max[u] == -np.inf:
             break
+        v = int(np.argmax(_outside(heat, u, u + 1, found, reach, disc)))
         found.append((u, v))
-        v0, v1 = max(0, v - reach), min(height, v + reach + 1)
-        u0, u1 = max(0, u - reach), min(width, u + reach + 1)
-        window = work[v0:v1, u0:u1]
-        window[disc[v0 - v + reach:v1 - v + reach, u0 - u + reach:u1 - u + reach]] = -np.inf
+        if len(found) == k:
+            break
+        u0, u1 = max(0, u - reach), min(heat.shape[1], u + reach + 1)
+        # (OpenCV's column reduce is a few times faster than numpy's on a narrow block)
+        col_max[u0:u1] = cv2.reduce(_outside(heat, u0, u1, found, reach, disc), 0,
+                                    cv2.REDUCE_MAX).ravel()
     if not found:   # a map of -inf only
         return []
     us, vs = (np.array(c, dtype=int) for c in zip(*found, strict=True))
     rows, cols, _ = geo.pixel_to_patch(us, vs)
     return [GraspPoint(float(heat[v, u]), float(scores[r, c]), int(r), int(c), u, v)
             for (u, v), r, c in zip(found, rows.tolist(), cols.tolist(), strict=True)]
+
+
+def _outside(heat: np.ndarray, u0: int, u1: int, found: list[tuple[int, int]], reach: int,
+             disc: np.ndarray) -> np.ndarray:
+    """A copy of the columns u0 .. u1 - 1 of ``heat`` with the discs around the picks
+    ``found`` at -inf."""
+    block = heat[:, u0:u1].copy()
+    for u, v in found:
+        c0, c1 = max(u0, u - reach), min(u1, u + reach + 1)
+        if c0 >= c1:
+            continue
+        r0, r1 = max(0, v - reach), min(heat.shape[0], v + reach + 1)
+        block[r0:r1, c0 - u0:c1 - u0][disc[r0 - v + reach:r1 - v + reach,
+                                           c0 - u + reach:c1 - u + reach]] = -np.inf
+    return block
 
 
 @functools.lru_cache(maxsize=8)
@@ -183,16 +200,19 @@ def _disc(separation: float) -> tuple[int, np.ndarray]:
 
 def propose(heat: np.ndarray, picks: list[GraspPoint], geo: FrameGeometry,
             depth_m: np.ndarray | None = None, intrinsics: Intrinsics | None = None, *,
-            gripper_max_width: float = GRIPPER_MAX_WIDTH, margin: float = WIDTH_MARGIN,
+            gripper_max_width: float, margin: float,
             window_cells: float = WINDOW_CELLS) -> list[Grasp]:
     """One grasp per pick (see the module text). ``depth_m`` (H, W) metres along the optical
     axis, NaN or <= 0 where there is none; 3D fields stay NaN without it, without
     ``intrinsics``, when its size differs from the heatmap's, or with no valid depth near a
-    pick."""
+    pick. ``gripper_max_width`` and ``margin`` (m): the node parameters
+    ``gripper_max_width`` and ``grasp_margin``."""
     if heat.shape != (geo.height, geo.width):
         raise ValueError(f"heatmap is {heat.shape}, frame is {(geo.height, geo.width)}")
     if gripper_max_width <= 0:
         raise ValueError(f"gripper_max_width must be positive, got {gripper_max_width:g}")
+    if margin < 0:
+        raise ValueError(f"grasp margin must be >= 0, got {margin:g}")
     use_depth = (depth_m is not None and intrinsics is not None
                  and depth_m.shape[:2] == heat.shape)
     half = max(2, round(window_cells * geo.cell_size))

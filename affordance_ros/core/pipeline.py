@@ -1,5 +1,6 @@
 """The frame path every door shares: :meth:`Pipeline.run_model` (backbone and scorer, all
-the torch work), then :meth:`Pipeline.finish` (heatmap, picks, points, overlay).
+the torch work), then :meth:`Pipeline.finish` (heatmap, pixel picks, grasps, points,
+overlay).
 
 Doors only translate messages or files into an RGB frame (plus optional depth and
 intrinsics) and the :class:`FrameResult` back out; everything in between happens here, so
@@ -11,28 +12,68 @@ two stages through :mod:`.frames` (the node on different threads); a single imag
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
+from ..config import configured
+from . import grasps as gr
 from . import heatmap as hm
 from .backbone import Backbone, Features
-from .geometry import Intrinsics, deproject
+from .geometry import FrameGeometry, Intrinsics, deproject
 from .head import Head
+from .refine import refined_heatmap
 
 
 @dataclass
 class FrameResult:
     """Everything one frame produces."""
 
-    heatmap: np.ndarray             # (H, W) float32 in [0, 1], original frame size
+    heatmap: np.ndarray             # (H, W) float32 in [0, 1], original frame size, refined
     scores: np.ndarray              # (rows, cols) raw scores of the scorer in use
-    picks: list[hm.GraspPoint]      # best first
-    points: np.ndarray              # (K, 3) float32 camera-frame metres; NaN without depth
+    picks: list[hm.GraspPoint]      # the heatmap's best pixels, best first
+    points: np.ndarray              # (K, 3) float32 camera-frame metres at the picks; NaN
+    #                                 without depth
     features: Features
-    overlay: np.ndarray | None = None   # RGB uint8, only when asked for
+    overlay: np.ndarray | None = None   # RGB uint8 with the grasps drawn, only when asked for
     timings: dict[str, float] = field(default_factory=dict)  # seconds per stage
+    grasps: list[gr.Grasp] = field(default_factory=list)  # one per pick, in order: 2D always,
+    #                                 3D with depth and intrinsics (grasps.py's frame)
+
+
+@dataclass(frozen=True)
+class GraspSettings:
+    """How a scorer's patch grid becomes the heatmap, the picks and their grasps: the node
+    parameters of these names."""
+
+    top_k: int
+    min_separation: float
+    refine_radius: float
+    gripper_max_width: float
+    grasp_margin: float
+
+    @classmethod
+    def from_settings(cls, settings: Mapping[str, Any]) -> GraspSettings:
+        """From parameter settings (the keys of ``config/affordance.yaml``)."""
+        return cls(int(settings["top_k"]), float(settings["min_separation"]),
+                   float(settings["refine_radius"]), float(settings["gripper_max_width"]),
+                   float(settings["grasp_margin"]))
+
+
+def grasp_outputs(rgb: np.ndarray, geo: FrameGeometry, scores: np.ndarray,
+                  settings: GraspSettings, depth_m: np.ndarray | None = None,
+                  intrinsics: Intrinsics | None = None
+                  ) -> tuple[np.ndarray, list[hm.GraspPoint], list[gr.Grasp]]:
+    """A scorer's grid as the frame's heatmap (refined by the frame), its top-K pixel picks
+    and one grasp per pick."""
+    heat = refined_heatmap(scores, rgb, geo, settings.refine_radius)
+    picks = gr.pixel_picks(heat, scores, geo, settings.top_k, settings.min_separation)
+    found = gr.propose(heat, picks, geo, depth_m, intrinsics,
+                       gripper_max_width=settings.gripper_max_width,
+                       margin=settings.grasp_margin)
+    return heat, picks, found
 
 
 def score_features(features: Features, head: Head | None) -> np.ndarray:
@@ -45,13 +86,28 @@ class Pipeline:
     assignment, so a frame in flight scores with the old head or the new one, never a mix."""
 
     def __init__(self, backbone: Backbone, head: Head | None = None, top_k: int = 5,
-                 min_separation: float = 0.0, overlay_alpha: float = 0.5) -> None:
+                 min_separation: float = 0.0, overlay_alpha: float = 0.5,
+                 refine_radius: float | None = None, gripper_max_width: float | None = None,
+                 grasp_margin: float | None = None) -> None:
+        """The grasp parameters left out are ``config/affordance.yaml``'s."""
         self.backbone = backbone
         self.top_k = top_k
         self.min_separation = min_separation
         self.overlay_alpha = overlay_alpha
+        self.refine_radius = float(configured("refine_radius") if refine_radius is None
+                                   else refine_radius)
+        self.gripper_max_width = float(configured("gripper_max_width")
+                                       if gripper_max_width is None else gripper_max_width)
+        self.grasp_margin = float(configured("grasp_margin") if grasp_margin is None
+                                  else grasp_margin)
         self._head: Head | None = None
         self.set_head(head)
+
+    @property
+    def grasp_settings(self) -> GraspSettings:
+        """The picking and grasp settings now (one snapshot per frame)."""
+        return GraspSettings(self.top_k, self.min_separation, self.refine_radius,
+                             self.gripper_max_width, self.grasp_margin)
 
     @property
     def head(self) -> Head | None:
@@ -70,7 +126,8 @@ class Pipeline:
     def process_frame(self, rgb: np.ndarray, depth_m: np.ndarray | None = None,
                       intrinsics: Intrinsics | None = None,
                       want_overlay: bool = False) -> FrameResult:
-        """Heatmap, top-K picks (and 3D points when depth is given) for one RGB frame."""
+        """Heatmap, top-K picks and their grasps (3D points and grasps when depth is
+        given) for one RGB frame."""
         timings: dict[str, float] = {}
         features, scores = self.run_model(rgb, timings)
         return self.finish(rgb, features, scores, depth_m, intrinsics, want_overlay, timings)
@@ -96,18 +153,16 @@ class Pipeline:
         """Everything after the model (numpy and OpenCV only); split out so batched callers
         and the node's output thread share it."""
         start = time.perf_counter()
-        geo = features.geometry
-        heat = hm.heatmap(scores, geo)
-        picks = hm.top_k(scores, geo, self.top_k, self.min_separation)
+        heat, picks, found = grasp_outputs(rgb, features.geometry, scores,
+                                           self.grasp_settings, depth_m, intrinsics)
         points = deproject(np.array([p.u for p in picks], dtype=int),
                            np.array([p.v for p in picks], dtype=int),
                            depth_m, intrinsics, rgb.shape[:2])
-        image = None
-        if want_overlay:
-            image = hm.overlay(rgb, heat, self.overlay_alpha, picks)
+        image = hm.overlay(rgb, heat, self.overlay_alpha, grasps=found) if want_overlay \
+            else None
         timings = dict(timings or {})
         timings["post"] = time.perf_counter() - start
-        return FrameResult(heat, scores, picks, points, features, image, timings)
+        return FrameResult(heat, scores, picks, points, features, image, timings, found)
 
 
 def build_pipeline(settings: dict,
@@ -124,19 +179,28 @@ def build_pipeline(settings: dict,
                                                                 backbone.input_size):
         warn(f"head {head.source} was trained with {head.info.mode} {head.info.input_size}px, "
              f"running with {backbone.mode} {backbone.input_size}px")
-    return Pipeline(backbone, head, int(settings["top_k"]), float(settings["min_separation"]),
-                    float(settings["overlay_alpha"]))
+    grasp = GraspSettings.from_settings(settings)
+    return Pipeline(backbone, head, grasp.top_k, grasp.min_separation,
+                    float(settings["overlay_alpha"]), grasp.refine_radius,
+                    grasp.gripper_max_width, grasp.grasp_margin)
+
+
+def scorer_overlay(rgb: np.ndarray, geo: FrameGeometry, scores: np.ndarray,
+                   settings: GraspSettings, alpha: float) -> np.ndarray:
+    """One scorer's heatmap over the frame with its own grasps, as :meth:`Pipeline.finish`
+    would draw them (comparison panels)."""
+    heat, _, found = grasp_outputs(rgb, geo, scores, settings)
+    return hm.overlay(rgb, heat, alpha, grasps=found)
 
 
 def comparison_tiles(pipeline: Pipeline, rgb: np.ndarray,
                      result: FrameResult) -> tuple[list[np.ndarray], list[str]]:
     """RGB | DINO-norm baseline | head (when there is one), each scorer's heatmap with its own
-    top-K picks under the pipeline's settings, as the node would publish them."""
-    geo = result.features.geometry
+    grasps under the pipeline's settings, as the node would publish them."""
+    geo, settings = result.features.geometry, pipeline.grasp_settings
 
     def tile(scores: np.ndarray) -> np.ndarray:
-        return hm.scored_overlay(rgb, scores, geo, pipeline.top_k, pipeline.min_separation,
-                                 pipeline.overlay_alpha)
+        return scorer_overlay(rgb, geo, scores, settings, pipeline.overlay_alpha)
 
     tiles = [rgb, tile(score_features(result.features, None))]
     titles = ["RGB", "DINO-norm baseline"]

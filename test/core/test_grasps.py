@@ -6,6 +6,7 @@ and quaternion."""
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 
@@ -22,7 +23,6 @@ from affordance_ros.core.grasps import (
     Grasp,
     frame_rotation,
     pixel_picks,
-    propose,
     region_shape,
     rotation_to_quaternion,
 )
@@ -30,6 +30,9 @@ from affordance_ros.synthetic import scenes
 
 GEO = plan_geometry(240, 320, "full", 224)     # cells of 20 x 15 pixels
 INTRINSICS = Intrinsics(300.0, 300.0, 160.0, 120.0)
+GRIPPER_MAX_WIDTH, MARGIN = 0.08, 0.01   # a Franka Hand's opening, 1 cm of clearance
+propose = functools.partial(grasps.propose, gripper_max_width=GRIPPER_MAX_WIDTH,
+                            margin=MARGIN)
 
 
 def _handle(angle_deg: float, thickness: int = 16, length: int = 90,
@@ -246,6 +249,8 @@ def test_width_is_clipped_to_the_gripper():
     assert grasp.width == 0.05
     with pytest.raises(ValueError, match="gripper_max_width"):
         propose(heat, [], GEO, depth, INTRINSICS, gripper_max_width=0.0)
+    with pytest.raises(ValueError, match="margin"):
+        propose(heat, [], GEO, depth, INTRINSICS, margin=-0.01)
 
 
 def test_a_window_over_edges_reads_the_surface_not_the_background():
@@ -321,7 +326,7 @@ def test_any_heatmap_and_depth_give_nan_free_grasps(seed, blur, hole_fraction, k
                                               grasp.elongation, grasp.score))
         if grasp.has_3d:
             _check_frame(grasp)
-            assert 0 < grasp.width <= grasps.GRIPPER_MAX_WIDTH
+            assert 0 < grasp.width <= GRIPPER_MAX_WIDTH
         else:
             assert np.isnan(grasp.position).all()
 

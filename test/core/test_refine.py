@@ -7,8 +7,9 @@ import cv2
 import numpy as np
 import pytest
 
+from affordance_ros.core import heatmap as hm
 from affordance_ros.core.geometry import plan_geometry
-from affordance_ros.core.refine import guided_filter, refine
+from affordance_ros.core.refine import guided_filter, refined_heatmap
 
 
 def _step_frame(height: int = 120, width: int = 160, edge: int = 70) -> np.ndarray:
@@ -65,14 +66,25 @@ def test_constant_heat_stays_constant_and_values_stay_in_range():
     assert out.min() >= 0.0 and out.max() <= 1.0 and np.isfinite(out).all()
 
 
-def test_radius_is_in_cells_and_zero_leaves_the_map_alone():
-    geo = plan_geometry(120, 160, "full", 224)   # cells of 160/16 x 120/16 pixels
-    rgb = _step_frame()
-    heat = cv2.GaussianBlur(np.eye(120, 160, dtype=np.float32), (0, 0), 5)
-    assert refine(heat, rgb, geo, 0.0, 1e-3) is heat
-    np.testing.assert_array_equal(refine(heat, rgb, geo, 1.0, 1e-3),
-                                  guided_filter(heat, rgb, geo.cell_size, 1e-3))
-    assert geo.cell_size == pytest.approx(np.sqrt(10 * 7.5))
+@pytest.mark.parametrize(("height", "width"), [(120, 160), (480, 640), (97, 203)])
+def test_the_grid_refined_is_the_heatmap_refined(height, width):
+    """refined_heatmap draws the filter's shrunk copy from the grid, never making the
+    full-size unrefined map: the same as guided_filter on heatmap.heatmap, radius in cells,
+    and 0 cells the unrefined heatmap itself."""
+    geo = plan_geometry(height, width, "full", 224)
+    rng = np.random.default_rng(3)
+    rgb = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
+    rgb[:, width // 3:] //= 3                     # an edge for the map to step at
+    scores = rng.normal(size=geo.grid)
+    heat = hm.heatmap(scores, geo)
+    np.testing.assert_array_equal(refined_heatmap(scores, rgb, geo, 0.0), heat)
+    for cells in (0.5, 1.0, 2.0):
+        ours = refined_heatmap(scores, rgb, geo, cells, 1e-3)
+        assert ours.dtype == np.float32 and ours.shape == (height, width)
+        expected = guided_filter(heat, rgb, max(1.0, cells * geo.cell_size), 1e-3)
+        assert np.abs(ours - expected).max() < 6e-3   # warps interpolate in 1/32 cells
+        assert np.abs(ours - expected).mean() < 1e-3
+    assert geo.cell_size == pytest.approx(np.sqrt(width / 16 * height / 16))
 
 
 @pytest.mark.parametrize("call, message", [
@@ -80,7 +92,11 @@ def test_radius_is_in_cells_and_zero_leaves_the_map_alone():
     (lambda h, f: guided_filter(h, f, 0.5, 1e-3), "radius"),
     (lambda h, f: guided_filter(h, f, 5, 0.0), "eps"),
     (lambda h, f: guided_filter(h, f[..., 0], 5, 1e-3), "RGB"),
-    (lambda h, f: refine(h, f, plan_geometry(120, 160, "full", 224), -1.0, 1e-3), "radius"),
+    (lambda h, f: refined_heatmap(np.zeros((16, 16)), f, plan_geometry(120, 160, "full", 224),
+                                  -1.0), "radius"),
+    (lambda h, f: refined_heatmap(np.zeros((16, 16)), f[:60], plan_geometry(120, 160, "full",
+                                                                             224), 1.0),
+     "frame is"),
 ])
 def test_bad_arguments_say_what_is_wrong(call, message):
     with pytest.raises(ValueError, match=message):
