@@ -7,6 +7,8 @@ error classes into one line on stderr and exit status 2.
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -73,6 +75,15 @@ def add_pipeline_options(parser: argparse.ArgumentParser, defaults: dict) -> Non
                        help="grasp points picked per image (default: %(default)s)")
     group.add_argument("--min-separation", type=float, default=defaults["min_separation"],
                        metavar="PX", help="pixels between top-K picks (default: %(default)s)")
+    group.add_argument("--refine-radius", type=float, default=defaults["refine_radius"],
+                       metavar="CELLS", help="edge-aware refinement of the heatmap before "
+                       "picking, radius in patch cells; 0 = off (default: %(default)s)")
+    group.add_argument("--gripper-max-width", type=float,
+                       default=defaults["gripper_max_width"], metavar="M",
+                       help="widest gripper opening, m (default: %(default)s)")
+    group.add_argument("--grasp-margin", type=float, default=defaults["grasp_margin"],
+                       metavar="M", help="added to each grasp's width, m (default: "
+                       "%(default)s)")
 
 
 def pipeline_settings(args: argparse.Namespace, defaults: dict) -> dict:
@@ -81,7 +92,9 @@ def pipeline_settings(args: argparse.Namespace, defaults: dict) -> dict:
     rather than silently used."""
     options = {"backbone": args.backbone, "head": args.head or "", "device": args.device,
                "dtype": args.dtype, "mode": args.mode, "input_size": args.input_size,
-               "top_k": args.top_k, "min_separation": args.min_separation}
+               "top_k": args.top_k, "min_separation": args.min_separation,
+               "refine_radius": args.refine_radius, "gripper_max_width": args.gripper_max_width,
+               "grasp_margin": args.grasp_margin}
     return dict(defaults, **{name: checked_option(name, value) for name, value in
                              options.items()})
 
@@ -112,27 +125,61 @@ def _add_heatmap(sub, defaults: dict) -> None:
     parser.add_argument("--max-pixels", type=int, default=defaults["max_pixels"], metavar="N",
                         help="refuse images of more pixels, PNG and JPEG from their header "
                              "before decoding (default: %(default)s)")
+    parser.add_argument("--json", type=Path, metavar="OUT.json",
+                        help="write each image's picks and 2D grasps (pixels) as JSON")
+    parser.add_argument("--npy", type=Path, metavar="DIR",
+                        help="write each image's heatmap (H x W float32 in [0, 1], the one "
+                             "the picks come from) as DIR/NAME_heatmap.npy")
     add_pipeline_options(parser, defaults)
     parser.set_defaults(run=_run_heatmap)
 
 
+#: What the 2D fields of ``heatmap --json`` mean (written into the file).
+GRASP_2D_FIELDS = ("u, v: grasp centre in pixels (u right, v down, pixel centres at "
+                   "integers); angle: closing direction (finger motion), radians from +u "
+                   "towards +v in (-pi/2, pi/2]; width_px: opening in pixels; elongation: "
+                   "principal-axis ratio of the high-score region; score: heatmap value "
+                   "at the pick")
+
+
 def _run_heatmap(args: argparse.Namespace, defaults: dict) -> int:
-    from .core.images import read_rgb, write_png
+    from dataclasses import asdict
+
+    from .core.atomic import write_text
+    from .core.images import read_rgb, write_npy, write_png
     from .core.pipeline import build_pipeline, heatmap_panel
+    from .learn.metrics import json_ready
 
     check_writable("-o", args.output, directory=True)  # bad input fails before loading
+    check_writable("--json", args.json)
+    check_writable("--npy", args.npy, directory=True)
     max_pixels = checked_option("max_pixels", args.max_pixels)
     frames = [read_rgb(path, max_pixels) for path in args.images]
     names = heatmap_names(args.images)
     pipeline = build_pipeline(pipeline_settings(args, defaults), warn)
     print(f"backbone: {pipeline.backbone.describe()}; scorer: {pipeline.scorer_name()}")
+    rows = []
     for path, rgb, name in zip(args.images, frames, names, strict=True):
         image, result = heatmap_panel(pipeline, rgb)
         out = write_png(args.output / name, image)
-        best = result.picks[0] if result.picks else None
-        where = f" best (u,v)=({best.u},{best.v})" if best else ""
+        row = {"image": str(path), "width": rgb.shape[1], "height": rgb.shape[0],
+               "panel": str(out), "picks": [asdict(p) for p in result.picks],
+               "grasps": [g.to_dict() for g in result.grasps]}
+        if args.npy:
+            row["heatmap_npy"] = str(write_npy(args.npy / f"{Path(name).stem}.npy",
+                                               result.heatmap))
+        rows.append(row)
+        best = result.grasps[0] if result.grasps else None
+        where = (f" best (u,v)=({best.pick.u},{best.pick.v}), closing "
+                 f"{math.degrees(best.angle):.0f} deg, {best.width_px:.0f} px" if best else "")
         print(f"{path} -> {out} [{rgb.shape[1]}x{rgb.shape[0]}, "
               f"{1000 * sum(result.timings.values()):.0f} ms]{where}")
+    if args.json:
+        report = {"backbone": pipeline.backbone.describe(), "scorer": pipeline.scorer_name(),
+                  "settings": asdict(pipeline.grasp_settings), "fields": GRASP_2D_FIELDS,
+                  "images": rows}
+        text = json.dumps(json_ready(report), indent=2, allow_nan=False) + "\n"
+        print(f"picks and grasps -> {write_text(args.json, text)}")
     return 0
 
 

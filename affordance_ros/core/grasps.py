@@ -87,6 +87,18 @@ class Grasp:
             return np.full((3, 3), np.nan)
         return frame_rotation(self.approach, self.closing)
 
+    def to_dict(self) -> dict[str, object]:
+        """Plain fields for JSON: the 2D ones, and the 3D ones (metres, camera optical
+        frame) when the grasp has them."""
+        out: dict[str, object] = {"u": self.u, "v": self.v, "angle": self.angle,
+                                  "width_px": self.width_px, "elongation": self.elongation,
+                                  "score": self.score}
+        if self.has_3d:
+            out.update(position=list(self.position), approach=list(self.approach),
+                       closing=list(self.closing), quaternion=list(self.quaternion),
+                       width=self.width)
+        return out
+
 
 @dataclass(frozen=True)
 class RegionShape:

@@ -103,11 +103,11 @@ def draw_grasps(image: np.ndarray, grasps: Sequence[Grasp]) -> np.ndarray:
     the rank number at the wrist. Returns ``image``."""
     side = min(image.shape[:2])
     thickness = max(1, round(side / 240))
-    finger = max(6.0, side / 24)
     scale = 1 << _SHIFT
     for rank, grasp in enumerate(grasps, start=1):
         cos, sin = math.cos(grasp.angle), math.sin(grasp.angle)
         half = max(float(grasp.width_px), 2.0) / 2
+        finger = max(6.0, side / 24, half * 2 / 3)
         lines = []
         for end in (-half, half):   # the fingers, across the closing direction
             x, y = grasp.u + end * cos, grasp.v + end * sin

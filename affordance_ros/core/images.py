@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -64,6 +65,13 @@ def encode_png(rgb: np.ndarray, what: str | Path = "image") -> bytes:
 def write_png(path: str | Path, rgb: np.ndarray) -> Path:
     """Write an RGB (or single-channel) image as PNG via a temp file and rename."""
     return write_bytes(path, encode_png(rgb, path))
+
+
+def write_npy(path: str | Path, array: np.ndarray) -> Path:
+    """Write an array as a ``.npy`` file via a temp file and rename."""
+    buffer = io.BytesIO()
+    np.save(buffer, array, allow_pickle=False)
+    return write_bytes(path, buffer.getvalue())
 
 
 def panel(images: Sequence[np.ndarray], titles: Sequence[str], height: int = 320) -> np.ndarray:

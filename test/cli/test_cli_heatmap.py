@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import struct
 import zlib
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -133,7 +135,10 @@ def test_unwritable_output_dir(tmp_path, capsys):
 @pytest.mark.parametrize("option,value,message", [
     ("--top-k", "0", "--top-k: 0 is outside 1 .. 100"),
     ("--top-k", "-3", "--top-k: -3 is outside 1 .. 100"),
-    ("--min-separation", "-5", "--min-separation: -5.0 is outside 0 .. 1000")])
+    ("--min-separation", "-5", "--min-separation: -5.0 is outside 0 .. 1000"),
+    ("--refine-radius", "-1", "--refine-radius: -1.0 is outside 0 .. 8"),
+    ("--gripper-max-width", "0", "--gripper-max-width: 0.0 is outside 0.005 .. 1"),
+    ("--grasp-margin", "0.5", "--grasp-margin: 0.5 is outside 0 .. 0.1")])
 def test_pipeline_options_outside_the_node_ranges(tmp_path, capsys, option, value, message):
     """The node's parameter ranges hold for the CLI's options too: one line and exit 2."""
     image = write_png(tmp_path / "flat.png", np.full((32, 48, 3), 128, np.uint8))
@@ -217,3 +222,55 @@ def test_images_with_one_name_get_one_panel_each(tiny_dinov2_dir, tmp_path, caps
         assert tuple(read_rgb(out / name)[100, 100]) == (value,) * 3   # the RGB tile's pixel
     assert captured.err == (f"affordance: warning: {inputs[1]}: an earlier IMAGE has the "
                             "name x too; writing x_3_heatmap.png\n")
+
+
+def test_json_and_npy_hold_each_images_picks_grasps_and_heatmap(tiny_dinov2_dir, tmp_path,
+                                                                 capsys):
+    """--json: per image the picks and 2D grasps the pipeline gives (and the panel shows),
+    --npy: the heatmap they were picked from; machine-readable without ROS."""
+    from affordance_ros.config import load_defaults
+    from affordance_ros.core.pipeline import Pipeline
+    from affordance_ros.synthetic import scenes
+
+    frame = next(scenes.sequence(4, n_scenes=1, frames_per_scene=1, width=160, height=120))
+    image = write_png(tmp_path / "in" / "scene.png", frame.rgb)
+    report, npy = tmp_path / "r" / "grasps.json", tmp_path / "npy"
+    argv = ["heatmap", str(image), str(image), "--backbone", str(tiny_dinov2_dir), "-o",
+            str(tmp_path / "out"), "--json", str(report), "--npy", str(npy), "--top-k", "3",
+            "--refine-radius", "1", *FAST]
+    assert main(argv) == 0
+    assert f"picks and grasps -> {report}" in capsys.readouterr().out
+    data = json.loads(report.read_text())
+    assert data["settings"]["refine_radius"] == 1.0 and data["settings"]["top_k"] == 3
+    assert "radians from +u towards +v" in data["fields"]
+    assert [Path(row["heatmap_npy"]).name for row in data["images"]] == \
+        ["scene_heatmap.npy", "scene_2_heatmap.npy"]
+    from affordance_ros.core.backbone import Backbone
+
+    backbone = Backbone(str(tiny_dinov2_dir), "cpu", "float32", "full", 224)
+    defaults = load_defaults()
+    expected = Pipeline(backbone, None, 3, defaults["min_separation"],
+                        refine_radius=1.0).process_frame(read_rgb(image))
+    for row in data["images"]:
+        assert (row["width"], row["height"]) == (160, 120)
+        heat = np.load(row["heatmap_npy"])
+        assert heat.dtype == np.float32 and heat.shape == (120, 160)
+        np.testing.assert_allclose(heat, expected.heatmap, atol=1e-6)
+        assert [(p["u"], p["v"]) for p in row["picks"]] == \
+            [(p.u, p.v) for p in expected.picks]
+        assert row["grasps"] == [g.to_dict() for g in expected.grasps]   # JSON floats round-trip
+        assert len(row["grasps"]) == 3 and "position" not in row["grasps"][0]  # no depth
+
+
+def test_json_and_npy_destinations_are_checked_before_any_work(tmp_path, capsys):
+    image = write_png(tmp_path / "flat.png", np.full((32, 48, 3), 128, np.uint8))
+    (tmp_path / "taken").mkdir()
+    assert main(["heatmap", str(image), "-o", str(tmp_path / "out"), "--json",
+                 str(tmp_path / "taken"), *FAST]) == 2
+    assert error_line(capsys) == f"affordance heatmap: error: --json {tmp_path / 'taken'}: " \
+                                 "is a directory"
+    (tmp_path / "file").write_text("")
+    assert main(["heatmap", str(image), "-o", str(tmp_path / "out"), "--npy",
+                 str(tmp_path / "file" / "npy"), *FAST]) == 2
+    assert "--npy" in error_line(capsys)
+    assert not (tmp_path / "out").exists()

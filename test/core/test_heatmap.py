@@ -141,6 +141,41 @@ def test_overlay_marks_the_picks_and_leaves_the_frame_alone(rng):
     assert not out[~marked].any()  # nothing but the marks on the black frame
 
 
+def _grasp(u: float, v: float, angle_deg: float, width_px: float, score: float):
+    from affordance_ros.core.grasps import Grasp
+
+    pick = hm.GraspPoint(score, 0.0, 0, 0, round(u), round(v))
+    return Grasp(pick, u, v, np.deg2rad(angle_deg), width_px, 3.0, score)
+
+
+@pytest.mark.parametrize("angle_deg", [0.0, 90.0, 30.0])
+def test_grasps_are_drawn_as_grippers_at_their_opening(angle_deg):
+    """Two fingers at the ends of the opening, across the closing direction, joined behind
+    by the palm: nothing between the fingers at the centre, nothing far away."""
+    rgb = np.zeros((160, 200, 3), np.uint8)
+    out = hm.overlay(rgb, np.zeros((160, 200), np.float32), alpha=0.0,
+                     grasps=[_grasp(100, 80, angle_deg, 40, 1.0)])
+    assert not rgb.any()
+    c, s = np.cos(np.deg2rad(angle_deg)), np.sin(np.deg2rad(angle_deg))
+    for end in (-20, 20):
+        u, v = round(100 + end * c), round(80 + end * s)
+        assert out[v - 1:v + 2, u - 1:u + 2].any(), end
+    assert not out[79:82, 99:102].any()
+    assert not out[:, :40].any() and not out[:, 160:].any()
+    drawn = out.reshape(-1, 3)[out.reshape(-1, 3).any(axis=1)].astype(int)
+    assert (drawn[:, 1] >= drawn[:, 0]).all()   # score 1: green over black, white rank
+
+
+def test_grasp_colours_follow_the_score():
+    assert hm.score_colour(0.0) == (255, 0, 0)
+    assert hm.score_colour(0.5) == (255, 255, 0)
+    assert hm.score_colour(1.0) == (0, 255, 0)
+    assert hm.score_colour(float("nan")) == (255, 0, 0)
+    low = hm.overlay(np.zeros((160, 200, 3), np.uint8), np.zeros((160, 200), np.float32), 0.0,
+                     grasps=[_grasp(100, 80, 0.0, 40, 0.0)])
+    assert (low[..., 0].astype(int) >= low[..., 1]).all()   # red, yellow only where blended
+
+
 # -- top-K ----------------------------------------------------------------------------------
 @pytest.mark.parametrize(("height", "width"), ODD_SIZES)
 @pytest.mark.parametrize(("mode", "input_size"), MODES_SIZES)

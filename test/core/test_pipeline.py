@@ -1,0 +1,67 @@
+"""The frame path's grasp stages (core.pipeline): the refined heatmap, pixel picks on it, one
+grasp per pick (3D with depth), their settings from the parameters, drawn as grippers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from affordance_ros.config import load_defaults
+from affordance_ros.core import grasps
+from affordance_ros.core import heatmap as hm
+from affordance_ros.core.geometry import Intrinsics
+from affordance_ros.core.pipeline import GraspSettings, Pipeline, build_pipeline
+from affordance_ros.core.refine import refined_heatmap
+from affordance_ros.synthetic import scenes
+
+
+@pytest.fixture(scope="module")
+def frame() -> scenes.SceneFrame:
+    return next(scenes.sequence(3, n_scenes=1, frames_per_scene=1, width=160, height=120))
+
+
+def _depth(frame: scenes.SceneFrame) -> tuple[np.ndarray, Intrinsics]:
+    depth = frame.depth_mm.astype(np.float32) / 1000
+    depth[frame.depth_mm == 0] = np.nan
+    return depth, Intrinsics.from_k(frame.camera.k)
+
+
+def test_finish_refines_picks_pixels_and_gives_one_grasp_per_pick(tiny_backbone, frame):
+    pipeline = Pipeline(tiny_backbone, top_k=4, min_separation=15.0, refine_radius=1.0,
+                        gripper_max_width=0.03, grasp_margin=0.005)
+    depth, intrinsics = _depth(frame)
+    result = pipeline.process_frame(frame.rgb, depth, intrinsics, want_overlay=True)
+    geo = result.features.geometry
+    np.testing.assert_array_equal(result.heatmap,
+                                  refined_heatmap(result.scores, frame.rgb, geo, 1.0))
+    assert result.picks == grasps.pixel_picks(result.heatmap, result.scores, geo, 4, 15.0)
+    assert len(result.grasps) == len(result.picks) == 4
+    assert [g.pick for g in result.grasps] == result.picks
+    assert all(g.has_3d and g.width <= 0.03 for g in result.grasps)
+    expected = grasps.propose(result.heatmap, result.picks, geo, depth, intrinsics,
+                              gripper_max_width=0.03, margin=0.005)
+    assert result.grasps == expected
+    drawn = hm.overlay(frame.rgb, result.heatmap, pipeline.overlay_alpha, grasps=expected)
+    np.testing.assert_array_equal(result.overlay, drawn)
+    assert not np.array_equal(result.overlay, hm.overlay(frame.rgb, result.heatmap))
+
+
+def test_without_depth_the_grasps_are_2d_and_radius_0_leaves_the_heatmap_unrefined(
+        tiny_backbone, frame):
+    result = Pipeline(tiny_backbone, refine_radius=0.0).process_frame(frame.rgb)
+    np.testing.assert_array_equal(result.heatmap,
+                                  hm.heatmap(result.scores, result.features.geometry))
+    assert result.grasps and not any(g.has_3d for g in result.grasps)
+    assert all(np.isfinite(g.angle) and g.width_px > 0 for g in result.grasps)
+
+
+def test_the_grasp_settings_come_from_the_parameters(tiny_dinov2_dir):
+    defaults = load_defaults()
+    settings = dict(defaults, backbone=str(tiny_dinov2_dir), device="cpu", dtype="float32",
+                    refine_radius=2.0, gripper_max_width=0.05, grasp_margin=0.0)
+    pipeline = build_pipeline(settings)
+    assert pipeline.grasp_settings == GraspSettings(defaults["top_k"],
+                                                    defaults["min_separation"], 2.0, 0.05, 0.0)
+    by_hand = Pipeline(pipeline.backbone)   # the configured values where none are given
+    assert (by_hand.refine_radius, by_hand.gripper_max_width, by_hand.grasp_margin) == \
+        (defaults["refine_radius"], defaults["gripper_max_width"], defaults["grasp_margin"])
