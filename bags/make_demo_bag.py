@@ -6,7 +6,9 @@
 
 Every pixel is drawn by ``affordance_ros.synthetic.scenes`` from a fixed seed; stamps and receive
 times are fixed numbers, never the wall clock, so the same library versions give the same
-bytes (see bags/README.md).
+bytes (see bags/README.md). Beside the bag's own files, ``parts.json`` holds each frame's
+graspable parts, their exact geometry from the scenes (``affordance_ros.learn.parts``), so
+``affordance replay`` can score 3D grasps against them; ``--check`` compares it too.
 """
 
 from __future__ import annotations
@@ -22,8 +24,9 @@ import cv2
 import numpy as np
 
 from affordance_ros.core.encodings import scalar_to_fields
+from affordance_ros.learn.parts import PARTS_FILE, write_parts
 from affordance_ros.rosbag.bags import TYPESTORE, BagWriter
-from affordance_ros.synthetic.scenes import SceneFrame, sequence
+from affordance_ros.synthetic.scenes import SceneFrame, graspable_rods, sequence
 
 HERE = Path(__file__).resolve().parent
 BAG = HERE / "tabletop_demo"
@@ -88,10 +91,13 @@ def demo_frames(count: int | None = None) -> Iterable[SceneFrame]:
 
 
 def write_demo_bag(path: Path, count: int | None = None, storage: str = "mcap") -> Path:
-    """Write the demo bag (or its first ``count`` frames) to ``path``."""
+    """Write the demo bag (or its first ``count`` frames) to ``path``, and its frames'
+    graspable parts to ``path/parts.json``."""
+    parts = []
     with BagWriter(path, storage, compress=True) as writer:
         for index, frame in enumerate(demo_frames(count)):
             base = START_S * 1_000_000_000 + round(index * 1e9 / RATE_HZ)
+            parts.append((base + TIMING_NS[COLOUR_TOPIC][0], graspable_rods(frame)))
             messages = {
                 INFO_TOPIC: ("sensor_msgs/msg/CameraInfo", _camera_info),
                 COLOUR_TOPIC: ("sensor_msgs/msg/CompressedImage", _compressed),
@@ -105,6 +111,7 @@ def write_demo_bag(path: Path, count: int | None = None, storage: str = "mcap") 
                 arg = frame.rgb if topic == COLOUR_TOPIC else frame
                 writer.write_message(topic, msgtype, base + offset + delay,
                                      build(arg, base + offset))
+    write_parts(path / PARTS_FILE, FRAME_ID, parts)
     return path
 
 

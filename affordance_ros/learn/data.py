@@ -6,6 +6,7 @@ A data directory holds::
     object_split.csv                     object_id,split (train|eval); every view inherits it
     preferences_train.csv                one row per answered pair (PREFERENCE_COLUMNS)
     affordance_eval_allobjects.csv       one row per painted patch (LABEL_COLUMNS)
+    regions/<image stem>.png             optional: the graspable pixels (255), import-umd
 
 The CSVs store PATCH-GRID coordinates (row, col), so a data directory is tied to one grid:
 the grid of the preprocessing it was annotated with (16x16 for crop or full at 224 px,
@@ -52,6 +53,9 @@ PREFERENCES_FILE = "preferences_train.csv"
 LABELS_FILE = "affordance_eval_allobjects.csv"
 #: Optional record of the preprocessing the grid coordinates refer to (written by import-umd).
 PREPROCESSING_FILE = "preprocessing.json"
+#: Optional pixel-level ground truth: ``regions/<image stem>.png``, 255 where the image is
+#: graspable (written by import-umd), scored against by evaluate's pixel metrics.
+REGIONS_DIR = "regions"
 #: The grid of the default preprocessing (224 px input, patch 14); pass yours otherwise.
 DEFAULT_GRID = (16, 16)
 UNLABELLED = -1
@@ -333,6 +337,27 @@ class DataDir:
     def image_file(self, image_path: str) -> Path:
         """The file of a relative ``images/...`` path."""
         return self.root / image_path
+
+    def region_file(self, image_path: str) -> Path:
+        """Where the pixel-level graspable region of ``image_path`` is kept (it may not be)."""
+        return self.root / REGIONS_DIR / f"{Path(image_path).stem}.png"
+
+    def region(self, image_path: str, shape: tuple[int, int]) -> np.ndarray | None:
+        """The graspable region of ``image_path`` (H x W bool, >= 128 in its PNG), None when
+        it has none; a DataError when the file is unreadable or not ``shape`` (the image's
+        height and width)."""
+        import cv2
+
+        path = self.region_file(image_path)
+        if not path.is_file():
+            return None
+        mask = cv2.imdecode(np.fromfile(str(path), np.uint8), cv2.IMREAD_GRAYSCALE)
+        if mask is None:
+            raise DataError(f"{path}: not a readable PNG region")
+        if mask.shape != tuple(shape):
+            raise DataError(f"{path}: region is {mask.shape[1]}x{mask.shape[0]}, its image "
+                            f"{image_path} is {shape[1]}x{shape[0]}")
+        return mask >= 128
 
     def splits(self) -> dict[str, str]:
         return read_splits(self.split_path)

@@ -225,23 +225,65 @@ def pixel_pick_metrics(heat: ArrayLike, picks: Sequence[tuple[int, int]],
 
 @dataclass(frozen=True)
 class Rod:
-    """A graspable part as a capsule (a handle, a neck): axis from ``a`` to ``b`` and radius,
-    in the camera frame, metres."""
+    """A graspable part as a rod with rounded ends (a handle, a neck): axis from ``a`` to
+    ``b`` in the camera frame, metres, radius ``radius`` at ``a`` and ``radius_b`` at ``b``
+    (the same when None: a capsule; else a cone frustum, such as a bottle neck)."""
 
     a: tuple[float, float, float]
     b: tuple[float, float, float]
     radius: float
+    radius_b: float | None = None
 
     def axis(self) -> np.ndarray:
         """Unit direction of the axis."""
         along = np.subtract(self.b, self.a)
         return along / np.linalg.norm(along)
 
-    def nearest_axis_point(self, point: ArrayLike) -> np.ndarray:
+    def _foot(self, point: ArrayLike) -> tuple[np.ndarray, float]:
+        """The axis point nearest ``point`` (ends included), and where ``point`` lies along
+        the axis, as a fraction from a (0) to b (1), not clipped."""
         a, b = np.asarray(self.a, float), np.asarray(self.b, float)
         along = b - a
-        t = float(np.clip((np.asarray(point, float) - a) @ along / (along @ along), 0.0, 1.0))
-        return a + t * along
+        t = float((np.asarray(point, float) - a) @ along / (along @ along))
+        return a + min(max(t, 0.0), 1.0) * along, t
+
+    def nearest_axis_point(self, point: ArrayLike) -> np.ndarray:
+        return self._foot(point)[0]
+
+    def _taper(self) -> float:
+        """Radius gained per metre along the axis."""
+        if self.radius_b is None:
+            return 0.0
+        return (self.radius_b - self.radius) / float(np.linalg.norm(np.subtract(self.b,
+                                                                                self.a)))
+
+    def radius_at(self, point: ArrayLike) -> float:
+        """The rod's radius across from ``point``."""
+        t = min(max(self._foot(point)[1], 0.0), 1.0)
+        end = self.radius if self.radius_b is None else self.radius_b
+        return self.radius + t * (end - self.radius)
+
+    def surface_gap(self, point: ArrayLike) -> float:
+        """Distance (m) from ``point`` to the surface, negative inside."""
+        foot, _ = self._foot(point)
+        gap = float(np.linalg.norm(np.asarray(point, float) - foot)) - self.radius_at(point)
+        return gap / math.sqrt(1.0 + self._taper() ** 2)   # across a cone's slanted side
+
+    def inward_normal(self, point: ArrayLike) -> np.ndarray | None:
+        """Unit inward surface normal where the surface is nearest ``point``; None on the
+        axis (no direction). Beside the rod it is perpendicular to the side (on a cone
+        tilted from the axis by the taper); past an end it points at the end's centre (the
+        rounded cap)."""
+        foot, t = self._foot(point)
+        radial = np.asarray(point, float) - foot
+        distance = float(np.linalg.norm(radial))
+        if distance <= 1e-9:
+            return None
+        radial /= distance
+        if not 0.0 <= t <= 1.0:
+            return -radial
+        outward = radial - self._taper() * self.axis()
+        return -outward / np.linalg.norm(outward)
 
 
 def grasp_part_checks(position: ArrayLike, approach: ArrayLike, closing: ArrayLike,
@@ -253,26 +295,23 @@ def grasp_part_checks(position: ArrayLike, approach: ArrayLike, closing: ArrayLi
     that part (NaN when on none): ``axis_ok`` (the closing axis within ``tolerance_deg`` of
     perpendicular to its axis), ``width_ok`` (its diameter <= width <= gripper_max_width),
     ``approach_ok`` (the approach within ``tolerance_deg`` of its inward surface normal
-    there, which points from the position to the axis). All NaN for a grasp without 3D."""
+    where it is nearest, :meth:`Rod.inward_normal`). All NaN for a grasp without 3D."""
     checks = dict.fromkeys(("on_part", "axis_ok", "width_ok", "approach_ok"), float("nan"))
     position = np.asarray(position, dtype=float)
     if not parts or not np.all(np.isfinite(position)) or not math.isfinite(width):
         return checks
-    nearest = [part.nearest_axis_point(position) for part in parts]
-    gaps = [float(np.linalg.norm(position - p)) - part.radius
-            for part, p in zip(parts, nearest, strict=True)]
+    gaps = [part.surface_gap(position) for part in parts]
     best = int(np.argmin(gaps))
     checks["on_part"] = float(gaps[best] <= contact_tolerance)
     if not checks["on_part"]:
         return checks
-    part, inward = parts[best], nearest[best] - position
+    part = parts[best]
     sin_tol, cos_tol = (f(math.radians(tolerance_deg)) for f in (math.sin, math.cos))
     closing = np.asarray(closing, dtype=float)
     checks["axis_ok"] = float(abs(closing @ part.axis()) <= sin_tol * np.linalg.norm(closing))
-    checks["width_ok"] = float(2 * part.radius <= width <= gripper_max_width)
-    distance = float(np.linalg.norm(inward))
-    if distance > 1e-9:
+    checks["width_ok"] = float(2 * part.radius_at(position) <= width <= gripper_max_width)
+    inward = part.inward_normal(position)
+    if inward is not None:
         approach = np.asarray(approach, dtype=float)
-        checks["approach_ok"] = float(approach @ inward >= cos_tol * distance
-                                      * np.linalg.norm(approach))
+        checks["approach_ok"] = float(approach @ inward >= cos_tol * np.linalg.norm(approach))
     return checks

@@ -15,6 +15,8 @@ The folder name is the object id (``mug_01``; a category may itself contain unde
 - ``depth/<object>_view<k>.png`` and ``masks/<object>_view<k>.jpg``: the depth and mask
   of the same frame, kept for 3D checks and objectness studies (nothing here reads them);
   a frame without them (mug_13's depth is of another frame) is noted, not paired;
+- ``regions/<object>_view<k>.png``: the primary grasp region below (255, else 0) at the
+  image's own pixels, the pixel-level ground truth ``evaluate`` scores picks against;
 - ``object_split.csv``: the given split, or ``auto`` (:func:`auto_split`);
 - ``affordance_eval_allobjects.csv``: one row per patch of the grid, rater ``umd_gt``: a
   patch is graspable when at least 30% of its ORIGINAL pixels lie in the object's primary
@@ -36,8 +38,8 @@ import numpy as np
 from tqdm import tqdm
 
 from ..core.geometry import patch_labels
-from ..core.images import read_rgb
-from .data import SPLITS, DataError, category_of
+from ..core.images import encode_png, read_rgb
+from .data import REGIONS_DIR, SPLITS, DataError, category_of
 from .dataimport import DataImport, ImportReport, check_object_id
 
 RATER_ID = "umd_gt"
@@ -126,6 +128,7 @@ def import_umd(source: str | Path, destination: str | Path, split: str = "auto",
     notes: list[str] = []
     with batch:
         grids: dict[UmdFrame, np.ndarray] = {}
+        regions: dict[UmdFrame, bytes] = {}   # as PNG bytes: a few kB a frame, not a mask
         for frame in tqdm(frames, desc="import-umd", unit="img", file=sys.stderr,
                           disable=not progress):
             batch.check_new(frame.object_id, frame.rgb)
@@ -143,6 +146,7 @@ def import_umd(source: str | Path, destination: str | Path, split: str = "auto",
                 skipped[frame.object_id] = "no grasp or wrap-grasp rank-1 region"
                 continue
             grids[frame] = patch_labels(region, mode, input_size)
+            regions[frame] = encode_png(region.view(np.uint8) * np.uint8(255), frame.label_rank)
         objects = sorted({f.object_id for f in grids} - set(skipped))
         splits = auto_split(objects, seed=seed) if split == "auto" else \
             dict.fromkeys(objects, split)
@@ -151,7 +155,7 @@ def import_umd(source: str | Path, destination: str | Path, split: str = "auto",
         for frame, labels in grids.items():
             if frame.object_id not in splits:
                 continue
-            partners = {}
+            partners = {REGIONS_DIR: (regions[frame], ".png")}
             for extra, folder, suffix in ((frame.depth, "depth", ".png"),
                                           (frame.mask, "masks", ".jpg")):
                 if extra is None:

@@ -18,6 +18,8 @@ from itertools import pairwise
 import cv2
 import numpy as np
 
+from ..learn.metrics import Rod
+
 OBJECT_KINDS = ("mug", "pan", "hammer", "bottle", "spatula")
 #: Camera height above the table (m), pitch below the horizon (rad), horizontal field of view.
 CAMERA_HEIGHT = 0.42
@@ -487,6 +489,32 @@ class SceneFrame:
     mask: np.ndarray      # (H, W) uint8, 255 where a graspable part is visible
     camera: Camera
     kinds: tuple[str, ...]
+    parts: tuple[Part, ...] = ()   # the scene's, in world coordinates
+
+
+def graspable_rods(frame: SceneFrame) -> list[Rod]:
+    """The exact geometry of the frame's graspable parts (seen or not) as rods in its
+    camera's optical frame (x right, y down, z forward; metres): a capsule as it is, a
+    frustum (a bottle neck) from its base to its top with both radii."""
+    rotation, centre = frame.camera.rotation, frame.camera.centre
+
+    def camera_point(point) -> tuple[float, float, float]:
+        x, y, z = rotation @ (np.asarray(point, dtype=float) - centre)
+        return float(x), float(y), float(z)
+
+    rods = []
+    for part in frame.parts:
+        shape = part.shape
+        if not part.graspable:
+            continue
+        if isinstance(shape, Capsule):
+            rods.append(Rod(camera_point(shape.a), camera_point(shape.b), shape.r))
+        elif isinstance(shape, Frustum):
+            rods.append(Rod(camera_point((shape.x, shape.y, shape.z0)),
+                            camera_point((shape.x, shape.y, shape.z1)), shape.r0, shape.r1))
+        else:
+            raise TypeError(f"a graspable {type(shape).__name__} has no rod geometry")
+    return rods
 
 
 def _trace(parts: tuple[Part, ...], o: np.ndarray, d: np.ndarray
@@ -561,7 +589,8 @@ def render(scene: Scene, camera: Camera, lighting: Lighting, rng: np.random.Gene
     image *= (1.0 - 0.35 * r2)[..., None]
     image = image * 255.0 + rng.normal(0.0, noise, image.shape)
     rgb = np.clip(np.round(image), 0, 255).astype(np.uint8)
-    return SceneFrame(rgb, _sensor_depth(depth, rng), mask, camera, scene.kinds)
+    return SceneFrame(rgb, _sensor_depth(depth, rng), mask, camera, scene.kinds,
+                      scene.parts)
 
 
 def _sensor_depth(depth_m: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -123,3 +123,22 @@ def test_the_nearest_part_is_the_one_checked():
     checks = grasp_part_checks(near_upright, (0, 0, 1), (1, 0, 0), 0.03, [ROD, upright], 0.08)
     assert checks == {"on_part": 1.0, "axis_ok": 1.0, "width_ok": 1.0, "approach_ok": 1.0}
     assert ROD.axis() == pytest.approx([1.0, 0.0, 0.0])
+
+
+def test_a_tapered_rod_has_its_radius_and_normal_at_each_point():
+    """A bottle neck: a cone frustum along camera y, radius 2 cm at a, 1 cm at b."""
+    neck = Rod((0.0, 0.0, 0.5), (0.0, 0.1, 0.5), 0.02, 0.01)
+    side = (0.0, 0.05, 0.485)                        # halfway, on the side facing the camera
+    assert neck.radius_at(side) == pytest.approx(0.015)
+    assert neck.surface_gap(side) == pytest.approx(0.0, abs=1e-12)
+    assert neck.surface_gap((0.0, 0.05, 0.5)) == pytest.approx(-0.015 / math.sqrt(1.01))
+    inward = neck.inward_normal(side)                # tilted towards b, where it narrows
+    np.testing.assert_allclose(inward, np.array([0.0, -0.1, 1.0]) / math.sqrt(1.01))
+    np.testing.assert_allclose(neck.inward_normal((0.0, 0.12, 0.5)), [0.0, -1.0, 0.0])
+    assert neck.inward_normal((0.0, 0.03, 0.5)) is None      # on the axis
+    assert grasp_part_checks(side, (0, 0, 1), (1, 0, 0), 0.035, [neck], 0.08) == \
+        {"on_part": 1.0, "axis_ok": 1.0, "width_ok": 1.0, "approach_ok": 1.0}
+    narrow = grasp_part_checks(side, (0, 0, 1), (1, 0, 0), 0.025, [neck], 0.08)
+    assert narrow["width_ok"] == 0.0                 # under the diameter there (3 cm)
+    on_axis = grasp_part_checks((0.0, 0.03, 0.5), (0, 0, 1), (1, 0, 0), 0.05, [neck], 0.08)
+    assert on_axis["on_part"] == 1.0 and math.isnan(on_axis["approach_ok"])

@@ -78,6 +78,31 @@ def test_import_labels_split_and_skips(tmp_path):
         (src / "hammer_01" / "hammer_01_00000001_rgb.jpg").read_bytes()
 
 
+
+def test_import_keeps_each_frames_pixel_region(tmp_path):
+    """regions/<image stem>.png: the grasp rank-1 region (else wrap-grasp rank 1) at the
+    image's pixels, for the pixel-level metrics."""
+    src = tmp_path / "src"
+    make_object(src, "hammer_01", ranks(grasp={(3, 20, 2, 9): 1, (0, 28, 14, 28): 2}))
+    make_object(src, "mug_02", ranks(grasp={(0, 28, 0, 28): 2}, wrap={(20, 25, 5, 27): 1}))
+    import_umd(src, tmp_path / "data", split="train", input_size=28, progress=False)
+    data = DataDir(tmp_path / "data", grid=(2, 2))
+    expected = {"images/hammer_01_view0.jpg": np.s_[3:20, 2:9],
+                "images/mug_02_view0.jpg": np.s_[20:25, 5:27]}
+    for image, where in expected.items():
+        truth = np.zeros((SIDE, SIDE), bool)
+        truth[where] = True
+        np.testing.assert_array_equal(data.region(image, (SIDE, SIDE)), truth)
+        assert data.region_file(image).parent.name == "regions"
+    assert data.region("images/none_01_view0.jpg", (SIDE, SIDE)) is None
+    with pytest.raises(DataError, match=r"hammer_01_view0.png: region is 28x28, its image .* "
+                                        r"is 30x28"):
+        data.region("images/hammer_01_view0.jpg", (28, 30))
+    data.region_file("images/mug_02_view0.jpg").write_bytes(b"not a png")
+    with pytest.raises(DataError, match=r"mug_02_view0\.png: not a readable PNG region"):
+        data.region("images/mug_02_view0.jpg", (SIDE, SIDE))
+
+
 def test_import_adds_objects_and_refuses_clashes(tmp_path):
     first, second = tmp_path / "a", tmp_path / "b"
     make_object(first, "knife_01", ranks(grasp={(0, 28, 0, 14): 1}))

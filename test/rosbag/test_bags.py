@@ -23,6 +23,7 @@ from affordance_ros.core.encodings import (
 from affordance_ros.core.geometry import Intrinsics, deproject
 from affordance_ros.core.pipeline import Pipeline, comparison_tiles
 from affordance_ros.learn import metrics
+from affordance_ros.learn.parts import read_parts
 from affordance_ros.ros.messages import CLOUD_FIELDS
 from affordance_ros.rosbag import bags
 from affordance_ros.synthetic import scenes
@@ -533,6 +534,12 @@ def test_demo_bag_content_and_regeneration(tmp_path):
     fresh = read_raw(script.write_demo_bag(tmp_path / "demo", count=2))
     for topic, items in fresh.items():
         assert items == committed[topic][:2], topic
+    committed_parts = read_parts(script.BAG / "parts.json")   # every frame's, by stamp
+    assert sorted(committed_parts) == sorted(
+        script.START_S * 10 ** 9 + i * 200_000_000 for i in range(30))
+    fresh_parts = read_parts(tmp_path / "demo" / "parts.json")
+    assert fresh_parts == {stamp: committed_parts[stamp] for stamp in fresh_parts}
+    assert len(fresh_parts) == 2 and all(fresh_parts.values())
     mask = bags.deserialize(committed[script.MASK_TOPIC][0][1], "sensor_msgs/msg/Image", "m")
     depth = bags.deserialize(committed[script.DEPTH_TOPIC][0][1], "sensor_msgs/msg/Image", "d")
     assert (mask.encoding, depth.encoding) == ("mono8", "16UC1")

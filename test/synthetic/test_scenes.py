@@ -60,3 +60,26 @@ def test_depth_is_consistent_with_the_drawn_geometry(frames):
 def test_intrinsics_match_the_frame_size(frames):
     cam = frames[0].camera
     assert cam.k[2] == 80 and cam.k[5] == 60 and cam.k[0] == cam.k[4] > 0
+
+
+def test_the_graspable_parts_geometry_is_where_the_mask_and_depth_are(frames):
+    """graspable_rods in the camera frame: every graspable pixel's depth point lies on the
+    surface of one of them, and no table pixel does."""
+    bottle = next(scenes.sequence(2026, n_scenes=1, frames_per_scene=1, width=160, height=120))
+    assert "bottle" in bottle.kinds
+    assert any(rod.radius_b is not None for rod in scenes.graspable_rods(bottle))  # the neck
+    for frame in [*frames, bottle]:
+        rods = scenes.graspable_rods(frame)
+        assert rods and all(rod.a[2] > 0 and rod.b[2] > 0 for rod in rods)   # before the camera
+        cam = frame.camera
+        v, u = np.nonzero(frame.depth_mm)
+        z = frame.depth_mm[v, u] / 1000.0
+        points = np.stack([(u + 0.5 - cam.cx) * z / cam.fx, (v + 0.5 - cam.cy) * z / cam.fy,
+                           z], 1)
+        graspable = frame.mask[v, u] == 255
+        gaps = np.array([min(abs(rod.surface_gap(p)) for rod in rods)
+                         for p in points[graspable]])
+        assert np.mean(gaps < 0.003) > 0.95 and np.median(gaps) < 0.0015
+        height, _ = _world_heights(frame)
+        table = np.flatnonzero(~graspable & (np.abs(height) < 0.003))[::25]
+        assert min(min(abs(rod.surface_gap(points[i])) for rod in rods) for i in table) > 0.002
