@@ -669,6 +669,7 @@ def _add_evaluate(sub, defaults: dict) -> None:
 
 def _run_evaluate(args: argparse.Namespace, defaults: dict) -> int:
     from .core.head import load_head
+    from .core.pipeline import GraspSettings
     from .learn import evaluation
     from .learn.cache import BackboneSettings, FeatureCache, default_cache_dir
     from .learn.data import DataDir
@@ -683,7 +684,8 @@ def _run_evaluate(args: argparse.Namespace, defaults: dict) -> int:
     cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
         info.backbone, dtype, info.mode, info.input_size, args.device))
     raters = set(args.raters.split(",")) if args.raters else None
-    result = evaluation.evaluate_data_dir(data, cache, head, args.prefs, raters)
+    result = evaluation.evaluate_data_dir(data, cache, head, args.prefs, raters,
+                                          settings=GraspSettings.from_settings(defaults))
     print(evaluation.format_report(result.report))
     for line in evaluation.check_warnings(result.report):   # also on stderr, to be seen
         warn(line)
@@ -735,6 +737,10 @@ def _add_replay(sub, defaults: dict) -> None:
                         "report top-5/10 precision, score gap, AUROC")
     parser.add_argument("--depth-slop", type=float, default=defaults["depth_slop"],
                         help="max stamp difference to pair depth / labels (s)")
+    parser.add_argument("--parts", type=Path, metavar="PARTS.json",
+                        help="ground-truth geometry of the graspable parts per frame: score "
+                             "each frame's best 3D grasp against it (default: "
+                             "IN_BAG/parts.json when there is one)")
     parser.add_argument("--report", type=Path, metavar="R.md", help="Markdown report")
     parser.add_argument("--json", type=Path, metavar="R.json", help="JSON report")
     parser.add_argument("--png-dir", type=Path, metavar="DIR", help="panel PNG per frame")
@@ -767,12 +773,18 @@ def check_writable(option: str, path: Path | None, directory: bool = False) -> N
 
 def _run_replay(args: argparse.Namespace, defaults: dict) -> int:
     from .core.pipeline import build_pipeline
-    from .learn.metrics import format_metric
+    from .learn.metrics import GRASP_METRICS, format_metric
+    from .learn.parts import PARTS_FILE, read_parts
     from .rosbag import bags
 
     with bags.open_bag(args.bag) as reader:  # a bad bag fails before the model loads
         bags.choose_topics(bags.topic_types(reader), args.image_topic, args.depth_topic,
                            args.camera_info_topic, args.labels_topic)
+    beside = args.bag / PARTS_FILE
+    parts_path = args.parts or (beside if beside.is_file() else None)
+    parts = read_parts(parts_path) if parts_path else None
+    if parts is not None and not args.depth_topic:
+        warn(f"{parts_path}: without --depth-topic the grasps are 2D; none is scored")
     if args.output.exists():
         raise bags.BagError(f"{args.output} exists already; remove it or choose another output")
     check_writable("--report", args.report)
@@ -784,7 +796,7 @@ def _run_replay(args: argparse.Namespace, defaults: dict) -> int:
                          depth_topic=args.depth_topic, camera_info_topic=args.camera_info_topic,
                          labels_topic=args.labels_topic, storage=args.storage,
                          depth_slop=args.depth_slop, max_pixels=defaults["max_pixels"],
-                         png_dir=args.png_dir)
+                         png_dir=args.png_dir, parts=parts)
     bags.write_report(result, args.report, args.json)
     print(f"{len(result.frames)} frames in {result.wall_s:.1f} s ({result.fps():.2f} fps) -> "
           f"{args.output}" + (" (interrupted, bag finished)" if result.interrupted else ""))
@@ -793,6 +805,10 @@ def _run_replay(args: argparse.Namespace, defaults: dict) -> int:
     for scorer, row in result.metric_means().items():
         print(f"{scorer}: " + ", ".join(f"{k}={v}" if k == "n_frames"
                                         else f"{k}={format_metric(v)}" for k, v in row.items()))
+    if (grasp := result.grasp_means()) is not None:
+        print(f"grasps against {parts_path}: " + ", ".join(
+            f"{name}={format_metric(grasp[name])}" for name in GRASP_METRICS)
+            + f", n_frames={grasp['n_frames']}")
     return 130 if result.interrupted else 0
 
 

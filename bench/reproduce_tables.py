@@ -304,8 +304,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"\nTables 1-2: {pairs} preferences on train objects (sim_a {pairs // 2}, sim_b "
           f"{pairs - pairs // 2} with ~{OVERLAP} of sim_a's pairs), active sampler, "
           f"regimes hh/hm/hb {DEFAULT_REGIME_WEIGHTS}")
-    pairwise, patch, agreement = evaluation.format_report(report).split("\n\n")
-    print(f"\nTable 1. {pairwise}\n\nTable 2. {patch}\n\n{agreement}")
+    pairwise, patch, *rest = evaluation.format_report(report).split("\n\n")
+    print(f"\nTable 1. {pairwise}\n\nTable 2. {patch}\n\n" + "\n\n".join(rest))
     print()
     print(format_curve(result, labels, seeds))
     print(f"  {labels_to_match(result, labels)}")

@@ -7,6 +7,11 @@
   norms and the head's logits are on one scale; the ranking metrics are scale-free anyway;
 - agreement: over pairs shown to two raters (same image, same unordered patch pair), raw
   agreement and Cohen's kappa of their answers;
+- pixel (per split and scorer, over the labelled images with a pixel-level graspable region,
+  ``regions/``): each scorer's top-K picks and grasps as the frame path makes them
+  (``pipeline.grasp_outputs``: refined heatmap, pixel picks, 2D grasps), scored by
+  :func:`metrics.pixel_pick_metrics`: top-1 and top-5 hits, pixel AUROC of the heatmap,
+  and axis_ok over the images whose top-1 pick lies in an elongated part (``n_axis``);
 - checks (of a data directory): the eval objects the head was trained on, so the eval split
   is not held out, and the images labelled only in part.
 
@@ -27,12 +32,13 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from ..config import load_defaults
 from ..core import heatmap as hm
 from ..core.atomic import atomic_path, write_text
 from ..core.backbone import Features
 from ..core.head import Head
 from ..core.images import panel, read_rgb, write_png
-from ..core.pipeline import score_features
+from ..core.pipeline import GraspSettings, grasp_outputs, score_features
 from . import metrics
 from .cache import FeatureCache, data_features
 from .data import SPLITS, DataDir, Preference, category_of, parse_object_id, some
@@ -40,6 +46,7 @@ from .metrics import format_metric as fmt
 
 SCORER_TITLES = {"baseline": "DINO-norm baseline", "head": "head"}
 PATCH_METRICS = ("score_gap", "top5", "top10", "auroc")
+PIXEL_METRICS = ("top1_hit", "top5_hit", "pixel_auroc", "axis_ok")
 REPORT_SPLITS = (*SPLITS, "overall")
 COMPOSITE_PER_SPLIT = 4
 
@@ -86,6 +93,36 @@ def patch_report(label_grids: Mapping[str, np.ndarray], splits: Mapping[str, str
                                 for m in PATCH_METRICS}, "n_images": len(images)}
                       for name in scorers}
     return out, per_image
+
+
+def pixel_report(data: DataDir, splits: Mapping[str, str], features: Mapping[str, Features],
+                 scorers: Mapping[str, Scorer], settings: GraspSettings,
+                 progress: bool = True) -> dict:
+    """{split: {scorer: {pixel metric..., n_images, n_axis}}} over the images of ``splits``
+    that have a pixel region (see the module text)."""
+    per_image: dict[str, dict[str, dict[str, float]]] = {name: {} for name in scorers}
+    for image in tqdm(sorted(splits), desc="pixel picks", unit="img", file=sys.stderr,
+                      disable=not progress):
+        if not data.region_file(image).is_file():
+            continue
+        rgb = read_rgb(data.image_file(image))
+        region = data.region(image, rgb.shape[:2])
+        for name, scorer in scorers.items():
+            heat, picks, found = grasp_outputs(rgb, features[image].geometry,
+                                               scorer(features[image]), settings)
+            per_image[name][image] = metrics.pixel_pick_metrics(
+                heat, [(p.u, p.v) for p in picks], found[0].angle if found else math.nan,
+                region)
+    out: dict = {}
+    for split in REPORT_SPLITS:
+        out[split] = {}
+        for name in scorers:
+            rows = [row for image, row in per_image[name].items()
+                    if split == "overall" or splits[image] == split]
+            out[split][name] = {**{m: _mean([r[m] for r in rows]) for m in PIXEL_METRICS},
+                                "n_images": len(rows),
+                                "n_axis": sum(math.isfinite(r["axis_ok"]) for r in rows)}
+    return out
 
 
 def agreement_report(preferences: Sequence[Preference]) -> dict:
@@ -146,13 +183,17 @@ class Evaluation:
 
 def evaluate_data_dir(data: DataDir, cache: FeatureCache, head: Head,
                       preferences_path: str | Path | None = None,
-                      raters: set[str] | None = None, progress: bool = True) -> Evaluation:
+                      raters: set[str] | None = None, progress: bool = True,
+                      settings: GraspSettings | None = None) -> Evaluation:
     """Read the data directory, get features through the cache, evaluate ``head``; the
-    report's ``checks`` say what would make its numbers mean less (:func:`data_checks`)."""
+    report's ``checks`` say what would make its numbers mean less (:func:`data_checks`).
+    The pixel metrics pick and grasp with ``settings`` (default: the configured ones)."""
     prefs, grids, splits = data_inputs(data, preferences_path, raters)
     images = {p.image_path for p in prefs} | set(grids)
     features = data_features(data, cache, images, progress=progress)
     report, per_image = evaluate(prefs, grids, splits, features, head)
+    report["pixel"] = pixel_report(data, splits, features, scorers_for(head), settings or
+                                   GraspSettings.from_settings(load_defaults()), progress)
     report["checks"] = data_checks(data, head)
     return Evaluation(report, per_image, features, splits)
 
@@ -226,6 +267,18 @@ def format_report(report: dict) -> str:
     agreement = report["agreement"]
     lines += ["", f"Inter-rater agreement: {agreement['n_pairs']} pairs shown to two raters, "
                   f"raw {fmt(agreement['raw'])}, kappa {fmt(agreement['kappa'])}"]
+    pixel = report.get("pixel", {})
+    if any(row["n_images"] for rows in pixel.values() for row in rows.values()):
+        lines += ["", "Pixel picks against the graspable regions (regions/: top-K pixels of the "
+                      "refined heatmap, the top-1 grasp's closing axis)",
+                  f"  {'split':<8} {'scorer':<20} {'images':>6} {'top-1':>7} {'top-5':>7} "
+                  f"{'pix AUROC':>9} {'axis ok':>7} {'(n)':>4}"]
+        for split, rows in pixel.items():
+            for name, row in rows.items():
+                lines.append(f"  {split:<8} {SCORER_TITLES[name]:<20} {row['n_images']:>6} "
+                             f"{fmt(row['top1_hit']):>7} {fmt(row['top5_hit']):>7} "
+                             f"{fmt(row['pixel_auroc']):>9} {fmt(row['axis_ok']):>7} "
+                             f"{row['n_axis']:>4}")
     lines += [f"warning: {line}" for line in check_warnings(report)]
     return "\n".join(lines)
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -21,6 +22,9 @@ from numpy.typing import ArrayLike
 from ..core.grasps import axis_difference, region_shape
 from ..core.head import bt_loss
 from ..core.heatmap import normalise
+
+if TYPE_CHECKING:
+    from ..core.grasps import Grasp
 
 
 def _pairs(score_i: ArrayLike, score_j: ArrayLike, label: ArrayLike) -> tuple[np.ndarray,
@@ -315,3 +319,20 @@ def grasp_part_checks(position: ArrayLike, approach: ArrayLike, closing: ArrayLi
         approach = np.asarray(approach, dtype=float)
         checks["approach_ok"] = float(approach @ inward >= cos_tol * np.linalg.norm(approach))
     return checks
+
+
+#: The per-frame grasp metrics of a bag with part geometry (``replay --json``'s ``grasps``).
+GRASP_METRICS = ("top1_on_part", "axis_ok", "width_ok", "approach_ok")
+
+
+def top_grasp_checks(grasp: Grasp | None, parts: Sequence[Rod],
+                     gripper_max_width: float) -> dict[str, float]:
+    """A frame's best grasp against its parts (:func:`grasp_part_checks`) as the
+    :data:`GRASP_METRICS`: a frame without a grasp, or whose best grasp has no 3D (no valid
+    depth near it), counts as off the part, since a planner cannot execute it."""
+    if grasp is None or not grasp.has_3d:
+        return dict.fromkeys(GRASP_METRICS, float("nan")) | {"top1_on_part": 0.0}
+    checks = grasp_part_checks(grasp.position, grasp.approach, grasp.closing, grasp.width,
+                               parts, gripper_max_width)
+    return {"top1_on_part": checks["on_part"], "axis_ok": checks["axis_ok"],
+            "width_ok": checks["width_ok"], "approach_ok": checks["approach_ok"]}

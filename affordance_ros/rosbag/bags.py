@@ -25,7 +25,7 @@ import tempfile
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager, suppress
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -312,6 +312,8 @@ class FrameRecord:
     best_uv: tuple[int, int] | None
     depth_used: bool
     metrics: dict[str, dict[str, float]] = field(default_factory=dict)
+    grasp: dict[str, float] = field(default_factory=dict)  # the best grasp against the
+    #                                                        frame's parts, when they are known
 
 
 @dataclass
@@ -341,6 +343,19 @@ class ReplayResult:
                 out[scorer]["n_frames"] = len(rows)
         return out
 
+    def grasp_means(self) -> dict[str, float | None] | None:
+        """Each grasp metric averaged over the frames scored against part geometry (the
+        checks of the part, over the frames whose best grasp is on one); None without."""
+        rows = [f.grasp for f in self.frames if f.grasp]
+        if not rows:
+            return None
+        out: dict[str, float | None] = {
+            name: metrics.finite_or_none(np.nanmean([r[name] for r in rows]))
+            if any(np.isfinite(r[name]) for r in rows) else None
+            for name in metrics.GRASP_METRICS}
+        out["n_frames"] = len(rows)
+        return out
+
     def timing_stats(self) -> dict[str, dict[str, float]]:
         stages = sorted({k for f in self.frames for k in f.timings_ms})
         stats = {}
@@ -366,7 +381,8 @@ class ReplayResult:
             "frames": len(self.frames), "rejected": self.rejected,
             "interrupted": self.interrupted, "wall_s": self.wall_s, "fps": self.fps(),
             "output_counts": self.counts, "timing_ms": self.timing_stats(),
-            "metrics": self.metric_means(), "per_frame": [asdict(f) for f in self.frames]})
+            "metrics": self.metric_means(), "grasps": self.grasp_means(),
+            "per_frame": [asdict(f) for f in self.frames]})
 
     def markdown(self) -> str:
         lines = [f"# Replay of `{self.input}`", "",
@@ -391,6 +407,17 @@ class ReplayResult:
                                    for m in ("top5", "top10", "score_gap", "auroc"))
                 lines.append(f"| {names[scorer]} | {cells} |")
             lines.append("")
+        grasp = self.grasp_means()
+        if grasp:
+            lines += ["## Grasps against the part geometry", "",
+                      f"The best grasp of each of {grasp['n_frames']} frames with depth: on a "
+                      "graspable part (within 1 cm of its surface); of those on one, closing "
+                      "axis within 30 deg of perpendicular to the part's axis, width between "
+                      "its diameter and the gripper's opening, approach within 30 deg of its "
+                      "inward surface normal.", "",
+                      "| top-1 on part | axis ok | width ok | approach ok |", "|---|---|---|---|",
+                      "| " + " | ".join(metrics.format_metric(grasp[m])
+                                        for m in metrics.GRASP_METRICS) + " |", ""]
         stats = self.timing_stats()
         if stats:
             lines += ["## Timing (ms per frame)", "", "| stage | mean | p50 | p90 | max |",
@@ -427,13 +454,16 @@ def replay(in_bag: str | Path, out_bag: str | Path, pipeline: Pipeline, *,
            camera_info_topic: str | None = None, labels_topic: str | None = None,
            storage: str = "mcap", depth_slop: float = 0.05, max_pixels: int | None = None,
            png_dir: str | Path | None = None, progress: bool = True,
-           on_frame: Callable[[FrameRecord], None] | None = None) -> ReplayResult:
+           on_frame: Callable[[FrameRecord], None] | None = None,
+           parts: Mapping[int, Sequence[metrics.Rod]] | None = None) -> ReplayResult:
     """Replay a bag through the node's frame path into ``out_bag``.
 
     Images wait (at most :data:`MAX_PENDING`) until the depth and label topics have moved
     past their stamp plus ``depth_slop``, so the nearest partner by stamp is found as the
     node would find it live. ``on_frame`` is called after each frame; raising
-    KeyboardInterrupt from it (or Ctrl-C) stops the replay and finishes the bag.
+    KeyboardInterrupt from it (or Ctrl-C) stops the replay and finishes the bag. ``parts``
+    (colour stamp in ns -> that frame's graspable parts, :mod:`learn.parts`): the best grasp
+    of each frame with depth is scored against them (:func:`metrics.top_grasp_checks`).
     """
     from tqdm import tqdm
 
@@ -476,6 +506,12 @@ def replay(in_bag: str | Path, out_bag: str | Path, pipeline: Pipeline, *,
                                  if frame_result.picks else None,
                                  frame.depth_m is not None and frame.intrinsics is not None)
             where = f"stamp {stamp:.3f} (frame {record.index})"
+            rods = parts.get(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec) \
+                if parts is not None and record.depth_used else None
+            if rods:
+                record.grasp = metrics.top_grasp_checks(
+                    frame_result.grasps[0] if frame_result.grasps else None, rods,
+                    pipeline.gripper_max_width)
             if frame.depth_error:  # the points are NaN; the node counts this as a rejection
                 result.rejected.append(f"{topics.depth} {where}: {frame.depth_error}")
             label_msg = (buffers[topics.labels].nearest(stamp, depth_slop)

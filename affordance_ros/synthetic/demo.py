@@ -7,7 +7,9 @@
    the paper's linear head on them;
 4. replay ``bags/tabletop_demo`` (held-out scenes) through the node's frame path with that
    head, writing the output bag, overlay panels and a report comparing the head with the
-   DINO-norm baseline against the bag's ground-truth masks.
+   DINO-norm baseline against the bag's ground-truth masks, and scoring each frame's best
+   3D grasp against the bag's part geometry (``parts.json``);
+5. draw the head's grasps as grippers on a demo frame and on a real photo.
 
 ``python -m affordance_ros.synthetic.demo --output results/demo``; everything it writes is under
 ``--output`` and is rebuilt on every run (deterministic on the CPU).
@@ -23,13 +25,15 @@ import time
 from pathlib import Path
 
 import cv2
+import numpy as np
 
 from ..config import load_defaults
 from ..core import atomic, embedded
+from ..core import heatmap as hm
 from ..core.backbone import Backbone
-from ..core.geometry import patch_labels
+from ..core.geometry import Intrinsics, patch_labels
 from ..core.head import save_head
-from ..core.images import read_rgb, write_png
+from ..core.images import panel, read_rgb, write_png
 from ..core.pipeline import Pipeline, heatmap_panel
 from ..learn import collect
 from ..learn.cache import FeatureCache, default_cache_dir
@@ -41,9 +45,11 @@ from ..learn.data import (
     grid_for,
     write_csv_atomic,
 )
-from ..learn.metrics import format_metric
+from ..learn.metrics import GRASP_METRICS, format_metric
+from ..learn.parts import PARTS_FILE, read_parts
 from ..learn.rater import SimulatedRater, graspable_grids
 from ..learn.training import TrainConfig, train_data_dir
+from ..ros.frames import decode_frame, intrinsics_from_info
 from ..rosbag import bags
 from . import scenes
 
@@ -61,6 +67,8 @@ PHOTOS = tuple(Path(importlib.util.find_spec("skimage").origin).parent / "data" 
                for name in ("coffee.png", "chelsea.png"))
 LABEL_RATER = "scene_truth"
 JPEG_QUALITY = 90
+#: The demo-bag frame whose grasps are drawn (the README's figure of the bag shows it too).
+GRASP_FRAME = 24
 
 
 _START = time.perf_counter()
@@ -102,7 +110,7 @@ def run(output: Path, pairs: int = PAIRS, progress: bool = True) -> bags.ReplayR
     defaults = load_defaults()
     mode, input_size = defaults["mode"], int(defaults["input_size"])
     for name in ("data", "replay_bag", "overlays", "head.safetensors", "report.md",
-                 "report.json"):
+                 "report.json", "grasps"):
         path = output / name
         if path.is_dir():
             shutil.rmtree(path)
@@ -135,15 +143,56 @@ def run(output: Path, pairs: int = PAIRS, progress: bool = True) -> bags.ReplayR
                         float(defaults["min_separation"]), float(defaults["overlay_alpha"]))
     result = bags.replay(DEMO_BAG, output / "replay_bag", pipeline, **TOPICS,
                          depth_slop=float(defaults["depth_slop"]),
-                         png_dir=output / "overlays", progress=progress)
+                         png_dir=output / "overlays", progress=progress,
+                         parts=read_parts(DEMO_BAG / PARTS_FILE))
     bags.write_report(result, output / "report.md", output / "report.json")
     log(f"replayed {len(result.frames)} frames at {result.fps():.2f} fps -> "
         f"{output / 'replay_bag'}; report {output / 'report.md'}")
     for photo in PHOTOS:
-        image, _ = heatmap_panel(pipeline, read_rgb(photo))
+        rgb = read_rgb(photo)
+        image, _ = heatmap_panel(pipeline, rgb)
         log(f"real photo {photo.name} -> {write_png(output / 'photos' / photo.name, image)}")
+    pictures = {"demo_frame": (*demo_bag_frame(GRASP_FRAME), f"demo bag frame {GRASP_FRAME}"),
+                PHOTOS[0].stem: (read_rgb(PHOTOS[0]), None, None, f"{PHOTOS[0].name} (CC0)")}
+    for name, (rgb, depth, intrinsics, what) in pictures.items():
+        path = write_png(output / "grasps" / f"{name}.png",
+                         grasp_picture(pipeline, rgb, what, depth, intrinsics))
+        log(f"grasps on {what} -> {path}")
     _print_summary(result, time.perf_counter() - t0)
     return result
+
+
+def demo_bag_frame(index: int) -> tuple[np.ndarray, np.ndarray | None, Intrinsics | None]:
+    """Frame ``index`` of the demo bag as the replay decodes it: RGB, depth (m) and the
+    intrinsics."""
+    roles = {TOPICS[role]: role for role in ("image_topic", "depth_topic", "camera_info_topic")}
+    seen, found = dict.fromkeys(roles, 0), {}
+    with bags.open_bag(DEMO_BAG) as reader:
+        for conn, _, raw in bags.messages(reader, DEMO_BAG):
+            if conn.topic not in roles:
+                continue
+            if seen[conn.topic] == index:
+                found[roles[conn.topic]] = bags.deserialize(raw, conn.msgtype, conn.topic)
+                if len(found) == len(roles):
+                    break
+            seen[conn.topic] += 1
+    frame = decode_frame(found["image_topic"], compressed=True, depth_msg=found["depth_topic"],
+                         intrinsics=intrinsics_from_info(found["camera_info_topic"]))
+    return frame.rgb, frame.depth_m, frame.intrinsics
+
+
+def grasp_picture(pipeline: Pipeline, rgb: np.ndarray, what: str,
+                  depth: np.ndarray | None = None,
+                  intrinsics: Intrinsics | None = None) -> np.ndarray:
+    """The pipeline's grasps drawn as grippers on the frame, beside its heatmap with them;
+    titled with the best grasp (its width and approach with depth)."""
+    result = pipeline.process_frame(rgb, depth, intrinsics, want_overlay=True)
+    best = result.grasps[0]
+    detail = (f"best: {100 * best.width:.1f} cm wide, approach "
+              f"({best.approach[0]:+.2f}, {best.approach[1]:+.2f}, {best.approach[2]:+.2f})"
+              if best.has_3d else f"best: {best.width_px:.0f} px wide")
+    return panel([hm.draw_grasps(rgb.copy(), result.grasps), result.overlay],
+                 [f"{what}: grasps ({pipeline.scorer_name()})", detail], height=480)
 
 
 def training_line(train: dict, head_path: Path) -> str:
@@ -163,6 +212,13 @@ def _print_summary(result: bags.ReplayResult, seconds: float) -> None:
             cells = "".join(f"{format_metric(row[m]):>8}"
                             for m in ("top5", "top10", "score_gap", "auroc"))
             print(f"{name:<22}{cells}")
+    grasp = result.grasp_means()
+    if grasp:
+        print(f"\nGrasps: the head's best 3D grasp per frame against the parts' geometry "
+              f"({grasp['n_frames']} frames; goals 0.95, 0.9, 0.9, 0.9):")
+        print(f"{'top-1 on part':>14}{'axis ok':>10}{'width ok':>10}{'approach ok':>13}")
+        print("".join(f"{format_metric(grasp[m]):>{w}}"
+                      for m, w in zip(GRASP_METRICS, (14, 10, 10, 13), strict=True)))
     total = result.timing_stats().get("total", {})
     print(f"replay: {result.fps():.2f} fps, {total.get('mean', float('nan')):.0f} ms/frame "
           f"mean; whole demo {seconds:.0f} s")

@@ -35,6 +35,9 @@ KEYS = {
     "agreement": {"n_pairs", "raw", "kappa"},
 }
 CHECKS = {"checks": {"eval_objects_in_training", "partly_labelled"}}
+PIXEL = {"pixel": {split: {s: {"top1_hit", "top5_hit", "pixel_auroc", "axis_ok", "n_images",
+                               "n_axis"} for s in ("baseline", "head")}
+                   for split in ("train", "eval", "overall")}}
 
 
 def key_tree(report):
@@ -137,6 +140,33 @@ def test_json_nulls_table_and_panels(rng, tmp_path):
     assert all(p.stat().st_size > 1000 for p in written)
 
 
+def test_pixel_metrics_score_the_picks_the_frame_path_makes(rng, tmp_path):
+    """The designed head's grid is the label grid, the baseline's its opposite: on flat
+    frames the head's best pixels lie in the graspable cells' region, the baseline's outside
+    it; an image without a region file is left out."""
+    from affordance_ros.core.pipeline import GraspSettings
+
+    splits, grids, feats, head = designed(rng)
+    data = DataDir(tmp_path / "data", grid=(4, 4))
+    for image in splits:
+        write_png(data.image_file(image), np.full((56, 56, 3), 128, np.uint8))
+        cells = np.kron(feats[image].tokens[..., 0], np.ones((14, 14))) > 0.5
+        write_png(data.region_file(image), cells.astype(np.uint8) * 255)
+    data.region_file("images/cup_01_view0.jpg").unlink()
+    settings = GraspSettings(5, 3.0, 0.5, 0.08, 0.01)
+    pixel = evaluation.pixel_report(data, splits, feats, evaluation.scorers_for(head),
+                                    settings, progress=False)
+    assert [pixel[s]["head"]["n_images"] for s in ("train", "eval", "overall")] == [2, 1, 3]
+    overall = pixel["overall"]
+    assert overall["head"]["top1_hit"] == 1.0 and overall["baseline"]["top1_hit"] == 0.0
+    assert overall["head"]["pixel_auroc"] > 0.9 > 0.1 > overall["baseline"]["pixel_auroc"]
+    assert 0.0 < overall["head"]["top5_hit"] <= 1.0
+    assert overall["head"]["n_axis"] <= 3
+    table = evaluation.format_report({**evaluation.evaluate([], grids, splits, feats,
+                                                            head)[0], "pixel": pixel})
+    assert "  overall  head                      3   1.000" in table
+
+
 def synthetic_data_dir(root, rng, n_objects=6):
     """Images with a bright square on a dark ground; the square's patches are graspable."""
     data = DataDir(root)
@@ -150,6 +180,9 @@ def synthetic_data_dir(root, rng, n_objects=6):
         top, left = rng.integers(0, 56, 2)
         rgb[top:top + 42, left:left + 42] = (230, 200, 60)
         write_png(data.image_file(image), rgb)
+        region = np.zeros((112, 112), np.uint8)
+        region[top:top + 42, left:left + 42] = 255
+        write_png(data.region_file(image), region)
         grid = np.zeros((16, 16), int)
         grid[round(top / 7):round((top + 42) / 7), round(left / 7):round((left + 42) / 7)] = 1
         labels += [dict(image_path=image, object_id=object_id, split=split, row=r, col=c,
@@ -188,10 +221,15 @@ def test_train_and_evaluate_commands(tmp_path, rng, tiny_dinov2_dir, capsys):
     out = capsys.readouterr().out
     assert "Pairwise preferences (160 pairs)" in out and "Inter-rater agreement" in out
     report = json.loads(report_path.read_text())
-    assert key_tree(report) == KEYS | CHECKS
+    assert key_tree(report) == KEYS | CHECKS | PIXEL
     assert report["checks"] == {"eval_objects_in_training": [], "partly_labelled": []}
     assert report["patch"]["train"]["head"]["n_images"] == 4
     assert report["patch"]["eval"]["head"]["n_images"] == 2
+    assert [report["pixel"][s]["head"]["n_images"] for s in ("train", "eval", "overall")] == \
+        [4, 2, 6]
+    assert all(0 <= report["pixel"][s][k]["pixel_auroc"] <= 1 for s in ("train", "eval")
+               for k in ("baseline", "head"))
+    assert "Pixel picks against the graspable regions" in out
     assert 0 <= report["pairwise"]["head"]["accuracy"] <= 1
     assert len(list((vis / "train").glob("*.png"))) == 4 and (vis / "composite.png").is_file()
     cached = len(list((data.root / ".cache" / "features").rglob("*.npz")))

@@ -552,3 +552,57 @@ def read_raw(path: Path) -> dict[str, list[tuple[int, bytes]]]:
         for conn, log_time, raw in bags.messages(reader, path):
             out.setdefault(conn.topic, []).append((log_time, bytes(raw)))
     return out
+
+
+def test_replay_scores_each_frames_best_grasp_against_the_parts(tmp_path, scene_frames, capsys,
+                                                               tiny_dinov2_dir):
+    """A bag with parts.json beside it: replay --json reports grasps.{top1_on_part, axis_ok,
+    width_ok, approach_ok, n_frames}, each frame's the checks of the grasp the frame path
+    gives; without depth nothing is scored; a bad parts file fails before the model loads."""
+    from affordance_ros.core.backbone import Backbone
+    from affordance_ros.learn.parts import write_parts
+
+    write_scene_bag(tmp_path / "in", scene_frames)
+    rods = [scenes.graspable_rods(frame) for frame in scene_frames]
+    write_parts(tmp_path / "in" / "parts.json", "camera",
+                [(START_NS + i * 200_000_000, r) for i, r in enumerate(rods[:2])])
+    model = ["--backbone", str(tiny_dinov2_dir), "--dtype", "float32", "--mode", "full",
+             "--input-size", "224"]
+    code = cli.main(["replay", str(tmp_path / "in"), "-o", str(tmp_path / "out"),
+                     "--image-topic", IMAGE, "--depth-topic", DEPTH, "--camera-info-topic",
+                     INFO, "--json", str(tmp_path / "r.json"), "--report",
+                     str(tmp_path / "r.md"), *model])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert f"grasps against {tmp_path / 'in' / 'parts.json'}: top1_on_part=" in out
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert set(report["grasps"]) == {*metrics.GRASP_METRICS, "n_frames"}
+    assert report["grasps"]["n_frames"] == 2          # the third frame has no parts entry
+    assert report["per_frame"][2]["grasp"] == {}
+    assert "## Grasps against the part geometry" in (tmp_path / "r.md").read_text()
+    pipeline = Pipeline(Backbone(str(tiny_dinov2_dir), "cpu", "float32", "full", 224))
+    for i, frame in enumerate(scene_frames[:2]):
+        depth = frame.depth_mm.astype(np.float32) / 1000
+        depth[frame.depth_mm == 0] = np.nan
+        found = pipeline.process_frame(frame.rgb, depth, Intrinsics.from_k(frame.camera.k))
+        expected = metrics.top_grasp_checks(found.grasps[0], rods[i], pipeline.gripper_max_width)
+        assert report["per_frame"][i]["grasp"] == metrics.json_ready(expected)
+
+    code = cli.main(["replay", str(tmp_path / "in"), "-o", str(tmp_path / "out2"),
+                     "--image-topic", IMAGE, "--json", str(tmp_path / "r2.json"), *model])
+    captured = capsys.readouterr()
+    assert code == 0 and "without --depth-topic the grasps are 2D" in captured.err
+    assert json.loads((tmp_path / "r2.json").read_text())["grasps"] is None
+
+    (tmp_path / "bad.json").write_text('{"format": "affordance-parts/1", "frames": [{}]}')
+    code = cli.main(["replay", str(tmp_path / "in"), "-o", str(tmp_path / "out3"),
+                     "--image-topic", IMAGE, "--parts", str(tmp_path / "bad.json"), *model])
+    assert code == 2 and not (tmp_path / "out3").exists()
+    assert capsys.readouterr().err == (f"affordance replay: error: {tmp_path / 'bad.json'}: "
+                                       "frames[0]: expected a stamp (sec, nanosec) and parts\n")
+
+
+def test_a_best_grasp_without_3d_counts_as_off_the_part():
+    rod = metrics.Rod((0.0, 0.0, 0.5), (0.1, 0.0, 0.5), 0.01)
+    checks = metrics.top_grasp_checks(None, [rod], 0.08)
+    assert checks["top1_on_part"] == 0.0 and np.isnan(checks["axis_ok"])
