@@ -4,7 +4,9 @@ For one 640x480 frame (skimage's coffee photo resized, or --image): the median b
 forward (after warm-up) of the embedded ViT-S/14 and of a random dinov2-base-sized model
 (built here, nothing downloaded) in float32 and bfloat16; per-token cosine of bfloat16 to
 float32; what ``dtype=auto`` picks; and the time the pipeline spends around the backbone
-(preprocess + head + upsample + overlay + top-K), against the goal of <= 10% of the backbone.
+(preprocess + head + refined heatmap + pixel picks + grasps + overlay), against the goal of
+<= 10% of the backbone; also without the overlay, which the node computes only while
+someone subscribes to it.
 
 Run: ``python bench/backbone_speed.py`` (a few minutes on two busy cores). Prints only.
 """
@@ -24,12 +26,14 @@ import cv2
 import numpy as np
 import torch
 
+from affordance_ros.core import grasps
 from affordance_ros.core import heatmap as hm
 from affordance_ros.core.backbone import AUTO_DTYPE_MIN_COSINE, Backbone, _cpu_has_bf16
 from affordance_ros.core.geometry import Intrinsics
 from affordance_ros.core.head import Head, HeadInfo, ScoringHead
 from affordance_ros.core.images import read_rgb
 from affordance_ros.core.pipeline import Pipeline
+from affordance_ros.core.refine import refined_heatmap
 
 OVERHEAD_GOAL = 0.10
 BASE_SIZE = dict(hidden_size=768, num_hidden_layers=12, num_attention_heads=12,
@@ -112,23 +116,32 @@ def overhead_rows(rgb: np.ndarray, args) -> list[dict]:
         pipeline = Pipeline(bb, Head(ScoringHead(bb.feature_dim).eval(), info), top_k=5,
                             min_separation=20.0)
         times: dict[str, list[float]] = {}
-        # Even frames time the stages one by one, odd frames Pipeline.finish as a whole; each
-        # right after that frame's backbone call, as in process_frame.
-        for i in range(2 * (args.warmup + args.repeats)):
-            timed = StageTimer(times, keep=i >= 2 * args.warmup)
+        # Frames take turns: the stages one by one, Pipeline.finish as a whole, finish
+        # without the overlay; each right after that frame's backbone call, as in
+        # process_frame.
+        for i in range(3 * (args.warmup + args.repeats)):
+            timed = StageTimer(times, keep=i >= 3 * args.warmup)
             timed("preprocess", lambda bb=bb: bb.preprocess(rgb))
             feats = timed("features", lambda bb=bb: bb.features([rgb])[0])
-            if i % 2:
-                timed("finish", lambda p=pipeline, f=feats: p.finish(
-                    rgb, f, p.score(f), depth, intrinsics, want_overlay=True))
+            if i % 3:
+                overlay = i % 3 == 1
+                timed("finish" if overlay else "finish, no overlay",
+                      lambda p=pipeline, f=feats, o=overlay: p.finish(
+                          rgb, f, p.score(f), depth, intrinsics, want_overlay=o))
                 continue
-            geo = feats.geometry
+            geo, c = feats.geometry, pipeline.grasp_settings
             scores = timed("head", lambda p=pipeline, f=feats: p.head.score(f.tokens))
-            heat = timed("upsample", lambda s=scores, g=geo: hm.heatmap(s, g))
-            picks = timed("top-K", lambda s=scores, g=geo: hm.top_k(s, g, 5, 20.0))
-            timed("overlay", lambda h=heat, p=picks: hm.overlay(rgb, h, picks=p))
+            heat = timed("heatmap", lambda s=scores, g=geo, c=c: refined_heatmap(
+                s, rgb, g, c.refine_radius))
+            picks = timed("picks", lambda h=heat, s=scores, g=geo: grasps.pixel_picks(
+                h, s, g, 5, 20.0))
+            found = timed("grasps", lambda h=heat, p=picks, g=geo, c=c: grasps.propose(
+                h, p, g, depth, intrinsics, gripper_max_width=c.gripper_max_width,
+                margin=c.grasp_margin))
+            timed("overlay", lambda h=heat, f=found: hm.overlay(rgb, h, grasps=f))
         row = {"mode": mode, "dtype": dtype, **{k: statistics.median(v) for k, v in times.items()}}
         row["total"] = row["preprocess"] + row["finish"]
+        row["bare"] = row["preprocess"] + row["finish, no overlay"]
         row["forward"] = statistics.median(
             f - p for f, p in zip(times["features"], times["preprocess"], strict=True))
         rows.append(row)
@@ -177,18 +190,21 @@ def main() -> None:
     del auto
 
     print(f"\npipeline overhead per frame besides the backbone, ms (embedded 224, linear head, "
-          f"top-5, 20 px separation, overlay with picks, depth deprojection; median of "
-          f"2x{args.repeats} frames after 2x{args.warmup}, timed in pipeline order)")
-    stages = ("preprocess", "head", "upsample", "top-K", "overlay")
+          f"refined heatmap, top-5 pixel picks 20 px apart, their 3D grasps and points on a "
+          f"flat depth frame, overlay with the grasps; median of {args.repeats} frames per "
+          f"column after {args.warmup}, timed in pipeline order)")
+    stages = ("preprocess", "head", "heatmap", "picks", "grasps", "overlay")
     print(f"{'mode':5} {'dtype':9} " + " ".join(f"{s:>10}" for s in stages)
-          + f" {'total':>7} {'forward':>8} {'share':>6}")
+          + f" {'total':>7} {'forward':>8} {'share':>6} {'no overlay':>11}")
     for r in overhead_rows(rgb, args):
-        share = r["total"] / r["forward"]
+        share, bare = r["total"] / r["forward"], r["bare"] / r["forward"]
         verdict = "ok" if share <= OVERHEAD_GOAL else "MISSED"
         print(f"{r['mode']:5} {r['dtype']:9} " + " ".join(f"{r[s]:>10.2f}" for s in stages)
-              + f" {r['total']:>7.2f} {r['forward']:>8.1f} {100 * share:>5.1f}% {verdict}")
-    print(f"(total = preprocess + Pipeline.finish; forward = the same frames' backbone call "
-          f"less preprocess; share = total / forward, goal <= {100 * OVERHEAD_GOAL:.0f}%)")
+              + f" {r['total']:>7.2f} {r['forward']:>8.1f} {100 * share:>5.1f}% {verdict}"
+              + f" {r['bare']:>5.2f} {100 * bare:>4.1f}%")
+    print(f"(total = preprocess + Pipeline.finish; no overlay = preprocess + finish without "
+          f"it; forward = the same frames' backbone call less preprocess; share = total / "
+          f"forward, goal <= {100 * OVERHEAD_GOAL:.0f}%)")
 
 if __name__ == "__main__":
     main()

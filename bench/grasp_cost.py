@@ -6,11 +6,12 @@ graspable fraction per patch plus noise, full mode 224 px). Each stage runs ``--
 times, the stages interleaved round by round so that a busy core slows all of them alike;
 printed: median and fastest per frame, in milliseconds:
 
-- ``refine``: ``refine.refine`` at its defaults (guided filter, radius half a cell);
+- ``heatmap``: ``refine.refined_heatmap`` at the configured radius (what the pipeline
+  publishes), and for scale ``unrefined``: ``heatmap.heatmap``;
 - ``pixel picks``: ``grasps.pixel_picks``, top-K with the node's separation;
 - ``grasps 2D`` / ``grasps 3D``: ``grasps.propose`` for those K picks without depth / with
   depth and intrinsics;
-- for scale, ``patch top-K``: ``heatmap.top_k``, what the pipeline picks with today.
+- for scale, ``patch top-K``: ``heatmap.top_k``, the patch-centre picks.
 
 Run: ``python bench/grasp_cost.py [--repeats 300] [--k 5]``.
 """
@@ -64,28 +65,34 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=300)
     parser.add_argument("--k", type=int, default=5, help="picks per frame (default: 5)")
     args = parser.parse_args(argv)
-    separation = float(load_defaults()["min_separation"])
+    defaults = load_defaults()
+    separation, radius = float(defaults["min_separation"]), float(defaults["refine_radius"])
+    jaw = {"gripper_max_width": float(defaults["gripper_max_width"]),
+           "margin": float(defaults["grasp_margin"])}
     rgb, depth, intrinsics, geo, scores = frame_inputs()
-    heat = hm.heatmap(scores, geo)
-    refined = refine.refine(heat, rgb, geo)
+    refined = refine.refined_heatmap(scores, rgb, geo, radius)
     picks = grasps.pixel_picks(refined, scores, geo, args.k, separation)
     stages = {
-        "refine": lambda: refine.refine(heat, rgb, geo),
+        "heatmap": lambda: refine.refined_heatmap(scores, rgb, geo, radius),
         "pixel picks": lambda: grasps.pixel_picks(refined, scores, geo, args.k, separation),
-        "grasps 2D": lambda: grasps.propose(refined, picks, geo),
-        "grasps 3D": lambda: grasps.propose(refined, picks, geo, depth, intrinsics),
+        "grasps 2D": lambda: grasps.propose(refined, picks, geo, **jaw),
+        "grasps 3D": lambda: grasps.propose(refined, picks, geo, depth, intrinsics, **jaw),
+        "unrefined": lambda: hm.heatmap(scores, geo),
         "patch top-K": lambda: hm.top_k(scores, geo, args.k, separation),
     }
     times = timed(stages, args.repeats)
-    found = grasps.propose(refined, picks, geo, depth, intrinsics)
-    print(f"{WIDTH}x{HEIGHT}, {len(picks)} picks {separation:g} px apart, "
-          f"{sum(g.has_3d for g in found)} with 3D; {args.repeats} rounds")
+    found = grasps.propose(refined, picks, geo, depth, intrinsics, **jaw)
+    print(f"{WIDTH}x{HEIGHT}, refine radius {radius:g} cells, {len(picks)} picks "
+          f"{separation:g} px apart, {sum(g.has_3d for g in found)} with 3D; "
+          f"{args.repeats} rounds")
     print(f"  {'stage':<12} {'median ms':>10} {'fastest ms':>11}")
     for name, values in times.items():
         print(f"  {name:<12} {1e3 * statistics.median(values):>10.3f} "
               f"{1e3 * min(values):>11.3f}")
-    total = sum(statistics.median(times[n]) for n in ("refine", "pixel picks", "grasps 3D"))
-    print(f"refine + pixel picks + grasps 3D: {1e3 * total:.3f} ms per frame (medians)")
+    total = sum(statistics.median(times[n]) for n in ("heatmap", "pixel picks", "grasps 3D"))
+    before = sum(statistics.median(times[n]) for n in ("unrefined", "patch top-K"))
+    print(f"heatmap + pixel picks + grasps 3D: {1e3 * total:.3f} ms per frame (medians), "
+          f"against {1e3 * before:.3f} ms for the unrefined heatmap and patch top-K")
     return 0
 
 

@@ -5,14 +5,14 @@ The README workflow, steps 1-4, in-process (``bench/reproduce_tables.py``'s help
 per seed (``--seeds``: seed s splits the objects with seed s and simulates with s, s + 1):
 ``import_umd`` with the auto split, two simulated raters answering 450 active pairs each
 (15% flipped, ~100 shared), a linear head trained on all 900. Then per image of each split,
-against the image's own pixel-level graspable region (grasp rank 1, else wrap-grasp rank 1,
-read from the UMD-i ``label_rank.npy`` the image was imported from):
+against the image's own pixel-level graspable region (grasp rank 1, else wrap-grasp rank 1:
+``regions/`` of the imported data directory):
 
 - ``patch centres``: the head's top-K cells (``heatmap.top_k``) at their centre pixels, on
   the bilinear heatmap;
 - ``pixel``: ``grasps.pixel_picks`` on the same heatmap;
-- ``pixel + guided r, eps``: the same on the heatmap refined by ``refine.refine`` (radius in
-  patch cells).
+- ``pixel + guided r, eps``: the same on the heatmap refined by ``refine.refined_heatmap``
+  (radius in patch cells; the pipeline's path).
 
 Each variant's 2D grasps (``grasps.propose``) give the closing directions. Metrics
 (``metrics.pixel_pick_metrics``, mean over the images of a split, ``all`` = both splits;
@@ -49,9 +49,7 @@ from affordance_ros.core.geometry import FrameGeometry
 from affordance_ros.core.images import read_rgb
 from affordance_ros.learn import metrics
 from affordance_ros.learn.cache import BackboneSettings
-from affordance_ros.learn.data import parse_object_id
 from affordance_ros.learn.training import TrainConfig, train_data_dir
-from affordance_ros.learn.umd import grasp_region, scan
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from reproduce_tables import (  # a sibling script, not a package
@@ -69,6 +67,7 @@ RADII = (0.25, 0.5, 1.0, 2.0)
 EPS = (1e-3,)
 WINDOWS = (1.0, 1.5, 2.0, 3.0)
 METRICS = ("top1_hit", "top5_hit", "pixel_auroc", "axis_ok")
+JAW = {name: load_defaults()[name] for name in ("gripper_max_width", "grasp_margin")}
 
 
 @dataclass(frozen=True)
@@ -80,23 +79,6 @@ class Image:
     scores: np.ndarray
     geo: FrameGeometry
     region: np.ndarray
-
-
-def regions_by_image(source: Path, image_paths: Sequence[str]) -> dict[str, np.ndarray]:
-    """Each imported ``images/<object>_view<k>.jpg``'s pixel region: view k of an object is
-    its k-th frame in the source folder (``import_umd`` keeps frame order and imports every
-    frame of an object it keeps)."""
-    frames: dict[str, list] = defaultdict(list)
-    for frame in scan(source):
-        frames[frame.object_id].append(frame)
-    out = {}
-    for path in image_paths:
-        view = int(Path(path).stem.rsplit("_view", 1)[1])
-        region = grasp_region(np.load(frames[parse_object_id(path)][view].label_rank))
-        if region is None:
-            raise RuntimeError(f"{path}: no grasp region, but it was imported")
-        out[path] = region
-    return out
 
 
 Variant = Callable[[Image], tuple[np.ndarray, list[hm.GraspPoint]]]
@@ -111,8 +93,7 @@ def variants(k: int, separation: float, radii: Sequence[float],
 
     def pixel(radius: float, eps: float) -> Variant:
         def run(image: Image):
-            heat = refine.refine(hm.heatmap(image.scores, image.geo), image.rgb, image.geo,
-                                 radius, eps)
+            heat = refine.refined_heatmap(image.scores, image.rgb, image.geo, radius, eps)
             return heat, grasps.pixel_picks(heat, image.scores, image.geo, k, separation)
         return run
 
@@ -129,7 +110,9 @@ def measure(images: Sequence[Image], variant: Variant, window_cells: float
     rows: dict[str, list[dict[str, float]]] = defaultdict(list)
     for image in images:
         heat, picks = variant(image)
-        found = grasps.propose(heat, picks[:1], image.geo, window_cells=window_cells)
+        found = grasps.propose(heat, picks[:1], image.geo, window_cells=window_cells,
+                               gripper_max_width=JAW["gripper_max_width"],
+                               margin=JAW["grasp_margin"])   # 2D: the jaw is not used
         angle = found[0].angle if found else math.nan
         row = metrics.pixel_pick_metrics(heat, [(p.u, p.v) for p in picks], angle,
                                          image.region)
@@ -178,10 +161,15 @@ def seed_images(source: Path, root: Path, cache_dir: Path, seed: int,
     head, _ = train_data_dir(setup.data, setup.cache, TrainConfig(seed=seed), progress=False)
     torch.set_num_threads(threads)
     log(f"seed {seed}: trained a linear head on {PAIRS} simulated answers")
-    regions = regions_by_image(source, sorted(setup.label_grids))
-    return [Image(setup.splits[path], read_rgb(setup.data.image_file(path)),
-                  head.score(setup.features[path].tokens), setup.features[path].geometry,
-                  region) for path, region in regions.items()]
+    images = []
+    for path in sorted(setup.label_grids):
+        rgb = read_rgb(setup.data.image_file(path))
+        region = setup.data.region(path, rgb.shape[:2])   # import-umd's regions/
+        if region is None:
+            raise RuntimeError(f"{path}: no pixel region, but import-umd writes one")
+        images.append(Image(setup.splits[path], rgb, head.score(setup.features[path].tokens),
+                            setup.features[path].geometry, region))
+    return images
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -6,7 +6,10 @@ Numpy and OpenCV only (core: no rclpy, no torch). One grasp per pick:
   above half way from the window's lowest score to the pick's, connected to the pick) gives
   the closing direction, across the region (its minor axis: fingers close across a handle),
   the opening width in pixels (the region's extent along that direction through the pick)
-  and the grasp centre (the middle of that extent);
+  and the grasp centre (the middle of that extent). With depth, only the surface the pick
+  lies on counts: the region keeps the pixels reached from the pick without a depth jump
+  (a score that spills from a handle onto the table behind it no longer turns the fingers
+  along the handle), and the extent ends where the depth along the closing line jumps;
 - 3D, with depth and intrinsics: the position is a robust depth read at the centre (median
   of the valid depths of a small window that lie near its front, so holes give no NaN and a
   window over an edge does not read the background), the surface normal a plane fitted to
@@ -228,14 +231,64 @@ def propose(heat: np.ndarray, picks: list[GraspPoint], geo: FrameGeometry,
     use_depth = (depth_m is not None and intrinsics is not None
                  and depth_m.shape[:2] == heat.shape)
     half = max(2, round(window_cells * geo.cell_size))
+    surface = _Surface(depth_m, intrinsics, geo.cell_size, gripper_max_width) if use_depth \
+        else None
     out = []
     for pick in picks:
-        grasp = _grasp_2d(heat, pick, half)
-        if use_depth:
+        grasp = _grasp_2d(heat, pick, half, surface)
+        if surface is not None:
             grasp = _lift(grasp, depth_m, intrinsics, geo.cell_size, gripper_max_width,
                           margin)
         out.append(grasp)
     return out
+
+
+@dataclass(frozen=True)
+class _Surface:
+    """The depth the 2D step consults: a rod's axis and the surface's extent."""
+
+    depth_m: np.ndarray
+    intrinsics: Intrinsics
+    cell: float
+    gripper_max_width: float
+
+    def smooth(self, rows: slice, cols: slice, stride: int, u: int, v: int
+               ) -> np.ndarray | None:
+        """Of the window's every ``stride``-th pixel (as the region's shape takes them, the
+        pick's among them), those with valid depth and no jump of more than DEPTH_BAND to a
+        neighbour: surfaces, two pixels apart where they meet, so no 8-connected path runs
+        from one to another; None where pixel (u, v) is not on one."""
+        z = self.depth_m[rows.start + (v - rows.start) % stride:rows.stop:stride,
+                         cols.start + (u - cols.start) % stride:cols.stop:stride]
+        smooth = (z > 0) & (z < np.inf)   # NaN compares false
+        jump_u = ~(np.abs(z[:, 1:] - z[:, :-1]) <= DEPTH_BAND)   # a hole is a jump too
+        jump_v = ~(np.abs(z[1:] - z[:-1]) <= DEPTH_BAND)
+        smooth[:, 1:] &= ~jump_u
+        smooth[:, :-1] &= ~jump_u
+        smooth[1:] &= ~jump_v
+        smooth[:-1] &= ~jump_v
+        return smooth if smooth[(v - rows.start) // stride, (u - cols.start) // stride] \
+            else None
+
+    def run(self, u: int, v: int, cos: float, sin: float, low: float, high: float,
+            half: int) -> tuple[float, float]:
+        """``low`` .. ``high`` (pixels from (u, v) along (cos, sin), within ``half``) cut to
+        the surface (u, v) lies on: where the depth along the line jumps by more than
+        DEPTH_BAND between neighbouring valid samples (holes skipped)."""
+        steps = _steps(half)
+        z = cv2.remap(self.depth_m, u + steps * cos, v + steps * sin, cv2.INTER_NEAREST,
+                      borderMode=cv2.BORDER_CONSTANT, borderValue=0.0).ravel()
+        ends = [low, high]
+        for side, order in enumerate(_sides(half)):
+            valid = order[(z[order] > 0) & (z[order] < np.inf)]   # NaN compares false
+            if valid.size < 2:
+                continue
+            along = z[valid]
+            jumps = np.flatnonzero(np.abs(along[1:] - along[:-1]) > DEPTH_BAND)
+            if jumps.size:   # half a pixel past the last sample on the surface
+                edge = float(valid[jumps[0]] - half) + (0.5 if side else -0.5)
+                ends[side] = max(edge, low) if side == 0 else min(edge, high)
+        return min(ends[0], 0.0), max(ends[1], 0.0)
 
 
 def _window(shape: tuple[int, ...], u: int, v: int, half: int) -> tuple[slice, slice]:
@@ -244,7 +297,10 @@ def _window(shape: tuple[int, ...], u: int, v: int, half: int) -> tuple[slice, s
             slice(max(0, u - half), min(shape[1], u + half + 1)))
 
 
-def _grasp_2d(heat: np.ndarray, pick: GraspPoint, half: int) -> Grasp:
+def _grasp_2d(heat: np.ndarray, pick: GraspPoint, half: int,
+              surface: _Surface | None = None) -> Grasp:
+    """The 2D grasp of the module text; with depth (``surface``), across a rod-shaped
+    surface's axis where the pick lies on one, and within the surface the pick lies on."""
     rows, cols = _window(heat.shape, pick.u, pick.v, half)
     crop = heat[rows, cols]
     pu, pv = pick.u - cols.start, pick.v - rows.start
@@ -255,11 +311,18 @@ def _grasp_2d(heat: np.ndarray, pick: GraspPoint, half: int) -> Grasp:
     peak = float(heat[pick.v, pick.u])
     floor = float(coarse.min())
     level = floor + REGION_LEVEL * (peak - floor)
-    _, labels = cv2.connectedComponents((coarse >= level).view(np.uint8), connectivity=8)
+    high_score = coarse >= level
+    if surface is not None:   # only the surface the pick lies on, where it has depth
+        smooth = surface.smooth(rows, cols, stride, pick.u, pick.v)
+        if smooth is not None:
+            high_score &= smooth
+    _, labels = cv2.connectedComponents(high_score.view(np.uint8), connectivity=8)
     shape = region_shape(labels == labels[pv // stride, pu // stride])
     angle = shape.minor_angle
     cos, sin = math.cos(angle), math.sin(angle)
     low, high = _extent(crop, pu, pv, cos, sin, level, half)
+    if surface is not None:
+        low, high = surface.run(pick.u, pick.v, cos, sin, low, high, half)
     middle = (low + high) / 2
     return Grasp(pick, pick.u + middle * cos, pick.v + middle * sin, angle, high - low,
                  shape.elongation, pick.score)
@@ -285,6 +348,12 @@ def _extent(crop: np.ndarray, u: int, v: int, cos: float, sin: float, level: flo
         a, b = float(profile[out + half]), float(profile[out - side + half])
         ends.append(out - side * (level - a) / (b - a))   # a < level <= b
     return ends[0], ends[1]
+
+
+@functools.lru_cache(maxsize=8)
+def _sides(half: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices into :func:`_steps` from step 0 outwards, towards -half and towards half."""
+    return np.arange(half, -1, -1), np.arange(half, 2 * half + 1)
 
 
 @functools.lru_cache(maxsize=8)

@@ -95,22 +95,24 @@ def score_colour(score: float) -> tuple[int, int, int]:
 _SHIFT = 4
 
 
-def draw_grasps(image: np.ndarray, grasps: Sequence[Grasp]) -> np.ndarray:
+def draw_grasps(image: np.ndarray, grasps: Sequence[Grasp], scale: float = 1.0) -> np.ndarray:
     """Draw each grasp on ``image`` (RGB uint8) itself as a parallel-jaw gripper seen along
     its approach: a finger at each end of the opening (``width_px`` apart along the closing
     direction ``angle``, around the centre ``u``, ``v``), the palm line joining them and the
     wrist behind it, coloured by score (:func:`score_colour`) over a black outline, with
-    the rank number at the wrist. Returns ``image``."""
+    the rank number at the wrist; ``scale``: ``image`` is the grasps' frame resized by this
+    factor. Returns ``image``."""
     side = min(image.shape[:2])
     thickness = max(1, round(side / 240))
-    scale = 1 << _SHIFT
+    subpixel = 1 << _SHIFT
     for rank, grasp in enumerate(grasps, start=1):
         cos, sin = math.cos(grasp.angle), math.sin(grasp.angle)
-        half = max(float(grasp.width_px), 2.0) / 2
+        half = max(float(grasp.width_px) * scale, 2.0) / 2
         finger = max(6.0, side / 24, half * 2 / 3)
+        u, v = (grasp.u + 0.5) * scale - 0.5, (grasp.v + 0.5) * scale - 0.5
         lines = []
         for end in (-half, half):   # the fingers, across the closing direction
-            x, y = grasp.u + end * cos, grasp.v + end * sin
+            x, y = u + end * cos, v + end * sin
             lines.append(((x + finger / 2 * sin, y - finger / 2 * cos),
                           (x - finger / 2 * sin, y + finger / 2 * cos)))
         palm = (lines[0][0], lines[1][0])
@@ -119,8 +121,8 @@ def draw_grasps(image: np.ndarray, grasps: Sequence[Grasp]) -> np.ndarray:
         lines += [palm, (middle, wrist)]
         for width, colour in ((thickness + 2, (0, 0, 0)), (thickness, score_colour(grasp.score))):
             for a, b in lines:
-                cv2.line(image, (round(a[0] * scale), round(a[1] * scale)),
-                         (round(b[0] * scale), round(b[1] * scale)), colour, width,
+                cv2.line(image, (round(a[0] * subpixel), round(a[1] * subpixel)),
+                         (round(b[0] * subpixel), round(b[1] * subpixel)), colour, width,
                          cv2.LINE_AA, _SHIFT)
         at = (round(wrist[0]) + 2, round(wrist[1]) + 4)
         for width, colour in ((3, (0, 0, 0)), (1, (255, 255, 255))):

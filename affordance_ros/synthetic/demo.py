@@ -69,6 +69,7 @@ LABEL_RATER = "scene_truth"
 JPEG_QUALITY = 90
 #: The demo-bag frame whose grasps are drawn (the README's figure of the bag shows it too).
 GRASP_FRAME = 24
+PICTURE_HEIGHT = 480
 
 
 _START = time.perf_counter()
@@ -184,15 +185,22 @@ def demo_bag_frame(index: int) -> tuple[np.ndarray, np.ndarray | None, Intrinsic
 def grasp_picture(pipeline: Pipeline, rgb: np.ndarray, what: str,
                   depth: np.ndarray | None = None,
                   intrinsics: Intrinsics | None = None) -> np.ndarray:
-    """The pipeline's grasps drawn as grippers on the frame, beside its heatmap with them;
-    titled with the best grasp (its width and approach with depth)."""
-    result = pipeline.process_frame(rgb, depth, intrinsics, want_overlay=True)
+    """The pipeline's grasps drawn as grippers on the frame, beside its heatmap with them,
+    both drawn at 480 pixels high; titled with the best grasp (its width and approach with
+    depth)."""
+    result = pipeline.process_frame(rgb, depth, intrinsics)
     best = result.grasps[0]
     detail = (f"best: {100 * best.width:.1f} cm wide, approach "
               f"({best.approach[0]:+.2f}, {best.approach[1]:+.2f}, {best.approach[2]:+.2f})"
               if best.has_3d else f"best: {best.width_px:.0f} px wide")
-    return panel([hm.draw_grasps(rgb.copy(), result.grasps), result.overlay],
-                 [f"{what}: grasps ({pipeline.scorer_name()})", detail], height=480)
+    scale = PICTURE_HEIGHT / rgb.shape[0]
+    size = (round(rgb.shape[1] * scale), PICTURE_HEIGHT)
+    big = cv2.resize(rgb, size, interpolation=cv2.INTER_LINEAR)
+    heat = cv2.resize(result.heatmap, size, interpolation=cv2.INTER_LINEAR)
+    tiles = [hm.draw_grasps(big.copy(), result.grasps, scale),
+             hm.draw_grasps(hm.overlay(big, heat, pipeline.overlay_alpha), result.grasps, scale)]
+    return panel(tiles, [f"{what}: grasps ({pipeline.scorer_name()})", detail],
+                 height=PICTURE_HEIGHT)
 
 
 def training_line(train: dict, head_path: Path) -> str:

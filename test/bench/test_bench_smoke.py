@@ -48,9 +48,9 @@ def test_replay_throughput_compares_replay_with_the_backbone_alone():
 
 def test_grasp_cost_times_every_stage():
     out = _run("grasp_cost.py", "--repeats", "3")
-    stages = re.findall(r"^  (refine|pixel picks|grasps 2D|grasps 3D|patch top-K)\s+([\d.]+)\s+"
-                        r"([\d.]+)$", out, re.MULTILINE)
-    assert [name for name, _, _ in stages] == ["refine", "pixel picks", "grasps 2D",
-                                                "grasps 3D", "patch top-K"], out
+    names = ["heatmap", "pixel picks", "grasps 2D", "grasps 3D", "unrefined", "patch top-K"]
+    stages = re.findall(rf"^  ({'|'.join(names)})\s+([\d.]+)\s+([\d.]+)$", out, re.MULTILINE)
+    assert [name for name, _, _ in stages] == names, out
     assert all(float(median) > 0 for _, median, _ in stages), out
-    assert re.search(r"^640x480, 5 picks 20 px apart, [1-5] with 3D", out, re.MULTILINE), out
+    assert re.search(r"^640x480, refine radius 0.5 cells, 5 picks 20 px apart, [1-5] with 3D",
+                     out, re.MULTILINE), out

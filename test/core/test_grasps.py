@@ -273,6 +273,30 @@ def test_a_window_over_edges_reads_the_surface_not_the_background():
     assert np.dot(grasp.approach, [0, 0, 1]) > math.cos(math.radians(10))
 
 
+def test_with_depth_the_fingers_close_across_the_surface_the_pick_is_on():
+    """A score blob spilling sideways from an upright rod (20 px wide, 10 cm before the
+    table) onto the table: in 2D the region is wide and the fingers would close along the
+    rod; with depth only the rod's surface counts, so they close across it, at its width."""
+    depth = np.full((240, 320), 0.60, np.float32)
+    depth[40:200, 150:170] = 0.50
+    depth[40:200, [149, 170]] = 0.0                # no return at its edges
+    heat = np.zeros((240, 320), np.float32)
+    cv2.ellipse(heat, (160, 120), (70, 25), 0, 0, 360, 1.0, -1)
+    heat = cv2.GaussianBlur(heat, (0, 0), 8)
+    heat[120, 160] += 0.01                          # the pick on the rod
+    heat /= heat.max()
+    (pick,) = pixel_picks(heat, _zero_scores(), GEO, 1)
+    assert (pick.u, pick.v) == (160, 120)
+    (flat,) = propose(heat, [pick], GEO)
+    assert math.degrees(grasps.axis_difference(flat.angle, math.pi / 2)) < 10   # along v
+    (grasp,) = propose(heat, [pick], GEO, depth, INTRINSICS)
+    assert math.degrees(grasps.axis_difference(grasp.angle, 0.0)) < 10          # across
+    assert grasp.u - grasp.width_px / 2 >= 149.5 and grasp.u + grasp.width_px / 2 <= 169.5
+    assert 18 <= grasp.width_px <= 21
+    assert abs(grasp.closing[0]) > math.cos(math.radians(10))
+    assert grasp.width == pytest.approx(grasp.width_px * 0.5 / 300 + MARGIN, rel=0.1)
+
+
 def test_no_depth_all_holes_or_a_mismatched_size_leave_3d_unset_without_warnings():
     _, heat = _handle(40.0)
     picks = pixel_picks(heat, _zero_scores(), GEO, 3, 20.0)

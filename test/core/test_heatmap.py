@@ -166,6 +166,14 @@ def test_grasps_are_drawn_as_grippers_at_their_opening(angle_deg):
     assert (drawn[:, 1] >= drawn[:, 0]).all()   # score 1: green over black, white rank
 
 
+def test_grasps_drawn_on_a_resized_frame_sit_where_they_do_on_the_frame():
+    grasp = _grasp(49.5, 39.5, 0.0, 20, 1.0)
+    small = hm.draw_grasps(np.zeros((80, 100, 3), np.uint8), [grasp])
+    big = hm.draw_grasps(np.zeros((160, 200, 3), np.uint8), [grasp], scale=2.0)
+    assert small[39:41, 38:41].any() and big[79:81, 79:82].any()   # the left finger
+    assert not big[78:82, 98:102].any() and big[:, 120:].any() and not big[:, 130:].any()
+
+
 def test_grasp_colours_follow_the_score():
     assert hm.score_colour(0.0) == (255, 0, 0)
     assert hm.score_colour(0.5) == (255, 255, 0)
