@@ -102,6 +102,10 @@ def add_replay(parser: argparse.ArgumentParser, defaults: dict) -> None:
     parser.add_argument("--depth-slop", type=float, default=defaults["depth_slop"],
                         help=f"max stamp difference to pair depth / labels (s, {slop.low:g} .. "
                              f"{slop.high:g}; default: %(default)s)")
+    parser.add_argument("--parts", type=Path, metavar="PARTS.json",
+                        help="ground-truth geometry of the graspable parts per frame: score "
+                             "each frame's best 3D grasp against it (default: "
+                             "IN_BAG/parts.json when there is one)")
     parser.add_argument("--report", type=Path, metavar="R.md", help="Markdown report")
     parser.add_argument("--json", type=Path, metavar="R.json", help="JSON report")
     parser.add_argument("--png-dir", type=Path, metavar="DIR", help="panel PNG per frame")
@@ -112,7 +116,8 @@ def add_replay(parser: argparse.ArgumentParser, defaults: dict) -> None:
 
 def run_replay(args: argparse.Namespace, defaults: dict) -> int:
     from ..core.pipeline import build_pipeline
-    from ..learn.metrics import format_metric
+    from ..learn.metrics import GRASP_METRICS, format_metric
+    from ..learn.parts import PARTS_FILE, read_parts
     from ..rosbag import replay as bag_replay
     from ..rosbag import report as bag_report
     from ..rosbag import storage as bag_storage
@@ -120,6 +125,11 @@ def run_replay(args: argparse.Namespace, defaults: dict) -> int:
     with bag_storage.open_bag(args.bag) as reader:  # a bad bag fails before the model loads
         bag_replay.replay_topics(reader, args.bag, args.image_topic, args.depth_topic,
                            args.camera_info_topic, args.labels_topic)
+    beside = args.bag / PARTS_FILE
+    parts_path = args.parts or (beside if beside.is_file() else None)
+    parts = read_parts(parts_path) if parts_path else None
+    if parts is not None and not args.depth_topic:
+        warn(f"{parts_path}: without --depth-topic the grasps are 2D; none is scored")
     if args.output.resolve() == args.bag.resolve():
         raise OptionError(f"-o {args.output}: that is IN_BAG; choose another output")
     bag_storage.check_output(args.output, args.overwrite, hint=", or add --overwrite")
@@ -133,7 +143,7 @@ def run_replay(args: argparse.Namespace, defaults: dict) -> int:
                          depth_topic=args.depth_topic, camera_info_topic=args.camera_info_topic,
                          labels_topic=args.labels_topic, storage=args.storage,
                          depth_slop=depth_slop, max_pixels=defaults["max_pixels"],
-                         png_dir=args.png_dir, overwrite=args.overwrite)
+                         png_dir=args.png_dir, overwrite=args.overwrite, parts=parts)
     bag_report.write_report(result, args.report, args.json)
     print(f"{len(result.frames)} frames in {result.wall_s:.1f} s ({result.fps():.2f} fps) -> "
           f"{args.output}" + (" (interrupted, bag finished)" if result.interrupted else ""))
@@ -142,6 +152,10 @@ def run_replay(args: argparse.Namespace, defaults: dict) -> int:
     for scorer, row in result.metric_means().items():
         print(f"{scorer}: " + ", ".join(f"{k}={v}" if k == "n_frames"
                                         else f"{k}={format_metric(v)}" for k, v in row.items()))
+    if (grasp := result.grasp_means()) is not None:
+        print(f"grasps against {parts_path}: " + ", ".join(
+            f"{name}={format_metric(grasp[name])}" for name in GRASP_METRICS)
+            + f", n_frames={grasp['n_frames']}")
     return 130 if result.interrupted else 0
 
 

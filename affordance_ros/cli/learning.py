@@ -414,6 +414,7 @@ def add_evaluate(parser: argparse.ArgumentParser, defaults: dict) -> None:
 
 def run_evaluate(args: argparse.Namespace, defaults: dict) -> int:
     from ..core.head import load_heads
+    from ..core.pipeline import GraspSettings
     from ..learn import evaluation
     from ..learn.cache import BackboneSettings, FeatureCache, default_cache_dir
     from ..learn.data import DataDir
@@ -442,7 +443,8 @@ def run_evaluate(args: argparse.Namespace, defaults: dict) -> int:
         dtype = args.dtype or head.info.training.get("dtype") or defaults["dtype"]
         cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
             info.backbone, dtype, info.mode, info.input_size, args.device))
-        results[task] = evaluation.evaluate_data_dir(data, cache, head, args.prefs, raters)
+        results[task] = evaluation.evaluate_data_dir(
+            data, cache, head, args.prefs, raters, settings=GraspSettings.from_settings(defaults))
     report = evaluation.tasks_report({task: r.report for task, r in results.items()})
     print(evaluation.format_report(report))
     for line in evaluation.check_warnings(report):   # also on stderr, to be seen

@@ -69,6 +69,15 @@ def add_pipeline_options(parser: argparse.ArgumentParser, defaults: dict) -> Non
                        help="grasp points picked per image (default: %(default)s)")
     group.add_argument("--min-separation", type=float, default=defaults["min_separation"],
                        metavar="PX", help="pixels between top-K picks (default: %(default)s)")
+    group.add_argument("--refine-radius", type=float, default=defaults["refine_radius"],
+                       metavar="CELLS", help="edge-aware refinement of the heatmap before "
+                       "picking, radius in patch cells; 0 = off (default: %(default)s)")
+    group.add_argument("--gripper-max-width", type=float,
+                       default=defaults["gripper_max_width"], metavar="M",
+                       help="widest gripper opening, m (default: %(default)s)")
+    group.add_argument("--grasp-margin", type=float, default=defaults["grasp_margin"],
+                       metavar="M", help="added to each grasp's width, m (default: "
+                       "%(default)s)")
 
 
 def pipeline_settings(args: argparse.Namespace, defaults: dict) -> dict:
@@ -77,7 +86,9 @@ def pipeline_settings(args: argparse.Namespace, defaults: dict) -> dict:
     rather than silently used."""
     options = {"backbone": args.backbone, "head": args.head or "", "device": args.device,
                "dtype": args.dtype, "mode": args.mode, "input_size": args.input_size,
-               "top_k": args.top_k, "min_separation": args.min_separation}
+               "top_k": args.top_k, "min_separation": args.min_separation,
+               "refine_radius": args.refine_radius, "gripper_max_width": args.gripper_max_width,
+               "grasp_margin": args.grasp_margin}
     return dict(defaults, **{name: checked_option(name, value) for name, value in
                              options.items()})
 

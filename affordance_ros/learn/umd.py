@@ -15,6 +15,8 @@ The folder name is the object id (``mug_01``; a category may itself contain unde
 - ``depth/<object>_view<k>.png`` and ``masks/<object>_view<k>.jpg``: the depth and mask
   of the same frame, kept for 3D checks and objectness studies (nothing here reads them);
   a frame without them (mug_13's depth is of another frame) is noted, not paired;
+- ``regions/<object>_view<k>.png``: the primary grasp region below (255, else 0) at the
+  image's own pixels, the pixel-level ground truth ``evaluate`` scores picks against;
 - ``object_split.csv``: the given split, or ``auto`` (:func:`auto_split`);
 - ``affordance_eval_allobjects.csv``: one row per patch of the grid, rater ``umd_gt``: a
   patch is positive when at least 30% of its ORIGINAL pixels lie in the frame's region of
@@ -48,9 +50,9 @@ import numpy as np
 from tqdm import tqdm
 
 from ..core.geometry import patch_labels
-from ..core.images import read_rgb
+from ..core.images import encode_png, read_rgb
 from ..core.tasks import DEFAULT_TASK
-from .data import SPLITS, DataError, category_of
+from .data import REGIONS_DIR, SPLITS, DataError, category_of
 from .dataimport import DataImport, ImportReport, check_object_id
 
 RATER_ID = "umd_gt"
@@ -153,6 +155,7 @@ def import_umd(source: str | Path, destination: str | Path, split: str = "auto",
         grids: dict[UmdFrame, np.ndarray] = {}
         graspable: dict[str, bool] = {}   # object -> every frame has a grasp region
         having: set[str] = set()          # objects with the affordance in some frame
+        regions: dict[UmdFrame, bytes] = {}   # as PNG bytes: a few kB a frame, not a mask
         for frame in tqdm(frames, desc="import-umd", unit="img", file=sys.stderr,
                           disable=not progress):
             batch.check_new(frame.object_id, frame.rgb)
@@ -176,6 +179,8 @@ def import_umd(source: str | Path, destination: str | Path, split: str = "auto",
                 grids[frame] = patch_labels(region, mode, input_size)
             else:
                 grids[frame] = np.zeros(batch.data.grid, int)
+                region = np.zeros(rgb.shape[:2], bool)
+            regions[frame] = encode_png(region.view(np.uint8) * np.uint8(255), frame.label_rank)
         without = sorted({f.object_id for f in grids} - having - set(skipped))
         if without and only_with_affordance:
             skipped.update(dict.fromkeys(without, f"no {affordance} rank-1 region"))
@@ -192,7 +197,7 @@ def import_umd(source: str | Path, destination: str | Path, split: str = "auto",
         for frame, labels in grids.items():
             if frame.object_id not in splits:
                 continue
-            partners = {}
+            partners = {REGIONS_DIR: (regions[frame], ".png")}
             for extra, folder, suffix in ((frame.depth, "depth", ".png"),
                                           (frame.mask, "masks", ".jpg")):
                 if extra is None:

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import closing
 from dataclasses import dataclass
 from pathlib import Path
@@ -128,6 +128,9 @@ class ReplayOptions:
     depth_slop: float = 0.05
     max_pixels: int | None = None
     png_dir: Path | None = None
+    #: Colour stamp in ns -> that frame's graspable parts (:mod:`learn.parts`): the best grasp
+    #: of each frame with depth is scored against them (:func:`metrics.top_grasp_checks`).
+    parts: Mapping[int, Sequence[metrics.Rod]] | None = None
 
 
 class Replayer:
@@ -222,6 +225,13 @@ class Replayer:
                              if frame_result.picks else None,
                              frame.depth_m is not None and frame.intrinsics is not None)
         where = f"stamp {stamp:.3f} (frame {record.index})"
+        rods = self.options.parts.get(msg.header.stamp.sec * 1_000_000_000
+                                      + msg.header.stamp.nanosec) \
+            if self.options.parts is not None and record.depth_used else None
+        if rods:
+            record.grasp = metrics.top_grasp_checks(
+                frame_result.grasps[0] if frame_result.grasps else None, rods,
+                self.pipeline.gripper_max_width)
         if frame.depth_error:  # the points are NaN; the node counts this as a rejection
             self.result.rejected.append(f"{self.topics.depth} {where}: {frame.depth_error}")
         mask = self._mask(stamp, frame.rgb.shape[:2], where)
@@ -256,11 +266,12 @@ def replay(in_bag: str | Path, out_bag: str | Path, pipeline: Pipeline, *,
            camera_info_topic: str | None = None, labels_topic: str | None = None,
            storage: str = "mcap", depth_slop: float = 0.05, max_pixels: int | None = None,
            png_dir: str | Path | None = None, progress: bool = True, overwrite: bool = False,
-           on_frame: Callable[[FrameRecord], None] | None = None) -> ReplayResult:
+           on_frame: Callable[[FrameRecord], None] | None = None,
+           parts: Mapping[int, Sequence[metrics.Rod]] | None = None) -> ReplayResult:
     """Replay a bag through the node's frame path into ``out_bag`` (an old bag there is
     replaced with ``overwrite``, once the new one is finished). ``on_frame`` is called after
     each frame; raising KeyboardInterrupt from it (or Ctrl-C) stops the replay and finishes
-    the bag."""
+    the bag. With ``parts`` each frame's best 3D grasp is scored (:class:`ReplayOptions`)."""
     from tqdm import tqdm
 
     with open_bag(in_bag) as reader:
@@ -271,7 +282,7 @@ def replay(in_bag: str | Path, out_bag: str | Path, pipeline: Pipeline, *,
                               pipeline.scorer_name())
         engine = Replayer(pipeline, topics, counts, result,
                           ReplayOptions(depth_slop, max_pixels,
-                                        Path(png_dir) if png_dir is not None else None),
+                                        Path(png_dir) if png_dir is not None else None, parts),
                           on_frame)
         bar = tqdm(total=counts[topics.image], unit="frame", desc="replay", disable=not progress)
         start = time.perf_counter()

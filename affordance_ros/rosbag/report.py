@@ -33,6 +33,8 @@ class FrameRecord:
     best_uv: tuple[int, int] | None
     depth_used: bool
     metrics: dict[str, dict[str, float]] = field(default_factory=dict)
+    grasp: dict[str, float] = field(default_factory=dict)  # the best grasp against the
+    #                                                        frame's parts, when they are known
 
 
 @dataclass
@@ -62,6 +64,19 @@ class ReplayResult:
                 out[scorer]["n_frames"] = len(rows)
         return out
 
+    def grasp_means(self) -> dict[str, float | None] | None:
+        """Each grasp metric averaged over the frames scored against part geometry (the
+        checks of the part, over the frames whose best grasp is on one); None without."""
+        rows = [f.grasp for f in self.frames if f.grasp]
+        if not rows:
+            return None
+        out: dict[str, float | None] = {
+            name: metrics.finite_or_none(np.nanmean([r[name] for r in rows]))
+            if any(np.isfinite(r[name]) for r in rows) else None
+            for name in metrics.GRASP_METRICS}
+        out["n_frames"] = len(rows)
+        return out
+
     def timing_stats(self) -> dict[str, dict[str, float]]:
         stages = sorted({k for f in self.frames for k in f.timings_ms})
         stats = {}
@@ -87,7 +102,8 @@ class ReplayResult:
             "frames": len(self.frames), "rejected": self.rejected,
             "interrupted": self.interrupted, "wall_s": self.wall_s, "fps": self.fps(),
             "output_counts": self.counts, "timing_ms": self.timing_stats(),
-            "metrics": self.metric_means(), "per_frame": [asdict(f) for f in self.frames]})
+            "metrics": self.metric_means(), "grasps": self.grasp_means(),
+            "per_frame": [asdict(f) for f in self.frames]})
 
     def markdown(self) -> str:
         lines = [f"# Replay of `{self.input}`", "",
@@ -112,6 +128,17 @@ class ReplayResult:
                                    for m in ("top5", "top10", "score_gap", "auroc"))
                 lines.append(f"| {names[scorer]} | {cells} |")
             lines.append("")
+        grasp = self.grasp_means()
+        if grasp:
+            lines += ["## Grasps against the part geometry", "",
+                      f"The best grasp of each of {grasp['n_frames']} frames with depth: on a "
+                      "graspable part (within 1 cm of its surface); of those on one, closing "
+                      "axis within 30 deg of perpendicular to the part's axis, width between "
+                      "its diameter and the gripper's opening, approach within 30 deg of its "
+                      "inward surface normal.", "",
+                      "| top-1 on part | axis ok | width ok | approach ok |", "|---|---|---|---|",
+                      "| " + " | ".join(metrics.format_metric(grasp[m])
+                                        for m in metrics.GRASP_METRICS) + " |", ""]
         stats = self.timing_stats()
         if stats:
             lines += ["## Timing (ms per frame)", "", "| stage | mean | p50 | p90 | max |",

@@ -6,6 +6,7 @@ and quaternion."""
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 
@@ -22,7 +23,6 @@ from affordance_ros.core.grasps import (
     Grasp,
     frame_rotation,
     pixel_picks,
-    propose,
     region_shape,
     rotation_to_quaternion,
 )
@@ -30,6 +30,9 @@ from affordance_ros.synthetic import scenes
 
 GEO = plan_geometry(240, 320, "full", 224)     # cells of 20 x 15 pixels
 INTRINSICS = Intrinsics(300.0, 300.0, 160.0, 120.0)
+GRIPPER_MAX_WIDTH, MARGIN = 0.08, 0.01   # a Franka Hand's opening, 1 cm of clearance
+propose = functools.partial(grasps.propose, gripper_max_width=GRIPPER_MAX_WIDTH,
+                            margin=MARGIN)
 
 
 def _handle(angle_deg: float, thickness: int = 16, length: int = 90,
@@ -246,6 +249,8 @@ def test_width_is_clipped_to_the_gripper():
     assert grasp.width == 0.05
     with pytest.raises(ValueError, match="gripper_max_width"):
         propose(heat, [], GEO, depth, INTRINSICS, gripper_max_width=0.0)
+    with pytest.raises(ValueError, match="margin"):
+        propose(heat, [], GEO, depth, INTRINSICS, margin=-0.01)
 
 
 def test_a_window_over_edges_reads_the_surface_not_the_background():
@@ -266,6 +271,30 @@ def test_a_window_over_edges_reads_the_surface_not_the_background():
     assert grasp.position[2] == pytest.approx(0.50, abs=1e-6)
     _check_frame(grasp)
     assert np.dot(grasp.approach, [0, 0, 1]) > math.cos(math.radians(10))
+
+
+def test_with_depth_the_fingers_close_across_the_surface_the_pick_is_on():
+    """A score blob spilling sideways from an upright rod (20 px wide, 10 cm before the
+    table) onto the table: in 2D the region is wide and the fingers would close along the
+    rod; with depth only the rod's surface counts, so they close across it, at its width."""
+    depth = np.full((240, 320), 0.60, np.float32)
+    depth[40:200, 150:170] = 0.50
+    depth[40:200, [149, 170]] = 0.0                # no return at its edges
+    heat = np.zeros((240, 320), np.float32)
+    cv2.ellipse(heat, (160, 120), (70, 25), 0, 0, 360, 1.0, -1)
+    heat = cv2.GaussianBlur(heat, (0, 0), 8)
+    heat[120, 160] += 0.01                          # the pick on the rod
+    heat /= heat.max()
+    (pick,) = pixel_picks(heat, _zero_scores(), GEO, 1)
+    assert (pick.u, pick.v) == (160, 120)
+    (flat,) = propose(heat, [pick], GEO)
+    assert math.degrees(grasps.axis_difference(flat.angle, math.pi / 2)) < 10   # along v
+    (grasp,) = propose(heat, [pick], GEO, depth, INTRINSICS)
+    assert math.degrees(grasps.axis_difference(grasp.angle, 0.0)) < 10          # across
+    assert grasp.u - grasp.width_px / 2 >= 149.5 and grasp.u + grasp.width_px / 2 <= 169.5
+    assert 18 <= grasp.width_px <= 21
+    assert abs(grasp.closing[0]) > math.cos(math.radians(10))
+    assert grasp.width == pytest.approx(grasp.width_px * 0.5 / 300 + MARGIN, rel=0.1)
 
 
 def test_no_depth_all_holes_or_a_mismatched_size_leave_3d_unset_without_warnings():
@@ -321,7 +350,7 @@ def test_any_heatmap_and_depth_give_nan_free_grasps(seed, blur, hole_fraction, k
                                               grasp.elongation, grasp.score))
         if grasp.has_3d:
             _check_frame(grasp)
-            assert 0 < grasp.width <= grasps.GRIPPER_MAX_WIDTH
+            assert 0 < grasp.width <= GRIPPER_MAX_WIDTH
         else:
             assert np.isnan(grasp.position).all()
 

@@ -9,7 +9,12 @@ import torch
 
 from affordance_ros.core import heatmap as hm
 from affordance_ros.core.head import Head, HeadError, HeadFile, HeadInfo, ScoringHead, save_heads
-from affordance_ros.core.pipeline import Pipeline, build_pipeline, comparison_tiles
+from affordance_ros.core.pipeline import (
+    Pipeline,
+    build_pipeline,
+    comparison_tiles,
+    scorer_overlay,
+)
 
 
 def heads_for(backbone, tasks, seed: int = 0) -> HeadFile:
@@ -94,9 +99,8 @@ def test_panels_show_the_tasks_side_by_side(tiny_backbone, frame):
     tiles, titles = comparison_tiles(pipeline, frame, result, baseline=False)
     assert titles == ["RGB", "graspable", "cut"] and len(tiles) == 3
     cut = pipeline.score_tasks(result.features, ["cut"])["cut"]
-    np.testing.assert_array_equal(tiles[2], hm.scored_overlay(
-        frame, cut, result.features.geometry, pipeline.top_k, pipeline.min_separation,
-        pipeline.overlay_alpha))
+    np.testing.assert_array_equal(tiles[2], scorer_overlay(
+        frame, result.features.geometry, cut, pipeline.grasp_settings, pipeline.overlay_alpha))
     single = Pipeline(tiny_backbone, pipeline.heads.head("cut"))
     assert comparison_tiles(single, frame, single.process_frame(frame))[1] == \
         ["RGB", "DINO-norm baseline", "head"]

@@ -25,6 +25,7 @@ from affordance_ros.core.encodings import (
 from affordance_ros.core.geometry import Intrinsics, deproject
 from affordance_ros.core.pipeline import Pipeline, comparison_tiles
 from affordance_ros.learn import metrics
+from affordance_ros.learn.parts import read_parts
 from affordance_ros.ros.messages import CLOUD_FIELDS
 from affordance_ros.rosbag import live as bag_live
 from affordance_ros.rosbag import reindex as bag_reindex
@@ -635,6 +636,12 @@ def test_demo_bag_content_and_regeneration(tmp_path):
     fresh = read_raw(script.write_demo_bag(tmp_path / "demo", count=2))
     for topic, items in fresh.items():
         assert items == committed[topic][:2], topic
+    committed_parts = read_parts(script.BAG / "parts.json")   # every frame's, by stamp
+    assert sorted(committed_parts) == sorted(
+        script.START_S * 10 ** 9 + i * 200_000_000 for i in range(30))
+    fresh_parts = read_parts(tmp_path / "demo" / "parts.json")
+    assert fresh_parts == {stamp: committed_parts[stamp] for stamp in fresh_parts}
+    assert len(fresh_parts) == 2 and all(fresh_parts.values())
     image = "sensor_msgs/msg/Image"
     mask = bag_storage.deserialize(committed[script.MASK_TOPIC][0][1], image, "m")
     depth = bag_storage.deserialize(committed[script.DEPTH_TOPIC][0][1], image, "d")
@@ -807,3 +814,57 @@ def test_play_and_record_refuse_bad_numbers(tmp_path, scene_frames, capsys, argv
     code, err = _cli(capsys, *argv)
     assert (code, err) == (2, f"affordance {argv[0]}: error: {problem}")
     assert not (tmp_path / "out").exists()
+
+
+def test_replay_scores_each_frames_best_grasp_against_the_parts(tmp_path, scene_frames, capsys,
+                                                               tiny_dinov2_dir):
+    """A bag with parts.json beside it: replay --json reports grasps.{top1_on_part, axis_ok,
+    width_ok, approach_ok, n_frames}, each frame's the checks of the grasp the frame path
+    gives; without depth nothing is scored; a bad parts file fails before the model loads."""
+    from affordance_ros.core.backbone import Backbone
+    from affordance_ros.learn.parts import write_parts
+
+    write_scene_bag(tmp_path / "in", scene_frames)
+    rods = [scenes.graspable_rods(frame) for frame in scene_frames]
+    write_parts(tmp_path / "in" / "parts.json", "camera",
+                [(START_NS + i * 200_000_000, r) for i, r in enumerate(rods[:2])])
+    model = ["--backbone", str(tiny_dinov2_dir), "--dtype", "float32", "--mode", "full",
+             "--input-size", "224"]
+    code = cli.main(["replay", str(tmp_path / "in"), "-o", str(tmp_path / "out"),
+                     "--image-topic", IMAGE, "--depth-topic", DEPTH, "--camera-info-topic",
+                     INFO, "--json", str(tmp_path / "r.json"), "--report",
+                     str(tmp_path / "r.md"), *model])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert f"grasps against {tmp_path / 'in' / 'parts.json'}: top1_on_part=" in out
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert set(report["grasps"]) == {*metrics.GRASP_METRICS, "n_frames"}
+    assert report["grasps"]["n_frames"] == 2          # the third frame has no parts entry
+    assert report["per_frame"][2]["grasp"] == {}
+    assert "## Grasps against the part geometry" in (tmp_path / "r.md").read_text()
+    pipeline = Pipeline(Backbone(str(tiny_dinov2_dir), "cpu", "float32", "full", 224))
+    for i, frame in enumerate(scene_frames[:2]):
+        depth = frame.depth_mm.astype(np.float32) / 1000
+        depth[frame.depth_mm == 0] = np.nan
+        found = pipeline.process_frame(frame.rgb, depth, Intrinsics.from_k(frame.camera.k))
+        expected = metrics.top_grasp_checks(found.grasps[0], rods[i], pipeline.gripper_max_width)
+        assert report["per_frame"][i]["grasp"] == metrics.json_ready(expected)
+
+    code = cli.main(["replay", str(tmp_path / "in"), "-o", str(tmp_path / "out2"),
+                     "--image-topic", IMAGE, "--json", str(tmp_path / "r2.json"), *model])
+    captured = capsys.readouterr()
+    assert code == 0 and "without --depth-topic the grasps are 2D" in captured.err
+    assert json.loads((tmp_path / "r2.json").read_text())["grasps"] is None
+
+    (tmp_path / "bad.json").write_text('{"format": "affordance-parts/1", "frames": [{}]}')
+    code = cli.main(["replay", str(tmp_path / "in"), "-o", str(tmp_path / "out3"),
+                     "--image-topic", IMAGE, "--parts", str(tmp_path / "bad.json"), *model])
+    assert code == 2 and not (tmp_path / "out3").exists()
+    assert capsys.readouterr().err == (f"affordance replay: error: {tmp_path / 'bad.json'}: "
+                                       "frames[0]: expected a stamp (sec, nanosec) and parts\n")
+
+
+def test_a_best_grasp_without_3d_counts_as_off_the_part():
+    rod = metrics.Rod((0.0, 0.0, 0.5), (0.1, 0.0, 0.5), 0.01)
+    checks = metrics.top_grasp_checks(None, [rod], 0.08)
+    assert checks["top1_on_part"] == 0.0 and np.isnan(checks["axis_ok"])
