@@ -52,7 +52,8 @@ def test_grasp_cost_times_every_stage():
     stages = re.findall(rf"^  ({'|'.join(names)})\s+([\d.]+)\s+([\d.]+)$", out, re.MULTILINE)
     assert [name for name, _, _ in stages] == names, out
     assert all(float(median) > 0 for _, median, _ in stages), out
-    assert re.search(r"^640x480, 5 picks 20 px apart, [1-5] with 3D", out, re.MULTILINE), out
+    assert re.search(r"^640x480, refine radius 0.5 cells, 5 picks 20 px apart, [1-5] with 3D",
+                     out, re.MULTILINE), out
 
 
 def test_grasp_success_runs_two_scenes_for_every_scorer(tmp_path):
@@ -108,7 +109,3 @@ def test_task_heads_imports_collects_trains_and_evaluates_a_task(umd_dir, tmp_pa
     assert row and all(0 <= float(v) <= 1 for v in row.groups()), out
     assert re.search(r"^  cut\s+(PASS|FAIL)", out, re.MULTILINE), out
     assert (tmp_path / "tasks.safetensors").is_file() and (tmp_path / "report.json").is_file()
-
-
-    assert re.search(r"^640x480, refine radius 0.5 cells, 5 picks 20 px apart, [1-5] with 3D",
-                     out, re.MULTILINE), out
