@@ -105,7 +105,7 @@ class StageTimer:
 def overhead_rows(rgb: np.ndarray, args) -> list[dict]:
     """Per-stage ms of everything the pipeline does besides the backbone forward, measured
     frame by frame in the pipeline's own order (small torch ops right after a forward, as in
-    ``process_frame``), with that frame's backbone time for the share."""
+    ``process``), with that frame's backbone time for the share."""
     rows = []
     depth = np.full(rgb.shape[:2], 1.2, np.float32)
     intrinsics = Intrinsics(525.0, 525.0, 319.5, 239.5)
@@ -118,7 +118,7 @@ def overhead_rows(rgb: np.ndarray, args) -> list[dict]:
         times: dict[str, list[float]] = {}
         # Frames take turns: the stages one by one, Pipeline.finish as a whole, finish
         # without the overlay; each right after that frame's backbone call, as in
-        # process_frame.
+        # process.
         for i in range(3 * (args.warmup + args.repeats)):
             timed = StageTimer(times, keep=i >= 3 * args.warmup)
             timed("preprocess", lambda bb=bb: bb.preprocess(rgb))

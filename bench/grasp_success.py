@@ -3,7 +3,7 @@
 For each of ``--scenes`` synthetic tabletop scenes (one view each, ``scenes.sequence`` from
 ``--seed``: never the demo bag's seed nor the demo's training seed):
 
-1. render RGB-D with ``scenes.py`` and run the node's frame path (``Pipeline.run_model`` and
+1. render RGB-D with ``scenes.py`` and run the node's frame path (``Pipeline.infer`` and
    ``Pipeline.finish``, with depth and intrinsics) once with the head and once with no head
    (the DINO-norm baseline), on the same features; each one's top-1 pick is a pixel;
 2. two geometry-only planners pick a pixel too: the centroid of the largest visible object
@@ -80,7 +80,7 @@ def pipeline_picks(pipeline: Pipeline, frame: scenes.SceneFrame) -> dict[str, tu
     backbone forward, scored both ways)."""
     depth = frame.depth_mm.astype(np.float32) / 1000.0
     intrinsics = Intrinsics.from_k(frame.camera.k)
-    features, scores = pipeline.run_model(frame.rgb, {})
+    features, scores = pipeline.infer(frame.rgb, {})
     picks = {}
     for scorer, grid in (("head", scores), ("baseline", score_features(features, None))):
         top = pipeline.finish(frame.rgb, features, grid, depth, intrinsics).picks[0]

@@ -1,4 +1,4 @@
-"""The frame path every door shares: :meth:`Pipeline.run_model` (backbone and scorer, all
+"""The frame path every door shares: :meth:`Pipeline.infer` (backbone and scorer, all
 the torch work), then :meth:`Pipeline.finish` (heatmap, pixel picks, grasps, points,
 overlay).
 
@@ -6,11 +6,11 @@ Doors only translate messages or files into an RGB frame (plus optional depth an
 intrinsics) and the :class:`FrameResult` back out; everything in between happens here, so
 live and replayed frames take exactly one code path. The node and the bag replay run the
 two stages through :mod:`.frames` (the node on different threads); a single image takes
-:meth:`Pipeline.process_frame`, the two in one call.
+:meth:`Pipeline.process`, the two in one call.
 
 A head file may hold several task heads (:class:`~.head.HeadFile`); one backbone forward
-feeds them all. The first task is the main one: :meth:`Pipeline.run_model` and
-:meth:`Pipeline.score` give its scores, as before tasks. :meth:`Pipeline.run_model_tasks`
+feeds them all. The first task is the main one: :meth:`Pipeline.infer` and
+:meth:`Pipeline.score` give its scores, as before tasks. :meth:`Pipeline.infer_tasks`
 also scores the other tasks asked for, from the same file, and :meth:`Pipeline.finish`
 turns each task's scores into its heatmap and picks.
 """
@@ -150,26 +150,26 @@ class Pipeline:
         name = heads.source or "head"
         return name if len(heads) == 1 else f"{name} (tasks {', '.join(heads.tasks)})"
 
-    def process_frame(self, rgb: np.ndarray, depth_m: np.ndarray | None = None,
+    def process(self, rgb: np.ndarray, depth_m: np.ndarray | None = None,
                       intrinsics: Intrinsics | None = None,
                       want_overlay: bool = False) -> FrameResult:
         """Heatmap, top-K picks and their grasps (3D points and grasps when depth is
         given) for one RGB frame."""
         timings: dict[str, float] = {}
-        features, scores = self.run_model(rgb, timings)
+        features, scores = self.infer(rgb, timings)
         return self.finish(rgb, features, scores, depth_m, intrinsics, want_overlay, timings)
 
-    def run_model(self, rgb: np.ndarray,
+    def infer(self, rgb: np.ndarray,
                   timings: dict[str, float]) -> tuple[Features, np.ndarray]:
         """The model stage, all the torch work (see :mod:`.frames`): backbone features and
         the patch scores of the main scorer; its seconds go to ``timings["backbone"]``."""
-        features, scores, _ = self.run_model_tasks(rgb, timings, ())
+        features, scores, _ = self.infer_tasks(rgb, timings, ())
         return features, scores
 
-    def run_model_tasks(self, rgb: np.ndarray, timings: dict[str, float],
+    def infer_tasks(self, rgb: np.ndarray, timings: dict[str, float],
                         tasks: Iterable[str]) -> tuple[Features, np.ndarray,
                                                        dict[str, np.ndarray]]:
-        """:meth:`run_model` plus the scores of ``tasks`` (:meth:`score_tasks`), all from
+        """:meth:`infer` plus the scores of ``tasks`` (:meth:`score_tasks`), all from
         one forward and one head file."""
         start = time.perf_counter()
         features = self.backbone.features([rgb])[0]
@@ -282,5 +282,5 @@ def heatmap_panel(pipeline: Pipeline, rgb: np.ndarray,
     with the frame's result (its main task's)."""
     from .images import panel
 
-    result = pipeline.process_frame(rgb, want_overlay=True)
+    result = pipeline.process(rgb, want_overlay=True)
     return panel(*comparison_tiles(pipeline, rgb, result, baseline)), result

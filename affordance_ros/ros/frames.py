@@ -2,11 +2,12 @@
 messages: the frame path shared by the live node and the bag replay.
 
 Works on duck-typed messages (rclpy or rosbags), so a replayed frame takes exactly the
-code path of a live one. The path has three stages, :func:`decode_frame`,
-:func:`run_model` (the backbone and the scorer: all the torch work) and :func:`finish_frame`
-(numpy and OpenCV only); :func:`process_message` runs the three in a row. The node runs
-the model stage on its model workers and output building on another thread, so that torch
-runs only on threads whose OpenMP pools together fit the cores
+code path of a live one. The path has three stages, each with one name wherever it appears:
+:func:`decode` (a message to a frame), ``Pipeline.infer`` (the backbone and the scorers: all
+the torch work) and :func:`finish` (``Pipeline.finish``, numpy and OpenCV only, then the output
+messages); :func:`process` runs the three in a row, as ``Pipeline.process`` does on an array.
+The node runs ``infer`` on its model workers and :func:`finish` on another thread, so that
+torch runs only on threads whose OpenMP pools together fit the cores
 (:mod:`affordance_ros.ros.workers`).
 """
 
@@ -52,8 +53,8 @@ class Frame:
     timings: dict[str, float] = field(default_factory=dict)
 
 
-def decode_frame(image_msg: Any, *, compressed: bool = False, depth_msg: Any = None,
-                 intrinsics: Intrinsics | None = None,
+def decode(image_msg: Any, *, compressed: bool = False, depth_msg: Any = None,
+           intrinsics: Intrinsics | None = None,
                  max_pixels: int | None = None) -> Frame:
     """Decode a colour message (raises EncodingError) and its depth (never raises: a bad
     depth frame only makes the points NaN, and ``depth_error`` says why)."""
@@ -84,14 +85,8 @@ def attach_depth(frame: Frame, depth_msg: Any, max_pixels: int | None = None) ->
     return frame
 
 
-def run_model(pipeline: Pipeline, frame: Frame) -> tuple[Features, np.ndarray]:
-    """The model stage (the only expensive one): backbone features and the patch scores."""
-    return pipeline.run_model(frame.rgb, frame.timings)
-
-
-def finish_frame(pipeline: Pipeline, frame: Frame, features: Features, scores: np.ndarray,
-                 types: MessageTypes,
-                 want_overlay: bool = False) -> tuple[FrameResult, Outputs]:
+def finish(pipeline: Pipeline, frame: Frame, features: Features, scores: np.ndarray,
+           types: MessageTypes, want_overlay: bool = False) -> tuple[FrameResult, Outputs]:
     """Heatmap, picks, points and the output messages (input header unchanged)."""
     result = pipeline.finish(frame.rgb, features, scores, frame.depth_m, frame.intrinsics,
                              want_overlay, frame.timings)
@@ -101,16 +96,16 @@ def finish_frame(pipeline: Pipeline, frame: Frame, features: Features, scores: n
     return result, outputs
 
 
-def process_message(pipeline: Pipeline, image_msg: Any, types: MessageTypes, *,
-                    compressed: bool = False, depth_msg: Any = None,
-                    intrinsics: Intrinsics | None = None, want_overlay: bool = False,
-                    max_pixels: int | None = None) -> tuple[Frame, FrameResult, Outputs]:
+def process(pipeline: Pipeline, image_msg: Any, types: MessageTypes, *,
+            compressed: bool = False, depth_msg: Any = None,
+            intrinsics: Intrinsics | None = None, want_overlay: bool = False,
+            max_pixels: int | None = None) -> tuple[Frame, FrameResult, Outputs]:
     """One image message (plus the depth frame matched to it) -> the decoded frame, its
     result and the output messages; EncodingError if the colour cannot be decoded."""
-    frame = decode_frame(image_msg, compressed=compressed, depth_msg=depth_msg,
-                         intrinsics=intrinsics, max_pixels=max_pixels)
-    return frame, *finish_frame(pipeline, frame, *run_model(pipeline, frame), types,
-                                want_overlay)
+    frame = decode(image_msg, compressed=compressed, depth_msg=depth_msg,
+                   intrinsics=intrinsics, max_pixels=max_pixels)
+    return frame, *finish(pipeline, frame, *pipeline.infer(frame.rgb, frame.timings), types,
+                          want_overlay)
 
 
 class DepthBuffer:

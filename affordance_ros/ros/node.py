@@ -65,15 +65,13 @@ from ..core.encodings import EncodingError
 from ..core.head import Head, HeadError, load_head
 from ..core.pipeline import Pipeline, build_pipeline
 from ..errors import AffordanceError
+from . import frames
 from .diagnostics import FrameStats
 from .frames import (
     DepthBuffer,
     Frame,
     attach_depth,
-    decode_frame,
-    finish_frame,
     intrinsics_from_info,
-    run_model,
     stamp_seconds,
 )
 from .messages import OUTPUT_TYPES, MessageTypes
@@ -194,7 +192,8 @@ class AffordanceNode(Node):
         # runs torch): the model workers start with it; restored when the node stops.
         torch.set_num_threads(self.workers.threads)
         self._scheduler: FrameScheduler = FrameScheduler(Stages(
-            decode=self._take_frame, model=lambda frame: run_model(self.pipeline, frame),
+            decode=self._take_frame,
+            model=lambda frame: self.pipeline.infer(frame.rgb, frame.timings),
             publish=self._publish, on_dropped=self._on_dropped, on_failed=self._on_failed,
             worker_setup=self._pin_worker), self.workers.workers, name="affordance")
         self._scheduler.start()  # the pipeline is built on a model worker: torch stays there
@@ -370,7 +369,7 @@ class AffordanceNode(Node):
         side = self.pipeline.backbone.input_size
         blank = np.zeros((side, side, 3), np.uint8)
         for _ in range(WARM_UP_FORWARDS):
-            self.pipeline.run_model(blank, {})
+            self.pipeline.infer(blank, {})
 
     def _reject(self, reason: str) -> None:
         self.stats.on_rejected(reason)
@@ -384,7 +383,7 @@ class AffordanceNode(Node):
 
     def _decode(self, msg: Any) -> Frame:
         """Colour only: depth is matched after the backbone (see :meth:`_attach_depth`)."""
-        return decode_frame(msg, compressed=self._compressed, max_pixels=self._max_pixels)
+        return frames.decode(msg, compressed=self._compressed, max_pixels=self._max_pixels)
 
     def _attach_depth(self, frame: Frame) -> None:
         """Pair the latest intrinsics and the nearest depth frame by stamp, looked up once
@@ -423,7 +422,7 @@ class AffordanceNode(Node):
         output_start = time.monotonic()
         try:
             self._attach_depth(frame)
-            result, outputs = finish_frame(self.pipeline, frame, *model_result, self._types,
+            result, outputs = frames.finish(self.pipeline, frame, *model_result, self._types,
                                            self.overlay_wanted())
             for name, msg in outputs.items():
                 self._publishers_by_output[name].publish(msg)

@@ -2,7 +2,7 @@
 
 :func:`import_bag` (``affordance import-bag``): the frames of one colour topic of a rosbag2
 bag (sqlite3 or MCAP; Image in any encoding the node decodes, or CompressedImage), decoded
-by the node's own frame path (:func:`frames.decode_frame`), all as views of ONE object id:
+by the node's own frame path (:func:`frames.decode`), all as views of ONE object id:
 the unit of the train / eval split (a scene, a bin, a session). Which frames, in order:
 
 1. ``start`` / ``end``: seconds after the bag's first message, by receive time (as
@@ -48,7 +48,8 @@ from ..core.images import decode_rgb, encode_png
 from ..learn.data import SPLITS, DataError
 from ..learn.dataimport import DataImport, ImportReport, check_object_id
 from ..learn.import_images import sniff_suffix
-from ..ros.frames import decode_frame, intrinsics_from_info, stamp_seconds
+from ..ros import frames
+from ..ros.frames import intrinsics_from_info, stamp_seconds
 from .replay import choose_topics, label_mask
 from .report import ReplayTopics
 from .storage import BagError, deserialize, messages, open_bag, topic_types
@@ -163,7 +164,7 @@ def _choose(reader: Reader, bag: Path, topics: ReplayTopics, choice: FrameChoice
                 continue
             stamp = stamp_seconds(msg.header)
             try:
-                rgb = decode_frame(msg, compressed=topics.compressed, max_pixels=max_pixels).rgb
+                rgb = frames.decode(msg, compressed=topics.compressed, max_pixels=max_pixels).rgb
             except EncodingError as exc:
                 rejected.append(f"stamp {stamp:.3f}: {exc}")
                 continue
@@ -255,7 +256,7 @@ def _stage_frame(batch: DataImport, object_id: str, frame: _Chosen, msgs: dict[s
             intrinsics = intrinsics_from_info(msgs["camera_info"])
         except EncodingError as exc:
             raise BagError(f"{topics.camera_info} for the {where}: {exc}") from None
-    decoded = decode_frame(msgs["image"], compressed=topics.compressed,
+    decoded = frames.decode(msgs["image"], compressed=topics.compressed,
                            depth_msg=msgs.get("depth"), intrinsics=intrinsics,
                            max_pixels=max_pixels)
     if decoded.depth_error:

@@ -1,6 +1,6 @@
 """Offline replay: every image of a bag through the node's frame path into an output bag.
 
-:func:`replay` runs each colour message through :func:`affordance_ros.ros.frames.process_message`
+:func:`replay` runs each colour message through :func:`affordance_ros.ros.frames.process`
 (decode, backbone and heads, finish: the stages the live node runs on its threads) and writes
 a bag with the input topics plus the node's outputs, each with the input header and the
 input's receive time. With a labels topic, every frame is also scored against its
@@ -28,7 +28,8 @@ from rosbags.rosbag2 import Reader
 from ..core.encodings import DEPTH_ENCODINGS, EncodingError, mask_to_uint8
 from ..core.pipeline import FrameResult, Pipeline, comparison_tiles, score_features
 from ..learn import metrics
-from ..ros.frames import DepthBuffer, intrinsics_from_info, process_message, stamp_seconds
+from ..ros import frames
+from ..ros.frames import DepthBuffer, intrinsics_from_info, stamp_seconds
 from ..ros.messages import OUTPUT_TYPES, MessageTypes, output_topic
 from .report import FrameRecord, ReplayResult, ReplayTopics
 from .stop import StopRequest
@@ -210,7 +211,7 @@ class Replayer:
         its metrics against the labels) into the result. A bad frame is listed, not raised."""
         stamp = stamp_seconds(msg.header)
         try:
-            frame, frame_result, outputs = process_message(
+            frame, frame_result, outputs = frames.process(
                 self.pipeline, msg, self._types, compressed=self.topics.compressed,
                 depth_msg=self._partner(self.topics.depth, stamp), intrinsics=self._intrinsics,
                 want_overlay=True, max_pixels=self.options.max_pixels)

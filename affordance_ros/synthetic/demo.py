@@ -49,7 +49,8 @@ from ..learn.metrics import GRASP_METRICS, format_metric
 from ..learn.parts import PARTS_FILE, read_parts
 from ..learn.rater import SimulatedRater, graspable_grids
 from ..learn.training import TrainConfig, train_data_dir
-from ..ros.frames import decode_frame, intrinsics_from_info
+from ..ros import frames
+from ..ros.frames import intrinsics_from_info
 from ..rosbag.replay import replay
 from ..rosbag.report import ReplayResult, write_report
 from ..rosbag.storage import deserialize, messages, open_bag
@@ -192,7 +193,7 @@ def demo_bag_frame(index: int) -> tuple[np.ndarray, np.ndarray | None, Intrinsic
                 if len(found) == len(roles):
                     break
             seen[conn.topic] += 1
-    frame = decode_frame(found["image_topic"], compressed=True, depth_msg=found["depth_topic"],
+    frame = frames.decode(found["image_topic"], compressed=True, depth_msg=found["depth_topic"],
                          intrinsics=intrinsics_from_info(found["camera_info_topic"]))
     return frame.rgb, frame.depth_m, frame.intrinsics
 
@@ -203,7 +204,7 @@ def grasp_picture(pipeline: Pipeline, rgb: np.ndarray, what: str,
     """The pipeline's grasps drawn as grippers on the frame, beside its heatmap with them,
     both drawn at 480 pixels high; titled with the best grasp (its width and approach with
     depth)."""
-    result = pipeline.process_frame(rgb, depth, intrinsics)
+    result = pipeline.process(rgb, depth, intrinsics)
     best = result.grasps[0]
     detail = (f"best: {100 * best.width:.1f} cm wide, approach "
               f"({best.approach[0]:+.2f}, {best.approach[1]:+.2f}, {best.approach[2]:+.2f})"

@@ -278,7 +278,7 @@ def test_json_and_npy_hold_each_images_picks_grasps_and_heatmap(tiny_dinov2_dir,
     backbone = Backbone(str(tiny_dinov2_dir), "cpu", "float32", "full", 224)
     defaults = load_defaults()
     expected = Pipeline(backbone, None, 3, defaults["min_separation"],
-                        refine_radius=1.0).process_frame(read_rgb(image))
+                        refine_radius=1.0).process(read_rgb(image))
     for row in data["images"]:
         assert (row["width"], row["height"]) == (160, 120)
         heat = np.load(row["heatmap_npy"])

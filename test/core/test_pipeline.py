@@ -40,7 +40,7 @@ def test_one_forward_scores_every_task_asked_for(tiny_backbone, frame, monkeypat
     monkeypatch.setattr(tiny_backbone, "features",
                         lambda images: forwards.append(1) or features_of(images))
     timings: dict[str, float] = {}
-    features, main, extra = pipeline.run_model_tasks(frame, timings, ["scoop", "cut"])
+    features, main, extra = pipeline.infer_tasks(frame, timings, ["scoop", "cut"])
     assert len(forwards) == 1 and timings["backbone"] > 0
     assert list(extra) == ["cut", "scoop"]   # file order
     for head in heads:
@@ -55,7 +55,7 @@ def test_one_forward_scores_every_task_asked_for(tiny_backbone, frame, monkeypat
     result = pipeline.finish(frame, features, extra["cut"])
     np.testing.assert_array_equal(result.heatmap, hm.heatmap(extra["cut"], features.geometry))
     assert result.picks == hm.top_k(extra["cut"], features.geometry, 3)
-    assert pipeline.run_model(frame, {})[1].tolist() == main.tolist()
+    assert pipeline.infer(frame, {})[1].tolist() == main.tolist()
 
 
 def test_a_swap_swaps_the_whole_file_and_unknown_tasks_are_left_out(tiny_backbone, frame):
@@ -92,7 +92,7 @@ def test_build_pipeline_runs_the_tasks_asked_for(tiny_backbone, tmp_path):
 
 def test_panels_show_the_tasks_side_by_side(tiny_backbone, frame):
     pipeline = Pipeline(tiny_backbone, heads_for(tiny_backbone, ("graspable", "cut")))
-    result = pipeline.process_frame(frame, want_overlay=True)
+    result = pipeline.process(frame, want_overlay=True)
     tiles, titles = comparison_tiles(pipeline, frame, result)
     assert titles == ["RGB", "DINO-norm baseline", "graspable", "cut"]
     np.testing.assert_array_equal(tiles[2], result.overlay)
@@ -102,7 +102,7 @@ def test_panels_show_the_tasks_side_by_side(tiny_backbone, frame):
     np.testing.assert_array_equal(tiles[2], scorer_overlay(
         frame, result.features.geometry, cut, pipeline.grasp_settings, pipeline.overlay_alpha))
     single = Pipeline(tiny_backbone, pipeline.heads.head("cut"))
-    assert comparison_tiles(single, frame, single.process_frame(frame))[1] == \
+    assert comparison_tiles(single, frame, single.process(frame))[1] == \
         ["RGB", "DINO-norm baseline", "head"]
-    assert comparison_tiles(single, frame, single.process_frame(frame), False)[1] == \
+    assert comparison_tiles(single, frame, single.process(frame), False)[1] == \
         ["RGB", "cut"]

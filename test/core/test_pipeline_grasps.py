@@ -30,7 +30,7 @@ def test_finish_refines_picks_pixels_and_gives_one_grasp_per_pick(tiny_backbone,
     pipeline = Pipeline(tiny_backbone, top_k=4, min_separation=15.0, refine_radius=1.0,
                         gripper_max_width=0.03, grasp_margin=0.005)
     depth, intrinsics = _depth(frame)
-    result = pipeline.process_frame(frame.rgb, depth, intrinsics, want_overlay=True)
+    result = pipeline.process(frame.rgb, depth, intrinsics, want_overlay=True)
     geo = result.features.geometry
     np.testing.assert_array_equal(result.heatmap,
                                   refined_heatmap(result.scores, frame.rgb, geo, 1.0))
@@ -48,7 +48,7 @@ def test_finish_refines_picks_pixels_and_gives_one_grasp_per_pick(tiny_backbone,
 
 def test_without_depth_the_grasps_are_2d_and_radius_0_leaves_the_heatmap_unrefined(
         tiny_backbone, frame):
-    result = Pipeline(tiny_backbone, refine_radius=0.0).process_frame(frame.rgb)
+    result = Pipeline(tiny_backbone, refine_radius=0.0).process(frame.rgb)
     np.testing.assert_array_equal(result.heatmap,
                                   hm.heatmap(result.scores, result.features.geometry))
     assert result.grasps and not any(g.has_3d for g in result.grasps)

@@ -14,8 +14,8 @@ from affordance_ros.core.encodings import image_to_rgb, rgb_to_fields
 from affordance_ros.core.geometry import Intrinsics, deproject
 from affordance_ros.core.heatmap import GraspPoint
 from affordance_ros.core.pipeline import FrameResult, Pipeline
-from affordance_ros.ros import messages
-from affordance_ros.ros.frames import DepthBuffer, process_message, stamp_seconds
+from affordance_ros.ros import frames, messages
+from affordance_ros.ros.frames import DepthBuffer, stamp_seconds
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 RCLPY_TYPES = messages.MessageTypes.from_modules(sensor_msgs.msg, geometry_msgs.msg)
@@ -120,7 +120,7 @@ def test_process_message_same_outputs_for_rclpy_and_rosbags(tiny_backbone, rng):
     results = []
     for msg, types in ((live, RCLPY_TYPES), (bag, BAG_TYPES)):
         depth_msg = _Depth(depth)
-        _, result, out = process_message(pipeline, msg, types, depth_msg=depth_msg, intrinsics=k,
+        _, result, out = frames.process(pipeline, msg, types, depth_msg=depth_msg, intrinsics=k,
                                       want_overlay=True)
         results.append((result, out))
         assert out.heatmap.header is msg.header
@@ -163,7 +163,7 @@ def test_a_head_with_nothing_to_pick_gives_empty_top_k_on_every_path(tiny_backbo
     rgb = rng.integers(0, 256, (30, 40, 3), dtype=np.uint8)
     msg = sensor_msgs.msg.Image(height=30, width=40, encoding="rgb8", step=120,
                                 data=rgb.tobytes())
-    _, result, outputs = process_message(pipeline, msg, RCLPY_TYPES, want_overlay=True)
+    _, result, outputs = frames.process(pipeline, msg, RCLPY_TYPES, want_overlay=True)
     assert result.picks == [] and result.points.shape == (0, 3)
     assert result.no_picks == ("constant scores" if weight == 0.0 else "non-finite scores")
     assert outputs.top_k.width == 0 and outputs.top_k.data.tobytes() == b""
@@ -171,14 +171,14 @@ def test_a_head_with_nothing_to_pick_gives_empty_top_k_on_every_path(tiny_backbo
     assert not result.heatmap.any()
     tiles, titles = comparison_tiles(pipeline, rgb, result)
     assert titles[-1] == "head" and tiles[-1].shape == rgb.shape
-    assert Pipeline(tiny_backbone).process_frame(rgb).no_picks == ""  # the baseline picks
+    assert Pipeline(tiny_backbone).process(rgb).no_picks == ""  # the baseline picks
 
 
 def test_depth_mismatch_gives_nan_points_and_a_reason(tiny_backbone, rng):
     pipeline = Pipeline(tiny_backbone, top_k=2)
     msg = sensor_msgs.msg.Image(header=_rclpy_header())
     rgb_to_fields(rng.integers(0, 256, (30, 40, 3), dtype=np.uint8)).fill(msg)
-    _, result, _ = process_message(pipeline, msg, RCLPY_TYPES,
+    _, result, _ = frames.process(pipeline, msg, RCLPY_TYPES,
                                 depth_msg=_Depth(np.ones((10, 10), np.float32)),
                                 intrinsics=Intrinsics(1, 1, 0, 0))
     assert np.isnan(result.points).all()

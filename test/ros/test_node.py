@@ -103,7 +103,7 @@ def test_every_encoding_gives_all_outputs_with_the_input_header(live, frame, enc
 
 def test_colour_orders_padding_and_endianness_give_the_same_heatmap(live, frame,
                                                                     tiny_backbone):
-    expected = Pipeline(tiny_backbone).process_frame(frame).heatmap
+    expected = Pipeline(tiny_backbone).process(frame).heatmap
     variants = [image_msg(frame, "rgb8", header(0)), image_msg(frame, "bgr8", header(0)),
                 image_msg(frame, "rgba8", header(0)), image_msg(frame, "bgra8", header(0)),
                 image_msg(frame, "rgb8", header(0), pad=5)]
@@ -140,8 +140,8 @@ def test_head_hot_swap_good_and_bad(live, frame, tiny_dinov2_dir, tiny_backbone,
     assert result.successful, result.reason
     from affordance_ros.core.head import load_head
 
-    expected = Pipeline(tiny_backbone, load_head(good)).process_frame(frame).heatmap
-    baseline = Pipeline(tiny_backbone).process_frame(frame).heatmap
+    expected = Pipeline(tiny_backbone, load_head(good)).process(frame).heatmap
+    baseline = Pipeline(tiny_backbone).process(frame).heatmap
     assert not np.allclose(expected, baseline, atol=1e-3)
     heat = _heat(_send(live, image_msg(frame, "rgb8", header(0)))["heatmap"])
     np.testing.assert_allclose(heat, expected, atol=1e-5)
@@ -473,7 +473,7 @@ def test_every_torch_call_runs_on_a_model_worker(frame, tiny_dinov2_dir, tmp_pat
 def test_a_result_behind_a_newer_frame_is_dropped(frame, tiny_dinov2_dir):
     """With two workers a slowed one can finish after a newer frame: its result is dropped
     (counted), so output stamps keep arrival order."""
-    from affordance_ros.ros.frames import decode_frame, run_model
+    from affordance_ros.ros import frames
 
     tiny = str(tiny_dinov2_dir)
 
@@ -486,8 +486,8 @@ def test_a_result_behind_a_newer_frame_is_dropped(frame, tiny_dinov2_dir):
         out = Collector(session.client, "/order/affordance", outputs=("heatmap",))
 
         def result(sec: int, received: float) -> tuple:
-            decoded = decode_frame(image_msg(frame, "rgb8", header(sec)))
-            return (decoded, run_model(node.pipeline, decoded), received)
+            decoded = frames.decode(image_msg(frame, "rgb8", header(sec)))
+            return (decoded, node.pipeline.infer(decoded.rgb, decoded.timings), received)
 
         now = time.monotonic()
         for sec, received in ((2, now + 2), (1, now + 1), (3, now + 3)):

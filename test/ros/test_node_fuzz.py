@@ -156,7 +156,7 @@ def test_garbage_compressed_is_rejected_never_fatal(fuzz, fields):
 def test_node_still_publishes_correct_output_after_the_fuzzing(fuzz, tiny_backbone):
     assert fuzz.sent["raw"] >= 100 and fuzz.sent["compressed"] >= 50  # the fuzz tests ran
     rgb = np.random.default_rng(3).integers(0, 256, (40, 56, 3), dtype=np.uint8)
-    expected = Pipeline(tiny_backbone).process_frame(rgb).heatmap
+    expected = Pipeline(tiny_backbone).process(rgb).heatmap
     msg = image_msg(rgb, "bgr8", header(4242, 1))
     got = fuzz.out.wait((4242, 1), ("heatmap",), lambda: fuzz.image_pub.publish(msg))
     heat = np.frombuffer(bytes(got["heatmap"].data), "<f4").reshape(40, 56)

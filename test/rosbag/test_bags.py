@@ -120,7 +120,7 @@ def test_panel_tiles_show_each_scorer_with_the_picks_the_node_publishes(pipeline
     from affordance_ros.core.head import Head, HeadInfo, ScoringHead
 
     rgb = scene_frames[0].rgb
-    result = pipeline.process_frame(rgb, want_overlay=True)
+    result = pipeline.process(rgb, want_overlay=True)
     tiles, titles = comparison_tiles(pipeline, rgb, result)
     assert titles == ["RGB", "DINO-norm baseline"]
     np.testing.assert_array_equal(tiles[1], result.overlay)  # the baseline is the scorer
@@ -129,7 +129,7 @@ def test_panel_tiles_show_each_scorer_with_the_picks_the_node_publishes(pipeline
     head = Head(ScoringHead(backbone.feature_dim).eval(),
                 HeadInfo(backbone=backbone.spec, feature_dim=backbone.feature_dim))
     with_head = Pipeline(backbone, head, pipeline.top_k, pipeline.min_separation)
-    scored = with_head.process_frame(rgb, want_overlay=True)
+    scored = with_head.process(rgb, want_overlay=True)
     tiles, titles = comparison_tiles(with_head, rgb, scored)
     assert titles == ["RGB", "DINO-norm baseline", "head"]
     np.testing.assert_array_equal(tiles[1], result.overlay)
@@ -160,7 +160,7 @@ def test_round_trip_counts_headers_encodings_values(tmp_path, scene_frames, pipe
         heat, overlay = outputs["heatmap"][1], outputs["overlay"][1]
         assert (heat.encoding, heat.height, heat.width) == ("32FC1", 96, 128)
         assert (overlay.encoding, overlay.step) == ("bgr8", 128 * 3)
-        expected = pipeline.process_frame(frame.rgb)
+        expected = pipeline.process(frame.rgb)
         values = np.frombuffer(heat.data.tobytes(), "<f4").reshape(96, 128)
         np.testing.assert_array_equal(values, expected.heatmap)
         cloud = outputs["top_k"][1]
@@ -219,7 +219,7 @@ def test_json_report_of_undefined_metrics_is_strict_json_with_null(tmp_path, sce
 def test_labels_score_against_patch_fractions(scene_frames, pipeline):
     """Patch labels from a mask use the 30% pixel-fraction rule of the UMD import."""
     frame = scene_frames[0]
-    result = pipeline.process_frame(frame.rgb)
+    result = pipeline.process(frame.rgb)
     msg = _image(scalar_to_fields(frame.mask), 0)
     geo = result.features.geometry
     labels = geo.graspable_patches(bag_replay.label_mask(msg, (geo.height, geo.width)))
@@ -846,7 +846,7 @@ def test_replay_scores_each_frames_best_grasp_against_the_parts(tmp_path, scene_
     for i, frame in enumerate(scene_frames[:2]):
         depth = frame.depth_mm.astype(np.float32) / 1000
         depth[frame.depth_mm == 0] = np.nan
-        found = pipeline.process_frame(frame.rgb, depth, Intrinsics.from_k(frame.camera.k))
+        found = pipeline.process(frame.rgb, depth, Intrinsics.from_k(frame.camera.k))
         expected = metrics.top_grasp_checks(found.grasps[0], rods[i], pipeline.gripper_max_width)
         assert report["per_frame"][i]["grasp"] == metrics.json_ready(expected)
 

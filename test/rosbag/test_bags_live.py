@@ -119,7 +119,7 @@ def test_play_feeds_the_node_and_record_captures_its_output(tmp_path, ros_env,
     for heat in heatmaps[:3]:
         key = (heat.header.stamp.sec, heat.header.stamp.nanosec)
         assert key in sent and heat.header.frame_id == sent[key].header.frame_id
-        expected = pipeline.process_frame(compressed_to_rgb(sent[key])).heatmap
+        expected = pipeline.process(compressed_to_rgb(sent[key])).heatmap
         values = np.frombuffer(heat.data.tobytes(), "<f4").reshape(heat.height, heat.width)
         np.testing.assert_array_equal(values, expected)
     xyz = [np.frombuffer(c.data.tobytes(), "<f4").reshape(-1, 6)[:, :3] for c in clouds]
