@@ -114,7 +114,7 @@ def overhead_rows(rgb: np.ndarray, args) -> list[dict]:
         torch.manual_seed(0)
         info = HeadInfo("embedded", bb.feature_dim, mode=mode, input_size=224)
         pipeline = Pipeline(bb, Head(ScoringHead(bb.feature_dim).eval(), info), top_k=5,
-                            min_separation=20.0)
+                            min_separation=20.0, refine_radius=args.refine_radius)
         times: dict[str, list[float]] = {}
         # Frames take turns: the stages one by one, Pipeline.finish as a whole, finish
         # without the overlay; each right after that frame's backbone call, as in
@@ -155,6 +155,8 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=3, help="untimed runs first")
     parser.add_argument("--image", type=Path, help="image file (default: skimage coffee)")
     parser.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's)")
+    parser.add_argument("--refine-radius", type=float, metavar="CELLS",
+                        help="the pipeline's refine_radius (default: the configured one)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -189,10 +191,11 @@ def main() -> None:
           f"{AUTO_DTYPE_MIN_COSINE} -> embedded picks {auto.dtype_name} here")
     del auto
 
+    refine = "configured" if args.refine_radius is None else f"{args.refine_radius:g} cells"
     print(f"\npipeline overhead per frame besides the backbone, ms (embedded 224, linear head, "
-          f"refined heatmap, top-5 pixel picks 20 px apart, their 3D grasps and points on a "
-          f"flat depth frame, overlay with the grasps; median of {args.repeats} frames per "
-          f"column after {args.warmup}, timed in pipeline order)")
+          f"heatmap refined ({refine}), top-5 pixel picks 20 px apart, their 3D grasps and "
+          f"points on a flat depth frame, overlay with the grasps; median of {args.repeats} "
+          f"frames per column after {args.warmup}, timed in pipeline order)")
     stages = ("preprocess", "head", "heatmap", "picks", "grasps", "overlay")
     print(f"{'mode':5} {'dtype':9} " + " ".join(f"{s:>10}" for s in stages)
           + f" {'total':>7} {'forward':>8} {'share':>6} {'no overlay':>11}")

@@ -231,64 +231,54 @@ def propose(heat: np.ndarray, picks: list[GraspPoint], geo: FrameGeometry,
     use_depth = (depth_m is not None and intrinsics is not None
                  and depth_m.shape[:2] == heat.shape)
     half = max(2, round(window_cells * geo.cell_size))
-    surface = _Surface(depth_m, intrinsics, geo.cell_size, gripper_max_width) if use_depth \
-        else None
     out = []
     for pick in picks:
-        grasp = _grasp_2d(heat, pick, half, surface)
-        if surface is not None:
-            grasp = _lift(grasp, depth_m, intrinsics, geo.cell_size, gripper_max_width,
-                          margin)
+        if use_depth:
+            grasp = _lift(_grasp_2d(heat, pick, half, depth_m), depth_m, intrinsics,
+                          geo.cell_size, gripper_max_width, margin)
+        else:
+            grasp = _grasp_2d(heat, pick, half)
         out.append(grasp)
     return out
 
 
-@dataclass(frozen=True)
-class _Surface:
-    """The depth the 2D step consults: a rod's axis and the surface's extent."""
+def _smooth(depth_m: np.ndarray, rows: slice, cols: slice, stride: int, u: int, v: int
+            ) -> np.ndarray | None:
+    """Of the window's every ``stride``-th pixel (as the region's shape takes them, the
+    pick's among them), those with valid depth and no jump of more than DEPTH_BAND to a
+    neighbour: surfaces, two pixels apart where they meet, so no 8-connected path runs from
+    one to another; None where pixel (u, v) is not on one."""
+    z = depth_m[rows.start + (v - rows.start) % stride:rows.stop:stride,
+                cols.start + (u - cols.start) % stride:cols.stop:stride]
+    smooth = (z > 0) & (z < np.inf)   # NaN compares false
+    jump_u = ~(np.abs(z[:, 1:] - z[:, :-1]) <= DEPTH_BAND)   # a hole is a jump too
+    jump_v = ~(np.abs(z[1:] - z[:-1]) <= DEPTH_BAND)
+    smooth[:, 1:] &= ~jump_u
+    smooth[:, :-1] &= ~jump_u
+    smooth[1:] &= ~jump_v
+    smooth[:-1] &= ~jump_v
+    return smooth if smooth[(v - rows.start) // stride, (u - cols.start) // stride] else None
 
-    depth_m: np.ndarray
-    intrinsics: Intrinsics
-    cell: float
-    gripper_max_width: float
 
-    def smooth(self, rows: slice, cols: slice, stride: int, u: int, v: int
-               ) -> np.ndarray | None:
-        """Of the window's every ``stride``-th pixel (as the region's shape takes them, the
-        pick's among them), those with valid depth and no jump of more than DEPTH_BAND to a
-        neighbour: surfaces, two pixels apart where they meet, so no 8-connected path runs
-        from one to another; None where pixel (u, v) is not on one."""
-        z = self.depth_m[rows.start + (v - rows.start) % stride:rows.stop:stride,
-                         cols.start + (u - cols.start) % stride:cols.stop:stride]
-        smooth = (z > 0) & (z < np.inf)   # NaN compares false
-        jump_u = ~(np.abs(z[:, 1:] - z[:, :-1]) <= DEPTH_BAND)   # a hole is a jump too
-        jump_v = ~(np.abs(z[1:] - z[:-1]) <= DEPTH_BAND)
-        smooth[:, 1:] &= ~jump_u
-        smooth[:, :-1] &= ~jump_u
-        smooth[1:] &= ~jump_v
-        smooth[:-1] &= ~jump_v
-        return smooth if smooth[(v - rows.start) // stride, (u - cols.start) // stride] \
-            else None
-
-    def run(self, u: int, v: int, cos: float, sin: float, low: float, high: float,
-            half: int) -> tuple[float, float]:
-        """``low`` .. ``high`` (pixels from (u, v) along (cos, sin), within ``half``) cut to
-        the surface (u, v) lies on: where the depth along the line jumps by more than
-        DEPTH_BAND between neighbouring valid samples (holes skipped)."""
-        steps = _steps(half)
-        z = cv2.remap(self.depth_m, u + steps * cos, v + steps * sin, cv2.INTER_NEAREST,
-                      borderMode=cv2.BORDER_CONSTANT, borderValue=0.0).ravel()
-        ends = [low, high]
-        for side, order in enumerate(_sides(half)):
-            valid = order[(z[order] > 0) & (z[order] < np.inf)]   # NaN compares false
-            if valid.size < 2:
-                continue
-            along = z[valid]
-            jumps = np.flatnonzero(np.abs(along[1:] - along[:-1]) > DEPTH_BAND)
-            if jumps.size:   # half a pixel past the last sample on the surface
-                edge = float(valid[jumps[0]] - half) + (0.5 if side else -0.5)
-                ends[side] = max(edge, low) if side == 0 else min(edge, high)
-        return min(ends[0], 0.0), max(ends[1], 0.0)
+def _surface_run(depth_m: np.ndarray, u: int, v: int, cos: float, sin: float, low: float,
+                 high: float, half: int) -> tuple[float, float]:
+    """``low`` .. ``high`` (pixels from (u, v) along (cos, sin), within ``half``) cut to the
+    surface (u, v) lies on: where the depth along the line jumps by more than DEPTH_BAND
+    between neighbouring valid samples (holes skipped)."""
+    steps = _steps(half)
+    z = cv2.remap(depth_m, u + steps * cos, v + steps * sin, cv2.INTER_NEAREST,
+                  borderMode=cv2.BORDER_CONSTANT, borderValue=0.0).ravel()
+    ends = [low, high]
+    for side, order in enumerate(_sides(half)):
+        valid = order[(z[order] > 0) & (z[order] < np.inf)]   # NaN compares false
+        if valid.size < 2:
+            continue
+        along = z[valid]
+        jumps = np.flatnonzero(np.abs(along[1:] - along[:-1]) > DEPTH_BAND)
+        if jumps.size:   # half a pixel past the last sample on the surface
+            edge = float(valid[jumps[0]] - half) + (0.5 if side else -0.5)
+            ends[side] = max(edge, low) if side == 0 else min(edge, high)
+    return min(ends[0], 0.0), max(ends[1], 0.0)
 
 
 def _window(shape: tuple[int, ...], u: int, v: int, half: int) -> tuple[slice, slice]:
@@ -298,9 +288,9 @@ def _window(shape: tuple[int, ...], u: int, v: int, half: int) -> tuple[slice, s
 
 
 def _grasp_2d(heat: np.ndarray, pick: GraspPoint, half: int,
-              surface: _Surface | None = None) -> Grasp:
-    """The 2D grasp of the module text; with depth (``surface``), across a rod-shaped
-    surface's axis where the pick lies on one, and within the surface the pick lies on."""
+              depth_m: np.ndarray | None = None) -> Grasp:
+    """The 2D grasp of the module text; with ``depth_m``, within the surface the pick lies
+    on."""
     rows, cols = _window(heat.shape, pick.u, pick.v, half)
     crop = heat[rows, cols]
     pu, pv = pick.u - cols.start, pick.v - rows.start
@@ -312,8 +302,8 @@ def _grasp_2d(heat: np.ndarray, pick: GraspPoint, half: int,
     floor = float(coarse.min())
     level = floor + REGION_LEVEL * (peak - floor)
     high_score = coarse >= level
-    if surface is not None:   # only the surface the pick lies on, where it has depth
-        smooth = surface.smooth(rows, cols, stride, pick.u, pick.v)
+    if depth_m is not None:   # only the surface the pick lies on, where it has depth
+        smooth = _smooth(depth_m, rows, cols, stride, pick.u, pick.v)
         if smooth is not None:
             high_score &= smooth
     _, labels = cv2.connectedComponents(high_score.view(np.uint8), connectivity=8)
@@ -321,8 +311,8 @@ def _grasp_2d(heat: np.ndarray, pick: GraspPoint, half: int,
     angle = shape.minor_angle
     cos, sin = math.cos(angle), math.sin(angle)
     low, high = _extent(crop, pu, pv, cos, sin, level, half)
-    if surface is not None:
-        low, high = surface.run(pick.u, pick.v, cos, sin, low, high, half)
+    if depth_m is not None:
+        low, high = _surface_run(depth_m, pick.u, pick.v, cos, sin, low, high, half)
     middle = (low + high) / 2
     return Grasp(pick, pick.u + middle * cos, pick.v + middle * sin, angle, high - low,
                  shape.elongation, pick.score)
