@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 import torch
 
-from affordance_ros.core import heatmap as hm
 from affordance_ros.core.head import Head, HeadError, HeadFile, HeadInfo, ScoringHead, save_heads
 from affordance_ros.core.pipeline import (
     Pipeline,
     build_pipeline,
     comparison_tiles,
+    grasp_outputs,
     scorer_overlay,
 )
 
@@ -53,8 +53,10 @@ def test_one_forward_scores_every_task_asked_for(tiny_backbone, frame, monkeypat
     assert pipeline.head is heads.first
     # A task's own heatmap and picks are the main path's, on that task's scores.
     result = pipeline.finish(frame, features, extra["cut"])
-    np.testing.assert_array_equal(result.heatmap, hm.heatmap(extra["cut"], features.geometry))
-    assert result.picks == hm.top_k(extra["cut"], features.geometry, 3)
+    heat, picks, _ = grasp_outputs(frame, features.geometry, extra["cut"],
+                                   pipeline.grasp_settings)
+    np.testing.assert_array_equal(result.heatmap, heat)
+    assert result.picks == picks
     assert pipeline.infer(frame, {})[1].tolist() == main.tolist()
 
 
@@ -81,7 +83,8 @@ def test_build_pipeline_runs_the_tasks_asked_for(tiny_backbone, tmp_path):
                       tmp_path / "tasks.safetensors")
     settings = {"backbone": tiny_backbone.spec, "head": str(path), "device": "cpu",
                 "dtype": "float32", "mode": "full", "input_size": 224, "top_k": 5,
-                "min_separation": 0.0, "overlay_alpha": 0.5}
+                "min_separation": 0.0, "overlay_alpha": 0.5, "refine_radius": 0.5,
+                "gripper_max_width": 0.08, "grasp_margin": 0.01}
     assert build_pipeline(settings).tasks == ("graspable", "cut", "scoop")
     pipeline = build_pipeline(settings, tasks=["scoop", "graspable"])
     assert pipeline.tasks == ("scoop", "graspable") and pipeline.head.task == "scoop"
