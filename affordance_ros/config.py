@@ -75,13 +75,12 @@ PARAMETERS: dict[str, ParamSpec] = {
                                 1000.0, kind=float),
     "refine_radius": ParamSpec("Edge-aware refinement of the heatmap (guided filter on the "
                                "frame) before picking: box radius in patch cells, 0 = off",
-                               0.0, 8.0, read_only=True, kind=float),
+                               0.0, 8.0, kind=float),
     "gripper_max_width": ParamSpec("Widest opening of the parallel-jaw gripper (m): grasp "
-                                   "widths are clipped to it", 0.005, 1.0, read_only=True,
-                                   kind=float),
+                                   "widths are clipped to it", 0.005, 1.0, kind=float),
     "grasp_margin": ParamSpec("Added to each grasp's measured width (m, both fingers "
                               "together) so the fingers clear the surface", 0.0, 0.1,
-                              read_only=True, kind=float),
+                              kind=float),
     "publish_overlay": ParamSpec("Publish ~/overlay (only computed while subscribed)", kind=bool),
     "overlay_alpha": ParamSpec("Heatmap weight in the overlay", 0.0, 1.0, kind=float),
     "image_reliability": ParamSpec(

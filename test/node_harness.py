@@ -27,7 +27,7 @@ DOMAIN_ID = os.getpid() % 200 + 20
 WAIT_S = 30.0
 RESEND_S = 0.25
 OUTPUT_CLASSES = {"heatmap": Image, "overlay": Image, "top_k": PointCloud2,
-                  "top_k_poses": PoseArray}
+                  "top_k_poses": PoseArray, "grasps": PoseArray}
 
 
 def ros_environment() -> dict[str, str]:

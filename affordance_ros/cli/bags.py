@@ -83,8 +83,8 @@ def add_replay(parser: argparse.ArgumentParser, defaults: dict) -> None:
     parser.description = (
         "Replay every image of a bag (sqlite3 or mcap) through the node's frame "
         "path without DDS; write a bag with the input topics plus /affordance/"
-        "{heatmap,overlay,top_k,top_k_poses} (input headers and receive times), "
-        "and a report. Ctrl-C or SIGTERM stops after the frame in hand and "
+        "{heatmap,overlay,top_k,top_k_poses,grasps,grasp_markers} (input headers and "
+        "receive times), and a report. Ctrl-C or SIGTERM stops after the frame in hand and "
         "finishes the bag.")
     parser.add_argument("bag", type=Path, metavar="IN_BAG")
     parser.add_argument("-o", "--output", type=Path, required=True, metavar="OUT_BAG")

@@ -90,13 +90,13 @@ def run_model(pipeline: Pipeline, frame: Frame) -> tuple[Features, np.ndarray]:
 
 
 def finish_frame(pipeline: Pipeline, frame: Frame, features: Features, scores: np.ndarray,
-                 types: MessageTypes,
-                 want_overlay: bool = False) -> tuple[FrameResult, Outputs]:
+                 types: MessageTypes, want_overlay: bool = False,
+                 want_markers: bool = False) -> tuple[FrameResult, Outputs]:
     """Heatmap, picks, points and the output messages (input header unchanged)."""
     result = pipeline.finish(frame.rgb, features, scores, frame.depth_m, frame.intrinsics,
                              want_overlay, frame.timings)
     start = time.perf_counter()
-    outputs = build_outputs(result, frame.header, types)
+    outputs = build_outputs(result, frame.header, types, want_markers)
     result.timings["messages"] = time.perf_counter() - start
     return result, outputs
 
@@ -104,13 +104,14 @@ def finish_frame(pipeline: Pipeline, frame: Frame, features: Features, scores: n
 def process_message(pipeline: Pipeline, image_msg: Any, types: MessageTypes, *,
                     compressed: bool = False, depth_msg: Any = None,
                     intrinsics: Intrinsics | None = None, want_overlay: bool = False,
-                    max_pixels: int | None = None) -> tuple[Frame, FrameResult, Outputs]:
+                    want_markers: bool = False, max_pixels: int | None = None
+                    ) -> tuple[Frame, FrameResult, Outputs]:
     """One image message (plus the depth frame matched to it) -> the decoded frame, its
     result and the output messages; EncodingError if the colour cannot be decoded."""
     frame = decode_frame(image_msg, compressed=compressed, depth_msg=depth_msg,
                          intrinsics=intrinsics, max_pixels=max_pixels)
     return frame, *finish_frame(pipeline, frame, *run_model(pipeline, frame), types,
-                                want_overlay)
+                                want_overlay, want_markers)
 
 
 class DepthBuffer:

@@ -1,6 +1,6 @@
 """A :class:`FrameResult` as the node's output messages, for rclpy and rosbags alike.
 
-The live node and the bag replay publish the same four outputs. This module builds them
+The live node and the bag replay publish the same outputs. This module builds them
 from plain fields and a :class:`MessageTypes` (the message classes of either library), so
 both get byte-identical messages without importing ROS here. Every output carries the
 input image's header unchanged.
@@ -9,6 +9,7 @@ input image's header unchanged.
 from __future__ import annotations
 
 import array
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -17,6 +18,7 @@ import numpy as np
 
 from ..config import NODE_NAME
 from ..core.encodings import ImageFields, rgb_to_fields, scalar_to_fields
+from ..core.grasps import Grasp
 from ..core.pipeline import FrameResult
 
 #: Output name -> ROS message type, in publishing order.
@@ -25,11 +27,24 @@ OUTPUT_TYPES: dict[str, str] = {
     "overlay": "sensor_msgs/msg/Image",
     "top_k": "sensor_msgs/msg/PointCloud2",
     "top_k_poses": "geometry_msgs/msg/PoseArray",
+    "grasps": "geometry_msgs/msg/PoseArray",
+    "grasp_markers": "visualization_msgs/msg/MarkerArray",
 }
-#: PointCloud2 fields of ``top_k``, all float32, in this order.
-CLOUD_FIELDS: tuple[str, ...] = ("x", "y", "z", "score", "u", "v")
+#: PointCloud2 fields of ``top_k``, all float32, in this order: the pick (x, y, z, score,
+#: u, v), then its grasp: width (m), width_px, angle (rad, in the image), the approach
+#: (nx, ny, nz: the inward surface normal, the grasp frame's z) and the frame's quaternion.
+#: The 3D ones are NaN without depth.
+CLOUD_FIELDS: tuple[str, ...] = ("x", "y", "z", "score", "u", "v", "width", "width_px",
+                                 "angle", "nx", "ny", "nz", "qx", "qy", "qz", "qw")
 POINTFIELD_FLOAT32 = 7  # sensor_msgs/PointField.FLOAT32
 _POINT_DTYPE = np.dtype([(name, "<f4") for name in CLOUD_FIELDS])
+#: The gripper drawn on ``~/grasp_markers`` (m): finger length, stem length, line width.
+FINGER_LENGTH = 0.04
+STEM_LENGTH = 0.03
+MARKER_LINE_WIDTH = 0.003
+MARKER_DELETEALL = 3  # visualization_msgs/Marker.DELETEALL
+MARKER_LINE_LIST = 5  # visualization_msgs/Marker.LINE_LIST
+MARKER_ADD = 0
 
 _TYPE_NAMES: dict[str, str] = {
     "Image": "sensor_msgs/msg/Image",
@@ -39,6 +54,13 @@ _TYPE_NAMES: dict[str, str] = {
     "Pose": "geometry_msgs/msg/Pose",
     "Point": "geometry_msgs/msg/Point",
     "Quaternion": "geometry_msgs/msg/Quaternion",
+    "Vector3": "geometry_msgs/msg/Vector3",
+    "Marker": "visualization_msgs/msg/Marker",
+    "MarkerArray": "visualization_msgs/msg/MarkerArray",
+    "MeshFile": "visualization_msgs/msg/MeshFile",
+    "CompressedImage": "sensor_msgs/msg/CompressedImage",
+    "ColorRGBA": "std_msgs/msg/ColorRGBA",
+    "Duration": "builtin_interfaces/msg/Duration",
 }
 
 
@@ -62,6 +84,13 @@ class MessageTypes:
     Pose: type
     Point: type
     Quaternion: type
+    Vector3: type
+    Marker: type
+    MarkerArray: type
+    MeshFile: type
+    CompressedImage: type
+    ColorRGBA: type
+    Duration: type
     byte_array: Callable[[bytes], Any]
 
     @classmethod
@@ -71,11 +100,14 @@ class MessageTypes:
         return cls(**classes, byte_array=lambda data: np.frombuffer(data, dtype=np.uint8))
 
     @classmethod
-    def from_modules(cls, sensor_msgs: Any, geometry_msgs: Any) -> MessageTypes:
-        """rclpy message classes from the ``sensor_msgs.msg`` and ``geometry_msgs.msg``
-        modules (passed in, so this module never imports ROS)."""
-        modules = {"sensor_msgs": sensor_msgs, "geometry_msgs": geometry_msgs}
-        classes = {attr: getattr(modules[name.split("/")[0]], attr)
+    def from_modules(cls, *modules: Any) -> MessageTypes:
+        """rclpy message classes from the ``msg`` modules of sensor_msgs, geometry_msgs,
+        visualization_msgs, std_msgs and builtin_interfaces (passed in, so this module never
+        imports ROS)."""
+        by_package = {module.__name__.split(".")[0]: module for module in modules}
+        if missing := {n.split("/")[0] for n in _TYPE_NAMES.values()} - set(by_package):
+            raise ValueError(f"message modules missing: {', '.join(sorted(missing))}")
+        classes = {attr: getattr(by_package[name.split("/")[0]], attr)
                    for attr, name in _TYPE_NAMES.items()}
         return cls(**classes, byte_array=lambda data: array.array("B", data))
 
@@ -106,9 +138,12 @@ class Outputs:
     overlay: Any | None
     top_k: Any
     top_k_poses: Any
+    grasps: Any
+    grasp_markers: Any | None
 
     def items(self) -> list[tuple[str, Any]]:
-        """(output name, message) pairs in publishing order, skipping a missing overlay."""
+        """(output name, message) pairs in publishing order, skipping a missing overlay
+        or markers."""
         return [(name, msg) for name in OUTPUT_TYPES
                 if (msg := getattr(self, name)) is not None]
 
@@ -124,14 +159,19 @@ def overlay_fields(result: FrameResult) -> ImageFields | None:
 
 
 def cloud_points(result: FrameResult) -> np.ndarray:
-    """(K,) structured float32 array x, y, z, score, u, v, best first (NaN xyz without depth)."""
-    points = np.zeros(len(result.picks), dtype=_POINT_DTYPE)
+    """(K,) structured float32 array of :data:`CLOUD_FIELDS`, best first (NaN 3D fields
+    without depth; NaN grasp fields for a pick without a grasp)."""
+    points = np.full(len(result.picks), np.nan, dtype=_POINT_DTYPE)
     if len(result.picks):
         xyz = np.asarray(result.points, dtype=np.float32).reshape(len(result.picks), 3)
         points["x"], points["y"], points["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
         points["score"] = [p.score for p in result.picks]
         points["u"] = [p.u for p in result.picks]
         points["v"] = [p.v for p in result.picks]
+    for row, grasp in zip(points, result.grasps, strict=False):
+        row["width"], row["width_px"], row["angle"] = grasp.width, grasp.width_px, grasp.angle
+        row["nx"], row["ny"], row["nz"] = grasp.approach
+        row["qx"], row["qy"], row["qz"], row["qw"] = grasp.quaternion
     return points
 
 
@@ -145,6 +185,28 @@ def cloud_fields(result: FrameResult) -> CloudFields:
 def pose_positions(result: FrameResult) -> list[tuple[float, float, float]]:
     """``~/top_k_poses`` positions (orientation is identity: a point, not a grasp frame)."""
     return [tuple(float(c) for c in row) for row in np.asarray(result.points).reshape(-1, 3)]
+
+
+def grasp_poses(result: FrameResult) -> list[Grasp]:
+    """The grasps with 3D fields, best first: ``~/grasps`` and ``~/grasp_markers`` hold
+    only these, so a pose is never NaN."""
+    return [grasp for grasp in result.grasps if grasp.has_3d]
+
+
+def gripper_lines(width: float) -> list[tuple[float, float, float]]:
+    """A parallel-jaw gripper in the grasp frame as line-list end points: two fingers at
+    x = +-width/2 from the contact depth (z = 0) back towards the camera (-z), the palm
+    joining them and a stem behind it."""
+    half, palm = width / 2, -FINGER_LENGTH
+    return [(-half, 0.0, 0.0), (-half, 0.0, palm), (half, 0.0, 0.0), (half, 0.0, palm),
+            (-half, 0.0, palm), (half, 0.0, palm), (0.0, 0.0, palm),
+            (0.0, 0.0, palm - STEM_LENGTH)]
+
+
+def score_colour(score: float) -> tuple[float, float, float]:
+    """Red (0) through yellow to green (1), for a score in [0, 1] (clipped)."""
+    s = min(max(float(score), 0.0), 1.0) if math.isfinite(score) else 0.0
+    return min(1.0, 2 * (1 - s)), min(1.0, 2 * s), 0.0
 
 
 def image_message(fields: ImageFields, header: Any, types: MessageTypes) -> Any:
@@ -170,12 +232,66 @@ def pose_array_message(positions: list[tuple[float, float, float]], header: Any,
     return types.PoseArray(header=header, poses=poses)
 
 
-def build_outputs(result: FrameResult, header: Any, types: MessageTypes) -> Outputs:
-    """All output messages of a frame, each with ``header`` (the input's) unchanged."""
+def pose_message(position: tuple[float, float, float],
+                 quaternion: tuple[float, float, float, float], types: MessageTypes) -> Any:
+    x, y, z = (float(c) for c in position)
+    qx, qy, qz, qw = (float(c) for c in quaternion)
+    return types.Pose(position=types.Point(x=x, y=y, z=z),
+                      orientation=types.Quaternion(x=qx, y=qy, z=qz, w=qw))
+
+
+def grasps_message(grasps: list[Grasp], header: Any, types: MessageTypes) -> Any:
+    """``~/grasps``: each 3D grasp's frame (origin at the contact point, z = approach,
+    x = closing), best first."""
+    return types.PoseArray(header=header,
+                           poses=[pose_message(g.position, g.quaternion, types) for g in grasps])
+
+
+def _marker(header: Any, types: MessageTypes, *, ns: str, marker_id: int, kind: int,
+            action: int, pose: Any, scale: float, rgb: tuple[float, float, float],
+            points: list[tuple[float, float, float]]) -> Any:
+    """A visualization_msgs/Marker with every field given (rosbags classes have no
+    defaults)."""
+    r, g, b = rgb
+    return types.Marker(
+        header=header, ns=ns, id=marker_id, type=kind, action=action, pose=pose,
+        scale=types.Vector3(x=scale, y=0.0, z=0.0),
+        color=types.ColorRGBA(r=r, g=g, b=b, a=1.0),
+        lifetime=types.Duration(sec=0, nanosec=0), frame_locked=False,
+        points=[types.Point(x=float(x), y=float(y), z=float(z)) for x, y, z in points],
+        colors=[], texture_resource="",
+        texture=types.CompressedImage(header=header, format="", data=types.byte_array(b"")),
+        uv_coordinates=[], text="", mesh_resource="",
+        mesh_file=types.MeshFile(filename="", data=types.byte_array(b"")),
+        mesh_use_embedded_materials=False)
+
+
+def grasp_markers_message(grasps: list[Grasp], header: Any, types: MessageTypes) -> Any:
+    """``~/grasp_markers``: a DELETEALL (so the last frame's markers vanish), then a
+    gripper at each 3D grasp's width, coloured by its score, best first (id 0)."""
+    identity = pose_message((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), types)
+    markers = [_marker(header, types, ns="", marker_id=0, kind=MARKER_LINE_LIST,
+                       action=MARKER_DELETEALL, pose=identity, scale=0.0,
+                       rgb=(0.0, 0.0, 0.0), points=[])]
+    markers += [_marker(header, types, ns="grasps", marker_id=i, kind=MARKER_LINE_LIST,
+                        action=MARKER_ADD, pose=pose_message(g.position, g.quaternion, types),
+                        scale=MARKER_LINE_WIDTH, rgb=score_colour(g.score),
+                        points=gripper_lines(g.width))
+                for i, g in enumerate(grasps)]
+    return types.MarkerArray(markers=markers)
+
+
+def build_outputs(result: FrameResult, header: Any, types: MessageTypes,
+                  want_markers: bool = False) -> Outputs:
+    """All output messages of a frame, each with ``header`` (the input's) unchanged; the
+    markers only when wanted (they are for a viewer)."""
     overlay = overlay_fields(result)
+    grasps = grasp_poses(result)
     return Outputs(
         heatmap=image_message(heatmap_fields(result), header, types),
         overlay=None if overlay is None else image_message(overlay, header, types),
         top_k=cloud_message(cloud_fields(result), header, types),
         top_k_poses=pose_array_message(pose_positions(result), header, types),
+        grasps=grasps_message(grasps, header, types),
+        grasp_markers=grasp_markers_message(grasps, header, types) if want_markers else None,
     )

@@ -24,11 +24,14 @@ from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
+import builtin_interfaces.msg
 import geometry_msgs.msg
 import numpy as np
 import rclpy
 import sensor_msgs.msg
+import std_msgs.msg
 import torch
+import visualization_msgs.msg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import (
     FloatingPointRange,
@@ -97,7 +100,8 @@ _RELIABILITY = {"best_effort": ReliabilityPolicy.BEST_EFFORT,
                 "reliable": ReliabilityPolicy.RELIABLE}
 _OUTPUT_CLASSES = {"sensor_msgs/msg/Image": sensor_msgs.msg.Image,
                    "sensor_msgs/msg/PointCloud2": sensor_msgs.msg.PointCloud2,
-                   "geometry_msgs/msg/PoseArray": geometry_msgs.msg.PoseArray}
+                   "geometry_msgs/msg/PoseArray": geometry_msgs.msg.PoseArray,
+                   "visualization_msgs/msg/MarkerArray": visualization_msgs.msg.MarkerArray}
 
 
 RCLError = _rclpy.RCLError
@@ -220,7 +224,9 @@ class AffordanceNode(Node):
                 "cores gives lower latency in float32 (model_workers:=1)")
         self.stats = FrameStats()
         self.qos_incompatible: set[str] = set()
-        self._types = MessageTypes.from_modules(sensor_msgs.msg, geometry_msgs.msg)
+        self._types = MessageTypes.from_modules(sensor_msgs.msg, geometry_msgs.msg,
+                                                visualization_msgs.msg, std_msgs.msg,
+                                                builtin_interfaces.msg)
         self._publish_overlay = bool(settings["publish_overlay"])
         self._max_pixels = int(settings["max_pixels"])
         self._depth_slop = float(settings["depth_slop"])
@@ -424,7 +430,7 @@ class AffordanceNode(Node):
         try:
             self._attach_depth(frame)
             result, outputs = finish_frame(self.pipeline, frame, *model_result, self._types,
-                                           self.overlay_wanted())
+                                           self.overlay_wanted(), self.markers_wanted())
             for name, msg in outputs.items():
                 self._publishers_by_output[name].publish(msg)
         except Exception as exc:  # never let one frame stop the node (depth already let go)
@@ -448,6 +454,10 @@ class AffordanceNode(Node):
         """Overlay enabled and subscribed to (it costs a colour map and a blend)."""
         return self._publish_overlay and \
             self._publishers_by_output["overlay"].get_subscription_count() > 0
+
+    def markers_wanted(self) -> bool:
+        """``~/grasp_markers`` subscribed to (they are for a viewer, not a planner)."""
+        return self._publishers_by_output["grasp_markers"].get_subscription_count() > 0
 
     # -- parameters --------------------------------------------------------------------------
     def _warn_unknown_parameters(self) -> None:
@@ -502,6 +512,9 @@ class AffordanceNode(Node):
             self.pipeline.top_k = int(changes["top_k"])
         if "min_separation" in changes:
             self.pipeline.min_separation = float(changes["min_separation"])
+        for name in ("refine_radius", "gripper_max_width", "grasp_margin"):
+            if name in changes:  # read by every frame's finish (Pipeline.grasp_settings)
+                setattr(self.pipeline, name, float(changes[name]))
         if "overlay_alpha" in changes:
             self.pipeline.overlay_alpha = float(changes["overlay_alpha"])
         if "publish_overlay" in changes:
@@ -549,8 +562,8 @@ class AffordanceNode(Node):
 USAGE = """usage: {prog} [-h] [--ros-args [-r FROM:=TO] [-p NAME:=VALUE] [--params-file FILE]]
 
 Run the affordance node until Ctrl-C: camera frames on `image` in; ~/heatmap, ~/overlay,
-~/top_k, ~/top_k_poses and /diagnostics out. Later ROS arguments override earlier ones, so
-put --params-file before -p.
+~/top_k, ~/top_k_poses, ~/grasps, ~/grasp_markers and /diagnostics out. Later ROS
+arguments override earlier ones, so put --params-file before -p.
 """
 
 

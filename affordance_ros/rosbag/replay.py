@@ -213,7 +213,7 @@ class Replayer:
             frame, frame_result, outputs = process_message(
                 self.pipeline, msg, self._types, compressed=self.topics.compressed,
                 depth_msg=self._partner(self.topics.depth, stamp), intrinsics=self._intrinsics,
-                want_overlay=True, max_pixels=self.options.max_pixels)
+                want_overlay=True, want_markers=True, max_pixels=self.options.max_pixels)
         except EncodingError as exc:
             self.result.rejected.append(f"{self.topics.image} stamp {stamp:.3f}: {exc}")
             return

@@ -3,22 +3,31 @@
 from __future__ import annotations
 
 import array
+import math
 
+import builtin_interfaces.msg
 import geometry_msgs.msg
 import numpy as np
 import pytest
 import sensor_msgs.msg
+import std_msgs.msg
+import visualization_msgs.msg
 from rosbags.typesys import Stores, get_typestore
 
 from affordance_ros.core.encodings import image_to_rgb, rgb_to_fields
 from affordance_ros.core.geometry import Intrinsics, deproject
+from affordance_ros.core.grasps import Grasp, frame_rotation, rotation_to_quaternion
 from affordance_ros.core.heatmap import GraspPoint
 from affordance_ros.core.pipeline import FrameResult, Pipeline
 from affordance_ros.ros import messages
 from affordance_ros.ros.frames import DepthBuffer, process_message, stamp_seconds
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
-RCLPY_TYPES = messages.MessageTypes.from_modules(sensor_msgs.msg, geometry_msgs.msg)
+RCLPY_TYPES = messages.MessageTypes.from_modules(sensor_msgs.msg, geometry_msgs.msg,
+                                                 visualization_msgs.msg, std_msgs.msg,
+                                                 builtin_interfaces.msg)
+APPROACH = (0.0, 0.6, 0.8)  # the grasp of the first pick: tilted away from the camera
+CLOSING = (1.0, 0.0, 0.0)
 BAG_TYPES = messages.MessageTypes.from_typestore(TYPESTORE)
 
 
@@ -30,7 +39,22 @@ def _result(with_overlay: bool = True, depth: bool = True) -> FrameResult:
     if not depth:
         points[:] = np.nan
     overlay = rng.integers(0, 256, (6, 8, 3), dtype=np.uint8) if with_overlay else None
-    return FrameResult(heat, heat[:2, :2], picks, points, None, overlay)
+    grasps = [Grasp(picks[0], 5.5, 2.0, 0.0, 6.0, 2.0, 1.0),
+              Grasp(picks[1], 1.0, 4.5, 0.3, 3.0, 1.5, 0.5)]
+    if depth:  # the first pick has depth, the second none: its 3D fields stay NaN
+        quaternion = rotation_to_quaternion(frame_rotation(APPROACH, CLOSING))
+        grasps[0] = Grasp(picks[0], 5.5, 2.0, 0.0, 6.0, 2.0, 1.0, (0.1, -0.2, 1.5), APPROACH,
+                          CLOSING, quaternion, 0.05)
+    return FrameResult(heat, heat[:2, :2], picks, points, None, overlay, grasps=grasps)
+
+
+def _rotate(q, vector) -> np.ndarray:
+    """``vector`` rotated by the unit quaternion ``q`` = (x, y, z, w)."""
+    x, y, z, w = q
+    r = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    return r @ np.asarray(vector, dtype=float)
 
 
 def _rclpy_header():
@@ -55,15 +79,68 @@ def test_field_builders_hold_the_result():
     assert over.encoding == "bgr8"
     np.testing.assert_array_equal(image_to_rgb(_Plain(over)), result.overlay)
     cloud = messages.cloud_fields(result)
-    assert (cloud.width, cloud.height, cloud.point_step, cloud.row_step) == (2, 1, 24, 48)
+    n = len(messages.CLOUD_FIELDS)
+    assert (cloud.width, cloud.height, cloud.point_step, cloud.row_step) == \
+        (2, 1, 4 * n, 8 * n)
     assert not cloud.is_dense and not cloud.is_bigendian
-    assert [f[0] for f in cloud.fields] == ["x", "y", "z", "score", "u", "v"]
-    assert [f[1] for f in cloud.fields] == [0, 4, 8, 12, 16, 20]
-    points = np.frombuffer(cloud.data, "<f4").reshape(2, 6)
-    np.testing.assert_allclose(points[0], [0.1, -0.2, 1.5, 1.0, 5, 2], rtol=1e-6)
-    assert np.isnan(points[1, :3]).all()
-    np.testing.assert_array_equal(points[1, 3:], [0.5, 1, 4])
+    assert [f[0] for f in cloud.fields] == ["x", "y", "z", "score", "u", "v", "width",
+                                            "width_px", "angle", "nx", "ny", "nz", "qx",
+                                            "qy", "qz", "qw"]
+    assert [f[1] for f in cloud.fields] == list(range(0, 4 * n, 4))
+    points = np.frombuffer(cloud.data, "<f4").reshape(2, n)
+    quaternion = result.grasps[0].quaternion
+    np.testing.assert_allclose(points[0], [0.1, -0.2, 1.5, 1.0, 5, 2, 0.05, 6.0, 0.0,
+                                           *APPROACH, *quaternion], rtol=1e-6)
+    # Without depth: the 3D fields NaN, the 2D ones (score, u, v, width_px, angle) filled.
+    assert np.isnan(points[1, :3]).all() and np.isnan(points[1, 6]) and \
+        np.isnan(points[1, 9:]).all()
+    np.testing.assert_allclose(points[1, [3, 4, 5, 7, 8]], [0.5, 1, 4, 3.0, 0.3], rtol=1e-6)
     assert messages.overlay_fields(_result(with_overlay=False)) is None
+
+
+@pytest.mark.parametrize("flavour", ["rclpy", "rosbags"])
+def test_grasps_are_nan_free_frames_with_z_approach_and_x_closing(flavour):
+    """``~/grasps`` holds only the grasps with 3D fields (a pose is never NaN), each a unit
+    quaternion turning z onto the approach and x onto the closing axis."""
+    types, header = (RCLPY_TYPES, _rclpy_header()) if flavour == "rclpy" else \
+        (BAG_TYPES, _bag_header())
+    poses = messages.build_outputs(_result(), header, types).grasps.poses
+    assert len(poses) == 1
+    p, q = poses[0].position, poses[0].orientation
+    assert (p.x, p.y, p.z) == pytest.approx((0.1, -0.2, 1.5))
+    quaternion = (q.x, q.y, q.z, q.w)
+    assert math.isclose(np.linalg.norm(quaternion), 1.0, abs_tol=1e-9)
+    np.testing.assert_allclose(_rotate(quaternion, (0, 0, 1)), APPROACH, atol=1e-9)
+    np.testing.assert_allclose(_rotate(quaternion, (1, 0, 0)), CLOSING, atol=1e-9)
+    np.testing.assert_allclose(_rotate(quaternion, (0, 1, 0)), np.cross(APPROACH, CLOSING),
+                               atol=1e-9)
+    assert list(messages.build_outputs(_result(depth=False), header, types).grasps.poses) == []
+
+
+@pytest.mark.parametrize("flavour", ["rclpy", "rosbags"])
+def test_grasp_markers_clear_then_draw_a_gripper_per_3d_grasp(flavour):
+    types, header = (RCLPY_TYPES, _rclpy_header()) if flavour == "rclpy" else \
+        (BAG_TYPES, _bag_header())
+    markers = messages.build_outputs(_result(), header, types, want_markers=True) \
+        .grasp_markers.markers
+    assert [m.action for m in markers] == [messages.MARKER_DELETEALL, messages.MARKER_ADD]
+    gripper = markers[1]
+    assert gripper.type == messages.MARKER_LINE_LIST and gripper.header is header
+    assert (gripper.pose.orientation.w, gripper.pose.position.z) == \
+        pytest.approx((_result().grasps[0].quaternion[3], 1.5))
+    ends = np.array([(pt.x, pt.y, pt.z) for pt in gripper.points])
+    assert len(ends) % 2 == 0 and np.isfinite(ends).all()
+    assert ends[:, 0].max() - ends[:, 0].min() == pytest.approx(0.05)  # the grasp's width
+    assert ends[:, 2].max() == 0.0 and (ends[:, 2] < 0).any()  # fingers end at the contact
+    assert (gripper.color.r, gripper.color.g) == pytest.approx((0.0, 1.0))  # score 1: green
+    none = messages.build_outputs(_result(depth=False), header, types, want_markers=True)
+    assert [m.action for m in none.grasp_markers.markers] == [messages.MARKER_DELETEALL]
+
+
+def test_message_modules_must_all_be_given():
+    with pytest.raises(ValueError, match="visualization_msgs"):
+        messages.MessageTypes.from_modules(sensor_msgs.msg, geometry_msgs.msg, std_msgs.msg,
+                                           builtin_interfaces.msg)
 
 
 class _Plain:
@@ -77,7 +154,8 @@ def test_build_outputs_for_both_libraries(flavour):
         (BAG_TYPES, _bag_header())
     result = _result()
     out = messages.build_outputs(result, header, types)
-    assert [name for name, _ in out.items()] == list(messages.OUTPUT_TYPES)
+    assert [name for name, _ in out.items()] == \
+        [name for name in messages.OUTPUT_TYPES if name != "grasp_markers"]
     for _, msg in out.items():
         assert msg.header is header
     assert out.heatmap.encoding == "32FC1" and out.overlay.encoding == "bgr8"
@@ -97,11 +175,13 @@ def test_build_outputs_for_both_libraries(flavour):
 
 
 def test_rosbags_outputs_serialise_round_trip():
-    out = messages.build_outputs(_result(), _bag_header(), BAG_TYPES)
+    out = messages.build_outputs(_result(), _bag_header(), BAG_TYPES, want_markers=True)
+    assert [name for name, _ in out.items()] == list(messages.OUTPUT_TYPES)
     for name, msg in out.items():
         kind = messages.OUTPUT_TYPES[name]
         back = TYPESTORE.deserialize_cdr(TYPESTORE.serialize_cdr(msg, kind), kind)
-        assert back.header.stamp.nanosec == 345 and back.header.frame_id == "cam"
+        for stamped in back.markers if name == "grasp_markers" else [back]:
+            assert stamped.header.stamp.nanosec == 345 and stamped.header.frame_id == "cam"
     assert messages.output_topic("top_k") == "/affordance/top_k"
     with pytest.raises(KeyError):
         messages.output_topic("nope")
@@ -125,9 +205,10 @@ def test_process_message_same_outputs_for_rclpy_and_rosbags(tiny_backbone, rng):
         results.append((result, out))
         assert out.heatmap.header is msg.header
     (r1, o1), (_, o2) = results
-    for name in messages.OUTPUT_TYPES:
-        if name != "top_k_poses":
-            assert bytes(getattr(o1, name).data) == bytes(getattr(o2, name).data)
+    for name in ("heatmap", "overlay", "top_k"):
+        assert bytes(getattr(o1, name).data) == bytes(getattr(o2, name).data)
+    assert [p.orientation.w for p in o1.grasps.poses] == \
+        [p.orientation.w for p in o2.grasps.poses]
     u = np.array([p.u for p in r1.picks])
     v = np.array([p.v for p in r1.picks])
     np.testing.assert_allclose(r1.points, deproject(u, v, depth, k, (30, 40)))

@@ -15,14 +15,18 @@ from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+from visualization_msgs.msg import MarkerArray
 
 from affordance_ros.core.encodings import COLOUR_ENCODINGS, scalar_to_fields
 from affordance_ros.core.head import Head, HeadInfo, ScoringHead, save_head
 from affordance_ros.core.pipeline import Pipeline
+from affordance_ros.ros import messages
+from affordance_ros.ros.messages import CLOUD_FIELDS
 from affordance_ros.ros.node import TORCH_THREADS, AffordanceNode
 from affordance_ros.ros.scheduler import SchedulerError
 
-ALL = ("heatmap", "overlay", "top_k", "top_k_poses")
+ALL = ("heatmap", "overlay", "top_k", "top_k_poses", "grasps")
+N_FIELDS = len(CLOUD_FIELDS)
 K = (80.0, 90.0, 30.0, 22.0)  # fx, fy, cx, cy of the depth camera
 H, W = 48, 64
 
@@ -47,7 +51,7 @@ def live(tiny_dinov2_dir):
         session.main, session.depthcam, session.embedded = session.nodes
         session.out = Collector(session.client, "/affordance")
         session.depth_out = Collector(session.client, "/depthcam/affordance",
-                                      outputs=("heatmap", "top_k", "top_k_poses"))
+                                      outputs=("heatmap", "top_k", "top_k_poses", "grasps"))
         session.image_pub = session.client.create_publisher(Image, "/image", 10)
         session.params = AsyncParameterClient(session.client, "/affordance")
         yield session
@@ -78,10 +82,11 @@ def _heat(msg) -> np.ndarray:
 
 
 def _cloud(msg) -> np.ndarray:
-    assert [f.name for f in msg.fields] == ["x", "y", "z", "score", "u", "v"]
+    assert [f.name for f in msg.fields] == list(CLOUD_FIELDS)
     assert all(f.datatype == 7 and f.count == 1 for f in msg.fields)
-    assert msg.point_step == 24 and msg.row_step == 24 * msg.width and not msg.is_dense
-    return np.frombuffer(bytes(msg.data), "<f4").reshape(msg.width, 6)
+    step = 4 * N_FIELDS
+    assert msg.point_step == step and msg.row_step == step * msg.width and not msg.is_dense
+    return np.frombuffer(bytes(msg.data), "<f4").reshape(msg.width, N_FIELDS)
 
 
 @pytest.mark.parametrize("encoding", COLOUR_ENCODINGS)
@@ -99,6 +104,7 @@ def test_every_encoding_gives_all_outputs_with_the_input_header(live, frame, enc
     assert cloud.shape[0] == 3 and np.isnan(cloud[:, :3]).all()
     assert list(cloud[:, 3]) == sorted(cloud[:, 3], reverse=True)
     assert len(got["top_k_poses"].poses) == 3
+    assert list(got["grasps"].poses) == []  # no depth: no grasp frame to publish
 
 
 def test_colour_orders_padding_and_endianness_give_the_same_heatmap(live, frame,
@@ -183,7 +189,7 @@ def test_a_head_with_nothing_to_pick_publishes_an_empty_top_k(live, frame):
     finally:
         node.pipeline.set_head(kept)
     assert not _heat(got["heatmap"]).any()
-    assert got["top_k"].width == 0 and _cloud(got["top_k"]).shape == (0, 6)
+    assert got["top_k"].width == 0 and _cloud(got["top_k"]).shape == (0, N_FIELDS)
     assert len(got["top_k_poses"].poses) == 0
     assert node.stats.without_picks == before + 1
     values = live.out.wait_diagnostics(
@@ -196,6 +202,9 @@ def test_parameters_ranges_read_only_and_run_time_changes(live, frame):
     assert not _set(live, "backbone", "embedded").successful  # read-only
     assert not _set(live, "top_k", 0).successful  # below the range
     assert not _set(live, "overlay_alpha", 2.0).successful
+    assert _set(live, "grasp_margin", 0.02).successful  # grasp settings: every next frame
+    assert live.main.pipeline.grasp_margin == 0.02
+    assert _set(live, "grasp_margin", 0.01).successful
     assert _set(live, "top_k", 2).successful
     try:
         got = _send(live, image_msg(frame, "rgb8", header(0)))
@@ -241,6 +250,37 @@ def test_overlay_only_computed_while_someone_subscribes(live, frame, monkeypatch
     assert overlays == [False, True]
 
 
+def test_grasp_markers_only_computed_while_someone_subscribes(live, frame, monkeypatch):
+    node = live.depthcam
+    build, built = messages.grasp_markers_message, []
+
+    def recorded(*args, **kwargs):
+        built.append(True)
+        return build(*args, **kwargs)
+
+    monkeypatch.setattr(messages, "grasp_markers_message", recorded)
+    depth = _depth_message(np.ones((H, W), np.float32))
+    assert not node.markers_wanted()
+    _send_with_depth(live, frame, depth, ready=_finite)
+    assert built == []
+    received: list[MarkerArray] = []
+    # Kept until the session ends (see test_incompatible_qos_is_reported_once_per_topic).
+    live.client.create_subscription(MarkerArray, "/depthcam/affordance/grasp_markers",
+                                    received.append, 10)
+    deadline = time.monotonic() + 10
+    while not node.markers_wanted() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert node.markers_wanted()
+    _send_with_depth(live, frame, depth, ready=_finite)
+    assert built
+    deadline = time.monotonic() + 10
+    while not received and time.monotonic() < deadline:
+        time.sleep(0.05)
+    markers = received[-1].markers
+    assert markers[0].action == messages.MARKER_DELETEALL and len(markers) > 1
+    assert all(m.type == messages.MARKER_LINE_LIST for m in markers[1:])
+
+
 def _depth_inputs(live):
     if not hasattr(live, "depth_pubs"):
         client = live.client
@@ -270,8 +310,8 @@ def _send_with_depth(live, frame, depth_msg, depth_offset_s: float = 0.0, ready=
         time.sleep(0.05)  # depth before colour, as a driver would interleave them
         image_pub.publish(colour)
 
-    return live.depth_out.wait((sec, 500_000_000), ("heatmap", "top_k", "top_k_poses"), send,
-                               ready=ready or (lambda _: True))
+    return live.depth_out.wait((sec, 500_000_000), ("heatmap", "top_k", "top_k_poses", "grasps"),
+                               send, ready=ready or (lambda _: True))
 
 
 def _depth_message(values: np.ndarray) -> Image:
@@ -292,13 +332,21 @@ def test_depth_deprojection_matches_hand_computed_points(live, frame, encoding):
     got = _send_with_depth(live, frame, _depth_message(values), ready=_finite)
     cloud = _cloud(got["top_k"])
     fx, fy, cx, cy = K
-    for x, y, z, _, u, v in cloud:
+    for x, y, z, _, u, v in cloud[:, :6]:
         depth = depth_mm[int(v), int(u)] / 1000.0
         np.testing.assert_allclose([x, y, z], [(u - cx) * depth / fx, (v - cy) * depth / fy,
                                                depth], rtol=1e-5)
     positions = [(p.position.x, p.position.y, p.position.z) for p in got["top_k_poses"].poses]
     np.testing.assert_allclose(positions, cloud[:, :3], rtol=1e-6)
     assert got["top_k"].header.frame_id == "camera_optical"
+    # ~/grasps over DDS: a NaN-free unit-quaternion frame per grasp with 3D fields
+    grasps = got["grasps"].poses
+    assert len(grasps) == np.isfinite(cloud[:, CLOUD_FIELDS.index("width")]).sum() > 0
+    for pose in grasps:
+        q = (pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w)
+        assert np.isfinite(q).all() and np.linalg.norm(q) == pytest.approx(1.0, abs=1e-6)
+        assert np.isfinite([pose.position.x, pose.position.y, pose.position.z]).all()
+    assert got["grasps"].header.frame_id == "camera_optical"
 
 
 def test_depth_published_just_after_its_colour_frame_is_used(live, frame):
@@ -342,6 +390,7 @@ def test_depth_out_of_slop_wrong_size_or_invalid_gives_nan(live, frame):
         got = _send_with_depth(live, frame, depth_msg, depth_offset_s=offset)
         assert np.isnan(_cloud(got["top_k"])[:, :3]).all()
         assert all(np.isnan(p.position.z) for p in got["top_k_poses"].poses)
+        assert list(got["grasps"].poses) == []
         # out of slop: counted as without depth; wrong size: rejected; zeros: neither
         assert (stats.without_depth - without, stats.rejected - rejected) == \
             {1.0: (1, 0)}.get(offset, (0, int(depth_msg.height != H)))

@@ -26,7 +26,7 @@ from affordance_ros.core.geometry import Intrinsics, deproject
 from affordance_ros.core.pipeline import Pipeline, comparison_tiles
 from affordance_ros.learn import metrics
 from affordance_ros.learn.parts import read_parts
-from affordance_ros.ros.messages import CLOUD_FIELDS
+from affordance_ros.ros.messages import CLOUD_FIELDS, OUTPUT_TYPES
 from affordance_ros.rosbag import live as bag_live
 from affordance_ros.rosbag import reindex as bag_reindex
 from affordance_ros.rosbag import replay as bag_replay
@@ -145,18 +145,17 @@ def test_round_trip_counts_headers_encodings_values(tmp_path, scene_frames, pipe
     assert not result.interrupted and not result.rejected and len(result.frames) == 3
     out = read_bag(dst)
     inputs = read_bag(src)
-    assert set(out) == set(inputs) | {f"/affordance/{n}" for n in
-                                      ("heatmap", "overlay", "top_k", "top_k_poses")}
+    assert set(out) == set(inputs) | {f"/affordance/{n}" for n in OUTPUT_TYPES}
     for topic, items in inputs.items():  # input topics copied as they were
         assert [t for t, _ in out[topic]] == [t for t, _ in items]
     assert out["/custom"][0][1] == inputs["/custom"][0][1]
     for i, frame in enumerate(scene_frames):
         image_header = inputs[IMAGE][i][1].header
-        outputs = {name: out[f"/affordance/{name}"][i] for name in
-                   ("heatmap", "overlay", "top_k", "top_k_poses")}
-        for log_time, msg in outputs.values():
+        outputs = {name: out[f"/affordance/{name}"][i] for name in OUTPUT_TYPES}
+        for name, (log_time, msg) in outputs.items():
             assert log_time == log_times[i]
-            assert msg.header == image_header
+            for stamped in msg.markers if name == "grasp_markers" else [msg]:
+                assert stamped.header == image_header
         heat, overlay = outputs["heatmap"][1], outputs["overlay"][1]
         assert (heat.encoding, heat.height, heat.width) == ("32FC1", 96, 128)
         assert (overlay.encoding, overlay.step) == ("bgr8", 128 * 3)
@@ -177,6 +176,14 @@ def test_round_trip_counts_headers_encodings_values(tmp_path, scene_frames, pipe
         poses = outputs["top_k_poses"][1].poses
         np.testing.assert_allclose([[p.position.x, p.position.y, p.position.z] for p in poses],
                                    xyz, rtol=1e-6)
+        grasps = outputs["grasps"][1].poses  # the 3D grasps, as the cloud's quaternions
+        has_3d = np.isfinite(points["width"])
+        assert len(grasps) == has_3d.sum() > 0
+        np.testing.assert_allclose(
+            [[p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w]
+             for p in grasps],
+            np.c_[points["qx"], points["qy"], points["qz"], points["qw"]][has_3d], rtol=1e-6)
+        assert len(outputs["grasp_markers"][1].markers) == len(grasps) + 1
     assert all(f.depth_used for f in result.frames)
     baseline = result.metric_means()["baseline"]
     assert baseline["n_frames"] == 3 and 0.0 <= baseline["auroc"] <= 1.0

@@ -20,6 +20,7 @@ import pytest
 from affordance_ros import cli
 from affordance_ros.core.encodings import compressed_to_rgb
 from affordance_ros.core.pipeline import Pipeline
+from affordance_ros.ros.messages import CLOUD_FIELDS
 from affordance_ros.rosbag import reindex as bag_reindex
 from affordance_ros.rosbag import storage as bag_storage
 
@@ -122,7 +123,8 @@ def test_play_feeds_the_node_and_record_captures_its_output(tmp_path, ros_env,
         expected = pipeline.process_frame(compressed_to_rgb(sent[key])).heatmap
         values = np.frombuffer(heat.data.tobytes(), "<f4").reshape(heat.height, heat.width)
         np.testing.assert_array_equal(values, expected)
-    xyz = [np.frombuffer(c.data.tobytes(), "<f4").reshape(-1, 6)[:, :3] for c in clouds]
+    xyz = [np.frombuffer(c.data.tobytes(), "<f4").reshape(-1, len(CLOUD_FIELDS))[:, :3]
+           for c in clouds]
     # depth and camera_info paired live too (a best-effort depth frame may be lost)
     assert any(np.isfinite(points).all() for points in xyz)
 
