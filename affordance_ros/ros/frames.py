@@ -86,12 +86,13 @@ def attach_depth(frame: Frame, depth_msg: Any, max_pixels: int | None = None) ->
 
 
 def finish(pipeline: Pipeline, frame: Frame, features: Features, scores: np.ndarray,
-           types: MessageTypes, want_overlay: bool = False) -> tuple[FrameResult, Outputs]:
+           types: MessageTypes, want_overlay: bool = False,
+           want_markers: bool = False) -> tuple[FrameResult, Outputs]:
     """Heatmap, picks, points and the output messages (input header unchanged)."""
     result = pipeline.finish(frame.rgb, features, scores, frame.depth_m, frame.intrinsics,
                              want_overlay, frame.timings)
     start = time.perf_counter()
-    outputs = build_outputs(result, frame.header, types)
+    outputs = build_outputs(result, frame.header, types, want_markers)
     result.timings["messages"] = time.perf_counter() - start
     return result, outputs
 
@@ -99,13 +100,14 @@ def finish(pipeline: Pipeline, frame: Frame, features: Features, scores: np.ndar
 def process(pipeline: Pipeline, image_msg: Any, types: MessageTypes, *,
             compressed: bool = False, depth_msg: Any = None,
             intrinsics: Intrinsics | None = None, want_overlay: bool = False,
-            max_pixels: int | None = None) -> tuple[Frame, FrameResult, Outputs]:
+            want_markers: bool = False, max_pixels: int | None = None
+            ) -> tuple[Frame, FrameResult, Outputs]:
     """One image message (plus the depth frame matched to it) -> the decoded frame, its
     result and the output messages; EncodingError if the colour cannot be decoded."""
     frame = decode(image_msg, compressed=compressed, depth_msg=depth_msg,
                    intrinsics=intrinsics, max_pixels=max_pixels)
     return frame, *finish(pipeline, frame, *pipeline.infer(frame.rgb, frame.timings), types,
-                          want_overlay)
+                          want_overlay, want_markers)
 
 
 class DepthBuffer:
