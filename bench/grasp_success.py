@@ -8,9 +8,11 @@ For each of ``--scenes`` synthetic tabletop scenes (one view each, ``scenes.sequ
    (the DINO-norm baseline), on the same features; each one's top-1 pick is a pixel;
 2. two geometry-only planners pick a pixel too: the centroid of the largest visible object
    whose grasp there fits the gripper, and a random pixel on an object (seeded per scene);
-3. every pick becomes a grasp by ``simulation.pose_at_pixel`` (the scene's exact geometry;
-   for the head and the baseline the grasp proposals of the node take its place once they
-   land) and is executed by ``simulation.GraspSimulator``: same scene, same start, each.
+3. the head's and the baseline's picks come with the node's own grasp proposals (the 3D
+   grasps of ``core/grasps.py`` that ``~/grasps`` publishes, from the rendered depth); the
+   geometry-only planners' picks (and a node grasp without 3D fields) become a grasp by
+   ``simulation.pose_at_pixel`` (the scene's exact geometry). Each is executed by
+   ``simulation.GraspSimulator``: same scene, same start, each.
 
 Beside the scorers, the *part check* grasps every object once at the centre of its visible
 graspable part and once at the centre of the rest, so the report says per object kind
@@ -75,17 +77,25 @@ def _frames(seed: int, count: int) -> list[scenes.SceneFrame]:
     return list(scenes.sequence(seed, count, 1, WIDTH, HEIGHT))
 
 
-def pipeline_picks(pipeline: Pipeline, frame: scenes.SceneFrame) -> dict[str, tuple[int, int]]:
+def pipeline_picks(pipeline: Pipeline, frame: scenes.SceneFrame
+                   ) -> tuple[dict[str, tuple[int, int]], dict[str, sim.GraspPose]]:
     """The head's and the baseline's top-1 pick through the node's frame path (one
-    backbone forward, scored both ways)."""
+    backbone forward, scored both ways), and its grasp in the world frame where the node
+    gave it 3D fields."""
     depth = frame.depth_mm.astype(np.float32) / 1000.0
     intrinsics = Intrinsics.from_k(frame.camera.k)
     features, scores = pipeline.infer(frame.rgb, {})
-    picks = {}
+    picks, poses = {}, {}
     for scorer, grid in (("head", scores), ("baseline", score_features(features, None))):
-        top = pipeline.finish(frame.rgb, features, grid, depth, intrinsics).picks[0]
+        result = pipeline.finish(frame.rgb, features, grid, depth, intrinsics)
+        top = result.picks[0]
         picks[scorer] = (top.u, top.v)
-    return picks
+        grasp = result.grasps[0] if result.grasps else None
+        if grasp is not None and np.isfinite(grasp.position).all():
+            position, rotation = sim.camera_to_world(frame.camera, grasp.position,
+                                                     grasp.rotation)
+            poses[scorer] = sim.GraspPose(position, rotation, float(grasp.width))
+    return picks, poses
 
 
 def _part_centres(scene: scenes.Scene, parts: np.ndarray) -> list[tuple[str, bool, int, int]]:
@@ -139,7 +149,7 @@ def run(args: argparse.Namespace) -> dict:
         for index, frame in enumerate(_frames(args.seed, args.scenes)):
             scene, camera = frame.scene, frame.camera
             parts = sim.part_image(scene, camera)
-            picks = pipeline_picks(pipeline, frame) if pipeline else {}
+            picks, poses = pipeline_picks(pipeline, frame) if pipeline else ({}, {})
             if (centre := sim.centroid_pick(scene, camera, parts)) is not None:
                 picks["centroid"] = centre
             if (point := sim.random_pick(parts, np.random.default_rng([args.seed, index]))):
@@ -152,7 +162,8 @@ def run(args: argparse.Namespace) -> dict:
                        for kind, graspable, u, v in _part_centres(scene, parts)]
             for name, kind, u, v in trials:
                 t0 = time.perf_counter()
-                outcome = simulator.execute(sim.pose_at_pixel(scene, camera, u, v))
+                pose = poses.get(name) if kind is None else None
+                outcome = simulator.execute(pose or sim.pose_at_pixel(scene, camera, u, v))
                 seconds = time.perf_counter() - t0
                 sim_seconds += seconds
                 if kind is not None:
