@@ -60,6 +60,9 @@ PARAMETERS: dict[str, ParamSpec] = {
                           "as facebook/dinov2-base, or a local HF directory", read_only=True),
     "head": ParamSpec("Path of a safetensors preference head; empty = DINO feature-norm "
                       "baseline. Settable at run time (validated hot swap)"),
+    "tasks": ParamSpec("Tasks of the head file to score, comma-separated, the main one "
+                       "first (~/heatmap, ~/top_k); each also gets ~/<task>/heatmap and "
+                       "~/<task>/top_k; empty = all", read_only=True),
     "device": ParamSpec("Inference device: auto, cpu, cuda or cuda:N", read_only=True),
     "dtype": ParamSpec("Backbone precision", choices=("auto", "float32", "bfloat16", "float16"),
                        read_only=True),

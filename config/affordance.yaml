@@ -5,6 +5,7 @@
   ros__parameters:
     backbone: embedded        # embedded | facebook/dinov2-{small,base,large,giant}[-with-registers] | HF dir
     head: ""                  # safetensors head; empty = DINO feature-norm baseline (warned)
+    tasks: ""                 # head-file tasks scored, comma-separated, main first; empty = all
     device: auto              # auto | cpu | cuda | cuda:N
     dtype: auto               # auto | float32 | bfloat16 | float16
     model_workers: 0          # frames forwarded in parallel; 0 = auto (2 on a bfloat16 CPU, else 1)

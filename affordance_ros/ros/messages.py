@@ -281,6 +281,13 @@ def grasp_markers_message(grasps: list[Grasp], header: Any, types: MessageTypes)
     return types.MarkerArray(markers=markers)
 
 
+def task_outputs(result: FrameResult, header: Any, types: MessageTypes) -> tuple[Any, Any]:
+    """``~/<task>/heatmap`` and ``~/<task>/top_k`` of one task's result: the messages of the
+    main ``~/heatmap`` and ``~/top_k``."""
+    return (image_message(heatmap_fields(result), header, types),
+            cloud_message(cloud_fields(result), header, types))
+
+
 def build_outputs(result: FrameResult, header: Any, types: MessageTypes,
                   want_markers: bool = False) -> Outputs:
     """All output messages of a frame, each with ``header`` (the input's) unchanged; the

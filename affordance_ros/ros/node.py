@@ -76,10 +76,9 @@ from .frames import (
     decode_frame,
     finish_frame,
     intrinsics_from_info,
-    run_model,
     stamp_seconds,
 )
-from .messages import OUTPUT_TYPES, MessageTypes
+from .messages import OUTPUT_TYPES, MessageTypes, task_outputs
 from .scheduler import FrameScheduler, SchedulerError, Stages
 from .workers import WorkerPlan, pin_current_thread, plan_workers, process_cpus
 
@@ -105,6 +104,19 @@ _OUTPUT_CLASSES = {"sensor_msgs/msg/Image": sensor_msgs.msg.Image,
 
 
 RCLError = _rclpy.RCLError
+#: A task name that can be a topic name's token (``~/<task>/heatmap``).
+TASK_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
+
+
+def parse_tasks(text: str) -> list[str]:
+    """The ``tasks`` parameter as task names (empty: every task of the head file); a name
+    that cannot be a topic token is a NodeError."""
+    tasks = [task.strip() for task in text.split(",") if task.strip()]
+    for task in tasks:
+        if not TASK_NAME.fullmatch(task):
+            raise NodeError(f"parameter tasks: {task!r} cannot name a topic (letters, digits "
+                            "and _, starting with a letter)")
+    return tasks
 
 
 def matched_reliability(publishers: list[Any]) -> ReliabilityPolicy | None:
@@ -198,7 +210,7 @@ class AffordanceNode(Node):
         # runs torch): the model workers start with it; restored when the node stops.
         torch.set_num_threads(self.workers.threads)
         self._scheduler: FrameScheduler = FrameScheduler(Stages(
-            decode=self._take_frame, model=lambda frame: run_model(self.pipeline, frame),
+            decode=self._take_frame, model=self._run_model,
             publish=self._publish, on_dropped=self._on_dropped, on_failed=self._on_failed,
             worker_setup=self._pin_worker), self.workers.workers, name="affordance")
         self._scheduler.start()  # the pipeline is built on a model worker: torch stays there
@@ -214,7 +226,12 @@ class AffordanceNode(Node):
     def _set_up(self, settings: dict[str, Any], bfloat16: bool) -> None:
         """The pipeline (built on a model worker), the state and the ROS entities."""
         self.pipeline: Pipeline = self._scheduler.call(
-            build_pipeline, settings, self.get_logger().warning)
+            build_pipeline, settings, self.get_logger().warning,
+            parse_tasks(str(settings["tasks"])))
+        bad = [task for task in self.pipeline.tasks if not TASK_NAME.fullmatch(task)]
+        if bad:
+            raise NodeError(f"head {settings['head']}: task {bad[0]!r} cannot name a topic; "
+                            "choose the tasks with -p tasks:=...")
         self._scheduler.call(self._warm_up)
         if bfloat16 and self.pipeline.backbone.dtype_name != "bfloat16" and \
                 self.workers.workers > 1:
@@ -252,6 +269,12 @@ class AffordanceNode(Node):
                     incompatible_qos=lambda event, n=name: self._incompatible(
                         f"~/{n}", event, "publisher (reliable, volatile)")))
             for name, kind in OUTPUT_TYPES.items()}
+        #: task -> its (heatmap, top_k) publishers, for the tasks scored at start.
+        self._task_publishers = {
+            task: tuple(self.create_publisher(_OUTPUT_CLASSES[OUTPUT_TYPES[name]],
+                                              f"~/{task}/{name}", qos)
+                        for name in ("heatmap", "top_k"))
+            for task in self.pipeline.tasks}
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
 
     def _make_subscriptions(self, reliability: str) -> None:
@@ -423,16 +446,40 @@ class AffordanceNode(Node):
         frame.timings["queue"] = start - received
         return frame
 
-    def _publish(self, frame: Frame, model_result: tuple[Any, Any], received: float) -> None:
+    def _run_model(self, frame: Frame) -> tuple[Any, Any, dict[str, np.ndarray]]:
+        """Features, the main scores and the scores of the tasks subscribed to, from one
+        forward."""
+        return self.pipeline.run_model_tasks(frame.rgb, frame.timings, self.tasks_wanted())
+
+    def tasks_wanted(self) -> list[str]:
+        """The tasks whose ``~/<task>/...`` topics someone subscribes to."""
+        return [task for task, pubs in self._task_publishers.items()
+                if any(pub.get_subscription_count() > 0 for pub in pubs)]
+
+    def _publish_tasks(self, frame: Frame, features: Any, main: Any,
+                       task_scores: dict[str, np.ndarray]) -> None:
+        """Each subscribed task's heatmap and top-K (the main task's reuse its result)."""
+        main_task = next(iter(self.pipeline.tasks), None)
+        for task, scores in task_scores.items():
+            result = main if task == main_task else self.pipeline.finish(
+                frame.rgb, features, scores, frame.depth_m, frame.intrinsics)
+            for pub, msg in zip(self._task_publishers[task],
+                                task_outputs(result, frame.header, self._types), strict=True):
+                pub.publish(msg)
+
+    def _publish(self, frame: Frame, model_result: tuple[Any, Any, dict[str, np.ndarray]],
+                 received: float) -> None:
         """The output stage: depth, heatmap, picks and messages, published (the scheduler
         calls it in arrival order and has already dropped stale results)."""
         output_start = time.monotonic()
         try:
             self._attach_depth(frame)
-            result, outputs = finish_frame(self.pipeline, frame, *model_result, self._types,
+            features, scores, task_scores = model_result
+            result, outputs = finish_frame(self.pipeline, frame, features, scores, self._types,
                                            self.overlay_wanted(), self.markers_wanted())
             for name, msg in outputs.items():
                 self._publishers_by_output[name].publish(msg)
+            self._publish_tasks(frame, features, result, task_scores)
         except Exception as exc:  # never let one frame stop the node (depth already let go)
             self._frame_failed(exc)
             return

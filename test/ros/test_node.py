@@ -18,11 +18,11 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from visualization_msgs.msg import MarkerArray
 
 from affordance_ros.core.encodings import COLOUR_ENCODINGS, scalar_to_fields
-from affordance_ros.core.head import Head, HeadInfo, ScoringHead, save_head
+from affordance_ros.core.head import Head, HeadFile, HeadInfo, ScoringHead, save_head, save_heads
 from affordance_ros.core.pipeline import Pipeline
 from affordance_ros.ros import messages
 from affordance_ros.ros.messages import CLOUD_FIELDS
-from affordance_ros.ros.node import TORCH_THREADS, AffordanceNode
+from affordance_ros.ros.node import TORCH_THREADS, AffordanceNode, NodeError, parse_tasks
 from affordance_ros.ros.scheduler import SchedulerError
 
 ALL = ("heatmap", "overlay", "top_k", "top_k_poses", "grasps")
@@ -522,7 +522,7 @@ def test_every_torch_call_runs_on_a_model_worker(frame, tiny_dinov2_dir, tmp_pat
 def test_a_result_behind_a_newer_frame_is_dropped(frame, tiny_dinov2_dir):
     """With two workers a slowed one can finish after a newer frame: its result is dropped
     (counted), so output stamps keep arrival order."""
-    from affordance_ros.ros.frames import decode_frame, run_model
+    from affordance_ros.ros.frames import decode_frame
 
     tiny = str(tiny_dinov2_dir)
 
@@ -536,7 +536,7 @@ def test_a_result_behind_a_newer_frame_is_dropped(frame, tiny_dinov2_dir):
 
         def result(sec: int, received: float) -> tuple:
             decoded = decode_frame(image_msg(frame, "rgb8", header(sec)))
-            return (decoded, run_model(node.pipeline, decoded), received)
+            return (decoded, node._run_model(decoded), received)
 
         now = time.monotonic()
         for sec, received in ((2, now + 2), (1, now + 1), (3, now + 3)):
@@ -754,3 +754,67 @@ def test_matched_reliability():
     assert matched_reliability([]) is None
     assert matched_reliability(publishers(reliable, reliable)) == reliable
     assert matched_reliability(publishers(reliable, best_effort)) == best_effort
+
+
+def test_task_names_must_be_topic_tokens():
+    assert parse_tasks(" cut, graspable ,") == ["cut", "graspable"] and parse_tasks("") == []
+    with pytest.raises(NodeError, match="tasks: 'a/b' cannot name a topic"):
+        parse_tasks("graspable,a/b")
+
+
+def test_a_task_topic_publishes_only_while_subscribed(tiny_dinov2_dir, tiny_backbone, frame,
+                                                      tmp_path):
+    """``tasks`` picks and orders the head file's tasks (the first is the main one); a
+    task's ``~/<task>/heatmap`` is scored and published only while someone subscribes."""
+    import torch
+
+    heads = []
+    for seed, task in enumerate(("graspable", "cut", "scoop")):
+        torch.manual_seed(seed)
+        info = HeadInfo(backbone=tiny_backbone.spec, feature_dim=tiny_backbone.feature_dim,
+                        mode="full", input_size=224, task=task)
+        heads.append(Head(ScoringHead(tiny_backbone.feature_dim).eval(), info))
+    path = str(save_heads(HeadFile(heads), tmp_path / "tasks.safetensors"))
+
+    def make(context):
+        return [AffordanceNode(context=context, namespace="/tasks", parameter_overrides=_overrides(
+            str(tiny_dinov2_dir), head=path, tasks="cut,graspable"))]
+
+    with ros_session(make) as session:
+        node = session.nodes[0]
+        assert node.pipeline.tasks == ("cut", "graspable")
+        wanted: list[list[str]] = []
+        run = node.pipeline.run_model_tasks
+
+        def recorded(rgb, timings, tasks):
+            wanted.append(list(tasks))
+            return run(rgb, timings, tasks)
+
+        node.pipeline.run_model_tasks = recorded
+        out = Collector(session.client, "/tasks/affordance", outputs=("heatmap",))
+        pub = session.client.create_publisher(Image, "/tasks/image", 10)
+        sec = next(_stamps)
+        before = image_msg(frame, "rgb8", header(sec, 7))
+        out.wait((sec, 7), ("heatmap",), lambda: pub.publish(before))
+        assert wanted and all(w == [] for w in wanted)  # no task topic subscribed: not scored
+        received: list[Image] = []
+        session.client.create_subscription(Image, "/tasks/affordance/graspable/heatmap",
+                                           received.append, 10)
+        sec = next(_stamps)
+        msg = image_msg(frame, "rgb8", header(sec, 7))
+        deadline = time.monotonic() + 10
+        while not node.tasks_wanted() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert node.tasks_wanted() == ["graspable"]
+        out.wait((sec, 7), ("heatmap",), lambda: pub.publish(msg))
+        deadline = time.monotonic() + 10
+        while not received and time.monotonic() < deadline:
+            time.sleep(0.05)
+        got = received[0]
+        assert (got.header.stamp.sec, got.header.stamp.nanosec) == (sec, 7)
+        expected = Pipeline(tiny_backbone, HeadFile(heads).select(["graspable"]))
+        np.testing.assert_allclose(_heat(got), expected.process_frame(frame).heatmap,
+                                   atol=1e-5)
+        assert ["graspable"] in wanted and all(w in ([], ["graspable"]) for w in wanted)
+        # Nobody on ~/cut/...: the main task is published on ~/heatmap only.
+        assert node.pipeline.tasks[0] not in node.tasks_wanted()
