@@ -67,6 +67,7 @@ from ..core.backbone import candidate_dtype, resolve_device
 from ..core.encodings import EncodingError
 from ..core.head import Head, HeadError, load_head
 from ..core.pipeline import Pipeline, build_pipeline
+from ..core.tasks import check_task
 from ..errors import AffordanceError
 from .diagnostics import FrameStats
 from .frames import (
@@ -104,19 +105,17 @@ _OUTPUT_CLASSES = {"sensor_msgs/msg/Image": sensor_msgs.msg.Image,
 
 
 RCLError = _rclpy.RCLError
-#: A task name that can be a topic name's token (``~/<task>/heatmap``).
-TASK_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
 
 
 def parse_tasks(text: str) -> list[str]:
-    """The ``tasks`` parameter as task names (empty: every task of the head file); a name
-    that cannot be a topic token is a NodeError."""
+    """The ``tasks`` parameter as task names (empty: every task of the head file); a task
+    name (core.tasks: lower-case letters, digits, _) is always a topic token
+    (``~/<task>/heatmap``), anything else is a NodeError."""
     tasks = [task.strip() for task in text.split(",") if task.strip()]
-    for task in tasks:
-        if not TASK_NAME.fullmatch(task):
-            raise NodeError(f"parameter tasks: {task!r} cannot name a topic (letters, digits "
-                            "and _, starting with a letter)")
-    return tasks
+    try:
+        return [check_task(task, "parameter tasks:") for task in tasks]
+    except ValueError as exc:
+        raise NodeError(str(exc)) from None
 
 
 def matched_reliability(publishers: list[Any]) -> ReliabilityPolicy | None:
@@ -228,10 +227,6 @@ class AffordanceNode(Node):
         self.pipeline: Pipeline = self._scheduler.call(
             build_pipeline, settings, self.get_logger().warning,
             parse_tasks(str(settings["tasks"])))
-        bad = [task for task in self.pipeline.tasks if not TASK_NAME.fullmatch(task)]
-        if bad:
-            raise NodeError(f"head {settings['head']}: task {bad[0]!r} cannot name a topic; "
-                            "choose the tasks with -p tasks:=...")
         self._scheduler.call(self._warm_up)
         if bfloat16 and self.pipeline.backbone.dtype_name != "bfloat16" and \
                 self.workers.workers > 1:

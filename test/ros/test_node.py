@@ -758,7 +758,7 @@ def test_matched_reliability():
 
 def test_task_names_must_be_topic_tokens():
     assert parse_tasks(" cut, graspable ,") == ["cut", "graspable"] and parse_tasks("") == []
-    with pytest.raises(NodeError, match="tasks: 'a/b' cannot name a topic"):
+    with pytest.raises(NodeError, match="parameter tasks: 'a/b' is not a task name"):
         parse_tasks("graspable,a/b")
 
 
