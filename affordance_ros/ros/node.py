@@ -67,6 +67,7 @@ from ..core.backbone import candidate_dtype, resolve_device
 from ..core.encodings import EncodingError
 from ..core.head import Head, HeadError, load_head
 from ..core.pipeline import Pipeline, build_pipeline
+from ..core.tasks import check_task
 from ..errors import AffordanceError
 from . import frames
 from .diagnostics import FrameStats
@@ -77,7 +78,7 @@ from .frames import (
     intrinsics_from_info,
     stamp_seconds,
 )
-from .messages import OUTPUT_TYPES, MessageTypes
+from .messages import OUTPUT_TYPES, MessageTypes, task_outputs
 from .scheduler import FrameScheduler, SchedulerError, Stages
 from .workers import WorkerPlan, pin_current_thread, plan_workers, process_cpus
 
@@ -103,6 +104,17 @@ _OUTPUT_CLASSES = {"sensor_msgs/msg/Image": sensor_msgs.msg.Image,
 
 
 RCLError = _rclpy.RCLError
+
+
+def parse_tasks(text: str) -> list[str]:
+    """The ``tasks`` parameter as task names (empty: every task of the head file); a task
+    name (core.tasks: lower-case letters, digits, _) is always a topic token
+    (``~/<task>/heatmap``), anything else is a NodeError."""
+    tasks = [task.strip() for task in text.split(",") if task.strip()]
+    try:
+        return [check_task(task, "parameter tasks:") for task in tasks]
+    except ValueError as exc:
+        raise NodeError(str(exc)) from None
 
 
 def matched_reliability(publishers: list[Any]) -> ReliabilityPolicy | None:
@@ -196,8 +208,7 @@ class AffordanceNode(Node):
         # runs torch): the model workers start with it; restored when the node stops.
         torch.set_num_threads(self.workers.threads)
         self._scheduler: FrameScheduler = FrameScheduler(Stages(
-            decode=self._take_frame,
-            model=lambda frame: self.pipeline.infer(frame.rgb, frame.timings),
+            decode=self._take_frame, model=self._infer,
             publish=self._publish, on_dropped=self._on_dropped, on_failed=self._on_failed,
             worker_setup=self._pin_worker), self.workers.workers, name="affordance")
         self._scheduler.start()  # the pipeline is built on a model worker: torch stays there
@@ -213,7 +224,8 @@ class AffordanceNode(Node):
     def _set_up(self, settings: dict[str, Any], bfloat16: bool) -> None:
         """The pipeline (built on a model worker), the state and the ROS entities."""
         self.pipeline: Pipeline = self._scheduler.call(
-            build_pipeline, settings, self.get_logger().warning)
+            build_pipeline, settings, self.get_logger().warning,
+            parse_tasks(str(settings["tasks"])))
         self._scheduler.call(self._warm_up)
         if bfloat16 and self.pipeline.backbone.dtype_name != "bfloat16" and \
                 self.workers.workers > 1:
@@ -251,6 +263,12 @@ class AffordanceNode(Node):
                     incompatible_qos=lambda event, n=name: self._incompatible(
                         f"~/{n}", event, "publisher (reliable, volatile)")))
             for name, kind in OUTPUT_TYPES.items()}
+        #: task -> its (heatmap, top_k) publishers, for the tasks scored at start.
+        self._task_publishers = {
+            task: tuple(self.create_publisher(_OUTPUT_CLASSES[OUTPUT_TYPES[name]],
+                                              f"~/{task}/{name}", qos)
+                        for name in ("heatmap", "top_k"))
+            for task in self.pipeline.tasks}
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
 
     def _make_subscriptions(self, reliability: str) -> None:
@@ -422,16 +440,40 @@ class AffordanceNode(Node):
         frame.timings["queue"] = start - received
         return frame
 
-    def _publish(self, frame: Frame, model_result: tuple[Any, Any], received: float) -> None:
+    def _infer(self, frame: Frame) -> tuple[Any, Any, dict[str, np.ndarray]]:
+        """Features, the main scores and the scores of the tasks subscribed to, from one
+        forward."""
+        return self.pipeline.infer_tasks(frame.rgb, frame.timings, self.tasks_wanted())
+
+    def tasks_wanted(self) -> list[str]:
+        """The tasks whose ``~/<task>/...`` topics someone subscribes to."""
+        return [task for task, pubs in self._task_publishers.items()
+                if any(pub.get_subscription_count() > 0 for pub in pubs)]
+
+    def _publish_tasks(self, frame: Frame, features: Any, main: Any,
+                       task_scores: dict[str, np.ndarray]) -> None:
+        """Each subscribed task's heatmap and top-K (the main task's reuse its result)."""
+        main_task = next(iter(self.pipeline.tasks), None)
+        for task, scores in task_scores.items():
+            result = main if task == main_task else self.pipeline.finish(
+                frame.rgb, features, scores, frame.depth_m, frame.intrinsics)
+            for pub, msg in zip(self._task_publishers[task],
+                                task_outputs(result, frame.header, self._types), strict=True):
+                pub.publish(msg)
+
+    def _publish(self, frame: Frame, model_result: tuple[Any, Any, dict[str, np.ndarray]],
+                 received: float) -> None:
         """The output stage: depth, heatmap, picks and messages, published (the scheduler
         calls it in arrival order and has already dropped stale results)."""
         output_start = time.monotonic()
         try:
             self._attach_depth(frame)
-            result, outputs = frames.finish(self.pipeline, frame, *model_result, self._types,
+            features, scores, task_scores = model_result
+            result, outputs = frames.finish(self.pipeline, frame, features, scores, self._types,
                                             self.overlay_wanted(), self.markers_wanted())
             for name, msg in outputs.items():
                 self._publishers_by_output[name].publish(msg)
+            self._publish_tasks(frame, features, result, task_scores)
         except Exception as exc:  # never let one frame stop the node (depth already let go)
             self._frame_failed(exc)
             return
