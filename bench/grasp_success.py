@@ -162,7 +162,7 @@ def run(args: argparse.Namespace) -> dict:
                        for kind, graspable, u, v in _part_centres(scene, parts)]
             for name, kind, u, v in trials:
                 t0 = time.perf_counter()
-                pose = poses.get(name) if kind is None else None
+                pose = poses.get(name) if kind is None and args.poses == "node" else None
                 outcome = simulator.execute(pose or sim.pose_at_pixel(scene, camera, u, v))
                 seconds = time.perf_counter() - t0
                 sim_seconds += seconds
@@ -260,6 +260,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scorers", default=",".join(SCORERS),
                         help=f"comma-separated, of {', '.join(SCORERS)}")
     parser.add_argument("--pictures", type=int, default=3, help="scenes in grasps.png")
+    parser.add_argument("--poses", choices=("node", "geometry"), default="node",
+                        help="how the head's and the baseline's picks become grasps: the "
+                             "node's own 3D grasps (core/grasps.py, from the rendered depth), "
+                             "or simulation.pose_at_pixel from the scene's exact geometry "
+                             "(default: %(default)s)")
     parser.add_argument("--output", type=Path, default=Path("results/grasp_success"))
     parser.add_argument("--json", type=Path, help="write the figures here as JSON")
     args = parser.parse_args(argv)
