@@ -254,6 +254,7 @@ def main() -> int:
         node_process.send_signal(signal.SIGINT)
         node_process.wait(timeout=30)
         executor.shutdown()
+        spinner.join(timeout=10)  # its spin may still hold the node: never destroy under it
         client.destroy_node()
         rclpy.try_shutdown(context=context)
 
