@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -58,24 +59,14 @@ class ReplayResult:
         for scorer in ("baseline", "head"):
             rows = [f.metrics[scorer] for f in self.frames if scorer in f.metrics]
             if rows:
-                out[scorer] = {name: metrics.finite_or_none(np.nanmean([r[name] for r in rows]))
-                               if any(np.isfinite(r[name]) for r in rows) else None
-                               for name in rows[0]}
-                out[scorer]["n_frames"] = len(rows)
+                out[scorer] = _means(rows, rows[0])
         return out
 
     def grasp_means(self) -> dict[str, float | None] | None:
         """Each grasp metric averaged over the frames scored against part geometry (the
         checks of the part, over the frames whose best grasp is on one); None without."""
         rows = [f.grasp for f in self.frames if f.grasp]
-        if not rows:
-            return None
-        out: dict[str, float | None] = {
-            name: metrics.finite_or_none(np.nanmean([r[name] for r in rows]))
-            if any(np.isfinite(r[name]) for r in rows) else None
-            for name in metrics.GRASP_METRICS}
-        out["n_frames"] = len(rows)
-        return out
+        return _means(rows, metrics.GRASP_METRICS) if rows else None
 
     def timing_stats(self) -> dict[str, dict[str, float]]:
         stages = sorted({k for f in self.frames for k in f.timings_ms})
@@ -156,6 +147,16 @@ class ReplayResult:
         if self.rejected:
             lines += ["", "## Rejected frames", ""] + [f"- {r}" for r in self.rejected]
         return "\n".join(lines) + "\n"
+
+
+def _means(rows: list[dict[str, float]], names: Iterable[str]) -> dict[str, float | None]:
+    """Each of ``names`` averaged over ``rows``, NaNs left out (None where every row's is
+    NaN), and ``n_frames``: how many rows."""
+    out: dict[str, float | None] = {
+        name: metrics.finite_or_none(np.nanmean([r[name] for r in rows]))
+        if any(np.isfinite(r[name]) for r in rows) else None for name in names}
+    out["n_frames"] = len(rows)
+    return out
 
 
 def write_report(result: ReplayResult, markdown: str | Path | None = None,
