@@ -314,6 +314,18 @@ def _send_with_depth(live, frame, depth_msg, depth_offset_s: float = 0.0, ready=
                                send, ready=ready or (lambda _: True))
 
 
+def _settle(stats, quiet_s: float = 0.5, timeout_s: float = 10.0) -> None:
+    """Wait until the node has received nothing new for ``quiet_s`` and published or
+    dropped everything it received: ``Collector.wait`` resends a frame until its outputs
+    arrive, so copies may still be in flight when it returns."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        seen = stats.received
+        time.sleep(quiet_s)
+        if stats.received == seen and stats.received <= stats.published + stats.dropped:
+            return
+
+
 def _depth_message(values: np.ndarray) -> Image:
     msg = Image()
     scalar_to_fields(values).fill(msg)
@@ -386,6 +398,7 @@ def test_depth_out_of_slop_wrong_size_or_invalid_gives_nan(live, frame):
     for depth_msg, offset in ((_depth_message(ones), 1.0),
                               (_depth_message(np.ones((H // 2, W), np.float32)), 0.0),
                               (_depth_message(np.zeros((H, W), np.uint16)), 0.0)):
+        _settle(stats)   # resent copies of the last frame are counted before we look
         without, rejected = stats.without_depth, stats.rejected
         got = _send_with_depth(live, frame, depth_msg, depth_offset_s=offset)
         assert np.isnan(_cloud(got["top_k"])[:, :3]).all()
