@@ -135,15 +135,19 @@ class Collector:
                          timeout: float = WAIT_S) -> dict[str, str]:
         """Key/values of the first diagnostics status called ``name`` that ``accept`` takes."""
         deadline = time.monotonic() + timeout
+        last: dict[str, str] | None = None
         while time.monotonic() < deadline:
             with self._cond:
                 for array in self.diagnostics:
                     for status in array.status:
                         values = {kv.key: kv.value for kv in status.values}
-                        if status.name == name and accept(values):
-                            return values
+                        if status.name == name:
+                            if accept(values):
+                                return values
+                            last = values
                 self._cond.wait(0.5)
-        raise AssertionError(f"no /diagnostics status {name!r} matched in {timeout} s")
+        raise AssertionError(f"no /diagnostics status {name!r} matched in {timeout} s; "
+                             f"the last one: {last}")
 
 
 class Session:

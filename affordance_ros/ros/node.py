@@ -87,6 +87,10 @@ WARN_THROTTLE_S = 5.0
 #: node shares out among its workers, even after another node in the process changed it.
 TORCH_THREADS = torch.get_num_threads()
 OUTPUT_DEPTH = 2
+#: Input queue depth. The node's own scheduler keeps only the newest frame (and counts what
+#: it drops); a depth of 1 let the middleware replace a frame unseen and uncounted whenever
+#: the executor thread stalled for one frame period on a busy CPU (test_node_transport).
+INPUT_DEPTH = 3
 WARM_UP_FORWARDS = 2
 PUBLISHER_POLL_S = 0.25  # image_reliability auto: how often to look for a first publisher
 LARGE_FRAMES_PROFILE = "fastdds_large_frames.xml"
@@ -282,6 +286,7 @@ class AffordanceNode(Node):
                        ("camera_info", sensor_msgs.msg.CameraInfo, self._on_camera_info)]
         self.input_qos: dict[str, str] = {}  # topic -> the reliability it was subscribed with
         self._waiting: list[tuple[str, type, Callable[[Any], None]]] = []
+        self._image_subscription = None
         self._publisher_poll = None
         if reliability != "auto":
             for topic, kind, callback in inputs:
@@ -315,16 +320,19 @@ class AffordanceNode(Node):
 
     def _subscribe(self, topic: str, kind: type, callback: Callable[[Any], None],
                    reliability: ReliabilityPolicy, auto: bool) -> None:
-        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=reliability,
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=INPUT_DEPTH,
+                         reliability=reliability,
                          durability=DurabilityPolicy.VOLATILE)
         name = reliability.name.lower()
         self.input_qos[topic] = f"{name} (auto)" if auto else name
-        what = f"subscription ({self.input_qos[topic]}, depth 1)"
+        what = f"subscription ({self.input_qos[topic]}, depth {INPUT_DEPTH})"
         events = SubscriptionEventCallbacks(
             incompatible_qos=lambda event: self._incompatible(topic, event, what),
             message_lost=self._on_lost if topic == self._image_topic else None)
         subscription = self.create_subscription(kind, topic, callback, qos,
                                                 event_callbacks=events)
+        if topic == self._image_topic:
+            self._image_subscription = subscription
         self.get_logger().info(f"listening on {subscription.topic_name} ({what})")
 
     def _incompatible(self, topic: str, event: Any, what: str) -> None:
@@ -577,7 +585,11 @@ class AffordanceNode(Node):
                   ("preprocessing", f"{backbone.mode} {backbone.input_size}px"),
                   ("head", self.pipeline.scorer_name()),
                   ("image QoS", self.input_qos.get(self._image_topic,
-                                                   "waiting for a publisher"))]
+                                                   "waiting for a publisher")),
+                  # Matched on the node's side: a best-effort frame sent before its writer
+                  # is matched here is dropped by the middleware without a lost-frame event.
+                  ("image publishers", str(self._image_subscription.get_publisher_count()
+                                           if self._image_subscription else 0))]
         level = DiagnosticStatus.OK if snap.output_hz > 0 or snap.input_hz == 0 \
             else DiagnosticStatus.WARN
         status = DiagnosticStatus(

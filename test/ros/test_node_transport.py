@@ -68,6 +68,11 @@ def test_640x480_frames_at_2_hz_all_get_heatmaps(tiny_dinov2_dir):
                 for ns, process in nodes.items():
                     assert process.poll() is None, f"{ns}: {process.stdout.read()}"
                 time.sleep(0.1)
+            # Best-effort frames that reach a reader before it has matched their writer are
+            # dropped without a lost-frame event: send once each node has matched its camera.
+            for ns, collector in outputs.items():
+                collector.wait_diagnostics(lambda v: int(v["image publishers"]) >= 1,
+                                           f"{ns[1:]}/affordance: frames", timeout=START_S)
             rgb = np.random.default_rng(0).integers(0, 256, (480, 640, 3), dtype=np.uint8)
             start = time.monotonic()
             for sec in range(1, FRAMES + 1):
