@@ -100,10 +100,17 @@ class ScoringHead(nn.Module):
 
     @torch.inference_mode()
     def score(self, tokens: np.ndarray) -> np.ndarray:
-        """Scores for tokens of shape (..., D) as float32 of shape (...)."""
+        """Scores for tokens of shape (..., D) as float32 of shape (...). A linear head is
+        one matrix-vector product in numpy: in torch it is an OpenMP region that, on cores
+        busy with other work, waits milliseconds for its second thread
+        (``bench/task_cost.py``)."""
         if tokens.shape[-1] != self.feature_dim:
             raise HeadError(f"head expects {self.feature_dim}-d tokens, got {tokens.shape[-1]}")
-        return self(torch.from_numpy(np.ascontiguousarray(tokens, np.float32))).numpy()
+        tokens = np.asarray(tokens, np.float32)
+        if self.kind == "linear":
+            weight = self.net.weight.detach().numpy()[0]
+            return tokens @ weight + self.net.bias.detach().numpy()[0]
+        return self(torch.from_numpy(np.ascontiguousarray(tokens))).numpy()
 
 
 def bt_loss(score_i: torch.Tensor, score_j: torch.Tensor, label: torch.Tensor) -> torch.Tensor:

@@ -80,6 +80,19 @@ def test_linear_head_is_w_dot_z_plus_b(rng):
     np.testing.assert_allclose(head.score(tokens), tokens @ w + b, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize(("kind", "hidden"), (("linear", 0), ("mlp", 8)))
+def test_score_is_the_forward_on_a_token_grid_in_float32(rng, kind, hidden):
+    """``score`` takes numpy's product for a linear head, torch's forward for an mlp: the
+    same scores either way, float32 on the grid's shape whatever the tokens' dtype."""
+    module = ScoringHead(32, kind, hidden).eval()
+    tokens = rng.normal(size=(3, 4, 32))
+    with torch.no_grad():
+        expected = module(torch.from_numpy(tokens.astype(np.float32))).numpy()
+    got = module.score(tokens)
+    assert got.dtype == np.float32 and got.shape == (3, 4)
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-6)
+
+
 def test_score_rejects_wrong_token_size(rng):
     with pytest.raises(HeadError, match="expects 32-d tokens, got 31"):
         make_head().score(rng.normal(size=(4, 31)))
