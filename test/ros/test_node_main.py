@@ -62,3 +62,23 @@ def test_bad_ros_arguments_are_one_line_and_exit_2(arguments, expected, tmp_path
     assert len(lines) == 1, lines
     assert lines[0].startswith("affordance node: error: " + expected.format(**values)), lines
     assert "/project/src" not in lines[0]  # rcl's C source locations are left out
+
+
+def test_a_task_the_head_file_lacks_is_refused_at_start_in_one_line(tiny_dinov2_dir, tmp_path,
+                                                                    capfd):
+    """``tasks`` names a task the head file does not hold: exit 2 before anything runs,
+    naming the file and the tasks it has."""
+    import torch
+
+    from affordance_ros.core.head import Head, HeadInfo, ScoringHead, save_head
+
+    torch.manual_seed(0)
+    info = HeadInfo(backbone=str(tiny_dinov2_dir), feature_dim=32, mode="full", input_size=224,
+                    task="cut")
+    head = save_head(Head(ScoringHead(32).eval(), info), tmp_path / "cut.safetensors")
+    argv = ["affordance node", "--ros-args", "-p", f"backbone:={tiny_dinov2_dir}",
+            "-p", f"head:={head}", "-p", "tasks:=cut,pound", "-p", "device:=cpu"]
+    assert main(argv) == 2
+    lines = capfd.readouterr().err.strip().splitlines()
+    assert len(lines) == 1, lines
+    assert lines[0] == f"affordance node: error: {head}: no task 'pound' (its tasks: cut)", lines
