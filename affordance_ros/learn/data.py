@@ -139,13 +139,19 @@ def category_of(object_id: str) -> str:
     return object_id.rsplit("_", 1)[0]
 
 
-def parse_object_id(image_path: str) -> str:
-    """``images/mug_01_view0.jpg`` -> ``mug_01``; a name not in the layout is a DataError."""
+def parse_view(image_path: str) -> tuple[str, int]:
+    """``images/mug_01_view3.jpg`` -> (``mug_01``, 3); a name not in the layout is a
+    DataError."""
     name = Path(image_path).name
     match = _IMAGE_NAME.match(name)
     if not match:
         raise DataError(f"{image_path}: image name is not <category>_<id>_view<k>.jpg")
-    return match.group("object")
+    return match.group("object"), int(match.group("view"))
+
+
+def parse_object_id(image_path: str) -> str:
+    """``images/mug_01_view0.jpg`` -> ``mug_01``; a name not in the layout is a DataError."""
+    return parse_view(image_path)[0]
 
 
 # -- reading ---------------------------------------------------------------------------------

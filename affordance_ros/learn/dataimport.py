@@ -13,6 +13,10 @@ directory finishes it before anything else. An import that fails or is interrupt
 its commit leaves the directory as it was (a crash leaves only its hidden staging
 directory, which the next import removes).
 
+An import adds new objects: an object id the directory has already is refused, unless the
+import appends to it (:meth:`DataImport.append_to`: the node's ``~/snapshot`` adds each
+frame as the next view of its object), which keeps the object's split and refuses another.
+
 ``imports.csv`` (``source,image_path``) says where each imported image came from; a source
 already in it is refused (a bag frame imported twice, into train and eval, say). Patch
 labels record the preprocessing they follow in ``preprocessing.json`` (and their task, when
@@ -51,6 +55,7 @@ from .data import (
     DataError,
     grid_for,
     parse_object_id,
+    parse_view,
 )
 
 IMPORTS_FILE = "imports.csv"
@@ -243,8 +248,9 @@ class DataImport:
     Entering takes the import lock (``.import.lock``: one import at a time), finishes or
     removes what a crash left (:func:`recover`) and reads what is there already; leaving
     without :meth:`commit` (an error, Ctrl-C) removes everything staged. Call
-    :meth:`check_new` for each object, :meth:`add_view` (and :meth:`add_labels`) for each
-    view, then :meth:`commit` with the splits.
+    :meth:`check_new` for each new object (or :meth:`append_to` for one that may be there
+    already), :meth:`add_view` (and :meth:`add_labels`) for each view, then :meth:`commit`
+    with the splits.
     """
 
     def __init__(self, root: str | Path, mode: str, input_size: int,
@@ -257,6 +263,8 @@ class DataImport:
             self.data.check_task(task)
         self.notes: list[str] = []
         self.existing: set[str] = set()          # object ids there already (read on entry)
+        self.existing_splits: dict[str, str] = {}  # their rows of object_split.csv
+        self._appending: dict[str, str] = {}     # object -> split, of append_to's objects
         self.imported: dict[str, str] = {}       # source -> image path, from imports.csv
         self.mapping: list[tuple[str, str]] = []
         self._labels: list[tuple[str, str, np.ndarray, str]] = []
@@ -300,6 +308,7 @@ class DataImport:
         one is refused now, not after the input was read)."""
         data = self.data
         splits = data.splits() if data.split_path.is_file() else {}
+        self.existing_splits = splits
         if data.labels_path.is_file():
             data.labels()
         _, imported = _read_csv(data.root / IMPORTS_FILE, IMPORT_COLUMNS)
@@ -308,9 +317,34 @@ class DataImport:
 
     # -- staging ---------------------------------------------------------------------------
     def check_new(self, object_id: str, where: str | Path) -> None:
-        """Refuse an object id the directory already has (``where`` names the input)."""
-        if object_id in self.existing:
+        """Refuse an object id the directory already has (``where`` names the input), unless
+        this import appends to it."""
+        if object_id in self.existing and object_id not in self._appending:
             raise DataError(f"{where}: object {object_id!r} is already in {self.data.root}")
+
+    def append_to(self, object_id: str, split: str, where: str | Path) -> int:
+        """Let this import add views to ``object_id`` whether or not the directory has it;
+        returns the first free view number (after every view it has and every one staged).
+        An object there already keeps its split: ``split`` must be it."""
+        if split not in SPLITS:
+            raise DataError(f"{where}: split {split!r} is not one of {', '.join(SPLITS)}")
+        self._check_split(object_id, split, where)
+        self._appending[object_id] = split
+        views = {view for obj, view in map(parse_view, self.data.image_paths())
+                 if obj == object_id} | self._views[object_id]
+        return max(views, default=-1) + 1
+
+    def _check_split(self, object_id: str, split: str, where: str | Path) -> None:
+        """Refuse appending to an object in another split, or to one without a split."""
+        if object_id not in self.existing:
+            return
+        there = self.existing_splits.get(object_id)
+        if there is None:
+            raise DataError(f"{where}: object {object_id!r} has images in {self.data.root} "
+                            f"but no row in {SPLIT_FILE}")
+        if there != split:
+            raise DataError(f"{where}: object {object_id!r} is in the {there} split of "
+                            f"{self.data.root}, not {split}")
 
     def add_view(self, object_id: str, view: int, content: bytes | Path, suffix: str,
                  source: str, partners: Mapping[str, tuple[bytes | Path, str]] | None = None
@@ -356,6 +390,10 @@ class DataImport:
         if set(splits) != staged:
             raise DataError(f"splits name {sorted(splits)}, the staged objects are "
                             f"{sorted(staged)}")
+        for obj, split in self._appending.items():
+            if obj in splits and splits[obj] != split:
+                raise DataError(f"object {obj!r} was appended to as {split}, committed as "
+                                f"{splits[obj]}")
         report = ImportReport(self.data.root, dict(splits), notes=list(self.notes),
                               mapping=list(self.mapping), task=self.task or DEFAULT_TASK)
         report.images = len(self.mapping)
@@ -384,6 +422,8 @@ class DataImport:
             self.existing = self._existing_objects()  # what another writer added meanwhile
             for obj in sorted(splits):
                 self.check_new(obj, "import")
+                if obj in self._appending:
+                    self._check_split(obj, splits[obj], "import")
             write_text(self._staging / JOURNAL, "moving into place\n")
             commit = _Commit(self.data.root, self._staging)
             try:

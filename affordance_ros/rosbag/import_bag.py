@@ -24,7 +24,9 @@ mask, or a mask of another size, is an error: the masks do not match the frames.
 depth frame of another size than its colour frame, or a camera_info without a usable K.
 
 Both write through :class:`dataimport.DataImport`: the data directory gets all of an import
-or none of it, and ``imports.csv`` maps each source to its image.
+or none of it, and ``imports.csv`` maps each source to its image. A frame's image, depth and
+camera_info files are :func:`ros.snapshot.frame_files`, as the node's ``~/snapshot`` writes
+them.
 """
 
 from __future__ import annotations
@@ -38,18 +40,17 @@ from typing import Any
 
 import cv2
 import numpy as np
-import yaml
 from rosbags.rosbag2 import Reader
 from tqdm import tqdm
 
 from ..core.encodings import EncodingError
 from ..core.geometry import patch_labels
-from ..core.images import decode_rgb, encode_png
+from ..core.images import encode_png
 from ..learn.data import SPLITS, DataError
 from ..learn.dataimport import DataImport, ImportReport, check_object_id
-from ..learn.import_images import sniff_suffix
 from ..ros import frames
-from ..ros.frames import intrinsics_from_info, stamp_seconds
+from ..ros.frames import stamp_seconds
+from ..ros.snapshot import PartnerError, frame_files
 from .replay import choose_topics, label_mask
 from .report import ReplayTopics
 from .storage import BagError, deserialize, messages, open_bag, topic_types
@@ -218,57 +219,15 @@ def _choose(reader: Reader, bag: Path, topics: ReplayTopics, choice: FrameChoice
     return chosen, notes
 
 
-def camera_info_yaml(info: Any) -> bytes:
-    """A CameraInfo message in the ``camera_calibration_parsers`` YAML layout."""
-    def matrix(values: Any, rows: int, cols: int) -> dict:
-        return {"rows": rows, "cols": cols, "data": [float(v) for v in values]}
-
-    distortion = list(info.d)
-    return yaml.safe_dump({
-        "image_width": int(info.width), "image_height": int(info.height),
-        "camera_name": str(info.header.frame_id),
-        "camera_matrix": matrix(info.k, 3, 3),
-        "distortion_model": str(info.distortion_model),
-        "distortion_coefficients": matrix(distortion, 1, len(distortion)),
-        "rectification_matrix": matrix(info.r, 3, 3),
-        "projection_matrix": matrix(info.p, 3, 4),
-    }, sort_keys=False).encode()
-
-
-def _colour_file(msg: Any, rgb: np.ndarray, compressed: bool) -> tuple[bytes, str]:
-    """The image file of a frame: the compressed bytes where they read back as ``rgb``
-    (what the node decoded), else a PNG of it."""
-    if compressed:
-        data = bytes(msg.data)
-        suffix = sniff_suffix(data)
-        if suffix is not None and np.array_equal(decode_rgb(data, "frame"), rgb):
-            return data, suffix
-    return encode_png(rgb), ".png"
-
-
 def _stage_frame(batch: DataImport, object_id: str, frame: _Chosen, msgs: dict[str, Any],
                  topics: ReplayTopics, source: str, max_pixels: int | None) -> None:
     """Decode one chosen frame with its partners and stage its files and labels."""
     where = f"frame stamped {frame.stamp:.3f}"
-    intrinsics = None
-    if "camera_info" in msgs:
-        try:
-            intrinsics = intrinsics_from_info(msgs["camera_info"])
-        except EncodingError as exc:
-            raise BagError(f"{topics.camera_info} for the {where}: {exc}") from None
-    decoded = frames.decode(msgs["image"], compressed=topics.compressed,
-                           depth_msg=msgs.get("depth"), intrinsics=intrinsics,
-                           max_pixels=max_pixels)
-    if decoded.depth_error:
-        raise BagError(f"{topics.depth} for the {where}: {decoded.depth_error}")
-    partners: dict[str, tuple[bytes, str]] = {}
-    if decoded.depth_m is not None:
-        depth = decoded.depth_m
-        millimetres = np.where(np.isfinite(depth), np.rint(depth * 1000), 0)
-        partners["depth"] = (encode_png(np.clip(millimetres, 0, 65535).astype(np.uint16)),
-                             ".png")
-    if intrinsics is not None:
-        partners["camera_info"] = (camera_info_yaml(msgs["camera_info"]), ".yaml")
+    try:
+        decoded, files = frame_files(msgs, topics.compressed, max_pixels)
+    except PartnerError as exc:
+        topic = topics.depth if exc.role == "depth" else topics.camera_info
+        raise BagError(f"{topic} for the {where}: {exc.reason}") from None
     mask = None
     if "labels" in msgs:
         try:
@@ -276,9 +235,9 @@ def _stage_frame(batch: DataImport, object_id: str, frame: _Chosen, msgs: dict[s
         except EncodingError as exc:
             raise BagError(f"labels topic {topics.labels} for the {where}: {exc}; the masks "
                            "do not match the frames") from None
-        partners["masks"] = (encode_png(mask.astype(np.uint8) * 255), ".png")
-    content, suffix = _colour_file(msgs["image"], decoded.rgb, topics.compressed)
-    image_path = batch.add_view(object_id, frame.view, content, suffix, source, partners)
+        files["masks"] = (encode_png(mask.astype(np.uint8) * 255), ".png")
+    content, suffix = files.pop("images")
+    image_path = batch.add_view(object_id, frame.view, content, suffix, source, files)
     if mask is not None:
         batch.add_labels(image_path, patch_labels(mask, batch.mode, batch.input_size),
                          BAG_RATER)
