@@ -99,6 +99,13 @@ PARAMETERS: dict[str, ParamSpec] = {
     "max_pixels": ParamSpec("Reject frames with more pixels than this", 1, 1 << 28, 1, kind=int),
     "diagnostics_period": ParamSpec("Seconds between /diagnostics messages", 0.1, 60.0,
                                     read_only=True, kind=float),
+    "snapshot_dir": ParamSpec("Data directory that ~/snapshot writes the newest frame into "
+                              "(created if missing); empty = ~/snapshot refuses"),
+    "snapshot_object_id": ParamSpec("Object (<category>_<id>) each ~/snapshot adds its frame "
+                                    "to, as the next view"),
+    "snapshot_split": ParamSpec("Split of a new ~/snapshot object; an object there already "
+                                "keeps its own, and another is refused",
+                                choices=("train", "eval")),
 }
 
 

@@ -24,3 +24,6 @@
     depth_slop: 0.05          # max |stamp difference| (s) between a colour and a depth frame
     max_pixels: 16777216      # frames above this many pixels are rejected
     diagnostics_period: 1.0   # seconds between /diagnostics messages
+    snapshot_dir: ""          # data directory ~/snapshot writes into; empty = ~/snapshot refuses
+    snapshot_object_id: object_01  # <category>_<id> each snapshot adds a view to
+    snapshot_split: train     # train | eval: split of a new snapshot object

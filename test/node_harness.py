@@ -16,7 +16,7 @@ import rclpy
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray
-from rclpy.executors import MultiThreadedExecutor
+from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image, PointCloud2
@@ -159,9 +159,11 @@ class Session:
 
 
 @contextmanager
-def ros_session(make_nodes: Callable[[Any], list]) -> Iterator[Session]:
+def ros_session(make_nodes: Callable[[Any], list], single_threaded: bool = False
+                ) -> Iterator[Session]:
     """Start a private-domain context with ``make_nodes(context)`` and a client node;
-    tear everything down (threads joined) afterwards."""
+    tear everything down (threads joined) afterwards. ``single_threaded`` spins them on one
+    thread, as ``affordance node`` does (a callback that blocks then blocks them all)."""
     os.environ.update(ros_environment())
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=DOMAIN_ID)
@@ -172,7 +174,8 @@ def ros_session(make_nodes: Callable[[Any], list]) -> Iterator[Session]:
         nodes = make_nodes(context)
         client = rclpy.create_node("affordance_test_client", context=context)
         nodes.append(client)
-        executor = MultiThreadedExecutor(num_threads=2, context=context)
+        executor = SingleThreadedExecutor(context=context) if single_threaded else \
+            MultiThreadedExecutor(num_threads=2, context=context)
         for node in nodes:
             executor.add_node(node)
         thread = threading.Thread(target=executor.spin, name="test-executor", daemon=True)

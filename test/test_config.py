@@ -51,11 +51,6 @@ def test_readme_table_lists_every_parameter_with_its_default_range_and_mutabilit
             assert re.sub(r"\s+", " ", limits) in (expected, expected + step), name
 
 
-def test_parameters_with_choices_are_read_only():
-    """The node checks choices at start-up only; rclpy refuses to set read-only ones."""
-    assert all(spec.read_only for spec in PARAMETERS.values() if spec.choices)
-
-
 @pytest.mark.parametrize("line, value, problem", [
     ("depth_slop: 0.05", "depth_slop: 0", None),  # an integer where a float goes is a float
     ("input_size: 224", "input_size: 230", "not 112 + a multiple of 14"),

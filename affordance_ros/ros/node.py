@@ -9,17 +9,21 @@ thread builds and publishes the messages, so a slow model drops stale frames (co
 instead of building a backlog. Every torch call of the node (loading the model, the dtype
 probe, each forward, loading a hot-swapped head) runs on a model worker, whose torch threads
 are its share of the cores. The core count is torch's default (set OMP_NUM_THREADS to change
-it).
+it). ``~/snapshot`` writes the newest frame into a data directory on a thread of its own
+(:meth:`AffordanceNode._on_snapshot`), so neither the executor nor a model worker waits on
+the disk.
 """
 
 from __future__ import annotations
 
 import difflib
+import functools
 import os
 import re
 import sys
 import time
 from collections.abc import Callable, MutableMapping
+from concurrent.futures import ThreadPoolExecutor
 from itertools import pairwise
 from pathlib import Path
 from typing import Any
@@ -39,6 +43,7 @@ from rcl_interfaces.msg import (
     ParameterDescriptor,
     SetParametersResult,
 )
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -52,7 +57,9 @@ from rclpy.qos import (
     QoSProfile,
     ReliabilityPolicy,
 )
+from rclpy.task import Future
 from rclpy.utilities import remove_ros_args
+from std_srvs.srv import Trigger
 
 from ..config import (
     NODE_NAME,
@@ -69,6 +76,8 @@ from ..core.head import Head, HeadError, load_head
 from ..core.pipeline import Pipeline, build_pipeline
 from ..core.tasks import check_task
 from ..errors import AffordanceError
+from ..learn.data import DataError
+from ..learn.dataimport import check_object_id
 from . import frames
 from .diagnostics import FrameStats
 from .frames import (
@@ -80,6 +89,7 @@ from .frames import (
 )
 from .messages import OUTPUT_TYPES, MessageTypes, task_outputs
 from .scheduler import FrameScheduler, SchedulerError, Stages
+from .snapshot import write_snapshot
 from .workers import WorkerPlan, pin_current_thread, plan_workers, process_cpus
 
 WARN_THROTTLE_S = 5.0
@@ -149,6 +159,21 @@ class NodeError(AffordanceError, ValueError):
     """A node setting that cannot work (bad choice value, unusable parameter)."""
 
 
+def parameter_problem(name: str, value: Any) -> str | None:
+    """What is wrong with ``value`` for the node parameter ``name`` beyond what its ROS
+    descriptor says (choices, an integer step, an object id's form), in one line; None if
+    nothing. Checked at start-up and on every set."""
+    try:
+        PARAMETERS[name].check(value)
+        if name == "snapshot_object_id":
+            check_object_id(value, "snapshot_object_id")
+    except DataError as exc:
+        return str(exc)
+    except ValueError as exc:
+        return f"parameter {name}: {exc}"
+    return None
+
+
 def descriptor(name: str, spec: ParamSpec) -> ParameterDescriptor:
     """The ROS descriptor of a parameter: description (with choices), range, read-only."""
     text = spec.description
@@ -186,11 +211,9 @@ class AffordanceNode(Node):
             self.declare_parameter(name, defaults[name], descriptor(name, spec))
         self._warn_unknown_parameters()
         settings = {name: self.get_parameter(name).value for name in PARAMETERS}
-        for name, spec in PARAMETERS.items():  # what descriptors cannot say: choices, step
-            try:
-                spec.check(settings[name])
-            except ValueError as exc:
-                raise NodeError(f"parameter {name}: {exc}") from None
+        for name in PARAMETERS:
+            if problem := parameter_problem(name, settings[name]):
+                raise NodeError(problem)
         if not settings["head"]:
             self._warn_baseline()
         self._threads_before = torch.get_num_threads()
@@ -211,6 +234,8 @@ class AffordanceNode(Node):
         # Process-wide (torch has one count, which each new thread takes up when it first
         # runs torch): the model workers start with it; restored when the node stops.
         torch.set_num_threads(self.workers.threads)
+        # Decodes and writes snapshots (no torch); its thread starts with the first one.
+        self._snapshot_writer = ThreadPoolExecutor(1, thread_name_prefix="affordance-snapshot")
         self._scheduler: FrameScheduler = FrameScheduler(Stages(
             decode=self._take_frame, model=self._infer,
             publish=self._publish, on_dropped=self._on_dropped, on_failed=self._on_failed,
@@ -249,11 +274,17 @@ class AffordanceNode(Node):
         self._use_depth = bool(settings["use_depth"])
         self._depth = DepthBuffer(DEPTH_RING)
         self._intrinsics = None
+        self._newest_image: Any = None        # what ~/snapshot writes, with
+        self._newest_camera_info: Any = None  # the newest usable camera_info
 
         self._make_publishers()
         self._make_subscriptions(settings["image_reliability"])
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.create_timer(float(settings["diagnostics_period"]), self._publish_diagnostics)
+        # A group of its own: while a snapshot is written, the image callback (the node's
+        # default group) goes on.
+        self.create_service(Trigger, "~/snapshot", self._on_snapshot,
+                            callback_group=MutuallyExclusiveCallbackGroup())
 
     # -- wiring ------------------------------------------------------------------------------
     def _make_publishers(self) -> None:
@@ -355,6 +386,7 @@ class AffordanceNode(Node):
 
     # -- callbacks (executor thread: keep them trivial) -------------------------------------
     def _on_image(self, msg: Any) -> None:
+        self._newest_image = msg
         self.stats.on_received()
         if self._use_depth:
             self._depth.expect(stamp_seconds(msg.header))
@@ -392,6 +424,79 @@ class AffordanceNode(Node):
             self._intrinsics = intrinsics_from_info(msg)
         except EncodingError as exc:
             self._reject(str(exc))
+            return
+        self._newest_camera_info = msg
+
+    # -- ~/snapshot --------------------------------------------------------------------------
+    async def _on_snapshot(self, request: Trigger.Request, response: Trigger.Response
+                           ) -> Trigger.Response:
+        """Write the newest colour frame (with its depth and camera_info under use_depth) into
+        ``snapshot_dir`` as the next view of ``snapshot_object_id``; answer with its image
+        path, or refuse (success false) saying why. The messages are taken here, on the
+        executor; the snapshot thread decodes and writes them while this coroutine waits
+        without holding the executor (the thread wakes it), so frames, parameters and
+        diagnostics go on meanwhile."""
+        job = self._snapshot_job()
+        if isinstance(job, str):
+            return self._snapshot_refused(response, job)
+        root, write = job
+        done: Future = Future()
+        executor = self.executor
+
+        def run() -> None:
+            try:
+                done.set_result(write())
+            except Exception as exc:  # answered below, whatever it is
+                done.set_exception(exc)
+            if executor is not None:
+                executor.wake()
+
+        self._snapshot_writer.submit(run)
+        try:
+            image_path, partners = await done
+        except (AffordanceError, OSError) as exc:
+            return self._snapshot_refused(response, snapshot_error(exc))
+        except Exception as exc:
+            self.get_logger().error(f"snapshot failed: {type(exc).__name__}: {exc}")
+            return self._snapshot_refused(response, f"{type(exc).__name__}: {exc}")
+        missing = [p for p in ("depth", "camera_info") if self._use_depth and p not in partners]
+        response.success = True
+        response.message = image_path + (f" (without {' and '.join(missing)}: none within "
+                                         f"depth_slop of the frame)" if missing else "")
+        self.get_logger().info(f"snapshot: {response.message} in {root}")
+        return response
+
+    def _snapshot_refused(self, response: Trigger.Response, reason: str) -> Trigger.Response:
+        response.success, response.message = False, reason
+        self.get_logger().warning(f"snapshot refused: {reason}")
+        return response
+
+    def _snapshot_job(self) -> tuple[str, Callable[[], tuple[str, list[str]]]] | str:
+        """The data directory and the write ~/snapshot is to run (the messages it writes
+        taken now), or why it refuses."""
+        root = str(self.get_parameter("snapshot_dir").value)
+        if not root:
+            return ("snapshot_dir is not set (ros2 param set "
+                    f"{self.get_fully_qualified_name()} snapshot_dir DATA_DIR)")
+        image = self._newest_image
+        if image is None:
+            return f"no frame has arrived on {self.resolve_topic_name(self._image_topic)} yet"
+        msgs = {"image": image}
+        if self._use_depth:
+            depth = self._depth.nearest(stamp_seconds(image.header), self._depth_slop)
+            if depth is not None:
+                msgs["depth"] = depth
+            if self._newest_camera_info is not None:
+                msgs["camera_info"] = self._newest_camera_info
+        stamp = image.header.stamp
+        source = (f"{self.get_fully_qualified_name()}:{self.resolve_topic_name(self._image_topic)}"
+                  f"@{stamp.sec}.{stamp.nanosec:09d}")
+        backbone = self.pipeline.backbone
+        return root, functools.partial(
+            write_snapshot, root, str(self.get_parameter("snapshot_object_id").value),
+            str(self.get_parameter("snapshot_split").value), msgs, source,
+            compressed=self._compressed, max_pixels=self._max_pixels, mode=backbone.mode,
+            input_size=backbone.input_size)
 
     def _warm_up(self) -> None:
         """Forwards on a blank frame before any subscription (on a model worker): the first
@@ -526,7 +631,11 @@ class AffordanceNode(Node):
         """Validate every change first (loading a new head), then apply them all."""
         changes: dict[str, Any] = {}
         head = None
-        for param in params:  # choices need no check: every parameter with them is read-only
+        for param in params:
+            if param.name in PARAMETERS and \
+                    (problem := parameter_problem(param.name, param.value)):
+                return SetParametersResult(successful=False, reason=problem)
+        for param in params:
             if param.name not in PARAMETERS:
                 continue
             if param.name == "head" and param.value:
@@ -604,6 +713,7 @@ class AffordanceNode(Node):
 
     def _stop_threads(self) -> None:
         self._scheduler.stop()
+        self._snapshot_writer.shutdown(wait=True)  # a snapshot being written is finished
         torch.set_num_threads(self._threads_before)
 
     def destroy_node(self) -> None:
@@ -618,6 +728,14 @@ Run the affordance node until Ctrl-C: camera frames on `image` in; ~/heatmap, ~/
 ~/top_k, ~/top_k_poses, ~/grasps, ~/grasp_markers and /diagnostics out. Later ROS
 arguments override earlier ones, so put --params-file before -p.
 """
+
+
+def snapshot_error(exc: Exception) -> str:
+    """A failed snapshot's reason in one line: a file-system error names the path."""
+    if isinstance(exc, OSError) and exc.strerror:
+        where = f" {exc.filename}" if exc.filename else ""
+        return f"cannot write{where}: {exc.strerror}"
+    return str(exc).splitlines()[0]
 
 
 def wants_help(argv: list[str]) -> bool:
