@@ -1,8 +1,8 @@
 """New objects into a data directory, all or nothing: the one writer of every importer.
 
 An import stages each new file (the image and its partners: ``depth/``, ``camera_info/``,
-``masks/``, named after the image) and the new CSV rows in a hidden directory inside the
-data directory (``.import-<random>/``) while it reads and checks its input, so nothing
+``masks/``, ``regions/``, named after the image) and the new CSV rows in a hidden directory
+inside the data directory (``.import-<random>/``) while it reads and checks its input, so nothing
 the data directory shows changes before :meth:`DataImport.commit`. The commit writes a
 journal (``COMMIT`` in the staging directory), then moves the files into place and merges
 the rows into the CSVs, in an order where every step leaves a readable directory

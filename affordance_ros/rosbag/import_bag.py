@@ -18,8 +18,9 @@ the frame the node decodes, else a lossless PNG): ``depth/<stem>.png`` (16-bit m
 0 = no depth) of the depth frame nearest by stamp within ``depth_slop``, and
 ``camera_info/<stem>.yaml`` (the ``camera_calibration_parsers`` layout) of the camera_info
 nearest by stamp. With a labels topic (mono8 / 8UC1 masks, >= 128 graspable), the mask
-nearest by stamp within ``depth_slop`` becomes ``masks/<stem>.png`` and the frame's patch
-labels (rater ``bag_gt``, the 30% rule of :func:`geometry.patch_labels`); a frame without a
+nearest by stamp within ``depth_slop`` becomes ``regions/<stem>.png`` (the pixel-level
+ground truth ``evaluate``'s pixel metrics read, as ``import-umd`` writes it) and the frame's
+patch labels (rater ``bag_gt``, the 30% rule of :func:`geometry.patch_labels`); a frame without a
 mask, or a mask of another size, is an error: the masks do not match the frames. So is a
 depth frame of another size than its colour frame, or a camera_info without a usable K.
 
@@ -46,7 +47,7 @@ from tqdm import tqdm
 from ..core.encodings import EncodingError
 from ..core.geometry import patch_labels
 from ..core.images import encode_png
-from ..learn.data import SPLITS, DataError
+from ..learn.data import REGIONS_DIR, SPLITS, DataError
 from ..learn.dataimport import DataImport, ImportReport, check_object_id
 from ..ros import frames
 from ..ros.frames import stamp_seconds
@@ -235,7 +236,7 @@ def _stage_frame(batch: DataImport, object_id: str, frame: _Chosen, msgs: dict[s
         except EncodingError as exc:
             raise BagError(f"labels topic {topics.labels} for the {where}: {exc}; the masks "
                            "do not match the frames") from None
-        files["masks"] = (encode_png(mask.astype(np.uint8) * 255), ".png")
+        files[REGIONS_DIR] = (encode_png(mask.astype(np.uint8) * 255), ".png")
     content, suffix = files.pop("images")
     image_path = batch.add_view(object_id, frame.view, content, suffix, source, files)
     if mask is not None:

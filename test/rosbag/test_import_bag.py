@@ -127,7 +127,7 @@ def test_bag_frames_keep_depth_camera_info_and_mask_labels(tmp_path, frames, sto
         info = yaml.safe_load((data_dir / "camera_info" / f"{stem}.yaml").read_text())
         assert info["camera_matrix"]["data"] == pytest.approx(frame.camera.k)
         assert (info["image_width"], info["image_height"]) == (128, 96)
-        mask = cv2.imread(str(data_dir / "masks" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
+        mask = cv2.imread(str(data.region_file(f"images/{stem}.png")), cv2.IMREAD_UNCHANGED)
         assert np.array_equal(mask, np.where(frame.mask >= 128, 255, 0))
         np.testing.assert_array_equal(data.label_grid(f"images/{stem}.png"),
                                       patch_labels(frame.mask >= 128, "full", SIDE))
@@ -376,6 +376,8 @@ def test_demo_bag_to_a_trained_head_and_its_replay(tmp_path, tiny_dinov2_dir, ca
     report = json.loads((tmp_path / "eval.json").read_text())
     assert report["patch"]["eval"]["head"]["n_images"] == 10
     assert report["patch"]["train"]["head"]["n_images"] == 20
+    # the label masks went to regions/, so the pixel-level metrics cover the bag's frames too
+    assert report["pixel"]["eval"]["head"]["n_images"] == 10
     assert cli.main(["replay", str(DEMO_BAG), "-o", str(tmp_path / "replay"), *DEMO_TOPICS,
                      "--head", str(head), *backbone, "--json",
                      str(tmp_path / "replay.json")]) == 0
