@@ -21,6 +21,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import IO
 
+from ..errors import AffordanceError
+
 #: Where Linux (4.7+) reports the umask without changing it.
 _PROC_STATUS = "/proc/self/status"
 _umask_lock = threading.Lock()
@@ -110,11 +112,20 @@ def write_text(path: str | Path, text: str) -> Path:
     return Path(path)
 
 
+class BusyError(AffordanceError, OSError):
+    """Another process holds the lock of ``path`` (:func:`exclusive` with ``wait=False``)."""
+
+    def __init__(self, path: str | Path) -> None:
+        super().__init__(f"{path}: in use by another process")
+        self.path = Path(path)
+
+
 @contextmanager
-def exclusive(path: str | Path) -> Iterator[None]:
+def exclusive(path: str | Path, wait: bool = True) -> Iterator[None]:
     """Hold an advisory lock on ``<path>.lock`` (created beside it) for a read-modify-write
     of ``path``: two writers that each rewrite the whole file would otherwise lose each
-    other's rows. Where the platform has no ``fcntl`` it does not lock."""
+    other's rows. ``wait=False``: a BusyError at once where another process holds it. Where
+    the platform has no ``fcntl`` it does not lock."""
     try:
         import fcntl
     except ImportError:  # not POSIX
@@ -122,7 +133,10 @@ def exclusive(path: str | Path) -> Iterator[None]:
         return
     lock = Path(f"{path}.lock")
     with open(lock, "a") as handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise BusyError(path) from None
         try:
             yield
         finally:

@@ -38,12 +38,13 @@ import os
 import re
 from collections import Counter, defaultdict
 from collections.abc import Iterable, Iterator
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from ..core.atomic import atomic_open, write_text
+from ..core.atomic import BusyError, atomic_open, exclusive, write_text
 from ..core.tasks import DEFAULT_TASK, check_task
 from ..errors import AffordanceError
 
@@ -519,13 +520,28 @@ class CsvAppender:
     A new or empty file gets the header; an existing file must have the same header. A last
     line without newline that holds every column (a file saved by an editor) gets its
     newline; one that does not (a crash in the middle of a write) is cut off, with a
-    warning naming the file, line and dropped bytes.
+    warning naming the file, line and dropped bytes. One appender per file at a time, held
+    by a lock for its life (``<file>.lock``): a second one would number its rater's queries
+    from the same start, and its repair would cut off the row the first is writing.
     """
 
     def __init__(self, path: str | Path, columns: Iterable[str]) -> None:
         self.path = Path(path)
         self.columns = tuple(columns)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._lock = ExitStack()
+        try:
+            self._lock.enter_context(exclusive(self.path, wait=False))
+        except BusyError:
+            raise _error(self.path, None, "another collect or serve is writing it: one at "
+                                          "a time (serve takes many raters at once)") from None
+        try:
+            self._open()
+        except BaseException:
+            self._lock.close()
+            raise
+
+    def _open(self) -> None:
         fresh = not self.path.exists() or self.path.stat().st_size == 0
         if not fresh:
             self._check_and_repair()
@@ -578,6 +594,7 @@ class CsvAppender:
     def close(self) -> None:
         if not self._handle.closed:
             self._handle.close()
+        self._lock.close()
 
     def __enter__(self) -> CsvAppender:
         return self

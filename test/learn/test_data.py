@@ -196,6 +196,26 @@ def test_appender_header_fsync_and_resume(tmp_path, monkeypatch):
     assert next_query_index(path, "carol") == 0
 
 
+def test_one_appender_per_file_at_a_time(tmp_path):
+    """A second writer (another collect or serve) is refused in one line while the first
+    holds the file, and touches nothing; once the first closes, it may open. A file whose
+    header is wrong leaves the lock free."""
+    path = tmp_path / "prefs.csv"
+    with CsvAppender(path, PREFERENCE_COLUMNS) as log:
+        log.append(pref())
+        before = path.read_bytes()
+        with pytest.raises(DataError, match=re.escape(
+                f"{path}: another collect or serve is writing it: one at a time")):
+            CsvAppender(path, PREFERENCE_COLUMNS)
+        log.append(pref(query_index=1))
+        assert path.read_bytes().startswith(before)
+    with pytest.raises(DataError, match="header"):
+        CsvAppender(path, LABEL_COLUMNS)
+    with CsvAppender(path, PREFERENCE_COLUMNS) as log:
+        log.append(pref(query_index=2))
+    assert [p.query_index for p in read_preferences(path, GRID, IMAGES)] == [0, 1, 2]
+
+
 def test_appender_cuts_a_partial_line_and_checks_header(tmp_path):
     path = tmp_path / "prefs.csv"
     with CsvAppender(path, PREFERENCE_COLUMNS) as log:
