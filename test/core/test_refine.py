@@ -9,7 +9,8 @@ import pytest
 
 from affordance_ros.core import heatmap as hm
 from affordance_ros.core.geometry import plan_geometry
-from affordance_ros.core.refine import guided_filter, refined_heatmap
+from affordance_ros.core.images import read_rgb
+from affordance_ros.core.refine import EPS, _shrink, guided_filter, refined_heatmap
 
 
 def _step_frame(height: int = 120, width: int = 160, edge: int = 70) -> np.ndarray:
@@ -101,3 +102,35 @@ def test_the_grid_refined_is_the_heatmap_refined(height, width):
 def test_bad_arguments_say_what_is_wrong(call, message):
     with pytest.raises(ValueError, match=message):
         call(np.zeros((120, 160), np.float32), _step_frame())
+
+
+def _fast_and_exact(rgb: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """refined_heatmap at the default half-cell radius and He et al.'s filter of the same
+    heatmap fitted at full resolution, on ``rgb`` with random grid scores."""
+    geo = plan_geometry(rgb.shape[0], rgb.shape[1], "full", 224)
+    scores = np.random.default_rng(seed).normal(size=geo.grid)
+    radius = max(1.0, 0.5 * geo.cell_size)
+    assert _shrink(radius) > 1                    # the fast path: fitted on a shrunk copy
+    exact = _reference(hm.heatmap(scores, geo), rgb, round(radius), EPS)
+    return refined_heatmap(scores, rgb, geo, 0.5), exact
+
+
+def _assert_close_to_exact(fast: np.ndarray, exact: np.ndarray) -> None:
+    assert np.abs(fast - exact).max() < 0.05 and np.abs(fast - exact).mean() < 0.005
+
+
+@pytest.mark.parametrize("name", ("hammer_04", "ladle_03", "trowel_01"))
+def test_the_fast_filter_is_the_full_resolution_one_on_real_frames(umd_dir, name):
+    """Fitting the coefficients on the shrunk copy (He and Sun's fast filter) gives the map
+    that fitting them at full resolution gives, on UMD-i frames large enough to shrink."""
+    rgb = read_rgb(sorted(umd_dir.glob(f"{name}/*_rgb.jpg"))[0])
+    _assert_close_to_exact(*_fast_and_exact(rgb, 0))
+
+
+def test_the_fast_filter_is_the_full_resolution_one_on_a_camera_sized_frame():
+    """The same on a 640x480 frame: a bright box on a dark table, with sensor noise."""
+    rgb = np.full((480, 640, 3), 60.0)
+    rgb[120:360, 200:440] = 190.0
+    noise = np.random.default_rng(1).normal(0.0, 6.0, rgb.shape)
+    rgb = np.clip(cv2.GaussianBlur(rgb, (0, 0), 2) + noise, 0, 255).astype(np.uint8)
+    _assert_close_to_exact(*_fast_and_exact(rgb, 2))
