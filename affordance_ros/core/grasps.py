@@ -55,6 +55,26 @@ _MIN_PLANE_POINTS = 6
 #: A ray meeting the fitted plane at a smaller cosine than this is grazing: lifted at the
 #: read depth instead.
 _MIN_RAY_COSINE = 0.15
+#: Support plane: pixels sampled across the frame's shorter side, points its hypotheses are
+#: scored on, hypotheses (three points each, from a fixed seed: the same frame gives the
+#: same plane), inlier distance (m) and the fewest inliers, as a share of the valid samples,
+#: for the dominant plane to count as the surface objects stand on.
+_SUPPORT_SIDE = 48
+_SUPPORT_SCORED = 1024
+_SUPPORT_HYPOTHESES = 128
+_SUPPORT_TOLERANCE = 0.005
+_MIN_SUPPORT_SHARE = 0.25
+#: A surface whose normal is closer to the support plane than this cosine (about 70 degrees
+#: or more from its normal) is a side: approached horizontally; anything else from above.
+_SIDE_COSINE = 0.35
+#: From above, the fingers straddle the points within this distance (m) of the grasp centre
+#: along the part (about a pad's half width); points this close to the support (m) are the
+#: support, not the part; the part's top is the mean of the points within _TOP_BAND (m) of
+#: its highest. Pixels across the window they are read from, at most.
+_STRIP = 0.01
+_SUPPORT_BAND = 0.004
+_TOP_BAND = 0.003
+_TOP_SIDE = 24
 _NAN3 = (math.nan, math.nan, math.nan)
 _NAN4 = (math.nan, math.nan, math.nan, math.nan)
 
@@ -231,11 +251,12 @@ def propose(heat: np.ndarray, picks: list[GraspPoint], geo: FrameGeometry,
     use_depth = (depth_m is not None and intrinsics is not None
                  and depth_m.shape[:2] == heat.shape)
     half = max(2, round(window_cells * geo.cell_size))
+    support = support_plane(depth_m, intrinsics) if use_depth and picks else None
     out = []
     for pick in picks:
         if use_depth:
             grasp = _lift(_grasp_2d(heat, pick, half, depth_m), depth_m, intrinsics,
-                          geo.cell_size, gripper_max_width, margin)
+                          geo.cell_size, gripper_max_width, margin, support)
         else:
             grasp = _grasp_2d(heat, pick, half)
         out.append(grasp)
@@ -355,7 +376,7 @@ def _steps(half: int) -> np.ndarray:
 
 
 def _lift(grasp: Grasp, depth_m: np.ndarray, intrinsics: Intrinsics, cell: float,
-          gripper_max_width: float, margin: float) -> Grasp:
+          gripper_max_width: float, margin: float, support: SupportPlane | None) -> Grasp:
     """``grasp`` with its 3D fields, or unchanged where no valid depth is near it (3-vectors
     as plain floats: a few numpy calls per pick cost more than the arithmetic)."""
     height, width = depth_m.shape[:2]
@@ -379,13 +400,87 @@ def _lift(grasp: Grasp, depth_m: np.ndarray, intrinsics: Intrinsics, cell: float
         grazing = abs(facing) < _MIN_RAY_COSINE * math.sqrt(_dot(end, end))
         scale = z0 if grazing else offset / facing
         ends.append((end[0] * scale, end[1] * scale, end[2] * scale))
-    span = (ends[1][0] - ends[0][0], ends[1][1] - ends[0][1], ends[1][2] - ends[0][2])
-    rotation = frame_rotation((-normal[0], -normal[1], -normal[2]), span)
-    closing = _tuple(rotation[:, 0])
-    width_m = min(abs(_dot(span, closing)) + margin, gripper_max_width)
+    span = _sub(ends[1], ends[0])
+    across = _sub(span, _scale(normal, _dot(span, normal)))   # on the surface, across it
+    width_m = min(math.sqrt(_dot(across, across)) + margin, gripper_max_width)
+    approach, closing = _scale(normal, -1.0), span
+    if support is not None:
+        approach, closing, position = _support_frame(
+            depth_m, intrinsics, grasp, (cu, cv, max(3, round(cell / 2), math.ceil(half_px))),
+            position, normal, span, (width_m - margin) / 2, support)
+    rotation = frame_rotation(approach, closing)
     return Grasp(grasp.pick, grasp.u, grasp.v, grasp.angle, grasp.width_px, grasp.elongation,
-                 grasp.score, position, _tuple(rotation[:, 2]), closing,
+                 grasp.score, position, _tuple(rotation[:, 2]), _tuple(rotation[:, 0]),
                  rotation_to_quaternion(rotation), width_m)
+
+
+def _support_frame(depth_m: np.ndarray, intrinsics: Intrinsics, grasp: Grasp,
+                   window: tuple[int, int, int], position: Vec3, normal: Vec3, span: Vec3,
+                   reach: float, support: SupportPlane) -> tuple[Vec3, Vec3, Vec3]:
+    """Approach, closing direction and origin of a grasp of a part on ``support``: a side
+    (``normal`` within _SIDE_COSINE of horizontal) horizontally into it, closing
+    horizontally, at the surface point; anything else straight down the support's normal,
+    closing horizontally across the part's axis (the region's major axis in the image,
+    lifted onto the support), at the top of the part between the fingers (:func:`_top`)."""
+    up = support.up
+    along = _dot(normal, up)
+    if abs(along) < _SIDE_COSINE:
+        inward = _sub(_scale(up, along), normal)   # -normal, made horizontal
+        if _dot(inward, position) > 0:             # away from the camera
+            return inward, _cross(up, inward), position
+    axis = _lifted_direction(grasp.u, grasp.v, grasp.angle + math.pi / 2, intrinsics, up)
+    if axis is None:   # the major axis' ray plane is the support's: across the extent
+        closing = _sub(span, _scale(up, _dot(span, up)))
+        axis = _cross(up, closing)
+    else:
+        closing = _cross(up, axis)
+        if _dot(closing, span) < 0:
+            closing = _scale(closing, -1.0)
+    return (_scale(up, -1.0), closing,
+            _top(depth_m, intrinsics, window, position, closing, axis, reach, support))
+
+
+def _lifted_direction(u: float, v: float, angle: float, intrinsics: Intrinsics,
+                      up: Vec3) -> Vec3 | None:
+    """The direction on planes of normal ``up`` that the image shows at (u, v) along
+    ``angle``: where the plane of rays through that image line meets them (the same at any
+    height), unit; None when the two planes are parallel."""
+    ray = _ray(u, v, intrinsics)
+    image = (math.cos(angle) / intrinsics.fx, math.sin(angle) / intrinsics.fy, 0.0)
+    direction = _cross(_cross(ray, image), up)
+    length = math.sqrt(_dot(direction, direction))
+    if not length > 1e-9 * math.sqrt(_dot(ray, ray) * _dot(image, image)):
+        return None
+    return _scale(direction, 1.0 / length)
+
+
+def _top(depth_m: np.ndarray, intrinsics: Intrinsics, window: tuple[int, int, int],
+         position: Vec3, closing: Vec3, axis: Vec3, reach: float, support: SupportPlane
+         ) -> Vec3:
+    """Where a grasp from above meets the part: of the window's points between the fingers
+    (within ``reach`` of ``position`` along ``closing``, _STRIP along ``axis``) that stand
+    above the support, the highest (within _TOP_BAND), centred across the part (their mean
+    along ``closing``); ``position`` when there are none."""
+    u, v, half = window
+    rows, cols = _window(depth_m.shape, u, v, half)
+    stride = max(1, (2 * half + 1) // _TOP_SIDE)
+    z = depth_m[rows, cols][::stride, ::stride]
+    vv, uu = np.nonzero((z > 0) & (z < np.inf))   # NaN compares false
+    if not vv.size:
+        return position
+    zs = z[vv, uu].astype(np.float64)
+    points = np.column_stack([(uu * stride + (cols.start - intrinsics.cx)) * (zs / intrinsics.fx),
+                              (vv * stride + (rows.start - intrinsics.cy)) * (zs / intrinsics.fy),
+                              zs]) - position
+    local = points @ np.array([closing, axis, support.up]).T   # across, along, up
+    rise = local[:, 2]
+    keep = ((np.abs(local[:, 0]) <= max(reach, _STRIP)) & (np.abs(local[:, 1]) <= _STRIP)
+            & (rise > _SUPPORT_BAND - support.height(position)))
+    if not keep.any():
+        return position
+    top = float(rise[keep].max())
+    centre = float(local[keep & (rise >= top - _TOP_BAND), 0].mean())
+    return _add(position, _add(_scale(closing, centre), _scale(support.up, top)))
 
 
 Vec3 = tuple[float, float, float]
@@ -398,6 +493,76 @@ def _ray(u: float, v: float, intrinsics: Intrinsics) -> Vec3:
 
 def _dot(a: Vec3, b: Vec3) -> float:
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _add(a: Vec3, b: Vec3) -> Vec3:
+    return a[0] + b[0], a[1] + b[1], a[2] + b[2]
+
+
+def _sub(a: Vec3, b: Vec3) -> Vec3:
+    return a[0] - b[0], a[1] - b[1], a[2] - b[2]
+
+
+def _scale(a: Vec3, k: float) -> Vec3:
+    return a[0] * k, a[1] * k, a[2] * k
+
+
+def _cross(a: Vec3, b: Vec3) -> Vec3:
+    return a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
+
+
+@dataclass(frozen=True)
+class SupportPlane:
+    """The plane the objects stand on, camera optical frame: unit normal ``up``, out of it
+    towards the camera, and ``offset`` = up . p for its points p (m)."""
+
+    up: Vec3
+    offset: float
+
+    def height(self, point: Vec3) -> float:
+        """How far (m) ``point`` stands above the plane (negative: below)."""
+        return _dot(self.up, point) - self.offset
+
+
+def support_plane(depth_m: np.ndarray, intrinsics: Intrinsics) -> SupportPlane | None:
+    """The frame's dominant plane, taken for the surface the objects stand on (a table, a
+    bin's floor): RANSAC over a sparse grid of its valid depths, refined by a least-squares
+    fit to its inliers; None when it holds fewer than _MIN_SUPPORT_SHARE of them or the
+    camera sees it edge-on (grasps then approach along the local surface normal)."""
+    height, width = depth_m.shape[:2]
+    stride = max(1, min(height, width) // _SUPPORT_SIDE)
+    first = stride // 2
+    z = depth_m[first::stride, first::stride]
+    vv, uu = np.nonzero((z > 0) & (z < np.inf))   # NaN compares false
+    if vv.size < _SUPPORT_SIDE:
+        return None
+    zs = z[vv, uu].astype(np.float64)
+    points = np.column_stack([(uu * stride + (first - intrinsics.cx)) * (zs / intrinsics.fx),
+                              (vv * stride + (first - intrinsics.cy)) * (zs / intrinsics.fy),
+                              zs])
+    triples = points[np.random.default_rng(0).integers(0, len(points),
+                                                       (_SUPPORT_HYPOTHESES, 3))]
+    normals = np.cross(triples[:, 1] - triples[:, 0], triples[:, 2] - triples[:, 0])
+    lengths = np.linalg.norm(normals, axis=1)
+    usable = lengths > 1e-12
+    normals[usable] /= lengths[usable, None]
+    offsets = np.einsum("ij,ij->i", normals, triples[:, 0])
+    scored = points[::max(1, -(-len(points) // _SUPPORT_SCORED))]
+    votes = (np.abs(scored @ normals.T - offsets) <= _SUPPORT_TOLERANCE).sum(axis=0)
+    best = int(np.argmax(np.where(usable, votes, -1)))
+    normal, offset = normals[best], offsets[best]
+    for _ in range(2):   # refit to the inliers, then once more to the refit's inliers
+        inliers = points[np.abs(points @ normal - offset) <= _SUPPORT_TOLERANCE]
+        if len(inliers) < max(3, _MIN_SUPPORT_SHARE * len(points)):
+            return None
+        centroid = inliers.mean(axis=0)
+        normal = np.linalg.eigh(np.cov(inliers.T))[1][:, 0]
+        offset = float(normal @ centroid)
+    if offset > 0:   # out of the plane towards the camera, at the origin
+        normal, offset = -normal, -offset
+    if -offset < _MIN_RAY_COSINE * float(np.linalg.norm(centroid)):   # edge-on
+        return None
+    return SupportPlane(_tuple(normal), offset)
 
 
 def _surface_depth(window: np.ndarray) -> float | None:

@@ -183,15 +183,31 @@ def _rendered_handle(yaw_deg: float, radius: float = 0.014):
     along = np.array([math.cos(yaw), math.sin(yaw), 0.0])
     a = np.array([0.0, 0.33, radius]) - 0.08 * along
     b = a + 0.16 * along
-    part = scenes.Part(scenes.Capsule(tuple(a), tuple(b), radius), scenes.plain((150, 100, 60)),
-                       True)
+    depth, mask, intrinsics, camera = _rendered(scenes.Capsule(tuple(a), tuple(b), radius))
+    in_camera = [camera.rotation @ (p - camera.centre) for p in (a, b)]
+    return depth, mask, intrinsics, in_camera
+
+
+def _rendered(shape: scenes.Primitive):
+    """One graspable part on the table, ray-cast at 320x240: its metric depth (sensor holes
+    at edges), mask, intrinsics and camera."""
+    part = scenes.Part(shape, scenes.plain((150, 100, 60)), True)
     scene = scenes.Scene(("hammer",), (part,), scenes.plain((220, 214, 196)), (0,))
     camera = scenes.make_camera(320, 240)
     frame = scenes.render(scene, camera, scenes.Lighting(np.array([0.3, 0.2, 1.0])),
                           np.random.default_rng(0), supersample=1)
     depth = frame.depth_mm.astype(np.float32) / 1000.0
-    in_camera = [camera.rotation @ (p - camera.centre) for p in (a, b)]
-    return depth, frame.mask > 0, Intrinsics.from_k(camera.k), in_camera
+    return depth, frame.mask > 0, Intrinsics.from_k(camera.k), camera
+
+
+def _world_up(camera: scenes.Camera) -> np.ndarray:
+    """The table's normal (world z) in the camera's optical frame."""
+    return camera.rotation @ np.array([0.0, 0.0, 1.0])
+
+
+def _degrees(a: np.ndarray, b: np.ndarray) -> float:
+    return math.degrees(math.acos(np.clip(np.dot(a, b) / np.linalg.norm(a) / np.linalg.norm(b),
+                                          -1.0, 1.0)))
 
 
 @pytest.mark.parametrize("yaw", [10.0, 55.0, 100.0, 150.0])
@@ -214,6 +230,76 @@ def test_a_ray_cast_handle_gives_its_axis_width_and_normal(yaw):
         inward = to_axis / np.linalg.norm(to_axis)
         assert math.degrees(math.acos(np.clip(np.dot(grasp.approach, inward), -1, 1))) < 20
         assert 2 * radius <= grasp.width <= 0.08
+
+
+def test_the_support_plane_is_the_table_under_the_objects():
+    """The frame's dominant plane is the table (world z = 0), whatever stands on it; a frame
+    with no plane, or too little depth, has none."""
+    depth, _, intrinsics, camera = _rendered(scenes.Frustum(0.02, 0.30, 0.0, 0.12, 0.04, 0.04))
+    plane = grasps.support_plane(depth, intrinsics)
+    assert _degrees(np.array(plane.up), _world_up(camera)) < 0.5
+    table = camera.rotation @ (np.array([-0.1, 0.45, 0.0]) - camera.centre)
+    assert plane.height(tuple(table)) == pytest.approx(0.0, abs=0.002)
+    rim = camera.rotation @ (np.array([0.02, 0.26, 0.12]) - camera.centre)
+    assert plane.height(tuple(rim)) == pytest.approx(0.12, abs=0.003)
+    rng = np.random.default_rng(0)
+    assert grasps.support_plane(rng.uniform(0.3, 1.0, (240, 320)).astype(np.float32),
+                                intrinsics) is None
+    assert grasps.support_plane(np.zeros((240, 320), np.float32), intrinsics) is None
+
+
+@pytest.mark.parametrize("yaw", [10.0, 55.0, 100.0, 150.0])
+def test_a_handle_on_the_table_is_grasped_from_above_at_its_top(yaw):
+    """A capsule lying on the table, seen from 52 degrees above the horizon: the approach is
+    straight down the table's normal (not the local normal, which faces the camera), the
+    fingers close horizontally across the capsule, the origin is on its top line, where
+    fingers coming from above meet it, and the opening clears its diameter."""
+    radius = 0.014
+    depth, mask, intrinsics, (a, b) = _rendered_handle(yaw, radius)
+    heat = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), GEO.cell_size / 3)
+    heat /= heat.max()
+    found = propose(heat, pixel_picks(heat, _zero_scores(), GEO, 3, 20.0), GEO, depth,
+                    intrinsics)
+    up = _world_up(scenes.make_camera(320, 240))
+    axis = (b - a) / np.linalg.norm(b - a)
+    for grasp in found:
+        _check_frame(grasp)
+        assert _degrees(-np.array(grasp.approach), up) < 1.0
+        assert abs(_degrees(np.array(grasp.closing), axis) - 90) < 8
+        assert abs(_degrees(np.array(grasp.closing), up) - 90) < 1.0
+        p = np.array(grasp.position)
+        t = np.clip((p - a) @ axis, 0, np.linalg.norm(b - a))
+        top = a + t * axis + radius * up
+        assert np.linalg.norm(p - top) < 0.003
+        assert 2 * radius <= grasp.width <= 2 * radius + MARGIN + 0.006
+
+
+def test_an_upright_rod_is_grasped_from_the_side():
+    """An upright rod 3 cm across and 16 cm tall (a bottle's neck), picked on its side 6 to
+    12 cm up: approached horizontally, through its axis, the fingers closing horizontally;
+    the origin on its surface, the opening clearing it."""
+    x, y, r = 0.0, 0.28, 0.015
+    depth, mask, intrinsics, camera = _rendered(scenes.Frustum(x, y, 0.0, 0.16, r, r))
+    heat = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), GEO.cell_size / 3)
+    heat /= heat.max()
+    up = _world_up(camera)
+    bottom = camera.rotation @ (np.array([x, y, 0.0]) - camera.centre)
+    picks = []
+    for z in (0.06, 0.09, 0.12):   # the side facing the camera, at that height
+        px, py, pz = camera.rotation @ (np.array([x, y - r, z]) - camera.centre)
+        u, v = (round(intrinsics.fx * px / pz + intrinsics.cx),
+                round(intrinsics.fy * py / pz + intrinsics.cy))
+        picks.append(hm.GraspPoint(float(heat[v, u]), 0.0, 0, 0, u, v))
+    for grasp in propose(heat, picks, GEO, depth, intrinsics):
+        _check_frame(grasp)
+        p, approach = np.array(grasp.position), np.array(grasp.approach)
+        assert abs(_degrees(approach, up) - 90) < 1.0
+        assert abs(_degrees(np.array(grasp.closing), up) - 90) < 1.0
+        to_axis = bottom - p
+        to_axis -= (to_axis @ up) * up    # horizontal, from the origin to the axis
+        assert np.linalg.norm(to_axis) == pytest.approx(r, abs=0.004)
+        assert _degrees(approach, to_axis) < 10
+        assert 2 * r <= grasp.width <= 2 * r + MARGIN + 0.006
 
 
 def test_a_tilted_plane_gives_its_normal_and_the_width_in_metres():
