@@ -59,8 +59,8 @@ _MIN_RAY_COSINE = 0.15
 #: scored on, hypotheses (three points each, from a fixed seed: the same frame gives the
 #: same plane), inlier distance (m) and the fewest inliers, as a share of the valid samples,
 #: for the dominant plane to count as the surface objects stand on.
-_SUPPORT_SIDE = 48
-_SUPPORT_SCORED = 1024
+_SUPPORT_SIDE = 32
+_SUPPORT_SCORED = 256
 _SUPPORT_HYPOTHESES = 128
 _SUPPORT_TOLERANCE = 0.005
 _MIN_SUPPORT_SHARE = 0.25
@@ -74,7 +74,10 @@ _SIDE_COSINE = 0.35
 _STRIP = 0.01
 _SUPPORT_BAND = 0.004
 _TOP_BAND = 0.003
-_TOP_SIDE = 24
+_TOP_SIDE = 16
+#: A pick on an edge or a hole grows its surface from the front-most surface pixel within
+#: this many of the region's samples of it.
+_SEED_REACH = 2
 _NAN3 = (math.nan, math.nan, math.nan)
 _NAN4 = (math.nan, math.nan, math.nan, math.nan)
 
@@ -252,10 +255,11 @@ def propose(heat: np.ndarray, picks: list[GraspPoint], geo: FrameGeometry,
                  and depth_m.shape[:2] == heat.shape)
     half = max(2, round(window_cells * geo.cell_size))
     support = support_plane(depth_m, intrinsics) if use_depth and picks else None
+    ground = None if support is None else (intrinsics, support)
     out = []
     for pick in picks:
         if use_depth:
-            grasp = _lift(_grasp_2d(heat, pick, half, depth_m), depth_m, intrinsics,
+            grasp = _lift(_grasp_2d(heat, pick, half, depth_m, ground), depth_m, intrinsics,
                           geo.cell_size, gripper_max_width, margin, support)
         else:
             grasp = _grasp_2d(heat, pick, half)
@@ -263,14 +267,34 @@ def propose(heat: np.ndarray, picks: list[GraspPoint], geo: FrameGeometry,
     return out
 
 
-def _smooth(depth_m: np.ndarray, rows: slice, cols: slice, stride: int, u: int, v: int
-            ) -> np.ndarray | None:
+#: The support plane and the intrinsics that place pixels above it.
+Ground = tuple[Intrinsics, "SupportPlane"]
+
+
+def _standing(z: np.ndarray, us: np.ndarray, vs: np.ndarray, ground: Ground) -> np.ndarray:
+    """Where the depths ``z`` at pixel coordinates ``us``, ``vs`` (broadcast) stand more than
+    _SUPPORT_BAND above the support plane (NaN: not)."""
+    intrinsics, support = ground
+    up = support.up
+    facing = (up[0] * (us - intrinsics.cx) / intrinsics.fx
+              + up[1] * (vs - intrinsics.cy) / intrinsics.fy + up[2])
+    return z * facing - support.offset > _SUPPORT_BAND
+
+
+def _smooth(depth_m: np.ndarray, rows: slice, cols: slice, stride: int, u: int, v: int,
+            ground: Ground | None = None) -> tuple[np.ndarray, tuple[int, int], bool] | None:
     """Of the window's every ``stride``-th pixel (as the region's shape takes them, the
     pick's among them), those with valid depth and no jump of more than DEPTH_BAND to a
     neighbour: surfaces, two pixels apart where they meet, so no 8-connected path runs from
-    one to another; None where pixel (u, v) is not on one."""
-    z = depth_m[rows.start + (v - rows.start) % stride:rows.stop:stride,
-                cols.start + (u - cols.start) % stride:cols.stop:stride]
+    one to another; with them, the (row, col) among them of the pixel the pick's surface
+    grows from: (u, v)'s own, or where (u, v) lies on an edge or a hole, the front-most
+    (least depth) within _SEED_REACH samples of it (a score peak on an edge belongs to the
+    surface in front); None where there is none. With ``ground``, where that pixel stands
+    above the support, only the pixels that stand above it too (a handle lying on a table
+    meets it without a depth jump on its near side); the flag says whether it does."""
+    first_row = rows.start + (v - rows.start) % stride
+    first_col = cols.start + (u - cols.start) % stride
+    z = depth_m[first_row:rows.stop:stride, first_col:cols.stop:stride]
     smooth = (z > 0) & (z < np.inf)   # NaN compares false
     jump_u = ~(np.abs(z[:, 1:] - z[:, :-1]) <= DEPTH_BAND)   # a hole is a jump too
     jump_v = ~(np.abs(z[1:] - z[:-1]) <= DEPTH_BAND)
@@ -278,26 +302,48 @@ def _smooth(depth_m: np.ndarray, rows: slice, cols: slice, stride: int, u: int, 
     smooth[:, :-1] &= ~jump_u
     smooth[1:] &= ~jump_v
     smooth[:-1] &= ~jump_v
-    return smooth if smooth[(v - rows.start) // stride, (u - cols.start) // stride] else None
+    at = (v - rows.start) // stride, (u - cols.start) // stride
+    if not smooth[at]:
+        r0, c0 = max(0, at[0] - _SEED_REACH), max(0, at[1] - _SEED_REACH)
+        near = np.where(smooth[r0:at[0] + _SEED_REACH + 1, c0:at[1] + _SEED_REACH + 1],
+                        z[r0:at[0] + _SEED_REACH + 1, c0:at[1] + _SEED_REACH + 1], np.inf)
+        front = np.unravel_index(int(np.argmin(near)), near.shape)
+        if not near[front] < np.inf:
+            return None
+        at = r0 + int(front[0]), c0 + int(front[1])
+    standing = False
+    if ground is not None:
+        above = _standing(z, np.arange(first_col, cols.stop, stride)[None, :],
+                          np.arange(first_row, rows.stop, stride)[:, None], ground)
+        if standing := bool(above[at]):
+            smooth &= above
+    return smooth, at, standing
 
 
 def _surface_run(depth_m: np.ndarray, u: int, v: int, cos: float, sin: float, low: float,
-                 high: float, half: int) -> tuple[float, float]:
+                 high: float, half: int, ground: Ground | None = None) -> tuple[float, float]:
     """``low`` .. ``high`` (pixels from (u, v) along (cos, sin), within ``half``) cut to the
     surface (u, v) lies on: where the depth along the line jumps by more than DEPTH_BAND
-    between neighbouring valid samples (holes skipped)."""
+    between neighbouring valid samples (holes skipped), and with ``ground``, where (u, v)
+    stands above the support, where the line comes down onto it."""
     steps = _steps(half)
-    z = cv2.remap(depth_m, u + steps * cos, v + steps * sin, cv2.INTER_NEAREST,
-                  borderMode=cv2.BORDER_CONSTANT, borderValue=0.0).ravel()
+    us, vs = u + steps * cos, v + steps * sin
+    z = cv2.remap(depth_m, us, vs, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                  borderValue=0.0).ravel()
+    standing = None if ground is None else _standing(z, us.ravel(), vs.ravel(), ground)
+    if standing is not None and not standing[half]:
+        standing = None
     ends = [low, high]
     for side, order in enumerate(_sides(half)):
         valid = order[(z[order] > 0) & (z[order] < np.inf)]   # NaN compares false
-        if valid.size < 2:
-            continue
-        along = z[valid]
-        jumps = np.flatnonzero(np.abs(along[1:] - along[:-1]) > DEPTH_BAND)
-        if jumps.size:   # half a pixel past the last sample on the surface
-            edge = float(valid[jumps[0]] - half) + (0.5 if side else -0.5)
+        cuts = []   # the last sample on the surface and the first off it
+        if valid.size >= 2:
+            jumps = np.flatnonzero(np.abs(z[valid[1:]] - z[valid[:-1]]) > DEPTH_BAND)
+            cuts += [(int(valid[jumps[0]]), int(valid[jumps[0] + 1]))] if jumps.size else []
+        if standing is not None and (down := np.flatnonzero(~standing[valid])).size:
+            cuts.append((int(valid[down[0] - 1]) if down[0] else half, int(valid[down[0]])))
+        if cuts:   # the edge half way between them (through the holes an edge leaves)
+            edge = sum(min(cuts, key=lambda cut: abs(cut[0] - half))) / 2 - half
             ends[side] = max(edge, low) if side == 0 else min(edge, high)
     return min(ends[0], 0.0), max(ends[1], 0.0)
 
@@ -309,9 +355,9 @@ def _window(shape: tuple[int, ...], u: int, v: int, half: int) -> tuple[slice, s
 
 
 def _grasp_2d(heat: np.ndarray, pick: GraspPoint, half: int,
-              depth_m: np.ndarray | None = None) -> Grasp:
+              depth_m: np.ndarray | None = None, ground: Ground | None = None) -> Grasp:
     """The 2D grasp of the module text; with ``depth_m``, within the surface the pick lies
-    on."""
+    on (and with ``ground``, above the support where the pick stands above it)."""
     rows, cols = _window(heat.shape, pick.u, pick.v, half)
     crop = heat[rows, cols]
     pu, pv = pick.u - cols.start, pick.v - rows.start
@@ -323,20 +369,27 @@ def _grasp_2d(heat: np.ndarray, pick: GraspPoint, half: int,
     floor = float(coarse.min())
     level = floor + REGION_LEVEL * (peak - floor)
     high_score = coarse >= level
-    if depth_m is not None:   # only the surface the pick lies on, where it has depth
-        smooth = _smooth(depth_m, rows, cols, stride, pick.u, pick.v)
-        if smooth is not None:
-            high_score &= smooth
+    seed, standing = (pv // stride, pu // stride), False
+    surface = None if depth_m is None else _smooth(depth_m, rows, cols, stride, pick.u,
+                                                   pick.v, ground)
+    if surface is not None:   # only the surface the pick lies on, where it has depth
+        smooth, seed, standing = surface
+        high_score &= smooth
+        high_score[seed] = True
     _, labels = cv2.connectedComponents(high_score.view(np.uint8), connectivity=8)
-    shape = region_shape(labels == labels[pv // stride, pu // stride])
+    shape = region_shape(labels == labels[seed])
     angle = shape.minor_angle
     cos, sin = math.cos(angle), math.sin(angle)
-    low, high = _extent(crop, pu, pv, cos, sin, level, half)
+    su, sv = pu % stride + seed[1] * stride, pv % stride + seed[0] * stride
+    # on a part standing above the support the fingers must clear all of it: the extent is
+    # the part's, not the score's
+    low, high = (-half, half) if standing else _extent(crop, su, sv, cos, sin, level, half)
     if depth_m is not None:
-        low, high = _surface_run(depth_m, pick.u, pick.v, cos, sin, low, high, half)
+        low, high = _surface_run(depth_m, cols.start + su, rows.start + sv, cos, sin, low,
+                                 high, half, ground)
     middle = (low + high) / 2
-    return Grasp(pick, pick.u + middle * cos, pick.v + middle * sin, angle, high - low,
-                 shape.elongation, pick.score)
+    return Grasp(pick, cols.start + su + middle * cos, rows.start + sv + middle * sin, angle,
+                 high - low, shape.elongation, pick.score)
 
 
 def _extent(crop: np.ndarray, u: int, v: int, cos: float, sin: float, level: float,
@@ -526,8 +579,8 @@ class SupportPlane:
 
 def support_plane(depth_m: np.ndarray, intrinsics: Intrinsics) -> SupportPlane | None:
     """The frame's dominant plane, taken for the surface the objects stand on (a table, a
-    bin's floor): RANSAC over a sparse grid of its valid depths, refined by a least-squares
-    fit to its inliers; None when it holds fewer than _MIN_SUPPORT_SHARE of them or the
+    bin's floor): RANSAC over a sparse grid of its valid depths, refitted by least squares
+    in depth to its inliers; None when it holds fewer than _MIN_SUPPORT_SHARE of them or the
     camera sees it edge-on (grasps then approach along the local surface normal)."""
     height, width = depth_m.shape[:2]
     stride = max(1, min(height, width) // _SUPPORT_SIDE)
@@ -542,7 +595,9 @@ def support_plane(depth_m: np.ndarray, intrinsics: Intrinsics) -> SupportPlane |
                               zs])
     triples = points[np.random.default_rng(0).integers(0, len(points),
                                                        (_SUPPORT_HYPOTHESES, 3))]
-    normals = np.cross(triples[:, 1] - triples[:, 0], triples[:, 2] - triples[:, 0])
+    (ax, ay, az), (bx, by, bz) = (np.moveaxis(triples[:, k] - triples[:, 0], 1, 0)
+                                  for k in (1, 2))
+    normals = np.column_stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx])
     lengths = np.linalg.norm(normals, axis=1)
     usable = lengths > 1e-12
     normals[usable] /= lengths[usable, None]
@@ -550,19 +605,17 @@ def support_plane(depth_m: np.ndarray, intrinsics: Intrinsics) -> SupportPlane |
     scored = points[::max(1, -(-len(points) // _SUPPORT_SCORED))]
     votes = (np.abs(scored @ normals.T - offsets) <= _SUPPORT_TOLERANCE).sum(axis=0)
     best = int(np.argmax(np.where(usable, votes, -1)))
-    normal, offset = normals[best], offsets[best]
-    for _ in range(2):   # refit to the inliers, then once more to the refit's inliers
-        inliers = points[np.abs(points @ normal - offset) <= _SUPPORT_TOLERANCE]
-        if len(inliers) < max(3, _MIN_SUPPORT_SHARE * len(points)):
-            return None
-        centroid = inliers.mean(axis=0)
-        normal = np.linalg.eigh(np.cov(inliers.T))[1][:, 0]
-        offset = float(normal @ centroid)
-    if offset > 0:   # out of the plane towards the camera, at the origin
-        normal, offset = -normal, -offset
-    if -offset < _MIN_RAY_COSINE * float(np.linalg.norm(centroid)):   # edge-on
+    inliers = points[np.abs(points @ normals[best] - offsets[best]) <= _SUPPORT_TOLERANCE]
+    if len(inliers) < _MIN_SUPPORT_SHARE * len(points):
         return None
-    return SupportPlane(_tuple(normal), offset)
+    fit = _depth_plane(inliers[:, 0], inliers[:, 1], inliers[:, 2])
+    if fit is None:
+        return None
+    up, centroid = fit   # out of the plane towards the camera, at the origin
+    offset = _dot(up, centroid)
+    if -offset < _MIN_RAY_COSINE * math.sqrt(_dot(centroid, centroid)):   # edge-on
+        return None
+    return SupportPlane(up, offset)
 
 
 def _surface_depth(window: np.ndarray) -> float | None:
@@ -595,22 +648,28 @@ def _surface_normal(depth_m: np.ndarray, intrinsics: Intrinsics, u: int, v: int,
     if uu.size < _MIN_PLANE_POINTS:
         return back
     zs = z[vv, uu].astype(np.float64)
-    xs = (uu * stride + (first_col - intrinsics.cx)) * (zs / intrinsics.fx)
-    ys = (vv * stride + (first_row - intrinsics.cy)) * (zs / intrinsics.fy)
-    xs -= xs.sum() / xs.size
-    ys -= ys.sum() / ys.size
-    zs -= zs.sum() / zs.size
+    fit = _depth_plane((uu * stride + (first_col - intrinsics.cx)) * (zs / intrinsics.fx),
+                       (vv * stride + (first_row - intrinsics.cy)) * (zs / intrinsics.fy), zs)
+    if fit is None or -_dot(fit[0], ray) < _MIN_RAY_COSINE * length:  # edge-on or from
+        return back                                    # behind: noise, not a surface to approach
+    return fit[0]
+
+
+def _depth_plane(xs: np.ndarray, ys: np.ndarray, zs: np.ndarray) -> tuple[Vec3, Vec3] | None:
+    """The plane z = a x + b y + c fitted by least squares in depth (the sensor's noise is
+    along z; a surface the camera sees is a function of x, y) to the points xs, ys, zs: its
+    unit normal facing the camera (z < 0) and the points' centroid; None when they are on
+    one line."""
+    centroid = (float(xs.mean()), float(ys.mean()), float(zs.mean()))
+    xs, ys, zs = xs - centroid[0], ys - centroid[1], zs - centroid[2]
     sxx, syy, sxy = float(xs @ xs), float(ys @ ys), float(xs @ ys)
     sxz, syz = float(xs @ zs), float(ys @ zs)
     det = sxx * syy - sxy * sxy
     if not det > 1e-9 * (sxx + syy) ** 2:   # on one line (or one point): no plane
-        return back
+        return None
     a, b = (sxz * syy - syz * sxy) / det, (syz * sxx - sxz * sxy) / det
     norm = math.sqrt(a * a + b * b + 1.0)
-    normal = a / norm, b / norm, -1.0 / norm
-    if -_dot(normal, ray) < _MIN_RAY_COSINE * length:   # seen edge-on or from behind:
-        return back                                      # noise, not a surface to approach
-    return normal
+    return (a / norm, b / norm, -1.0 / norm), centroid
 
 
 def frame_rotation(approach: ArrayLike, closing: ArrayLike) -> np.ndarray:

@@ -274,6 +274,64 @@ def test_a_handle_on_the_table_is_grasped_from_above_at_its_top(yaw):
         assert 2 * radius <= grasp.width <= 2 * radius + MARGIN + 0.006
 
 
+def _project(camera: scenes.Camera, intrinsics: Intrinsics, point) -> tuple[int, int]:
+    """The pixel (u, v) a world point falls on."""
+    x, y, z = camera.rotation @ (np.asarray(point, float) - camera.centre)
+    return (round(intrinsics.fx * x / z + intrinsics.cx),
+            round(intrinsics.fy * y / z + intrinsics.cy))
+
+
+def _check_across_top(grasp: Grasp, camera: scenes.Camera, a, b, radius: float) -> None:
+    """A grasp from above closing across the capsule a-b (world) at its top, opening
+    clearing it."""
+    up = _world_up(camera)
+    a, b = (camera.rotation @ (np.asarray(p, float) - camera.centre) for p in (a, b))
+    axis = (b - a) / np.linalg.norm(b - a)
+    _check_frame(grasp)
+    assert _degrees(-np.array(grasp.approach), up) < 1.0
+    assert abs(_degrees(np.array(grasp.closing), axis) - 90) < 8
+    p = np.array(grasp.position)
+    top = a + np.clip((p - a) @ axis, 0, np.linalg.norm(b - a)) * axis + radius * up
+    assert np.linalg.norm(p - top) < 0.003
+    assert 2 * radius <= grasp.width <= 2 * radius + MARGIN + 0.006
+
+
+def test_a_score_spilling_onto_the_table_in_front_of_a_handle_stays_on_the_handle():
+    """A handle lying on the table meets it without a depth jump on its near side; a score
+    blob spilling from it onto the table there (a round region, the fingers would close
+    anyhow) is cut to what stands above the table: across the handle, at its width."""
+    radius = 0.013
+    a, b = (-0.08, 0.33, radius), (0.08, 0.33, radius)
+    depth, mask, intrinsics, camera = _rendered(scenes.Capsule(a, b, radius))
+    u, v = _project(camera, intrinsics, (0.0, 0.33, radius))
+    heat = mask.astype(np.float32)
+    cv2.ellipse(heat, (u, v + 14), (22, 22), 0, 0, 360, 1.0, -1)   # onto the table below it
+    heat = cv2.GaussianBlur(heat, (0, 0), 4)
+    heat[v, u] += 0.01
+    heat /= heat.max()
+    (grasp,) = propose(heat, [hm.GraspPoint(1.0, 0.0, 0, 0, u, v)], GEO, depth, intrinsics)
+    _check_across_top(grasp, camera, a, b, radius)
+
+
+def test_a_pick_on_the_edge_of_a_raised_handle_grasps_the_handle():
+    """A pan's handle 3 cm above the table, picked just off its lower edge in the image (a
+    depth hole or the table's depth there), its score spilling onto the table there: the
+    surface grows from the handle in front, so the grasp closes across the handle at its
+    top, at its width, as for a pick on it."""
+    radius = 0.013
+    a, b = (-0.07, 0.30, 0.03), (0.07, 0.30, 0.03)
+    depth, mask, intrinsics, camera = _rendered(scenes.Capsule(a, b, radius))
+    u, _ = _project(camera, intrinsics, (0.0, 0.30, 0.03))
+    v = int(np.flatnonzero(mask[:, u]).max()) + 1        # just off its lower edge
+    heat = mask.astype(np.float32)
+    cv2.ellipse(heat, (u, v + 8), (22, 22), 0, 0, 360, 1.0, -1)
+    heat = cv2.GaussianBlur(heat, (0, 0), 4)
+    heat[v, u] += 0.01
+    heat /= heat.max()
+    (grasp,) = propose(heat, [hm.GraspPoint(1.0, 0.0, 0, 0, u, v)], GEO, depth, intrinsics)
+    _check_across_top(grasp, camera, a, b, radius)
+
+
 def test_an_upright_rod_is_grasped_from_the_side():
     """An upright rod 3 cm across and 16 cm tall (a bottle's neck), picked on its side 6 to
     12 cm up: approached horizontally, through its axis, the fingers closing horizontally;
@@ -377,7 +435,9 @@ def test_with_depth_the_fingers_close_across_the_surface_the_pick_is_on():
     assert math.degrees(grasps.axis_difference(flat.angle, math.pi / 2)) < 10   # along v
     (grasp,) = propose(heat, [pick], GEO, depth, INTRINSICS)
     assert math.degrees(grasps.axis_difference(grasp.angle, 0.0)) < 10          # across
-    assert grasp.u - grasp.width_px / 2 >= 149.5 and grasp.u + grasp.width_px / 2 <= 169.5
+    # within the rod, its edges at most half way through the holes beside it (a hole is as
+    # likely the part's pixel as the background's)
+    assert grasp.u - grasp.width_px / 2 >= 149.0 and grasp.u + grasp.width_px / 2 <= 170.0
     assert 18 <= grasp.width_px <= 21
     assert abs(grasp.closing[0]) > math.cos(math.radians(10))
     assert grasp.width == pytest.approx(grasp.width_px * 0.5 / 300 + MARGIN, rel=0.1)
