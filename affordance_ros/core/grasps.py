@@ -67,6 +67,12 @@ _MIN_SUPPORT_SHARE = 0.25
 #: A surface whose normal is closer to the support plane than this cosine (about 70 degrees
 #: or more from its normal) is a side: approached horizontally; anything else from above.
 _SIDE_COSINE = 0.35
+#: A part whose direction is closer to the support's normal than this cosine (45 degrees)
+#: stands upright: grasped from the side.
+_UPRIGHT_COSINE = math.sqrt(0.5)
+#: A part sloping less than this sine (20 degrees) is grasped straight down the support's
+#: normal; a steeper one from above at right angles to it.
+_LYING_SINE = math.sin(math.radians(20))
 #: From above, the fingers straddle the points within this distance (m) of the grasp centre
 #: along the part (about a pad's half width); points this close to the support (m) are the
 #: support, not the part; the part's top is the mean of the points within _TOP_BAND (m) of
@@ -470,27 +476,71 @@ def _lift(grasp: Grasp, depth_m: np.ndarray, intrinsics: Intrinsics, cell: float
 def _support_frame(depth_m: np.ndarray, intrinsics: Intrinsics, grasp: Grasp,
                    window: tuple[int, int, int], position: Vec3, normal: Vec3, span: Vec3,
                    reach: float, support: SupportPlane) -> tuple[Vec3, Vec3, Vec3]:
-    """Approach, closing direction and origin of a grasp of a part on ``support``: a side
-    (``normal`` within _SIDE_COSINE of horizontal) horizontally into it, closing
-    horizontally, at the surface point; anything else straight down the support's normal,
-    closing horizontally across the part's axis (the region's major axis in the image,
-    lifted onto the support), at the top of the part between the fingers (:func:`_top`)."""
+    """Approach, closing direction and origin of a grasp of a part on ``support``. The
+    part's direction is the line between its surface points on the region's major axis
+    either side of the grasp centre (:func:`_part_direction`). An upright part (that line
+    within 45 degrees of the support's normal; without the line, a side: ``normal`` within
+    _SIDE_COSINE of horizontal) is grasped from the side, horizontally along the ray into
+    it, closing horizontally, at the surface point. Anything else from above: straight down
+    the support's normal when it lies within _LYING_SINE of flat (or without the line),
+    else tilted to meet it at right angles (a mug handle's sloping side); closing
+    horizontally across it (without the line: across the major axis lifted onto the
+    support), at the top of the part between the fingers (:func:`_top`)."""
     up = support.up
-    along = _dot(normal, up)
-    if abs(along) < _SIDE_COSINE:
-        inward = _sub(_scale(up, along), normal)   # -normal, made horizontal
-        if _dot(inward, position) > 0:             # away from the camera
+    line = _part_direction(depth_m, intrinsics, grasp, window[2], position[2])
+    length = 0.0 if line is None else math.sqrt(_dot(line, line))
+    rise = _dot(line, up) / length if length > 0 else None
+    if (abs(_dot(normal, up)) < _SIDE_COSINE if rise is None
+            else abs(rise) > _UPRIGHT_COSINE):
+        ray = _ray(grasp.u, grasp.v, intrinsics)
+        inward = _sub(ray, _scale(up, _dot(ray, up)))   # the ray, made horizontal
+        flat = math.sqrt(_dot(inward, inward))
+        if flat > _MIN_RAY_COSINE * math.sqrt(_dot(ray, ray)):   # not looking straight down
+            inward = _scale(inward, 1.0 / flat)
             return inward, _cross(up, inward), position
-    axis = _lifted_direction(grasp.u, grasp.v, grasp.angle + math.pi / 2, intrinsics, up)
-    if axis is None:   # the major axis' ray plane is the support's: across the extent
+    toward = up   # the opposite of the approach
+    if rise is not None:
+        along = _scale(line, 1.0 / length)
+        closing = _cross(along, up)   # horizontal, across the part
+        if abs(rise) >= _LYING_SINE:
+            toward = _cross(closing, along)
+            toward = _scale(toward, 1.0 / math.sqrt(_dot(toward, toward)))
+        axis = _cross(toward, closing)
+    elif (axis := _lifted_direction(grasp.u, grasp.v, grasp.angle + math.pi / 2, intrinsics,
+                                    up)) is not None:
+        closing = _cross(up, axis)
+    else:   # the major axis' ray plane is the support's: across the extent
         closing = _sub(span, _scale(up, _dot(span, up)))
         axis = _cross(up, closing)
-    else:
-        closing = _cross(up, axis)
-        if _dot(closing, span) < 0:
-            closing = _scale(closing, -1.0)
-    return (_scale(up, -1.0), closing,
-            _top(depth_m, intrinsics, window, position, closing, axis, reach, support))
+    if _dot(toward, up) < 0:
+        toward = _scale(toward, -1.0)
+    if _dot(closing, span) < 0:
+        closing = _scale(closing, -1.0)
+    return (_scale(toward, -1.0), closing,
+            _top(depth_m, intrinsics, window, position, (closing, axis, toward), reach,
+                 support))
+
+
+def _part_direction(depth_m: np.ndarray, intrinsics: Intrinsics, grasp: Grasp, reach: int,
+                    z0: float) -> Vec3 | None:
+    """The line (not unit) between the surface points ``reach`` pixels either side of the
+    grasp centre along the region's major axis, each a robust depth read (as the
+    position's); None where either has no depth or lies off the surface (its depth more
+    than DEPTH_BAND from ``z0``)."""
+    major = grasp.angle + math.pi / 2
+    du, dv = reach * math.cos(major), reach * math.sin(major)
+    height, width = depth_m.shape[:2]
+    ends = []
+    for side in (-1.0, 1.0):
+        u, v = grasp.u + side * du, grasp.v + side * dv
+        cu, cv = round(u), round(v)
+        if not (0 <= cu < width and 0 <= cv < height):
+            return None
+        z = _surface_depth(depth_m[_window(depth_m.shape, cu, cv, 1)])
+        if z is None or abs(z - z0) > DEPTH_BAND:
+            return None
+        ends.append(_scale(_ray(u, v, intrinsics), z))
+    return _sub(ends[1], ends[0])
 
 
 def _lifted_direction(u: float, v: float, angle: float, intrinsics: Intrinsics,
@@ -508,12 +558,15 @@ def _lifted_direction(u: float, v: float, angle: float, intrinsics: Intrinsics,
 
 
 def _top(depth_m: np.ndarray, intrinsics: Intrinsics, window: tuple[int, int, int],
-         position: Vec3, closing: Vec3, axis: Vec3, reach: float, support: SupportPlane
+         position: Vec3, frame: tuple[Vec3, Vec3, Vec3], reach: float, support: SupportPlane
          ) -> Vec3:
-    """Where a grasp from above meets the part: of the window's points between the fingers
-    (within ``reach`` of ``position`` along ``closing``, _STRIP along ``axis``) that stand
-    above the support, the highest (within _TOP_BAND), centred across the part (their mean
-    along ``closing``); ``position`` when there are none."""
+    """Where a grasp from above meets the part (``frame``: closing, the part's axis and the
+    opposite of the approach, unit): of the window's points between the fingers (within
+    ``reach`` of ``position`` along the closing direction, _STRIP along the axis) that stand
+    above the support, the one furthest against the approach (within _TOP_BAND), centred
+    across the part (their mean along the closing direction); ``position`` when there are
+    none."""
+    closing, axis, toward = frame
     u, v, half = window
     rows, cols = _window(depth_m.shape, u, v, half)
     stride = max(1, (2 * half + 1) // _TOP_SIDE)
@@ -522,18 +575,22 @@ def _top(depth_m: np.ndarray, intrinsics: Intrinsics, window: tuple[int, int, in
     if not vv.size:
         return position
     zs = z[vv, uu].astype(np.float64)
-    points = np.column_stack([(uu * stride + (cols.start - intrinsics.cx)) * (zs / intrinsics.fx),
-                              (vv * stride + (rows.start - intrinsics.cy)) * (zs / intrinsics.fy),
-                              zs]) - position
-    local = points @ np.array([closing, axis, support.up]).T   # across, along, up
-    rise = local[:, 2]
-    keep = ((np.abs(local[:, 0]) <= max(reach, _STRIP)) & (np.abs(local[:, 1]) <= _STRIP)
-            & (rise > _SUPPORT_BAND - support.height(position)))
+    # from the origin, elementwise (a tiny matrix product may start BLAS threads)
+    dz = zs - position[2]
+    dx = (uu * stride + (cols.start - intrinsics.cx)) * (zs / intrinsics.fx) - position[0]
+    dy = (vv * stride + (rows.start - intrinsics.cy)) * (zs / intrinsics.fy) - position[1]
+    across = dx * closing[0] + dy * closing[1] + dz * closing[2]
+    rise = dx * toward[0] + dy * toward[1] + dz * toward[2]
+    up = support.up
+    keep = ((np.abs(across) <= max(reach, _STRIP))
+            & (np.abs(dx * axis[0] + dy * axis[1] + dz * axis[2]) <= _STRIP)
+            & (dx * up[0] + dy * up[1] + dz * up[2]
+               > _SUPPORT_BAND - support.height(position)))
     if not keep.any():
         return position
     top = float(rise[keep].max())
-    centre = float(local[keep & (rise >= top - _TOP_BAND), 0].mean())
-    return _add(position, _add(_scale(closing, centre), _scale(support.up, top)))
+    centre = float(across[keep & (rise >= top - _TOP_BAND)].mean())
+    return _add(position, _add(_scale(closing, centre), _scale(toward, top)))
 
 
 Vec3 = tuple[float, float, float]
@@ -590,25 +647,28 @@ def support_plane(depth_m: np.ndarray, intrinsics: Intrinsics) -> SupportPlane |
     if vv.size < _SUPPORT_SIDE:
         return None
     zs = z[vv, uu].astype(np.float64)
-    points = np.column_stack([(uu * stride + (first - intrinsics.cx)) * (zs / intrinsics.fx),
-                              (vv * stride + (first - intrinsics.cy)) * (zs / intrinsics.fy),
-                              zs])
-    triples = points[np.random.default_rng(0).integers(0, len(points),
-                                                       (_SUPPORT_HYPOTHESES, 3))]
-    (ax, ay, az), (bx, by, bz) = (np.moveaxis(triples[:, k] - triples[:, 0], 1, 0)
-                                  for k in (1, 2))
-    normals = np.column_stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx])
-    lengths = np.linalg.norm(normals, axis=1)
+    xs = (uu * stride + (first - intrinsics.cx)) * (zs / intrinsics.fx)
+    ys = (vv * stride + (first - intrinsics.cy)) * (zs / intrinsics.fy)
+    # elementwise throughout (a tiny matrix product may start BLAS threads)
+    chosen = np.random.default_rng(0).integers(0, len(zs), (_SUPPORT_HYPOTHESES, 3))
+    px, py, pz = xs[chosen], ys[chosen], zs[chosen]
+    ax, ay, az = px[:, 1] - px[:, 0], py[:, 1] - py[:, 0], pz[:, 1] - pz[:, 0]
+    bx, by, bz = px[:, 2] - px[:, 0], py[:, 2] - py[:, 0], pz[:, 2] - pz[:, 0]
+    nx, ny, nz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+    lengths = np.sqrt(nx * nx + ny * ny + nz * nz)
     usable = lengths > 1e-12
-    normals[usable] /= lengths[usable, None]
-    offsets = np.einsum("ij,ij->i", normals, triples[:, 0])
-    scored = points[::max(1, -(-len(points) // _SUPPORT_SCORED))]
-    votes = (np.abs(scored @ normals.T - offsets) <= _SUPPORT_TOLERANCE).sum(axis=0)
+    lengths[~usable] = 1.0
+    nx, ny, nz = nx / lengths, ny / lengths, nz / lengths
+    offsets = nx * px[:, 0] + ny * py[:, 0] + nz * pz[:, 0]
+    step = max(1, -(-len(zs) // _SUPPORT_SCORED))
+    sx, sy, sz = xs[::step, None], ys[::step, None], zs[::step, None]
+    votes = (np.abs(sx * nx + sy * ny + sz * nz - offsets) <= _SUPPORT_TOLERANCE).sum(axis=0)
     best = int(np.argmax(np.where(usable, votes, -1)))
-    inliers = points[np.abs(points @ normals[best] - offsets[best]) <= _SUPPORT_TOLERANCE]
-    if len(inliers) < _MIN_SUPPORT_SHARE * len(points):
+    inliers = (np.abs(xs * nx[best] + ys * ny[best] + zs * nz[best] - offsets[best])
+               <= _SUPPORT_TOLERANCE)
+    if np.count_nonzero(inliers) < _MIN_SUPPORT_SHARE * len(zs):
         return None
-    fit = _depth_plane(inliers[:, 0], inliers[:, 1], inliers[:, 2])
+    fit = _depth_plane(xs[inliers], ys[inliers], zs[inliers])
     if fit is None:
         return None
     up, centroid = fit   # out of the plane towards the camera, at the origin

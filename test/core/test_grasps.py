@@ -360,6 +360,26 @@ def test_an_upright_rod_is_grasped_from_the_side():
         assert 2 * r <= grasp.width <= 2 * r + MARGIN + 0.006
 
 
+def test_a_sloping_handle_is_met_at_right_angles_from_above():
+    """A rod rising 40 degrees across the view (a mug handle's sloping side): approached from
+    above at right angles to it (about 40 degrees from straight down, not straight down,
+    which the rod's surface would deflect), the fingers closing horizontally across it."""
+    radius, slope = 0.012, math.radians(40)
+    a = np.array([-0.04, 0.30, 0.03])
+    b = a + 0.09 * np.array([math.cos(slope), 0.0, math.sin(slope)])
+    depth, mask, intrinsics, camera = _rendered(scenes.Capsule(tuple(a), tuple(b), radius))
+    heat = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), 3)
+    heat /= heat.max()
+    u, v = _project(camera, intrinsics, (a + b) / 2 + radius * np.array([0, -0.6, 0.8]))
+    (grasp,) = propose(heat, [hm.GraspPoint(1.0, 0.0, 0, 0, u, v)], GEO, depth, intrinsics)
+    _check_frame(grasp)
+    up = _world_up(camera)
+    along = camera.rotation @ ((b - a) / np.linalg.norm(b - a))
+    assert abs(_degrees(np.array(grasp.approach), along) - 90) < 10
+    assert abs(_degrees(-np.array(grasp.approach), up) - 40) < 10
+    assert abs(_degrees(np.array(grasp.closing), up) - 90) < 5
+
+
 def test_a_tilted_plane_gives_its_normal_and_the_width_in_metres():
     """A handle region painted on a plane tilted 30 degrees about the camera x axis, depth
     exact: the approach is the plane's inward normal; the width is the region's extent on
