@@ -9,19 +9,34 @@ Numpy and OpenCV only (core: no rclpy, no torch). One grasp per pick:
   and the grasp centre (the middle of that extent). With depth, only the surface the pick
   lies on counts: the region keeps the pixels reached from the pick without a depth jump
   (a score that spills from a handle onto the table behind it no longer turns the fingers
-  along the handle), and the extent ends where the depth along the closing line jumps;
+  along the handle), grown from the front-most surface pixel next to a pick on an edge or
+  a hole, and the extent ends where the depth along the closing line jumps (half way
+  through the holes an edge leaves). Where the frame has a support plane (below) and the
+  pick stands above it, only what stands above it counts, and the extent is the part's,
+  not the score's (the fingers must clear all of it): a handle lying on a table meets it
+  without a depth jump on its near side;
 - 3D, with depth and intrinsics: the position is a robust depth read at the centre (median
   of the valid depths of a small window that lie near its front, so holes give no NaN and a
   window over an edge does not read the background), the surface normal a plane fitted to
-  the points around it on that surface, the approach the inward normal (away from the
-  camera), the closing axis the 2D direction lifted onto the plane perpendicular to the
-  approach, the width the region's extent along it in metres plus a margin, clipped to the
-  gripper's maximum opening.
+  the points around it on that surface, the width the region's extent across it in metres
+  plus a margin, clipped to the gripper's maximum opening. The approach and closing axis
+  follow the support plane, the frame's dominant plane (RANSAC on a sparse grid of its
+  depths, once per frame: the table or a bin's floor), and the part's direction (the line
+  between its surface points either side of the centre along the region's major axis): an
+  upright part (within 20 degrees of the plane's normal: a bottle's neck) from the side,
+  horizontally along the ray into it, at the surface point; a sloping one (a mug handle's
+  side) from above at right angles to it, at the surface point; anything else straight
+  down the plane's normal, the origin at the top of the part between the fingers (where
+  fingers coming from above meet it); the fingers close horizontally across the part.
+  Without a support plane: the approach is the inward surface normal
+  (away from the camera), the closing axis the 2D direction lifted onto the plane
+  perpendicular to it, the origin the surface point.
 
 Grasp frame (camera optical frame, metres): z = approach, x = closing direction (finger
-motion), y = z x x, origin at the surface point at the grasp centre; right-handed, unit
-quaternion (x, y, z, w) with w >= 0. This is Contact-GraspNet's rotation (approach z,
-baseline x); GraspNet-1Billion's API orders the same axes as x = approach, y = closing.
+motion), y = z x x, origin where the approach meets the part's surface at the grasp centre
+(see above); right-handed, unit quaternion (x, y, z, w) with w >= 0. This is
+Contact-GraspNet's rotation (approach z, baseline x); GraspNet-1Billion's API orders the
+same axes as x = approach, y = closing.
 """
 
 from __future__ import annotations
@@ -67,12 +82,14 @@ _MIN_SUPPORT_SHARE = 0.25
 #: A surface whose normal is closer to the support plane than this cosine (about 70 degrees
 #: or more from its normal) is a side: approached horizontally; anything else from above.
 _SIDE_COSINE = 0.35
-#: A part whose direction is closer to the support's normal than this cosine (45 degrees)
+#: A part whose direction is closer to the support's normal than this cosine (20 degrees)
 #: stands upright: grasped from the side.
-_UPRIGHT_COSINE = math.sqrt(0.5)
+_UPRIGHT_COSINE = math.cos(math.radians(20))
 #: A part sloping less than this sine (20 degrees) is grasped straight down the support's
-#: normal; a steeper one from above at right angles to it.
+#: normal; a steeper one from above at right angles to it, where its region is at least
+#: this elongated (a rounder one gives no trustworthy direction: straight down then).
 _LYING_SINE = math.sin(math.radians(20))
+_MIN_SLOPE_ELONGATION = 1.5
 #: From above, the fingers straddle the points within this distance (m) of the grasp centre
 #: along the part (about a pad's half width); points this close to the support (m) are the
 #: support, not the part; the part's top is the mean of the points within _TOP_BAND (m) of
@@ -479,13 +496,15 @@ def _support_frame(depth_m: np.ndarray, intrinsics: Intrinsics, grasp: Grasp,
     """Approach, closing direction and origin of a grasp of a part on ``support``. The
     part's direction is the line between its surface points on the region's major axis
     either side of the grasp centre (:func:`_part_direction`). An upright part (that line
-    within 45 degrees of the support's normal; without the line, a side: ``normal`` within
+    within 20 degrees of the support's normal; without the line, a side: ``normal`` within
     _SIDE_COSINE of horizontal) is grasped from the side, horizontally along the ray into
-    it, closing horizontally, at the surface point. Anything else from above: straight down
-    the support's normal when it lies within _LYING_SINE of flat (or without the line),
-    else tilted to meet it at right angles (a mug handle's sloping side); closing
-    horizontally across it (without the line: across the major axis lifted onto the
-    support), at the top of the part between the fingers (:func:`_top`)."""
+    it, closing horizontally, at the surface point. A sloping one (more than 20 degrees
+    from flat, its region elongated enough to trust the line: a mug handle's side) from
+    above at right angles to it, at the surface point (a search for its top along a tilted
+    approach strays onto a curved handle's next segment). Anything else straight down the
+    support's normal, at the top of the part between the fingers (:func:`_top`). The
+    fingers close horizontally across the line (without it, across the major axis lifted
+    onto the support)."""
     up = support.up
     line = _part_direction(depth_m, intrinsics, grasp, window[2], position[2])
     length = 0.0 if line is None else math.sqrt(_dot(line, line))
@@ -498,27 +517,25 @@ def _support_frame(depth_m: np.ndarray, intrinsics: Intrinsics, grasp: Grasp,
         if flat > _MIN_RAY_COSINE * math.sqrt(_dot(ray, ray)):   # not looking straight down
             inward = _scale(inward, 1.0 / flat)
             return inward, _cross(up, inward), position
-    toward = up   # the opposite of the approach
     if rise is not None:
         along = _scale(line, 1.0 / length)
         closing = _cross(along, up)   # horizontal, across the part
-        if abs(rise) >= _LYING_SINE:
-            toward = _cross(closing, along)
-            toward = _scale(toward, 1.0 / math.sqrt(_dot(toward, toward)))
-        axis = _cross(toward, closing)
     elif (axis := _lifted_direction(grasp.u, grasp.v, grasp.angle + math.pi / 2, intrinsics,
                                     up)) is not None:
         closing = _cross(up, axis)
     else:   # the major axis' ray plane is the support's: across the extent
         closing = _sub(span, _scale(up, _dot(span, up)))
-        axis = _cross(up, closing)
-    if _dot(toward, up) < 0:
-        toward = _scale(toward, -1.0)
     if _dot(closing, span) < 0:
         closing = _scale(closing, -1.0)
-    return (_scale(toward, -1.0), closing,
-            _top(depth_m, intrinsics, window, position, (closing, axis, toward), reach,
-                 support))
+    if (rise is not None and _LYING_SINE <= abs(rise) <= _UPRIGHT_COSINE
+            and grasp.elongation >= _MIN_SLOPE_ELONGATION):
+        toward = _cross(closing, along)   # at right angles to the part and the fingers
+        toward = _scale(toward, (1.0 if _dot(toward, up) > 0 else -1.0)
+                        / math.sqrt(_dot(toward, toward)))
+        return _scale(toward, -1.0), closing, position
+    return (_scale(up, -1.0), closing,
+            _top(depth_m, intrinsics, window, position, (closing, _cross(up, closing), up),
+                 reach, support))
 
 
 def _part_direction(depth_m: np.ndarray, intrinsics: Intrinsics, grasp: Grasp, reach: int,

@@ -32,7 +32,7 @@ OUTPUT_TYPES: dict[str, str] = {
 }
 #: PointCloud2 fields of ``top_k``, all float32, in this order: the pick (x, y, z, score,
 #: u, v), then its grasp: width (m), width_px, angle (rad, in the image), the approach
-#: (nx, ny, nz: the inward surface normal, the grasp frame's z) and the frame's quaternion.
+#: (nx, ny, nz: the grasp frame's z) and the frame's quaternion.
 #: The 3D ones are NaN without depth.
 CLOUD_FIELDS: tuple[str, ...] = ("x", "y", "z", "score", "u", "v", "width", "width_px",
                                  "angle", "nx", "ny", "nz", "qx", "qy", "qz", "qw")
