@@ -79,9 +79,6 @@ _SUPPORT_SCORED = 256
 _SUPPORT_HYPOTHESES = 128
 _SUPPORT_TOLERANCE = 0.005
 _MIN_SUPPORT_SHARE = 0.25
-#: A surface whose normal is closer to the support plane than this cosine (about 70 degrees
-#: or more from its normal) is a side: approached horizontally; anything else from above.
-_SIDE_COSINE = 0.35
 #: A part whose direction is closer to the support's normal than this cosine (20 degrees)
 #: stands upright: grasped from the side.
 _UPRIGHT_COSINE = math.cos(math.radians(20))
@@ -483,7 +480,7 @@ def _lift(grasp: Grasp, depth_m: np.ndarray, intrinsics: Intrinsics, cell: float
     if support is not None:
         approach, closing, position = _support_frame(
             depth_m, intrinsics, grasp, (cu, cv, max(3, round(cell / 2), math.ceil(half_px))),
-            position, normal, span, (width_m - margin) / 2, support)
+            position, span, (width_m - margin) / 2, support)
     rotation = frame_rotation(approach, closing)
     return Grasp(grasp.pick, grasp.u, grasp.v, grasp.angle, grasp.width_px, grasp.elongation,
                  grasp.score, position, _tuple(rotation[:, 2]), _tuple(rotation[:, 0]),
@@ -491,26 +488,24 @@ def _lift(grasp: Grasp, depth_m: np.ndarray, intrinsics: Intrinsics, cell: float
 
 
 def _support_frame(depth_m: np.ndarray, intrinsics: Intrinsics, grasp: Grasp,
-                   window: tuple[int, int, int], position: Vec3, normal: Vec3, span: Vec3,
+                   window: tuple[int, int, int], position: Vec3, span: Vec3,
                    reach: float, support: SupportPlane) -> tuple[Vec3, Vec3, Vec3]:
     """Approach, closing direction and origin of a grasp of a part on ``support``. The
     part's direction is the line between its surface points on the region's major axis
     either side of the grasp centre (:func:`_part_direction`). An upright part (that line
-    within 20 degrees of the support's normal; without the line, a side: ``normal`` within
-    _SIDE_COSINE of horizontal) is grasped from the side, horizontally along the ray into
-    it, closing horizontally, at the surface point. A sloping one (more than 20 degrees
+    within 20 degrees of the support's normal) is grasped from the side, horizontally along
+    the ray into it, closing horizontally, at the surface point. A sloping one (more than 20 degrees
     from flat, its region elongated enough to trust the line: a mug handle's side) from
     above at right angles to it, at the surface point (a search for its top along a tilted
     approach strays onto a curved handle's next segment). Anything else straight down the
-    support's normal, at the top of the part between the fingers (:func:`_top`). The
-    fingers close horizontally across the line (without it, across the major axis lifted
-    onto the support)."""
+    support's normal (so is a part whose line the depth does not give), at the top of the
+    part between the fingers (:func:`_top`). The fingers close horizontally across the line
+    (without it, across the major axis lifted onto the support)."""
     up = support.up
-    line = _part_direction(depth_m, intrinsics, grasp, window[2], position[2])
+    line = _part_direction(depth_m, intrinsics, grasp, window[2], support)
     length = 0.0 if line is None else math.sqrt(_dot(line, line))
     rise = _dot(line, up) / length if length > 0 else None
-    if (abs(_dot(normal, up)) < _SIDE_COSINE if rise is None
-            else abs(rise) > _UPRIGHT_COSINE):
+    if rise is not None and abs(rise) > _UPRIGHT_COSINE:
         ray = _ray(grasp.u, grasp.v, intrinsics)
         inward = _sub(ray, _scale(up, _dot(ray, up)))   # the ray, made horizontal
         flat = math.sqrt(_dot(inward, inward))
@@ -539,22 +534,25 @@ def _support_frame(depth_m: np.ndarray, intrinsics: Intrinsics, grasp: Grasp,
 
 
 def _part_direction(depth_m: np.ndarray, intrinsics: Intrinsics, grasp: Grasp, reach: int,
-                    z0: float) -> Vec3 | None:
-    """The line (not unit) between the surface points ``reach`` pixels either side of the
-    grasp centre along the region's major axis, each a robust depth read (as the
-    position's); None where either has no depth or lies off the surface (its depth more
-    than DEPTH_BAND from ``z0``)."""
-    major = grasp.angle + math.pi / 2
-    du, dv = reach * math.cos(major), reach * math.sin(major)
+                    support: SupportPlane) -> Vec3 | None:
+    """The line (not unit) between the part's surface points along the region's major axis
+    either side of the grasp centre: where that axis, followed at most ``reach`` pixels,
+    leaves the surface (:func:`_surface_run`), a quarter of the way back in, each a robust
+    depth read (as the position's); None where the surface ends within a pixel or two of
+    the centre or an end has no depth."""
     height, width = depth_m.shape[:2]
+    cu = min(max(round(grasp.u), 0), width - 1)
+    cv = min(max(round(grasp.v), 0), height - 1)
+    major = grasp.angle + math.pi / 2
+    cos, sin = math.cos(major), math.sin(major)
     ends = []
-    for side in (-1.0, 1.0):
-        u, v = grasp.u + side * du, grasp.v + side * dv
-        cu, cv = round(u), round(v)
-        if not (0 <= cu < width and 0 <= cv < height):
+    for t in _surface_run(depth_m, cu, cv, cos, sin, -reach, reach, reach,
+                          (intrinsics, support)):
+        if abs(t) < 2.0:
             return None
-        z = _surface_depth(depth_m[_window(depth_m.shape, cu, cv, 1)])
-        if z is None or abs(z - z0) > DEPTH_BAND:
+        u, v = cu + 0.75 * t * cos, cv + 0.75 * t * sin
+        z = _surface_depth(depth_m[_window(depth_m.shape, round(u), round(v), 1)])
+        if z is None:
             return None
         ends.append(_scale(_ray(u, v, intrinsics), z))
     return _sub(ends[1], ends[0])
