@@ -360,6 +360,24 @@ def test_an_upright_rod_is_grasped_from_the_side():
         assert 2 * r <= grasp.width <= 2 * r + MARGIN + 0.006
 
 
+def test_a_handle_pointing_at_the_camera_is_grasped_from_above_at_its_near_end():
+    """A handle lying on the table pointing away from the camera, picked near its near end,
+    where its rounded surface faces the camera almost horizontally: it lies flat (its
+    surface followed along the region's major axis stays level), so from above, closing
+    across it."""
+    radius = 0.014
+    a, b = (0.0, 0.26, radius), (0.0, 0.40, radius)
+    depth, mask, intrinsics, camera = _rendered(scenes.Capsule(a, b, radius))
+    heat = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), 3)
+    heat /= heat.max()
+    u, v = _project(camera, intrinsics, (0.0, 0.26 - 0.6 * radius, 0.6 * radius))
+    (grasp,) = propose(heat, [hm.GraspPoint(1.0, 0.0, 0, 0, u, v)], GEO, depth, intrinsics)
+    _check_frame(grasp)
+    assert _degrees(-np.array(grasp.approach), _world_up(camera)) < 5
+    along = camera.rotation @ (np.subtract(b, a) / np.linalg.norm(np.subtract(b, a)))
+    assert abs(_degrees(np.array(grasp.closing), along) - 90) < 10
+
+
 def test_a_sloping_handle_is_met_at_right_angles_from_above():
     """A rod rising 40 degrees across the view (a mug handle's sloping side): approached from
     above at right angles to it (about 40 degrees from straight down, not straight down,
