@@ -9,19 +9,34 @@ Numpy and OpenCV only (core: no rclpy, no torch). One grasp per pick:
   and the grasp centre (the middle of that extent). With depth, only the surface the pick
   lies on counts: the region keeps the pixels reached from the pick without a depth jump
   (a score that spills from a handle onto the table behind it no longer turns the fingers
-  along the handle), and the extent ends where the depth along the closing line jumps;
+  along the handle), grown from the front-most surface pixel next to a pick on an edge or
+  a hole, and the extent ends where the depth along the closing line jumps (half way
+  through the holes an edge leaves). Where the frame has a support plane (below) and the
+  pick stands above it, only what stands above it counts, and the extent is the part's,
+  not the score's (the fingers must clear all of it): a handle lying on a table meets it
+  without a depth jump on its near side;
 - 3D, with depth and intrinsics: the position is a robust depth read at the centre (median
   of the valid depths of a small window that lie near its front, so holes give no NaN and a
   window over an edge does not read the background), the surface normal a plane fitted to
-  the points around it on that surface, the approach the inward normal (away from the
-  camera), the closing axis the 2D direction lifted onto the plane perpendicular to the
-  approach, the width the region's extent along it in metres plus a margin, clipped to the
-  gripper's maximum opening.
+  the points around it on that surface, the width the region's extent across it in metres
+  plus a margin, clipped to the gripper's maximum opening. The approach and closing axis
+  follow the support plane, the frame's dominant plane (RANSAC on a sparse grid of its
+  depths, once per frame: the table or a bin's floor), and the part's direction (the line
+  between its surface points either side of the centre along the region's major axis): an
+  upright part (within 20 degrees of the plane's normal: a bottle's neck) from the side,
+  horizontally along the ray into it, at the surface point; a sloping one (a mug handle's
+  side) from above at right angles to it, at the surface point; anything else straight
+  down the plane's normal, the origin at the top of the part between the fingers (where
+  fingers coming from above meet it); the fingers close horizontally across the part.
+  Without a support plane: the approach is the inward surface normal
+  (away from the camera), the closing axis the 2D direction lifted onto the plane
+  perpendicular to it, the origin the surface point.
 
 Grasp frame (camera optical frame, metres): z = approach, x = closing direction (finger
-motion), y = z x x, origin at the surface point at the grasp centre; right-handed, unit
-quaternion (x, y, z, w) with w >= 0. This is Contact-GraspNet's rotation (approach z,
-baseline x); GraspNet-1Billion's API orders the same axes as x = approach, y = closing.
+motion), y = z x x, origin where the approach meets the part's surface at the grasp centre
+(see above); right-handed, unit quaternion (x, y, z, w) with w >= 0. This is
+Contact-GraspNet's rotation (approach z, baseline x); GraspNet-1Billion's API orders the
+same axes as x = approach, y = closing.
 """
 
 from __future__ import annotations
@@ -55,6 +70,34 @@ _MIN_PLANE_POINTS = 6
 #: A ray meeting the fitted plane at a smaller cosine than this is grazing: lifted at the
 #: read depth instead.
 _MIN_RAY_COSINE = 0.15
+#: Support plane: pixels sampled across the frame's shorter side, points its hypotheses are
+#: scored on, hypotheses (three points each, from a fixed seed: the same frame gives the
+#: same plane), inlier distance (m) and the fewest inliers, as a share of the valid samples,
+#: for the dominant plane to count as the surface objects stand on.
+_SUPPORT_SIDE = 32
+_SUPPORT_SCORED = 256
+_SUPPORT_HYPOTHESES = 128
+_SUPPORT_TOLERANCE = 0.005
+_MIN_SUPPORT_SHARE = 0.25
+#: A part whose direction is closer to the support's normal than this cosine (20 degrees)
+#: stands upright: grasped from the side.
+_UPRIGHT_COSINE = math.cos(math.radians(20))
+#: A part sloping less than this sine (20 degrees) is grasped straight down the support's
+#: normal; a steeper one from above at right angles to it, where its region is at least
+#: this elongated (a rounder one gives no trustworthy direction: straight down then).
+_LYING_SINE = math.sin(math.radians(20))
+_MIN_SLOPE_ELONGATION = 1.5
+#: From above, the fingers straddle the points within this distance (m) of the grasp centre
+#: along the part (about a pad's half width); points this close to the support (m) are the
+#: support, not the part; the part's top is the mean of the points within _TOP_BAND (m) of
+#: its highest. Pixels across the window they are read from, at most.
+_STRIP = 0.01
+_SUPPORT_BAND = 0.004
+_TOP_BAND = 0.003
+_TOP_SIDE = 16
+#: A pick on an edge or a hole grows its surface from the front-most surface pixel within
+#: this many of the region's samples of it.
+_SEED_REACH = 2
 _NAN3 = (math.nan, math.nan, math.nan)
 _NAN4 = (math.nan, math.nan, math.nan, math.nan)
 
@@ -231,25 +274,47 @@ def propose(heat: np.ndarray, picks: list[GraspPoint], geo: FrameGeometry,
     use_depth = (depth_m is not None and intrinsics is not None
                  and depth_m.shape[:2] == heat.shape)
     half = max(2, round(window_cells * geo.cell_size))
+    support = support_plane(depth_m, intrinsics) if use_depth and picks else None
+    ground = None if support is None else (intrinsics, support)
     out = []
     for pick in picks:
         if use_depth:
-            grasp = _lift(_grasp_2d(heat, pick, half, depth_m), depth_m, intrinsics,
-                          geo.cell_size, gripper_max_width, margin)
+            grasp = _lift(_grasp_2d(heat, pick, half, depth_m, ground), depth_m, intrinsics,
+                          geo.cell_size, gripper_max_width, margin, support)
         else:
             grasp = _grasp_2d(heat, pick, half)
         out.append(grasp)
     return out
 
 
-def _smooth(depth_m: np.ndarray, rows: slice, cols: slice, stride: int, u: int, v: int
-            ) -> np.ndarray | None:
+#: The support plane and the intrinsics that place pixels above it.
+Ground = tuple[Intrinsics, "SupportPlane"]
+
+
+def _standing(z: np.ndarray, us: np.ndarray, vs: np.ndarray, ground: Ground) -> np.ndarray:
+    """Where the depths ``z`` at pixel coordinates ``us``, ``vs`` (broadcast) stand more than
+    _SUPPORT_BAND above the support plane (NaN: not)."""
+    intrinsics, support = ground
+    up = support.up
+    facing = (up[0] * (us - intrinsics.cx) / intrinsics.fx
+              + up[1] * (vs - intrinsics.cy) / intrinsics.fy + up[2])
+    return z * facing - support.offset > _SUPPORT_BAND
+
+
+def _smooth(depth_m: np.ndarray, rows: slice, cols: slice, stride: int, u: int, v: int,
+            ground: Ground | None = None) -> tuple[np.ndarray, tuple[int, int], bool] | None:
     """Of the window's every ``stride``-th pixel (as the region's shape takes them, the
     pick's among them), those with valid depth and no jump of more than DEPTH_BAND to a
     neighbour: surfaces, two pixels apart where they meet, so no 8-connected path runs from
-    one to another; None where pixel (u, v) is not on one."""
-    z = depth_m[rows.start + (v - rows.start) % stride:rows.stop:stride,
-                cols.start + (u - cols.start) % stride:cols.stop:stride]
+    one to another; with them, the (row, col) among them of the pixel the pick's surface
+    grows from: (u, v)'s own, or where (u, v) lies on an edge or a hole, the front-most
+    (least depth) within _SEED_REACH samples of it (a score peak on an edge belongs to the
+    surface in front); None where there is none. With ``ground``, where that pixel stands
+    above the support, only the pixels that stand above it too (a handle lying on a table
+    meets it without a depth jump on its near side); the flag says whether it does."""
+    first_row = rows.start + (v - rows.start) % stride
+    first_col = cols.start + (u - cols.start) % stride
+    z = depth_m[first_row:rows.stop:stride, first_col:cols.stop:stride]
     smooth = (z > 0) & (z < np.inf)   # NaN compares false
     jump_u = ~(np.abs(z[:, 1:] - z[:, :-1]) <= DEPTH_BAND)   # a hole is a jump too
     jump_v = ~(np.abs(z[1:] - z[:-1]) <= DEPTH_BAND)
@@ -257,26 +322,48 @@ def _smooth(depth_m: np.ndarray, rows: slice, cols: slice, stride: int, u: int, 
     smooth[:, :-1] &= ~jump_u
     smooth[1:] &= ~jump_v
     smooth[:-1] &= ~jump_v
-    return smooth if smooth[(v - rows.start) // stride, (u - cols.start) // stride] else None
+    at = (v - rows.start) // stride, (u - cols.start) // stride
+    if not smooth[at]:
+        r0, c0 = max(0, at[0] - _SEED_REACH), max(0, at[1] - _SEED_REACH)
+        near = np.where(smooth[r0:at[0] + _SEED_REACH + 1, c0:at[1] + _SEED_REACH + 1],
+                        z[r0:at[0] + _SEED_REACH + 1, c0:at[1] + _SEED_REACH + 1], np.inf)
+        front = np.unravel_index(int(np.argmin(near)), near.shape)
+        if not near[front] < np.inf:
+            return None
+        at = r0 + int(front[0]), c0 + int(front[1])
+    standing = False
+    if ground is not None:
+        above = _standing(z, np.arange(first_col, cols.stop, stride)[None, :],
+                          np.arange(first_row, rows.stop, stride)[:, None], ground)
+        if standing := bool(above[at]):
+            smooth &= above
+    return smooth, at, standing
 
 
 def _surface_run(depth_m: np.ndarray, u: int, v: int, cos: float, sin: float, low: float,
-                 high: float, half: int) -> tuple[float, float]:
+                 high: float, half: int, ground: Ground | None = None) -> tuple[float, float]:
     """``low`` .. ``high`` (pixels from (u, v) along (cos, sin), within ``half``) cut to the
     surface (u, v) lies on: where the depth along the line jumps by more than DEPTH_BAND
-    between neighbouring valid samples (holes skipped)."""
+    between neighbouring valid samples (holes skipped), and with ``ground``, where (u, v)
+    stands above the support, where the line comes down onto it."""
     steps = _steps(half)
-    z = cv2.remap(depth_m, u + steps * cos, v + steps * sin, cv2.INTER_NEAREST,
-                  borderMode=cv2.BORDER_CONSTANT, borderValue=0.0).ravel()
+    us, vs = u + steps * cos, v + steps * sin
+    z = cv2.remap(depth_m, us, vs, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                  borderValue=0.0).ravel()
+    standing = None if ground is None else _standing(z, us.ravel(), vs.ravel(), ground)
+    if standing is not None and not standing[half]:
+        standing = None
     ends = [low, high]
     for side, order in enumerate(_sides(half)):
         valid = order[(z[order] > 0) & (z[order] < np.inf)]   # NaN compares false
-        if valid.size < 2:
-            continue
-        along = z[valid]
-        jumps = np.flatnonzero(np.abs(along[1:] - along[:-1]) > DEPTH_BAND)
-        if jumps.size:   # half a pixel past the last sample on the surface
-            edge = float(valid[jumps[0]] - half) + (0.5 if side else -0.5)
+        cuts = []   # the last sample on the surface and the first off it
+        if valid.size >= 2:
+            jumps = np.flatnonzero(np.abs(z[valid[1:]] - z[valid[:-1]]) > DEPTH_BAND)
+            cuts += [(int(valid[jumps[0]]), int(valid[jumps[0] + 1]))] if jumps.size else []
+        if standing is not None and (down := np.flatnonzero(~standing[valid])).size:
+            cuts.append((int(valid[down[0] - 1]) if down[0] else half, int(valid[down[0]])))
+        if cuts:   # the edge half way between them (through the holes an edge leaves)
+            edge = sum(min(cuts, key=lambda cut: abs(cut[0] - half))) / 2 - half
             ends[side] = max(edge, low) if side == 0 else min(edge, high)
     return min(ends[0], 0.0), max(ends[1], 0.0)
 
@@ -288,9 +375,9 @@ def _window(shape: tuple[int, ...], u: int, v: int, half: int) -> tuple[slice, s
 
 
 def _grasp_2d(heat: np.ndarray, pick: GraspPoint, half: int,
-              depth_m: np.ndarray | None = None) -> Grasp:
+              depth_m: np.ndarray | None = None, ground: Ground | None = None) -> Grasp:
     """The 2D grasp of the module text; with ``depth_m``, within the surface the pick lies
-    on."""
+    on (and with ``ground``, above the support where the pick stands above it)."""
     rows, cols = _window(heat.shape, pick.u, pick.v, half)
     crop = heat[rows, cols]
     pu, pv = pick.u - cols.start, pick.v - rows.start
@@ -302,20 +389,27 @@ def _grasp_2d(heat: np.ndarray, pick: GraspPoint, half: int,
     floor = float(coarse.min())
     level = floor + REGION_LEVEL * (peak - floor)
     high_score = coarse >= level
-    if depth_m is not None:   # only the surface the pick lies on, where it has depth
-        smooth = _smooth(depth_m, rows, cols, stride, pick.u, pick.v)
-        if smooth is not None:
-            high_score &= smooth
+    seed, standing = (pv // stride, pu // stride), False
+    surface = None if depth_m is None else _smooth(depth_m, rows, cols, stride, pick.u,
+                                                   pick.v, ground)
+    if surface is not None:   # only the surface the pick lies on, where it has depth
+        smooth, seed, standing = surface
+        high_score &= smooth
+        high_score[seed] = True
     _, labels = cv2.connectedComponents(high_score.view(np.uint8), connectivity=8)
-    shape = region_shape(labels == labels[pv // stride, pu // stride])
+    shape = region_shape(labels == labels[seed])
     angle = shape.minor_angle
     cos, sin = math.cos(angle), math.sin(angle)
-    low, high = _extent(crop, pu, pv, cos, sin, level, half)
+    su, sv = pu % stride + seed[1] * stride, pv % stride + seed[0] * stride
+    # on a part standing above the support the fingers must clear all of it: the extent is
+    # the part's, not the score's
+    low, high = (-half, half) if standing else _extent(crop, su, sv, cos, sin, level, half)
     if depth_m is not None:
-        low, high = _surface_run(depth_m, pick.u, pick.v, cos, sin, low, high, half)
+        low, high = _surface_run(depth_m, cols.start + su, rows.start + sv, cos, sin, low,
+                                 high, half, ground)
     middle = (low + high) / 2
-    return Grasp(pick, pick.u + middle * cos, pick.v + middle * sin, angle, high - low,
-                 shape.elongation, pick.score)
+    return Grasp(pick, cols.start + su + middle * cos, rows.start + sv + middle * sin, angle,
+                 high - low, shape.elongation, pick.score)
 
 
 def _extent(crop: np.ndarray, u: int, v: int, cos: float, sin: float, level: float,
@@ -355,7 +449,7 @@ def _steps(half: int) -> np.ndarray:
 
 
 def _lift(grasp: Grasp, depth_m: np.ndarray, intrinsics: Intrinsics, cell: float,
-          gripper_max_width: float, margin: float) -> Grasp:
+          gripper_max_width: float, margin: float, support: SupportPlane | None) -> Grasp:
     """``grasp`` with its 3D fields, or unchanged where no valid depth is near it (3-vectors
     as plain floats: a few numpy calls per pick cost more than the arithmetic)."""
     height, width = depth_m.shape[:2]
@@ -379,13 +473,139 @@ def _lift(grasp: Grasp, depth_m: np.ndarray, intrinsics: Intrinsics, cell: float
         grazing = abs(facing) < _MIN_RAY_COSINE * math.sqrt(_dot(end, end))
         scale = z0 if grazing else offset / facing
         ends.append((end[0] * scale, end[1] * scale, end[2] * scale))
-    span = (ends[1][0] - ends[0][0], ends[1][1] - ends[0][1], ends[1][2] - ends[0][2])
-    rotation = frame_rotation((-normal[0], -normal[1], -normal[2]), span)
-    closing = _tuple(rotation[:, 0])
-    width_m = min(abs(_dot(span, closing)) + margin, gripper_max_width)
+    span = _sub(ends[1], ends[0])
+    across = _sub(span, _scale(normal, _dot(span, normal)))   # on the surface, across it
+    width_m = min(math.sqrt(_dot(across, across)) + margin, gripper_max_width)
+    approach, closing = _scale(normal, -1.0), span
+    if support is not None:
+        approach, closing, position = _support_frame(
+            depth_m, intrinsics, grasp, (cu, cv, max(3, round(cell / 2), math.ceil(half_px))),
+            position, span, (width_m - margin) / 2, support)
+    rotation = frame_rotation(approach, closing)
     return Grasp(grasp.pick, grasp.u, grasp.v, grasp.angle, grasp.width_px, grasp.elongation,
-                 grasp.score, position, _tuple(rotation[:, 2]), closing,
+                 grasp.score, position, _tuple(rotation[:, 2]), _tuple(rotation[:, 0]),
                  rotation_to_quaternion(rotation), width_m)
+
+
+def _support_frame(depth_m: np.ndarray, intrinsics: Intrinsics, grasp: Grasp,
+                   window: tuple[int, int, int], position: Vec3, span: Vec3,
+                   reach: float, support: SupportPlane) -> tuple[Vec3, Vec3, Vec3]:
+    """Approach, closing direction and origin of a grasp of a part on ``support``. The
+    part's direction is the line between its surface points on the region's major axis
+    either side of the grasp centre (:func:`_part_direction`). An upright part (that line
+    within 20 degrees of the support's normal) is grasped from the side, horizontally along
+    the ray into it, closing horizontally, at the surface point. A sloping one (more than 20 degrees
+    from flat, its region elongated enough to trust the line: a mug handle's side) from
+    above at right angles to it, at the surface point (a search for its top along a tilted
+    approach strays onto a curved handle's next segment). Anything else straight down the
+    support's normal (so is a part whose line the depth does not give), at the top of the
+    part between the fingers (:func:`_top`). The fingers close horizontally across the line
+    (without it, across the major axis lifted onto the support)."""
+    up = support.up
+    line = _part_direction(depth_m, intrinsics, grasp, window[2], support)
+    length = 0.0 if line is None else math.sqrt(_dot(line, line))
+    rise = _dot(line, up) / length if length > 0 else None
+    if rise is not None and abs(rise) > _UPRIGHT_COSINE:
+        ray = _ray(grasp.u, grasp.v, intrinsics)
+        inward = _sub(ray, _scale(up, _dot(ray, up)))   # the ray, made horizontal
+        flat = math.sqrt(_dot(inward, inward))
+        if flat > _MIN_RAY_COSINE * math.sqrt(_dot(ray, ray)):   # not looking straight down
+            inward = _scale(inward, 1.0 / flat)
+            return inward, _cross(up, inward), position
+    if rise is not None:
+        along = _scale(line, 1.0 / length)
+        closing = _cross(along, up)   # horizontal, across the part
+    elif (axis := _lifted_direction(grasp.u, grasp.v, grasp.angle + math.pi / 2, intrinsics,
+                                    up)) is not None:
+        closing = _cross(up, axis)
+    else:   # the major axis' ray plane is the support's: across the extent
+        closing = _sub(span, _scale(up, _dot(span, up)))
+    if _dot(closing, span) < 0:
+        closing = _scale(closing, -1.0)
+    if (rise is not None and _LYING_SINE <= abs(rise) <= _UPRIGHT_COSINE
+            and grasp.elongation >= _MIN_SLOPE_ELONGATION):
+        toward = _cross(closing, along)   # at right angles to the part and the fingers
+        toward = _scale(toward, (1.0 if _dot(toward, up) > 0 else -1.0)
+                        / math.sqrt(_dot(toward, toward)))
+        return _scale(toward, -1.0), closing, position
+    return (_scale(up, -1.0), closing,
+            _top(depth_m, intrinsics, window, position, (closing, _cross(up, closing), up),
+                 reach, support))
+
+
+def _part_direction(depth_m: np.ndarray, intrinsics: Intrinsics, grasp: Grasp, reach: int,
+                    support: SupportPlane) -> Vec3 | None:
+    """The line (not unit) between the part's surface points along the region's major axis
+    either side of the grasp centre: where that axis, followed at most ``reach`` pixels,
+    leaves the surface (:func:`_surface_run`), a quarter of the way back in, each a robust
+    depth read (as the position's); None where the surface ends within a pixel or two of
+    the centre or an end has no depth."""
+    height, width = depth_m.shape[:2]
+    cu = min(max(round(grasp.u), 0), width - 1)
+    cv = min(max(round(grasp.v), 0), height - 1)
+    major = grasp.angle + math.pi / 2
+    cos, sin = math.cos(major), math.sin(major)
+    ends = []
+    for t in _surface_run(depth_m, cu, cv, cos, sin, -reach, reach, reach,
+                          (intrinsics, support)):
+        if abs(t) < 2.0:
+            return None
+        u, v = cu + 0.75 * t * cos, cv + 0.75 * t * sin
+        z = _surface_depth(depth_m[_window(depth_m.shape, round(u), round(v), 1)])
+        if z is None:
+            return None
+        ends.append(_scale(_ray(u, v, intrinsics), z))
+    return _sub(ends[1], ends[0])
+
+
+def _lifted_direction(u: float, v: float, angle: float, intrinsics: Intrinsics,
+                      up: Vec3) -> Vec3 | None:
+    """The direction on planes of normal ``up`` that the image shows at (u, v) along
+    ``angle``: where the plane of rays through that image line meets them (the same at any
+    height), unit; None when the two planes are parallel."""
+    ray = _ray(u, v, intrinsics)
+    image = (math.cos(angle) / intrinsics.fx, math.sin(angle) / intrinsics.fy, 0.0)
+    direction = _cross(_cross(ray, image), up)
+    length = math.sqrt(_dot(direction, direction))
+    if not length > 1e-9 * math.sqrt(_dot(ray, ray) * _dot(image, image)):
+        return None
+    return _scale(direction, 1.0 / length)
+
+
+def _top(depth_m: np.ndarray, intrinsics: Intrinsics, window: tuple[int, int, int],
+         position: Vec3, frame: tuple[Vec3, Vec3, Vec3], reach: float, support: SupportPlane
+         ) -> Vec3:
+    """Where a grasp from above meets the part (``frame``: closing, the part's axis and the
+    opposite of the approach, unit): of the window's points between the fingers (within
+    ``reach`` of ``position`` along the closing direction, _STRIP along the axis) that stand
+    above the support, the one furthest against the approach (within _TOP_BAND), centred
+    across the part (their mean along the closing direction); ``position`` when there are
+    none."""
+    closing, axis, toward = frame
+    u, v, half = window
+    rows, cols = _window(depth_m.shape, u, v, half)
+    stride = max(1, (2 * half + 1) // _TOP_SIDE)
+    z = depth_m[rows, cols][::stride, ::stride]
+    vv, uu = np.nonzero((z > 0) & (z < np.inf))   # NaN compares false
+    if not vv.size:
+        return position
+    zs = z[vv, uu].astype(np.float64)
+    # from the origin, elementwise (a tiny matrix product may start BLAS threads)
+    dz = zs - position[2]
+    dx = (uu * stride + (cols.start - intrinsics.cx)) * (zs / intrinsics.fx) - position[0]
+    dy = (vv * stride + (rows.start - intrinsics.cy)) * (zs / intrinsics.fy) - position[1]
+    across = dx * closing[0] + dy * closing[1] + dz * closing[2]
+    rise = dx * toward[0] + dy * toward[1] + dz * toward[2]
+    up = support.up
+    keep = ((np.abs(across) <= max(reach, _STRIP))
+            & (np.abs(dx * axis[0] + dy * axis[1] + dz * axis[2]) <= _STRIP)
+            & (dx * up[0] + dy * up[1] + dz * up[2]
+               > _SUPPORT_BAND - support.height(position)))
+    if not keep.any():
+        return position
+    top = float(rise[keep].max())
+    centre = float(across[keep & (rise >= top - _TOP_BAND)].mean())
+    return _add(position, _add(_scale(closing, centre), _scale(toward, top)))
 
 
 Vec3 = tuple[float, float, float]
@@ -398,6 +618,79 @@ def _ray(u: float, v: float, intrinsics: Intrinsics) -> Vec3:
 
 def _dot(a: Vec3, b: Vec3) -> float:
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _add(a: Vec3, b: Vec3) -> Vec3:
+    return a[0] + b[0], a[1] + b[1], a[2] + b[2]
+
+
+def _sub(a: Vec3, b: Vec3) -> Vec3:
+    return a[0] - b[0], a[1] - b[1], a[2] - b[2]
+
+
+def _scale(a: Vec3, k: float) -> Vec3:
+    return a[0] * k, a[1] * k, a[2] * k
+
+
+def _cross(a: Vec3, b: Vec3) -> Vec3:
+    return a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
+
+
+@dataclass(frozen=True)
+class SupportPlane:
+    """The plane the objects stand on, camera optical frame: unit normal ``up``, out of it
+    towards the camera, and ``offset`` = up . p for its points p (m)."""
+
+    up: Vec3
+    offset: float
+
+    def height(self, point: Vec3) -> float:
+        """How far (m) ``point`` stands above the plane (negative: below)."""
+        return _dot(self.up, point) - self.offset
+
+
+def support_plane(depth_m: np.ndarray, intrinsics: Intrinsics) -> SupportPlane | None:
+    """The frame's dominant plane, taken for the surface the objects stand on (a table, a
+    bin's floor): RANSAC over a sparse grid of its valid depths, refitted by least squares
+    in depth to its inliers; None when it holds fewer than _MIN_SUPPORT_SHARE of them or the
+    camera sees it edge-on (grasps then approach along the local surface normal)."""
+    height, width = depth_m.shape[:2]
+    stride = max(1, min(height, width) // _SUPPORT_SIDE)
+    first = stride // 2
+    z = depth_m[first::stride, first::stride]
+    vv, uu = np.nonzero((z > 0) & (z < np.inf))   # NaN compares false
+    if vv.size < _SUPPORT_SIDE:
+        return None
+    zs = z[vv, uu].astype(np.float64)
+    xs = (uu * stride + (first - intrinsics.cx)) * (zs / intrinsics.fx)
+    ys = (vv * stride + (first - intrinsics.cy)) * (zs / intrinsics.fy)
+    # elementwise throughout (a tiny matrix product may start BLAS threads)
+    chosen = np.random.default_rng(0).integers(0, len(zs), (_SUPPORT_HYPOTHESES, 3))
+    px, py, pz = xs[chosen], ys[chosen], zs[chosen]
+    ax, ay, az = px[:, 1] - px[:, 0], py[:, 1] - py[:, 0], pz[:, 1] - pz[:, 0]
+    bx, by, bz = px[:, 2] - px[:, 0], py[:, 2] - py[:, 0], pz[:, 2] - pz[:, 0]
+    nx, ny, nz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+    lengths = np.sqrt(nx * nx + ny * ny + nz * nz)
+    usable = lengths > 1e-12
+    lengths[~usable] = 1.0
+    nx, ny, nz = nx / lengths, ny / lengths, nz / lengths
+    offsets = nx * px[:, 0] + ny * py[:, 0] + nz * pz[:, 0]
+    step = max(1, -(-len(zs) // _SUPPORT_SCORED))
+    sx, sy, sz = xs[::step, None], ys[::step, None], zs[::step, None]
+    votes = (np.abs(sx * nx + sy * ny + sz * nz - offsets) <= _SUPPORT_TOLERANCE).sum(axis=0)
+    best = int(np.argmax(np.where(usable, votes, -1)))
+    inliers = (np.abs(xs * nx[best] + ys * ny[best] + zs * nz[best] - offsets[best])
+               <= _SUPPORT_TOLERANCE)
+    if np.count_nonzero(inliers) < _MIN_SUPPORT_SHARE * len(zs):
+        return None
+    fit = _depth_plane(xs[inliers], ys[inliers], zs[inliers])
+    if fit is None:
+        return None
+    up, centroid = fit   # out of the plane towards the camera, at the origin
+    offset = _dot(up, centroid)
+    if -offset < _MIN_RAY_COSINE * math.sqrt(_dot(centroid, centroid)):   # edge-on
+        return None
+    return SupportPlane(up, offset)
 
 
 def _surface_depth(window: np.ndarray) -> float | None:
@@ -430,22 +723,28 @@ def _surface_normal(depth_m: np.ndarray, intrinsics: Intrinsics, u: int, v: int,
     if uu.size < _MIN_PLANE_POINTS:
         return back
     zs = z[vv, uu].astype(np.float64)
-    xs = (uu * stride + (first_col - intrinsics.cx)) * (zs / intrinsics.fx)
-    ys = (vv * stride + (first_row - intrinsics.cy)) * (zs / intrinsics.fy)
-    xs -= xs.sum() / xs.size
-    ys -= ys.sum() / ys.size
-    zs -= zs.sum() / zs.size
+    fit = _depth_plane((uu * stride + (first_col - intrinsics.cx)) * (zs / intrinsics.fx),
+                       (vv * stride + (first_row - intrinsics.cy)) * (zs / intrinsics.fy), zs)
+    if fit is None or -_dot(fit[0], ray) < _MIN_RAY_COSINE * length:  # edge-on or from
+        return back                                    # behind: noise, not a surface to approach
+    return fit[0]
+
+
+def _depth_plane(xs: np.ndarray, ys: np.ndarray, zs: np.ndarray) -> tuple[Vec3, Vec3] | None:
+    """The plane z = a x + b y + c fitted by least squares in depth (the sensor's noise is
+    along z; a surface the camera sees is a function of x, y) to the points xs, ys, zs: its
+    unit normal facing the camera (z < 0) and the points' centroid; None when they are on
+    one line."""
+    centroid = (float(xs.mean()), float(ys.mean()), float(zs.mean()))
+    xs, ys, zs = xs - centroid[0], ys - centroid[1], zs - centroid[2]
     sxx, syy, sxy = float(xs @ xs), float(ys @ ys), float(xs @ ys)
     sxz, syz = float(xs @ zs), float(ys @ zs)
     det = sxx * syy - sxy * sxy
     if not det > 1e-9 * (sxx + syy) ** 2:   # on one line (or one point): no plane
-        return back
+        return None
     a, b = (sxz * syy - syz * sxy) / det, (syz * sxx - sxz * sxy) / det
     norm = math.sqrt(a * a + b * b + 1.0)
-    normal = a / norm, b / norm, -1.0 / norm
-    if -_dot(normal, ray) < _MIN_RAY_COSINE * length:   # seen edge-on or from behind:
-        return back                                      # noise, not a surface to approach
-    return normal
+    return (a / norm, b / norm, -1.0 / norm), centroid
 
 
 def frame_rotation(approach: ArrayLike, closing: ArrayLike) -> np.ndarray:
