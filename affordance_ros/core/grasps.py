@@ -70,6 +70,9 @@ _MIN_PLANE_POINTS = 6
 #: A ray meeting the fitted plane at a smaller cosine than this is grazing: lifted at the
 #: read depth instead.
 _MIN_RAY_COSINE = 0.15
+#: A direction from a cross product shorter than this (vectors within ~6 degrees of
+#: parallel) is noise, not a direction.
+_MIN_DIRECTION = 0.1
 #: Support plane: pixels sampled across the frame's shorter side, points its hypotheses are
 #: scored on, hypotheses (three points each, from a fixed seed: the same frame gives the
 #: same plane), inlier distance (m) and the fewest inliers, as a share of the valid samples,
@@ -369,9 +372,10 @@ def _surface_run(depth_m: np.ndarray, u: int, v: int, cos: float, sin: float, lo
 
 
 def _window(shape: tuple[int, ...], u: int, v: int, half: int) -> tuple[slice, slice]:
-    """The rows and columns of the square of half-side ``half`` around (u, v), in frame."""
-    return (slice(max(0, v - half), min(shape[0], v + half + 1)),
-            slice(max(0, u - half), min(shape[1], u + half + 1)))
+    """The rows and columns of the square of half-side ``half`` around (u, v), in frame;
+    empty where the square lies wholly outside (a stop below 0 would count from the end)."""
+    return (slice(max(0, v - half), max(0, min(shape[0], v + half + 1))),
+            slice(max(0, u - half), max(0, min(shape[1], u + half + 1))))
 
 
 def _grasp_2d(heat: np.ndarray, pick: GraspPoint, half: int,
@@ -512,14 +516,18 @@ def _support_frame(depth_m: np.ndarray, intrinsics: Intrinsics, grasp: Grasp,
         if flat > _MIN_RAY_COSINE * math.sqrt(_dot(ray, ray)):   # not looking straight down
             inward = _scale(inward, 1.0 / flat)
             return inward, _cross(up, inward), position
+    closing = None
     if rise is not None:
         along = _scale(line, 1.0 / length)
-        closing = _cross(along, up)   # horizontal, across the part
-    elif (axis := _lifted_direction(grasp.u, grasp.v, grasp.angle + math.pi / 2, intrinsics,
-                                    up)) is not None:
-        closing = _cross(up, axis)
-    else:   # the major axis' ray plane is the support's: across the extent
-        closing = _sub(span, _scale(up, _dot(span, up)))
+        closing = _unit(_cross(along, up))   # horizontal, across the part; None if upright
+    if closing is None and (axis := _lifted_direction(
+            grasp.u, grasp.v, grasp.angle + math.pi / 2, intrinsics, up)) is not None:
+        closing = _unit(_cross(up, axis))
+    if closing is None:   # the major axis' ray plane is the support's: across the extent,
+        # else (no extent either) the camera's x axis laid on the support
+        closing = (_unit(_sub(span, _scale(up, _dot(span, up))))
+                   or _unit(_sub((1.0, 0.0, 0.0), _scale(up, up[0])))
+                   or _cross(up, (0.0, 1.0, 0.0)))   # up is the x axis: unit already
     if _dot(closing, span) < 0:
         closing = _scale(closing, -1.0)
     if (rise is not None and _LYING_SINE <= abs(rise) <= _UPRIGHT_COSINE
@@ -630,6 +638,13 @@ def _sub(a: Vec3, b: Vec3) -> Vec3:
 
 def _scale(a: Vec3, k: float) -> Vec3:
     return a[0] * k, a[1] * k, a[2] * k
+
+
+def _unit(a: Vec3) -> Vec3 | None:
+    """``a`` scaled to unit length; None when it is too short to give a direction
+    (_MIN_DIRECTION: a cross product of nearly parallel vectors)."""
+    norm = math.sqrt(_dot(a, a))
+    return _scale(a, 1.0 / norm) if norm > _MIN_DIRECTION else None
 
 
 def _cross(a: Vec3, b: Vec3) -> Vec3:

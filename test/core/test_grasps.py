@@ -296,6 +296,16 @@ def _check_across_top(grasp: Grasp, camera: scenes.Camera, a, b, radius: float) 
     assert 2 * radius <= grasp.width <= 2 * radius + MARGIN + 0.006
 
 
+def _spilling(mask: np.ndarray, u: int, v: int, below: int) -> np.ndarray:
+    """The heatmap of ``mask`` with a round blob ``below`` pixels under (u, v), blurred,
+    its peak at (u, v): a score spilling from a part onto the table."""
+    heat = mask.astype(np.float32)
+    cv2.ellipse(heat, (u, v + below), (22, 22), 0, 0, 360, 1.0, -1)
+    heat = cv2.GaussianBlur(heat, (0, 0), 4)
+    heat[v, u] += 0.01
+    return heat / heat.max()
+
+
 def test_a_score_spilling_onto_the_table_in_front_of_a_handle_stays_on_the_handle():
     """A handle lying on the table meets it without a depth jump on its near side; a score
     blob spilling from it onto the table there (a round region, the fingers would close
@@ -304,11 +314,7 @@ def test_a_score_spilling_onto_the_table_in_front_of_a_handle_stays_on_the_handl
     a, b = (-0.08, 0.33, radius), (0.08, 0.33, radius)
     depth, mask, intrinsics, camera = _rendered(scenes.Capsule(a, b, radius))
     u, v = _project(camera, intrinsics, (0.0, 0.33, radius))
-    heat = mask.astype(np.float32)
-    cv2.ellipse(heat, (u, v + 14), (22, 22), 0, 0, 360, 1.0, -1)   # onto the table below it
-    heat = cv2.GaussianBlur(heat, (0, 0), 4)
-    heat[v, u] += 0.01
-    heat /= heat.max()
+    heat = _spilling(mask, u, v, 14)   # onto the table below it
     (grasp,) = propose(heat, [hm.GraspPoint(1.0, 0.0, 0, 0, u, v)], GEO, depth, intrinsics)
     _check_across_top(grasp, camera, a, b, radius)
 
@@ -323,11 +329,7 @@ def test_a_pick_on_the_edge_of_a_raised_handle_grasps_the_handle():
     depth, mask, intrinsics, camera = _rendered(scenes.Capsule(a, b, radius))
     u, _ = _project(camera, intrinsics, (0.0, 0.30, 0.03))
     v = int(np.flatnonzero(mask[:, u]).max()) + 1        # just off its lower edge
-    heat = mask.astype(np.float32)
-    cv2.ellipse(heat, (u, v + 8), (22, 22), 0, 0, 360, 1.0, -1)
-    heat = cv2.GaussianBlur(heat, (0, 0), 4)
-    heat[v, u] += 0.01
-    heat /= heat.max()
+    heat = _spilling(mask, u, v, 8)
     (grasp,) = propose(heat, [hm.GraspPoint(1.0, 0.0, 0, 0, u, v)], GEO, depth, intrinsics)
     _check_across_top(grasp, camera, a, b, radius)
 
@@ -513,6 +515,24 @@ def test_a_pick_at_the_frame_border_is_nan_free():
         assert grasp.has_3d
         _check_frame(grasp)
         assert 0 <= grasp.u <= 319 and 0 <= grasp.v <= 239
+
+
+@pytest.mark.parametrize("u", [0, 1, 4, 8])
+def test_a_bar_running_off_the_frame_edge_is_grasped_from_above(u):
+    """A bar lying on the table runs off the left edge: its direction, followed past the
+    edge, must not read depth from a window wrapped round to the far side of the frame
+    (where a box stands 150 px away), which turned the grasp sideways."""
+    depth = np.full((240, 320), 0.8, np.float32)    # the table, facing the camera
+    depth[112:129, :100] = 0.77                     # the bar, 3 cm high
+    depth[:, 150:] = 0.5                            # a box
+    mask = np.zeros(depth.shape, bool)
+    mask[112:129, :100] = True
+    heat = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), 4)
+    heat[120, u] += 0.01
+    heat /= heat.max()
+    (grasp,) = propose(heat, [hm.GraspPoint(1.0, 0.0, 8, 0, u, 120)], GEO, depth, INTRINSICS)
+    assert grasp.has_3d
+    np.testing.assert_allclose(grasp.approach, (0.0, 0.0, 1.0), atol=0.05)
 
 
 @settings(max_examples=40, deadline=None)
