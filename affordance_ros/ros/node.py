@@ -735,7 +735,7 @@ def snapshot_error(exc: Exception) -> str:
     if isinstance(exc, OSError) and exc.strerror:
         where = f" {exc.filename}" if exc.filename else ""
         return f"cannot write{where}: {exc.strerror}"
-    return str(exc).splitlines()[0]
+    return next(iter(str(exc).splitlines()), type(exc).__name__)
 
 
 def wants_help(argv: list[str]) -> bool:

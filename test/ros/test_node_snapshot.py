@@ -348,3 +348,13 @@ def test_live_loop_snapshots_to_a_trained_head_hot_swapped_into_the_same_node(
     assert not np.allclose(expected, baseline, atol=1e-3)
     np.testing.assert_allclose(heat, expected, atol=1e-5)
     ros2_param_set(head="")
+
+
+@pytest.mark.parametrize(("exc", "expected"), [
+    (PermissionError(13, "Permission denied", "/data/images"),
+     "cannot write /data/images: Permission denied"),
+    (ValueError("first line\nsecond line"), "first line"),
+    (RuntimeError(), "RuntimeError"),   # no message: its class, not an IndexError
+])
+def test_a_failed_snapshot_answers_one_line(exc, expected):
+    assert node_module.snapshot_error(exc) == expected
