@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.atomic import exclusive, write_bytes, write_text
+from ..core.atomic import BusyError, exclusive, write_bytes, write_text
 from ..core.geometry import plan_geometry
 from ..core.tasks import DEFAULT_TASK
 from .data import (
@@ -250,12 +250,14 @@ class DataImport:
     without :meth:`commit` (an error, Ctrl-C) removes everything staged. Call
     :meth:`check_new` for each new object (or :meth:`append_to` for one that may be there
     already), :meth:`add_view` (and :meth:`add_labels`) for each view, then :meth:`commit`
-    with the splits.
+    with the splits. ``wait=False``: refuse at once (a DataError) while another import
+    holds the lock, for a caller that must answer soon (the node's ``~/snapshot``).
     """
 
     def __init__(self, root: str | Path, mode: str, input_size: int,
-                 task: str | None = None) -> None:
+                 task: str | None = None, wait: bool = True) -> None:
         check_mode_and_size(mode, input_size)
+        self.wait = wait
         self.data = DataDir(root, grid_for(input_size))
         self.mode, self.input_size, self.task = mode, int(input_size), task
         self.data.check_preprocessing(mode, input_size)
@@ -281,7 +283,11 @@ class DataImport:
         self._created_root = not root.exists()
         root.mkdir(parents=True, exist_ok=True)
         try:
-            self._stack.enter_context(exclusive(root / ".import"))
+            try:
+                self._stack.enter_context(exclusive(root / ".import", wait=self.wait))
+            except BusyError:
+                raise DataError(f"{root}: another import is writing into it; try again once "
+                                "it has ended") from None
             self.notes += recover(root)
             self.existing = self._existing_objects()
             self._staging = Path(tempfile.mkdtemp(prefix=STAGING_PREFIX, dir=root))

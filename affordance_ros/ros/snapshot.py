@@ -96,12 +96,13 @@ def write_snapshot(root: str | Path, object_id: str, split: str, msgs: Mapping[s
     """Append the frame of ``msgs`` to ``object_id`` (``split``) in the data directory
     ``root`` as its next view, with its partners; returns the image path (``images/...``)
     and the partner folders written. ``source`` goes to ``imports.csv``: the same source
-    twice is refused. Errors: DataError (the directory, the object, the split),
+    twice is refused, and so is a snapshot while another import writes into ``root``.
+    Errors: DataError (the directory, the object, the split, a busy directory),
     EncodingError (the messages), OSError (the file system)."""
     check_object_id(object_id, "snapshot_object_id")
     _, files = frame_files(msgs, compressed, max_pixels)
     content, suffix = files.pop("images")
-    with DataImport(root, mode, input_size) as batch:
+    with DataImport(root, mode, input_size, wait=False) as batch:   # answer, do not queue
         view = batch.append_to(object_id, split, root)
         image_path = batch.add_view(object_id, view, content, suffix, source, files)
         batch.commit({object_id: split})

@@ -93,3 +93,17 @@ def test_a_failed_append_leaves_the_directory_as_it_was(tmp_path, monkeypatch):
         _append(root, "mug_02", "train", "cam@2", {"depth": (PIXELS, ".png")})
     assert snapshot(root) == before
     assert not list(root.glob(".import-*"))
+
+
+def test_an_import_that_may_not_wait_is_refused_while_another_holds_the_directory(tmp_path):
+    """``wait=False`` (the node's snapshot): a one-line refusal at once, nothing written; a
+    waiting import (the CLI's) would queue behind the other instead."""
+    root = tmp_path / "data"
+    _append(root, "mug_02", "train", "cam@0")
+    before = sorted(p.relative_to(root) for p in root.rglob("*"))
+    with dataimport.exclusive(root / ".import"):   # another import, mid-way
+        with pytest.raises(DataError, match=f"^{root}: another import is writing into it"):
+            with DataImport(root, "full", 224, wait=False):
+                pass
+    assert sorted(p.relative_to(root) for p in root.rglob("*")) == before
+    assert _append(root, "mug_02", "train", "cam@1") == "images/mug_02_view1.png"
