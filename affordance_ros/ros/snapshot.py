@@ -12,6 +12,7 @@ an object of a data directory through :class:`~affordance_ros.learn.dataimport.D
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -95,13 +96,16 @@ def write_snapshot(root: str | Path, object_id: str, split: str, msgs: Mapping[s
                    input_size: int) -> tuple[str, list[str]]:
     """Append the frame of ``msgs`` to ``object_id`` (``split``) in the data directory
     ``root`` as its next view, with its partners; returns the image path (``images/...``)
-    and the partner folders written. ``source`` goes to ``imports.csv``: the same source
-    twice is refused, and so is a snapshot while another import writes into ``root``.
+    and the partner folders written. ``source`` and a hash of the image go to
+    ``imports.csv``: the same frame twice is refused (a camera that leaves its stamps at
+    zero still gets each new frame in), and so is a snapshot while another import writes
+    into ``root``.
     Errors: DataError (the directory, the object, the split, a busy directory),
     EncodingError (the messages), OSError (the file system)."""
     check_object_id(object_id, "snapshot_object_id")
     _, files = frame_files(msgs, compressed, max_pixels)
     content, suffix = files.pop("images")
+    source = f"{source}#{hashlib.blake2b(content, digest_size=8).hexdigest()}"
     with DataImport(root, mode, input_size, wait=False) as batch:   # answer, do not queue
         view = batch.append_to(object_id, split, root)
         image_path = batch.add_view(object_id, view, content, suffix, source, files)

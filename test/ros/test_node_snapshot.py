@@ -25,7 +25,7 @@ from affordance_ros.core.encodings import scalar_to_fields
 from affordance_ros.core.geometry import patch_labels
 from affordance_ros.core.head import load_head
 from affordance_ros.core.pipeline import Pipeline
-from affordance_ros.learn.data import LABEL_COLUMNS, DataDir
+from affordance_ros.learn.data import LABEL_COLUMNS, DataDir, DataError
 from affordance_ros.ros import node as node_module
 from affordance_ros.ros.node import AffordanceNode
 from affordance_ros.rosbag import storage as bag_storage
@@ -358,3 +358,21 @@ def test_live_loop_snapshots_to_a_trained_head_hot_swapped_into_the_same_node(
 ])
 def test_a_failed_snapshot_answers_one_line(exc, expected):
     assert node_module.snapshot_error(exc) == expected
+
+
+def test_frames_with_the_same_stamp_are_told_apart_by_their_pixels(scene_frames, tmp_path):
+    """A camera that leaves every stamp at zero: each new frame is a new view, the same
+    frame again is still refused (``write_snapshot``: what the service's thread runs)."""
+    from affordance_ros.ros.snapshot import write_snapshot
+
+    root = tmp_path / "data"
+
+    def snap(rgb: np.ndarray) -> str:
+        return write_snapshot(root, "mug_02", "train", {"image": image_msg(rgb, "rgb8", header(0))},
+                              "/affordance:/image@0.000000000", compressed=False,
+                              max_pixels=None, mode="full", input_size=224)[0]
+
+    assert [snap(frame.rgb) for frame in scene_frames[:2]] == \
+        ["images/mug_02_view0.png", "images/mug_02_view1.png"]
+    with pytest.raises(DataError, match="already imported as images/mug_02_view1"):
+        snap(scene_frames[1].rgb)
