@@ -178,19 +178,27 @@ def test_call_never_hangs_once_stopped_or_without_workers(running) -> None:
 
 
 def test_stop_joins_every_thread_and_fails_waiting_jobs(running) -> None:
-    gate = threading.Event()
+    gate, holding = threading.Event(), threading.Event()
     recorder = Recorder()
     scheduler = running(recorder.stages())
-    threading.Thread(target=lambda: scheduler.call(gate.wait, TIMEOUT), daemon=True).start()
-    deadline = time.monotonic() + TIMEOUT
-    while not scheduler._jobs and time.monotonic() < deadline:  # the worker holds the first
-        time.sleep(0.005)
+
+    def hold() -> None:
+        holding.set()
+        gate.wait(TIMEOUT)
+
+    threading.Thread(target=lambda: scheduler.call(hold), daemon=True).start()
+    assert holding.wait(TIMEOUT)   # the only worker is busy with the first job
     late = []
     caller = threading.Thread(target=lambda: late.append(_outcome(scheduler.call, int)))
     caller.start()
-    time.sleep(0.05)
+    deadline = time.monotonic() + TIMEOUT
+    while not scheduler._jobs and time.monotonic() < deadline:   # the second job waits
+        time.sleep(0.005)
     stopper = threading.Thread(target=scheduler.stop)
     stopper.start()
+    # release the worker only once stopping has begun: released earlier, it may take the
+    # waiting job before the stopper thread is scheduled
+    assert scheduler._stop.wait(TIMEOUT)
     gate.set()
     stopper.join(TIMEOUT)
     caller.join(TIMEOUT)
