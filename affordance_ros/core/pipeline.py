@@ -30,7 +30,7 @@ from . import heatmap as hm
 from .backbone import Backbone, Features
 from .geometry import FrameGeometry, Intrinsics, deproject
 from .head import Head, HeadFile
-from .refine import refined_heatmap
+from .refine import Guide, frame_guide, refined_heatmap
 
 
 @dataclass
@@ -48,6 +48,7 @@ class FrameResult:
     grasps: list[gr.Grasp] = field(default_factory=list)  # one per pick, in order: 2D always,
     #                                 3D with depth and intrinsics (grasps.py's frame)
     no_picks: str = ""              # why ``picks`` is empty: see heatmap.no_picks_reason
+    guide: Guide | None = None      # the refinement's guide of this frame, for its other maps
 
 
 @dataclass(frozen=True)
@@ -71,11 +72,11 @@ class GraspSettings:
 
 def grasp_outputs(rgb: np.ndarray, geo: FrameGeometry, scores: np.ndarray,
                   settings: GraspSettings, depth_m: np.ndarray | None = None,
-                  intrinsics: Intrinsics | None = None
+                  intrinsics: Intrinsics | None = None, guide: Guide | None = None
                   ) -> tuple[np.ndarray, list[hm.GraspPoint], list[gr.Grasp]]:
-    """A scorer's grid as the frame's heatmap (refined by the frame), its top-K pixel picks
-    and one grasp per pick."""
-    heat = refined_heatmap(scores, rgb, geo, settings.refine_radius)
+    """A scorer's grid as the frame's heatmap (refined by the frame, on ``guide`` when
+    given), its top-K pixel picks and one grasp per pick."""
+    heat = refined_heatmap(scores, rgb, geo, settings.refine_radius, guide=guide)
     if hm.no_picks_reason(scores):   # a broken or constant scorer: nothing for a planner
         return heat, [], []
     picks = gr.pixel_picks(heat, scores, geo, settings.top_k, settings.min_separation)
@@ -196,12 +197,17 @@ class Pipeline:
     def finish(self, rgb: np.ndarray, features: Features, scores: np.ndarray,
                depth_m: np.ndarray | None = None, intrinsics: Intrinsics | None = None,
                want_overlay: bool = False,
-               timings: dict[str, float] | None = None) -> FrameResult:
+               timings: dict[str, float] | None = None,
+               guide: Guide | None = None) -> FrameResult:
         """Everything after the model (numpy and OpenCV only); split out so batched callers
-        and the node's output thread share it."""
+        and the node's output thread share it. ``guide``: the ``guide`` of another result of
+        the same frame (another task's), whose refinement then costs less."""
         start = time.perf_counter()
-        heat, picks, found = grasp_outputs(rgb, features.geometry, scores,
-                                           self.grasp_settings, depth_m, intrinsics)
+        settings = self.grasp_settings
+        if guide is None:
+            guide = frame_guide(rgb, features.geometry, settings.refine_radius)
+        heat, picks, found = grasp_outputs(rgb, features.geometry, scores, settings, depth_m,
+                                           intrinsics, guide)
         points = deproject(np.array([p.u for p in picks], dtype=int),
                            np.array([p.v for p in picks], dtype=int),
                            depth_m, intrinsics, rgb.shape[:2])
@@ -210,7 +216,7 @@ class Pipeline:
         timings = dict(timings or {})
         timings["post"] = time.perf_counter() - start
         return FrameResult(heat, scores, picks, points, features, image, timings, found,
-                           "" if picks else hm.no_picks_reason(scores))
+                           "" if picks else hm.no_picks_reason(scores), guide)
 
 
 def _score_tasks(features: Features, heads: HeadFile | None,

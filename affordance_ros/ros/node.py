@@ -569,7 +569,7 @@ class AffordanceNode(Node):
         main_task = next(iter(self.pipeline.tasks), None)
         for task, scores in task_scores.items():
             result = main if task == main_task else self.pipeline.finish(
-                frame.rgb, features, scores, frame.depth_m, frame.intrinsics)
+                frame.rgb, features, scores, frame.depth_m, frame.intrinsics, guide=main.guide)
             for pub, msg in zip(self._task_publishers[task],
                                 task_outputs(result, frame.header, self._types), strict=True):
                 pub.publish(msg)

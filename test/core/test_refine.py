@@ -10,7 +10,13 @@ import pytest
 from affordance_ros.core import heatmap as hm
 from affordance_ros.core.geometry import plan_geometry
 from affordance_ros.core.images import read_rgb
-from affordance_ros.core.refine import EPS, _shrink, guided_filter, refined_heatmap
+from affordance_ros.core.refine import (
+    EPS,
+    _shrink,
+    frame_guide,
+    guided_filter,
+    refined_heatmap,
+)
 
 
 def _step_frame(height: int = 120, width: int = 160, edge: int = 70) -> np.ndarray:
@@ -86,6 +92,28 @@ def test_the_grid_refined_is_the_heatmap_refined(height, width):
         assert np.abs(ours - expected).max() < 6e-3   # warps interpolate in 1/32 cells
         assert np.abs(ours - expected).mean() < 1e-3
     assert geo.cell_size == pytest.approx(np.sqrt(width / 16 * height / 16))
+
+
+def test_maps_of_one_frame_share_its_guide_and_come_out_the_same():
+    """Each task's map refined on the frame's one guide (what the node does for a head
+    file's tasks) is exactly the map refined on its own; a guide of another frame size or
+    radius is refused, and radius 0 needs none."""
+    geo = plan_geometry(120, 160, "full", 224)
+    rng = np.random.default_rng(4)
+    rgb = rng.integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    rgb[:, 50:] //= 3
+    guide = frame_guide(rgb, geo, 0.5)
+    for seed in range(3):
+        scores = np.random.default_rng(seed).normal(size=geo.grid)
+        np.testing.assert_array_equal(refined_heatmap(scores, rgb, geo, 0.5, guide=guide),
+                                      refined_heatmap(scores, rgb, geo, 0.5))
+    for cells in (0.7, 2.0):   # the same shrunk size with a wider box, and a smaller copy
+        with pytest.raises(ValueError, match="the guide is for a"):
+            refined_heatmap(scores, rgb, geo, cells, guide=guide)
+    other = plan_geometry(60, 80, "full", 224)
+    with pytest.raises(ValueError, match="the guide is for a"):
+        refined_heatmap(scores, rgb[:60, :80], other, 0.5, guide=guide)
+    assert frame_guide(rgb, geo, 0.0) is None
 
 
 @pytest.mark.parametrize("call, message", [
