@@ -31,11 +31,6 @@ from rosbags.rosbag2.storage_mcap import (
     read_string,
 )
 
-try:  # the zstd rosbags decompresses with: stdlib from Python 3.14, else the backport
-    from compression import zstd
-except ImportError:
-    from backports import zstd
-
 from ..errors import some
 from .storage import (
     BAG_FAILURES,
@@ -45,6 +40,7 @@ from .storage import (
     foreign_entries,
     messages,
     storage_files,
+    zstd,
 )
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
