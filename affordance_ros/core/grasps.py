@@ -600,8 +600,8 @@ def _top(depth_m: np.ndarray, intrinsics: Intrinsics, window: tuple[int, int, in
     zs = z[vv, uu].astype(np.float64)
     # from the origin, elementwise (a tiny matrix product may start BLAS threads)
     dz = zs - position[2]
-    dx = (uu * stride + (cols.start - intrinsics.cx)) * (zs / intrinsics.fx) - position[0]
-    dy = (vv * stride + (rows.start - intrinsics.cy)) * (zs / intrinsics.fy) - position[1]
+    xs, ys = _camera_xy(uu, vv, zs, rows.start, cols.start, stride, intrinsics)
+    dx, dy = xs - position[0], ys - position[1]
     across = dx * closing[0] + dy * closing[1] + dz * closing[2]
     rise = dx * toward[0] + dy * toward[1] + dz * toward[2]
     up = support.up
@@ -677,8 +677,7 @@ def support_plane(depth_m: np.ndarray, intrinsics: Intrinsics) -> SupportPlane |
     if vv.size < _SUPPORT_SIDE:
         return None
     zs = z[vv, uu].astype(np.float64)
-    xs = (uu * stride + (first - intrinsics.cx)) * (zs / intrinsics.fx)
-    ys = (vv * stride + (first - intrinsics.cy)) * (zs / intrinsics.fy)
+    xs, ys = _camera_xy(uu, vv, zs, first, first, stride, intrinsics)
     # elementwise throughout (a tiny matrix product may start BLAS threads)
     chosen = np.random.default_rng(0).integers(0, len(zs), (_SUPPORT_HYPOTHESES, 3))
     px, py, pz = xs[chosen], ys[chosen], zs[chosen]
@@ -738,11 +737,18 @@ def _surface_normal(depth_m: np.ndarray, intrinsics: Intrinsics, u: int, v: int,
     if uu.size < _MIN_PLANE_POINTS:
         return back
     zs = z[vv, uu].astype(np.float64)
-    fit = _depth_plane((uu * stride + (first_col - intrinsics.cx)) * (zs / intrinsics.fx),
-                       (vv * stride + (first_row - intrinsics.cy)) * (zs / intrinsics.fy), zs)
+    fit = _depth_plane(*_camera_xy(uu, vv, zs, first_row, first_col, stride, intrinsics), zs)
     if fit is None or -_dot(fit[0], ray) < _MIN_RAY_COSINE * length:  # edge-on or from
         return back                                    # behind: noise, not a surface to approach
     return fit[0]
+
+
+def _camera_xy(uu: np.ndarray, vv: np.ndarray, zs: np.ndarray, first_row: int, first_col: int,
+               stride: int, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-frame x and y (m) at depths ``zs`` of the samples (vv, uu) of a depth grid
+    taken every ``stride`` pixels from pixel row ``first_row``, column ``first_col``."""
+    return ((uu * stride + (first_col - intrinsics.cx)) * (zs / intrinsics.fx),
+            (vv * stride + (first_row - intrinsics.cy)) * (zs / intrinsics.fy))
 
 
 def _depth_plane(xs: np.ndarray, ys: np.ndarray, zs: np.ndarray) -> tuple[Vec3, Vec3] | None:
