@@ -4,7 +4,8 @@ A data directory holds::
 
     images/<category>_<id>_view<k>.jpg   object id '<category>_<id>' parsed from the name
     object_split.csv                     object_id,split (train|eval); every view inherits it
-    preferences_train.csv                one row per answered pair (PREFERENCE_COLUMNS)
+    preferences_train.csv                one row per answered pair (PREFERENCE_COLUMNS,
+                                         then optionally CROSS_COLUMNS)
     affordance_eval_allobjects.csv       one row per painted patch (LABEL_COLUMNS)
     regions/<image stem>.png             optional: the graspable pixels (255), import-umd
 
@@ -19,6 +20,13 @@ A data directory holds the labels and preferences of one task (``graspable``, ``
 one directory per task, so the CSVs keep the paper's columns); ``task.json`` ({"task"})
 records it, and a directory without one is of the task ``graspable``, as every directory
 from before tasks.
+
+A preference compares two patches of one image, or (a cross-image pair: "which of these
+two patches looks better to cut with?", a knife blade against a mug's rim) patch i of
+``image_path`` with patch j of ``image_path_j``. The two CROSS_COLUMNS come after the paper's
+columns and only into a file that holds a cross-image row: a file without them is read and
+appended to as before (every pair within one image), and the first cross-image row appended
+rewrites its header atomically (:class:`CsvAppender`).
 
 Readers reject bad input with a one-line :class:`DataError` ``"<file>:<line>: <what>"``.
 Writers never leave a half-written file (:func:`write_csv_atomic`), and annotation logs
@@ -50,6 +58,9 @@ from ..errors import AffordanceError
 
 PREFERENCE_COLUMNS = ("image_path", "object_id", "row_i", "col_i", "row_j", "col_j", "label",
                       "rater_id", "query_index", "pair_uncertainty", "pool_mean_uncertainty")
+#: Optional last columns of a preferences CSV: patch j's image and object when it is not
+#: ``image_path`` (empty cells: the same image).
+CROSS_COLUMNS = ("image_path_j", "object_id_j")
 LABEL_COLUMNS = ("image_path", "object_id", "split", "row", "col", "label", "rater_id")
 SPLIT_COLUMNS = ("object_id", "split")
 SPLITS = ("train", "eval")
@@ -84,11 +95,26 @@ def _error(path: Path | str, line: int | None, what: str) -> DataError:
     return DataError(f"{where}: {what}")
 
 
+#: A pair of patches whichever is shown first: its two (image, row, col), sorted.
+Pair = tuple[tuple[str, int, int], tuple[str, int, int]]
+
+
+def unordered_pair(image_i: str, cell_i: tuple[int, int], image_j: str,
+                   cell_j: tuple[int, int]) -> Pair:
+    """The dedupe and matching key of a pair: the same whichever patch was shown first,
+    and a pair within one image sorts its patches by (row, col)."""
+    a, b = sorted([(image_i, int(cell_i[0]), int(cell_i[1])),
+                   (image_j, int(cell_j[0]), int(cell_j[1]))])
+    return a, b
+
+
 @dataclass(frozen=True)
 class Preference:
     """One answered pair; ``label`` 1 = patch i judged more graspable than patch j.
 
     The two uncertainties are NaN where the sampler had no score (written as empty cells).
+    ``image_path_j`` / ``object_id_j`` are patch j's image and object in a cross-image pair,
+    empty when patch j is on ``image_path`` (a j equal to ``image_path`` becomes empty).
     """
 
     image_path: str
@@ -102,19 +128,41 @@ class Preference:
     query_index: int
     pair_uncertainty: float
     pool_mean_uncertainty: float
+    image_path_j: str = ""
+    object_id_j: str = ""
+
+    def __post_init__(self) -> None:
+        if self.image_path_j == self.image_path:
+            object.__setattr__(self, "image_path_j", "")
+            object.__setattr__(self, "object_id_j", "")
 
     @property
-    def unordered_pair(self) -> tuple[str, tuple[int, int], tuple[int, int]]:
-        """(image, patch, patch) with the patches sorted: the same pair whichever was shown
-        first, for matching the answers of two raters."""
-        a, b = sorted([(self.row_i, self.col_i), (self.row_j, self.col_j)])
-        return self.image_path, a, b
+    def image_j(self) -> str:
+        """The image of patch j."""
+        return self.image_path_j or self.image_path
+
+    @property
+    def object_j(self) -> str:
+        """The object of patch j."""
+        return self.object_id_j or self.object_id
+
+    @property
+    def unordered_pair(self) -> Pair:
+        """The pair whichever patch was shown first, for matching the answers of two
+        raters (:func:`unordered_pair`)."""
+        return unordered_pair(self.image_path, (self.row_i, self.col_i), self.image_j,
+                              (self.row_j, self.col_j))
 
     @property
     def prefers_smaller(self) -> int:
         """1 when the rater preferred the patch that sorts first in :attr:`unordered_pair`."""
-        i_first = (self.row_i, self.col_i) < (self.row_j, self.col_j)
+        i_first = self.unordered_pair[0] == (self.image_path, self.row_i, self.col_i)
         return int(self.label == 1) if i_first else int(self.label == 0)
+
+
+def pair_images(preferences: Iterable[Preference]) -> set[str]:
+    """Every image a patch of the preferences is on."""
+    return {image for p in preferences for image in (p.image_path, p.image_j)}
 
 
 @dataclass(frozen=True)
@@ -170,8 +218,10 @@ def _decode(path: Path, data: bytes) -> str:
                                  "the file as UTF-8)") from None
 
 
-def _rows(path: Path, columns: tuple[str, ...]) -> Iterator[tuple[int, dict[str, str]]]:
-    """(line number, row) pairs of a CSV after checking its header names ``columns``."""
+def _rows(path: Path, columns: tuple[str, ...], optional: tuple[str, ...] = ()
+          ) -> Iterator[tuple[int, dict[str, str]]]:
+    """(line number, row) pairs of a CSV after checking its header names ``columns``; the
+    ``optional`` columns come all or none, an empty cell for each in a file without them."""
     if not path.is_file():
         raise _error(path, None, "no such file")
     with io.StringIO(_decode(path, path.read_bytes()), newline="") as handle:
@@ -182,6 +232,11 @@ def _rows(path: Path, columns: tuple[str, ...]) -> Iterator[tuple[int, dict[str,
         missing = [c for c in columns if c not in header]
         if missing:
             raise _error(path, 1, f"missing column(s) {', '.join(missing)}")
+        present = [c for c in optional if c in header]
+        if present and len(present) < len(optional):
+            raise _error(path, 1, f"column(s) {', '.join(present)} without "
+                                  f"{', '.join(c for c in optional if c not in header)}")
+        blank = {c: "" for c in optional if c not in header}
         for row in reader:
             # DictReader files extra fields under None and fills missing ones with None:
             # either is a row of the wrong length, even where the column is not required.
@@ -189,7 +244,7 @@ def _rows(path: Path, columns: tuple[str, ...]) -> Iterator[tuple[int, dict[str,
                 got = len(header) + len(row.get(None, ())) - list(row.values()).count(None)
                 raise _error(path, reader.line_num,
                              f"expected {len(header)} fields, got {got}")
-            yield reader.line_num, {k: v.strip() for k, v in row.items()}
+            yield reader.line_num, {**blank, **{k: v.strip() for k, v in row.items()}}
 
 
 def _int(path: Path, line: int, row: dict[str, str], column: str) -> int:
@@ -224,22 +279,47 @@ def _check_label(path: Path, line: int, text: str) -> int:
 
 
 def _check_image(path: Path, line: int, row: dict[str, str],
-                 known_images: set[str] | None) -> None:
-    image = row["image_path"]
+                 known_images: set[str] | None,
+                 columns: tuple[str, str] = ("image_path", "object_id")) -> None:
+    """The row's image (the ``columns`` image and object cells) is known and named after
+    the object the row gives."""
+    image_column, object_column = columns
+    image = row[image_column]
     if known_images is not None and image not in known_images:
-        raise _error(path, line, f"unknown image {image!r} (not in images/)")
+        raise _error(path, line, f"unknown {image_column} {image!r} (not in images/)")
     try:
         parsed = parse_object_id(image)
     except DataError as exc:
         raise _error(path, line, str(exc)) from None
-    if row["object_id"] != parsed:
-        raise _error(path, line, f"object_id {row['object_id']!r} does not match image "
-                                 f"{image!r} (object {parsed!r})")
+    if row[object_column] != parsed:
+        raise _error(path, line, f"{object_column} {row[object_column]!r} does not match "
+                                 f"{image_column} {image!r} (object {parsed!r})")
+
+
+def _check_image_j(path: Path, line: int, row: dict[str, str],
+                   known_images: set[str] | None, splits: dict[str, str] | None) -> None:
+    """A cross-image row's patch j: a known image, its object's, in the split of patch i's
+    (a pair across the splits would train on an eval object)."""
+    if not row["image_path_j"]:
+        if row["object_id_j"]:
+            raise _error(path, line, f"object_id_j {row['object_id_j']!r} without "
+                                     "image_path_j")
+        return
+    _check_image(path, line, row, known_images, CROSS_COLUMNS)
+    if splits is None:
+        return
+    split_i, split_j = splits.get(row["object_id"]), splits.get(row["object_id_j"])
+    if split_i is not None and split_j is not None and split_i != split_j:
+        raise _error(path, line, f"image_path_j {row['image_path_j']!r} is of a {split_j} "
+                                 f"object, image_path of a {split_i} one: a pair stays in "
+                                 "one split")
 
 
 def read_preferences(path: str | Path, grid: tuple[int, int],
-                     known_images: set[str] | None = None) -> list[Preference]:
-    """All rows of a preferences CSV, validated; ``known_images`` None skips that check.
+                     known_images: set[str] | None = None,
+                     splits: dict[str, str] | None = None) -> list[Preference]:
+    """All rows of a preferences CSV, validated; ``known_images`` None skips that check,
+    ``splits`` (object -> split) None the check that a cross-image pair stays in one split.
 
     A duplicate is a second row with the same (rater_id, query_index): each rater's
     query_index counts that rater's answers, so it names one answer.
@@ -247,13 +327,19 @@ def read_preferences(path: str | Path, grid: tuple[int, int],
     path = Path(path)
     out: list[Preference] = []
     seen: dict[tuple[str, int], int] = {}
-    for line, row in _rows(path, PREFERENCE_COLUMNS):
+    for line, row in _rows(path, PREFERENCE_COLUMNS, optional=CROSS_COLUMNS):
         _check_image(path, line, row, known_images)
+        if row["image_path_j"] == row["image_path"]:
+            row["image_path_j"] = ""   # the same image, written out in full
+            if row["object_id_j"] in ("", row["object_id"]):
+                row["object_id_j"] = ""
+        _check_image_j(path, line, row, known_images, splits)
         ints = {c: _int(path, line, row, c)
                 for c in ("row_i", "col_i", "row_j", "col_j", "query_index")}
         _check_cell(path, line, ("row_i", "col_i"), (ints["row_i"], ints["col_i"]), grid)
         _check_cell(path, line, ("row_j", "col_j"), (ints["row_j"], ints["col_j"]), grid)
-        if (ints["row_i"], ints["col_i"]) == (ints["row_j"], ints["col_j"]):
+        if not row["image_path_j"] and \
+                (ints["row_i"], ints["col_i"]) == (ints["row_j"], ints["col_j"]):
             raise _error(path, line, "pair compares a patch with itself")
         label = _check_label(path, line, row["label"])
         if not row["rater_id"]:
@@ -267,7 +353,8 @@ def read_preferences(path: str | Path, grid: tuple[int, int],
                               ints["col_i"], ints["row_j"], ints["col_j"], label,
                               row["rater_id"], ints["query_index"],
                               _float(path, line, row, "pair_uncertainty"),
-                              _float(path, line, row, "pool_mean_uncertainty")))
+                              _float(path, line, row, "pool_mean_uncertainty"),
+                              row["image_path_j"], row["object_id_j"]))
     return out
 
 
@@ -444,8 +531,9 @@ class DataDir:
                     path: str | Path | None = None) -> list[Preference]:
         """The validated preferences (of ``raters`` only, when given); ``path`` reads another
         preferences CSV against this directory's images and grid."""
+        splits = self.splits() if self.split_path.is_file() else None
         rows = read_preferences(path or self.preferences_path, self.grid,
-                                set(self.image_paths()))
+                                set(self.image_paths()), splits)
         return rows if raters is None else [p for p in rows if p.rater_id in raters]
 
     def labels(self) -> list[PatchLabel]:
@@ -505,19 +593,34 @@ class DataDir:
 
 
 # -- writing ---------------------------------------------------------------------------------
-def _as_row(row: dict | object, columns: tuple[str, ...]) -> list[str]:
+#: The optional last columns a CSV format may grow (a file holds them all or none).
+OPTIONAL_COLUMNS: dict[tuple[str, ...], tuple[str, ...]] = {PREFERENCE_COLUMNS: CROSS_COLUMNS}
+
+
+def _as_row(row: dict | object, columns: tuple[str, ...],
+            optional: tuple[str, ...] = ()) -> list[str]:
+    """The cells of ``columns`` then ``optional`` (empty where the row has none). A row with
+    a value for a field that is neither is refused: writing it would drop that value."""
     data = dataclasses.asdict(row) if dataclasses.is_dataclass(row) else dict(row)
     missing = [c for c in columns if c not in data]
     if missing:
         raise DataError(f"row lacks column(s) {', '.join(missing)}")
-    return ["" if isinstance(data[c], float) and math.isnan(data[c]) else str(data[c])
-            for c in columns]
+    dropped = [k for k, v in data.items() if k not in columns + optional and v not in ("", None)]
+    if dropped and dataclasses.is_dataclass(row):
+        raise DataError(f"row has {', '.join(dropped)}, which the file has no column for")
+    return ["" if isinstance(data.get(c), float) and math.isnan(data[c]) else
+            str(data.get(c, "")) for c in columns + optional]
 
 
 class CsvAppender:
     """Append rows to a CSV, flushing and fsyncing each row so a crash loses none.
 
-    A new or empty file gets the header; an existing file must have the same header. A last
+    A new or empty file gets the header ``columns``; an existing file must have that header,
+    or ``columns`` followed by the format's optional columns (``optional``, by default its
+    :data:`OPTIONAL_COLUMNS`). A row with a value in an optional column, appended to a file
+    without them, first rewrites the file atomically with them (empty in the rows so far),
+    so an old file keeps every row and its readers' view of them, and a file gains the
+    columns only once a row needs them. A last
     line without newline that holds every column (a file saved by an editor) gets its
     newline; one that does not (a crash in the middle of a write) is cut off, with a
     warning naming the file, line and dropped bytes. One appender per file at a time, held
@@ -525,9 +628,13 @@ class CsvAppender:
     from the same start, and its repair would cut off the row the first is writing.
     """
 
-    def __init__(self, path: str | Path, columns: Iterable[str]) -> None:
+    def __init__(self, path: str | Path, columns: Iterable[str],
+                 optional: Iterable[str] | None = None) -> None:
         self.path = Path(path)
         self.columns = tuple(columns)
+        self.optional = tuple(OPTIONAL_COLUMNS.get(self.columns, ()) if optional is None
+                              else optional)
+        self.header = self.columns   # the file's: columns, or columns + optional
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = ExitStack()
         try:
@@ -545,10 +652,13 @@ class CsvAppender:
         fresh = not self.path.exists() or self.path.stat().st_size == 0
         if not fresh:
             self._check_and_repair()
-        self._handle = open(self.path, "a", newline="", encoding="utf-8")
-        self._writer = csv.writer(self._handle, lineterminator="\n")
+        self._reopen()
         if fresh:
             self._write(list(self.columns))
+
+    def _reopen(self) -> None:
+        self._handle = open(self.path, "a", newline="", encoding="utf-8")
+        self._writer = csv.writer(self._handle, lineterminator="\n")
 
     def _is_full_row(self, tail: bytes) -> bool:
         """Whether a last line without newline is a whole row (an editor's save), not a
@@ -557,7 +667,7 @@ class CsvAppender:
             fields = next(csv.reader([tail.decode("utf-8")], strict=True), [])
         except (UnicodeDecodeError, csv.Error):
             return False
-        return len(fields) == len(self.columns)
+        return len(fields) == len(self.header)
 
     def _check_and_repair(self) -> None:
         """Check the header, then end the file with a newline: complete a whole last row,
@@ -566,21 +676,37 @@ class CsvAppender:
             data = handle.read()
             cut = data.rfind(b"\n") + 1
             tail = data[cut:]   # empty when the file ends with a newline
-            partial = bool(tail) and not self._is_full_row(tail)
-            if partial and cut == 0:
-                raise _error(self.path, 1, "header line is incomplete")
             # The whole lines must be UTF-8; a tail cut by a crash may end inside a character.
             first = _decode(self.path, data[:cut] if cut else tail).split("\n", 1)[0]
-            header = next(csv.reader([first]), [])
-            if tuple(h.strip() for h in header) != self.columns:
-                raise _error(self.path, 1, f"header {','.join(header)} is not "
-                                           f"{','.join(self.columns)}")
+            header = tuple(h.strip() for h in next(csv.reader([first]), []))
+            allowed = (self.columns, self.columns + self.optional)
+            if header not in allowed:
+                if cut == 0 and len(header) not in map(len, allowed):
+                    raise _error(self.path, 1, "header line is incomplete")
+                wanted = " or ".join(",".join(a) for a in dict.fromkeys(allowed))
+                raise _error(self.path, 1, f"header {','.join(header)} is not {wanted}")
+            self.header = header
+            partial = bool(tail) and not self._is_full_row(tail)
             if partial:
                 _log.warning("%s:%d: dropped an incomplete last line (%d bytes: %r)",
                              self.path, data.count(b"\n") + 1, len(tail), tail)
                 handle.truncate(cut)
             elif tail:
                 handle.write(b"\n")   # read() left the position at the end
+
+    def _add_optional_columns(self) -> None:
+        """Rewrite the file (atomically, under the appender's lock) with the optional
+        columns, empty in every row so far."""
+        self._handle.close()
+        text = _decode(self.path, self.path.read_bytes())
+        with atomic_open(self.path, "w", newline="", encoding="utf-8") as handle:
+            writer = csv.writer(handle, lineterminator="\n")
+            rows = csv.reader(io.StringIO(text, newline=""))
+            writer.writerow(self.columns + self.optional)
+            next(rows)
+            writer.writerows(fields + [""] * len(self.optional) for fields in rows if fields)
+        self.header = self.columns + self.optional
+        self._reopen()
 
     def _write(self, values: list[str]) -> None:
         self._writer.writerow(values)
@@ -589,7 +715,10 @@ class CsvAppender:
 
     def append(self, row: dict | object) -> None:
         """One row (a dict or dataclass with every column), on disk before this returns."""
-        self._write(_as_row(row, self.columns))
+        values = _as_row(row, self.columns, self.optional)
+        if len(self.header) < len(values) and any(values[len(self.header):]):
+            self._add_optional_columns()
+        self._write(values[:len(self.header)])
 
     def close(self) -> None:
         if not self._handle.closed:

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from affordance_ros.learn.data import (
+    CROSS_COLUMNS,
     LABEL_COLUMNS,
     PREFERENCE_COLUMNS,
     SPLIT_COLUMNS,
@@ -345,3 +346,115 @@ def test_partly_labelled_images_are_listed_per_rater(tmp_path):
     write(data.labels_path, LABEL_COLUMNS, [*full, label(rater_id="bob"), *cut])
     assert data.partly_labelled() == [("images/knife_02_view0.jpg", "ann", 206),
                                       ("images/mug_01_view0.jpg", "bob", 1)]
+
+
+# -- cross-image pairs -----------------------------------------------------------------------
+def cross_dir(root: Path) -> DataDir:
+    """make_dir's directory with a second train object, knife_03."""
+    data = make_dir(root)
+    (root / "images" / "knife_03_view0.jpg").write_bytes(b"")
+    write(data.split_path, SPLIT_COLUMNS, [{"object_id": o, "split": s} for o, s in
+                                           (("mug_01", "train"), ("knife_02", "eval"),
+                                            ("knife_03", "train"))])
+    return data
+
+
+def cross(**changes) -> Preference:
+    row = pref(image_path_j="images/knife_03_view0.jpg", object_id_j="knife_03")
+    row.update(changes)
+    return Preference(**row)
+
+
+def test_an_old_preferences_file_loads_and_appends_unchanged(tmp_path):
+    data = cross_dir(tmp_path)
+    write(data.preferences_path, PREFERENCE_COLUMNS, [pref()])
+    before = data.preferences_path.read_bytes()
+    with CsvAppender(data.preferences_path, PREFERENCE_COLUMNS) as log:
+        log.append(Preference(**pref(query_index=1)))
+    after = data.preferences_path.read_bytes()
+    assert after.startswith(before)
+    assert after[len(before):] == b"images/mug_01_view0.jpg,mug_01,1,2,3,4,1,ann,1,0.5,0.25\n"
+    rows = data.preferences()
+    assert [p.image_j for p in rows] == ["images/mug_01_view0.jpg"] * 2
+    assert rows[0] == Preference(**pref())
+
+
+def test_a_cross_image_row_adds_the_columns_to_an_old_file_keeping_every_row(tmp_path):
+    data = cross_dir(tmp_path)
+    write(data.preferences_path, PREFERENCE_COLUMNS, [pref(), pref(query_index=1)])
+    with CsvAppender(data.preferences_path, PREFERENCE_COLUMNS) as log:
+        log.append(cross(query_index=2))
+        log.append(Preference(**pref(query_index=3)))
+    lines = data.preferences_path.read_text().splitlines()
+    assert lines[0] == ",".join(PREFERENCE_COLUMNS) + ",image_path_j,object_id_j"
+    assert lines[1].endswith(",0.5,0.25,,") and lines[4].endswith(",0.5,0.25,,")
+    assert lines[3].endswith(",images/knife_03_view0.jpg,knife_03")
+    rows = data.preferences()
+    assert rows == [Preference(**pref()), Preference(**pref(query_index=1)),
+                    cross(query_index=2), Preference(**pref(query_index=3))]
+    assert rows[2].image_j == "images/knife_03_view0.jpg" and rows[2].object_j == "knife_03"
+    with CsvAppender(data.preferences_path, PREFERENCE_COLUMNS) as log:   # reopens the new
+        log.append(cross(query_index=4))
+    assert len(data.preferences()) == 5
+
+
+def test_cross_image_pairs_are_one_key_whichever_patch_came_first(tmp_path):
+    a = cross()
+    b = cross(image_path="images/knife_03_view0.jpg", object_id="knife_03", row_i=3,
+              col_i=4, row_j=1, col_j=2, image_path_j="images/mug_01_view0.jpg",
+              object_id_j="mug_01", label=0)
+    assert a.unordered_pair == b.unordered_pair
+    assert a.prefers_smaller == b.prefers_smaller
+    same_cells = cross(row_j=1, col_j=2)   # patch (1,2) of two images: a pair, not a self
+    assert same_cells.unordered_pair != Preference(**pref()).unordered_pair
+    assert Preference(**pref(image_path_j="images/mug_01_view0.jpg",
+                             object_id_j="mug_01")) == Preference(**pref())
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(image_path_j="images/cup_09_view0.jpg", object_id_j="cup_09"),
+     r":2: unknown image_path_j 'images/cup_09_view0.jpg'"),
+    (dict(image_path_j="images/knife_02_view0.jpg", object_id_j="knife_02"),
+     r":2: image_path_j 'images/knife_02_view0.jpg' is of a eval object, image_path of a "
+     r"train one"),
+    (dict(object_id_j="mug_01"), r":2: object_id_j 'mug_01' does not match image_path_j"),
+    (dict(row_j=16), r":2: patch \(row_j,col_j\)=\(16,4\) is outside the 16x16 grid"),
+    (dict(image_path_j=""), r":2: object_id_j 'knife_03' without image_path_j"),
+])
+def test_cross_image_rules(tmp_path, change, message):
+    data = cross_dir(tmp_path)
+    row = pref(**{"image_path_j": "images/knife_03_view0.jpg", "object_id_j": "knife_03",
+                  **change})
+    write(data.preferences_path, PREFERENCE_COLUMNS + CROSS_COLUMNS, [row])
+    with pytest.raises(DataError, match=message) as info:
+        data.preferences()
+    assert str(info.value).startswith(f"{data.preferences_path}:2: ")
+
+
+def test_a_patch_against_itself_only_across_images(tmp_path):
+    data = cross_dir(tmp_path)
+    columns = PREFERENCE_COLUMNS + CROSS_COLUMNS
+    write(data.preferences_path, columns, [pref(row_j=1, col_j=2, object_id_j="knife_03",
+                                                image_path_j="images/knife_03_view0.jpg")])
+    assert data.preferences()[0].unordered_pair[0][1:] == (1, 2)
+    write(data.preferences_path, columns, [pref(row_j=1, col_j=2, object_id_j="mug_01",
+                                                image_path_j="images/mug_01_view0.jpg")])
+    with pytest.raises(DataError, match=":2: pair compares a patch with itself"):
+        data.preferences()
+
+
+def test_cross_columns_come_together(tmp_path):
+    data = cross_dir(tmp_path)
+    write(data.preferences_path, PREFERENCE_COLUMNS + CROSS_COLUMNS[:1],
+          [pref(image_path_j="")])
+    with pytest.raises(DataError, match=":1: column\\(s\\) image_path_j without object_id_j"):
+        data.preferences()
+
+
+def test_a_row_is_refused_where_the_file_has_no_column_for_its_image_j(tmp_path):
+    path = tmp_path / "p.csv"
+    with CsvAppender(path, PREFERENCE_COLUMNS, optional=()) as log:
+        with pytest.raises(DataError, match="row has image_path_j, object_id_j, which the "
+                                            "file has no column for"):
+            log.append(cross())
+    assert path.read_text() == ",".join(PREFERENCE_COLUMNS) + "\n"
