@@ -12,7 +12,9 @@ task (``graspable`` and the seven ``label_rank.npy`` channels):
    still runs on every object;
 2. 900 simulated preferences on the train objects as ``bench/reproduce_tables.py`` collects
    them (``sim_a`` 450 active pairs, ``sim_b`` 450 with ~100 of ``sim_a``'s, 15% of answers
-   flipped); the rater skips ties, so the objects without the affordance yield no pairs;
+   flipped), ``--cross-image`` of the pairs shown across two train images (objects without
+   the affordance included); the rater skips ties, so the objects without the affordance
+   yield pairs only against another image;
 3. a linear head (TrainConfig defaults) added to one head file (``add_task``);
 4. ``evaluate_data_dir`` per task: per-image top-5 / AUROC on the eval images that have the
    affordance, and the AUROC pooled over every eval image, objects without it included.
@@ -22,7 +24,8 @@ least 3 eval images that have it, head top-5 >= 0.7 and pooled AUROC >= 0.95. Al
 come from one shared cache (one backbone pass per image). Everything printed comes from this
 run.
 
-Run: ``python bench/task_heads.py [--only-with-affordance] [--workdir DIR] [--output DIR]``.
+Run: ``python bench/task_heads.py [--cross-image SHARE] [--train-only-with-affordance]
+[--workdir DIR] [--output DIR]``.
 Outputs (``tasks.safetensors``, ``report.json``) go to ``--output`` (default
 ``results/task_heads``).
 """
@@ -46,6 +49,7 @@ from affordance_ros.learn.cache import FeatureCache, data_features
 from affordance_ros.learn.data import DataDir, grid_for
 from affordance_ros.learn.metrics import format_metric as fmt
 from affordance_ros.learn.rater import SimulatedRater, graspable_grids
+from affordance_ros.learn.sampling import DEFAULT_CROSS_SHARE
 from affordance_ros.learn.training import TrainConfig, train_data_dir
 from affordance_ros.learn.umd import AFFORDANCE_CHOICES, import_umd
 
@@ -54,11 +58,12 @@ GOAL_TOP5, GOAL_POOLED, GOAL_MIN_IMAGES = 0.7, 0.95, 3
 
 
 def simulate(data: DataDir, cache: FeatureCache, rater_id: str, pairs: int, seed: int,
-             overlap_from: str | None = None) -> collect.Summary:
+             cross_share: float, overlap_from: str | None = None) -> collect.Summary:
     """One simulated rater's active session on the train objects (reproduce_tables')."""
     rater = SimulatedRater(graspable_grids(data.labels(), data.grid), FLIP, seed)
     options = collect.CollectOptions(split="train", pairs=pairs, seed=seed,
-                                     overlap_from=overlap_from, overlap=OVERLAP)
+                                     overlap_from=overlap_from, overlap=OVERLAP,
+                                     cross_share=cross_share)
     return collect.run(collect.start_session(data, cache, rater_id, options, rater=rater),
                        rater.answer)
 
@@ -73,15 +78,17 @@ def imported(task: str, source: Path, root: Path, split_seed: int, only_with: bo
 
 
 def run_task(task: str, source: Path, work: Path, cache_dir: Path, head_path: Path,
-             split_seed: int, seed: int, pairs: int, train_only_with: bool) -> dict:
+             split_seed: int, seed: int, pairs: int, train_only_with: bool,
+             cross_share: float) -> dict:
     """Import, collect, train (into ``head_path``) and evaluate one task; its report."""
     cache = FeatureCache(cache_dir, bench_settings("float32"))
     data = imported(task, source, work / task, split_seed, False)
     train = imported(task, source, work / f"{task}_with", split_seed, True) \
         if train_only_with else data
     first = pairs // 2
-    a = simulate(train, cache, "sim_a", first, seed)
-    b = simulate(train, cache, "sim_b", pairs - first, seed + 1, overlap_from="sim_a")
+    a = simulate(train, cache, "sim_a", first, seed, cross_share)
+    b = simulate(train, cache, "sim_b", pairs - first, seed + 1, cross_share,
+                 overlap_from="sim_a")
     head, summary = train_data_dir(train, cache, replace(TrainConfig(), seed=seed),
                                    progress=False)
     add_task(head_path, head)
@@ -133,6 +140,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="auto split seed (default: %(default)s, the dev eval split)")
     parser.add_argument("--seed", type=int, default=0,
                         help="rater, sampler and training seed (default: %(default)s)")
+    parser.add_argument("--cross-image", type=float, default=DEFAULT_CROSS_SHARE,
+                        metavar="SHARE", help="share of cross-image pairs shown, as collect "
+                        "--cross-image (default: %(default)s)")
     parser.add_argument("--train-only-with-affordance", action="store_true",
                         help="collect and train on the objects that have each affordance "
                              "only (the evaluation keeps every object)")
@@ -148,7 +158,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         torch.set_num_threads(1)   # the backbone runs once per image; small matrices after
         reports = {task: run_task(task, args.source, work, cache_dir, head_path,
                                   args.split_seed, args.seed, args.pairs,
-                                  args.train_only_with_affordance) for task in tasks}
+                                  args.train_only_with_affordance, args.cross_image)
+                   for task in tasks}
     report = evaluation.tasks_report(reports)
     evaluation.write_json(args.output / "report.json", report)
     settings = bench_settings("float32")
@@ -156,7 +167,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         else "every object, those without the affordance all-negative"
     print(f"UMD-i dev, {settings.spec} {settings.mode} {settings.input_size}px float32, auto "
           f"split seed {args.split_seed}; per task {args.pairs} simulated active preferences "
-          f"(two raters, {FLIP:.0%} flipped, seed {args.seed}) on {objects}, linear head")
+          f"(two raters, {FLIP:.0%} flipped, seed {args.seed}; {args.cross_image:.0%} of the "
+          f"pairs shown across two images) on {objects}, linear head")
     print("\nEval split: images with the affordance (per-image top-5 and AUROC averaged "
           "over them), all eval images (pooled AUROC over them)")
     print(format_table(report))

@@ -24,6 +24,7 @@ if TYPE_CHECKING:
 
 def add_collect(parser: argparse.ArgumentParser, defaults: dict) -> None:
     from ..learn.sampling import (
+        DEFAULT_CROSS_SHARE,
         DEFAULT_OBJECTNESS_RATIO,
         DEFAULT_ONLINE_LR,
         DEFAULT_ONLINE_STEPS,
@@ -47,6 +48,11 @@ def add_collect(parser: argparse.ArgumentParser, defaults: dict) -> None:
                         help="stop after N answers (GUI default: until q; required simulated)")
     parser.add_argument("--seed", type=int, default=0,
                         help="sampler and rater seed (default: %(default)s)")
+    parser.add_argument("--cross-image", type=float, default=DEFAULT_CROSS_SHARE,
+                        metavar="SHARE", help="share of the pairs shown that compare a patch "
+                        "of one image with a patch of another, objects without the "
+                        "affordance included (0 = every pair within one image; default: "
+                        "%(default)s)")
     sim = parser.add_argument_group("simulated rater")
     sim.add_argument("--simulate-from", type=Path, metavar="LABELS_CSV",
                      help="answer from these patch labels instead of opening the GUI")
@@ -96,7 +102,7 @@ def run_collect(args: argparse.Namespace, defaults: dict) -> int:
     options = collect.CollectOptions(args.sampler, args.split, args.pairs, args.seed,
                                      args.pool_size, weights, args.objectness_ratio,
                                      args.online_steps, args.online_lr, args.overlap_from,
-                                     args.overlap)
+                                     args.overlap, args.cross_image)
     rater = None
     if args.simulate_from:
         if not args.pairs:
@@ -179,7 +185,8 @@ def run_serve(args: argparse.Namespace, defaults: dict) -> int:
     cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
         args.backbone, args.dtype, args.mode, args.input_size, args.device))
     initial = load_head(args.head) if args.head else None
-    options = collect.CollectOptions(args.sampler, args.split, seed=args.seed)
+    # Every pair within one image until the web page shows two images (gui/web.py).
+    options = collect.CollectOptions(args.sampler, args.split, seed=args.seed, cross_share=0.0)
     tokens = web.load_tokens(data, names, args.new_tokens)
     collection = web.open_collection(data, cache, tokens, options, args.target, args.overlap,
                                      initial)

@@ -24,6 +24,7 @@ from .cache import FeatureCache, data_features
 from .data import PREFERENCE_COLUMNS, CsvAppender, DataDir, Preference, next_query_index
 from .rater import SIM_PREFIX, SimulatedRater, check_sim_rater_id
 from .sampling import (
+    DEFAULT_CROSS_SHARE,
     DEFAULT_OBJECTNESS_RATIO,
     DEFAULT_ONLINE_LR,
     DEFAULT_ONLINE_STEPS,
@@ -81,7 +82,12 @@ def split_images(data: DataDir, split: str) -> list[str]:
 def as_query(preference: Preference) -> Query:
     return Query(preference.image_path, preference.row_i, preference.col_i,
                  preference.row_j, preference.col_j, preference.pair_uncertainty,
-                 preference.pool_mean_uncertainty, "replay")
+                 preference.pool_mean_uncertainty, "replay", preference.image_path_j)
+
+
+def _on(preference: Preference, features: Mapping[str, Features]) -> bool:
+    """Whether both patches of a preference are on images of ``features``."""
+    return preference.image_path in features and preference.image_j in features
 
 
 class Session:
@@ -131,7 +137,7 @@ class Session:
         base = self.sampler.base if isinstance(self.sampler, OverlapSampler) else self.sampler
         earlier = self.data.preferences(raters={self.rater_id})
         for row in sorted(earlier, key=lambda p: p.query_index):
-            if row.image_path in self.features:
+            if _on(row, self.features):
                 base.observe(as_query(row), row.label, self.features)
 
     def _advance(self) -> None:
@@ -173,7 +179,9 @@ class Session:
         return Preference(query.image_path, self.data.object_id(query.image_path),
                           query.row_i, query.col_i, query.row_j, query.col_j, label,
                           self.rater_id, self.next_index, _rounded(query.pair_uncertainty),
-                          _rounded(query.pool_mean_uncertainty))
+                          _rounded(query.pool_mean_uncertainty), query.image_path_j,
+                          self.data.object_id(query.image_path_j) if query.image_path_j
+                          else "")
 
     def close(self) -> None:
         self.current = None
@@ -206,6 +214,7 @@ class CollectOptions:
     online_lr: float = DEFAULT_ONLINE_LR
     overlap_from: str | None = None
     overlap: int = 100
+    cross_share: float = DEFAULT_CROSS_SHARE
 
     def new_sampler(self, feature_dim: int, initial: Head | None = None,
                     seed: int | None = None) -> ActiveSampler | RandomSampler:
@@ -214,7 +223,8 @@ class CollectOptions:
         return build_sampler(self.sampler, feature_dim, self.seed if seed is None else seed,
                              self.pool_size, self.weights, self.objectness_ratio,
                              self.online_steps, self.online_lr,
-                             initial.module if initial is not None else None)
+                             initial.module if initial is not None else None,
+                             self.cross_share)
 
 
 def check_rater_id(rater_id: str, simulated: bool) -> str:
@@ -259,7 +269,7 @@ def start_session(data: DataDir, cache: FeatureCache, rater_id: str, options: Co
     try:
         if options.overlap_from:
             replay = [as_query(p) for p in data.preferences(raters={options.overlap_from})
-                      if p.image_path in features]
+                      if _on(p, features)]
             if not replay:
                 raise CollectError(f"rater {options.overlap_from!r} has no pairs on these "
                                    f"images in {data.preferences_path}")

@@ -49,7 +49,7 @@ from ..core.pipeline import GraspSettings, grasp_outputs, score_features
 from ..errors import some
 from . import metrics
 from .cache import FeatureCache, data_features
-from .data import SPLITS, DataDir, Preference, category_of, parse_object_id
+from .data import SPLITS, DataDir, Preference, category_of, pair_images, parse_object_id
 from .metrics import format_metric as fmt
 
 SCORER_TITLES = {"baseline": "DINO-norm baseline", "head": "head"}
@@ -78,9 +78,9 @@ def pairwise_report(preferences: Sequence[Preference], features: Mapping[str, Fe
     out = {}
     label = np.array([p.label for p in preferences], dtype=int)
     for name, scorer in scorers.items():
-        grids = {image: scorer(features[image]) for image in {p.image_path for p in preferences}}
+        grids = {image: scorer(features[image]) for image in pair_images(preferences)}
         si = np.array([grids[p.image_path][p.row_i, p.col_i] for p in preferences], float)
-        sj = np.array([grids[p.image_path][p.row_j, p.col_j] for p in preferences], float)
+        sj = np.array([grids[p.image_j][p.row_j, p.col_j] for p in preferences], float)
         out[name] = {"accuracy": metrics.pairwise_accuracy(si, sj, label),
                      "bt_loss": metrics.mean_bt_loss(si, sj, label), "n": len(preferences)}
     return out
@@ -204,7 +204,7 @@ def evaluate_data_dir(data: DataDir, cache: FeatureCache, head: Head,
     report's ``checks`` say what would make its numbers mean less (:func:`data_checks`).
     The pixel metrics pick and grasp with ``settings`` (default: the configured ones)."""
     prefs, grids, splits = data_inputs(data, preferences_path, raters)
-    images = {p.image_path for p in prefs} | set(grids)
+    images = pair_images(prefs) | set(grids)
     features = data_features(data, cache, images, progress=progress)
     report, per_image = evaluate(prefs, grids, splits, features, head)
     report["pixel"] = pixel_report(data, splits, features, scorers_for(head), settings or

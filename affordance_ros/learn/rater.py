@@ -1,7 +1,8 @@
 """A simulated rater: answers pairs from patch labels, wrong on purpose at a set rate.
 
 It prefers the patch with more graspable area (a painted 0/1 grid, the share of painters who
-marked the patch, or a fractional area such as ``FrameGeometry.patch_pixel_fraction``),
+marked the patch, or a fractional area such as ``FrameGeometry.patch_pixel_fraction``), each
+patch read from its own image's grid (a cross-image pair compares two grids),
 skips ties and unlabelled patches as a careful human would, and flips each answer with
 probability ``flip`` to model rater noise. Its rater ids start with ``sim_`` so simulated
 rows can never pass for human ones.
@@ -68,12 +69,13 @@ class SimulatedRater:
         return sorted(self.graspable)
 
     def answer(self, query: Query) -> int | str:
-        grid = self.graspable.get(query.image_path)
-        if grid is None:
+        grid_i = self.graspable.get(query.image_path)
+        grid_j = self.graspable.get(query.image_j)
+        if grid_i is None or grid_j is None:
             self.skipped += 1
             return SKIP
-        area_i = grid[query.row_i, query.col_i]
-        area_j = grid[query.row_j, query.col_j]
+        area_i = grid_i[query.row_i, query.col_i]
+        area_j = grid_j[query.row_j, query.col_j]
         if not (math.isfinite(area_i) and math.isfinite(area_j)) or area_i == area_j:
             self.skipped += 1
             return SKIP

@@ -12,7 +12,13 @@ rater answered, for inter-rater agreement. All draws come from seeded generators
 inputs give the same queries.
 
 Both samplers visit images in the same seeded shuffled cycle (every image gets its share of
-queries), so a learning curve compares pair selection only.
+queries), so a learning curve compares pair selection only. A ``cross_share`` of the queries
+are cross-image pairs: patch i on the cycle's image, patch j on another image drawn
+uniformly (objects without the affordance included), so the head learns to rank one
+object's patches against another's, which pairs within one image never ask (a cut head
+scoring a mug's rim as high as a knife's blade). The active sampler draws them between the
+two images' high patches, the patches each image's scores would put on top, and keeps the
+most uncertain by the same formula.
 """
 
 from __future__ import annotations
@@ -20,18 +26,21 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..errors import AffordanceError
+from .data import Pair, unordered_pair
 
 if TYPE_CHECKING:   # torch loads only with an online head: `affordance --help` stays fast
     from ..core.backbone import Features
     from ..core.head import ScoringHead
 
 REGIMES = ("hh", "hm", "hb")
+#: The regime label of an active cross-image pair (high patches of two images).
+CROSS_REGIME = "cross"
 SAMPLERS = ("active", "random")
 #: Chances of high-vs-high, high-vs-mid, high-vs-background per query. Background carries
 #: most: pairs only among object patches leave the background unranked (held-out AUROC about
@@ -45,7 +54,9 @@ DEFAULT_HIGH_FRACTION = 1 / 3
 DEFAULT_ONLINE_STEPS = 5
 DEFAULT_ONLINE_LR = 1e-3
 MIN_MASK_PATCHES = 2
-Pair = tuple[str, tuple[int, int], tuple[int, int]]
+#: The share of queries that are cross-image pairs (``collect --cross-image``): chosen on
+#: bench/task_heads.py's tasks against 0 and 0.5 (pooled AUROC up, per-image top-5 kept).
+DEFAULT_CROSS_SHARE = 0.3
 
 
 class SamplingError(AffordanceError, ValueError):
@@ -54,7 +65,9 @@ class SamplingError(AffordanceError, ValueError):
 
 @dataclass(frozen=True)
 class Query:
-    """One pair to show: patch i (red, "1") and patch j (blue, "2") of one image.
+    """One pair to show: patch i (red, "1") of ``image_path`` and patch j (blue, "2") of
+    ``image_path_j``, empty for the same image (a ``image_path_j`` equal to ``image_path``
+    becomes empty).
 
     The uncertainties are NaN where the sampler has no score (random pairs, replays)."""
 
@@ -66,12 +79,28 @@ class Query:
     pair_uncertainty: float
     pool_mean_uncertainty: float
     regime: str = ""
+    image_path_j: str = ""
+
+    def __post_init__(self) -> None:
+        if self.image_path_j == self.image_path:
+            object.__setattr__(self, "image_path_j", "")
+
+    @property
+    def image_j(self) -> str:
+        """The image of patch j."""
+        return self.image_path_j or self.image_path
 
     @property
     def unordered_pair(self) -> Pair:
-        """(image, patch, patch) with the patches sorted: the pair whichever is shown first."""
-        a, b = sorted([(self.row_i, self.col_i), (self.row_j, self.col_j)])
-        return self.image_path, a, b
+        """The pair whichever patch is shown first (:func:`data.unordered_pair`)."""
+        return unordered_pair(self.image_path, (self.row_i, self.col_i), self.image_j,
+                              (self.row_j, self.col_j))
+
+    def tokens(self, features_by_image: Mapping[str, Features]
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """The features of patch i and patch j."""
+        return (features_by_image[self.image_path].tokens[self.row_i, self.col_i],
+                features_by_image[self.image_j].tokens[self.row_j, self.col_j])
 
 
 # -- formulas --------------------------------------------------------------------------------
@@ -128,6 +157,12 @@ def regime_patches(scores: np.ndarray, mask: np.ndarray,
     n_high = max(1, math.ceil(high_fraction * ranked.size))
     return {"high": np.sort(ranked[:n_high]), "mid": np.sort(ranked[n_high:]),
             "background": np.flatnonzero(~mask.ravel())}
+
+
+def check_cross_share(share: float) -> float:
+    if not (math.isfinite(share) and 0 <= share <= 1):
+        raise SamplingError(f"cross-image share must be in [0, 1], got {share}")
+    return float(share)
 
 
 def check_weights(weights: Sequence[float]) -> tuple[float, float, float]:
@@ -239,12 +274,24 @@ def _one_thread() -> Iterator[None]:
 
 # -- samplers --------------------------------------------------------------------------------
 class _Sampler:
-    """Shared state: the seeded generator, the image cycle and the pairs already shown."""
+    """Shared state: the seeded generator, the image cycle, the pairs already shown and the
+    share of cross-image queries."""
 
-    def __init__(self, seed: int) -> None:
+    def __init__(self, seed: int, cross_share: float = 0.0) -> None:
         self.rng = np.random.default_rng(seed)
+        self.cross_share = check_cross_share(cross_share)
         self.shown: set[Pair] = set()
         self._cycle: list[str] = []
+
+    def _partner(self, image: str, features_by_image: Mapping[str, Features]) -> str | None:
+        """Patch j's image for a cross-image query (another image, uniformly), drawn with
+        chance :attr:`cross_share`; None: a pair within ``image``. Without a cross share
+        the generator is left untouched, so the pairs are those of a sampler without it."""
+        if not self.cross_share or len(features_by_image) < 2 or \
+                self.rng.random() >= self.cross_share:
+            return None
+        others = sorted(set(features_by_image) - {image})
+        return str(others[self.rng.integers(len(others))])
 
     def _next_image(self, features_by_image: Mapping[str, Features]) -> str:
         if not features_by_image:
@@ -262,29 +309,30 @@ class _Sampler:
         """An answer to ``query`` (label 1 = patch i preferred); the base learns nothing."""
         self.mark_shown(query)
 
-    def score_pair(self, features: Features, query: Query) -> float:
+    def score_pair(self, query: Query, features_by_image: Mapping[str, Features]) -> float:
         """The uncertainty of a pair under the sampler's current scores (NaN: none)."""
         return math.nan
 
     def replayed(self, query: Query, features_by_image: Mapping[str, Features]
                  ) -> Query | None:
         """A pair another rater answered, as this sampler shows it (scored by its current
-        head, marked shown); None when its image is not sampled here or the pair was shown
-        already."""
-        features = features_by_image.get(query.image_path)
-        if features is None or query.unordered_pair in self.shown:
+        head, marked shown); None when one of its images is not sampled here or the pair
+        was shown already."""
+        if not {query.image_path, query.image_j} <= set(features_by_image) or \
+                query.unordered_pair in self.shown:
             return None
-        replay = Query(query.image_path, query.row_i, query.col_i, query.row_j, query.col_j,
-                       self.score_pair(features, query), math.nan, "replay")
+        replay = replace(query, pair_uncertainty=self.score_pair(query, features_by_image),
+                         pool_mean_uncertainty=math.nan, regime="replay")
         self.mark_shown(replay)
         return replay
 
 
 class RandomSampler(_Sampler):
-    """Uniform random pairs of distinct patches over the whole image (the baseline)."""
+    """Uniform random pairs of distinct patches over the whole image (the baseline); a
+    cross-image pair takes one patch of each image, uniformly."""
 
-    def __init__(self, seed: int = 0, attempts: int = 100) -> None:
-        super().__init__(seed)
+    def __init__(self, seed: int = 0, attempts: int = 100, cross_share: float = 0.0) -> None:
+        super().__init__(seed, cross_share)
         self.attempts = attempts
 
     def next_pair(self, features_by_image: Mapping[str, Features]) -> Query:
@@ -293,10 +341,16 @@ class RandomSampler(_Sampler):
         n = rows * cols
         if n < 2:
             raise SamplingError(f"{image}: a {rows}x{cols} grid has no pair of patches")
+        partner = self._partner(image, features_by_image)
+        cols_j = cols if partner is None else features_by_image[partner].grid[1]
+        n_j = n if partner is None else cols_j * features_by_image[partner].grid[0]
         for _ in range(self.attempts):
-            i, j = self.rng.choice(n, 2, replace=False)
-            query = Query(image, int(i // cols), int(i % cols), int(j // cols),
-                          int(j % cols), math.nan, math.nan, "random")
+            if partner is None:
+                i, j = self.rng.choice(n, 2, replace=False)
+            else:
+                i, j = self.rng.integers(n), self.rng.integers(n_j)
+            query = Query(image, int(i // cols), int(i % cols), int(j // cols_j),
+                          int(j % cols_j), math.nan, math.nan, "random", partner or "")
             if query.unordered_pair not in self.shown:
                 break
         self.mark_shown(query)
@@ -317,8 +371,9 @@ class ActiveSampler(_Sampler):
     def __init__(self, head: OnlineHead, pool_size: int = DEFAULT_POOL_SIZE,
                  weights: Sequence[float] = DEFAULT_REGIME_WEIGHTS,
                  objectness_ratio: float = DEFAULT_OBJECTNESS_RATIO,
-                 high_fraction: float = DEFAULT_HIGH_FRACTION, seed: int = 0) -> None:
-        super().__init__(seed)
+                 high_fraction: float = DEFAULT_HIGH_FRACTION, seed: int = 0,
+                 cross_share: float = 0.0) -> None:
+        super().__init__(seed, cross_share)
         if pool_size < 1:
             raise SamplingError(f"pool size must be at least 1, got {pool_size}")
         self.head = head
@@ -331,14 +386,19 @@ class ActiveSampler(_Sampler):
         """The most uncertain pool pair not shown before, its patches in random order on
         screen. A regime whose pool holds only pairs already shown (a small object has few
         high-vs-high pairs) hands over to the next possible regime; if all do, the most
-        uncertain pair of the drawn regime is shown again."""
+        uncertain pair of the drawn regime is shown again. A cross-image query whose pool
+        holds only pairs already shown becomes a query within the image."""
         image = self._next_image(features_by_image)
+        partner = self._partner(image, features_by_image)
+        if partner is not None:
+            query = self._cross_pair(image, partner, features_by_image)
+            if query is not None:
+                self.mark_shown(query)
+                return query
         features = features_by_image[image]
         cols = features.grid[1]
-        scores = self.head.score(features.tokens)
+        scores, sets = self._regime_sets(features)
         flat = scores.ravel()
-        mask = objectness_mask(features.objectness, self.objectness_ratio)
-        sets = regime_patches(scores, mask, self.high_fraction)
         chances = regime_probabilities(sets, self.weights)
         drawn = int(self.rng.choice(len(REGIMES), p=chances))
         order = [drawn] + [r for r in np.argsort(-chances, kind="stable") if r != drawn]
@@ -361,16 +421,46 @@ class ActiveSampler(_Sampler):
         self.mark_shown(query)
         return query
 
+    def _regime_sets(self, features: Features) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """An image's current scores and its high / mid / background patches."""
+        scores = self.head.score(features.tokens)
+        mask = objectness_mask(features.objectness, self.objectness_ratio)
+        return scores, regime_patches(scores, mask, self.high_fraction)
+
+    def _cross_pair(self, image: str, partner: str,
+                    features_by_image: Mapping[str, Features]) -> Query | None:
+        """The most uncertain of a pool of (high patch of ``image``, high patch of
+        ``partner``) pairs not shown before, in random order on screen; None when the pool
+        holds none."""
+        scores_a, sets_a = self._regime_sets(features_by_image[image])
+        scores_b, sets_b = self._regime_sets(features_by_image[partner])
+        cols_a, cols_b = features_by_image[image].grid[1], features_by_image[partner].grid[1]
+        pairs = np.stack([self.rng.choice(sets_a["high"], self.pool_size),
+                          self.rng.choice(sets_b["high"], self.pool_size)], axis=1)
+        fresh = np.array([unordered_pair(image, divmod(int(a), cols_a), partner,
+                                         divmod(int(b), cols_b)) not in self.shown
+                          for a, b in pairs])
+        if not fresh.any():
+            return None
+        uncertainty = pair_uncertainty(scores_a.ravel()[pairs[:, 0]],
+                                       scores_b.ravel()[pairs[:, 1]])
+        candidates = np.flatnonzero(fresh)
+        best = candidates[np.argmax(uncertainty[candidates])]
+        ends = [(image, *divmod(int(pairs[best, 0]), cols_a)),
+                (partner, *divmod(int(pairs[best, 1]), cols_b))]
+        if self.rng.random() < 0.5:
+            ends.reverse()
+        (image_i, row_i, col_i), (image_j, row_j, col_j) = ends
+        return Query(image_i, row_i, col_i, row_j, col_j, float(uncertainty[best]),
+                     float(uncertainty.mean()), CROSS_REGIME, image_j)
+
     def observe(self, query: Query, label: int, features_by_image: Mapping[str, Features]
                 ) -> None:
         super().observe(query, label, features_by_image)
-        tokens = features_by_image[query.image_path].tokens
-        self.head.add(tokens[query.row_i, query.col_i], tokens[query.row_j, query.col_j],
-                      label)
+        self.head.add(*query.tokens(features_by_image), label)
 
-    def score_pair(self, features: Features, query: Query) -> float:
-        s_i, s_j = self.head.score(np.stack([features.tokens[query.row_i, query.col_i],
-                                             features.tokens[query.row_j, query.col_j]]))
+    def score_pair(self, query: Query, features_by_image: Mapping[str, Features]) -> float:
+        s_i, s_j = self.head.score(np.stack(query.tokens(features_by_image)))
         return float(pair_uncertainty(s_i, s_j))
 
 
@@ -408,8 +498,7 @@ Sampler = RandomSampler | ActiveSampler | OverlapSampler
 
 
 def _pair(image: str, a: int, b: int, cols: int) -> Pair:
-    first, second = sorted([(int(a // cols), int(a % cols)), (int(b // cols), int(b % cols))])
-    return image, first, second
+    return unordered_pair(image, divmod(int(a), cols), image, divmod(int(b), cols))
 
 
 def build_sampler(kind: str, feature_dim: int, seed: int = 0,
@@ -417,13 +506,15 @@ def build_sampler(kind: str, feature_dim: int, seed: int = 0,
                   weights: Sequence[float] = DEFAULT_REGIME_WEIGHTS,
                   objectness_ratio: float = DEFAULT_OBJECTNESS_RATIO,
                   online_steps: int = DEFAULT_ONLINE_STEPS, online_lr: float = DEFAULT_ONLINE_LR,
-                  initial: ScoringHead | None = None) -> ActiveSampler | RandomSampler:
+                  initial: ScoringHead | None = None, cross_share: float = 0.0
+                  ) -> ActiveSampler | RandomSampler:
     """An ``active`` sampler (with a fresh linear online head, or one starting from
-    ``initial``) or a ``random`` one, seeded."""
+    ``initial``) or a ``random`` one, seeded, with ``cross_share`` of cross-image pairs."""
     if kind == "random":
-        return RandomSampler(seed)
+        return RandomSampler(seed, cross_share=cross_share)
     if kind != "active":
         raise SamplingError(f"sampler must be one of {SAMPLERS}, got {kind!r}")
     kind_, hidden = (initial.kind, initial.hidden) if initial is not None else ("linear", 0)
     head = OnlineHead(feature_dim, kind_, hidden, online_lr, online_steps, seed, initial)
-    return ActiveSampler(head, pool_size, weights, objectness_ratio, seed=seed)
+    return ActiveSampler(head, pool_size, weights, objectness_ratio, seed=seed,
+                         cross_share=cross_share)

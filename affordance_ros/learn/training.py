@@ -25,7 +25,7 @@ from ..core.backbone import Features
 from ..core.head import KINDS, Head, HeadInfo, ScoringHead, bt_loss
 from ..errors import AffordanceError, some
 from .cache import FeatureCache, data_features
-from .data import DataDir, Preference
+from .data import DataDir, Preference, pair_images
 from .metrics import finite_or_none, mean_bt_loss, pairwise_accuracy
 
 
@@ -90,15 +90,16 @@ class TrainConfig:
 def pair_arrays(preferences: Sequence[Preference], features: Mapping[str, Features]
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(z_i, z_j, label) arrays, (N, D), (N, D), (N,), from preferences and their images'
-    features; an image without features is a TrainingError naming it."""
+    features (patch j's from its own image in a cross-image pair); an image without
+    features is a TrainingError naming it."""
     if not preferences:
         dim = next(iter(features.values())).tokens.shape[-1] if features else 0
         return np.zeros((0, dim), np.float32), np.zeros((0, dim), np.float32), np.zeros(0, int)
-    missing = sorted({p.image_path for p in preferences} - set(features))
+    missing = sorted(pair_images(preferences) - set(features))
     if missing:
         raise TrainingError(f"no features for {missing[0]} (and {len(missing) - 1} more)")
     zi = np.stack([features[p.image_path].tokens[p.row_i, p.col_i] for p in preferences])
-    zj = np.stack([features[p.image_path].tokens[p.row_j, p.col_j] for p in preferences])
+    zj = np.stack([features[p.image_j].tokens[p.row_j, p.col_j] for p in preferences])
     return zi.astype(np.float32), zj.astype(np.float32), \
         np.array([p.label for p in preferences], dtype=int)
 
@@ -239,13 +240,13 @@ def train_data_dir(data: DataDir, cache: FeatureCache, config: TrainConfig | Non
         raise TrainingError(f"{source}: all {len(left_out)} preferences{who} are on eval "
                             f"objects ({some(left_objects)}); training on them leaves no "
                             "held-out split (--include-eval-objects does it anyway)")
-    features = data_features(data, cache, {p.image_path for p in prefs}, progress=progress)
+    features = data_features(data, cache, pair_images(prefs), progress=progress)
     zi, zj, label = pair_arrays(prefs, features)
     settings = cache.settings
     # "auto" resolves per machine, so the head records what it became here (which loads
     # the backbone when every feature came from the cache).
     dtype = cache.backbone.dtype_name if settings.dtype == "auto" else settings.dtype
-    objects = sorted({p.object_id for p in prefs})
+    objects = sorted({p.object_id for p in prefs} | {p.object_j for p in prefs})
     info = HeadInfo(backbone=settings.spec, feature_dim=zi.shape[1], mode=settings.mode,
                     input_size=settings.input_size, grid=data.grid, task=task,
                     training={"dtype": dtype,

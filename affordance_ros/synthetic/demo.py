@@ -132,8 +132,9 @@ def train_head(output: Path, backbone: Backbone, pairs: int = PAIRS,
 
     cache = FeatureCache(default_cache_dir(data), backbone=backbone)
     rater = SimulatedRater(graspable_grids(data.labels(), data.grid), FLIP, seed=0)
-    session = collect.start_session(data, cache, RATER,
-                                    collect.CollectOptions(pairs=pairs, seed=0), None, rater)
+    # Pairs within one image, as the README's demo figures were measured.
+    options = collect.CollectOptions(pairs=pairs, seed=0, cross_share=0.0)
+    session = collect.start_session(data, cache, RATER, options, None, rater)
     summary = collect.run(session, rater.answer)
     log(f"simulated rater {RATER}: {summary.answered} answers ({rater.flipped} flipped, "
         f"{summary.skipped} ties skipped) -> {data.preferences_path}")

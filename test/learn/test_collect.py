@@ -380,3 +380,40 @@ def test_cli_collect_appends_to_a_csv_with_a_byte_order_mark(data, tiny_dinov2_d
     assert cli.main(_collect_argv(data, tiny_dinov2_dir)) == 0
     assert "resuming at query_index 5" in capsys.readouterr().out
     assert [p.query_index for p in data.preferences({"sim_a"})] == list(range(10))
+
+
+def test_rater_answers_a_cross_image_pair_from_both_grids():
+    knife, mug = "images/knife_01_view0.png", "images/mug_01_view0.png"
+    rater = SimulatedRater({knife: np.array([[1.0, 0.0]]), mug: np.array([[0.0, np.nan]])})
+
+    def ask(i, j, image_j):
+        return rater.answer(Query(knife, *i, *j, math.nan, math.nan, "", image_j))
+
+    assert ask((0, 0), (0, 0), mug) == 1          # the knife's patch over the mug's
+    assert ask((0, 1), (0, 0), mug) == "skip"     # 0 against 0: a tie
+    assert ask((0, 0), (0, 1), mug) == "skip"     # the mug's patch is unlabelled
+    assert ask((0, 0), (0, 0), "images/cup_01_view0.png") == "skip"   # no grid for j
+    assert ask((0, 1), (0, 0), "") == 2           # within the knife image, as before
+
+
+def test_cli_collect_simulated_cross_image_pairs_end_to_end(data, tiny_dinov2_dir, capsys):
+    argv = ["collect", str(data.root), "--simulate-from", str(data.labels_path),
+            "--pairs", "30", "--rater-id", "sim_a", "--cross-image", "0.5",
+            "--backbone", str(tiny_dinov2_dir), "--device", "cpu", "--dtype", "float32",
+            "--mode", "full", "--input-size", "224", "--sampler", "random"]
+    assert cli.main(argv) == 0
+    assert "sim_a: 30 answers" in capsys.readouterr().out
+    header = data.preferences_path.read_text().splitlines()[0]
+    assert header.endswith(",pool_mean_uncertainty,image_path_j,object_id_j")
+    rows = data.preferences({"sim_a"})
+    crossing = [p for p in rows if p.image_j != p.image_path]
+    assert crossing and len(crossing) < len(rows)
+    assert all(p.object_j == data.object_id(p.image_j) for p in crossing)
+    assert len({p.unordered_pair for p in rows}) == len(rows)
+    assert cli.main(argv) == 0                    # resumes, replaying the cross pairs
+    assert "resuming at query_index 30" in capsys.readouterr().out
+    rows = data.preferences({"sim_a"})
+    assert len(rows) == 60 and len({p.unordered_pair for p in rows}) == 60
+    assert cli.main([*argv[:-10], "--cross-image", "1.5", *argv[-8:]]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "cross-image share must be in [0, 1]" in err

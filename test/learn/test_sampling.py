@@ -271,3 +271,82 @@ def test_sampler_settings_are_checked():
         sampling.build_sampler("active", DIM, pool_size=0)
     with pytest.raises(SamplingError, match="no images"):
         RandomSampler().next_pair({})
+
+
+# -- cross-image pairs -----------------------------------------------------------------------
+def three_images(rng: np.random.Generator) -> dict[str, Features]:
+    """Three images whose object is a 6x6 block: 12 high patches each."""
+    objectness = np.full((8, 8), 0.01, np.float32)
+    objectness[1:7, 1:7] = 0.1
+    return {f"images/{name}_01_view0.png": synthetic_features(rng, objectness=objectness)
+            for name in ("a", "b", "c")}
+
+
+@pytest.mark.parametrize("kind", sampling.SAMPLERS)
+def test_samplers_draw_the_cross_image_share_and_never_repeat_a_pair(rng, kind):
+    features = three_images(rng)
+    sampler = sampling.build_sampler(kind, DIM, seed=0, cross_share=0.3)
+    queries = [sampler.next_pair(features) for _ in range(400)]
+    crossing = [q for q in queries if q.image_j != q.image_path]
+    assert 0.25 < len(crossing) / len(queries) < 0.35
+    assert len({q.unordered_pair for q in queries}) == len(queries)
+    assert {q.image_path for q in crossing} == {q.image_j for q in crossing} == set(features)
+    assert all(q.image_path_j == "" for q in queries if q not in crossing)
+    if kind == "active":
+        assert {q.regime for q in crossing} == {sampling.CROSS_REGIME}
+
+
+def test_no_cross_share_leaves_the_pairs_as_they_were(rng):
+    features = three_images(rng)
+    for kind in sampling.SAMPLERS:
+        plain = sampling.build_sampler(kind, DIM, seed=3)
+        zero = sampling.build_sampler(kind, DIM, seed=3, cross_share=0.0)
+        assert [plain.next_pair(features) for _ in range(30)] == \
+            [zero.next_pair(features) for _ in range(30)]
+
+
+def test_active_cross_pair_is_the_most_uncertain_of_two_images_high_patches(rng):
+    features = three_images(rng)
+    sampler = ActiveSampler(first_coordinate_head(), pool_size=50, seed=0, cross_share=1.0)
+    query = sampler.next_pair(features)
+    assert query.regime == sampling.CROSS_REGIME and query.image_j != query.image_path
+    scores = {k: f.tokens[..., 0] for k, f in features.items()}
+    s_i = scores[query.image_path][query.row_i, query.col_i]
+    s_j = scores[query.image_j][query.row_j, query.col_j]
+    assert query.pair_uncertainty == pytest.approx(float(pair_uncertainty(s_i, s_j)), rel=1e-5)
+    for image, (row, col) in ((query.image_path, (query.row_i, query.col_i)),
+                              (query.image_j, (query.row_j, query.col_j))):
+        mask = objectness_mask(features[image].objectness)
+        assert row * 8 + col in regime_patches(scores[image], mask)["high"]
+
+
+def test_active_sampler_learns_from_a_cross_pair_with_both_images_tokens(rng):
+    features = three_images(rng)
+    sampler = ActiveSampler(OnlineHead(DIM, seed=0), pool_size=20, seed=0, cross_share=1.0)
+    query = sampler.next_pair(features)
+    before = sampler.head.score(np.stack(query.tokens(features)))
+    sampler.observe(query, 1, features)
+    after = sampler.head.score(np.stack(query.tokens(features)))
+    assert after[0] - after[1] > before[0] - before[1]
+    assert query.tokens(features)[1] is not None and np.array_equal(
+        query.tokens(features)[1], features[query.image_j].tokens[query.row_j, query.col_j])
+
+
+def test_overlap_replays_a_cross_image_pair_on_both_images(rng):
+    features = three_images(rng)
+    a, b, _ = sorted(features)
+    replay = [Query(a, 0, 0, 7, 7, math.nan, math.nan, "", b)]
+    base = ActiveSampler(first_coordinate_head(), pool_size=10, seed=0)
+    query = OverlapSampler(base, replay, count=1, total=1).next_pair(features)
+    assert (query.regime, query.image_path, query.image_j) == ("replay", a, b)
+    assert query.pair_uncertainty == pytest.approx(float(pair_uncertainty(
+        features[a].tokens[0, 0, 0], features[b].tokens[7, 7, 0])), rel=1e-5)
+    assert base.replayed(replay[0], features) is None           # shown now
+    assert base.replayed(Query(a, 0, 0, 7, 7, math.nan, math.nan, "", "images/z_01_view0.png"),
+                         {a: features[a]}) is None              # patch j's image not here
+
+
+def test_cross_share_is_checked():
+    for bad in (-0.1, 1.5, math.nan):
+        with pytest.raises(SamplingError, match="cross-image share"):
+            sampling.build_sampler("random", DIM, cross_share=bad)

@@ -160,3 +160,35 @@ def test_non_finite_features_are_an_error_not_a_nan_head(rng):
     zi[3, 2], zj[7, 0] = np.nan, np.inf
     with pytest.raises(TrainingError, match=r"pair features hold 2 NaN or infinite value"):
         train_head(zi, zj, label, TrainConfig(epochs=2))
+
+
+def test_cross_image_pairs_rank_a_positive_images_patch_above_a_negative_images(rng):
+    """Tokens (is a mug, looks like a blade, noise): the mug's rim looks more like a blade
+    than the knife's blade does, and pairs within the knife image cannot say that a mug
+    scores low; cross-image pairs (knife blade over every mug patch) can."""
+    geo = plan_geometry(56, 56, "full", 56)
+    knife, mug = "images/knife_01_view0.jpg", "images/mug_01_view0.jpg"
+    tokens = {image: np.concatenate([np.full((4, 4, 1), float(image == mug)),
+                                     np.zeros((4, 4, 1)),
+                                     rng.normal(scale=0.01, size=(4, 4, 1))], axis=-1)
+              for image in (knife, mug)}
+    tokens[knife][0, :, 1] = 1.0   # the blade
+    tokens[mug][0, :, 1] = 2.0     # the rim
+    feats = {image: Features(t.astype(np.float32), np.zeros((4, 4)), np.zeros((4, 4)), geo)
+             for image, t in tokens.items()}
+    cells = [(r, c) for r in range(4) for c in range(4)]
+    within = [Preference(knife, "knife_01", 0, c, r, c2, 1, "sim_a", 0, 0.5, 0.5)
+              for c in range(4) for r, c2 in cells if r > 0]
+    crossing = [Preference(knife, "knife_01", 0, c, r, c2, 1, "sim_a", 0, 0.5, 0.5, mug,
+                           "mug_01") for c in range(4) for r, c2 in cells]
+    config = TrainConfig(epochs=60, val_fraction=0.0, lr=1e-2)
+
+    def blade_and_mug(prefs):
+        head, _ = train_head(*pair_arrays(prefs, feats), config)
+        scores = {image: head.module.score(f.tokens) for image, f in feats.items()}
+        return scores[knife][0].min(), scores[mug].max()
+
+    blade, mug_top = blade_and_mug(within)
+    assert mug_top > blade                        # within one image: the rim wins
+    blade, mug_top = blade_and_mug(within + crossing)
+    assert blade > mug_top
