@@ -54,8 +54,9 @@ DEFAULT_HIGH_FRACTION = 1 / 3
 DEFAULT_ONLINE_STEPS = 5
 DEFAULT_ONLINE_LR = 1e-3
 MIN_MASK_PATCHES = 2
-#: The share of queries that are cross-image pairs (``collect --cross-image``): chosen on
-#: bench/task_heads.py's tasks against 0 and 0.5 (pooled AUROC up, per-image top-5 kept).
+#: The share of queries that are cross-image pairs (``collect --cross-image``): chosen over
+#: 0 and 0.5 on UMD-i's task heads (docs/workflow.md, task heads: the pooled AUROC of most
+#: tasks rises; a task with few positive train images loses pairs within them).
 DEFAULT_CROSS_SHARE = 0.3
 
 

@@ -70,9 +70,9 @@ def test_simulated_session_writes_one_full_row_per_answer(data, cache):
     assert [p.query_index for p in rows] == list(range(20))
     for p in rows:
         assert p.rater_id == "sim_a"
-        assert OBJECTS[p.object_id] == "train"
-        truth = truth_of(p.image_path)
-        assert p.label == int(truth[p.row_i, p.col_i] > truth[p.row_j, p.col_j])
+        assert OBJECTS[p.object_id] == OBJECTS[p.object_j] == "train"
+        assert p.label == int(truth_of(p.image_path)[p.row_i, p.col_i] >
+                              truth_of(p.image_j)[p.row_j, p.col_j])
         assert 0 <= p.pair_uncertainty <= 1 and 0 <= p.pool_mean_uncertainty <= 1
     assert len({p.unordered_pair for p in rows}) == 20
 
