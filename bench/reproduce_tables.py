@@ -5,7 +5,8 @@ On ``../shared/data/umd_i_dev`` with the embedded backbone (the pipeline default
 
 1. ``import_umd`` with the auto split (object-level, stratified, about one third eval) into
    ``WORKDIR/data`` (a temp directory unless ``--workdir``);
-2. 900 simulated preferences on the train objects, 15% of answers flipped, from two raters
+2. 900 simulated preferences on the train objects (pairs within one image, as in the
+   paper: ``cross_share`` 0), 15% of answers flipped, from two raters
    through the collection loop (``collect.start_session``): ``sim_a`` answers 450 pairs of
    the active sampler, then ``sim_b`` answers 450 of which about 100 are ``sim_a``'s pairs
    shown again (``--overlap-from``), the rest its own active pairs;
@@ -111,9 +112,10 @@ def simulate(setup: Setup, data: DataDir, rater_id: str, pairs: int, seed: int,
              overlap_from: str | None = None, overlap: int = OVERLAP) -> collect.Summary:
     """One simulated rater's session on the train objects, through the collection loop."""
     rater = SimulatedRater(setup.rater_grids, FLIP, seed)
+    # The paper's pairs compare two patches of one image: no cross-image share.
     options = collect.CollectOptions(sampler=sampler, split="train", pairs=pairs, seed=seed,
                                      weights=tuple(weights), overlap_from=overlap_from,
-                                     overlap=overlap)
+                                     overlap=overlap, cross_share=0.0)
     session = collect.start_session(data, setup.cache, rater_id, options, rater=rater)
     return collect.run(session, rater.answer)
 
