@@ -7,7 +7,8 @@ matplotlib events to the canvas; :func:`show` refuses a non-interactive backend.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, NamedTuple
 
 import matplotlib
 import numpy as np
@@ -39,13 +40,31 @@ def patch_box(geo: FrameGeometry, row: int, col: int) -> tuple[float, float, flo
 PAIR_MARKS = (("1", "red"), ("2", "blue"))
 
 
-def pair_boxes(geo: FrameGeometry, query: Query
-               ) -> list[tuple[str, str, tuple[float, float, float, float]]]:
-    """(label, colour, :func:`patch_box`) of the two patches of a pair, as the desktop and
-    the web collector both draw them: patch i is the red "1", patch j the blue "2"."""
+class PairBox(NamedTuple):
+    """One patch of a pair as drawn: its mark, the picture it is on (an index into
+    :func:`pair_images`) and its :func:`patch_box` there."""
+
+    label: str
+    colour: str
+    side: int
+    box: tuple[float, float, float, float]
+
+
+def pair_images(query: Query) -> tuple[str, ...]:
+    """The pictures a pair is drawn on: its one image, or image i then image j for a
+    cross-image pair (side by side, so each patch is seen in its own object)."""
+    return (query.image_path, query.image_path_j) if query.image_path_j else \
+        (query.image_path,)
+
+
+def pair_boxes(query: Query, geometries: Sequence[FrameGeometry]) -> list[PairBox]:
+    """The two patches of a pair as the desktop and the web collector both draw them: patch
+    i is the red "1" on the first picture, patch j the blue "2" on the last; ``geometries``
+    are those of :func:`pair_images`, in its order."""
     cells = ((query.row_i, query.col_i), (query.row_j, query.col_j))
-    return [(label, colour, patch_box(geo, row, col))
-            for (label, colour), (row, col) in zip(PAIR_MARKS, cells, strict=True)]
+    sides = (0, len(geometries) - 1)
+    return [PairBox(label, colour, side, patch_box(geometries[side], row, col))
+            for (label, colour), (row, col), side in zip(PAIR_MARKS, cells, sides, strict=True)]
 
 
 def event_patch(geo: FrameGeometry, xdata: float, ydata: float) -> tuple[int, int] | None:

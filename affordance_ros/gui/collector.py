@@ -1,4 +1,5 @@
-"""The pairwise collector window: one image, patch 1 in red, patch 2 in blue.
+"""The pairwise collector window: patch 1 in red, patch 2 in blue, on one image or, for a
+cross-image pair, on two images side by side.
 
 Keys: ``1`` / ``2`` answer the session's question (its data directory's task: "Which patch
 looks more graspable?", "Which region looks better to cut with?"), ``k`` skips the pair,
@@ -8,32 +9,39 @@ looks more graspable?", "Which region looks better to cut with?"), ``k`` skips t
 
 from __future__ import annotations
 
+import functools
 import math
 
 import matplotlib.pyplot as plt
+from matplotlib.axes import Axes
 from matplotlib.patches import Rectangle
 
 from ..core.images import read_rgb
 from ..learn.collect import Session
 from ..learn.data import DataDir
 from ..learn.sampling import Query
-from . import pair_boxes
+from . import PAIR_MARKS, pair_boxes, pair_images
 
 KEYS = {"1": 1, "2": 2, "k": "skip", "q": "quit"}
+#: Images kept decoded: the pictures of the last few pairs (a cross-image pair shows two).
+IMAGE_CACHE = 8
 
 
 class CollectorWindow:
-    """Draws :attr:`session.current` and forwards key presses as answers."""
+    """Draws :attr:`session.current` and forwards key presses as answers. A pair within one
+    image is one picture, titled with the progress, the image and the question; a
+    cross-image pair is two pictures side by side (image i with the red "1", image j with
+    the blue "2"), each titled with its file name under the progress and the question."""
 
     def __init__(self, session: Session, data: DataDir) -> None:
         self.session = session
         self.data = data
         self.figure = plt.figure(figsize=(8, 8.5))
-        self.axes = self.figure.add_subplot()
+        self.axes: list[Axes] = []
         self.figure.canvas.mpl_connect("key_press_event", self.on_key)
         self.figure.canvas.mpl_connect("close_event", self.on_close)
-        self._image_path = ""
-        self._image = None
+        self._rgb = functools.lru_cache(maxsize=IMAGE_CACHE)(
+            lambda image: read_rgb(data.image_file(image)))
         self.draw()
 
     def on_key(self, event) -> None:
@@ -51,26 +59,38 @@ class CollectorWindow:
         if query is None:
             plt.close(self.figure)
             return
-        if query.image_path != self._image_path:
-            self._image = read_rgb(self.data.image_file(query.image_path))
-            self._image_path = query.image_path
-        ax = self.axes
-        ax.clear()
-        ax.imshow(self._image)
-        ax.set_axis_off()
-        geo = self.session.features[query.image_path].geometry
-        for name, colour, (x, y, w, h) in pair_boxes(geo, query):
-            ax.add_patch(Rectangle((x, y), w, h, fill=False, edgecolor=colour, linewidth=2.5))
-            ax.text(x + w / 2, y - 2, name, color=colour, fontsize=14, fontweight="bold",
-                    ha="center", va="bottom")
-        ax.set_title(self.title(query), fontsize=10)
+        images = pair_images(query)
+        if len(self.axes) != len(images):
+            self.figure.clear()
+            self.axes = [self.figure.add_subplot(1, len(images), k + 1)
+                         for k in range(len(images))]
+        for ax, image in zip(self.axes, images, strict=True):
+            ax.clear()
+            ax.imshow(self._rgb(image))
+            ax.set_axis_off()
+        geometries = [self.session.features[image].geometry for image in images]
+        for mark in pair_boxes(query, geometries):
+            x, y, w, h = mark.box
+            ax = self.axes[mark.side]
+            ax.add_patch(Rectangle((x, y), w, h, fill=False, edgecolor=mark.colour,
+                                   linewidth=2.5))
+            ax.text(x + w / 2, y - 2, mark.label, color=mark.colour, fontsize=14,
+                    fontweight="bold", ha="center", va="bottom")
+        progress, question = self.heading(query)
+        if len(images) == 1:
+            self.axes[0].set_title(f"{progress}\n{images[0]}\n{question}", fontsize=10)
+        else:
+            self.figure.suptitle(f"{progress}\n{question}", fontsize=10)
+            for ax, image, (label, colour) in zip(self.axes, images, PAIR_MARKS, strict=True):
+                ax.set_title(f"{label}: {image}", fontsize=10, color=colour)
         self.figure.canvas.draw_idle()
 
-    def title(self, query: Query) -> str:
+    def heading(self, query: Query) -> tuple[str, str]:
+        """The progress line and the question line of the window's title."""
         summary = self.session.summary
         target = f"/{self.session.pairs}" if self.session.pairs else ""
         return (f"{self.session.rater_id}: {summary.answered}{target} answered, "
-                f"{summary.skipped} skipped{_uncertainty_text(query)}\n{query.image_path}\n"
+                f"{summary.skipped} skipped{_uncertainty_text(query)}",
                 f"{self.session.question} 1 red / 2 blue, k skip, q quit")
 
 

@@ -8,10 +8,13 @@ cross-site form can post nothing. The token decides the rater: no request names 
 rater can neither read nor write another rater's session.
 
     GET  /                  the page (static, like /static/*: no token needed)
-    GET  /api/state         progress and the current pair (its id, image size, boxes)
+    GET  /api/state         progress and the current pair: its id and its pictures (one,
+                            or image i then image j of a cross-image pair), each with
+                            its image size and boxes
     POST /api/answer        {"pair": ID, "answer": "1" | "2" | "skip" | "quit"} -> state
     POST /api/resume        after "quit": a new session of the rater (it resumes) -> state
-    GET  /api/image/ID      the image of the rater's current pair ID, as JPEG
+    GET  /api/image/ID/K    picture K (0, or 1 across images) of the rater's current
+                            pair ID, as JPEG
 
     GET  /paint             the patch painter's page (static)
     GET  /api/paint/state   image K (?index=K; default: the rater's first unpainted one)
@@ -71,7 +74,7 @@ from ..core.head import Head
 from ..core.images import read_rgb
 from ..errors import AffordanceError
 from ..learn.cache import FeatureCache, data_features
-from ..learn.collect import CollectOptions, Session, check_rater_id, split_images
+from ..learn.collect import CollectOptions, Session, as_query, check_rater_id, split_images
 from ..learn.data import (
     PREFERENCE_COLUMNS,
     CsvAppender,
@@ -81,7 +84,7 @@ from ..learn.data import (
     next_query_index,
 )
 from ..learn.sampling import ActiveSampler, Pair, Query, RandomSampler
-from . import pair_boxes, patch_box
+from . import pair_boxes, pair_images, patch_box
 
 STATIC_DIR = Path(__file__).parent / "static"
 #: Beside the CSVs: rater -> token, so a restarted server keeps every rater's URL.
@@ -190,8 +193,7 @@ class AnsweredPairs:
         self._answers: list[tuple[str, Query]] = []
         self._cursor: dict[str, int] = {}
         for row in rows:
-            self.add(row.rater_id, Query(row.image_path, row.row_i, row.col_i, row.row_j,
-                                         row.col_j, math.nan, math.nan))
+            self.add(row.rater_id, as_query(row))   # a cross-image row: a cross-image pair
 
     def add(self, rater_id: str, query: Query) -> None:
         with self._lock:
@@ -358,14 +360,18 @@ class Collection:
                "pair": None}
         query = session.current if session is not None else None
         if query is not None:
-            geo = self.features[query.image_path].geometry
+            images = pair_images(query)
+            geometries = [self.features[image].geometry for image in images]
+            pictures = [{"image": image, "width": geo.width, "height": geo.height, "boxes": []}
+                        for image, geo in zip(images, geometries, strict=True)]
             # patch_box is in imshow coordinates (pixel i centred at i); the page puts
             # pixel i at [i, i + 1].
-            boxes = [{"label": label, "colour": colour, "x": x + 0.5, "y": y + 0.5, "w": w,
-                      "h": h} for label, colour, (x, y, w, h) in pair_boxes(geo, query)]
+            for mark in pair_boxes(query, geometries):
+                x, y, w, h = mark.box
+                pictures[mark.side]["boxes"].append({"label": mark.label, "colour": mark.colour,
+                                                     "x": x + 0.5, "y": y + 0.5, "w": w, "h": h})
             u = query.pair_uncertainty
-            out["pair"] = {"id": rater.pair_id, "image": query.image_path, "width": geo.width,
-                           "height": geo.height, "boxes": boxes,
+            out["pair"] = {"id": rater.pair_id, "images": pictures,
                            "uncertainty": None if math.isnan(u) else round(u, 3)}
         return out
 
@@ -394,12 +400,13 @@ class Collection:
             self._open(rater)
         return self.state(rater)
 
-    def image_path(self, rater: Rater, pair_id: str) -> str | None:
-        """The image of the rater's current pair, if ``pair_id`` is that pair."""
+    def images_of(self, rater: Rater, pair_id: str) -> tuple[str, ...] | None:
+        """The pictures of the rater's current pair (:func:`pair_images`), if ``pair_id`` is
+        that pair."""
         session = rater.session
         if session is None or session.current is None or pair_id != rater.pair_id:
             return None
-        return session.current.image_path
+        return pair_images(session.current)
 
     def jpeg(self, image_path: str) -> bytes | None:
         """The image as JPEG, or None when its file lies outside the images directory."""
@@ -572,10 +579,13 @@ def create_app(collection: Collection, painting: Painting | None = None):
     async def image(request: Request) -> Response:
         rater = rater_of(request)
         async with locks[rater.name]:
-            path = collection.image_path(rater, request.path_params["pair"])
-        if path is None:
+            images = collection.images_of(rater, request.path_params["pair"])
+        if images is None:
             raise HTTPException(409, "not the rater's current pair")
-        return await jpeg(path)
+        side = request.path_params["side"]
+        if side not in [str(k) for k in range(len(images))]:
+            raise HTTPException(404, f"the pair has no picture {side!r} (0..{len(images) - 1})")
+        return await jpeg(images[int(side)])
 
     async def jpeg(image_path: str) -> Response:
         encoded = await run_in_threadpool(collection.jpeg, image_path)
@@ -630,7 +640,7 @@ def create_app(collection: Collection, painting: Painting | None = None):
         Route("/api/state", state),
         Route("/api/answer", answer, methods=["POST"]),
         Route("/api/resume", resume, methods=["POST"]),
-        Route("/api/image/{pair}", image),
+        Route("/api/image/{pair}/{side}", image),
         Mount("/static", StaticFiles(directory=STATIC_DIR)),
     ]
     if painting is not None:

@@ -87,31 +87,99 @@ def test_collector_keys_write_rows(data, session):
 def test_collector_draws_both_patches_and_progress(data, session):
     window = CollectorWindow(session, data)
     query = session.current
-    boxes = [p for p in window.axes.patches if isinstance(p, Rectangle)]
+    assert len(window.figure.axes) == 1
+    boxes = [p for p in window.axes[0].patches if isinstance(p, Rectangle)]
     geo = session.features[query.image_path].geometry
     assert [b.get_xy() for b in boxes] == [
         pytest.approx(patch_box(geo, query.row_i, query.col_i)[:2]),
         pytest.approx(patch_box(geo, query.row_j, query.col_j)[:2])]
     assert [matplotlib.colors.to_hex(b.get_edgecolor()) for b in boxes] == \
         ["#ff0000", "#0000ff"]
-    assert [t.get_text() for t in window.axes.texts] == ["1", "2"]
-    assert "alice: 0/3 answered, 0 skipped" in window.axes.get_title()
+    assert [t.get_text() for t in window.axes[0].texts] == ["1", "2"]
+    assert "alice: 0/3 answered, 0 skipped" in window.axes[0].get_title()
+    assert f"\n{query.image_path}\n" in window.axes[0].get_title()
     press(window.figure, "k")
-    assert "0/3 answered, 1 skipped" in window.axes.get_title()
+    assert "0/3 answered, 1 skipped" in window.axes[0].get_title()
 
 
 def test_collector_asks_the_question_of_the_data_directorys_task(data, tmp_path, tiny_backbone):
     cache = FeatureCache(tmp_path / "features", backbone=tiny_backbone)
     features = data_features(data, cache, collect.split_images(data, "train"))
     window = CollectorWindow(collect.Session(data, features, RandomSampler(seed=0), "al"), data)
-    assert "Which patch looks more graspable? 1 red / 2 blue" in window.axes.get_title()
+    assert "Which patch looks more graspable? 1 red / 2 blue" in window.axes[0].get_title()
     window.session.close()
     data.task_path.write_text('{"task": "cut"}')
     window = CollectorWindow(collect.Session(data, features, RandomSampler(seed=0), "al"), data)
     assert window.session.question == "Which region looks better to cut with?"
     assert "Which region looks better to cut with? 1 red / 2 blue, k skip, q quit" in \
-        window.axes.get_title()
+        window.axes[0].get_title()
     window.session.close()
+
+
+def drawn_marks(window) -> list[tuple[int, str, str, tuple[float, float]]]:
+    """(axes index, colour, label, box corner) of every box in the window."""
+    marks = []
+    for k, ax in enumerate(window.figure.axes):
+        boxes = [p for p in ax.patches if isinstance(p, Rectangle)]
+        for box, text in zip(boxes, ax.texts, strict=True):
+            marks.append((k, matplotlib.colors.to_hex(box.get_edgecolor()), text.get_text(),
+                          tuple(np.round(box.get_xy(), 6))))
+    return marks
+
+
+def test_collector_shows_a_cross_image_pair_side_by_side(data, tmp_path, tiny_backbone,
+                                                         monkeypatch):
+    """Image i with the red "1" on the left, image j with the blue "2" on the right, each
+    titled with its file name; keys answer as for a pair within one image; a pair within one
+    image after it is one picture again; each image is read once."""
+    from affordance_ros.core.images import read_rgb
+    from affordance_ros.gui import collector
+
+    reads = []
+    monkeypatch.setattr(collector, "read_rgb", lambda file: reads.append(file) or
+                        read_rgb(file))
+    cache = FeatureCache(tmp_path / "features", backbone=tiny_backbone)
+    features = data_features(data, cache, collect.split_images(data, "train"))
+    session = collect.Session(data, features, RandomSampler(seed=3, cross_share=0.5),
+                              "alice", pairs=12)
+    window = CollectorWindow(session, data)
+    shown, kinds = [], set()
+    while session.current is not None:
+        query = session.current
+        shown.append(query)
+        images = [query.image_path, query.image_path_j] if query.image_path_j else \
+            [query.image_path]
+        kinds.add(len(images))
+        axes = window.figure.axes
+        assert len(axes) == len(images)
+        for ax, image in zip(axes, images, strict=True):
+            assert (ax.images[0].get_array() == read_rgb(data.image_file(image))).all()
+        geo_i, geo_j = (features[image].geometry for image in (images[0], images[-1]))
+        assert drawn_marks(window) == [
+            (0, "#ff0000", "1", patch_box(geo_i, query.row_i, query.col_i)[:2]),
+            (len(images) - 1, "#0000ff", "2", patch_box(geo_j, query.row_j, query.col_j)[:2])]
+        if query.image_path_j:
+            heading = window.figure.get_suptitle()
+            assert f"alice: {len(shown) - 1}/12 answered" in heading
+            assert "Which patch looks more graspable? 1 red / 2 blue, k skip, q quit" in heading
+            assert [ax.get_title() for ax in axes] == [f"1: {images[0]}", f"2: {images[1]}"]
+            assert [matplotlib.colors.to_hex(ax.title.get_color()) for ax in axes] == \
+                ["#ff0000", "#0000ff"]
+        else:
+            assert window.figure.get_suptitle() == ""
+            assert f"\n{query.image_path}\n" in axes[0].get_title()
+        press(window.figure, "2" if len(shown) % 2 else "1")
+    assert kinds == {1, 2}
+    rows = data.preferences()
+    assert [r.label for r in rows] == [0, 1] * 6
+    for row, query in zip(rows, shown, strict=True):
+        assert (row.image_path, row.row_i, row.col_i, row.image_path_j, row.row_j,
+                row.col_j) == (query.image_path, query.row_i, query.col_i, query.image_path_j,
+                               query.row_j, query.col_j)
+        assert row.object_id_j == (data.object_id(row.image_path_j) if row.image_path_j
+                                   else "")
+    assert any(r.image_path_j for r in rows)
+    assert sorted(reads) == sorted(set(reads)) and len(reads) == len(features)
 
 
 def test_collector_q_ends_the_session(data, session):

@@ -52,10 +52,11 @@ def open_web(data, cache):
     """open_web(raters, **options) -> (Collection, TestClient); closed at the end."""
     opened = []
 
-    def open_(raters=("alice", "bob"), target=None, overlap=0, sampler="active"):
+    def open_(raters=("alice", "bob"), target=None, overlap=0, sampler="active", cross=0.0):
         tokens = web.load_tokens(data, raters)
-        collection = web.open_collection(data, cache, tokens, CollectOptions(sampler),
-                                         target, overlap)
+        collection = web.open_collection(data, cache, tokens,
+                                         CollectOptions(sampler, cross_share=cross), target,
+                                         overlap)
         client = TestClient(web.create_app(collection, web.Painting(data, "full", 224)))
         client.__enter__()
         opened.append(client)
@@ -89,7 +90,7 @@ def test_every_request_but_the_static_page_needs_a_valid_token(open_web):
     assert client.get("/static/collect.js").status_code == 200
     assert client.get("/paint").status_code == 200
     for method, path in [("get", "/api/state"), ("post", "/api/answer"),
-                         ("post", "/api/resume"), ("get", "/api/image/x"),
+                         ("post", "/api/resume"), ("get", "/api/image/x/0"),
                          ("get", "/api/paint/state"), ("post", "/api/paint/save"),
                          ("get", "/api/paint/image/0")]:
         missing = getattr(client, method)(path)
@@ -107,7 +108,7 @@ def test_a_rater_cannot_answer_or_see_another_raters_pair(open_web):
     stolen = answer(client, collection, "alice", "1", pair=bob_pair)
     assert stolen.status_code == 409
     assert stolen.json()["rater"] == "alice" and stolen.json()["pair"]["id"] != bob_pair
-    image = client.get(f"/api/image/{bob_pair}", headers=auth(collection, "alice"))
+    image = client.get(f"/api/image/{bob_pair}/0", headers=auth(collection, "alice"))
     assert image.status_code == 409
     assert state(client, collection, "bob")["pair"]["id"] == bob_pair
     assert read_preferences(collection.data.preferences_path, collection.data.grid) == []
@@ -137,12 +138,13 @@ def test_responses_carry_the_security_headers(open_web):
 def test_images_come_only_from_the_current_pair_and_the_images_directory(open_web, tmp_path):
     collection, client = open_web()
     pair = state(client, collection, "alice")["pair"]
-    response = client.get(f"/api/image/{pair['id']}", headers=auth(collection, "alice"))
+    response = client.get(f"/api/image/{pair['id']}/0", headers=auth(collection, "alice"))
     assert response.status_code == 200 and response.headers["content-type"] == "image/jpeg"
     decoded = cv2.imdecode(np.frombuffer(response.content, np.uint8), cv2.IMREAD_COLOR)
-    assert decoded.shape[:2] == (pair["height"], pair["width"])
+    picture = pair["images"][0]
+    assert decoded.shape[:2] == (picture["height"], picture["width"])
     outside = tmp_path / "secret.png"
-    outside.write_bytes(collection.data.image_file(pair["image"]).read_bytes())
+    outside.write_bytes(collection.data.image_file(picture["image"]).read_bytes())
     (collection.data.images_dir / "evil_01_view0.png").symlink_to(outside)
     assert collection.jpeg("images/evil_01_view0.png") is None
     assert collection.jpeg("images/../../secret.png") is None
@@ -217,21 +219,80 @@ def test_cli_serve_defaults_and_bad_raters(data, capsys, monkeypatch):
 
 
 # -- sessions, answers, resume ---------------------------------------------------------------
-def test_state_boxes_are_the_desktop_collectors(open_web):
-    collection, client = open_web()
+@pytest.mark.parametrize("cross", [0.0, 1.0])
+def test_state_pictures_and_boxes_are_the_desktop_collectors(open_web, cross):
+    """A pair within one image is one picture with both boxes; a cross-image pair is image
+    i with the red "1", then image j with the blue "2"."""
+    collection, client = open_web(cross=cross)
     pair = state(client, collection, "alice")["pair"]
     query = collection.raters["alice"].session.current
-    geo = collection.features[query.image_path].geometry
-    assert pair["image"] == query.image_path
-    assert (pair["width"], pair["height"]) == (geo.width, geo.height)
-    expected = [(label, colour, (x + 0.5, y + 0.5, w, h))
-                for label, colour, (x, y, w, h) in pair_boxes(geo, query)]
-    got = [(b["label"], b["colour"], (b["x"], b["y"], b["w"], b["h"])) for b in pair["boxes"]]
-    assert [g[:2] for g in got] == [e[:2] for e in expected] == [("1", "red"), ("2", "blue")]
+    images = [query.image_path, query.image_path_j] if cross else [query.image_path]
+    assert bool(query.image_path_j) == bool(cross)
+    assert [picture["image"] for picture in pair["images"]] == images
+    geometries = [collection.features[image].geometry for image in images]
+    for picture, geo in zip(pair["images"], geometries, strict=True):
+        assert (picture["width"], picture["height"]) == (geo.width, geo.height)
+    expected = [(side, label, colour, (x + 0.5, y + 0.5, w, h))
+                for label, colour, side, (x, y, w, h) in pair_boxes(query, geometries)]
+    got = [(side, b["label"], b["colour"], (b["x"], b["y"], b["w"], b["h"]))
+           for side, picture in enumerate(pair["images"]) for b in picture["boxes"]]
+    assert [g[:3] for g in got] == [e[:3] for e in expected] == \
+        [(0, "1", "red"), (len(images) - 1, "2", "blue")]
     for g, e in zip(got, expected, strict=True):
-        assert g[2] == pytest.approx(e[2])
+        assert g[3] == pytest.approx(e[3])
     cell = 224 // 16   # full mode at 224 px: a patch is 14 original pixels
-    assert pair["boxes"][0]["x"] == query.col_i * cell and pair["boxes"][0]["w"] == cell
+    assert [g[3] for g in got] == [(query.col_i * cell, query.row_i * cell, cell, cell),
+                                   (query.col_j * cell, query.row_j * cell, cell, cell)]
+
+
+def test_the_image_route_serves_the_current_pairs_pictures_only(open_web, data):
+    from affordance_ros.core.images import read_rgb
+
+    collection, client = open_web(cross=1.0)
+    headers = auth(collection, "alice")
+    pair = state(client, collection, "alice")["pair"]
+    decoded = []
+    for side in range(len(pair["images"])):
+        response = client.get(f"/api/image/{pair['id']}/{side}", headers=headers)
+        assert response.status_code == 200 and response.headers["content-type"] == "image/jpeg"
+        bgr = cv2.imdecode(np.frombuffer(response.content, np.uint8), cv2.IMREAD_COLOR)
+        decoded.append(_patch_means(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)))
+    truth = [_patch_means(read_rgb(data.image_file(p["image"]))) for p in pair["images"]]
+    for side in (0, 1):   # each picture is its own image (JPEG: close, not equal)
+        assert np.abs(decoded[side] - truth[side]).mean() < 5 < \
+            np.abs(decoded[side] - truth[1 - side]).mean()
+    for side in ["2", "-1", "x", "01", "1.0", "%2E%2E"]:
+        assert client.get(f"/api/image/{pair['id']}/{side}", headers=headers
+                          ).status_code == 404, side
+    assert client.get(f"/api/image/{pair['id']}", headers=headers).status_code == 404
+    answer(client, collection, "alice", "1", pair["id"])
+    for side in ("0", "1"):   # a stale pair: neither of its pictures
+        assert client.get(f"/api/image/{pair['id']}/{side}", headers=headers
+                          ).status_code == 409
+    collection.close()
+    within, client2 = open_web(raters=("carol",), cross=0.0)
+    carol = state(client2, within, "carol")["pair"]["id"]
+    assert client2.get(f"/api/image/{carol}/0", headers=auth(within, "carol")
+                       ).status_code == 200
+    assert client2.get(f"/api/image/{carol}/1", headers=auth(within, "carol")
+                       ).status_code == 404
+
+
+def _patch_means(rgb: np.ndarray) -> np.ndarray:
+    """An image's 16 x 16 patch means: what JPEG keeps of the tests' textured noise."""
+    return cv2.resize(rgb, (16, 16), interpolation=cv2.INTER_AREA).astype(float)
+
+
+def test_a_cross_image_answer_is_a_row_with_patch_js_image(open_web, data):
+    collection, client = open_web(cross=1.0)
+    first = state(client, collection, "alice")["pair"]
+    answer(client, collection, "alice", "2", first["id"])
+    (row,) = collection.data.preferences()
+    picture_i, picture_j = first["images"]
+    assert (row.image_path, row.image_path_j, row.object_id_j) == \
+        (picture_i["image"], picture_j["image"], data.object_id(picture_j["image"]))
+    assert ((row.row_i, row.col_i), (row.row_j, row.col_j), row.label) == \
+        (_cell(picture_i["boxes"][0]), _cell(picture_j["boxes"][0]), 0)
 
 
 def test_answers_are_rows_and_a_repeated_answer_writes_nothing(open_web):
@@ -248,7 +309,7 @@ def test_answers_are_rows_and_a_repeated_answer_writes_nothing(open_web):
     assert [(r.rater_id, r.query_index, r.label) for r in rows] == \
         [("alice", 0, 1), ("alice", 1, 0)]
     assert (rows[0].image_path, rows[0].row_i, rows[0].col_i) == \
-        (first["image"], *_cell(first["boxes"][0]))
+        (first["images"][0]["image"], *_cell(first["images"][0]["boxes"][0]))
 
 
 def _cell(box: dict) -> tuple[int, int]:
@@ -299,8 +360,11 @@ def test_a_pair_id_from_before_a_restart_gets_the_current_pair(open_web):
     assert again.data.preferences() == []
 
 
-def test_overlap_shows_pairs_other_raters_answered_first(open_web):
-    collection, client = open_web(raters=("bob",))
+@pytest.mark.parametrize("cross", [0.0, 1.0])
+def test_overlap_shows_pairs_other_raters_answered_first(open_web, cross):
+    """Bob's pairs (across images with ``cross``: rebuilt from the CSV as such) come first
+    for alice, whose own pairs are within one image."""
+    collection, client = open_web(raters=("bob",), cross=cross)
     bob = []
     for _ in range(3):
         bob.append(state(client, collection, "bob")["pair"])
@@ -308,7 +372,8 @@ def test_overlap_shows_pairs_other_raters_answered_first(open_web):
     collection.close()
 
     def key(pair):
-        return pair["image"], tuple(sorted([_cell(b) for b in pair["boxes"]]))
+        return tuple((p["image"], tuple(sorted(_cell(b) for b in p["boxes"])))
+                     for p in pair["images"])
 
     collection, client = open_web(raters=("alice", "bob"), overlap=2)
     shown = []
@@ -316,6 +381,7 @@ def test_overlap_shows_pairs_other_raters_answered_first(open_web):
         shown.append(state(client, collection, "alice")["pair"])
         answer(client, collection, "alice", value)
     bob_pairs = [key(p) for p in bob]
+    assert {len(p) for p in bob_pairs} == {2 if cross else 1}
     # the skipped replay does not count: three replays shown, two answered
     assert [key(p) for p in shown[:3]] == bob_pairs
     assert key(shown[3]) not in bob_pairs
@@ -330,7 +396,7 @@ def test_overlap_picks_up_answers_given_while_serving(open_web):
     bob_first = state(client, collection, "bob")["pair"]
     answer(client, collection, "bob", "1")
     answer(client, collection, "alice", "1")    # her first pair was drawn at the start
-    assert state(client, collection, "alice")["pair"]["boxes"] == bob_first["boxes"]
+    assert state(client, collection, "alice")["pair"]["images"] == bob_first["images"]
 
 
 def test_concurrent_raters_lose_and_duplicate_nothing(data, cache):

@@ -2,7 +2,8 @@
 
 `make test` installs chromium with apt-get when it runs as root (as CI does); where chromium
 or playwright is missing these tests skip, saying which. Run as a script, this module writes
-the README's screenshot: ``python test/test_web_browser.py docs/web_collector.png``.
+the README's screenshots: ``python test/gui/test_web_browser.py docs/web_collector.png`` and,
+with ``--cross``, ``docs/web_collector_cross.png``.
 """
 
 from __future__ import annotations
@@ -56,15 +57,28 @@ def browser_available() -> None:
 
 
 @pytest.fixture
-def collection(tmp_path, tiny_backbone, browser_available):
+def open_collection(tmp_path, tiny_backbone, browser_available):
+    """open_collection(options) -> alice's collection (target 6) on a small data directory."""
     from annotation_data import make_data_dir
 
     data = make_data_dir(tmp_path / "data", labels=False)
     cache = FeatureCache(tmp_path / "features", backbone=tiny_backbone)
-    opened = web.open_collection(data, cache, web.load_tokens(data, ["alice"]),
-                                 CollectOptions(), target=6)
-    yield opened
-    opened.close()
+    opened = []
+
+    def open_(options: CollectOptions) -> web.Collection:
+        opened.append(web.open_collection(data, cache, web.load_tokens(data, ["alice"]),
+                                          options, target=6))
+        return opened[-1]
+
+    yield open_
+    for collection in opened:
+        collection.close()
+
+
+@pytest.fixture
+def collection(open_collection):
+    """Pairs within one image."""
+    return open_collection(CollectOptions(cross_share=0.0))
 
 
 def wait_idle(page) -> None:
@@ -87,13 +101,8 @@ def test_a_rater_answers_with_keys_and_clicks_and_a_reload_resumes(collection, t
         assert first == alice.pair_id
         assert page.text_content("#rater") == "alice"
         assert page.text_content("#count") == "0 / 6 answered, 0 skipped"
-        expected = collection.state(alice)["pair"]["boxes"]
-        rects = page.eval_on_selector_all("#boxes rect", "rs => rs.map(r => [r.getAttribute("
-                                          "'stroke'), +r.getAttribute('x'), "
-                                          "+r.getAttribute('y'), +r.getAttribute('width')])")
-        assert rects == [[b["colour"], b["x"], b["y"], b["w"]] for b in expected]
-        assert page.eval_on_selector_all("#boxes text", "ts => ts.map(t => t.textContent)") \
-            == ["1", "2"]
+        assert drawn_boxes(page) == expected_boxes(collection.state(alice)["pair"])
+        assert page.is_hidden("#side1") and page.is_hidden("#name0")
         shot = tmp_path / "page.png"
         page.screenshot(path=str(shot))
         assert_red_and_blue_boxes(shot)
@@ -123,6 +132,80 @@ def test_a_rater_answers_with_keys_and_clicks_and_a_reload_resumes(collection, t
         assert page.text_content("#count").startswith("3 / 6 answered")
     rows = collection.data.preferences()
     assert [(r.query_index, r.label) for r in rows] == [(0, 1), (1, 0), (2, 1)]
+
+
+def drawn_boxes(page) -> list[list]:
+    """[picture, colour, label, x, y, w] of each box on the page."""
+    return page.eval_on_selector_all(
+        "#view rect", "rs => rs.map(r => [+r.closest('svg').id.slice(4), r.getAttribute("
+        "'stroke'), r.nextElementSibling.textContent, +r.getAttribute('x'), "
+        "+r.getAttribute('y'), +r.getAttribute('width')])")
+
+
+def expected_boxes(pair: dict) -> list[list]:
+    return [[side, b["colour"], b["label"], b["x"], b["y"], b["w"]]
+            for side, picture in enumerate(pair["images"]) for b in picture["boxes"]]
+
+
+def picture_pixels(page, side: int) -> np.ndarray:
+    """The picture ``side`` as the page shows it (a screenshot of its SVG, RGB)."""
+    png = page.locator(f"#view{side}").screenshot()
+    return cv2.cvtColor(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR),
+                        cv2.COLOR_BGR2RGB)
+
+
+def test_a_cross_image_pair_shows_both_images_and_is_answered_by_key_and_click(
+        open_collection, tmp_path):
+    from affordance_ros.core.images import read_rgb
+
+    collection = open_collection(CollectOptions("random", cross_share=1.0))
+    data, alice = collection.data, collection.raters["alice"]
+    shown = []
+    with serving(collection) as base, chromium() as page:
+        page.goto(f"{base}/#{alice.token}")
+        first = wait_new_pair(page, "")
+        pair = collection.state(alice)["pair"]
+        shown.append(pair)
+        images = [picture["image"] for picture in pair["images"]]
+        assert len(images) == 2 and images[0] != images[1]
+        assert drawn_boxes(page) == expected_boxes(pair)
+        assert [b[:3] for b in drawn_boxes(page)] == [[0, "red", "1"], [1, "blue", "2"]]
+        assert [page.text_content(f"#name{k}") for k in (0, 1)] == \
+            [f"1: {images[0]}", f"2: {images[1]}"]
+        left, right = (page.locator(f"#view{k}").bounding_box() for k in (0, 1))
+        assert right["x"] >= left["x"] + left["width"] and right["y"] == left["y"]
+        for side, image in enumerate(images):   # each picture is its image (grey means)
+            rgb = cv2.resize(read_rgb(data.image_file(image)), (8, 8),
+                             interpolation=cv2.INTER_AREA).astype(float)
+            seen = cv2.resize(picture_pixels(page, side), (8, 8),
+                              interpolation=cv2.INTER_AREA).astype(float)
+            other = cv2.resize(read_rgb(data.image_file(images[1 - side])), (8, 8),
+                               interpolation=cv2.INTER_AREA).astype(float)
+            assert np.abs(seen - rgb).mean() < np.abs(seen - other).mean(), side
+        shot = tmp_path / "page.png"
+        page.screenshot(path=str(shot))
+        assert_red_and_blue_boxes(shot)
+        page.set_viewport_size({"width": 480, "height": 900})   # a phone: stacked
+        left, right = (page.locator(f"#view{k}").bounding_box() for k in (0, 1))
+        assert right["y"] >= left["y"] + left["height"]
+        page.set_viewport_size(VIEWPORT)
+
+        page.keyboard.press("1")
+        second = wait_new_pair(page, first)
+        shown.append(collection.state(alice)["pair"])
+        page.click("#b2")
+        third = wait_new_pair(page, second)
+        shown.append(collection.state(alice)["pair"])
+        page.dblclick("#b1")                     # one answer, however many clicks
+        wait_new_pair(page, third)
+        page.wait_for_timeout(200)
+        assert page.text_content("#count") == "3 / 6 answered, 0 skipped"
+    rows = data.preferences()
+    assert [(r.query_index, r.label) for r in rows] == [(0, 1), (1, 0), (2, 1)]
+    for row, pair in zip(rows, shown, strict=True):
+        assert (row.image_path, row.image_path_j) == \
+            tuple(picture["image"] for picture in pair["images"])
+        assert row.object_id_j == data.object_id(row.image_path_j) != ""
 
 
 def test_a_page_without_a_valid_token_says_so(collection):
@@ -183,9 +266,9 @@ def assert_red_and_blue_boxes(png: Path) -> None:
     assert ((b > 200) & (g < 60) & (r < 60)).sum() > 40, "no blue box on the page"
 
 
-def write_screenshot(path: Path) -> None:
+def write_screenshot(path: Path, cross: bool = False) -> None:
     """The README's picture: rendered tabletop scenes, the embedded backbone, one rater a
-    few answers in."""
+    few answers in; with ``cross``, every pair across two images."""
     from affordance_ros.core.backbone import Backbone
     from affordance_ros.synthetic.demo import make_scene_data
 
@@ -194,7 +277,8 @@ def write_screenshot(path: Path) -> None:
         cache = FeatureCache(Path(tmp) / "features",
                              backbone=Backbone("embedded", "cpu", "float32", "full", 224))
         collection = web.open_collection(data, cache, web.load_tokens(data, ["alice"]),
-                                         CollectOptions(), target=100)
+                                         CollectOptions(cross_share=1.0 if cross else 0.0),
+                                         target=100)
         alice = collection.raters["alice"]
         for value in ["1", "2", "1", "skip", "2", "1"]:
             collection.answer(alice, alice.pair_id, value)
@@ -209,4 +293,4 @@ def write_screenshot(path: Path) -> None:
 
 
 if __name__ == "__main__":
-    write_screenshot(Path(sys.argv[1]))
+    write_screenshot(Path(sys.argv[1]), cross="--cross" in sys.argv[2:])

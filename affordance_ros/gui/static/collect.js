@@ -1,7 +1,7 @@
 "use strict";
 // The web collector's page (affordance_ros/gui/web.py): draws the rater's current pair as
-// the server describes it (image size, the red "1" and blue "2" boxes in image pixels) and
-// posts answers. The rater's token is the URL fragment (#TOKEN): it is sent only as a Bearer
+// the server describes it (its one or two pictures: image size, the red "1" and blue "2"
+// boxes in image pixels) and posts answers. The rater's token is the URL fragment (#TOKEN): it is sent only as a Bearer
 // header, never in a URL. An answer names the pair it answers, so a retry or a second click
 // is harmless: the server takes one answer per pair.
 (() => {
@@ -53,15 +53,35 @@
     setControls();
   }
 
+  // A pair is one picture with both boxes, or (across images) image i with the red "1"
+  // beside image j with the blue "2", each captioned with its file name.
   function drawPair(pair) {
     if (pair.id === shownPair) return;
     shownPair = pair.id;
-    const view = $("view");
-    view.dataset.pair = pair.id;
-    frame(view, $("picture"), pair.width, pair.height);
-    const group = $("boxes");
+    $("view").dataset.pair = pair.id;
+    const cross = pair.images.length > 1;
+    for (const side of [0, 1]) {
+      const picture = pair.images[side];
+      $(`side${side}`).hidden = picture === undefined;
+      if (picture === undefined) continue;
+      const view = $(`view${side}`);
+      frame(view, $(`picture${side}`), picture.width, picture.height);
+      view.setAttribute("aria-label", `${picture.image} with ` + picture.boxes.map(
+        (box) => `patch ${box.label} in ${box.colour}`).join(" and "));
+      const name = $(`name${side}`);
+      name.hidden = !cross;
+      name.textContent = cross ? `${picture.boxes.map((b) => b.label).join(" ")}: ` +
+                                 picture.image : "";
+      name.style.color = cross ? picture.boxes[0].colour : "";
+      drawBoxes($(`boxes${side}`), picture.boxes);
+    }
+    sizeLabels();
+    loadImages(pair);
+  }
+
+  function drawBoxes(group, boxes) {
     group.replaceChildren();
-    for (const box of pair.boxes) {
+    for (const box of boxes) {
       const rect = document.createElementNS(SVG, "rect");
       for (const [name, value] of Object.entries({ x: box.x, y: box.y, width: box.w,
         height: box.h, fill: "none", stroke: box.colour, "stroke-width": LINE_PX,
@@ -74,25 +94,29 @@
       label.textContent = box.label;
       group.append(rect, label);
     }
-    sizeLabels();
-    loadImage(pair.id);
   }
 
-  // Labels keep the desktop's size on screen whatever the image is scaled to.
+  // Labels keep the desktop's size on screen whatever each image is scaled to.
   function sizeLabels() {
-    const view = $("view");
-    const shown = view.getBoundingClientRect().width;
-    const box = view.viewBox.baseVal;
-    if (!shown || !box || !box.width) return;
-    const scale = Math.max(box.width / shown, box.height / view.getBoundingClientRect().height);
-    for (const label of $("boxes").querySelectorAll("text")) {
-      label.setAttribute("font-size", LABEL_PX * scale);
+    for (const side of [0, 1]) {
+      const view = $(`view${side}`);
+      const shown = view.getBoundingClientRect();
+      const box = view.viewBox.baseVal;
+      if (!shown.width || !box || !box.width) continue;
+      const scale = Math.max(box.width / shown.width, box.height / shown.height);
+      for (const label of $(`boxes${side}`).querySelectorAll("text")) {
+        label.setAttribute("font-size", LABEL_PX * scale);
+      }
     }
   }
 
-  async function loadImage(id) {
+  // The pair's pictures, by pair id and index (the server knows which images they are).
+  async function loadImages(pair) {
+    const id = pair.id;
     const wanted = () => id === shownPair;
-    if (!await showImage(`/api/image/${encodeURIComponent(id)}`, $("picture"), wanted)) {
+    const shown = await Promise.all(pair.images.map((_, side) => showImage(
+      `/api/image/${encodeURIComponent(id)}/${side}`, $(`picture${side}`), wanted)));
+    if (!shown.every(Boolean)) {
       if (wanted()) await refresh();   // no longer the current pair
     } else if (wanted()) {
       $("view").dataset.loaded = id;

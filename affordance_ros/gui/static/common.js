@@ -42,7 +42,7 @@ const affordance = (() => {
     return body;
   }
 
-  let imageUrl = null;
+  const imageUrls = new Map();   // <image> element -> the object URL it shows
   // Fetch an image with the token and show it in the SVG <image> ``picture``; false if the
   // server refused it.
   async function showImage(path, picture, stillWanted) {
@@ -50,8 +50,8 @@ const affordance = (() => {
     if (!response.ok || !stillWanted()) return response.ok;
     const url = URL.createObjectURL(await response.blob());
     if (!stillWanted()) { URL.revokeObjectURL(url); return true; }
-    if (imageUrl) URL.revokeObjectURL(imageUrl);
-    imageUrl = url;
+    if (imageUrls.has(picture)) URL.revokeObjectURL(imageUrls.get(picture));
+    imageUrls.set(picture, url);
     picture.setAttribute("href", url);
     return true;
   }
