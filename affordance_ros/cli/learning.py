@@ -22,9 +22,19 @@ if TYPE_CHECKING:
     pass
 
 
+def add_cross_image(parser: argparse.ArgumentParser) -> None:
+    """``--cross-image SHARE``, of ``collect`` and ``serve``."""
+    from ..learn.sampling import DEFAULT_CROSS_SHARE
+
+    parser.add_argument("--cross-image", type=float, default=DEFAULT_CROSS_SHARE,
+                        metavar="SHARE", help="share of the pairs shown that compare a patch "
+                        "of one image with a patch of another, objects without the "
+                        "affordance included (0 = every pair within one image; default: "
+                        "%(default)s)")
+
+
 def add_collect(parser: argparse.ArgumentParser, defaults: dict) -> None:
     from ..learn.sampling import (
-        DEFAULT_CROSS_SHARE,
         DEFAULT_OBJECTNESS_RATIO,
         DEFAULT_ONLINE_LR,
         DEFAULT_ONLINE_STEPS,
@@ -48,11 +58,7 @@ def add_collect(parser: argparse.ArgumentParser, defaults: dict) -> None:
                         help="stop after N answers (GUI default: until q; required simulated)")
     parser.add_argument("--seed", type=int, default=0,
                         help="sampler and rater seed (default: %(default)s)")
-    parser.add_argument("--cross-image", type=float, default=DEFAULT_CROSS_SHARE,
-                        metavar="SHARE", help="share of the pairs shown that compare a patch "
-                        "of one image with a patch of another, objects without the "
-                        "affordance included (0 = every pair within one image; default: "
-                        "%(default)s)")
+    add_cross_image(parser)
     sim = parser.add_argument_group("simulated rater")
     sim.add_argument("--simulate-from", type=Path, metavar="LABELS_CSV",
                      help="answer from these patch labels instead of opening the GUI")
@@ -161,6 +167,7 @@ def add_serve(parser: argparse.ArgumentParser, defaults: dict) -> None:
                              "agreement (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="sampler seed (each rater's "
                         "is derived from it and the rater id)")
+    add_cross_image(parser)
     parser.add_argument("--head", help="start each online head from this head file")
     parser.add_argument("--new-tokens", action="store_true",
                         help="issue new tokens (and URLs) for these raters; old ones stop "
@@ -176,17 +183,19 @@ def run_serve(args: argparse.Namespace, defaults: dict) -> int:
     from ..gui import web
     from ..learn import collect
     from ..learn.cache import BackboneSettings, FeatureCache, default_cache_dir
+    from ..learn.sampling import check_cross_share
 
     if not 0 <= args.port <= 65535:
         raise OptionError(f"--port {args.port}: not in 0..65535")
     names = web.parse_raters(args.raters)
     web.check_counts(args.target, args.overlap)   # before tokens are written for the raters
+    check_cross_share(args.cross_image)
     data = data_preprocessing(args, defaults)
     cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
         args.backbone, args.dtype, args.mode, args.input_size, args.device))
     initial = load_head(args.head) if args.head else None
-    # Every pair within one image until the web page shows two images (gui/web.py).
-    options = collect.CollectOptions(args.sampler, args.split, seed=args.seed, cross_share=0.0)
+    options = collect.CollectOptions(args.sampler, args.split, seed=args.seed,
+                                     cross_share=args.cross_image)
     tokens = web.load_tokens(data, names, args.new_tokens)
     collection = web.open_collection(data, cache, tokens, options, args.target, args.overlap,
                                      initial)

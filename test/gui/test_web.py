@@ -28,6 +28,7 @@ from affordance_ros.gui import pair_boxes, web
 from affordance_ros.learn.cache import FeatureCache
 from affordance_ros.learn.collect import CollectError, CollectOptions
 from affordance_ros.learn.data import PREFERENCE_COLUMNS, DataDir, read_preferences
+from affordance_ros.learn.sampling import DEFAULT_CROSS_SHARE
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -216,6 +217,20 @@ def test_cli_serve_defaults_and_bad_raters(data, capsys, monkeypatch):
     assert cli.main(["serve", str(data.root), "--raters", "alice", "--target", "0"]) == 2
     assert "--target must be at least 1" in capsys.readouterr().err
     assert not (data.root / web.TOKENS_FILE).exists()
+    assert cli.main(["serve", str(data.root), "--raters", "alice", "--cross-image", "1.5"]
+                    ) == 2
+    assert "cross-image share must be in [0, 1], got 1.5" in capsys.readouterr().err
+    assert not (data.root / web.TOKENS_FILE).exists()
+
+
+def test_cli_serve_shows_the_cross_image_share_asked_for(data, tiny_dinov2_dir, monkeypatch):
+    served = []
+    monkeypatch.setattr(web, "serve", lambda collection, *args, **kwargs: served.append(
+        collection.options.cross_share))
+    for extra, share in [([], DEFAULT_CROSS_SHARE), (["--cross-image", "1"], 1.0)]:
+        assert cli.main(["serve", str(data.root), "--raters", "alice", "--port", "0",
+                         "--backbone", str(tiny_dinov2_dir), "--mode", "full", *extra]) == 0
+        assert served[-1] == share
 
 
 # -- sessions, answers, resume ---------------------------------------------------------------
