@@ -2,8 +2,9 @@
 
 `make test` installs chromium with apt-get when it runs as root (as CI does); where chromium
 or playwright is missing these tests skip, saying which. Run as a script, this module writes
-the README's screenshots: ``python test/gui/test_web_browser.py docs/web_collector.png`` and,
-with ``--cross``, ``docs/web_collector_cross.png``.
+the README's screenshots (``test/`` on the path for its helpers):
+``PYTHONPATH=.:test python test/gui/test_web_browser.py docs/web_collector.png`` and, with
+``--cross``, ``docs/web_collector_cross.png``.
 """
 
 from __future__ import annotations
@@ -268,7 +269,8 @@ def assert_red_and_blue_boxes(png: Path) -> None:
 
 def write_screenshot(path: Path, cross: bool = False) -> None:
     """The README's picture: rendered tabletop scenes, the embedded backbone, one rater a
-    few answers in; with ``cross``, every pair across two images."""
+    few answers in; with ``cross``, every pair across two images, shown once a pair spans
+    two scenes (not two views of one)."""
     from affordance_ros.core.backbone import Backbone
     from affordance_ros.synthetic.demo import make_scene_data
 
@@ -282,6 +284,9 @@ def write_screenshot(path: Path, cross: bool = False) -> None:
         alice = collection.raters["alice"]
         for value in ["1", "2", "1", "skip", "2", "1"]:
             collection.answer(alice, alice.pair_id, value)
+        while cross and len({data.object_id(p["image"]) for p in
+                             collection.state(alice)["pair"]["images"]}) < 2:
+            collection.answer(alice, alice.pair_id, "1")
         try:
             with serving(collection) as base, chromium() as page:
                 page.goto(f"{base}/#{alice.token}")
