@@ -209,6 +209,26 @@ def test_a_cross_image_pair_shows_both_images_and_is_answered_by_key_and_click(
         assert row.object_id_j == data.object_id(row.image_path_j) != ""
 
 
+def test_the_page_follows_pairs_within_and_across_images(open_collection):
+    """Half the pairs across two images: each pair is drawn as the server describes it, the
+    second picture and the captions only for a cross-image pair."""
+    collection = open_collection(CollectOptions("random", cross_share=0.5, seed=1))
+    alice = collection.raters["alice"]
+    kinds = []
+    with serving(collection) as base, chromium() as page:
+        page.goto(f"{base}/#{alice.token}")
+        shown = wait_new_pair(page, "")
+        for _ in range(5):
+            pair = collection.state(alice)["pair"]
+            cross = len(pair["images"]) == 2
+            kinds.append(cross)
+            assert drawn_boxes(page) == expected_boxes(pair)
+            assert page.is_visible("#side1") == cross == page.is_visible("#name0")
+            page.keyboard.press("1")
+            shown = wait_new_pair(page, shown)
+    assert set(kinds) == {True, False}, kinds
+
+
 def test_a_page_without_a_valid_token_says_so(collection):
     with serving(collection) as base, chromium() as page:
         page.goto(f"{base}/#{'x' * 22}")

@@ -63,7 +63,11 @@
     for (const side of [0, 1]) {
       const picture = pair.images[side];
       $(`side${side}`).hidden = picture === undefined;
-      if (picture === undefined) continue;
+      if (picture === undefined) {   // nothing of the last pair's second picture stays
+        $(`boxes${side}`).replaceChildren();
+        $(`picture${side}`).removeAttribute("href");
+        continue;
+      }
       const view = $(`view${side}`);
       frame(view, $(`picture${side}`), picture.width, picture.height);
       view.setAttribute("aria-label", `${picture.image} with ` + picture.boxes.map(
