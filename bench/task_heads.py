@@ -49,12 +49,14 @@ from affordance_ros.learn.cache import FeatureCache, data_features
 from affordance_ros.learn.data import DataDir, grid_for
 from affordance_ros.learn.metrics import format_metric as fmt
 from affordance_ros.learn.rater import SimulatedRater, graspable_grids
-from affordance_ros.learn.sampling import DEFAULT_CROSS_SHARE
 from affordance_ros.learn.training import TrainConfig, train_data_dir
 from affordance_ros.learn.umd import AFFORDANCE_CHOICES, import_umd
 
 REPO = Path(__file__).resolve().parents[1]
 GOAL_TOP5, GOAL_POOLED, GOAL_MIN_IMAGES = 0.7, 0.95, 3
+#: The cross-image share docs/workflow.md recommends for task heads (``collect --cross-image
+#: 0.3``): chosen over 0 and 0.5 in a trial of three seeds per share.
+TASK_CROSS_SHARE = 0.3
 
 
 def simulate(data: DataDir, cache: FeatureCache, rater_id: str, pairs: int, seed: int,
@@ -140,7 +142,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="auto split seed (default: %(default)s, the dev eval split)")
     parser.add_argument("--seed", type=int, default=0,
                         help="rater, sampler and training seed (default: %(default)s)")
-    parser.add_argument("--cross-image", type=float, default=DEFAULT_CROSS_SHARE,
+    parser.add_argument("--cross-image", type=float, default=TASK_CROSS_SHARE,
                         metavar="SHARE", help="share of cross-image pairs shown, as collect "
                         "--cross-image (default: %(default)s)")
     parser.add_argument("--train-only-with-affordance", action="store_true",

@@ -54,10 +54,12 @@ DEFAULT_HIGH_FRACTION = 1 / 3
 DEFAULT_ONLINE_STEPS = 5
 DEFAULT_ONLINE_LR = 1e-3
 MIN_MASK_PATCHES = 2
-#: The share of queries that are cross-image pairs (``collect --cross-image``): chosen over
-#: 0 and 0.5 on UMD-i's task heads (docs/workflow.md, task heads: the pooled AUROC of most
-#: tasks rises; a task with few positive train images loses pairs within them).
-DEFAULT_CROSS_SHARE = 0.3
+#: The share of queries that are cross-image pairs (``collect --cross-image``). None by
+#: default, as in the paper: cross-image pairs raise a task head's pooled AUROC where some
+#: objects lack the affordance (``bench/task_heads.py``), but the pairs they take from within
+#: each image lowered the graspable head's per-image pixel metrics on UMD-i
+#: (docs/workflow.md, task heads).
+DEFAULT_CROSS_SHARE = 0.0
 
 
 class SamplingError(AffordanceError, ValueError):

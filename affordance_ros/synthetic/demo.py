@@ -132,8 +132,7 @@ def train_head(output: Path, backbone: Backbone, pairs: int = PAIRS,
 
     cache = FeatureCache(default_cache_dir(data), backbone=backbone)
     rater = SimulatedRater(graspable_grids(data.labels(), data.grid), FLIP, seed=0)
-    # Pairs within one image, as the README's demo figures were measured.
-    options = collect.CollectOptions(pairs=pairs, seed=0, cross_share=0.0)
+    options = collect.CollectOptions(pairs=pairs, seed=0)
     session = collect.start_session(data, cache, RATER, options, None, rater)
     summary = collect.run(session, rater.answer)
     log(f"simulated rater {RATER}: {summary.answered} answers ({rater.flipped} flipped, "

@@ -188,7 +188,7 @@ def test_collect_and_paint_draw_where_the_model_sees(tmp_path, tiny_dinov2_dir, 
         (r, c), dark = min(inside), (geo.grid[0] - 1, 0)
         session.current = Query(image_path, r, c, *dark, np.nan, np.nan)
         collector.draw()
-        red, blue = [p for p in collector.axes.patches if isinstance(p, Rectangle)]
+        red, blue = [p for p in collector.axes[0].patches if isinstance(p, Rectangle)]
         x, y = red.get_x() + red.get_width() / 2, red.get_y() + red.get_height() / 2
         assert xs.start <= x < xs.stop and ys.start <= y < ys.stop
         x, y = blue.get_x() + blue.get_width() / 2, blue.get_y() + blue.get_height() / 2
