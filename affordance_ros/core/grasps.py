@@ -319,12 +319,12 @@ def _smooth(depth_m: np.ndarray, rows: slice, cols: slice, stride: int, u: int, 
     first_col = cols.start + (u - cols.start) % stride
     z = depth_m[first_row:rows.stop:stride, first_col:cols.stop:stride]
     smooth = (z > 0) & (z < np.inf)   # NaN compares false
-    jump_u = ~(np.abs(z[:, 1:] - z[:, :-1]) <= DEPTH_BAND)   # a hole is a jump too
-    jump_v = ~(np.abs(z[1:] - z[:-1]) <= DEPTH_BAND)
-    smooth[:, 1:] &= ~jump_u
-    smooth[:, :-1] &= ~jump_u
-    smooth[1:] &= ~jump_v
-    smooth[:-1] &= ~jump_v
+    flat_u = np.abs(z[:, 1:] - z[:, :-1]) <= DEPTH_BAND   # false at a hole: a jump too
+    flat_v = np.abs(z[1:] - z[:-1]) <= DEPTH_BAND
+    smooth[:, 1:] &= flat_u
+    smooth[:, :-1] &= flat_u
+    smooth[1:] &= flat_v
+    smooth[:-1] &= flat_v
     at = (v - rows.start) // stride, (u - cols.start) // stride
     if not smooth[at]:
         r0, c0 = max(0, at[0] - _SEED_REACH), max(0, at[1] - _SEED_REACH)
@@ -334,12 +334,13 @@ def _smooth(depth_m: np.ndarray, rows: slice, cols: slice, stride: int, u: int, 
         if not near[front] < np.inf:
             return None
         at = r0 + int(front[0]), c0 + int(front[1])
-    standing = False
-    if ground is not None:
-        above = _standing(z, np.arange(first_col, cols.stop, stride)[None, :],
-                          np.arange(first_row, rows.stop, stride)[:, None], ground)
-        if standing := bool(above[at]):
-            smooth &= above
+    # the seed's own test first, and the window's only where it stands (plain floats: the
+    # same float64 arithmetic as the window's, whose pixel coordinates are integers)
+    standing = ground is not None and bool(_standing(
+        float(z[at]), first_col + at[1] * stride, first_row + at[0] * stride, ground))
+    if standing:
+        smooth &= _standing(z, np.arange(first_col, cols.stop, stride)[None, :],
+                            np.arange(first_row, rows.stop, stride)[:, None], ground)
     return smooth, at, standing
 
 
@@ -353,12 +354,15 @@ def _surface_run(depth_m: np.ndarray, u: int, v: int, cos: float, sin: float, lo
     us, vs = u + steps * cos, v + steps * sin
     z = cv2.remap(depth_m, us, vs, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
                   borderValue=0.0).ravel()
-    standing = None if ground is None else _standing(z, us.ravel(), vs.ravel(), ground)
-    if standing is not None and not standing[half]:
-        standing = None
+    # (u, v)'s own test first, and the line's only where it stands (numpy float32 scalars:
+    # the same float32 arithmetic as the line's)
+    standing = None
+    if ground is not None and _standing(z[half], us[0, half], vs[0, half], ground):
+        standing = _standing(z, us.ravel(), vs.ravel(), ground)
+    valid_at = (z > 0) & (z < np.inf)   # NaN compares false
     ends = [low, high]
     for side, order in enumerate(_sides(half)):
-        valid = order[(z[order] > 0) & (z[order] < np.inf)]   # NaN compares false
+        valid = order[valid_at[order]]
         cuts = []   # the last sample on the surface and the first off it
         if valid.size >= 2:
             jumps = np.flatnonzero(np.abs(z[valid[1:]] - z[valid[:-1]]) > DEPTH_BAND)
@@ -756,7 +760,8 @@ def _depth_plane(xs: np.ndarray, ys: np.ndarray, zs: np.ndarray) -> tuple[Vec3, 
     along z; a surface the camera sees is a function of x, y) to the points xs, ys, zs: its
     unit normal facing the camera (z < 0) and the points' centroid; None when they are on
     one line."""
-    centroid = (float(xs.mean()), float(ys.mean()), float(zs.mean()))
+    count = xs.size   # the means as ndarray.mean computes them, without its wrapper
+    centroid = (float(xs.sum()) / count, float(ys.sum()) / count, float(zs.sum()) / count)
     xs, ys, zs = xs - centroid[0], ys - centroid[1], zs - centroid[2]
     sxx, syy, sxy = float(xs @ xs), float(ys @ ys), float(xs @ ys)
     sxz, syz = float(xs @ zs), float(ys @ zs)
