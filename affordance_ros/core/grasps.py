@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -365,7 +366,8 @@ def _surface_run(depth_m: np.ndarray, u: int, v: int, cos: float, sin: float, lo
         valid = order[valid_at[order]]
         cuts = []   # the last sample on the surface and the first off it
         if valid.size >= 2:
-            jumps = np.flatnonzero(np.abs(z[valid[1:]] - z[valid[:-1]]) > DEPTH_BAND)
+            along = z[valid]
+            jumps = np.flatnonzero(np.abs(along[1:] - along[:-1]) > DEPTH_BAND)
             cuts += [(int(valid[jumps[0]]), int(valid[jumps[0] + 1]))] if jumps.size else []
         if standing is not None and (down := np.flatnonzero(~standing[valid])).size:
             cuts.append((int(valid[down[0] - 1]) if down[0] else half, int(valid[down[0]])))
@@ -489,10 +491,10 @@ def _lift(grasp: Grasp, depth_m: np.ndarray, intrinsics: Intrinsics, cell: float
         approach, closing, position = _support_frame(
             depth_m, intrinsics, grasp, (cu, cv, max(3, round(cell / 2), math.ceil(half_px))),
             position, span, (width_m - margin) / 2, support)
-    rotation = frame_rotation(approach, closing)
+    rows = _frame_rows(approach, closing)
     return Grasp(grasp.pick, grasp.u, grasp.v, grasp.angle, grasp.width_px, grasp.elongation,
-                 grasp.score, position, _tuple(rotation[:, 2]), _tuple(rotation[:, 0]),
-                 rotation_to_quaternion(rotation), width_m)
+                 grasp.score, position, (rows[0][2], rows[1][2], rows[2][2]),
+                 (rows[0][0], rows[1][0], rows[2][0]), _quaternion(rows), width_m)
 
 
 def _support_frame(depth_m: np.ndarray, intrinsics: Intrinsics, grasp: Grasp,
@@ -695,7 +697,11 @@ def support_plane(depth_m: np.ndarray, intrinsics: Intrinsics) -> SupportPlane |
     offsets = nx * px[:, 0] + ny * py[:, 0] + nz * pz[:, 0]
     step = max(1, -(-len(zs) // _SUPPORT_SCORED))
     sx, sy, sz = xs[::step, None], ys[::step, None], zs[::step, None]
-    votes = (np.abs(sx * nx + sy * ny + sz * nz - offsets) <= _SUPPORT_TOLERANCE).sum(axis=0)
+    distances = sx * nx   # |sx nx + sy ny + sz nz - offsets|, in place
+    distances += sy * ny
+    distances += sz * nz
+    distances -= offsets
+    votes = np.count_nonzero(np.abs(distances, out=distances) <= _SUPPORT_TOLERANCE, axis=0)
     best = int(np.argmax(np.where(usable, votes, -1)))
     inliers = (np.abs(xs * nx[best] + ys * ny[best] + zs * nz[best] - offsets[best])
                <= _SUPPORT_TOLERANCE)
@@ -776,12 +782,19 @@ def _depth_plane(xs: np.ndarray, ys: np.ndarray, zs: np.ndarray) -> tuple[Vec3, 
 def frame_rotation(approach: ArrayLike, closing: ArrayLike) -> np.ndarray:
     """The right-handed grasp frame as a rotation matrix: z = ``approach`` (normalised), x =
     ``closing`` made perpendicular to it (any perpendicular when it is parallel), y = z x x."""
-    zx, zy, zz = (float(c) for c in np.ravel(approach))
+    return np.array(_frame_rows(tuple(float(c) for c in np.ravel(approach)),
+                                tuple(float(c) for c in np.ravel(closing))))
+
+
+def _frame_rows(approach: Vec3, closing: Vec3) -> tuple[Vec3, Vec3, Vec3]:
+    """:func:`frame_rotation`'s matrix as rows of plain floats (a grasp's lift reads its
+    columns and quaternion without a numpy round trip)."""
+    zx, zy, zz = approach
     length = math.sqrt(zx * zx + zy * zy + zz * zz)
     if not length > 0:
         raise ValueError(f"approach must be a non-zero vector, got {approach}")
     zx, zy, zz = zx / length, zy / length, zz / length
-    cx, cy, cz = (float(c) for c in np.ravel(closing))
+    cx, cy, cz = closing
     along = cx * zx + cy * zy + cz * zz
     xx, xy, xz = cx - along * zx, cy - along * zy, cz - along * zz
     norm = math.sqrt(xx * xx + xy * xy + xz * xz)
@@ -795,7 +808,7 @@ def frame_rotation(approach: ArrayLike, closing: ArrayLike) -> np.ndarray:
         norm = math.sqrt(xx * xx + xy * xy + xz * xz)
     xx, xy, xz = xx / norm, xy / norm, xz / norm
     yx, yy, yz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx
-    return np.array([[xx, yx, zx], [xy, yy, zy], [xz, yz, zz]])
+    return (xx, yx, zx), (xy, yy, zy), (xz, yz, zz)
 
 
 def rotation_to_quaternion(rotation: np.ndarray) -> tuple[float, float, float, float]:
@@ -804,7 +817,11 @@ def rotation_to_quaternion(rotation: np.ndarray) -> tuple[float, float, float, f
     m = np.asarray(rotation, dtype=np.float64)
     if m.shape != (3, 3):
         raise ValueError(f"a rotation matrix is 3x3, got {m.shape}")
-    m = m.tolist()
+    return _quaternion(m.tolist())
+
+
+def _quaternion(m: Sequence[Sequence[float]]) -> tuple[float, float, float, float]:
+    """:func:`rotation_to_quaternion` of a matrix given as rows of plain floats."""
     trace = m[0][0] + m[1][1] + m[2][2]
     if trace > 0:
         s = 2.0 * math.sqrt(1.0 + trace)
@@ -822,5 +839,3 @@ def rotation_to_quaternion(rotation: np.ndarray) -> tuple[float, float, float, f
     return (q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm)
 
 
-def _tuple(values: np.ndarray) -> tuple:
-    return tuple(float(x) for x in values)
