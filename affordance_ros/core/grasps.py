@@ -618,7 +618,8 @@ def _top(depth_m: np.ndarray, intrinsics: Intrinsics, window: tuple[int, int, in
     if not keep.any():
         return position
     top = float(rise[keep].max())
-    centre = float(across[keep & (rise >= top - _TOP_BAND)].mean())
+    between = across[keep & (rise >= top - _TOP_BAND)]
+    centre = float(between.sum()) / between.size   # their mean, as in _depth_plane
     return _add(position, _add(_scale(closing, centre), _scale(toward, top)))
 
 
