@@ -360,15 +360,20 @@ def _surface_run(depth_m: np.ndarray, u: int, v: int, cos: float, sin: float, lo
     standing = None
     if ground is not None and _standing(z[half], us[0, half], vs[0, half], ground):
         standing = _standing(z, us.ravel(), vs.ravel(), ground)
-    valid_at = (z > 0) & (z < np.inf)   # NaN compares false
+    # the valid samples and the jumps between neighbouring ones once for the whole line,
+    # then each side's from (u, v) outwards as slices of them
+    present = np.flatnonzero((z > 0) & (z < np.inf))   # ascending; NaN compares false
+    on = z[present]
+    jump = np.abs(on[1:] - on[:-1]) > DEPTH_BAND   # between present[k] and present[k + 1]
+    before = int(np.searchsorted(present, half, side="right"))   # present[:before] <= half
+    after = int(np.searchsorted(present, half))                  # present[after:] >= half
+    sides = ((present[:before][::-1], jump[:max(before - 1, 0)][::-1]),
+             (present[after:], jump[after:]))
     ends = [low, high]
-    for side, order in enumerate(_sides(half)):
-        valid = order[valid_at[order]]
+    for side, (valid, jumped) in enumerate(sides):   # valid: the side's samples outwards
         cuts = []   # the last sample on the surface and the first off it
-        if valid.size >= 2:
-            along = z[valid]
-            jumps = np.flatnonzero(np.abs(along[1:] - along[:-1]) > DEPTH_BAND)
-            cuts += [(int(valid[jumps[0]]), int(valid[jumps[0] + 1]))] if jumps.size else []
+        if (jumps := np.flatnonzero(jumped)).size:   # jumped[j]: from valid[j] to valid[j + 1]
+            cuts.append((int(valid[jumps[0]]), int(valid[jumps[0] + 1])))
         if standing is not None and (down := np.flatnonzero(~standing[valid])).size:
             cuts.append((int(valid[down[0] - 1]) if down[0] else half, int(valid[down[0]])))
         if cuts:   # the edge half way between them (through the holes an edge leaves)
@@ -442,12 +447,6 @@ def _extent(crop: np.ndarray, u: int, v: int, cos: float, sin: float, level: flo
         a, b = float(profile[out + half]), float(profile[out - side + half])
         ends.append(out - side * (level - a) / (b - a))   # a < level <= b
     return ends[0], ends[1]
-
-
-@functools.lru_cache(maxsize=8)
-def _sides(half: int) -> tuple[np.ndarray, np.ndarray]:
-    """Indices into :func:`_steps` from step 0 outwards, towards -half and towards half."""
-    return np.arange(half, -1, -1), np.arange(half, 2 * half + 1)
 
 
 @functools.lru_cache(maxsize=8)
