@@ -411,7 +411,9 @@ def _grasp_2d(heat: np.ndarray, pick: GraspPoint, half: int,
         smooth, seed, standing = surface
         high_score &= smooth
         high_score[seed] = True
-    _, labels = cv2.connectedComponents(high_score.view(np.uint8), connectivity=8)
+    # (16-bit labels are enough: the samples are at most about 2 _SHAPE_SIDE across)
+    _, labels = cv2.connectedComponents(high_score.view(np.uint8), connectivity=8,
+                                        ltype=cv2.CV_16U)
     shape = region_shape(labels == labels[seed])
     angle = shape.minor_angle
     cos, sin = math.cos(angle), math.sin(angle)
