@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -319,12 +320,12 @@ def _smooth(depth_m: np.ndarray, rows: slice, cols: slice, stride: int, u: int, 
     first_col = cols.start + (u - cols.start) % stride
     z = depth_m[first_row:rows.stop:stride, first_col:cols.stop:stride]
     smooth = (z > 0) & (z < np.inf)   # NaN compares false
-    jump_u = ~(np.abs(z[:, 1:] - z[:, :-1]) <= DEPTH_BAND)   # a hole is a jump too
-    jump_v = ~(np.abs(z[1:] - z[:-1]) <= DEPTH_BAND)
-    smooth[:, 1:] &= ~jump_u
-    smooth[:, :-1] &= ~jump_u
-    smooth[1:] &= ~jump_v
-    smooth[:-1] &= ~jump_v
+    flat_u = np.abs(z[:, 1:] - z[:, :-1]) <= DEPTH_BAND   # false at a hole: a jump too
+    flat_v = np.abs(z[1:] - z[:-1]) <= DEPTH_BAND
+    smooth[:, 1:] &= flat_u
+    smooth[:, :-1] &= flat_u
+    smooth[1:] &= flat_v
+    smooth[:-1] &= flat_v
     at = (v - rows.start) // stride, (u - cols.start) // stride
     if not smooth[at]:
         r0, c0 = max(0, at[0] - _SEED_REACH), max(0, at[1] - _SEED_REACH)
@@ -334,12 +335,13 @@ def _smooth(depth_m: np.ndarray, rows: slice, cols: slice, stride: int, u: int, 
         if not near[front] < np.inf:
             return None
         at = r0 + int(front[0]), c0 + int(front[1])
-    standing = False
-    if ground is not None:
-        above = _standing(z, np.arange(first_col, cols.stop, stride)[None, :],
-                          np.arange(first_row, rows.stop, stride)[:, None], ground)
-        if standing := bool(above[at]):
-            smooth &= above
+    # the seed's own test first, and the window's only where it stands (plain floats: the
+    # same float64 arithmetic as the window's, whose pixel coordinates are integers)
+    standing = ground is not None and bool(_standing(
+        float(z[at]), first_col + at[1] * stride, first_row + at[0] * stride, ground))
+    if standing:
+        smooth &= _standing(z, np.arange(first_col, cols.stop, stride)[None, :],
+                            np.arange(first_row, rows.stop, stride)[:, None], ground)
     return smooth, at, standing
 
 
@@ -353,16 +355,25 @@ def _surface_run(depth_m: np.ndarray, u: int, v: int, cos: float, sin: float, lo
     us, vs = u + steps * cos, v + steps * sin
     z = cv2.remap(depth_m, us, vs, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
                   borderValue=0.0).ravel()
-    standing = None if ground is None else _standing(z, us.ravel(), vs.ravel(), ground)
-    if standing is not None and not standing[half]:
-        standing = None
+    # (u, v)'s own test first, and the line's only where it stands (numpy float32 scalars:
+    # the same float32 arithmetic as the line's)
+    standing = None
+    if ground is not None and _standing(z[half], us[0, half], vs[0, half], ground):
+        standing = _standing(z, us.ravel(), vs.ravel(), ground)
+    # the valid samples and the jumps between neighbouring ones once for the whole line,
+    # then each side's from (u, v) outwards as slices of them
+    present = np.flatnonzero((z > 0) & (z < np.inf))   # ascending; NaN compares false
+    on = z[present]
+    jump = np.abs(on[1:] - on[:-1]) > DEPTH_BAND   # between present[k] and present[k + 1]
+    before = int(np.searchsorted(present, half, side="right"))   # present[:before] <= half
+    after = int(np.searchsorted(present, half))                  # present[after:] >= half
+    sides = ((present[:before][::-1], jump[:max(before - 1, 0)][::-1]),
+             (present[after:], jump[after:]))
     ends = [low, high]
-    for side, order in enumerate(_sides(half)):
-        valid = order[(z[order] > 0) & (z[order] < np.inf)]   # NaN compares false
+    for side, (valid, jumped) in enumerate(sides):   # valid: the side's samples outwards
         cuts = []   # the last sample on the surface and the first off it
-        if valid.size >= 2:
-            jumps = np.flatnonzero(np.abs(z[valid[1:]] - z[valid[:-1]]) > DEPTH_BAND)
-            cuts += [(int(valid[jumps[0]]), int(valid[jumps[0] + 1]))] if jumps.size else []
+        if (jumps := np.flatnonzero(jumped)).size:   # jumped[j]: from valid[j] to valid[j + 1]
+            cuts.append((int(valid[jumps[0]]), int(valid[jumps[0] + 1])))
         if standing is not None and (down := np.flatnonzero(~standing[valid])).size:
             cuts.append((int(valid[down[0] - 1]) if down[0] else half, int(valid[down[0]])))
         if cuts:   # the edge half way between them (through the holes an edge leaves)
@@ -400,7 +411,9 @@ def _grasp_2d(heat: np.ndarray, pick: GraspPoint, half: int,
         smooth, seed, standing = surface
         high_score &= smooth
         high_score[seed] = True
-    _, labels = cv2.connectedComponents(high_score.view(np.uint8), connectivity=8)
+    # (16-bit labels are enough: the samples are at most about 2 _SHAPE_SIDE across)
+    _, labels = cv2.connectedComponents(high_score.view(np.uint8), connectivity=8,
+                                        ltype=cv2.CV_16U)
     shape = region_shape(labels == labels[seed])
     angle = shape.minor_angle
     cos, sin = math.cos(angle), math.sin(angle)
@@ -436,12 +449,6 @@ def _extent(crop: np.ndarray, u: int, v: int, cos: float, sin: float, level: flo
         a, b = float(profile[out + half]), float(profile[out - side + half])
         ends.append(out - side * (level - a) / (b - a))   # a < level <= b
     return ends[0], ends[1]
-
-
-@functools.lru_cache(maxsize=8)
-def _sides(half: int) -> tuple[np.ndarray, np.ndarray]:
-    """Indices into :func:`_steps` from step 0 outwards, towards -half and towards half."""
-    return np.arange(half, -1, -1), np.arange(half, 2 * half + 1)
 
 
 @functools.lru_cache(maxsize=8)
@@ -485,10 +492,10 @@ def _lift(grasp: Grasp, depth_m: np.ndarray, intrinsics: Intrinsics, cell: float
         approach, closing, position = _support_frame(
             depth_m, intrinsics, grasp, (cu, cv, max(3, round(cell / 2), math.ceil(half_px))),
             position, span, (width_m - margin) / 2, support)
-    rotation = frame_rotation(approach, closing)
+    rows = _frame_rows(approach, closing)
     return Grasp(grasp.pick, grasp.u, grasp.v, grasp.angle, grasp.width_px, grasp.elongation,
-                 grasp.score, position, _tuple(rotation[:, 2]), _tuple(rotation[:, 0]),
-                 rotation_to_quaternion(rotation), width_m)
+                 grasp.score, position, (rows[0][2], rows[1][2], rows[2][2]),
+                 (rows[0][0], rows[1][0], rows[2][0]), _quaternion(rows), width_m)
 
 
 def _support_frame(depth_m: np.ndarray, intrinsics: Intrinsics, grasp: Grasp,
@@ -612,7 +619,8 @@ def _top(depth_m: np.ndarray, intrinsics: Intrinsics, window: tuple[int, int, in
     if not keep.any():
         return position
     top = float(rise[keep].max())
-    centre = float(across[keep & (rise >= top - _TOP_BAND)].mean())
+    between = across[keep & (rise >= top - _TOP_BAND)]
+    centre = float(between.sum()) / between.size   # their mean, as in _depth_plane
     return _add(position, _add(_scale(closing, centre), _scale(toward, top)))
 
 
@@ -691,7 +699,11 @@ def support_plane(depth_m: np.ndarray, intrinsics: Intrinsics) -> SupportPlane |
     offsets = nx * px[:, 0] + ny * py[:, 0] + nz * pz[:, 0]
     step = max(1, -(-len(zs) // _SUPPORT_SCORED))
     sx, sy, sz = xs[::step, None], ys[::step, None], zs[::step, None]
-    votes = (np.abs(sx * nx + sy * ny + sz * nz - offsets) <= _SUPPORT_TOLERANCE).sum(axis=0)
+    distances = sx * nx   # |sx nx + sy ny + sz nz - offsets|, in place
+    distances += sy * ny
+    distances += sz * nz
+    distances -= offsets
+    votes = np.count_nonzero(np.abs(distances, out=distances) <= _SUPPORT_TOLERANCE, axis=0)
     best = int(np.argmax(np.where(usable, votes, -1)))
     inliers = (np.abs(xs * nx[best] + ys * ny[best] + zs * nz[best] - offsets[best])
                <= _SUPPORT_TOLERANCE)
@@ -756,7 +768,8 @@ def _depth_plane(xs: np.ndarray, ys: np.ndarray, zs: np.ndarray) -> tuple[Vec3, 
     along z; a surface the camera sees is a function of x, y) to the points xs, ys, zs: its
     unit normal facing the camera (z < 0) and the points' centroid; None when they are on
     one line."""
-    centroid = (float(xs.mean()), float(ys.mean()), float(zs.mean()))
+    count = xs.size   # the means as ndarray.mean computes them, without its wrapper
+    centroid = (float(xs.sum()) / count, float(ys.sum()) / count, float(zs.sum()) / count)
     xs, ys, zs = xs - centroid[0], ys - centroid[1], zs - centroid[2]
     sxx, syy, sxy = float(xs @ xs), float(ys @ ys), float(xs @ ys)
     sxz, syz = float(xs @ zs), float(ys @ zs)
@@ -771,12 +784,19 @@ def _depth_plane(xs: np.ndarray, ys: np.ndarray, zs: np.ndarray) -> tuple[Vec3, 
 def frame_rotation(approach: ArrayLike, closing: ArrayLike) -> np.ndarray:
     """The right-handed grasp frame as a rotation matrix: z = ``approach`` (normalised), x =
     ``closing`` made perpendicular to it (any perpendicular when it is parallel), y = z x x."""
-    zx, zy, zz = (float(c) for c in np.ravel(approach))
+    return np.array(_frame_rows(tuple(float(c) for c in np.ravel(approach)),
+                                tuple(float(c) for c in np.ravel(closing))))
+
+
+def _frame_rows(approach: Vec3, closing: Vec3) -> tuple[Vec3, Vec3, Vec3]:
+    """:func:`frame_rotation`'s matrix as rows of plain floats (a grasp's lift reads its
+    columns and quaternion without a numpy round trip)."""
+    zx, zy, zz = approach
     length = math.sqrt(zx * zx + zy * zy + zz * zz)
     if not length > 0:
         raise ValueError(f"approach must be a non-zero vector, got {approach}")
     zx, zy, zz = zx / length, zy / length, zz / length
-    cx, cy, cz = (float(c) for c in np.ravel(closing))
+    cx, cy, cz = closing
     along = cx * zx + cy * zy + cz * zz
     xx, xy, xz = cx - along * zx, cy - along * zy, cz - along * zz
     norm = math.sqrt(xx * xx + xy * xy + xz * xz)
@@ -790,7 +810,7 @@ def frame_rotation(approach: ArrayLike, closing: ArrayLike) -> np.ndarray:
         norm = math.sqrt(xx * xx + xy * xy + xz * xz)
     xx, xy, xz = xx / norm, xy / norm, xz / norm
     yx, yy, yz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx
-    return np.array([[xx, yx, zx], [xy, yy, zy], [xz, yz, zz]])
+    return (xx, yx, zx), (xy, yy, zy), (xz, yz, zz)
 
 
 def rotation_to_quaternion(rotation: np.ndarray) -> tuple[float, float, float, float]:
@@ -799,7 +819,11 @@ def rotation_to_quaternion(rotation: np.ndarray) -> tuple[float, float, float, f
     m = np.asarray(rotation, dtype=np.float64)
     if m.shape != (3, 3):
         raise ValueError(f"a rotation matrix is 3x3, got {m.shape}")
-    m = m.tolist()
+    return _quaternion(m.tolist())
+
+
+def _quaternion(m: Sequence[Sequence[float]]) -> tuple[float, float, float, float]:
+    """:func:`rotation_to_quaternion` of a matrix given as rows of plain floats."""
     trace = m[0][0] + m[1][1] + m[2][2]
     if trace > 0:
         s = 2.0 * math.sqrt(1.0 + trace)
@@ -817,5 +841,3 @@ def rotation_to_quaternion(rotation: np.ndarray) -> tuple[float, float, float, f
     return (q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm)
 
 
-def _tuple(values: np.ndarray) -> tuple:
-    return tuple(float(x) for x in values)
