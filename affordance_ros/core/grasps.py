@@ -356,7 +356,7 @@ def _surface_run(depth_m: np.ndarray, u: int, v: int, cos: float, sin: float, lo
     z = cv2.remap(depth_m, us, vs, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
                   borderValue=0.0).ravel()
     # (u, v)'s own test first, and the line's only where it stands (numpy float32 scalars:
-    # the same float32 arithmetic as the line's)
+    # the same float32 arithmetic as the line's under NumPy 2's promotion rules, NEP 50)
     standing = None
     if ground is not None and _standing(z[half], us[0, half], vs[0, half], ground):
         standing = _standing(z, us.ravel(), vs.ravel(), ground)

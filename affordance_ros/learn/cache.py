@@ -28,7 +28,7 @@ from ..core.atomic import atomic_path
 from ..core.backbone import Backbone, Features
 from ..core.geometry import plan_geometry
 from ..core.images import read_rgb
-from .data import DataDir, DataError
+from .data import DataDir, DataError, pair_images
 
 CACHE_VERSION = 1
 CACHE_SUBDIR = ".cache/features"
@@ -155,7 +155,7 @@ def named_images(data: DataDir) -> list[str]:
     """The images the data directory's CSVs name (preferences and labels), sorted."""
     names: set[str] = set()
     if data.preferences_path.is_file():
-        names.update(p.image_path for p in data.preferences())
+        names.update(pair_images(data.preferences()))
     if data.labels_path.is_file():
         names.update(label.image_path for label in data.labels())
     return sorted(names)

@@ -310,8 +310,8 @@ def _check_image_j(path: Path, line: int, row: dict[str, str],
         return
     split_i, split_j = splits.get(row["object_id"]), splits.get(row["object_id_j"])
     if split_i is not None and split_j is not None and split_i != split_j:
-        raise _error(path, line, f"image_path_j {row['image_path_j']!r} is of a {split_j} "
-                                 f"object, image_path of a {split_i} one: a pair stays in "
+        raise _error(path, line, f"image_path_j {row['image_path_j']!r} is in the {split_j} "
+                                 f"split, image_path in the {split_i} split: a pair stays in "
                                  "one split")
 
 
@@ -330,9 +330,11 @@ def read_preferences(path: str | Path, grid: tuple[int, int],
     for line, row in _rows(path, PREFERENCE_COLUMNS, optional=CROSS_COLUMNS):
         _check_image(path, line, row, known_images)
         if row["image_path_j"] == row["image_path"]:
-            row["image_path_j"] = ""   # the same image, written out in full
-            if row["object_id_j"] in ("", row["object_id"]):
-                row["object_id_j"] = ""
+            if row["object_id_j"] not in ("", row["object_id"]):
+                raise _error(path, line, f"object_id_j {row['object_id_j']!r} does not match "
+                                         f"image_path_j {row['image_path_j']!r} (object "
+                                         f"{row['object_id']!r})")
+            row["image_path_j"] = row["object_id_j"] = ""   # the same image, in full
         _check_image_j(path, line, row, known_images, splits)
         ints = {c: _int(path, line, row, c)
                 for c in ("row_i", "col_i", "row_j", "col_j", "query_index")}
@@ -696,8 +698,9 @@ class CsvAppender:
 
     def _add_optional_columns(self) -> None:
         """Rewrite the file (atomically, under the appender's lock) with the optional
-        columns, empty in every row so far."""
-        self._handle.close()
+        columns, empty in every row so far. The old file stays open until the new one is in
+        place, so a rewrite that fails (a full disk) leaves the appender writing rows that
+        do not need the columns, to the file as it was."""
         text = _decode(self.path, self.path.read_bytes())
         with atomic_open(self.path, "w", newline="", encoding="utf-8") as handle:
             writer = csv.writer(handle, lineterminator="\n")
@@ -705,6 +708,7 @@ class CsvAppender:
             writer.writerow(self.columns + self.optional)
             next(rows)
             writer.writerows(fields + [""] * len(self.optional) for fields in rows if fields)
+        self._handle.close()
         self.header = self.columns + self.optional
         self._reopen()
 

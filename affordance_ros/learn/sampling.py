@@ -54,7 +54,7 @@ DEFAULT_HIGH_FRACTION = 1 / 3
 DEFAULT_ONLINE_STEPS = 5
 DEFAULT_ONLINE_LR = 1e-3
 MIN_MASK_PATCHES = 2
-#: The share of queries that are cross-image pairs (``collect --cross-image``). None by
+#: The share of queries that are cross-image pairs (``collect --cross-image``). 0 by
 #: default, as in the paper: cross-image pairs raise a task head's pooled AUROC where some
 #: objects lack the affordance (``bench/task_heads.py``), but the pairs they take from within
 #: each image lowered the graspable head's per-image pixel metrics on UMD-i

@@ -232,10 +232,14 @@ def train_data_dir(data: DataDir, cache: FeatureCache, config: TrainConfig | Non
     if not prefs:
         raise TrainingError(f"{source}: no preferences{who}")
     splits = data.splits() if data.split_path.is_file() else {}
-    left_out = [] if include_eval else [p for p in prefs if splits.get(p.object_id) == "eval"]
+    def on_eval(p: Preference) -> bool:
+        return "eval" in (splits.get(p.object_id), splits.get(p.object_j))
+
+    left_out = [] if include_eval else [p for p in prefs if on_eval(p)]
     if left_out:
-        prefs = [p for p in prefs if splits.get(p.object_id) != "eval"]
-    left_objects = sorted({p.object_id for p in left_out})
+        prefs = [p for p in prefs if not on_eval(p)]
+    left_objects = sorted({o for p in left_out for o in (p.object_id, p.object_j)
+                           if splits.get(o) == "eval"})
     if not prefs:
         raise TrainingError(f"{source}: all {len(left_out)} preferences{who} are on eval "
                             f"objects ({some(left_objects)}); training on them leaves no "

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from affordance_ros.learn.cache import named_images
 from affordance_ros.learn.data import (
     CROSS_COLUMNS,
     LABEL_COLUMNS,
@@ -415,8 +416,11 @@ def test_cross_image_pairs_are_one_key_whichever_patch_came_first(tmp_path):
     (dict(image_path_j="images/cup_09_view0.jpg", object_id_j="cup_09"),
      r":2: unknown image_path_j 'images/cup_09_view0.jpg'"),
     (dict(image_path_j="images/knife_02_view0.jpg", object_id_j="knife_02"),
-     r":2: image_path_j 'images/knife_02_view0.jpg' is of a eval object, image_path of a "
-     r"train one"),
+     r":2: image_path_j 'images/knife_02_view0.jpg' is in the eval split, image_path in the "
+     r"train split"),
+    (dict(image_path_j="images/mug_01_view0.jpg", object_id_j="knife_03"),
+     r":2: object_id_j 'knife_03' does not match image_path_j 'images/mug_01_view0.jpg' "
+     r"\(object 'mug_01'\)"),
     (dict(object_id_j="mug_01"), r":2: object_id_j 'mug_01' does not match image_path_j"),
     (dict(row_j=16), r":2: patch \(row_j,col_j\)=\(16,4\) is outside the 16x16 grid"),
     (dict(image_path_j=""), r":2: object_id_j 'knife_03' without image_path_j"),
@@ -458,3 +462,31 @@ def test_a_row_is_refused_where_the_file_has_no_column_for_its_image_j(tmp_path)
                                             "file has no column for"):
             log.append(cross())
     assert path.read_text() == ",".join(PREFERENCE_COLUMNS) + "\n"
+
+
+def test_a_header_rewrite_that_fails_keeps_the_appender_writing(tmp_path, monkeypatch):
+    """A full disk while the cross-image columns are added: that row fails, the file is as
+    it was, and the next row within one image is still written."""
+    data = cross_dir(tmp_path)
+    write(data.preferences_path, PREFERENCE_COLUMNS, [pref()])
+
+    def full_disk(*_args, **_kwargs):
+        raise OSError(28, "No space left on device")
+
+    with CsvAppender(data.preferences_path, PREFERENCE_COLUMNS) as log:
+        with monkeypatch.context() as patch:
+            patch.setattr("affordance_ros.learn.data.atomic_open", full_disk)
+            with pytest.raises(OSError, match="No space"):
+                log.append(cross(query_index=1))
+        log.append(Preference(**pref(query_index=2)))
+        log.append(cross(query_index=3))
+    assert [(p.query_index, p.image_j) for p in data.preferences()] == [
+        (0, "images/mug_01_view0.jpg"), (2, "images/mug_01_view0.jpg"),
+        (3, "images/knife_03_view0.jpg")]
+
+
+def test_the_images_a_data_directory_names_include_patch_js(tmp_path):
+    data = cross_dir(tmp_path)
+    write(data.preferences_path, PREFERENCE_COLUMNS + CROSS_COLUMNS,
+          [pref(image_path_j="images/knife_03_view0.jpg", object_id_j="knife_03")])
+    assert named_images(data) == ["images/knife_03_view0.jpg", "images/mug_01_view0.jpg"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import codecs
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -19,6 +20,7 @@ from affordance_ros.core.images import write_png
 from affordance_ros.learn import evaluation
 from affordance_ros.learn.cache import BackboneSettings, FeatureCache, default_cache_dir
 from affordance_ros.learn.data import (
+    CROSS_COLUMNS,
     LABEL_COLUMNS,
     PREFERENCE_COLUMNS,
     SPLIT_COLUMNS,
@@ -560,3 +562,24 @@ def test_evaluate_reports_every_task_of_a_head_file(two_split_data, tmp_path, ti
                                                      "'cut', not 'graspable'")):
         assert main([*evaluate, *argv]) == 2
         assert capsys.readouterr().err == f"affordance evaluate: error: {said}\n"
+
+
+def test_train_leaves_out_a_cross_image_pair_whose_patch_j_is_on_an_eval_object(
+        two_split_data, tmp_path, tiny_dinov2_dir, capsys):
+    """Patch i on an object the split file does not name, patch j on an eval object: the
+    reader cannot tell the pair crosses the splits, training still leaves it out."""
+    data = two_split_data
+    write_csv_atomic(data.split_path, SPLIT_COLUMNS, [
+        {"object_id": "knife_01", "split": "train"}, {"object_id": "hammer_01", "split": "eval"}])
+    data.labels_path.unlink()   # its splits name mug_01
+    mug, hammer = "images/mug_01_view0.png", "images/hammer_01_view0.png"
+    assert {mug, hammer} <= set(image_names())
+    rows = block_prefs([i for i in image_names() if i.startswith("images/knife_01")], "sim_z")
+    rows += [replace(pref(mug, (0, 0), (1, 1), 1, "sim_x", q), image_path_j=hammer,
+                     object_id_j="hammer_01") for q in range(3)]
+    write_csv_atomic(data.preferences_path, PREFERENCE_COLUMNS + CROSS_COLUMNS, rows)
+    head_path = tmp_path / "h.safetensors"
+    assert main(["train", str(data.root), *tiny_args(tiny_dinov2_dir), "--epochs", "2",
+                 "-o", str(head_path)]) == 0
+    assert "left out 3 pair(s) on 1 eval object(s) (hammer_01)" in capsys.readouterr().err
+    assert load_head(head_path).info.training["eval_pairs_left_out"] == 3

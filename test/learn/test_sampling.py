@@ -296,13 +296,27 @@ def test_samplers_draw_the_cross_image_share_and_never_repeat_a_pair(rng, kind):
         assert {q.regime for q in crossing} == {sampling.CROSS_REGIME}
 
 
+#: The random sampler's first 12 pairs on three_images, seed 3, printed by the code before
+#: cross-image pairs (e4cef45): pure numpy draws, so the same on any machine.
+RANDOM_PAIRS_BEFORE_CROSS = [
+    ("a", 1, 7, 1, 3), ("b", 6, 2, 6, 7), ("c", 0, 6, 0, 2), ("c", 2, 0, 1, 2),
+    ("a", 0, 2, 5, 6), ("b", 3, 4, 3, 1), ("a", 3, 3, 5, 2), ("c", 1, 2, 5, 7),
+    ("b", 6, 2, 7, 4), ("a", 5, 0, 5, 4), ("c", 7, 4, 2, 2), ("b", 0, 4, 7, 6)]
+
+
 def test_no_cross_share_leaves_the_pairs_as_they_were(rng):
     features = three_images(rng)
+    sampler = sampling.build_sampler("random", DIM, seed=3, cross_share=0.0)
+    assert [(q.image_path[7], q.row_i, q.col_i, q.row_j, q.col_j)
+            for q in (sampler.next_pair(features) for _ in range(12))] == \
+        RANDOM_PAIRS_BEFORE_CROSS
+    # Both samplers draw the partner image in one place; without a share it leaves the
+    # generator as it was, so the active sampler's stream is untouched too.
     for kind in sampling.SAMPLERS:
-        plain = sampling.build_sampler(kind, DIM, seed=3)
-        zero = sampling.build_sampler(kind, DIM, seed=3, cross_share=0.0)
-        assert [plain.next_pair(features) for _ in range(30)] == \
-            [zero.next_pair(features) for _ in range(30)]
+        sampler = sampling.build_sampler(kind, DIM, seed=3)
+        state = sampler.rng.bit_generator.state
+        assert sampler._partner(next(iter(features)), features) is None
+        assert sampler.rng.bit_generator.state == state
 
 
 def test_active_cross_pair_is_the_most_uncertain_of_two_images_high_patches(rng):
