@@ -42,6 +42,11 @@ def _check_guide(rgb: np.ndarray, shape: tuple[int, int], radius_px: float,
         raise ValueError(f"guided filter eps must be positive, got {eps:g}")
 
 
+def _radius_px(radius_cells: float, geo: FrameGeometry) -> float:
+    """The box radius in pixels of this frame for a radius in patch cells (at least 1)."""
+    return max(1.0, radius_cells * geo.cell_size)
+
+
 def _shrink(radius_px: float) -> int:
     """The factor the coefficients' copy is shrunk by."""
     return max(1, int(radius_px // _SHRUNK_RADIUS))
@@ -78,7 +83,7 @@ def frame_guide(rgb: np.ndarray, geo: FrameGeometry, radius_cells: float,
     0: nothing to refine)."""
     if radius_cells == 0:
         return None
-    radius_px = max(1.0, radius_cells * geo.cell_size)
+    radius_px = _radius_px(radius_cells, geo)
     _check_guide(rgb, (geo.height, geo.width), radius_px, eps)
     return _guide(rgb, radius_px, _shrunk_size(radius_px, geo.height, geo.width), eps)
 
@@ -126,7 +131,7 @@ def refined_heatmap(grid_scores: np.ndarray, rgb: np.ndarray, geo: FrameGeometry
         raise ValueError(f"refinement radius must be >= 0 cells, got {radius_cells:g}")
     if radius_cells == 0:
         return hm.heatmap(grid_scores, geo)
-    radius_px = max(1.0, radius_cells * geo.cell_size)
+    radius_px = _radius_px(radius_cells, geo)
     small = _shrunk_size(radius_px, geo.height, geo.width)
     if guide is None:
         guide = frame_guide(rgb, geo, radius_cells, eps)
