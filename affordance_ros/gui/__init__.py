@@ -41,8 +41,9 @@ PAIR_MARKS = (("1", "red"), ("2", "blue"))
 
 
 class PairBox(NamedTuple):
-    """One patch of a pair as drawn: its mark, the picture it is on (an index into
-    :func:`pair_images`) and its :func:`patch_box` there."""
+    """One patch of a pair as drawn: its mark, the picture it is on (an index into the
+    query's ``images``: one, or image i then image j side by side) and its
+    :func:`patch_box` there."""
 
     label: str
     colour: str
@@ -50,17 +51,10 @@ class PairBox(NamedTuple):
     box: tuple[float, float, float, float]
 
 
-def pair_images(query: Query) -> tuple[str, ...]:
-    """The pictures a pair is drawn on: its one image, or image i then image j for a
-    cross-image pair (side by side, so each patch is seen in its own object)."""
-    return (query.image_path, query.image_path_j) if query.image_path_j else \
-        (query.image_path,)
-
-
 def pair_boxes(query: Query, geometries: Sequence[FrameGeometry]) -> list[PairBox]:
     """The two patches of a pair as the desktop and the web collector both draw them: patch
     i is the red "1" on the first picture, patch j the blue "2" on the last; ``geometries``
-    are those of :func:`pair_images`, in its order."""
+    are those of ``query.images``, in its order."""
     cells = ((query.row_i, query.col_i), (query.row_j, query.col_j))
     sides = (0, len(geometries) - 1)
     return [PairBox(label, colour, side, patch_box(geometries[side], row, col))

@@ -20,7 +20,7 @@ from ..core.images import read_rgb
 from ..learn.collect import Session
 from ..learn.data import DataDir
 from ..learn.sampling import Query
-from . import PAIR_MARKS, pair_boxes, pair_images
+from . import PAIR_MARKS, pair_boxes
 
 KEYS = {"1": 1, "2": 2, "k": "skip", "q": "quit"}
 #: Images kept decoded: the pictures of the last few pairs (a cross-image pair shows two).
@@ -59,7 +59,7 @@ class CollectorWindow:
         if query is None:
             plt.close(self.figure)
             return
-        images = pair_images(query)
+        images = query.images
         if len(self.axes) != len(images):
             self.figure.clear()
             self.axes = [self.figure.add_subplot(1, len(images), k + 1)

@@ -84,7 +84,7 @@ from ..learn.data import (
     next_query_index,
 )
 from ..learn.sampling import ActiveSampler, Pair, Query, RandomSampler
-from . import pair_boxes, pair_images, patch_box
+from . import pair_boxes, patch_box
 
 STATIC_DIR = Path(__file__).parent / "static"
 #: Beside the CSVs: rater -> token, so a restarted server keeps every rater's URL.
@@ -360,7 +360,7 @@ class Collection:
                "pair": None}
         query = session.current if session is not None else None
         if query is not None:
-            images = pair_images(query)
+            images = query.images
             geometries = [self.features[image].geometry for image in images]
             pictures = [{"image": image, "width": geo.width, "height": geo.height, "boxes": []}
                         for image, geo in zip(images, geometries, strict=True)]
@@ -401,12 +401,12 @@ class Collection:
         return self.state(rater)
 
     def images_of(self, rater: Rater, pair_id: str) -> tuple[str, ...] | None:
-        """The pictures of the rater's current pair (:func:`pair_images`), if ``pair_id`` is
-        that pair."""
+        """The pictures of the rater's current pair (its ``images``), if ``pair_id`` is that
+        pair."""
         session = rater.session
         if session is None or session.current is None or pair_id != rater.pair_id:
             return None
-        return pair_images(session.current)
+        return session.current.images
 
     def jpeg(self, image_path: str) -> bytes | None:
         """The image as JPEG, or None when its file lies outside the images directory."""

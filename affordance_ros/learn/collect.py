@@ -85,11 +85,6 @@ def as_query(preference: Preference) -> Query:
                  preference.pool_mean_uncertainty, "replay", preference.image_path_j)
 
 
-def _on(preference: Preference, features: Mapping[str, Features]) -> bool:
-    """Whether both patches of a preference are on images of ``features``."""
-    return preference.image_path in features and preference.image_j in features
-
-
 class Session:
     """One rater's collection session over ``features`` (image_path -> Features).
 
@@ -137,7 +132,7 @@ class Session:
         base = self.sampler.base if isinstance(self.sampler, OverlapSampler) else self.sampler
         earlier = self.data.preferences(raters={self.rater_id})
         for row in sorted(earlier, key=lambda p: p.query_index):
-            if _on(row, self.features):
+            if row.on(self.features):
                 base.observe(as_query(row), row.label, self.features)
 
     def _advance(self) -> None:
@@ -269,7 +264,7 @@ def start_session(data: DataDir, cache: FeatureCache, rater_id: str, options: Co
     try:
         if options.overlap_from:
             replay = [as_query(p) for p in data.preferences(raters={options.overlap_from})
-                      if _on(p, features)]
+                      if p.on(features)]
             if not replay:
                 raise CollectError(f"rater {options.overlap_from!r} has no pairs on these "
                                    f"images in {data.preferences_path}")

@@ -45,16 +45,20 @@ import math
 import os
 import re
 from collections import Counter, defaultdict
-from collections.abc import Iterable, Iterator
+from collections.abc import Container, Iterable, Iterator, Mapping
 from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..core.atomic import BusyError, atomic_open, exclusive, write_text
 from ..core.tasks import DEFAULT_TASK, check_task
 from ..errors import AffordanceError
+
+if TYPE_CHECKING:
+    from ..core.backbone import Features
 
 PREFERENCE_COLUMNS = ("image_path", "object_id", "row_i", "col_i", "row_j", "col_j", "label",
                       "rater_id", "query_index", "pair_uncertainty", "pool_mean_uncertainty")
@@ -108,8 +112,56 @@ def unordered_pair(image_i: str, cell_i: tuple[int, int], image_j: str,
     return a, b
 
 
+class PatchPair:
+    """What a pair to show (``sampling.Query``) and an answered one (:class:`Preference`)
+    share: patch i at (row_i, col_i) of ``image_path`` and patch j at (row_j, col_j) of
+    ``image_path_j``, empty for the same image."""
+
+    image_path: str
+    row_i: int
+    col_i: int
+    row_j: int
+    col_j: int
+    image_path_j: str
+
+    def _same_image_is_empty(self, *also: str) -> None:
+        """A frozen dataclass's ``__post_init__``: an ``image_path_j`` equal to
+        ``image_path`` (and with it the fields ``also``) becomes empty."""
+        if self.image_path_j == self.image_path:
+            for name in ("image_path_j", *also):
+                object.__setattr__(self, name, "")
+
+    @property
+    def image_j(self) -> str:
+        """The image of patch j."""
+        return self.image_path_j or self.image_path
+
+    @property
+    def images(self) -> tuple[str, ...]:
+        """The pair's images: its one image, or image i then image j across two."""
+        return (self.image_path, self.image_path_j) if self.image_path_j else \
+            (self.image_path,)
+
+    def on(self, images: Container[str]) -> bool:
+        """Whether both patches are on images of ``images``."""
+        return all(image in images for image in self.images)
+
+    @property
+    def unordered_pair(self) -> Pair:
+        """The pair whichever patch is shown first: the dedupe key of the samplers and the
+        match of two raters' answers (:func:`unordered_pair`)."""
+        return unordered_pair(self.image_path, (self.row_i, self.col_i), self.image_j,
+                              (self.row_j, self.col_j))
+
+    def tokens(self, features_by_image: Mapping[str, Features]
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """The features of patch i and patch j."""
+        return (features_by_image[self.image_path].tokens[self.row_i, self.col_i],
+                features_by_image[self.image_j].tokens[self.row_j, self.col_j])
+
+
 @dataclass(frozen=True)
-class Preference:
+class Preference(PatchPair):
     """One answered pair; ``label`` 1 = patch i judged more graspable than patch j.
 
     The two uncertainties are NaN where the sampler had no score (written as empty cells).
@@ -132,26 +184,12 @@ class Preference:
     object_id_j: str = ""
 
     def __post_init__(self) -> None:
-        if self.image_path_j == self.image_path:
-            object.__setattr__(self, "image_path_j", "")
-            object.__setattr__(self, "object_id_j", "")
-
-    @property
-    def image_j(self) -> str:
-        """The image of patch j."""
-        return self.image_path_j or self.image_path
+        self._same_image_is_empty("object_id_j")
 
     @property
     def object_j(self) -> str:
         """The object of patch j."""
         return self.object_id_j or self.object_id
-
-    @property
-    def unordered_pair(self) -> Pair:
-        """The pair whichever patch was shown first, for matching the answers of two
-        raters (:func:`unordered_pair`)."""
-        return unordered_pair(self.image_path, (self.row_i, self.col_i), self.image_j,
-                              (self.row_j, self.col_j))
 
     @property
     def prefers_smaller(self) -> int:
@@ -162,7 +200,7 @@ class Preference:
 
 def pair_images(preferences: Iterable[Preference]) -> set[str]:
     """Every image a patch of the preferences is on."""
-    return {image for p in preferences for image in (p.image_path, p.image_j)}
+    return {image for p in preferences for image in p.images}
 
 
 @dataclass(frozen=True)

@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..errors import AffordanceError
-from .data import Pair, unordered_pair
+from .data import Pair, PatchPair, unordered_pair
 
 if TYPE_CHECKING:   # torch loads only with an online head: `affordance --help` stays fast
     from ..core.backbone import Features
@@ -67,7 +67,7 @@ class SamplingError(AffordanceError, ValueError):
 
 
 @dataclass(frozen=True)
-class Query:
+class Query(PatchPair):
     """One pair to show: patch i (red, "1") of ``image_path`` and patch j (blue, "2") of
     ``image_path_j``, empty for the same image (a ``image_path_j`` equal to ``image_path``
     becomes empty).
@@ -85,25 +85,7 @@ class Query:
     image_path_j: str = ""
 
     def __post_init__(self) -> None:
-        if self.image_path_j == self.image_path:
-            object.__setattr__(self, "image_path_j", "")
-
-    @property
-    def image_j(self) -> str:
-        """The image of patch j."""
-        return self.image_path_j or self.image_path
-
-    @property
-    def unordered_pair(self) -> Pair:
-        """The pair whichever patch is shown first (:func:`data.unordered_pair`)."""
-        return unordered_pair(self.image_path, (self.row_i, self.col_i), self.image_j,
-                              (self.row_j, self.col_j))
-
-    def tokens(self, features_by_image: Mapping[str, Features]
-               ) -> tuple[np.ndarray, np.ndarray]:
-        """The features of patch i and patch j."""
-        return (features_by_image[self.image_path].tokens[self.row_i, self.col_i],
-                features_by_image[self.image_j].tokens[self.row_j, self.col_j])
+        self._same_image_is_empty()
 
 
 # -- formulas --------------------------------------------------------------------------------
@@ -321,8 +303,7 @@ class _Sampler:
         """A pair another rater answered, as this sampler shows it (scored by its current
         head, marked shown); None when one of its images is not sampled here or the pair
         was shown already."""
-        if not {query.image_path, query.image_j} <= set(features_by_image) or \
-                query.unordered_pair in self.shown:
+        if not query.on(features_by_image) or query.unordered_pair in self.shown:
             return None
         replay = replace(query, pair_uncertainty=self.score_pair(query, features_by_image),
                          pool_mean_uncertainty=math.nan, regime="replay")

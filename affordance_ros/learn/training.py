@@ -98,8 +98,8 @@ def pair_arrays(preferences: Sequence[Preference], features: Mapping[str, Featur
     missing = sorted(pair_images(preferences) - set(features))
     if missing:
         raise TrainingError(f"no features for {missing[0]} (and {len(missing) - 1} more)")
-    zi = np.stack([features[p.image_path].tokens[p.row_i, p.col_i] for p in preferences])
-    zj = np.stack([features[p.image_j].tokens[p.row_j, p.col_j] for p in preferences])
+    zi, zj = (np.stack(side) for side in zip(*(p.tokens(features) for p in preferences),
+                                             strict=True))
     return zi.astype(np.float32), zj.astype(np.float32), \
         np.array([p.label for p in preferences], dtype=int)
 
