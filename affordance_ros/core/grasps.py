@@ -791,26 +791,21 @@ def frame_rotation(approach: ArrayLike, closing: ArrayLike) -> np.ndarray:
 def _frame_rows(approach: Vec3, closing: Vec3) -> tuple[Vec3, Vec3, Vec3]:
     """:func:`frame_rotation`'s matrix as rows of plain floats (a grasp's lift reads its
     columns and quaternion without a numpy round trip)."""
-    zx, zy, zz = approach
-    length = math.sqrt(zx * zx + zy * zy + zz * zz)
+    length = math.sqrt(_dot(approach, approach))
     if not length > 0:
         raise ValueError(f"approach must be a non-zero vector, got {approach}")
-    zx, zy, zz = zx / length, zy / length, zz / length
-    cx, cy, cz = closing
-    along = cx * zx + cy * zy + cz * zz
-    xx, xy, xz = cx - along * zx, cy - along * zy, cz - along * zz
-    norm = math.sqrt(xx * xx + xy * xy + xz * xz)
-    if not norm > 1e-9 * math.sqrt(cx * cx + cy * cy + cz * cz):
+    z = approach[0] / length, approach[1] / length, approach[2] / length
+    x = _sub(closing, _scale(z, _dot(closing, z)))
+    norm = math.sqrt(_dot(x, x))
+    if not norm > 1e-9 * math.sqrt(_dot(closing, closing)):
         # parallel (or no closing direction): the camera axis least along z, crossed with it
         helper = [0.0, 0.0, 0.0]
-        helper[int(np.argmin(np.abs([zx, zy, zz])))] = 1.0
-        xx = helper[1] * zz - helper[2] * zy
-        xy = helper[2] * zx - helper[0] * zz
-        xz = helper[0] * zy - helper[1] * zx
-        norm = math.sqrt(xx * xx + xy * xy + xz * xz)
-    xx, xy, xz = xx / norm, xy / norm, xz / norm
-    yx, yy, yz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx
-    return (xx, yx, zx), (xy, yy, zy), (xz, yz, zz)
+        helper[int(np.argmin(np.abs(z)))] = 1.0
+        x = _cross(helper, z)
+        norm = math.sqrt(_dot(x, x))
+    x = x[0] / norm, x[1] / norm, x[2] / norm
+    y = _cross(z, x)
+    return (x[0], y[0], z[0]), (x[1], y[1], z[1]), (x[2], y[2], z[2])
 
 
 def rotation_to_quaternion(rotation: np.ndarray) -> tuple[float, float, float, float]:
