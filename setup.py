@@ -13,7 +13,7 @@ PACKAGE = "affordance"
 # `ros2 run affordance <name>` executables. They are not console_scripts: pip would put a
 # generic `node` on the venv's PATH. They are written only into the ROS layout
 # `<prefix>/lib/affordance` that setup.cfg (and colcon's ament_python build) selects.
-ROS_EXECUTABLES = {"node": "affordance_ros.ros.node"}
+ROS_EXECUTABLES = {"node": "affordance_ros.ros.entry_point"}
 
 
 def _write_ros_executables(directory: str) -> list[str]:

@@ -56,6 +56,9 @@ class ParamSpec:
 
 
 PARAMETERS: dict[str, ParamSpec] = {
+    "autostart": ParamSpec("Configure and activate the lifecycle node at start; false = stay "
+                           "unconfigured until a lifecycle manager (~/change_state) says",
+                           read_only=True, kind=bool),
     "backbone": ParamSpec("DINOv2 spec: 'embedded' (offline ViT-S/14), a Hugging Face id such "
                           "as facebook/dinov2-base, or a local HF directory", read_only=True),
     "head": ParamSpec("Path of a safetensors preference head; empty = DINO feature-norm "

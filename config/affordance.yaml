@@ -3,6 +3,7 @@
 # as option defaults. Descriptions and ranges live in affordance_ros/config.py.
 /affordance:
   ros__parameters:
+    autostart: true           # configure + activate at start; false = wait for ~/change_state
     backbone: embedded        # embedded | facebook/dinov2-{small,base,large,giant}[-with-registers] | HF dir
     head: ""                  # safetensors head; empty = DINO feature-norm baseline (warned)
     tasks: ""                 # head-file tasks scored, comma-separated, main first; empty = all

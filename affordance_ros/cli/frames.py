@@ -139,7 +139,7 @@ def add_node(parser: argparse.ArgumentParser, defaults: dict) -> None:
 
 
 def run_node(args: argparse.Namespace, defaults: dict) -> int:
-    from ..ros.node import main as node_main
+    from ..ros.entry_point import main as node_main
 
     return node_main(["affordance node", "--ros-args", *args.ros_args])
 

@@ -219,6 +219,18 @@ class Pipeline:
                            "" if picks else hm.no_picks_reason(scores), guide)
 
 
+    def finish_tasks(self, rgb: np.ndarray, main: FrameResult,
+                     task_scores: Mapping[str, np.ndarray],
+                     depth_m: np.ndarray | None = None,
+                     intrinsics: Intrinsics | None = None) -> dict[str, FrameResult]:
+        """Each task's result for the frame whose main result is ``main`` (in the order of
+        ``task_scores``): the main task reuses ``main``, the others share its guide."""
+        main_task = next(iter(self.tasks), None)
+        return {task: main if task == main_task else self.finish(
+                    rgb, main.features, scores, depth_m, intrinsics, guide=main.guide)
+                for task, scores in task_scores.items()}
+
+
 def _score_tasks(features: Features, heads: HeadFile | None,
                  tasks: Iterable[str]) -> dict[str, np.ndarray]:
     if heads is None:

@@ -3,10 +3,11 @@ messages: the frame path shared by the live node and the bag replay.
 
 Works on duck-typed messages (rclpy or rosbags), so a replayed frame takes exactly the
 code path of a live one. The path has three stages, each with one name wherever it appears:
-:func:`decode` (a message to a frame), ``Pipeline.infer`` (the backbone and the scorers: all
-the torch work) and :func:`finish` (``Pipeline.finish``, numpy and OpenCV only, then the output
-messages); :func:`process` runs the three in a row, as ``Pipeline.process`` does on an array.
-The node runs ``infer`` on its model workers and :func:`finish` on another thread, so that
+:func:`decode` (a message to a frame), :func:`infer` (the backbone and the scorers of the
+main task and the tasks asked for: all the torch work, handed on as a :class:`ModelResult`)
+and :func:`finish` (``Pipeline.finish`` for each task, numpy and OpenCV only, then the
+output messages, the task topics' included); :func:`process` runs the three in a row. The
+node runs :func:`infer` on its model workers and :func:`finish` on another thread, so that
 torch runs only on threads whose OpenMP pools together fit the cores
 (:mod:`affordance_ros.ros.workers`).
 """
@@ -16,6 +17,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import Counter, deque
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -85,29 +87,57 @@ def attach_depth(frame: Frame, depth_msg: Any, max_pixels: int | None = None) ->
     return frame
 
 
-def finish(pipeline: Pipeline, frame: Frame, features: Features, scores: np.ndarray,
-           types: MessageTypes, want_overlay: bool = False,
-           want_markers: bool = False) -> tuple[FrameResult, Outputs]:
-    """Heatmap, picks, points and the output messages (input header unchanged)."""
-    result = pipeline.finish(frame.rgb, features, scores, frame.depth_m, frame.intrinsics,
-                             want_overlay, frame.timings)
+@dataclass
+class ModelResult:
+    """What the model stage hands on: the frame's features, the main scorer's patch scores
+    and the patch scores of each task asked for (head-file order)."""
+
+    features: Features
+    scores: np.ndarray
+    tasks: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+@dataclass
+class FrameOutputs:
+    """What :func:`finish` gives: the main result, each task's result (the main task's is
+    ``result`` itself) and every output message, ``~/<task>/...`` included."""
+
+    result: FrameResult
+    tasks: dict[str, FrameResult]
+    messages: Outputs
+
+
+def infer(pipeline: Pipeline, frame: Frame, tasks: Iterable[str] = ()) -> ModelResult:
+    """The model stage: one forward, the main scorer and ``tasks``' heads."""
+    return ModelResult(*pipeline.infer_tasks(frame.rgb, frame.timings, tasks))
+
+
+def finish(pipeline: Pipeline, frame: Frame, model: ModelResult, types: MessageTypes,
+           want_overlay: bool = False, want_markers: bool = False) -> FrameOutputs:
+    """Heatmap, picks, points and the output messages (input header unchanged), and each
+    task's heatmap and top-K (``model.tasks``)."""
+    result = pipeline.finish(frame.rgb, model.features, model.scores, frame.depth_m,
+                             frame.intrinsics, want_overlay, frame.timings)
+    tasks = pipeline.finish_tasks(frame.rgb, result, model.tasks, frame.depth_m,
+                                  frame.intrinsics)
     start = time.perf_counter()
-    outputs = build_outputs(result, frame.header, types, want_markers)
+    outputs = build_outputs(result, frame.header, types, want_markers, tasks)
     result.timings["messages"] = time.perf_counter() - start
-    return result, outputs
+    return FrameOutputs(result, tasks, outputs)
 
 
 def process(pipeline: Pipeline, image_msg: Any, types: MessageTypes, *,
             compressed: bool = False, depth_msg: Any = None,
             intrinsics: Intrinsics | None = None, want_overlay: bool = False,
-            want_markers: bool = False, max_pixels: int | None = None
-            ) -> tuple[Frame, FrameResult, Outputs]:
-    """One image message (plus the depth frame matched to it) -> the decoded frame, its
-    result and the output messages; EncodingError if the colour cannot be decoded."""
+            want_markers: bool = False, max_pixels: int | None = None,
+            tasks: Iterable[str] | None = None) -> tuple[Frame, FrameOutputs]:
+    """One image message (plus the depth frame matched to it) -> the decoded frame and its
+    outputs, for ``tasks`` (None: every task of the head file); EncodingError if the colour
+    cannot be decoded."""
     frame = decode(image_msg, compressed=compressed, depth_msg=depth_msg,
                    intrinsics=intrinsics, max_pixels=max_pixels)
-    return frame, *finish(pipeline, frame, *pipeline.infer(frame.rgb, frame.timings), types,
-                          want_overlay, want_markers)
+    model = infer(pipeline, frame, pipeline.tasks if tasks is None else tasks)
+    return frame, finish(pipeline, frame, model, types, want_overlay, want_markers)
 
 
 class DepthBuffer:

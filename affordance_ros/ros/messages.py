@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import array
 import math
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -64,11 +64,23 @@ _TYPE_NAMES: dict[str, str] = {
 }
 
 
+#: The outputs each task of a multi-task head also gets, as ``~/<task>/<output>``.
+TASK_OUTPUTS = ("heatmap", "top_k")
+
+
+def output_type(name: str) -> str:
+    """The message type of output ``name``: ``heatmap`` or a task's ``cut/heatmap``."""
+    task, _, output = name.rpartition("/")
+    if output not in OUTPUT_TYPES or (task and output not in TASK_OUTPUTS):
+        raise KeyError(f"unknown output {name!r}; outputs: {', '.join(OUTPUT_TYPES)}, and "
+                       f"<task>/{' and <task>/'.join(TASK_OUTPUTS)}")
+    return OUTPUT_TYPES[output]
+
+
 def output_topic(name: str, node_name: str = NODE_NAME) -> str:
     """Absolute topic of an output: ``~/heatmap`` of node ``affordance`` is
-    ``/affordance/heatmap``."""
-    if name not in OUTPUT_TYPES:
-        raise KeyError(f"unknown output {name!r}; outputs: {', '.join(OUTPUT_TYPES)}")
+    ``/affordance/heatmap``, task ``cut``'s heatmap ``/affordance/cut/heatmap``."""
+    output_type(name)
     return f"/{node_name}/{name}"
 
 
@@ -140,12 +152,14 @@ class Outputs:
     top_k_poses: Any
     grasps: Any
     grasp_markers: Any | None
+    #: ``<task>/heatmap`` and ``<task>/top_k`` of each task scored.
+    tasks: dict[str, Any] = field(default_factory=dict)
 
     def items(self) -> list[tuple[str, Any]]:
         """(output name, message) pairs in publishing order, skipping a missing overlay
-        or markers."""
+        or markers, then the tasks' (``cut/heatmap``, ...)."""
         return [(name, msg) for name in OUTPUT_TYPES
-                if (msg := getattr(self, name)) is not None]
+                if (msg := getattr(self, name)) is not None] + list(self.tasks.items())
 
 
 def heatmap_fields(result: FrameResult) -> ImageFields:
@@ -281,17 +295,22 @@ def grasp_markers_message(grasps: list[Grasp], header: Any, types: MessageTypes)
     return types.MarkerArray(markers=markers)
 
 
-def task_outputs(result: FrameResult, header: Any, types: MessageTypes) -> tuple[Any, Any]:
-    """``~/<task>/heatmap`` and ``~/<task>/top_k`` of one task's result: the messages of the
+def task_outputs(results: Mapping[str, FrameResult], header: Any, types: MessageTypes
+                 ) -> dict[str, Any]:
+    """``<task>/heatmap`` and ``<task>/top_k`` of each task's result: the messages of the
     main ``~/heatmap`` and ``~/top_k``."""
-    return (image_message(heatmap_fields(result), header, types),
-            cloud_message(cloud_fields(result), header, types))
+    out: dict[str, Any] = {}
+    for task, result in results.items():
+        out[f"{task}/heatmap"] = image_message(heatmap_fields(result), header, types)
+        out[f"{task}/top_k"] = cloud_message(cloud_fields(result), header, types)
+    return out
 
 
 def build_outputs(result: FrameResult, header: Any, types: MessageTypes,
-                  want_markers: bool = False) -> Outputs:
+                  want_markers: bool = False,
+                  tasks: Mapping[str, FrameResult] | None = None) -> Outputs:
     """All output messages of a frame, each with ``header`` (the input's) unchanged; the
-    markers only when wanted (they are for a viewer)."""
+    markers only when wanted (they are for a viewer); each of ``tasks``' topics."""
     overlay = overlay_fields(result)
     grasps = grasp_poses(result)
     return Outputs(
@@ -301,4 +320,5 @@ def build_outputs(result: FrameResult, header: Any, types: MessageTypes,
         top_k_poses=pose_array_message(pose_positions(result), header, types),
         grasps=grasps_message(grasps, header, types),
         grasp_markers=grasp_markers_message(grasps, header, types) if want_markers else None,
+        tasks=task_outputs(tasks or {}, header, types),
     )

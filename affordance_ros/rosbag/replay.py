@@ -2,9 +2,10 @@
 
 :func:`replay` runs each colour message through :func:`affordance_ros.ros.frames.process`
 (decode, backbone and heads, finish: the stages the live node runs on its threads) and writes
-a bag with the input topics plus the node's outputs, each with the input header and the
-input's receive time. With a labels topic, every frame is also scored against its
-ground-truth mask (:mod:`affordance_ros.rosbag.report`).
+a bag with the input topics plus the node's outputs (a multi-task head's
+``/affordance/<task>/heatmap`` and ``/affordance/<task>/top_k`` included), each with the
+input header and the input's receive time. With a labels topic, every frame is also scored
+against its ground-truth mask (:mod:`affordance_ros.rosbag.report`), by each task.
 
 The output bag is written beside the target and renamed into place when complete, so a bag at
 the target path is always whole. Ctrl-C (SIGINT, KeyboardInterrupt) or SIGTERM finishes the
@@ -30,7 +31,7 @@ from ..core.pipeline import FrameResult, Pipeline, comparison_tiles, score_featu
 from ..learn import metrics
 from ..ros import frames
 from ..ros.frames import DepthBuffer, intrinsics_from_info, stamp_seconds
-from ..ros.messages import OUTPUT_TYPES, MessageTypes, output_topic
+from ..ros.messages import MessageTypes, output_topic, output_type
 from .report import FrameRecord, ReplayResult, ReplayTopics
 from .stop import StopRequest
 from .storage import (
@@ -211,15 +212,16 @@ class Replayer:
         its metrics against the labels) into the result. A bad frame is listed, not raised."""
         stamp = stamp_seconds(msg.header)
         try:
-            frame, frame_result, outputs = frames.process(
+            frame, done = frames.process(
                 self.pipeline, msg, self._types, compressed=self.topics.compressed,
                 depth_msg=self._partner(self.topics.depth, stamp), intrinsics=self._intrinsics,
                 want_overlay=True, want_markers=True, max_pixels=self.options.max_pixels)
         except EncodingError as exc:
             self.result.rejected.append(f"{self.topics.image} stamp {stamp:.3f}: {exc}")
             return
-        for name, out in outputs.items():
-            writer.write_message(output_topic(name), OUTPUT_TYPES[name], log_time, out)
+        frame_result = done.result
+        for name, out in done.messages.items():  # the task topics too, as the node's
+            writer.write_message(output_topic(name), output_type(name), log_time, out)
         record = FrameRecord(len(self.result.frames), stamp,
                              {k: 1000 * v for k, v in frame_result.timings.items()},
                              (frame_result.picks[0].u, frame_result.picks[0].v)
@@ -242,6 +244,9 @@ class Replayer:
                 score_features(frame_result.features, None), labels)
             if self.pipeline.head is not None:
                 record.metrics["head"] = metrics.patch_metrics(frame_result.scores, labels)
+            for task, task_result in list(done.tasks.items())[1:]:  # the first is "head"
+                record.metrics[f"task {task}"] = metrics.patch_metrics(task_result.scores,
+                                                                       labels)
         if self.options.png_dir is not None:
             _write_panel(self.options.png_dir, record.index, self.pipeline, frame.rgb,
                          frame_result, mask)

@@ -56,10 +56,10 @@ class ReplayResult:
     def metric_means(self) -> dict[str, dict[str, float | None]]:
         """Per scorer, each metric averaged over the labelled frames (None if undefined)."""
         out: dict[str, dict[str, float | None]] = {}
-        for scorer in ("baseline", "head"):
+        scorers = dict.fromkeys(scorer for f in self.frames for scorer in f.metrics)
+        for scorer in scorers:  # baseline, head, then each other task ("task cut")
             rows = [f.metrics[scorer] for f in self.frames if scorer in f.metrics]
-            if rows:
-                out[scorer] = _means(rows, rows[0])
+            out[scorer] = _means(rows, rows[0])
         return out
 
     def grasp_means(self) -> dict[str, float | None] | None:
@@ -117,7 +117,7 @@ class ReplayResult:
             for scorer, row in means.items():
                 cells = " | ".join(metrics.format_metric(row[m])
                                    for m in ("top5", "top10", "score_gap", "auroc"))
-                lines.append(f"| {names[scorer]} | {cells} |")
+                lines.append(f"| {names.get(scorer, scorer)} | {cells} |")
             lines.append("")
         grasp = self.grasp_means()
         if grasp:

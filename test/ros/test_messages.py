@@ -200,8 +200,9 @@ def test_process_message_same_outputs_for_rclpy_and_rosbags(tiny_backbone, rng):
     results = []
     for msg, types in ((live, RCLPY_TYPES), (bag, BAG_TYPES)):
         depth_msg = _Depth(depth)
-        _, result, out = frames.process(pipeline, msg, types, depth_msg=depth_msg, intrinsics=k,
-                                      want_overlay=True)
+        _, done = frames.process(pipeline, msg, types, depth_msg=depth_msg, intrinsics=k,
+                                 want_overlay=True)
+        result, out = done.result, done.messages
         results.append((result, out))
         assert out.heatmap.header is msg.header
     (r1, o1), (_, o2) = results
@@ -244,7 +245,8 @@ def test_a_head_with_nothing_to_pick_gives_empty_top_k_on_every_path(tiny_backbo
     rgb = rng.integers(0, 256, (30, 40, 3), dtype=np.uint8)
     msg = sensor_msgs.msg.Image(height=30, width=40, encoding="rgb8", step=120,
                                 data=rgb.tobytes())
-    _, result, outputs = frames.process(pipeline, msg, RCLPY_TYPES, want_overlay=True)
+    _, done = frames.process(pipeline, msg, RCLPY_TYPES, want_overlay=True)
+    result, outputs = done.result, done.messages
     assert result.picks == [] and result.points.shape == (0, 3)
     assert result.no_picks == ("constant scores" if weight == 0.0 else "non-finite scores")
     assert outputs.top_k.width == 0 and outputs.top_k.data.tobytes() == b""
@@ -259,10 +261,10 @@ def test_depth_mismatch_gives_nan_points_and_a_reason(tiny_backbone, rng):
     pipeline = Pipeline(tiny_backbone, top_k=2)
     msg = sensor_msgs.msg.Image(header=_rclpy_header())
     rgb_to_fields(rng.integers(0, 256, (30, 40, 3), dtype=np.uint8)).fill(msg)
-    _, result, _ = frames.process(pipeline, msg, RCLPY_TYPES,
-                                depth_msg=_Depth(np.ones((10, 10), np.float32)),
-                                intrinsics=Intrinsics(1, 1, 0, 0))
-    assert np.isnan(result.points).all()
+    _, done = frames.process(pipeline, msg, RCLPY_TYPES,
+                             depth_msg=_Depth(np.ones((10, 10), np.float32)),
+                             intrinsics=Intrinsics(1, 1, 0, 0))
+    assert np.isnan(done.result.points).all()
 
 
 def test_depth_buffer_nearest_within_slop():

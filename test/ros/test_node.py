@@ -22,7 +22,7 @@ from affordance_ros.core.head import Head, HeadFile, HeadInfo, ScoringHead, save
 from affordance_ros.core.pipeline import Pipeline
 from affordance_ros.ros import messages
 from affordance_ros.ros.messages import CLOUD_FIELDS
-from affordance_ros.ros.node import TORCH_THREADS, AffordanceNode, NodeError, parse_tasks
+from affordance_ros.ros.node import TORCH_THREADS, AffordanceNode
 from affordance_ros.ros.scheduler import SchedulerError
 
 ALL = ("heatmap", "overlay", "top_k", "top_k_poses", "grasps")
@@ -430,11 +430,11 @@ def test_incompatible_qos_is_reported_once_per_topic(live):
     live.client.create_publisher(Image, "/depthcam/depth", best_effort)
     deadline = time.monotonic() + 15
     while time.monotonic() < deadline and not (
-            "~/heatmap" in live.main.qos_incompatible
-            and "depth" in live.depthcam.qos_incompatible):
+            "~/heatmap" in live.main.qos_problems.topics
+            and "depth" in live.depthcam.qos_problems.topics):
         time.sleep(0.1)
-    assert "~/heatmap" in live.main.qos_incompatible
-    assert "depth" in live.depthcam.qos_incompatible
+    assert "~/heatmap" in live.main.qos_problems.topics
+    assert "depth" in live.depthcam.qos_problems.topics
 
 
 def test_diagnostics_report_rates_rejections_and_setup(live, frame, tiny_dinov2_dir):
@@ -752,27 +752,6 @@ def test_auto_reliability_follows_the_publishers(tiny_dinov2_dir):
         out = Collector(client, "/auto/affordance", outputs=())
         values = out.wait_diagnostics(lambda v: True, "auto/affordance: frames")
         assert values["image QoS"] == "reliable (auto)"
-
-
-def test_matched_reliability():
-    from types import SimpleNamespace
-
-    from affordance_ros.ros.node import matched_reliability
-
-    def publishers(*policies):
-        return [SimpleNamespace(qos_profile=QoSProfile(depth=1, reliability=p))
-                for p in policies]
-
-    reliable, best_effort = ReliabilityPolicy.RELIABLE, ReliabilityPolicy.BEST_EFFORT
-    assert matched_reliability([]) is None
-    assert matched_reliability(publishers(reliable, reliable)) == reliable
-    assert matched_reliability(publishers(reliable, best_effort)) == best_effort
-
-
-def test_task_names_must_be_topic_tokens():
-    assert parse_tasks(" cut, graspable ,") == ["cut", "graspable"] and parse_tasks("") == []
-    with pytest.raises(NodeError, match="parameter tasks: 'a/b' is not a task name"):
-        parse_tasks("graspable,a/b")
 
 
 def test_a_task_topic_publishes_only_while_subscribed(tiny_dinov2_dir, tiny_backbone, frame,

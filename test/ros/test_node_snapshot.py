@@ -26,7 +26,7 @@ from affordance_ros.core.geometry import patch_labels
 from affordance_ros.core.head import load_head
 from affordance_ros.core.pipeline import Pipeline
 from affordance_ros.learn.data import LABEL_COLUMNS, DataDir, DataError
-from affordance_ros.ros import node as node_module
+from affordance_ros.ros import snapshot_service
 from affordance_ros.ros.node import AffordanceNode
 from affordance_ros.rosbag import storage as bag_storage
 from affordance_ros.synthetic import scenes
@@ -258,14 +258,14 @@ def test_frames_keep_flowing_while_a_snapshot_is_written(live, scene_frames, tmp
     """A snapshot held in its write: the node (on one executor thread) still takes new
     frames and publishes their heatmaps, and answers once the write is let go."""
     release, writing = threading.Event(), threading.Event()
-    write = node_module.write_snapshot
+    write = snapshot_service.write_snapshot
 
     def held(*args, **kwargs):
         writing.set()
         assert release.wait(WAIT_S)
         return write(*args, **kwargs)
 
-    monkeypatch.setattr(node_module, "write_snapshot", held)
+    monkeypatch.setattr(snapshot_service, "write_snapshot", held)
     _set(live, live.main, snapshot_dir=str(tmp_path / "data"))
     _show(live, scene_frames[0].rgb)
     answer = _call_snapshot(live)
@@ -348,16 +348,6 @@ def test_live_loop_snapshots_to_a_trained_head_hot_swapped_into_the_same_node(
     assert not np.allclose(expected, baseline, atol=1e-3)
     np.testing.assert_allclose(heat, expected, atol=1e-5)
     ros2_param_set(head="")
-
-
-@pytest.mark.parametrize(("exc", "expected"), [
-    (PermissionError(13, "Permission denied", "/data/images"),
-     "cannot write /data/images: Permission denied"),
-    (ValueError("first line\nsecond line"), "first line"),
-    (RuntimeError(), "RuntimeError"),   # no message: its class, not an IndexError
-])
-def test_a_failed_snapshot_answers_one_line(exc, expected):
-    assert node_module.snapshot_error(exc) == expected
 
 
 def test_frames_with_the_same_stamp_are_told_apart_by_their_pixels(scene_frames, tmp_path):

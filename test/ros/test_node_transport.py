@@ -15,7 +15,7 @@ from node_harness import Collector, header, image_msg, ros_environment, ros_sess
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
 
-from affordance_ros.ros.node import (
+from affordance_ros.ros.transport import (
     FASTDDS_CWD_PROFILE,
     LARGE_FRAMES_PROFILE,
     PROFILE_VARIABLES,
@@ -29,7 +29,7 @@ START_S = 120.0
 def _start_node(namespace: str, backbone: str) -> subprocess.Popen:
     env = {name: value for name, value in os.environ.items() if name not in PROFILE_VARIABLES}
     env.update(ros_environment(), PYTHONUNBUFFERED="1")
-    command = [sys.executable, "-m", "affordance_ros.ros.node", "--ros-args",
+    command = [sys.executable, "-m", "affordance_ros.ros.entry_point", "--ros-args",
                "-r", f"__ns:={namespace}", "-p", f"backbone:={backbone}",
                "-p", "device:=cpu", "-p", "dtype:=float32"]
     return subprocess.Popen(command, env=env, stdout=subprocess.PIPE,

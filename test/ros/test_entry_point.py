@@ -1,5 +1,5 @@
 """The node's command line (``ros2 run affordance node`` and ``affordance node`` run the same
-``node.main``): --help lists every parameter, bad ROS arguments are one line and exit 2."""
+``entry_point.main``): --help lists every parameter, bad ROS arguments are one line and exit 2."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 
 from affordance_ros import cli
 from affordance_ros.config import PARAMETERS, load_defaults, yaml_text
-from affordance_ros.ros.node import main
+from affordance_ros.ros.entry_point import main
 
 
 def _listed_with_defaults(text: str) -> None:

@@ -1,0 +1,75 @@
+"""The node's parameters without a running model: task names, checks beyond the ROS
+descriptors, the settings a run-time change reaches, qos_overrides not warned as unknown."""
+
+from __future__ import annotations
+
+import pytest
+import rclpy
+from rclpy.parameter import Parameter
+
+from affordance_ros.config import PARAMETERS, load_defaults
+from affordance_ros.ros.params import (
+    FrameSettings,
+    NodeError,
+    checked_settings,
+    declare_parameters,
+    parameter_problem,
+    parse_tasks,
+)
+
+
+def test_task_names_must_be_topic_tokens():
+    assert parse_tasks(" cut, graspable ,") == ["cut", "graspable"] and parse_tasks("") == []
+    with pytest.raises(NodeError, match="parameter tasks: 'a/b' is not a task name"):
+        parse_tasks("graspable,a/b")
+
+
+def test_parameter_problems_are_one_line():
+    assert parameter_problem("top_k", 5) is None
+    assert parameter_problem("dtype", "float8") == \
+        "parameter dtype: 'float8' is not one of auto, float32, bfloat16, float16"
+    assert parameter_problem("tasks", "cut,a/b").startswith("parameter tasks: 'a/b' is not a task ")
+    assert "snapshot_object_id" in parameter_problem("snapshot_object_id", "no id")
+    assert parameter_problem("autostart", "yes") == \
+        "parameter autostart: 'yes' is not true or false"
+
+
+def test_a_change_reaches_the_frame_settings_and_the_pipeline():
+    from types import SimpleNamespace
+
+    settings = FrameSettings.from_settings(load_defaults())
+    pipeline = SimpleNamespace(top_k=5, min_separation=20.0)
+    settings.apply({"top_k": 9, "min_separation": 3, "max_pixels": 100,
+                    "depth_slop": 0.2, "publish_overlay": False}, pipeline)
+    assert (pipeline.top_k, pipeline.min_separation) == (9, 3.0)
+    assert (settings.max_pixels, settings.depth_slop, settings.publish_overlay) == \
+        (100, 0.2, False)
+    settings.apply({"max_pixels": 7}, None)  # unconfigured: no pipeline yet
+    assert settings.max_pixels == 7
+
+
+@pytest.fixture
+def context():
+    made = rclpy.Context()
+    rclpy.init(context=made, domain_id=0)
+    yield made
+    rclpy.try_shutdown(context=made)
+
+
+def test_declared_with_the_yaml_defaults_and_checked(context, capfd):
+    node = rclpy.create_node("affordance", context=context, parameter_overrides=[
+        Parameter("qos_overrides./image.subscription.depth", value=4),
+        Parameter("topk", value=3), Parameter("tasks", value="a/b")])
+    try:
+        declare_parameters(node)
+        defaults = load_defaults()
+        assert {n: node.get_parameter(n).value for n in PARAMETERS if n != "tasks"} == \
+            {n: v for n, v in defaults.items() if n != "tasks"}
+        assert node.get_parameter("autostart").value is True
+        with pytest.raises(NodeError, match="'a/b' is not a task name"):
+            checked_settings(node)
+    finally:
+        node.destroy_node()
+    err = capfd.readouterr().err
+    assert "unknown parameter topk ignored; did you mean top_k?" in err
+    assert "qos_overrides" not in err  # declared by rclpy when the subscription is made
