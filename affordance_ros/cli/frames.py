@@ -20,7 +20,7 @@ from .options import (
 )
 
 if TYPE_CHECKING:
-    pass
+    from ..core.pipeline import FrameResult
 
 
 def add_heatmap(parser: argparse.ArgumentParser, defaults: dict) -> None:
@@ -38,7 +38,8 @@ def add_heatmap(parser: argparse.ArgumentParser, defaults: dict) -> None:
                         help="refuse images of more pixels, PNG and JPEG from their header "
                              "before decoding (default: %(default)s)")
     parser.add_argument("--json", type=Path, metavar="OUT.json",
-                        help="write each image's picks and 2D grasps (pixels) as JSON")
+                        help="write each image's picks and 2D grasps (pixels) as JSON, and "
+                             "each task's of a --head file (under tasks)")
     parser.add_argument("--npy", type=Path, metavar="DIR",
                         help="write each image's heatmap (H x W float32 in [0, 1], the one "
                              "the picks come from) as DIR/NAME_heatmap.npy")
@@ -80,8 +81,10 @@ def run_heatmap(args: argparse.Namespace, defaults: dict) -> int:
         image, result = heatmap_panel(pipeline, rgb, baseline=not args.task)
         out = write_png(args.output / name, image)
         row = {"image": str(path), "width": rgb.shape[1], "height": rgb.shape[0],
-               "panel": str(out), "picks": [asdict(p) for p in result.picks],
-               "grasps": [g.to_dict() for g in result.grasps]}
+               "panel": str(out), **_picks_and_grasps(result)}
+        if pipeline.tasks:  # each task's, as the node's ~/<task>/top_k (the first: the above)
+            tasks = pipeline.finish_tasks(rgb, result, pipeline.score_tasks(result.features))
+            row["tasks"] = {task: _picks_and_grasps(r) for task, r in tasks.items()}
         if args.npy:
             row["heatmap_npy"] = str(write_npy(args.npy / f"{Path(name).stem}.npy",
                                                result.heatmap))
@@ -98,6 +101,13 @@ def run_heatmap(args: argparse.Namespace, defaults: dict) -> int:
         text = json.dumps(json_ready(report), indent=2, allow_nan=False) + "\n"
         print(f"picks and grasps -> {write_text(args.json, text)}")
     return 0
+
+
+def _picks_and_grasps(result: FrameResult) -> dict[str, list]:
+    from dataclasses import asdict
+
+    return {"picks": [asdict(p) for p in result.picks],
+            "grasps": [g.to_dict() for g in result.grasps]}
 
 
 def add_backbone(parser: argparse.ArgumentParser, defaults: dict) -> None:

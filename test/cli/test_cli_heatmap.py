@@ -302,3 +302,38 @@ def test_json_and_npy_destinations_are_checked_before_any_work(tmp_path, capsys)
                  str(tmp_path / "file" / "npy"), *FAST]) == 2
     assert "--npy" in error_line(capsys)
     assert not (tmp_path / "out").exists()
+
+
+def test_json_holds_each_tasks_picks_and_grasps(tiny_dinov2_dir, tmp_path):
+    """A head file of several tasks: --json has each task's picks and grasps (what the
+    node publishes on ~/<task>/top_k), in the order asked for; the first task's are the
+    image's own."""
+    from dataclasses import asdict
+
+    from affordance_ros.config import load_defaults
+    from affordance_ros.core.head import add_task, load_heads
+    from affordance_ros.core.pipeline import Pipeline
+
+    head = tmp_path / "tasks.safetensors"
+    for seed, task in enumerate(("graspable", "cut", "scoop")):
+        torch.manual_seed(seed)
+        add_task(head, Head(ScoringHead(32).eval(), HeadInfo(str(tiny_dinov2_dir), 32,
+                                                             mode="full", task=task)))
+    rgb = np.random.default_rng(1).integers(0, 255, (64, 80, 3), dtype=np.uint8)
+    image = write_png(tmp_path / "a.png", rgb)
+    report = tmp_path / "r.json"
+    assert main(["heatmap", str(image), "--head", str(head), "--backbone",
+                 str(tiny_dinov2_dir), "--mode", "full", "--input-size", "224", "--task",
+                 "scoop", "--task", "cut", "-o", str(tmp_path / "out"), "--json", str(report),
+                 *FAST]) == 0
+    [row] = json.loads(report.read_text())["images"]
+    assert list(row["tasks"]) == ["scoop", "cut"]
+    assert row["tasks"]["scoop"] == {"picks": row["picks"], "grasps": row["grasps"]}
+    from affordance_ros.core.backbone import Backbone
+
+    backbone = Backbone(str(tiny_dinov2_dir), "cpu", "float32", "full", 224)
+    defaults = load_defaults()
+    cut = Pipeline(backbone, load_heads(head).select(["cut"]), defaults["top_k"],
+                   defaults["min_separation"]).process(read_rgb(image))
+    assert row["tasks"]["cut"]["picks"] == [asdict(p) for p in cut.picks]
+    assert row["tasks"]["cut"]["picks"] != row["picks"]
