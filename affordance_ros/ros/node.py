@@ -21,6 +21,7 @@ replay's too); the parameters are :mod:`.params`.
 
 from __future__ import annotations
 
+import ctypes
 import gc
 import time
 from typing import Any
@@ -80,11 +81,21 @@ WARN_THROTTLE_S = 5.0
 TORCH_THREADS = torch.get_num_threads()
 WARM_UP_FORWARDS = 2
 DEPTH_RING = 8
+SETTLE_S = 30.0  # deactivate waits at most this long for a forward in progress
 _OUTPUT_CLASSES = {"sensor_msgs/msg/Image": sensor_msgs.msg.Image,
                    "sensor_msgs/msg/PointCloud2": sensor_msgs.msg.PointCloud2,
                    "geometry_msgs/msg/PoseArray": geometry_msgs.msg.PoseArray,
                    "visualization_msgs/msg/MarkerArray": visualization_msgs.msg.MarkerArray}
 SUCCESS, FAILURE = TransitionCallbackReturn.SUCCESS, TransitionCallbackReturn.FAILURE
+
+
+def _trim_heap() -> None:
+    """Hand freed heap pages back to the system: glibc keeps them for reuse, so without this
+    cleanup gives back little of the model (bench/node_lifecycle.py measures it)."""
+    try:
+        ctypes.CDLL(None).malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc: the pages stay until reused
+        pass
 
 
 class AffordanceNode(LifecycleNode):
@@ -163,6 +174,8 @@ class AffordanceNode(LifecycleNode):
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         self.state = "inactive"  # read by the stages: nothing more is forwarded or published
         self._close_subscriptions()
+        if not self._scheduler.settle(SETTLE_S):  # inactive: no backbone work once it returns
+            self.get_logger().warning(f"a forward still runs {SETTLE_S:.0f} s after deactivate")
         return super().on_deactivate(state)
 
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -257,6 +270,7 @@ class AffordanceNode(LifecycleNode):
         self._scheduler, self.pipeline, self.workers, self._frame = None, None, None, None
         self._forget_frames()
         gc.collect()  # the backbone's traces hold reference cycles
+        _trim_heap()
         torch.set_num_threads(self._threads_before)
 
     def _stop_everything(self) -> None:

@@ -71,7 +71,10 @@ class FrameScheduler(Generic[M, F, R]):
         if workers < 1:
             raise SchedulerError(f"a scheduler needs at least one model worker, not {workers}")
         self._stages = stages
-        self._cond = threading.Condition()
+        lock = threading.Lock()
+        self._cond = threading.Condition(lock)  # work for the model workers
+        self._idle = threading.Condition(lock)  # a worker finished a frame (settle)
+        self._busy = 0  # messages a worker took and has not finished the model stage of
         self._stop = threading.Event()
         self._pending: tuple[M, float] | None = None
         self._jobs: deque[tuple[Callable[[], Any], Future]] = deque()
@@ -119,6 +122,18 @@ class FrameScheduler(Generic[M, F, R]):
                     raise SchedulerError("no model worker is running (see the errors above)"
                                          ) from None
 
+    def settle(self, timeout: float) -> bool:
+        """Drop the pending message and wait, at most ``timeout`` seconds, until no model
+        worker is in the middle of a frame (a node going inactive then does no more backbone
+        work); whether it settled. A result already made still reaches ``publish``."""
+        with self._cond:
+            replaced, self._pending = self._pending, None
+            settled = self._idle.wait_for(lambda: self._busy == 0 or self._stop.is_set(),
+                                          timeout)
+        if replaced is not None:
+            self._stages.on_dropped(replaced[0])
+        return settled
+
     def stop(self) -> None:
         """Stop and join every thread; jobs not run yet fail with :class:`SchedulerError`."""
         with self._cond:
@@ -145,7 +160,14 @@ class FrameScheduler(Generic[M, F, R]):
             if self._jobs:
                 return self._jobs.popleft()
             item, self._pending = self._pending, None
+            self._busy += item is not None
             return item
+
+    def _finished(self) -> None:
+        """A message taken by :meth:`_next_work` is through the model stage (or left it)."""
+        with self._cond:
+            self._busy -= 1
+            self._idle.notify_all()
 
     def _model_loop(self, index: int) -> None:
         if self._stages.worker_setup is not None:
@@ -165,6 +187,8 @@ class FrameScheduler(Generic[M, F, R]):
                     done = (frame, self._stages.model(frame), item[1])
                 except Exception as exc:  # one frame's failure never stops a worker
                     self._stages.on_failed(frame, exc)
+            if item is not None:
+                self._finished()
 
     def _decode(self, message: M, received: float) -> F | None:
         try:

@@ -109,3 +109,13 @@ def test_task_heads_imports_collects_trains_and_evaluates_a_task(umd_dir, tmp_pa
     assert row and all(0 <= float(v) <= 1 for v in row.groups()), out
     assert re.search(r"^  cut\s+(PASS|FAIL)", out, re.MULTILINE), out
     assert (tmp_path / "tasks.safetensors").is_file() and (tmp_path / "report.json").is_file()
+
+
+def test_node_lifecycle_drives_every_transition_and_measures(tiny_dinov2_dir):
+    out = _run("node_lifecycle.py", "--seconds", "1", "--backbone", str(tiny_dinov2_dir))
+    rss = re.search(r"^node RSS \(MB\): unconfigured \d+, active \d+, inactive \d+, "
+                    r"after cleanup \d+$", out, re.MULTILINE)
+    assert rss and "inactive with a 30 Hz 640x480 camera" in out, out
+    goals = dict(re.findall(r"^goal (.+): (PASS|FAIL)$", out, re.MULTILINE))
+    assert len(goals) == 4, out
+    assert goals["no heatmap while inactive"] == "PASS" == goals["node exited after shutdown"]

@@ -197,3 +197,37 @@ def test_configure_fails_on_a_bad_head_then_succeeds_once_it_is_fixed(tiny_dinov
         assert manager.change(Transition.TRANSITION_CONFIGURE)
         assert manager.state() == "inactive"
         assert node.pipeline.head is not None and node.last_failure == ""
+
+
+def test_an_error_in_a_transition_releases_everything(tiny_dinov2_dir, monkeypatch):
+    """A transition that raises (not a refusal): error processing releases the model and
+    joins the workers, and the node is unconfigured, ready to be configured again."""
+    import rclpy
+    from rclpy.lifecycle import TransitionCallbackReturn
+
+    from affordance_ros.ros import transport
+
+    def broken(_self) -> None:
+        raise RuntimeError("the middleware is gone")
+
+    monkeypatch.setattr(transport.Subscriptions, "open", broken)
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=0)
+    node = None
+    try:
+        node = AffordanceNode(context=context, namespace="/err", parameter_overrides=overrides(
+            str(tiny_dinov2_dir), autostart=False, model_workers=2))
+        assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+        assert len(_model_threads()) == 2
+        assert node.trigger_activate() == TransitionCallbackReturn.ERROR
+        assert node.state == "unconfigured" and node.pipeline is None
+        assert not _model_threads()
+        monkeypatch.undo()
+        assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+        assert node.trigger_activate() == TransitionCallbackReturn.SUCCESS
+        assert node.trigger_shutdown() == TransitionCallbackReturn.SUCCESS
+        assert node.finalized and not _model_threads()
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)

@@ -217,3 +217,23 @@ def _outcome(fn: Callable, *args):
 def test_a_scheduler_needs_a_worker() -> None:
     with pytest.raises(SchedulerError, match="at least one"):
         FrameScheduler(Recorder().stages(), 0)
+
+
+def test_settle_drops_the_pending_message_and_waits_for_the_frame_in_the_model(running):
+    """What a node going inactive waits for: no forward in progress afterwards."""
+    gate = threading.Event()
+    recorder = Recorder(model=lambda frame: gate.wait(TIMEOUT) and frame.upper())
+    scheduler = running(recorder.stages())
+    assert scheduler.settle(0.0)  # nothing in flight
+    scheduler.submit("a")
+    deadline = time.monotonic() + TIMEOUT
+    while ("model", "a") not in recorder.events and time.monotonic() < deadline:
+        time.sleep(0.005)
+    scheduler.submit("b")
+    assert not scheduler.settle(0.1)  # "a" is still in the model
+    assert recorder.dropped == ["b"]
+    threading.Timer(0.2, gate.set).start()
+    assert scheduler.settle(TIMEOUT)
+    assert ("model", "b") not in recorder.events
+    recorder.wait_published(1)
+    assert recorder.published == ["A"]
