@@ -72,11 +72,21 @@ def _quiet(out: Collector, name: str, periods: int = 2, timeout: float = 30.0):
     return {kv.key: kv.value for kv in _statuses(out, name)[-1].values}
 
 
-def test_every_transition_through_the_services(tiny_dinov2_dir, frame):
+def _head_for(backbone_dir, path) -> str:
+    import torch
+
+    torch.manual_seed(0)
+    info = HeadInfo(backbone=str(backbone_dir), feature_dim=32, mode="full", input_size=224)
+    return str(save_head(Head(ScoringHead(32).eval(), info), path))
+
+
+def test_every_transition_through_the_services(tiny_dinov2_dir, frame, tmp_path):
     """autostart:=false waits unconfigured (no model, no topics); configure loads the model
     and creates the publishers; activate subscribes; while inactive nothing is forwarded or
     published and /diagnostics says so; reactivate, cleanup and configure again, shutdown:
     each state's entities exist exactly while they should, and threads are joined."""
+    head = _head_for(tiny_dinov2_dir, tmp_path / "head.safetensors")
+
     def make(context):
         return [AffordanceNode(context=context, namespace="/lc", parameter_overrides=overrides(
             str(tiny_dinov2_dir), autostart=False, diagnostics_period=0.2))]
@@ -106,6 +116,11 @@ def test_every_transition_through_the_services(tiny_dinov2_dir, frame):
         assert client.count_publishers("/lc/affordance/heatmap") == 1
         assert pub.get_subscription_count() == 0  # inputs only while active
         _send_while_inactive(node, out, pub, frame, 1, diagnostics)
+        # Inactive, the model is loaded: a head is hot-swapped (validated) as when active.
+        refused = node.set_parameters([Parameter("head", value="/no/such.safetensors")])[0]
+        assert not refused.successful and refused.reason.startswith("head kept: ")
+        assert node.set_parameters([Parameter("head", value=head)])[0].successful
+        assert node.pipeline.head is not None
 
         assert manager.change(Transition.TRANSITION_ACTIVATE)
         assert manager.state() == "active"
@@ -168,13 +183,8 @@ def test_configure_fails_on_a_bad_head_then_succeeds_once_it_is_fixed(tiny_dinov
     """A head that does not load: configure fails, says why in one line (log and
     diagnostics), keeps nothing running; the parameter fixed while unconfigured, configure
     succeeds with that head."""
-    import torch
-
     missing = tmp_path / "missing.safetensors"
-    torch.manual_seed(0)
-    info = HeadInfo(backbone=str(tiny_dinov2_dir), feature_dim=32, mode="full",
-                    input_size=224)
-    good = save_head(Head(ScoringHead(32).eval(), info), tmp_path / "good.safetensors")
+    good = _head_for(tiny_dinov2_dir, tmp_path / "good.safetensors")
 
     def make(context):
         return [AffordanceNode(context=context, namespace="/bad", parameter_overrides=overrides(
@@ -193,7 +203,7 @@ def test_configure_fails_on_a_bad_head_then_succeeds_once_it_is_fixed(tiny_dinov
         assert values["last failure"].startswith("configure failed: ")
         assert str(missing) in values["last failure"]
 
-        assert node.set_parameters([Parameter("head", value=str(good))])[0].successful
+        assert node.set_parameters([Parameter("head", value=good)])[0].successful
         assert manager.change(Transition.TRANSITION_CONFIGURE)
         assert manager.state() == "inactive"
         assert node.pipeline.head is not None and node.last_failure == ""

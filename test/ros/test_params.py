@@ -8,14 +8,8 @@ import rclpy
 from rclpy.parameter import Parameter
 
 from affordance_ros.config import PARAMETERS, load_defaults
-from affordance_ros.ros.params import (
-    FrameSettings,
-    NodeError,
-    checked_settings,
-    declare_parameters,
-    parameter_problem,
-    parse_tasks,
-)
+from affordance_ros.ros import params
+from affordance_ros.ros.params import NodeError, parameter_problem, parse_tasks
 
 
 def test_task_names_must_be_topic_tokens():
@@ -37,7 +31,7 @@ def test_parameter_problems_are_one_line():
 def test_a_change_reaches_the_frame_settings_and_the_pipeline():
     from types import SimpleNamespace
 
-    settings = FrameSettings.from_settings(load_defaults())
+    settings = params.FrameSettings.from_settings(load_defaults())
     pipeline = SimpleNamespace(top_k=5, min_separation=20.0)
     settings.apply({"top_k": 9, "min_separation": 3, "max_pixels": 100,
                     "depth_slop": 0.2, "publish_overlay": False}, pipeline)
@@ -61,13 +55,13 @@ def test_declared_with_the_yaml_defaults_and_checked(context, capfd):
         Parameter("qos_overrides./image.subscription.depth", value=4),
         Parameter("topk", value=3), Parameter("tasks", value="a/b")])
     try:
-        declare_parameters(node)
+        params.declare_parameters(node)
         defaults = load_defaults()
         assert {n: node.get_parameter(n).value for n in PARAMETERS if n != "tasks"} == \
             {n: v for n, v in defaults.items() if n != "tasks"}
         assert node.get_parameter("autostart").value is True
         with pytest.raises(NodeError, match="'a/b' is not a task name"):
-            checked_settings(node)
+            params.checked_settings(node)
     finally:
         node.destroy_node()
     err = capfd.readouterr().err
