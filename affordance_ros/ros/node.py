@@ -72,6 +72,7 @@ from .transport import (
     Subscriptions,
     output_qos,
     overriding,
+    unmatched_overrides,
 )
 from .workers import WorkerPlan, pin_current_thread, plan_workers, process_cpus
 
@@ -168,6 +169,7 @@ class AffordanceNode(LifecycleNode):
         except ValueError as exc:  # a malformed qos_overrides value
             self._close_subscriptions()
             return self._failed("activate", exc)
+        self._warn_unmatched_overrides()
         self.state, self.last_failure = "active", ""
         return super().on_activate(state)  # enables the lifecycle publishers
 
@@ -295,6 +297,15 @@ class AffordanceNode(LifecycleNode):
                        Input("camera_info", sensor_msgs.msg.CameraInfo, self._on_camera_info)]
         return Subscriptions(self, inputs, str(self.get_parameter("image_reliability").value),
                              image, self.qos_problems, self._on_lost)
+
+    def _warn_unmatched_overrides(self) -> None:
+        """A ``qos_overrides`` parameter for a topic the node does not have (a typo, a
+        remapped name) is named, as an unknown parameter is."""
+        inputs = [self.resolve_topic_name(item.topic) for item in self._inputs.inputs]
+        outputs = [p.topic_name for p in (*self._publishers_by_output.values(),
+                                          self._diagnostics_pub)]
+        for problem in unmatched_overrides(self._parameter_overrides, inputs, outputs):
+            self.get_logger().warning(problem)
 
     def _close_subscriptions(self) -> None:
         if self._inputs is not None:

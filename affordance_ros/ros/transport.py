@@ -11,8 +11,9 @@ reliability) can be overridden on every subscription and publisher of the node.
 
 from __future__ import annotations
 
+import difflib
 import os
-from collections.abc import Callable, MutableMapping
+from collections.abc import Callable, Iterable, MutableMapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -98,6 +99,29 @@ def override_name(topic: str, entity: str, policy: str) -> str:
     return f"qos_overrides.{topic}.{entity}.{policy}"
 
 
+def unmatched_overrides(given: Iterable[str], subscriptions: Iterable[str],
+                        publishers: Iterable[str]) -> list[str]:
+    """Each given ``qos_overrides.*`` parameter that no entity of the node reads (fully
+    qualified topics), with the closest that would, in one line: rclpy ignores them."""
+    entities = {(topic, entity) for entity, topics in (("subscription", subscriptions),
+                                                       ("publisher", publishers))
+                for topic in topics}
+    policies = [policy.name.lower() for policy in OVERRIDABLE]
+    known = [override_name(*entity, policy) for entity in entities for policy in policies]
+    problems = []
+    for name in sorted(n for n in given if n.startswith("qos_overrides.") and n not in known):
+        entity, _, policy = name.removeprefix("qos_overrides.").rpartition(".")
+        topic, _, kind = entity.rpartition(".")  # ROS topic names hold no dots
+        if (topic, kind) in entities:
+            problems.append(f"{name}: {policy} cannot be overridden, ignored (only "
+                            f"{', '.join(policies)})")
+            continue
+        close = difflib.get_close_matches(name, known, n=1)
+        hint = f"; did you mean {close[0]}?" if close else ""
+        problems.append(f"{name} matches no topic of the node, ignored{hint}")
+    return problems
+
+
 def reliability_override(node: Node, topic: str) -> ReliabilityPolicy | None:
     """The reliability given for ``topic``'s subscription (``qos_overrides`` in a params file
     or ``-p``), or None. Raises ValueError naming the parameter for a value that is not one."""
@@ -153,7 +177,7 @@ class Subscriptions:
 
     def __init__(self, node: Node, inputs: list[Input], reliability: str, image_topic: str,
                  problems: QosProblems, on_lost: Callable[[Any], None]) -> None:
-        self._node, self._inputs, self._reliability = node, inputs, reliability
+        self._node, self.inputs, self._reliability = node, inputs, reliability
         self._image_topic, self._problems, self._on_lost = image_topic, problems, on_lost
         self.qos: dict[str, str] = {}  # topic -> the reliability it was subscribed with
         self.image: Any = None  # the image subscription once there is one
@@ -163,7 +187,7 @@ class Subscriptions:
 
     def open(self) -> None:
         """Subscribe (module docstring); ValueError for a malformed override."""
-        for item in self._inputs:
+        for item in self.inputs:
             override = reliability_override(self._node, item.topic)
             if override is not None:
                 self._subscribe(item, override, "override")

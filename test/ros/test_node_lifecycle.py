@@ -1,6 +1,11 @@
 """The node as a managed (lifecycle) node over real DDS: every transition through its
 ``change_state`` / ``get_state`` services, what each state creates and releases, nothing
-forwarded while inactive, a configure that fails and then succeeds, ``autostart``."""
+forwarded while inactive, a configure that fails and then succeeds, ``autostart``.
+
+Spun on one thread, as ``affordance node`` spins: a transition destroys entities, and
+rclpy's MultiThreadedExecutor can meet a destroyed QoS-event handler while another of its
+threads builds the wait set (InvalidHandle, which stops that executor; seen once in four
+runs here)."""
 
 from __future__ import annotations
 
@@ -91,7 +96,7 @@ def test_every_transition_through_the_services(tiny_dinov2_dir, frame, tmp_path)
         return [AffordanceNode(context=context, namespace="/lc", parameter_overrides=overrides(
             str(tiny_dinov2_dir), autostart=False, diagnostics_period=0.2))]
 
-    with ros_session(make) as session:
+    with ros_session(make, single_threaded=True) as session:
         node, client = session.nodes[0], session.client
         manager = Lifecycle(client, "/lc/affordance")
         out = Collector(client, "/lc/affordance", outputs=("heatmap", "top_k"))
@@ -191,7 +196,7 @@ def test_configure_fails_on_a_bad_head_then_succeeds_once_it_is_fixed(tiny_dinov
             str(tiny_dinov2_dir), autostart=False, head=str(missing),
             diagnostics_period=0.2))]
 
-    with ros_session(make) as session:
+    with ros_session(make, single_threaded=True) as session:
         node, client = session.nodes[0], session.client
         manager = Lifecycle(client, "/bad/affordance")
         out = Collector(client, "/bad/affordance", outputs=())

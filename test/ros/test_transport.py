@@ -12,7 +12,12 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
 
 from affordance_ros.ros.node import AffordanceNode
-from affordance_ros.ros.transport import matched_reliability, override_name, overriding
+from affordance_ros.ros.transport import (
+    matched_reliability,
+    override_name,
+    overriding,
+    unmatched_overrides,
+)
 
 RELIABLE, BEST_EFFORT = ReliabilityPolicy.RELIABLE, ReliabilityPolicy.BEST_EFFORT
 
@@ -41,10 +46,11 @@ def _params_file(tmp_path, text: str) -> str:
 
 
 def test_a_params_file_override_sets_the_qos_and_beats_image_reliability(
-        tiny_dinov2_dir, tmp_path):
+        tiny_dinov2_dir, tmp_path, capfd):
     """qos_overrides in a params file: the image subscription is best-effort with depth 7
     although image_reliability says reliable (the override wins), it receives a best-effort
-    camera, and a publisher's override shows in the graph too."""
+    camera, and a publisher's override shows in the graph too; one for a topic the node
+    does not have is named."""
     params = _params_file(tmp_path, """\
 /qos/affordance:
   ros__parameters:
@@ -56,6 +62,9 @@ def test_a_params_file_override_sets_the_qos_and_beats_image_reliability(
       /qos/affordance/top_k_poses:
         publisher:
           reliability: best_effort
+      /qos/imag:
+        subscription:
+          depth: 2
 """)
 
     def make(context):
@@ -81,6 +90,10 @@ def test_a_params_file_override_sets_the_qos_and_beats_image_reliability(
         frame = np.full((28, 28, 3), 90, np.uint8)
         msg = image_msg(frame, "rgb8", header(3))
         assert "heatmap" in out.wait((3, 0), ("heatmap",), lambda: camera.publish(msg))
+    err = capfd.readouterr().err
+    assert "qos_overrides./qos/imag.subscription.depth matches no topic of the node, ignored; "\
+        "did you mean qos_overrides./qos/image.subscription.depth?" in err, err
+    assert err.count("matches no topic") == 1, err
 
 
 def test_a_malformed_reliability_override_fails_the_activation_in_one_line(tiny_dinov2_dir):
@@ -100,3 +113,14 @@ def test_a_malformed_reliability_override_fails_the_activation_in_one_line(tiny_
                                           value="sometimes")])
     finally:
         rclpy.try_shutdown(context=context)
+
+
+def test_an_override_no_entity_reads_is_named_with_the_closest():
+    given = ["qos_overrides./imag.subscription.reliability",
+             "qos_overrides./image.subscription.depth", "top_k",
+             "qos_overrides./affordance/heatmap.publisher.durability"]
+    assert unmatched_overrides(given, ["/image"], ["/affordance/heatmap"]) == [
+        "qos_overrides./affordance/heatmap.publisher.durability: durability cannot be "
+        "overridden, ignored (only history, depth, reliability)",
+        "qos_overrides./imag.subscription.reliability matches no topic of the node, ignored; "
+        "did you mean qos_overrides./image.subscription.reliability?"]
