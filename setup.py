@@ -52,7 +52,9 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(include=["affordance_ros", "affordance_ros.*"]),
-    package_data={"affordance_ros.gui": ["static/*.html", "static/*.js", "static/*.css"]},
+    package_data={"affordance_ros.gui": ["static/*.html", "static/*.js", "static/*.css"],
+                  # The shipped head, its record and provenance note (core/default_head.py).
+                  "affordance_ros": ["heads/*.safetensors", "heads/*.json", "heads/*.md"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),

@@ -58,8 +58,10 @@ class ParamSpec:
 PARAMETERS: dict[str, ParamSpec] = {
     "backbone": ParamSpec("DINOv2 spec: 'embedded' (offline ViT-S/14), a Hugging Face id such "
                           "as facebook/dinov2-base, or a local HF directory", read_only=True),
-    "head": ParamSpec("Path of a safetensors preference head; empty = DINO feature-norm "
-                      "baseline. Settable at run time (validated hot swap)"),
+    "head": ParamSpec("Path of a safetensors preference head; empty = the shipped head "
+                      "(UMD-i graspable, for the embedded backbone; on another backbone the "
+                      "baseline, warned); baseline = the DINO feature-norm baseline. "
+                      "Settable at run time (validated hot swap)"),
     "tasks": ParamSpec("Tasks of the head file to score, comma-separated, the main one "
                        "first (~/heatmap, ~/top_k); each also gets ~/<task>/heatmap and "
                        "~/<task>/top_k; empty = all", read_only=True),

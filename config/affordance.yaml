@@ -4,7 +4,7 @@
 /affordance:
   ros__parameters:
     backbone: embedded        # embedded | facebook/dinov2-{small,base,large,giant}[-with-registers] | HF dir
-    head: ""                  # safetensors head; empty = DINO feature-norm baseline (warned)
+    head: ""                  # safetensors head; empty = the shipped head; baseline = DINO feature norm
     tasks: ""                 # head-file tasks scored, comma-separated, main first; empty = all
     device: auto              # auto | cpu | cuda | cuda:N
     dtype: auto               # auto | float32 | bfloat16 | float16

@@ -44,7 +44,7 @@ def add_heatmap(parser: argparse.ArgumentParser, defaults: dict) -> None:
                              "the picks come from) as DIR/NAME_heatmap.npy")
     add_pipeline_options(parser, defaults)
     parser.add_argument("--task", action="append", metavar="NAME",
-                        help="a task of the --head file to show, in order (repeat for several; "
+                        help="a task of the head file to show, in order (repeat for several; "
                              "default: every task, beside the DINO-norm baseline)")
     parser.set_defaults(run=run_heatmap)
 
@@ -61,6 +61,7 @@ def run_heatmap(args: argparse.Namespace, defaults: dict) -> int:
     from dataclasses import asdict
 
     from ..core.atomic import write_text
+    from ..core.default_head import BASELINE
     from ..core.images import read_rgb, write_npy, write_png
     from ..core.pipeline import build_pipeline, heatmap_panel
     from ..learn.metrics import json_ready
@@ -68,8 +69,8 @@ def run_heatmap(args: argparse.Namespace, defaults: dict) -> int:
     check_writable("-o", args.output, directory=True)  # bad input fails before loading
     check_writable("--json", args.json)
     check_writable("--npy", args.npy, directory=True)
-    if args.task and not args.head:
-        raise OptionError("--task: needs a --head file of the task")
+    if args.task and args.head == BASELINE:
+        raise OptionError("--task: needs a head file of the task, not the baseline")
     max_pixels = checked_option("max_pixels", args.max_pixels)
     frames = [read_rgb(path, max_pixels) for path in args.images]
     names = heatmap_names(args.images)

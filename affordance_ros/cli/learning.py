@@ -407,8 +407,8 @@ def add_evaluate(parser: argparse.ArgumentParser, defaults: dict) -> None:
         "its task. The backbone and preprocessing are the head's.")
     parser.add_argument("data_dirs", type=Path, nargs="+", metavar="DATA_DIR",
                         help=DATA_DIR_HELP + "; one per task")
-    parser.add_argument("--head", type=Path, required=True, metavar="HEAD",
-                        help="safetensors head file to evaluate")
+    parser.add_argument("--head", type=Path, metavar="HEAD",
+                        help="safetensors head file to evaluate (default: the shipped head)")
     parser.add_argument("--task", action="append", metavar="NAME",
                         help="the task of each DATA_DIR, once per DATA_DIR in order (default: "
                              "each one's recorded task, else graspable)")
@@ -429,7 +429,7 @@ def add_evaluate(parser: argparse.ArgumentParser, defaults: dict) -> None:
 
 
 def run_evaluate(args: argparse.Namespace, defaults: dict) -> int:
-    from ..core.head import load_heads
+    from ..core.default_head import BASELINE, head_label, load_setting
     from ..core.pipeline import GraspSettings
     from ..learn import evaluation
     from ..learn.cache import BackboneSettings, FeatureCache, default_cache_dir
@@ -443,7 +443,11 @@ def run_evaluate(args: argparse.Namespace, defaults: dict) -> int:
                           f"{len(names)} --task)")
     if args.prefs and len(args.data_dirs) > 1:
         raise OptionError("--prefs: only with one DATA_DIR")
-    heads = load_heads(args.head)
+    if args.head and str(args.head) == BASELINE:
+        raise OptionError("--head baseline: evaluate always reports the DINO-norm baseline "
+                          "beside a head; give a head file, or none for the shipped head")
+    heads = load_setting(str(args.head or ""))
+    print(f"head: {head_label(heads.source)}")
     info = heads.info
     plans = {}   # task -> (data, head), every directory checked before any work
     for root, name in zip(args.data_dirs, names, strict=True):

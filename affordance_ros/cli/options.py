@@ -62,9 +62,9 @@ def add_pipeline_options(parser: argparse.ArgumentParser, defaults: dict) -> Non
     """Backbone, head and preprocessing options shared by every frame-processing command."""
     group = parser.add_argument_group("pipeline (defaults from config/affordance.yaml)")
     add_backbone_options(group, defaults)
-    group.add_argument("--head", default=defaults["head"] or None,
-                       help="safetensors head file (default: "
-                            f"{defaults['head'] or 'none, the DINO-norm baseline only'})")
+    group.add_argument("--head", default=defaults["head"], metavar="HEAD",
+                       help="safetensors head file, or 'baseline' for the DINO-norm baseline "
+                            f"only (default: {defaults['head'] or 'the shipped head'})")
     group.add_argument("--top-k", type=int, default=defaults["top_k"], metavar="K",
                        help="grasp points picked per image (default: %(default)s)")
     group.add_argument("--min-separation", type=float, default=defaults["min_separation"],
@@ -84,7 +84,7 @@ def pipeline_settings(args: argparse.Namespace, defaults: dict) -> dict:
     """The parameter dict ``build_pipeline`` takes, from parsed options over the defaults;
     each option is checked against the node parameter's range, so ``--top-k 0`` is refused
     rather than silently used."""
-    options = {"backbone": args.backbone, "head": args.head or "", "device": args.device,
+    options = {"backbone": args.backbone, "head": args.head, "device": args.device,
                "dtype": args.dtype, "mode": args.mode, "input_size": args.input_size,
                "top_k": args.top_k, "min_separation": args.min_separation,
                "refine_radius": args.refine_radius, "gripper_max_width": args.gripper_max_width,

@@ -28,6 +28,7 @@ from ..config import configured
 from . import grasps as gr
 from . import heatmap as hm
 from .backbone import Backbone, Features
+from .default_head import fitted, head_label, load_setting
 from .geometry import FrameGeometry, Intrinsics, deproject
 from .head import Head, HeadFile
 from .refine import Guide, frame_guide, refined_heatmap
@@ -148,7 +149,7 @@ class Pipeline:
         heads = self._heads
         if heads is None:
             return "dino-norm baseline"
-        name = heads.source or "head"
+        name = head_label(heads.source)
         return name if len(heads) == 1 else f"{name} (tasks {', '.join(heads.tasks)})"
 
     def process(self, rgb: np.ndarray, depth_m: np.ndarray | None = None,
@@ -230,16 +231,15 @@ def _score_tasks(features: Features, heads: HeadFile | None,
 def build_pipeline(settings: dict, warn: Callable[[str], object] | None = None,
                    tasks: Sequence[str] | None = None) -> Pipeline:
     """A pipeline from parameter settings (the keys of ``config/affordance.yaml``), running
-    ``tasks`` of the head file in that order (None or empty: all of them)."""
-    from .head import load_heads
-
-    head = load_heads(settings["head"]) if settings.get("head") else None  # before loading
+    ``tasks`` of the head file in that order (None or empty: all of them). The ``head``
+    setting as :func:`.default_head.load_setting` reads it: empty is the shipped head, which
+    on a backbone it does not fit gives way to the baseline with one warning."""
+    head = load_setting(settings.get("head") or "")  # before loading the backbone
     if head is not None and tasks:
         head = head.select(tasks)
     backbone = Backbone(settings["backbone"], settings["device"], settings["dtype"],
                         settings["mode"], int(settings["input_size"]))
-    if head is not None:
-        head.check_compatible(backbone.spec, backbone.feature_dim)  # before any warning
+    head = fitted(head, backbone.spec, backbone.feature_dim, warn)  # before any other warning
     if head is not None and warn and head.preprocessing_differs(backbone.mode,
                                                                 backbone.input_size):
         warn(f"head {head.source} was trained with {head.info.mode} {head.info.input_size}px, "

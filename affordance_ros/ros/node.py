@@ -71,8 +71,9 @@ from ..config import (
     parameters_help,
 )
 from ..core.backbone import candidate_dtype, resolve_device
+from ..core.default_head import BASELINE, fitted, load_setting
 from ..core.encodings import EncodingError
-from ..core.head import Head, HeadError, load_head
+from ..core.head import Head, HeadError
 from ..core.pipeline import Pipeline, build_pipeline
 from ..core.tasks import check_task
 from ..errors import AffordanceError
@@ -214,7 +215,7 @@ class AffordanceNode(Node):
         for name in PARAMETERS:
             if problem := parameter_problem(name, settings[name]):
                 raise NodeError(problem)
-        if not settings["head"]:
+        if settings["head"] == BASELINE:
             self._warn_baseline()
         self._threads_before = torch.get_num_threads()
         device = resolve_device(settings["device"])
@@ -624,8 +625,8 @@ class AffordanceNode(Node):
             self.get_logger().warning(f"unknown parameter {name} ignored; {hint}")
 
     def _warn_baseline(self) -> None:
-        self.get_logger().warning("no head set: publishing the DINO feature-norm baseline "
-                                  "(set -p head:=/path/head.safetensors)")
+        self.get_logger().warning("head 'baseline': publishing the DINO feature-norm baseline "
+                                  "(an empty head runs the shipped one)")
 
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         """Validate every change first (loading a new head), then apply them all."""
@@ -638,14 +639,15 @@ class AffordanceNode(Node):
         for param in params:
             if param.name not in PARAMETERS:
                 continue
-            if param.name == "head" and param.value:
+            if param.name == "head" and param.value != BASELINE:
                 try:
                     head = self._scheduler.call(self._load_head, param.value)
                 except (HeadError, SchedulerError) as exc:
                     return SetParametersResult(successful=False,
                                                reason=f"head kept: {exc}")
                 backbone = self.pipeline.backbone
-                if head.preprocessing_differs(backbone.mode, backbone.input_size):
+                if head is not None and \
+                        head.preprocessing_differs(backbone.mode, backbone.input_size):
                     self.get_logger().warning(
                         f"head {head.source} was trained with {head.info.mode} "
                         f"{head.info.input_size}px, running with {backbone.mode} "
@@ -653,17 +655,20 @@ class AffordanceNode(Node):
             changes[param.name] = param.value
         if "head" in changes:
             self.pipeline.set_head(head)
-            if head is None:
+            if changes["head"] == BASELINE:
                 self._warn_baseline()
             else:
                 self.get_logger().info(f"head swapped: now {self.pipeline.scorer_name()}")
         self._apply(changes)
         return SetParametersResult(successful=True)
 
-    def _load_head(self, path: str) -> Head:
-        head = load_head(path)
-        head.check_compatible(self.pipeline.backbone.spec, self.pipeline.backbone.feature_dim)
-        return head
+    def _load_head(self, value: str) -> Head | None:
+        """The main task of the head ``value`` names (empty: the shipped one, None where it
+        does not fit the backbone, warned), checked against the backbone."""
+        backbone = self.pipeline.backbone
+        heads = fitted(load_setting(value), backbone.spec, backbone.feature_dim,
+                       self.get_logger().warning)
+        return None if heads is None else heads.first
 
     def _apply(self, changes: dict[str, Any]) -> None:
         if "top_k" in changes:

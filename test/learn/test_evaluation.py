@@ -240,6 +240,22 @@ def test_train_and_evaluate_commands(tmp_path, rng, tiny_dinov2_dir, capsys):
     assert cached == 6   # train cached 4, evaluate added only the 2 eval images
 
 
+def test_evaluate_without_a_head_evaluates_the_shipped_one(tmp_path, rng, capsys):
+    from affordance_ros.core.default_head import SHIPPED_HEAD
+
+    data = synthetic_data_dir(tmp_path / "data", rng)
+    data.record_preprocessing("full", 224)   # the shipped head's
+    report_path = tmp_path / "r.json"
+    assert main(["evaluate", str(data.root), "--device", "cpu", "--json",
+                 str(report_path)]) == 0
+    assert f"head: shipped head {SHIPPED_HEAD}" in capsys.readouterr().out
+    report = json.loads(report_path.read_text())
+    assert report["patch"]["eval"]["head"]["n_images"] == 2
+    assert main(["evaluate", str(data.root), "--head", "baseline"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "always reports the DINO-norm baseline" in err
+
+
 def test_command_errors_are_one_line(tmp_path, rng, tiny_dinov2_dir, capsys):
     data = synthetic_data_dir(tmp_path / "data", rng, n_objects=2)
     args = ["--backbone", str(tiny_dinov2_dir), "--device", "cpu", "--dtype", "float32"]
