@@ -45,12 +45,13 @@ def shipped_record() -> dict:
                         ) from exc
 
 
-def fallback_warning(backbone_spec: str, reason: str) -> str:
+def fallback_warning(backbone_spec: str, heads: HeadFile) -> str:
     """The one warning for a backbone the shipped head does not fit."""
-    return (f"the shipped head does not fit backbone {backbone_spec!r} ({reason}); "
-            "publishing the DINO feature-norm baseline. Train a head for this backbone "
-            f"(affordance train DATA_DIR --backbone {backbone_spec} -o head.safetensors, "
-            "docs/workflow.md) and set head to it, or head 'baseline' to silence this")
+    return (f"the shipped head was trained on backbone {heads.info.backbone!r} "
+            f"({heads.info.feature_dim}-d), which is not {backbone_spec!r}: the DINO "
+            "feature-norm baseline runs instead. Train a head for this backbone (affordance "
+            f"train DATA_DIR --backbone {backbone_spec} -o head.safetensors, README "
+            "workflow) and set head to it; head 'baseline' chooses the baseline unwarned")
 
 
 def load_setting(value: str) -> HeadFile | None:
@@ -70,10 +71,10 @@ def fitted(heads: HeadFile | None, backbone_spec: str, feature_dim: int,
         return None
     try:
         heads.check_compatible(backbone_spec, feature_dim)
-    except HeadError as exc:
+    except HeadError:
         if not is_shipped(heads.source):
             raise
         if warn:
-            warn(fallback_warning(backbone_spec, str(exc).split(": ", 1)[-1]))
+            warn(fallback_warning(backbone_spec, heads))
         return None
     return heads

@@ -9,7 +9,11 @@
    head, writing the output bag, overlay panels and a report comparing the head with the
    DINO-norm baseline against the bag's ground-truth masks, and scoring each frame's best
    3D grasp against the bag's part geometry (``parts.json``);
-5. draw the head's grasps as grippers on a demo frame and on a real photo.
+5. draw the head's grasps as grippers on a demo frame;
+6. score two real CC0 photos with the shipped head (``affordance_ros/heads/``, trained on
+   real UMD-i tools, what the node runs without a ``head``): heatmap panels beside the
+   baseline, and its grasps drawn on the coffee photo. The synthetic scenes' head is for
+   rendered tabletops; on a real photo it grasps the saucer beside the cup.
 
 ``python -m affordance_ros.synthetic.demo --output results/demo``; everything it writes is under
 ``--output`` and is rebuilt on every run (deterministic on the CPU).
@@ -31,8 +35,9 @@ from ..config import load_defaults
 from ..core import atomic, embedded
 from ..core import heatmap as hm
 from ..core.backbone import Backbone
+from ..core.default_head import SHIPPED_HEAD
 from ..core.geometry import Intrinsics, patch_labels
-from ..core.head import Head, save_head
+from ..core.head import Head, load_heads, save_head
 from ..core.images import panel, read_rgb, write_png
 from ..core.pipeline import Pipeline, heatmap_panel
 from ..learn import collect
@@ -165,16 +170,19 @@ def run(output: Path, pairs: int = PAIRS, progress: bool = True) -> ReplayResult
     write_report(result, output / "report.md", output / "report.json")
     log(f"replayed {len(result.frames)} frames at {result.fps():.2f} fps -> "
         f"{output / 'replay_bag'}; report {output / 'report.md'}")
+    rgb, depth, intrinsics = demo_bag_frame(GRASP_FRAME)
+    path = write_png(output / "grasps" / "demo_frame.png", grasp_picture(
+        pipeline, rgb, f"demo bag frame {GRASP_FRAME}", depth, intrinsics))
+    log(f"grasps of the scenes' head on demo bag frame {GRASP_FRAME} -> {path}")
+    shipped = Pipeline(backbone, load_heads(SHIPPED_HEAD), pipeline.top_k,
+                       pipeline.min_separation, pipeline.overlay_alpha)
     for photo in PHOTOS:
-        rgb = read_rgb(photo)
-        image, _ = heatmap_panel(pipeline, rgb)
-        log(f"real photo {photo.name} -> {write_png(output / 'photos' / photo.name, image)}")
-    pictures = {"demo_frame": (*demo_bag_frame(GRASP_FRAME), f"demo bag frame {GRASP_FRAME}"),
-                PHOTOS[0].stem: (read_rgb(PHOTOS[0]), None, None, f"{PHOTOS[0].name} (CC0)")}
-    for name, (rgb, depth, intrinsics, what) in pictures.items():
-        path = write_png(output / "grasps" / f"{name}.png",
-                         grasp_picture(pipeline, rgb, what, depth, intrinsics))
-        log(f"grasps on {what} -> {path}")
+        image, _ = heatmap_panel(shipped, read_rgb(photo))
+        log(f"real photo {photo.name}, shipped head -> "
+            f"{write_png(output / 'photos' / photo.name, image)}")
+    path = write_png(output / "grasps" / f"{PHOTOS[0].stem}.png",
+                     grasp_picture(shipped, read_rgb(PHOTOS[0]), f"{PHOTOS[0].name} (CC0)"))
+    log(f"grasps of the shipped head on {PHOTOS[0].name} -> {path}")
     _print_summary(result, time.perf_counter() - t0)
     return result
 

@@ -3,6 +3,8 @@ each; the figures themselves are only meaningful from full runs, and are not che
 
 from __future__ import annotations
 
+import hashlib
+import json
 import re
 import subprocess
 import sys
@@ -109,3 +111,22 @@ def test_task_heads_imports_collects_trains_and_evaluates_a_task(umd_dir, tmp_pa
     assert row and all(0 <= float(v) <= 1 for v in row.groups()), out
     assert re.search(r"^  cut\s+(PASS|FAIL)", out, re.MULTILINE), out
     assert (tmp_path / "tasks.safetensors").is_file() and (tmp_path / "report.json").is_file()
+
+
+def test_shipped_head_script_refuses_to_replace_a_different_head(umd_dir, tmp_path):
+    """bench/shipped_head.py on few pairs: a different head file is left as it is (exit 1)
+    until --replace, which writes the head with its record and note."""
+    head = tmp_path / "head.safetensors"
+    head.write_bytes(b"an older head")
+    argv = [sys.executable, str(REPO / "bench" / "shipped_head.py"), "--pairs", "40",
+            "--source", str(umd_dir), "--output", str(head)]
+    done = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 1 and "NOT replaced" in done.stderr, done.stderr[-2000:]
+    assert head.read_bytes() == b"an older head" and sorted(tmp_path.iterdir()) == [head]
+    done = subprocess.run([*argv, "--replace"], cwd=REPO, capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    record = json.loads(head.with_suffix(".json").read_text())
+    assert record["sha256"] == hashlib.sha256(head.read_bytes()).hexdigest()
+    assert record["pairs"] == 40 and "--replace" not in record["command"]
+    assert record["sha256"] in (tmp_path / "README.md").read_text()

@@ -33,7 +33,10 @@ def write_head(path, backbone: str, dim: int, mode: str = "crop", input_size: in
 
 
 def error_line(capsys) -> str:
-    err = capsys.readouterr().err
+    return error_line_of(capsys.readouterr().err)
+
+
+def error_line_of(err: str) -> str:
     lines = err.splitlines()
     assert len(lines) == 1, err
     return lines[0]
@@ -41,7 +44,8 @@ def error_line(capsys) -> str:
 
 def test_heatmaps_for_two_real_images(two_umd_images, tmp_path, capsys):
     out_dir = tmp_path / "out"
-    assert main(["heatmap", *map(str, two_umd_images), "-o", str(out_dir), *FAST]) == 0
+    argv = ["heatmap", *map(str, two_umd_images), "-o", str(out_dir), "--head", "baseline"]
+    assert main([*argv, *FAST]) == 0
     stdout = capsys.readouterr().out
     assert "embedded (D=384" in stdout and "dino-norm baseline" in stdout
     for image in two_umd_images:
@@ -51,6 +55,33 @@ def test_heatmaps_for_two_real_images(two_umd_images, tmp_path, capsys):
         assert panel.shape[0] == 320 + 24
         assert panel.shape[1] == 2 * 320 + 4    # two square tiles and a gap
         assert panel.std() > 10                           # an image, not a blank
+
+
+def test_without_a_head_the_shipped_one_scores(tmp_path, capsys):
+    """A fresh install's `affordance heatmap photo.jpg --json out.json`: the shipped head,
+    named in the output and the JSON, beside the baseline."""
+    from affordance_ros.core.default_head import SHIPPED_HEAD
+
+    photo = write_png(tmp_path / "photo.png", np.full((96, 128, 3), 90, np.uint8))
+    report = tmp_path / "out.json"
+    assert main(["heatmap", str(photo), "-o", str(tmp_path), "--json", str(report),
+                 *FAST]) == 0
+    captured = capsys.readouterr()
+    assert f"scorer: shipped head {SHIPPED_HEAD}" in captured.out and captured.err == ""
+    assert json.loads(report.read_text())["scorer"] == f"shipped head {SHIPPED_HEAD}"
+    assert read_rgb(tmp_path / "photo_heatmap.png").shape[1] == 3 * round(128 * 320 / 96) + 8
+
+
+def test_a_backbone_the_shipped_head_does_not_fit_warns_once(tiny_dinov2_dir, tmp_path,
+                                                              capsys):
+    photo = write_png(tmp_path / "photo.png", np.full((96, 128, 3), 90, np.uint8))
+    assert main(["heatmap", str(photo), "-o", str(tmp_path), "--backbone",
+                 str(tiny_dinov2_dir), *FAST]) == 0
+    captured = capsys.readouterr()
+    assert "scorer: dino-norm baseline" in captured.out
+    line = error_line_of(captured.err)
+    assert f"the shipped head was trained on backbone 'embedded' (384-d), which is not " \
+        f"'{tiny_dinov2_dir}'" in line and "affordance train DATA_DIR --backbone" in line
 
 
 def test_heatmap_with_a_head_adds_a_panel(two_umd_images, tmp_path, capsys):
@@ -212,7 +243,7 @@ def test_images_with_one_name_get_one_panel_each(tiny_dinov2_dir, tmp_path, caps
         inputs.append(write_png(tmp_path / "in" / where, np.full((32, 48, 3), value, np.uint8)))
     out = tmp_path / "dup"
     argv = ["heatmap", *map(str, inputs), "--backbone", str(tiny_dinov2_dir), "-o", str(out),
-            *FAST]
+            "--head", "baseline", *FAST]
     assert main(argv) == 0
     captured = capsys.readouterr()
     names = ["x_heatmap.png", "x_3_heatmap.png", "x_2_heatmap.png"]
@@ -248,8 +279,12 @@ def test_heatmap_panels_show_the_tasks_asked_for_side_by_side(tiny_dinov2_dir, t
     assert main([*base, "-o", str(tmp_path / "x"), "--task", "pound"]) == 2
     assert error_line(capsys) == (f"affordance heatmap: error: {head}: no task 'pound' (its "
                                   "tasks: graspable, cut, scoop)")
+    assert main(["heatmap", str(image), "--task", "cut", "--head", "baseline", "-o",
+                 str(tmp_path / "y")]) == 2
+    assert error_line(capsys).endswith("--task: needs a head file of the task, not the "
+                                       "baseline")
     assert main(["heatmap", str(image), "--task", "cut", "-o", str(tmp_path / "y")]) == 2
-    assert error_line(capsys).endswith("--task: needs a --head file of the task")
+    assert error_line(capsys).endswith("no task 'cut' (its tasks: graspable)")  # shipped
 
 
 def test_json_and_npy_hold_each_images_picks_grasps_and_heatmap(tiny_dinov2_dir, tmp_path,

@@ -86,7 +86,8 @@ def test_a_backbone_the_shipped_head_does_not_fit_falls_back_with_one_warning(tm
     warnings: list[str] = []
     assert dh.fitted(dh.load_setting(""), "facebook/dinov2-base", 768, warnings.append) is None
     assert len(warnings) == 1
-    assert "'facebook/dinov2-base'" in warnings[0] and "feature dim 384" in warnings[0]
+    assert "trained on backbone 'embedded' (384-d), which is not 'facebook/dinov2-base'" \
+        in warnings[0]
     assert "affordance train DATA_DIR --backbone facebook/dinov2-base" in warnings[0]
     torch.manual_seed(0)
     own = save_head(Head(ScoringHead(384), HeadInfo("embedded", 384)),
@@ -102,7 +103,7 @@ def test_build_pipeline_defaults_to_the_shipped_head(tiny_dinov2_dir):
     warnings: list[str] = []
     pipeline = build_pipeline(settings, warnings.append)   # head "" on a tiny backbone
     assert pipeline.head is None and pipeline.scorer_name() == "dino-norm baseline"
-    assert len(warnings) == 1 and "shipped head does not fit" in warnings[0]
+    assert len(warnings) == 1 and "feature-norm baseline runs instead" in warnings[0]
     baseline = build_pipeline(dict(settings, head=dh.BASELINE), warnings.append)
     assert baseline.head is None and len(warnings) == 1   # chosen: no warning
 

@@ -17,6 +17,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from visualization_msgs.msg import MarkerArray
 
+from affordance_ros.core.default_head import SHIPPED_HEAD, load_setting
 from affordance_ros.core.encodings import COLOUR_ENCODINGS, scalar_to_fields
 from affordance_ros.core.head import Head, HeadFile, HeadInfo, ScoringHead, save_head, save_heads
 from affordance_ros.core.pipeline import Pipeline
@@ -167,9 +168,11 @@ def test_head_hot_swap_good_and_bad(live, frame, tiny_dinov2_dir, tiny_backbone,
     heat = _heat(_send(live, image_msg(frame, "rgb8", header(0)))["heatmap"])
     np.testing.assert_allclose(heat, expected, atol=1e-5)
 
-    assert _set(live, "head", "").successful  # back to the baseline
-    heat = _heat(_send(live, image_msg(frame, "rgb8", header(0)))["heatmap"])
-    np.testing.assert_allclose(heat, baseline, atol=1e-5)
+    for value in ("baseline", good, ""):  # "" is the shipped head: the tiny one falls back
+        assert _set(live, "head", value).successful
+        heat = _heat(_send(live, image_msg(frame, "rgb8", header(0)))["heatmap"])
+        np.testing.assert_allclose(heat, baseline if value != good else expected, atol=1e-5)
+        assert live.main.pipeline.head is None or value == good
 
 
 def test_a_head_with_nothing_to_pick_publishes_an_empty_top_k(live, frame):
@@ -472,7 +475,33 @@ def test_embedded_backbone_end_to_end(live, frame):
     assert heat.shape == (120, 160) and 0.9 < heat.max() <= 1.0
     values = collector.wait_diagnostics(lambda v: v["backbone"] == "embedded",
                                         "embedded/affordance: frames")
-    assert values["head"] == "dino-norm baseline"
+    # No head parameter: the shipped head, named as such.
+    assert values["head"] == f"shipped head {SHIPPED_HEAD}"
+    expected = Pipeline(live.embedded.pipeline.backbone, load_setting("")).process(big)
+    np.testing.assert_allclose(heat, expected.heatmap, atol=1e-5)
+
+
+def test_the_shipped_head_falls_back_on_another_backbone_warning_once(tiny_dinov2_dir, capfd):
+    """No head parameter on a backbone the shipped head does not fit: the baseline, with one
+    warning saying how to train a head; head 'baseline' gives it with its own line only."""
+    import rclpy
+
+    for value, wanted, unwanted in (("", "affordance train DATA_DIR --backbone", "'baseline':"),
+                                    ("baseline", "head 'baseline':", "affordance train")):
+        context = rclpy.Context()
+        rclpy.init(context=context, domain_id=0)
+        node = None
+        try:
+            node = AffordanceNode(context=context, namespace="/fallback", parameter_overrides=
+                                  overrides(str(tiny_dinov2_dir), head=value))
+            assert node.pipeline.head is None
+        finally:
+            if node is not None:
+                node.destroy_node()
+            rclpy.try_shutdown(context=context)
+        err = capfd.readouterr().err
+        assert err.count(wanted) == 1 and unwanted not in err, err
+        assert "scorer dino-norm baseline" in err, err
 
 
 def test_parameter_values_are_the_yaml_defaults(live):

@@ -41,6 +41,11 @@ def test_colcon_builds_an_ament_python_package(workspace):
             "affordance").is_file()
     assert (prefix / "share" / "affordance" / "package.xml").is_file()
     assert (prefix / "share" / "affordance" / "config" / "affordance.yaml").is_file()
+    from affordance_ros.core.default_head import SHIPPED_HEAD, SHIPPED_NOTE, SHIPPED_RECORD
+
+    installed = _site_packages(prefix) / "affordance_ros" / "heads"
+    for path in (SHIPPED_HEAD, SHIPPED_RECORD, SHIPPED_NOTE):   # the shipped head, beside
+        assert (installed / path.name).read_bytes() == path.read_bytes(), path.name
 
 
 def _site_packages(prefix: Path) -> Path:

@@ -481,7 +481,8 @@ def test_encoding_errors_are_user_errors(tmp_path, scene_frames, capsys, tiny_di
     write_scene_bag(tmp_path / "in", scene_frames[:1])
     monkeypatch.setattr(bag_replay, "replay", undecodable)
     code, err = _cli(capsys, "replay", tmp_path / "in", "-o", tmp_path / "out",
-                     "--image-topic", IMAGE, "--backbone", tiny_dinov2_dir, "--dtype", "float32")
+                     "--image-topic", IMAGE, "--backbone", tiny_dinov2_dir, "--dtype", "float32",
+                     "--head", "baseline")
     assert code == 2
     assert err == "affordance replay: error: compressed jpeg ('jpeg', 9 bytes): data is BMP, " \
                   "not JPEG"
