@@ -172,7 +172,8 @@ def run(output: Path, pairs: int = PAIRS, progress: bool = True) -> ReplayResult
         f"{output / 'replay_bag'}; report {output / 'report.md'}")
     rgb, depth, intrinsics = demo_bag_frame(GRASP_FRAME)
     path = write_png(output / "grasps" / "demo_frame.png", grasp_picture(
-        pipeline, rgb, f"demo bag frame {GRASP_FRAME}", depth, intrinsics))
+        pipeline, rgb, f"demo bag frame {GRASP_FRAME}", "synthetic-scene head", depth,
+        intrinsics))
     log(f"grasps of the scenes' head on demo bag frame {GRASP_FRAME} -> {path}")
     shipped = Pipeline(backbone, load_heads(SHIPPED_HEAD), pipeline.top_k,
                        pipeline.min_separation, pipeline.overlay_alpha)
@@ -181,7 +182,8 @@ def run(output: Path, pairs: int = PAIRS, progress: bool = True) -> ReplayResult
         log(f"real photo {photo.name}, shipped head -> "
             f"{write_png(output / 'photos' / photo.name, image)}")
     path = write_png(output / "grasps" / f"{PHOTOS[0].stem}.png",
-                     grasp_picture(shipped, read_rgb(PHOTOS[0]), f"{PHOTOS[0].name} (CC0)"))
+                     grasp_picture(shipped, read_rgb(PHOTOS[0]), f"{PHOTOS[0].name} (CC0)",
+                                   "shipped head"))
     log(f"grasps of the shipped head on {PHOTOS[0].name} -> {path}")
     _print_summary(result, time.perf_counter() - t0)
     return result
@@ -206,12 +208,12 @@ def demo_bag_frame(index: int) -> tuple[np.ndarray, np.ndarray | None, Intrinsic
     return frame.rgb, frame.depth_m, frame.intrinsics
 
 
-def grasp_picture(pipeline: Pipeline, rgb: np.ndarray, what: str,
+def grasp_picture(pipeline: Pipeline, rgb: np.ndarray, what: str, scorer: str,
                   depth: np.ndarray | None = None,
                   intrinsics: Intrinsics | None = None) -> np.ndarray:
     """The pipeline's grasps drawn as grippers on the frame, beside its heatmap with them,
-    both drawn at 480 pixels high; titled with the best grasp (its width and approach with
-    depth)."""
+    both drawn at 480 pixels high; titled with the head (``scorer``: which of the demo's two
+    heads) and the best grasp (its width and approach with depth)."""
     result = pipeline.process(rgb, depth, intrinsics)
     best = result.grasps[0]
     detail = (f"best: {100 * best.width:.1f} cm wide, approach "
@@ -223,7 +225,7 @@ def grasp_picture(pipeline: Pipeline, rgb: np.ndarray, what: str,
     heat = cv2.resize(result.heatmap, size, interpolation=cv2.INTER_LINEAR)
     tiles = [hm.draw_grasps(big.copy(), result.grasps, scale),
              hm.draw_grasps(hm.overlay(big, heat, pipeline.overlay_alpha), result.grasps, scale)]
-    return panel(tiles, [f"{what}: grasps ({pipeline.scorer_name()})", detail],
+    return panel(tiles, [f"{what}: grasps ({scorer})", detail],
                  height=PICTURE_HEIGHT)
 
 
