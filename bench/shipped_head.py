@@ -98,6 +98,22 @@ def shipped(source: Path, work: Path, cache: FeatureCache, pairs: int) -> tuple[
     return head, data
 
 
+def without_options(argv: list[str]) -> list[str]:
+    """The command line as recorded: without what does not change the head (--replace, and
+    where the data and the cache are kept)."""
+    out, skip = [], False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg == "--replace":
+            continue
+        elif arg in ("--workdir", "--cache-dir"):
+            skip = True
+        elif not arg.startswith(("--workdir=", "--cache-dir=")):
+            out.append(arg)
+    return out
+
+
 def sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
@@ -172,6 +188,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--source", type=Path, default=UMD_DEV, help="UMD-i folders")
     parser.add_argument("--workdir", type=Path, help="keep the data here (default: a temp dir)")
+    parser.add_argument("--cache-dir", type=Path,
+                        help="feature cache (default: in the workdir; keyed by image content, "
+                             "so a kept one saves the backbone passes of a rerun)")
     parser.add_argument("--output", type=Path, default=SHIPPED_HEAD,
                         help="head file; its record and note go beside it (default: the "
                              "shipped one)")
@@ -187,14 +206,13 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)   # one backbone pass per image, small matrices after
     with tempfile.TemporaryDirectory(prefix="shipped_head.") as tmp:
         work = args.workdir or Path(tmp)
-        cache = FeatureCache(work / "cache", settings)
+        cache = FeatureCache(args.cache_dir or work / "cache", settings)
         figures = one_split(args.source, work, cache, args.pairs)
         head, data = shipped(args.source, work, cache, args.pairs)
         objects, images = len(data.splits()), len(data.image_paths())
         fresh = save_head(head, work / "head.safetensors").read_bytes()
     command = shlex.join(["python", "bench/shipped_head.py",
-                          *[a for a in (argv if argv is not None else sys.argv[1:])
-                            if a != "--replace"]])
+                          *without_options(argv if argv is not None else sys.argv[1:])])
     record = {"file": args.output.name, "sha256": sha256(fresh), "bytes": len(fresh),
               "command": command,
               "backbone": {**asdict(settings), "feature_dim": head.info.feature_dim},

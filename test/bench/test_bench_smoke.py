@@ -119,7 +119,8 @@ def test_shipped_head_script_refuses_to_replace_a_different_head(umd_dir, tmp_pa
     head = tmp_path / "head.safetensors"
     head.write_bytes(b"an older head")
     argv = [sys.executable, str(REPO / "bench" / "shipped_head.py"), "--pairs", "40",
-            "--source", str(umd_dir), "--output", str(head)]
+            "--source", str(umd_dir), "--output", str(head), "--cache-dir",
+            str(tmp_path.parent / f"{tmp_path.name}_cache")]   # the second run reuses it
     done = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=600)
     assert done.returncode == 1 and "NOT replaced" in done.stderr, done.stderr[-2000:]
     assert head.read_bytes() == b"an older head" and sorted(tmp_path.iterdir()) == [head]
@@ -128,5 +129,6 @@ def test_shipped_head_script_refuses_to_replace_a_different_head(umd_dir, tmp_pa
     assert done.returncode == 0, done.stderr[-2000:]
     record = json.loads(head.with_suffix(".json").read_text())
     assert record["sha256"] == hashlib.sha256(head.read_bytes()).hexdigest()
-    assert record["pairs"] == 40 and "--replace" not in record["command"]
+    assert record["pairs"] == 40 and "--pairs 40" in record["command"]
+    assert "--replace" not in record["command"] and "--cache-dir" not in record["command"]
     assert record["sha256"] in (tmp_path / "README.md").read_text()
