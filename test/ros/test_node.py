@@ -532,7 +532,7 @@ def test_every_torch_call_runs_on_a_model_worker(frame, tiny_dinov2_dir, tmp_pat
         return wrapper
 
     monkeypatch.setattr(node, "build_pipeline", recorded("build", node.build_pipeline))
-    monkeypatch.setattr(node, "load_head", recorded("load head", node.load_head))
+    monkeypatch.setattr(node, "load_setting", recorded("load head", node.load_setting))
     monkeypatch.setattr(backbone.Backbone, "_choose_dtype",
                         recorded("dtype probe", backbone.Backbone._choose_dtype))
     monkeypatch.setattr(backbone.Backbone, "forward",
