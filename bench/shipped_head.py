@@ -26,6 +26,8 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import os
+import platform
 import shlex
 import sys
 import tempfile
@@ -114,6 +116,17 @@ def without_options(argv: list[str]) -> list[str]:
     return out
 
 
+def cpu_name() -> str:
+    """The CPU the figures came from (Linux's model name; else what platform says)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return f"{line.split(':', 1)[1].strip()}, {os.cpu_count()} cores"
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
@@ -173,7 +186,7 @@ another branch's work; its figures go here.)
 Until then one split only, not a claim of generalisation: the same recipe trained on the
 {len(split['train_objects'])} train objects of the auto split (seed {split['split_seed']})
 and measured on its {len(split['eval_objects'])} eval objects ({split['eval_images']}
-images), as `evaluate` reports them:
+images), as `evaluate` reports them (on {record['cpu']}):
 
 | eval split (one split) | head | DINO-norm baseline |
 | --- | --- | --- |
@@ -223,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
               "pairs": args.pairs, "flip": FLIP, "overlap": OVERLAP,
               "cross_share": CollectOptions().cross_share,
               "training": asdict(TrainConfig()),
-              "one_split": figures, "cross_validated": None}
+              "one_split": figures, "cross_validated": None, "cpu": cpu_name()}
     seconds = time.perf_counter() - start
     head_row, base_row = figures["head"], figures["baseline"]
     print(f"eval split (one split, seed {SPLIT_SEED}): head top-1 {head_row['top1_hit']:.3f} "

@@ -26,7 +26,7 @@ def test_the_shipped_file_is_the_one_the_script_recorded():
     data = dh.SHIPPED_HEAD.read_bytes()
     assert record["file"] == dh.SHIPPED_HEAD.name
     assert (hashlib.sha256(data).hexdigest(), len(data)) == (record["sha256"], record["bytes"])
-    assert len(data) < 64 * 1024   # a small file in the package
+    assert len(data) < 1 << 20   # small in the package (an MLP head of 256 units: 0.4 MB)
     heads = dh.load_setting("")
     assert heads.source == str(dh.SHIPPED_HEAD) and heads.tasks == ("graspable",)
     info = heads.info
