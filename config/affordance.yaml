@@ -5,7 +5,7 @@
   ros__parameters:
     autostart: true           # configure + activate at start; false = wait for ~/change_state
     backbone: embedded        # embedded | facebook/dinov2-{small,base,large,giant}[-with-registers] | HF dir
-    head: ""                  # safetensors head; empty = DINO feature-norm baseline (warned)
+    head: ""                  # safetensors head; empty = the shipped head; baseline = DINO feature norm
     tasks: ""                 # head-file tasks scored, comma-separated, main first; empty = all
     device: auto              # auto | cpu | cuda | cuda:N
     dtype: auto               # auto | float32 | bfloat16 | float16

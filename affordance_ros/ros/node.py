@@ -41,8 +41,9 @@ from rclpy.parameter import Parameter
 
 from ..config import NODE_NAME, PARAMETERS
 from ..core.backbone import candidate_dtype, resolve_device
+from ..core.default_head import BASELINE, fitted, load_setting
 from ..core.encodings import EncodingError
-from ..core.head import Head, HeadError, load_head
+from ..core.head import Head, HeadError
 from ..core.pipeline import Pipeline, build_pipeline
 from . import frames
 from .diagnostics import FrameStats
@@ -211,7 +212,7 @@ class AffordanceNode(LifecycleNode):
     # -- what configure creates and cleanup releases -----------------------------------------
     def _configure(self) -> None:
         settings = checked_settings(self)
-        if not settings["head"]:
+        if settings["head"] == BASELINE:
             self._warn_baseline()
         device = resolve_device(settings["device"])
         # Planned before any torch work (every pool must fit the cores), so from the dtype
@@ -504,8 +505,8 @@ class AffordanceNode(LifecycleNode):
 
     # -- parameters --------------------------------------------------------------------------
     def _warn_baseline(self) -> None:
-        self.get_logger().warning("no head set: publishing the DINO feature-norm baseline "
-                                  "(set -p head:=/path/head.safetensors)")
+        self.get_logger().warning("head 'baseline': publishing the DINO feature-norm baseline "
+                                  "(an empty head runs the shipped one)")
 
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         """Validate every change first (loading a new head while configured), then apply
@@ -520,14 +521,15 @@ class AffordanceNode(LifecycleNode):
         for param in params:
             if param.name not in PARAMETERS:
                 continue
-            if param.name == "head" and param.value and pipeline is not None:
+            if param.name == "head" and param.value != BASELINE and pipeline is not None:
                 try:
                     head = self._scheduler.call(self._load_head, param.value)
                 except (HeadError, SchedulerError) as exc:
                     return SetParametersResult(successful=False,
                                                reason=f"head kept: {exc}")
                 backbone = pipeline.backbone
-                if head.preprocessing_differs(backbone.mode, backbone.input_size):
+                if head is not None and \
+                        head.preprocessing_differs(backbone.mode, backbone.input_size):
                     self.get_logger().warning(
                         f"head {head.source} was trained with {head.info.mode} "
                         f"{head.info.input_size}px, running with {backbone.mode} "
@@ -535,7 +537,7 @@ class AffordanceNode(LifecycleNode):
             changes[param.name] = param.value
         if "head" in changes and pipeline is not None:
             pipeline.set_head(head)
-            if head is None:
+            if changes["head"] == BASELINE:
                 self._warn_baseline()
             else:
                 self.get_logger().info(f"head swapped: now {pipeline.scorer_name()}")
@@ -543,10 +545,13 @@ class AffordanceNode(LifecycleNode):
             self._frame.apply(changes, pipeline)
         return SetParametersResult(successful=True)
 
-    def _load_head(self, path: str) -> Head:
-        head = load_head(path)
-        head.check_compatible(self.pipeline.backbone.spec, self.pipeline.backbone.feature_dim)
-        return head
+    def _load_head(self, value: str) -> Head | None:
+        """The main task of the head ``value`` names (empty: the shipped one, None where it
+        does not fit the backbone, warned), checked against the backbone."""
+        backbone = self.pipeline.backbone
+        heads = fitted(load_setting(value), backbone.spec, backbone.feature_dim,
+                       self.get_logger().warning)
+        return None if heads is None else heads.first
 
     # -- diagnostics -------------------------------------------------------------------------
     def _publish_diagnostics(self) -> None:
