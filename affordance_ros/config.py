@@ -84,6 +84,21 @@ PARAMETERS: dict[str, ParamSpec] = {
     "grasp_margin": ParamSpec("Added to each grasp's measured width (m, both fingers "
                               "together) so the fingers clear the surface", 0.0, 0.1,
                               kind=float),
+    **{f"gripper_{part}": ParamSpec(
+        f"Gripper model {text} (m): each 3D grasp is checked against the depth with it "
+        "(core/collision.py)", 0.0 if part == "palm_depth" else 0.001, 0.5, kind=float)
+       for part, text in (("finger_width", "finger's extent across the closing direction"),
+                          ("finger_thickness", "finger's extent along the closing direction"),
+                          ("finger_length", "finger's extent along the approach"),
+                          ("palm_width", "palm's extent along the closing direction"),
+                          ("palm_thickness", "palm's extent across the closing direction"),
+                          ("palm_depth", "palm's extent along the approach, behind the "
+                           "fingers"))},
+    "grasp_depth": ParamSpec("How far beyond a grasp's origin (where the approach meets the "
+                             "part) the fingertips reach (m), less where they would come "
+                             "within 3 mm of the support plane", 0.0, 0.2, kind=float),
+    "grasp_standoff": ParamSpec("The approach is checked for collisions from this far back "
+                                "along it (m)", 0.0, 0.5, kind=float),
     "publish_overlay": ParamSpec("Publish ~/overlay (only computed while subscribed)", kind=bool),
     "overlay_alpha": ParamSpec("Heatmap weight in the overlay", 0.0, 1.0, kind=float),
     "image_reliability": ParamSpec(

@@ -16,6 +16,14 @@
     refine_radius: 0.5        # guided-filter radius in patch cells (0 = off); bench/pixel_picks.py
     gripper_max_width: 0.08   # widest gripper opening (m), grasp widths clipped to it (Franka Hand)
     grasp_margin: 0.01        # added to each grasp's measured width (m) so the fingers clear it
+    gripper_finger_width: 0.022      # finger across the closing direction (m); the bench's MuJoCo gripper
+    gripper_finger_thickness: 0.008  # finger along the closing direction (m)
+    gripper_finger_length: 0.045     # finger along the approach (m)
+    gripper_palm_width: 0.096        # palm along the closing direction (m)
+    gripper_palm_thickness: 0.022    # palm across the closing direction (m)
+    gripper_palm_depth: 0.012        # palm along the approach, behind the fingers (m)
+    grasp_depth: 0.024        # fingertips this far beyond the grasp origin (m), less near the table
+    grasp_standoff: 0.10      # the approach checked from this far back (m)
     publish_overlay: true     # compute ~/overlay while someone subscribes
     overlay_alpha: 0.5        # heatmap weight in the overlay
     image_reliability: auto   # auto (as the publishers) | best_effort | reliable (image, depth, camera_info)

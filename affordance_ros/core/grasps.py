@@ -124,10 +124,22 @@ class Grasp:
     closing: tuple[float, float, float] = _NAN3    # frame x, unit
     quaternion: tuple[float, float, float, float] = _NAN4  # (x, y, z, w) of the frame
     width: float = math.nan  # metres, margin included, at most the gripper's opening
+    #: the check against the depth (core/collision.py): "free", "collides" or "unknown"
+    #: ("" without 3D fields), the free grasp's clearance (m; 0 colliding, NaN unknown or
+    #: without 3D) and how far beyond the origin its fingertips reach (m)
+    collision: str = ""
+    clearance: float = math.nan
+    depth: float = math.nan
 
     @property
     def has_3d(self) -> bool:
         return math.isfinite(self.width)
+
+    @property
+    def collision_free(self) -> bool:
+        """A 3D grasp the check found free of the observed surface: what ``~/grasps``
+        publishes."""
+        return self.collision == "free"
 
     @property
     def rotation(self) -> np.ndarray:
@@ -146,7 +158,8 @@ class Grasp:
         if self.has_3d:
             out.update(position=list(self.position), approach=list(self.approach),
                        closing=list(self.closing), quaternion=list(self.quaternion),
-                       width=self.width)
+                       width=self.width, collision=self.collision, clearance=self.clearance,
+                       depth=self.depth)
         return out
 
 
@@ -263,12 +276,14 @@ def _disc(separation: float) -> tuple[int, np.ndarray]:
 def propose(heat: np.ndarray, picks: list[GraspPoint], geo: FrameGeometry,
             depth_m: np.ndarray | None = None, intrinsics: Intrinsics | None = None, *,
             gripper_max_width: float, margin: float,
-            window_cells: float = WINDOW_CELLS) -> list[Grasp]:
+            window_cells: float = WINDOW_CELLS,
+            support: SupportPlane | bool | None = True) -> list[Grasp]:
     """One grasp per pick (see the module text). ``depth_m`` (H, W) metres along the optical
     axis, NaN or <= 0 where there is none; 3D fields stay NaN without it, without
     ``intrinsics``, when its size differs from the heatmap's, or with no valid depth near a
     pick. ``gripper_max_width`` and ``margin`` (m): the node parameters
-    ``gripper_max_width`` and ``grasp_margin``."""
+    ``gripper_max_width`` and ``grasp_margin``. ``support``: the frame's
+    :func:`support_plane` where the caller has it already (True: found here)."""
     if heat.shape != (geo.height, geo.width):
         raise ValueError(f"heatmap is {heat.shape}, frame is {(geo.height, geo.width)}")
     if gripper_max_width <= 0:
@@ -278,7 +293,8 @@ def propose(heat: np.ndarray, picks: list[GraspPoint], geo: FrameGeometry,
     use_depth = (depth_m is not None and intrinsics is not None
                  and depth_m.shape[:2] == heat.shape)
     half = max(2, round(window_cells * geo.cell_size))
-    support = support_plane(depth_m, intrinsics) if use_depth and picks else None
+    if support is True:
+        support = support_plane(depth_m, intrinsics) if use_depth and picks else None
     ground = None if support is None else (intrinsics, support)
     out = []
     for pick in picks:

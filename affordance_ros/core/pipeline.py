@@ -19,12 +19,13 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
 from ..config import configured
+from . import collision
 from . import grasps as gr
 from . import heatmap as hm
 from .backbone import Backbone, Features
@@ -61,13 +62,15 @@ class GraspSettings:
     refine_radius: float
     gripper_max_width: float
     grasp_margin: float
+    #: the model each 3D grasp is checked with against the depth (None: not checked)
+    gripper: collision.Gripper | None = None
 
     @classmethod
     def from_settings(cls, settings: Mapping[str, Any]) -> GraspSettings:
         """From parameter settings (the keys of ``config/affordance.yaml``)."""
         return cls(int(settings["top_k"]), float(settings["min_separation"]),
                    float(settings["refine_radius"]), float(settings["gripper_max_width"]),
-                   float(settings["grasp_margin"]))
+                   float(settings["grasp_margin"]), collision.Gripper.from_settings(settings))
 
 
 def grasp_outputs(rgb: np.ndarray, geo: FrameGeometry, scores: np.ndarray,
@@ -75,14 +78,21 @@ def grasp_outputs(rgb: np.ndarray, geo: FrameGeometry, scores: np.ndarray,
                   intrinsics: Intrinsics | None = None, guide: Guide | None = None
                   ) -> tuple[np.ndarray, list[hm.GraspPoint], list[gr.Grasp]]:
     """A scorer's grid as the frame's heatmap (refined by the frame, on ``guide`` when
-    given), its top-K pixel picks and one grasp per pick."""
+    given), its top-K pixel picks and one grasp per pick; with depth, each 3D grasp checked
+    against it with ``settings.gripper`` (:func:`.collision.check_grasps`)."""
     heat = refined_heatmap(scores, rgb, geo, settings.refine_radius, guide=guide)
     if hm.no_picks_reason(scores):   # a broken or constant scorer: nothing for a planner
         return heat, [], []
     picks = gr.pixel_picks(heat, scores, geo, settings.top_k, settings.min_separation)
+    usable = (depth_m is not None and intrinsics is not None
+              and depth_m.shape[:2] == heat.shape)
+    support = gr.support_plane(depth_m, intrinsics) if usable and picks else None
     found = gr.propose(heat, picks, geo, depth_m, intrinsics,
                        gripper_max_width=settings.gripper_max_width,
-                       margin=settings.grasp_margin)
+                       margin=settings.grasp_margin, support=support)
+    if usable and settings.gripper is not None:
+        found = collision.check_grasps(found, depth_m, intrinsics, settings.gripper, support,
+                                       settings.grasp_margin)
     return heat, picks, found
 
 
@@ -100,8 +110,11 @@ class Pipeline:
                  top_k: int = 5,
                  min_separation: float = 0.0, overlay_alpha: float = 0.5,
                  refine_radius: float | None = None, gripper_max_width: float | None = None,
-                 grasp_margin: float | None = None) -> None:
-        """The grasp parameters left out are ``config/affordance.yaml``'s."""
+                 grasp_margin: float | None = None, gripper: collision.Gripper | None = None,
+                 check_grasps: bool = True) -> None:
+        """The grasp parameters left out are ``config/affordance.yaml``'s; ``gripper``'s
+        opening is ``gripper_max_width``'s. ``check_grasps``: check the 3D grasps against
+        the depth (False: as proposed, for benchmarks of the check)."""
         self.backbone = backbone
         self.top_k = top_k
         self.min_separation = min_separation
@@ -112,14 +125,19 @@ class Pipeline:
                                        if gripper_max_width is None else gripper_max_width)
         self.grasp_margin = float(configured("grasp_margin") if grasp_margin is None
                                   else grasp_margin)
+        self.gripper = gripper or collision.Gripper.from_settings(
+            {name: configured(name) for name in collision.Gripper.PARAMETERS.values()})
+        self.check_grasps = check_grasps
         self._heads: HeadFile | None = None
         self.set_head(head)
 
     @property
     def grasp_settings(self) -> GraspSettings:
         """The picking and grasp settings now (one snapshot per frame)."""
+        gripper = replace(self.gripper, max_width=self.gripper_max_width)
         return GraspSettings(self.top_k, self.min_separation, self.refine_radius,
-                             self.gripper_max_width, self.grasp_margin)
+                             self.gripper_max_width, self.grasp_margin,
+                             gripper if self.check_grasps else None)
 
     @property
     def head(self) -> Head | None:
@@ -247,7 +265,7 @@ def build_pipeline(settings: dict, warn: Callable[[str], object] | None = None,
     grasp = GraspSettings.from_settings(settings)
     return Pipeline(backbone, head, grasp.top_k, grasp.min_separation,
                     float(settings["overlay_alpha"]), grasp.refine_radius,
-                    grasp.gripper_max_width, grasp.grasp_margin)
+                    grasp.gripper_max_width, grasp.grasp_margin, grasp.gripper)
 
 
 def scorer_overlay(rgb: np.ndarray, geo: FrameGeometry, scores: np.ndarray,
