@@ -55,8 +55,9 @@ from affordance_ros.synthetic import demo, scenes
 from affordance_ros.synthetic import simulation as sim
 
 REPO = Path(__file__).resolve().parents[1]
-SCORERS = ("head", "baseline", "centroid", "random")
-NAMES = {"head": "preference head", "baseline": "DINO-norm baseline",
+SCORERS = ("head", "head-unchecked", "baseline", "centroid", "random")
+NAMES = {"head": "preference head", "head-unchecked": "preference head, grasps unchecked "
+         "(before #25)", "baseline": "DINO-norm baseline",
          "centroid": "object centroid (geometry)", "random": "random point on an object"}
 SEED, SCENES, WIDTH, HEIGHT = 16, 30, 320, 240
 COLUMNS = ("scene", "scorer", "u", "v", "kind", "pick_on_part", "success", "cause", "target",
@@ -78,23 +79,33 @@ def _frames(seed: int, count: int) -> list[scenes.SceneFrame]:
 
 
 def pipeline_picks(pipeline: Pipeline, frame: scenes.SceneFrame
-                   ) -> tuple[dict[str, tuple[int, int]], dict[str, sim.GraspPose]]:
-    """The head's and the baseline's top-1 pick through the node's frame path (one
-    backbone forward, scored both ways), and its grasp in the world frame where the node
-    gave it 3D fields."""
+                   ) -> tuple[dict[str, tuple[int, int]], dict[str, sim.GraspPose | None]]:
+    """The head's and the baseline's grasp through the node's frame path (one backbone
+    forward, scored both ways), with the grasp check against the depth (the simulator's
+    gripper, :data:`simulation.GRIPPER`): the first grasp ``~/grasps`` publishes, the best
+    pick's with a free grasp (its pose None where no pick has one: nothing to execute);
+    and the head's as before the check (``head-unchecked``): its top-1 pick's grasp as
+    proposed. Poses in the world frame; a scorer whose grasp has no 3D fields gets none."""
     depth = frame.depth_mm.astype(np.float32) / 1000.0
     intrinsics = Intrinsics.from_k(frame.camera.k)
     features, scores = pipeline.infer(frame.rgb, {})
     picks, poses = {}, {}
-    for scorer, grid in (("head", scores), ("baseline", score_features(features, None))):
+    for scorer, grid, checked in (("head", scores, True), ("head-unchecked", scores, False),
+                                  ("baseline", score_features(features, None), True)):
+        pipeline.check_grasps = checked
         result = pipeline.finish(frame.rgb, features, grid, depth, intrinsics)
-        top = result.picks[0]
+        grasps = [g for g in result.grasps if g.collision_free] if checked else \
+            result.grasps[:1]
+        grasp = grasps[0] if grasps else None
+        top = grasp.pick if grasp is not None else result.picks[0]
         picks[scorer] = (top.u, top.v)
-        grasp = result.grasps[0] if result.grasps else None
-        if grasp is not None and np.isfinite(grasp.position).all():
+        if checked and grasp is None and any(g.has_3d for g in result.grasps):
+            poses[scorer] = None   # every 3D grasp failed the check: ~/grasps is empty
+        elif grasp is not None and grasp.has_3d:
             position, rotation = sim.camera_to_world(frame.camera, grasp.position,
                                                      grasp.rotation)
             poses[scorer] = sim.GraspPose(position, rotation, float(grasp.width))
+    pipeline.check_grasps = True
     return picks, poses
 
 
@@ -139,7 +150,7 @@ def run(args: argparse.Namespace) -> dict:
         if head is None and "head" in scorers:
             head = demo.train_head(output, backbone, args.pairs, progress=False)
         pipeline = Pipeline(backbone, head, int(defaults["top_k"]),
-                            float(defaults["min_separation"]))
+                            float(defaults["min_separation"]), gripper=sim.GRIPPER)
     outcomes: dict[str, list[sim.Outcome]] = {s: [] for s in scorers}
     checks: dict[tuple[str, bool], list[sim.Outcome]] = {}
     rows, pictures, sim_seconds = [], [], 0.0
@@ -163,14 +174,18 @@ def run(args: argparse.Namespace) -> dict:
             for name, kind, u, v in trials:
                 t0 = time.perf_counter()
                 pose = poses.get(name) if kind is None and args.poses == "node" else None
-                outcome = simulator.execute(pose or sim.pose_at_pixel(scene, camera, u, v))
+                if kind is None and args.poses == "node" and name in poses and pose is None:
+                    outcome = sim.Outcome(False, "no_grasp", None, None, None, None, 0.0, 0.0)
+                    simulator.snapshots = {}
+                else:
+                    outcome = simulator.execute(pose or sim.pose_at_pixel(scene, camera, u, v))
                 seconds = time.perf_counter() - t0
                 sim_seconds += seconds
                 if kind is not None:
                     checks.setdefault((kind, name == "check-part"), []).append(outcome)
                 else:
                     outcomes[name].append(outcome)
-                    if index < args.pictures:
+                    if index < args.pictures and simulator.snapshots:
                         views += [simulator.render(camera, simulator.snapshots["grasp"]),
                                   simulator.render(camera, simulator.snapshots["end"])]
                         titles += [f"{name}: grasp", f"{name}: end ({outcome.cause or 'held'})"]
@@ -206,8 +221,8 @@ def _report(args, outcomes, checks, rows, seconds: float, per_grasp: float) -> d
     lines = [f"# Do the grasps hold? {args.scenes} unseen scenes (seed {args.seed})", "",
              "| scorer | success | 95% interval | grip on a graspable part | pick on a "
              "graspable part | slip (mm) | n | missed | collided | slipped | wrong object | "
-             "unstable |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "unstable | no free grasp |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for s, row in success.items():
         causes = " | ".join(str(row["causes"][c]) for c in sim.CAUSES)
         lines.append(f"| {NAMES[s]} | {format_metric(row['rate'], 2)} | "
@@ -243,6 +258,8 @@ def _goals(success: dict) -> dict[str, bool]:
         goals["head >= baseline + 0.3"] = head["rate"] >= base["rate"] + 0.3
     if head:
         goals["head >= 0.7"] = head["rate"] >= 0.7
+        goals["head >= 0.95, <= 1 collision (#25)"] = (head["rate"] >= 0.95 and
+                                                      head["causes"]["collided"] <= 1)
     if head and centre:
         goals["head >= centroid"] = head["rate"] >= centre["rate"]
         goals["head on a graspable part far more often than centroid (+0.3)"] = \

@@ -50,6 +50,8 @@ class FrameResult:
     #                                 3D with depth and intrinsics (grasps.py's frame)
     no_picks: str = ""              # why ``picks`` is empty: see heatmap.no_picks_reason
     guide: Guide | None = None      # the refinement's guide of this frame, for its other maps
+    gripper: collision.Gripper = field(default_factory=collision.Gripper)  # the model the
+    #                                 grasps were checked with (and ~/grasp_markers draw)
 
 
 @dataclass(frozen=True)
@@ -234,7 +236,8 @@ class Pipeline:
         timings = dict(timings or {})
         timings["post"] = time.perf_counter() - start
         return FrameResult(heat, scores, picks, points, features, image, timings, found,
-                           "" if picks else hm.no_picks_reason(scores), guide)
+                           "" if picks else hm.no_picks_reason(scores), guide,
+                           settings.gripper or self.gripper)
 
 
 def _score_tasks(features: Features, heads: HeadFile | None,

@@ -33,6 +33,7 @@ class Snapshot:
     rejected: int
     without_depth: int  # depth configured, but no depth frame within the slop or no K yet
     without_picks: int  # published with an empty top-K: non-finite or constant score map
+    without_free_grasp: int  # picks with a 3D grasp left off ~/grasps: none free of the depth
     latency_p50_ms: float
     latency_p99_ms: float
     last_rejection: str
@@ -51,6 +52,7 @@ class Snapshot:
             ("rejected messages", str(self.rejected)),
             ("frames without depth", str(self.without_depth)),
             ("frames without picks", str(self.without_picks)),
+            ("picks without a free grasp", str(self.without_free_grasp)),
             ("latency p50 (ms)", f"{self.latency_p50_ms:.1f}"),
             ("latency p99 (ms)", f"{self.latency_p99_ms:.1f}"),
             *((f"{stage} {name} (ms)", f"{ms:.1f}") for stage in self.stage_p50_ms
@@ -75,6 +77,7 @@ class FrameStats:
         self.rejected = 0
         self.without_depth = 0
         self.without_picks = 0
+        self.without_free_grasp = 0
         self.last_rejection = ""
         self._latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self._stages = {stage: deque(maxlen=LATENCY_WINDOW) for stage in STAGES}
@@ -111,6 +114,12 @@ class FrameStats:
         with self._lock:
             self.without_picks += 1
 
+    def on_without_free_grasp(self, count: int) -> None:
+        """Picks of a published frame whose 3D grasp ~/grasps leaves off: no candidate was
+        free of the observed depth (core/collision.py)."""
+        with self._lock:
+            self.without_free_grasp += count
+
     def on_published(self, latency_s: float, stages_s: dict[str, float]) -> None:
         """A frame out, with its seconds per stage (any of :data:`STAGES`)."""
         with self._lock:
@@ -138,6 +147,7 @@ class FrameStats:
                 published=self.published, dropped=self.dropped, lost=self.lost,
                 rejected=self.rejected, without_depth=self.without_depth,
                 without_picks=self.without_picks,
+                without_free_grasp=self.without_free_grasp,
                 latency_p50_ms=float(p50), latency_p99_ms=float(p99),
                 last_rejection=self.last_rejection,
                 stage_p50_ms={stage: float(p[0]) for stage, p in stages.items()},

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from ..config import NODE_NAME
+from ..core.collision import Gripper
 from ..core.encodings import ImageFields, rgb_to_fields, scalar_to_fields
 from ..core.grasps import Grasp
 from ..core.pipeline import FrameResult
@@ -32,15 +33,16 @@ OUTPUT_TYPES: dict[str, str] = {
 }
 #: PointCloud2 fields of ``top_k``, all float32, in this order: the pick (x, y, z, score,
 #: u, v), then its grasp: width (m), width_px, angle (rad, in the image), the approach
-#: (nx, ny, nz: the grasp frame's z) and the frame's quaternion.
-#: The 3D ones are NaN without depth.
+#: (nx, ny, nz: the grasp frame's z), the frame's quaternion and its clearance (m: from
+#: the gripper's swept volume to the nearest observed obstacle, core/collision.py; 0 where
+#: no candidate is free, and then the pick is not on ``~/grasps``).
+#: The 3D ones are NaN without depth (the clearance also where the depth is unknown).
 CLOUD_FIELDS: tuple[str, ...] = ("x", "y", "z", "score", "u", "v", "width", "width_px",
-                                 "angle", "nx", "ny", "nz", "qx", "qy", "qz", "qw")
+                                 "angle", "nx", "ny", "nz", "qx", "qy", "qz", "qw",
+                                 "clearance")
 POINTFIELD_FLOAT32 = 7  # sensor_msgs/PointField.FLOAT32
 _POINT_DTYPE = np.dtype([(name, "<f4") for name in CLOUD_FIELDS])
-#: The gripper drawn on ``~/grasp_markers`` (m): finger length, stem length, line width.
-FINGER_LENGTH = 0.04
-STEM_LENGTH = 0.03
+#: Line width (m) of the grippers drawn on ``~/grasp_markers``.
 MARKER_LINE_WIDTH = 0.003
 MARKER_DELETEALL = 3  # visualization_msgs/Marker.DELETEALL
 MARKER_LINE_LIST = 5  # visualization_msgs/Marker.LINE_LIST
@@ -172,6 +174,7 @@ def cloud_points(result: FrameResult) -> np.ndarray:
         row["width"], row["width_px"], row["angle"] = grasp.width, grasp.width_px, grasp.angle
         row["nx"], row["ny"], row["nz"] = grasp.approach
         row["qx"], row["qy"], row["qz"], row["qw"] = grasp.quaternion
+        row["clearance"] = grasp.clearance
     return points
 
 
@@ -188,19 +191,18 @@ def pose_positions(result: FrameResult) -> list[tuple[float, float, float]]:
 
 
 def grasp_poses(result: FrameResult) -> list[Grasp]:
-    """The grasps with 3D fields, best first: ``~/grasps`` and ``~/grasp_markers`` hold
-    only these, so a pose is never NaN."""
-    return [grasp for grasp in result.grasps if grasp.has_3d]
+    """The 3D grasps free of the observed depth, best first: ``~/grasps`` and
+    ``~/grasp_markers`` hold only these (a pick whose grasp collides or whose depth is
+    unknown stays on ``~/top_k`` alone), so a pose is never NaN."""
+    return [grasp for grasp in result.grasps if grasp.has_3d and grasp.collision_free]
 
 
-def gripper_lines(width: float) -> list[tuple[float, float, float]]:
-    """A parallel-jaw gripper in the grasp frame as line-list end points: two fingers at
-    x = +-width/2 from the contact depth (z = 0) back towards the camera (-z), the palm
-    joining them and a stem behind it."""
-    half, palm = width / 2, -FINGER_LENGTH
-    return [(-half, 0.0, 0.0), (-half, 0.0, palm), (half, 0.0, 0.0), (half, 0.0, palm),
-            (-half, 0.0, palm), (half, 0.0, palm), (0.0, 0.0, palm),
-            (0.0, 0.0, palm - STEM_LENGTH)]
+def gripper_lines(grasp: Grasp, gripper: Gripper) -> list[tuple[float, float, float]]:
+    """The gripper at a 3D grasp in its frame as line-list end points, at the model's
+    dimensions (:meth:`.collision.Gripper.outline`): the fingers at the grasp's opening,
+    their tips as far beyond the origin as the check let them reach."""
+    tip = grasp.depth if math.isfinite(grasp.depth) else gripper.depth
+    return gripper.outline(grasp.width, tip)
 
 
 def score_colour(score: float) -> tuple[float, float, float]:
@@ -266,9 +268,10 @@ def _marker(header: Any, types: MessageTypes, *, ns: str, marker_id: int, kind: 
         mesh_use_embedded_materials=False)
 
 
-def grasp_markers_message(grasps: list[Grasp], header: Any, types: MessageTypes) -> Any:
-    """``~/grasp_markers``: a DELETEALL (so the last frame's markers vanish), then a
-    gripper at each 3D grasp's width, coloured by its score, best first (id 0)."""
+def grasp_markers_message(grasps: list[Grasp], header: Any, types: MessageTypes,
+                          gripper: Gripper) -> Any:
+    """``~/grasp_markers``: a DELETEALL (so the last frame's markers vanish), then
+    ``gripper`` at each grasp, coloured by its score, best first (id 0)."""
     identity = pose_message((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), types)
     markers = [_marker(header, types, ns="", marker_id=0, kind=MARKER_LINE_LIST,
                        action=MARKER_DELETEALL, pose=identity, scale=0.0,
@@ -276,7 +279,7 @@ def grasp_markers_message(grasps: list[Grasp], header: Any, types: MessageTypes)
     markers += [_marker(header, types, ns="grasps", marker_id=i, kind=MARKER_LINE_LIST,
                         action=MARKER_ADD, pose=pose_message(g.position, g.quaternion, types),
                         scale=MARKER_LINE_WIDTH, rgb=score_colour(g.score),
-                        points=gripper_lines(g.width))
+                        points=gripper_lines(g, gripper))
                 for i, g in enumerate(grasps)]
     return types.MarkerArray(markers=markers)
 
@@ -300,5 +303,6 @@ def build_outputs(result: FrameResult, header: Any, types: MessageTypes,
         top_k=cloud_message(cloud_fields(result), header, types),
         top_k_poses=pose_array_message(pose_positions(result), header, types),
         grasps=grasps_message(grasps, header, types),
-        grasp_markers=grasp_markers_message(grasps, header, types) if want_markers else None,
+        grasp_markers=(grasp_markers_message(grasps, header, types, result.gripper)
+                       if want_markers else None),
     )

@@ -24,6 +24,7 @@ import sys
 import time
 from collections.abc import Callable, MutableMapping
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
 from itertools import pairwise
 from pathlib import Path
 from typing import Any
@@ -71,6 +72,7 @@ from ..config import (
     parameters_help,
 )
 from ..core.backbone import candidate_dtype, resolve_device
+from ..core.collision import Gripper
 from ..core.encodings import EncodingError
 from ..core.head import Head, HeadError, load_head
 from ..core.pipeline import Pipeline, build_pipeline
@@ -590,6 +592,8 @@ class AffordanceNode(Node):
         except Exception as exc:  # never let one frame stop the node (depth already let go)
             self._frame_failed(exc)
             return
+        if blocked := sum(g.has_3d and not g.collision_free for g in result.grasps):
+            self.stats.on_without_free_grasp(blocked)
         if result.no_picks:
             self.stats.on_without_picks()
             self.get_logger().warning(
@@ -673,6 +677,9 @@ class AffordanceNode(Node):
         for name in ("refine_radius", "gripper_max_width", "grasp_margin"):
             if name in changes:  # read by every frame's finish (Pipeline.grasp_settings)
                 setattr(self.pipeline, name, float(changes[name]))
+        if model := {field: float(changes[name]) for field, name in
+                     Gripper.PARAMETERS.items() if name in changes}:
+            self.pipeline.gripper = replace(self.pipeline.gripper, **model)
         if "overlay_alpha" in changes:
             self.pipeline.overlay_alpha = float(changes["overlay_alpha"])
         if "publish_overlay" in changes:

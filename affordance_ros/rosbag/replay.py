@@ -224,7 +224,9 @@ class Replayer:
                              {k: 1000 * v for k, v in frame_result.timings.items()},
                              (frame_result.picks[0].u, frame_result.picks[0].v)
                              if frame_result.picks else None,
-                             frame.depth_m is not None and frame.intrinsics is not None)
+                             frame.depth_m is not None and frame.intrinsics is not None,
+                             grasps_3d=sum(g.has_3d for g in frame_result.grasps),
+                             grasps_free=sum(g.collision_free for g in frame_result.grasps))
         where = f"stamp {stamp:.3f} (frame {record.index})"
         rods = self.options.parts.get(msg.header.stamp.sec * 1_000_000_000
                                       + msg.header.stamp.nanosec) \

@@ -36,6 +36,8 @@ class FrameRecord:
     metrics: dict[str, dict[str, float]] = field(default_factory=dict)
     grasp: dict[str, float] = field(default_factory=dict)  # the best grasp against the
     #                                                        frame's parts, when they are known
+    grasps_3d: int = 0     # the frame's picks with a 3D grasp (with depth)
+    grasps_free: int = 0   # of those, the ones free of the observed depth (on ~/grasps)
 
 
 @dataclass
@@ -68,6 +70,19 @@ class ReplayResult:
         rows = [f.grasp for f in self.frames if f.grasp]
         return _means(rows, metrics.GRASP_METRICS) if rows else None
 
+    def collision_free(self) -> float | None:
+        """The share of the 3D grasps, over the frames with depth, that the check against
+        the depth found free (those ``~/grasps`` carries); None without any."""
+        total = sum(f.grasps_3d for f in self.frames)
+        return sum(f.grasps_free for f in self.frames) / total if total else None
+
+    def grasp_summary(self) -> dict[str, float | None] | None:
+        """The grasp metrics (:meth:`grasp_means`) and ``collision_free``, where defined."""
+        means, free = self.grasp_means(), self.collision_free()
+        if free is None:
+            return means
+        return {**(means or {}), "collision_free": free}
+
     def timing_stats(self) -> dict[str, dict[str, float]]:
         stages = sorted({k for f in self.frames for k in f.timings_ms})
         stats = {}
@@ -93,7 +108,7 @@ class ReplayResult:
             "frames": len(self.frames), "rejected": self.rejected,
             "interrupted": self.interrupted, "wall_s": self.wall_s, "fps": self.fps(),
             "output_counts": self.counts, "timing_ms": self.timing_stats(),
-            "metrics": self.metric_means(), "grasps": self.grasp_means(),
+            "metrics": self.metric_means(), "grasps": self.grasp_summary(),
             "per_frame": [asdict(f) for f in self.frames]})
 
     def markdown(self) -> str:
@@ -106,6 +121,8 @@ class ReplayResult:
                  f"- backbone: {self.backbone}; scorer: {self.scorer}",
                  f"- frames: {len(self.frames)} in {self.wall_s:.2f} s ({self.fps():.2f} fps)"
                  + (f"; rejected {len(self.rejected)}" if self.rejected else ""), ""]
+        if (free := self.collision_free()) is not None:
+            lines[-1:-1] = [f"- 3D grasps free of the depth (on `~/grasps`): {free:.3f}"]
         means = self.metric_means()
         if means:
             lines += ["## Against the ground-truth graspable masks", "",

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from ..core.collision import Gripper
 from . import scenes
 
 #: Widest opening of the gripper (m): a Franka Hand's 80 mm, as ``grasps.GRIPPER_MAX_WIDTH``.
@@ -50,6 +51,11 @@ GRIP_FORCE = 70.0
 PRE_GRASP, LIFT, HOLD = 0.10, 0.10, 2.0
 #: Closing line beyond the surface point along the approach (m); fingertips kept this high.
 DEPTH, TABLE_CLEARANCE = 0.012, 0.003
+#: The gripper as the grasp check (core/collision.py) models it: this simulator's values.
+GRIPPER = Gripper(max_width=GRIPPER_MAX_WIDTH, finger_width=PAD[1], finger_thickness=PAD[0],
+                  finger_length=PAD[2], palm_width=GRIPPER_MAX_WIDTH + 2 * PAD[0],
+                  palm_thickness=PAD[1], palm_depth=PALM, depth=DEPTH + TIP,
+                  standoff=PRE_GRASP)
 #: Lifted far enough (m), and the approach contact force (N) that stops the approach.
 MIN_LIFT, COLLISION_FORCE = 0.05, 3.0
 #: Hand speed (m/s), time to close the fingers and to let the grip settle (s).
@@ -65,8 +71,9 @@ PAD_FRICTION, OBJECT_FRICTION, TABLE_FRICTION = 1.0, 0.5, 0.4
 #: Why a grasp failed: the fingers closed on nothing; the approach met something (a contact
 #: force above COLLISION_FORCE stops it); the object was not lifted MIN_LIFT or left the
 #: fingers; the object held is not the one under the grasp point; the simulation diverged
-#: (MuJoCo's own check: counted as a failure, and shown, never silently).
-CAUSES = ("missed", "collided", "slipped", "wrong_object", "unstable")
+#: (MuJoCo's own check: counted as a failure, and shown, never silently); the planner was
+#: given no grasp (every pick's grasp failed the check against the depth: nothing to run).
+CAUSES = ("missed", "collided", "slipped", "wrong_object", "unstable", "no_grasp")
 _DIVERGED = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
              mujoco.mjtWarning.mjWARN_BADQACC)
 #: The closing target lies this far past closed (m), so a finger pressing on an object

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from affordance_ros.config import load_defaults
 from affordance_ros.core.head import Head, HeadError, HeadFile, HeadInfo, ScoringHead, save_heads
 from affordance_ros.core.pipeline import (
     Pipeline,
@@ -81,10 +82,10 @@ def test_a_swap_swaps_the_whole_file_and_unknown_tasks_are_left_out(tiny_backbon
 def test_build_pipeline_runs_the_tasks_asked_for(tiny_backbone, tmp_path):
     path = save_heads(heads_for(tiny_backbone, ("graspable", "cut", "scoop")),
                       tmp_path / "tasks.safetensors")
-    settings = {"backbone": tiny_backbone.spec, "head": str(path), "device": "cpu",
-                "dtype": "float32", "mode": "full", "input_size": 224, "top_k": 5,
-                "min_separation": 0.0, "overlay_alpha": 0.5, "refine_radius": 0.5,
-                "gripper_max_width": 0.08, "grasp_margin": 0.01}
+    settings = dict(load_defaults(), backbone=tiny_backbone.spec, head=str(path),
+                    device="cpu", dtype="float32", mode="full", input_size=224, top_k=5,
+                    min_separation=0.0, overlay_alpha=0.5, refine_radius=0.5,
+                    gripper_max_width=0.08, grasp_margin=0.01)
     assert build_pipeline(settings).tasks == ("graspable", "cut", "scoop")
     pipeline = build_pipeline(settings, tasks=["scoop", "graspable"])
     assert pipeline.tasks == ("scoop", "graspable") and pipeline.head.task == "scoop"

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from affordance_ros.config import load_defaults
-from affordance_ros.core import grasps
+from affordance_ros.core import collision, grasps
 from affordance_ros.core import heatmap as hm
 from affordance_ros.core.geometry import Intrinsics
 from affordance_ros.core.pipeline import GraspSettings, Pipeline, build_pipeline
@@ -38,9 +38,13 @@ def test_finish_refines_picks_pixels_and_gives_one_grasp_per_pick(tiny_backbone,
     assert len(result.grasps) == len(result.picks) == 4
     assert [g.pick for g in result.grasps] == result.picks
     assert all(g.has_3d and g.width <= 0.03 for g in result.grasps)
-    expected = grasps.propose(result.heatmap, result.picks, geo, depth, intrinsics,
+    proposed = grasps.propose(result.heatmap, result.picks, geo, depth, intrinsics,
                               gripper_max_width=0.03, margin=0.005)
-    assert result.grasps == expected
+    expected = collision.check_grasps(proposed, depth, intrinsics,
+                                      pipeline.grasp_settings.gripper,
+                                      grasps.support_plane(depth, intrinsics), 0.005)
+    assert result.grasps == expected and all(g.collision for g in expected)
+    assert pipeline.grasp_settings.gripper.max_width == 0.03
     drawn = hm.overlay(frame.rgb, result.heatmap, pipeline.overlay_alpha, grasps=expected)
     np.testing.assert_array_equal(result.overlay, drawn)
     assert not np.array_equal(result.overlay, hm.overlay(frame.rgb, result.heatmap))
@@ -58,10 +62,16 @@ def test_without_depth_the_grasps_are_2d_and_radius_0_leaves_the_heatmap_unrefin
 def test_the_grasp_settings_come_from_the_parameters(tiny_dinov2_dir):
     defaults = load_defaults()
     settings = dict(defaults, backbone=str(tiny_dinov2_dir), device="cpu", dtype="float32",
-                    refine_radius=2.0, gripper_max_width=0.05, grasp_margin=0.0)
+                    refine_radius=2.0, gripper_max_width=0.05, grasp_margin=0.0,
+                    gripper_finger_length=0.06, grasp_standoff=0.2)
     pipeline = build_pipeline(settings)
+    model = collision.Gripper(**{**{f: defaults[n] for f, n in
+                                    collision.Gripper.PARAMETERS.items()},
+                                 "max_width": 0.05, "finger_length": 0.06, "standoff": 0.2})
     assert pipeline.grasp_settings == GraspSettings(defaults["top_k"],
-                                                    defaults["min_separation"], 2.0, 0.05, 0.0)
+                                                    defaults["min_separation"], 2.0, 0.05, 0.0,
+                                                    model)
     by_hand = Pipeline(pipeline.backbone)   # the configured values where none are given
     assert (by_hand.refine_radius, by_hand.gripper_max_width, by_hand.grasp_margin) == \
         (defaults["refine_radius"], defaults["gripper_max_width"], defaults["grasp_margin"])
+    assert by_hand.grasp_settings.gripper == collision.Gripper.from_settings(defaults)
