@@ -59,10 +59,14 @@ SUPPORT_BAND = 0.004
 CLEARANCE_RANGE = 0.02
 #: A free candidate with at least this clearance (m) scores its pick's full heatmap score.
 CLEARANCE_SCALE = 0.005
-#: Above this share of holes under the fingers and the gap between them, a grasp is unknown.
-UNKNOWN_SHARE = 0.5
-#: The window's samples across, at most (its every n-th pixel).
-SAMPLE_SIDE = 48
+#: Above this share of holes in the square the fingers span at the grasp, a grasp is unknown.
+UNKNOWN_SHARE = 0.25
+#: The fingers and the palm collide with points this close (m) to them too: the depth's
+#: noise and the spacing of the samples.
+COLLISION_MARGIN = 0.002
+#: Samples across, at most (every n-th pixel): of the window, and of the square around the
+#: grasp the fingers span (finer: a finger a few mm from the part is what is tested).
+SAMPLE_SIDE, FINE_SIDE = 48, 40
 #: Tilts (degrees) of the approach about the part's axis that candidates try, after 0; 90 is
 #: from the side for a grasp from above (and around the part for one from the side).
 TILTS = (30.0, -30.0, 60.0, -60.0, 90.0, -90.0)
@@ -101,11 +105,14 @@ class Gripper:
     def boxes(self, width: np.ndarray, tip: np.ndarray, swept: bool = True) -> np.ndarray:
         """(C, 4, 2, 3) boxes of C grasps, low and high corners in the grasp frame: the two
         fingers' and the palm's volumes (``swept``: from ``standoff`` back to the grasp),
-        then the gap between the fingers at the grasp; ``width`` and ``tip`` (C,): the
-        opening and how far beyond the origin the fingertips reach."""
+        then the gap between the fingers at the grasp, beyond the origin (where the part
+        is); ``width`` and ``tip`` (C,): the opening and how far beyond the origin the
+        fingertips reach."""
         base, per_half, per_tip = _templates(self, swept)
-        return (base + (np.asarray(width) / 2)[:, None, None, None] * per_half
-                + np.asarray(tip)[:, None, None, None] * per_tip)
+        boxes = (base + (np.asarray(width) / 2)[:, None, None, None] * per_half
+                 + np.asarray(tip)[:, None, None, None] * per_tip)
+        boxes[:, 3, 0, 2] = np.maximum(boxes[:, 3, 0, 2], 0.0)   # the part: beyond the origin
+        return boxes
 
     def outline(self, width: float, tip: float) -> list[tuple[float, float, float]]:
         """The gripper at a grasp as line-list end points (grasp frame, in the plane y = 0):
@@ -173,12 +180,12 @@ _TILT_COS_SIN = (np.cos(np.radians((0.0, *TILTS))), np.sin(np.radians((0.0, *TIL
 
 @dataclass(frozen=True)
 class _Sample:
-    """A window's surface points (N, 3, camera frame; with a support, only those standing
-    more than SUPPORT_BAND above it), its hole mask and the sample grid (u0, v0, stride)."""
+    """The surface points (N, 3, camera frame; with a support, only those standing more
+    than SUPPORT_BAND above it) of the window and of the square the fingers span at the
+    grasp, and the share of that square's samples that have no depth."""
 
     points: np.ndarray
-    holes: np.ndarray
-    grid: tuple[int, int, int]
+    holes: float
 
 
 def check(depth_m: np.ndarray, intrinsics: Intrinsics, origin: Sequence[float],
@@ -199,10 +206,9 @@ def check(depth_m: np.ndarray, intrinsics: Intrinsics, origin: Sequence[float],
     # how far outside each box (C, 4, 3, N): <= 0 along every axis inside it
     q = np.einsum("nk,ckj->cjn", sample.points - origin, rotations)[:, None]
     beyond = np.maximum(boxes[:, :, 0, :, None] - q, q - boxes[:, :, 1, :, None])
-    inside = (beyond <= 0).all(axis=2)   # (C, 4, N)
+    inside = (beyond <= _GROWN).all(axis=2)   # (C, 4, N)
     hit = inside[:, :3].any(axis=(1, 2)) | (lowest < 0)   # the table: an obstacle unseen too
-    unknown = ~hit & (_hole_share(sample, intrinsics, origin, widths, gripper)
-                      > UNKNOWN_SHARE)
+    unknown = ~hit & (sample.holes > UNKNOWN_SHARE)
     colliding = hit | (~unknown & ~inside[:, 3].any(axis=1))   # or closing on nothing
     outcome = np.where(colliding, COLLIDES, np.where(unknown, UNKNOWN, FREE)).astype(object)
     clearance = np.where(colliding, 0.0, np.where(unknown, np.nan, CLEARANCE_RANGE))
@@ -238,6 +244,9 @@ def _tips(origin: np.ndarray, rotations: np.ndarray, widths: np.ndarray, gripper
     return tip, lowest
 
 
+#: How far each box is grown for the test of what lies inside it: the hand's by
+#: COLLISION_MARGIN, the gap between the fingers not at all.
+_GROWN = np.array([COLLISION_MARGIN] * 3 + [0.0])[None, :, None, None]
 #: Which of a box's low (0) and high (1) corners gives each of its 8 corners' coordinates.
 _CORNER_PICK = np.array([[i >> 2 & 1, i >> 1 & 1, i & 1] for i in range(8)])
 
@@ -275,17 +284,38 @@ def _window(depth_m: np.ndarray, intrinsics: Intrinsics, origin: np.ndarray,
             rotations: np.ndarray, boxes: np.ndarray, support: SupportPlane | None
             ) -> _Sample | None:
     """The samples of the pixels that the candidates' swept volumes (``boxes``), grown by
-    CLEARANCE_RANGE, project into, every n-th pixel (at most SAMPLE_SIDE across); None
-    where that is no pixel."""
+    CLEARANCE_RANGE, project into, every n-th pixel (at most SAMPLE_SIDE across), and of
+    the square around the origin that the fingers at the widest candidate span, seen face
+    on (at most FINE_SIDE across); None where the window holds no pixel."""
     hand = boxes[:, :3]
     grown = np.stack([hand[:, :, 0].min(axis=1) - CLEARANCE_RANGE,
                       hand[:, :, 1].max(axis=1) + CLEARANCE_RANGE], axis=1)
     corners = origin + np.einsum("cpk,cjk->cpj", _corners(grown), rotations)
-    u0, u1, v0, v1 = _pixel_box(corners, intrinsics, depth_m.shape)
-    if u1 <= u0 or v1 <= v0:
+    box = _pixel_box(corners, intrinsics, depth_m.shape)
+    if box[1] <= box[0] or box[3] <= box[2]:
         return None
-    stride = max(1, -(-max(u1 - u0, v1 - v0) // SAMPLE_SIDE))
+    reach = float(boxes[:, 0, 1, 0].max())   # the outer face of the widest finger
+    u = intrinsics.fx * origin[0] / origin[2] + intrinsics.cx
+    v = intrinsics.fy * origin[1] / origin[2] + intrinsics.cy
+    du, dv = intrinsics.fx * reach / origin[2], intrinsics.fy * reach / origin[2]
+    height, width = depth_m.shape[:2]
+    fine = (max(0, math.ceil(u - du)), min(width, math.floor(u + du) + 1),
+            max(0, math.ceil(v - dv)), min(height, math.floor(v + dv) + 1))
+    points, _ = _points(depth_m, intrinsics, box, SAMPLE_SIDE, support)
+    near, holes = _points(depth_m, intrinsics, fine, FINE_SIDE, support)
+    return _Sample(np.concatenate([points, near]), holes)
+
+
+def _points(depth_m: np.ndarray, intrinsics: Intrinsics, box: tuple[int, int, int, int],
+            side: int, support: SupportPlane | None) -> tuple[np.ndarray, float]:
+    """The surface points (N, 3) of every n-th pixel of ``box`` (u0, u1, v0, v1), at most
+    ``side`` across, less the support's; and the share of those samples without depth (1
+    for an empty box)."""
+    u0, u1, v0, v1 = box
+    stride = max(1, -(-max(u1 - u0, v1 - v0) // side))
     z = depth_m[v0:v1:stride, u0:u1:stride]
+    if not z.size:
+        return np.empty((0, 3)), 1.0
     valid = (z > 0) & (z < np.inf)   # NaN compares false
     ray_x = (np.arange(u0, u1, stride) - intrinsics.cx) / intrinsics.fx
     ray_y = (np.arange(v0, v1, stride) - intrinsics.cy) / intrinsics.fy
@@ -296,25 +326,8 @@ def _window(depth_m: np.ndarray, intrinsics: Intrinsics, origin: np.ndarray,
         keep = valid & (z * facing - support.offset > SUPPORT_BAND)
     vv, uu = np.nonzero(keep)
     zs = z[vv, uu].astype(np.float64)
-    points = np.stack([ray_x[uu] * zs, ray_y[vv] * zs, zs], axis=1)
-    return _Sample(points, ~valid, (u0, v0, stride))
-
-
-def _hole_share(sample: _Sample, intrinsics: Intrinsics, origin: np.ndarray,
-                widths: np.ndarray, gripper: Gripper) -> float:
-    """The share of the window's samples with no depth in the square around the grasp's
-    origin that the fingers at its widest candidate span, seen face on (1 where the square
-    holds no sample)."""
-    u0, v0, stride = sample.grid
-    reach = float(widths.max()) / 2 + gripper.finger_thickness
-    u = intrinsics.fx * origin[0] / origin[2] + intrinsics.cx
-    v = intrinsics.fy * origin[1] / origin[2] + intrinsics.cy
-    du, dv = intrinsics.fx * reach / origin[2], intrinsics.fy * reach / origin[2]
-    block = sample.holes[max(0, math.ceil((v - dv - v0) / stride)):
-                         max(0, math.floor((v + dv - v0) / stride) + 1),
-                         max(0, math.ceil((u - du - u0) / stride)):
-                         max(0, math.floor((u + du - u0) / stride) + 1)]
-    return np.count_nonzero(block) / block.size if block.size else 1.0
+    return (np.stack([ray_x[uu] * zs, ray_y[vv] * zs, zs], axis=1),
+            1.0 - np.count_nonzero(valid) / valid.size)
 
 
 def choose(grasp: Grasp, depth_m: np.ndarray, intrinsics: Intrinsics, gripper: Gripper,
