@@ -10,7 +10,11 @@ printed: median and fastest per frame, in milliseconds:
   publishes), and for scale ``unrefined``: ``heatmap.heatmap``;
 - ``pixel picks``: ``grasps.pixel_picks``, top-K with the node's separation;
 - ``grasps 2D`` / ``grasps 3D``: ``grasps.propose`` for those K picks without depth / with
-  depth and intrinsics;
+  depth and intrinsics (today's grasp stage before #25);
+- ``grasps 3D+check``: the grasp stage as the pipeline runs it since #25 (``grasps.propose``
+  with the frame's support plane, then ``collision.check_grasps``: each 3D grasp checked
+  against the depth, candidates where the proposal does not clear it), and ``check``
+  alone (the candidates and the check, the support plane given);
 - for scale, ``patch top-K``: ``heatmap.top_k``, the patch-centre picks.
 
 Run: ``python bench/grasp_cost.py [--repeats 300] [--k 5]``.
@@ -27,7 +31,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from affordance_ros.config import load_defaults
-from affordance_ros.core import grasps, refine
+from affordance_ros.core import collision, grasps, refine
 from affordance_ros.core import heatmap as hm
 from affordance_ros.core.geometry import Intrinsics, plan_geometry
 from affordance_ros.synthetic import scenes
@@ -72,27 +76,43 @@ def main(argv: Sequence[str] | None = None) -> int:
     rgb, depth, intrinsics, geo, scores = frame_inputs()
     refined = refine.refined_heatmap(scores, rgb, geo, radius)
     picks = grasps.pixel_picks(refined, scores, geo, args.k, separation)
+    gripper = collision.Gripper.from_settings(defaults)
+    support = grasps.support_plane(depth, intrinsics)
+    proposed = grasps.propose(refined, picks, geo, depth, intrinsics, support=support, **jaw)
+
+    def checked() -> list[grasps.Grasp]:
+        plane = grasps.support_plane(depth, intrinsics)
+        return collision.check_grasps(
+            grasps.propose(refined, picks, geo, depth, intrinsics, support=plane, **jaw),
+            depth, intrinsics, gripper, plane, jaw["margin"])
+
     stages = {
         "heatmap": lambda: refine.refined_heatmap(scores, rgb, geo, radius),
         "pixel picks": lambda: grasps.pixel_picks(refined, scores, geo, args.k, separation),
         "grasps 2D": lambda: grasps.propose(refined, picks, geo, **jaw),
         "grasps 3D": lambda: grasps.propose(refined, picks, geo, depth, intrinsics, **jaw),
+        "grasps 3D+check": checked,
+        "check": lambda: collision.check_grasps(proposed, depth, intrinsics, gripper, support,
+                                                jaw["margin"]),
         "unrefined": lambda: hm.heatmap(scores, geo),
         "patch top-K": lambda: hm.top_k(scores, geo, args.k, separation),
     }
     times = timed(stages, args.repeats)
-    found = grasps.propose(refined, picks, geo, depth, intrinsics, **jaw)
+    found = checked()
     print(f"{WIDTH}x{HEIGHT}, refine radius {radius:g} cells, {len(picks)} picks "
-          f"{separation:g} px apart, {sum(g.has_3d for g in found)} with 3D; "
-          f"{args.repeats} rounds")
-    print(f"  {'stage':<12} {'median ms':>10} {'fastest ms':>11}")
+          f"{separation:g} px apart, {sum(g.has_3d for g in found)} with 3D, "
+          f"{sum(g.collision_free for g in found)} free of the depth; {args.repeats} rounds")
+    print(f"  {'stage':<16} {'median ms':>10} {'fastest ms':>11}")
     for name, values in times.items():
-        print(f"  {name:<12} {1e3 * statistics.median(values):>10.3f} "
+        print(f"  {name:<16} {1e3 * statistics.median(values):>10.3f} "
               f"{1e3 * min(values):>11.3f}")
     total = sum(statistics.median(times[n]) for n in ("heatmap", "pixel picks", "grasps 3D"))
     before = sum(statistics.median(times[n]) for n in ("unrefined", "patch top-K"))
     print(f"heatmap + pixel picks + grasps 3D: {1e3 * total:.3f} ms per frame (medians), "
           f"against {1e3 * before:.3f} ms for the unrefined heatmap and patch top-K")
+    extra = (statistics.median(times["grasps 3D+check"]) - statistics.median(times["grasps 3D"]))
+    print(f"the check and its candidates: +{1e3 * extra:.3f} ms over today's grasps 3D "
+          f"(medians; goal <= 1.5 ms for 5 picks)")
     return 0
 
 

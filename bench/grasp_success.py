@@ -25,7 +25,7 @@ its training data when no ``--head`` is given (the demo's head: ``make demo``'s 
 ``--json FILE`` gets ``success.<scorer>.{rate, ci_low, ci_high, on_part, n}`` and more.
 
 Run: ``python bench/grasp_success.py [--scenes 30] [--seed 16] [--head HEAD]
-[--output results/grasp_success] [--json FILE]``.
+[--output results/grasp_success] [--json FILE] [--no-part-check]``.
 """
 
 from __future__ import annotations
@@ -169,8 +169,9 @@ def run(args: argparse.Namespace) -> dict:
             views = [_mark(frame.rgb, {s: picks[s] for s in scorers if s in picks})]
             titles = [f"scene {index}"]
             trials = [(s, None, *picks[s]) for s in scorers if s in picks]
-            trials += [("check-part" if graspable else "check-rest", kind, u, v)
-                       for kind, graspable, u, v in _part_centres(scene, parts)]
+            if args.part_check:
+                trials += [("check-part" if graspable else "check-rest", kind, u, v)
+                           for kind, graspable, u, v in _part_centres(scene, parts)]
             for name, kind, u, v in trials:
                 t0 = time.perf_counter()
                 pose = poses.get(name) if kind is None and args.poses == "node" else None
@@ -277,6 +278,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scorers", default=",".join(SCORERS),
                         help=f"comma-separated, of {', '.join(SCORERS)}")
     parser.add_argument("--pictures", type=int, default=3, help="scenes in grasps.png")
+    parser.add_argument("--no-part-check", dest="part_check", action="store_false",
+                        help="leave out the part check (two grasps per object and scene: "
+                             "most of the simulation time)")
     parser.add_argument("--poses", choices=("node", "geometry"), default="node",
                         help="how the head's and the baseline's picks become grasps: the "
                              "node's own 3D grasps (core/grasps.py, from the rendered depth), "

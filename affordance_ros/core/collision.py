@@ -66,7 +66,7 @@ UNKNOWN_SHARE = 0.25
 COLLISION_MARGIN = 0.002
 #: Samples across, at most (every n-th pixel): of the window, and of the square around the
 #: grasp the fingers span (finer: a finger a few mm from the part is what is tested).
-SAMPLE_SIDE, FINE_SIDE = 48, 40
+SAMPLE_SIDE, FINE_SIDE = 48, 28
 #: Tilts (degrees) of the approach about the part's axis that candidates try, after 0; 90 is
 #: from the side for a grasp from above (and around the part for one from the side).
 TILTS = (30.0, -30.0, 60.0, -60.0, 90.0, -90.0)
@@ -213,11 +213,12 @@ def check(depth_m: np.ndarray, intrinsics: Intrinsics, origin: Sequence[float],
     outcome = np.where(colliding, COLLIDES, np.where(unknown, UNKNOWN, FREE)).astype(object)
     clearance = np.where(colliding, 0.0, np.where(unknown, np.nan, CLEARANCE_RANGE))
     free = outcome == FREE
-    if free.any() and q.shape[3]:
-        out = np.maximum(beyond[free, :3], 0.0)
-        gap = (out * out).sum(axis=2).min(axis=1)   # squared, (F, N)
-        gap[np.abs(q[free, 0, 0]) <= (widths[free] / 2)[:, None]] = np.inf   # the part
-        clearance[free] = np.minimum(np.sqrt(gap.min(axis=1)), CLEARANCE_RANGE)
+    obstacle = np.abs(q[:, 0, 0]) > (widths / 2)[:, None]   # not the part between the planes
+    for c in np.flatnonzero(outcome == FREE):
+        out = np.maximum(beyond[c, :3][:, :, obstacle[c]], 0.0)   # (3 boxes, 3, M)
+        if out.shape[2]:
+            gap = math.sqrt(float((out * out).sum(axis=1).min()))
+            clearance[c] = min(gap, CLEARANCE_RANGE)
     return Checked(outcome, clearance, tip)
 
 

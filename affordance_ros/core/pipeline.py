@@ -98,6 +98,12 @@ def grasp_outputs(rgb: np.ndarray, geo: FrameGeometry, scores: np.ndarray,
     return heat, picks, found
 
 
+def planner_grasps(grasps: Sequence[gr.Grasp]) -> list[gr.Grasp]:
+    """The grasps a planner is given (``~/grasps``), best first: the 3D ones the check
+    against the depth found free (or, where it did not run, every 3D one)."""
+    return [g for g in grasps if g.has_3d and g.collision in (collision.FREE, "")]
+
+
 def score_features(features: Features, head: Head | None) -> np.ndarray:
     """Patch scores from the head, or the DINO feature-norm baseline when there is none."""
     return features.norms if head is None else head.score(features.tokens)

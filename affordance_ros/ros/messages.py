@@ -20,7 +20,7 @@ from ..config import NODE_NAME
 from ..core.collision import Gripper
 from ..core.encodings import ImageFields, rgb_to_fields, scalar_to_fields
 from ..core.grasps import Grasp
-from ..core.pipeline import FrameResult
+from ..core.pipeline import FrameResult, planner_grasps
 
 #: Output name -> ROS message type, in publishing order.
 OUTPUT_TYPES: dict[str, str] = {
@@ -194,7 +194,7 @@ def grasp_poses(result: FrameResult) -> list[Grasp]:
     """The 3D grasps free of the observed depth, best first: ``~/grasps`` and
     ``~/grasp_markers`` hold only these (a pick whose grasp collides or whose depth is
     unknown stays on ``~/top_k`` alone), so a pose is never NaN."""
-    return [grasp for grasp in result.grasps if grasp.has_3d and grasp.collision_free]
+    return planner_grasps(result.grasps)
 
 
 def gripper_lines(grasp: Grasp, gripper: Gripper) -> list[tuple[float, float, float]]:

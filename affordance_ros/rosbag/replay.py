@@ -26,7 +26,13 @@ from rosbags.interfaces import Connection
 from rosbags.rosbag2 import Reader
 
 from ..core.encodings import DEPTH_ENCODINGS, EncodingError, mask_to_uint8
-from ..core.pipeline import FrameResult, Pipeline, comparison_tiles, score_features
+from ..core.pipeline import (
+    FrameResult,
+    Pipeline,
+    comparison_tiles,
+    planner_grasps,
+    score_features,
+)
 from ..learn import metrics
 from ..ros import frames
 from ..ros.frames import DepthBuffer, intrinsics_from_info, stamp_seconds
@@ -129,8 +135,8 @@ class ReplayOptions:
     depth_slop: float = 0.05
     max_pixels: int | None = None
     png_dir: Path | None = None
-    #: Colour stamp in ns -> that frame's graspable parts (:mod:`learn.parts`): the best grasp
-    #: of each frame with depth is scored against them (:func:`metrics.top_grasp_checks`).
+    #: Colour stamp in ns -> that frame's graspable parts (:mod:`learn.parts`): the first grasp
+    #: on ~/grasps of each frame with depth is scored against them (metrics.top_grasp_checks).
     parts: Mapping[int, Sequence[metrics.Rod]] | None = None
 
 
@@ -232,8 +238,9 @@ class Replayer:
                                       + msg.header.stamp.nanosec) \
             if self.options.parts is not None and record.depth_used else None
         if rods:
+            planned = planner_grasps(frame_result.grasps)   # what ~/grasps offers first
             record.grasp = metrics.top_grasp_checks(
-                frame_result.grasps[0] if frame_result.grasps else None, rods,
+                planned[0] if planned else None, rods,
                 self.pipeline.gripper_max_width)
         if frame.depth_error:  # the points are NaN; the node counts this as a rejection
             self.result.rejected.append(f"{self.topics.depth} {where}: {frame.depth_error}")
