@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import array
 import math
+from dataclasses import replace
 
 import builtin_interfaces.msg
 import geometry_msgs.msg
@@ -14,6 +15,7 @@ import std_msgs.msg
 import visualization_msgs.msg
 from rosbags.typesys import Stores, get_typestore
 
+from affordance_ros.core import collision
 from affordance_ros.core.encodings import image_to_rgb, rgb_to_fields
 from affordance_ros.core.geometry import Intrinsics, deproject
 from affordance_ros.core.grasps import Grasp, frame_rotation, rotation_to_quaternion
@@ -44,7 +46,7 @@ def _result(with_overlay: bool = True, depth: bool = True) -> FrameResult:
     if depth:  # the first pick has depth, the second none: its 3D fields stay NaN
         quaternion = rotation_to_quaternion(frame_rotation(APPROACH, CLOSING))
         grasps[0] = Grasp(picks[0], 5.5, 2.0, 0.0, 6.0, 2.0, 1.0, (0.1, -0.2, 1.5), APPROACH,
-                          CLOSING, quaternion, 0.05)
+                          CLOSING, quaternion, 0.05, "free", 0.012, 0.02)
     return FrameResult(heat, heat[:2, :2], picks, points, None, overlay, grasps=grasps)
 
 
@@ -85,12 +87,12 @@ def test_field_builders_hold_the_result():
     assert not cloud.is_dense and not cloud.is_bigendian
     assert [f[0] for f in cloud.fields] == ["x", "y", "z", "score", "u", "v", "width",
                                             "width_px", "angle", "nx", "ny", "nz", "qx",
-                                            "qy", "qz", "qw"]
+                                            "qy", "qz", "qw", "clearance"]
     assert [f[1] for f in cloud.fields] == list(range(0, 4 * n, 4))
     points = np.frombuffer(cloud.data, "<f4").reshape(2, n)
     quaternion = result.grasps[0].quaternion
     np.testing.assert_allclose(points[0], [0.1, -0.2, 1.5, 1.0, 5, 2, 0.05, 6.0, 0.0,
-                                           *APPROACH, *quaternion], rtol=1e-6)
+                                           *APPROACH, *quaternion, 0.012], rtol=1e-6)
     # Without depth: the 3D fields NaN, the 2D ones (score, u, v, width_px, angle) filled.
     assert np.isnan(points[1, :3]).all() and np.isnan(points[1, 6]) and \
         np.isnan(points[1, 9:]).all()
@@ -130,11 +132,41 @@ def test_grasp_markers_clear_then_draw_a_gripper_per_3d_grasp(flavour):
         pytest.approx((_result().grasps[0].quaternion[3], 1.5))
     ends = np.array([(pt.x, pt.y, pt.z) for pt in gripper.points])
     assert len(ends) % 2 == 0 and np.isfinite(ends).all()
-    assert ends[:, 0].max() - ends[:, 0].min() == pytest.approx(0.05)  # the grasp's width
-    assert ends[:, 2].max() == 0.0 and (ends[:, 2] < 0).any()  # fingers end at the contact
+    # the gripper model at the grasp: its fingers' inner faces at the grasp's opening, their
+    # tips as far beyond the origin as the check let them reach, the palm its width
+    model = collision.Gripper()
+    np.testing.assert_allclose(ends, model.outline(0.05, 0.02))
+    faces = np.unique(np.round(np.abs(ends[ends[:, 2] > 0.02 - model.finger_length + 1e-9, 0]),
+                               9))
+    np.testing.assert_allclose(faces, [0.025, 0.025 + model.finger_thickness])
+    assert ends[:, 2].max() == pytest.approx(0.02)
+    assert ends[:, 0].max() - ends[:, 0].min() == pytest.approx(model.palm_width)
     assert (gripper.color.r, gripper.color.g) == pytest.approx((0.0, 1.0))  # score 1: green
     none = messages.build_outputs(_result(depth=False), header, types, want_markers=True)
     assert [m.action for m in none.grasp_markers.markers] == [messages.MARKER_DELETEALL]
+
+
+@pytest.mark.parametrize("outcome", [collision.COLLIDES, collision.UNKNOWN])
+def test_a_grasp_not_free_of_the_depth_stays_on_top_k_only(outcome):
+    """A pick whose every candidate collides (or whose depth is unknown) keeps its fields on
+    ``~/top_k``, its clearance 0 (NaN: unknown), and is on neither ``~/grasps`` nor the
+    markers; a smaller gripper model draws smaller markers."""
+    result = _result()
+    clearance = 0.0 if outcome == collision.COLLIDES else math.nan
+    blocked = replace(result.grasps[0], collision=outcome, clearance=clearance)
+    result = replace(result, grasps=[blocked, result.grasps[1]])
+    out = messages.build_outputs(result, _rclpy_header(), RCLPY_TYPES, want_markers=True)
+    assert list(out.grasps.poses) == []
+    assert [m.action for m in out.grasp_markers.markers] == [messages.MARKER_DELETEALL]
+    n = len(messages.CLOUD_FIELDS)
+    row = np.frombuffer(out.top_k.data, "<f4").reshape(2, n)[0]
+    np.testing.assert_allclose(row[6], 0.05, rtol=1e-6)   # its width is still there
+    np.testing.assert_equal(row[-1], np.float32(clearance))
+    small = collision.Gripper(finger_length=0.03, palm_width=0.07)
+    drawn = messages.build_outputs(replace(_result(), gripper=small), _rclpy_header(),
+                                   RCLPY_TYPES, want_markers=True).grasp_markers.markers[1]
+    ends = np.array([(pt.x, pt.y, pt.z) for pt in drawn.points])
+    np.testing.assert_allclose(ends, small.outline(0.05, 0.02))
 
 
 def test_message_modules_must_all_be_given():
