@@ -17,7 +17,10 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from visualization_msgs.msg import MarkerArray
 
+from affordance_ros.config import load_defaults
+from affordance_ros.core import collision, grasps
 from affordance_ros.core.encodings import COLOUR_ENCODINGS, scalar_to_fields
+from affordance_ros.core.geometry import Intrinsics
 from affordance_ros.core.head import Head, HeadFile, HeadInfo, ScoringHead, save_head, save_heads
 from affordance_ros.core.pipeline import Pipeline
 from affordance_ros.ros import messages
@@ -28,6 +31,7 @@ from affordance_ros.ros.scheduler import SchedulerError
 ALL = ("heatmap", "overlay", "top_k", "top_k_poses", "grasps")
 N_FIELDS = len(CLOUD_FIELDS)
 K = (80.0, 90.0, 30.0, 22.0)  # fx, fy, cx, cy of the depth camera
+INTRINSICS = Intrinsics(*K)
 H, W = 48, 64
 
 
@@ -259,7 +263,8 @@ def test_grasp_markers_only_computed_while_someone_subscribes(live, frame, monke
         return build(*args, **kwargs)
 
     monkeypatch.setattr(messages, "grasp_markers_message", recorded)
-    depth = _depth_message(np.ones((H, W), np.float32))
+    frame = _disc()   # picks mid-frame, on a handle: free grasps to draw
+    depth = _depth_message(_handle_depth())
     assert not node.markers_wanted()
     _send_with_depth(live, frame, depth, ready=_finite)
     assert built == []
@@ -351,14 +356,89 @@ def test_depth_deprojection_matches_hand_computed_points(live, frame, encoding):
     positions = [(p.position.x, p.position.y, p.position.z) for p in got["top_k_poses"].poses]
     np.testing.assert_allclose(positions, cloud[:, :3], rtol=1e-6)
     assert got["top_k"].header.frame_id == "camera_optical"
-    # ~/grasps over DDS: a NaN-free unit-quaternion frame per grasp with 3D fields
+    # ~/grasps over DDS: a NaN-free unit-quaternion frame per 3D grasp free of the depth
+    # (a plane: nothing stands on it between the fingers, so none here; see below)
     grasps = got["grasps"].poses
-    assert len(grasps) == np.isfinite(cloud[:, CLOUD_FIELDS.index("width")]).sum() > 0
+    assert np.isfinite(cloud[:, CLOUD_FIELDS.index("width")]).all()
+    assert len(grasps) == np.count_nonzero(cloud[:, CLOUD_FIELDS.index("clearance")] > 0)
     for pose in grasps:
         q = (pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w)
         assert np.isfinite(q).all() and np.linalg.norm(q) == pytest.approx(1.0, abs=1e-6)
         assert np.isfinite([pose.position.x, pose.position.y, pose.position.z]).all()
     assert got["grasps"].header.frame_id == "camera_optical"
+
+
+def _disc() -> np.ndarray:
+    """A bright disc mid-frame: the tiny model's picks land on it (33, 23), (32, 22), (33,
+    22), away from the frame's edges."""
+    yy, xx = np.mgrid[0:H, 0:W]
+    grey = np.where(np.hypot(xx - 32, yy - 24) < 8, 230, 30).astype(np.uint8)
+    return np.repeat(grey[..., None], 3, axis=-1)
+
+
+def _handle_depth(walls: tuple[slice, ...] = ()) -> np.ndarray:
+    """Depth (m) seen straight down on a table 0.6 m away: a handle 2 cm high under the
+    disc's picks (columns 32-34, 2.3 cm wide) and boxes 15 cm tall at ``walls`` columns."""
+    depth = np.full((H, W), 0.6, np.float32)
+    depth[:, 32:35] = 0.58
+    for columns in walls:
+        depth[:, columns] = 0.45
+    return depth
+
+
+def _pose_frame(pose) -> tuple[np.ndarray, np.ndarray]:
+    q = pose.orientation
+    rotation = np.column_stack([_rotated((q.x, q.y, q.z, q.w), axis) for axis in np.eye(3)])
+    return np.array([pose.position.x, pose.position.y, pose.position.z]), rotation
+
+
+def _rotated(q, vector) -> np.ndarray:
+    x, y, z, w = q
+    r = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    return r @ vector
+
+
+def test_grasps_carry_only_grasps_free_of_a_neighbour(live):
+    """A tall box beside the handle: straight down, the palm meets it; ~/grasps carries the
+    grasps the check chose instead (tilted away from it), each free of the depth. In a slot
+    narrower than the fingers no grasp is free: ~/grasps is empty, ~/top_k keeps the picks
+    (clearance 0) and /diagnostics counts them."""
+    support = grasps.support_plane(_handle_depth(), INTRINSICS)
+    gripper = collision.Gripper.from_settings(load_defaults())
+    beside = _handle_depth((slice(38, 50),))
+    got = _send_with_depth(live, _disc(), _depth_message(beside), ready=_finite)
+    cloud, poses = _cloud(got["top_k"]), got["grasps"].poses
+    assert len(poses) == len(cloud) == 3
+    assert (cloud[:, CLOUD_FIELDS.index("clearance")] > 0).all()
+    for pose in poses:
+        origin, rotation = _pose_frame(pose)
+        assert rotation[0, 2] > 0.3   # the hand comes in from the side away from the box
+        width = np.array([cloud[0, CLOUD_FIELDS.index("width")]])
+        checked = collision.check(beside, INTRINSICS, origin, rotation[None], width, gripper,
+                                  support)
+        assert checked.outcome[0] == collision.FREE
+        down = np.column_stack([np.cross((0.0, 0.0, 1.0), rotation[:, 1]), rotation[:, 1],
+                                (0.0, 0.0, 1.0)])   # the same grasp straight down
+        assert collision.check(beside, INTRINSICS, origin, down[None], width, gripper,
+                               support).outcome[0] == collision.COLLIDES
+    stats = live.depthcam.stats
+    _settle(stats)
+    before = stats.without_free_grasp
+    slot = _handle_depth((slice(20, 31), slice(35, 50)))   # 1 px (7.5 mm) either side
+    got = _send_with_depth(live, _disc(), _depth_message(slot), ready=_finite)
+    cloud = _cloud(got["top_k"])
+    assert list(got["grasps"].poses) == [] and len(cloud) == 3
+    assert np.isfinite(cloud[:, CLOUD_FIELDS.index("width")]).all()
+    assert (cloud[:, CLOUD_FIELDS.index("clearance")] == 0).all()
+    _settle(stats)
+    risen = stats.without_free_grasp - before
+    assert risen >= 3 and risen % 3 == 0   # 3 a frame (a resent copy counts again)
+    values = live.depth_out.wait_diagnostics(
+        lambda kv: int(kv["picks without a free grasp"]) >= before + 3,
+        "depthcam/affordance: frames")
+    assert int(values["picks without a free grasp"]) >= before + 3
 
 
 def test_depth_published_just_after_its_colour_frame_is_used(live, frame):
