@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from affordance_ros import cli
+from affordance_ros.config import load_defaults
 from affordance_ros.core.encodings import (
     EncodingError,
     ImageFields,
@@ -23,7 +24,7 @@ from affordance_ros.core.encodings import (
     scalar_to_fields,
 )
 from affordance_ros.core.geometry import Intrinsics, deproject
-from affordance_ros.core.pipeline import Pipeline, comparison_tiles
+from affordance_ros.core.pipeline import Pipeline, comparison_tiles, planner_grasps
 from affordance_ros.learn import metrics
 from affordance_ros.learn.parts import read_parts
 from affordance_ros.ros.messages import CLOUD_FIELDS, OUTPUT_TYPES
@@ -845,17 +846,31 @@ def test_replay_scores_each_frames_best_grasp_against_the_parts(tmp_path, scene_
     assert code == 0
     assert f"grasps against {tmp_path / 'in' / 'parts.json'}: top1_on_part=" in out
     report = json.loads((tmp_path / "r.json").read_text())
-    assert set(report["grasps"]) == {*metrics.GRASP_METRICS, "n_frames"}
+    assert set(report["grasps"]) == {*metrics.GRASP_METRICS, "n_frames", "collision_free"}
     assert report["grasps"]["n_frames"] == 2          # the third frame has no parts entry
     assert report["per_frame"][2]["grasp"] == {}
     assert "## Grasps against the part geometry" in (tmp_path / "r.md").read_text()
-    pipeline = Pipeline(Backbone(str(tiny_dinov2_dir), "cpu", "float32", "full", 224))
-    for i, frame in enumerate(scene_frames[:2]):
+    defaults = load_defaults()   # the replay's picks: its top-K and separation
+    pipeline = Pipeline(Backbone(str(tiny_dinov2_dir), "cpu", "float32", "full", 224),
+                        None, defaults["top_k"], defaults["min_separation"])
+    free = total = 0
+    for i, frame in enumerate(scene_frames):
         depth = frame.depth_mm.astype(np.float32) / 1000
         depth[frame.depth_mm == 0] = np.nan
         found = pipeline.process(frame.rgb, depth, Intrinsics.from_k(frame.camera.k))
-        expected = metrics.top_grasp_checks(found.grasps[0], rods[i], pipeline.gripper_max_width)
-        assert report["per_frame"][i]["grasp"] == metrics.json_ready(expected)
+        # the replay checks each grasp against the depth as the node does: the first grasp
+        # on ~/grasps is the one scored
+        assert (report["per_frame"][i]["grasps_3d"], report["per_frame"][i]["grasps_free"]) \
+            == (sum(g.has_3d for g in found.grasps), sum(g.collision_free for g in found.grasps))
+        total += report["per_frame"][i]["grasps_3d"]
+        free += report["per_frame"][i]["grasps_free"]
+        if i < 2:
+            planned = planner_grasps(found.grasps)
+            expected = metrics.top_grasp_checks(planned[0] if planned else None, rods[i],
+                                                pipeline.gripper_max_width)
+            assert report["per_frame"][i]["grasp"] == metrics.json_ready(expected)
+    assert total and report["grasps"]["collision_free"] == pytest.approx(free / total)
+    assert "3D grasps free of the depth" in (tmp_path / "r.md").read_text()
 
     code = cli.main(["replay", str(tmp_path / "in"), "-o", str(tmp_path / "out2"),
                      "--image-topic", IMAGE, "--json", str(tmp_path / "r2.json"), *model])
