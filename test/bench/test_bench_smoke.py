@@ -54,6 +54,10 @@ def test_grasp_cost_times_every_stage():
     assert all(float(median) > 0 for _, median, _ in stages), out
     assert re.search(r"^640x480, refine radius 0.5 cells, 5 picks 20 px apart, [1-5] with 3D",
                      out, re.MULTILINE), out
+    checked = re.findall(r"^  (grasps 3D\+check|check)\s+([\d.]+)\s+([\d.]+)$", out, re.MULTILINE)
+    assert [name for name, _, _ in checked] == ["grasps 3D+check", "check"], out
+    assert re.search(r"^the check and its candidates: [+-][\d.]+ ms over today's grasps 3D",
+                     out, re.MULTILINE), out
 
 
 def test_grasp_success_runs_two_scenes_for_every_scorer(tmp_path):
@@ -73,11 +77,12 @@ def test_grasp_success_runs_two_scenes_for_every_scorer(tmp_path):
     out = _run("grasp_success.py", "--scenes", "2", "--head", str(head), "--pictures", "1",
                "--output", str(tmp_path / "out"), "--json", str(tmp_path / "figures.json"))
     figures = json.loads((tmp_path / "figures.json").read_text())
-    for scorer in ("head", "baseline", "centroid", "random"):
+    for scorer in ("head", "head-unchecked", "baseline", "centroid", "random"):
         row = figures["success"][scorer]
         assert row["n"] == 2 and 0 <= row["ci_low"] <= row["rate"] <= row["ci_high"] <= 1
         assert 0 <= row["on_part"] <= 1
     assert "| preference head |" in out and "Part check" in out
+    assert "| preference head, grasps unchecked (before #25) |" in out
     assert (tmp_path / "out" / "grasps.png").stat().st_size > 0
     log = (tmp_path / "out" / "outcomes.csv").read_text().splitlines()
     assert log[0].startswith("scene,scorer,u,v") and len(log) > 8

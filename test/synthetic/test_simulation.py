@@ -196,6 +196,17 @@ def test_wilson_interval(wins, n, low, high):
     assert sim.wilson_interval(wins, n) == pytest.approx((low, high), abs=1e-4)
 
 
+def test_the_check_models_the_simulated_gripper():
+    """The grasp check (core/collision.py) runs the bench with this simulator's gripper: its
+    pads, palm, opening, where its pads close and where its approach starts."""
+    g = sim.GRIPPER
+    assert (g.finger_thickness, g.finger_width, g.finger_length) == sim.PAD
+    assert (g.max_width, g.palm_depth, g.palm_thickness) == \
+        (sim.GRIPPER_MAX_WIDTH, sim.PALM, sim.PAD[1])
+    assert g.palm_width == pytest.approx(sim.GRIPPER_MAX_WIDTH + 2 * sim.PAD[0])
+    assert (g.depth, g.standoff) == (sim.DEPTH + sim.TIP, sim.PRE_GRASP)
+
+
 def test_summary_counts_successes_grips_on_parts_and_causes():
     def outcome(success, cause, on_part, slip=0.0):
         return sim.Outcome(success, cause, 0, 0, 0 if success else None, on_part, 0.0, slip)
@@ -206,7 +217,7 @@ def test_summary_counts_successes_grips_on_parts_and_causes():
     assert summary["slip"] == pytest.approx(0.02)  # of the grasps that held
     assert summary["ci_low"] < 0.5 < summary["ci_high"]
     assert summary["causes"] == {"missed": 0, "collided": 1, "slipped": 1, "wrong_object": 0,
-                                 "unstable": 0}
+                                 "unstable": 0, "no_grasp": 0}
     empty = sim.summarize([])
     assert empty["n"] == 0 and np.isnan(empty["rate"])
 
