@@ -177,13 +177,15 @@ def test_round_trip_counts_headers_encodings_values(tmp_path, scene_frames, pipe
         poses = outputs["top_k_poses"][1].poses
         np.testing.assert_allclose([[p.position.x, p.position.y, p.position.z] for p in poses],
                                    xyz, rtol=1e-6)
-        grasps = outputs["grasps"][1].poses  # the 3D grasps, as the cloud's quaternions
-        has_3d = np.isfinite(points["width"])
-        assert len(grasps) == has_3d.sum() > 0
+        # the 3D grasps free of the depth (clearance > 0), as the cloud's quaternions
+        grasps = outputs["grasps"][1].poses
+        assert np.isfinite(points["width"]).sum() > 0
+        free = points["clearance"] > 0
+        assert len(grasps) == free.sum()
         np.testing.assert_allclose(
-            [[p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w]
-             for p in grasps],
-            np.c_[points["qx"], points["qy"], points["qz"], points["qw"]][has_3d], rtol=1e-6)
+            np.reshape([[p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w]
+                        for p in grasps], (-1, 4)),
+            np.c_[points["qx"], points["qy"], points["qz"], points["qw"]][free], rtol=1e-6)
         assert len(outputs["grasp_markers"][1].markers) == len(grasps) + 1
     assert all(f.depth_used for f in result.frames)
     baseline = result.metric_means()["baseline"]
