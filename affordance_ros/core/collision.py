@@ -212,7 +212,6 @@ def check(depth_m: np.ndarray, intrinsics: Intrinsics, origin: Sequence[float],
     colliding = hit | (~unknown & ~inside[:, 3].any(axis=1))   # or closing on nothing
     outcome = np.where(colliding, COLLIDES, np.where(unknown, UNKNOWN, FREE)).astype(object)
     clearance = np.where(colliding, 0.0, np.where(unknown, np.nan, CLEARANCE_RANGE))
-    free = outcome == FREE
     obstacle = np.abs(q[:, 0, 0]) > (widths / 2)[:, None]   # not the part between the planes
     for c in np.flatnonzero(outcome == FREE):
         out = np.maximum(beyond[c, :3][:, :, obstacle[c]], 0.0)   # (3 boxes, 3, M)
