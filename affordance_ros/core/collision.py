@@ -16,15 +16,18 @@ nearer than ``TABLE_CLEARANCE`` to it (the tips then reach less far).
 
 A grasp is checked against the surface points of a window around it (the image box that the
 hand's swept volume and ``CLEARANCE_RANGE`` around it project to, every n-th pixel so that
-at most ``SAMPLE_SIDE`` across), taken into its frame. It is
+at most ``SAMPLE_SIDE`` across) and of a finer grid (``FINE_SIDE`` across) over the square
+around its origin that the fingers span, seen face on, taken into its frame; points within
+``SUPPORT_BAND`` of the support plane are the plane itself, which is tested as a plane. It
+is
 
-- *unknown* where more than ``UNKNOWN_SHARE`` of the pixels that the fingers and the gap
-  between them project to have no depth: a hole is not free space;
-- *colliding* where any point lies inside either finger's swept volume (from
-  ``standoff`` back along the approach to the grasp) or the palm's, where a finger or the
-  palm would pass below the support plane (the table is an obstacle where the camera does
-  not see it too), or where no point of the part lies between the fingers at the grasp
-  (they would close on nothing);
+- *colliding* where any point lies within ``COLLISION_MARGIN`` of either finger's swept
+  volume (from ``standoff`` back along the approach to the grasp) or the palm's, where a
+  finger or the palm would pass below the support plane (the table is an obstacle where
+  the camera does not see it too), or, unless unknown, where no point of the part lies
+  between the fingers beyond the origin (they would close on nothing);
+- *unknown* where more than ``UNKNOWN_SHARE`` of the fine square's samples have no depth:
+  a hole is not free space;
 - *free* otherwise, with its clearance: the distance (m, at most ``CLEARANCE_RANGE``) from
   the hand's swept volume to the nearest point that is neither the part (between the
   fingers' planes) nor the support.
