@@ -480,6 +480,8 @@ class AffordanceNode(LifecycleNode):
             self._frame_failed(exc)
             return
         result = done.result
+        if blocked := sum(g.has_3d and not g.collision_free for g in result.grasps):
+            self.stats.on_without_free_grasp(blocked)
         if result.no_picks:
             self.stats.on_without_picks()
             self.get_logger().warning(

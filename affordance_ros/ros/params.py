@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import difflib
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
@@ -17,6 +17,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from ..config import PARAMETERS, ParamSpec, load_defaults
+from ..core.collision import Gripper
 from ..core.pipeline import Pipeline
 from ..core.tasks import check_task
 from ..errors import AffordanceError
@@ -155,3 +156,6 @@ class FrameSettings:
                      "overlay_alpha"):
             if name in changes:  # read by every frame's finish (Pipeline.grasp_settings)
                 setattr(pipeline, name, float(changes[name]))
+        if model := {field: float(changes[name]) for field, name in Gripper.PARAMETERS.items()
+                     if name in changes}:
+            pipeline.gripper = replace(pipeline.gripper, **model)
