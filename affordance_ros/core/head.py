@@ -321,8 +321,10 @@ def _task_entries(meta: object) -> tuple[int, dict, list[tuple[str, dict, str]]]
     return version, data, entries
 
 
-def load_heads(path: str | Path) -> HeadFile:
-    """Read a head file, every task; any problem is a one-line HeadError naming the file."""
+def load_heads(path: str | Path, tasks: Sequence[str] = ()) -> HeadFile:
+    """Read a head file: ``tasks`` in that order (empty: every task), as the node runs them
+    at start and after a hot swap; any problem, a task the file lacks included, is a
+    one-line HeadError naming the file."""
     from safetensors import SafetensorError, safe_open
 
     path = Path(path)
@@ -373,7 +375,8 @@ def load_heads(path: str | Path) -> HeadFile:
                             f"{info.feature_dim}") from exc
         heads.append(Head(module.eval(), info, str(path)))
     check_finite(tensors, path)
-    return HeadFile(heads, str(path))
+    found = HeadFile(heads, str(path))
+    return found.select(tasks) if tasks else found
 
 
 def load_head(path: str | Path, task: str | None = None) -> Head:

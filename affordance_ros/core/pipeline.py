@@ -233,9 +233,8 @@ def build_pipeline(settings: dict, warn: Callable[[str], object] | None = None,
     ``tasks`` of the head file in that order (None or empty: all of them)."""
     from .head import load_heads
 
-    head = load_heads(settings["head"]) if settings.get("head") else None  # before loading
-    if head is not None and tasks:
-        head = head.select(tasks)
+    # The head file before the backbone: a bad file or task fails before the slow load.
+    head = load_heads(settings["head"], tasks or ()) if settings.get("head") else None
     backbone = Backbone(settings["backbone"], settings["device"], settings["dtype"],
                         settings["mode"], int(settings["input_size"]))
     if head is not None:

@@ -72,7 +72,7 @@ from ..config import (
 )
 from ..core.backbone import candidate_dtype, resolve_device
 from ..core.encodings import EncodingError
-from ..core.head import Head, HeadError, load_head
+from ..core.head import HeadError, HeadFile, load_heads
 from ..core.pipeline import Pipeline, build_pipeline
 from ..core.tasks import check_task
 from ..errors import AffordanceError
@@ -252,9 +252,9 @@ class AffordanceNode(Node):
 
     def _set_up(self, settings: dict[str, Any], bfloat16: bool) -> None:
         """The pipeline (built on a model worker), the state and the ROS entities."""
+        self._tasks = parse_tasks(str(settings["tasks"]))  # a hot swap keeps them
         self.pipeline: Pipeline = self._scheduler.call(
-            build_pipeline, settings, self.get_logger().warning,
-            parse_tasks(str(settings["tasks"])))
+            build_pipeline, settings, self.get_logger().warning, self._tasks)
         self._scheduler.call(self._warm_up)
         if bfloat16 and self.pipeline.backbone.dtype_name != "bfloat16" and \
                 self.workers.workers > 1:
@@ -660,8 +660,8 @@ class AffordanceNode(Node):
         self._apply(changes)
         return SetParametersResult(successful=True)
 
-    def _load_head(self, path: str) -> Head:
-        head = load_head(path)
+    def _load_head(self, path: str) -> HeadFile:
+        head = load_heads(path, self._tasks)
         head.check_compatible(self.pipeline.backbone.spec, self.pipeline.backbone.feature_dim)
         return head
 

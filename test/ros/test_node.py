@@ -503,7 +503,7 @@ def test_every_torch_call_runs_on_a_model_worker(frame, tiny_dinov2_dir, tmp_pat
         return wrapper
 
     monkeypatch.setattr(node, "build_pipeline", recorded("build", node.build_pipeline))
-    monkeypatch.setattr(node, "load_head", recorded("load head", node.load_head))
+    monkeypatch.setattr(node, "load_heads", recorded("load head", node.load_heads))
     monkeypatch.setattr(backbone.Backbone, "_choose_dtype",
                         recorded("dtype probe", backbone.Backbone._choose_dtype))
     monkeypatch.setattr(backbone.Backbone, "forward",
@@ -831,3 +831,40 @@ def test_a_task_topic_publishes_only_while_subscribed(tiny_dinov2_dir, tiny_back
         assert ["graspable"] in wanted and all(w in ([], ["graspable"]) for w in wanted)
         # Nobody on ~/cut/...: the main task is published on ~/heatmap only.
         assert node.pipeline.tasks[0] not in node.tasks_wanted()
+
+
+def test_a_head_swap_keeps_the_tasks_chosen(tiny_dinov2_dir, tiny_backbone, frame, tmp_path):
+    """``tasks:=cut,graspable``, then ``head`` set again (retrain, then swap): the swapped
+    file runs cut as the main task and graspable beside it, as at start; a file without a
+    chosen task is refused, naming the task, and the running head is kept."""
+    import torch
+
+    def task_head(task: str, seed: int) -> Head:
+        torch.manual_seed(seed)
+        info = HeadInfo(backbone=tiny_backbone.spec, feature_dim=tiny_backbone.feature_dim,
+                        mode="full", input_size=224, task=task)
+        return Head(ScoringHead(tiny_backbone.feature_dim).eval(), info)
+
+    both = HeadFile([task_head("graspable", 0), task_head("cut", 1)])
+    path = str(save_heads(both, tmp_path / "tasks.safetensors"))
+    lacking = str(save_heads(HeadFile([task_head("graspable", 2)]),
+                             tmp_path / "graspable.safetensors"))
+
+    def make(context):
+        return [AffordanceNode(context=context, namespace="/swap", parameter_overrides=_overrides(
+            str(tiny_dinov2_dir), head=path, tasks="cut,graspable"))]
+
+    with ros_session(make) as session:
+        node = session.nodes[0]
+        assert node.pipeline.tasks == ("cut", "graspable")
+        save_heads(HeadFile([task_head("graspable", 3), task_head("cut", 4)]), path)
+        assert node.set_parameters([Parameter("head", value=path)])[0].successful
+        assert node.pipeline.tasks == ("cut", "graspable")
+        swapped = node.pipeline.heads
+        result = node.set_parameters([Parameter("head", value=lacking)])[0]
+        assert not result.successful
+        assert result.reason == f"head kept: {lacking}: no task 'cut' (its tasks: graspable)"
+        assert node.pipeline.heads is swapped and node.get_parameter("head").value == path
+    expected = Pipeline(tiny_backbone, HeadFile([task_head("cut", 4)])).process(frame)
+    got = Pipeline(tiny_backbone, swapped).process(frame)
+    np.testing.assert_allclose(got.heatmap, expected.heatmap, atol=1e-6)
