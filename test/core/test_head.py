@@ -287,13 +287,13 @@ def test_save_refuses_non_finite_weights(tmp_path):
 
 
 def test_the_node_hot_swap_refuses_a_non_finite_head(tmp_path):
-    """The node's hot swap loads through load_head, so it refuses the head (and keeps the
+    """The node's hot swap loads through load_heads, so it refuses the head (and keeps the
     old one: a HeadError is its "head kept" answer)."""
     from types import SimpleNamespace
 
     from affordance_ros.ros.node import AffordanceNode
 
-    node = SimpleNamespace(pipeline=SimpleNamespace(
+    node = SimpleNamespace(_tasks=[], pipeline=SimpleNamespace(
         backbone=SimpleNamespace(spec="embedded", feature_dim=8)))
     path = _nan_head_file(tmp_path / "h.safetensors")
     with pytest.raises(HeadError, match="NaN or infinite"):
