@@ -9,6 +9,7 @@ pixels of the ORIGINAL image and back. Coordinates are continuous with pixel cen
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -145,11 +146,22 @@ class Intrinsics:
     cx: float
     cy: float
 
+    def __post_init__(self) -> None:
+        """The one validity rule of every door (the node's camera_info, replay, import-bag):
+        a NaN, infinite or non-positive focal length (a negative one mirrors the frame) or a
+        non-finite principal point would turn every grasp into NaN or a mirror image."""
+        if not (math.isfinite(self.fx) and self.fx > 0 and math.isfinite(self.fy)
+                and self.fy > 0 and math.isfinite(self.cx) and math.isfinite(self.cy)):
+            raise ValueError(f"camera_info K must be 9 values with finite positive fx, fy and "
+                             f"finite cx, cy, got fx={self.fx:g} fy={self.fy:g} "
+                             f"cx={self.cx:g} cy={self.cy:g}")
+
     @classmethod
     def from_k(cls, k: Sequence[float]) -> Intrinsics:
         k = list(k)
-        if len(k) != 9 or not k[0] or not k[4]:
-            raise ValueError("camera_info K must be 9 values with non-zero fx, fy")
+        if len(k) != 9:
+            raise ValueError(f"camera_info K must be 9 values with finite positive fx, fy "
+                             f"and finite cx, cy, got {len(k)} values")
         return cls(float(k[0]), float(k[4]), float(k[2]), float(k[5]))
 
 

@@ -283,8 +283,12 @@ def propose(heat: np.ndarray, picks: list[GraspPoint], geo: FrameGeometry,
     out = []
     for pick in picks:
         if use_depth:
-            grasp = _lift(_grasp_2d(heat, pick, half, depth_m, ground), depth_m, intrinsics,
-                          geo.cell_size, gripper_max_width, margin, support)
+            flat = _grasp_2d(heat, pick, half, depth_m, ground)
+            try:
+                grasp = _lift(flat, depth_m, intrinsics, geo.cell_size, gripper_max_width,
+                              margin, support)
+            except ValueError:   # no frame can be built: the pick keeps its 2D fields
+                grasp = flat
         else:
             grasp = _grasp_2d(heat, pick, half)
         out.append(grasp)

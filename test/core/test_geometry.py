@@ -158,3 +158,17 @@ def test_intrinsics_from_k():
     for bad in ([0.0] * 9, k[:8]):
         with pytest.raises(ValueError, match="K must be 9 values"):
             Intrinsics.from_k(bad)
+
+
+@pytest.mark.parametrize("index, value", [(0, float("nan")), (4, float("inf")), (0, -500.0),
+                                          (4, 0.0), (2, float("nan")), (5, float("-inf"))])
+def test_intrinsics_refuse_a_non_finite_or_non_positive_focal_length(index, value):
+    """A NaN fx (or a negative one, which mirrors x) is refused as a zero K is, by the one
+    rule every door (node, replay, import-bag) reads camera_info through."""
+    k = [500.0, 0.0, 320.0, 0.0, 400.0, 240.0, 0.0, 0.0, 1.0]
+    k[index] = value
+    with pytest.raises(ValueError, match="K must be 9 values with finite positive fx, fy and "
+                                         "finite cx, cy, got fx="):
+        Intrinsics.from_k(k)
+    with pytest.raises(ValueError, match="finite positive fx"):
+        Intrinsics(k[0], k[4], k[2], k[5])

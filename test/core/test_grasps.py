@@ -501,6 +501,20 @@ def test_no_depth_all_holes_or_a_mismatched_size_leave_3d_unset_without_warnings
                                                       grasp.width_px, grasp.elongation))
 
 
+def test_a_grasp_that_cannot_be_lifted_keeps_its_2d_fields():
+    """NaN intrinsics (built past Intrinsics' check, as a caller's own could be before it)
+    give no grasp frame: each pick keeps its 2D grasp, and the frame its picks."""
+    _, heat = _handle(40.0)
+    picks = pixel_picks(heat, _zero_scores(), GEO, 3, 20.0)
+    broken = object.__new__(Intrinsics)
+    for name, value in zip(("fx", "fy", "cx", "cy"), (math.nan, 300.0, 160.0, 120.0),
+                           strict=True):
+        object.__setattr__(broken, name, value)
+    found = propose(heat, picks, GEO, np.full((240, 320), 0.5, np.float32), broken)
+    assert len(found) == len(picks) and not any(g.has_3d for g in found)
+    assert found == propose(heat, picks, GEO)
+
+
 def test_a_pick_at_the_frame_border_is_nan_free():
     heat = np.zeros((240, 320), np.float32)
     heat[0, 319] = 1.0

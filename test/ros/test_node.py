@@ -868,3 +868,17 @@ def test_a_head_swap_keeps_the_tasks_chosen(tiny_dinov2_dir, tiny_backbone, fram
     expected = Pipeline(tiny_backbone, HeadFile([task_head("cut", 4)])).process(frame)
     got = Pipeline(tiny_backbone, swapped).process(frame)
     np.testing.assert_allclose(got.heatmap, expected.heatmap, atol=1e-6)
+
+
+def test_a_camera_info_with_a_nan_k_is_refused_and_the_last_good_one_kept(live):
+    """Like an all-zero K (was: a NaN fx was stored, and every later frame failed in its
+    grasps until a good K came)."""
+    node = live.depthcam
+    fx, fy, cx, cy = K
+    node._on_camera_info(CameraInfo(height=H, width=W,
+                                    k=[fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]))
+    good = node._intrinsics
+    for bad_fx in (float("nan"), -fx, 0.0):
+        node._on_camera_info(CameraInfo(height=H, width=W,
+                                        k=[bad_fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]))
+        assert node._intrinsics is good, bad_fx

@@ -311,6 +311,33 @@ def test_rejected_depth_is_not_used_and_is_reported(tmp_path, scene_frames, pipe
         assert np.isnan(np.c_[points["x"], points["y"], points["z"]]).all() != used
 
 
+def test_cli_replay_refuses_a_nan_camera_info_and_finishes(tmp_path, scene_frames, capsys,
+                                                          tiny_dinov2_dir, monkeypatch):
+    """A camera_info with a NaN fx is rejected (reported) like a zero K, the last good one
+    is kept, and every frame still gets its heatmap and picks: no traceback, exit 0."""
+    good = _info
+
+    def nan_first(frame, stamp_ns):
+        msg = good(frame, stamp_ns)
+        if stamp_ns == START_NS + 200_000_000:
+            msg.k = np.array([np.nan, *msg.k[1:]])
+        return msg
+
+    monkeypatch.setattr(sys.modules[__name__], "_info", nan_first)
+    write_scene_bag(tmp_path / "in", scene_frames)
+    code = cli.main(list(map(str, [
+        "replay", tmp_path / "in", "-o", tmp_path / "out", "--image-topic", IMAGE,
+        "--depth-topic", DEPTH, "--camera-info-topic", INFO, "--backbone", tiny_dinov2_dir,
+        "--dtype", "float32", "--mode", "full", "--input-size", "224"])))
+    err = capsys.readouterr().err
+    assert code == 0, err
+    assert "Traceback" not in err
+    assert f"rejected {INFO}: camera_info: camera_info K must be 9 values with finite " \
+           "positive fx" in err, err
+    heatmaps = read_bag(tmp_path / "out")["/affordance/heatmap"]
+    assert len(heatmaps) == len(scene_frames)
+
+
 def test_cli_replay_reports_a_bad_label_frame_and_finishes(tmp_path, scene_frames, capsys,
                                                           tiny_dinov2_dir):
     write_scene_bag(tmp_path / "in", scene_frames,

@@ -3,6 +3,7 @@ demo bag."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -244,6 +245,18 @@ def test_bad_bag_input_answers_one_line_exit_2(tmp_path, frames, scene_bag, caps
     assert "end 0 s: must be after start" in fail(
         capsys, bag_args(scene_bag, data_dir, "--object-id", "bench_02", "--end", "0"))
     assert snapshot(data_dir) == before
+
+
+@pytest.mark.parametrize("fx", [0.0, float("nan"), float("inf"), -100.0])
+def test_a_camera_info_without_a_usable_k_aborts_the_import(tmp_path, frames, capsys, fx):
+    """A NaN, infinite or negative fx is refused as a zero K is (was: NaN and inf went into
+    the camera_info YAML as .nan / .inf without a word), and nothing is written."""
+    bad = dataclasses.replace(frames[1], camera=dataclasses.replace(frames[1].camera, fx=fx))
+    bag = write_bag(tmp_path / "bag", [frames[0], bad])
+    data_dir = tmp_path / "data"
+    err = fail(capsys, bag_args(bag, data_dir, "--object-id", "bench_01"))
+    assert "camera_info K must be 9 values with finite positive fx, fy" in err, err
+    assert not data_dir.exists()
 
 
 # -- all or nothing ----------------------------------------------------------------------------
