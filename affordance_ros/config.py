@@ -84,6 +84,12 @@ PARAMETERS: dict[str, ParamSpec] = {
     "grasp_margin": ParamSpec("Added to each grasp's measured width (m, both fingers "
                               "together) so the fingers clear the surface", 0.0, 0.1,
                               kind=float),
+    "depth_min": ParamSpec("Nearest depth (m) counted as valid: a nearer pixel counts as no "
+                           "depth (inside a sensor's minimum range it is noise)", 0.0, 1.0,
+                           kind=float),
+    "depth_max": ParamSpec("Farthest depth (m) counted as valid: a farther pixel counts as no "
+                           "depth (16UC1 65535 is several drivers' 'invalid'), so no grasp "
+                           "is placed there", 1.0, 100.0, kind=float),
     "publish_overlay": ParamSpec("Publish ~/overlay (only computed while subscribed)", kind=bool),
     "overlay_alpha": ParamSpec("Heatmap weight in the overlay", 0.0, 1.0, kind=float),
     "image_reliability": ParamSpec(

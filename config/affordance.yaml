@@ -16,6 +16,8 @@
     refine_radius: 0.5        # guided-filter radius in patch cells (0 = off); bench/pixel_picks.py
     gripper_max_width: 0.08   # widest gripper opening (m), grasp widths clipped to it (Franka Hand)
     grasp_margin: 0.01        # added to each grasp's measured width (m) so the fingers clear it
+    depth_min: 0.1            # nearer depths (m) count as no depth
+    depth_max: 10.0           # farther depths (m) count as no depth (16UC1 65535 = 65.5 m)
     publish_overlay: true     # compute ~/overlay while someone subscribes
     overlay_alpha: 0.5        # heatmap weight in the overlay
     image_reliability: auto   # auto (as the publishers) | best_effort | reliable (image, depth, camera_info)

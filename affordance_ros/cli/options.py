@@ -78,6 +78,10 @@ def add_pipeline_options(parser: argparse.ArgumentParser, defaults: dict) -> Non
     group.add_argument("--grasp-margin", type=float, default=defaults["grasp_margin"],
                        metavar="M", help="added to each grasp's width, m (default: "
                        "%(default)s)")
+    group.add_argument("--depth-min", type=float, default=defaults["depth_min"], metavar="M",
+                       help="nearer depths count as none, m (default: %(default)s)")
+    group.add_argument("--depth-max", type=float, default=defaults["depth_max"], metavar="M",
+                       help="farther depths count as none, m (default: %(default)s)")
 
 
 def pipeline_settings(args: argparse.Namespace, defaults: dict) -> dict:
@@ -88,7 +92,8 @@ def pipeline_settings(args: argparse.Namespace, defaults: dict) -> dict:
                "dtype": args.dtype, "mode": args.mode, "input_size": args.input_size,
                "top_k": args.top_k, "min_separation": args.min_separation,
                "refine_radius": args.refine_radius, "gripper_max_width": args.gripper_max_width,
-               "grasp_margin": args.grasp_margin}
+               "grasp_margin": args.grasp_margin, "depth_min": args.depth_min,
+               "depth_max": args.depth_max}
     return dict(defaults, **{name: checked_option(name, value) for name, value in
                              options.items()})
 

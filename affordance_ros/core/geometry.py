@@ -165,6 +165,19 @@ class Intrinsics:
         return cls(float(k[0]), float(k[4]), float(k[2]), float(k[5]))
 
 
+def depth_in_range(depth_m: np.ndarray | None, depth_min: float, depth_max: float
+                   ) -> np.ndarray | None:
+    """``depth_m`` with every depth outside ``depth_min .. depth_max`` (the node parameters)
+    NaN, as no depth: a driver's 'invalid' 65.535 m or a 1e30 would otherwise become a grasp
+    that far away. The array itself when every depth is in range."""
+    if depth_m is None:
+        return None
+    with np.errstate(invalid="ignore"):
+        out = ~((depth_m >= depth_min) & (depth_m <= depth_max)) & ~np.isnan(depth_m)
+    return np.where(out, np.float32(np.nan), depth_m).astype(depth_m.dtype, copy=False) \
+        if out.any() else depth_m
+
+
 def deproject(u: np.ndarray, v: np.ndarray, depth_m: np.ndarray | None,
               intrinsics: Intrinsics | None, image_size: tuple[int, int]) -> np.ndarray:
     """(N, 3) camera-frame points for pixels (u, v); NaN where depth is absent, invalid, or

@@ -28,7 +28,7 @@ from ..config import configured
 from . import grasps as gr
 from . import heatmap as hm
 from .backbone import Backbone, Features
-from .geometry import FrameGeometry, Intrinsics, deproject
+from .geometry import FrameGeometry, Intrinsics, deproject, depth_in_range
 from .head import Head, HeadFile
 from .refine import Guide, frame_guide, refined_heatmap
 
@@ -100,8 +100,9 @@ class Pipeline:
                  top_k: int = 5,
                  min_separation: float = 0.0, overlay_alpha: float = 0.5,
                  refine_radius: float | None = None, gripper_max_width: float | None = None,
-                 grasp_margin: float | None = None) -> None:
-        """The grasp parameters left out are ``config/affordance.yaml``'s."""
+                 grasp_margin: float | None = None, depth_min: float | None = None,
+                 depth_max: float | None = None) -> None:
+        """The grasp and depth parameters left out are ``config/affordance.yaml``'s."""
         self.backbone = backbone
         self.top_k = top_k
         self.min_separation = min_separation
@@ -112,6 +113,9 @@ class Pipeline:
                                        if gripper_max_width is None else gripper_max_width)
         self.grasp_margin = float(configured("grasp_margin") if grasp_margin is None
                                   else grasp_margin)
+        #: Depths outside this range (m) count as none (:func:`~.geometry.depth_in_range`).
+        self.depth_min = float(configured("depth_min") if depth_min is None else depth_min)
+        self.depth_max = float(configured("depth_max") if depth_max is None else depth_max)
         self._heads: HeadFile | None = None
         self.set_head(head)
 
@@ -204,6 +208,7 @@ class Pipeline:
         the same frame (another task's), whose refinement then costs less."""
         start = time.perf_counter()
         settings = self.grasp_settings
+        depth_m = depth_in_range(depth_m, self.depth_min, self.depth_max)
         if guide is None:
             guide = frame_guide(rgb, features.geometry, settings.refine_radius)
         heat, picks, found = grasp_outputs(rgb, features.geometry, scores, settings, depth_m,
@@ -246,7 +251,8 @@ def build_pipeline(settings: dict, warn: Callable[[str], object] | None = None,
     grasp = GraspSettings.from_settings(settings)
     return Pipeline(backbone, head, grasp.top_k, grasp.min_separation,
                     float(settings["overlay_alpha"]), grasp.refine_radius,
-                    grasp.gripper_max_width, grasp.grasp_margin)
+                    grasp.gripper_max_width, grasp.grasp_margin,
+                    float(settings["depth_min"]), float(settings["depth_max"]))
 
 
 def scorer_overlay(rgb: np.ndarray, geo: FrameGeometry, scores: np.ndarray,

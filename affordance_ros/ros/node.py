@@ -670,7 +670,8 @@ class AffordanceNode(Node):
             self.pipeline.top_k = int(changes["top_k"])
         if "min_separation" in changes:
             self.pipeline.min_separation = float(changes["min_separation"])
-        for name in ("refine_radius", "gripper_max_width", "grasp_margin"):
+        for name in ("refine_radius", "gripper_max_width", "grasp_margin", "depth_min",
+                     "depth_max"):
             if name in changes:  # read by every frame's finish (Pipeline.grasp_settings)
                 setattr(self.pipeline, name, float(changes[name]))
         if "overlay_alpha" in changes:

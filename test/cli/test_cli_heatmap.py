@@ -138,7 +138,9 @@ def test_unwritable_output_dir(tmp_path, capsys):
     ("--min-separation", "-5", "--min-separation: -5.0 is outside 0 .. 1000"),
     ("--refine-radius", "-1", "--refine-radius: -1.0 is outside 0 .. 8"),
     ("--gripper-max-width", "0", "--gripper-max-width: 0.0 is outside 0.005 .. 1"),
-    ("--grasp-margin", "0.5", "--grasp-margin: 0.5 is outside 0 .. 0.1")])
+    ("--grasp-margin", "0.5", "--grasp-margin: 0.5 is outside 0 .. 0.1"),
+    ("--depth-min", "-0.1", "--depth-min: -0.1 is outside 0 .. 1"),
+    ("--depth-max", "500", "--depth-max: 500.0 is outside 1 .. 100")])
 def test_pipeline_options_outside_the_node_ranges(tmp_path, capsys, option, value, message):
     """The node's parameter ranges hold for the CLI's options too: one line and exit 2."""
     image = write_png(tmp_path / "flat.png", np.full((32, 48, 3), 128, np.uint8))

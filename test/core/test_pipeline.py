@@ -84,7 +84,8 @@ def test_build_pipeline_runs_the_tasks_asked_for(tiny_backbone, tmp_path):
     settings = {"backbone": tiny_backbone.spec, "head": str(path), "device": "cpu",
                 "dtype": "float32", "mode": "full", "input_size": 224, "top_k": 5,
                 "min_separation": 0.0, "overlay_alpha": 0.5, "refine_radius": 0.5,
-                "gripper_max_width": 0.08, "grasp_margin": 0.01}
+                "gripper_max_width": 0.08, "grasp_margin": 0.01, "depth_min": 0.1,
+                "depth_max": 10.0}
     assert build_pipeline(settings).tasks == ("graspable", "cut", "scoop")
     pipeline = build_pipeline(settings, tasks=["scoop", "graspable"])
     assert pipeline.tasks == ("scoop", "graspable") and pipeline.head.task == "scoop"

@@ -46,6 +46,29 @@ def test_finish_refines_picks_pixels_and_gives_one_grasp_per_pick(tiny_backbone,
     assert not np.array_equal(result.overlay, hm.overlay(frame.rgb, result.heatmap))
 
 
+@pytest.mark.parametrize("far", [65.535, 1e30])
+def test_depth_outside_depth_min_max_counts_as_none(tiny_backbone, frame, far):
+    """16UC1 65535 (a driver's 'invalid', 65.5 m) or a 32FC1 1e30 gives no grasp that far
+    away: out of depth_min .. depth_max it is no depth; in range it is used as before."""
+    depth, intrinsics = _depth(frame)
+    pipeline = Pipeline(tiny_backbone, top_k=3)
+    assert (pipeline.depth_min, pipeline.depth_max) == (load_defaults()["depth_min"],
+                                                        load_defaults()["depth_max"])
+    near = pipeline.process(frame.rgb, depth, intrinsics)
+    assert all(g.has_3d for g in near.grasps) and np.isfinite(near.points).all()
+    for absurd in (np.full_like(depth, far), np.full_like(depth, 0.01)):
+        result = pipeline.process(frame.rgb, absurd, intrinsics)
+        assert result.grasps and not any(g.has_3d for g in result.grasps)
+        assert np.isnan(result.points).all()
+    mixed = np.where(np.arange(depth.shape[1]) < depth.shape[1] // 2, depth, far)
+    result = pipeline.process(frame.rgb, mixed.astype(np.float32), intrinsics)
+    assert all(g.position[2] < 10.0 for g in result.grasps if g.has_3d)
+    assert np.nanmax(result.points[:, 2], initial=0.0) < 10.0
+    wide = Pipeline(tiny_backbone, top_k=3, depth_max=100.0)
+    assert all(g.has_3d for g in wide.process(frame.rgb, np.full_like(depth, 65.535),
+                                              intrinsics).grasps)
+
+
 def test_without_depth_the_grasps_are_2d_and_radius_0_leaves_the_heatmap_unrefined(
         tiny_backbone, frame):
     result = Pipeline(tiny_backbone, refine_radius=0.0).process(frame.rgb)
@@ -58,8 +81,10 @@ def test_without_depth_the_grasps_are_2d_and_radius_0_leaves_the_heatmap_unrefin
 def test_the_grasp_settings_come_from_the_parameters(tiny_dinov2_dir):
     defaults = load_defaults()
     settings = dict(defaults, backbone=str(tiny_dinov2_dir), device="cpu", dtype="float32",
-                    refine_radius=2.0, gripper_max_width=0.05, grasp_margin=0.0)
+                    refine_radius=2.0, gripper_max_width=0.05, grasp_margin=0.0,
+                    depth_min=0.3, depth_max=2.5)
     pipeline = build_pipeline(settings)
+    assert (pipeline.depth_min, pipeline.depth_max) == (0.3, 2.5)
     assert pipeline.grasp_settings == GraspSettings(defaults["top_k"],
                                                     defaults["min_separation"], 2.0, 0.05, 0.0)
     by_hand = Pipeline(pipeline.backbone)   # the configured values where none are given

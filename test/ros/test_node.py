@@ -205,6 +205,10 @@ def test_parameters_ranges_read_only_and_run_time_changes(live, frame):
     assert _set(live, "grasp_margin", 0.02).successful  # grasp settings: every next frame
     assert live.main.pipeline.grasp_margin == 0.02
     assert _set(live, "grasp_margin", 0.01).successful
+    assert not _set(live, "depth_max", 0.5).successful  # below the range
+    assert _set(live, "depth_max", 3.0).successful   # depth range: every next frame
+    assert live.main.pipeline.depth_max == 3.0
+    assert _set(live, "depth_max", 10.0).successful
     assert _set(live, "top_k", 2).successful
     try:
         got = _send(live, image_msg(frame, "rgb8", header(0)))
