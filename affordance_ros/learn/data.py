@@ -652,6 +652,21 @@ def _as_row(row: dict | object, columns: tuple[str, ...],
             str(data.get(c, "")) for c in columns + optional]
 
 
+def whole_lines(path: Path, data: bytes) -> bytes:
+    """``data`` up to its last newline, the rule of every writer that adds to a CSV (the
+    preferences appender, an import's labels, imports and splits): each writes whole lines,
+    so a last line without its newline is a write a crash cut short, even one with every
+    field (``...,images/mug_03_view0.jpg,mug_``: its last value cut); it is dropped with a
+    warning naming the file, line and bytes. A file of one line (a header) is kept."""
+    cut = data.rfind(b"\n") + 1
+    if cut in (0, len(data)):
+        return data
+    _log.warning("%s:%d: dropped an incomplete last line (%d bytes: %r); a whole row saved "
+                 "without its newline must be added again", path, data.count(b"\n") + 1,
+                 len(data) - cut, data[cut:])
+    return data[:cut]
+
+
 class CsvAppender:
     """Append rows to a CSV, flushing and fsyncing each row so a crash loses none.
 
@@ -660,10 +675,9 @@ class CsvAppender:
     :data:`OPTIONAL_COLUMNS`). A row with a value in an optional column, appended to a file
     without them, first rewrites the file atomically with them (empty in the rows so far),
     so an old file keeps every row and its readers' view of them, and a file gains the
-    columns only once a row needs them. A last
-    line without newline that holds every column (a file saved by an editor) gets its
-    newline; one that does not (a crash in the middle of a write) is cut off, with a
-    warning naming the file, line and dropped bytes. One appender per file at a time, held
+    columns only once a row needs them. A last line without newline is cut off, with a
+    warning (:func:`whole_lines`); a header alone gets its newline. One appender per file
+    at a time, held
     by a lock for its life (``<file>.lock``): a second one would number its rater's queries
     from the same start, and its repair would cut off the row the first is writing.
     """
@@ -700,18 +714,9 @@ class CsvAppender:
         self._handle = open(self.path, "a", newline="", encoding="utf-8")
         self._writer = csv.writer(self._handle, lineterminator="\n")
 
-    def _is_full_row(self, tail: bytes) -> bool:
-        """Whether a last line without newline is a whole row (an editor's save), not a
-        write cut short by a crash."""
-        try:
-            fields = next(csv.reader([tail.decode("utf-8")], strict=True), [])
-        except (UnicodeDecodeError, csv.Error):
-            return False
-        return len(fields) == len(self.header)
-
     def _check_and_repair(self) -> None:
-        """Check the header, then end the file with a newline: complete a whole last row,
-        cut off a partial one."""
+        """Check the header, then end the file with a newline: cut off a last line without
+        one (:func:`whole_lines`), complete a header alone."""
         with open(self.path, "rb+") as handle:
             data = handle.read()
             cut = data.rfind(b"\n") + 1
@@ -726,11 +731,9 @@ class CsvAppender:
                 wanted = " or ".join(",".join(a) for a in dict.fromkeys(allowed))
                 raise _error(self.path, 1, f"header {','.join(header)} is not {wanted}")
             self.header = header
-            partial = bool(tail) and not self._is_full_row(tail)
-            if partial:
-                _log.warning("%s:%d: dropped an incomplete last line (%d bytes: %r)",
-                             self.path, data.count(b"\n") + 1, len(tail), tail)
-                handle.truncate(cut)
+            kept = len(whole_lines(self.path, data))
+            if kept < len(data):
+                handle.truncate(kept)
             elif tail:
                 handle.write(b"\n")   # read() left the position at the end
 

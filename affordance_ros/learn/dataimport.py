@@ -56,6 +56,7 @@ from .data import (
     grid_for,
     parse_object_id,
     parse_view,
+    whole_lines,
 )
 
 IMPORTS_FILE = "imports.csv"
@@ -130,12 +131,16 @@ def _place(staged: Path, target: Path) -> None:
     os.replace(staged, target)
 
 
-def _read_csv(path: Path, columns: tuple[str, ...]) -> tuple[list[str] | None,
-                                                          list[dict[str, str]]]:
-    """(header, rows) of a CSV file that has ``columns``; (None, []) where there is none."""
+def _read_csv(path: Path, columns: tuple[str, ...], *, adding: bool = False
+              ) -> tuple[list[str] | None, list[dict[str, str]]]:
+    """(header, rows) of a CSV file that has ``columns``; (None, []) where there is none.
+    ``adding``: the file is about to be rewritten with more rows, so a torn last line is
+    dropped (:func:`~.data.whole_lines`) rather than kept as a whole row."""
     if not path.is_file() or path.stat().st_size == 0:
         return None, []
-    with open(path, newline="", encoding="utf-8") as handle:
+    data = path.read_bytes()
+    with io.StringIO((whole_lines(path, data) if adding else data).decode("utf-8"),
+                     newline="") as handle:
         reader = csv.DictReader(handle)
         header = list(reader.fieldnames or [])
         missing = [c for c in columns if c not in header]
@@ -181,7 +186,7 @@ class _Commit:
             return
         columns, key = MERGED[name]
         target = self.root / name
-        header, rows = _read_csv(target, columns)
+        header, rows = _read_csv(target, columns, adding=True)
         have = {tuple(r[c].strip() for c in key) for r in rows}
         _, new = _read_csv(staged, columns)
         added = [r for r in new if tuple(r[c] for c in key) not in have]

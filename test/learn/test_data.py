@@ -234,14 +234,38 @@ def test_appender_cuts_a_partial_line_and_checks_header(tmp_path):
         log.append({"image_path": "x"})
 
 
-def test_appender_keeps_a_whole_last_row_without_newline(tmp_path, caplog):
+@pytest.mark.parametrize("columns", [PREFERENCE_COLUMNS, PREFERENCE_COLUMNS + CROSS_COLUMNS])
+def test_appender_drops_a_last_row_torn_inside_its_last_field(tmp_path, caplog, columns):
+    """A crash that cuts the last row inside its last field leaves the right field count
+    (was: kept as a whole row, so train and serve refused the file at that row); an old
+    11-column file's truncated last value likewise. Whole lines only: it is dropped."""
+    path = tmp_path / "prefs.csv"
+    write_csv_atomic(path, columns, [pref(**dict.fromkeys(columns[11:], ""))])
+    whole = path.read_bytes()
+    torn = dict(pref(query_index=1), image_path_j="images/mug_03_view0.jpg",
+                object_id_j="mug_03") if len(columns) > 11 else pref(query_index=1)
+    line = ",".join(str(torn[c]) for c in columns).encode()
+    path.write_bytes(whole + line[:-2])   # ...,mug_ / ...,0.
+    assert len(line[:-2].split(b",")) == len(columns)
+    with caplog.at_level("WARNING", logger="affordance_ros.learn.data"), \
+            CsvAppender(path, PREFERENCE_COLUMNS) as log:
+        log.append(pref(query_index=2))
+    assert f"{path}:3: dropped an incomplete last line ({len(line) - 2} bytes" in caplog.text
+    assert [p.query_index for p in read_preferences(path, GRID, IMAGES)] == [0, 2]
+    assert path.read_bytes().startswith(whole)
+
+
+def test_appender_drops_a_whole_last_row_without_newline_with_a_warning(tmp_path, caplog):
+    """Nothing tells a row an editor saved without its newline from one a crash cut in its
+    last field: the warning names it, to be added again."""
     path = tmp_path / "object_split.csv"
     path.write_text("object_id,split\nmug_01,train\nmug_02,eval")   # an editor's save
     with caplog.at_level("WARNING", logger="affordance_ros.learn.data"), \
             CsvAppender(path, SPLIT_COLUMNS) as log:
         log.append({"object_id": "knife_03", "split": "train"})
-    assert read_splits(path) == {"mug_01": "train", "mug_02": "eval", "knife_03": "train"}
-    assert caplog.text == ""
+    assert read_splits(path) == {"mug_01": "train", "knife_03": "train"}
+    assert f"{path}:3: dropped an incomplete last line (11 bytes: b'mug_02,eval'); a whole " \
+           "row saved without its newline must be added again" in caplog.text
     header_only = tmp_path / "header.csv"
     header_only.write_text("object_id,split")
     with CsvAppender(header_only, SPLIT_COLUMNS) as log:

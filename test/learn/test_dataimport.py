@@ -107,3 +107,17 @@ def test_an_import_that_may_not_wait_is_refused_while_another_holds_the_director
                 pass
     assert sorted(p.relative_to(root) for p in root.rglob("*")) == before
     assert _append(root, "mug_02", "train", "cam@1") == "images/mug_02_view1.png"
+
+
+def test_an_import_drops_a_torn_last_line_of_a_csv_it_adds_to(tmp_path, caplog):
+    """imports.csv (and the labels and splits, merged the same way) ending in a line
+    without newline: a torn write, dropped with a warning, not rewritten as a whole row."""
+    root = tmp_path / "data"
+    _append(root, "mug_02", "train", "cam@1")
+    imports = root / "imports.csv"
+    imports.write_bytes(imports.read_bytes() + b"cam@2,images/mug_02_vi")
+    with caplog.at_level("WARNING", logger="affordance_ros.learn.data"):
+        _append(root, "mug_02", "train", "cam@3")
+    assert rows(imports) == [{"source": "cam@1", "image_path": "images/mug_02_view0.png"},
+                             {"source": "cam@3", "image_path": "images/mug_02_view1.png"}]
+    assert f"{imports}:3: dropped an incomplete last line (22 bytes" in caplog.text
