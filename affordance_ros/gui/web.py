@@ -545,9 +545,12 @@ def create_app(collection: Collection, painting: Painting | None = None):
         return page
 
     async def json_body(request: Request) -> object:
+        """The one reader of every endpoint's body: anything json.loads refuses, a nesting
+        too deep for its recursion ("[[[[...]]]]" well under MAX_BODY_BYTES) included, is a
+        400, not a 500 with a traceback in the log."""
         try:
             return await request.json()
-        except ValueError:
+        except (ValueError, RecursionError):
             raise HTTPException(400, "the body is not JSON") from None
 
     async def state(request: Request) -> Response:

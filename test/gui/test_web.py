@@ -121,6 +121,10 @@ def test_request_bodies_are_limited_and_checked(open_web):
     big = client.post("/api/answer", headers=headers, content=b"{" + b" " * web.MAX_BODY_BYTES)
     assert big.status_code == 413
     assert client.post("/api/answer", headers=headers, content=b"not json").status_code == 400
+    nested = b"[" * 2048 + b"]" * 2048   # 4 KB, under the limit, too deep for json.loads
+    for path in ("/api/answer", "/api/paint/save"):
+        deep = client.post(path, headers=headers, content=nested)
+        assert (deep.status_code, deep.json()) == (400, {"error": "the body is not JSON"}), path
     pair = state(client, collection, "alice")["pair"]["id"]
     for body in [{"pair": pair, "answer": "3"}, {"pair": pair}, {"pair": 7, "answer": "1"},
                  {"pair": "x" * 65, "answer": "1"}, {"pair": pair, "answer": ["1"]}, ["1"]]:
