@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from ..config import parameters_help
+from ..errors import AffordanceError
 from .options import (
     OptionError,
     add_backbone_options,
@@ -75,28 +76,38 @@ def run_heatmap(args: argparse.Namespace, defaults: dict) -> int:
     names = heatmap_names(args.images)
     pipeline = build_pipeline(pipeline_settings(args, defaults), warn, args.task)
     print(f"backbone: {pipeline.backbone.describe()}; scorer: {pipeline.scorer_name()}")
-    rows = []
-    for path, rgb, name in zip(args.images, frames, names, strict=True):
-        image, result = heatmap_panel(pipeline, rgb, baseline=not args.task)
-        out = write_png(args.output / name, image)
-        row = {"image": str(path), "width": rgb.shape[1], "height": rgb.shape[0],
-               "panel": str(out), "picks": [asdict(p) for p in result.picks],
-               "grasps": [g.to_dict() for g in result.grasps]}
-        if args.npy:
-            row["heatmap_npy"] = str(write_npy(args.npy / f"{Path(name).stem}.npy",
-                                               result.heatmap))
-        rows.append(row)
-        best = result.grasps[0] if result.grasps else None
-        where = (f" best (u,v)=({best.pick.u},{best.pick.v}), closing "
-                 f"{math.degrees(best.angle):.0f} deg, {best.width_px:.0f} px" if best else "")
-        print(f"{path} -> {out} [{rgb.shape[1]}x{rgb.shape[0]}, "
-              f"{1000 * sum(result.timings.values()):.0f} ms]{where}")
-    if args.json:
+    rows: list[dict] = []
+
+    def write_report() -> None:
         report = {"backbone": pipeline.backbone.describe(), "scorer": pipeline.scorer_name(),
                   "settings": asdict(pipeline.grasp_settings), "fields": GRASP_2D_FIELDS,
                   "images": rows}
         text = json.dumps(json_ready(report), indent=2, allow_nan=False) + "\n"
         print(f"picks and grasps -> {write_text(args.json, text)}")
+
+    try:
+        for path, rgb, name in zip(args.images, frames, names, strict=True):
+            image, result = heatmap_panel(pipeline, rgb, baseline=not args.task)
+            out = write_png(args.output / name, image)
+            row = {"image": str(path), "width": rgb.shape[1], "height": rgb.shape[0],
+                   "panel": str(out), "picks": [asdict(p) for p in result.picks],
+                   "grasps": [g.to_dict() for g in result.grasps]}
+            if args.npy:
+                row["heatmap_npy"] = str(write_npy(args.npy / f"{Path(name).stem}.npy",
+                                                   result.heatmap))
+            rows.append(row)
+            best = result.grasps[0] if result.grasps else None
+            where = (f" best (u,v)=({best.pick.u},{best.pick.v}), closing "
+                     f"{math.degrees(best.angle):.0f} deg, {best.width_px:.0f} px"
+                     if best else "")
+            print(f"{path} -> {out} [{rgb.shape[1]}x{rgb.shape[0]}, "
+                  f"{1000 * sum(result.timings.values()):.0f} ms]{where}")
+    except AffordanceError:
+        if args.json and rows:   # the images scored so far keep their picks
+            write_report()
+        raise
+    if args.json:
+        write_report()
     return 0
 
 

@@ -74,13 +74,23 @@ def write_npy(path: str | Path, array: np.ndarray) -> Path:
     return write_bytes(path, buffer.getvalue())
 
 
+#: A panel's tile is at most this many times as wide as the panel is high: a 5000x4 frame
+#: scaled to the height would be 400 000 pixels wide, more than PNG encoders take.
+MAX_TILE_ASPECT = 4
+
+
 def panel(images: Sequence[np.ndarray], titles: Sequence[str], height: int = 320) -> np.ndarray:
-    """Side-by-side RGB images scaled to one height, each with a title bar."""
+    """Side-by-side RGB images scaled to one height (one wider than MAX_TILE_ASPECT times
+    it: to that width, centred on white), each with a title bar."""
     tiles = []
     for image, title in zip(images, titles, strict=True):
-        scale = height / image.shape[0]
-        tile = cv2.resize(image, (max(1, round(image.shape[1] * scale)), height),
+        scale = min(height / image.shape[0], MAX_TILE_ASPECT * height / image.shape[1])
+        tile = cv2.resize(image, (max(1, round(image.shape[1] * scale)),
+                                  max(1, min(height, round(image.shape[0] * scale)))),
                           interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
+        above = (height - tile.shape[0]) // 2
+        tile = cv2.copyMakeBorder(tile, above, height - tile.shape[0] - above, 0, 0,
+                                  cv2.BORDER_CONSTANT, value=(255, 255, 255))
         bar = np.full((24, tile.shape[1], 3), 255, np.uint8)
         cv2.putText(bar, title, (6, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1,
                     cv2.LINE_AA)

@@ -304,3 +304,41 @@ def test_json_and_npy_destinations_are_checked_before_any_work(tmp_path, capsys)
                  str(tmp_path / "file" / "npy"), *FAST]) == 2
     assert "--npy" in error_line(capsys)
     assert not (tmp_path / "out").exists()
+
+
+def test_an_extreme_aspect_ratio_is_scored_and_its_panel_bounded(tiny_dinov2_dir,
+                                                                 tiny_backbone, tmp_path,
+                                                                 capsys, monkeypatch):
+    """A 5000x4 PNG beside ordinary images, with a head (three tiles): its panel is bounded
+    (was: 400 000-pixel-wide tiles the PNG encoder refused, exit 2, later images never
+    scored, no --json); and an image that does fail still leaves the JSON of those done."""
+    from affordance_ros.core import images
+
+    head = write_head(tmp_path / "head.safetensors", tiny_backbone.spec,
+                      tiny_backbone.feature_dim, mode="full", input_size=224)
+    rng = np.random.default_rng(0)
+    paths = [write_png(tmp_path / "in" / f"{name}.png",
+                       rng.integers(0, 255, (h, w, 3), dtype=np.uint8))
+             for name, (h, w) in (("a", (48, 64)), ("wide", (4, 5000)), ("tall", (5000, 4)),
+                                  ("b", (48, 64)))]
+    report = tmp_path / "grasps.json"
+    argv = ["heatmap", *map(str, paths), "--backbone", str(tiny_dinov2_dir), "--head",
+            str(head), "-o", str(tmp_path / "out"), "--json", str(report), *FAST]
+    assert main(argv) == 0, capsys.readouterr().err
+    rows = json.loads(report.read_text())["images"]
+    assert [Path(r["image"]).stem for r in rows] == ["a", "wide", "tall", "b"]
+    for row in rows:
+        panel = read_rgb(row["panel"])
+        assert panel.shape[0] == 320 + 24 and panel.shape[1] <= 3 * 4 * 320 + 8, panel.shape
+    written = images.write_png
+
+    def failing(path, rgb):
+        if "tall" in str(path):
+            raise images.ImageFileError(f"{path}: PNG encoding failed")
+        return written(path, rgb)
+
+    monkeypatch.setattr(images, "write_png", failing)
+    report.unlink()
+    assert main(argv) == 2
+    assert [Path(r["image"]).stem for r in json.loads(report.read_text())["images"]] == \
+        ["a", "wide"]
