@@ -286,7 +286,8 @@ def run_import_umd(args: argparse.Namespace, defaults: dict) -> int:
 
 def add_import_images(parser: argparse.ArgumentParser, defaults: dict) -> None:
     parser.description = (
-        "Copy JPEG / PNG photos (any size; EXIF orientation kept) into DATA_DIR as "
+        "Copy JPEG / PNG photos (up to max_pixels, as the node; EXIF orientation kept) "
+        "into DATA_DIR as "
         "images/<category>_<id>_view<k>.jpg: each sub-folder of SRC is one object "
         "instance, its photos the views. Prints and records (DATA_DIR/imports.csv) "
         "where each image came from; all or nothing.")
@@ -310,7 +311,8 @@ def run_import_images(args: argparse.Namespace, defaults: dict) -> int:
     recorded = DataDir(args.data_dir).preprocessing() or {}
     print_import(import_images(args.source, args.data_dir, args.split, args.category,
                                 args.seed, recorded.get("mode", defaults["mode"]),
-                                recorded.get("input_size", defaults["input_size"])))
+                                recorded.get("input_size", defaults["input_size"]),
+                                max_pixels=defaults["max_pixels"]))
     return 0
 
 

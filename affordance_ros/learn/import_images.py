@@ -1,16 +1,16 @@
 """Photos into the learning loop: ``affordance import-images``.
 
-:func:`import_images` (``affordance import-images``): ordinary photos (JPEG or PNG, any size
-and aspect ratio), one sub-folder per object instance with its views inside (a folder with
-no sub-folders is one object). The sub-folder name is the object id (``mug_01``); with a
-category, it is ``<category>_<folder>`` (a folder ``red mug`` of category ``mug`` becomes
-``mug_red-mug``, a folder ``mug_02`` stays ``mug_02``). Views are numbered in natural name
-order (``IMG_2`` before ``IMG_10``). Each file is copied byte for byte as
-``images/<object>_view<k>.jpg`` (``.png`` for PNG data), so a JPEG keeps its EXIF
-orientation, which every reader here applies. Refused, before anything is written: a file
-with a photo suffix that does not decode, two files with the same content (or one whose
-content is already in the data directory), two folders giving one object id, an object id
-already there.
+:func:`import_images` (``affordance import-images``): ordinary photos (JPEG or PNG, any
+aspect ratio, up to ``max_pixels`` as the node), one sub-folder per object instance with
+its views inside (a folder with no sub-folders is one object). The sub-folder name is the
+object id (``mug_01``); with a category, it is ``<category>_<folder>`` (a folder ``red
+mug`` of category ``mug`` becomes ``mug_red-mug``, a folder ``mug_02`` stays ``mug_02``).
+Views are numbered in natural name order (``IMG_2`` before ``IMG_10``). Each file is
+copied byte for byte as ``images/<object>_view<k>.jpg`` (``.png`` for PNG data), so a JPEG
+keeps its EXIF orientation, which every reader here applies. Refused, before anything is
+written: a file with a photo suffix that does not decode, two files with the same content
+(or one whose content is already in the data directory), two folders giving one object id,
+an object id already there.
 
 Both write through :class:`dataimport.DataImport`: the data directory gets all of an import
 or none of it, and ``imports.csv`` maps each source to its image.
@@ -121,22 +121,26 @@ def scan_photos(source: str | Path, category: str | None = None
     return objects, notes
 
 
-def check_photo(path: Path, object_id: str) -> Photo:
-    """A photo file that decodes, with its stored suffix and content hash."""
+def check_photo(path: Path, object_id: str, max_pixels: int | None = None) -> Photo:
+    """A photo file that decodes, with its stored suffix and content hash; more than
+    ``max_pixels`` pixels is refused as the node and ``heatmap`` refuse it (one rule and
+    message: core.encodings.check_pixels, from the header before decoding)."""
     data = path.read_bytes()
     suffix = sniff_suffix(data)
     if suffix is None:
         raise ImageFileError(f"{path}: not a JPEG or PNG file")
-    decode_rgb(data, path)
+    decode_rgb(data, path, max_pixels)
     return Photo(path, object_id, suffix, hashlib.sha256(data).hexdigest())
 
 
 def import_images(source: str | Path, destination: str | Path, split: str = "auto",
                   category: str | None = None, seed: int = 0, mode: str = "full",
-                  input_size: int = 224, progress: bool = True) -> ImportReport:
+                  input_size: int = 224, progress: bool = True,
+                  max_pixels: int | None = None) -> ImportReport:
     """Import a folder of photos (see the module docstring); ``split`` auto is
     :func:`umd.auto_split`. ``mode`` and ``input_size`` only read the data directory's CSVs:
-    photos come without labels, so none is recorded."""
+    photos come without labels, so none is recorded. ``max_pixels``: the node parameter
+    (None: no limit)."""
     if split not in SPLIT_CHOICES:
         raise DataError(f"split {split!r} is not one of {', '.join(SPLIT_CHOICES)}")
     batch = DataImport(destination, mode, input_size)
@@ -146,7 +150,7 @@ def import_images(source: str | Path, destination: str | Path, split: str = "aut
     files = [(obj, path) for obj, paths in objects.items() for path in paths]
     for obj, path in tqdm(files, desc="import-images", unit="img", file=sys.stderr,
                           disable=not progress):
-        photo = check_photo(path, obj)
+        photo = check_photo(path, obj, max_pixels)
         if photo.sha256 in seen:
             raise DataError(f"{path}: the same image as {seen[photo.sha256]}")
         seen[photo.sha256] = path

@@ -12,7 +12,9 @@ the unit of the train / eval split (a scene, a bin, a session). Which frames, in
    the mean absolute difference of 64x48 grey thumbnails, 0 (identical) .. 1;
 4. ``max_frames``: at most that many of what is left, spread evenly (first and last kept).
 
-A frame that does not decode is skipped with its reason, as the node would reject it. Beside
+A frame that does not decode is skipped with its reason, as the node would reject it; a
+frame with the header stamp of an earlier one is left out with a warning (a stamp is its
+frame's source key in ``imports.csv``). Beside
 each frame ``images/<stem>.<ext>`` (the compressed bytes themselves where they read back as
 the frame the node decodes, else a lossless PNG): ``depth/<stem>.png`` (16-bit millimetres,
 0 = no depth) of the depth frame nearest by stamp within ``depth_slop``, and
@@ -147,6 +149,10 @@ def _choose(reader: Reader, bag: Path, topics: ReplayTopics, choice: FrameChoice
     chosen: list[_Chosen] = []
     in_window = thinned = similar = 0
     rejected: list[str] = []
+    #: Header stamps seen: a frame's source key is its stamp ("a frame imported twice is
+    #: refused"), so a second frame with one is left out (its depth would pair arbitrarily).
+    stamps: set[tuple[int, int]] = set()
+    repeated: list[float] = []
     last_time: int | None = None
     last_thumb: np.ndarray | None = None
     with tqdm(total=reader.topics[topics.image].msgcount, desc="import-bag: choose",
@@ -160,6 +166,11 @@ def _choose(reader: Reader, bag: Path, topics: ReplayTopics, choice: FrameChoice
             if log_time < low or (high is not None and log_time >= high):
                 continue
             in_window += 1
+            key = (msg.header.stamp.sec, msg.header.stamp.nanosec)
+            if key in stamps:
+                repeated.append(stamp_seconds(msg.header))
+                continue
+            stamps.add(key)
             if choice.every and last_time is not None and \
                     log_time - last_time < choice.every * 1e9:
                 thinned += 1
@@ -186,12 +197,18 @@ def _choose(reader: Reader, bag: Path, topics: ReplayTopics, choice: FrameChoice
         what.append(f"{thinned} within --every {choice.every:g} s of the last kept")
     if similar:
         what.append(f"{similar} near-duplicates (change < {choice.min_change:g})")
+    if repeated:
+        what.append(f"{len(repeated)} with the stamp of an earlier frame")
     if rejected:
         what.append(f"{len(rejected)} undecodable")
     if kept > len(chosen):
         what.append(f"{kept - len(chosen)} beyond --max-frames {choice.max_frames}")
     notes = ["; ".join(what) + f"; {len(chosen)} imported"]
     notes += [f"rejected {topics.image} {line}" for line in rejected[:5]]
+    if repeated:
+        notes.append(f"warning: {len(repeated)} frames of {topics.image} repeat an earlier "
+                     f"frame's stamp (first {repeated[0]:.3f}); each stamp is imported once, "
+                     "its first frame")
     if not chosen:
         raise BagError(f"{bag}: no frame of {topics.image} to import ({notes[0]})")
     without_depth = 0

@@ -128,7 +128,7 @@ def test_bad_photo_folders_answer_one_line_exit_2(tmp_path, capsys):
     assert f"{texts}/fake.jpg: not a JPEG or PNG file" in fail(
         capsys, ["import-images", str(texts.parent), str(data_dir)])
     (texts / "fake.jpg").write_bytes(b"\xff\xd8\xff\xe0" + b"\0" * 64)
-    assert "fake.jpg: not a readable image" in fail(
+    assert "fake.jpg: no JPEG frame header (SOF) to read the image size from" in fail(
         capsys, ["import-images", str(texts.parent), str(data_dir)])
     named = tmp_path / "named"
     photo(named / "red mug" / "a.png", pattern(8, 8, 0))
@@ -139,6 +139,42 @@ def test_bad_photo_folders_answer_one_line_exit_2(tmp_path, capsys):
         capsys, ["import-images", str(named), str(data_dir), "--category", "mug"])
     assert "no such directory" in fail(capsys, ["import-images", str(tmp_path / "nope"),
                                                 str(data_dir)])
+    assert not data_dir.exists()
+
+
+def test_import_images_takes_the_size_rule_and_message_of_heatmap_and_the_node(tmp_path,
+                                                                               capsys):
+    """Over max_pixels is refused in one line naming the size, as heatmap and the node
+    refuse it (was: a 4100x4100 JPEG imported; a PNG header claiming 30000x30000 'not a
+    readable image')."""
+    import struct
+    import zlib
+
+    import cv2
+
+    from affordance_ros.config import load_defaults
+
+    limit = load_defaults()["max_pixels"]
+    big = tmp_path / "big" / "mug_01" / "a.jpg"
+    big.parent.mkdir(parents=True)
+    assert cv2.imwrite(str(big), np.zeros((4100, 4100, 3), np.uint8))
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + \
+            struct.pack(">I", zlib.crc32(kind + data))
+
+    claims = tmp_path / "claims" / "mug_02" / "a.png"
+    claims.parent.mkdir(parents=True)
+    claims.write_bytes(b"\x89PNG\r\n\x1a\n"
+                       + chunk(b"IHDR", struct.pack(">IIBBBBB", 30000, 30000, 8, 2, 0, 0, 0))
+                       + chunk(b"IDAT", zlib.compress(b"\0" * 100)) + chunk(b"IEND", b""))
+    data_dir = tmp_path / "data"
+    for path, (w, h) in ((big, (4100, 4100)), (claims, (30000, 30000))):
+        message = f"{path}: {w}x{h} = {w * h} pixels exceeds max_pixels={limit}"
+        assert fail(capsys, ["import-images", str(path.parent.parent), str(data_dir)]) == \
+            f"affordance import-images: error: {message}"
+        assert fail(capsys, ["heatmap", str(path), "-o", str(tmp_path / "out")]) == \
+            f"affordance heatmap: error: {message}"
     assert not data_dir.exists()
 
 

@@ -259,6 +259,27 @@ def test_a_camera_info_without_a_usable_k_aborts_the_import(tmp_path, frames, ca
     assert not data_dir.exists()
 
 
+def test_a_repeated_colour_stamp_is_imported_once_with_a_warning(tmp_path, frames, capsys):
+    """Two colour frames with one header stamp (was: both imported, one source key for two
+    images, which defeats 'a frame imported twice is refused', their depth paired
+    arbitrarily): the first is kept, the second left out with a warning."""
+    def colour(i, frame, stamp):
+        same = START_NS + min(i, 1) * PERIOD_NS   # frames 1 and 2 share a stamp
+        return IMAGE, bag_storage.IMAGE_TYPE, image_msg(rgb_to_fields(frame.rgb), same)
+
+    bag = write_bag(tmp_path / "bag", frames[:3], colour=colour)
+    data_dir = tmp_path / "data"
+    assert cli.main(bag_args(bag, data_dir, "--object-id", "bench_01", "--input-size",
+                             str(SIDE))) == 0
+    out = capsys.readouterr().out
+    assert "warning: 1 frames of /cam/image repeat an earlier frame's stamp (first " \
+           "1700000000.200); each stamp is imported once, its first frame" in out, out
+    assert "1 with the stamp of an earlier frame; 2 imported" in out
+    sources = [row["source"] for row in rows(data_dir / "imports.csv")]
+    assert len(sources) == len(set(sources)) == 2
+    assert np.array_equal(read_rgb(data_dir / "images" / "bench_01_view1.png"), frames[1].rgb)
+
+
 # -- all or nothing ----------------------------------------------------------------------------
 @pytest.mark.parametrize("where", ["moving the images", "merging the labels"])
 def test_a_failure_in_the_middle_of_the_commit_leaves_data_as_it_was(tmp_path, scene_bag,
