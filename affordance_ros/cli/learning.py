@@ -365,7 +365,7 @@ def run_train(args: argparse.Namespace, defaults: dict) -> int:
     from ..core.head import add_task, load_heads
     from ..errors import some
     from ..learn.cache import BackboneSettings, FeatureCache, default_cache_dir
-    from ..learn.training import SettingError, TrainConfig, train_data_dir
+    from ..learn.training import SettingError, TrainConfig, pairs_to_hold_out, train_data_dir
 
     try:
         config = TrainConfig(args.kind, args.hidden, args.epochs, args.lr, args.batch_size,
@@ -390,10 +390,19 @@ def run_train(args: argparse.Namespace, defaults: dict) -> int:
         warn(f"left out {summary['eval_pairs_left_out']} pair(s) on {len(objects)} eval "
              f"object(s) ({some(objects)}) so the eval split stays held out; "
              "--include-eval-objects trains on them")
+    if not summary["n_val"]:
+        need = pairs_to_hold_out(config.val_fraction)
+        warn(f"no pair held out of {summary['n_pairs']}: the head is the last epoch's, with "
+             "no val accuracy to tell whether it learned anything; "
+             + (f"from {need} pairs on, --val-fraction {config.val_fraction:g} holds some out"
+                if need else "--val-fraction above 0 holds some out")
+             + " (and evaluate on eval objects measures it)")
     heads = add_task(args.output, head)
     val = summary["val_accuracy"]
+    epoch = f"best epoch {summary['best_epoch']}/{config.epochs}" if summary["n_val"] else \
+        f"{config.epochs} epochs, none held out to choose one"
     print(f"{config.kind} head on {summary['n_pairs']} pairs ({summary['n_val']} held out) of "
-          f"{', '.join(summary['raters'])}: best epoch {summary['best_epoch']}/{config.epochs}"
+          f"{', '.join(summary['raters'])}: {epoch}"
           + (f", val accuracy {val:.3f}, val BT loss {summary['val_loss']:.3f}"
              if val is not None else "")
           + f" -> {args.output} (task {task}; the file's tasks: {', '.join(heads.tasks)})")

@@ -250,10 +250,10 @@ def check_warnings(report: dict) -> list[str]:
     if len(tasks) > 1:
         return [f"task {task}: {line}" for task, own in tasks.items()
                 for line in check_warnings(own)]
+    out = _empty_tables(report)
     checks = report.get("checks")
     if not checks:
-        return []
-    out = []
+        return out
     seen = checks["eval_objects_in_training"]
     if seen is None:
         out.append("the head file does not record the objects it was trained on: the eval "
@@ -267,6 +267,26 @@ def check_warnings(report: dict) -> list[str]:
                    "labelled patches only (a cut or edited labels file?): " + some(
                        [f"{row['image']} ({row['rater_id']}: {row['labelled']} of "
                         f"{row['patches']} patches)" for row in partly]))
+    return out
+
+
+def _empty_tables(report: dict) -> list[str]:
+    """A line for each table with nothing to measure (all n/a), saying what would fill it;
+    no pixel table is usual for painted labels, so it is named only beside the patch table."""
+    def count(table: str, split: str | None, key: str) -> object:
+        row = report.get(table, {})
+        row = row.get(split, {}) if split else row
+        return row.get("head", {}).get(key)
+
+    out = []
+    if count("pairwise", None, "n") == 0:
+        out.append("no preferences to score: the pairwise table is n/a (collect answers with "
+                   "affordance collect or serve, or give --prefs)")
+    if count("patch", "overall", "n_pooled_images") == 0:
+        tables = "patch and pixel tables are" if count("pixel", "overall", "n_images") == 0 \
+            else "patch table is"
+        out.append(f"no labelled images: the {tables} n/a (paint patch labels with affordance "
+                   "paint, or import labelled images: import-umd, import-bag --labels-topic)")
     return out
 
 

@@ -128,10 +128,26 @@ def _evaluate(module: ScoringHead, zi: torch.Tensor, zj: torch.Tensor,
     return pairwise_accuracy(si, sj, label), mean_bt_loss(si, sj, label)
 
 
+def _validation_size(n: int, fraction: float) -> int:
+    """Pairs of ``n`` held out: ``fraction`` of them, at least one left to train on."""
+    return min(n - 1, round(n * fraction)) if fraction > 0 else 0
+
+
+def pairs_to_hold_out(fraction: float) -> int | None:
+    """The fewest pairs of which ``fraction`` (val_fraction) holds one out, so training picks
+    its best epoch and reports a val accuracy; None for 0, which holds none out."""
+    if fraction <= 0:
+        return None
+    n = 2
+    while _validation_size(n, fraction) < 1:
+        n += 1
+    return n
+
+
 def _validation_split(n: int, fraction: float, rng: np.random.Generator
                       ) -> tuple[np.ndarray, np.ndarray]:
     order = rng.permutation(n)
-    n_val = min(n - 1, round(n * fraction)) if fraction > 0 else 0
+    n_val = _validation_size(n, fraction)
     return np.sort(order[n_val:]), np.sort(order[:n_val])
 
 

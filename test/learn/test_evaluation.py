@@ -583,3 +583,29 @@ def test_train_leaves_out_a_cross_image_pair_whose_patch_j_is_on_an_eval_object(
                  "-o", str(head_path)]) == 0
     assert "left out 3 pair(s) on 1 eval object(s) (hammer_01)" in capsys.readouterr().err
     assert load_head(head_path).info.training["eval_pairs_left_out"] == 3
+
+
+def test_degenerate_data_is_warned_about_with_what_would_fix_it(tmp_path, rng,
+                                                                tiny_dinov2_dir, capsys):
+    """train on 1 pair (was: 'best epoch 100/100' with 0 held out, no word) and evaluate
+    without labels or regions (was: all-n/a tables, exit 0, no warning) say so on stderr,
+    with what would make the figures mean something."""
+    data = synthetic_data_dir(tmp_path / "data", rng, n_objects=3)
+    one = tmp_path / "one.csv"
+    one.write_text("\n".join(data.preferences_path.read_text().splitlines()[:2]) + "\n")
+    backbone = ["--backbone", str(tiny_dinov2_dir), "--device", "cpu", "--dtype", "float32"]
+    head_path = tmp_path / "head.safetensors"
+    assert main(["train", str(data.root), *backbone, "--mode", "full", "--epochs", "3",
+                 "--prefs", str(one), "-o", str(head_path)]) == 0
+    out, err = capsys.readouterr()
+    assert "linear head on 1 pairs (0 held out) of sim_a: 3 epochs, none held out" in out
+    assert "affordance: warning: no pair held out of 1: the head is the last epoch's" in err
+    assert "from 6 pairs on, --val-fraction 0.1 holds some out" in err
+    data.labels_path.unlink()
+    for region in (data.root / "regions").iterdir():
+        region.unlink()
+    assert main(["evaluate", str(data.root), "--head", str(head_path), "--device", "cpu"]) == 0
+    err = capsys.readouterr().err
+    assert "affordance: warning: no labelled images: the patch and pixel tables are n/a " \
+           "(paint patch labels with affordance paint, or import labelled images" in err
+    assert "no preferences" not in err
