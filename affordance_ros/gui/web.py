@@ -81,6 +81,7 @@ from ..learn.data import (
     DataDir,
     DataError,
     Preference,
+    ascii_int,
     next_query_index,
 )
 from ..learn.sampling import ActiveSampler, Pair, Query, RandomSampler
@@ -597,9 +598,10 @@ def create_app(collection: Collection, painting: Painting | None = None):
         return Response(encoded, media_type="image/jpeg", headers={"cache-control": "no-store"})
 
     def image_index(text: str) -> int:
-        if not (text.isdecimal() and int(text) < len(painting.images)):
+        index = ascii_int(text)   # not isdecimal(): '٣' is decimal too
+        if index is None or not 0 <= index < len(painting.images):
             raise HTTPException(404, f"no image {text!r} (0..{len(painting.images) - 1})")
-        return int(text)
+        return index
 
     async def paint_state(request: Request) -> Response:
         rater = rater_of(request)

@@ -21,7 +21,14 @@ from ..core.head import Head
 from ..core.tasks import question_for
 from ..errors import AffordanceError
 from .cache import FeatureCache, data_features
-from .data import PREFERENCE_COLUMNS, CsvAppender, DataDir, Preference, next_query_index
+from .data import (
+    PREFERENCE_COLUMNS,
+    CsvAppender,
+    DataDir,
+    Preference,
+    next_query_index,
+    rater_problem,
+)
 from .rater import SIM_PREFIX, SimulatedRater, check_sim_rater_id
 from .sampling import (
     DEFAULT_CROSS_SHARE,
@@ -223,7 +230,10 @@ class CollectOptions:
 
 
 def check_rater_id(rater_id: str, simulated: bool) -> str:
-    """Simulated raters are ``sim_*``; humans may not use that prefix."""
+    """Simulated raters are ``sim_*``; humans may not use that prefix; no control characters
+    (:func:`~.data.rater_problem`)."""
+    if problem := rater_problem(rater_id):
+        raise CollectError(problem)
     if simulated:
         return check_sim_rater_id(rater_id)
     if rater_id.startswith(SIM_PREFIX):

@@ -44,6 +44,7 @@ import logging
 import math
 import os
 import re
+import unicodedata
 from collections import Counter, defaultdict
 from collections.abc import Container, Iterable, Iterator, Mapping
 from contextlib import ExitStack
@@ -285,21 +286,41 @@ def _rows(path: Path, columns: tuple[str, ...], optional: tuple[str, ...] = ()
             yield reader.line_num, {**blank, **{k: v.strip() for k, v in row.items()}}
 
 
+#: ASCII digits only: Python's int() and float() also take '1_0' (10) and Arabic-Indic or
+#: other Unicode digits ('٣': 3), which no writer here writes.
+_ASCII_INT = re.compile(r"-?[0-9]+")
+_ASCII_FLOAT = re.compile(r"[-+]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][-+]?[0-9]+)?")
+
+
+def ascii_int(text: str) -> int | None:
+    """``text`` as an integer if it is ASCII digits (after an optional '-'), else None: the
+    one rule of the CSV readers and the web endpoints' numbers."""
+    return int(text) if _ASCII_INT.fullmatch(text) else None
+
+
+def rater_problem(rater_id: str) -> str | None:
+    """Why ``rater_id`` cannot be a rater id (empty, or a control or format character: a
+    newline inside a quoted CSV cell, say), or None."""
+    if not rater_id:
+        return "empty rater_id"
+    bad = next((c for c in rater_id if unicodedata.category(c).startswith("C")), None)
+    return None if bad is None else f"rater_id {rater_id!r} has the control character {bad!r}"
+
+
 def _int(path: Path, line: int, row: dict[str, str], column: str) -> int:
-    try:
-        return int(row[column])
-    except ValueError:
-        raise _error(path, line, f"{column} {row[column]!r} is not an integer") from None
+    value = ascii_int(row[column])
+    if value is None:
+        raise _error(path, line, f"{column} {row[column]!r} is not an integer")
+    return value
 
 
 def _float(path: Path, line: int, row: dict[str, str], column: str) -> float:
     text = row[column]
     if text == "" or text.lower() == "nan":
         return math.nan
-    try:
-        return float(text)
-    except ValueError:
-        raise _error(path, line, f"{column} {text!r} is not a number") from None
+    if not _ASCII_FLOAT.fullmatch(text):
+        raise _error(path, line, f"{column} {text!r} is not a number")
+    return float(text)
 
 
 def _check_cell(path: Path, line: int, names: tuple[str, str], cell: tuple[int, int],
@@ -382,8 +403,8 @@ def read_preferences(path: str | Path, grid: tuple[int, int],
                 (ints["row_i"], ints["col_i"]) == (ints["row_j"], ints["col_j"]):
             raise _error(path, line, "pair compares a patch with itself")
         label = _check_label(path, line, row["label"])
-        if not row["rater_id"]:
-            raise _error(path, line, "empty rater_id")
+        if problem := rater_problem(row["rater_id"]):
+            raise _error(path, line, problem)
         key = (row["rater_id"], ints["query_index"])
         if key in seen:
             raise _error(path, line, f"duplicate row: rater {key[0]!r} query_index {key[1]} "
@@ -412,8 +433,8 @@ def read_labels(path: str | Path, grid: tuple[int, int],
         cell = (_int(path, line, row, "row"), _int(path, line, row, "col"))
         _check_cell(path, line, ("row", "col"), cell, grid)
         label = _check_label(path, line, row["label"])
-        if not row["rater_id"]:
-            raise _error(path, line, "empty rater_id")
+        if problem := rater_problem(row["rater_id"]):
+            raise _error(path, line, problem)
         key = (row["image_path"], cell[0], cell[1], row["rater_id"])
         if key in seen:
             raise _error(path, line, f"duplicate row: patch ({cell[0]},{cell[1]}) of "

@@ -213,7 +213,8 @@ def test_cli_serve_defaults_and_bad_raters(data, capsys, monkeypatch):
         cli.main(["serve", str(data.root), "--raters", "alice"])
     assert parsed["host"] == "127.0.0.1" and parsed["port"] == 8080
     for raters, what in [("alice,alice", "named twice"), ("alice,,bob", "empty rater id"),
-                         ("sim_a", "reserved for simulated raters")]:
+                         ("sim_a", "reserved for simulated raters"),
+                         ("alice,b\x07b", "rater_id 'b\\x07b' has the control character")]:
         assert cli.main(["serve", str(data.root), "--raters", raters]) == 2
         err = capsys.readouterr().err.strip()
         assert what in err and err.count("\n") == 0, err
@@ -553,9 +554,11 @@ def test_the_web_painter_refuses_bad_marks_and_indices(open_web):
                  {"index": "0", "marked": "0" * 256}, {"marked": "0" * 256}]:
         assert client.post("/api/paint/save", headers=headers, json=body).status_code in \
             (400, 404), body
-    for index in ["6", "-1", "x", "../0"]:
-        assert client.get(f"/api/paint/state?index={index}", headers=headers
-                          ).status_code == 404
+    for index in ["6", "-1", "x", "../0", "٣", "３", "+3", "3 "]:   # ASCII digits only
+        assert client.get("/api/paint/state", params={"index": index}, headers=headers
+                          ).status_code == 404, index
+        assert client.get(f"/api/paint/image/{index}", headers=headers).status_code == 404, \
+            index
     assert client.get("/api/paint/image/99", headers=headers).status_code == 404
     assert not collection.data.labels_path.exists()
 

@@ -98,6 +98,14 @@ def test_round_trip_preferences_and_labels(tmp_path):
     ({"pair_uncertainty": "high"}, r":2: pair_uncertainty 'high' is not a number"),
     ({"object_id": "knife_02"}, r":2: object_id 'knife_02' does not match image"),
     ({"row_j": 1, "col_j": 2}, r":2: pair compares a patch with itself"),
+    # ASCII digits only (int() reads '1_0' as 10 and the Arabic-Indic '٣' as 3)
+    ({"row_i": "1_0"}, r":2: row_i '1_0' is not an integer"),
+    ({"col_j": "٣"}, r":2: col_j '٣' is not an integer"),
+    ({"query_index": "１"}, r":2: query_index '１' is not an integer"),
+    ({"row_j": "+3"}, r":2: row_j '\+3' is not an integer"),
+    ({"pair_uncertainty": "0_5"}, r":2: pair_uncertainty '0_5' is not a number"),
+    ({"pool_mean_uncertainty": "٠.٥"}, r":2: pool_mean_uncertainty '٠.٥' is not a number"),
+    ({"pair_uncertainty": "inf"}, r":2: pair_uncertainty 'inf' is not a number"),
 ])
 def test_preference_rules(tmp_path, change, message):
     path = write(tmp_path / "p.csv", PREFERENCE_COLUMNS, [pref(**change)])
@@ -105,6 +113,20 @@ def test_preference_rules(tmp_path, change, message):
         read_preferences(path, GRID, IMAGES)
     assert str(info.value).startswith(f"{path}:2: ")
     assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("rater", ["an\nn", "a\x07", "ann\u200b"])
+def test_a_rater_id_with_a_control_character_is_refused(tmp_path, rater):
+    """A newline inside a quoted rater_id cell (was: accepted as a rater of its own)."""
+    path = write(tmp_path / "p.csv", PREFERENCE_COLUMNS, [pref(rater_id=rater)])
+    bad = next(c for c in rater if c not in "anb")
+    with pytest.raises(DataError, match=re.escape(
+            f"rater_id {rater!r} has the control character {bad!r}")) as info:
+        read_preferences(path, GRID, IMAGES)
+    assert "\n" not in str(info.value)
+    path = write(tmp_path / "l.csv", LABEL_COLUMNS, [label(rater_id=rater)])
+    with pytest.raises(DataError, match="has the control character"):
+        read_labels(path, GRID, IMAGES)
 
 
 def test_missing_columns_and_duplicates(tmp_path):
@@ -139,6 +161,9 @@ def test_missing_columns_and_duplicates(tmp_path):
     ({"label": "yes"}, r":2: label 'yes' is not 0 or 1"),
     ({"image_path": "images/bowl_03_view0.jpg", "object_id": "bowl_03"}, r":2: unknown image"),
     ({"col": "1.5"}, r":2: col '1.5' is not an integer"),
+    ({"row": "1_0"}, r":2: row '1_0' is not an integer"),
+    ({"col": "٣"}, r":2: col '٣' is not an integer"),
+    ({"rater_id": "a\tb"}, r":2: rater_id 'a\\tb' has the control character '\\t'"),
 ])
 def test_label_rules(tmp_path, change, message):
     path = write(tmp_path / "l.csv", LABEL_COLUMNS, [label(**change)])
