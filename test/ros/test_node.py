@@ -779,25 +779,33 @@ def test_task_names_must_be_topic_tokens():
         parse_tasks("graspable,a/b")
 
 
+def _task_head(backbone, task: str, seed: int) -> Head:
+    import torch
+
+    torch.manual_seed(seed)
+    info = HeadInfo(backbone=backbone.spec, feature_dim=backbone.feature_dim, mode="full",
+                    input_size=224, task=task)
+    return Head(ScoringHead(backbone.feature_dim).eval(), info)
+
+
+def _cut_and_graspable_node(tiny_dinov2_dir, path: str, namespace: str):
+    """A ros_session maker: one node on ``path`` with ``tasks:=cut,graspable``."""
+    def make(context):
+        return [AffordanceNode(context=context, namespace=namespace,
+                               parameter_overrides=_overrides(str(tiny_dinov2_dir), head=path,
+                                                              tasks="cut,graspable"))]
+    return make
+
+
 def test_a_task_topic_publishes_only_while_subscribed(tiny_dinov2_dir, tiny_backbone, frame,
                                                       tmp_path):
     """``tasks`` picks and orders the head file's tasks (the first is the main one); a
     task's ``~/<task>/heatmap`` is scored and published only while someone subscribes."""
-    import torch
-
-    heads = []
-    for seed, task in enumerate(("graspable", "cut", "scoop")):
-        torch.manual_seed(seed)
-        info = HeadInfo(backbone=tiny_backbone.spec, feature_dim=tiny_backbone.feature_dim,
-                        mode="full", input_size=224, task=task)
-        heads.append(Head(ScoringHead(tiny_backbone.feature_dim).eval(), info))
+    heads = [_task_head(tiny_backbone, task, seed)
+             for seed, task in enumerate(("graspable", "cut", "scoop"))]
     path = str(save_heads(HeadFile(heads), tmp_path / "tasks.safetensors"))
 
-    def make(context):
-        return [AffordanceNode(context=context, namespace="/tasks", parameter_overrides=_overrides(
-            str(tiny_dinov2_dir), head=path, tasks="cut,graspable"))]
-
-    with ros_session(make) as session:
+    with ros_session(_cut_and_graspable_node(tiny_dinov2_dir, path, "/tasks")) as session:
         node = session.nodes[0]
         assert node.pipeline.tasks == ("cut", "graspable")
         wanted: list[list[str]] = []
@@ -841,24 +849,15 @@ def test_a_head_swap_keeps_the_tasks_chosen(tiny_dinov2_dir, tiny_backbone, fram
     """``tasks:=cut,graspable``, then ``head`` set again (retrain, then swap): the swapped
     file runs cut as the main task and graspable beside it, as at start; a file without a
     chosen task is refused, naming the task, and the running head is kept."""
-    import torch
-
     def task_head(task: str, seed: int) -> Head:
-        torch.manual_seed(seed)
-        info = HeadInfo(backbone=tiny_backbone.spec, feature_dim=tiny_backbone.feature_dim,
-                        mode="full", input_size=224, task=task)
-        return Head(ScoringHead(tiny_backbone.feature_dim).eval(), info)
+        return _task_head(tiny_backbone, task, seed)
 
     both = HeadFile([task_head("graspable", 0), task_head("cut", 1)])
     path = str(save_heads(both, tmp_path / "tasks.safetensors"))
     lacking = str(save_heads(HeadFile([task_head("graspable", 2)]),
                              tmp_path / "graspable.safetensors"))
 
-    def make(context):
-        return [AffordanceNode(context=context, namespace="/swap", parameter_overrides=_overrides(
-            str(tiny_dinov2_dir), head=path, tasks="cut,graspable"))]
-
-    with ros_session(make) as session:
+    with ros_session(_cut_and_graspable_node(tiny_dinov2_dir, path, "/swap")) as session:
         node = session.nodes[0]
         assert node.pipeline.tasks == ("cut", "graspable")
         save_heads(HeadFile([task_head("graspable", 3), task_head("cut", 4)]), path)
