@@ -25,6 +25,8 @@
     gripper_palm_depth: 0.012        # palm along the approach, behind the fingers (m)
     grasp_depth: 0.024        # fingertips this far beyond the grasp origin (m), less near the table
     grasp_standoff: 0.10      # the approach checked from this far back (m)
+    depth_min: 0.1            # nearer depths (m) count as no depth
+    depth_max: 10.0           # farther depths (m) count as no depth (16UC1 65535 = 65.5 m)
     publish_overlay: true     # compute ~/overlay while someone subscribes
     overlay_alpha: 0.5        # heatmap weight in the overlay
     image_reliability: auto   # auto (as the publishers) | best_effort | reliable (image, depth, camera_info)

@@ -286,7 +286,8 @@ def run_import_umd(args: argparse.Namespace, defaults: dict) -> int:
 
 def add_import_images(parser: argparse.ArgumentParser, defaults: dict) -> None:
     parser.description = (
-        "Copy JPEG / PNG photos (any size; EXIF orientation kept) into DATA_DIR as "
+        "Copy JPEG / PNG photos (up to max_pixels, as the node; EXIF orientation kept) "
+        "into DATA_DIR as "
         "images/<category>_<id>_view<k>.jpg: each sub-folder of SRC is one object "
         "instance, its photos the views. Prints and records (DATA_DIR/imports.csv) "
         "where each image came from; all or nothing.")
@@ -310,7 +311,8 @@ def run_import_images(args: argparse.Namespace, defaults: dict) -> int:
     recorded = DataDir(args.data_dir).preprocessing() or {}
     print_import(import_images(args.source, args.data_dir, args.split, args.category,
                                 args.seed, recorded.get("mode", defaults["mode"]),
-                                recorded.get("input_size", defaults["input_size"])))
+                                recorded.get("input_size", defaults["input_size"]),
+                                max_pixels=defaults["max_pixels"]))
     return 0
 
 
@@ -363,7 +365,7 @@ def run_train(args: argparse.Namespace, defaults: dict) -> int:
     from ..core.head import add_task, load_heads
     from ..errors import some
     from ..learn.cache import BackboneSettings, FeatureCache, default_cache_dir
-    from ..learn.training import SettingError, TrainConfig, train_data_dir
+    from ..learn.training import SettingError, TrainConfig, pairs_to_hold_out, train_data_dir
 
     try:
         config = TrainConfig(args.kind, args.hidden, args.epochs, args.lr, args.batch_size,
@@ -388,10 +390,19 @@ def run_train(args: argparse.Namespace, defaults: dict) -> int:
         warn(f"left out {summary['eval_pairs_left_out']} pair(s) on {len(objects)} eval "
              f"object(s) ({some(objects)}) so the eval split stays held out; "
              "--include-eval-objects trains on them")
+    if not summary["n_val"]:
+        need = pairs_to_hold_out(config.val_fraction)
+        warn(f"no pair held out of {summary['n_pairs']}: the head is the last epoch's, with "
+             "no val accuracy to tell whether it learned anything; "
+             + (f"from {need} pairs on, --val-fraction {config.val_fraction:g} holds some out"
+                if need else "--val-fraction above 0 holds some out")
+             + " (and evaluate on eval objects measures it)")
     heads = add_task(args.output, head)
     val = summary["val_accuracy"]
+    epoch = f"best epoch {summary['best_epoch']}/{config.epochs}" if summary["n_val"] else \
+        f"{config.epochs} epochs, none held out to choose one"
     print(f"{config.kind} head on {summary['n_pairs']} pairs ({summary['n_val']} held out) of "
-          f"{', '.join(summary['raters'])}: best epoch {summary['best_epoch']}/{config.epochs}"
+          f"{', '.join(summary['raters'])}: {epoch}"
           + (f", val accuracy {val:.3f}, val BT loss {summary['val_loss']:.3f}"
              if val is not None else "")
           + f" -> {args.output} (task {task}; the file's tasks: {', '.join(heads.tasks)})")

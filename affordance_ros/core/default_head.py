@@ -12,7 +12,7 @@ head for that backbone.
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from .head import HeadError, HeadFile, load_heads
@@ -54,12 +54,13 @@ def fallback_warning(backbone_spec: str, heads: HeadFile) -> str:
             "workflow) and set head to it; head 'baseline' chooses the baseline unwarned")
 
 
-def load_setting(value: str) -> HeadFile | None:
-    """The head file a ``head`` setting names: the shipped one for an empty value, None for
-    ``baseline``, else that file (a HeadError naming it if unusable)."""
+def load_setting(value: str, tasks: Sequence[str] = ()) -> HeadFile | None:
+    """The head file a ``head`` setting names, ``tasks`` of it in that order (empty: every
+    task; :func:`.head.load_heads`): the shipped one for an empty value, None for
+    ``baseline``, else that file (a HeadError naming it if unusable or lacking a task)."""
     if value == BASELINE:
         return None
-    return load_heads(value or SHIPPED_HEAD)
+    return load_heads(value or SHIPPED_HEAD, tasks)
 
 
 def fitted(heads: HeadFile | None, backbone_spec: str, feature_dim: int,

@@ -9,6 +9,7 @@ pixels of the ORIGINAL image and back. Coordinates are continuous with pixel cen
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -145,12 +146,36 @@ class Intrinsics:
     cx: float
     cy: float
 
+    def __post_init__(self) -> None:
+        """The one validity rule of every door (the node's camera_info, replay, import-bag):
+        a NaN, infinite or non-positive focal length (a negative one mirrors the frame) or a
+        non-finite principal point would turn every grasp into NaN or a mirror image."""
+        if not (math.isfinite(self.fx) and self.fx > 0 and math.isfinite(self.fy)
+                and self.fy > 0 and math.isfinite(self.cx) and math.isfinite(self.cy)):
+            raise ValueError(f"camera_info K must be 9 values with finite positive fx, fy and "
+                             f"finite cx, cy, got fx={self.fx:g} fy={self.fy:g} "
+                             f"cx={self.cx:g} cy={self.cy:g}")
+
     @classmethod
     def from_k(cls, k: Sequence[float]) -> Intrinsics:
         k = list(k)
-        if len(k) != 9 or not k[0] or not k[4]:
-            raise ValueError("camera_info K must be 9 values with non-zero fx, fy")
+        if len(k) != 9:
+            raise ValueError(f"camera_info K must be 9 values with finite positive fx, fy "
+                             f"and finite cx, cy, got {len(k)} values")
         return cls(float(k[0]), float(k[4]), float(k[2]), float(k[5]))
+
+
+def depth_in_range(depth_m: np.ndarray | None, depth_min: float, depth_max: float
+                   ) -> np.ndarray | None:
+    """``depth_m`` with every depth outside ``depth_min .. depth_max`` (the node parameters)
+    NaN, as no depth: a driver's 'invalid' 65.535 m or a 1e30 would otherwise become a grasp
+    that far away. The array itself when every depth is in range."""
+    if depth_m is None:
+        return None
+    with np.errstate(invalid="ignore"):
+        out = ~((depth_m >= depth_min) & (depth_m <= depth_max)) & ~np.isnan(depth_m)
+    return np.where(out, np.float32(np.nan), depth_m).astype(depth_m.dtype, copy=False) \
+        if out.any() else depth_m
 
 
 def deproject(u: np.ndarray, v: np.ndarray, depth_m: np.ndarray | None,

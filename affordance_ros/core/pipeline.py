@@ -30,7 +30,7 @@ from . import grasps as gr
 from . import heatmap as hm
 from .backbone import Backbone, Features
 from .default_head import fitted, head_label, load_setting
-from .geometry import FrameGeometry, Intrinsics, deproject
+from .geometry import FrameGeometry, Intrinsics, deproject, depth_in_range
 from .head import Head, HeadFile
 from .refine import Guide, frame_guide, refined_heatmap
 
@@ -120,10 +120,11 @@ class Pipeline:
                  min_separation: float = 0.0, overlay_alpha: float = 0.5,
                  refine_radius: float | None = None, gripper_max_width: float | None = None,
                  grasp_margin: float | None = None, gripper: collision.Gripper | None = None,
-                 check_grasps: bool = True) -> None:
-        """The grasp parameters left out are ``config/affordance.yaml``'s; ``gripper``'s
-        opening is ``gripper_max_width``'s. ``check_grasps``: check the 3D grasps against
-        the depth (False: as proposed, for benchmarks of the check)."""
+                 check_grasps: bool = True, depth_min: float | None = None,
+                 depth_max: float | None = None) -> None:
+        """The grasp and depth parameters left out are ``config/affordance.yaml``'s;
+        ``gripper``'s opening is ``gripper_max_width``'s. ``check_grasps``: check the 3D
+        grasps against the depth (False: as proposed, for benchmarks of the check)."""
         self.backbone = backbone
         self.top_k = top_k
         self.min_separation = min_separation
@@ -137,6 +138,9 @@ class Pipeline:
         self.gripper = gripper or collision.Gripper.from_settings(
             {name: configured(name) for name in collision.Gripper.PARAMETERS.values()})
         self.check_grasps = check_grasps
+        #: Depths outside this range (m) count as none (:func:`~.geometry.depth_in_range`).
+        self.depth_min = float(configured("depth_min") if depth_min is None else depth_min)
+        self.depth_max = float(configured("depth_max") if depth_max is None else depth_max)
         self._heads: HeadFile | None = None
         self.set_head(head)
 
@@ -231,6 +235,7 @@ class Pipeline:
         the same frame (another task's), whose refinement then costs less."""
         start = time.perf_counter()
         settings = self.grasp_settings
+        depth_m = depth_in_range(depth_m, self.depth_min, self.depth_max)
         if guide is None:
             guide = frame_guide(rgb, features.geometry, settings.refine_radius)
         heat, picks, found = grasp_outputs(rgb, features.geometry, scores, settings, depth_m,
@@ -272,10 +277,9 @@ def build_pipeline(settings: dict, warn: Callable[[str], object] | None = None,
     """A pipeline from parameter settings (the keys of ``config/affordance.yaml``), running
     ``tasks`` of the head file in that order (None or empty: all of them). The ``head``
     setting as :func:`.default_head.load_setting` reads it: empty is the shipped head, which
-    on a backbone it does not fit gives way to the baseline with one warning."""
-    head = load_setting(settings.get("head") or "")  # before loading the backbone
-    if head is not None and tasks:
-        head = head.select(tasks)
+    on a backbone it does not fit gives way to the baseline with one warning. The head file
+    comes before the backbone: a bad file or task fails before the slow load."""
+    head = load_setting(settings.get("head") or "", tasks or ())
     backbone = Backbone(settings["backbone"], settings["device"], settings["dtype"],
                         settings["mode"], int(settings["input_size"]))
     head = fitted(head, backbone.spec, backbone.feature_dim, warn)  # before any other warning
@@ -286,7 +290,9 @@ def build_pipeline(settings: dict, warn: Callable[[str], object] | None = None,
     grasp = GraspSettings.from_settings(settings)
     return Pipeline(backbone, head, grasp.top_k, grasp.min_separation,
                     float(settings["overlay_alpha"]), grasp.refine_radius,
-                    grasp.gripper_max_width, grasp.grasp_margin, grasp.gripper)
+                    grasp.gripper_max_width, grasp.grasp_margin, grasp.gripper,
+                    depth_min=float(settings["depth_min"]),
+                    depth_max=float(settings["depth_max"]))
 
 
 def scorer_overlay(rgb: np.ndarray, geo: FrameGeometry, scores: np.ndarray,

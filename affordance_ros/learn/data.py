@@ -44,6 +44,7 @@ import logging
 import math
 import os
 import re
+import unicodedata
 from collections import Counter, defaultdict
 from collections.abc import Container, Iterable, Iterator, Mapping
 from contextlib import ExitStack
@@ -285,21 +286,41 @@ def _rows(path: Path, columns: tuple[str, ...], optional: tuple[str, ...] = ()
             yield reader.line_num, {**blank, **{k: v.strip() for k, v in row.items()}}
 
 
+#: ASCII digits only: Python's int() and float() also take '1_0' (10) and Arabic-Indic or
+#: other Unicode digits ('٣': 3), which no writer here writes.
+_ASCII_INT = re.compile(r"-?[0-9]+")
+_ASCII_FLOAT = re.compile(r"[-+]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][-+]?[0-9]+)?")
+
+
+def ascii_int(text: str) -> int | None:
+    """``text`` as an integer if it is ASCII digits (after an optional '-'), else None: the
+    one rule of the CSV readers and the web endpoints' numbers."""
+    return int(text) if _ASCII_INT.fullmatch(text) else None
+
+
+def rater_problem(rater_id: str) -> str | None:
+    """Why ``rater_id`` cannot be a rater id (empty, or a control or format character: a
+    newline inside a quoted CSV cell, say), or None."""
+    if not rater_id:
+        return "empty rater_id"
+    bad = next((c for c in rater_id if unicodedata.category(c).startswith("C")), None)
+    return None if bad is None else f"rater_id {rater_id!r} has the control character {bad!r}"
+
+
 def _int(path: Path, line: int, row: dict[str, str], column: str) -> int:
-    try:
-        return int(row[column])
-    except ValueError:
-        raise _error(path, line, f"{column} {row[column]!r} is not an integer") from None
+    value = ascii_int(row[column])
+    if value is None:
+        raise _error(path, line, f"{column} {row[column]!r} is not an integer")
+    return value
 
 
 def _float(path: Path, line: int, row: dict[str, str], column: str) -> float:
     text = row[column]
     if text == "" or text.lower() == "nan":
         return math.nan
-    try:
-        return float(text)
-    except ValueError:
-        raise _error(path, line, f"{column} {text!r} is not a number") from None
+    if not _ASCII_FLOAT.fullmatch(text):
+        raise _error(path, line, f"{column} {text!r} is not a number")
+    return float(text)
 
 
 def _check_cell(path: Path, line: int, names: tuple[str, str], cell: tuple[int, int],
@@ -382,8 +403,8 @@ def read_preferences(path: str | Path, grid: tuple[int, int],
                 (ints["row_i"], ints["col_i"]) == (ints["row_j"], ints["col_j"]):
             raise _error(path, line, "pair compares a patch with itself")
         label = _check_label(path, line, row["label"])
-        if not row["rater_id"]:
-            raise _error(path, line, "empty rater_id")
+        if problem := rater_problem(row["rater_id"]):
+            raise _error(path, line, problem)
         key = (row["rater_id"], ints["query_index"])
         if key in seen:
             raise _error(path, line, f"duplicate row: rater {key[0]!r} query_index {key[1]} "
@@ -412,8 +433,8 @@ def read_labels(path: str | Path, grid: tuple[int, int],
         cell = (_int(path, line, row, "row"), _int(path, line, row, "col"))
         _check_cell(path, line, ("row", "col"), cell, grid)
         label = _check_label(path, line, row["label"])
-        if not row["rater_id"]:
-            raise _error(path, line, "empty rater_id")
+        if problem := rater_problem(row["rater_id"]):
+            raise _error(path, line, problem)
         key = (row["image_path"], cell[0], cell[1], row["rater_id"])
         if key in seen:
             raise _error(path, line, f"duplicate row: patch ({cell[0]},{cell[1]}) of "
@@ -652,6 +673,21 @@ def _as_row(row: dict | object, columns: tuple[str, ...],
             str(data.get(c, "")) for c in columns + optional]
 
 
+def whole_lines(path: Path, data: bytes) -> bytes:
+    """``data`` up to its last newline, the rule of every writer that adds to a CSV (the
+    preferences appender, an import's labels, imports and splits): each writes whole lines,
+    so a last line without its newline is a write a crash cut short, even one with every
+    field (``...,images/mug_03_view0.jpg,mug_``: its last value cut); it is dropped with a
+    warning naming the file, line and bytes. A file of one line (a header) is kept."""
+    cut = data.rfind(b"\n") + 1
+    if cut in (0, len(data)):
+        return data
+    _log.warning("%s:%d: dropped an incomplete last line (%d bytes: %r); a whole row saved "
+                 "without its newline must be added again", path, data.count(b"\n") + 1,
+                 len(data) - cut, data[cut:])
+    return data[:cut]
+
+
 class CsvAppender:
     """Append rows to a CSV, flushing and fsyncing each row so a crash loses none.
 
@@ -660,10 +696,9 @@ class CsvAppender:
     :data:`OPTIONAL_COLUMNS`). A row with a value in an optional column, appended to a file
     without them, first rewrites the file atomically with them (empty in the rows so far),
     so an old file keeps every row and its readers' view of them, and a file gains the
-    columns only once a row needs them. A last
-    line without newline that holds every column (a file saved by an editor) gets its
-    newline; one that does not (a crash in the middle of a write) is cut off, with a
-    warning naming the file, line and dropped bytes. One appender per file at a time, held
+    columns only once a row needs them. A last line without newline is cut off, with a
+    warning (:func:`whole_lines`); a header alone gets its newline. One appender per file
+    at a time, held
     by a lock for its life (``<file>.lock``): a second one would number its rater's queries
     from the same start, and its repair would cut off the row the first is writing.
     """
@@ -700,18 +735,9 @@ class CsvAppender:
         self._handle = open(self.path, "a", newline="", encoding="utf-8")
         self._writer = csv.writer(self._handle, lineterminator="\n")
 
-    def _is_full_row(self, tail: bytes) -> bool:
-        """Whether a last line without newline is a whole row (an editor's save), not a
-        write cut short by a crash."""
-        try:
-            fields = next(csv.reader([tail.decode("utf-8")], strict=True), [])
-        except (UnicodeDecodeError, csv.Error):
-            return False
-        return len(fields) == len(self.header)
-
     def _check_and_repair(self) -> None:
-        """Check the header, then end the file with a newline: complete a whole last row,
-        cut off a partial one."""
+        """Check the header, then end the file with a newline: cut off a last line without
+        one (:func:`whole_lines`), complete a header alone."""
         with open(self.path, "rb+") as handle:
             data = handle.read()
             cut = data.rfind(b"\n") + 1
@@ -726,11 +752,9 @@ class CsvAppender:
                 wanted = " or ".join(",".join(a) for a in dict.fromkeys(allowed))
                 raise _error(self.path, 1, f"header {','.join(header)} is not {wanted}")
             self.header = header
-            partial = bool(tail) and not self._is_full_row(tail)
-            if partial:
-                _log.warning("%s:%d: dropped an incomplete last line (%d bytes: %r)",
-                             self.path, data.count(b"\n") + 1, len(tail), tail)
-                handle.truncate(cut)
+            kept = len(whole_lines(self.path, data))
+            if kept < len(data):
+                handle.truncate(kept)
             elif tail:
                 handle.write(b"\n")   # read() left the position at the end
 

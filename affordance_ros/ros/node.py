@@ -43,7 +43,7 @@ from ..config import NODE_NAME, PARAMETERS
 from ..core.backbone import candidate_dtype, resolve_device
 from ..core.default_head import BASELINE, fitted, load_setting
 from ..core.encodings import EncodingError
-from ..core.head import Head, HeadError
+from ..core.head import HeadError, HeadFile
 from ..core.pipeline import Pipeline, build_pipeline
 from . import frames
 from .diagnostics import FrameStats
@@ -115,6 +115,7 @@ class AffordanceNode(LifecycleNode):
         self.workers: WorkerPlan | None = None
         self._scheduler: FrameScheduler | None = None
         self._frame: FrameSettings | None = None
+        self._tasks: tuple[str, ...] = ()  # the tasks configure chose: a hot swap keeps them
         self._inputs: Subscriptions | None = None
         self._publishers_by_output: dict[str, Any] = {}
         self._configure_error: Exception | None = None
@@ -236,8 +237,9 @@ class AffordanceNode(LifecycleNode):
             publish=self._publish, on_dropped=self._on_dropped, on_failed=self._on_failed,
             worker_setup=self._pin_worker), self.workers.workers, name="affordance")
         self._scheduler.start()  # the pipeline is built on a model worker: torch stays there
+        self._tasks = tuple(parse_tasks(str(settings["tasks"])))
         self.pipeline = self._scheduler.call(build_pipeline, settings, self.get_logger().warning,
-                                             parse_tasks(str(settings["tasks"])))
+                                             self._tasks)
         self._scheduler.call(self._warm_up)
         if bfloat16 and self.pipeline.backbone.dtype_name != "bfloat16" and \
                 self.workers.workers > 1:
@@ -547,13 +549,13 @@ class AffordanceNode(LifecycleNode):
             self._frame.apply(changes, pipeline)
         return SetParametersResult(successful=True)
 
-    def _load_head(self, value: str) -> Head | None:
-        """The main task of the head ``value`` names (empty: the shipped one, None where it
-        does not fit the backbone, warned), checked against the backbone."""
+    def _load_head(self, value: str) -> HeadFile | None:
+        """The head file ``value`` names, with the ``tasks`` chosen at configure (a file
+        lacking one is refused, as at configure; empty: the shipped one, None where it does
+        not fit the backbone, warned), checked against the backbone."""
         backbone = self.pipeline.backbone
-        heads = fitted(load_setting(value), backbone.spec, backbone.feature_dim,
-                       self.get_logger().warning)
-        return None if heads is None else heads.first
+        return fitted(load_setting(value, self._tasks), backbone.spec, backbone.feature_dim,
+                      self.get_logger().warning)
 
     # -- diagnostics -------------------------------------------------------------------------
     def _publish_diagnostics(self) -> None:

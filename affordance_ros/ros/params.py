@@ -153,7 +153,7 @@ class FrameSettings:
         if "top_k" in changes:
             pipeline.top_k = int(changes["top_k"])
         for name in ("min_separation", "refine_radius", "gripper_max_width", "grasp_margin",
-                     "overlay_alpha"):
+                     "overlay_alpha", "depth_min", "depth_max"):
             if name in changes:  # read by every frame's finish (Pipeline.grasp_settings)
                 setattr(pipeline, name, float(changes[name]))
         if model := {field: float(changes[name]) for field, name in Gripper.PARAMETERS.items()

@@ -169,7 +169,9 @@ def test_unwritable_output_dir(tmp_path, capsys):
     ("--min-separation", "-5", "--min-separation: -5.0 is outside 0 .. 1000"),
     ("--refine-radius", "-1", "--refine-radius: -1.0 is outside 0 .. 8"),
     ("--gripper-max-width", "0", "--gripper-max-width: 0.0 is outside 0.005 .. 1"),
-    ("--grasp-margin", "0.5", "--grasp-margin: 0.5 is outside 0 .. 0.1")])
+    ("--grasp-margin", "0.5", "--grasp-margin: 0.5 is outside 0 .. 0.1"),
+    ("--depth-min", "-0.1", "--depth-min: -0.1 is outside 0 .. 1"),
+    ("--depth-max", "500", "--depth-max: 500.0 is outside 1 .. 100")])
 def test_pipeline_options_outside_the_node_ranges(tmp_path, capsys, option, value, message):
     """The node's parameter ranges hold for the CLI's options too: one line and exit 2."""
     image = write_png(tmp_path / "flat.png", np.full((32, 48, 3), 128, np.uint8))
@@ -372,3 +374,41 @@ def test_json_holds_each_tasks_picks_and_grasps(tiny_dinov2_dir, tmp_path):
                    defaults["min_separation"]).process(read_rgb(image))
     assert row["tasks"]["cut"]["picks"] == [asdict(p) for p in cut.picks]
     assert row["tasks"]["cut"]["picks"] != row["picks"]
+
+
+def test_an_extreme_aspect_ratio_is_scored_and_its_panel_bounded(tiny_dinov2_dir,
+                                                                 tiny_backbone, tmp_path,
+                                                                 capsys, monkeypatch):
+    """A 5000x4 PNG beside ordinary images, with a head (three tiles): its panel is bounded
+    (was: 400 000-pixel-wide tiles the PNG encoder refused, exit 2, later images never
+    scored, no --json); and an image that does fail still leaves the JSON of those done."""
+    from affordance_ros.core import images
+
+    head = write_head(tmp_path / "head.safetensors", tiny_backbone.spec,
+                      tiny_backbone.feature_dim, mode="full", input_size=224)
+    rng = np.random.default_rng(0)
+    paths = [write_png(tmp_path / "in" / f"{name}.png",
+                       rng.integers(0, 255, (h, w, 3), dtype=np.uint8))
+             for name, (h, w) in (("a", (48, 64)), ("wide", (4, 5000)), ("tall", (5000, 4)),
+                                  ("b", (48, 64)))]
+    report = tmp_path / "grasps.json"
+    argv = ["heatmap", *map(str, paths), "--backbone", str(tiny_dinov2_dir), "--head",
+            str(head), "-o", str(tmp_path / "out"), "--json", str(report), *FAST]
+    assert main(argv) == 0, capsys.readouterr().err
+    rows = json.loads(report.read_text())["images"]
+    assert [Path(r["image"]).stem for r in rows] == ["a", "wide", "tall", "b"]
+    for row in rows:
+        panel = read_rgb(row["panel"])
+        assert panel.shape[0] == 320 + 24 and panel.shape[1] <= 3 * 4 * 320 + 8, panel.shape
+    written = images.write_png
+
+    def failing(path, rgb):
+        if "tall" in str(path):
+            raise images.ImageFileError(f"{path}: PNG encoding failed")
+        return written(path, rgb)
+
+    monkeypatch.setattr(images, "write_png", failing)
+    report.unlink()
+    assert main(argv) == 2
+    assert [Path(r["image"]).stem for r in json.loads(report.read_text())["images"]] == \
+        ["a", "wide"]

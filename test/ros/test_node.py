@@ -212,6 +212,10 @@ def test_parameters_ranges_read_only_and_run_time_changes(live, frame):
     assert _set(live, "grasp_margin", 0.02).successful  # grasp settings: every next frame
     assert live.main.pipeline.grasp_margin == 0.02
     assert _set(live, "grasp_margin", 0.01).successful
+    assert not _set(live, "depth_max", 0.5).successful  # below the range
+    assert _set(live, "depth_max", 3.0).successful   # depth range: every next frame
+    assert live.main.pipeline.depth_max == 3.0
+    assert _set(live, "depth_max", 10.0).successful
     assert _set(live, "top_k", 2).successful
     try:
         got = _send(live, image_msg(frame, "rgb8", header(0)))
@@ -863,25 +867,33 @@ def test_auto_reliability_follows_the_publishers(tiny_dinov2_dir):
         assert values["image QoS"] == "reliable (auto)"
 
 
+def _task_head(backbone, task: str, seed: int) -> Head:
+    import torch
+
+    torch.manual_seed(seed)
+    info = HeadInfo(backbone=backbone.spec, feature_dim=backbone.feature_dim, mode="full",
+                    input_size=224, task=task)
+    return Head(ScoringHead(backbone.feature_dim).eval(), info)
+
+
+def _cut_and_graspable_node(tiny_dinov2_dir, path: str, namespace: str):
+    """A ros_session maker: one node on ``path`` with ``tasks:=cut,graspable``."""
+    def make(context):
+        return [AffordanceNode(context=context, namespace=namespace,
+                               parameter_overrides=_overrides(str(tiny_dinov2_dir), head=path,
+                                                              tasks="cut,graspable"))]
+    return make
+
+
 def test_a_task_topic_publishes_only_while_subscribed(tiny_dinov2_dir, tiny_backbone, frame,
                                                       tmp_path):
     """``tasks`` picks and orders the head file's tasks (the first is the main one); a
     task's ``~/<task>/heatmap`` is scored and published only while someone subscribes."""
-    import torch
-
-    heads = []
-    for seed, task in enumerate(("graspable", "cut", "scoop")):
-        torch.manual_seed(seed)
-        info = HeadInfo(backbone=tiny_backbone.spec, feature_dim=tiny_backbone.feature_dim,
-                        mode="full", input_size=224, task=task)
-        heads.append(Head(ScoringHead(tiny_backbone.feature_dim).eval(), info))
+    heads = [_task_head(tiny_backbone, task, seed)
+             for seed, task in enumerate(("graspable", "cut", "scoop"))]
     path = str(save_heads(HeadFile(heads), tmp_path / "tasks.safetensors"))
 
-    def make(context):
-        return [AffordanceNode(context=context, namespace="/tasks", parameter_overrides=_overrides(
-            str(tiny_dinov2_dir), head=path, tasks="cut,graspable"))]
-
-    with ros_session(make) as session:
+    with ros_session(_cut_and_graspable_node(tiny_dinov2_dir, path, "/tasks")) as session:
         node = session.nodes[0]
         assert node.pipeline.tasks == ("cut", "graspable")
         wanted: list[list[str]] = []
@@ -919,3 +931,45 @@ def test_a_task_topic_publishes_only_while_subscribed(tiny_dinov2_dir, tiny_back
         assert ["graspable"] in wanted and all(w in ([], ["graspable"]) for w in wanted)
         # Nobody on ~/cut/...: the main task is published on ~/heatmap only.
         assert node.pipeline.tasks[0] not in node.tasks_wanted()
+
+
+def test_a_head_swap_keeps_the_tasks_chosen(tiny_dinov2_dir, tiny_backbone, frame, tmp_path):
+    """``tasks:=cut,graspable``, then ``head`` set again (retrain, then swap): the swapped
+    file runs cut as the main task and graspable beside it, as at start; a file without a
+    chosen task is refused, naming the task, and the running head is kept."""
+    def task_head(task: str, seed: int) -> Head:
+        return _task_head(tiny_backbone, task, seed)
+
+    both = HeadFile([task_head("graspable", 0), task_head("cut", 1)])
+    path = str(save_heads(both, tmp_path / "tasks.safetensors"))
+    lacking = str(save_heads(HeadFile([task_head("graspable", 2)]),
+                             tmp_path / "graspable.safetensors"))
+
+    with ros_session(_cut_and_graspable_node(tiny_dinov2_dir, path, "/swap")) as session:
+        node = session.nodes[0]
+        assert node.pipeline.tasks == ("cut", "graspable")
+        save_heads(HeadFile([task_head("graspable", 3), task_head("cut", 4)]), path)
+        assert node.set_parameters([Parameter("head", value=path)])[0].successful
+        assert node.pipeline.tasks == ("cut", "graspable")
+        swapped = node.pipeline.heads
+        result = node.set_parameters([Parameter("head", value=lacking)])[0]
+        assert not result.successful
+        assert result.reason == f"head kept: {lacking}: no task 'cut' (its tasks: graspable)"
+        assert node.pipeline.heads is swapped and node.get_parameter("head").value == path
+    expected = Pipeline(tiny_backbone, HeadFile([task_head("cut", 4)])).process(frame)
+    got = Pipeline(tiny_backbone, swapped).process(frame)
+    np.testing.assert_allclose(got.heatmap, expected.heatmap, atol=1e-6)
+
+
+def test_a_camera_info_with_a_nan_k_is_refused_and_the_last_good_one_kept(live):
+    """Like an all-zero K (was: a NaN fx was stored, and every later frame failed in its
+    grasps until a good K came)."""
+    node = live.depthcam
+    fx, fy, cx, cy = K
+    node._on_camera_info(CameraInfo(height=H, width=W,
+                                    k=[fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]))
+    good = node._intrinsics
+    for bad_fx in (float("nan"), -fx, 0.0):
+        node._on_camera_info(CameraInfo(height=H, width=W,
+                                        k=[bad_fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]))
+        assert node._intrinsics is good, bad_fx
