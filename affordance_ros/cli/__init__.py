@@ -43,6 +43,8 @@ COMMANDS: tuple[Command, ...] = (
     Command('import-umd', "import UMD-i object folders with ground-truth patch labels", 'learning'),
     Command('train', "train the scoring head on pairwise preferences", 'learning'),
     Command('evaluate', "tables 1-2: head vs DINO-norm baseline, agreement, panels", 'learning'),
+    Command('crossval', "object-level k-fold cross-validation of head kinds, with intervals",
+            'learning'),
     Command('import-images', "import a folder of photos, one sub-folder per object", 'learning'),
     Command('import-bag', "import the frames of a rosbag2 bag as views of one object id", 'bags'),
     Command('node', "run the ROS 2 node (what ros2 run affordance node starts)", 'frames'),

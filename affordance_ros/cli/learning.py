@@ -1,5 +1,5 @@
 """The learning-loop commands: import-umd, import-images, paint, collect, serve, train,
-evaluate."""
+evaluate, crossval."""
 
 from __future__ import annotations
 
@@ -314,6 +314,13 @@ def run_import_images(args: argparse.Namespace, defaults: dict) -> int:
     return 0
 
 
+def add_head_kind(parser: argparse._ActionsContainer, **kwargs: object) -> None:
+    """``--head-kind KIND`` (``--kind`` the older name), of ``train`` and ``crossval``."""
+    from ..core.head import KINDS
+
+    parser.add_argument("--head-kind", "--kind", dest="kind", choices=KINDS, **kwargs)
+
+
 def add_train(parser: argparse.ArgumentParser, defaults: dict) -> None:
     from ..learn.training import TrainConfig
 
@@ -330,8 +337,10 @@ def add_train(parser: argparse.ArgumentParser, defaults: dict) -> None:
     parser.add_argument("--include-eval-objects", action="store_true",
                         help="also train on pairs of eval-split objects (left out by default, "
                              "so the eval split stays held out)")
-    parser.add_argument("--kind", choices=("linear", "mlp"), default=base.kind,
-                        help="head kind (default: %(default)s)")
+    add_head_kind(parser, default=base.kind,
+                  help="linear or mlp on the patch token (the paper's), or context / "
+                       "context_mlp on the token, its 3x3 and 5x5 neighbourhood means and "
+                       "its object (default: %(default)s)")
     parser.add_argument("--hidden", type=int, default=base.hidden,
                         help="MLP hidden units (default: %(default)s)")
     parser.add_argument("-o", "--output", type=Path,
@@ -475,4 +484,75 @@ def run_evaluate(args: argparse.Namespace, defaults: dict) -> int:
                                               result.per_image, defaults["top_k"],
                                               defaults["min_separation"])
             print(f"{len(written)} figures -> {out}")
+    return 0
+
+
+def add_crossval(parser: argparse.ArgumentParser, defaults: dict) -> None:
+    from ..learn.crossval import CrossvalPlan
+    from ..learn.training import TrainConfig
+
+    plan = CrossvalPlan()
+    parser.description = (
+        "Object-level k-fold cross-validation of head kinds: each object of DATA_DIR is "
+        "scored once per seed by a head trained without it, from simulated answers "
+        "(the active sampler, a rater answering from the patch labels) on the other "
+        "folds' images only. Prints the mean and 95%% interval of each metric, the "
+        "paired difference between kinds and a per-category table.")
+    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR", help=DATA_DIR_HELP)
+    parser.add_argument("--folds", type=int, default=plan.folds, metavar="K",
+                        help="object folds (default: %(default)s)")
+    parser.add_argument("--seeds", type=int, default=len(plan.seeds), metavar="N",
+                        help="repetitions, each with its own folds, sampler, rater and "
+                             "training seed (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="the first seed (default: %(default)s)")
+    add_head_kind(parser, action="append",
+                  help="a head kind to cross-validate; repeat for several, the first is "
+                       "the one the others are compared with (default: linear)")
+    parser.add_argument("--hidden", type=int, default=TrainConfig().hidden,
+                        help="MLP hidden units of the mlp kinds (default: %(default)s)")
+    parser.add_argument("--pairs", type=int, default=plan.pairs, metavar="N",
+                        help="simulated answers per fold (default: %(default)s)")
+    parser.add_argument("--flip", type=float, default=plan.flip, metavar="P",
+                        help="flip each simulated answer with probability P "
+                             "(default: %(default)s)")
+    add_cross_image(parser)
+    parser.add_argument("--json", type=Path, metavar="OUT.json",
+                        help="write the summary, each fold and every image's metrics")
+    backbone = parser.add_argument_group("backbone")
+    add_backbone_options(backbone, defaults, preprocessing_from_data=True)
+    add_cache_option(backbone)
+    parser.set_defaults(run=run_crossval)
+
+
+def run_crossval(args: argparse.Namespace, defaults: dict) -> int:
+    from ..core.pipeline import GraspSettings
+    from ..learn import crossval
+    from ..learn.cache import BackboneSettings, FeatureCache, default_cache_dir
+    from ..learn.collect import CollectOptions
+    from ..learn.evaluation import write_json
+    from ..learn.rater import RaterError
+    from ..learn.sampling import check_cross_share
+    from ..learn.training import SettingError, TrainConfig
+
+    check_writable("--json", args.json)
+    check_cross_share(args.cross_image)
+    if args.seeds < 1:
+        raise OptionError(f"--seeds {args.seeds}: must be at least 1")
+    if not 0 <= args.flip <= 1:
+        raise RaterError(f"--flip {args.flip}: must be in [0, 1]")
+    try:
+        train = TrainConfig(hidden=args.hidden)
+    except SettingError as exc:
+        raise OptionError(f"--hidden {exc.value!r}: must be {exc.rule}") from None
+    plan = crossval.CrossvalPlan(
+        args.folds, tuple(range(args.seed, args.seed + args.seeds)), args.pairs, args.flip,
+        tuple(args.kind or ("linear",)), CollectOptions(cross_share=args.cross_image), train)
+    data = data_preprocessing(args, defaults)
+    cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
+        args.backbone, args.dtype, args.mode, args.input_size, args.device))
+    result = crossval.crossvalidate(data, cache, plan, GraspSettings.from_settings(defaults))
+    print(crossval.format_crossval(result))
+    if args.json:
+        print(f"report -> {write_json(args.json, result.report())}")
     return 0

@@ -1,12 +1,19 @@
 """The task scorers on frozen patch tokens, their Bradley-Terry loss and their file format.
 
-The paper's head is linear, g(z) = w.z + b; a small MLP is optional. One head scores one
+The paper's head is linear, g(z) = w.z + b; a small MLP is optional. The ``context`` kinds
+(linear and MLP) score a patch from its token, its neighbourhood and its object
+(:mod:`.head_inputs`), trained with the same loss on the same pairwise answers; every
+caller scores a frame with :meth:`Head.score_features`, whatever the kind. One head scores one
 task (``graspable``, ``cut``, ...); a head file holds the heads of one or more tasks for one
 backbone and preprocessing (:class:`HeadFile`), so one forward feeds every task. Files are
 safetensors (never pickle) with JSON metadata naming the backbone, feature dim,
 preprocessing and grid the tasks were trained with, and per task its kind, question and
 training summary, so a mismatched head is refused at load, as is a file of a newer format
 or with NaN or infinite weights (it would score every patch NaN: a flat map, not an error).
+
+Format version 3: a version 2 file whose tasks may name their ``inputs`` (a task of a
+context kind); the writer writes version 2 while every task scores the token alone, so such
+files stay readable by older affordance.
 
 Format version 2 (multi-task): tensors ``<task>.<parameter>`` (``cut.net.weight``), metadata
 ``{"format_version": 2, "backbone", "feature_dim", "mode", "input_size", "grid",
@@ -29,15 +36,30 @@ from torch import nn
 
 from ..errors import AffordanceError
 from .atomic import atomic_path
+from .backbone import Features
+from .head_inputs import (
+    CONTEXT_INPUTS,
+    TOKEN_INPUTS,
+    InputError,
+    check_inputs,
+    input_dim,
+    patch_inputs,
+)
 from .tasks import DEFAULT_TASK, check_task, question_for
 
-KINDS = ("linear", "mlp")
+#: Each head kind: its network (a linear layer or an MLP) and the inputs it sees by default.
+KIND_PARTS = {"linear": ("linear", TOKEN_INPUTS), "mlp": ("mlp", TOKEN_INPUTS),
+              "context": ("linear", CONTEXT_INPUTS), "context_mlp": ("mlp", CONTEXT_INPUTS)}
+KINDS = tuple(KIND_PARTS)
 METADATA_KEY = "affordance"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
+#: The version written when every task scores the token alone (what readers before the
+#: context kinds read).
+TOKEN_FORMAT_VERSION = 2
 #: HeadInfo fields every task of one file shares (one backbone, one preprocessing).
 SHARED_FIELDS = ("backbone", "feature_dim", "mode", "input_size", "grid")
 #: The HeadInfo fields of one task entry in a version 2 file (besides its ``name``).
-TASK_FIELDS = ("question", "kind", "hidden", "training")
+TASK_FIELDS = ("question", "kind", "hidden", "training", "inputs")
 
 
 class HeadError(AffordanceError, ValueError):
@@ -59,6 +81,7 @@ class HeadInfo:
     training: dict = field(default_factory=dict)
     task: str = DEFAULT_TASK
     question: str = ""
+    inputs: tuple[str, ...] = ()   # empty: the kind's (:data:`KIND_PARTS`)
 
     def __post_init__(self) -> None:
         try:
@@ -66,6 +89,10 @@ class HeadInfo:
         except ValueError as exc:
             raise HeadError(str(exc)) from None
         self.question = self.question or question_for(self.task)
+        if not self.inputs and self.kind in KIND_PARTS:
+            self.inputs = KIND_PARTS[self.kind][1]
+        self.inputs = tuple(self.inputs) if isinstance(self.inputs, (list, tuple)) \
+            else self.inputs
 
     def check(self) -> None:
         """ValueError for a metadata value no head can have (read from a file)."""
@@ -75,42 +102,68 @@ class HeadInfo:
                 raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
         if not isinstance(self.question, str) or not isinstance(self.training, dict):
             raise ValueError(f"task {self.task!r}: question must be text, training an object")
+        if not isinstance(self.inputs, tuple) or not all(isinstance(n, str)
+                                                         for n in self.inputs):
+            raise ValueError(f"task {self.task!r}: inputs must be a list of names")
+        if self.kind in KIND_PARTS:   # an unknown kind is ScoringHead's to name
+            check_inputs(self.inputs)
+
+
+def kind_inputs(kind: str) -> tuple[str, ...]:
+    """The inputs a head of ``kind`` sees (a HeadError for an unknown kind)."""
+    if kind not in KIND_PARTS:
+        raise HeadError(f"head kind must be one of {KINDS}, got {kind!r}")
+    return KIND_PARTS[kind][1]
 
 
 class ScoringHead(nn.Module):
-    """g(z): one scalar score per patch token."""
+    """g(x): one scalar score per patch from its inputs x (:mod:`.head_inputs`; the token
+    alone for the paper's kinds). ``feature_dim`` is the backbone's token dim D."""
 
-    def __init__(self, feature_dim: int, kind: str = "linear", hidden: int = 0) -> None:
+    def __init__(self, feature_dim: int, kind: str = "linear", hidden: int = 0,
+                 inputs: tuple[str, ...] | None = None) -> None:
         super().__init__()
-        if kind not in KINDS:
+        net = KIND_PARTS.get(kind, (None,))[0]
+        if net is None:
             raise HeadError(f"head kind must be one of {KINDS}, got {kind!r}")
-        if kind == "mlp" and hidden <= 0:
-            raise HeadError("an mlp head needs hidden > 0")
+        if net == "mlp" and hidden <= 0:
+            raise HeadError(f"an {kind} head needs hidden > 0")
+        try:
+            self.inputs = check_inputs(inputs or kind_inputs(kind))
+        except InputError as exc:
+            raise HeadError(str(exc)) from None
         self.kind = kind
         self.feature_dim = feature_dim
-        self.hidden = hidden if kind == "mlp" else 0
-        if kind == "linear":
-            self.net = nn.Linear(feature_dim, 1)
+        self.input_dim = input_dim(self.inputs, feature_dim)
+        self.hidden = hidden if net == "mlp" else 0
+        if net == "linear":
+            self.net = nn.Linear(self.input_dim, 1)
         else:
-            self.net = nn.Sequential(nn.Linear(feature_dim, hidden), nn.GELU(),
+            self.net = nn.Sequential(nn.Linear(self.input_dim, hidden), nn.GELU(),
                                      nn.Linear(hidden, 1))
 
-    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
-        return self.net(tokens).squeeze(-1)
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x).squeeze(-1)
 
     @torch.inference_mode()
-    def score(self, tokens: np.ndarray) -> np.ndarray:
-        """Scores for tokens of shape (..., D) as float32 of shape (...). A linear head is
-        one matrix-vector product in numpy: in torch it is an OpenMP region that, on cores
-        busy with other work, waits milliseconds for its second thread
-        (``bench/task_cost.py``)."""
-        if tokens.shape[-1] != self.feature_dim:
-            raise HeadError(f"head expects {self.feature_dim}-d tokens, got {tokens.shape[-1]}")
-        tokens = np.asarray(tokens, np.float32)
-        if self.kind == "linear":
+    def score(self, x: np.ndarray) -> np.ndarray:
+        """Scores for inputs of shape (..., input_dim) (the tokens, (..., D), for the
+        paper's kinds) as float32 of shape (...). A linear head is one matrix-vector
+        product in numpy: in torch it is an OpenMP region that, on cores busy with other
+        work, waits milliseconds for its second thread (``bench/task_cost.py``)."""
+        if x.shape[-1] != self.input_dim:
+            what = "tokens" if self.inputs == TOKEN_INPUTS else f"inputs ({', '.join(self.inputs)})"
+            raise HeadError(f"{self.kind} head expects {self.input_dim}-d {what}, got "
+                            f"{x.shape[-1]}")
+        x = np.asarray(x, np.float32)
+        if isinstance(self.net, nn.Linear):
             weight = self.net.weight.detach().numpy()[0]
-            return tokens @ weight + self.net.bias.detach().numpy()[0]
-        return self(torch.from_numpy(np.ascontiguousarray(tokens))).numpy()
+            return x @ weight + self.net.bias.detach().numpy()[0]
+        return self(torch.from_numpy(np.ascontiguousarray(x))).numpy()
+
+    def score_features(self, features: Features) -> np.ndarray:
+        """The (rows, cols) scores of one frame's patches, from the inputs this head sees."""
+        return self.score(patch_inputs(features, self.inputs))
 
 
 def bt_loss(score_i: torch.Tensor, score_j: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
@@ -131,8 +184,13 @@ class Head:
     def task(self) -> str:
         return self.info.task
 
-    def score(self, tokens: np.ndarray) -> np.ndarray:
-        return self.module.score(tokens)
+    def score(self, x: np.ndarray) -> np.ndarray:
+        """Scores of head inputs already built (tokens, for the paper's kinds)."""
+        return self.module.score(x)
+
+    def score_features(self, features: Features) -> np.ndarray:
+        """The (rows, cols) scores of one frame: what every frame path calls."""
+        return self.module.score_features(features)
 
     def check_compatible(self, backbone_spec: str, feature_dim: int) -> None:
         """Refuse a head trained on another backbone or feature size, naming both."""
@@ -250,10 +308,14 @@ def _metadata(heads: HeadFile) -> str:
     """The version 2 metadata of a head file (see the module text)."""
     info = heads.info
     shared = {name: getattr(info, name) for name in SHARED_FIELDS}
-    tasks = [{"name": head.task, **{name: getattr(head.info, name) for name in TASK_FIELDS}}
-             for head in heads]
+    context = any(head.info.inputs != TOKEN_INPUTS or head.info.kind not in ("linear", "mlp")
+                  for head in heads)
+    fields = TASK_FIELDS if context else tuple(n for n in TASK_FIELDS if n != "inputs")
+    tasks = [{"name": head.task, **{name: getattr(head.info, name)
+                                    for name in fields}} for head in heads]
     return json.dumps({**shared, "grid": list(info.grid), "tasks": tasks,
-                       "format_version": FORMAT_VERSION}, sort_keys=True)
+                       "format_version": FORMAT_VERSION if context else TOKEN_FORMAT_VERSION},
+                      sort_keys=True)
 
 
 def save_heads(heads: HeadFile, path: str | Path) -> Path:
@@ -363,14 +425,14 @@ def load_heads(path: str | Path) -> HeadFile:
         own = {name[len(prefix):]: t for name, t in tensors.items() if name.startswith(prefix)}
         where = f"{path}" if not prefix else f"{path}: task {info.task!r}"
         try:
-            module = ScoringHead(info.feature_dim, info.kind, info.hidden)
+            module = ScoringHead(info.feature_dim, info.kind, info.hidden, info.inputs)
         except HeadError as exc:
             raise HeadError(f"{path}: {exc}") from exc
         try:
             module.load_state_dict(own)
         except RuntimeError as exc:
             raise HeadError(f"{where}: weights do not match a {info.kind} head of dim "
-                            f"{info.feature_dim}") from exc
+                            f"{info.feature_dim} (inputs {', '.join(info.inputs)})") from exc
         heads.append(Head(module.eval(), info, str(path)))
     check_finite(tensors, path)
     return HeadFile(heads, str(path))

@@ -87,8 +87,9 @@ def grasp_outputs(rgb: np.ndarray, geo: FrameGeometry, scores: np.ndarray,
 
 
 def score_features(features: Features, head: Head | None) -> np.ndarray:
-    """Patch scores from the head, or the DINO feature-norm baseline when there is none."""
-    return features.norms if head is None else head.score(features.tokens)
+    """Patch scores from the head (of any kind: it builds its own inputs from the frame's
+    features), or the DINO feature-norm baseline when there is none."""
+    return features.norms if head is None else head.score_features(features)
 
 
 class Pipeline:
@@ -224,7 +225,8 @@ def _score_tasks(features: Features, heads: HeadFile | None,
     if heads is None:
         return {}
     wanted = set(tasks)
-    return {head.task: head.score(features.tokens) for head in heads if head.task in wanted}
+    return {head.task: head.score_features(features) for head in heads
+            if head.task in wanted}
 
 
 def build_pipeline(settings: dict, warn: Callable[[str], object] | None = None,

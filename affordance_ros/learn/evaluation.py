@@ -13,7 +13,8 @@
 - pixel (per split and scorer, over the labelled images with a pixel-level graspable region,
   ``regions/``): each scorer's top-K picks and grasps as the frame path makes them
   (``pipeline.grasp_outputs``: refined heatmap, pixel picks, 2D grasps), scored by
-  :func:`metrics.pixel_pick_metrics`: top-1 and top-5 hits, pixel AUROC of the heatmap,
+  :func:`metrics.pixel_pick_metrics`: top-1 and top-5 hits, top1_within (the top-1 pick within
+  max(3 px, 1% of the image diagonal) of the region), pixel AUROC of the heatmap,
   and axis_ok over the images whose top-1 pick lies in an elongated part (``n_axis``);
 - checks (of a data directory): the eval objects the head was trained on, so the eval split
   is not held out, and the images labelled only in part.
@@ -54,7 +55,7 @@ from .metrics import format_metric as fmt
 
 SCORER_TITLES = {"baseline": "DINO-norm baseline", "head": "head"}
 PATCH_METRICS = ("score_gap", "top5", "top10", "auroc")
-PIXEL_METRICS = ("top1_hit", "top5_hit", "pixel_auroc", "axis_ok")
+PIXEL_METRICS = ("top1_hit", "top1_within", "top5_hit", "pixel_auroc", "axis_ok")
 REPORT_SPLITS = (*SPLITS, "overall")
 COMPOSITE_PER_SPLIT = 4
 
@@ -328,12 +329,13 @@ def _format_tables(report: dict) -> str:
     if any(row["n_images"] for rows in pixel.values() for row in rows.values()):
         lines += ["", "Pixel picks against the graspable regions (regions/: top-K pixels of the "
                       "refined heatmap, the top-1 grasp's closing axis)",
-                  f"  {'split':<8} {'scorer':<20} {'images':>6} {'top-1':>7} {'top-5':>7} "
-                  f"{'pix AUROC':>9} {'axis ok':>7} {'(n)':>4}"]
+                  f"  {'split':<8} {'scorer':<20} {'images':>6} {'top-1':>7} {'within':>7} "
+                  f"{'top-5':>7} {'pix AUROC':>9} {'axis ok':>7} {'(n)':>4}"]
         for split, rows in pixel.items():
             for name, row in rows.items():
                 lines.append(f"  {split:<8} {SCORER_TITLES[name]:<20} {row['n_images']:>6} "
-                             f"{fmt(row['top1_hit']):>7} {fmt(row['top5_hit']):>7} "
+                             f"{fmt(row['top1_hit']):>7} {fmt(row['top1_within']):>7} "
+                             f"{fmt(row['top5_hit']):>7} "
                              f"{fmt(row['pixel_auroc']):>9} {fmt(row['axis_ok']):>7} "
                              f"{row['n_axis']:>4}")
     return "\n".join(lines)

@@ -201,6 +201,30 @@ def top_hit_rate(picks: Sequence[tuple[int, int]], region: ArrayLike, k: int) ->
     return float(pick_hits(picks[:k], region).mean())
 
 
+#: top1_within's tolerance: this many pixels, or this share of the image diagonal if more.
+WITHIN_MIN_PX = 3.0
+WITHIN_DIAGONAL_SHARE = 0.01
+
+
+def within_tolerance_px(shape: tuple[int, ...]) -> float:
+    """How far from the region a top-1 pick may lie and count for :func:`top1_within`."""
+    return max(WITHIN_MIN_PX, WITHIN_DIAGONAL_SHARE * math.hypot(shape[0], shape[1]))
+
+
+def top1_within(picks: Sequence[tuple[int, int]], region: ArrayLike) -> float:
+    """1.0 when the top-1 pick (u, v) lies within :func:`within_tolerance_px` of a region
+    pixel (Euclidean, pixel centres), 0.0 when not; NaN without picks or with an empty
+    region. Beside the strict top1_hit: a pick 1-4 px outside a handle a few pixels wide is
+    a near-miss, not the wrong part."""
+    region = _region(region)
+    if not picks or not region.any():
+        return float("nan")
+    v_all, u_all = np.nonzero(region)
+    u, v = picks[0]
+    nearest = float(np.sqrt(((u_all - u) ** 2 + (v_all - v) ** 2).min()))
+    return float(nearest <= within_tolerance_px(region.shape))
+
+
 def pixel_auroc(heat: ArrayLike, region: ArrayLike) -> float:
     """AUROC of the full-resolution heatmap against the region, over every pixel."""
     heat = np.asarray(heat)
@@ -228,12 +252,13 @@ def closing_axis_ok(u: int, v: int, closing_angle: float, region: ArrayLike,
 
 def pixel_pick_metrics(heat: ArrayLike, picks: Sequence[tuple[int, int]],
                        top1_closing_angle: float, region: ArrayLike) -> dict[str, float]:
-    """One image's pick metrics against its graspable region: top1_hit, top5_hit,
-    pixel_auroc and axis_ok (of the top-1 pick's closing direction; NaN unless it lies in an
-    elongated part of the region)."""
+    """One image's pick metrics against its graspable region: top1_hit, top1_within,
+    top5_hit, pixel_auroc and axis_ok (of the top-1 pick's closing direction; NaN unless it
+    lies in an elongated part of the region)."""
     axis = (closing_axis_ok(picks[0][0], picks[0][1], top1_closing_angle, region)
             if picks else float("nan"))
     return {"top1_hit": top_hit_rate(picks, region, 1),
+            "top1_within": top1_within(picks, region),
             "top5_hit": top_hit_rate(picks, region, 5),
             "pixel_auroc": pixel_auroc(heat, region), "axis_ok": axis}
 

@@ -498,6 +498,10 @@ def build_sampler(kind: str, feature_dim: int, seed: int = 0,
         return RandomSampler(seed, cross_share=cross_share)
     if kind != "active":
         raise SamplingError(f"sampler must be one of {SAMPLERS}, got {kind!r}")
+    if initial is not None and initial.input_dim != initial.feature_dim:
+        raise SamplingError(f"the online head scores the token alone; a {initial.kind} head "
+                            "(token and context inputs) cannot start it: give a linear or "
+                            "mlp head")
     kind_, hidden = (initial.kind, initial.hidden) if initial is not None else ("linear", 0)
     head = OnlineHead(feature_dim, kind_, hidden, online_lr, online_steps, seed, initial)
     return ActiveSampler(head, pool_size, weights, objectness_ratio, seed=seed,

@@ -22,7 +22,8 @@ import torch
 from tqdm import tqdm
 
 from ..core.backbone import Features
-from ..core.head import KINDS, Head, HeadInfo, ScoringHead, bt_loss
+from ..core.head import KINDS, Head, HeadInfo, ScoringHead, bt_loss, kind_inputs
+from ..core.head_inputs import INPUT_WIDTHS, TOKEN_INPUTS, input_dim, patch_inputs
 from ..errors import AffordanceError, some
 from .cache import FeatureCache, data_features
 from .data import DataDir, Preference, pair_images
@@ -87,19 +88,25 @@ class TrainConfig:
                 raise SettingError(name, getattr(self, name), rule)
 
 
-def pair_arrays(preferences: Sequence[Preference], features: Mapping[str, Features]
+def pair_arrays(preferences: Sequence[Preference], features: Mapping[str, Features],
+                inputs: Sequence[str] = TOKEN_INPUTS
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(z_i, z_j, label) arrays, (N, D), (N, D), (N,), from preferences and their images'
-    features (patch j's from its own image in a cross-image pair); an image without
-    features is a TrainingError naming it."""
+    """(x_i, x_j, label) arrays, (N, W), (N, W), (N,), from preferences and their images'
+    features (patch j's from its own image in a cross-image pair): each patch's head
+    ``inputs`` (:func:`head_inputs.patch_inputs`; W = D for the token alone). An image
+    without features is a TrainingError naming it."""
     if not preferences:
         dim = next(iter(features.values())).tokens.shape[-1] if features else 0
-        return np.zeros((0, dim), np.float32), np.zeros((0, dim), np.float32), np.zeros(0, int)
+        width = input_dim(inputs, dim)
+        return np.zeros((0, width), np.float32), np.zeros((0, width), np.float32), \
+            np.zeros(0, int)
     missing = sorted(pair_images(preferences) - set(features))
     if missing:
         raise TrainingError(f"no features for {missing[0]} (and {len(missing) - 1} more)")
-    zi, zj = (np.stack(side) for side in zip(*(p.tokens(features) for p in preferences),
-                                             strict=True))
+    grids = {image: patch_inputs(features[image], inputs)
+             for image in pair_images(preferences)}
+    zi = np.stack([grids[p.image_path][p.row_i, p.col_i] for p in preferences])
+    zj = np.stack([grids[p.image_j][p.row_j, p.col_j] for p in preferences])
     return zi.astype(np.float32), zj.astype(np.float32), \
         np.array([p.label for p in preferences], dtype=int)
 
@@ -140,8 +147,10 @@ def train_head(zi: np.ndarray, zj: np.ndarray, label: np.ndarray,
                progress: bool = False) -> tuple[Head, dict]:
     """Train a fresh head on pair arrays; returns the head (best epoch) and a summary.
 
-    ``info`` supplies backbone, mode, input size and grid for the head's metadata; kind,
-    hidden, feature dim and the training summary are filled in here. Deterministic for a
+    The arrays hold each patch's inputs of the config's kind (:func:`pair_arrays` with
+    ``kind_inputs(config.kind)``). ``info`` supplies backbone, mode, input size and grid
+    for the head's metadata; kind, inputs, hidden, the token dim (read off the arrays) and
+    the training summary are filled in here. Deterministic for a
     given seed on the CPU whatever the core count: it runs on one thread (the matrices are
     small, so that is also the fastest: 6 s against 36 s on two busy cores for 900 pairs).
     The global torch RNG and thread count are left as they were.
@@ -171,9 +180,11 @@ def _train(zi: np.ndarray, zj: np.ndarray, label: np.ndarray, config: TrainConfi
     train_idx, val_idx = _validation_split(label.size, config.val_fraction, rng)
     ti, tj = torch.from_numpy(zi), torch.from_numpy(zj)
     ty = torch.from_numpy(label)
+    inputs = kind_inputs(config.kind)
+    feature_dim = _token_dim(inputs, zi.shape[1])
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.seed)
-        module = ScoringHead(zi.shape[1], config.kind, config.hidden)
+        module = ScoringHead(feature_dim, config.kind, config.hidden)
     optimizer = make_optimizer(module, config.lr, config.weight_decay)
     best: tuple[float, float] | None = None
     best_state, best_epoch, best_val = None, 0, (math.nan, math.nan)
@@ -206,10 +217,21 @@ def _train(zi: np.ndarray, zj: np.ndarray, label: np.ndarray, config: TrainConfi
         "last_epoch_loss": finite_or_none(train_loss),
         **{k: v for k, v in asdict(config).items() if k not in ("kind", "hidden")},
     }
-    base = info or HeadInfo(backbone="", feature_dim=zi.shape[1])
-    head_info = replace(base, feature_dim=int(zi.shape[1]), kind=config.kind,
-                        hidden=module.hidden, training={**base.training, **summary})
+    base = info or HeadInfo(backbone="", feature_dim=feature_dim)
+    head_info = replace(base, feature_dim=int(feature_dim), kind=config.kind,
+                        hidden=module.hidden, inputs=module.inputs,
+                        training={**base.training, **summary})
     return Head(module, head_info), summary
+
+
+def _token_dim(inputs: Sequence[str], width: int) -> int:
+    """The token dim D whose ``inputs`` give ``width`` values a patch."""
+    per_token = sum(INPUT_WIDTHS[n][0] for n in inputs)
+    fixed = sum(INPUT_WIDTHS[n][1] for n in inputs)
+    if per_token == 0 or (width - fixed) % per_token or width <= fixed:
+        raise TrainingError(f"pair arrays of {width} values a patch fit no token dim of "
+                            f"inputs {', '.join(inputs)}")
+    return (width - fixed) // per_token
 
 
 def train_data_dir(data: DataDir, cache: FeatureCache, config: TrainConfig | None = None,
@@ -245,13 +267,14 @@ def train_data_dir(data: DataDir, cache: FeatureCache, config: TrainConfig | Non
                             f"objects ({some(left_objects)}); training on them leaves no "
                             "held-out split (--include-eval-objects does it anyway)")
     features = data_features(data, cache, pair_images(prefs), progress=progress)
-    zi, zj, label = pair_arrays(prefs, features)
+    zi, zj, label = pair_arrays(prefs, features, kind_inputs((config or TrainConfig()).kind))
     settings = cache.settings
     # "auto" resolves per machine, so the head records what it became here (which loads
     # the backbone when every feature came from the cache).
     dtype = cache.backbone.dtype_name if settings.dtype == "auto" else settings.dtype
     objects = sorted({p.object_id for p in prefs} | {p.object_j for p in prefs})
-    info = HeadInfo(backbone=settings.spec, feature_dim=zi.shape[1], mode=settings.mode,
+    dim = next(iter(features.values())).tokens.shape[-1]
+    info = HeadInfo(backbone=settings.spec, feature_dim=dim, mode=settings.mode,
                     input_size=settings.input_size, grid=data.grid, task=task,
                     training={"dtype": dtype,
                               "raters": sorted({p.rater_id for p in prefs}),

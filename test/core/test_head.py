@@ -313,8 +313,8 @@ def test_the_heatmap_command_refuses_a_non_finite_head(tmp_path, capsys):
 
 
 @pytest.mark.parametrize(("version", "match"), (
-    (99, "head format version 99 is newer than this affordance reads (2)"),
-    (3, "head format version 3 is newer than this affordance reads (2)"),
+    (99, "head format version 99 is newer than this affordance reads (3)"),
+    (4, "head format version 4 is newer than this affordance reads (3)"),
     ("1", "unreadable head metadata (format_version must be an integer >= 1, got '1')"),
     (0, "unreadable head metadata (format_version must be an integer >= 1, got 0)"),
 ))

@@ -1,0 +1,121 @@
+"""What a head sees of each patch: its token alone, or the token with its neighbourhood and
+its object.
+
+The paper's head scores one patch's final-layer token; a linear function of it cannot tell
+"the thin part attached to the body" from "the body" when the two tokens look alike. The
+other inputs give the head that context, per patch of the (rows, cols) grid, all computed
+from one frame's :class:`~.backbone.Features` (no depth, no labels):
+
+- ``token``: the patch token z (D values);
+- ``mean3`` / ``mean5``: the mean token of the 3x3 / 5x5 patches around it (the grid's
+  edge: the mean of the patches inside it), D values each;
+- ``object_product``: z times the object's mean token o elementwise (o: the tokens
+  averaged with the objectness as weights), D values: one object's own weighting of the
+  token's dimensions, which a linear head can use where a constant o term could not
+  (it would shift every patch of the image alike);
+- ``shape``: 5 scalars, the patch's objectness (over the image's largest), its 3x3 and 5x5
+  means, its distance from the objectness-weighted centre over the object's RMS radius,
+  and the cosine of z to o.
+
+Every input is a box sum or a weighted mean of a 16x16 grid: well under a millisecond a
+frame (``bench/head_cost.py``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from ..errors import AffordanceError
+from .backbone import Features
+
+TOKEN_INPUTS = ("token",)
+#: Each input's width: a multiple of the token dim D (``per_token``) plus fixed scalars.
+INPUT_WIDTHS = {"token": (1, 0), "mean3": (1, 0), "mean5": (1, 0),
+                "object_product": (1, 0), "shape": (0, 5)}
+CONTEXT_INPUTS = tuple(INPUT_WIDTHS)
+
+
+class InputError(AffordanceError, ValueError):
+    """Head inputs no head can have (an unknown name, a repeat, none)."""
+
+
+def check_inputs(inputs: Sequence[str]) -> tuple[str, ...]:
+    """``inputs`` as a tuple if every name is known and none repeats, else an InputError."""
+    inputs = tuple(inputs)
+    unknown = [name for name in inputs if name not in INPUT_WIDTHS]
+    if not inputs or unknown or len(set(inputs)) != len(inputs):
+        raise InputError(f"head inputs {list(inputs)!r}: must be distinct names of "
+                         f"{', '.join(INPUT_WIDTHS)}")
+    return inputs
+
+
+def input_dim(inputs: Sequence[str], feature_dim: int) -> int:
+    """Values per patch that ``inputs`` give for D = ``feature_dim`` tokens."""
+    return sum(INPUT_WIDTHS[name][0] * feature_dim + INPUT_WIDTHS[name][1]
+               for name in inputs)
+
+
+def box_mean(grid: np.ndarray, radius: int) -> np.ndarray:
+    """The mean of each cell's (2 radius + 1)^2 neighbourhood of a (rows, cols[, D]) grid,
+    over the cells inside the grid (an integral image: one pass whatever the radius)."""
+    values = grid if grid.ndim == 3 else grid[..., None]
+    rows, cols = values.shape[:2]
+    side = 2 * radius + 1
+
+    def window_sums(array: np.ndarray) -> np.ndarray:
+        padded = np.pad(array, ((radius + 1, radius), (radius + 1, radius), (0, 0)))
+        integral = padded.cumsum(0).cumsum(1)
+        return (integral[side:, side:] - integral[:-side, side:] - integral[side:, :-side]
+                + integral[:-side, :-side])
+
+    sums = window_sums(values.astype(np.float64))
+    counts = window_sums(np.ones((rows, cols, 1)))
+    mean = (sums / counts).astype(np.float32)
+    return mean if grid.ndim == 3 else mean[..., 0]
+
+
+def object_token(tokens: np.ndarray, objectness: np.ndarray) -> np.ndarray:
+    """The object's mean token: the tokens averaged with the (non-negative) objectness as
+    weights; the plain mean on a frame whose objectness is all zero."""
+    weights = np.clip(objectness, 0, None).astype(np.float64)
+    total = weights.sum()
+    if not total > 0:
+        return tokens.reshape(-1, tokens.shape[-1]).mean(0).astype(np.float32)
+    return (np.tensordot(weights, tokens, axes=([0, 1], [0, 1])) / total).astype(np.float32)
+
+
+def _shape(tokens: np.ndarray, objectness: np.ndarray, obj: np.ndarray) -> np.ndarray:
+    rows, cols = objectness.shape
+    weights = np.clip(objectness, 0, None).astype(np.float64)
+    top = weights.max()
+    level = weights / top if top > 0 else np.zeros_like(weights)
+    total = weights.sum()
+    rr, cc = np.mgrid[0:rows, 0:cols].astype(np.float64)
+    if total > 0:
+        centre_r, centre_c = (weights * rr).sum() / total, (weights * cc).sum() / total
+    else:
+        centre_r, centre_c = (rows - 1) / 2, (cols - 1) / 2
+    distance = np.hypot(rr - centre_r, cc - centre_c)
+    spread = np.sqrt((weights * distance ** 2).sum() / total) if total > 0 else 1.0
+    norms = np.linalg.norm(tokens, axis=-1) * max(float(np.linalg.norm(obj)), 1e-12)
+    cosine = (tokens @ obj) / np.maximum(norms, 1e-12)
+    return np.stack([level, box_mean(level, 1), box_mean(level, 2),
+                     distance / max(spread, 1e-6), cosine], axis=-1).astype(np.float32)
+
+
+def patch_inputs(features: Features, inputs: Sequence[str]) -> np.ndarray:
+    """The (rows, cols, :func:`input_dim`) float32 inputs of every patch, in ``inputs``
+    order; the tokens themselves (no copy) for ``("token",)``."""
+    tokens = np.asarray(features.tokens, np.float32)
+    if tuple(inputs) == TOKEN_INPUTS:
+        return tokens
+    objectness = np.asarray(features.objectness, np.float32)
+    obj = object_token(tokens, objectness) if {"object_product", "shape"} & set(inputs) \
+        else None
+    parts = {"token": lambda: tokens, "mean3": lambda: box_mean(tokens, 1),
+             "mean5": lambda: box_mean(tokens, 2),
+             "object_product": lambda: tokens * obj,
+             "shape": lambda: _shape(tokens, objectness, obj)}
+    return np.concatenate([parts[name]() for name in check_inputs(inputs)], axis=-1)
