@@ -516,6 +516,8 @@ def add_crossval(parser: argparse.ArgumentParser, defaults: dict) -> None:
     parser.add_argument("--flip", type=float, default=plan.flip, metavar="P",
                         help="flip each simulated answer with probability P "
                              "(default: %(default)s)")
+    parser.add_argument("--sampler", choices=("active", "random"), default="active",
+                        help="the collection's sampler (default: %(default)s)")
     add_cross_image(parser)
     parser.add_argument("--json", type=Path, metavar="OUT.json",
                         help="write the summary, each fold and every image's metrics")
@@ -545,9 +547,10 @@ def run_crossval(args: argparse.Namespace, defaults: dict) -> int:
         train = TrainConfig(hidden=args.hidden)
     except SettingError as exc:
         raise OptionError(f"--hidden {exc.value!r}: must be {exc.rule}") from None
+    collect = CollectOptions(sampler=args.sampler, cross_share=args.cross_image)
     plan = crossval.CrossvalPlan(
         args.folds, tuple(range(args.seed, args.seed + args.seeds)), args.pairs, args.flip,
-        tuple(args.kind or ("linear",)), CollectOptions(cross_share=args.cross_image), train)
+        tuple(args.kind or ("linear",)), collect, train)
     data = data_preprocessing(args, defaults)
     cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
         args.backbone, args.dtype, args.mode, args.input_size, args.device))

@@ -228,6 +228,8 @@ def crossvalidate(data: DataDir, cache: FeatureCache, plan: CrossvalPlan,
     """Run ``plan`` on the data directory (see the module text); features through
     ``cache``. Object splits on file are ignored: the folds are the split."""
     images = crossval_images(data)
+    object_of = {image: data.object_id(image) for image in images}
+    object_folds(object_of.values(), plan.folds, plan.seeds[0])   # enough objects, first
     features = data_features(data, cache, images, progress=progress)
     labels = data.labels()
     rater_grids = graspable_grids(labels, data.grid)
@@ -238,7 +240,6 @@ def crossvalidate(data: DataDir, cache: FeatureCache, plan: CrossvalPlan,
                               frame_guide(rgb, features[image].geometry,
                                           settings.refine_radius),
                               data.label_grid(image))
-    object_of = {image: data.object_id(image) for image in images}
     rows: list[dict] = []
     records: list[dict] = []
     steps = tqdm(total=len(plan.seeds) * plan.folds, desc="crossval", unit="fold",
@@ -250,6 +251,10 @@ def crossvalidate(data: DataDir, cache: FeatureCache, plan: CrossvalPlan,
             start = time.perf_counter()
             answers = simulate_answers(data, train_images, rater_grids, plan.collect,
                                        plan.pairs, plan.flip, seed)
+            if not answers:
+                raise CrossvalError(f"seed {seed} fold {fold}: the simulated rater answered "
+                                    f"none of {plan.pairs * MAX_QUERIES_PER_ANSWER} pairs "
+                                    "shown (all ties or unlabelled)")
             record = {"seed": seed, "fold": fold, "eval_objects": sorted(held),
                       "train_objects": sorted({o for p in answers
                                                for o in (p.object_id, p.object_j)}),

@@ -60,6 +60,8 @@ MIN_MASK_PATCHES = 2
 #: each image lowered the graspable head's per-image pixel metrics on UMD-i
 #: (docs/workflow.md, task heads).
 DEFAULT_CROSS_SHARE = 0.0
+#: Rows and columns of a grid stay below this (cell codes of :func:`_cell_pair_codes`).
+CELL_CODE = 4096
 
 
 class SamplingError(AffordanceError, ValueError):
@@ -266,6 +268,9 @@ class _Sampler:
         self.rng = np.random.default_rng(seed)
         self.cross_share = check_cross_share(cross_share)
         self.shown: set[Pair] = set()
+        # The pairs within one image of ``shown``, as :func:`_cell_pair_codes` per image, so
+        # a pool of pairs is checked in one vectorised test.
+        self._shown_within: dict[str, set[int]] = {}
         self._cycle: list[str] = []
 
     def _partner(self, image: str, features_by_image: Mapping[str, Features]) -> str | None:
@@ -288,6 +293,19 @@ class _Sampler:
 
     def mark_shown(self, query: Query) -> None:
         self.shown.add(query.unordered_pair)
+        if not query.image_path_j:
+            code = _cell_pair_codes(np.array([[query.row_i, query.col_i]]),
+                                    np.array([[query.row_j, query.col_j]]))
+            self._shown_within.setdefault(query.image_path, set()).add(int(code[0]))
+
+    def fresh_within(self, image: str, pairs: np.ndarray, cols: int) -> np.ndarray:
+        """Per pair (a, b) of flat cell indices of ``image``: not shown yet."""
+        shown = self._shown_within.get(image)
+        if not shown:
+            return np.ones(len(pairs), bool)
+        codes = _cell_pair_codes(np.stack(np.divmod(pairs[:, 0], cols), -1),
+                                 np.stack(np.divmod(pairs[:, 1], cols), -1))
+        return ~np.isin(codes, np.fromiter(shown, np.int64, len(shown)))
 
     def observe(self, query: Query, label: int, features_by_image: Mapping[str, Features]
                 ) -> None:
@@ -389,7 +407,7 @@ class ActiveSampler(_Sampler):
         pools = []
         for regime in [r for r in order if chances[r] > 0]:
             pairs = draw_pool(sets, regime, self.pool_size, self.rng)
-            fresh = np.array([_pair(image, a, b, cols) not in self.shown for a, b in pairs])
+            fresh = self.fresh_within(image, pairs, cols)
             pools.append((regime, pairs, fresh))
             if fresh.any():
                 break
@@ -481,8 +499,12 @@ class OverlapSampler:
 Sampler = RandomSampler | ActiveSampler | OverlapSampler
 
 
-def _pair(image: str, a: int, b: int, cols: int) -> Pair:
-    return unordered_pair(image, divmod(int(a), cols), image, divmod(int(b), cols))
+def _cell_pair_codes(cell_i: np.ndarray, cell_j: np.ndarray) -> np.ndarray:
+    """One int64 per pair of (row, col) cells of one image, the same whichever comes first
+    (the cells sorted by (row, col), as :func:`data.unordered_pair` sorts them)."""
+    code_i = cell_i[:, 0].astype(np.int64) * CELL_CODE + cell_i[:, 1]
+    code_j = cell_j[:, 0].astype(np.int64) * CELL_CODE + cell_j[:, 1]
+    return np.minimum(code_i, code_j) * CELL_CODE ** 2 + np.maximum(code_i, code_j)
 
 
 def build_sampler(kind: str, feature_dim: int, seed: int = 0,
