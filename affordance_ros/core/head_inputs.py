@@ -59,21 +59,25 @@ def input_dim(inputs: Sequence[str], feature_dim: int) -> int:
 
 def box_mean(grid: np.ndarray, radius: int) -> np.ndarray:
     """The mean of each cell's (2 radius + 1)^2 neighbourhood of a (rows, cols[, D]) grid,
-    over the cells inside the grid (an integral image: one pass whatever the radius)."""
-    values = grid if grid.ndim == 3 else grid[..., None]
-    rows, cols = values.shape[:2]
-    side = 2 * radius + 1
+    over the cells inside the grid: shifted sums along each axis in turn, in float32
+    (an integral image's cumulative sums, or banded matrix products that wake BLAS
+    threads, cost ten times more on a 16x16x384 grid on busy cores)."""
+    values = np.asarray(grid, np.float32)
+    values3 = values if values.ndim == 3 else values[..., None]
+    rows, cols = values3.shape[:2]
 
     def window_sums(array: np.ndarray) -> np.ndarray:
-        padded = np.pad(array, ((radius + 1, radius), (radius + 1, radius), (0, 0)))
-        integral = padded.cumsum(0).cumsum(1)
-        return (integral[side:, side:] - integral[:-side, side:] - integral[side:, :-side]
-                + integral[:-side, :-side])
+        padded = np.pad(array, ((radius, radius), (radius, radius), (0, 0)))
+        down = padded[:rows].copy()
+        for shift in range(1, 2 * radius + 1):
+            down += padded[shift:shift + rows]
+        out = down[:, :cols].copy()
+        for shift in range(1, 2 * radius + 1):
+            out += down[:, shift:shift + cols]
+        return out
 
-    sums = window_sums(values.astype(np.float64))
-    counts = window_sums(np.ones((rows, cols, 1)))
-    mean = (sums / counts).astype(np.float32)
-    return mean if grid.ndim == 3 else mean[..., 0]
+    mean = window_sums(values3) / window_sums(np.ones((rows, cols, 1), np.float32))
+    return mean if values.ndim == 3 else mean[..., 0]
 
 
 def object_token(tokens: np.ndarray, objectness: np.ndarray) -> np.ndarray:
