@@ -43,7 +43,7 @@ from .head_inputs import (
     InputError,
     check_inputs,
     input_dim,
-    patch_inputs,
+    projected_inputs,
 )
 from .tasks import DEFAULT_TASK, check_task, question_for
 
@@ -161,9 +161,23 @@ class ScoringHead(nn.Module):
             return x @ weight + self.net.bias.detach().numpy()[0]
         return self(torch.from_numpy(np.ascontiguousarray(x))).numpy()
 
+    @torch.inference_mode()
     def score_features(self, features: Features) -> np.ndarray:
-        """The (rows, cols) scores of one frame's patches, from the inputs this head sees."""
-        return self.score(patch_inputs(features, self.inputs))
+        """The (rows, cols) scores of one frame's patches, from the inputs this head sees:
+        :meth:`score` of :func:`head_inputs.patch_inputs`, to float rounding, but through
+        :func:`head_inputs.projected_inputs` (the first layer applied part by part), a
+        tenth of the work for the context kinds (``bench/head_cost.py``)."""
+        if self.inputs == TOKEN_INPUTS:
+            return self.score(features.tokens)
+        first = self.net if isinstance(self.net, nn.Linear) else self.net[0]
+        pre = projected_inputs(features, self.inputs, first.weight.detach().numpy()) + \
+            first.bias.detach().numpy()
+        if isinstance(self.net, nn.Linear):
+            return pre[..., 0]
+        rest = torch.from_numpy(np.ascontiguousarray(pre))
+        for layer in list(self.net)[1:]:
+            rest = layer(rest)
+        return rest.squeeze(-1).numpy()
 
 
 def bt_loss(score_i: torch.Tensor, score_j: torch.Tensor, label: torch.Tensor) -> torch.Tensor:

@@ -17,8 +17,10 @@ from one frame's :class:`~.backbone.Features` (no depth, no labels):
   means, its distance from the objectness-weighted centre over the object's RMS radius,
   and the cosine of z to o.
 
-Every input is a box sum or a weighted mean of a 16x16 grid: well under a millisecond a
-frame (``bench/head_cost.py``).
+Training needs the inputs themselves (:func:`patch_inputs`); scoring a frame needs only
+their product with the head's first layer (:func:`projected_inputs`), which projects the
+tokens first (a box mean commutes with a linear map), so it never builds the
+(rows, cols, 4 D + 5) array: the frame cost is ``bench/head_cost.py``'s.
 """
 
 from __future__ import annotations
@@ -90,7 +92,8 @@ def object_token(tokens: np.ndarray, objectness: np.ndarray) -> np.ndarray:
     return (np.tensordot(weights, tokens, axes=([0, 1], [0, 1])) / total).astype(np.float32)
 
 
-def _shape(tokens: np.ndarray, objectness: np.ndarray, obj: np.ndarray) -> np.ndarray:
+def _shape(tokens: np.ndarray, objectness: np.ndarray, obj: np.ndarray,
+           norms: np.ndarray) -> np.ndarray:
     rows, cols = objectness.shape
     weights = np.clip(objectness, 0, None).astype(np.float64)
     top = weights.max()
@@ -103,8 +106,8 @@ def _shape(tokens: np.ndarray, objectness: np.ndarray, obj: np.ndarray) -> np.nd
         centre_r, centre_c = (rows - 1) / 2, (cols - 1) / 2
     distance = np.hypot(rr - centre_r, cc - centre_c)
     spread = np.sqrt((weights * distance ** 2).sum() / total) if total > 0 else 1.0
-    norms = np.linalg.norm(tokens, axis=-1) * max(float(np.linalg.norm(obj)), 1e-12)
-    cosine = (tokens @ obj) / np.maximum(norms, 1e-12)
+    lengths = norms * max(float(np.linalg.norm(obj)), 1e-12)
+    cosine = (tokens @ obj) / np.maximum(lengths, 1e-12)
     return np.stack([level, box_mean(level, 1), box_mean(level, 2),
                      distance / max(spread, 1e-6), cosine], axis=-1).astype(np.float32)
 
@@ -121,5 +124,46 @@ def patch_inputs(features: Features, inputs: Sequence[str]) -> np.ndarray:
     parts = {"token": lambda: tokens, "mean3": lambda: box_mean(tokens, 1),
              "mean5": lambda: box_mean(tokens, 2),
              "object_product": lambda: tokens * obj,
-             "shape": lambda: _shape(tokens, objectness, obj)}
+             "shape": lambda: _shape(tokens, objectness, obj, features.norms)}
     return np.concatenate([parts[name]() for name in check_inputs(inputs)], axis=-1)
+
+
+#: How each token-wide input follows from the tokens' projection (box means commute).
+_FROM_PROJECTION = {"token": lambda p: p, "mean3": lambda p: box_mean(p, 1),
+                    "mean5": lambda p: box_mean(p, 2), "object_product": lambda p: p}
+
+
+def projected_inputs(features: Features, inputs: Sequence[str],
+                     weight: np.ndarray) -> np.ndarray:
+    """``patch_inputs(features, inputs) @ weight.T`` for an (out, input_dim) ``weight``, as
+    (rows, cols, out) float32, without building the inputs: one product of the tokens with
+    every token-wide part's weights (the object product's scaled by the object token),
+    then each part's box mean of its own projection, plus the shape scalars' product."""
+    tokens = np.asarray(features.tokens, np.float32)
+    rows, cols, dim = tokens.shape
+    inputs = check_inputs(inputs)
+    need_object = {"object_product", "shape"} & set(inputs)
+    objectness = np.asarray(features.objectness, np.float32)
+    obj = object_token(tokens, objectness) if need_object else None
+    blocks, parts, offset = [], [], 0
+    for name in inputs:
+        width = input_dim((name,), dim)
+        block = weight[:, offset:offset + width]
+        offset += width
+        if name == "shape":
+            parts.append(("shape", block))
+            continue
+        blocks.append(block * obj if name == "object_product" else block)
+        parts.append((name, None))
+    out = weight.shape[0]
+    projected = tokens.reshape(-1, dim) @ np.concatenate(blocks, 0).T
+    projected = projected.reshape(rows, cols, len(blocks), out)
+    total = np.zeros((rows, cols, out), np.float32)
+    index = 0
+    for name, block in parts:
+        if name == "shape":
+            total += _shape(tokens, objectness, obj, features.norms) @ block.T
+        else:
+            total += _FROM_PROJECTION[name](projected[:, :, index])
+            index += 1
+    return total

@@ -449,3 +449,81 @@ def test_bad_multi_task_files_are_one_line_errors(tmp_path, tasks, tensors, matc
     with pytest.raises(HeadError, match=re.escape(match)) as info:
         load_heads(path)
     assert str(path) in str(info.value) and one_line(info.value)
+
+
+# -- head kinds that see more than one patch --------------------------------------------------
+def context_features(rng, dim: int = 32):
+    from affordance_ros.core.backbone import Features
+    from affordance_ros.core.geometry import plan_geometry
+
+    tokens = rng.normal(size=(6, 7, dim)).astype(np.float32)
+    return Features(tokens, rng.random((6, 7)).astype(np.float32),
+                    np.linalg.norm(tokens, axis=-1), plan_geometry(84, 98, "full", 98))
+
+
+@pytest.mark.parametrize(("kind", "hidden"), (("context", 0), ("context_mlp", 8)))
+def test_context_kinds_round_trip_and_record_their_inputs(tmp_path, rng, kind, hidden):
+    from affordance_ros.core.head_inputs import CONTEXT_INPUTS, patch_inputs
+
+    torch.manual_seed(3)
+    module = ScoringHead(32, kind, hidden).eval()
+    assert module.inputs == CONTEXT_INPUTS and module.input_dim == 4 * 32 + 5
+    info = HeadInfo(backbone="embedded", feature_dim=32, kind=kind, hidden=hidden)
+    assert info.inputs == CONTEXT_INPUTS
+    path = save_head(Head(module, info), tmp_path / "h.safetensors")
+    meta = json.loads(safetensors.safe_open(str(path), "pt").metadata()[METADATA_KEY])
+    assert meta["format_version"] == 3
+    assert meta["tasks"][0]["kind"] == kind and meta["tasks"][0]["inputs"] == list(CONTEXT_INPUTS)
+    loaded = load_head(path)
+    assert loaded.info == info and loaded.module.inputs == CONTEXT_INPUTS
+    feats = context_features(rng)
+    scores = loaded.score_features(feats)
+    assert scores.shape == (6, 7) and scores.dtype == np.float32
+    np.testing.assert_allclose(scores, module.score(patch_inputs(feats, CONTEXT_INPUTS)),
+                               rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(scores, module(torch.from_numpy(
+        patch_inputs(feats, CONTEXT_INPUTS))).detach().numpy(), rtol=1e-5, atol=1e-5)
+    # Its own scores depend on the neighbours: change one patch, its neighbour's score moves.
+    moved = context_features(rng)
+    moved.tokens[:] = feats.tokens
+    moved.objectness[:] = feats.objectness
+    moved.tokens[2, 2] += 5
+    assert loaded.score_features(moved)[2, 3] != scores[2, 3]
+    with pytest.raises(HeadError, match=r"context(_mlp)? head expects 133-d inputs"):
+        loaded.score(feats.tokens)
+
+
+def test_token_heads_score_features_as_their_tokens(rng):
+    head = make_head()
+    feats = context_features(rng)
+    np.testing.assert_array_equal(head.score_features(feats), head.score(feats.tokens))
+
+
+def test_a_file_of_context_and_linear_tasks(tmp_path, rng):
+    torch.manual_seed(0)
+    context = Head(ScoringHead(32, "context").eval(),
+                   HeadInfo(backbone="embedded", feature_dim=32, kind="context",
+                            mode="full", input_size=448, grid=(32, 32), task="cut"))
+    path = tmp_path / "tasks.safetensors"
+    add_task(path, task_head("graspable", 1))
+    before = _file_parts(path)[0]
+    heads = add_task(path, context)
+    assert heads.tasks == ("graspable", "cut")
+    tensors, meta = _file_parts(path)
+    assert meta["graspable"]["inputs"] == ["token"] and meta["cut"]["kind"] == "context"
+    assert all(tensors[name] == value for name, value in before.items())
+    feats = context_features(rng)
+    np.testing.assert_array_equal(heads.head("cut").score_features(feats),
+                                  context.score_features(feats))
+    assert heads.head("graspable").info.kind == "linear"
+
+
+def test_a_version_3_task_with_bad_inputs_is_refused(tmp_path):
+    meta = {"backbone": "embedded", "feature_dim": 8, "mode": "full", "input_size": 224,
+            "grid": [16, 16], "format_version": 3,
+            "tasks": [{"name": "graspable", "kind": "context", "hidden": 0,
+                       "inputs": ["token", "depth"]}]}
+    path = _raw_head_file(tmp_path / "h.safetensors", {METADATA_KEY: json.dumps(meta)})
+    with pytest.raises(HeadError, match=re.escape(f"{path}: unreadable head metadata (head "
+                                                  "inputs ['token', 'depth']")):
+        load_head(path)

@@ -109,3 +109,31 @@ def test_panels_show_the_tasks_side_by_side(tiny_backbone, frame):
         ["RGB", "DINO-norm baseline", "head"]
     assert comparison_tiles(single, frame, single.process(frame), False)[1] == \
         ["RGB", "cut"]
+
+
+def test_the_pipeline_scores_a_context_head_from_the_frame_features(tiny_backbone, frame,
+                                                                    tmp_path):
+    """Every frame path (the node, replay, heatmap) scores through the pipeline: a context
+    head's scores there are its own on the frame's features, a hot swap to one works, and
+    the tasks of a file of mixed kinds each score by their kind."""
+    from affordance_ros.core.head import load_heads
+    from affordance_ros.core.head_inputs import CONTEXT_INPUTS, patch_inputs
+
+    dim = tiny_backbone.feature_dim
+    torch.manual_seed(5)
+    context = Head(ScoringHead(dim, "context").eval(),
+                   HeadInfo(backbone=tiny_backbone.spec, feature_dim=dim, kind="context",
+                            mode="full", input_size=224, task="cut"))
+    path = save_heads(HeadFile([*heads_for(tiny_backbone, ("graspable",)), context]),
+                      tmp_path / "mixed.safetensors")
+    pipeline = Pipeline(tiny_backbone, heads_for(tiny_backbone, ("graspable",)))
+    pipeline.set_head(load_heads(path).select(["cut", "graspable"]))   # the node's reload
+    result = pipeline.process(frame)
+    expected = context.module.score(patch_inputs(result.features, CONTEXT_INPUTS))
+    np.testing.assert_allclose(result.scores, expected, rtol=1e-5, atol=1e-4)
+    np.testing.assert_array_equal(result.scores, context.score_features(result.features))
+    scores = pipeline.score_tasks(result.features)
+    np.testing.assert_array_equal(scores["cut"], result.scores)
+    np.testing.assert_array_equal(scores["graspable"], load_heads(path).head(
+        "graspable").score(result.features.tokens))
+    assert result.heatmap.shape == frame.shape[:2] and result.picks

@@ -583,3 +583,23 @@ def test_train_leaves_out_a_cross_image_pair_whose_patch_j_is_on_an_eval_object(
                  "-o", str(head_path)]) == 0
     assert "left out 3 pair(s) on 1 eval object(s) (hammer_01)" in capsys.readouterr().err
     assert load_head(head_path).info.training["eval_pairs_left_out"] == 3
+
+
+def test_train_head_kind_context_and_evaluate_it(tmp_path, rng, tiny_dinov2_dir, capsys):
+    data = synthetic_data_dir(tmp_path / "data", rng)
+    backbone = ["--backbone", str(tiny_dinov2_dir), "--device", "cpu", "--dtype", "float32"]
+    head_path = tmp_path / "head.safetensors"
+    assert main(["train", str(data.root), *backbone, "--mode", "full", "--epochs", "5",
+                 "--head-kind", "context", "-o", str(head_path)]) == 0
+    assert "context head on 160 pairs" in capsys.readouterr().out
+    head = load_head(head_path)
+    assert head.info.kind == "context" and "mean3" in head.info.inputs
+    report_path = tmp_path / "r.json"
+    assert main(["evaluate", str(data.root), "--head", str(head_path), "--device", "cpu",
+                 "--json", str(report_path)]) == 0
+    out = capsys.readouterr().out
+    report = json.loads(report_path.read_text())
+    assert 0 <= report["pixel"]["overall"]["head"]["top1_within"] <= 1
+    assert report["pixel"]["overall"]["head"]["top1_hit"] <= \
+        report["pixel"]["overall"]["head"]["top1_within"]
+    assert "within" in out

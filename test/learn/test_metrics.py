@@ -13,9 +13,12 @@ from affordance_ros.learn.metrics import (
     cohen_kappa,
     mean_bt_loss,
     pairwise_accuracy,
+    pixel_pick_metrics,
     raw_agreement,
     score_gap,
+    top1_within,
     top_k_precision,
+    within_tolerance_px,
 )
 
 
@@ -72,3 +75,19 @@ def test_cohen_kappa_classic_table():
     assert cohen_kappa([1, 0], [0, 1]) == pytest.approx(-1.0)
     assert math.isnan(cohen_kappa([1, 1], [1, 1]))
     assert math.isnan(cohen_kappa([], []))
+
+
+def test_top1_within_counts_a_near_miss_within_the_tolerance():
+    region = np.zeros((100, 100), bool)
+    region[40:60, 50] = True                      # a handle one pixel wide
+    assert within_tolerance_px(region.shape) == 3.0   # 1% of 141 px is less than 3 px
+    assert within_tolerance_px((600, 800)) == pytest.approx(10.0)
+    assert top1_within([(50, 45)], region) == 1.0    # on it
+    assert top1_within([(53, 45)], region) == 1.0    # 3 px beside it
+    assert top1_within([(54, 45), (50, 45)], region) == 0.0   # 4 px: only the top-1 counts
+    assert top1_within([(52, 61)], region) == 1.0    # sqrt(8) from the end (50, 59)
+    assert top1_within([(52, 62)], region) == 0.0    # sqrt(13)
+    assert math.isnan(top1_within([], region))
+    assert math.isnan(top1_within([(1, 1)], np.zeros((5, 5), bool)))
+    metrics = pixel_pick_metrics(np.zeros((100, 100)), [(53, 45)], 0.0, region)
+    assert metrics["top1_within"] == 1.0 and metrics["top1_hit"] == 0.0

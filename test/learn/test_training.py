@@ -192,3 +192,42 @@ def test_cross_image_pairs_rank_a_positive_images_patch_above_a_negative_images(
     assert mug_top > blade                        # within one image: the rim wins
     blade, mug_top = blade_and_mug(within + crossing)
     assert blade > mug_top
+
+
+def test_a_context_head_learns_what_the_neighbourhood_says_and_a_token_head_cannot():
+    """The true score of a patch is w . (its 3x3 neighbourhood's mean token): the same
+    pairs and loss train a context head well past a token-only one, on held-out images."""
+    from affordance_ros.core.head import kind_inputs
+    from affordance_ros.core.head_inputs import box_mean
+
+    rng = np.random.default_rng(4)
+    w = rng.normal(size=8)
+
+    def image(k):
+        tokens = rng.normal(size=(8, 8, 8)).astype(np.float32)
+        return f"images/mug_{k:02d}_view0.jpg", Features(
+            tokens, rng.random((8, 8)).astype(np.float32), np.ones((8, 8), np.float32),
+            plan_geometry(112, 112, "full", 112))
+
+    def pairs(features, n):
+        out = []
+        for q in range(n):
+            name = list(features)[q % len(features)]
+            truth = box_mean(features[name].tokens, 1) @ w
+            (ri, ci), (rj, cj) = rng.integers(0, 8, (2, 2))
+            out.append(Preference(name, name[7:13], int(ri), int(ci), int(rj), int(cj),
+                                  int(truth[ri, ci] > truth[rj, cj]), "sim_a", q, 0.0, 0.0))
+        return out
+
+    train = dict(image(k) for k in range(20))
+    held = dict(image(k) for k in range(20, 30))
+    train_pairs, held_pairs = pairs(train, 1500), pairs(held, 600)
+    accuracy = {}
+    for kind in ("linear", "context"):
+        head, _ = train_head(*pair_arrays(train_pairs, train, kind_inputs(kind)),
+                             TrainConfig(kind=kind, epochs=40))
+        xi, xj, label = pair_arrays(held_pairs, held, head.info.inputs)
+        accuracy[kind] = pairwise_accuracy(head.score(xi), head.score(xj), label)
+        assert head.info.inputs == kind_inputs(kind) and head.info.feature_dim == 8
+    assert accuracy["context"] > 0.85 and accuracy["linear"] < accuracy["context"] - 0.15, \
+        accuracy
