@@ -38,8 +38,8 @@ KEYS = {
     "agreement": {"n_pairs", "raw", "kappa"},
 }
 CHECKS = {"checks": {"eval_objects_in_training", "partly_labelled"}}
-PIXEL = {"pixel": {split: {s: {"top1_hit", "top5_hit", "pixel_auroc", "axis_ok", "n_images",
-                               "n_axis"} for s in ("baseline", "head")}
+PIXEL = {"pixel": {split: {s: {"top1_hit", "top1_within", "top5_hit", "pixel_auroc",
+                               "axis_ok", "n_images", "n_axis"} for s in ("baseline", "head")}
                    for split in ("train", "eval", "overall")}}
 
 
