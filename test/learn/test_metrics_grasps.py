@@ -75,9 +75,11 @@ def test_no_axis_to_check_in_a_round_region():
 def test_pixel_pick_metrics_of_one_image():
     region = _bars()
     metrics = pixel_pick_metrics(region.astype(float), [(30, 22), (5, 5)], math.pi / 2, region)
-    assert metrics == {"top1_hit": 1.0, "top5_hit": 0.5, "pixel_auroc": 1.0, "axis_ok": 1.0}
+    assert metrics == {"top1_hit": 1.0, "top1_within": 1.0, "top5_hit": 0.5, "pixel_auroc": 1.0,
+                       "axis_ok": 1.0}
     empty = pixel_pick_metrics(region.astype(float), [], 0.0, region)
     assert math.isnan(empty["top1_hit"]) and math.isnan(empty["axis_ok"])
+    assert math.isnan(empty["top1_within"])
 
 
 # -- 3D ----------------------------------------------------------------------------------------
