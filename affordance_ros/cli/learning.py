@@ -489,9 +489,8 @@ def run_evaluate(args: argparse.Namespace, defaults: dict) -> int:
 
 def add_crossval(parser: argparse.ArgumentParser, defaults: dict) -> None:
     from ..learn.crossval import CrossvalPlan
-    from ..learn.training import TrainConfig
 
-    plan = CrossvalPlan()
+    plan = CrossvalPlan()   # its defaults are the options'
     parser.description = (
         "Object-level k-fold cross-validation of head kinds: each object of DATA_DIR is "
         "scored once per seed by a head trained without it, from simulated answers "
@@ -509,7 +508,7 @@ def add_crossval(parser: argparse.ArgumentParser, defaults: dict) -> None:
     add_head_kind(parser, action="append",
                   help="a head kind to cross-validate; repeat for several, the first is "
                        "the one the others are compared with (default: linear)")
-    parser.add_argument("--hidden", type=int, default=TrainConfig().hidden,
+    parser.add_argument("--hidden", type=int, default=plan.train.hidden,
                         help="MLP hidden units of the mlp kinds (default: %(default)s)")
     parser.add_argument("--pairs", type=int, default=plan.pairs, metavar="N",
                         help="simulated answers per fold (default: %(default)s)")

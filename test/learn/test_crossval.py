@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+from annotation_data import graspable_block, image_names, make_data_dir
 
 from affordance_ros.cli import main
 from affordance_ros.core.images import write_png
@@ -15,13 +16,7 @@ from affordance_ros.core.pipeline import GraspSettings
 from affordance_ros.learn import crossval
 from affordance_ros.learn.cache import BackboneSettings, FeatureCache
 from affordance_ros.learn.collect import CollectOptions
-from affordance_ros.learn.data import (
-    LABEL_COLUMNS,
-    SPLIT_COLUMNS,
-    DataDir,
-    category_of,
-    write_csv_atomic,
-)
+from affordance_ros.learn.data import DataDir, category_of
 from affordance_ros.learn.training import SettingError, TrainConfig
 
 
@@ -91,29 +86,13 @@ def test_a_plan_refuses_bad_settings_before_any_work():
 
 
 def square_data(root, n_objects: int = 6) -> DataDir:
-    """Images with a bright square (the graspable patches and region) on dark noise, two
-    categories; no preferences (the cross-validation simulates them)."""
-    rng = np.random.default_rng(1)
-    data = DataDir(root)
-    labels, splits = [], []
-    for k in range(n_objects):
-        object_id = f"{('mug', 'knife')[k % 2]}_{k:02d}"
-        image = f"images/{object_id}_view0.jpg"
-        splits.append({"object_id": object_id, "split": "train"})
-        rgb = rng.integers(0, 40, (112, 112, 3), dtype=np.uint8)
-        top, left = (int(v) * 7 for v in rng.integers(0, 8, 2))
-        rgb[top:top + 42, left:left + 42] = (230, 200, 60)
-        write_png(data.image_file(image), rgb)
-        region = np.zeros((112, 112), np.uint8)
-        region[top:top + 42, left:left + 42] = 255
-        write_png(data.region_file(image), region)
-        grid = np.zeros((16, 16), int)
-        grid[top // 7:(top + 42) // 7, left // 7:(left + 42) // 7] = 1
-        labels += [dict(image_path=image, object_id=object_id, split="train", row=r, col=c,
-                        label=int(grid[r, c]), rater_id="umd_gt")
-                   for r in range(16) for c in range(16)]
-    write_csv_atomic(data.split_path, SPLIT_COLUMNS, splits)
-    write_csv_atomic(data.labels_path, LABEL_COLUMNS, labels)
+    """:func:`annotation_data.make_data_dir` of ``n_objects`` objects (mugs and knives, one
+    view each) with each image's graspable block as its pixel region too."""
+    objects = {f"{('mug', 'knife')[k % 2]}_{k:02d}": "train" for k in range(n_objects)}
+    data = make_data_dir(root, objects, size=112, views=1)
+    for k, image in enumerate(image_names(objects, views=1)):
+        cells = np.kron(graspable_block(k), np.ones((7, 7), int))
+        write_png(data.region_file(image), cells.astype(np.uint8) * 255)
     return data
 
 
