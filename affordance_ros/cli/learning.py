@@ -338,9 +338,10 @@ def add_train(parser: argparse.ArgumentParser, defaults: dict) -> None:
                         help="also train on pairs of eval-split objects (left out by default, "
                              "so the eval split stays held out)")
     add_head_kind(parser, default=base.kind,
-                  help="linear or mlp on the patch token (the paper's), or context / "
-                       "context_mlp on the token, its 3x3 and 5x5 neighbourhood means and "
-                       "its object (default: %(default)s)")
+                  help="linear or mlp on the patch token (the paper's); neighbour: "
+                       "linear on the token and its 3x3 and 5x5 neighbourhood means; "
+                       "context / context_mlp: those and its object's terms "
+                       "(default: %(default)s)")
     parser.add_argument("--hidden", type=int, default=base.hidden,
                         help="MLP hidden units (default: %(default)s)")
     parser.add_argument("-o", "--output", type=Path,

@@ -1,7 +1,8 @@
 """The task scorers on frozen patch tokens, their Bradley-Terry loss and their file format.
 
-The paper's head is linear, g(z) = w.z + b; a small MLP is optional. The ``context`` kinds
-(linear and MLP) score a patch from its token, its neighbourhood and its object
+The paper's head is linear, g(z) = w.z + b; a small MLP is optional. The ``neighbour`` kind
+(linear, the token and its 3x3 and 5x5 means) and the ``context`` kinds (linear and MLP:
+those and the object terms) score a patch from more than its token
 (:mod:`.head_inputs`), trained with the same loss on the same pairwise answers; every
 caller scores a frame with :meth:`Head.score_features`, whatever the kind. One head scores one
 task (``graspable``, ``cut``, ...); a head file holds the heads of one or more tasks for one
@@ -39,6 +40,7 @@ from .atomic import atomic_path
 from .backbone import Features
 from .head_inputs import (
     CONTEXT_INPUTS,
+    NEIGHBOUR_INPUTS,
     TOKEN_INPUTS,
     InputError,
     check_inputs,
@@ -49,6 +51,7 @@ from .tasks import DEFAULT_TASK, check_task, question_for
 
 #: Each head kind: its network (a linear layer or an MLP) and the inputs it sees by default.
 KIND_PARTS = {"linear": ("linear", TOKEN_INPUTS), "mlp": ("mlp", TOKEN_INPUTS),
+              "neighbour": ("linear", NEIGHBOUR_INPUTS),
               "context": ("linear", CONTEXT_INPUTS), "context_mlp": ("mlp", CONTEXT_INPUTS)}
 KINDS = tuple(KIND_PARTS)
 METADATA_KEY = "affordance"

@@ -37,6 +37,7 @@ TOKEN_INPUTS = ("token",)
 INPUT_WIDTHS = {"token": (1, 0), "mean3": (1, 0), "mean5": (1, 0),
                 "object_product": (1, 0), "shape": (0, 5)}
 CONTEXT_INPUTS = tuple(INPUT_WIDTHS)
+NEIGHBOUR_INPUTS = ("token", "mean3", "mean5")
 
 
 class InputError(AffordanceError, ValueError):

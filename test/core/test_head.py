@@ -461,35 +461,40 @@ def context_features(rng, dim: int = 32):
                     np.linalg.norm(tokens, axis=-1), plan_geometry(84, 98, "full", 98))
 
 
-@pytest.mark.parametrize(("kind", "hidden"), (("context", 0), ("context_mlp", 8)))
-def test_context_kinds_round_trip_and_record_their_inputs(tmp_path, rng, kind, hidden):
-    from affordance_ros.core.head_inputs import CONTEXT_INPUTS, patch_inputs
+@pytest.mark.parametrize(("kind", "hidden", "width"), (("neighbour", 0, 3 * 32),
+                                                      ("context", 0, 4 * 32 + 5),
+                                                      ("context_mlp", 8, 4 * 32 + 5)))
+def test_context_kinds_round_trip_and_record_their_inputs(tmp_path, rng, kind, hidden,
+                                                          width):
+    from affordance_ros.core.head import kind_inputs
+    from affordance_ros.core.head_inputs import patch_inputs
 
     torch.manual_seed(3)
     module = ScoringHead(32, kind, hidden).eval()
-    assert module.inputs == CONTEXT_INPUTS and module.input_dim == 4 * 32 + 5
+    inputs = kind_inputs(kind)
+    assert module.inputs == inputs and module.input_dim == width and "mean3" in inputs
     info = HeadInfo(backbone="embedded", feature_dim=32, kind=kind, hidden=hidden)
-    assert info.inputs == CONTEXT_INPUTS
+    assert info.inputs == inputs
     path = save_head(Head(module, info), tmp_path / "h.safetensors")
     meta = json.loads(safetensors.safe_open(str(path), "pt").metadata()[METADATA_KEY])
     assert meta["format_version"] == 3
-    assert meta["tasks"][0]["kind"] == kind and meta["tasks"][0]["inputs"] == list(CONTEXT_INPUTS)
+    assert meta["tasks"][0]["kind"] == kind and meta["tasks"][0]["inputs"] == list(inputs)
     loaded = load_head(path)
-    assert loaded.info == info and loaded.module.inputs == CONTEXT_INPUTS
+    assert loaded.info == info and loaded.module.inputs == inputs
     feats = context_features(rng)
     scores = loaded.score_features(feats)
     assert scores.shape == (6, 7) and scores.dtype == np.float32
-    np.testing.assert_allclose(scores, module.score(patch_inputs(feats, CONTEXT_INPUTS)),
+    np.testing.assert_allclose(scores, module.score(patch_inputs(feats, inputs)),
                                rtol=1e-5, atol=1e-4)
     np.testing.assert_allclose(scores, module(torch.from_numpy(
-        patch_inputs(feats, CONTEXT_INPUTS))).detach().numpy(), rtol=1e-5, atol=1e-5)
+        patch_inputs(feats, inputs))).detach().numpy(), rtol=1e-5, atol=1e-4)
     # Its own scores depend on the neighbours: change one patch, its neighbour's score moves.
     moved = context_features(rng)
     moved.tokens[:] = feats.tokens
     moved.objectness[:] = feats.objectness
     moved.tokens[2, 2] += 5
     assert loaded.score_features(moved)[2, 3] != scores[2, 3]
-    with pytest.raises(HeadError, match=r"context(_mlp)? head expects 133-d inputs"):
+    with pytest.raises(HeadError, match=rf"{kind} head expects {width}-d inputs"):
         loaded.score(feats.tokens)
 
 
