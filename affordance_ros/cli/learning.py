@@ -340,7 +340,7 @@ def add_train(parser: argparse.ArgumentParser, defaults: dict) -> None:
     add_head_kind(parser, default=base.kind,
                   help="linear or mlp on the patch token (the paper's); neighbour: "
                        "linear on the token and its 3x3 and 5x5 neighbourhood means; "
-                       "context / context_mlp: those and its object's terms "
+                       "context: those and its object's terms "
                        "(default: %(default)s)")
     parser.add_argument("--hidden", type=int, default=base.hidden,
                         help="MLP hidden units (default: %(default)s)")

@@ -1,8 +1,8 @@
 """The task scorers on frozen patch tokens, their Bradley-Terry loss and their file format.
 
 The paper's head is linear, g(z) = w.z + b; a small MLP is optional. The ``neighbour`` kind
-(linear, the token and its 3x3 and 5x5 means) and the ``context`` kinds (linear and MLP:
-those and the object terms) score a patch from more than its token
+(linear, the token and its 3x3 and 5x5 means) and the ``context`` kind (linear, those and
+the object terms) score a patch from more than its token
 (:mod:`.head_inputs`), trained with the same loss on the same pairwise answers; every
 caller scores a frame with :meth:`Head.score_features`, whatever the kind. One head scores one
 task (``graspable``, ``cut``, ...); a head file holds the heads of one or more tasks for one
@@ -52,7 +52,7 @@ from .tasks import DEFAULT_TASK, check_task, question_for
 #: Each head kind: its network (a linear layer or an MLP) and the inputs it sees by default.
 KIND_PARTS = {"linear": ("linear", TOKEN_INPUTS), "mlp": ("mlp", TOKEN_INPUTS),
               "neighbour": ("linear", NEIGHBOUR_INPUTS),
-              "context": ("linear", CONTEXT_INPUTS), "context_mlp": ("mlp", CONTEXT_INPUTS)}
+              "context": ("linear", CONTEXT_INPUTS)}
 KINDS = tuple(KIND_PARTS)
 METADATA_KEY = "affordance"
 FORMAT_VERSION = 3
@@ -135,6 +135,9 @@ class ScoringHead(nn.Module):
             self.inputs = check_inputs(inputs or kind_inputs(kind))
         except InputError as exc:
             raise HeadError(str(exc)) from None
+        if self.inputs != kind_inputs(kind):   # one kind, one set of inputs
+            raise HeadError(f"a {kind} head sees {', '.join(kind_inputs(kind))}, not "
+                            f"{', '.join(self.inputs)}")
         self.kind = kind
         self.feature_dim = feature_dim
         self.input_dim = input_dim(self.inputs, feature_dim)
@@ -168,19 +171,14 @@ class ScoringHead(nn.Module):
     def score_features(self, features: Features) -> np.ndarray:
         """The (rows, cols) scores of one frame's patches, from the inputs this head sees:
         :meth:`score` of :func:`head_inputs.patch_inputs`, to float rounding, but through
-        :func:`head_inputs.projected_inputs` (the first layer applied part by part), a
-        tenth of the work for the context kinds (``bench/head_cost.py``)."""
+        :func:`head_inputs.projected_inputs` (the linear layer applied part by part), a
+        tenth of the work (``bench/head_cost.py``). Only linear kinds see more than the
+        token: an MLP on the context inputs missed the 2 ms a frame on these cores and lost
+        the cross-validation (docs/benchmarks.md)."""
         if self.inputs == TOKEN_INPUTS:
             return self.score(features.tokens)
-        first = self.net if isinstance(self.net, nn.Linear) else self.net[0]
-        pre = projected_inputs(features, self.inputs, first.weight.detach().numpy()) + \
-            first.bias.detach().numpy()
-        if isinstance(self.net, nn.Linear):
-            return pre[..., 0]
-        rest = torch.from_numpy(np.ascontiguousarray(pre))
-        for layer in list(self.net)[1:]:
-            rest = layer(rest)
-        return rest.squeeze(-1).numpy()
+        return projected_inputs(features, self.inputs, self.net.weight.detach().numpy()
+                                )[..., 0] + self.net.bias.detach().numpy()[0]
 
 
 def bt_loss(score_i: torch.Tensor, score_j: torch.Tensor, label: torch.Tensor) -> torch.Tensor:

@@ -462,8 +462,7 @@ def context_features(rng, dim: int = 32):
 
 
 @pytest.mark.parametrize(("kind", "hidden", "width"), (("neighbour", 0, 3 * 32),
-                                                      ("context", 0, 4 * 32 + 5),
-                                                      ("context_mlp", 8, 4 * 32 + 5)))
+                                                      ("context", 0, 4 * 32 + 5)))
 def test_context_kinds_round_trip_and_record_their_inputs(tmp_path, rng, kind, hidden,
                                                           width):
     from affordance_ros.core.head import kind_inputs
@@ -496,6 +495,13 @@ def test_context_kinds_round_trip_and_record_their_inputs(tmp_path, rng, kind, h
     assert loaded.score_features(moved)[2, 3] != scores[2, 3]
     with pytest.raises(HeadError, match=rf"{kind} head expects {width}-d inputs"):
         loaded.score(feats.tokens)
+
+
+def test_a_kind_sees_its_own_inputs_only():
+    from affordance_ros.core.head_inputs import CONTEXT_INPUTS
+
+    with pytest.raises(HeadError, match="a mlp head sees token, not token, mean3"):
+        ScoringHead(8, "mlp", 4, CONTEXT_INPUTS)
 
 
 def test_token_heads_score_features_as_their_tokens(rng):

@@ -139,15 +139,17 @@ def test_crossval_command_prints_and_writes_json(tmp_path, tiny_dinov2_dir, caps
     data = square_data(tmp_path / "data", n_objects=4)
     out = tmp_path / "cv.json"
     assert main(["crossval", str(data.root), "--folds", "2", "--seeds", "1", "--pairs", "20",
-                 "--head-kind", "context_mlp", "--hidden", "4", "--sampler", "random",
+                 "--head-kind", "mlp", "--head-kind", "neighbour", "--hidden", "4",
+                 "--sampler", "random",
                  "--backbone",
                  str(tiny_dinov2_dir), "--device", "cpu", "--dtype", "float32", "--json",
                  str(out)]) == 0
     printed = capsys.readouterr().out
     assert "Object-level 2-fold cross-validation, seeds 0: 4 images" in printed
     report = json.loads(out.read_text())
-    assert report["plan"]["kinds"] == ["context_mlp"] and len(report["images"]) == 4
-    assert set(report["summary"]["kinds"]["context_mlp"]) == set(crossval.METRICS)
+    assert report["plan"]["kinds"] == ["mlp", "neighbour"] and len(report["images"]) == 8
+    assert set(report["summary"]["kinds"]["neighbour"]) == set(crossval.METRICS)
+    assert set(report["summary"]["differences"]) == {"neighbour"}
 
 
 def test_crossval_command_errors_are_one_line(tmp_path, tiny_dinov2_dir, capsys):
