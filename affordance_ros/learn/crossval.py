@@ -18,16 +18,23 @@ metric's figure is the mean over the images with its 95% Student-t interval (ima
 the unit: a new object is what a user brings), beside each seed's mean (the sampler's
 spread). ``differences``: the same interval of each kind's per-image difference from the
 first kind, which tells heads apart much more finely than two overlapping intervals.
-Features come through the feature cache, once per image.
+Features come through the feature cache, once per image. Each fold's answers are kept
+beside it (``<cache>/../crossval/<key>.csv``, a preferences CSV), keyed by the fold's
+images (content and backbone settings), the labels file, the collection settings and seed
+and the source of the modules that make them, so a later run with other head kinds
+trains on the very same answers without collecting them again.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
@@ -39,11 +46,21 @@ from ..core.pipeline import GraspSettings, grasp_outputs
 from ..core.refine import Guide, frame_guide
 from ..errors import AffordanceError
 from . import metrics
-from .cache import FeatureCache, data_features
+from .cache import FeatureCache, data_features, file_sha256
 from .collect import MAX_QUERIES_PER_ANSWER, CollectOptions
-from .data import DataDir, Preference, category_of
+from .data import (
+    CROSS_COLUMNS,
+    PREFERENCE_COLUMNS,
+    DataDir,
+    DataError,
+    Preference,
+    category_of,
+    read_preferences,
+    write_csv_atomic,
+)
 from .metrics import format_metric as fmt
 from .rater import SimulatedRater, graspable_grids
+from .sampling import build_sampler
 from .training import TrainConfig, pair_arrays, train_head
 
 PIXEL = ("top1_hit", "top1_within", "top5_hit", "pixel_auroc", "axis_ok")
@@ -173,6 +190,41 @@ def simulate_answers(data: DataDir, features: Mapping[str, Features],
     return answers
 
 
+def _source_digest() -> str:
+    """What makes the answers besides their inputs: this code and the sampler's."""
+    digest = hashlib.sha256()
+    for made_by in (SimulatedRater, CollectOptions, build_sampler, simulate_answers):
+        digest.update(Path(sys.modules[made_by.__module__].__file__).read_bytes())
+    return digest.hexdigest()
+
+
+def answers_key(image_keys: Mapping[str, str], labels_sha: str, plan: CrossvalPlan,
+                seed: int) -> str:
+    """The key of one fold's answers: its images' feature-cache keys (content and backbone
+    settings), the labels file's hash, the collection settings and seed, the code."""
+    text = json.dumps({"images": sorted(image_keys.values()), "labels": labels_sha,
+                       "collect": asdict(plan.collect), "pairs": plan.pairs,
+                       "flip": plan.flip, "seed": seed, "code": _source_digest()},
+                      sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def fold_answers(data: DataDir, path: Path, features: Mapping[str, Features],
+                 grids: Mapping[str, np.ndarray], plan: CrossvalPlan, seed: int
+                 ) -> tuple[list[Preference], bool]:
+    """The fold's answers read from ``path`` (True), or simulated and written there; an
+    unreadable file is simulated again and replaced."""
+    if path.is_file():
+        try:
+            return read_preferences(path, data.grid, set(features)), True
+        except DataError:
+            pass
+    answers = simulate_answers(data, features, grids, plan.collect, plan.pairs, plan.flip,
+                               seed)
+    write_csv_atomic(path, PREFERENCE_COLUMNS + CROSS_COLUMNS, answers)
+    return answers, False
+
+
 @dataclass
 class Frame:
     """What scoring one image needs, read once: the frame, its region, its refinement
@@ -231,6 +283,9 @@ def crossvalidate(data: DataDir, cache: FeatureCache, plan: CrossvalPlan,
     object_of = {image: data.object_id(image) for image in images}
     object_folds(object_of.values(), plan.folds, plan.seeds[0])   # enough objects, first
     features = data_features(data, cache, images, progress=progress)
+    image_keys = {image: cache.key(data.image_file(image)) for image in images}
+    labels_sha = file_sha256(data.labels_path)
+    answers_dir = cache.directory.parent / "crossval"
     labels = data.labels()
     rater_grids = graspable_grids(labels, data.grid)
     frames = {}
@@ -249,8 +304,9 @@ def crossvalidate(data: DataDir, cache: FeatureCache, plan: CrossvalPlan,
             held = set(held_out)
             train_images = {i: features[i] for i in images if object_of[i] not in held}
             start = time.perf_counter()
-            answers = simulate_answers(data, train_images, rater_grids, plan.collect,
-                                       plan.pairs, plan.flip, seed)
+            key = answers_key({i: image_keys[i] for i in train_images}, labels_sha, plan, seed)
+            answers, kept = fold_answers(data, answers_dir / f"{key}.csv", train_images,
+                                         rater_grids, plan, seed)
             if not answers:
                 raise CrossvalError(f"seed {seed} fold {fold}: the simulated rater answered "
                                     f"none of {plan.pairs * MAX_QUERIES_PER_ANSWER} pairs "
@@ -258,7 +314,7 @@ def crossvalidate(data: DataDir, cache: FeatureCache, plan: CrossvalPlan,
             record = {"seed": seed, "fold": fold, "eval_objects": sorted(held),
                       "train_objects": sorted({o for p in answers
                                                for o in (p.object_id, p.object_j)}),
-                      "answers": len(answers),
+                      "answers": len(answers), "answers_kept": kept,
                       "collect_s": round(time.perf_counter() - start, 3), "train_s": {}}
             for kind in plan.kinds:
                 start = time.perf_counter()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -126,6 +127,13 @@ def test_every_object_is_scored_once_per_seed_by_a_head_trained_without_it(tmp_p
         assert row["object"] in record["eval_objects"]
         assert row["object"] not in record["train_objects"]
         assert set(crossval.METRICS) <= set(row)
+    assert not any(record["answers_kept"] for record in result.folds)
+    # A second run reads each fold's answers back: the same rows, nothing collected.
+    again = crossval.crossvalidate(data, cache, replace(plan, kinds=("context",)),
+                                   GraspSettings(3, 0.0, 0.5, 0.08, 0.01), progress=False)
+    assert all(record["answers_kept"] for record in again.folds)
+    assert json.dumps([r for r in result.rows if r["kind"] == "context"]) == \
+        json.dumps(again.rows)   # (NaN axis_ok rows: compared as text)
     summary = result.summary
     assert summary["kinds"]["linear"]["top1_hit"]["n"] == len(objects)
     assert set(summary["differences"]) == {"context"}
