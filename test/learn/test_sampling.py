@@ -364,3 +364,13 @@ def test_cross_share_is_checked():
     for bad in (-0.1, 1.5, math.nan):
         with pytest.raises(SamplingError, match="cross-image share"):
             sampling.build_sampler("random", DIM, cross_share=bad)
+
+
+def test_a_context_head_cannot_start_the_online_head():
+    from affordance_ros.core.head import ScoringHead
+    from affordance_ros.learn.sampling import SamplingError, build_sampler
+
+    with pytest.raises(SamplingError, match=r"a context head .* cannot start it"):
+        build_sampler("active", 32, initial=ScoringHead(32, "context"))
+    assert build_sampler("active", 32, initial=ScoringHead(32, "mlp", 4)).head.module.kind \
+        == "mlp"
