@@ -19,7 +19,7 @@ from .options import (
 )
 
 if TYPE_CHECKING:
-    pass
+    from ..learn.training import TrainConfig
 
 
 def add_cross_image(parser: argparse.ArgumentParser) -> None:
@@ -321,6 +321,18 @@ def add_head_kind(parser: argparse._ActionsContainer, **kwargs: object) -> None:
     parser.add_argument("--head-kind", "--kind", dest="kind", choices=KINDS, **kwargs)
 
 
+def train_config(**fields: object) -> TrainConfig:
+    """A TrainConfig of these fields; a value out of range is an OptionError naming the
+    option of its field (the options are named as the fields)."""
+    from ..learn.training import SettingError, TrainConfig
+
+    try:
+        return TrainConfig(**fields)
+    except SettingError as exc:
+        raise OptionError(f"--{exc.name.replace('_', '-')} {exc.value!r}: must be "
+                          f"{exc.rule}") from None
+
+
 def add_train(parser: argparse.ArgumentParser, defaults: dict) -> None:
     from ..learn.training import TrainConfig
 
@@ -373,14 +385,11 @@ def run_train(args: argparse.Namespace, defaults: dict) -> int:
     from ..core.head import add_task, load_heads
     from ..errors import some
     from ..learn.cache import BackboneSettings, FeatureCache, default_cache_dir
-    from ..learn.training import SettingError, TrainConfig, train_data_dir
+    from ..learn.training import train_data_dir
 
-    try:
-        config = TrainConfig(args.kind, args.hidden, args.epochs, args.lr, args.batch_size,
-                             args.val_fraction, args.seed, args.weight_decay)
-    except SettingError as exc:   # the options are named as the fields
-        raise OptionError(f"--{exc.name.replace('_', '-')} {exc.value!r}: must be "
-                          f"{exc.rule}") from None
+    config = train_config(kind=args.kind, hidden=args.hidden, epochs=args.epochs, lr=args.lr,
+                          batch_size=args.batch_size, val_fraction=args.val_fraction,
+                          seed=args.seed, weight_decay=args.weight_decay)
     data = data_preprocessing(args, defaults)
     task = data.resolve_task(args.task)
     check_writable("-o", args.output)
@@ -510,7 +519,10 @@ def add_crossval(parser: argparse.ArgumentParser, defaults: dict) -> None:
                   help="a head kind to cross-validate; repeat for several, the first is "
                        "the one the others are compared with (default: linear)")
     parser.add_argument("--hidden", type=int, default=plan.train.hidden,
-                        help="MLP hidden units of the mlp kinds (default: %(default)s)")
+                        help="MLP hidden units of the mlp kind (default: %(default)s)")
+    parser.add_argument("--weight-decay", type=float, default=plan.train.weight_decay,
+                        help="Adam L2 penalty of every kind's training (default: "
+                             "%(default)s, the paper's)")
     parser.add_argument("--pairs", type=int, default=plan.pairs, metavar="N",
                         help="simulated answers per fold (default: %(default)s)")
     parser.add_argument("--flip", type=float, default=plan.flip, metavar="P",
@@ -535,7 +547,6 @@ def run_crossval(args: argparse.Namespace, defaults: dict) -> int:
     from ..learn.evaluation import write_json
     from ..learn.rater import RaterError
     from ..learn.sampling import check_cross_share
-    from ..learn.training import SettingError, TrainConfig
 
     check_writable("--json", args.json)
     check_cross_share(args.cross_image)
@@ -543,10 +554,7 @@ def run_crossval(args: argparse.Namespace, defaults: dict) -> int:
         raise OptionError(f"--seeds {args.seeds}: must be at least 1")
     if not 0 <= args.flip <= 1:
         raise RaterError(f"--flip {args.flip}: must be in [0, 1]")
-    try:
-        train = TrainConfig(hidden=args.hidden)
-    except SettingError as exc:
-        raise OptionError(f"--hidden {exc.value!r}: must be {exc.rule}") from None
+    train = train_config(hidden=args.hidden, weight_decay=args.weight_decay)
     collect = CollectOptions(sampler=args.sampler, cross_share=args.cross_image)
     plan = crossval.CrossvalPlan(
         args.folds, tuple(range(args.seed, args.seed + args.seeds)), args.pairs, args.flip,

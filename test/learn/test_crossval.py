@@ -167,3 +167,5 @@ def test_crossval_command_errors_are_one_line(tmp_path, tiny_dinov2_dir, capsys)
     assert capsys.readouterr().err.strip().endswith("3 folds need at least 3 objects, got 2")
     assert main(["crossval", str(data.root), "--seeds", "0", *args]) == 2
     assert "--seeds 0: must be at least 1" in capsys.readouterr().err
+    assert main(["crossval", str(data.root), "--weight-decay", "-1", *args]) == 2
+    assert "--weight-decay -1.0: must be a number in [0, 1000]" in capsys.readouterr().err
