@@ -323,8 +323,7 @@ def _metadata(heads: HeadFile) -> str:
     """The version 2 metadata of a head file (see the module text)."""
     info = heads.info
     shared = {name: getattr(info, name) for name in SHARED_FIELDS}
-    context = any(head.info.inputs != TOKEN_INPUTS or head.info.kind not in ("linear", "mlp")
-                  for head in heads)
+    context = any(head.info.inputs != TOKEN_INPUTS for head in heads)
     fields = TASK_FIELDS if context else tuple(n for n in TASK_FIELDS if n != "inputs")
     tasks = [{"name": head.task, **{name: getattr(head.info, name)
                                     for name in fields}} for head in heads]

@@ -32,7 +32,7 @@ import json
 import math
 import sys
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -275,8 +275,7 @@ def crossval_images(data: DataDir) -> list[str]:
 
 
 def crossvalidate(data: DataDir, cache: FeatureCache, plan: CrossvalPlan,
-                  settings: GraspSettings, progress: bool = True,
-                  log: Callable[[str], object] | None = None) -> CrossvalResult:
+                  settings: GraspSettings, progress: bool = True) -> CrossvalResult:
     """Run ``plan`` on the data directory (see the module text); features through
     ``cache``. Object splits on file are ignored: the folds are the split."""
     images = crossval_images(data)
@@ -331,9 +330,6 @@ def crossvalidate(data: DataDir, cache: FeatureCache, plan: CrossvalPlan,
                                                      settings)})
             records.append(record)
             steps.update()
-            if log:
-                log(f"seed {seed} fold {fold}: {len(answers)} answers on "
-                    f"{len(record['train_objects'])} objects, {len(held)} held out")
     steps.close()
     result = CrossvalResult(plan, rows, records)
     result.summary = summarize(rows, plan.kinds, plan.seeds)
