@@ -9,7 +9,8 @@ layer or MLP. This times exactly that call on the features of one real 640x480 f
 over --repeats calls, with 1 torch thread (a model worker of the node's bfloat16 plan) and
 with torch's default count. The load average is printed beside, since the cores are shared.
 
-Run: ``python bench/head_cost.py [--repeats 300] [--hidden 64 256] [--image FILE]``.
+Run: ``python bench/head_cost.py [--repeats 300] [--hidden 64 256] [--image FILE]
+[--backbone SPEC]``.
 Prints only.
 """
 
@@ -54,10 +55,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--hidden", type=int, nargs="+", default=[64, 256],
                         help="hidden units of the mlp kinds (default: 64 256)")
     parser.add_argument("--image", type=Path, help="frame to score (default: skimage coffee)")
+    parser.add_argument("--backbone", help="backbone spec (default: config/affordance.yaml's)")
     args = parser.parse_args(argv)
     settings = load_defaults()
-    backbone = Backbone(settings["backbone"], "cpu", settings["dtype"], settings["mode"],
-                        int(settings["input_size"]))
+    backbone = Backbone(args.backbone or settings["backbone"], "cpu", settings["dtype"],
+                        settings["mode"], int(settings["input_size"]))
     features = backbone.features([frame(args.image)])[0]
     dim = backbone.feature_dim
     print(f"one 640x480 frame, {features.grid[0]}x{features.grid[1]} patches of {dim}-d "

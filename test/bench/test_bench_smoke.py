@@ -109,3 +109,13 @@ def test_task_heads_imports_collects_trains_and_evaluates_a_task(umd_dir, tmp_pa
     assert row and all(0 <= float(v) <= 1 for v in row.groups()), out
     assert re.search(r"^  cut\s+(PASS|FAIL)", out, re.MULTILINE), out
     assert (tmp_path / "tasks.safetensors").is_file() and (tmp_path / "report.json").is_file()
+
+
+def test_head_cost_times_every_head_kind(tiny_dinov2_dir):
+    from affordance_ros.core.head import KINDS
+
+    out = _run("head_cost.py", "--backbone", str(tiny_dinov2_dir), "--repeats", "3",
+               "--hidden", "8")
+    kinds = re.findall(r"^  (\w+)\s+\d+\s+\d+\s+\d+\s+[\d.]+\s+[\d.]+  (?:ok|MISSED)$", out,
+                       re.MULTILINE)
+    assert sorted(set(kinds)) == sorted(KINDS), out
