@@ -27,6 +27,7 @@ trains on the very same answers without collecting them again.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -190,8 +191,10 @@ def simulate_answers(data: DataDir, features: Mapping[str, Features],
     return answers
 
 
+@functools.cache
 def _source_digest() -> str:
-    """What makes the answers besides their inputs: this code and the sampler's."""
+    """What makes the answers besides their inputs: this code and the sampler's, as first
+    read in this process (an edit during a run does not change the run's keys)."""
     digest = hashlib.sha256()
     for made_by in (SimulatedRater, CollectOptions, build_sampler, simulate_answers):
         digest.update(Path(sys.modules[made_by.__module__].__file__).read_bytes())
