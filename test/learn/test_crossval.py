@@ -169,3 +169,22 @@ def test_crossval_command_errors_are_one_line(tmp_path, tiny_dinov2_dir, capsys)
     assert "--seeds 0: must be at least 1" in capsys.readouterr().err
     assert main(["crossval", str(data.root), "--weight-decay", "-1", *args]) == 2
     assert "--weight-decay -1.0: must be a number in [0, 1000]" in capsys.readouterr().err
+
+
+def test_crossval_on_the_umd_dev_objects(umd_dir, tmp_path, tiny_dinov2_dir, capsys):
+    """The 54 dev objects with a graspable region, two folds: each scored once, none by a
+    head trained on it (a tiny random backbone: the wiring, not the figures)."""
+    root = tmp_path / "umd"
+    assert main(["import-umd", str(umd_dir), str(root), "--split", "auto"]) == 0
+    out = tmp_path / "cv.json"
+    assert main(["crossval", str(root), "--folds", "2", "--seeds", "1", "--pairs", "40",
+                 "--sampler", "random", "--backbone", str(tiny_dinov2_dir), "--device", "cpu",
+                 "--dtype", "float32", "--json", str(out)]) == 0
+    assert "2-fold cross-validation, seeds 0: 54 images of 54 objects" in \
+        capsys.readouterr().out
+    report = json.loads(out.read_text())
+    assert sorted(r["object"] for r in report["images"]) == \
+        sorted({r["object"] for r in report["images"]}) and len(report["images"]) == 54
+    for fold in report["folds"]:
+        assert not set(fold["train_objects"]) & set(fold["eval_objects"])
+    assert len(report["summary"]["categories"]["linear"]) == 15   # the 16 less bowls
