@@ -505,7 +505,7 @@ def add_crossval(parser: argparse.ArgumentParser, defaults: dict) -> None:
         "Object-level k-fold cross-validation of head kinds: each object of DATA_DIR is "
         "scored once per seed by a head trained without it, from simulated answers "
         "(the active sampler, a rater answering from the patch labels) on the other "
-        "folds' images only. Prints the mean and 95%% interval of each metric, the "
+        "folds' images only. Prints the mean and 95% interval of each metric, the "
         "paired difference between kinds and a per-category table.")
     parser.add_argument("data_dir", type=Path, metavar="DATA_DIR", help=DATA_DIR_HELP)
     parser.add_argument("--folds", type=int, default=plan.folds, metavar="K",
