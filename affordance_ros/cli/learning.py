@@ -1,5 +1,5 @@
 """The learning-loop commands: import-umd, import-images, paint, collect, serve, train,
-evaluate."""
+evaluate, crossval."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from .options import (
 )
 
 if TYPE_CHECKING:
-    pass
+    from ..learn.training import TrainConfig
 
 
 def add_cross_image(parser: argparse.ArgumentParser) -> None:
@@ -316,6 +316,25 @@ def run_import_images(args: argparse.Namespace, defaults: dict) -> int:
     return 0
 
 
+def add_head_kind(parser: argparse._ActionsContainer, **kwargs: object) -> None:
+    """``--head-kind KIND`` (``--kind`` the older name), of ``train`` and ``crossval``."""
+    from ..core.head import KINDS
+
+    parser.add_argument("--head-kind", "--kind", dest="kind", choices=KINDS, **kwargs)
+
+
+def train_config(**fields: object) -> TrainConfig:
+    """A TrainConfig of these fields; a value out of range is an OptionError naming the
+    option of its field (the options are named as the fields)."""
+    from ..learn.training import SettingError, TrainConfig
+
+    try:
+        return TrainConfig(**fields)
+    except SettingError as exc:
+        raise OptionError(f"--{exc.name.replace('_', '-')} {exc.value!r}: must be "
+                          f"{exc.rule}") from None
+
+
 def add_train(parser: argparse.ArgumentParser, defaults: dict) -> None:
     from ..learn.training import TrainConfig
 
@@ -332,8 +351,11 @@ def add_train(parser: argparse.ArgumentParser, defaults: dict) -> None:
     parser.add_argument("--include-eval-objects", action="store_true",
                         help="also train on pairs of eval-split objects (left out by default, "
                              "so the eval split stays held out)")
-    parser.add_argument("--kind", choices=("linear", "mlp"), default=base.kind,
-                        help="head kind (default: %(default)s)")
+    add_head_kind(parser, default=base.kind,
+                  help="linear or mlp on the patch token (the paper's); neighbour: "
+                       "linear on the token and its 3x3 and 5x5 neighbourhood means; "
+                       "context: those and its object's terms "
+                       "(default: %(default)s)")
     parser.add_argument("--hidden", type=int, default=base.hidden,
                         help="MLP hidden units (default: %(default)s)")
     parser.add_argument("-o", "--output", type=Path,
@@ -365,14 +387,11 @@ def run_train(args: argparse.Namespace, defaults: dict) -> int:
     from ..core.head import add_task, load_heads
     from ..errors import some
     from ..learn.cache import BackboneSettings, FeatureCache, default_cache_dir
-    from ..learn.training import SettingError, TrainConfig, pairs_to_hold_out, train_data_dir
+    from ..learn.training import pairs_to_hold_out, train_data_dir
 
-    try:
-        config = TrainConfig(args.kind, args.hidden, args.epochs, args.lr, args.batch_size,
-                             args.val_fraction, args.seed, args.weight_decay)
-    except SettingError as exc:   # the options are named as the fields
-        raise OptionError(f"--{exc.name.replace('_', '-')} {exc.value!r}: must be "
-                          f"{exc.rule}") from None
+    config = train_config(kind=args.kind, hidden=args.hidden, epochs=args.epochs, lr=args.lr,
+                          batch_size=args.batch_size, val_fraction=args.val_fraction,
+                          seed=args.seed, weight_decay=args.weight_decay)
     data = data_preprocessing(args, defaults)
     task = data.resolve_task(args.task)
     check_writable("-o", args.output)
@@ -490,4 +509,76 @@ def run_evaluate(args: argparse.Namespace, defaults: dict) -> int:
                                               result.per_image, defaults["top_k"],
                                               defaults["min_separation"])
             print(f"{len(written)} figures -> {out}")
+    return 0
+
+
+def add_crossval(parser: argparse.ArgumentParser, defaults: dict) -> None:
+    from ..learn.crossval import CrossvalPlan
+
+    plan = CrossvalPlan()   # its defaults are the options'
+    parser.description = (
+        "Object-level k-fold cross-validation of head kinds: each object of DATA_DIR is "
+        "scored once per seed by a head trained without it, from simulated answers "
+        "(the active sampler, a rater answering from the patch labels) on the other "
+        "folds' images only. Prints the mean and 95% interval of each metric, the "
+        "paired difference between kinds and a per-category table.")
+    parser.add_argument("data_dir", type=Path, metavar="DATA_DIR", help=DATA_DIR_HELP)
+    parser.add_argument("--folds", type=int, default=plan.folds, metavar="K",
+                        help="object folds (default: %(default)s)")
+    parser.add_argument("--seeds", type=int, default=len(plan.seeds), metavar="N",
+                        help="repetitions, each with its own folds, sampler, rater and "
+                             "training seed (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="the first seed (default: %(default)s)")
+    add_head_kind(parser, action="append",
+                  help="a head kind to cross-validate; repeat for several, the first is "
+                       "the one the others are compared with (default: linear)")
+    parser.add_argument("--hidden", type=int, default=plan.train.hidden,
+                        help="MLP hidden units of the mlp kind (default: %(default)s)")
+    parser.add_argument("--weight-decay", type=float, default=plan.train.weight_decay,
+                        help="Adam L2 penalty of every kind's training (default: "
+                             "%(default)s, the paper's)")
+    parser.add_argument("--pairs", type=int, default=plan.pairs, metavar="N",
+                        help="simulated answers per fold (default: %(default)s)")
+    parser.add_argument("--flip", type=float, default=plan.flip, metavar="P",
+                        help="flip each simulated answer with probability P "
+                             "(default: %(default)s)")
+    parser.add_argument("--sampler", choices=("active", "random"), default="active",
+                        help="the collection's sampler (default: %(default)s)")
+    add_cross_image(parser)
+    parser.add_argument("--json", type=Path, metavar="OUT.json",
+                        help="write the summary, each fold and every image's metrics")
+    backbone = parser.add_argument_group("backbone")
+    add_backbone_options(backbone, defaults, preprocessing_from_data=True)
+    add_cache_option(backbone)
+    parser.set_defaults(run=run_crossval)
+
+
+def run_crossval(args: argparse.Namespace, defaults: dict) -> int:
+    from ..core.pipeline import GraspSettings
+    from ..learn import crossval
+    from ..learn.cache import BackboneSettings, FeatureCache, default_cache_dir
+    from ..learn.collect import CollectOptions
+    from ..learn.evaluation import write_json
+    from ..learn.rater import RaterError
+    from ..learn.sampling import check_cross_share
+
+    check_writable("--json", args.json)
+    check_cross_share(args.cross_image)
+    if args.seeds < 1:
+        raise OptionError(f"--seeds {args.seeds}: must be at least 1")
+    if not 0 <= args.flip <= 1:
+        raise RaterError(f"--flip {args.flip}: must be in [0, 1]")
+    train = train_config(hidden=args.hidden, weight_decay=args.weight_decay)
+    collect = CollectOptions(sampler=args.sampler, cross_share=args.cross_image)
+    plan = crossval.CrossvalPlan(
+        args.folds, tuple(range(args.seed, args.seed + args.seeds)), args.pairs, args.flip,
+        tuple(args.kind or ("linear",)), collect, train)
+    data = data_preprocessing(args, defaults)
+    cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
+        args.backbone, args.dtype, args.mode, args.input_size, args.device))
+    result = crossval.crossvalidate(data, cache, plan, GraspSettings.from_settings(defaults))
+    print(crossval.format_crossval(result))
+    if args.json:
+        print(f"report -> {write_json(args.json, result.report())}")
     return 0

@@ -106,8 +106,9 @@ def planner_grasps(grasps: Sequence[gr.Grasp]) -> list[gr.Grasp]:
 
 
 def score_features(features: Features, head: Head | None) -> np.ndarray:
-    """Patch scores from the head, or the DINO feature-norm baseline when there is none."""
-    return features.norms if head is None else head.score(features.tokens)
+    """Patch scores from the head (of any kind: it builds its own inputs from the frame's
+    features), or the DINO feature-norm baseline when there is none."""
+    return features.norms if head is None else head.score_features(features)
 
 
 class Pipeline:
@@ -269,7 +270,8 @@ def _score_tasks(features: Features, heads: HeadFile | None,
     if heads is None:
         return {}
     wanted = set(tasks)
-    return {head.task: head.score(features.tokens) for head in heads if head.task in wanted}
+    return {head.task: head.score_features(features) for head in heads
+            if head.task in wanted}
 
 
 def build_pipeline(settings: dict, warn: Callable[[str], object] | None = None,

@@ -147,3 +147,13 @@ def test_shipped_head_script_refuses_to_replace_a_different_head(umd_dir, tmp_pa
     assert record["pairs"] == 40 and "--pairs 40" in record["command"]
     assert "--replace" not in record["command"] and "--cache-dir" not in record["command"]
     assert record["sha256"] in (tmp_path / "README.md").read_text()
+
+
+def test_head_cost_times_every_head_kind(tiny_dinov2_dir):
+    from affordance_ros.core.head import KINDS
+
+    out = _run("head_cost.py", "--backbone", str(tiny_dinov2_dir), "--repeats", "3",
+               "--hidden", "8")
+    kinds = re.findall(r"^  (\w+)\s+\d+\s+\d+\s+\d+\s+[\d.]+\s+[\d.]+  (?:ok|MISSED)$", out,
+                       re.MULTILINE)
+    assert sorted(set(kinds)) == sorted(KINDS), out

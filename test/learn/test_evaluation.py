@@ -38,8 +38,8 @@ KEYS = {
     "agreement": {"n_pairs", "raw", "kappa"},
 }
 CHECKS = {"checks": {"eval_objects_in_training", "partly_labelled"}}
-PIXEL = {"pixel": {split: {s: {"top1_hit", "top5_hit", "pixel_auroc", "axis_ok", "n_images",
-                               "n_axis"} for s in ("baseline", "head")}
+PIXEL = {"pixel": {split: {s: {"top1_hit", "top1_within", "top5_hit", "pixel_auroc",
+                               "axis_ok", "n_images", "n_axis"} for s in ("baseline", "head")}
                    for split in ("train", "eval", "overall")}}
 
 
@@ -625,3 +625,23 @@ def test_degenerate_data_is_warned_about_with_what_would_fix_it(tmp_path, rng,
     assert "affordance: warning: no labelled images: the patch and pixel tables are n/a " \
            "(paint patch labels with affordance paint, or import labelled images" in err
     assert "no preferences" not in err
+
+
+def test_train_head_kind_context_and_evaluate_it(tmp_path, rng, tiny_dinov2_dir, capsys):
+    data = synthetic_data_dir(tmp_path / "data", rng)
+    backbone = ["--backbone", str(tiny_dinov2_dir), "--device", "cpu", "--dtype", "float32"]
+    head_path = tmp_path / "head.safetensors"
+    assert main(["train", str(data.root), *backbone, "--mode", "full", "--epochs", "5",
+                 "--head-kind", "context", "-o", str(head_path)]) == 0
+    assert "context head on 160 pairs" in capsys.readouterr().out
+    head = load_head(head_path)
+    assert head.info.kind == "context" and "mean3" in head.info.inputs
+    report_path = tmp_path / "r.json"
+    assert main(["evaluate", str(data.root), "--head", str(head_path), "--device", "cpu",
+                 "--json", str(report_path)]) == 0
+    out = capsys.readouterr().out
+    report = json.loads(report_path.read_text())
+    assert 0 <= report["pixel"]["overall"]["head"]["top1_within"] <= 1
+    assert report["pixel"]["overall"]["head"]["top1_hit"] <= \
+        report["pixel"]["overall"]["head"]["top1_within"]
+    assert "within" in out
