@@ -180,10 +180,12 @@ checks the file against the record and the record against the current defaults.
 
 ## Figures
 
-**Cross-validated figures: not yet.** (Object-level cross-validation with an interval is
-another branch's work; its figures go here.)
+**Cross-validated:** the recipe's figures on objects its head did not see (the linear kind,
+`affordance crossval` over these 54 objects, 5 object-level folds x 3 seeds, 900 simulated
+answers a fold with 15% flipped; mean over the images with its 95% interval) are in
+`docs/benchmarks.md`, "Cross-validated head kinds", and in the README's workflow step 5.
 
-Until then one split only, not a claim of generalisation: the same recipe trained on the
+One split, not a claim of generalisation: the same recipe trained on the
 {len(split['train_objects'])} train objects of the auto split (seed {split['split_seed']})
 and measured on its {len(split['eval_objects'])} eval objects ({split['eval_images']}
 images), as `evaluate` reports them (on {record['cpu']}):

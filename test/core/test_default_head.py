@@ -66,7 +66,8 @@ def test_the_note_names_the_data_its_terms_and_the_command():
     note = dh.SHIPPED_NOTE.read_text()
     record = dh.shipped_record()
     for words in ("UCL-AffCorrs", "Myers et al.", "states no terms of use", record["sha256"],
-                  record["command"], "Cross-validated figures: not yet", "one split"):
+                  record["command"], "affordance crossval", "Cross-validated head kinds",
+                  "One split"):
         assert words in note, words
 
 
