@@ -161,8 +161,10 @@ region). UMD-i comes from `UMD_i.zip` in the public repository RPL-CS-UCL/UCL-Af
 (Hadjivelichkov et al., "One-Shot Transfer of Affordance Regions? AffCorrs!", CoRL 2022),
 after the UMD Part Affordance dataset (Myers et al., "Affordance Detection of Tool Parts
 from Geometric Features", ICRA 2015). **That repository states no terms of use for UMD-i**;
-the project keeps it as research data outside the repository. No image is shipped, only
-the head's parameters, learned from simulated answers on the images. "Graspable" is the
+the project keeps it as research data outside the repository, marked "research use only"
+where it was handed to the project. No image is shipped, only the head's parameters, learned
+from simulated answers on the images; whether those terms reach the parameters is not
+stated anywhere, so check before a commercial use. "Graspable" is the
 grasp label's rank-1 region, else the wrap-grasp one (cups, pots).
 
 ## How it was made
