@@ -29,13 +29,13 @@
   <exec_depend>python3-rosbags-pip</exec_depend>
   <exec_depend>python3-apsw</exec_depend>
   <exec_depend>python3-onnx-pip</exec_depend>
+  <exec_depend>python3-onnxruntime-pip</exec_depend>
   <exec_depend>python3-starlette-pip</exec_depend>
   <exec_depend>python3-uvicorn-pip</exec_depend>
   <exec_depend>python3-mujoco-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>
-  <test_depend>python3-onnxruntime-pip</test_depend>
   <test_depend>python3-httpx-pip</test_depend>
   <test_depend>python3-playwright-pip</test_depend>
   <test_depend>chromium</test_depend>

@@ -52,7 +52,8 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(include=["affordance_ros", "affordance_ros.*"]),
-    package_data={"affordance_ros.gui": ["static/*.html", "static/*.js", "static/*.css"]},
+    package_data={"affordance_ros.gui": ["static/*.html", "static/*.js", "static/*.css"],
+                  "affordance_ros.core": ["probe/*.jpg", "probe/SOURCE.txt"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),

@@ -64,7 +64,13 @@ PARAMETERS: dict[str, ParamSpec] = {
                        "first (~/heatmap, ~/top_k); each also gets ~/<task>/heatmap and "
                        "~/<task>/top_k; empty = all", read_only=True),
     "device": ParamSpec("Inference device: auto, cpu, cuda or cuda:N", read_only=True),
-    "dtype": ParamSpec("Backbone precision", choices=("auto", "float32", "bfloat16", "float16"),
+    "engine": ParamSpec("Where the backbone forward runs: torch, onnxruntime (an ONNX graph "
+                        "exported once into the cache), or auto (chosen with dtype=auto: "
+                        "bfloat16 on torch where native, else int8 on onnxruntime where its "
+                        "fidelity probe passes, else float32 on torch)",
+                        choices=("auto", "torch", "onnxruntime"), read_only=True),
+    "dtype": ParamSpec("Backbone precision (int8: onnxruntime only; bfloat16, float16: torch "
+                       "only)", choices=("auto", "float32", "bfloat16", "float16", "int8"),
                        read_only=True),
     "model_workers": ParamSpec("Model worker threads, each forwarding its own frame on its "
                                "share of the CPU cores; 0 = auto (2 on a CPU with a bfloat16 "

@@ -7,7 +7,8 @@
     head: ""                  # safetensors head; empty = DINO feature-norm baseline (warned)
     tasks: ""                 # head-file tasks scored, comma-separated, main first; empty = all
     device: auto              # auto | cpu | cuda | cuda:N
-    dtype: auto               # auto | float32 | bfloat16 | float16
+    engine: auto              # auto | torch | onnxruntime (auto: see README, "Engines")
+    dtype: auto               # auto | float32 | bfloat16 | float16 | int8 (int8: onnxruntime)
     model_workers: 0          # frames forwarded in parallel; 0 = auto (2 on a bfloat16 CPU, else 1)
     mode: full                # full = whole frame resized; crop = paper (short edge 256, crop 224)
     input_size: 224           # model input side, multiple of 14 (224 -> 16x16 patches)

@@ -20,6 +20,16 @@ def umd_dir() -> Path:
     return UMD_DIR
 
 
+@pytest.fixture
+def onnx_cache(tmp_path, monkeypatch) -> Path:
+    """ONNX graphs of this test's models go to a temporary cache, not the user's."""
+    from affordance_ros.core import engines
+
+    root = tmp_path / "cache"
+    monkeypatch.setattr(engines, "cache_root", lambda: root)
+    return root
+
+
 @pytest.fixture(scope="session")
 def embedded_backbone():
     """The real embedded ViT-S/14 (converted once into the user cache), crop 224, float32."""

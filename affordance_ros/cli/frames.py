@@ -103,8 +103,11 @@ def run_heatmap(args: argparse.Namespace, defaults: dict) -> int:
 def add_backbone(parser: argparse.ArgumentParser, defaults: dict) -> None:
     actions = parser.add_subparsers(dest="action", required=True, metavar="ACTION",
                                     help="prepare or info (ACTION --help for its options)")
-    prepare = actions.add_parser("prepare", help="convert the embedded ViT-S/14 into the cache")
+    prepare = actions.add_parser("prepare", help="convert the embedded ViT-S/14 into the "
+                                 "cache; with --engine onnxruntime (or auto) also export its "
+                                 "ONNX graphs, and say what auto picks here")
     prepare.add_argument("--force", action="store_true", help="convert again")
+    add_backbone_options(prepare, defaults)
     info = actions.add_parser("info", help="load a backbone and print what it is")
     add_backbone_options(info, defaults)
     parser.set_defaults(run=run_backbone)
@@ -114,13 +117,18 @@ def run_backbone(args: argparse.Namespace, defaults: dict) -> int:
     from ..core import embedded
     from ..core.backbone import Backbone, BackboneError
 
-    if args.action == "prepare":
+    if args.action == "prepare" and args.backbone == "embedded":
         try:
             print(embedded.prepare(force=args.force))
         except embedded.EmbeddedModelError as exc:
             raise BackboneError(str(exc)) from exc
+    if args.action == "prepare" and args.engine == "torch":
         return 0
-    backbone = Backbone(args.backbone, args.device, args.dtype, args.mode, args.input_size)
+    backbone = Backbone(args.backbone, args.device, args.dtype, args.mode, args.input_size,
+                        engine=args.engine)
+    if args.action == "prepare":
+        for precision in ("float32", "int8"):
+            print(backbone.prepare_engine(precision))
     print(backbone.describe())
     return 0
 

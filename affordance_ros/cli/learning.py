@@ -7,6 +7,7 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from ..config import PARAMETERS
 from .options import (
     DATA_DIR_HELP,
     OptionError,
@@ -120,7 +121,7 @@ def run_collect(args: argparse.Namespace, defaults: dict) -> int:
 
         check_interactive()   # before the features are computed
     cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
-        args.backbone, args.dtype, args.mode, args.input_size, args.device))
+        args.backbone, args.dtype, args.mode, args.input_size, args.device, args.engine))
     initial = load_head(args.head) if args.head else None
     session = collect.start_session(data, cache, args.rater_id, options, initial, rater)
     if session.summary.resumed_from:
@@ -192,7 +193,7 @@ def run_serve(args: argparse.Namespace, defaults: dict) -> int:
     check_cross_share(args.cross_image)
     data = data_preprocessing(args, defaults)
     cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
-        args.backbone, args.dtype, args.mode, args.input_size, args.device))
+        args.backbone, args.dtype, args.mode, args.input_size, args.device, args.engine))
     initial = load_head(args.head) if args.head else None
     options = collect.CollectOptions(args.sampler, args.split, seed=args.seed,
                                      cross_share=args.cross_image)
@@ -375,7 +376,7 @@ def run_train(args: argparse.Namespace, defaults: dict) -> int:
     task = data.resolve_task(args.task)
     check_writable("-o", args.output)
     settings = BackboneSettings(args.backbone, args.dtype, args.mode, args.input_size,
-                                args.device)
+                                args.device, args.engine)
     if args.output.exists():   # a file the task cannot join fails before the work
         load_heads(args.output).check_fits(task, backbone=settings.spec, mode=args.mode,
                                            input_size=args.input_size, grid=data.grid)
@@ -404,7 +405,8 @@ def add_evaluate(parser: argparse.ArgumentParser, defaults: dict) -> None:
         "top-5/10 precision and AUROC on the patch labels (on the images with the "
         "affordance) and the AUROC pooled over every labelled image; inter-rater "
         "agreement. One DATA_DIR per task, each scored with the head file's head of "
-        "its task. The backbone and preprocessing are the head's.")
+        "its task. The backbone and preprocessing are the head's; with an --engine or "
+        "--dtype other than the head's training features, both are scored and reported.")
     parser.add_argument("data_dirs", type=Path, nargs="+", metavar="DATA_DIR",
                         help=DATA_DIR_HELP + "; one per task")
     parser.add_argument("--head", type=Path, required=True, metavar="HEAD",
@@ -422,8 +424,11 @@ def add_evaluate(parser: argparse.ArgumentParser, defaults: dict) -> None:
     parser.add_argument("--raters", metavar="A,B", help="only these raters' answers")
     parser.add_argument("--device", default=defaults["device"],
                         help="auto|cpu|cuda[:N] (default: %(default)s)")
-    parser.add_argument("--dtype", choices=("auto", "float32", "bfloat16", "float16"),
-                        help="backbone dtype (default: the one the head was trained with)")
+    parser.add_argument("--engine", choices=PARAMETERS["engine"].choices,
+                        help="backbone engine of the features to score (default: the one the "
+                             "head was trained with)")
+    parser.add_argument("--dtype", choices=PARAMETERS["dtype"].choices,
+                        help="backbone precision (default: the one the head was trained with)")
     add_cache_option(parser)
     parser.set_defaults(run=run_evaluate)
 
@@ -454,18 +459,34 @@ def run_evaluate(args: argparse.Namespace, defaults: dict) -> int:
             raise OptionError(f"{plans[task][0].root} and {root} are both of the task {task!r}")
         plans[task] = (data, heads.head(task))
     raters = set(args.raters.split(",")) if args.raters else None
-    results = {}
-    for task, (data, head) in plans.items():
-        dtype = args.dtype or head.info.training.get("dtype") or defaults["dtype"]
-        cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
-            info.backbone, dtype, info.mode, info.input_size, args.device))
-        results[task] = evaluation.evaluate_data_dir(
-            data, cache, head, args.prefs, raters, settings=GraspSettings.from_settings(defaults))
-    report = evaluation.tasks_report({task: r.report for task, r in results.items()})
-    print(evaluation.format_report(report))
+    # The features asked for first, then (if other) those the head was trained on, so the
+    # cost of running it on another engine or precision is in view. Heads from before the
+    # engine was recorded were trained on torch.
+    trained = heads.head(next(iter(plans))).info.training
+    trained_on = (trained.get("engine", "torch"), trained.get("dtype") or defaults["dtype"])
+    asked = (args.engine or trained_on[0], args.dtype or trained_on[1])
+    runs = {(engine, dtype): {task: evaluation.evaluate_data_dir(
+        data, FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
+            info.backbone, dtype, info.mode, info.input_size, args.device, engine)),
+        head, args.prefs, raters, settings=GraspSettings.from_settings(defaults))
+        for task, (data, head) in plans.items()}
+        for engine, dtype in dict.fromkeys([asked, trained_on])}
+    reports = {key: evaluation.tasks_report({task: r.report for task, r in run.items()})
+               for key, run in runs.items()}
+    results = runs[asked]
+    report = reports[asked]
+    for (engine, dtype), each in reports.items():
+        if len(reports) > 1:
+            role = "asked for" if (engine, dtype) == asked else "the head was trained on"
+            print(f"== features of engine {engine}, dtype {dtype} ({role})")
+        print(evaluation.format_report(each))
     for line in evaluation.check_warnings(report):   # also on stderr, to be seen
         warn(line)
     if args.json:
+        if len(reports) > 1:
+            report = {**report, "features": {"engine": asked[0], "dtype": asked[1]},
+                      "trained_on_features": {"engine": trained_on[0], "dtype": trained_on[1],
+                                              "report": reports[trained_on]}}
         print(f"report -> {evaluation.write_json(args.json, report)}")
     if args.vis:
         for task, result in results.items():

@@ -32,9 +32,12 @@ def add_backbone_options(group: argparse._ActionsContainer, defaults: dict,
                             "(default: %(default)s)")
     group.add_argument("--device", default=defaults["device"],
                        help="auto|cpu|cuda[:N] (default: %(default)s)")
+    group.add_argument("--engine", default=defaults["engine"],
+                       choices=PARAMETERS["engine"].choices,
+                       help="where the backbone forward runs (default: %(default)s)")
     group.add_argument("--dtype", default=defaults["dtype"],
-                       choices=("auto", "float32", "bfloat16", "float16"),
-                       help="backbone dtype (default: %(default)s)")
+                       choices=PARAMETERS["dtype"].choices,
+                       help="backbone precision (default: %(default)s)")
     recorded = " (default: recorded in DATA_DIR, else %s)" if preprocessing_from_data else \
         " (default: %s)"
     group.add_argument("--mode", default=None if preprocessing_from_data else defaults["mode"],
@@ -85,7 +88,8 @@ def pipeline_settings(args: argparse.Namespace, defaults: dict) -> dict:
     each option is checked against the node parameter's range, so ``--top-k 0`` is refused
     rather than silently used."""
     options = {"backbone": args.backbone, "head": args.head or "", "device": args.device,
-               "dtype": args.dtype, "mode": args.mode, "input_size": args.input_size,
+               "engine": args.engine, "dtype": args.dtype, "mode": args.mode,
+               "input_size": args.input_size,
                "top_k": args.top_k, "min_separation": args.min_separation,
                "refine_radius": args.refine_radius, "gripper_max_width": args.gripper_max_width,
                "grasp_margin": args.grasp_margin}

@@ -9,6 +9,13 @@ The forward runs as a TorchScript trace per input shape (the same ops, bit-ident
 outputs): no Python between the ~250 ops of a ViT-S, and the GIL is released for the whole
 forward, so the node's other threads do not stall it; ``bench/backbone_speed.py`` compares it
 with the eager model. A model that cannot be traced runs eagerly, with a warning.
+
+The ``engine`` picks where the forward runs: the torch trace, or ONNX Runtime on a graph
+exported from the same feature network (:mod:`affordance_ros.core.engines`, float32 or
+int8). ``auto`` with ``dtype=auto`` settles both, deterministically: bfloat16 on torch
+where it is native and keeps the tokens, else int8 on ONNX Runtime where the downstream
+fidelity probe passes, else float32 on torch. Either way :meth:`Backbone.forward` and
+:meth:`Backbone.features` are the same, so the pipeline, the node and replay do not care.
 """
 
 from __future__ import annotations
@@ -28,7 +35,7 @@ import numpy as np
 import torch
 
 from ..errors import AffordanceError
-from . import embedded
+from . import embedded, engines
 from .geometry import FrameGeometry, plan_geometry
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
@@ -183,9 +190,14 @@ class Backbone:
     """A frozen DINOv2 ViT with its preprocessing; call :meth:`features` on RGB frames."""
 
     def __init__(self, spec: str = "embedded", device: str = "auto", dtype: str = "auto",
-                 mode: str = "crop", input_size: int = 224, batch_size: int = 8) -> None:
+                 mode: str = "crop", input_size: int = 224, batch_size: int = 8,
+                 engine: str = "auto") -> None:
         self.spec = spec
         self.device = resolve_device(device)
+        try:
+            engines.check_choice(engine, dtype)
+        except engines.EngineError as exc:
+            raise BackboneError(f"backbone {spec!r}: {exc}") from None
         model = load_model(spec)
         config = model.config
         if getattr(config, "model_type", "") not in ("dinov2", "dinov2_with_registers"):
@@ -207,8 +219,14 @@ class Backbone:
         self._net = _FeatureNet(self.model, self.num_registers, self.num_heads)
         self._traces: dict[tuple, torch.jit.ScriptModule | None] = {}
         self._trace_lock = threading.Lock()  # one trace per shape, whichever thread asks
-        self.dtype_name = self._choose_dtype(dtype)
-        self.dtype = DTYPES[self.dtype_name]
+        #: The int8 probe's figures when it was run (engine/dtype auto), else None.
+        self.probe: engines.Fidelity | None = None
+        self._model_fingerprint: str | None = None  # the ONNX graphs' cache key, when needed
+        self._onnx: engines.OnnxForward | None = None
+        self.engine_name, self.dtype_name = self._choose_engine(engine, dtype)
+        if self.engine_name == "onnxruntime":
+            self._onnx = self._onnx_forward(self.dtype_name)
+        self.dtype = DTYPES.get(self.dtype_name, torch.float32)
         self.model.to(self.dtype)
 
     # -- preprocessing ---------------------------------------------------------------------
@@ -240,7 +258,10 @@ class Backbone:
     @torch.inference_mode()
     def forward(self, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B,3,H,W) normalised pixels -> patch tokens (B,N,D) and CLS->patch attention (B,N),
-        through the trace for this shape (traced on first use)."""
+        through the trace for this shape (traced on first use), or ONNX Runtime's session."""
+        if self._onnx is not None:
+            tokens, attention = self._onnx(pixels.cpu().numpy())
+            return torch.from_numpy(tokens), torch.from_numpy(attention)
         pixels = pixels.to(self.device, self.dtype)
         key = (*pixels.shape, self.dtype)
         if (traced := self._traces.get(key, _UNTRACED)) is _UNTRACED:
@@ -287,10 +308,65 @@ class Backbone:
         return results
 
     def describe(self) -> str:
+        engine = self.engine_name
+        if self._onnx is not None:
+            engine += f" on {self._onnx.provider()}"
+        probe = f"; {self.probe.describe()}" if self.probe else ""
         return (f"{self.spec} (D={self.feature_dim}, {self.mode} {self.input_size}px, "
-                f"{self.device}, {self.dtype_name})")
+                f"{self.device}, {engine} {self.dtype_name}{probe})")
 
-    # -- dtype -----------------------------------------------------------------------------
+    def prepare_engine(self, precision: str) -> Path:
+        """Export (and quantize) the ONNX graph for this input size now, as first use would;
+        its path."""
+        return engines.prepare_graph(self._net, self._fingerprint(), self.input_size,
+                                     self.input_size, precision)
+
+    # -- engine and dtype ------------------------------------------------------------------
+    def _fingerprint(self) -> str:
+        if self._model_fingerprint is None:
+            self._model_fingerprint = engines.model_fingerprint(self.model)
+        return self._model_fingerprint
+
+    def _onnx_forward(self, precision: str) -> engines.OnnxForward:
+        try:
+            return engines.OnnxForward(self._net, self._fingerprint(), precision,
+                                       self.device.type, self.device.index,
+                                       torch.get_num_threads())
+        except engines.EngineError as exc:
+            raise BackboneError(f"backbone {self.spec!r}: {exc}") from None
+
+    def _choose_engine(self, engine: str, dtype: str) -> tuple[str, str]:
+        """Resolve ``auto``s (the model is float32 here). An explicit dtype keeps today's
+        torch forward unless it is int8; ``dtype=auto``: bfloat16 on torch where it is
+        native and keeps the tokens (:meth:`_choose_dtype`), else int8 on ONNX Runtime
+        where :meth:`probe_int8` passes, else float32 (on torch unless onnxruntime was
+        asked for: ONNX Runtime's float32 is no faster). ONNX Runtime is only a candidate
+        where it runs on this device. Deterministic: no timing enters the decision."""
+        if dtype != "auto":
+            return ("onnxruntime" if dtype == "int8" else "torch") if engine == "auto" \
+                else engine, dtype
+        if engine != "onnxruntime" and self._choose_dtype("auto") == "bfloat16":
+            return "torch", "bfloat16"
+        onnx_here = self.device.type == "cpu" or engines.gpu_capable()
+        if engine == "torch" or (engine == "auto" and not onnx_here):
+            return "torch", "float32"
+        self.probe = self.probe_int8()
+        if self.probe.passed:
+            return "onnxruntime", "int8"
+        return ("torch" if engine == "auto" else "onnxruntime"), "float32"
+
+    def probe_int8(self) -> engines.Fidelity:
+        """The downstream fidelity of the int8 graph against the float32 torch forward on
+        the fixed probe images (see :mod:`affordance_ros.core.engines`)."""
+        frames = [self.preprocess(rgb)[0] for rgb in engines.probe_images()]
+        pixels = np.stack(frames)
+        with torch.inference_mode():  # eagerly: traces are made once the engine is settled
+            reference = self._net(torch.from_numpy(pixels).to(self.device))[0].cpu().numpy()
+        candidate = self._onnx_forward("int8")(pixels)[0]
+        result = engines.fidelity("int8", reference, candidate)
+        _log.info("backbone %s: %s", self.spec, result.describe())
+        return result
+
     def _choose_dtype(self, dtype: str) -> str:
         """Resolve ``auto``: bfloat16 only on hardware with native bf16 (CUDA, or a CPU with
         AVX512-BF16/AMX, where bench/backbone_speed.py measured it 1.6-3.8x faster) and only if
@@ -310,14 +386,18 @@ class Backbone:
         return "bfloat16" if cosine >= AUTO_DTYPE_MIN_COSINE else "float32"
 
 
-def candidate_dtype(dtype: str, device: torch.device) -> str:
-    """What ``dtype`` resolves to before the probe of ``auto``: an explicit dtype as it is,
-    ``auto`` bfloat16 where ``device`` computes it natively, else float32. The node plans
-    its workers from this, before any torch work."""
+def candidate_dtype(dtype: str, device: torch.device, engine: str = "auto") -> str:
+    """What ``dtype`` resolves to before the probes of ``auto``: an explicit dtype as it is,
+    ``auto`` bfloat16 where ``device`` computes it natively (and the engine may be torch),
+    else float32 (int8 runs on as many cores as float32). The node plans its workers from
+    this, before any torch work."""
+    try:
+        engines.check_choice(engine, dtype)
+    except engines.EngineError as exc:
+        raise BackboneError(str(exc)) from None
     if dtype == "auto":
-        return "bfloat16" if native_bfloat16(device) else "float32"
-    if dtype not in DTYPES:
-        raise BackboneError(f"dtype {dtype!r} is not auto, {', '.join(DTYPES)}")
+        native = engine != "onnxruntime" and native_bfloat16(device)
+        return "bfloat16" if native else "float32"
     return dtype
 
 

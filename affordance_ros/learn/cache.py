@@ -2,13 +2,15 @@
 
 Each image's patch tokens, objectness and norms are stored as one ``.npz`` file under the
 cache directory (default ``DATA_DIR/.cache/features``). The file name is a hash of the
-image's CONTENT (sha256 of its bytes) and of the backbone settings: spec, dtype as
-requested, mode, input size. A renamed or re-copied image therefore still hits; a changed
+image's CONTENT (sha256 of its bytes) and of the backbone settings: spec, engine and dtype
+as requested, mode, input size. A renamed or re-copied image therefore still hits; a changed
 image or setting misses. The backbone is only loaded when something misses, so a fully
 cached re-run never loads it. Files are written atomically (temp + rename).
 
-Note: the dtype in the key is the one asked for (``auto`` stays ``auto``), so lookups need
-no backbone; ``auto`` resolves the same way on the same machine.
+Note: the engine and dtype in the key are the ones asked for (``auto`` stays ``auto``), so
+lookups need no backbone; ``auto`` resolves the same way on the same machine (its probes are
+deterministic). Features of torch float32 and of onnxruntime int8 are kept apart, so a head
+can be scored on the features the node's engine gives (``affordance evaluate --engine``).
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from ..core.geometry import plan_geometry
 from ..core.images import read_rgb
 from .data import DataDir, DataError, pair_images
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: the engine joined the key
 CACHE_SUBDIR = ".cache/features"
 
 
@@ -43,20 +45,23 @@ class BackboneSettings:
     mode: str = "full"
     input_size: int = 224
     device: str = "auto"
+    engine: str = "auto"
 
     def key_text(self) -> str:
         # The device is not part of the key: CPU and GPU features agree to float tolerance.
         return json.dumps({"version": CACHE_VERSION, "spec": self.spec, "dtype": self.dtype,
+                           "engine": self.engine,
                            "mode": self.mode, "input_size": int(self.input_size)},
                           sort_keys=True)
 
     @classmethod
     def of(cls, backbone: Backbone) -> BackboneSettings:
         return cls(backbone.spec, backbone.dtype_name, backbone.mode, backbone.input_size,
-                   str(backbone.device))
+                   str(backbone.device), backbone.engine_name)
 
     def load(self) -> Backbone:
-        return Backbone(self.spec, self.device, self.dtype, self.mode, self.input_size)
+        return Backbone(self.spec, self.device, self.dtype, self.mode, self.input_size,
+                        engine=self.engine)
 
 
 def file_sha256(path: str | Path) -> str:

@@ -249,11 +249,13 @@ def train_data_dir(data: DataDir, cache: FeatureCache, config: TrainConfig | Non
     settings = cache.settings
     # "auto" resolves per machine, so the head records what it became here (which loads
     # the backbone when every feature came from the cache).
-    dtype = cache.backbone.dtype_name if settings.dtype == "auto" else settings.dtype
+    auto = "auto" in (settings.dtype, settings.engine)
+    dtype = cache.backbone.dtype_name if auto else settings.dtype
+    engine = cache.backbone.engine_name if auto else settings.engine
     objects = sorted({p.object_id for p in prefs} | {p.object_j for p in prefs})
     info = HeadInfo(backbone=settings.spec, feature_dim=zi.shape[1], mode=settings.mode,
                     input_size=settings.input_size, grid=data.grid, task=task,
-                    training={"dtype": dtype,
+                    training={"dtype": dtype, "engine": engine,
                               "raters": sorted({p.rater_id for p in prefs}),
                               "preferences": str(source),
                               "objects": {o: splits.get(o) for o in objects},

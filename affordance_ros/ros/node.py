@@ -220,7 +220,7 @@ class AffordanceNode(Node):
         device = resolve_device(settings["device"])
         # Planned before any torch work (every pool must fit the cores), so from the dtype
         # asked for: auto counts as bfloat16 where it is native, unless the probe refuses it.
-        bfloat16 = candidate_dtype(settings["dtype"], device) == "bfloat16"
+        bfloat16 = candidate_dtype(settings["dtype"], device, settings["engine"]) == "bfloat16"
         try:
             self.workers: WorkerPlan = plan_workers(
                 int(settings["model_workers"]), device, TORCH_THREADS, process_cpus(),
@@ -688,6 +688,8 @@ class AffordanceNode(Node):
         backbone = self.pipeline.backbone
         values = [*snap.as_pairs(),
                   ("device", str(backbone.device)), ("dtype", backbone.dtype_name),
+                  ("engine", backbone.engine_name),
+                  ("engine probe", backbone.probe.describe() if backbone.probe else "not run"),
                   ("model workers", str(self.workers.workers)),
                   ("torch threads", str(self.workers.threads)),
                   ("backbone", backbone.spec),

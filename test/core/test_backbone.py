@@ -151,8 +151,8 @@ def test_auto_device_on_this_machine():
 
 
 def test_unknown_dtype_is_an_error(tiny_dinov2_dir):
-    with pytest.raises(BackboneError, match="dtype 'int8'"):
-        Backbone(str(tiny_dinov2_dir), device="cpu", dtype="int8")
+    with pytest.raises(BackboneError, match="dtype 'int4'"):
+        Backbone(str(tiny_dinov2_dir), device="cpu", dtype="int4")
 
 
 @pytest.mark.parametrize(("mode", "input_size"), (("zoom", 224), ("crop", 230)))
@@ -321,5 +321,10 @@ def test_candidate_dtype_is_the_choice_before_the_probe(monkeypatch):
         monkeypatch.setattr(backbone, "native_bfloat16", lambda _device, n=native: n)
         assert backbone.candidate_dtype("auto", cpu) == expected
         assert backbone.candidate_dtype("float32", cpu) == "float32"
-    with pytest.raises(backbone.BackboneError, match="dtype 'int8' is not auto"):
-        backbone.candidate_dtype("int8", cpu)
+    assert backbone.candidate_dtype("int8", cpu) == "int8"
+    monkeypatch.setattr(backbone, "native_bfloat16", lambda _device: True)
+    assert backbone.candidate_dtype("auto", cpu, "onnxruntime") == "float32"
+    with pytest.raises(backbone.BackboneError, match="dtype 'int4' is not auto"):
+        backbone.candidate_dtype("int4", cpu)
+    with pytest.raises(backbone.BackboneError, match="int8 runs on engine onnxruntime"):
+        backbone.candidate_dtype("int8", cpu, "torch")

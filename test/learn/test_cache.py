@@ -16,7 +16,8 @@ class Counting:
     def __init__(self, backbone):
         self.inner = backbone
         self.images = 0
-        for name in ("spec", "dtype_name", "mode", "input_size", "device", "batch_size"):
+        for name in ("spec", "dtype_name", "mode", "input_size", "device", "batch_size",
+                     "engine_name"):
             setattr(self, name, getattr(backbone, name))
 
     def features(self, images):
@@ -63,7 +64,8 @@ def test_key_covers_content_and_settings(tmp_path, rng, tiny_backbone):
     cache = FeatureCache(tmp_path / "c", backbone=Counting(tiny_backbone))
     base = cache.key(files[0])
     for changed in (dict(mode="crop"), dict(input_size=448), dict(dtype="bfloat16"),
-                    dict(spec="other")):
+                    dict(spec="other"), dict(engine="onnxruntime"),
+                    dict(engine="onnxruntime", dtype="int8")):
         other = FeatureCache(tmp_path / "c", settings=BackboneSettings(**{
             **settings.__dict__, **changed}))
         assert other.key(files[0]) != base, changed
