@@ -1,4 +1,15 @@
-"""Backbone forward time, bfloat16 fidelity and the pipeline's own overhead on this machine.
+"""Backbone forward time per engine, reduced-precision fidelity and the pipeline's overhead.
+
+Engines first: for the embedded ViT-S/14 at 224 on one 640x480 frame, every engine and
+precision this machine can run (torch float32/bfloat16, onnxruntime float32/int8), timed in
+interleaved rounds in one process (each round runs every engine once, so all see the same
+load), with each one's worst token cosine to torch float32 and the fidelity probe's top-5
+agreement and Spearman (:mod:`affordance_ros.core.engines`) on the frame and the probe
+images; then what ``engine=auto dtype=auto`` picks here. ``--json OUT`` writes
+``engines.<engine>-<precision>.{forward_ms, min_cosine, top5_overlap, spearman}``,
+``auto.{engine, precision}`` and ``cpu``; ``--engines-only`` stops there.
+
+Then, as before:
 
 For one 640x480 frame (skimage's coffee photo resized, or --image): the median backbone
 forward (after warm-up) of the embedded ViT-S/14 and of a random dinov2-base-sized model
@@ -8,12 +19,14 @@ float32; what ``dtype=auto`` picks; and the time the pipeline spends around the 
 <= 10% of the backbone; also without the overlay, which the node computes only while
 someone subscribes to it.
 
-Run: ``python bench/backbone_speed.py`` (a few minutes on two busy cores). Prints only.
+Run: ``python bench/backbone_speed.py`` (a few minutes on two busy cores), or
+``python bench/backbone_speed.py --engines-only --repeats 20 --json engines.json``.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import statistics
@@ -26,7 +39,7 @@ import cv2
 import numpy as np
 import torch
 
-from affordance_ros.core import grasps
+from affordance_ros.core import engines, grasps
 from affordance_ros.core import heatmap as hm
 from affordance_ros.core.backbone import AUTO_DTYPE_MIN_COSINE, Backbone, _cpu_has_bf16
 from affordance_ros.core.geometry import Intrinsics
@@ -86,6 +99,35 @@ def forward_row(name: str, spec: str, input_size: int, rgb: np.ndarray, args) ->
     cosine = torch.nn.functional.cosine_similarity(tokens["float32"], tokens["bfloat16"], dim=-1)
     row["cos_min"], row["cos_mean"] = cosine.min().item(), cosine.mean().item()
     return row
+
+
+ENGINE_RUNS = (("torch", "float32"), ("torch", "bfloat16"), ("onnxruntime", "float32"),
+               ("onnxruntime", "int8"))
+
+
+def engine_rows(rgb: np.ndarray, args) -> dict[str, dict]:
+    """Per engine-precision: median forward ms over interleaved rounds, worst token cosine
+    to torch float32 and the probe's top-5 agreement and Spearman (frame + probe images)."""
+    built = {f"{e}-{p}": Backbone("embedded", device="cpu", dtype=p, mode="full",
+                                  input_size=224, engine=e) for e, p in ENGINE_RUNS}
+    pixels = torch.from_numpy(built["torch-float32"].preprocess(rgb)[0][None])
+    images = [rgb, *engines.probe_images()]
+    batch = torch.from_numpy(np.stack([built["torch-float32"].preprocess(i)[0] for i in images]))
+    times: dict[str, list[float]] = {name: [] for name in built}
+    for round_ in range(args.warmup + args.repeats):
+        for name, bb in built.items():
+            start = time.perf_counter()
+            bb.forward(pixels)
+            if round_ >= args.warmup:
+                times[name].append(1000 * (time.perf_counter() - start))
+    reference = built["torch-float32"].forward(batch)[0].numpy()
+    rows = {}
+    for name, bb in built.items():
+        fid = engines.fidelity(bb.dtype_name, reference, bb.forward(batch)[0].numpy())
+        rows[name] = {"forward_ms": statistics.median(times[name]),
+                      "forward_min_ms": min(times[name]), "min_cosine": fid.min_cosine,
+                      "top5_overlap": fid.top5, "spearman": fid.spearman}
+    return rows
 
 
 class StageTimer:
@@ -157,6 +199,9 @@ def main() -> None:
     parser.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's)")
     parser.add_argument("--refine-radius", type=float, metavar="CELLS",
                         help="the pipeline's refine_radius (default: the configured one)")
+    parser.add_argument("--json", type=Path, metavar="OUT", help="write the engines' figures")
+    parser.add_argument("--engines-only", action="store_true",
+                        help="only the engines' table (and --json)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -165,6 +210,38 @@ def main() -> None:
     print(f"affordance bench: {rgb.shape[1]}x{rgb.shape[0]} frame, {cpu_name()}, "
           f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"load average {load:.1f} at start")
+
+    capability = torch.backends.cpu.get_cpu_capability()
+    cpu = (f"{cpu_name()}, torch capability {capability}, avx512_bf16/amx_bf16 in "
+           f"/proc/cpuinfo: {'yes' if _cpu_has_bf16() else 'no'}")
+    rows = engine_rows(rgb, args)
+    base = rows["torch-float32"]["forward_ms"]
+    print(f"\nengines, embedded ViT-S/14 full 224 ({cpu}); forward ms median of {args.repeats} "
+          f"interleaved rounds after {args.warmup}; cosine, top-5 and Spearman against torch "
+          f"float32 on the frame and the {len(engines.probe_images())} probe images")
+    print(f"{'engine-precision':22} {'forward':>8} {'min':>7} {'speed-up':>8} {'cos min':>8} "
+          f"{'top-5':>6} {'Spearman':>8}")
+    for name, r in rows.items():
+        print(f"{name:22} {r['forward_ms']:>8.1f} {r['forward_min_ms']:>7.1f} "
+              f"{base / r['forward_ms']:>7.2f}x {r['min_cosine']:>8.5f} "
+              f"{r['top5_overlap']:>6.3f} {r['spearman']:>8.4f}")
+    auto = Backbone("embedded", device="cpu", dtype="auto", mode="full", input_size=224,
+                    engine="auto")
+    picked = f"{auto.engine_name}-{auto.dtype_name}"
+    print(f"engine=auto dtype=auto picks {picked} here"
+          + (f" ({auto.probe.describe()})" if auto.probe else "")
+          + (f": {base / rows[picked]['forward_ms']:.2f}x torch float32's forward in this run"
+             if picked in rows else ""))
+    if args.json:
+        report = {"engines": rows, "auto": {"engine": auto.engine_name,
+                                            "precision": auto.dtype_name,
+                                            "probe": auto.probe and auto.probe.__dict__},
+                  "cpu": cpu, "load_average_at_start": load, "repeats": args.repeats}
+        args.json.write_text(json.dumps(report, indent=2) + "\n")
+        print(f"figures -> {args.json}")
+    del auto
+    if args.engines_only:
+        return
 
     rows = [forward_row("embedded ViT-S/14 (D=384)", "embedded", 224, rgb, args),
             forward_row("embedded ViT-S/14 (D=384)", "embedded", 448, rgb, args)]
@@ -184,8 +261,8 @@ def main() -> None:
               f"{r['bfloat16']:>8.1f} {r['float32'] / r['bfloat16']:>6.2f} "
               f"{r['cos_min']:>8.5f} {r['cos_mean']:>8.5f}")
 
-    capability = torch.backends.cpu.get_cpu_capability()
-    auto = Backbone("embedded", device="cpu", dtype="auto", mode="full", input_size=224)
+    auto = Backbone("embedded", device="cpu", dtype="auto", mode="full", input_size=224,
+                    engine="torch")
     print(f"\ndtype=auto: CPU capability {capability}, avx512_bf16/amx_bf16 in /proc/cpuinfo: "
           f"{'yes' if _cpu_has_bf16() else 'no'}; the probe needs every token's cosine >= "
           f"{AUTO_DTYPE_MIN_COSINE} -> embedded picks {auto.dtype_name} here")

@@ -831,3 +831,43 @@ def test_a_task_topic_publishes_only_while_subscribed(tiny_dinov2_dir, tiny_back
         assert ["graspable"] in wanted and all(w in ([], ["graspable"]) for w in wanted)
         # Nobody on ~/cut/...: the main task is published on ~/heatmap only.
         assert node.pipeline.tasks[0] not in node.tasks_wanted()
+
+
+@pytest.mark.parametrize(("engine", "dtype"), (("onnxruntime", "float32"),
+                                               ("onnxruntime", "int8"), ("auto", "auto")))
+def test_hot_swap_and_diagnostics_on_every_engine(onnx_cache, frame, tiny_dinov2_dir, tmp_path,
+                                                  engine, dtype):
+    """The torch engine is the live fixture's; here the other engines swap heads the same
+    way, and /diagnostics says which engine runs and what the int8 probe found."""
+    from types import SimpleNamespace
+
+    from affordance_ros.core.head import load_head
+
+    tiny = str(tiny_dinov2_dir)
+
+    def make(context):
+        return [AffordanceNode(context=context, parameter_overrides=_overrides(
+            tiny, engine=engine, dtype=dtype))]
+
+    with ros_session(make) as session:
+        backbone = session.nodes[0].pipeline.backbone
+        live = SimpleNamespace(out=Collector(session.client, "/affordance"),
+                               image_pub=session.client.create_publisher(Image, "/image", 10),
+                               params=AsyncParameterClient(session.client, "/affordance"))
+        assert live.params.wait_for_services(timeout_sec=20)
+        assert backbone.engine_name == "onnxruntime"
+        good = _head(tmp_path / "good.safetensors", tiny, 32, seed=1)
+        assert _set(live, "head", good).successful
+        expected = Pipeline(backbone, load_head(good)).process(frame).heatmap
+        heat = _heat(_send(live, image_msg(frame, "rgb8", header(0)))["heatmap"])
+        np.testing.assert_allclose(heat, expected, atol=1e-5)
+        assert not _set(live, "head", str(tmp_path / "missing.safetensors")).successful
+        assert _set(live, "head", "").successful
+        heat = _heat(_send(live, image_msg(frame, "rgb8", header(0)))["heatmap"])
+        np.testing.assert_allclose(heat, Pipeline(backbone).process(frame).heatmap, atol=1e-5)
+        values = live.out.wait_diagnostics(lambda v: "engine" in v, "affordance: frames")
+        assert (values["engine"], values["dtype"]) == ("onnxruntime", backbone.dtype_name)
+        if dtype == "auto":
+            assert values["engine probe"].startswith("int8 probe passed: top-5 ")
+        else:
+            assert values["engine probe"] == "not run"

@@ -875,3 +875,30 @@ def test_a_best_grasp_without_3d_counts_as_off_the_part():
     rod = metrics.Rod((0.0, 0.0, 0.5), (0.1, 0.0, 0.5), 0.01)
     checks = metrics.top_grasp_checks(None, [rod], 0.08)
     assert checks["top1_on_part"] == 0.0 and np.isnan(checks["axis_ok"])
+
+
+@pytest.mark.parametrize(("engine", "dtype"), (("torch", "float32"), ("onnxruntime", "float32"),
+                                               ("onnxruntime", "int8"), ("auto", "auto")))
+def test_cli_replay_runs_on_every_engine(tmp_path, scene_frames, capsys, tiny_dinov2_dir,
+                                         onnx_cache, engine, dtype):
+    """The replay publishes what a pipeline on the same engine computes; int8 really runs."""
+    from affordance_ros.core.backbone import Backbone
+
+    write_scene_bag(tmp_path / "in", scene_frames[:2])
+    code = cli.main(["replay", str(tmp_path / "in"), "-o", str(tmp_path / "out"),
+                     "--image-topic", IMAGE, "--report", str(tmp_path / "r.md"),
+                     "--backbone", str(tiny_dinov2_dir), "--engine", engine, "--dtype", dtype,
+                     "--mode", "full", "--input-size", "224"])
+    assert code == 0, capsys.readouterr().err
+    backbone = Backbone(str(tiny_dinov2_dir), "cpu", dtype, "full", 224, engine=engine)
+    assert backbone.describe() in (tmp_path / "r.md").read_text()
+    pipeline, torch_pipeline = Pipeline(backbone), Pipeline(
+        Backbone(str(tiny_dinov2_dir), "cpu", "float32", "full", 224, engine="torch"))
+    heatmaps = read_bag(tmp_path / "out")["/affordance/heatmap"]
+    for frame, (_, msg) in zip(scene_frames[:2], heatmaps, strict=True):
+        values = np.frombuffer(msg.data.tobytes(), "<f4").reshape(96, 128)
+        np.testing.assert_allclose(values, pipeline.process(frame.rgb).heatmap, atol=1e-6)
+        on_torch = torch_pipeline.process(frame.rgb).heatmap
+        if backbone.dtype_name == "int8":
+            assert not np.allclose(values, on_torch, atol=1e-4)
+        np.testing.assert_allclose(values, on_torch, atol=0.05)
