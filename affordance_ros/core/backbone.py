@@ -343,8 +343,7 @@ class Backbone:
         asked for: ONNX Runtime's float32 is no faster). ONNX Runtime is only a candidate
         where it runs on this device. Deterministic: no timing enters the decision."""
         if dtype != "auto":
-            return ("onnxruntime" if dtype == "int8" else "torch") if engine == "auto" \
-                else engine, dtype
+            return engines.engine_for(engine, dtype), dtype
         if engine != "onnxruntime" and self._choose_dtype("auto") == "bfloat16":
             return "torch", "bfloat16"
         onnx_here = self.device.type == "cpu" or engines.gpu_capable()

@@ -67,6 +67,14 @@ def check_choice(engine: str, precision: str) -> None:
                           f"{precision} runs on engine torch")
 
 
+def engine_for(engine: str, precision: str) -> str:
+    """The engine an explicit precision runs on under ``engine=auto`` (int8 on onnxruntime,
+    the rest on torch); ``auto`` with ``dtype=auto`` is left to the backbone's probes."""
+    if engine != "auto" or precision == "auto":
+        return engine
+    return "onnxruntime" if precision == "int8" else "torch"
+
+
 def model_fingerprint(model) -> str:
     """A short content hash of a torch model: its config and a strided sample of every
     parameter (cheap for a ViT-g, and a retrained local directory gets new graphs)."""

@@ -28,6 +28,7 @@ from tqdm import tqdm
 
 from ..core.atomic import atomic_path
 from ..core.backbone import Backbone, Features
+from ..core.engines import engine_for
 from ..core.geometry import plan_geometry
 from ..core.images import read_rgb
 from .data import DataDir, DataError, pair_images
@@ -50,7 +51,7 @@ class BackboneSettings:
     def key_text(self) -> str:
         # The device is not part of the key: CPU and GPU features agree to float tolerance.
         return json.dumps({"version": CACHE_VERSION, "spec": self.spec, "dtype": self.dtype,
-                           "engine": self.engine,
+                           "engine": engine_for(self.engine, self.dtype),
                            "mode": self.mode, "input_size": int(self.input_size)},
                           sort_keys=True)
 

@@ -583,3 +583,33 @@ def test_train_leaves_out_a_cross_image_pair_whose_patch_j_is_on_an_eval_object(
                  "-o", str(head_path)]) == 0
     assert "left out 3 pair(s) on 1 eval object(s) (hammer_01)" in capsys.readouterr().err
     assert load_head(head_path).info.training["eval_pairs_left_out"] == 3
+
+
+def test_evaluate_scores_a_head_on_another_engines_features_too(tmp_path, rng, tiny_dinov2_dir,
+                                                                capsys, onnx_cache):
+    data = synthetic_data_dir(tmp_path / "data", rng)
+    backbone = ["--backbone", str(tiny_dinov2_dir), "--device", "cpu", "--dtype", "float32"]
+    head_path, report_path = tmp_path / "head.safetensors", tmp_path / "r.json"
+    assert main(["train", str(data.root), *backbone, "--mode", "full", "--epochs", "5",
+                 "-o", str(head_path)]) == 0
+    head = load_head(head_path)
+    assert (head.info.training["engine"], head.info.training["dtype"]) == ("torch", "float32")
+    capsys.readouterr()
+    assert main(["evaluate", str(data.root), "--head", str(head_path), "--device", "cpu",
+                 "--engine", "onnxruntime", "--dtype", "int8", "--json", str(report_path)]) == 0
+    out = capsys.readouterr().out
+    asked = out.index("== features of engine onnxruntime, dtype int8 (asked for)")
+    trained = out.index("== features of engine torch, dtype float32 (the head was trained on)")
+    assert asked < trained and out.count("Pairwise preferences (160 pairs)") == 2
+    report = json.loads(report_path.read_text())
+    assert report["features"] == {"engine": "onnxruntime", "dtype": "int8"}
+    reference = report["trained_on_features"]
+    assert (reference["engine"], reference["dtype"]) == ("torch", "float32")
+    assert key_tree(reference["report"]) == key_tree({k: v for k, v in report.items()
+                                                      if k not in ("features",
+                                                                   "trained_on_features")})
+    int8, fp32 = report["patch"]["eval"]["head"], reference["report"]["patch"]["eval"]["head"]
+    assert int8["n_images"] == fp32["n_images"] == 2
+    assert int8["auroc"] == pytest.approx(fp32["auroc"], abs=0.1)
+    # The torch features came from train's cache; the int8 ones are cached apart.
+    assert len(list((data.root / ".cache" / "features").rglob("*.npz"))) == 12
