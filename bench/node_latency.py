@@ -67,6 +67,8 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--height", type=int, default=480)
     parser.add_argument("--backbone", default="embedded")
     parser.add_argument("--dtype", default="auto", help="resolved here, then given to the node")
+    parser.add_argument("--engine", default="auto", choices=("auto", "torch", "onnxruntime"),
+                        help="resolved here with --dtype, then given to the node")
     parser.add_argument("--overlay", action="store_true", help="also subscribe to ~/overlay")
     parser.add_argument("--window", type=float, default=10.0,
                         help="seconds of streaming between forward-alone measurements")
@@ -190,8 +192,8 @@ def publish_for(probe: Probe, seconds: float, rate: float, until=None) -> None:
 def main() -> int:
     args = parse_args()
     rgb = test_frame(args.height, args.width)
-    backbone = Backbone(args.backbone, "cpu", args.dtype, "full", 224)
-    dtype = backbone.dtype_name
+    backbone = Backbone(args.backbone, "cpu", args.dtype, "full", 224, engine=args.engine)
+    dtype, engine = backbone.dtype_name, backbone.engine_name
     threads = torch.get_num_threads()  # the node's too (OMP_NUM_THREADS sets both)
     print(f"backbone {backbone.describe()}, {threads} torch threads", flush=True)
 
@@ -201,7 +203,8 @@ def main() -> int:
         env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(PROFILE)
     os.environ.update(env)
     command = [sys.executable, "-m", "affordance_ros.cli", "node", "--ros-args",
-               "-p", f"backbone:={args.backbone}", "-p", f"dtype:={dtype}", "-p", "device:=cpu",
+               "-p", f"backbone:={args.backbone}", "-p", f"dtype:={dtype}",
+               "-p", f"engine:={engine}", "-p", "device:=cpu",
                "-p", "mode:=full", "-p", "input_size:=224",
                "-p", f"image_reliability:={args.reliability}",
                "-p", f"model_workers:={args.model_workers}"]
@@ -272,7 +275,8 @@ def main() -> int:
           f"({published / elapsed:.1f} Hz, {windows} windows); overlay subscribed: "
           f"{args.overlay}; image QoS {args.reliability}; publisher's transport: "
           f"{PROFILE.name if args.large_frames_shm else 'Fast DDS default'}")
-    print(f"forward alone ({threads} thread(s), {dtype}, {len(forward)} runs interleaved with "
+    print(f"forward alone ({threads} thread(s), {engine} {dtype}, {len(forward)} runs "
+          f"interleaved with "
           f"the windows): median {1000 * median:.1f} ms, mean {1000 * mean:.1f} ms, p90 "
           f"{1000 * np.percentile(forward, 90):.1f} ms, p99 "
           f"{1000 * np.percentile(forward, 99):.1f} ms; in the node: median "

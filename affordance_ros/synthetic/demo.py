@@ -152,7 +152,9 @@ def run(output: Path, pairs: int = PAIRS, progress: bool = True) -> ReplayResult
     t0 = time.perf_counter()
 
     log(f"embedded backbone: {embedded.prepare()}")
-    backbone = Backbone("embedded", "cpu", "float32", mode, input_size)
+    # The configured engine and dtype (auto: chosen per machine by the fidelity probe).
+    backbone = Backbone("embedded", "cpu", defaults["dtype"], mode, input_size,
+                        engine=defaults["engine"])
     log(f"backbone: {backbone.describe()}")
     head = train_head(output, backbone, pairs, progress)
 

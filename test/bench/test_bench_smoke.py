@@ -109,3 +109,18 @@ def test_task_heads_imports_collects_trains_and_evaluates_a_task(umd_dir, tmp_pa
     assert row and all(0 <= float(v) <= 1 for v in row.groups()), out
     assert re.search(r"^  cut\s+(PASS|FAIL)", out, re.MULTILINE), out
     assert (tmp_path / "tasks.safetensors").is_file() and (tmp_path / "report.json").is_file()
+
+
+def test_backbone_speed_writes_every_engine_and_the_auto_choice(tmp_path):
+    import json
+
+    out = _run("backbone_speed.py", "--engines-only", "--repeats", "1", "--warmup", "0",
+               "--json", str(tmp_path / "engines.json"))
+    report = json.loads((tmp_path / "engines.json").read_text())
+    assert set(report["engines"]) == {"torch-float32", "torch-bfloat16", "onnxruntime-float32",
+                                      "onnxruntime-int8"}
+    assert all({"forward_ms", "min_cosine", "top5_overlap"} <= set(row)
+               for row in report["engines"].values())
+    assert report["engines"]["torch-float32"]["top5_overlap"] == 1.0
+    assert f"picks {report['auto']['engine']}-{report['auto']['precision']} here" in out
+    assert "torch capability" in report["cpu"]
