@@ -86,3 +86,19 @@ def test_evaluate_output_paths_are_checked_before_anything_is_loaded(tmp_path, c
                  str(blocker)]) == 2
     assert capsys.readouterr().err == (f"affordance evaluate: error: --vis {blocker}: "
                                        f"{blocker} is not a directory\n")
+
+
+def test_backbone_prepare_exports_the_engine_graphs_once(tiny_dinov2_dir, onnx_cache, capsys):
+    from pathlib import Path
+
+    argv = ["backbone", "prepare", "--backbone", str(tiny_dinov2_dir), "--device", "cpu",
+            "--engine", "auto", "--dtype", "auto", "--mode", "full"]
+    assert main(argv) == 0
+    *paths, described = capsys.readouterr().out.splitlines()
+    assert [Path(p).name for p in paths] == ["224x224-float32-v1.onnx", "224x224-int8-v1.onnx"]
+    assert all(Path(p).is_file() and Path(p).is_relative_to(onnx_cache) for p in paths)
+    assert "onnxruntime on CPUExecutionProvider int8; int8 probe passed" in described
+    assert main(["backbone", "info", "--backbone", str(tiny_dinov2_dir), "--device", "cpu",
+                 "--engine", "torch", "--dtype", "int8"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "dtype int8 runs on engine onnxruntime" in err
