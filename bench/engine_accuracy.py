@@ -9,9 +9,10 @@ flipped, as ``bench/reproduce_tables``), then three heads scored on the eval obj
 - the same head run on int8 features (a head trained before the switch, on an int8 node);
 - trained and run on int8 features (``engine=auto`` end to end on a CPU without bf16).
 
-Prints per split and the mean with a 95% t-interval of the paired difference to float32,
-for the eval patch top-5 and AUROC. Features are computed once per image and engine (a
-shared content-keyed cache), so the backbone passes are 2 x 64.
+Prints per split, then for the eval patch top-5 and AUROC each run's mean with its 95%
+t-interval over the splits and the paired difference to float32 with its interval.
+Features are computed once per image and engine (a shared content-keyed cache), so the
+backbone passes are 2 x 54.
 
 Run: ``python bench/engine_accuracy.py [--splits 5] [--pairs 400]``.
 """
@@ -38,12 +39,14 @@ T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8:
 RUNS = ("float32", "float32 head on int8", "int8 head on int8")
 
 
-def interval(values: list[float]) -> str:
+def interval(values: list[float], signed: bool = True) -> str:
+    """The mean and its 95% t-interval over the splits."""
+    form = "+.3f" if signed else ".3f"
     mean = statistics.fmean(values)
     if len(values) < 2:
-        return f"{mean:+.3f}"
+        return f"{mean:{form}}"
     half = T95.get(len(values) - 1, 1.96) * statistics.stdev(values) / len(values) ** 0.5
-    return f"{mean:+.3f} [{mean - half:+.3f}, {mean + half:+.3f}]"
+    return f"{mean:{form}} [{mean - half:{form}}, {mean + half:{form}}]"
 
 
 def main() -> int:
@@ -85,17 +88,17 @@ def main() -> int:
             torch.set_num_threads(threads)   # for the next split's backbone passes
     print(f"UMD-i dev eval objects, embedded {mode} {size}px, {config.kind} head on "
           f"{args.pairs} simulated answers, {args.splits} object-level splits (seeds 0.."
-          f"{args.splits - 1}); mean, and the paired difference to float32 with its 95% "
-          "t-interval")
-    print(f"{'features':24} {'top-5':>7} {'AUROC':>7}  {'top-5 - float32':>28}  "
+          f"{args.splits - 1}); means with their 95% t-intervals, and the paired "
+          "difference to float32 with its own")
+    print(f"{'features':24} {'top-5':>22} {'AUROC':>22}  {'top-5 - float32':>28}  "
           f"{'AUROC - float32':>28}")
     for run in RUNS:
         diffs = {m: [a - b for a, b in zip(rows[run][m], rows[RUNS[0]][m], strict=True)]
                  for m in ("top5", "auroc")}
-        print(f"{run:24} {statistics.fmean(rows[run]['top5']):>7.3f} "
-              f"{statistics.fmean(rows[run]['auroc']):>7.3f}  "
-              f"{interval(diffs['top5']) if run != RUNS[0] else '':>28}  "
-              f"{interval(diffs['auroc']) if run != RUNS[0] else '':>28}")
+        paired = {m: interval(diffs[m]) if run != RUNS[0] else "" for m in diffs}
+        print(f"{run:24} {interval(rows[run]['top5'], signed=False):>22} "
+              f"{interval(rows[run]['auroc'], signed=False):>22}  {paired['top5']:>28}  "
+              f"{paired['auroc']:>28}")
     return 0
 
 

@@ -20,9 +20,9 @@ def umd_dir() -> Path:
     return UMD_DIR
 
 
-@pytest.fixture
+@pytest.fixture(autouse=True)
 def onnx_cache(tmp_path, monkeypatch) -> Path:
-    """ONNX graphs of this test's models go to a temporary cache, not the user's."""
+    """ONNX graphs of every test's models go to a temporary cache, never the user's."""
     from affordance_ros.core import engines
 
     root = tmp_path / "cache"

@@ -261,7 +261,8 @@ class AffordanceNode(Node):
             self.get_logger().warning(
                 f"the forward runs in {self.pipeline.backbone.dtype_name}, not the bfloat16 "
                 f"the {self.workers.describe()} were planned for; one worker on all the "
-                "cores gives lower latency in float32 (model_workers:=1)")
+                f"cores gives lower latency in {self.pipeline.backbone.dtype_name} "
+                "(model_workers:=1)")
         self.stats = FrameStats()
         self.qos_incompatible: set[str] = set()
         self._types = MessageTypes.from_modules(sensor_msgs.msg, geometry_msgs.msg,

@@ -11,8 +11,6 @@ import torch
 from affordance_ros.core import engines
 from affordance_ros.core.backbone import Backbone, BackboneError
 
-pytestmark = pytest.mark.usefixtures("onnx_cache")
-
 
 def frame(rng, height=240, width=320) -> np.ndarray:
     return rng.integers(0, 256, (height, width, 3), dtype=np.uint8)

@@ -428,7 +428,8 @@ def test_the_head_records_the_dtype_auto_became(two_split_data, tiny_dinov2_dir)
     cache = FeatureCache(default_cache_dir(two_split_data), settings)
     head, _ = train_data_dir(two_split_data, cache, TrainConfig(epochs=1), progress=False)
     assert head.info.training["dtype"] == cache.backbone.dtype_name
-    assert head.info.training["dtype"] in ("float32", "bfloat16")
+    assert head.info.training["engine"] == cache.backbone.engine_name
+    assert head.info.training["dtype"] in ("float32", "bfloat16", "int8")
     cached = FeatureCache(default_cache_dir(two_split_data), settings)   # every image cached
     again, _ = train_data_dir(two_split_data, cached, TrainConfig(epochs=1), progress=False)
     assert cached.computed == 0 and again.info.training["dtype"] == head.info.training["dtype"]
@@ -586,7 +587,7 @@ def test_train_leaves_out_a_cross_image_pair_whose_patch_j_is_on_an_eval_object(
 
 
 def test_evaluate_scores_a_head_on_another_engines_features_too(tmp_path, rng, tiny_dinov2_dir,
-                                                                capsys, onnx_cache):
+                                                                capsys):
     data = synthetic_data_dir(tmp_path / "data", rng)
     backbone = ["--backbone", str(tiny_dinov2_dir), "--device", "cpu", "--dtype", "float32"]
     head_path, report_path = tmp_path / "head.safetensors", tmp_path / "r.json"

@@ -571,7 +571,8 @@ def test_workers_planned_for_bfloat16_warn_when_the_probe_keeps_float32(
 
     def make(context):
         return [AffordanceNode(context=context, namespace="/planned",
-                               parameter_overrides=_overrides(tiny, dtype="auto"))]
+                               parameter_overrides=_overrides(tiny, dtype="auto",
+                                                              engine="torch"))]
 
     with ros_session(make) as session:
         planned = session.nodes[0]
@@ -835,8 +836,8 @@ def test_a_task_topic_publishes_only_while_subscribed(tiny_dinov2_dir, tiny_back
 
 @pytest.mark.parametrize(("engine", "dtype"), (("onnxruntime", "float32"),
                                                ("onnxruntime", "int8"), ("auto", "auto")))
-def test_hot_swap_and_diagnostics_on_every_engine(onnx_cache, frame, tiny_dinov2_dir, tmp_path,
-                                                  engine, dtype):
+def test_hot_swap_and_diagnostics_on_every_engine(frame, tiny_dinov2_dir, tmp_path, engine,
+                                                  dtype):
     """The torch engine is the live fixture's; here the other engines swap heads the same
     way, and /diagnostics says which engine runs and what the int8 probe found."""
     from types import SimpleNamespace
@@ -846,14 +847,16 @@ def test_hot_swap_and_diagnostics_on_every_engine(onnx_cache, frame, tiny_dinov2
     tiny = str(tiny_dinov2_dir)
 
     def make(context):
-        return [AffordanceNode(context=context, parameter_overrides=_overrides(
-            tiny, engine=engine, dtype=dtype))]
+        return [AffordanceNode(context=context, namespace="/engines",
+                               parameter_overrides=_overrides(tiny, engine=engine,
+                                                              dtype=dtype))]
 
     with ros_session(make) as session:
         backbone = session.nodes[0].pipeline.backbone
-        live = SimpleNamespace(out=Collector(session.client, "/affordance"),
-                               image_pub=session.client.create_publisher(Image, "/image", 10),
-                               params=AsyncParameterClient(session.client, "/affordance"))
+        live = SimpleNamespace(
+            out=Collector(session.client, "/engines/affordance"),
+            image_pub=session.client.create_publisher(Image, "/engines/image", 10),
+            params=AsyncParameterClient(session.client, "/engines/affordance"))
         assert live.params.wait_for_services(timeout_sec=20)
         assert backbone.engine_name == "onnxruntime"
         good = _head(tmp_path / "good.safetensors", tiny, 32, seed=1)
@@ -865,7 +868,8 @@ def test_hot_swap_and_diagnostics_on_every_engine(onnx_cache, frame, tiny_dinov2
         assert _set(live, "head", "").successful
         heat = _heat(_send(live, image_msg(frame, "rgb8", header(0)))["heatmap"])
         np.testing.assert_allclose(heat, Pipeline(backbone).process(frame).heatmap, atol=1e-5)
-        values = live.out.wait_diagnostics(lambda v: "engine" in v, "affordance: frames")
+        values = live.out.wait_diagnostics(lambda v: "engine" in v,
+                                           "engines/affordance: frames")
         assert (values["engine"], values["dtype"]) == ("onnxruntime", backbone.dtype_name)
         if dtype == "auto":
             assert values["engine probe"].startswith("int8 probe passed: top-5 ")

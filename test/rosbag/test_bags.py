@@ -880,7 +880,7 @@ def test_a_best_grasp_without_3d_counts_as_off_the_part():
 @pytest.mark.parametrize(("engine", "dtype"), (("torch", "float32"), ("onnxruntime", "float32"),
                                                ("onnxruntime", "int8"), ("auto", "auto")))
 def test_cli_replay_runs_on_every_engine(tmp_path, scene_frames, capsys, tiny_dinov2_dir,
-                                         onnx_cache, engine, dtype):
+                                         engine, dtype):
     """The replay publishes what a pipeline on the same engine computes; int8 really runs."""
     from affordance_ros.core.backbone import Backbone
 
