@@ -2,10 +2,11 @@
 
 Each plan runs in a fresh process (OpenMP pools and thread counts stick to the threads that
 made them): W threads, planned and pinned by ``plan_workers`` as in the node, share one
-embedded 224 px backbone and forward a 640x480 frame back to back for ``--seconds``. Prints
-forwards per second and each forward's median/p90/p99 for every worker count that shares
-the cores out evenly (several workers pinned, then not), in ``--rounds`` interleaved
-rounds (the figures of a shared CPU drift; interleaving shows the spread). The figures in
+embedded 224 px torch backbone (the engine the plans are for) and forward a 640x480 frame
+back to back for ``--seconds``. Prints forwards per second and each forward's
+median/p90/p99 for every worker count that shares the cores out evenly (several workers
+pinned, then not), in ``--rounds`` interleaved rounds (the figures of a shared CPU drift;
+interleaving shows the spread). The figures in
 affordance_ros/workers.py and the README come from here.
 
 Run: ``python bench/model_workers.py`` (about a minute on 2 cores).
@@ -43,7 +44,7 @@ def run_plan(workers: int, seconds: float, dtype: str, pin: bool) -> dict:
     def work(i: int) -> None:
         pin_current_thread(plan.cpus_of(i))
         if i == 0:  # built on a worker, as in the node
-            built.append(Backbone("embedded", "cpu", dtype, "full", 224))
+            built.append(Backbone("embedded", "cpu", dtype, "full", 224, engine="torch"))
         ready.wait()
         backbone = built[0]
         for _ in range(3):

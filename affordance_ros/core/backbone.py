@@ -223,6 +223,7 @@ class Backbone:
         self.probe: engines.Fidelity | None = None
         self._model_fingerprint: str | None = None  # the ONNX graphs' cache key, when needed
         self._onnx: engines.OnnxForward | None = None
+        self._onnx_runners: dict[str, engines.OnnxForward] = {}  # the probe's is reused
         self.engine_name, self.dtype_name = self._choose_engine(engine, dtype)
         if self.engine_name == "onnxruntime":
             self._onnx = self._onnx_forward(self.dtype_name)
@@ -328,12 +329,14 @@ class Backbone:
         return self._model_fingerprint
 
     def _onnx_forward(self, precision: str) -> engines.OnnxForward:
-        try:
-            return engines.OnnxForward(self._net, self._fingerprint(), precision,
-                                       self.device.type, self.device.index,
-                                       torch.get_num_threads())
-        except engines.EngineError as exc:
-            raise BackboneError(f"backbone {self.spec!r}: {exc}") from None
+        if precision not in self._onnx_runners:
+            try:
+                self._onnx_runners[precision] = engines.OnnxForward(
+                    self._net, self._fingerprint(), precision, self.device.type,
+                    self.device.index, torch.get_num_threads())
+            except engines.EngineError as exc:
+                raise BackboneError(f"backbone {self.spec!r}: {exc}") from None
+        return self._onnx_runners[precision]
 
     def _choose_engine(self, engine: str, dtype: str) -> tuple[str, str]:
         """Resolve ``auto``s (the model is float32 here). An explicit dtype keeps today's

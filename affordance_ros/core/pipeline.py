@@ -238,7 +238,7 @@ def build_pipeline(settings: dict, warn: Callable[[str], object] | None = None,
         head = head.select(tasks)
     backbone = Backbone(settings["backbone"], settings["device"], settings["dtype"],
                         settings["mode"], int(settings["input_size"]),
-                        engine=settings["engine"])
+                        engine=settings.get("engine", configured("engine")))
     if head is not None:
         head.check_compatible(backbone.spec, backbone.feature_dim)  # before any warning
     if head is not None and warn and head.preprocessing_differs(backbone.mode,
