@@ -205,6 +205,9 @@ class OnnxForward:
                 options = onnxruntime.SessionOptions()
                 options.intra_op_num_threads = self.threads
                 options.inter_op_num_threads = 1
+                # Idle pool threads sleep instead of spinning: on a busy 2-core CPU a
+                # spinning pool fights for the cores it waits on (bench/backbone_speed.py).
+                options.add_session_config_entry("session.intra_op.allow_spinning", "0")
                 self._sessions[(height, width)] = onnxruntime.InferenceSession(
                     str(path), options, providers=self.providers)
         return self._sessions[(height, width)]
