@@ -53,6 +53,7 @@ setup(
     version="0.1.0",
     packages=find_packages(include=["affordance_ros", "affordance_ros.*"]),
     package_data={"affordance_ros.gui": ["static/*.html", "static/*.js", "static/*.css"],
+                  "affordance_ros.core": ["probe/*.jpg", "probe/SOURCE.txt"],
                   # The shipped head, its record and provenance note (core/default_head.py).
                   "affordance_ros": ["heads/*.safetensors", "heads/*.json", "heads/*.md"]},
     data_files=[

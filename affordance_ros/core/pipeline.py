@@ -283,7 +283,8 @@ def build_pipeline(settings: dict, warn: Callable[[str], object] | None = None,
     comes before the backbone: a bad file or task fails before the slow load."""
     head = load_setting(settings.get("head") or "", tasks or ())
     backbone = Backbone(settings["backbone"], settings["device"], settings["dtype"],
-                        settings["mode"], int(settings["input_size"]))
+                        settings["mode"], int(settings["input_size"]),
+                        engine=settings.get("engine", configured("engine")))
     head = fitted(head, backbone.spec, backbone.feature_dim, warn)  # before any other warning
     if head is not None and warn and head.preprocessing_differs(backbone.mode,
                                                                 backbone.input_size):

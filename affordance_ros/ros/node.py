@@ -218,7 +218,7 @@ class AffordanceNode(LifecycleNode):
         device = resolve_device(settings["device"])
         # Planned before any torch work (every pool must fit the cores), so from the dtype
         # asked for: auto counts as bfloat16 where it is native, unless the probe refuses it.
-        bfloat16 = candidate_dtype(settings["dtype"], device) == "bfloat16"
+        bfloat16 = candidate_dtype(settings["dtype"], device, settings["engine"]) == "bfloat16"
         try:
             self.workers = plan_workers(int(settings["model_workers"]), device, TORCH_THREADS,
                                         process_cpus(), bfloat16)
@@ -246,7 +246,8 @@ class AffordanceNode(LifecycleNode):
             self.get_logger().warning(
                 f"the forward runs in {self.pipeline.backbone.dtype_name}, not the bfloat16 "
                 f"the {self.workers.describe()} were planned for; one worker on all the "
-                "cores gives lower latency in float32 (model_workers:=1)")
+                f"cores gives lower latency in {self.pipeline.backbone.dtype_name} "
+                "(model_workers:=1)")
         self._make_publishers()
         self.get_logger().info(f"backbone {self.pipeline.backbone.describe()}, "
                                f"{self.workers.describe()}; scorer "
@@ -583,6 +584,8 @@ class AffordanceNode(LifecycleNode):
         subscription = None if self._inputs is None else self._inputs.image
         values += [*snap.as_pairs(),
                    ("device", str(backbone.device)), ("dtype", backbone.dtype_name),
+                   ("engine", backbone.engine_name),
+                   ("engine probe", backbone.probe.describe() if backbone.probe else "not run"),
                    ("model workers", str(workers.workers)),
                    ("torch threads", str(workers.threads)),
                    ("backbone", backbone.spec),

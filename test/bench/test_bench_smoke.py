@@ -157,3 +157,18 @@ def test_head_cost_times_every_head_kind(tiny_dinov2_dir):
     kinds = re.findall(r"^  (\w+)\s+\d+\s+\d+\s+\d+\s+[\d.]+\s+[\d.]+  (?:ok|MISSED)$", out,
                        re.MULTILINE)
     assert sorted(set(kinds)) == sorted(KINDS), out
+
+
+def test_backbone_speed_writes_every_engine_and_the_auto_choice(tmp_path):
+    import json
+
+    out = _run("backbone_speed.py", "--engines-only", "--repeats", "1", "--warmup", "0",
+               "--json", str(tmp_path / "engines.json"))
+    report = json.loads((tmp_path / "engines.json").read_text())
+    assert set(report["engines"]) == {"torch-float32", "torch-bfloat16", "onnxruntime-float32",
+                                      "onnxruntime-int8"}
+    assert all({"forward_ms", "min_cosine", "top5_overlap"} <= set(row)
+               for row in report["engines"].values())
+    assert report["engines"]["torch-float32"]["top5_overlap"] == 1.0
+    assert f"picks {report['auto']['engine']}-{report['auto']['precision']} here" in out
+    assert "torch capability" in report["cpu"]

@@ -444,7 +444,8 @@ def test_the_head_records_the_dtype_auto_became(two_split_data, tiny_dinov2_dir)
     cache = FeatureCache(default_cache_dir(two_split_data), settings)
     head, _ = train_data_dir(two_split_data, cache, TrainConfig(epochs=1), progress=False)
     assert head.info.training["dtype"] == cache.backbone.dtype_name
-    assert head.info.training["dtype"] in ("float32", "bfloat16")
+    assert head.info.training["engine"] == cache.backbone.engine_name
+    assert head.info.training["dtype"] in ("float32", "bfloat16", "int8")
     cached = FeatureCache(default_cache_dir(two_split_data), settings)   # every image cached
     again, _ = train_data_dir(two_split_data, cached, TrainConfig(epochs=1), progress=False)
     assert cached.computed == 0 and again.info.training["dtype"] == head.info.training["dtype"]
@@ -645,3 +646,33 @@ def test_train_head_kind_context_and_evaluate_it(tmp_path, rng, tiny_dinov2_dir,
     assert report["pixel"]["overall"]["head"]["top1_hit"] <= \
         report["pixel"]["overall"]["head"]["top1_within"]
     assert "within" in out
+
+
+def test_evaluate_scores_a_head_on_another_engines_features_too(tmp_path, rng, tiny_dinov2_dir,
+                                                                capsys):
+    data = synthetic_data_dir(tmp_path / "data", rng)
+    backbone = ["--backbone", str(tiny_dinov2_dir), "--device", "cpu", "--dtype", "float32"]
+    head_path, report_path = tmp_path / "head.safetensors", tmp_path / "r.json"
+    assert main(["train", str(data.root), *backbone, "--mode", "full", "--epochs", "5",
+                 "-o", str(head_path)]) == 0
+    head = load_head(head_path)
+    assert (head.info.training["engine"], head.info.training["dtype"]) == ("torch", "float32")
+    capsys.readouterr()
+    assert main(["evaluate", str(data.root), "--head", str(head_path), "--device", "cpu",
+                 "--engine", "onnxruntime", "--dtype", "int8", "--json", str(report_path)]) == 0
+    out = capsys.readouterr().out
+    asked = out.index("== features of engine onnxruntime, dtype int8 (asked for)")
+    trained = out.index("== features of engine torch, dtype float32 (the head was trained on)")
+    assert asked < trained and out.count("Pairwise preferences (160 pairs)") == 2
+    report = json.loads(report_path.read_text())
+    assert report["features"] == {"engine": "onnxruntime", "dtype": "int8"}
+    reference = report["trained_on_features"]
+    assert (reference["engine"], reference["dtype"]) == ("torch", "float32")
+    assert key_tree(reference["report"]) == key_tree({k: v for k, v in report.items()
+                                                      if k not in ("features",
+                                                                   "trained_on_features")})
+    int8, fp32 = report["patch"]["eval"]["head"], reference["report"]["patch"]["eval"]["head"]
+    assert int8["n_images"] == fp32["n_images"] == 2
+    assert int8["auroc"] == pytest.approx(fp32["auroc"], abs=0.1)
+    # The torch features came from train's cache; the int8 ones are cached apart.
+    assert len(list((data.root / ".cache" / "features").rglob("*.npz"))) == 12

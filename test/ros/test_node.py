@@ -684,7 +684,8 @@ def test_workers_planned_for_bfloat16_warn_when_the_probe_keeps_float32(
 
     def make(context):
         return [AffordanceNode(context=context, namespace="/planned",
-                               parameter_overrides=_overrides(tiny, dtype="auto"))]
+                               parameter_overrides=_overrides(tiny, dtype="auto",
+                                                              engine="torch"))]
 
     with ros_session(make) as session:
         planned = session.nodes[0]
@@ -973,3 +974,50 @@ def test_a_camera_info_with_a_nan_k_is_refused_and_the_last_good_one_kept(live):
         node._on_camera_info(CameraInfo(height=H, width=W,
                                         k=[bad_fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]))
         assert node._intrinsics is good, bad_fx
+
+
+@pytest.mark.parametrize(("engine", "dtype"), (("onnxruntime", "float32"),
+                                               ("onnxruntime", "int8"), ("auto", "auto")))
+def test_hot_swap_and_diagnostics_on_every_engine(frame, tiny_dinov2_dir, tmp_path, engine,
+                                                  dtype, monkeypatch):
+    """The torch engine is the live fixture's; here the other engines swap heads the same
+    way, and /diagnostics says which engine runs and what the int8 probe found (auto as on
+    a CPU without native bfloat16, where the int8 probe decides)."""
+    from affordance_ros.core import backbone as backbone_module
+
+    monkeypatch.setattr(backbone_module, "native_bfloat16", lambda _device: False)
+    from types import SimpleNamespace
+
+    from affordance_ros.core.head import load_head
+
+    tiny = str(tiny_dinov2_dir)
+
+    def make(context):
+        return [AffordanceNode(context=context, namespace="/engines",
+                               parameter_overrides=_overrides(tiny, engine=engine,
+                                                              dtype=dtype))]
+
+    with ros_session(make) as session:
+        backbone = session.nodes[0].pipeline.backbone
+        live = SimpleNamespace(
+            out=Collector(session.client, "/engines/affordance"),
+            image_pub=session.client.create_publisher(Image, "/engines/image", 10),
+            params=AsyncParameterClient(session.client, "/engines/affordance"))
+        assert live.params.wait_for_services(timeout_sec=20)
+        assert backbone.engine_name == "onnxruntime"
+        good = _head(tmp_path / "good.safetensors", tiny, 32, seed=1)
+        assert _set(live, "head", good).successful
+        expected = Pipeline(backbone, load_head(good)).process(frame).heatmap
+        heat = _heat(_send(live, image_msg(frame, "rgb8", header(0)))["heatmap"])
+        np.testing.assert_allclose(heat, expected, atol=1e-5)
+        assert not _set(live, "head", str(tmp_path / "missing.safetensors")).successful
+        assert _set(live, "head", "").successful
+        heat = _heat(_send(live, image_msg(frame, "rgb8", header(0)))["heatmap"])
+        np.testing.assert_allclose(heat, Pipeline(backbone).process(frame).heatmap, atol=1e-5)
+        values = live.out.wait_diagnostics(lambda v: "engine" in v,
+                                           "engines/affordance: frames")
+        assert (values["engine"], values["dtype"]) == ("onnxruntime", backbone.dtype_name)
+        if dtype == "auto":
+            assert values["engine probe"].startswith("int8 probe passed: top-5 ")
+        else:
+            assert values["engine probe"] == "not run"
