@@ -62,7 +62,9 @@ def build_parser(defaults: dict, only: Sequence[str] | None = None) -> argparse.
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
                                 help="one of these (COMMAND --help for its options)")
     for command in COMMANDS:
-        command_parser = sub.add_parser(command.name, help=command.help)
+        # No abbreviations: `train --head mlp` would otherwise be --head-kind, where every
+        # other command's --head is a head file.
+        command_parser = sub.add_parser(command.name, help=command.help, allow_abbrev=False)
         if only is None or command.name in only:
             command.add_arguments(command_parser, defaults)
     return parser

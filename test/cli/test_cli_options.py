@@ -18,8 +18,9 @@ def _help(capsys, command: str) -> str:
     return capsys.readouterr().out
 
 
-def test_train_takes_the_head_kind_as_kind(capsys):
-    assert "--kind {linear,mlp}" in _help(capsys, "train")
+def test_train_takes_the_head_kind_as_head_kind_or_kind(capsys):
+    kinds = "{linear,mlp,neighbour,context}"
+    assert f"--head-kind {kinds}, --kind {kinds}" in _help(capsys, "train")
     with pytest.raises(SystemExit) as info:
         main(["train", "data", "--head", "mlp"])
     assert info.value.code == 2
