@@ -621,7 +621,8 @@ def test_every_torch_call_runs_on_a_model_worker(frame, tiny_dinov2_dir, tmp_pat
                         recorded("dtype probe", backbone.Backbone._choose_dtype))
     monkeypatch.setattr(backbone.Backbone, "forward",
                         recorded("forward", backbone.Backbone.forward))
-    monkeypatch.setattr(head.Head, "score", recorded("head score", head.Head.score))
+    monkeypatch.setattr(head.Head, "score_features",   # what every frame path scores with
+                        recorded("head score", head.Head.score_features))
     tiny = str(tiny_dinov2_dir)
     first = _head(tmp_path / "first.safetensors", tiny, 32, seed=4)
     second = _head(tmp_path / "second.safetensors", tiny, 32, seed=5)

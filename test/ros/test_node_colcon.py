@@ -16,6 +16,8 @@ import pytest
 from node_harness import Collector, header, image_msg, ros_environment, ros_session
 from sensor_msgs.msg import Image
 
+from affordance_ros.ros.transport import PROFILE_VARIABLES
+
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -70,6 +72,10 @@ def test_ros2_run_equivalent_receives_a_heatmap(workspace, tiny_dinov2_dir, monk
                PYTHONPATH=os.pathsep.join([str(_site_packages(prefix)),
                                            os.environ.get("PYTHONPATH", "")]),
                PYTHONUNBUFFERED="1")
+    # A user's shell: no Fast DDS profile of their own (an in-process entry_point.main of an
+    # earlier test sets one in pytest's environment, as it does for its process).
+    for name in PROFILE_VARIABLES:
+        env.pop(name, None)
     where = subprocess.run([sys.executable, "-c", "import affordance_ros; "
                             "print(affordance_ros.__file__)"], env=env, cwd=workspace,
                            capture_output=True, text=True, check=True).stdout

@@ -21,7 +21,7 @@ def test_task_names_must_be_topic_tokens():
 def test_parameter_problems_are_one_line():
     assert parameter_problem("top_k", 5) is None
     assert parameter_problem("dtype", "float8") == \
-        "parameter dtype: 'float8' is not one of auto, float32, bfloat16, float16"
+        "parameter dtype: 'float8' is not one of auto, float32, bfloat16, float16, int8"
     assert parameter_problem("tasks", "cut,a/b").startswith("parameter tasks: 'a/b' is not a task ")
     assert "snapshot_object_id" in parameter_problem("snapshot_object_id", "no id")
     assert parameter_problem("autostart", "yes") == \
