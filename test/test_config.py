@@ -1,5 +1,5 @@
 """One source of defaults: config/affordance.yaml, the node's parameter descriptions and the
-README's parameter table must agree (a circular check against load_defaults cannot)."""
+parameter table of docs/node.md must agree (a circular check against load_defaults cannot)."""
 
 from __future__ import annotations
 
@@ -10,12 +10,12 @@ import pytest
 
 from affordance_ros.config import PARAMETERS, ConfigError, default_config_path, load_defaults
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+NODE_DOC = Path(__file__).resolve().parents[1] / "docs" / "node.md"
 
 
-def _readme_parameters() -> dict[str, list[str]]:
-    """Rows of the README table headed | parameter | default | ...: name -> cells."""
-    lines = README.read_text(encoding="utf-8").splitlines()
+def _node_doc_parameters() -> dict[str, list[str]]:
+    """Rows of the docs/node.md table headed | parameter | default | ...: name -> cells."""
+    lines = NODE_DOC.read_text(encoding="utf-8").splitlines()
     start = next(i for i, line in enumerate(lines) if line.startswith("| parameter | default"))
     rows = {}
     for line in lines[start + 2:]:
@@ -36,8 +36,8 @@ def _number(value: float) -> str:
     return str(int(value)) if float(value).is_integer() else str(value)
 
 
-def test_readme_table_lists_every_parameter_with_its_default_range_and_mutability():
-    rows, defaults = _readme_parameters(), load_defaults()
+def test_node_doc_table_lists_every_parameter_with_its_default_range_and_mutability():
+    rows, defaults = _node_doc_parameters(), load_defaults()
     assert list(rows) == list(PARAMETERS)
     for name, (default, limits, run_time, _description) in rows.items():
         spec = PARAMETERS[name]
