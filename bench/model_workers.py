@@ -7,7 +7,7 @@ back to back for ``--seconds``. Prints forwards per second and each forward's
 median/p90/p99 for every worker count that shares the cores out evenly (several workers
 pinned, then not), in ``--rounds`` interleaved rounds (the figures of a shared CPU drift;
 interleaving shows the spread). The figures in
-affordance_ros/workers.py and the README come from here.
+affordance_ros/ros/workers.py and docs/architecture.md come from here.
 
 Run: ``python bench/model_workers.py`` (about a minute on 2 cores).
 """
