@@ -117,12 +117,6 @@ def checked_settings(node: Node) -> dict[str, Any]:
     return settings
 
 
-def given_override(node: Node, name: str) -> Any | None:
-    """The value given for parameter ``name`` at start (-p, --params-file), or None."""
-    given = node._parameter_overrides.get(name)
-    return None if given is None else given.value
-
-
 @dataclass
 class FrameSettings:
     """The settings the frame path reads on every frame, outside the pipeline."""
