@@ -45,7 +45,7 @@ from affordance_ros.core.head import Head, save_head
 from affordance_ros.learn import evaluation
 from affordance_ros.learn.cache import FeatureCache
 from affordance_ros.learn.collect import CollectOptions
-from affordance_ros.learn.data import DataDir, grid_for
+from affordance_ros.learn.datadir import DataDir, grid_for
 from affordance_ros.learn.training import TrainConfig, train_data_dir
 from affordance_ros.learn.umd import import_umd
 

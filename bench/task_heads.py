@@ -46,7 +46,7 @@ from reproduce_tables import FLIP, OVERLAP, TABLE_PAIRS, UMD_DEV, bench_settings
 from affordance_ros.core.head import add_task
 from affordance_ros.learn import collect, evaluation
 from affordance_ros.learn.cache import FeatureCache, data_features
-from affordance_ros.learn.data import DataDir, grid_for
+from affordance_ros.learn.datadir import DataDir, grid_for
 from affordance_ros.learn.metrics import format_metric as fmt
 from affordance_ros.learn.rater import SimulatedRater, graspable_grids
 from affordance_ros.learn.training import TrainConfig, train_data_dir

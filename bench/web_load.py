@@ -32,7 +32,8 @@ from pathlib import Path
 
 import httpx
 
-from affordance_ros.learn.data import DataDir, read_preferences
+from affordance_ros.learn.csvfiles import read_preferences
+from affordance_ros.learn.datadir import DataDir
 from affordance_ros.synthetic.demo import make_scene_data
 
 REPO = Path(__file__).resolve().parents[1]

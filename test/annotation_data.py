@@ -7,13 +7,9 @@ from pathlib import Path
 import numpy as np
 
 from affordance_ros.core.images import write_png
-from affordance_ros.learn.data import (
-    LABEL_COLUMNS,
-    SPLIT_COLUMNS,
-    DataDir,
-    PatchLabel,
-    write_csv_atomic,
-)
+from affordance_ros.learn.csvfiles import LABEL_COLUMNS, SPLIT_COLUMNS, write_csv_atomic
+from affordance_ros.learn.datadir import DataDir
+from affordance_ros.learn.records import PatchLabel
 
 GRID = (16, 16)          # full mode at 224 px
 OBJECTS = {"mug_01": "train", "knife_01": "train", "hammer_01": "eval"}

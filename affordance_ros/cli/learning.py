@@ -97,7 +97,7 @@ def run_collect(args: argparse.Namespace, defaults: dict) -> int:
     from ..core.head import load_head
     from ..learn import collect
     from ..learn.cache import BackboneSettings, FeatureCache, default_cache_dir
-    from ..learn.data import read_labels
+    from ..learn.csvfiles import read_labels
     from ..learn.rater import SimulatedRater, graspable_grids
 
     try:
@@ -305,7 +305,7 @@ def add_import_images(parser: argparse.ArgumentParser, defaults: dict) -> None:
 
 
 def run_import_images(args: argparse.Namespace, defaults: dict) -> int:
-    from ..learn.data import DataDir
+    from ..learn.datadir import DataDir
     from ..learn.import_images import import_images
 
     # Photos bring no labels: the preprocessing only reads the labels already there.
@@ -468,7 +468,7 @@ def run_evaluate(args: argparse.Namespace, defaults: dict) -> int:
     from ..core.pipeline import GraspSettings
     from ..learn import evaluation
     from ..learn.cache import BackboneSettings, FeatureCache, default_cache_dir
-    from ..learn.data import DataDir
+    from ..learn.datadir import DataDir
 
     check_writable("--json", args.json)
     check_writable("--vis", args.vis, directory=True)

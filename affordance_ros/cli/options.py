@@ -12,7 +12,7 @@ from ..config import PARAMETERS
 from ..errors import AffordanceError
 
 if TYPE_CHECKING:
-    from ..learn.data import DataDir
+    from ..learn.datadir import DataDir
     from ..learn.dataimport import ImportReport
 
 EXIT_USAGE = 2
@@ -51,7 +51,7 @@ def add_backbone_options(group: argparse._ActionsContainer, defaults: dict,
 def data_preprocessing(args: argparse.Namespace, defaults: dict) -> DataDir:
     """The DataDir of ``args.data_dir`` for --mode/--input-size, defaulting to the recorded
     preprocessing, then the config; an explicit one that contradicts the record is refused."""
-    from ..learn.data import DataDir, grid_for
+    from ..learn.datadir import DataDir, grid_for
 
     recorded = DataDir(args.data_dir).preprocessing() or {}
     args.mode = args.mode or recorded.get("mode") or defaults["mode"]

@@ -18,7 +18,7 @@ from matplotlib.patches import Rectangle
 
 from ..core.images import read_rgb
 from ..learn.collect import Session
-from ..learn.data import DataDir
+from ..learn.datadir import DataDir
 from ..learn.sampling import Query
 from . import PAIR_MARKS, pair_boxes
 

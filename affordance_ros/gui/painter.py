@@ -5,7 +5,7 @@ next / previous one, ``q`` (or closing the window) saves and ends.
 
 Saving writes one row per patch of the image (label 0 or 1) for this rater. Rows of the
 same image and rater already in the labels file are REPLACED, never duplicated: the whole
-labels file is rewritten atomically (:func:`data.write_csv_atomic`) with that image's rows
+labels file is rewritten atomically (:func:`csvfiles.write_csv_atomic`) with that image's rows
 swapped, so the file is always either the old or the new version; two painters saving
 into one data directory take turns on a lock file beside it (``<labels>.lock``), so
 neither drops the other's rows. It is small (one row per
@@ -26,7 +26,9 @@ import numpy as np
 from ..core.atomic import exclusive
 from ..core.geometry import FrameGeometry, plan_geometry
 from ..core.images import read_rgb
-from ..learn.data import LABEL_COLUMNS, DataDir, DataError, PatchLabel, write_csv_atomic
+from ..learn.csvfiles import LABEL_COLUMNS, write_csv_atomic
+from ..learn.datadir import DataDir
+from ..learn.records import DataError, PatchLabel
 from . import event_patch, patch_box
 
 MARK_RGBA = (0.1, 0.9, 0.2, 0.45)

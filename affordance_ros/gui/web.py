@@ -75,15 +75,9 @@ from ..core.images import read_rgb
 from ..errors import AffordanceError
 from ..learn.cache import FeatureCache, data_features
 from ..learn.collect import CollectOptions, Session, as_query, check_rater_id, split_images
-from ..learn.data import (
-    PREFERENCE_COLUMNS,
-    CsvAppender,
-    DataDir,
-    DataError,
-    Preference,
-    ascii_int,
-    next_query_index,
-)
+from ..learn.csvfiles import PREFERENCE_COLUMNS, CsvAppender, ascii_int, next_query_index
+from ..learn.datadir import DataDir
+from ..learn.records import DataError, Preference
 from ..learn.sampling import ActiveSampler, Pair, Query, RandomSampler
 from . import pair_boxes, patch_box
 

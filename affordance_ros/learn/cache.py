@@ -31,7 +31,8 @@ from ..core.backbone import Backbone, Features
 from ..core.engines import engine_for
 from ..core.geometry import plan_geometry
 from ..core.images import read_rgb
-from .data import DataDir, DataError, pair_images
+from .datadir import DataDir
+from .records import DataError, pair_images
 
 CACHE_VERSION = 2  # 2: the engine joined the key
 CACHE_SUBDIR = ".cache/features"

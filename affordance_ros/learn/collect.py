@@ -21,15 +21,10 @@ from ..core.head import Head
 from ..core.tasks import question_for
 from ..errors import AffordanceError
 from .cache import FeatureCache, data_features
-from .data import (
-    PREFERENCE_COLUMNS,
-    CsvAppender,
-    DataDir,
-    Preference,
-    next_query_index,
-    rater_problem,
-)
+from .csvfiles import PREFERENCE_COLUMNS, CsvAppender, next_query_index, rater_problem
+from .datadir import DataDir
 from .rater import SIM_PREFIX, SimulatedRater, check_sim_rater_id
+from .records import Preference
 from .sampling import (
     DEFAULT_CROSS_SHARE,
     DEFAULT_OBJECTNESS_RATIO,

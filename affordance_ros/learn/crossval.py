@@ -49,18 +49,11 @@ from ..errors import AffordanceError
 from . import metrics
 from .cache import FeatureCache, data_features, file_sha256
 from .collect import MAX_QUERIES_PER_ANSWER, CollectOptions
-from .data import (
-    CROSS_COLUMNS,
-    PREFERENCE_COLUMNS,
-    DataDir,
-    DataError,
-    Preference,
-    category_of,
-    read_preferences,
-    write_csv_atomic,
-)
+from .csvfiles import CROSS_COLUMNS, PREFERENCE_COLUMNS, read_preferences, write_csv_atomic
+from .datadir import DataDir
 from .metrics import format_metric as fmt
 from .rater import SimulatedRater, graspable_grids
+from .records import DataError, Preference, category_of
 from .sampling import build_sampler
 from .training import TrainConfig, pair_arrays, train_head
 

@@ -43,21 +43,9 @@ import numpy as np
 from ..core.atomic import BusyError, exclusive, write_bytes, write_text
 from ..core.geometry import plan_geometry
 from ..core.tasks import DEFAULT_TASK
-from .data import (
-    LABEL_COLUMNS,
-    LABELS_FILE,
-    PREPROCESSING_FILE,
-    SPLIT_COLUMNS,
-    SPLIT_FILE,
-    SPLITS,
-    TASK_FILE,
-    DataDir,
-    DataError,
-    grid_for,
-    parse_object_id,
-    parse_view,
-    whole_lines,
-)
+from .csvfiles import LABEL_COLUMNS, SPLIT_COLUMNS, whole_lines
+from .datadir import LABELS_FILE, PREPROCESSING_FILE, SPLIT_FILE, TASK_FILE, DataDir, grid_for
+from .records import SPLITS, DataError, parse_object_id, parse_view
 
 IMPORTS_FILE = "imports.csv"
 IMPORT_COLUMNS = ("source", "image_path")
@@ -135,7 +123,7 @@ def _read_csv(path: Path, columns: tuple[str, ...], *, adding: bool = False
               ) -> tuple[list[str] | None, list[dict[str, str]]]:
     """(header, rows) of a CSV file that has ``columns``; (None, []) where there is none.
     ``adding``: the file is about to be rewritten with more rows, so a torn last line is
-    dropped (:func:`~.data.whole_lines`) rather than kept as a whole row."""
+    dropped (:func:`~.csvfiles.whole_lines`) rather than kept as a whole row."""
     if not path.is_file() or path.stat().st_size == 0:
         return None, []
     data = path.read_bytes()

@@ -50,8 +50,9 @@ from ..core.pipeline import GraspSettings, grasp_outputs, score_features
 from ..errors import some
 from . import metrics
 from .cache import FeatureCache, data_features
-from .data import SPLITS, DataDir, Preference, category_of, pair_images, parse_object_id
+from .datadir import DataDir
 from .metrics import format_metric as fmt
+from .records import SPLITS, Preference, category_of, pair_images, parse_object_id
 
 SCORER_TITLES = {"baseline": "DINO-norm baseline", "head": "head"}
 PATCH_METRICS = ("score_gap", "top5", "top10", "auroc")

@@ -28,8 +28,8 @@ from pathlib import Path
 from tqdm import tqdm
 
 from ..core.images import ImageFileError, decode_rgb
-from .data import DataError
 from .dataimport import DataImport, ImportReport, check_object_id
+from .records import DataError
 from .umd import SPLIT_CHOICES, auto_split
 
 PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png")

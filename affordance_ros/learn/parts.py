@@ -22,8 +22,8 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 from ..core.atomic import write_text
-from .data import DataError
 from .metrics import Rod
+from .records import DataError
 
 FORMAT = "affordance-parts/1"
 PARTS_FILE = "parts.json"

@@ -17,7 +17,7 @@ from collections.abc import Iterable, Mapping
 import numpy as np
 
 from ..errors import AffordanceError
-from .data import PatchLabel
+from .records import PatchLabel
 from .sampling import Query
 
 SIM_PREFIX = "sim_"

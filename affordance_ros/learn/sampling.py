@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..errors import AffordanceError
-from .data import Pair, PatchPair, unordered_pair
+from .records import Pair, PatchPair, unordered_pair
 
 if TYPE_CHECKING:   # torch loads only with an online head: `affordance --help` stays fast
     from ..core.backbone import Features

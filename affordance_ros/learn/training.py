@@ -26,8 +26,9 @@ from ..core.head import KINDS, Head, HeadInfo, ScoringHead, bt_loss, kind_inputs
 from ..core.head_inputs import INPUT_WIDTHS, TOKEN_INPUTS, input_dim, patch_inputs
 from ..errors import AffordanceError, some
 from .cache import FeatureCache, data_features
-from .data import DataDir, Preference, pair_images
+from .datadir import DataDir
 from .metrics import finite_or_none, mean_bt_loss, pairwise_accuracy
+from .records import Preference, pair_images
 
 
 class TrainingError(AffordanceError, ValueError):

@@ -52,8 +52,9 @@ from tqdm import tqdm
 from ..core.geometry import patch_labels
 from ..core.images import encode_png, read_rgb
 from ..core.tasks import DEFAULT_TASK
-from .data import REGIONS_DIR, SPLITS, DataError, category_of
+from .datadir import REGIONS_DIR
 from .dataimport import DataImport, ImportReport, check_object_id
+from .records import SPLITS, DataError, category_of
 
 RATER_ID = "umd_gt"
 #: label_rank.npy channel order of UMD-i, as task names (its README writes "wrap-grasp").

@@ -21,8 +21,8 @@ from ..core.collision import Gripper
 from ..core.pipeline import Pipeline
 from ..core.tasks import check_task
 from ..errors import AffordanceError
-from ..learn.data import DataError
 from ..learn.dataimport import check_object_id
+from ..learn.records import DataError
 
 #: Parameters rclpy declares itself when an entity is created with QoSOverridingOptions
 #: (REP-2003): given before the entity exists, they are not unknown.

@@ -49,8 +49,9 @@ from tqdm import tqdm
 from ..core.encodings import EncodingError
 from ..core.geometry import patch_labels
 from ..core.images import encode_png
-from ..learn.data import REGIONS_DIR, SPLITS, DataError
+from ..learn.datadir import REGIONS_DIR
 from ..learn.dataimport import DataImport, ImportReport, check_object_id
+from ..learn.records import SPLITS, DataError
 from ..ros import frames
 from ..ros.frames import stamp_seconds
 from ..ros.snapshot import PartnerError, frame_files

@@ -42,17 +42,12 @@ from ..core.images import panel, read_rgb, write_png
 from ..core.pipeline import Pipeline, heatmap_panel
 from ..learn import collect
 from ..learn.cache import FeatureCache, default_cache_dir
-from ..learn.data import (
-    LABEL_COLUMNS,
-    SPLIT_COLUMNS,
-    DataDir,
-    PatchLabel,
-    grid_for,
-    write_csv_atomic,
-)
+from ..learn.csvfiles import LABEL_COLUMNS, SPLIT_COLUMNS, write_csv_atomic
+from ..learn.datadir import DataDir, grid_for
 from ..learn.metrics import GRASP_METRICS, format_metric
 from ..learn.parts import PARTS_FILE, read_parts
 from ..learn.rater import SimulatedRater, graspable_grids
+from ..learn.records import PatchLabel
 from ..learn.training import TrainConfig, train_data_dir
 from ..ros import frames
 from ..ros.frames import intrinsics_from_info

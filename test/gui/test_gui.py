@@ -19,7 +19,8 @@ from affordance_ros.gui.collector import CollectorWindow
 from affordance_ros.gui.painter import PainterWindow
 from affordance_ros.learn import collect
 from affordance_ros.learn.cache import FeatureCache, data_features
-from affordance_ros.learn.data import DataDir, DataError
+from affordance_ros.learn.datadir import DataDir
+from affordance_ros.learn.records import DataError
 from affordance_ros.learn.sampling import RandomSampler
 
 

@@ -27,7 +27,8 @@ from affordance_ros.core.geometry import plan_geometry
 from affordance_ros.gui import pair_boxes, web
 from affordance_ros.learn.cache import FeatureCache
 from affordance_ros.learn.collect import CollectError, CollectOptions
-from affordance_ros.learn.data import PREFERENCE_COLUMNS, DataDir, read_preferences
+from affordance_ros.learn.csvfiles import PREFERENCE_COLUMNS, read_preferences
+from affordance_ros.learn.datadir import DataDir
 from affordance_ros.learn.sampling import DEFAULT_CROSS_SHARE
 
 REPO = Path(__file__).resolve().parents[2]

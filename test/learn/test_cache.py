@@ -7,7 +7,9 @@ import pytest
 
 from affordance_ros.core.images import read_rgb, write_png
 from affordance_ros.learn.cache import BackboneSettings, FeatureCache, data_features, named_images
-from affordance_ros.learn.data import LABEL_COLUMNS, DataDir, DataError, write_csv_atomic
+from affordance_ros.learn.csvfiles import LABEL_COLUMNS, write_csv_atomic
+from affordance_ros.learn.datadir import DataDir
+from affordance_ros.learn.records import DataError
 
 
 class Counting:

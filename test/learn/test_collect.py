@@ -17,7 +17,8 @@ from affordance_ros import cli
 from affordance_ros.learn import collect
 from affordance_ros.learn.cache import FeatureCache, data_features
 from affordance_ros.learn.collect import CollectError, CollectOptions, Session, start_session
-from affordance_ros.learn.data import DataDir, next_query_index, read_labels
+from affordance_ros.learn.csvfiles import next_query_index, read_labels
+from affordance_ros.learn.datadir import DataDir
 from affordance_ros.learn.rater import RaterError, SimulatedRater, graspable_grids
 from affordance_ros.learn.sampling import Query, RandomSampler
 
@@ -112,7 +113,7 @@ def test_killed_session_loses_no_answer(data, cache, tiny_dinov2_dir):
         import os, signal
         from affordance_ros.learn.cache import BackboneSettings, FeatureCache
         from affordance_ros.learn.collect import CollectOptions, start_session
-        from affordance_ros.learn.data import DataDir
+        from affordance_ros.learn.datadir import DataDir
         data = DataDir({str(data.root)!r}, {GRID!r})
         cache = FeatureCache({str(cache.directory)!r}, BackboneSettings(
             {str(tiny_dinov2_dir)!r}, "float32", "full", 224, "cpu"))
@@ -150,7 +151,7 @@ def test_skip_and_quit_write_nothing(data, cache):
 
 
 def test_a_session_that_cannot_start_closes_its_log(data, cache, monkeypatch):
-    from affordance_ros.learn.data import CsvAppender
+    from affordance_ros.learn.csvfiles import CsvAppender
 
     closed: list[bool] = []
     close = CsvAppender.close
@@ -219,7 +220,7 @@ def test_rater_flip_must_be_a_probability(flip):
 
 
 def test_graspable_grids_are_the_share_of_painters():
-    from affordance_ros.learn.data import PatchLabel
+    from affordance_ros.learn.records import PatchLabel
 
     labels = [PatchLabel("images/a_01_view0.png", "a_01", "train", 0, 0, 1, "x"),
               PatchLabel("images/a_01_view0.png", "a_01", "train", 0, 0, 0, "y"),
@@ -241,7 +242,7 @@ def test_two_simulated_raters_share_pairs(data, cache):
 
 
 def test_overlap_needs_the_other_raters_pairs(data, cache, monkeypatch):
-    from affordance_ros.learn.data import CsvAppender
+    from affordance_ros.learn.csvfiles import CsvAppender
 
     closed: list[bool] = []
     close = CsvAppender.close

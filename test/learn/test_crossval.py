@@ -17,7 +17,8 @@ from affordance_ros.core.pipeline import GraspSettings
 from affordance_ros.learn import crossval
 from affordance_ros.learn.cache import BackboneSettings, FeatureCache
 from affordance_ros.learn.collect import CollectOptions
-from affordance_ros.learn.data import DataDir, category_of
+from affordance_ros.learn.datadir import DataDir
+from affordance_ros.learn.records import category_of
 from affordance_ros.learn.training import SettingError, TrainConfig
 
 

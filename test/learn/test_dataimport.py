@@ -11,8 +11,9 @@ from import_data import rows, snapshot
 
 from affordance_ros.core.images import encode_png
 from affordance_ros.learn import dataimport
-from affordance_ros.learn.data import DataDir, DataError
+from affordance_ros.learn.datadir import DataDir
 from affordance_ros.learn.dataimport import DataImport
+from affordance_ros.learn.records import DataError
 
 PIXELS = encode_png(np.zeros((4, 4, 3), np.uint8))
 
@@ -116,7 +117,7 @@ def test_an_import_drops_a_torn_last_line_of_a_csv_it_adds_to(tmp_path, caplog):
     _append(root, "mug_02", "train", "cam@1")
     imports = root / "imports.csv"
     imports.write_bytes(imports.read_bytes() + b"cam@2,images/mug_02_vi")
-    with caplog.at_level("WARNING", logger="affordance_ros.learn.data"):
+    with caplog.at_level("WARNING", logger="affordance_ros.learn.csvfiles"):
         _append(root, "mug_02", "train", "cam@3")
     assert rows(imports) == [{"source": "cam@1", "image_path": "images/mug_02_view0.png"},
                              {"source": "cam@3", "image_path": "images/mug_02_view1.png"}]

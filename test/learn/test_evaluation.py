@@ -19,15 +19,15 @@ from affordance_ros.core.head import Head, HeadInfo, ScoringHead, load_head, sav
 from affordance_ros.core.images import write_png
 from affordance_ros.learn import evaluation
 from affordance_ros.learn.cache import BackboneSettings, FeatureCache, default_cache_dir
-from affordance_ros.learn.data import (
+from affordance_ros.learn.csvfiles import (
     CROSS_COLUMNS,
     LABEL_COLUMNS,
     PREFERENCE_COLUMNS,
     SPLIT_COLUMNS,
-    DataDir,
-    Preference,
     write_csv_atomic,
 )
+from affordance_ros.learn.datadir import DataDir
+from affordance_ros.learn.records import Preference
 from affordance_ros.learn.training import TrainConfig, train_data_dir
 
 KEYS = {

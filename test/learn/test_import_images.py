@@ -22,7 +22,7 @@ from affordance_ros.gui.collector import CollectorWindow
 from affordance_ros.gui.painter import PainterWindow
 from affordance_ros.learn import collect
 from affordance_ros.learn.cache import FeatureCache, data_features
-from affordance_ros.learn.data import DataDir
+from affordance_ros.learn.datadir import DataDir
 from affordance_ros.learn.import_images import import_images
 from affordance_ros.learn.sampling import Query, RandomSampler
 

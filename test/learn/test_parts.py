@@ -6,9 +6,9 @@ import json
 
 import pytest
 
-from affordance_ros.learn.data import DataError
 from affordance_ros.learn.metrics import Rod
 from affordance_ros.learn.parts import read_parts, write_parts
+from affordance_ros.learn.records import DataError
 
 STAMP = 1_767_225_600_200_000_000
 

@@ -9,8 +9,8 @@ import torch
 from affordance_ros.core.backbone import Features
 from affordance_ros.core.geometry import plan_geometry
 from affordance_ros.core.head import HeadInfo
-from affordance_ros.learn.data import Preference
 from affordance_ros.learn.metrics import pairwise_accuracy
+from affordance_ros.learn.records import Preference
 from affordance_ros.learn.training import (
     TrainConfig,
     TrainingError,

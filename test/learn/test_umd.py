@@ -11,7 +11,8 @@ from import_data import rows
 from affordance_ros.core.geometry import patch_labels
 from affordance_ros.core.images import write_png
 from affordance_ros.learn import dataimport
-from affordance_ros.learn.data import DataDir, DataError
+from affordance_ros.learn.datadir import DataDir
+from affordance_ros.learn.records import DataError
 from affordance_ros.learn.umd import (
     AFFORDANCES,
     GRASP,

@@ -25,7 +25,9 @@ from affordance_ros.core.encodings import scalar_to_fields
 from affordance_ros.core.geometry import patch_labels
 from affordance_ros.core.head import load_head
 from affordance_ros.core.pipeline import Pipeline
-from affordance_ros.learn.data import LABEL_COLUMNS, DataDir, DataError
+from affordance_ros.learn.csvfiles import LABEL_COLUMNS
+from affordance_ros.learn.datadir import DataDir
+from affordance_ros.learn.records import DataError
 from affordance_ros.ros import snapshot_service
 from affordance_ros.ros.node import AffordanceNode
 from affordance_ros.rosbag import storage as bag_storage

@@ -29,7 +29,7 @@ from affordance_ros.core.encodings import (
 from affordance_ros.core.geometry import patch_labels
 from affordance_ros.core.images import read_rgb
 from affordance_ros.learn import dataimport
-from affordance_ros.learn.data import DataDir
+from affordance_ros.learn.datadir import DataDir
 from affordance_ros.learn.import_images import import_images
 from affordance_ros.rosbag import storage as bag_storage
 from affordance_ros.rosbag.import_bag import FrameChoice, import_bag

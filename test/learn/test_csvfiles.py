@@ -1,92 +1,27 @@
-"""Tests for affordance_ros.learn.data: the layout, one test per validation rule, safe writers."""
+"""Tests for affordance_ros.learn.csvfiles: one test per validation rule, safe writers."""
 
 from __future__ import annotations
 
 import codecs
-import math
 import os
 import re
-from pathlib import Path
 
 import pytest
+from data_rows import GRID, IMAGES, cross, cross_dir, label, pref, write
 
-from affordance_ros.learn.cache import named_images
-from affordance_ros.learn.data import (
+from affordance_ros.learn.csvfiles import (
     CROSS_COLUMNS,
     LABEL_COLUMNS,
     PREFERENCE_COLUMNS,
     SPLIT_COLUMNS,
     CsvAppender,
-    DataDir,
-    DataError,
-    PatchLabel,
-    Preference,
     next_query_index,
     read_labels,
     read_preferences,
     read_splits,
     write_csv_atomic,
 )
-
-GRID = (16, 16)
-IMAGES = {"images/mug_01_view0.jpg", "images/knife_02_view0.jpg"}
-
-
-def pref(**changes) -> dict:
-    row = dict(image_path="images/mug_01_view0.jpg", object_id="mug_01", row_i=1, col_i=2,
-               row_j=3, col_j=4, label=1, rater_id="ann", query_index=0,
-               pair_uncertainty=0.5, pool_mean_uncertainty=0.25)
-    row.update(changes)
-    return row
-
-
-def label(**changes) -> dict:
-    row = dict(image_path="images/mug_01_view0.jpg", object_id="mug_01", split="train",
-               row=0, col=0, label=1, rater_id="ann")
-    row.update(changes)
-    return row
-
-
-def write(path: Path, columns, rows) -> Path:
-    return write_csv_atomic(path, columns, rows)
-
-
-def make_dir(root: Path) -> DataDir:
-    (root / "images").mkdir(parents=True)
-    for name in IMAGES:
-        (root / name).write_bytes(b"not decoded by data.py")
-    (root / "images" / ".hidden.jpg").write_bytes(b"")
-    (root / "images" / "notes.txt").write_text("ignored")
-    write(root / "object_split.csv", SPLIT_COLUMNS,
-          [{"object_id": "mug_01", "split": "train"}, {"object_id": "knife_02", "split": "eval"}])
-    return DataDir(root)
-
-
-def test_object_id_parsing_and_image_listing(tmp_path):
-    assert DataDir.object_id("images/mug_01_view0.jpg") == "mug_01"
-    assert DataDir.object_id("wrap_grasp_tool_07_view12.png") == "wrap_grasp_tool_07"
-    for bad in ("mug_view0.jpg", "mug_01.jpg", "mug_01_view.jpg", "mug_01_view0.gif"):
-        with pytest.raises(DataError, match="<category>_<id>_view<k>"):
-            DataDir.object_id(bad)
-    data = make_dir(tmp_path)
-    assert data.image_paths() == sorted(IMAGES)
-    assert data.splits() == {"mug_01": "train", "knife_02": "eval"}
-    assert data.split_of("images/knife_02_view0.jpg") == "eval"
-    assert DataDir(tmp_path / "nothing").image_paths() == []
-
-
-def test_round_trip_preferences_and_labels(tmp_path):
-    data = make_dir(tmp_path)
-    rows = [pref(), pref(query_index=1, label=0, pair_uncertainty=math.nan,
-                         pool_mean_uncertainty=math.nan),
-            pref(rater_id="bob", image_path="images/knife_02_view0.jpg", object_id="knife_02")]
-    write(data.preferences_path, PREFERENCE_COLUMNS, rows)
-    prefs = data.preferences()
-    assert prefs[0] == Preference(**pref())
-    assert math.isnan(prefs[1].pair_uncertainty) and prefs[1].label == 0
-    assert [p.rater_id for p in data.preferences({"bob"})] == ["bob"]
-    write(data.labels_path, LABEL_COLUMNS, [label(), label(row=5, col=6, label=0)])
-    assert data.labels()[1] == PatchLabel(**label(row=5, col=6, label=0))
+from affordance_ros.learn.records import DataError, Preference
 
 
 @pytest.mark.parametrize(("change", "message"), [
@@ -171,37 +106,11 @@ def test_label_rules(tmp_path, change, message):
         read_labels(path, GRID, IMAGES)
 
 
-def test_split_rule_and_label_split_consistency(tmp_path):
-    path = write(tmp_path / "s.csv", SPLIT_COLUMNS, [{"object_id": "mug_01", "split": "val"}])
-    with pytest.raises(DataError, match=r"s.csv:2: split 'val' is not train or eval"):
-        read_splits(path)
-    data = make_dir(tmp_path / "d")
-    write(data.labels_path, LABEL_COLUMNS, [label(split="eval")])
-    with pytest.raises(DataError, match=r"split 'eval' disagrees with object_split.csv"):
-        data.labels()
-
-
 def test_grid_is_the_callers(tmp_path):
     path = write(tmp_path / "l.csv", LABEL_COLUMNS, [label(row=20, col=31)])
     assert read_labels(path, (32, 32), IMAGES)[0].row == 20
     with pytest.raises(DataError, match="outside the 16x16 grid"):
         read_labels(path, GRID, IMAGES)
-
-
-def test_label_grid_merges_raters_by_majority(tmp_path):
-    data = make_dir(tmp_path)
-    rows = [label(rater_id=r, label=v) for r, v in (("a", 1), ("b", 1), ("c", 0))]
-    rows += [label(row=1, rater_id="a", label=1), label(row=1, rater_id="b", label=0)]
-    rows += [label(row=2, rater_id="a", label=0)]
-    write(data.labels_path, LABEL_COLUMNS, rows)
-    grid = data.label_grid("images/mug_01_view0.jpg")
-    assert grid.shape == GRID and grid.dtype.kind == "i"
-    assert grid[0, 0] == 1 and grid[1, 0] == -1 and grid[2, 0] == 0
-    assert (grid[3:] == -1).all()
-    assert data.label_grid("images/knife_02_view0.jpg") is None
-    write(data.labels_path, LABEL_COLUMNS, [label(row=4, label=0)])   # re-read on change
-    os.utime(data.labels_path, ns=(1, 1))
-    assert data.label_grid("images/mug_01_view0.jpg")[4, 0] == 0
 
 
 def test_appender_header_fsync_and_resume(tmp_path, monkeypatch):
@@ -272,7 +181,7 @@ def test_appender_drops_a_last_row_torn_inside_its_last_field(tmp_path, caplog, 
     line = ",".join(str(torn[c]) for c in columns).encode()
     path.write_bytes(whole + line[:-2])   # ...,mug_ / ...,0.
     assert len(line[:-2].split(b",")) == len(columns)
-    with caplog.at_level("WARNING", logger="affordance_ros.learn.data"), \
+    with caplog.at_level("WARNING", logger="affordance_ros.learn.csvfiles"), \
             CsvAppender(path, PREFERENCE_COLUMNS) as log:
         log.append(pref(query_index=2))
     assert f"{path}:3: dropped an incomplete last line ({len(line) - 2} bytes" in caplog.text
@@ -285,7 +194,7 @@ def test_appender_drops_a_whole_last_row_without_newline_with_a_warning(tmp_path
     last field: the warning names it, to be added again."""
     path = tmp_path / "object_split.csv"
     path.write_text("object_id,split\nmug_01,train\nmug_02,eval")   # an editor's save
-    with caplog.at_level("WARNING", logger="affordance_ros.learn.data"), \
+    with caplog.at_level("WARNING", logger="affordance_ros.learn.csvfiles"), \
             CsvAppender(path, SPLIT_COLUMNS) as log:
         log.append({"object_id": "knife_03", "split": "train"})
     assert read_splits(path) == {"mug_01": "train", "knife_03": "train"}
@@ -301,13 +210,13 @@ def test_appender_drops_a_whole_last_row_without_newline_with_a_warning(tmp_path
 def test_appender_warns_naming_the_dropped_bytes(tmp_path, caplog):
     path = tmp_path / "object_split.csv"
     path.write_text('object_id,split\nmug_01,train\nmug_02')
-    with caplog.at_level("WARNING", logger="affordance_ros.learn.data"), \
+    with caplog.at_level("WARNING", logger="affordance_ros.learn.csvfiles"), \
             CsvAppender(path, SPLIT_COLUMNS) as log:
         log.append({"object_id": "knife_03", "split": "train"})
     assert read_splits(path) == {"mug_01": "train", "knife_03": "train"}
     assert f"{path}:3: dropped an incomplete last line (6 bytes: b'mug_02')" in caplog.text
     path.write_text('object_id,split\nmug_01,"tr')   # two fields, but a quote left open
-    with caplog.at_level("WARNING", logger="affordance_ros.learn.data"), \
+    with caplog.at_level("WARNING", logger="affordance_ros.learn.csvfiles"), \
             CsvAppender(path, SPLIT_COLUMNS):
         pass
     assert path.read_text() == "object_id,split\n" and ":2: dropped" in caplog.text
@@ -350,20 +259,6 @@ def test_atomic_write_leaves_old_file_on_failure(tmp_path):
     assert read_splits(path) == {"a_1": "train"}
 
 
-def test_preprocessing_record(tmp_path):
-    data = DataDir(tmp_path / "d")
-    assert data.preprocessing() is None
-    data.check_preprocessing("crop", 448)   # nothing recorded: anything goes
-    data.record_preprocessing("full", 224)
-    assert DataDir(data.root).preprocessing() == {"mode": "full", "input_size": 224}
-    data.record_preprocessing("full", 224)
-    with pytest.raises(DataError, match=r"preprocessing.json: data was annotated with full "
-                                        r"224px, not crop 224px"):
-        data.check_preprocessing("crop", 224)
-    with pytest.raises(DataError, match="not full 448px"):
-        data.record_preprocessing("full", 448)
-
-
 def test_a_byte_order_mark_is_not_part_of_the_first_column(tmp_path):
     path = write(tmp_path / "p.csv", PREFERENCE_COLUMNS, [pref()])
     path.write_bytes(codecs.BOM_UTF8 + path.read_bytes())   # as spreadsheet programs save
@@ -386,33 +281,6 @@ def test_bytes_that_are_not_utf8_name_the_line(tmp_path, bom):
         read_splits(path)
     with pytest.raises(DataError, match=message):
         CsvAppender(path, SPLIT_COLUMNS)
-
-
-def test_partly_labelled_images_are_listed_per_rater(tmp_path):
-    data = make_dir(tmp_path / "d")
-    full = [label(row=r, col=c, label=0) for r in range(16) for c in range(16)]
-    knife = dict(image_path="images/knife_02_view0.jpg", object_id="knife_02", split="eval")
-    cut = [label(**knife, row=r, col=c) for r in range(16) for c in range(16)][:206]
-    write(data.labels_path, LABEL_COLUMNS, [*full, label(rater_id="bob"), *cut])
-    assert data.partly_labelled() == [("images/knife_02_view0.jpg", "ann", 206),
-                                      ("images/mug_01_view0.jpg", "bob", 1)]
-
-
-# -- cross-image pairs -----------------------------------------------------------------------
-def cross_dir(root: Path) -> DataDir:
-    """make_dir's directory with a second train object, knife_03."""
-    data = make_dir(root)
-    (root / "images" / "knife_03_view0.jpg").write_bytes(b"")
-    write(data.split_path, SPLIT_COLUMNS, [{"object_id": o, "split": s} for o, s in
-                                           (("mug_01", "train"), ("knife_02", "eval"),
-                                            ("knife_03", "train"))])
-    return data
-
-
-def cross(**changes) -> Preference:
-    row = pref(image_path_j="images/knife_03_view0.jpg", object_id_j="knife_03")
-    row.update(changes)
-    return Preference(**row)
 
 
 def test_an_old_preferences_file_loads_and_appends_unchanged(tmp_path):
@@ -446,19 +314,6 @@ def test_a_cross_image_row_adds_the_columns_to_an_old_file_keeping_every_row(tmp
     with CsvAppender(data.preferences_path, PREFERENCE_COLUMNS) as log:   # reopens the new
         log.append(cross(query_index=4))
     assert len(data.preferences()) == 5
-
-
-def test_cross_image_pairs_are_one_key_whichever_patch_came_first(tmp_path):
-    a = cross()
-    b = cross(image_path="images/knife_03_view0.jpg", object_id="knife_03", row_i=3,
-              col_i=4, row_j=1, col_j=2, image_path_j="images/mug_01_view0.jpg",
-              object_id_j="mug_01", label=0)
-    assert a.unordered_pair == b.unordered_pair
-    assert a.prefers_smaller == b.prefers_smaller
-    same_cells = cross(row_j=1, col_j=2)   # patch (1,2) of two images: a pair, not a self
-    assert same_cells.unordered_pair != Preference(**pref()).unordered_pair
-    assert Preference(**pref(image_path_j="images/mug_01_view0.jpg",
-                             object_id_j="mug_01")) == Preference(**pref())
 
 
 @pytest.mark.parametrize("change, message", [
@@ -524,7 +379,7 @@ def test_a_header_rewrite_that_fails_keeps_the_appender_writing(tmp_path, monkey
 
     with CsvAppender(data.preferences_path, PREFERENCE_COLUMNS) as log:
         with monkeypatch.context() as patch:
-            patch.setattr("affordance_ros.learn.data.atomic_open", full_disk)
+            patch.setattr("affordance_ros.learn.csvfiles.atomic_open", full_disk)
             with pytest.raises(OSError, match="No space"):
                 log.append(cross(query_index=1))
         log.append(Preference(**pref(query_index=2)))
@@ -532,10 +387,3 @@ def test_a_header_rewrite_that_fails_keeps_the_appender_writing(tmp_path, monkey
     assert [(p.query_index, p.image_j) for p in data.preferences()] == [
         (0, "images/mug_01_view0.jpg"), (2, "images/mug_01_view0.jpg"),
         (3, "images/knife_03_view0.jpg")]
-
-
-def test_the_images_a_data_directory_names_include_patch_js(tmp_path):
-    data = cross_dir(tmp_path)
-    write(data.preferences_path, PREFERENCE_COLUMNS + CROSS_COLUMNS,
-          [pref(image_path_j="images/knife_03_view0.jpg", object_id_j="knife_03")])
-    assert named_images(data) == ["images/knife_03_view0.jpg", "images/mug_01_view0.jpg"]
