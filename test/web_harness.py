@@ -6,11 +6,11 @@ import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-from affordance_ros.gui import web
+from affordance_ros.gui import web, web_sessions
 
 
 @contextmanager
-def serving(collection: web.Collection, painting: web.Painting | None = None
+def serving(collection: web_sessions.Collection, painting: web_sessions.Painting | None = None
             ) -> Iterator[str]:
     """The app on a free loopback port in a thread; yields its base URL."""
     import uvicorn

@@ -181,15 +181,16 @@ def add_serve(parser: argparse.ArgumentParser, defaults: dict) -> None:
 
 def run_serve(args: argparse.Namespace, defaults: dict) -> int:
     from ..core.head import load_head
-    from ..gui import web
+    from ..gui import web, web_sessions
     from ..learn import collect
     from ..learn.cache import BackboneSettings, FeatureCache, default_cache_dir
+    from ..learn.overlap import check_counts
     from ..learn.sampling import check_cross_share
 
     if not 0 <= args.port <= 65535:
         raise OptionError(f"--port {args.port}: not in 0..65535")
     names = web.parse_raters(args.raters)
-    web.check_counts(args.target, args.overlap)   # before tokens are written for the raters
+    check_counts(args.target, args.overlap)   # before tokens are written for the raters
     check_cross_share(args.cross_image)
     data = data_preprocessing(args, defaults)
     cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
@@ -198,11 +199,11 @@ def run_serve(args: argparse.Namespace, defaults: dict) -> int:
     options = collect.CollectOptions(args.sampler, args.split, seed=args.seed,
                                      cross_share=args.cross_image)
     tokens = web.load_tokens(data, names, args.new_tokens)
-    collection = web.open_collection(data, cache, tokens, options, args.target, args.overlap,
-                                     initial)
+    collection = web_sessions.open_collection(data, cache, tokens, options, args.target,
+                                              args.overlap, initial)
     try:
         web.serve(collection, args.host, args.port,
-                  web.Painting(data, args.mode, args.input_size), warn=warn)
+                  web_sessions.Painting(data, args.mode, args.input_size), warn=warn)
     finally:
         collection.close()
     for name, rater in collection.raters.items():

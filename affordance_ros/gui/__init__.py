@@ -1,8 +1,13 @@
-"""Annotation windows (matplotlib): the pairwise collector and the patch painter.
+"""The annotation front ends: the desktop windows (matplotlib) and the web server.
 
-Both are thin: they draw, turn key and mouse events into calls on ``collect.Session`` or
-``data`` writers, and redraw. They run headless (Agg) in the tests, which send real
+The windows, the pairwise collector (``collector.py``) and the patch painter (``painter.py``),
+are thin: they draw, turn key and mouse events into calls on ``collect.Session`` or the
+``csvfiles`` writers, and redraw. They run headless (Agg) in the tests, which send real
 matplotlib events to the canvas; :func:`show` refuses a non-interactive backend.
+
+The web server (``affordance serve``: ``web.py``, the HTTP app, over ``web_sessions.py``,
+the raters' and the painter's sessions, and the pages in ``static/``) draws the same boxes
+(:func:`patch_box`, :func:`pair_boxes`) for many raters at once in a browser.
 """
 
 from __future__ import annotations

@@ -14,7 +14,8 @@ appended rewrites its header atomically (:class:`CsvAppender`).
 Readers reject bad input with a one-line :class:`~.records.DataError`
 ``"<file>:<line>: <what>"``. Writers never leave a half-written file
 (:func:`write_csv_atomic`), and annotation logs append, flush and fsync row by row
-(:class:`CsvAppender`) so a crash loses no answer.
+(:class:`CsvAppender`, :class:`SharedAppender` for many sessions at once) so a crash loses
+no answer.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ import logging
 import math
 import os
 import re
+import threading
 import unicodedata
 from collections.abc import Iterable, Iterator
 from contextlib import ExitStack
@@ -435,3 +437,24 @@ def next_query_index(path: str | Path, rater_id: str) -> int:
     return max(indices) + 1 if indices else 0
 
 
+
+class SharedAppender(CsvAppender):
+    """``preferences_train.csv`` for every rater's session: one file handle and one lock, so
+    answers arriving together are written one whole row after the other. A session closes
+    its log when it ends; this one stays open for the other raters until
+    :meth:`close_shared`."""
+
+    def __init__(self, path: str | Path, columns: Iterable[str]) -> None:
+        super().__init__(path, columns)
+        self.lock = threading.Lock()
+
+    def append(self, row: dict | object) -> None:
+        with self.lock:
+            super().append(row)
+
+    def close(self) -> None:
+        """One session ended: the file stays open for the others."""
+
+    def close_shared(self) -> None:
+        with self.lock:
+            super().close()

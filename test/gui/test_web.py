@@ -4,7 +4,6 @@ over HTTP (Starlette's TestClient, and a real server process for kill -9)."""
 from __future__ import annotations
 
 import json
-import os
 import re
 import signal
 import stat
@@ -24,10 +23,10 @@ from web_harness import serving
 from affordance_ros import cli
 from affordance_ros.cli import learning as cli_learning
 from affordance_ros.core.geometry import plan_geometry
-from affordance_ros.gui import pair_boxes, web
+from affordance_ros.gui import pair_boxes, patch_box, web, web_sessions
 from affordance_ros.learn.cache import FeatureCache
 from affordance_ros.learn.collect import CollectError, CollectOptions
-from affordance_ros.learn.csvfiles import PREFERENCE_COLUMNS, read_preferences
+from affordance_ros.learn.csvfiles import read_preferences
 from affordance_ros.learn.datadir import DataDir
 from affordance_ros.learn.sampling import DEFAULT_CROSS_SHARE
 
@@ -56,10 +55,10 @@ def open_web(data, cache):
 
     def open_(raters=("alice", "bob"), target=None, overlap=0, sampler="active", cross=0.0):
         tokens = web.load_tokens(data, raters)
-        collection = web.open_collection(data, cache, tokens,
-                                         CollectOptions(sampler, cross_share=cross), target,
-                                         overlap)
-        client = TestClient(web.create_app(collection, web.Painting(data, "full", 224)))
+        collection = web_sessions.open_collection(data, cache, tokens,
+                                                  CollectOptions(sampler, cross_share=cross),
+                                                  target, overlap)
+        client = TestClient(web.create_app(collection, web_sessions.Painting(data, "full", 224)))
         client.__enter__()
         opened.append(client)
         return collection, client
@@ -168,15 +167,15 @@ def test_tokens_persist_privately_and_can_be_renewed(data):
     assert renewed["alice"] != first["alice"]
     assert json.loads(path.read_text())["bob"] == first["bob"]
     path.write_text(json.dumps({"alice": "short"}))
-    with pytest.raises(web.WebError, match="URL-safe"):
+    with pytest.raises(web_sessions.WebError, match="URL-safe"):
         web.load_tokens(data, ["alice"])
     path.write_text("[")
-    with pytest.raises(web.WebError, match="not JSON"):
+    with pytest.raises(web_sessions.WebError, match="not JSON"):
         web.load_tokens(data, ["alice"])
     path.write_text(json.dumps({"alice": "a" * 22, "bob": "a" * 22}))
-    with pytest.raises(web.WebError, match="same token"):
+    with pytest.raises(web_sessions.WebError, match="same token"):
         web.load_tokens(data, ["alice", "bob"])
-    with pytest.raises(web.WebError, match="no such data directory"):
+    with pytest.raises(web_sessions.WebError, match="no such data directory"):
         web.load_tokens(DataDir(data.root / "missing"), ["alice"])
 
 
@@ -423,8 +422,8 @@ def test_overlap_picks_up_answers_given_while_serving(open_web):
 def test_concurrent_raters_lose_and_duplicate_nothing(data, cache):
     """Eight raters answering at once from threads, each answer sent twice."""
     names = [f"r{k}" for k in range(8)]
-    collection = web.open_collection(data, cache, web.load_tokens(data, names),
-                                     CollectOptions("random"))
+    collection = web_sessions.open_collection(data, cache, web.load_tokens(data, names),
+                                              CollectOptions("random"))
     locks = {name: threading.Lock() for name in names}   # the app's per-rater lock
     acked = {name: 0 for name in names}
 
@@ -455,8 +454,8 @@ def test_one_answer_per_pair_however_many_arrive_at_once(data, cache):
     requests one at a time; its answers run in worker threads)."""
     import httpx
 
-    collection = web.open_collection(data, cache, web.load_tokens(data, ["alice"]),
-                                     CollectOptions())
+    collection = web_sessions.open_collection(data, cache, web.load_tokens(data, ["alice"]),
+                                              CollectOptions())
     headers = auth(collection, "alice")
     body = {"pair": collection.raters["alice"].pair_id, "answer": "1"}
     replies = []
@@ -475,41 +474,13 @@ def test_one_answer_per_pair_however_many_arrive_at_once(data, cache):
     assert len(read_preferences(data.preferences_path, data.grid)) == 1
 
 
-def test_shared_appender_writes_one_row_at_a_time(tmp_path, monkeypatch):
-    """Two threads appending at once never have a write in flight together."""
-    log = web.SharedAppender(tmp_path / "p.csv", PREFERENCE_COLUMNS)
-    inside, overlaps = [0], []
-    real_fsync = os.fsync
-
-    def slow_fsync(fd):
-        inside[0] += 1
-        overlaps.append(inside[0])
-        time.sleep(0.002)
-        real_fsync(fd)
-        inside[0] -= 1
-
-    monkeypatch.setattr(os, "fsync", slow_fsync)
-    row = dict.fromkeys(PREFERENCE_COLUMNS, "1")
-    threads = [threading.Thread(target=lambda: [log.append(row) for _ in range(20)])
-               for _ in range(4)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    log.close()                       # a session ending leaves the file open
-    log.append(row)
-    log.close_shared()
-    assert max(overlaps) == 1
-    assert len((tmp_path / "p.csv").read_text().splitlines()) == 1 + 81
-
-
 def test_a_collection_that_cannot_start_says_why(data, cache):
-    with pytest.raises(web.WebError, match="--target"):
-        web.open_collection(data, cache, {"alice": "a" * 22}, CollectOptions(), target=0)
-    with pytest.raises(web.WebError, match="no raters"):
-        web.open_collection(data, cache, {}, CollectOptions())
+    with pytest.raises(CollectError, match="--target"):
+        web_sessions.open_collection(data, cache, {"alice": "a" * 22}, CollectOptions(), target=0)
+    with pytest.raises(web_sessions.WebError, match="no raters"):
+        web_sessions.open_collection(data, cache, {}, CollectOptions())
     with pytest.raises(CollectError, match="rater id"):
-        web.open_collection(data, cache, {"al ice ": "a" * 22}, CollectOptions())
+        web_sessions.open_collection(data, cache, {"al ice ": "a" * 22}, CollectOptions())
 
 
 # -- the painter -----------------------------------------------------------------------------
@@ -528,7 +499,7 @@ def test_the_web_painter_saves_what_the_desktop_painter_saves(open_web):
     first = paint_state(client, collection, "alice")
     assert (first["index"], first["count"], first["marked"]) == (0, 6, "")
     assert (first["rows"], first["cols"]) == data.grid and len(first["cells"]) == 256
-    x, y, w, h = web.patch_box(plan_geometry(224, 224, "full", 224), 2, 3)
+    x, y, w, h = patch_box(plan_geometry(224, 224, "full", 224), 2, 3)
     assert first["cells"][2 * 16 + 3] == pytest.approx([x + 0.5, y + 0.5, w, h])
     marks = np.zeros(data.grid, bool)
     marks[2, 3:6] = True

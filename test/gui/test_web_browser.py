@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from web_harness import serving
 
-from affordance_ros.gui import web
+from affordance_ros.gui import web, web_sessions
 from affordance_ros.learn.cache import FeatureCache
 from affordance_ros.learn.collect import CollectOptions
 
@@ -66,9 +66,9 @@ def open_collection(tmp_path, tiny_backbone, browser_available):
     cache = FeatureCache(tmp_path / "features", backbone=tiny_backbone)
     opened = []
 
-    def open_(options: CollectOptions) -> web.Collection:
-        opened.append(web.open_collection(data, cache, web.load_tokens(data, ["alice"]),
-                                          options, target=6))
+    def open_(options: CollectOptions) -> web_sessions.Collection:
+        opened.append(web_sessions.open_collection(data, cache, web.load_tokens(data, ["alice"]),
+                                                   options, target=6))
         return opened[-1]
 
     yield open_
@@ -259,7 +259,7 @@ def test_the_painter_page_marks_erases_and_saves(collection):
     from affordance_ros.gui.painter import painted_grid
 
     alice = collection.raters["alice"]
-    painting = web.Painting(collection.data, "full", 224)
+    painting = web_sessions.Painting(collection.data, "full", 224)
     with serving(collection, painting) as base, chromium() as page:
         page.goto(f"{base}/paint#{alice.token}")
         page.wait_for_function("document.getElementById('view').dataset.loaded === '0'")
@@ -298,9 +298,9 @@ def write_screenshot(path: Path, cross: bool = False) -> None:
         data = make_scene_data(Path(tmp) / "data", "full", 224, n_scenes=2, views=2)
         cache = FeatureCache(Path(tmp) / "features",
                              backbone=Backbone("embedded", "cpu", "float32", "full", 224))
-        collection = web.open_collection(data, cache, web.load_tokens(data, ["alice"]),
-                                         CollectOptions(cross_share=1.0 if cross else 0.0),
-                                         target=100)
+        collection = web_sessions.open_collection(data, cache, web.load_tokens(data, ["alice"]),
+                                                  CollectOptions(cross_share=1.0 if cross else 0.0),
+                                                  target=100)
         alice = collection.raters["alice"]
         for value in ["1", "2", "1", "skip", "2", "1"]:
             collection.answer(alice, alice.pair_id, value)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import codecs
 import os
 import re
+import threading
+import time
 
 import pytest
 from data_rows import GRID, IMAGES, cross, cross_dir, label, pref, write
@@ -15,6 +17,7 @@ from affordance_ros.learn.csvfiles import (
     PREFERENCE_COLUMNS,
     SPLIT_COLUMNS,
     CsvAppender,
+    SharedAppender,
     next_query_index,
     read_labels,
     read_preferences,
@@ -387,3 +390,31 @@ def test_a_header_rewrite_that_fails_keeps_the_appender_writing(tmp_path, monkey
     assert [(p.query_index, p.image_j) for p in data.preferences()] == [
         (0, "images/mug_01_view0.jpg"), (2, "images/mug_01_view0.jpg"),
         (3, "images/knife_03_view0.jpg")]
+
+
+def test_shared_appender_writes_one_row_at_a_time(tmp_path, monkeypatch):
+    """Two threads appending at once never have a write in flight together."""
+    log = SharedAppender(tmp_path / "p.csv", PREFERENCE_COLUMNS)
+    inside, overlaps = [0], []
+    real_fsync = os.fsync
+
+    def slow_fsync(fd):
+        inside[0] += 1
+        overlaps.append(inside[0])
+        time.sleep(0.002)
+        real_fsync(fd)
+        inside[0] -= 1
+
+    monkeypatch.setattr(os, "fsync", slow_fsync)
+    row = dict.fromkeys(PREFERENCE_COLUMNS, "1")
+    threads = [threading.Thread(target=lambda: [log.append(row) for _ in range(20)])
+               for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    log.close()                       # a session ending leaves the file open
+    log.append(row)
+    log.close_shared()
+    assert max(overlaps) == 1
+    assert len((tmp_path / "p.csv").read_text().splitlines()) == 1 + 81
