@@ -50,8 +50,8 @@ from affordance_ros.core.head import Head, HeadInfo
 from affordance_ros.learn import collect, evaluation
 from affordance_ros.learn.cache import BackboneSettings, FeatureCache, data_features
 from affordance_ros.learn.datadir import PREPROCESSING_FILE, SPLIT_FILE, DataDir, grid_for
-from affordance_ros.learn.rater import SimulatedRater, graspable_grids
 from affordance_ros.learn.sampling import DEFAULT_REGIME_WEIGHTS
+from affordance_ros.learn.simulated_rater import SimulatedRater, graspable_grids
 from affordance_ros.learn.training import TrainConfig, pair_arrays, train_data_dir, train_head
 from affordance_ros.learn.umd import import_umd
 

@@ -48,7 +48,7 @@ from affordance_ros.learn import collect, evaluation
 from affordance_ros.learn.cache import FeatureCache, data_features
 from affordance_ros.learn.datadir import DataDir, grid_for
 from affordance_ros.learn.metrics import format_metric as fmt
-from affordance_ros.learn.rater import SimulatedRater, graspable_grids
+from affordance_ros.learn.simulated_rater import SimulatedRater, graspable_grids
 from affordance_ros.learn.training import TrainConfig, train_data_dir
 from affordance_ros.learn.umd import AFFORDANCE_CHOICES, import_umd
 

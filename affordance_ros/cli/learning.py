@@ -98,7 +98,7 @@ def run_collect(args: argparse.Namespace, defaults: dict) -> int:
     from ..learn import collect
     from ..learn.cache import BackboneSettings, FeatureCache, default_cache_dir
     from ..learn.csvfiles import read_labels
-    from ..learn.rater import SimulatedRater, graspable_grids
+    from ..learn.simulated_rater import SimulatedRater, graspable_grids
 
     try:
         weights = tuple(float(w) for w in args.regimes.split(","))
@@ -582,8 +582,8 @@ def run_crossval(args: argparse.Namespace, defaults: dict) -> int:
     from ..learn.cache import BackboneSettings, FeatureCache, default_cache_dir
     from ..learn.collect import CollectOptions
     from ..learn.evaluation import write_json
-    from ..learn.rater import RaterError
     from ..learn.sampling import check_cross_share
+    from ..learn.simulated_rater import RaterError
 
     check_writable("--json", args.json)
     check_cross_share(args.cross_image)

@@ -23,7 +23,6 @@ from ..errors import AffordanceError
 from .cache import FeatureCache, data_features
 from .csvfiles import PREFERENCE_COLUMNS, CsvAppender, next_query_index, rater_problem
 from .datadir import DataDir
-from .rater import SIM_PREFIX, SimulatedRater, check_sim_rater_id
 from .records import Preference
 from .sampling import (
     DEFAULT_CROSS_SHARE,
@@ -39,6 +38,7 @@ from .sampling import (
     Sampler,
     build_sampler,
 )
+from .simulated_rater import SIM_PREFIX, SimulatedRater, check_sim_rater_id
 
 ANSWERS = (1, 2, "skip", "quit")
 #: A simulated session gives up after this many queries per wanted answer (all ties).

@@ -4,12 +4,12 @@ objects it was never trained on, with an interval.
 One held-out split of 16 objects moves a mean by 0.06 an image, and the active sampler's
 path swings one run's top-K figures by 0.1, so no single run can rank two heads. Here,
 for each seed s: the objects of the data directory are dealt into K folds (stratified by
-category, shuffled with s); for each fold, a simulated rater (:class:`rater.SimulatedRater`,
-flip rate ``flip``, seed s) answers ``pairs`` pairs of the active sampler (seed s) on the
-OTHER folds' images only (their features and labels are all it sees), a head of each kind
-is trained from those answers (seed s; every kind from the same answers, so kinds are
-compared pair-wise), and scores every image of the fold. Every object is so evaluated
-once per seed by a head trained without it.
+category, shuffled with s); for each fold, a simulated rater
+(:class:`simulated_rater.SimulatedRater`, flip rate ``flip``, seed s) answers ``pairs`` pairs
+of the active sampler (seed s) on the OTHER folds' images only (their features and labels
+are all it sees), a head of each kind is trained from those answers (seed s; every kind from
+the same answers, so kinds are compared pair-wise), and scores every image of the fold.
+Every object is so evaluated once per seed by a head trained without it.
 
 Per image and kind: the pixel metrics of ``evaluate`` (top1_hit, top1_within, top5_hit,
 pixel_auroc, axis_ok: the frame path's refined heatmap, picks and grasps) and the patch
@@ -52,9 +52,9 @@ from .collect import MAX_QUERIES_PER_ANSWER, CollectOptions
 from .csvfiles import CROSS_COLUMNS, PREFERENCE_COLUMNS, read_preferences, write_csv_atomic
 from .datadir import DataDir
 from .metrics import format_metric as fmt
-from .rater import SimulatedRater, graspable_grids
 from .records import DataError, Preference, category_of
 from .sampling import build_sampler
+from .simulated_rater import SimulatedRater, graspable_grids
 from .training import TrainConfig, pair_arrays, train_head
 
 PIXEL = ("top1_hit", "top1_within", "top5_hit", "pixel_auroc", "axis_ok")

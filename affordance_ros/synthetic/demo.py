@@ -46,8 +46,8 @@ from ..learn.csvfiles import LABEL_COLUMNS, SPLIT_COLUMNS, write_csv_atomic
 from ..learn.datadir import DataDir, grid_for
 from ..learn.metrics import GRASP_METRICS, format_metric
 from ..learn.parts import PARTS_FILE, read_parts
-from ..learn.rater import SimulatedRater, graspable_grids
 from ..learn.records import PatchLabel
+from ..learn.simulated_rater import SimulatedRater, graspable_grids
 from ..learn.training import TrainConfig, train_data_dir
 from ..ros import frames
 from ..ros.frames import intrinsics_from_info
