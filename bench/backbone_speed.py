@@ -40,11 +40,12 @@ import numpy as np
 import torch
 
 from affordance_ros.core import engines, grasps
-from affordance_ros.core import heatmap as hm
 from affordance_ros.core.backbone import AUTO_DTYPE_MIN_COSINE, Backbone, _cpu_has_bf16
+from affordance_ros.core.draw import overlay as draw_overlay
 from affordance_ros.core.geometry import Intrinsics
 from affordance_ros.core.head import Head, HeadInfo, ScoringHead
 from affordance_ros.core.images import read_rgb
+from affordance_ros.core.picks import pixel_picks
 from affordance_ros.core.pipeline import Pipeline
 from affordance_ros.core.refine import refined_heatmap
 
@@ -175,12 +176,12 @@ def overhead_rows(rgb: np.ndarray, args) -> list[dict]:
             scores = timed("head", lambda p=pipeline, f=feats: p.head.score(f.tokens))
             heat = timed("heatmap", lambda s=scores, g=geo, c=c: refined_heatmap(
                 s, rgb, g, c.refine_radius))
-            picks = timed("picks", lambda h=heat, s=scores, g=geo: grasps.pixel_picks(
+            picks = timed("picks", lambda h=heat, s=scores, g=geo: pixel_picks(
                 h, s, g, 5, 20.0))
             found = timed("grasps", lambda h=heat, p=picks, g=geo, c=c: grasps.propose(
                 h, p, g, depth, intrinsics, gripper_max_width=c.gripper_max_width,
                 margin=c.grasp_margin))
-            timed("overlay", lambda h=heat, f=found: hm.overlay(rgb, h, grasps=f))
+            timed("overlay", lambda h=heat, f=found: draw_overlay(rgb, h, grasps=f))
         row = {"mode": mode, "dtype": dtype, **{k: statistics.median(v) for k, v in times.items()}}
         row["total"] = row["preprocess"] + row["finish"]
         row["bare"] = row["preprocess"] + row["finish, no overlay"]

@@ -8,14 +8,14 @@ printed: median and fastest per frame, in milliseconds:
 
 - ``heatmap``: ``refine.refined_heatmap`` at the configured radius (what the pipeline
   publishes), and for scale ``unrefined``: ``heatmap.heatmap``;
-- ``pixel picks``: ``grasps.pixel_picks``, top-K with the node's separation;
+- ``pixel picks``: ``picks.pixel_picks``, top-K with the node's separation;
 - ``grasps 2D`` / ``grasps 3D``: ``grasps.propose`` for those K picks without depth / with
   depth and intrinsics (today's grasp stage before #25);
 - ``grasps 3D+check``: the grasp stage as the pipeline runs it since #25 (``grasps.propose``
   with the frame's support plane, then ``collision.check_grasps``: each 3D grasp checked
   against the depth, candidates where the proposal does not clear it), and ``check``
   alone (the candidates and the check, the support plane given);
-- for scale, ``patch top-K``: ``heatmap.top_k``, the patch-centre picks.
+- for scale, ``patch top-K``: ``picks.top_k``, the patch-centre picks.
 
 Run: ``python bench/grasp_cost.py [--repeats 300] [--k 5]``.
 """
@@ -34,6 +34,7 @@ from affordance_ros.config import load_defaults
 from affordance_ros.core import collision, grasps, refine
 from affordance_ros.core import heatmap as hm
 from affordance_ros.core.geometry import Intrinsics, plan_geometry
+from affordance_ros.core.picks import pixel_picks, top_k
 from affordance_ros.synthetic import scenes
 
 WIDTH, HEIGHT = 640, 480
@@ -75,7 +76,7 @@ def main(argv: Sequence[str] | None = None) -> int:
            "margin": float(defaults["grasp_margin"])}
     rgb, depth, intrinsics, geo, scores = frame_inputs()
     refined = refine.refined_heatmap(scores, rgb, geo, radius)
-    picks = grasps.pixel_picks(refined, scores, geo, args.k, separation)
+    picks = pixel_picks(refined, scores, geo, args.k, separation)
     gripper = collision.Gripper.from_settings(defaults)
     support = grasps.support_plane(depth, intrinsics)
     proposed = grasps.propose(refined, picks, geo, depth, intrinsics, support=support, **jaw)
@@ -88,14 +89,14 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     stages = {
         "heatmap": lambda: refine.refined_heatmap(scores, rgb, geo, radius),
-        "pixel picks": lambda: grasps.pixel_picks(refined, scores, geo, args.k, separation),
+        "pixel picks": lambda: pixel_picks(refined, scores, geo, args.k, separation),
         "grasps 2D": lambda: grasps.propose(refined, picks, geo, **jaw),
         "grasps 3D": lambda: grasps.propose(refined, picks, geo, depth, intrinsics, **jaw),
         "grasps 3D+check": checked,
         "check": lambda: collision.check_grasps(proposed, depth, intrinsics, gripper, support,
                                                 jaw["margin"]),
         "unrefined": lambda: hm.heatmap(scores, geo),
-        "patch top-K": lambda: hm.top_k(scores, geo, args.k, separation),
+        "patch top-K": lambda: top_k(scores, geo, args.k, separation),
     }
     times = timed(stages, args.repeats)
     found = checked()

@@ -8,9 +8,9 @@ per seed (``--seeds``: seed s splits the objects with seed s and simulates with 
 against the image's own pixel-level graspable region (grasp rank 1, else wrap-grasp rank 1:
 ``regions/`` of the imported data directory):
 
-- ``patch centres``: the head's top-K cells (``heatmap.top_k``) at their centre pixels, on
+- ``patch centres``: the head's top-K cells (``picks.top_k``) at their centre pixels, on
   the bilinear heatmap;
-- ``pixel``: ``grasps.pixel_picks`` on the same heatmap;
+- ``pixel``: ``picks.pixel_picks`` on the same heatmap;
 - ``pixel + guided r, eps``: the same on the heatmap refined by ``refine.refined_heatmap``
   (radius in patch cells; the pipeline's path).
 
@@ -47,6 +47,7 @@ from affordance_ros.core import grasps, refine
 from affordance_ros.core import heatmap as hm
 from affordance_ros.core.geometry import FrameGeometry
 from affordance_ros.core.images import read_rgb
+from affordance_ros.core.picks import GraspPoint, pixel_picks, top_k
 from affordance_ros.learn import metrics
 from affordance_ros.learn.cache import BackboneSettings
 from affordance_ros.learn.training import TrainConfig, train_data_dir
@@ -81,20 +82,20 @@ class Image:
     region: np.ndarray
 
 
-Variant = Callable[[Image], tuple[np.ndarray, list[hm.GraspPoint]]]
+Variant = Callable[[Image], tuple[np.ndarray, list[GraspPoint]]]
 
 
 def variants(k: int, separation: float, radii: Sequence[float],
              eps_values: Sequence[float]) -> dict[str, Variant]:
     """name -> (image -> the heatmap the picks are read from, the picks)."""
     def patch_centres(image: Image):
-        return hm.heatmap(image.scores, image.geo), hm.top_k(image.scores, image.geo, k,
-                                                             separation)
+        return hm.heatmap(image.scores, image.geo), top_k(image.scores, image.geo, k,
+                                                          separation)
 
     def pixel(radius: float, eps: float) -> Variant:
         def run(image: Image):
             heat = refine.refined_heatmap(image.scores, image.rgb, image.geo, radius, eps)
-            return heat, grasps.pixel_picks(heat, image.scores, image.geo, k, separation)
+            return heat, pixel_picks(heat, image.scores, image.geo, k, separation)
         return run
 
     out: dict[str, Variant] = {"patch centres": patch_centres, "pixel": pixel(0.0, 1.0)}

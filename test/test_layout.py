@@ -84,6 +84,81 @@ def test_only_the_ros_side_imports_rclpy(path: Path) -> None:
         assert name.split(".")[0] not in ROS_PACKAGES, f"{relative}:{line} imports {name}"
 
 
+def _module_name(path: Path) -> str:
+    parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _module_level_imports(path: Path, modules: set[str]) -> set[str]:
+    """The package's modules that ``path`` imports when it is imported or type-checked: every
+    import outside a function or class (under ``if TYPE_CHECKING:`` too), ``from . import x``
+    and ``from .x import y`` alike (``x`` when it is a module, else the package it is in)."""
+    package = path.relative_to(PACKAGE.parent).with_suffix("").parts[:-1]
+    found: set[str] = set()
+    pending = list(ast.parse(path.read_text(), str(path)).body)
+    while pending:
+        node = pending.pop()
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            continue
+        if isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = ".".join([*package[: len(package) - node.level + 1],
+                                 *([node.module] if node.module else [])])
+            else:
+                base = node.module or ""
+            for alias in node.names:
+                found.add(f"{base}.{alias.name}" if f"{base}.{alias.name}" in modules
+                          else base)
+        elif isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names)
+        else:
+            pending.extend(child for child in ast.iter_child_nodes(node)
+                           if isinstance(child, ast.stmt))
+    return found & modules
+
+
+def _import_cycle() -> list[str]:
+    """One circle of module-level imports in the package (empty when there is none)."""
+    paths = {_module_name(p): p for p in _modules()}
+    graph = {name: sorted(_module_level_imports(path, set(paths)) - {name})
+             for name, path in paths.items()}
+    state: dict[str, int] = {}   # 1: on the current path, 2: done
+    path: list[str] = []
+
+    def visit(name: str) -> list[str]:
+        state[name] = 1
+        path.append(name)
+        for target in graph[name]:
+            if state.get(target) == 1:
+                return [*path[path.index(target):], target]
+            if target not in state and (cycle := visit(target)):
+                return cycle
+        path.pop()
+        state[name] = 2
+        return []
+
+    for name in sorted(graph):
+        if name not in state and (cycle := visit(name)):
+            return cycle
+    return []
+
+
+def test_the_import_graph_reads_both_relative_forms() -> None:
+    """``from . import x`` names module x, ``from .x import y`` module x (not a package)."""
+    modules = {_module_name(p) for p in _modules()}
+    found = _module_level_imports(PACKAGE / "core" / "pipeline.py", modules)
+    assert {"affordance_ros.core.collision", "affordance_ros.core.geometry",
+            "affordance_ros.config"} <= found
+    assert "affordance_ros.core" not in found
+
+
+def test_no_module_imports_itself_in_a_circle() -> None:
+    """No circle of imports anywhere in the tree (a lower room that knows a higher room's
+    types, even for type checking only, is no lower room)."""
+    cycle = _import_cycle()
+    assert not cycle, " -> ".join(cycle)
+
+
 _BLOCK_ROS = """
 import importlib, pkgutil, sys
 BLOCKED = {blocked!r}

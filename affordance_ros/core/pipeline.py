@@ -27,11 +27,13 @@ import numpy as np
 from ..config import configured
 from . import collision
 from . import grasps as gr
-from . import heatmap as hm
 from .backbone import Backbone, Features
 from .default_head import fitted, head_label, load_setting
+from .draw import overlay
 from .geometry import FrameGeometry, Intrinsics, deproject, depth_in_range
 from .head import Head, HeadFile
+from .heatmap import no_picks_reason
+from .picks import GraspPoint, pixel_picks
 from .refine import Guide, frame_guide, refined_heatmap
 
 
@@ -41,7 +43,7 @@ class FrameResult:
 
     heatmap: np.ndarray             # (H, W) float32 in [0, 1], original frame size, refined
     scores: np.ndarray              # (rows, cols) raw scores of the scorer in use
-    picks: list[hm.GraspPoint]      # the heatmap's best pixels, best first
+    picks: list[GraspPoint]      # the heatmap's best pixels, best first
     points: np.ndarray              # (K, 3) float32 camera-frame metres at the picks; NaN
     #                                 without depth
     features: Features
@@ -79,14 +81,14 @@ class GraspSettings:
 def grasp_outputs(rgb: np.ndarray, geo: FrameGeometry, scores: np.ndarray,
                   settings: GraspSettings, depth_m: np.ndarray | None = None,
                   intrinsics: Intrinsics | None = None, guide: Guide | None = None
-                  ) -> tuple[np.ndarray, list[hm.GraspPoint], list[gr.Grasp]]:
+                  ) -> tuple[np.ndarray, list[GraspPoint], list[gr.Grasp]]:
     """A scorer's grid as the frame's heatmap (refined by the frame, on ``guide`` when
     given), its top-K pixel picks and one grasp per pick; with depth, each 3D grasp checked
     against it with ``settings.gripper`` (:func:`.collision.check_grasps`)."""
     heat = refined_heatmap(scores, rgb, geo, settings.refine_radius, guide=guide)
-    if hm.no_picks_reason(scores):   # a broken or constant scorer: nothing for a planner
+    if no_picks_reason(scores):   # a broken or constant scorer: nothing for a planner
         return heat, [], []
-    picks = gr.pixel_picks(heat, scores, geo, settings.top_k, settings.min_separation)
+    picks = pixel_picks(heat, scores, geo, settings.top_k, settings.min_separation)
     usable = (depth_m is not None and intrinsics is not None
               and depth_m.shape[:2] == heat.shape)
     support = gr.support_plane(depth_m, intrinsics) if usable and picks else None
@@ -244,12 +246,12 @@ class Pipeline:
         points = deproject(np.array([p.u for p in picks], dtype=int),
                            np.array([p.v for p in picks], dtype=int),
                            depth_m, intrinsics, rgb.shape[:2])
-        image = hm.overlay(rgb, heat, self.overlay_alpha, grasps=found) if want_overlay \
+        image = overlay(rgb, heat, self.overlay_alpha, grasps=found) if want_overlay \
             else None
         timings = dict(timings or {})
         timings["post"] = time.perf_counter() - start
         return FrameResult(heat, scores, picks, points, features, image, timings, found,
-                           "" if picks else hm.no_picks_reason(scores), guide,
+                           "" if picks else no_picks_reason(scores), guide,
                            settings.gripper or self.gripper)
 
 
@@ -303,7 +305,7 @@ def scorer_overlay(rgb: np.ndarray, geo: FrameGeometry, scores: np.ndarray,
     """One scorer's heatmap over the frame with its own grasps, as :meth:`Pipeline.finish`
     would draw them (comparison panels)."""
     heat, _, found = grasp_outputs(rgb, geo, scores, settings)
-    return hm.overlay(rgb, heat, alpha, grasps=found)
+    return overlay(rgb, heat, alpha, grasps=found)
 
 
 def comparison_tiles(pipeline: Pipeline, rgb: np.ndarray, result: FrameResult,

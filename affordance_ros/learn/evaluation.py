@@ -41,7 +41,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..config import load_defaults
-from ..core import heatmap as hm
+from ..core import draw
 from ..core.atomic import atomic_path, write_text
 from ..core.backbone import Features
 from ..core.head import Head
@@ -365,7 +365,7 @@ def _tiles(rgb: np.ndarray, features: Features, scorers: Mapping[str, Scorer],
            top_k: int, min_separation: float) -> list[np.ndarray]:
     tiles = [rgb]
     for scorer in scorers.values():
-        tiles.append(hm.scored_overlay(rgb, scorer(features), features.geometry, top_k,
+        tiles.append(draw.scored_overlay(rgb, scorer(features), features.geometry, top_k,
                                        min_separation))
     return tiles
 

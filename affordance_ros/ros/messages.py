@@ -18,6 +18,7 @@ import numpy as np
 
 from ..config import NODE_NAME
 from ..core.collision import Gripper
+from ..core.draw import score_rgb
 from ..core.encodings import ImageFields, rgb_to_fields, scalar_to_fields
 from ..core.grasps import Grasp
 from ..core.pipeline import FrameResult, planner_grasps
@@ -219,12 +220,6 @@ def gripper_lines(grasp: Grasp, gripper: Gripper) -> list[tuple[float, float, fl
     return gripper.outline(grasp.width, tip)
 
 
-def score_colour(score: float) -> tuple[float, float, float]:
-    """Red (0) through yellow to green (1), for a score in [0, 1] (clipped)."""
-    s = min(max(float(score), 0.0), 1.0) if math.isfinite(score) else 0.0
-    return min(1.0, 2 * (1 - s)), min(1.0, 2 * s), 0.0
-
-
 def image_message(fields: ImageFields, header: Any, types: MessageTypes) -> Any:
     return types.Image(header=header, height=fields.height, width=fields.width,
                        encoding=fields.encoding, is_bigendian=fields.is_bigendian,
@@ -292,7 +287,7 @@ def grasp_markers_message(grasps: list[Grasp], header: Any, types: MessageTypes,
                        rgb=(0.0, 0.0, 0.0), points=[])]
     markers += [_marker(header, types, ns="grasps", marker_id=i, kind=MARKER_LINE_LIST,
                         action=MARKER_ADD, pose=pose_message(g.position, g.quaternion, types),
-                        scale=MARKER_LINE_WIDTH, rgb=score_colour(g.score),
+                        scale=MARKER_LINE_WIDTH, rgb=score_rgb(g.score),
                         points=gripper_lines(g, gripper))
                 for i, g in enumerate(grasps)]
     return types.MarkerArray(markers=markers)

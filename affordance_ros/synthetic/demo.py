@@ -32,8 +32,7 @@ import cv2
 import numpy as np
 
 from ..config import load_defaults
-from ..core import atomic, embedded
-from ..core import heatmap as hm
+from ..core import atomic, draw, embedded
 from ..core.backbone import Backbone
 from ..core.default_head import SHIPPED_HEAD
 from ..core.geometry import Intrinsics, patch_labels
@@ -225,8 +224,9 @@ def grasp_picture(pipeline: Pipeline, rgb: np.ndarray, what: str, scorer: str,
     size = (round(rgb.shape[1] * scale), PICTURE_HEIGHT)
     big = cv2.resize(rgb, size, interpolation=cv2.INTER_LINEAR)
     heat = cv2.resize(result.heatmap, size, interpolation=cv2.INTER_LINEAR)
-    tiles = [hm.draw_grasps(big.copy(), result.grasps, scale),
-             hm.draw_grasps(hm.overlay(big, heat, pipeline.overlay_alpha), result.grasps, scale)]
+    tiles = [draw.draw_grasps(big.copy(), result.grasps, scale),
+             draw.draw_grasps(draw.overlay(big, heat, pipeline.overlay_alpha), result.grasps,
+                              scale)]
     return panel(tiles, [f"{what}: grasps ({scorer})", detail],
                  height=PICTURE_HEIGHT)
 

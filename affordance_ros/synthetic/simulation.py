@@ -260,7 +260,7 @@ def _across(shape: scenes.Primitive, point: np.ndarray, fallback: np.ndarray
 def pose_at_pixel(scene: scenes.Scene, camera: scenes.Camera, u: float, v: float,
                   max_width: float = GRIPPER_MAX_WIDTH) -> GraspPose:
     """The geometry-only grasp for the pick at pixel (u, v) (integer pixel indices, as
-    ``heatmap.GraspPoint``), from the part that pixel shows:
+    ``picks.GraspPoint``), from the part that pixel shows:
 
     - the side of an upright part (a frustum: a bottle's neck, a mug's body): from the side,
       horizontally along its inward normal at the hit, closing around it;

@@ -10,7 +10,7 @@ import pytest
 
 from affordance_ros.core import collision, grasps
 from affordance_ros.core.geometry import Intrinsics
-from affordance_ros.core.heatmap import GraspPoint
+from affordance_ros.core.picks import GraspPoint
 
 WIDTH, HEIGHT, FOCAL = 320, 240, 300.0
 K = Intrinsics(FOCAL, FOCAL, WIDTH / 2, HEIGHT / 2)

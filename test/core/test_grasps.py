@@ -17,15 +17,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from affordance_ros.core import grasps
-from affordance_ros.core import heatmap as hm
 from affordance_ros.core.geometry import FrameGeometry, Intrinsics, plan_geometry
 from affordance_ros.core.grasps import (
     Grasp,
     frame_rotation,
-    pixel_picks,
     region_shape,
     rotation_to_quaternion,
 )
+from affordance_ros.core.heatmap import normalise
+from affordance_ros.core.picks import GraspPoint, pixel_picks
 from affordance_ros.synthetic import scenes
 
 GEO = plan_geometry(240, 320, "full", 224)     # cells of 20 x 15 pixels
@@ -78,47 +78,6 @@ def _check_frame(grasp: Grasp) -> None:
     assert np.dot(grasp.approach, grasp.position) > 0   # facing away from the camera
 
 
-# -- picks -------------------------------------------------------------------------------------
-def test_picks_sit_on_the_pixel_maximum_not_the_patch_centre():
-    heat = np.zeros((240, 320), np.float32)
-    heat[57, 101] = 1.0
-    heat = cv2.GaussianBlur(heat, (0, 0), 3)
-    scores = np.arange(GEO.grid[0] * GEO.grid[1], dtype=float).reshape(GEO.grid)
-    (pick,) = pixel_picks(heat, scores, GEO, 1)
-    assert (pick.u, pick.v) == (101, 57)
-    row, col, _ = GEO.pixel_to_patch(101, 57)
-    assert (pick.row, pick.col) == (row, col) == (3, 5)
-    assert pick.raw_score == scores[3, 5]
-    assert pick.score == pytest.approx(float(heat.max()))
-    centre = hm.top_k(scores, GEO, 1)[0]   # the grid's own best cell: elsewhere
-    assert (centre.u, centre.v) != (101, 57)
-
-
-def test_picks_keep_their_distance_best_first():
-    rng = np.random.default_rng(0)
-    heat = cv2.GaussianBlur(rng.random((240, 320)).astype(np.float32), (0, 0), 8)
-    picks = pixel_picks(heat, _zero_scores(), GEO, 8, 30.0)
-    assert len(picks) == 8
-    assert [p.score for p in picks] == sorted((p.score for p in picks), reverse=True)
-    for i, p in enumerate(picks):
-        for q in picks[:i]:
-            assert math.hypot(p.u - q.u, p.v - q.v) >= 30.0
-    # without a separation, the k best pixels themselves
-    best = pixel_picks(heat, _zero_scores(), GEO, 4)
-    assert sorted(heat[p.v, p.u] for p in best) == sorted(np.sort(heat, axis=None)[-4:])
-
-
-def test_picks_end_when_the_separation_leaves_no_pixel():
-    heat = np.random.default_rng(1).random((240, 320)).astype(np.float32)
-    assert len(pixel_picks(heat, _zero_scores(), GEO, 10, 500.0)) == 1
-    assert pixel_picks(heat, _zero_scores(), GEO, 0) == []
-    assert pixel_picks(np.full_like(heat, -np.inf), _zero_scores(), GEO, 3) == []
-    with pytest.raises(ValueError, match="heatmap is"):
-        pixel_picks(heat[:100], _zero_scores(), GEO, 1)
-    with pytest.raises(ValueError, match="scores are"):
-        pixel_picks(heat, np.zeros((3, 3)), GEO, 1)
-
-
 # -- 2D grasps ----------------------------------------------------------------------------------
 @pytest.mark.parametrize("angle", [0.0, 25.0, 60.0, 90.0, 135.0])
 def test_fingers_close_across_a_capsule_handle(angle):
@@ -153,7 +112,7 @@ def test_the_centre_moves_to_the_middle_of_the_region():
     """A pick off the middle of the handle's cross-section: the grasp centres between the
     edges, along the closing direction only."""
     _, heat = _handle(0.0, thickness=20)
-    pick = hm.GraspPoint(float(heat[115, 150]), 0.0, 7, 7, 150, 115)
+    pick = GraspPoint(float(heat[115, 150]), 0.0, 7, 7, 150, 115)
     (grasp,) = propose(heat, [pick], GEO)
     assert grasp.u == pytest.approx(150.0, abs=1e-9)
     assert grasp.v == pytest.approx(120.0, abs=1.0)
@@ -315,7 +274,7 @@ def test_a_score_spilling_onto_the_table_in_front_of_a_handle_stays_on_the_handl
     depth, mask, intrinsics, camera = _rendered(scenes.Capsule(a, b, radius))
     u, v = _project(camera, intrinsics, (0.0, 0.33, radius))
     heat = _spilling(mask, u, v, 14)   # onto the table below it
-    (grasp,) = propose(heat, [hm.GraspPoint(1.0, 0.0, 0, 0, u, v)], GEO, depth, intrinsics)
+    (grasp,) = propose(heat, [GraspPoint(1.0, 0.0, 0, 0, u, v)], GEO, depth, intrinsics)
     _check_across_top(grasp, camera, a, b, radius)
 
 
@@ -330,7 +289,7 @@ def test_a_pick_on_the_edge_of_a_raised_handle_grasps_the_handle():
     u, _ = _project(camera, intrinsics, (0.0, 0.30, 0.03))
     v = int(np.flatnonzero(mask[:, u]).max()) + 1        # just off its lower edge
     heat = _spilling(mask, u, v, 8)
-    (grasp,) = propose(heat, [hm.GraspPoint(1.0, 0.0, 0, 0, u, v)], GEO, depth, intrinsics)
+    (grasp,) = propose(heat, [GraspPoint(1.0, 0.0, 0, 0, u, v)], GEO, depth, intrinsics)
     _check_across_top(grasp, camera, a, b, radius)
 
 
@@ -349,7 +308,7 @@ def test_an_upright_rod_is_grasped_from_the_side():
         px, py, pz = camera.rotation @ (np.array([x, y - r, z]) - camera.centre)
         u, v = (round(intrinsics.fx * px / pz + intrinsics.cx),
                 round(intrinsics.fy * py / pz + intrinsics.cy))
-        picks.append(hm.GraspPoint(float(heat[v, u]), 0.0, 0, 0, u, v))
+        picks.append(GraspPoint(float(heat[v, u]), 0.0, 0, 0, u, v))
     for grasp in propose(heat, picks, GEO, depth, intrinsics):
         _check_frame(grasp)
         p, approach = np.array(grasp.position), np.array(grasp.approach)
@@ -373,7 +332,7 @@ def test_a_handle_pointing_at_the_camera_is_grasped_from_above_at_its_near_end()
     heat = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), 3)
     heat /= heat.max()
     u, v = _project(camera, intrinsics, (0.0, 0.26 - 0.6 * radius, 0.6 * radius))
-    (grasp,) = propose(heat, [hm.GraspPoint(1.0, 0.0, 0, 0, u, v)], GEO, depth, intrinsics)
+    (grasp,) = propose(heat, [GraspPoint(1.0, 0.0, 0, 0, u, v)], GEO, depth, intrinsics)
     _check_frame(grasp)
     assert _degrees(-np.array(grasp.approach), _world_up(camera)) < 5
     along = camera.rotation @ (np.subtract(b, a) / np.linalg.norm(np.subtract(b, a)))
@@ -391,7 +350,7 @@ def test_a_sloping_handle_is_met_at_right_angles_from_above():
     heat = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), 3)
     heat /= heat.max()
     u, v = _project(camera, intrinsics, (a + b) / 2 + radius * np.array([0, -0.6, 0.8]))
-    (grasp,) = propose(heat, [hm.GraspPoint(1.0, 0.0, 0, 0, u, v)], GEO, depth, intrinsics)
+    (grasp,) = propose(heat, [GraspPoint(1.0, 0.0, 0, 0, u, v)], GEO, depth, intrinsics)
     _check_frame(grasp)
     up = _world_up(camera)
     along = camera.rotation @ ((b - a) / np.linalg.norm(b - a))
@@ -449,7 +408,7 @@ def test_a_window_over_edges_reads_the_surface_not_the_background():
     heat = np.zeros((240, 320), np.float32)
     heat[:, 157:160] = 1.0
     heat = cv2.GaussianBlur(heat, (0, 0), 3)
-    pick = hm.GraspPoint(1.0, 0.0, 8, 7, 158, 120)
+    pick = GraspPoint(1.0, 0.0, 8, 7, 158, 120)
     (grasp,) = propose(heat, [pick], GEO, depth, INTRINSICS)
     assert grasp.u == pytest.approx(158.0)
     assert grasp.position[2] == pytest.approx(0.50, abs=1e-6)
@@ -544,7 +503,7 @@ def test_a_bar_running_off_the_frame_edge_is_grasped_from_above(u):
     heat = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), 4)
     heat[120, u] += 0.01
     heat /= heat.max()
-    (grasp,) = propose(heat, [hm.GraspPoint(1.0, 0.0, 8, 0, u, 120)], GEO, depth, INTRINSICS)
+    (grasp,) = propose(heat, [GraspPoint(1.0, 0.0, 8, 0, u, 120)], GEO, depth, INTRINSICS)
     assert grasp.has_3d
     np.testing.assert_allclose(grasp.approach, (0.0, 0.0, 1.0), atol=0.05)
 
@@ -555,7 +514,7 @@ def test_a_bar_running_off_the_frame_edge_is_grasped_from_above(u):
        separation=st.floats(0.0, 60.0))
 def test_any_heatmap_and_depth_give_nan_free_grasps(seed, blur, hole_fraction, k, separation):
     rng = np.random.default_rng(seed)
-    heat = hm.normalise(cv2.GaussianBlur(rng.random((240, 320)).astype(np.float32), (0, 0),
+    heat = normalise(cv2.GaussianBlur(rng.random((240, 320)).astype(np.float32), (0, 0),
                                          blur))
     depth = rng.uniform(0.3, 1.2, (240, 320)).astype(np.float32)
     depth[rng.random(depth.shape) < hole_fraction] = np.nan

@@ -9,7 +9,9 @@ import pytest
 from affordance_ros.config import load_defaults
 from affordance_ros.core import collision, grasps
 from affordance_ros.core import heatmap as hm
+from affordance_ros.core.draw import overlay
 from affordance_ros.core.geometry import Intrinsics
+from affordance_ros.core.picks import pixel_picks
 from affordance_ros.core.pipeline import GraspSettings, Pipeline, build_pipeline
 from affordance_ros.core.refine import refined_heatmap
 from affordance_ros.synthetic import scenes
@@ -34,7 +36,7 @@ def test_finish_refines_picks_pixels_and_gives_one_grasp_per_pick(tiny_backbone,
     geo = result.features.geometry
     np.testing.assert_array_equal(result.heatmap,
                                   refined_heatmap(result.scores, frame.rgb, geo, 1.0))
-    assert result.picks == grasps.pixel_picks(result.heatmap, result.scores, geo, 4, 15.0)
+    assert result.picks == pixel_picks(result.heatmap, result.scores, geo, 4, 15.0)
     assert len(result.grasps) == len(result.picks) == 4
     assert [g.pick for g in result.grasps] == result.picks
     assert all(g.has_3d and g.width <= 0.03 for g in result.grasps)
@@ -45,9 +47,9 @@ def test_finish_refines_picks_pixels_and_gives_one_grasp_per_pick(tiny_backbone,
                                       grasps.support_plane(depth, intrinsics), 0.005)
     assert result.grasps == expected and all(g.collision for g in expected)
     assert pipeline.grasp_settings.gripper.max_width == 0.03
-    drawn = hm.overlay(frame.rgb, result.heatmap, pipeline.overlay_alpha, grasps=expected)
+    drawn = overlay(frame.rgb, result.heatmap, pipeline.overlay_alpha, grasps=expected)
     np.testing.assert_array_equal(result.overlay, drawn)
-    assert not np.array_equal(result.overlay, hm.overlay(frame.rgb, result.heatmap))
+    assert not np.array_equal(result.overlay, overlay(frame.rgb, result.heatmap))
 
 
 @pytest.mark.parametrize("far", [65.535, 1e30])

@@ -16,8 +16,8 @@ from matplotlib.patches import Rectangle
 
 from affordance_ros import cli
 from affordance_ros.core.backbone import Backbone
-from affordance_ros.core.heatmap import top_k
 from affordance_ros.core.images import read_rgb
+from affordance_ros.core.picks import top_k
 from affordance_ros.gui.collector import CollectorWindow
 from affordance_ros.gui.painter import PainterWindow
 from affordance_ros.learn import collect
