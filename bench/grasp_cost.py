@@ -35,6 +35,7 @@ from affordance_ros.core import collision, grasps, refine
 from affordance_ros.core import heatmap as hm
 from affordance_ros.core.geometry import Intrinsics, plan_geometry
 from affordance_ros.core.picks import pixel_picks, top_k
+from affordance_ros.core.support import support_plane
 from affordance_ros.synthetic import scenes
 
 WIDTH, HEIGHT = 640, 480
@@ -78,11 +79,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     refined = refine.refined_heatmap(scores, rgb, geo, radius)
     picks = pixel_picks(refined, scores, geo, args.k, separation)
     gripper = collision.Gripper.from_settings(defaults)
-    support = grasps.support_plane(depth, intrinsics)
+    support = support_plane(depth, intrinsics)
     proposed = grasps.propose(refined, picks, geo, depth, intrinsics, support=support, **jaw)
 
     def checked() -> list[grasps.Grasp]:
-        plane = grasps.support_plane(depth, intrinsics)
+        plane = support_plane(depth, intrinsics)
         return collision.check_grasps(
             grasps.propose(refined, picks, geo, depth, intrinsics, support=plane, **jaw),
             depth, intrinsics, gripper, plane, jaw["margin"])

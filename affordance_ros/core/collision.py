@@ -50,7 +50,9 @@ from typing import Any, ClassVar
 import numpy as np
 
 from .geometry import Intrinsics
-from .grasps import Grasp, SupportPlane, rotation_to_quaternion
+from .grasps import Grasp
+from .rotation import rotation_to_quaternion
+from .support import SupportPlane
 
 #: Grasp check outcomes (``Grasp.collision``); "" is a grasp without 3D fields.
 FREE, COLLIDES, UNKNOWN = "free", "collides", "unknown"

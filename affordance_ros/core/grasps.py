@@ -11,7 +11,7 @@ Numpy and OpenCV only (core: no rclpy, no torch). One grasp per pick:
   (a score that spills from a handle onto the table behind it no longer turns the fingers
   along the handle), grown from the front-most surface pixel next to a pick on an edge or
   a hole, and the extent ends where the depth along the closing line jumps (half way
-  through the holes an edge leaves). Where the frame has a support plane (below) and the
+  through the holes an edge leaves). Where the frame has a support plane (:mod:`.support`) and the
   pick stands above it, only what stands above it counts, and the extent is the part's,
   not the score's (the fingers must clear all of it): a handle lying on a table meets it
   without a depth jump on its near side;
@@ -43,15 +43,27 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from numpy.typing import ArrayLike
 
 from .geometry import FrameGeometry, Intrinsics
 from .picks import GraspPoint
+from .rotation import (
+    Vec3,
+    add,
+    cross,
+    dot,
+    frame_rotation,
+    frame_rows,
+    pixel_ray,
+    rows_to_quaternion,
+    scaled,
+    sub,
+    unit,
+)
+from .support import MIN_RAY_COSINE, SupportPlane, camera_xy, depth_plane, support_plane
 
 #: Half-side of the square window around a pick whose region is measured, in patch cells.
 WINDOW_CELLS = 1.5
@@ -68,21 +80,6 @@ _SHAPE_SIDE = 40
 _PLANE_SIDE = 12
 #: Fewest surface points a plane is fitted to; with fewer the normal faces the camera.
 _MIN_PLANE_POINTS = 6
-#: A ray meeting the fitted plane at a smaller cosine than this is grazing: lifted at the
-#: read depth instead.
-_MIN_RAY_COSINE = 0.15
-#: A direction from a cross product shorter than this (vectors within ~6 degrees of
-#: parallel) is noise, not a direction.
-_MIN_DIRECTION = 0.1
-#: Support plane: pixels sampled across the frame's shorter side, points its hypotheses are
-#: scored on, hypotheses (three points each, from a fixed seed: the same frame gives the
-#: same plane), inlier distance (m) and the fewest inliers, as a share of the valid samples,
-#: for the dominant plane to count as the surface objects stand on.
-_SUPPORT_SIDE = 32
-_SUPPORT_SCORED = 256
-_SUPPORT_HYPOTHESES = 128
-_SUPPORT_TOLERANCE = 0.005
-_MIN_SUPPORT_SHARE = 0.25
 #: A part whose direction is closer to the support's normal than this cosine (20 degrees)
 #: stands upright: grasped from the side.
 _UPRIGHT_COSINE = math.cos(math.radians(20))
@@ -426,31 +423,31 @@ def _lift(grasp: Grasp, depth_m: np.ndarray, intrinsics: Intrinsics, cell: float
         z0 = _surface_depth(depth_m[_window(depth_m.shape, cu, cv, max(3, round(cell)))])
     if z0 is None:
         return grasp
-    ray = _ray(grasp.u, grasp.v, intrinsics)
+    ray = pixel_ray(grasp.u, grasp.v, intrinsics)
     position = (ray[0] * z0, ray[1] * z0, z0)
     normal = _surface_normal(depth_m, intrinsics, cu, cv, max(3, round(cell / 2)), z0, ray)
-    offset = _dot(normal, position)
+    offset = dot(normal, position)
     cos, sin = math.cos(grasp.angle), math.sin(grasp.angle)
     half_px = max(grasp.width_px, 1.0) / 2
     ends = []
     for side in (-1.0, 1.0):   # the extent's ends, where their rays meet the fitted plane
-        end = _ray(grasp.u + side * half_px * cos, grasp.v + side * half_px * sin, intrinsics)
-        facing = _dot(normal, end)
-        grazing = abs(facing) < _MIN_RAY_COSINE * math.sqrt(_dot(end, end))
+        end = pixel_ray(grasp.u + side * half_px * cos, grasp.v + side * half_px * sin, intrinsics)
+        facing = dot(normal, end)
+        grazing = abs(facing) < MIN_RAY_COSINE * math.sqrt(dot(end, end))
         scale = z0 if grazing else offset / facing
         ends.append((end[0] * scale, end[1] * scale, end[2] * scale))
-    span = _sub(ends[1], ends[0])
-    across = _sub(span, _scale(normal, _dot(span, normal)))   # on the surface, across it
-    width_m = min(math.sqrt(_dot(across, across)) + margin, gripper_max_width)
-    approach, closing = _scale(normal, -1.0), span
+    span = sub(ends[1], ends[0])
+    across = sub(span, scaled(normal, dot(span, normal)))   # on the surface, across it
+    width_m = min(math.sqrt(dot(across, across)) + margin, gripper_max_width)
+    approach, closing = scaled(normal, -1.0), span
     if support is not None:
         approach, closing, position = _support_frame(
             depth_m, intrinsics, grasp, (cu, cv, max(3, round(cell / 2), math.ceil(half_px))),
             position, span, (width_m - margin) / 2, support)
-    rows = _frame_rows(approach, closing)
+    rows = frame_rows(approach, closing)
     return Grasp(grasp.pick, grasp.u, grasp.v, grasp.angle, grasp.width_px, grasp.elongation,
                  grasp.score, position, (rows[0][2], rows[1][2], rows[2][2]),
-                 (rows[0][0], rows[1][0], rows[2][0]), _quaternion(rows), width_m)
+                 (rows[0][0], rows[1][0], rows[2][0]), rows_to_quaternion(rows), width_m)
 
 
 def _support_frame(depth_m: np.ndarray, intrinsics: Intrinsics, grasp: Grasp,
@@ -469,37 +466,37 @@ def _support_frame(depth_m: np.ndarray, intrinsics: Intrinsics, grasp: Grasp,
     (without it, across the major axis lifted onto the support)."""
     up = support.up
     line = _part_direction(depth_m, intrinsics, grasp, window[2], support)
-    length = 0.0 if line is None else math.sqrt(_dot(line, line))
-    rise = _dot(line, up) / length if length > 0 else None
+    length = 0.0 if line is None else math.sqrt(dot(line, line))
+    rise = dot(line, up) / length if length > 0 else None
     if rise is not None and abs(rise) > _UPRIGHT_COSINE:
-        ray = _ray(grasp.u, grasp.v, intrinsics)
-        inward = _sub(ray, _scale(up, _dot(ray, up)))   # the ray, made horizontal
-        flat = math.sqrt(_dot(inward, inward))
-        if flat > _MIN_RAY_COSINE * math.sqrt(_dot(ray, ray)):   # not looking straight down
-            inward = _scale(inward, 1.0 / flat)
-            return inward, _cross(up, inward), position
+        ray = pixel_ray(grasp.u, grasp.v, intrinsics)
+        inward = sub(ray, scaled(up, dot(ray, up)))   # the ray, made horizontal
+        flat = math.sqrt(dot(inward, inward))
+        if flat > MIN_RAY_COSINE * math.sqrt(dot(ray, ray)):   # not looking straight down
+            inward = scaled(inward, 1.0 / flat)
+            return inward, cross(up, inward), position
     closing = None
     if rise is not None:
-        along = _scale(line, 1.0 / length)
-        closing = _unit(_cross(along, up))   # horizontal, across the part; None if upright
+        along = scaled(line, 1.0 / length)
+        closing = unit(cross(along, up))   # horizontal, across the part; None if upright
     if closing is None and (axis := _lifted_direction(
             grasp.u, grasp.v, grasp.angle + math.pi / 2, intrinsics, up)) is not None:
-        closing = _unit(_cross(up, axis))
+        closing = unit(cross(up, axis))
     if closing is None:   # the major axis' ray plane is the support's: across the extent,
         # else (no extent either) the camera's x axis laid on the support
-        closing = (_unit(_sub(span, _scale(up, _dot(span, up))))
-                   or _unit(_sub((1.0, 0.0, 0.0), _scale(up, up[0])))
-                   or _cross(up, (0.0, 1.0, 0.0)))   # up is the x axis: unit already
-    if _dot(closing, span) < 0:
-        closing = _scale(closing, -1.0)
+        closing = (unit(sub(span, scaled(up, dot(span, up))))
+                   or unit(sub((1.0, 0.0, 0.0), scaled(up, up[0])))
+                   or cross(up, (0.0, 1.0, 0.0)))   # up is the x axis: unit already
+    if dot(closing, span) < 0:
+        closing = scaled(closing, -1.0)
     if (rise is not None and _LYING_SINE <= abs(rise) <= _UPRIGHT_COSINE
             and grasp.elongation >= _MIN_SLOPE_ELONGATION):
-        toward = _cross(closing, along)   # at right angles to the part and the fingers
-        toward = _scale(toward, (1.0 if _dot(toward, up) > 0 else -1.0)
-                        / math.sqrt(_dot(toward, toward)))
-        return _scale(toward, -1.0), closing, position
-    return (_scale(up, -1.0), closing,
-            _top(depth_m, intrinsics, window, position, (closing, _cross(up, closing), up),
+        toward = cross(closing, along)   # at right angles to the part and the fingers
+        toward = scaled(toward, (1.0 if dot(toward, up) > 0 else -1.0)
+                        / math.sqrt(dot(toward, toward)))
+        return scaled(toward, -1.0), closing, position
+    return (scaled(up, -1.0), closing,
+            _top(depth_m, intrinsics, window, position, (closing, cross(up, closing), up),
                  reach, support))
 
 
@@ -524,8 +521,8 @@ def _part_direction(depth_m: np.ndarray, intrinsics: Intrinsics, grasp: Grasp, r
         z = _surface_depth(depth_m[_window(depth_m.shape, round(u), round(v), 1)])
         if z is None:
             return None
-        ends.append(_scale(_ray(u, v, intrinsics), z))
-    return _sub(ends[1], ends[0])
+        ends.append(scaled(pixel_ray(u, v, intrinsics), z))
+    return sub(ends[1], ends[0])
 
 
 def _lifted_direction(u: float, v: float, angle: float, intrinsics: Intrinsics,
@@ -533,13 +530,13 @@ def _lifted_direction(u: float, v: float, angle: float, intrinsics: Intrinsics,
     """The direction on planes of normal ``up`` that the image shows at (u, v) along
     ``angle``: where the plane of rays through that image line meets them (the same at any
     height), unit; None when the two planes are parallel."""
-    ray = _ray(u, v, intrinsics)
+    ray = pixel_ray(u, v, intrinsics)
     image = (math.cos(angle) / intrinsics.fx, math.sin(angle) / intrinsics.fy, 0.0)
-    direction = _cross(_cross(ray, image), up)
-    length = math.sqrt(_dot(direction, direction))
-    if not length > 1e-9 * math.sqrt(_dot(ray, ray) * _dot(image, image)):
+    direction = cross(cross(ray, image), up)
+    length = math.sqrt(dot(direction, direction))
+    if not length > 1e-9 * math.sqrt(dot(ray, ray) * dot(image, image)):
         return None
-    return _scale(direction, 1.0 / length)
+    return scaled(direction, 1.0 / length)
 
 
 def _top(depth_m: np.ndarray, intrinsics: Intrinsics, window: tuple[int, int, int],
@@ -562,7 +559,7 @@ def _top(depth_m: np.ndarray, intrinsics: Intrinsics, window: tuple[int, int, in
     zs = z[vv, uu].astype(np.float64)
     # from the origin, elementwise (a tiny matrix product may start BLAS threads)
     dz = zs - position[2]
-    xs, ys = _camera_xy(uu, vv, zs, rows.start, cols.start, stride, intrinsics)
+    xs, ys = camera_xy(uu, vv, zs, rows.start, cols.start, stride, intrinsics)
     dx, dy = xs - position[0], ys - position[1]
     across = dx * closing[0] + dy * closing[1] + dz * closing[2]
     rise = dx * toward[0] + dy * toward[1] + dz * toward[2]
@@ -575,103 +572,8 @@ def _top(depth_m: np.ndarray, intrinsics: Intrinsics, window: tuple[int, int, in
         return position
     top = float(rise[keep].max())
     between = across[keep & (rise >= top - _TOP_BAND)]
-    centre = float(between.sum()) / between.size   # their mean, as in _depth_plane
-    return _add(position, _add(_scale(closing, centre), _scale(toward, top)))
-
-
-Vec3 = tuple[float, float, float]
-
-
-def _ray(u: float, v: float, intrinsics: Intrinsics) -> Vec3:
-    """The ray of pixel coordinates (u, v) scaled to unit depth."""
-    return (u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy, 1.0
-
-
-def _dot(a: Vec3, b: Vec3) -> float:
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-def _add(a: Vec3, b: Vec3) -> Vec3:
-    return a[0] + b[0], a[1] + b[1], a[2] + b[2]
-
-
-def _sub(a: Vec3, b: Vec3) -> Vec3:
-    return a[0] - b[0], a[1] - b[1], a[2] - b[2]
-
-
-def _scale(a: Vec3, k: float) -> Vec3:
-    return a[0] * k, a[1] * k, a[2] * k
-
-
-def _unit(a: Vec3) -> Vec3 | None:
-    """``a`` scaled to unit length; None when it is too short to give a direction
-    (_MIN_DIRECTION: a cross product of nearly parallel vectors)."""
-    norm = math.sqrt(_dot(a, a))
-    return _scale(a, 1.0 / norm) if norm > _MIN_DIRECTION else None
-
-
-def _cross(a: Vec3, b: Vec3) -> Vec3:
-    return a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
-
-
-@dataclass(frozen=True)
-class SupportPlane:
-    """The plane the objects stand on, camera optical frame: unit normal ``up``, out of it
-    towards the camera, and ``offset`` = up . p for its points p (m)."""
-
-    up: Vec3
-    offset: float
-
-    def height(self, point: Vec3) -> float:
-        """How far (m) ``point`` stands above the plane (negative: below)."""
-        return _dot(self.up, point) - self.offset
-
-
-def support_plane(depth_m: np.ndarray, intrinsics: Intrinsics) -> SupportPlane | None:
-    """The frame's dominant plane, taken for the surface the objects stand on (a table, a
-    bin's floor): RANSAC over a sparse grid of its valid depths, refitted by least squares
-    in depth to its inliers; None when it holds fewer than _MIN_SUPPORT_SHARE of them or the
-    camera sees it edge-on (grasps then approach along the local surface normal)."""
-    height, width = depth_m.shape[:2]
-    stride = max(1, min(height, width) // _SUPPORT_SIDE)
-    first = stride // 2
-    z = depth_m[first::stride, first::stride]
-    vv, uu = np.nonzero((z > 0) & (z < np.inf))   # NaN compares false
-    if vv.size < _SUPPORT_SIDE:
-        return None
-    zs = z[vv, uu].astype(np.float64)
-    xs, ys = _camera_xy(uu, vv, zs, first, first, stride, intrinsics)
-    # elementwise throughout (a tiny matrix product may start BLAS threads)
-    chosen = np.random.default_rng(0).integers(0, len(zs), (_SUPPORT_HYPOTHESES, 3))
-    px, py, pz = xs[chosen], ys[chosen], zs[chosen]
-    ax, ay, az = px[:, 1] - px[:, 0], py[:, 1] - py[:, 0], pz[:, 1] - pz[:, 0]
-    bx, by, bz = px[:, 2] - px[:, 0], py[:, 2] - py[:, 0], pz[:, 2] - pz[:, 0]
-    nx, ny, nz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
-    lengths = np.sqrt(nx * nx + ny * ny + nz * nz)
-    usable = lengths > 1e-12
-    lengths[~usable] = 1.0
-    nx, ny, nz = nx / lengths, ny / lengths, nz / lengths
-    offsets = nx * px[:, 0] + ny * py[:, 0] + nz * pz[:, 0]
-    step = max(1, -(-len(zs) // _SUPPORT_SCORED))
-    sx, sy, sz = xs[::step, None], ys[::step, None], zs[::step, None]
-    distances = sx * nx   # |sx nx + sy ny + sz nz - offsets|, in place
-    distances += sy * ny
-    distances += sz * nz
-    distances -= offsets
-    votes = np.count_nonzero(np.abs(distances, out=distances) <= _SUPPORT_TOLERANCE, axis=0)
-    best = int(np.argmax(np.where(usable, votes, -1)))
-    inliers = (np.abs(xs * nx[best] + ys * ny[best] + zs * nz[best] - offsets[best])
-               <= _SUPPORT_TOLERANCE)
-    if np.count_nonzero(inliers) < _MIN_SUPPORT_SHARE * len(zs):
-        return None
-    fit = _depth_plane(xs[inliers], ys[inliers], zs[inliers])
-    if fit is None:
-        return None
-    up, centroid = fit   # out of the plane towards the camera, at the origin
-    offset = _dot(up, centroid)
-    if -offset < _MIN_RAY_COSINE * math.sqrt(_dot(centroid, centroid)):   # edge-on
-        return None
-    return SupportPlane(up, offset)
+    centre = float(between.sum()) / between.size   # their mean, as in depth_plane
+    return add(position, add(scaled(closing, centre), scaled(toward, top)))
 
 
 def _surface_depth(window: np.ndarray) -> float | None:
@@ -699,95 +601,14 @@ def _surface_normal(depth_m: np.ndarray, intrinsics: Intrinsics, u: int, v: int,
     z = depth_m[first_row:rows.stop:stride, first_col:cols.stop:stride]
     ok = (z > 0) & (np.abs(z - z0) <= DEPTH_BAND)   # NaN compares false
     vv, uu = np.nonzero(ok)
-    length = math.sqrt(_dot(ray, ray))
+    length = math.sqrt(dot(ray, ray))
     back = (-ray[0] / length, -ray[1] / length, -ray[2] / length)
     if uu.size < _MIN_PLANE_POINTS:
         return back
     zs = z[vv, uu].astype(np.float64)
-    fit = _depth_plane(*_camera_xy(uu, vv, zs, first_row, first_col, stride, intrinsics), zs)
-    if fit is None or -_dot(fit[0], ray) < _MIN_RAY_COSINE * length:  # edge-on or from
+    fit = depth_plane(*camera_xy(uu, vv, zs, first_row, first_col, stride, intrinsics), zs)
+    if fit is None or -dot(fit[0], ray) < MIN_RAY_COSINE * length:  # edge-on or from
         return back                                    # behind: noise, not a surface to approach
     return fit[0]
-
-
-def _camera_xy(uu: np.ndarray, vv: np.ndarray, zs: np.ndarray, first_row: int, first_col: int,
-               stride: int, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
-    """Camera-frame x and y (m) at depths ``zs`` of the samples (vv, uu) of a depth grid
-    taken every ``stride`` pixels from pixel row ``first_row``, column ``first_col``."""
-    return ((uu * stride + (first_col - intrinsics.cx)) * (zs / intrinsics.fx),
-            (vv * stride + (first_row - intrinsics.cy)) * (zs / intrinsics.fy))
-
-
-def _depth_plane(xs: np.ndarray, ys: np.ndarray, zs: np.ndarray) -> tuple[Vec3, Vec3] | None:
-    """The plane z = a x + b y + c fitted by least squares in depth (the sensor's noise is
-    along z; a surface the camera sees is a function of x, y) to the points xs, ys, zs: its
-    unit normal facing the camera (z < 0) and the points' centroid; None when they are on
-    one line."""
-    count = xs.size   # the means as ndarray.mean computes them, without its wrapper
-    centroid = (float(xs.sum()) / count, float(ys.sum()) / count, float(zs.sum()) / count)
-    xs, ys, zs = xs - centroid[0], ys - centroid[1], zs - centroid[2]
-    sxx, syy, sxy = float(xs @ xs), float(ys @ ys), float(xs @ ys)
-    sxz, syz = float(xs @ zs), float(ys @ zs)
-    det = sxx * syy - sxy * sxy
-    if not det > 1e-9 * (sxx + syy) ** 2:   # on one line (or one point): no plane
-        return None
-    a, b = (sxz * syy - syz * sxy) / det, (syz * sxx - sxz * sxy) / det
-    norm = math.sqrt(a * a + b * b + 1.0)
-    return (a / norm, b / norm, -1.0 / norm), centroid
-
-
-def frame_rotation(approach: ArrayLike, closing: ArrayLike) -> np.ndarray:
-    """The right-handed grasp frame as a rotation matrix: z = ``approach`` (normalised), x =
-    ``closing`` made perpendicular to it (any perpendicular when it is parallel), y = z x x."""
-    return np.array(_frame_rows(tuple(float(c) for c in np.ravel(approach)),
-                                tuple(float(c) for c in np.ravel(closing))))
-
-
-def _frame_rows(approach: Vec3, closing: Vec3) -> tuple[Vec3, Vec3, Vec3]:
-    """:func:`frame_rotation`'s matrix as rows of plain floats (a grasp's lift reads its
-    columns and quaternion without a numpy round trip)."""
-    length = math.sqrt(_dot(approach, approach))
-    if not length > 0:
-        raise ValueError(f"approach must be a non-zero vector, got {approach}")
-    z = approach[0] / length, approach[1] / length, approach[2] / length
-    x = _sub(closing, _scale(z, _dot(closing, z)))
-    norm = math.sqrt(_dot(x, x))
-    if not norm > 1e-9 * math.sqrt(_dot(closing, closing)):
-        # parallel (or no closing direction): the camera axis least along z, crossed with it
-        helper = [0.0, 0.0, 0.0]
-        helper[int(np.argmin(np.abs(z)))] = 1.0
-        x = _cross(helper, z)
-        norm = math.sqrt(_dot(x, x))
-    x = x[0] / norm, x[1] / norm, x[2] / norm
-    y = _cross(z, x)
-    return (x[0], y[0], z[0]), (x[1], y[1], z[1]), (x[2], y[2], z[2])
-
-
-def rotation_to_quaternion(rotation: np.ndarray) -> tuple[float, float, float, float]:
-    """Unit quaternion (x, y, z, w), w >= 0, of a rotation matrix (Shepperd's method: the
-    largest of w, x, y, z is found first, so no branch divides by a small number)."""
-    m = np.asarray(rotation, dtype=np.float64)
-    if m.shape != (3, 3):
-        raise ValueError(f"a rotation matrix is 3x3, got {m.shape}")
-    return _quaternion(m.tolist())
-
-
-def _quaternion(m: Sequence[Sequence[float]]) -> tuple[float, float, float, float]:
-    """:func:`rotation_to_quaternion` of a matrix given as rows of plain floats."""
-    trace = m[0][0] + m[1][1] + m[2][2]
-    if trace > 0:
-        s = 2.0 * math.sqrt(1.0 + trace)
-        q = ((m[2][1] - m[1][2]) / s, (m[0][2] - m[2][0]) / s, (m[1][0] - m[0][1]) / s, s / 4)
-    elif m[0][0] >= m[1][1] and m[0][0] >= m[2][2]:
-        s = 2.0 * math.sqrt(max(1.0 + m[0][0] - m[1][1] - m[2][2], 1e-300))
-        q = (s / 4, (m[0][1] + m[1][0]) / s, (m[0][2] + m[2][0]) / s, (m[2][1] - m[1][2]) / s)
-    elif m[1][1] >= m[2][2]:
-        s = 2.0 * math.sqrt(max(1.0 + m[1][1] - m[0][0] - m[2][2], 1e-300))
-        q = ((m[0][1] + m[1][0]) / s, s / 4, (m[1][2] + m[2][1]) / s, (m[0][2] - m[2][0]) / s)
-    else:
-        s = 2.0 * math.sqrt(max(1.0 + m[2][2] - m[0][0] - m[1][1], 1e-300))
-        q = ((m[0][2] + m[2][0]) / s, (m[1][2] + m[2][1]) / s, s / 4, (m[1][0] - m[0][1]) / s)
-    norm = math.sqrt(sum(c * c for c in q)) * (1.0 if q[3] >= 0 else -1.0)
-    return (q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm)
 
 

@@ -35,6 +35,7 @@ from .head import Head, HeadFile
 from .heatmap import no_picks_reason
 from .picks import GraspPoint, pixel_picks
 from .refine import Guide, frame_guide, refined_heatmap
+from .support import support_plane
 
 
 @dataclass
@@ -91,7 +92,7 @@ def grasp_outputs(rgb: np.ndarray, geo: FrameGeometry, scores: np.ndarray,
     picks = pixel_picks(heat, scores, geo, settings.top_k, settings.min_separation)
     usable = (depth_m is not None and intrinsics is not None
               and depth_m.shape[:2] == heat.shape)
-    support = gr.support_plane(depth_m, intrinsics) if usable and picks else None
+    support = support_plane(depth_m, intrinsics) if usable and picks else None
     found = gr.propose(heat, picks, geo, depth_m, intrinsics,
                        gripper_max_width=settings.gripper_max_width,
                        margin=settings.grasp_margin, support=support)

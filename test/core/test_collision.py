@@ -11,12 +11,14 @@ import pytest
 from affordance_ros.core import collision, grasps
 from affordance_ros.core.geometry import Intrinsics
 from affordance_ros.core.picks import GraspPoint
+from affordance_ros.core.rotation import frame_rows, rotation_to_quaternion, rows_to_quaternion
+from affordance_ros.core.support import SupportPlane
 
 WIDTH, HEIGHT, FOCAL = 320, 240, 300.0
 K = Intrinsics(FOCAL, FOCAL, WIDTH / 2, HEIGHT / 2)
 TABLE = 0.6
 #: the table in the camera frame: up towards the camera, up . p = -TABLE on it
-SUPPORT = grasps.SupportPlane((0.0, 0.0, -1.0), -TABLE)
+SUPPORT = SupportPlane((0.0, 0.0, -1.0), -TABLE)
 GRIPPER = collision.Gripper()
 #: a handle 2 cm wide and 2 cm high lying along the camera's y axis, centred under it
 HANDLE = (-0.01, 0.01, -0.08, 0.08, 0.02)
@@ -39,10 +41,10 @@ def render(*boxes: tuple[float, float, float, float, float]) -> np.ndarray:
 def top_down(depth: np.ndarray, width: float = 0.03) -> grasps.Grasp:
     """The proposal at the handle's middle: from straight above, closing along x."""
     z = float(depth[HEIGHT // 2, WIDTH // 2])
-    rows = grasps._frame_rows((0.0, 0.0, 1.0), (1.0, 0.0, 0.0))
+    rows = frame_rows((0.0, 0.0, 1.0), (1.0, 0.0, 0.0))
     pick = GraspPoint(0.8, 1.0, 0, 0, WIDTH // 2, HEIGHT // 2)
     return grasps.Grasp(pick, WIDTH / 2, HEIGHT / 2, 0.0, 10.0, 4.0, 0.8, (0.0, 0.0, z),
-                        (0.0, 0.0, 1.0), (1.0, 0.0, 0.0), grasps._quaternion(rows), width)
+                        (0.0, 0.0, 1.0), (1.0, 0.0, 0.0), rows_to_quaternion(rows), width)
 
 
 def choose(depth: np.ndarray, grasp: grasps.Grasp | None = None) -> grasps.Grasp:
@@ -77,7 +79,7 @@ def test_beside_a_tall_box_the_free_side_is_chosen(side):
     assert side * chosen.approach[0] > math.sin(math.radians(20))
     np.testing.assert_allclose(chosen.rotation[:, 1], (0.0, 1.0, 0.0), atol=1e-9)
     # the frame is still right-handed and its quaternion is its rotation's
-    assert grasps.rotation_to_quaternion(chosen.rotation) == pytest.approx(chosen.quaternion)
+    assert rotation_to_quaternion(chosen.rotation) == pytest.approx(chosen.quaternion)
 
 
 def test_a_handle_in_a_slot_narrower_than_the_fingers_has_no_free_grasp():

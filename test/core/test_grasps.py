@@ -15,14 +15,13 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from test_rotation import quaternion_matrix
 
 from affordance_ros.core import grasps
 from affordance_ros.core.geometry import FrameGeometry, Intrinsics, plan_geometry
 from affordance_ros.core.grasps import (
     Grasp,
-    frame_rotation,
     region_shape,
-    rotation_to_quaternion,
 )
 from affordance_ros.core.heatmap import normalise
 from affordance_ros.core.picks import GraspPoint, pixel_picks
@@ -54,14 +53,6 @@ def _zero_scores() -> np.ndarray:
     return np.zeros(GEO.grid)
 
 
-def _quaternion_matrix(q: tuple[float, float, float, float]) -> np.ndarray:
-    x, y, z, w = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
 def _check_frame(grasp: Grasp) -> None:
     """The stated convention: right-handed orthonormal frame, x = closing, z = approach,
     y = z x x, a unit quaternion with w >= 0 of that matrix, approach away from the camera."""
@@ -74,7 +65,7 @@ def _check_frame(grasp: Grasp) -> None:
                                atol=1e-9)
     assert np.linalg.norm(grasp.quaternion) == pytest.approx(1.0)
     assert grasp.quaternion[3] >= 0
-    np.testing.assert_allclose(_quaternion_matrix(grasp.quaternion), rotation, atol=1e-9)
+    np.testing.assert_allclose(quaternion_matrix(grasp.quaternion), rotation, atol=1e-9)
     assert np.dot(grasp.approach, grasp.position) > 0   # facing away from the camera
 
 
@@ -189,22 +180,6 @@ def test_a_ray_cast_handle_gives_its_axis_width_and_normal(yaw):
         inward = to_axis / np.linalg.norm(to_axis)
         assert math.degrees(math.acos(np.clip(np.dot(grasp.approach, inward), -1, 1))) < 20
         assert 2 * radius <= grasp.width <= 0.08
-
-
-def test_the_support_plane_is_the_table_under_the_objects():
-    """The frame's dominant plane is the table (world z = 0), whatever stands on it; a frame
-    with no plane, or too little depth, has none."""
-    depth, _, intrinsics, camera = _rendered(scenes.Frustum(0.02, 0.30, 0.0, 0.12, 0.04, 0.04))
-    plane = grasps.support_plane(depth, intrinsics)
-    assert _degrees(np.array(plane.up), _world_up(camera)) < 0.5
-    table = camera.rotation @ (np.array([-0.1, 0.45, 0.0]) - camera.centre)
-    assert plane.height(tuple(table)) == pytest.approx(0.0, abs=0.002)
-    rim = camera.rotation @ (np.array([0.02, 0.26, 0.12]) - camera.centre)
-    assert plane.height(tuple(rim)) == pytest.approx(0.12, abs=0.003)
-    rng = np.random.default_rng(0)
-    assert grasps.support_plane(rng.uniform(0.3, 1.0, (240, 320)).astype(np.float32),
-                                intrinsics) is None
-    assert grasps.support_plane(np.zeros((240, 320), np.float32), intrinsics) is None
 
 
 @pytest.mark.parametrize("yaw", [10.0, 55.0, 100.0, 150.0])
@@ -530,36 +505,3 @@ def test_any_heatmap_and_depth_give_nan_free_grasps(seed, blur, hole_fraction, k
             assert 0 < grasp.width <= GRIPPER_MAX_WIDTH
         else:
             assert np.isnan(grasp.position).all()
-
-
-# -- the frame convention ----------------------------------------------------------------------
-def test_frame_rotation_is_right_handed_with_x_made_perpendicular():
-    approach = np.array([0.2, -0.1, 1.0])
-    rotation = frame_rotation(approach, np.array([1.0, 0.0, 0.3]))
-    np.testing.assert_allclose(rotation.T @ rotation, np.eye(3), atol=1e-12)
-    assert np.linalg.det(rotation) == pytest.approx(1.0)
-    np.testing.assert_allclose(rotation[:, 2], approach / np.linalg.norm(approach))
-    np.testing.assert_allclose(rotation[:, 1], np.cross(rotation[:, 2], rotation[:, 0]))
-    assert rotation[:, 0] @ [1.0, 0.0, 0.3] > 0       # the closing side kept
-    parallel = frame_rotation(approach, 3 * approach)   # no closing direction left: any
-    np.testing.assert_allclose(parallel.T @ parallel, np.eye(3), atol=1e-12)
-
-
-@pytest.mark.parametrize("rotation", [
-    np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]),
-    np.diag([-1.0, -1.0, 1.0]),                     # each branch of Shepperd's method
-    frame_rotation(np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0])),
-])
-def test_quaternions_of_every_branch(rotation):
-    q = rotation_to_quaternion(rotation)
-    assert np.linalg.norm(q) == pytest.approx(1.0) and q[3] >= 0
-    np.testing.assert_allclose(_quaternion_matrix(q), rotation, atol=1e-12)
-
-
-def test_quaternions_of_random_rotations():
-    rng = np.random.default_rng(3)
-    for _ in range(200):
-        rotation = frame_rotation(rng.normal(size=3), rng.normal(size=3))
-        q = rotation_to_quaternion(rotation)
-        assert np.linalg.norm(q) == pytest.approx(1.0) and q[3] >= 0
-        np.testing.assert_allclose(_quaternion_matrix(q), rotation, atol=1e-12)

@@ -14,6 +14,7 @@ from affordance_ros.core.geometry import Intrinsics
 from affordance_ros.core.picks import pixel_picks
 from affordance_ros.core.pipeline import GraspSettings, Pipeline, build_pipeline
 from affordance_ros.core.refine import refined_heatmap
+from affordance_ros.core.support import support_plane
 from affordance_ros.synthetic import scenes
 
 
@@ -44,7 +45,7 @@ def test_finish_refines_picks_pixels_and_gives_one_grasp_per_pick(tiny_backbone,
                               gripper_max_width=0.03, margin=0.005)
     expected = collision.check_grasps(proposed, depth, intrinsics,
                                       pipeline.grasp_settings.gripper,
-                                      grasps.support_plane(depth, intrinsics), 0.005)
+                                      support_plane(depth, intrinsics), 0.005)
     assert result.grasps == expected and all(g.collision for g in expected)
     assert pipeline.grasp_settings.gripper.max_width == 0.03
     drawn = overlay(frame.rgb, result.heatmap, pipeline.overlay_alpha, grasps=expected)

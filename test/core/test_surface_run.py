@@ -10,6 +10,7 @@ import numpy as np
 
 from affordance_ros.core import grasps
 from affordance_ros.core.geometry import Intrinsics
+from affordance_ros.core.support import SupportPlane
 
 INTRINSICS = Intrinsics(300.0, 300.0, 32.0, 4.0)
 
@@ -50,7 +51,7 @@ def test_a_jump_next_to_the_centre_cuts_that_side_only():
 def test_above_a_support_the_extent_ends_where_the_line_comes_down_onto_it():
     # the support: the plane z = 1.0 (up towards the camera); a part 2 cm above it on
     # u = 14 .. 25 meets it without a jump of more than DEPTH_BAND on either side
-    support = grasps.SupportPlane((0.0, 0.0, -1.0), -1.0)
+    support = SupportPlane((0.0, 0.0, -1.0), -1.0)
     depth = _row({range(0, 14): 1.0, range(14, 26): 0.988, range(26, 64): 1.0})
     assert _run(depth) == (-15.0, 15.0)   # no jump: without the support nothing cuts it
     # (13 + 14) / 2 - 20, (25 + 26) / 2 - 20

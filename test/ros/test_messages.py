@@ -18,9 +18,10 @@ from rosbags.typesys import Stores, get_typestore
 from affordance_ros.core import collision
 from affordance_ros.core.encodings import image_to_rgb, rgb_to_fields
 from affordance_ros.core.geometry import Intrinsics, deproject
-from affordance_ros.core.grasps import Grasp, frame_rotation, rotation_to_quaternion
+from affordance_ros.core.grasps import Grasp
 from affordance_ros.core.picks import GraspPoint
 from affordance_ros.core.pipeline import FrameResult, Pipeline
+from affordance_ros.core.rotation import frame_rotation, rotation_to_quaternion
 from affordance_ros.ros import frames, messages
 from affordance_ros.ros.frames import DepthBuffer, stamp_seconds
 

@@ -18,12 +18,13 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from visualization_msgs.msg import MarkerArray
 
 from affordance_ros.config import load_defaults
-from affordance_ros.core import collision, grasps
+from affordance_ros.core import collision
 from affordance_ros.core.default_head import SHIPPED_HEAD, load_setting
 from affordance_ros.core.encodings import COLOUR_ENCODINGS, scalar_to_fields
 from affordance_ros.core.geometry import Intrinsics
 from affordance_ros.core.head import Head, HeadFile, HeadInfo, ScoringHead, save_head, save_heads
 from affordance_ros.core.pipeline import Pipeline
+from affordance_ros.core.support import support_plane
 from affordance_ros.ros import messages
 from affordance_ros.ros.messages import CLOUD_FIELDS
 from affordance_ros.ros.node import TORCH_THREADS, AffordanceNode
@@ -412,7 +413,7 @@ def test_grasps_carry_only_grasps_free_of_a_neighbour(live):
     grasps the check chose instead (tilted away from it), each free of the depth. In a slot
     narrower than the fingers no grasp is free: ~/grasps is empty, ~/top_k keeps the picks
     (clearance 0) and /diagnostics counts them."""
-    support = grasps.support_plane(_handle_depth(), INTRINSICS)
+    support = support_plane(_handle_depth(), INTRINSICS)
     gripper = collision.Gripper.from_settings(load_defaults())
     beside = _handle_depth((slice(38, 50),))
     got = _send_with_depth(live, _disc(), _depth_message(beside), ready=_finite)
