@@ -65,7 +65,8 @@ def run_heatmap(args: argparse.Namespace, defaults: dict) -> int:
     from ..core.atomic import write_text
     from ..core.default_head import BASELINE
     from ..core.images import read_rgb, write_npy, write_png
-    from ..core.pipeline import build_pipeline, heatmap_panel
+    from ..core.panels import heatmap_panel
+    from ..core.pipeline import build_pipeline
     from ..learn.metrics import json_ready
 
     check_writable("-o", args.output, directory=True)  # bad input fails before loading

@@ -526,9 +526,9 @@ def run_evaluate(args: argparse.Namespace, defaults: dict) -> int:
         for task, result in results.items():
             data, head = plans[task]
             out = args.vis if len(results) == 1 else args.vis / task
-            written = evaluation.write_panels(data, result.splits, result.features, head, out,
-                                              result.per_image, defaults["top_k"],
-                                              defaults["min_separation"])
+            written = evaluation.write_panels(
+                data, result.splits, result.features, head, out, result.per_image,
+                GraspSettings.from_settings(defaults), float(defaults["overlay_alpha"]))
             print(f"{len(written)} figures -> {out}")
     return 0
 

@@ -11,12 +11,9 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-from .geometry import FrameGeometry
-from .heatmap import heatmap
-from .picks import GraspPoint, top_k
-
 if TYPE_CHECKING:
     from .grasps import Grasp
+    from .picks import GraspPoint
 
 #: OpenCV's jet colour map as a 256-entry RGB lookup table (red = high, blue = low).
 _JET_RGB = cv2.cvtColor(cv2.applyColorMap(np.arange(256, dtype=np.uint8).reshape(256, 1),
@@ -99,8 +96,3 @@ def _mark(out: np.ndarray, picks: Sequence[GraspPoint]) -> np.ndarray:
                     cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
     return out
 
-
-def scored_overlay(rgb: np.ndarray, scores: np.ndarray, geo: FrameGeometry, k: int,
-                   min_separation_px: float = 0.0, alpha: float = 0.5) -> np.ndarray:
-    """One scorer's heatmap over the frame with its own top-K picks (comparison panels)."""
-    return overlay(rgb, heatmap(scores, geo), alpha, top_k(scores, geo, k, min_separation_px))

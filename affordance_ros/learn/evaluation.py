@@ -41,11 +41,11 @@ import numpy as np
 from tqdm import tqdm
 
 from ..config import load_defaults
-from ..core import draw
 from ..core.atomic import atomic_path, write_text
 from ..core.backbone import Features
 from ..core.head import Head
 from ..core.images import panel, read_rgb, write_png
+from ..core.panels import scorer_overlay
 from ..core.pipeline import GraspSettings, grasp_outputs, score_features
 from ..errors import some
 from . import metrics
@@ -362,22 +362,25 @@ def _format_tables(report: dict) -> str:
 
 
 def _tiles(rgb: np.ndarray, features: Features, scorers: Mapping[str, Scorer],
-           top_k: int, min_separation: float) -> list[np.ndarray]:
-    tiles = [rgb]
-    for scorer in scorers.values():
-        tiles.append(draw.scored_overlay(rgb, scorer(features), features.geometry, top_k,
-                                       min_separation))
-    return tiles
+           settings: GraspSettings, alpha: float) -> list[np.ndarray]:
+    return [rgb, *(scorer_overlay(rgb, features.geometry, scorer(features), settings, alpha)
+                   for scorer in scorers.values())]
 
 
 def write_panels(data: DataDir, splits: Mapping[str, str], features: Mapping[str, Features],
                  head: Head, out_dir: str | Path, per_image: Mapping | None = None,
-                 top_k: int = 5, min_separation: float = 0.0,
+                 settings: GraspSettings | None = None, alpha: float | None = None,
                  progress: bool = True) -> list[Path]:
     """RGB | norm baseline | head panels under ``out_dir/<split>/`` and one composite
-    figure ``out_dir/composite.png`` (the first images of each split); each scorer with
-    its own ``top_k`` picks (the CLI passes the node's settings)."""
+    figure ``out_dir/composite.png`` (the first images of each split); each scorer drawn as
+    the node draws it (:func:`.panels.scorer_overlay`: its refined heatmap and the grasps of
+    its pixel picks) under ``settings`` and overlay weight ``alpha`` (default: the
+    configured ones, which the CLI passes)."""
     out_dir = Path(out_dir)
+    if settings is None or alpha is None:
+        defaults = load_defaults()
+        settings = settings or GraspSettings.from_settings(defaults)
+        alpha = float(defaults["overlay_alpha"]) if alpha is None else alpha
     scorers = scorers_for(head)
     titles = ["RGB", *(SCORER_TITLES[n] for n in scorers)]
     names = list(scorers)
@@ -386,7 +389,7 @@ def write_panels(data: DataDir, splits: Mapping[str, str], features: Mapping[str
     for image in tqdm(sorted(splits), desc="panels", unit="img", file=sys.stderr,
                       disable=not progress):
         rgb = read_rgb(data.image_file(image))
-        tiles = _tiles(rgb, features[image], scorers, top_k, min_separation)
+        tiles = _tiles(rgb, features[image], scorers, settings, alpha)
         written.append(write_png(out_dir / splits[image] / f"{Path(image).stem}.png",
                                  panel(tiles, titles)))
         if image in shown:

@@ -27,13 +27,8 @@ from rosbags.interfaces import Connection
 from rosbags.rosbag2 import Reader
 
 from ..core.encodings import DEPTH_ENCODINGS, EncodingError, mask_to_uint8
-from ..core.pipeline import (
-    FrameResult,
-    Pipeline,
-    comparison_tiles,
-    planner_grasps,
-    score_features,
-)
+from ..core.panels import comparison_tiles
+from ..core.pipeline import FrameResult, Pipeline, planner_grasps, score_features
 from ..learn import metrics
 from ..ros import frames
 from ..ros.frames import DepthBuffer, intrinsics_from_info, stamp_seconds

@@ -38,7 +38,8 @@ from ..core.default_head import SHIPPED_HEAD
 from ..core.geometry import Intrinsics, patch_labels
 from ..core.head import Head, load_heads, save_head
 from ..core.images import panel, read_rgb, write_png
-from ..core.pipeline import Pipeline, heatmap_panel
+from ..core.panels import heatmap_panel
+from ..core.pipeline import Pipeline
 from ..learn import collect
 from ..learn.cache import FeatureCache, default_cache_dir
 from ..learn.data import (

@@ -9,13 +9,7 @@ import torch
 
 from affordance_ros.config import load_defaults
 from affordance_ros.core.head import Head, HeadError, HeadFile, HeadInfo, ScoringHead, save_heads
-from affordance_ros.core.pipeline import (
-    Pipeline,
-    build_pipeline,
-    comparison_tiles,
-    grasp_outputs,
-    scorer_overlay,
-)
+from affordance_ros.core.pipeline import Pipeline, build_pipeline, grasp_outputs
 
 
 def heads_for(backbone, tasks, seed: int = 0) -> HeadFile:
@@ -93,24 +87,6 @@ def test_build_pipeline_runs_the_tasks_asked_for(tiny_backbone, tmp_path):
     assert "tasks scoop, graspable" in pipeline.scorer_name()
     with pytest.raises(HeadError, match=r"no task 'pound' .*its tasks: graspable, cut, scoop"):
         build_pipeline(settings, tasks=["pound"])
-
-
-def test_panels_show_the_tasks_side_by_side(tiny_backbone, frame):
-    pipeline = Pipeline(tiny_backbone, heads_for(tiny_backbone, ("graspable", "cut")))
-    result = pipeline.process(frame, want_overlay=True)
-    tiles, titles = comparison_tiles(pipeline, frame, result)
-    assert titles == ["RGB", "DINO-norm baseline", "graspable", "cut"]
-    np.testing.assert_array_equal(tiles[2], result.overlay)
-    tiles, titles = comparison_tiles(pipeline, frame, result, baseline=False)
-    assert titles == ["RGB", "graspable", "cut"] and len(tiles) == 3
-    cut = pipeline.score_tasks(result.features, ["cut"])["cut"]
-    np.testing.assert_array_equal(tiles[2], scorer_overlay(
-        frame, result.features.geometry, cut, pipeline.grasp_settings, pipeline.overlay_alpha))
-    single = Pipeline(tiny_backbone, pipeline.heads.head("cut"))
-    assert comparison_tiles(single, frame, single.process(frame))[1] == \
-        ["RGB", "DINO-norm baseline", "head"]
-    assert comparison_tiles(single, frame, single.process(frame), False)[1] == \
-        ["RGB", "cut"]
 
 
 def test_the_pipeline_scores_a_context_head_from_the_frame_features(tiny_backbone, frame,

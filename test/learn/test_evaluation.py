@@ -143,6 +143,31 @@ def test_json_nulls_table_and_panels(rng, tmp_path):
     assert all(p.stat().st_size > 1000 for p in written)
 
 
+def test_panels_draw_each_scorer_as_the_node_does(rng, tmp_path):
+    """evaluate --vis shows what the node, replay and heatmap show: each scorer's refined
+    heatmap with the grasps of its pixel picks (panels.scorer_overlay), not patch-centre
+    picks on the unrefined map."""
+    from affordance_ros.core.images import panel, read_rgb
+    from affordance_ros.core.panels import scorer_overlay
+    from affordance_ros.core.pipeline import GraspSettings
+
+    splits, _, feats, head = designed(rng)
+    data = DataDir(tmp_path / "data", grid=(4, 4))
+    for image in splits:
+        write_png(data.image_file(image), rng.integers(0, 255, (56, 56, 3), dtype=np.uint8))
+    settings = GraspSettings(3, 4.0, 0.5, 0.08, 0.01)
+    evaluation.write_panels(data, splits, feats, head, tmp_path / "vis", settings=settings,
+                            alpha=0.6, progress=False)
+    for image, split in splits.items():
+        rgb = read_rgb(data.image_file(image))
+        tiles = [rgb, *(scorer_overlay(rgb, feats[image].geometry, scorer(feats[image]),
+                                       settings, 0.6)
+                        for scorer in evaluation.scorers_for(head).values())]
+        expected = panel(tiles, ["RGB", "DINO-norm baseline", "head"])
+        got = read_rgb(tmp_path / "vis" / split / f"{image.split('/')[1][:-4]}.png")
+        np.testing.assert_array_equal(got, expected)
+
+
 def test_pixel_metrics_score_the_picks_the_frame_path_makes(rng, tmp_path):
     """The designed head's grid is the label grid, the baseline's its opposite: on flat
     frames the head's best pixels lie in the graspable cells' region, the baseline's outside

@@ -267,7 +267,7 @@ def test_a_head_with_nothing_to_pick_gives_empty_top_k_on_every_path(tiny_backbo
     import torch
 
     from affordance_ros.core.head import Head, HeadInfo, ScoringHead
-    from affordance_ros.core.pipeline import comparison_tiles
+    from affordance_ros.core.panels import comparison_tiles
 
     module = ScoringHead(tiny_backbone.feature_dim)
     with torch.no_grad():

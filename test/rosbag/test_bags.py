@@ -24,7 +24,8 @@ from affordance_ros.core.encodings import (
     scalar_to_fields,
 )
 from affordance_ros.core.geometry import Intrinsics, deproject
-from affordance_ros.core.pipeline import Pipeline, comparison_tiles, planner_grasps
+from affordance_ros.core.panels import comparison_tiles
+from affordance_ros.core.pipeline import Pipeline, planner_grasps
 from affordance_ros.learn import metrics
 from affordance_ros.learn.parts import read_parts
 from affordance_ros.ros.messages import CLOUD_FIELDS, OUTPUT_TYPES
