@@ -1,1 +1,2 @@
-"""The frame path's core: encodings, backbone, head, geometry, heatmap, pipeline; no rclpy."""
+"""The frame path's core: encodings, backbone, head, geometry, heatmap, picks, grasps, drawing,
+panels, pipeline; no rclpy."""
