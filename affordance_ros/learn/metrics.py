@@ -19,9 +19,9 @@ import numpy as np
 import torch
 from numpy.typing import ArrayLike
 
-from ..core.grasps import axis_difference, region_shape
 from ..core.head import bt_loss
 from ..core.heatmap import normalise
+from ..core.region import axis_difference, region_shape
 
 if TYPE_CHECKING:
     from ..core.grasps import Grasp

@@ -21,10 +21,10 @@ from affordance_ros.core import grasps
 from affordance_ros.core.geometry import FrameGeometry, Intrinsics, plan_geometry
 from affordance_ros.core.grasps import (
     Grasp,
-    region_shape,
 )
 from affordance_ros.core.heatmap import normalise
 from affordance_ros.core.picks import GraspPoint, pixel_picks
+from affordance_ros.core.region import axis_difference, wrap_angle
 from affordance_ros.synthetic import scenes
 
 GEO = plan_geometry(240, 320, "full", 224)     # cells of 20 x 15 pixels
@@ -74,8 +74,8 @@ def _check_frame(grasp: Grasp) -> None:
 def test_fingers_close_across_a_capsule_handle(angle):
     mask, heat = _handle(angle)
     (grasp,) = propose(heat, pixel_picks(heat, _zero_scores(), GEO, 1), GEO)
-    across = grasps.wrap_angle(math.radians(angle + 90))
-    assert math.degrees(grasps.axis_difference(grasp.angle, across)) < 4.0
+    across = wrap_angle(math.radians(angle + 90))
+    assert math.degrees(axis_difference(grasp.angle, across)) < 4.0
     assert -math.pi / 2 < grasp.angle <= math.pi / 2
     assert 14.0 <= grasp.width_px <= 20.0          # the handle is 16 px thick
     assert grasp.elongation > 2.0
@@ -92,8 +92,8 @@ def test_the_same_at_640x480_where_the_shape_is_read_from_every_third_pixel(angl
     geo = plan_geometry(480, 640, "full", 224)
     mask, heat = _handle(angle, thickness=32, length=180, centre=(320, 240), geo=geo)
     (grasp,) = propose(heat, pixel_picks(heat, np.zeros(geo.grid), geo, 1), geo)
-    across = grasps.wrap_angle(math.radians(angle + 90))
-    assert math.degrees(grasps.axis_difference(grasp.angle, across)) < 4.0
+    across = wrap_angle(math.radians(angle + 90))
+    assert math.degrees(axis_difference(grasp.angle, across)) < 4.0
     assert 30.0 <= grasp.width_px <= 40.0          # 32 px thick
     assert grasp.elongation > 2.0
     assert mask[round(grasp.v), round(grasp.u)]
@@ -108,21 +108,6 @@ def test_the_centre_moves_to_the_middle_of_the_region():
     assert grasp.u == pytest.approx(150.0, abs=1e-9)
     assert grasp.v == pytest.approx(120.0, abs=1.0)
     assert grasp.score == pick.score
-
-
-def test_region_shape_of_known_regions():
-    bar = np.zeros((50, 80), bool)
-    bar[20:26, 10:70] = True
-    shape = region_shape(bar)
-    assert shape.angle == pytest.approx(0.0)
-    assert shape.minor_angle == pytest.approx(math.pi / 2)
-    assert shape.elongation == pytest.approx(60 / 6, rel=0.01)
-    assert (shape.u, shape.v) == pytest.approx((39.5, 22.5))
-    dot = np.zeros((5, 5), bool)
-    dot[2, 2] = True
-    assert region_shape(dot).elongation == pytest.approx(1.0)
-    with pytest.raises(ValueError, match="empty"):
-        region_shape(np.zeros((5, 5), bool))
 
 
 # -- 3D grasps ----------------------------------------------------------------------------------
@@ -406,9 +391,9 @@ def test_with_depth_the_fingers_close_across_the_surface_the_pick_is_on():
     (pick,) = pixel_picks(heat, _zero_scores(), GEO, 1)
     assert (pick.u, pick.v) == (160, 120)
     (flat,) = propose(heat, [pick], GEO)
-    assert math.degrees(grasps.axis_difference(flat.angle, math.pi / 2)) < 10   # along v
+    assert math.degrees(axis_difference(flat.angle, math.pi / 2)) < 10   # along v
     (grasp,) = propose(heat, [pick], GEO, depth, INTRINSICS)
-    assert math.degrees(grasps.axis_difference(grasp.angle, 0.0)) < 10          # across
+    assert math.degrees(axis_difference(grasp.angle, 0.0)) < 10          # across
     # within the rod, its edges at most half way through the holes beside it (a hole is as
     # likely the part's pixel as the background's)
     assert grasp.u - grasp.width_px / 2 >= 149.0 and grasp.u + grasp.width_px / 2 <= 170.0
