@@ -9,19 +9,13 @@ import math
 import numpy as np
 import pytest
 
+from affordance_ros.core import rotation as rot
 from affordance_ros.core.geometry import Intrinsics
 from affordance_ros.core.rotation import (
-    add,
-    cross,
-    dot,
     frame_rotation,
     frame_rows,
-    pixel_ray,
     rotation_to_quaternion,
     rows_to_quaternion,
-    scaled,
-    sub,
-    unit,
 )
 
 
@@ -37,16 +31,16 @@ def quaternion_matrix(q: tuple[float, float, float, float]) -> np.ndarray:
 
 def test_vector_helpers_on_known_vectors():
     a, b = (1.0, 2.0, 3.0), (-2.0, 0.5, 4.0)
-    assert dot(a, b) == 11.0
-    assert add(a, b) == (-1.0, 2.5, 7.0) and sub(a, b) == (3.0, 1.5, -1.0)
-    assert scaled(a, -2.0) == (-2.0, -4.0, -6.0)
-    assert cross((1.0, 0.0, 0.0), (0.0, 1.0, 0.0)) == (0.0, 0.0, 1.0)
-    np.testing.assert_allclose(cross(a, b), np.cross(a, b))
-    assert unit((0.0, 3.0, 4.0)) == pytest.approx((0.0, 0.6, 0.8))
-    assert unit((0.05, 0.0, 0.0)) is None   # a near-parallel cross product: no direction
+    assert rot.dot(a, b) == 11.0
+    assert rot.add(a, b) == (-1.0, 2.5, 7.0) and rot.sub(a, b) == (3.0, 1.5, -1.0)
+    assert rot.scaled(a, -2.0) == (-2.0, -4.0, -6.0)
+    assert rot.cross((1.0, 0.0, 0.0), (0.0, 1.0, 0.0)) == (0.0, 0.0, 1.0)
+    np.testing.assert_allclose(rot.cross(a, b), np.cross(a, b))
+    assert rot.unit((0.0, 3.0, 4.0)) == pytest.approx((0.0, 0.6, 0.8))
+    assert rot.unit((0.05, 0.0, 0.0)) is None   # a near-parallel cross product: no direction
     intrinsics = Intrinsics(300.0, 200.0, 160.0, 120.0)
-    assert pixel_ray(160.0, 120.0, intrinsics) == (0.0, 0.0, 1.0)
-    assert pixel_ray(460.0, 20.0, intrinsics) == (1.0, -0.5, 1.0)
+    assert rot.pixel_ray(160.0, 120.0, intrinsics) == (0.0, 0.0, 1.0)
+    assert rot.pixel_ray(460.0, 20.0, intrinsics) == (1.0, -0.5, 1.0)
 
 
 def test_frame_rotation_of_a_known_grasp():
