@@ -27,12 +27,15 @@ import numpy as np
 from ..config import configured
 from . import collision
 from . import grasps as gr
-from . import heatmap as hm
 from .backbone import Backbone, Features
 from .default_head import fitted, head_label, load_setting
+from .draw import overlay
 from .geometry import FrameGeometry, Intrinsics, deproject, depth_in_range
 from .head import Head, HeadFile
+from .heatmap import no_picks_reason
+from .picks import GraspPoint, pixel_picks
 from .refine import Guide, frame_guide, refined_heatmap
+from .support import support_plane
 
 
 @dataclass
@@ -41,7 +44,7 @@ class FrameResult:
 
     heatmap: np.ndarray             # (H, W) float32 in [0, 1], original frame size, refined
     scores: np.ndarray              # (rows, cols) raw scores of the scorer in use
-    picks: list[hm.GraspPoint]      # the heatmap's best pixels, best first
+    picks: list[GraspPoint]      # the heatmap's best pixels, best first
     points: np.ndarray              # (K, 3) float32 camera-frame metres at the picks; NaN
     #                                 without depth
     features: Features
@@ -79,17 +82,17 @@ class GraspSettings:
 def grasp_outputs(rgb: np.ndarray, geo: FrameGeometry, scores: np.ndarray,
                   settings: GraspSettings, depth_m: np.ndarray | None = None,
                   intrinsics: Intrinsics | None = None, guide: Guide | None = None
-                  ) -> tuple[np.ndarray, list[hm.GraspPoint], list[gr.Grasp]]:
+                  ) -> tuple[np.ndarray, list[GraspPoint], list[gr.Grasp]]:
     """A scorer's grid as the frame's heatmap (refined by the frame, on ``guide`` when
     given), its top-K pixel picks and one grasp per pick; with depth, each 3D grasp checked
     against it with ``settings.gripper`` (:func:`.collision.check_grasps`)."""
     heat = refined_heatmap(scores, rgb, geo, settings.refine_radius, guide=guide)
-    if hm.no_picks_reason(scores):   # a broken or constant scorer: nothing for a planner
+    if no_picks_reason(scores):   # a broken or constant scorer: nothing for a planner
         return heat, [], []
-    picks = gr.pixel_picks(heat, scores, geo, settings.top_k, settings.min_separation)
+    picks = pixel_picks(heat, scores, geo, settings.top_k, settings.min_separation)
     usable = (depth_m is not None and intrinsics is not None
               and depth_m.shape[:2] == heat.shape)
-    support = gr.support_plane(depth_m, intrinsics) if usable and picks else None
+    support = support_plane(depth_m, intrinsics) if usable and picks else None
     found = gr.propose(heat, picks, geo, depth_m, intrinsics,
                        gripper_max_width=settings.gripper_max_width,
                        margin=settings.grasp_margin, support=support)
@@ -244,12 +247,12 @@ class Pipeline:
         points = deproject(np.array([p.u for p in picks], dtype=int),
                            np.array([p.v for p in picks], dtype=int),
                            depth_m, intrinsics, rgb.shape[:2])
-        image = hm.overlay(rgb, heat, self.overlay_alpha, grasps=found) if want_overlay \
+        image = overlay(rgb, heat, self.overlay_alpha, grasps=found) if want_overlay \
             else None
         timings = dict(timings or {})
         timings["post"] = time.perf_counter() - start
         return FrameResult(heat, scores, picks, points, features, image, timings, found,
-                           "" if picks else hm.no_picks_reason(scores), guide,
+                           "" if picks else no_picks_reason(scores), guide,
                            settings.gripper or self.gripper)
 
 
@@ -296,45 +299,3 @@ def build_pipeline(settings: dict, warn: Callable[[str], object] | None = None,
                     grasp.gripper_max_width, grasp.grasp_margin, grasp.gripper,
                     depth_min=float(settings["depth_min"]),
                     depth_max=float(settings["depth_max"]))
-
-
-def scorer_overlay(rgb: np.ndarray, geo: FrameGeometry, scores: np.ndarray,
-                   settings: GraspSettings, alpha: float) -> np.ndarray:
-    """One scorer's heatmap over the frame with its own grasps, as :meth:`Pipeline.finish`
-    would draw them (comparison panels)."""
-    heat, _, found = grasp_outputs(rgb, geo, scores, settings)
-    return hm.overlay(rgb, heat, alpha, grasps=found)
-
-
-def comparison_tiles(pipeline: Pipeline, rgb: np.ndarray, result: FrameResult,
-                     baseline: bool = True) -> tuple[list[np.ndarray], list[str]]:
-    """RGB | DINO-norm baseline | each task of the head file (when there is one), each
-    scorer's heatmap with its own top-K picks under the pipeline's settings, as the node
-    would publish them. One task beside the baseline is titled "head", as before tasks;
-    otherwise each task by its name. Without ``baseline``, a pipeline with a head shows
-    RGB | task 1 | task 2 | ..."""
-    geo, settings = result.features.geometry, pipeline.grasp_settings
-
-    def tile(scores: np.ndarray) -> np.ndarray:
-        return scorer_overlay(rgb, geo, scores, settings, pipeline.overlay_alpha)
-
-    tiles, titles = [rgb], ["RGB"]
-    scores = pipeline.score_tasks(result.features)
-    if baseline or not scores:
-        tiles.append(tile(score_features(result.features, None)))
-        titles.append("DINO-norm baseline")
-    for rank, (task, task_scores) in enumerate(scores.items()):
-        main = rank == 0 and result.overlay is not None
-        tiles.append(result.overlay if main else tile(task_scores))
-        titles.append("head" if baseline and len(scores) == 1 else task)
-    return tiles, titles
-
-
-def heatmap_panel(pipeline: Pipeline, rgb: np.ndarray,
-                  baseline: bool = True) -> tuple[np.ndarray, FrameResult]:
-    """:func:`comparison_tiles` side by side, for people who would rather look than read;
-    with the frame's result (its main task's)."""
-    from .images import panel
-
-    result = pipeline.process(rgb, want_overlay=True)
-    return panel(*comparison_tiles(pipeline, rgb, result, baseline)), result

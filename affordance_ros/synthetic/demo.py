@@ -32,14 +32,14 @@ import cv2
 import numpy as np
 
 from ..config import load_defaults
-from ..core import atomic, embedded
-from ..core import heatmap as hm
+from ..core import atomic, draw, embedded
 from ..core.backbone import Backbone
 from ..core.default_head import SHIPPED_HEAD
 from ..core.geometry import Intrinsics, patch_labels
 from ..core.head import Head, load_heads, save_head
 from ..core.images import panel, read_rgb, write_png
-from ..core.pipeline import Pipeline, heatmap_panel
+from ..core.panels import heatmap_panel
+from ..core.pipeline import Pipeline
 from ..learn import collect
 from ..learn.cache import FeatureCache, default_cache_dir
 from ..learn.csvfiles import LABEL_COLUMNS, SPLIT_COLUMNS, write_csv_atomic
@@ -220,8 +220,9 @@ def grasp_picture(pipeline: Pipeline, rgb: np.ndarray, what: str, scorer: str,
     size = (round(rgb.shape[1] * scale), PICTURE_HEIGHT)
     big = cv2.resize(rgb, size, interpolation=cv2.INTER_LINEAR)
     heat = cv2.resize(result.heatmap, size, interpolation=cv2.INTER_LINEAR)
-    tiles = [hm.draw_grasps(big.copy(), result.grasps, scale),
-             hm.draw_grasps(hm.overlay(big, heat, pipeline.overlay_alpha), result.grasps, scale)]
+    tiles = [draw.draw_grasps(big.copy(), result.grasps, scale),
+             draw.draw_grasps(draw.overlay(big, heat, pipeline.overlay_alpha), result.grasps,
+                              scale)]
     return panel(tiles, [f"{what}: grasps ({scorer})", detail],
                  height=PICTURE_HEIGHT)
 

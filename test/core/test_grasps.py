@@ -15,17 +15,16 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from test_rotation import quaternion_matrix
 
 from affordance_ros.core import grasps
-from affordance_ros.core import heatmap as hm
 from affordance_ros.core.geometry import FrameGeometry, Intrinsics, plan_geometry
 from affordance_ros.core.grasps import (
     Grasp,
-    frame_rotation,
-    pixel_picks,
-    region_shape,
-    rotation_to_quaternion,
 )
+from affordance_ros.core.heatmap import normalise
+from affordance_ros.core.picks import GraspPoint, pixel_picks
+from affordance_ros.core.region import axis_difference, wrap_angle
 from affordance_ros.synthetic import scenes
 
 GEO = plan_geometry(240, 320, "full", 224)     # cells of 20 x 15 pixels
@@ -54,14 +53,6 @@ def _zero_scores() -> np.ndarray:
     return np.zeros(GEO.grid)
 
 
-def _quaternion_matrix(q: tuple[float, float, float, float]) -> np.ndarray:
-    x, y, z, w = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
 def _check_frame(grasp: Grasp) -> None:
     """The stated convention: right-handed orthonormal frame, x = closing, z = approach,
     y = z x x, a unit quaternion with w >= 0 of that matrix, approach away from the camera."""
@@ -74,49 +65,8 @@ def _check_frame(grasp: Grasp) -> None:
                                atol=1e-9)
     assert np.linalg.norm(grasp.quaternion) == pytest.approx(1.0)
     assert grasp.quaternion[3] >= 0
-    np.testing.assert_allclose(_quaternion_matrix(grasp.quaternion), rotation, atol=1e-9)
+    np.testing.assert_allclose(quaternion_matrix(grasp.quaternion), rotation, atol=1e-9)
     assert np.dot(grasp.approach, grasp.position) > 0   # facing away from the camera
-
-
-# -- picks -------------------------------------------------------------------------------------
-def test_picks_sit_on_the_pixel_maximum_not_the_patch_centre():
-    heat = np.zeros((240, 320), np.float32)
-    heat[57, 101] = 1.0
-    heat = cv2.GaussianBlur(heat, (0, 0), 3)
-    scores = np.arange(GEO.grid[0] * GEO.grid[1], dtype=float).reshape(GEO.grid)
-    (pick,) = pixel_picks(heat, scores, GEO, 1)
-    assert (pick.u, pick.v) == (101, 57)
-    row, col, _ = GEO.pixel_to_patch(101, 57)
-    assert (pick.row, pick.col) == (row, col) == (3, 5)
-    assert pick.raw_score == scores[3, 5]
-    assert pick.score == pytest.approx(float(heat.max()))
-    centre = hm.top_k(scores, GEO, 1)[0]   # the grid's own best cell: elsewhere
-    assert (centre.u, centre.v) != (101, 57)
-
-
-def test_picks_keep_their_distance_best_first():
-    rng = np.random.default_rng(0)
-    heat = cv2.GaussianBlur(rng.random((240, 320)).astype(np.float32), (0, 0), 8)
-    picks = pixel_picks(heat, _zero_scores(), GEO, 8, 30.0)
-    assert len(picks) == 8
-    assert [p.score for p in picks] == sorted((p.score for p in picks), reverse=True)
-    for i, p in enumerate(picks):
-        for q in picks[:i]:
-            assert math.hypot(p.u - q.u, p.v - q.v) >= 30.0
-    # without a separation, the k best pixels themselves
-    best = pixel_picks(heat, _zero_scores(), GEO, 4)
-    assert sorted(heat[p.v, p.u] for p in best) == sorted(np.sort(heat, axis=None)[-4:])
-
-
-def test_picks_end_when_the_separation_leaves_no_pixel():
-    heat = np.random.default_rng(1).random((240, 320)).astype(np.float32)
-    assert len(pixel_picks(heat, _zero_scores(), GEO, 10, 500.0)) == 1
-    assert pixel_picks(heat, _zero_scores(), GEO, 0) == []
-    assert pixel_picks(np.full_like(heat, -np.inf), _zero_scores(), GEO, 3) == []
-    with pytest.raises(ValueError, match="heatmap is"):
-        pixel_picks(heat[:100], _zero_scores(), GEO, 1)
-    with pytest.raises(ValueError, match="scores are"):
-        pixel_picks(heat, np.zeros((3, 3)), GEO, 1)
 
 
 # -- 2D grasps ----------------------------------------------------------------------------------
@@ -124,8 +74,8 @@ def test_picks_end_when_the_separation_leaves_no_pixel():
 def test_fingers_close_across_a_capsule_handle(angle):
     mask, heat = _handle(angle)
     (grasp,) = propose(heat, pixel_picks(heat, _zero_scores(), GEO, 1), GEO)
-    across = grasps.wrap_angle(math.radians(angle + 90))
-    assert math.degrees(grasps.axis_difference(grasp.angle, across)) < 4.0
+    across = wrap_angle(math.radians(angle + 90))
+    assert math.degrees(axis_difference(grasp.angle, across)) < 4.0
     assert -math.pi / 2 < grasp.angle <= math.pi / 2
     assert 14.0 <= grasp.width_px <= 20.0          # the handle is 16 px thick
     assert grasp.elongation > 2.0
@@ -142,8 +92,8 @@ def test_the_same_at_640x480_where_the_shape_is_read_from_every_third_pixel(angl
     geo = plan_geometry(480, 640, "full", 224)
     mask, heat = _handle(angle, thickness=32, length=180, centre=(320, 240), geo=geo)
     (grasp,) = propose(heat, pixel_picks(heat, np.zeros(geo.grid), geo, 1), geo)
-    across = grasps.wrap_angle(math.radians(angle + 90))
-    assert math.degrees(grasps.axis_difference(grasp.angle, across)) < 4.0
+    across = wrap_angle(math.radians(angle + 90))
+    assert math.degrees(axis_difference(grasp.angle, across)) < 4.0
     assert 30.0 <= grasp.width_px <= 40.0          # 32 px thick
     assert grasp.elongation > 2.0
     assert mask[round(grasp.v), round(grasp.u)]
@@ -153,26 +103,11 @@ def test_the_centre_moves_to_the_middle_of_the_region():
     """A pick off the middle of the handle's cross-section: the grasp centres between the
     edges, along the closing direction only."""
     _, heat = _handle(0.0, thickness=20)
-    pick = hm.GraspPoint(float(heat[115, 150]), 0.0, 7, 7, 150, 115)
+    pick = GraspPoint(float(heat[115, 150]), 0.0, 7, 7, 150, 115)
     (grasp,) = propose(heat, [pick], GEO)
     assert grasp.u == pytest.approx(150.0, abs=1e-9)
     assert grasp.v == pytest.approx(120.0, abs=1.0)
     assert grasp.score == pick.score
-
-
-def test_region_shape_of_known_regions():
-    bar = np.zeros((50, 80), bool)
-    bar[20:26, 10:70] = True
-    shape = region_shape(bar)
-    assert shape.angle == pytest.approx(0.0)
-    assert shape.minor_angle == pytest.approx(math.pi / 2)
-    assert shape.elongation == pytest.approx(60 / 6, rel=0.01)
-    assert (shape.u, shape.v) == pytest.approx((39.5, 22.5))
-    dot = np.zeros((5, 5), bool)
-    dot[2, 2] = True
-    assert region_shape(dot).elongation == pytest.approx(1.0)
-    with pytest.raises(ValueError, match="empty"):
-        region_shape(np.zeros((5, 5), bool))
 
 
 # -- 3D grasps ----------------------------------------------------------------------------------
@@ -230,22 +165,6 @@ def test_a_ray_cast_handle_gives_its_axis_width_and_normal(yaw):
         inward = to_axis / np.linalg.norm(to_axis)
         assert math.degrees(math.acos(np.clip(np.dot(grasp.approach, inward), -1, 1))) < 20
         assert 2 * radius <= grasp.width <= 0.08
-
-
-def test_the_support_plane_is_the_table_under_the_objects():
-    """The frame's dominant plane is the table (world z = 0), whatever stands on it; a frame
-    with no plane, or too little depth, has none."""
-    depth, _, intrinsics, camera = _rendered(scenes.Frustum(0.02, 0.30, 0.0, 0.12, 0.04, 0.04))
-    plane = grasps.support_plane(depth, intrinsics)
-    assert _degrees(np.array(plane.up), _world_up(camera)) < 0.5
-    table = camera.rotation @ (np.array([-0.1, 0.45, 0.0]) - camera.centre)
-    assert plane.height(tuple(table)) == pytest.approx(0.0, abs=0.002)
-    rim = camera.rotation @ (np.array([0.02, 0.26, 0.12]) - camera.centre)
-    assert plane.height(tuple(rim)) == pytest.approx(0.12, abs=0.003)
-    rng = np.random.default_rng(0)
-    assert grasps.support_plane(rng.uniform(0.3, 1.0, (240, 320)).astype(np.float32),
-                                intrinsics) is None
-    assert grasps.support_plane(np.zeros((240, 320), np.float32), intrinsics) is None
 
 
 @pytest.mark.parametrize("yaw", [10.0, 55.0, 100.0, 150.0])
@@ -315,7 +234,7 @@ def test_a_score_spilling_onto_the_table_in_front_of_a_handle_stays_on_the_handl
     depth, mask, intrinsics, camera = _rendered(scenes.Capsule(a, b, radius))
     u, v = _project(camera, intrinsics, (0.0, 0.33, radius))
     heat = _spilling(mask, u, v, 14)   # onto the table below it
-    (grasp,) = propose(heat, [hm.GraspPoint(1.0, 0.0, 0, 0, u, v)], GEO, depth, intrinsics)
+    (grasp,) = propose(heat, [GraspPoint(1.0, 0.0, 0, 0, u, v)], GEO, depth, intrinsics)
     _check_across_top(grasp, camera, a, b, radius)
 
 
@@ -330,7 +249,7 @@ def test_a_pick_on_the_edge_of_a_raised_handle_grasps_the_handle():
     u, _ = _project(camera, intrinsics, (0.0, 0.30, 0.03))
     v = int(np.flatnonzero(mask[:, u]).max()) + 1        # just off its lower edge
     heat = _spilling(mask, u, v, 8)
-    (grasp,) = propose(heat, [hm.GraspPoint(1.0, 0.0, 0, 0, u, v)], GEO, depth, intrinsics)
+    (grasp,) = propose(heat, [GraspPoint(1.0, 0.0, 0, 0, u, v)], GEO, depth, intrinsics)
     _check_across_top(grasp, camera, a, b, radius)
 
 
@@ -349,7 +268,7 @@ def test_an_upright_rod_is_grasped_from_the_side():
         px, py, pz = camera.rotation @ (np.array([x, y - r, z]) - camera.centre)
         u, v = (round(intrinsics.fx * px / pz + intrinsics.cx),
                 round(intrinsics.fy * py / pz + intrinsics.cy))
-        picks.append(hm.GraspPoint(float(heat[v, u]), 0.0, 0, 0, u, v))
+        picks.append(GraspPoint(float(heat[v, u]), 0.0, 0, 0, u, v))
     for grasp in propose(heat, picks, GEO, depth, intrinsics):
         _check_frame(grasp)
         p, approach = np.array(grasp.position), np.array(grasp.approach)
@@ -373,7 +292,7 @@ def test_a_handle_pointing_at_the_camera_is_grasped_from_above_at_its_near_end()
     heat = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), 3)
     heat /= heat.max()
     u, v = _project(camera, intrinsics, (0.0, 0.26 - 0.6 * radius, 0.6 * radius))
-    (grasp,) = propose(heat, [hm.GraspPoint(1.0, 0.0, 0, 0, u, v)], GEO, depth, intrinsics)
+    (grasp,) = propose(heat, [GraspPoint(1.0, 0.0, 0, 0, u, v)], GEO, depth, intrinsics)
     _check_frame(grasp)
     assert _degrees(-np.array(grasp.approach), _world_up(camera)) < 5
     along = camera.rotation @ (np.subtract(b, a) / np.linalg.norm(np.subtract(b, a)))
@@ -391,7 +310,7 @@ def test_a_sloping_handle_is_met_at_right_angles_from_above():
     heat = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), 3)
     heat /= heat.max()
     u, v = _project(camera, intrinsics, (a + b) / 2 + radius * np.array([0, -0.6, 0.8]))
-    (grasp,) = propose(heat, [hm.GraspPoint(1.0, 0.0, 0, 0, u, v)], GEO, depth, intrinsics)
+    (grasp,) = propose(heat, [GraspPoint(1.0, 0.0, 0, 0, u, v)], GEO, depth, intrinsics)
     _check_frame(grasp)
     up = _world_up(camera)
     along = camera.rotation @ ((b - a) / np.linalg.norm(b - a))
@@ -449,7 +368,7 @@ def test_a_window_over_edges_reads_the_surface_not_the_background():
     heat = np.zeros((240, 320), np.float32)
     heat[:, 157:160] = 1.0
     heat = cv2.GaussianBlur(heat, (0, 0), 3)
-    pick = hm.GraspPoint(1.0, 0.0, 8, 7, 158, 120)
+    pick = GraspPoint(1.0, 0.0, 8, 7, 158, 120)
     (grasp,) = propose(heat, [pick], GEO, depth, INTRINSICS)
     assert grasp.u == pytest.approx(158.0)
     assert grasp.position[2] == pytest.approx(0.50, abs=1e-6)
@@ -472,9 +391,9 @@ def test_with_depth_the_fingers_close_across_the_surface_the_pick_is_on():
     (pick,) = pixel_picks(heat, _zero_scores(), GEO, 1)
     assert (pick.u, pick.v) == (160, 120)
     (flat,) = propose(heat, [pick], GEO)
-    assert math.degrees(grasps.axis_difference(flat.angle, math.pi / 2)) < 10   # along v
+    assert math.degrees(axis_difference(flat.angle, math.pi / 2)) < 10   # along v
     (grasp,) = propose(heat, [pick], GEO, depth, INTRINSICS)
-    assert math.degrees(grasps.axis_difference(grasp.angle, 0.0)) < 10          # across
+    assert math.degrees(axis_difference(grasp.angle, 0.0)) < 10          # across
     # within the rod, its edges at most half way through the holes beside it (a hole is as
     # likely the part's pixel as the background's)
     assert grasp.u - grasp.width_px / 2 >= 149.0 and grasp.u + grasp.width_px / 2 <= 170.0
@@ -544,7 +463,7 @@ def test_a_bar_running_off_the_frame_edge_is_grasped_from_above(u):
     heat = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), 4)
     heat[120, u] += 0.01
     heat /= heat.max()
-    (grasp,) = propose(heat, [hm.GraspPoint(1.0, 0.0, 8, 0, u, 120)], GEO, depth, INTRINSICS)
+    (grasp,) = propose(heat, [GraspPoint(1.0, 0.0, 8, 0, u, 120)], GEO, depth, INTRINSICS)
     assert grasp.has_3d
     np.testing.assert_allclose(grasp.approach, (0.0, 0.0, 1.0), atol=0.05)
 
@@ -555,7 +474,7 @@ def test_a_bar_running_off_the_frame_edge_is_grasped_from_above(u):
        separation=st.floats(0.0, 60.0))
 def test_any_heatmap_and_depth_give_nan_free_grasps(seed, blur, hole_fraction, k, separation):
     rng = np.random.default_rng(seed)
-    heat = hm.normalise(cv2.GaussianBlur(rng.random((240, 320)).astype(np.float32), (0, 0),
+    heat = normalise(cv2.GaussianBlur(rng.random((240, 320)).astype(np.float32), (0, 0),
                                          blur))
     depth = rng.uniform(0.3, 1.2, (240, 320)).astype(np.float32)
     depth[rng.random(depth.shape) < hole_fraction] = np.nan
@@ -571,36 +490,3 @@ def test_any_heatmap_and_depth_give_nan_free_grasps(seed, blur, hole_fraction, k
             assert 0 < grasp.width <= GRIPPER_MAX_WIDTH
         else:
             assert np.isnan(grasp.position).all()
-
-
-# -- the frame convention ----------------------------------------------------------------------
-def test_frame_rotation_is_right_handed_with_x_made_perpendicular():
-    approach = np.array([0.2, -0.1, 1.0])
-    rotation = frame_rotation(approach, np.array([1.0, 0.0, 0.3]))
-    np.testing.assert_allclose(rotation.T @ rotation, np.eye(3), atol=1e-12)
-    assert np.linalg.det(rotation) == pytest.approx(1.0)
-    np.testing.assert_allclose(rotation[:, 2], approach / np.linalg.norm(approach))
-    np.testing.assert_allclose(rotation[:, 1], np.cross(rotation[:, 2], rotation[:, 0]))
-    assert rotation[:, 0] @ [1.0, 0.0, 0.3] > 0       # the closing side kept
-    parallel = frame_rotation(approach, 3 * approach)   # no closing direction left: any
-    np.testing.assert_allclose(parallel.T @ parallel, np.eye(3), atol=1e-12)
-
-
-@pytest.mark.parametrize("rotation", [
-    np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]),
-    np.diag([-1.0, -1.0, 1.0]),                     # each branch of Shepperd's method
-    frame_rotation(np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0])),
-])
-def test_quaternions_of_every_branch(rotation):
-    q = rotation_to_quaternion(rotation)
-    assert np.linalg.norm(q) == pytest.approx(1.0) and q[3] >= 0
-    np.testing.assert_allclose(_quaternion_matrix(q), rotation, atol=1e-12)
-
-
-def test_quaternions_of_random_rotations():
-    rng = np.random.default_rng(3)
-    for _ in range(200):
-        rotation = frame_rotation(rng.normal(size=3), rng.normal(size=3))
-        q = rotation_to_quaternion(rotation)
-        assert np.linalg.norm(q) == pytest.approx(1.0) and q[3] >= 0
-        np.testing.assert_allclose(_quaternion_matrix(q), rotation, atol=1e-12)

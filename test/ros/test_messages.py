@@ -18,9 +18,10 @@ from rosbags.typesys import Stores, get_typestore
 from affordance_ros.core import collision
 from affordance_ros.core.encodings import image_to_rgb, rgb_to_fields
 from affordance_ros.core.geometry import Intrinsics, deproject
-from affordance_ros.core.grasps import Grasp, frame_rotation, rotation_to_quaternion
-from affordance_ros.core.heatmap import GraspPoint
+from affordance_ros.core.grasps import Grasp
+from affordance_ros.core.picks import GraspPoint
 from affordance_ros.core.pipeline import FrameResult, Pipeline
+from affordance_ros.core.rotation import frame_rotation, rotation_to_quaternion
 from affordance_ros.ros import frames, messages
 from affordance_ros.ros.frames import DepthBuffer, stamp_seconds
 
@@ -266,7 +267,7 @@ def test_a_head_with_nothing_to_pick_gives_empty_top_k_on_every_path(tiny_backbo
     import torch
 
     from affordance_ros.core.head import Head, HeadInfo, ScoringHead
-    from affordance_ros.core.pipeline import comparison_tiles
+    from affordance_ros.core.panels import comparison_tiles
 
     module = ScoringHead(tiny_backbone.feature_dim)
     with torch.no_grad():
