@@ -45,7 +45,7 @@ from affordance_ros.core.backbone import AUTO_DTYPE_MIN_COSINE, Backbone, _cpu_h
 from affordance_ros.core.geometry import Intrinsics
 from affordance_ros.core.head import Head, HeadInfo, ScoringHead
 from affordance_ros.core.images import read_rgb
-from affordance_ros.core.pipeline import Pipeline
+from affordance_ros.core.pipeline import Pipeline, PipelineSettings
 from affordance_ros.core.refine import refined_heatmap
 
 OVERHEAD_GOAL = 0.10
@@ -151,12 +151,13 @@ def overhead_rows(rgb: np.ndarray, args) -> list[dict]:
     rows = []
     depth = np.full(rgb.shape[:2], 1.2, np.float32)
     intrinsics = Intrinsics(525.0, 525.0, 319.5, 239.5)
+    radius = {} if args.refine_radius is None else {"refine_radius": args.refine_radius}
+    settings = PipelineSettings.from_settings({"top_k": 5, "min_separation": 20.0, **radius})
     for mode, dtype in (("full", "float32"), ("full", "bfloat16"), ("crop", "bfloat16")):
         bb = Backbone("embedded", device="cpu", dtype=dtype, mode=mode, input_size=224)
         torch.manual_seed(0)
         info = HeadInfo("embedded", bb.feature_dim, mode=mode, input_size=224)
-        pipeline = Pipeline(bb, Head(ScoringHead(bb.feature_dim).eval(), info), top_k=5,
-                            min_separation=20.0, refine_radius=args.refine_radius)
+        pipeline = Pipeline(bb, Head(ScoringHead(bb.feature_dim).eval(), info), settings)
         times: dict[str, list[float]] = {}
         # Frames take turns: the stages one by one, Pipeline.finish as a whole, finish
         # without the overlay; each right after that frame's backbone call, as in
@@ -171,7 +172,7 @@ def overhead_rows(rgb: np.ndarray, args) -> list[dict]:
                       lambda p=pipeline, f=feats, o=overlay: p.finish(
                           rgb, f, p.score(f), depth, intrinsics, want_overlay=o))
                 continue
-            geo, c = feats.geometry, pipeline.grasp_settings
+            geo, c = feats.geometry, settings.grasp
             scores = timed("head", lambda p=pipeline, f=feats: p.head.score(f.tokens))
             heat = timed("heatmap", lambda s=scores, g=geo, c=c: refined_heatmap(
                 s, rgb, g, c.refine_radius))

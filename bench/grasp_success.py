@@ -36,7 +36,7 @@ import importlib.util
 import json
 import sys
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import cv2
@@ -48,7 +48,7 @@ from affordance_ros.core.backbone import Backbone
 from affordance_ros.core.geometry import Intrinsics
 from affordance_ros.core.head import Head, load_head
 from affordance_ros.core.images import panel, write_png
-from affordance_ros.core.pipeline import Pipeline, score_features
+from affordance_ros.core.pipeline import Pipeline, PipelineSettings, score_features
 from affordance_ros.errors import AffordanceError
 from affordance_ros.learn.metrics import format_metric, json_ready
 from affordance_ros.synthetic import demo, scenes
@@ -90,9 +90,10 @@ def pipeline_picks(pipeline: Pipeline, frame: scenes.SceneFrame
     intrinsics = Intrinsics.from_k(frame.camera.k)
     features, scores = pipeline.infer(frame.rgb, {})
     picks, poses = {}, {}
+    settings = pipeline.settings
     for scorer, grid, checked in (("head", scores, True), ("head-unchecked", scores, False),
                                   ("baseline", score_features(features, None), True)):
-        pipeline.check_grasps = checked
+        pipeline.settings = settings if checked else replace(settings, check_grasps=False)
         result = pipeline.finish(frame.rgb, features, grid, depth, intrinsics)
         grasps = [g for g in result.grasps if g.collision_free] if checked else \
             result.grasps[:1]
@@ -105,7 +106,7 @@ def pipeline_picks(pipeline: Pipeline, frame: scenes.SceneFrame
             position, rotation = sim.camera_to_world(frame.camera, grasp.position,
                                                      grasp.rotation)
             poses[scorer] = sim.GraspPose(position, rotation, float(grasp.width))
-    pipeline.check_grasps = True
+    pipeline.settings = settings
     return picks, poses
 
 
@@ -149,8 +150,8 @@ def run(args: argparse.Namespace) -> dict:
         head: Head | None = given
         if head is None and "head" in scorers:
             head = demo.train_head(output, backbone, args.pairs, progress=False)
-        pipeline = Pipeline(backbone, head, int(defaults["top_k"]),
-                            float(defaults["min_separation"]), gripper=sim.GRIPPER)
+        pipeline = Pipeline(backbone, head, replace(PipelineSettings.from_settings(defaults),
+                                                    gripper=sim.GRIPPER))
     outcomes: dict[str, list[sim.Outcome]] = {s: [] for s in scorers}
     checks: dict[tuple[str, bool], list[sim.Outcome]] = {}
     rows, pictures, sim_seconds = [], [], 0.0

@@ -33,7 +33,7 @@ from affordance_ros.config import load_defaults
 from affordance_ros.core.backbone import Backbone
 from affordance_ros.core.encodings import compressed_to_rgb
 from affordance_ros.core.head import Head, HeadInfo, ScoringHead, load_head
-from affordance_ros.core.pipeline import Pipeline
+from affordance_ros.core.pipeline import Pipeline, PipelineSettings
 from affordance_ros.rosbag import replay as bag_replay
 from affordance_ros.rosbag import storage as bag_storage
 from affordance_ros.synthetic.demo import DEMO_BAG as BAG
@@ -77,8 +77,7 @@ def main() -> None:
         head = Head(ScoringHead(backbone.feature_dim).eval(),
                     HeadInfo(backbone="embedded", feature_dim=backbone.feature_dim,
                              mode=backbone.mode, input_size=backbone.input_size), "random")
-    pipeline = Pipeline(backbone, head, int(defaults["top_k"]), float(defaults["min_separation"]),
-                        float(defaults["overlay_alpha"]))
+    pipeline = Pipeline(backbone, head, PipelineSettings.from_settings(defaults))
     frames = bag_frames()
     print(f"{len(frames)} frames {frames[0].shape[1]}x{frames[0].shape[0]} from {BAG.name}; "
           f"{backbone.describe()}; torch threads {torch.get_num_threads()}")

@@ -33,7 +33,7 @@ from affordance_ros.config import load_defaults
 from affordance_ros.core.backbone import Backbone, Features
 from affordance_ros.core.head import Head, HeadFile, HeadInfo, ScoringHead
 from affordance_ros.core.images import read_rgb
-from affordance_ros.core.pipeline import Pipeline
+from affordance_ros.core.pipeline import Pipeline, PipelineSettings
 from affordance_ros.core.tasks import QUESTIONS
 
 GOAL_MS = 1.5
@@ -102,14 +102,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     features = backbone.features([rgb])[0]
     names = [*QUESTIONS, *(f"task_{i}" for i in range(len(QUESTIONS), args.tasks + 1))]
     heads = head_file(backbone, names[:args.tasks + 1], args.kind)
-    pipeline = Pipeline(backbone, heads, int(defaults["top_k"]),
-                        float(defaults["min_separation"]))
+    pipeline = Pipeline(backbone, heads, PipelineSettings.from_settings(defaults))
     extra = list(heads.tasks[1:])
     rows, tokens = features.tokens.shape[:2], features.tokens.shape[-1]
     print(f"{rgb.shape[1]}x{rgb.shape[0]} frame, backbone {backbone.spec} {backbone.mode} "
           f"{backbone.input_size}px: {rows[0]}x{rows[1]} patches of {tokens}-d tokens; "
           f"{args.kind} heads; OpenCV {cv2.getNumThreads()} thread(s); top_k "
-          f"{pipeline.top_k}, min_separation {pipeline.min_separation:g}; "
+          f"{pipeline.settings.top_k}, min_separation {pipeline.settings.min_separation:g}; "
           f"{args.repeats} rounds a row")
     print("per extra task (scoring + upsample + normalise + top-K), ms:")
     worst = 0.0

@@ -82,7 +82,7 @@ def run_heatmap(args: argparse.Namespace, defaults: dict) -> int:
 
     def write_report() -> None:
         report = {"backbone": pipeline.backbone.describe(), "scorer": pipeline.scorer_name(),
-                  "settings": asdict(pipeline.grasp_settings), "fields": GRASP_2D_FIELDS,
+                  "settings": asdict(pipeline.settings.grasp), "fields": GRASP_2D_FIELDS,
                   "images": rows}
         text = json.dumps(json_ready(report), indent=2, allow_nan=False) + "\n"
         print(f"picks and grasps -> {write_text(args.json, text)}")

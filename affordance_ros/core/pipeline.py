@@ -19,12 +19,13 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field, replace
-from typing import Any
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
 
 import numpy as np
 
-from ..config import configured
+from ..config import PARAMETERS, configured
+from ..errors import AffordanceError
 from . import collision
 from . import grasps as gr
 from . import heatmap as hm
@@ -111,47 +112,90 @@ def score_features(features: Features, head: Head | None) -> np.ndarray:
     return features.norms if head is None else head.score_features(features)
 
 
+class SettingsError(AffordanceError, ValueError):
+    """A pipeline setting outside its parameter's range (``config.PARAMETERS``)."""
+
+
+@dataclass(frozen=True)
+class PipelineSettings:
+    """Everything after the model as one value: how a scorer's grid becomes the heatmap, the
+    picks and their grasps, the overlay's heatmap weight and the valid depth range, checked
+    against the node parameters' ranges when made. A pipeline holds one and a change makes a
+    new one, swapped whole (:attr:`Pipeline.settings`), so a frame in flight sees the old
+    settings or the new ones, never a mix."""
+
+    top_k: int
+    min_separation: float
+    refine_radius: float
+    grasp_margin: float
+    #: the gripper model (its ``max_width``: the parameter ``gripper_max_width``)
+    gripper: collision.Gripper
+    overlay_alpha: float
+    #: Depths outside this range (m) count as none (:func:`~.geometry.depth_in_range`).
+    depth_min: float
+    depth_max: float
+    #: check each 3D grasp against the depth with ``gripper`` (False: as proposed, for the
+    #: benchmarks of the check)
+    check_grasps: bool = True
+    #: what :func:`grasp_outputs` takes, made once from the fields above
+    grasp: GraspSettings = field(init=False, repr=False, compare=False)
+
+    #: the parameters (``config/affordance.yaml``) a pipeline's settings are made from
+    PARAMETER_NAMES: ClassVar[tuple[str, ...]] = (
+        "top_k", "min_separation", "refine_radius", "grasp_margin",
+        *collision.Gripper.PARAMETERS.values(), "overlay_alpha", "depth_min", "depth_max")
+
+    def __post_init__(self) -> None:
+        for name, value in self.parameters().items():
+            try:
+                PARAMETERS[name].check(value)
+            except ValueError as exc:
+                raise SettingsError(f"pipeline setting {name}: {exc}") from None
+        object.__setattr__(self, "grasp", GraspSettings(
+            self.top_k, self.min_separation, self.refine_radius, self.gripper.max_width,
+            self.grasp_margin, self.gripper if self.check_grasps else None))
+
+    @classmethod
+    def from_settings(cls, settings: Mapping[str, Any] | None = None,
+                      check_grasps: bool = True) -> PipelineSettings:
+        """From parameter settings (the keys of ``config/affordance.yaml``; one left out is
+        the installed file's, :func:`~affordance_ros.config.configured`)."""
+        given = dict(settings or {})
+        value = {name: given[name] if name in given else configured(name)
+                 for name in cls.PARAMETER_NAMES}
+        return cls(int(value["top_k"]), float(value["min_separation"]),
+                   float(value["refine_radius"]), float(value["grasp_margin"]),
+                   collision.Gripper.from_settings(value), float(value["overlay_alpha"]),
+                   float(value["depth_min"]), float(value["depth_max"]), check_grasps)
+
+    def parameters(self) -> dict[str, int | float]:
+        """The parameter settings these are made of (:attr:`PARAMETER_NAMES`)."""
+        gripper = {name: getattr(self.gripper, part)
+                   for part, name in collision.Gripper.PARAMETERS.items()}
+        return {"top_k": self.top_k, "min_separation": self.min_separation,
+                "refine_radius": self.refine_radius, "grasp_margin": self.grasp_margin,
+                **gripper, "overlay_alpha": self.overlay_alpha, "depth_min": self.depth_min,
+                "depth_max": self.depth_max}
+
+    def changed(self, changes: Mapping[str, Any]) -> PipelineSettings:
+        """These settings with the parameter ``changes`` (other keys are not read)."""
+        return self.from_settings({**self.parameters(), **changes}, self.check_grasps)
+
+
 class Pipeline:
     """A backbone, the task heads of one head file (none: the DINO-norm baseline) and the
     output settings. A head swap is one attribute assignment of a whole file, so a frame in
-    flight scores every task with the old file or the new one, never a mix."""
+    flight scores every task with the old file or the new one, never a mix; so is a change
+    of :attr:`settings`."""
 
     def __init__(self, backbone: Backbone, head: Head | HeadFile | None = None,
-                 top_k: int = 5,
-                 min_separation: float = 0.0, overlay_alpha: float = 0.5,
-                 refine_radius: float | None = None, gripper_max_width: float | None = None,
-                 grasp_margin: float | None = None, gripper: collision.Gripper | None = None,
-                 check_grasps: bool = True, depth_min: float | None = None,
-                 depth_max: float | None = None) -> None:
-        """The grasp and depth parameters left out are ``config/affordance.yaml``'s;
-        ``gripper``'s opening is ``gripper_max_width``'s. ``check_grasps``: check the 3D
-        grasps against the depth (False: as proposed, for benchmarks of the check)."""
+                 settings: PipelineSettings | None = None) -> None:
+        """``settings`` left out: ``config/affordance.yaml``'s."""
         self.backbone = backbone
-        self.top_k = top_k
-        self.min_separation = min_separation
-        self.overlay_alpha = overlay_alpha
-        self.refine_radius = float(configured("refine_radius") if refine_radius is None
-                                   else refine_radius)
-        self.gripper_max_width = float(configured("gripper_max_width")
-                                       if gripper_max_width is None else gripper_max_width)
-        self.grasp_margin = float(configured("grasp_margin") if grasp_margin is None
-                                  else grasp_margin)
-        self.gripper = gripper or collision.Gripper.from_settings(
-            {name: configured(name) for name in collision.Gripper.PARAMETERS.values()})
-        self.check_grasps = check_grasps
-        #: Depths outside this range (m) count as none (:func:`~.geometry.depth_in_range`).
-        self.depth_min = float(configured("depth_min") if depth_min is None else depth_min)
-        self.depth_max = float(configured("depth_max") if depth_max is None else depth_max)
+        #: read once by each frame's :meth:`finish`; replaced whole, never changed in place
+        self.settings = settings or PipelineSettings.from_settings()
         self._heads: HeadFile | None = None
         self.set_head(head)
-
-    @property
-    def grasp_settings(self) -> GraspSettings:
-        """The picking and grasp settings now (one snapshot per frame)."""
-        gripper = replace(self.gripper, max_width=self.gripper_max_width)
-        return GraspSettings(self.top_k, self.min_separation, self.refine_radius,
-                             self.gripper_max_width, self.grasp_margin,
-                             gripper if self.check_grasps else None)
 
     @property
     def head(self) -> Head | None:
@@ -235,22 +279,22 @@ class Pipeline:
         and the node's output thread share it. ``guide``: the ``guide`` of another result of
         the same frame (another task's), whose refinement then costs less."""
         start = time.perf_counter()
-        settings = self.grasp_settings
-        depth_m = depth_in_range(depth_m, self.depth_min, self.depth_max)
+        settings = self.settings   # one value for the whole frame
+        depth_m = depth_in_range(depth_m, settings.depth_min, settings.depth_max)
         if guide is None:
             guide = frame_guide(rgb, features.geometry, settings.refine_radius)
-        heat, picks, found = grasp_outputs(rgb, features.geometry, scores, settings, depth_m,
-                                           intrinsics, guide)
+        heat, picks, found = grasp_outputs(rgb, features.geometry, scores, settings.grasp,
+                                           depth_m, intrinsics, guide)
         points = deproject(np.array([p.u for p in picks], dtype=int),
                            np.array([p.v for p in picks], dtype=int),
                            depth_m, intrinsics, rgb.shape[:2])
-        image = hm.overlay(rgb, heat, self.overlay_alpha, grasps=found) if want_overlay \
+        image = hm.overlay(rgb, heat, settings.overlay_alpha, grasps=found) if want_overlay \
             else None
         timings = dict(timings or {})
         timings["post"] = time.perf_counter() - start
         return FrameResult(heat, scores, picks, points, features, image, timings, found,
                            "" if picks else hm.no_picks_reason(scores), guide,
-                           settings.gripper or self.gripper)
+                           settings.gripper)
 
 
     def finish_tasks(self, rgb: np.ndarray, main: FrameResult,
@@ -274,7 +318,7 @@ def _score_tasks(features: Features, heads: HeadFile | None,
             if head.task in wanted}
 
 
-def build_pipeline(settings: dict, warn: Callable[[str], object] | None = None,
+def build_pipeline(settings: Mapping[str, Any], warn: Callable[[str], object] | None = None,
                    tasks: Sequence[str] | None = None) -> Pipeline:
     """A pipeline from parameter settings (the keys of ``config/affordance.yaml``), running
     ``tasks`` of the head file in that order (None or empty: all of them). The ``head``
@@ -285,17 +329,22 @@ def build_pipeline(settings: dict, warn: Callable[[str], object] | None = None,
     backbone = Backbone(settings["backbone"], settings["device"], settings["dtype"],
                         settings["mode"], int(settings["input_size"]),
                         engine=settings.get("engine", configured("engine")))
-    head = fitted(head, backbone.spec, backbone.feature_dim, warn)  # before any other warning
-    if head is not None and warn and head.preprocessing_differs(backbone.mode,
-                                                                backbone.input_size):
-        warn(f"head {head.source} was trained with {head.info.mode} {head.info.input_size}px, "
-             f"running with {backbone.mode} {backbone.input_size}px")
-    grasp = GraspSettings.from_settings(settings)
-    return Pipeline(backbone, head, grasp.top_k, grasp.min_separation,
-                    float(settings["overlay_alpha"]), grasp.refine_radius,
-                    grasp.gripper_max_width, grasp.grasp_margin, grasp.gripper,
-                    depth_min=float(settings["depth_min"]),
-                    depth_max=float(settings["depth_max"]))
+    return Pipeline(backbone, running_head(head, backbone, warn),
+                    PipelineSettings.from_settings(settings))
+
+
+def running_head(heads: HeadFile | None, backbone: Backbone,
+                 warn: Callable[[str], object] | None) -> HeadFile | None:
+    """The head file a pipeline on ``backbone`` runs of ``heads``
+    (:func:`.default_head.fitted`: the shipped head gives way to the baseline where it does
+    not fit, warned), and the one warning for a head trained with other preprocessing: at
+    start and on every hot swap."""
+    heads = fitted(heads, backbone.spec, backbone.feature_dim, warn)
+    if heads is not None and warn and heads.preprocessing_differs(backbone.mode,
+                                                                  backbone.input_size):
+        warn(f"head {heads.source} was trained with {heads.info.mode} "
+             f"{heads.info.input_size}px, running with {backbone.mode} {backbone.input_size}px")
+    return heads
 
 
 def scorer_overlay(rgb: np.ndarray, geo: FrameGeometry, scores: np.ndarray,
@@ -313,10 +362,10 @@ def comparison_tiles(pipeline: Pipeline, rgb: np.ndarray, result: FrameResult,
     would publish them. One task beside the baseline is titled "head", as before tasks;
     otherwise each task by its name. Without ``baseline``, a pipeline with a head shows
     RGB | task 1 | task 2 | ..."""
-    geo, settings = result.features.geometry, pipeline.grasp_settings
+    geo, settings = result.features.geometry, pipeline.settings
 
     def tile(scores: np.ndarray) -> np.ndarray:
-        return scorer_overlay(rgb, geo, scores, settings, pipeline.overlay_alpha)
+        return scorer_overlay(rgb, geo, scores, settings.grasp, settings.overlay_alpha)
 
     tiles, titles = [rgb], ["RGB"]
     scores = pipeline.score_tasks(result.features)

@@ -41,10 +41,10 @@ from rclpy.parameter import Parameter
 
 from ..config import NODE_NAME, PARAMETERS
 from ..core.backbone import candidate_dtype, resolve_device
-from ..core.default_head import BASELINE, fitted, load_setting
+from ..core.default_head import BASELINE, load_setting
 from ..core.encodings import EncodingError
 from ..core.head import HeadError, HeadFile
-from ..core.pipeline import Pipeline, build_pipeline
+from ..core.pipeline import Pipeline, build_pipeline, running_head
 from . import frames
 from .diagnostics import FrameStats
 from .frames import (
@@ -532,13 +532,6 @@ class AffordanceNode(LifecycleNode):
                 except (HeadError, SchedulerError) as exc:
                     return SetParametersResult(successful=False,
                                                reason=f"head kept: {exc}")
-                backbone = pipeline.backbone
-                if head is not None and \
-                        head.preprocessing_differs(backbone.mode, backbone.input_size):
-                    self.get_logger().warning(
-                        f"head {head.source} was trained with {head.info.mode} "
-                        f"{head.info.input_size}px, running with {backbone.mode} "
-                        f"{backbone.input_size}px")
             changes[param.name] = param.value
         if "head" in changes and pipeline is not None:
             pipeline.set_head(head)
@@ -553,10 +546,10 @@ class AffordanceNode(LifecycleNode):
     def _load_head(self, value: str) -> HeadFile | None:
         """The head file ``value`` names, with the ``tasks`` chosen at configure (a file
         lacking one is refused, as at configure; empty: the shipped one, None where it does
-        not fit the backbone, warned), checked against the backbone."""
-        backbone = self.pipeline.backbone
-        return fitted(load_setting(value, self._tasks), backbone.spec, backbone.feature_dim,
-                      self.get_logger().warning)
+        not fit the backbone), checked against the backbone and warned about as at configure
+        (:func:`~affordance_ros.core.pipeline.running_head`)."""
+        return running_head(load_setting(value, self._tasks), self.pipeline.backbone,
+                            self.get_logger().warning)
 
     # -- diagnostics -------------------------------------------------------------------------
     def _publish_diagnostics(self) -> None:

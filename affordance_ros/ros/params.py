@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import difflib
 from collections.abc import Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
@@ -17,8 +17,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from ..config import PARAMETERS, ParamSpec, load_defaults
-from ..core.collision import Gripper
-from ..core.pipeline import Pipeline
+from ..core.pipeline import Pipeline, PipelineSettings
 from ..core.tasks import check_task
 from ..errors import AffordanceError
 from ..learn.data import DataError
@@ -142,14 +141,7 @@ class FrameSettings:
             self.max_pixels = int(changes["max_pixels"])
         if "depth_slop" in changes:
             self.depth_slop = float(changes["depth_slop"])
-        if pipeline is None:
-            return
-        if "top_k" in changes:
-            pipeline.top_k = int(changes["top_k"])
-        for name in ("min_separation", "refine_radius", "gripper_max_width", "grasp_margin",
-                     "overlay_alpha", "depth_min", "depth_max"):
-            if name in changes:  # read by every frame's finish (Pipeline.grasp_settings)
-                setattr(pipeline, name, float(changes[name]))
-        if model := {field: float(changes[name]) for field, name in Gripper.PARAMETERS.items()
-                     if name in changes}:
-            pipeline.gripper = replace(pipeline.gripper, **model)
+        if pipeline is not None and any(name in changes
+                                        for name in PipelineSettings.PARAMETER_NAMES):
+            # one new value, swapped whole: the next frame's finish reads it
+            pipeline.settings = pipeline.settings.changed(changes)

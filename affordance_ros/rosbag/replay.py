@@ -243,7 +243,7 @@ class Replayer:
             planned = planner_grasps(frame_result.grasps)   # what ~/grasps offers first
             record.grasp = metrics.top_grasp_checks(
                 planned[0] if planned else None, rods,
-                self.pipeline.gripper_max_width)
+                self.pipeline.settings.gripper.max_width)
         if frame.depth_error:  # the points are NaN; the node counts this as a rejection
             self.result.rejected.append(f"{self.topics.depth} {where}: {frame.depth_error}")
         mask = self._mask(stamp, frame.rgb.shape[:2], where)

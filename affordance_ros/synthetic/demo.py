@@ -39,7 +39,7 @@ from ..core.default_head import SHIPPED_HEAD
 from ..core.geometry import Intrinsics, patch_labels
 from ..core.head import Head, load_heads, save_head
 from ..core.images import panel, read_rgb, write_png
-from ..core.pipeline import Pipeline, heatmap_panel
+from ..core.pipeline import Pipeline, PipelineSettings, heatmap_panel
 from ..learn import collect
 from ..learn.cache import FeatureCache, default_cache_dir
 from ..learn.data import (
@@ -163,8 +163,7 @@ def run(output: Path, pairs: int = PAIRS, progress: bool = True) -> ReplayResult
     log(f"backbone: {backbone.describe()}")
     head = train_head(output, backbone, pairs, progress)
 
-    pipeline = Pipeline(backbone, head, int(defaults["top_k"]),
-                        float(defaults["min_separation"]), float(defaults["overlay_alpha"]))
+    pipeline = Pipeline(backbone, head, PipelineSettings.from_settings(defaults))
     result = replay(DEMO_BAG, output / "replay_bag", pipeline, **TOPICS,
                     depth_slop=float(defaults["depth_slop"]),
                     png_dir=output / "overlays", progress=progress,
@@ -177,8 +176,7 @@ def run(output: Path, pairs: int = PAIRS, progress: bool = True) -> ReplayResult
         pipeline, rgb, f"demo bag frame {GRASP_FRAME}", "synthetic-scene head", depth,
         intrinsics))
     log(f"grasps of the scenes' head on demo bag frame {GRASP_FRAME} -> {path}")
-    shipped = Pipeline(backbone, load_heads(SHIPPED_HEAD), pipeline.top_k,
-                       pipeline.min_separation, pipeline.overlay_alpha)
+    shipped = Pipeline(backbone, load_heads(SHIPPED_HEAD), pipeline.settings)
     for photo in PHOTOS:
         image, _ = heatmap_panel(shipped, read_rgb(photo))
         log(f"real photo {photo.name}, shipped head -> "
@@ -226,7 +224,8 @@ def grasp_picture(pipeline: Pipeline, rgb: np.ndarray, what: str, scorer: str,
     big = cv2.resize(rgb, size, interpolation=cv2.INTER_LINEAR)
     heat = cv2.resize(result.heatmap, size, interpolation=cv2.INTER_LINEAR)
     tiles = [hm.draw_grasps(big.copy(), result.grasps, scale),
-             hm.draw_grasps(hm.overlay(big, heat, pipeline.overlay_alpha), result.grasps, scale)]
+             hm.draw_grasps(hm.overlay(big, heat, pipeline.settings.overlay_alpha),
+                            result.grasps, scale)]
     return panel(tiles, [f"{what}: grasps ({scorer})", detail],
                  height=PICTURE_HEIGHT)
 

@@ -294,7 +294,7 @@ def test_json_and_npy_hold_each_images_picks_grasps_and_heatmap(tiny_dinov2_dir,
     """--json: per image the picks and 2D grasps the pipeline gives (and the panel shows),
     --npy: the heatmap they were picked from; machine-readable without ROS."""
     from affordance_ros.config import load_defaults
-    from affordance_ros.core.pipeline import Pipeline
+    from affordance_ros.core.pipeline import Pipeline, PipelineSettings
     from affordance_ros.synthetic import scenes
 
     frame = next(scenes.sequence(4, n_scenes=1, frames_per_scene=1, width=160, height=120))
@@ -314,8 +314,8 @@ def test_json_and_npy_hold_each_images_picks_grasps_and_heatmap(tiny_dinov2_dir,
 
     backbone = Backbone(str(tiny_dinov2_dir), "cpu", "float32", "full", 224)
     defaults = load_defaults()
-    expected = Pipeline(backbone, None, 3, defaults["min_separation"],
-                        refine_radius=1.0).process(read_rgb(image))
+    expected = Pipeline(backbone, None, PipelineSettings.from_settings(
+        dict(defaults, top_k=3, refine_radius=1.0))).process(read_rgb(image))
     for row in data["images"]:
         assert (row["width"], row["height"]) == (160, 120)
         heat = np.load(row["heatmap_npy"])
@@ -349,7 +349,7 @@ def test_json_holds_each_tasks_picks_and_grasps(tiny_dinov2_dir, tmp_path):
 
     from affordance_ros.config import load_defaults
     from affordance_ros.core.head import add_task, load_heads
-    from affordance_ros.core.pipeline import Pipeline
+    from affordance_ros.core.pipeline import Pipeline, PipelineSettings
 
     head = tmp_path / "tasks.safetensors"
     for seed, task in enumerate(("graspable", "cut", "scoop")):
@@ -370,8 +370,8 @@ def test_json_holds_each_tasks_picks_and_grasps(tiny_dinov2_dir, tmp_path):
 
     backbone = Backbone(str(tiny_dinov2_dir), "cpu", "float32", "full", 224)
     defaults = load_defaults()
-    cut = Pipeline(backbone, load_heads(head).select(["cut"]), defaults["top_k"],
-                   defaults["min_separation"]).process(read_rgb(image))
+    cut = Pipeline(backbone, load_heads(head).select(["cut"]),
+                   PipelineSettings.from_settings(defaults)).process(read_rgb(image))
     assert row["tasks"]["cut"]["picks"] == [asdict(p) for p in cut.picks]
     assert row["tasks"]["cut"]["picks"] != row["picks"]
 

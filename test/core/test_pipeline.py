@@ -11,6 +11,7 @@ from affordance_ros.config import load_defaults
 from affordance_ros.core.head import Head, HeadError, HeadFile, HeadInfo, ScoringHead, save_heads
 from affordance_ros.core.pipeline import (
     Pipeline,
+    PipelineSettings,
     build_pipeline,
     comparison_tiles,
     grasp_outputs,
@@ -35,7 +36,7 @@ def frame(rng) -> np.ndarray:
 
 def test_one_forward_scores_every_task_asked_for(tiny_backbone, frame, monkeypatch):
     heads = heads_for(tiny_backbone, ("graspable", "cut", "scoop"))
-    pipeline = Pipeline(tiny_backbone, heads, top_k=3)
+    pipeline = Pipeline(tiny_backbone, heads, PipelineSettings.from_settings({"top_k": 3}))
     forwards = []
     features_of = tiny_backbone.features
     monkeypatch.setattr(tiny_backbone, "features",
@@ -55,7 +56,7 @@ def test_one_forward_scores_every_task_asked_for(tiny_backbone, frame, monkeypat
     # A task's own heatmap and picks are the main path's, on that task's scores.
     result = pipeline.finish(frame, features, extra["cut"])
     heat, picks, _ = grasp_outputs(frame, features.geometry, extra["cut"],
-                                   pipeline.grasp_settings)
+                                   pipeline.settings.grasp)
     np.testing.assert_array_equal(result.heatmap, heat)
     assert result.picks == picks
     assert pipeline.infer(frame, {})[1].tolist() == main.tolist()
@@ -105,7 +106,8 @@ def test_panels_show_the_tasks_side_by_side(tiny_backbone, frame):
     assert titles == ["RGB", "graspable", "cut"] and len(tiles) == 3
     cut = pipeline.score_tasks(result.features, ["cut"])["cut"]
     np.testing.assert_array_equal(tiles[2], scorer_overlay(
-        frame, result.features.geometry, cut, pipeline.grasp_settings, pipeline.overlay_alpha))
+        frame, result.features.geometry, cut, pipeline.settings.grasp,
+        pipeline.settings.overlay_alpha))
     single = Pipeline(tiny_backbone, pipeline.heads.head("cut"))
     assert comparison_tiles(single, frame, single.process(frame))[1] == \
         ["RGB", "DINO-norm baseline", "head"]

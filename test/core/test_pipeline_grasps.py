@@ -3,6 +3,8 @@ grasp per pick (3D with depth), their settings from the parameters, drawn as gri
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -10,7 +12,15 @@ from affordance_ros.config import load_defaults
 from affordance_ros.core import collision, grasps
 from affordance_ros.core import heatmap as hm
 from affordance_ros.core.geometry import Intrinsics
-from affordance_ros.core.pipeline import GraspSettings, Pipeline, build_pipeline
+from affordance_ros.core.head import Head, HeadFile, HeadInfo, ScoringHead
+from affordance_ros.core.pipeline import (
+    GraspSettings,
+    Pipeline,
+    PipelineSettings,
+    SettingsError,
+    build_pipeline,
+    running_head,
+)
 from affordance_ros.core.refine import refined_heatmap
 from affordance_ros.synthetic import scenes
 
@@ -26,9 +36,15 @@ def _depth(frame: scenes.SceneFrame) -> tuple[np.ndarray, Intrinsics]:
     return depth, Intrinsics.from_k(frame.camera.k)
 
 
+def settings(**changes: float) -> PipelineSettings:
+    """The configured settings with ``changes`` (parameter names)."""
+    return PipelineSettings.from_settings(changes)
+
+
 def test_finish_refines_picks_pixels_and_gives_one_grasp_per_pick(tiny_backbone, frame):
-    pipeline = Pipeline(tiny_backbone, top_k=4, min_separation=15.0, refine_radius=1.0,
-                        gripper_max_width=0.03, grasp_margin=0.005)
+    pipeline = Pipeline(tiny_backbone, settings=settings(
+        top_k=4, min_separation=15.0, refine_radius=1.0, gripper_max_width=0.03,
+        grasp_margin=0.005))
     depth, intrinsics = _depth(frame)
     result = pipeline.process(frame.rgb, depth, intrinsics, want_overlay=True)
     geo = result.features.geometry
@@ -41,11 +57,12 @@ def test_finish_refines_picks_pixels_and_gives_one_grasp_per_pick(tiny_backbone,
     proposed = grasps.propose(result.heatmap, result.picks, geo, depth, intrinsics,
                               gripper_max_width=0.03, margin=0.005)
     expected = collision.check_grasps(proposed, depth, intrinsics,
-                                      pipeline.grasp_settings.gripper,
+                                      pipeline.settings.grasp.gripper,
                                       grasps.support_plane(depth, intrinsics), 0.005)
     assert result.grasps == expected and all(g.collision for g in expected)
-    assert pipeline.grasp_settings.gripper.max_width == 0.03
-    drawn = hm.overlay(frame.rgb, result.heatmap, pipeline.overlay_alpha, grasps=expected)
+    assert pipeline.settings.grasp.gripper.max_width == 0.03
+    drawn = hm.overlay(frame.rgb, result.heatmap, pipeline.settings.overlay_alpha,
+                       grasps=expected)
     np.testing.assert_array_equal(result.overlay, drawn)
     assert not np.array_equal(result.overlay, hm.overlay(frame.rgb, result.heatmap))
 
@@ -55,9 +72,9 @@ def test_depth_outside_depth_min_max_counts_as_none(tiny_backbone, frame, far):
     """16UC1 65535 (a driver's 'invalid', 65.5 m) or a 32FC1 1e30 gives no grasp that far
     away: out of depth_min .. depth_max it is no depth; in range it is used as before."""
     depth, intrinsics = _depth(frame)
-    pipeline = Pipeline(tiny_backbone, top_k=3)
-    assert (pipeline.depth_min, pipeline.depth_max) == (load_defaults()["depth_min"],
-                                                        load_defaults()["depth_max"])
+    pipeline = Pipeline(tiny_backbone, settings=settings(top_k=3))
+    assert (pipeline.settings.depth_min, pipeline.settings.depth_max) == \
+        (load_defaults()["depth_min"], load_defaults()["depth_max"])
     near = pipeline.process(frame.rgb, depth, intrinsics)
     assert all(g.has_3d for g in near.grasps) and np.isfinite(near.points).all()
     for absurd in (np.full_like(depth, far), np.full_like(depth, 0.01)):
@@ -68,14 +85,14 @@ def test_depth_outside_depth_min_max_counts_as_none(tiny_backbone, frame, far):
     result = pipeline.process(frame.rgb, mixed.astype(np.float32), intrinsics)
     assert all(g.position[2] < 10.0 for g in result.grasps if g.has_3d)
     assert np.nanmax(result.points[:, 2], initial=0.0) < 10.0
-    wide = Pipeline(tiny_backbone, top_k=3, depth_max=100.0)
+    wide = Pipeline(tiny_backbone, settings=settings(top_k=3, depth_max=100.0))
     assert all(g.has_3d for g in wide.process(frame.rgb, np.full_like(depth, 65.535),
                                               intrinsics).grasps)
 
 
 def test_without_depth_the_grasps_are_2d_and_radius_0_leaves_the_heatmap_unrefined(
         tiny_backbone, frame):
-    result = Pipeline(tiny_backbone, refine_radius=0.0).process(frame.rgb)
+    result = Pipeline(tiny_backbone, settings=settings(refine_radius=0.0)).process(frame.rgb)
     np.testing.assert_array_equal(result.heatmap,
                                   hm.heatmap(result.scores, result.features.geometry))
     assert result.grasps and not any(g.has_3d for g in result.grasps)
@@ -89,14 +106,56 @@ def test_the_grasp_settings_come_from_the_parameters(tiny_dinov2_dir):
                     gripper_finger_length=0.06, grasp_standoff=0.2, depth_min=0.3,
                     depth_max=2.5)
     pipeline = build_pipeline(settings)
-    assert (pipeline.depth_min, pipeline.depth_max) == (0.3, 2.5)
+    assert (pipeline.settings.depth_min, pipeline.settings.depth_max) == (0.3, 2.5)
     model = collision.Gripper(**{**{f: defaults[n] for f, n in
                                     collision.Gripper.PARAMETERS.items()},
                                  "max_width": 0.05, "finger_length": 0.06, "standoff": 0.2})
-    assert pipeline.grasp_settings == GraspSettings(defaults["top_k"],
+    assert pipeline.settings.grasp == GraspSettings(defaults["top_k"],
                                                     defaults["min_separation"], 2.0, 0.05, 0.0,
                                                     model)
     by_hand = Pipeline(pipeline.backbone)   # the configured values where none are given
-    assert (by_hand.refine_radius, by_hand.gripper_max_width, by_hand.grasp_margin) == \
-        (defaults["refine_radius"], defaults["gripper_max_width"], defaults["grasp_margin"])
-    assert by_hand.grasp_settings.gripper == collision.Gripper.from_settings(defaults)
+    assert by_hand.settings == PipelineSettings.from_settings(defaults)
+    assert by_hand.settings.parameters() == {name: defaults[name]
+                                             for name in PipelineSettings.PARAMETER_NAMES}
+    assert by_hand.settings.grasp.gripper == collision.Gripper.from_settings(defaults)
+
+
+def test_the_settings_are_one_value_checked_once_and_changed_whole():
+    """Out of a parameter's range is refused when the value is made, naming it; a change
+    makes a new value (the old one, which a frame in flight may hold, stays as it was)."""
+    defaults = load_defaults()
+    with pytest.raises(SettingsError, match=r"^pipeline setting top_k: 0 is outside 1 \.\. 100$"):
+        settings(top_k=0)
+    with pytest.raises(SettingsError, match="pipeline setting gripper_palm_width: "):
+        settings(gripper_palm_width=2.0)
+    old = settings()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        old.top_k = 3
+    new = old.changed({"top_k": 2, "gripper_max_width": 0.05, "grasp_depth": 0.03,
+                       "publish_overlay": False})   # not a pipeline setting: not read
+    assert (old.top_k, old.gripper.max_width) == (defaults["top_k"],
+                                                  defaults["gripper_max_width"])
+    assert (new.top_k, new.grasp.top_k, new.gripper.max_width, new.grasp.gripper_max_width,
+            new.grasp.gripper.depth) == (2, 2, 0.05, 0.05, 0.03)
+    assert new.changed({}) == new and new.parameters()["grasp_depth"] == 0.03
+    unchecked = dataclasses.replace(old, check_grasps=False)
+    assert unchecked.grasp.gripper is None and unchecked.changed({"top_k": 2}).grasp.gripper \
+        is None
+    with pytest.raises(SettingsError, match="depth_max"):
+        old.changed({"depth_max": 0.5})
+
+
+def test_one_warning_for_a_head_trained_with_other_preprocessing(tiny_backbone):
+    """At start (build_pipeline) and on a hot swap (the node) alike: running_head."""
+    info = HeadInfo(backbone=tiny_backbone.spec, feature_dim=tiny_backbone.feature_dim,
+                    mode="crop", input_size=448)
+    head = HeadFile([Head(ScoringHead(tiny_backbone.feature_dim).eval(), info)], "crop.st")
+    warnings: list[str] = []
+    assert running_head(head, tiny_backbone, warnings.append) is head
+    assert warnings == ["head crop.st was trained with crop 448px, running with "
+                        f"{tiny_backbone.mode} {tiny_backbone.input_size}px"]
+    same = HeadFile([Head(ScoringHead(tiny_backbone.feature_dim).eval(), HeadInfo(
+        backbone=tiny_backbone.spec, feature_dim=tiny_backbone.feature_dim,
+        mode=tiny_backbone.mode, input_size=tiny_backbone.input_size))], "same.st")
+    assert running_head(same, tiny_backbone, pytest.fail) is same
+    assert running_head(None, tiny_backbone, pytest.fail) is None

@@ -20,7 +20,7 @@ from affordance_ros.core.encodings import image_to_rgb, rgb_to_fields
 from affordance_ros.core.geometry import Intrinsics, deproject
 from affordance_ros.core.grasps import Grasp, frame_rotation, rotation_to_quaternion
 from affordance_ros.core.heatmap import GraspPoint
-from affordance_ros.core.pipeline import FrameResult, Pipeline
+from affordance_ros.core.pipeline import FrameResult, Pipeline, PipelineSettings
 from affordance_ros.ros import frames, messages
 from affordance_ros.ros.frames import DepthBuffer, stamp_seconds
 
@@ -221,7 +221,7 @@ def test_rosbags_outputs_serialise_round_trip():
 
 def test_process_message_same_outputs_for_rclpy_and_rosbags(tiny_backbone, rng):
     """The frame path on an rclpy and a rosbags message gives identical bytes."""
-    pipeline = Pipeline(tiny_backbone, top_k=3)
+    pipeline = Pipeline(tiny_backbone, settings=PipelineSettings.from_settings({"top_k": 3}))
     rgb = rng.integers(0, 256, (30, 40, 3), dtype=np.uint8)
     fields = rgb_to_fields(rgb, "bgr8")
     depth = np.full((30, 40), 2.0, dtype=np.float32)
@@ -273,7 +273,7 @@ def test_a_head_with_nothing_to_pick_gives_empty_top_k_on_every_path(tiny_backbo
         module.net.weight.fill_(weight)
         module.net.bias.fill_(1.0)
     head = Head(module, HeadInfo(tiny_backbone.spec, tiny_backbone.feature_dim, mode="full"))
-    pipeline = Pipeline(tiny_backbone, head, top_k=3)
+    pipeline = Pipeline(tiny_backbone, head, PipelineSettings.from_settings({"top_k": 3}))
     rgb = rng.integers(0, 256, (30, 40, 3), dtype=np.uint8)
     msg = sensor_msgs.msg.Image(height=30, width=40, encoding="rgb8", step=120,
                                 data=rgb.tobytes())
@@ -290,7 +290,7 @@ def test_a_head_with_nothing_to_pick_gives_empty_top_k_on_every_path(tiny_backbo
 
 
 def test_depth_mismatch_gives_nan_points_and_a_reason(tiny_backbone, rng):
-    pipeline = Pipeline(tiny_backbone, top_k=2)
+    pipeline = Pipeline(tiny_backbone, settings=PipelineSettings.from_settings({"top_k": 2}))
     msg = sensor_msgs.msg.Image(header=_rclpy_header())
     rgb_to_fields(rng.integers(0, 256, (30, 40, 3), dtype=np.uint8)).fill(msg)
     _, done = frames.process(pipeline, msg, RCLPY_TYPES,

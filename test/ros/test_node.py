@@ -210,11 +210,11 @@ def test_parameters_ranges_read_only_and_run_time_changes(live, frame):
     assert not _set(live, "top_k", 0).successful  # below the range
     assert not _set(live, "overlay_alpha", 2.0).successful
     assert _set(live, "grasp_margin", 0.02).successful  # grasp settings: every next frame
-    assert live.main.pipeline.grasp_margin == 0.02
+    assert live.main.pipeline.settings.grasp_margin == 0.02
     assert _set(live, "grasp_margin", 0.01).successful
     assert not _set(live, "depth_max", 0.5).successful  # below the range
     assert _set(live, "depth_max", 3.0).successful   # depth range: every next frame
-    assert live.main.pipeline.depth_max == 3.0
+    assert live.main.pipeline.settings.depth_max == 3.0
     assert _set(live, "depth_max", 10.0).successful
     assert _set(live, "top_k", 2).successful
     try:
@@ -780,7 +780,7 @@ def test_an_integer_given_for_a_float_parameter_is_taken_as_that_float(tiny_dino
             str(tiny_dinov2_dir), depth_slop=0, min_separation=5))
         assert node.get_parameter("depth_slop").value == 0.0
         assert node.get_parameter("min_separation").value == 5.0
-        assert node.pipeline.min_separation == 5.0
+        assert node.pipeline.settings.min_separation == 5.0
     finally:
         if node is not None:
             node.destroy_node()

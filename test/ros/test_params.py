@@ -8,6 +8,7 @@ import rclpy
 from rclpy.parameter import Parameter
 
 from affordance_ros.config import PARAMETERS, load_defaults
+from affordance_ros.core.pipeline import PipelineSettings
 from affordance_ros.ros import params
 from affordance_ros.ros.params import NodeError, parameter_problem, parse_tasks
 
@@ -32,12 +33,21 @@ def test_a_change_reaches_the_frame_settings_and_the_pipeline():
     from types import SimpleNamespace
 
     settings = params.FrameSettings.from_settings(load_defaults())
-    pipeline = SimpleNamespace(top_k=5, min_separation=20.0)
-    settings.apply({"top_k": 9, "min_separation": 3, "max_pixels": 100,
-                    "depth_slop": 0.2, "publish_overlay": False}, pipeline)
-    assert (pipeline.top_k, pipeline.min_separation) == (9, 3.0)
+    before = PipelineSettings.from_settings(load_defaults())
+    pipeline = SimpleNamespace(settings=before)
+    settings.apply({"top_k": 9, "min_separation": 3, "gripper_palm_depth": 0.02,
+                    "max_pixels": 100, "depth_slop": 0.2, "publish_overlay": False}, pipeline)
+    # one new value swapped in whole; the old one (a frame in flight's) is as it was
+    assert pipeline.settings == before.changed({"top_k": 9, "min_separation": 3.0,
+                                                "gripper_palm_depth": 0.02})
+    assert (pipeline.settings.top_k, pipeline.settings.grasp.min_separation,
+            pipeline.settings.gripper.palm_depth) == (9, 3.0, 0.02)
+    assert before == PipelineSettings.from_settings(load_defaults())
     assert (settings.max_pixels, settings.depth_slop, settings.publish_overlay) == \
         (100, 0.2, False)
+    kept = pipeline.settings
+    settings.apply({"max_pixels": 8}, pipeline)   # no pipeline setting: nothing swapped
+    assert pipeline.settings is kept
     settings.apply({"max_pixels": 7}, None)  # unconfigured: no pipeline yet
     assert settings.max_pixels == 7
 

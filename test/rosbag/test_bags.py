@@ -24,7 +24,12 @@ from affordance_ros.core.encodings import (
     scalar_to_fields,
 )
 from affordance_ros.core.geometry import Intrinsics, deproject
-from affordance_ros.core.pipeline import Pipeline, comparison_tiles, planner_grasps
+from affordance_ros.core.pipeline import (
+    Pipeline,
+    PipelineSettings,
+    comparison_tiles,
+    planner_grasps,
+)
 from affordance_ros.learn import metrics
 from affordance_ros.learn.parts import read_parts
 from affordance_ros.ros.messages import CLOUD_FIELDS, OUTPUT_TYPES
@@ -110,7 +115,8 @@ def _replay(src: Path, dst: Path, pipeline: Pipeline, **kwargs) -> bag_report.Re
 
 @pytest.fixture(scope="module")
 def pipeline(tiny_backbone) -> Pipeline:
-    return Pipeline(tiny_backbone, None, top_k=5, min_separation=10.0)
+    return Pipeline(tiny_backbone, None,
+                    PipelineSettings.from_settings({"top_k": 5, "min_separation": 10.0}))
 
 
 def test_panel_tiles_show_each_scorer_with_the_picks_the_node_publishes(pipeline,
@@ -129,7 +135,7 @@ def test_panel_tiles_show_each_scorer_with_the_picks_the_node_publishes(pipeline
     backbone = pipeline.backbone
     head = Head(ScoringHead(backbone.feature_dim).eval(),
                 HeadInfo(backbone=backbone.spec, feature_dim=backbone.feature_dim))
-    with_head = Pipeline(backbone, head, pipeline.top_k, pipeline.min_separation)
+    with_head = Pipeline(backbone, head, pipeline.settings)
     scored = with_head.process(rgb, want_overlay=True)
     tiles, titles = comparison_tiles(with_head, rgb, scored)
     assert titles == ["RGB", "DINO-norm baseline", "head"]
@@ -882,7 +888,7 @@ def test_replay_scores_each_frames_best_grasp_against_the_parts(tmp_path, scene_
     assert "## Grasps against the part geometry" in (tmp_path / "r.md").read_text()
     defaults = load_defaults()   # the replay's picks: its top-K and separation
     pipeline = Pipeline(Backbone(str(tiny_dinov2_dir), "cpu", "float32", "full", 224),
-                        None, defaults["top_k"], defaults["min_separation"])
+                        None, PipelineSettings.from_settings(defaults))
     free = total = 0
     for i, frame in enumerate(scene_frames):
         depth = frame.depth_mm.astype(np.float32) / 1000
@@ -897,7 +903,7 @@ def test_replay_scores_each_frames_best_grasp_against_the_parts(tmp_path, scene_
         if i < 2:
             planned = planner_grasps(found.grasps)
             expected = metrics.top_grasp_checks(planned[0] if planned else None, rods[i],
-                                                pipeline.gripper_max_width)
+                                                pipeline.settings.gripper.max_width)
             assert report["per_frame"][i]["grasp"] == metrics.json_ready(expected)
     assert total and report["grasps"]["collision_free"] == pytest.approx(free / total)
     assert "3D grasps free of the depth" in (tmp_path / "r.md").read_text()
