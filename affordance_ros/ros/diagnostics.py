@@ -1,7 +1,7 @@
 """Thread-safe counters behind the node's ``/diagnostics``: rates, drops, rejects, latency.
 
 Pure Python (no ROS), so the arithmetic is tested on its own; the node only turns a
-:meth:`FrameStats.snapshot` into a diagnostic_msgs/DiagnosticStatus.
+:meth:`FrameStats.period_figures` into a diagnostic_msgs/DiagnosticStatus (:mod:`.status`).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ STAGES = ("queue", "decode", "backbone", "output")
 
 
 @dataclass(frozen=True)
-class Snapshot:
+class PeriodFigures:
     """The figures of one diagnostics period."""
 
     input_hz: float
@@ -65,7 +65,7 @@ class Snapshot:
 class FrameStats:
     """Counts what the node received, dropped, lost, rejected and published, how long frames
     took from arrival to publication and in each stage; rates are over the time since the
-    last snapshot, percentiles over the last :data:`LATENCY_WINDOW` frames."""
+    last :meth:`period_figures`, percentiles over the last :data:`LATENCY_WINDOW` frames."""
 
     def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
         self._clock = clock
@@ -129,8 +129,9 @@ class FrameStats:
                 if stage in self._stages:
                     self._stages[stage].append(seconds)
 
-    def snapshot(self) -> Snapshot:
-        """Figures since the previous snapshot (rates) and over the latency window."""
+    def period_figures(self) -> PeriodFigures:
+        """Figures since the previous call (rates) and over the latency window: one
+        diagnostics period's."""
         with self._lock:
             now = self._clock()
             then, received, published = self._mark
@@ -141,7 +142,7 @@ class FrameStats:
                         else (float("nan"), float("nan")))
             stages = {stage: np.percentile(np.array(times) * 1000.0, [50, 99]) if times
                       else (float("nan"), float("nan")) for stage, times in self._stages.items()}
-            return Snapshot(
+            return PeriodFigures(
                 input_hz=(self.received - received) / elapsed,
                 output_hz=(self.published - published) / elapsed, received=self.received,
                 published=self.published, dropped=self.dropped, lost=self.lost,

@@ -33,7 +33,7 @@ import sensor_msgs.msg
 import std_msgs.msg
 import torch
 import visualization_msgs.msg
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
@@ -66,6 +66,7 @@ from .params import (
 )
 from .scheduler import FrameScheduler, SchedulerError, Stages
 from .snapshot_service import SnapshotJob, SnapshotService, snapshot_job
+from .status import frames_status, unloaded_status
 from .transport import (
     LARGE_FRAMES_PROFILE,
     Input,
@@ -553,50 +554,20 @@ class AffordanceNode(LifecycleNode):
 
     # -- diagnostics -------------------------------------------------------------------------
     def _publish_diagnostics(self) -> None:
-        """Frames while configured (rates, drops, setup); the state in every state."""
+        """Frames while configured (rates, drops, setup); the state in every state
+        (:mod:`.status`)."""
         name = f"{self.get_fully_qualified_name().lstrip('/')}: frames"
-        values = [("state", self.state)]
-        if self.last_failure:
-            values.append(("last failure", self.last_failure))
         pipeline, workers = self.pipeline, self.workers
         if pipeline is None or workers is None:
-            status = DiagnosticStatus(
-                level=DiagnosticStatus.ERROR if self.last_failure else DiagnosticStatus.OK,
-                name=name, message=self.last_failure or f"{self.state}: no model loaded",
-                values=[KeyValue(key=k, value=v) for k, v in values])
+            status = unloaded_status(name, self.state, self.last_failure)
         else:
-            status = self._frames_status(name, pipeline, workers, values)
+            subscription = None if self._inputs is None else self._inputs.image
+            image_qos = self.input_qos.get(
+                self._image_topic, "waiting for a publisher" if self.state == "active"
+                else "not subscribed (inactive)")
+            status = frames_status(name, self.state, self.last_failure,
+                                   self.stats.period_figures(), pipeline, workers, image_qos,
+                                   subscription.get_publisher_count() if subscription else 0)
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
         self._diagnostics_pub.publish(array)
-
-    def _frames_status(self, name: str, pipeline: Pipeline, workers: WorkerPlan,
-                       values: list[tuple[str, str]]) -> DiagnosticStatus:
-        snap = self.stats.snapshot()
-        backbone = pipeline.backbone
-        subscription = None if self._inputs is None else self._inputs.image
-        values += [*snap.as_pairs(),
-                   ("device", str(backbone.device)), ("dtype", backbone.dtype_name),
-                   ("engine", backbone.engine_name),
-                   ("engine probe", backbone.probe.describe() if backbone.probe else "not run"),
-                   ("model workers", str(workers.workers)),
-                   ("torch threads", str(workers.threads)),
-                   ("backbone", backbone.spec),
-                   ("preprocessing", f"{backbone.mode} {backbone.input_size}px"),
-                   ("head", pipeline.scorer_name()),
-                   ("image QoS", self.input_qos.get(
-                       self._image_topic, "waiting for a publisher" if self.state == "active"
-                       else "not subscribed (inactive)")),
-                   # Matched on the node's side: a best-effort frame sent before its writer
-                   # is matched here is dropped by the middleware without a lost-frame event.
-                   ("image publishers", str(subscription.get_publisher_count()
-                                            if subscription else 0))]
-        level = DiagnosticStatus.OK if snap.output_hz > 0 or snap.input_hz == 0 \
-            or self.state != "active" else DiagnosticStatus.WARN
-        message = (f"{snap.output_hz:.1f} Hz out of {snap.input_hz:.1f} Hz in, "
-                   f"{snap.dropped} dropped, {snap.rejected} rejected")
-        if self.state != "active":
-            message = f"inactive: no frames forwarded; {message}"
-        return DiagnosticStatus(level=level, name=name, hardware_id=str(backbone.device),
-                                message=message,
-                                values=[KeyValue(key=k, value=v) for k, v in values])

@@ -1,4 +1,4 @@
-"""FrameStats: counters, rates since the last snapshot, latency and backbone percentiles."""
+"""FrameStats: counters, rates since the last period, latency and backbone percentiles."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ class _Clock:
 def test_rates_counts_and_percentiles():
     clock = _Clock()
     stats = FrameStats(clock)
-    empty = stats.snapshot()
+    empty = stats.period_figures()
     assert empty.received == 0 and math.isnan(empty.latency_p50_ms)
     assert math.isnan(empty.stage_p50_ms["backbone"])
     for i in range(20):
@@ -34,25 +34,25 @@ def test_rates_counts_and_percentiles():
     stats.on_without_picks()
     stats.on_without_picks()
     clock.now += 2.0
-    snap = stats.snapshot()
-    assert (snap.input_hz, snap.output_hz) == (10.0, 5.0)
-    assert (snap.received, snap.published, snap.dropped, snap.lost, snap.rejected) == \
-        (20, 10, 10, 3, 1)
-    assert snap.latency_p50_ms == 5.5 and 9.9 < snap.latency_p99_ms <= 10.0
-    assert snap.stage_p50_ms["backbone"] == 50.0
-    assert snap.last_rejection == "bad encoding 'x'"
-    pairs = dict(snap.as_pairs())
+    figures = stats.period_figures()
+    assert (figures.input_hz, figures.output_hz) == (10.0, 5.0)
+    assert (figures.received, figures.published, figures.dropped, figures.lost,
+            figures.rejected) == (20, 10, 10, 3, 1)
+    assert figures.latency_p50_ms == 5.5 and 9.9 < figures.latency_p99_ms <= 10.0
+    assert figures.stage_p50_ms["backbone"] == 50.0
+    assert figures.last_rejection == "bad encoding 'x'"
+    pairs = dict(figures.as_pairs())
     assert pairs["dropped frames"] == "10" and pairs["latency p50 (ms)"] == "5.5"
     assert pairs["frames without depth"] == "1" and pairs["frames without picks"] == "2"
     assert (pairs["queue p50 (ms)"], pairs["decode p50 (ms)"]) == ("2.8", "1.0")
     assert (pairs["queue p99 (ms)"], pairs["backbone p99 (ms)"]) == ("5.0", "50.0")
     assert pairs["output p50 (ms)"] == pairs["output p99 (ms)"] == "nan"
     assert "post p50 (ms)" not in pairs
-    assert [key for key, _ in snap.as_pairs() if key.split()[0] in STAGES
+    assert [key for key, _ in figures.as_pairs() if key.split()[0] in STAGES
             and key.endswith("(ms)")] == \
         [f"{stage} {p} (ms)" for stage in STAGES for p in ("p50", "p99")]
     clock.now += 1.0
-    later = stats.snapshot()  # rates restart from the previous snapshot
+    later = stats.period_figures()  # rates restart from the previous period
     assert later.input_hz == 0.0 and later.received == 20
 
 
@@ -62,6 +62,6 @@ def test_latency_window_keeps_only_recent_frames():
         stats.on_published(1.0, {"backbone": 1.0})
     for _ in range(LATENCY_WINDOW):
         stats.on_published(0.001, {"backbone": 0.002})
-    snap = stats.snapshot()
-    assert snap.latency_p99_ms == 1.0 and snap.stage_p50_ms["backbone"] == 2.0
-    assert snap.published == 2 * LATENCY_WINDOW
+    figures = stats.period_figures()
+    assert figures.latency_p99_ms == 1.0 and figures.stage_p50_ms["backbone"] == 2.0
+    assert figures.published == 2 * LATENCY_WINDOW
