@@ -5,13 +5,13 @@ analytic primitives (vertical frusta, capsules, boxes) seen by a pinhole camera 
 at the table. Because every pixel is a ray hit, the colour image, the metric depth and the
 mask of graspable parts (handles, necks) come from one geometry and agree exactly.
 Non-graspable parts carry distracting textures and printed logos, so a feature-norm scorer
-that likes texture is pulled away from the handles. Everything is drawn here (no image
-files) and deterministic from a seed.
+that likes texture is pulled away from the handles (their colours: :mod:`.textures`).
+Everything is drawn here (no image files) and deterministic from a seed.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from itertools import pairwise
 
@@ -19,6 +19,19 @@ import cv2
 import numpy as np
 
 from ..learn.metrics import Rod
+from .textures import (
+    BRANDS,
+    BRIGHT,
+    HANDLE,
+    Albedo,
+    busy,
+    checker,
+    handle_look,
+    logo,
+    plain,
+    stripes,
+    wood,
+)
 
 OBJECT_KINDS = ("mug", "pan", "hammer", "bottle", "spatula")
 #: Camera height above the table (m), pitch below the horizon (rad), horizontal field of view.
@@ -26,8 +39,6 @@ CAMERA_HEIGHT = 0.42
 CAMERA_PITCH = np.deg2rad(52.0)
 HORIZONTAL_FOV = np.deg2rad(62.0)
 _BIG = np.float64(1e9)  # "no hit"
-
-Albedo = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (s, t) -> (N, 3) in [0, 1]
 
 
 @dataclass(frozen=True)
@@ -182,103 +193,6 @@ class Part:
     shine: float = 0.0  # specular weight (metal, glazed ceramic)
 
 
-# -- textures ----------------------------------------------------------------------------------
-def _rgb(colour) -> np.ndarray:
-    return np.asarray(colour, dtype=np.float64) / 255.0
-
-
-def plain(colour) -> Albedo:
-    col = _rgb(colour)
-    return lambda s, v: np.broadcast_to(col, (len(s), 3)).copy()
-
-
-def wood(colour, rings: float = 9.0, seed: int = 0) -> Albedo:
-    """Grain along s: a calm texture for wooden handles."""
-    col = _rgb(colour)
-    phase = np.random.default_rng(seed).uniform(0, 2 * np.pi, 3)
-
-    def albedo(s: np.ndarray, v: np.ndarray) -> np.ndarray:
-        grain = np.sin(rings * 2 * np.pi * v + 1.5 * np.sin(6 * s + phase[0]) + phase[1])
-        return col * (0.88 + 0.12 * grain)[:, None]
-
-    return albedo
-
-
-def stripes(c1, c2, count: float, along_s: bool = True) -> Albedo:
-    a, b = _rgb(c1), _rgb(c2)
-
-    def albedo(s: np.ndarray, v: np.ndarray) -> np.ndarray:
-        x = s if along_s else v
-        return np.where((np.floor(x * count) % 2 == 0)[:, None], a, b)
-
-    return albedo
-
-
-def checker(c1, c2, count: float) -> Albedo:
-    a, b = _rgb(c1), _rgb(c2)
-
-    def albedo(s: np.ndarray, v: np.ndarray) -> np.ndarray:
-        odd = (np.floor(s * count) + np.floor(v * count)) % 2 == 0
-        return np.where(odd[:, None], a, b)
-
-    return albedo
-
-
-def dots(background, dot, count: float) -> Albedo:
-    bg, fg = _rgb(background), _rgb(dot)
-
-    def albedo(s: np.ndarray, v: np.ndarray) -> np.ndarray:
-        fs, fv = np.mod(s * count, 1.0) - 0.5, np.mod(v * count, 1.0) - 0.5
-        return np.where((fs ** 2 + fv ** 2 < 0.09)[:, None], fg, bg)
-
-    return albedo
-
-
-def logo(base: Albedo, text: str, ink, band: tuple[float, float, float, float]) -> Albedo:
-    """Print ``text`` (and a ring mark) over ``base`` inside band = (s0, s1, v0, v1)."""
-    tex = np.zeros((48, 48 * max(2, len(text)) // 2 + 48), np.uint8)
-    cv2.circle(tex, (24, 24), 18, 255, 4, cv2.LINE_AA)
-    cv2.circle(tex, (24, 24), 7, 255, -1, cv2.LINE_AA)
-    cv2.putText(tex, text, (50, 36), cv2.FONT_HERSHEY_DUPLEX, 1.1, 255, 2, cv2.LINE_AA)
-    tex = tex.astype(np.float64) / 255.0
-    col = _rgb(ink)
-    s0, s1, v0, v1 = band
-
-    def albedo(s: np.ndarray, v: np.ndarray) -> np.ndarray:
-        out = base(s, v)
-        ls, lv = (s - s0) / (s1 - s0), (v - v0) / (v1 - v0)
-        inside = (ls >= 0) & (ls < 1) & (lv >= 0) & (lv < 1)
-        ix = np.clip((ls * tex.shape[1]).astype(int), 0, tex.shape[1] - 1)
-        iy = np.clip((lv * tex.shape[0]).astype(int), 0, tex.shape[0] - 1)
-        ink_w = np.where(inside, tex[iy, ix], 0.0)[:, None]
-        return out * (1 - ink_w) + col * ink_w
-
-    return albedo
-
-
-_BRANDS = ("ACME", "KOCH", "NOVA", "ZEN", "BRIO", "OLA", "VOLT", "MIRA")
-_BRIGHT = [(214, 40, 40), (247, 127, 0), (252, 191, 73), (42, 157, 143), (38, 70, 83),
-           (131, 56, 236), (58, 134, 255), (255, 0, 110), (6, 214, 160), (17, 138, 178)]
-_HANDLE = [(40, 40, 42), (150, 100, 60), (120, 75, 40), (25, 60, 110), (170, 35, 35),
-           (30, 30, 30)]
-
-
-def _busy(rng: np.random.Generator) -> Albedo:
-    """A random loud texture with a brand logo: what the non-graspable parts wear."""
-    c1, c2 = (_BRIGHT[i] for i in rng.choice(len(_BRIGHT), 2, replace=False))
-    kind = int(rng.integers(3))
-    base = (stripes(c1, c2, float(rng.integers(6, 14)), along_s=bool(rng.integers(2)))
-            if kind == 0 else checker(c1, c2, float(rng.integers(5, 10)))
-            if kind == 1 else dots(c1, c2, float(rng.integers(5, 9))))
-    ink = (255, 255, 255) if rng.random() < 0.5 else (10, 10, 10)
-    return logo(base, str(rng.choice(_BRANDS)), ink, (0.3, 0.7, 0.25, 0.75))
-
-
-def _handle_look(rng: np.random.Generator) -> Albedo:
-    colour = _HANDLE[int(rng.integers(len(_HANDLE)))]
-    return wood(colour, seed=int(rng.integers(1 << 30))) if rng.random() < 0.5 else plain(colour)
-
-
 # -- objects -----------------------------------------------------------------------------------
 def _toward(x: float, y: float, camera_xy: tuple[float, float]) -> float:
     return float(np.arctan2(camera_xy[1] - y, camera_xy[0] - x))
@@ -294,8 +208,8 @@ def mug(rng, x, y) -> list[Part]:
     angles = np.linspace(-np.pi / 2, np.pi / 2, 9)
     pts = [centre + out * arc * np.cos(a) * 1.25 + np.array([0, 0, arc * np.sin(a)])
            for a in angles]
-    handle = _handle_look(rng)
-    parts = [Part(Frustum(x, y, 0.0, h, r * 0.92, r, facing=face), _busy(rng), False, 0.4)]
+    handle = handle_look(rng)
+    parts = [Part(Frustum(x, y, 0.0, h, r * 0.92, r, facing=face), busy(rng), False, 0.4)]
     parts += [Part(Capsule(tuple(p), tuple(q), tube), handle, True, 0.4)
               for p, q in pairwise(pts)]
     return parts
@@ -305,14 +219,14 @@ def bottle(rng, x, y) -> list[Part]:
     r, h = rng.uniform(0.032, 0.040), rng.uniform(0.10, 0.12)
     face = _toward(x, y, (0.0, 0.0))
     neck_r, neck_h = r * 0.42, rng.uniform(0.06, 0.075)
-    glass = _HANDLE[int(rng.integers(len(_HANDLE)))]
+    glass = HANDLE[int(rng.integers(len(HANDLE)))]
     return [
-        Part(Frustum(x, y, 0.0, h, r, r, facing=face), _busy(rng), False, 0.6),
+        Part(Frustum(x, y, 0.0, h, r, r, facing=face), busy(rng), False, 0.6),
         Part(Frustum(x, y, h, h + 0.03, r, neck_r), plain(glass), False, 0.6),
         Part(Frustum(x, y, h + 0.03, h + 0.03 + neck_h, neck_r, neck_r * 0.95), plain(glass),
              True, 0.6),
         Part(Frustum(x, y, h + 0.03 + neck_h, h + 0.045 + neck_h, neck_r * 1.1, neck_r * 1.1),
-             plain(_BRIGHT[int(rng.integers(len(_BRIGHT)))]), False, 0.2),
+             plain(BRIGHT[int(rng.integers(len(BRIGHT)))]), False, 0.2),
     ]
 
 
@@ -325,10 +239,10 @@ def pan(rng, x, y) -> list[Part]:
     yaw = rng.uniform(0, 2 * np.pi)
     start = np.array([x, y, 0.032]) + _along(yaw) * (r + 0.005)
     end = start + _along(yaw) * rng.uniform(0.11, 0.13) + np.array([0, 0, 0.012])
-    inside = logo(checker((48, 48, 52), (70, 70, 76), 14.0), str(rng.choice(_BRANDS)),
-                  _BRIGHT[int(rng.integers(len(_BRIGHT)))], (0.25, 0.75, 0.4, 0.6))
+    inside = logo(checker((48, 48, 52), (70, 70, 76), 14.0), str(rng.choice(BRANDS)),
+                  BRIGHT[int(rng.integers(len(BRIGHT)))], (0.25, 0.75, 0.4, 0.6))
     return [Part(Frustum(x, y, 0.0, h, r * 0.85, r), inside, False, 0.5),
-            Part(Capsule(tuple(start), tuple(end), 0.013), _handle_look(rng), True, 0.2)]
+            Part(Capsule(tuple(start), tuple(end), 0.013), handle_look(rng), True, 0.2)]
 
 
 def hammer(rng, x, y) -> list[Part]:
@@ -338,8 +252,8 @@ def hammer(rng, x, y) -> list[Part]:
     b = a + _along(yaw) * length
     head = b + _along(yaw) * 0.012
     metal = logo(stripes((150, 155, 160), (110, 115, 120), 10.0, along_s=False),
-                 str(rng.choice(_BRANDS)), (200, 30, 30), (0.2, 0.8, 0.3, 0.7))
-    return [Part(Capsule(tuple(a), tuple(b), rod), _handle_look(rng), True, 0.1),
+                 str(rng.choice(BRANDS)), (200, 30, 30), (0.2, 0.8, 0.3, 0.7))
+    return [Part(Capsule(tuple(a), tuple(b), rod), handle_look(rng), True, 0.1),
             Part(Box((head[0], head[1], 0.018), (0.016, 0.05, 0.016), yaw), metal, False,
                  0.9)]
 
@@ -349,10 +263,10 @@ def spatula(rng, x, y) -> list[Part]:
     a = np.array([x, y, 0.011]) - _along(yaw) * 0.08
     b = a + _along(yaw) * 0.11
     blade = b + _along(yaw) * 0.045
-    c1, c2 = (_BRIGHT[i] for i in rng.choice(len(_BRIGHT), 2, replace=False))
-    look = logo(stripes(c1, c2, 7.0, along_s=False), str(rng.choice(_BRANDS)), (250, 250, 250),
+    c1, c2 = (BRIGHT[i] for i in rng.choice(len(BRIGHT), 2, replace=False))
+    look = logo(stripes(c1, c2, 7.0, along_s=False), str(rng.choice(BRANDS)), (250, 250, 250),
                 (0.15, 0.85, 0.35, 0.65))
-    return [Part(Capsule(tuple(a), tuple(b), 0.011), _handle_look(rng), True, 0.2),
+    return [Part(Capsule(tuple(a), tuple(b), 0.011), handle_look(rng), True, 0.2),
             Part(Box((blade[0], blade[1], 0.004), (0.045, 0.035, 0.004), yaw), look, False, 0.3)]
 
 

@@ -35,7 +35,7 @@ import mujoco
 import numpy as np
 
 from ..core.collision import Gripper
-from . import scenes
+from . import scenes, textures
 
 #: Widest opening of the gripper (m): a Franka Hand's 80 mm, as ``grasps.GRIPPER_MAX_WIDTH``.
 GRIPPER_MAX_WIDTH = 0.08
@@ -123,7 +123,7 @@ def _fmt(values) -> str:
     return " ".join(f"{float(v):.6g}" for v in np.ravel(values))
 
 
-def _mean_colour(albedo: scenes.Albedo) -> np.ndarray:
+def _mean_colour(albedo: textures.Albedo) -> np.ndarray:
     s, v = np.meshgrid(np.linspace(0.02, 0.98, 16), np.linspace(0.02, 0.98, 16))
     return albedo(s.ravel(), v.ravel()).mean(axis=0)
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from affordance_ros.synthetic import scenes
+from affordance_ros.synthetic import scenes, textures
 from affordance_ros.synthetic import simulation as sim
 
 DOWN = np.array([0.0, 0.0, -1.0])
@@ -21,7 +21,7 @@ def _scene(*builders) -> scenes.Scene:
         parts += built
         owners += [obj] * len(built)
     kinds = tuple(build.__name__ for build, _, _ in builders)
-    return scenes.Scene(kinds, tuple(parts), scenes.plain((200, 200, 200)), tuple(owners))
+    return scenes.Scene(kinds, tuple(parts), textures.plain((200, 200, 200)), tuple(owners))
 
 
 def _top_down(position, closing, width: float) -> sim.GraspPose:
