@@ -178,7 +178,7 @@ def run(args: argparse.Namespace) -> dict:
                 pose = poses.get(name) if kind is None and args.poses == "node" else None
                 if kind is None and args.poses == "node" and name in poses and pose is None:
                     outcome = sim.Outcome(False, "no_grasp", None, None, None, None, 0.0, 0.0)
-                    simulator.snapshots = {}
+                    simulator.states = {}
                 else:
                     outcome = simulator.execute(pose or sim.pose_at_pixel(scene, camera, u, v))
                 seconds = time.perf_counter() - t0
@@ -187,9 +187,9 @@ def run(args: argparse.Namespace) -> dict:
                     checks.setdefault((kind, name == "check-part"), []).append(outcome)
                 else:
                     outcomes[name].append(outcome)
-                    if index < args.pictures and simulator.snapshots:
-                        views += [simulator.render(camera, simulator.snapshots["grasp"]),
-                                  simulator.render(camera, simulator.snapshots["end"])]
+                    if index < args.pictures and simulator.states:
+                        views += [simulator.render(camera, simulator.states["grasp"]),
+                                  simulator.render(camera, simulator.states["end"])]
                         titles += [f"{name}: grasp", f"{name}: end ({outcome.cause or 'held'})"]
                 part = int(parts[v, u])
                 target = outcome.target

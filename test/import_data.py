@@ -1,4 +1,4 @@
-"""Shared by the import tests: photo files, data-directory snapshots, one-line failures."""
+"""Shared by the import tests: photo files, what a data directory holds, one-line failures."""
 
 from __future__ import annotations
 
@@ -34,7 +34,7 @@ def pattern(height: int, width: int, seed: int) -> np.ndarray:
     return np.random.default_rng(seed).integers(0, 255, (height, width, 3), dtype=np.uint8)
 
 
-def snapshot(root: Path) -> dict[str, bytes]:
+def directory_contents(root: Path) -> dict[str, bytes]:
     """Every file under ``root`` (lock files aside: they stay once made) and its bytes."""
     if not root.exists():
         return {}

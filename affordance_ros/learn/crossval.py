@@ -229,8 +229,8 @@ def fold_answers(data: DataDir, path: Path, features: Mapping[str, Features],
 
 
 @dataclass
-class Frame:
-    """What scoring one image needs, read once: the frame, its region, its refinement
+class LabelledImage:
+    """What scoring one image needs, read once: its pixels, its region, its refinement
     guide, its patch labels."""
 
     rgb: np.ndarray
@@ -239,14 +239,14 @@ class Frame:
     labels: np.ndarray
 
 
-def image_metrics(frame: Frame, features: Features, scores: np.ndarray,
+def image_metrics(labelled: LabelledImage, features: Features, scores: np.ndarray,
                   settings: GraspSettings) -> dict[str, float]:
     """One image's :data:`METRICS` for a scorer's patch grid (the frame path's picks)."""
-    heat, picks, found = grasp_outputs(frame.rgb, features.geometry, scores, settings,
-                                       guide=frame.guide)
+    heat, picks, found = grasp_outputs(labelled.rgb, features.geometry, scores, settings,
+                                       guide=labelled.guide)
     pixel = metrics.pixel_pick_metrics(heat, [(p.u, p.v) for p in picks],
-                                       found[0].angle if found else math.nan, frame.region)
-    patch = metrics.patch_metrics(scores, frame.labels)
+                                       found[0].angle if found else math.nan, labelled.region)
+    patch = metrics.patch_metrics(scores, labelled.labels)
     return {**{m: pixel[m] for m in PIXEL}, "patch_top5": patch["top5"],
             "patch_auroc": patch["auroc"]}
 
@@ -290,10 +290,10 @@ def crossvalidate(data: DataDir, cache: FeatureCache, plan: CrossvalPlan,
     answers_dir = cache.directory.parent / "crossval"
     labels = data.labels()
     rater_grids = graspable_grids(labels, data.grid)
-    frames = {}
+    labelled = {}
     for image in images:
         rgb = read_rgb(data.image_file(image))
-        frames[image] = Frame(rgb, data.region(image, rgb.shape[:2]),
+        labelled[image] = LabelledImage(rgb, data.region(image, rgb.shape[:2]),
                               frame_guide(rgb, features[image].geometry,
                                           settings.refine_radius),
                               data.label_grid(image))
@@ -329,7 +329,7 @@ def crossvalidate(data: DataDir, cache: FeatureCache, plan: CrossvalPlan,
                         rows.append({"seed": seed, "fold": fold, "kind": kind, "image": image,
                                      "object": object_of[image],
                                      "category": category_of(object_of[image]),
-                                     **image_metrics(frames[image], features[image], scores,
+                                     **image_metrics(labelled[image], features[image], scores,
                                                      settings)})
             records.append(record)
             steps.update()

@@ -115,7 +115,7 @@ class AffordanceNode(LifecycleNode):
         self.pipeline: Pipeline | None = None
         self.workers: WorkerPlan | None = None
         self._scheduler: FrameScheduler | None = None
-        self._frame: FrameSettings | None = None
+        self._frame_settings: FrameSettings | None = None
         self._tasks: tuple[str, ...] = ()  # the tasks configure chose: a hot swap keeps them
         self._inputs: Subscriptions | None = None
         self._publishers_by_output: dict[str, Any] = {}
@@ -232,7 +232,7 @@ class AffordanceNode(LifecycleNode):
         # Process-wide (torch has one count, which each new thread takes up when it first
         # runs torch): the model workers start with it; restored by cleanup.
         torch.set_num_threads(self.workers.threads)
-        self._frame = FrameSettings.from_settings(settings)
+        self._frame_settings = FrameSettings.from_settings(settings)
         self._scheduler = FrameScheduler(Stages(
             decode=self._take_frame, model=self._infer,
             publish=self._publish, on_dropped=self._on_dropped, on_failed=self._on_failed,
@@ -274,7 +274,7 @@ class AffordanceNode(LifecycleNode):
         self._publishers_by_output = {}
         if self._scheduler is not None:
             self._scheduler.stop()
-        self._scheduler, self.pipeline, self.workers, self._frame = None, None, None, None
+        self._scheduler, self.pipeline, self.workers, self._frame_settings = None, None, None, None
         self._forget_frames()
         gc.collect()  # the backbone's traces hold reference cycles
         _trim_heap()
@@ -294,10 +294,10 @@ class AffordanceNode(LifecycleNode):
 
     # -- what activate creates and deactivate releases ---------------------------------------
     def _make_subscriptions(self) -> Subscriptions:
-        image = "image/compressed" if self._frame.compressed else "image"
-        inputs = [Input(image, sensor_msgs.msg.CompressedImage if self._frame.compressed
+        image = "image/compressed" if self._frame_settings.compressed else "image"
+        inputs = [Input(image, sensor_msgs.msg.CompressedImage if self._frame_settings.compressed
                         else sensor_msgs.msg.Image, self._on_image)]
-        if self._frame.use_depth:
+        if self._frame_settings.use_depth:
             inputs += [Input("depth", sensor_msgs.msg.Image, self._on_depth),
                        Input("camera_info", sensor_msgs.msg.CameraInfo, self._on_camera_info)]
         return Subscriptions(self, inputs, str(self.get_parameter("image_reliability").value),
@@ -323,8 +323,8 @@ class AffordanceNode(LifecycleNode):
 
     @property
     def _image_topic(self) -> str:
-        return "image/compressed" if self._frame is not None and self._frame.compressed \
-            else "image"
+        settings = self._frame_settings
+        return "image/compressed" if settings is not None and settings.compressed else "image"
 
     # -- callbacks (executor thread: keep them trivial) -------------------------------------
     def _on_image(self, msg: Any) -> None:
@@ -332,7 +332,7 @@ class AffordanceNode(LifecycleNode):
             return
         self._newest_image = msg
         self.stats.on_received()
-        if self._frame.use_depth:
+        if self._frame_settings.use_depth:
             self._depth.expect(stamp_seconds(msg.header))
         self._scheduler.submit(msg)
 
@@ -348,7 +348,7 @@ class AffordanceNode(LifecycleNode):
 
     def _forget(self, header: Any) -> None:
         """A colour frame leaves without being paired: its depth partner need not be kept."""
-        if self._frame is not None and self._frame.use_depth:
+        if self._frame_settings is not None and self._frame_settings.use_depth:
             self._depth.release(stamp_seconds(header))
 
     def _on_lost(self, event: Any) -> None:
@@ -378,18 +378,18 @@ class AffordanceNode(LifecycleNode):
                     f"(ros2 lifecycle set {self.get_fully_qualified_name()} activate)")
         msgs: dict[str, Any] = {"image": self._newest_image}
         partners: tuple[str, ...] = ()
-        if self._frame.use_depth and self._newest_image is not None:
+        if self._frame_settings.use_depth and self._newest_image is not None:
             partners = ("depth", "camera_info")
             depth = self._depth.nearest(stamp_seconds(self._newest_image.header),
-                                        self._frame.depth_slop)
+                                        self._frame_settings.depth_slop)
             if depth is not None:
                 msgs["depth"] = depth
             if self._newest_camera_info is not None:
                 msgs["camera_info"] = self._newest_camera_info
         backbone = self.pipeline.backbone
         return snapshot_job(self, msgs, self._image_topic, partners=partners,
-                            compressed=self._frame.compressed,
-                            max_pixels=self._frame.max_pixels, mode=backbone.mode,
+                            compressed=self._frame_settings.compressed,
+                            max_pixels=self._frame_settings.max_pixels, mode=backbone.mode,
                             input_size=backbone.input_size)
 
     def _warm_up(self) -> None:
@@ -414,22 +414,22 @@ class AffordanceNode(LifecycleNode):
 
     def _decode(self, msg: Any) -> Frame:
         """Colour only: depth is matched after the backbone (see :meth:`_attach_depth`)."""
-        return frames.decode(msg, compressed=self._frame.compressed,
-                             max_pixels=self._frame.max_pixels)
+        return frames.decode(msg, compressed=self._frame_settings.compressed,
+                             max_pixels=self._frame_settings.max_pixels)
 
     def _attach_depth(self, frame: Frame) -> None:
         """Pair the latest intrinsics and the nearest depth frame by stamp, looked up once
         the forward pass is done so a depth frame published just after its colour frame is
         not missed."""
-        if not self._frame.use_depth:
+        if not self._frame_settings.use_depth:
             return
         stamp = stamp_seconds(frame.header)
         try:
-            depth_msg = self._depth.nearest(stamp, self._frame.depth_slop)
+            depth_msg = self._depth.nearest(stamp, self._frame_settings.depth_slop)
         finally:
             self._depth.release(stamp)
         frame.intrinsics = self._intrinsics
-        attach_depth(frame, depth_msg, self._frame.max_pixels)
+        attach_depth(frame, depth_msg, self._frame_settings.max_pixels)
         if frame.depth_error:
             self._reject(f"depth: {frame.depth_error}")
         elif depth_msg is None or frame.intrinsics is None:
@@ -502,7 +502,7 @@ class AffordanceNode(LifecycleNode):
 
     def overlay_wanted(self) -> bool:
         """Overlay enabled and subscribed to (it costs a colour map and a blend)."""
-        return self._frame.publish_overlay and \
+        return self._frame_settings.publish_overlay and \
             self._publishers_by_output["overlay"].get_subscription_count() > 0
 
     def markers_wanted(self) -> bool:
@@ -540,8 +540,8 @@ class AffordanceNode(LifecycleNode):
                 self._warn_baseline()
             else:
                 self.get_logger().info(f"head swapped: now {pipeline.scorer_name()}")
-        if self._frame is not None:
-            self._frame.apply(changes, pipeline)
+        if self._frame_settings is not None:
+            self._frame_settings.apply(changes, pipeline)
         return SetParametersResult(successful=True)
 
     def _load_head(self, value: str) -> HeadFile | None:

@@ -397,8 +397,9 @@ class GraspSimulator:
         self._hand_q = int(m.jnt_qposadr[m.body_jntadr[self._hand]])
         self._fingers = [int(m.jnt_qposadr[ident(mujoco.mjtObj.mjOBJ_JOINT, f"finger{k}")])
                          for k in range(2)]
-        #: qpos when the fingers have closed (or the approach stopped), and at the end.
-        self.snapshots: dict[str, np.ndarray] = {}
+        #: The simulation state (qpos) when the fingers have closed (or the approach
+        #: stopped), and at the end: what the bench draws.
+        self.states: dict[str, np.ndarray] = {}
 
     def closing_depth(self, position: np.ndarray, rotation: np.ndarray, width: float
                       ) -> float:
@@ -502,22 +503,22 @@ class GraspSimulator:
 
         if not self._clear() or not self._move(start, close_at, PRE_GRASP / SPEED,
                                                check=True):
-            self.snapshots = {"grasp": d.qpos.copy(), "end": d.qpos.copy()}
+            self.states = {"grasp": d.qpos.copy(), "end": d.qpos.copy()}
             return Outcome(False, "collided", target, None, None, None, 0.0, 0.0)
         self._move(close_at, close_at, CLOSE_TIME,
                    ctrl=lambda f: width / 2 - f * (width / 2 + _SQUEEZE))
         self._move(close_at, close_at, SETTLE_TIME, ctrl=lambda f: -_SQUEEZE)
-        self.snapshots = {"grasp": d.qpos.copy()}
+        self.states = {"grasp": d.qpos.copy()}
         touched, on_part, _ = self._grip()
         if touched is None:
-            self.snapshots["end"] = d.qpos.copy()
+            self.states["end"] = d.qpos.copy()
             return Outcome(False, "missed", target, None, None, None, 0.0, 0.0)
         body = self._objects[touched]
         com, in_hand = d.xipos[body][2], self._com_in_hand(body)
         top = close_at + np.array([0.0, 0.0, LIFT])
         self._move(close_at, top, LIFT / SPEED)
         self._move(top, top, HOLD)
-        self.snapshots["end"] = d.qpos.copy()
+        self.states["end"] = d.qpos.copy()
         lifted = float(d.xipos[body][2] - com)
         slip = float(np.linalg.norm(self._com_in_hand(body) - in_hand))
         held = touched if touched in self._grip()[2] and lifted >= MIN_LIFT else None

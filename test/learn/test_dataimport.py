@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from import_data import rows, snapshot
+from import_data import directory_contents, rows
 
 from affordance_ros.core.images import encode_png
 from affordance_ros.learn import dataimport
@@ -62,12 +62,12 @@ def test_appending_refuses_another_split_and_writes_nothing(tmp_path, split_row,
     _import_new(root, "bin_01", 1)
     if split_row is None:
         (root / "object_split.csv").write_text("object_id,split\n")
-    before = snapshot(root)
+    before = directory_contents(root)
     with pytest.raises(DataError, match=problem):
         _append(root, "bin_01", "eval", "cam@1")
     with pytest.raises(DataError, match="split 'test' is not one of train, eval"):
         _append(root, "bin_01", "test", "cam@1")
-    assert snapshot(root) == before
+    assert directory_contents(root) == before
 
 
 def test_the_same_source_twice_is_refused(tmp_path):
@@ -80,7 +80,7 @@ def test_the_same_source_twice_is_refused(tmp_path):
 def test_a_failed_append_leaves_the_directory_as_it_was(tmp_path, monkeypatch):
     root = tmp_path / "data"
     _append(root, "mug_02", "train", "cam@1")
-    before = snapshot(root)
+    before = directory_contents(root)
     place = dataimport._place
 
     def failing(staged: Path, target: Path) -> None:
@@ -91,7 +91,7 @@ def test_a_failed_append_leaves_the_directory_as_it_was(tmp_path, monkeypatch):
     monkeypatch.setattr(dataimport, "_place", failing)
     with pytest.raises(OSError, match="disk full"):
         _append(root, "mug_02", "train", "cam@2", {"depth": (PIXELS, ".png")})
-    assert snapshot(root) == before
+    assert directory_contents(root) == before
     assert not list(root.glob(".import-*"))
 
 

@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 import pytest
-from import_data import fail, pattern, photo, rows, snapshot
+from import_data import directory_contents, fail, pattern, photo, rows
 from matplotlib.backend_bases import MouseEvent
 from matplotlib.patches import Rectangle
 
@@ -93,7 +93,7 @@ def test_duplicates_and_clashes_are_refused_before_anything_is_written(tmp_path,
     src, data_dir = tmp_path / "src", tmp_path / "data"
     photo(src / "mug_01" / "a.png", pattern(8, 8, 0))
     assert cli.main(["import-images", str(src), str(data_dir), "--split", "train"]) == 0
-    before = snapshot(data_dir)
+    before = directory_contents(data_dir)
     again = tmp_path / "again"
     photo(again / "mug_01" / "b.png", pattern(8, 8, 1))
     assert "object 'mug_01' is already in" in fail(capsys, ["import-images", str(again),
@@ -111,7 +111,7 @@ def test_duplicates_and_clashes_are_refused_before_anything_is_written(tmp_path,
     photo(clash / "red-mug" / "a.png", pattern(8, 8, 7))
     assert "both become object 'mug_red-mug'" in fail(
         capsys, ["import-images", str(clash), str(data_dir), "--category", "mug"])
-    assert snapshot(data_dir) == before
+    assert directory_contents(data_dir) == before
 
 
 def test_bad_photo_folders_answer_one_line_exit_2(tmp_path, capsys):

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import pytest
 import yaml
-from import_data import fail, pattern, photo, rows, snapshot
+from import_data import directory_contents, fail, pattern, photo, rows
 
 from affordance_ros import cli
 from affordance_ros.core.encodings import (
@@ -233,7 +233,7 @@ def test_bad_bag_input_answers_one_line_exit_2(tmp_path, frames, scene_bag, caps
     assert cli.main(bag_args(scene_bag, data_dir, "--object-id", "bench_01", "--end",
                              "0.5")) == 0
     capsys.readouterr()
-    before = snapshot(data_dir)
+    before = directory_contents(data_dir)
     assert "annotated with full 224px, not full 448px" in fail(
         capsys, bag_args(scene_bag, data_dir, "--object-id", "bench_02", "--input-size",
                          "448"))
@@ -244,7 +244,7 @@ def test_bad_bag_input_answers_one_line_exit_2(tmp_path, frames, scene_bag, caps
         in err   # overlapping ranges would put one frame in two objects (train and eval)
     assert "end 0 s: must be after start" in fail(
         capsys, bag_args(scene_bag, data_dir, "--object-id", "bench_02", "--end", "0"))
-    assert snapshot(data_dir) == before
+    assert directory_contents(data_dir) == before
 
 
 @pytest.mark.parametrize("fx", [0.0, float("nan"), float("inf"), -100.0])
@@ -287,7 +287,7 @@ def test_a_failure_in_the_middle_of_the_commit_leaves_data_as_it_was(tmp_path, s
     data_dir = tmp_path / "data"
     import_bag(scene_bag, data_dir, "bench_01", image_topic=IMAGE, labels_topic=LABELS,
                choice=FrameChoice(end=0.1), progress=False)
-    before = snapshot(data_dir)
+    before = directory_contents(data_dir)
     real = {"_place": dataimport._place, "write_bytes": dataimport.write_bytes}
     calls: dict[str, list] = {"_place": [], "write_bytes": []}
     # the commit moves 3 masks, merges the splits, moves 3 images, merges the labels
@@ -307,7 +307,7 @@ def test_a_failure_in_the_middle_of_the_commit_leaves_data_as_it_was(tmp_path, s
         import_bag(scene_bag, data_dir, "bench_02", image_topic=IMAGE, labels_topic=LABELS,
                    choice=FrameChoice(start=0.1), progress=False)
     assert len(calls["_place"]) == (5 if where == "moving the images" else 6)
-    assert snapshot(data_dir) == before
+    assert directory_contents(data_dir) == before
     assert not list(data_dir.glob(".import-*"))
 
 
@@ -327,12 +327,12 @@ def test_ctrl_c_while_staging_leaves_nothing(tmp_path, scene_bag, monkeypatch):
     assert not (tmp_path / "new").exists()   # a directory the import made goes too
     photo(tmp_path / "src" / "mug_01" / "a.png", pattern(8, 8, 0))
     import_images(tmp_path / "src", tmp_path / "data", progress=False)
-    before = snapshot(tmp_path / "data")
+    before = directory_contents(tmp_path / "data")
     calls.clear()
     with pytest.raises(KeyboardInterrupt):
         import_bag(scene_bag, tmp_path / "data", "bench_01", image_topic=IMAGE,
                    progress=False)
-    assert snapshot(tmp_path / "data") == before
+    assert directory_contents(tmp_path / "data") == before
     assert not list((tmp_path / "data").glob(".import-*"))
 
 
