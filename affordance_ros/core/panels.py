@@ -29,10 +29,10 @@ def comparison_tiles(pipeline: Pipeline, rgb: np.ndarray, result: FrameResult,
     would publish them. One task beside the baseline is titled "head", as before tasks;
     otherwise each task by its name. Without ``baseline``, a pipeline with a head shows
     RGB | task 1 | task 2 | ..."""
-    geo, settings = result.features.geometry, pipeline.grasp_settings
+    geo, settings = result.features.geometry, pipeline.settings
 
     def tile(scores: np.ndarray) -> np.ndarray:
-        return scorer_overlay(rgb, geo, scores, settings, pipeline.overlay_alpha)
+        return scorer_overlay(rgb, geo, scores, settings.grasp, settings.overlay_alpha)
 
     tiles, titles = [rgb], ["RGB"]
     scores = pipeline.score_tasks(result.features)

@@ -33,7 +33,7 @@ import sensor_msgs.msg
 import std_msgs.msg
 import torch
 import visualization_msgs.msg
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
@@ -41,10 +41,10 @@ from rclpy.parameter import Parameter
 
 from ..config import NODE_NAME, PARAMETERS
 from ..core.backbone import candidate_dtype, resolve_device
-from ..core.default_head import BASELINE, fitted, load_setting
+from ..core.default_head import BASELINE, load_setting
 from ..core.encodings import EncodingError
 from ..core.head import HeadError, HeadFile
-from ..core.pipeline import Pipeline, build_pipeline
+from ..core.pipeline import Pipeline, build_pipeline, running_head
 from . import frames
 from .diagnostics import FrameStats
 from .frames import (
@@ -66,6 +66,7 @@ from .params import (
 )
 from .scheduler import FrameScheduler, SchedulerError, Stages
 from .snapshot_service import SnapshotJob, SnapshotService, snapshot_job
+from .status import frames_status, unloaded_status
 from .transport import (
     LARGE_FRAMES_PROFILE,
     Input,
@@ -114,7 +115,7 @@ class AffordanceNode(LifecycleNode):
         self.pipeline: Pipeline | None = None
         self.workers: WorkerPlan | None = None
         self._scheduler: FrameScheduler | None = None
-        self._frame: FrameSettings | None = None
+        self._frame_settings: FrameSettings | None = None
         self._tasks: tuple[str, ...] = ()  # the tasks configure chose: a hot swap keeps them
         self._inputs: Subscriptions | None = None
         self._publishers_by_output: dict[str, Any] = {}
@@ -231,7 +232,7 @@ class AffordanceNode(LifecycleNode):
         # Process-wide (torch has one count, which each new thread takes up when it first
         # runs torch): the model workers start with it; restored by cleanup.
         torch.set_num_threads(self.workers.threads)
-        self._frame = FrameSettings.from_settings(settings)
+        self._frame_settings = FrameSettings.from_settings(settings)
         self._scheduler = FrameScheduler(Stages(
             decode=self._take_frame, model=self._infer,
             publish=self._publish, on_dropped=self._on_dropped, on_failed=self._on_failed,
@@ -273,7 +274,7 @@ class AffordanceNode(LifecycleNode):
         self._publishers_by_output = {}
         if self._scheduler is not None:
             self._scheduler.stop()
-        self._scheduler, self.pipeline, self.workers, self._frame = None, None, None, None
+        self._scheduler, self.pipeline, self.workers, self._frame_settings = None, None, None, None
         self._forget_frames()
         gc.collect()  # the backbone's traces hold reference cycles
         _trim_heap()
@@ -293,10 +294,10 @@ class AffordanceNode(LifecycleNode):
 
     # -- what activate creates and deactivate releases ---------------------------------------
     def _make_subscriptions(self) -> Subscriptions:
-        image = "image/compressed" if self._frame.compressed else "image"
-        inputs = [Input(image, sensor_msgs.msg.CompressedImage if self._frame.compressed
+        image = "image/compressed" if self._frame_settings.compressed else "image"
+        inputs = [Input(image, sensor_msgs.msg.CompressedImage if self._frame_settings.compressed
                         else sensor_msgs.msg.Image, self._on_image)]
-        if self._frame.use_depth:
+        if self._frame_settings.use_depth:
             inputs += [Input("depth", sensor_msgs.msg.Image, self._on_depth),
                        Input("camera_info", sensor_msgs.msg.CameraInfo, self._on_camera_info)]
         return Subscriptions(self, inputs, str(self.get_parameter("image_reliability").value),
@@ -322,8 +323,8 @@ class AffordanceNode(LifecycleNode):
 
     @property
     def _image_topic(self) -> str:
-        return "image/compressed" if self._frame is not None and self._frame.compressed \
-            else "image"
+        settings = self._frame_settings
+        return "image/compressed" if settings is not None and settings.compressed else "image"
 
     # -- callbacks (executor thread: keep them trivial) -------------------------------------
     def _on_image(self, msg: Any) -> None:
@@ -331,7 +332,7 @@ class AffordanceNode(LifecycleNode):
             return
         self._newest_image = msg
         self.stats.on_received()
-        if self._frame.use_depth:
+        if self._frame_settings.use_depth:
             self._depth.expect(stamp_seconds(msg.header))
         self._scheduler.submit(msg)
 
@@ -347,7 +348,7 @@ class AffordanceNode(LifecycleNode):
 
     def _forget(self, header: Any) -> None:
         """A colour frame leaves without being paired: its depth partner need not be kept."""
-        if self._frame is not None and self._frame.use_depth:
+        if self._frame_settings is not None and self._frame_settings.use_depth:
             self._depth.release(stamp_seconds(header))
 
     def _on_lost(self, event: Any) -> None:
@@ -377,18 +378,18 @@ class AffordanceNode(LifecycleNode):
                     f"(ros2 lifecycle set {self.get_fully_qualified_name()} activate)")
         msgs: dict[str, Any] = {"image": self._newest_image}
         partners: tuple[str, ...] = ()
-        if self._frame.use_depth and self._newest_image is not None:
+        if self._frame_settings.use_depth and self._newest_image is not None:
             partners = ("depth", "camera_info")
             depth = self._depth.nearest(stamp_seconds(self._newest_image.header),
-                                        self._frame.depth_slop)
+                                        self._frame_settings.depth_slop)
             if depth is not None:
                 msgs["depth"] = depth
             if self._newest_camera_info is not None:
                 msgs["camera_info"] = self._newest_camera_info
         backbone = self.pipeline.backbone
         return snapshot_job(self, msgs, self._image_topic, partners=partners,
-                            compressed=self._frame.compressed,
-                            max_pixels=self._frame.max_pixels, mode=backbone.mode,
+                            compressed=self._frame_settings.compressed,
+                            max_pixels=self._frame_settings.max_pixels, mode=backbone.mode,
                             input_size=backbone.input_size)
 
     def _warm_up(self) -> None:
@@ -413,22 +414,22 @@ class AffordanceNode(LifecycleNode):
 
     def _decode(self, msg: Any) -> Frame:
         """Colour only: depth is matched after the backbone (see :meth:`_attach_depth`)."""
-        return frames.decode(msg, compressed=self._frame.compressed,
-                             max_pixels=self._frame.max_pixels)
+        return frames.decode(msg, compressed=self._frame_settings.compressed,
+                             max_pixels=self._frame_settings.max_pixels)
 
     def _attach_depth(self, frame: Frame) -> None:
         """Pair the latest intrinsics and the nearest depth frame by stamp, looked up once
         the forward pass is done so a depth frame published just after its colour frame is
         not missed."""
-        if not self._frame.use_depth:
+        if not self._frame_settings.use_depth:
             return
         stamp = stamp_seconds(frame.header)
         try:
-            depth_msg = self._depth.nearest(stamp, self._frame.depth_slop)
+            depth_msg = self._depth.nearest(stamp, self._frame_settings.depth_slop)
         finally:
             self._depth.release(stamp)
         frame.intrinsics = self._intrinsics
-        attach_depth(frame, depth_msg, self._frame.max_pixels)
+        attach_depth(frame, depth_msg, self._frame_settings.max_pixels)
         if frame.depth_error:
             self._reject(f"depth: {frame.depth_error}")
         elif depth_msg is None or frame.intrinsics is None:
@@ -501,7 +502,7 @@ class AffordanceNode(LifecycleNode):
 
     def overlay_wanted(self) -> bool:
         """Overlay enabled and subscribed to (it costs a colour map and a blend)."""
-        return self._frame.publish_overlay and \
+        return self._frame_settings.publish_overlay and \
             self._publishers_by_output["overlay"].get_subscription_count() > 0
 
     def markers_wanted(self) -> bool:
@@ -532,13 +533,6 @@ class AffordanceNode(LifecycleNode):
                 except (HeadError, SchedulerError) as exc:
                     return SetParametersResult(successful=False,
                                                reason=f"head kept: {exc}")
-                backbone = pipeline.backbone
-                if head is not None and \
-                        head.preprocessing_differs(backbone.mode, backbone.input_size):
-                    self.get_logger().warning(
-                        f"head {head.source} was trained with {head.info.mode} "
-                        f"{head.info.input_size}px, running with {backbone.mode} "
-                        f"{backbone.input_size}px")
             changes[param.name] = param.value
         if "head" in changes and pipeline is not None:
             pipeline.set_head(head)
@@ -546,64 +540,34 @@ class AffordanceNode(LifecycleNode):
                 self._warn_baseline()
             else:
                 self.get_logger().info(f"head swapped: now {pipeline.scorer_name()}")
-        if self._frame is not None:
-            self._frame.apply(changes, pipeline)
+        if self._frame_settings is not None:
+            self._frame_settings.apply(changes, pipeline)
         return SetParametersResult(successful=True)
 
     def _load_head(self, value: str) -> HeadFile | None:
         """The head file ``value`` names, with the ``tasks`` chosen at configure (a file
         lacking one is refused, as at configure; empty: the shipped one, None where it does
-        not fit the backbone, warned), checked against the backbone."""
-        backbone = self.pipeline.backbone
-        return fitted(load_setting(value, self._tasks), backbone.spec, backbone.feature_dim,
-                      self.get_logger().warning)
+        not fit the backbone), checked against the backbone and warned about as at configure
+        (:func:`~affordance_ros.core.pipeline.running_head`)."""
+        return running_head(load_setting(value, self._tasks), self.pipeline.backbone,
+                            self.get_logger().warning)
 
     # -- diagnostics -------------------------------------------------------------------------
     def _publish_diagnostics(self) -> None:
-        """Frames while configured (rates, drops, setup); the state in every state."""
+        """Frames while configured (rates, drops, setup); the state in every state
+        (:mod:`.status`)."""
         name = f"{self.get_fully_qualified_name().lstrip('/')}: frames"
-        values = [("state", self.state)]
-        if self.last_failure:
-            values.append(("last failure", self.last_failure))
         pipeline, workers = self.pipeline, self.workers
         if pipeline is None or workers is None:
-            status = DiagnosticStatus(
-                level=DiagnosticStatus.ERROR if self.last_failure else DiagnosticStatus.OK,
-                name=name, message=self.last_failure or f"{self.state}: no model loaded",
-                values=[KeyValue(key=k, value=v) for k, v in values])
+            status = unloaded_status(name, self.state, self.last_failure)
         else:
-            status = self._frames_status(name, pipeline, workers, values)
+            subscription = None if self._inputs is None else self._inputs.image
+            image_qos = self.input_qos.get(
+                self._image_topic, "waiting for a publisher" if self.state == "active"
+                else "not subscribed (inactive)")
+            status = frames_status(name, self.state, self.last_failure,
+                                   self.stats.period_figures(), pipeline, workers, image_qos,
+                                   subscription.get_publisher_count() if subscription else 0)
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
         self._diagnostics_pub.publish(array)
-
-    def _frames_status(self, name: str, pipeline: Pipeline, workers: WorkerPlan,
-                       values: list[tuple[str, str]]) -> DiagnosticStatus:
-        snap = self.stats.snapshot()
-        backbone = pipeline.backbone
-        subscription = None if self._inputs is None else self._inputs.image
-        values += [*snap.as_pairs(),
-                   ("device", str(backbone.device)), ("dtype", backbone.dtype_name),
-                   ("engine", backbone.engine_name),
-                   ("engine probe", backbone.probe.describe() if backbone.probe else "not run"),
-                   ("model workers", str(workers.workers)),
-                   ("torch threads", str(workers.threads)),
-                   ("backbone", backbone.spec),
-                   ("preprocessing", f"{backbone.mode} {backbone.input_size}px"),
-                   ("head", pipeline.scorer_name()),
-                   ("image QoS", self.input_qos.get(
-                       self._image_topic, "waiting for a publisher" if self.state == "active"
-                       else "not subscribed (inactive)")),
-                   # Matched on the node's side: a best-effort frame sent before its writer
-                   # is matched here is dropped by the middleware without a lost-frame event.
-                   ("image publishers", str(subscription.get_publisher_count()
-                                            if subscription else 0))]
-        level = DiagnosticStatus.OK if snap.output_hz > 0 or snap.input_hz == 0 \
-            or self.state != "active" else DiagnosticStatus.WARN
-        message = (f"{snap.output_hz:.1f} Hz out of {snap.input_hz:.1f} Hz in, "
-                   f"{snap.dropped} dropped, {snap.rejected} rejected")
-        if self.state != "active":
-            message = f"inactive: no frames forwarded; {message}"
-        return DiagnosticStatus(level=level, name=name, hardware_id=str(backbone.device),
-                                message=message,
-                                values=[KeyValue(key=k, value=v) for k, v in values])

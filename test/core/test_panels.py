@@ -25,10 +25,10 @@ def test_a_scorer_overlay_is_the_overlay_the_pipeline_publishes(tiny_backbone, f
     result = pipeline.process(frame, want_overlay=True)
     assert result.grasps
     tile = scorer_overlay(frame, result.features.geometry, result.scores,
-                          pipeline.grasp_settings, pipeline.overlay_alpha)
+                          pipeline.settings.grasp, pipeline.settings.overlay_alpha)
     np.testing.assert_array_equal(tile, result.overlay)
     other = scorer_overlay(frame, result.features.geometry, result.scores,
-                           pipeline.grasp_settings, 0.2)
+                           pipeline.settings.grasp, 0.2)
     assert not np.array_equal(other, result.overlay)
 
 
@@ -42,7 +42,8 @@ def test_panels_show_the_tasks_side_by_side(tiny_backbone, frame):
     assert titles == ["RGB", "graspable", "cut"] and len(tiles) == 3
     cut = pipeline.score_tasks(result.features, ["cut"])["cut"]
     np.testing.assert_array_equal(tiles[2], scorer_overlay(
-        frame, result.features.geometry, cut, pipeline.grasp_settings, pipeline.overlay_alpha))
+        frame, result.features.geometry, cut, pipeline.settings.grasp,
+        pipeline.settings.overlay_alpha))
     single = Pipeline(tiny_backbone, pipeline.heads.head("cut"))
     assert comparison_tiles(single, frame, single.process(frame))[1] == \
         ["RGB", "DINO-norm baseline", "head"]

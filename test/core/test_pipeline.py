@@ -9,7 +9,7 @@ import torch
 
 from affordance_ros.config import load_defaults
 from affordance_ros.core.head import Head, HeadError, HeadFile, HeadInfo, ScoringHead, save_heads
-from affordance_ros.core.pipeline import Pipeline, build_pipeline, grasp_outputs
+from affordance_ros.core.pipeline import Pipeline, PipelineSettings, build_pipeline, grasp_outputs
 
 
 def heads_for(backbone, tasks, seed: int = 0) -> HeadFile:
@@ -29,7 +29,7 @@ def frame(rng) -> np.ndarray:
 
 def test_one_forward_scores_every_task_asked_for(tiny_backbone, frame, monkeypatch):
     heads = heads_for(tiny_backbone, ("graspable", "cut", "scoop"))
-    pipeline = Pipeline(tiny_backbone, heads, top_k=3)
+    pipeline = Pipeline(tiny_backbone, heads, PipelineSettings.from_settings({"top_k": 3}))
     forwards = []
     features_of = tiny_backbone.features
     monkeypatch.setattr(tiny_backbone, "features",
@@ -49,7 +49,7 @@ def test_one_forward_scores_every_task_asked_for(tiny_backbone, frame, monkeypat
     # A task's own heatmap and picks are the main path's, on that task's scores.
     result = pipeline.finish(frame, features, extra["cut"])
     heat, picks, _ = grasp_outputs(frame, features.geometry, extra["cut"],
-                                   pipeline.grasp_settings)
+                                   pipeline.settings.grasp)
     np.testing.assert_array_equal(result.heatmap, heat)
     assert result.picks == picks
     assert pipeline.infer(frame, {})[1].tolist() == main.tolist()
