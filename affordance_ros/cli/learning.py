@@ -390,7 +390,7 @@ def add_evaluate(parser: argparse.ArgumentParser, defaults: dict) -> None:
 
 def run_evaluate(args: argparse.Namespace, defaults: dict) -> int:
     from ..core.default_head import BASELINE, head_label, load_setting
-    from ..core.pipeline import GraspSettings
+    from ..core.pipeline import PipelineSettings
     from ..learn import evaluation
     from ..learn.cache import BackboneSettings, FeatureCache, default_cache_dir
     from ..learn.datadir import DataDir
@@ -427,7 +427,7 @@ def run_evaluate(args: argparse.Namespace, defaults: dict) -> int:
     runs = {(engine, dtype): {task: evaluation.evaluate_data_dir(
         data, FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
             info.backbone, dtype, info.mode, info.input_size, args.device, engine)),
-        head, args.prefs, raters, settings=GraspSettings.from_settings(defaults))
+        head, args.prefs, raters, settings=PipelineSettings.from_settings(defaults).grasp)
         for task, (data, head) in plans.items()}
         for engine, dtype in dict.fromkeys([asked, trained_on])}
     reports = {key: evaluation.tasks_report({task: r.report for task, r in run.items()})
@@ -453,7 +453,7 @@ def run_evaluate(args: argparse.Namespace, defaults: dict) -> int:
             out = args.vis if len(results) == 1 else args.vis / task
             written = evaluation.write_panels(
                 data, result.splits, result.features, head, out, result.per_image,
-                GraspSettings.from_settings(defaults), float(defaults["overlay_alpha"]))
+                PipelineSettings.from_settings(defaults).grasp, float(defaults["overlay_alpha"]))
             print(f"{len(written)} figures -> {out}")
     return 0
 
@@ -501,7 +501,7 @@ def add_crossval(parser: argparse.ArgumentParser, defaults: dict) -> None:
 
 
 def run_crossval(args: argparse.Namespace, defaults: dict) -> int:
-    from ..core.pipeline import GraspSettings
+    from ..core.pipeline import PipelineSettings
     from ..learn import crossval
     from ..learn.cache import BackboneSettings, FeatureCache, default_cache_dir
     from ..learn.collect import CollectOptions
@@ -523,7 +523,8 @@ def run_crossval(args: argparse.Namespace, defaults: dict) -> int:
     data = data_preprocessing(args, defaults)
     cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
         args.backbone, args.dtype, args.mode, args.input_size, args.device))
-    result = crossval.crossvalidate(data, cache, plan, GraspSettings.from_settings(defaults))
+    result = crossval.crossvalidate(data, cache, plan,
+                                    PipelineSettings.from_settings(defaults).grasp)
     print(crossval.format_crossval(result))
     if args.json:
         print(f"report -> {write_json(args.json, result.report())}")

@@ -62,7 +62,7 @@ class FrameResult:
 @dataclass(frozen=True)
 class GraspSettings:
     """How a scorer's patch grid becomes the heatmap, the picks and their grasps: the node
-    parameters of these names."""
+    parameters of these names (made by :class:`PipelineSettings`, whose ``grasp`` it is)."""
 
     top_k: int
     min_separation: float
@@ -71,13 +71,6 @@ class GraspSettings:
     grasp_margin: float
     #: the model each 3D grasp is checked with against the depth (None: not checked)
     gripper: collision.Gripper | None = None
-
-    @classmethod
-    def from_settings(cls, settings: Mapping[str, Any]) -> GraspSettings:
-        """From parameter settings (the keys of ``config/affordance.yaml``)."""
-        return cls(int(settings["top_k"]), float(settings["min_separation"]),
-                   float(settings["refine_radius"]), float(settings["gripper_max_width"]),
-                   float(settings["grasp_margin"]), collision.Gripper.from_settings(settings))
 
 
 def grasp_outputs(rgb: np.ndarray, geo: FrameGeometry, scores: np.ndarray,

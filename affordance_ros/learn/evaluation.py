@@ -46,7 +46,7 @@ from ..core.backbone import Features
 from ..core.head import Head
 from ..core.images import panel, read_rgb, write_png
 from ..core.panels import scorer_overlay
-from ..core.pipeline import GraspSettings, grasp_outputs, score_features
+from ..core.pipeline import GraspSettings, PipelineSettings, grasp_outputs, score_features
 from ..errors import some
 from . import metrics
 from .cache import FeatureCache, data_features
@@ -210,7 +210,7 @@ def evaluate_data_dir(data: DataDir, cache: FeatureCache, head: Head,
     features = data_features(data, cache, images, progress=progress)
     report, per_image = evaluate(prefs, grids, splits, features, head)
     report["pixel"] = pixel_report(data, splits, features, scorers_for(head), settings or
-                                   GraspSettings.from_settings(load_defaults()), progress)
+                                   PipelineSettings.from_settings(load_defaults()).grasp, progress)
     report["checks"] = data_checks(data, head)
     return Evaluation(report, per_image, features, splits)
 
@@ -380,7 +380,7 @@ def write_panels(data: DataDir, splits: Mapping[str, str], features: Mapping[str
     out_dir = Path(out_dir)
     if settings is None or alpha is None:
         defaults = load_defaults()
-        settings = settings or GraspSettings.from_settings(defaults)
+        settings = settings or PipelineSettings.from_settings(defaults).grasp
         alpha = float(defaults["overlay_alpha"]) if alpha is None else alpha
     scorers = scorers_for(head)
     titles = ["RGB", *(SCORER_TITLES[n] for n in scorers)]

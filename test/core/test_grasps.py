@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from test_rotation import quaternion_matrix
+from quaternions import quaternion_matrix
 
 from affordance_ros.core import grasps
 from affordance_ros.core.geometry import FrameGeometry, Intrinsics, plan_geometry

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_pipeline import heads_for
+from random_heads import heads_for
 
 from affordance_ros.core.images import panel
 from affordance_ros.core.panels import comparison_tiles, heatmap_panel, scorer_overlay

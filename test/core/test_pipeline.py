@@ -6,20 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from random_heads import heads_for
 
 from affordance_ros.config import load_defaults
 from affordance_ros.core.head import Head, HeadError, HeadFile, HeadInfo, ScoringHead, save_heads
 from affordance_ros.core.pipeline import Pipeline, PipelineSettings, build_pipeline, grasp_outputs
-
-
-def heads_for(backbone, tasks, seed: int = 0) -> HeadFile:
-    out = []
-    for offset, task in enumerate(tasks):
-        torch.manual_seed(seed + offset)
-        info = HeadInfo(backbone=backbone.spec, feature_dim=backbone.feature_dim, mode="full",
-                        input_size=224, task=task)
-        out.append(Head(ScoringHead(backbone.feature_dim).eval(), info))
-    return HeadFile(out)
 
 
 @pytest.fixture

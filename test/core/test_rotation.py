@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+from quaternions import quaternion_matrix
 
 from affordance_ros.core import rotation as rot
 from affordance_ros.core.geometry import Intrinsics
@@ -17,16 +18,6 @@ from affordance_ros.core.rotation import (
     rotation_to_quaternion,
     rows_to_quaternion,
 )
-
-
-def quaternion_matrix(q: tuple[float, float, float, float]) -> np.ndarray:
-    """The rotation matrix of a unit quaternion (x, y, z, w), written out (the reference the
-    quaternions are checked against here and in test_grasps.py)."""
-    x, y, z, w = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
 def test_vector_helpers_on_known_vectors():
