@@ -159,6 +159,16 @@ def test_no_module_imports_itself_in_a_circle() -> None:
     assert not cycle, " -> ".join(cycle)
 
 
+#: A module longer than this holds more than one job: split it by role (#23).
+MAX_MODULE_LINES = 600
+
+
+def test_no_module_is_over_the_size_of_one_job() -> None:
+    long = {str(path.relative_to(PACKAGE)): lines for path in _modules()
+            if (lines := len(path.read_text(encoding="utf-8").splitlines())) > MAX_MODULE_LINES}
+    assert not long, f"split by role (over {MAX_MODULE_LINES} lines): {long}"
+
+
 _BLOCK_ROS = """
 import importlib, pkgutil, sys
 BLOCKED = {blocked!r}
