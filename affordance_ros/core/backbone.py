@@ -64,6 +64,9 @@ class Features:
     objectness: np.ndarray  # (rows, cols) float32, CLS->patch attention, heads averaged
     norms: np.ndarray       # (rows, cols) float32, L2 norm of each token
     geometry: FrameGeometry
+    #: (rows, cols, DEPTH_WIDTH) float32 per-patch geometry from the frame's depth
+    #: (:mod:`.depth_inputs`), for a depth head; None: the frame has none (or none asked)
+    depth: np.ndarray | None = None
 
     @property
     def grid(self) -> tuple[int, int]:

@@ -4,7 +4,7 @@ its object.
 The paper's head scores one patch's final-layer token; a linear function of it cannot tell
 "the thin part attached to the body" from "the body" when the two tokens look alike. The
 other inputs give the head that context, per patch of the (rows, cols) grid, all computed
-from one frame's :class:`~.backbone.Features` (no depth, no labels):
+from one frame's :class:`~.backbone.Features` (no labels):
 
 - ``token``: the patch token z (D values);
 - ``mean3`` / ``mean5``: the mean token of the 3x3 / 5x5 patches around it (the grid's
@@ -15,7 +15,10 @@ from one frame's :class:`~.backbone.Features` (no depth, no labels):
   (it would shift every patch of the image alike);
 - ``shape``: 5 scalars, the patch's objectness (over the image's largest), its 3x3 and 5x5
   means, its distance from the objectness-weighted centre over the object's RMS radius,
-  and the cosine of z to o.
+  and the cosine of z to o;
+- ``depth``: the patch's geometry from the frame's depth, :data:`.depth_inputs.DEPTH_WIDTH`
+  scalars (:mod:`.depth_inputs`), carried by ``Features.depth``: the one input that needs
+  more than the colour frame (:func:`needs_depth`).
 
 Training needs the inputs themselves (:func:`patch_inputs`); scoring a frame needs only
 their product with the head's first layer (:func:`projected_inputs`), which projects the
@@ -31,13 +34,18 @@ import numpy as np
 
 from ..errors import AffordanceError
 from .backbone import Features
+from .depth_inputs import DEPTH_WIDTH
 
 TOKEN_INPUTS = ("token",)
 #: Each input's width: a multiple of the token dim D (``per_token``) plus fixed scalars.
 INPUT_WIDTHS = {"token": (1, 0), "mean3": (1, 0), "mean5": (1, 0),
-                "object_product": (1, 0), "shape": (0, 5)}
-CONTEXT_INPUTS = tuple(INPUT_WIDTHS)
+                "object_product": (1, 0), "shape": (0, 5), "depth": (0, DEPTH_WIDTH)}
+CONTEXT_INPUTS = ("token", "mean3", "mean5", "object_product", "shape")
 NEIGHBOUR_INPUTS = ("token", "mean3", "mean5")
+DEPTH_INPUTS = ("token", "depth")
+NEIGHBOUR_DEPTH_INPUTS = (*NEIGHBOUR_INPUTS, "depth")
+#: The inputs that come from the depth image, not the colour frame.
+FROM_DEPTH = frozenset({"depth"})
 
 
 class InputError(AffordanceError, ValueError):
@@ -52,6 +60,20 @@ def check_inputs(inputs: Sequence[str]) -> tuple[str, ...]:
         raise InputError(f"head inputs {list(inputs)!r}: must be distinct names of "
                          f"{', '.join(INPUT_WIDTHS)}")
     return inputs
+
+
+def needs_depth(inputs: Sequence[str]) -> bool:
+    """Whether a head of these inputs can only score a frame with depth."""
+    return bool(FROM_DEPTH & set(inputs))
+
+
+def frame_depth(features: Features) -> np.ndarray:
+    """The frame's depth inputs (``Features.depth``); an InputError when it has none, as
+    a frame without depth given to a depth head would otherwise score on nothing."""
+    if features.depth is None:
+        raise InputError("a depth head needs the frame's depth inputs, and these features "
+                         "have none")
+    return features.depth
 
 
 def input_dim(inputs: Sequence[str], feature_dim: int) -> int:
@@ -125,7 +147,8 @@ def patch_inputs(features: Features, inputs: Sequence[str]) -> np.ndarray:
     parts = {"token": lambda: tokens, "mean3": lambda: box_mean(tokens, 1),
              "mean5": lambda: box_mean(tokens, 2),
              "object_product": lambda: tokens * obj,
-             "shape": lambda: _shape(tokens, objectness, obj, features.norms)}
+             "shape": lambda: _shape(tokens, objectness, obj, features.norms),
+             "depth": lambda: frame_depth(features)}
     return np.concatenate([parts[name]() for name in check_inputs(inputs)], axis=-1)
 
 
@@ -139,7 +162,8 @@ def projected_inputs(features: Features, inputs: Sequence[str],
     """``patch_inputs(features, inputs) @ weight.T`` for an (out, input_dim) ``weight``, as
     (rows, cols, out) float32, without building the inputs: one product of the tokens with
     every token-wide part's weights (the object product's scaled by the object token),
-    then each part's box mean of its own projection, plus the shape scalars' product."""
+    then each part's box mean of its own projection, plus the shape and depth scalars'
+    products."""
     tokens = np.asarray(features.tokens, np.float32)
     rows, cols, dim = tokens.shape
     inputs = check_inputs(inputs)
@@ -151,8 +175,8 @@ def projected_inputs(features: Features, inputs: Sequence[str],
         width = input_dim((name,), dim)
         block = weight[:, offset:offset + width]
         offset += width
-        if name == "shape":
-            parts.append(("shape", block))
+        if name in ("shape", "depth"):
+            parts.append((name, block))
             continue
         blocks.append(block * obj if name == "object_product" else block)
         parts.append((name, None))
@@ -164,6 +188,8 @@ def projected_inputs(features: Features, inputs: Sequence[str],
     for name, block in parts:
         if name == "shape":
             total += _shape(tokens, objectness, obj, features.norms) @ block.T
+        elif name == "depth":
+            total += frame_depth(features) @ block.T
         else:
             total += _FROM_PROJECTION[name](projected[:, :, index])
             index += 1
