@@ -44,6 +44,10 @@ def add_heatmap(parser: argparse.ArgumentParser, defaults: dict) -> None:
     parser.add_argument("--npy", type=Path, metavar="DIR",
                         help="write each image's heatmap (H x W float32 in [0, 1], the one "
                              "the picks come from) as DIR/NAME_heatmap.npy")
+    parser.add_argument("--depth", action="append", type=Path, metavar="DEPTH.png",
+                        help="the depth of each IMAGE, in order (repeat, one per image; "
+                             "16-bit PNG of millimetres, 0 = none, as data directories keep "
+                             "it): what a depth head needs (without it, such a head refuses)")
     add_pipeline_options(parser, defaults)
     parser.add_argument("--task", action="append", metavar="NAME",
                         help="a task of the head file to show, in order (repeat for several; "
@@ -66,6 +70,7 @@ def run_heatmap(args: argparse.Namespace, defaults: dict) -> int:
     from ..core.default_head import BASELINE
     from ..core.images import read_rgb, write_npy, write_png
     from ..core.pipeline import build_pipeline, heatmap_panel
+    from ..learn.depth import read_depth_m
     from ..learn.metrics import json_ready
 
     check_writable("-o", args.output, directory=True)  # bad input fails before loading
@@ -73,8 +78,13 @@ def run_heatmap(args: argparse.Namespace, defaults: dict) -> int:
     check_writable("--npy", args.npy, directory=True)
     if args.task and args.head == BASELINE:
         raise OptionError("--task: needs a head file of the task, not the baseline")
+    if args.depth and len(args.depth) != len(args.images):
+        raise OptionError(f"--depth: given {len(args.depth)} times for {len(args.images)} "
+                          "image(s); give one per image, in order")
     max_pixels = checked_option("max_pixels", args.max_pixels)
     frames = [read_rgb(path, max_pixels) for path in args.images]
+    depths = [read_depth_m(path) for path in args.depth] if args.depth else \
+        [None] * len(frames)
     names = heatmap_names(args.images)
     pipeline = build_pipeline(pipeline_settings(args, defaults), warn, args.task)
     print(f"backbone: {pipeline.backbone.describe()}; scorer: {pipeline.scorer_name()}")
@@ -88,8 +98,8 @@ def run_heatmap(args: argparse.Namespace, defaults: dict) -> int:
         print(f"picks and grasps -> {write_text(args.json, text)}")
 
     try:
-        for path, rgb, name in zip(args.images, frames, names, strict=True):
-            image, result = heatmap_panel(pipeline, rgb, baseline=not args.task)
+        for path, rgb, name, depth in zip(args.images, frames, names, depths, strict=True):
+            image, result = heatmap_panel(pipeline, rgb, not args.task, depth)
             out = write_png(args.output / name, image)
             row = {"image": str(path), "width": rgb.shape[1], "height": rgb.shape[0],
                    "panel": str(out), **_picks_and_grasps(result)}

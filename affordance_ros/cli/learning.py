@@ -404,7 +404,8 @@ def run_train(args: argparse.Namespace, defaults: dict) -> int:
     cache = FeatureCache(args.cache_dir or default_cache_dir(data), settings)
     raters = set(args.raters.split(",")) if args.raters else None
     head, summary = train_data_dir(data, cache, config, raters, args.prefs,
-                                   include_eval=args.include_eval_objects, task=task)
+                                   include_eval=args.include_eval_objects, task=task,
+                                   warn=warn)
     if summary["eval_pairs_left_out"]:
         objects = summary["eval_objects_left_out"]
         warn(f"left out {summary['eval_pairs_left_out']} pair(s) on {len(objects)} eval "
@@ -502,7 +503,7 @@ def run_evaluate(args: argparse.Namespace, defaults: dict) -> int:
     runs = {(engine, dtype): {task: evaluation.evaluate_data_dir(
         data, FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
             info.backbone, dtype, info.mode, info.input_size, args.device, engine)),
-        head, args.prefs, raters, settings=GraspSettings.from_settings(defaults))
+        head, args.prefs, raters, settings=GraspSettings.from_settings(defaults), warn=warn)
         for task, (data, head) in plans.items()}
         for engine, dtype in dict.fromkeys([asked, trained_on])}
     reports = {key: evaluation.tasks_report({task: r.report for task, r in run.items()})
@@ -598,7 +599,8 @@ def run_crossval(args: argparse.Namespace, defaults: dict) -> int:
     data = data_preprocessing(args, defaults)
     cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
         args.backbone, args.dtype, args.mode, args.input_size, args.device))
-    result = crossval.crossvalidate(data, cache, plan, GraspSettings.from_settings(defaults))
+    result = crossval.crossvalidate(data, cache, plan, GraspSettings.from_settings(defaults),
+                                    warn=warn)
     print(crossval.format_crossval(result))
     if args.json:
         print(f"report -> {write_json(args.json, result.report())}")

@@ -3,8 +3,12 @@
 The paper's head is linear, g(z) = w.z + b; a small MLP is optional. The ``neighbour`` kind
 (linear, the token and its 3x3 and 5x5 means) and the ``context`` kind (linear, those and
 the object terms) score a patch from more than its token
-(:mod:`.head_inputs`), trained with the same loss on the same pairwise answers; every
-caller scores a frame with :meth:`Head.score_features`, whatever the kind. One head scores one
+(:mod:`.head_inputs`), trained with the same loss on the same pairwise answers; the
+``depth`` and ``neighbour_depth`` kinds add the patch's geometry from the frame's depth
+(:mod:`.depth_inputs`) to the token / the neighbour kind's inputs, and say so in the file
+(their ``inputs`` name ``depth``: :attr:`Head.needs_depth`). Every caller scores a frame with
+:meth:`Head.score_features`, whatever the kind; a depth head given features without depth
+raises rather than score on nothing. One head scores one
 task (``graspable``, ``cut``, ...); a head file holds the heads of one or more tasks for one
 backbone and preprocessing (:class:`HeadFile`), so one forward feeds every task. Files are
 safetensors (never pickle) with JSON metadata naming the backbone, feature dim,
@@ -40,11 +44,14 @@ from .atomic import atomic_path
 from .backbone import Features
 from .head_inputs import (
     CONTEXT_INPUTS,
+    DEPTH_INPUTS,
+    NEIGHBOUR_DEPTH_INPUTS,
     NEIGHBOUR_INPUTS,
     TOKEN_INPUTS,
     InputError,
     check_inputs,
     input_dim,
+    needs_depth,
     projected_inputs,
 )
 from .tasks import DEFAULT_TASK, check_task, question_for
@@ -52,7 +59,9 @@ from .tasks import DEFAULT_TASK, check_task, question_for
 #: Each head kind: its network (a linear layer or an MLP) and the inputs it sees by default.
 KIND_PARTS = {"linear": ("linear", TOKEN_INPUTS), "mlp": ("mlp", TOKEN_INPUTS),
               "neighbour": ("linear", NEIGHBOUR_INPUTS),
-              "context": ("linear", CONTEXT_INPUTS)}
+              "context": ("linear", CONTEXT_INPUTS),
+              "depth": ("linear", DEPTH_INPUTS),
+              "neighbour_depth": ("linear", NEIGHBOUR_DEPTH_INPUTS)}
 KINDS = tuple(KIND_PARTS)
 METADATA_KEY = "affordance"
 FORMAT_VERSION = 3
@@ -199,6 +208,11 @@ class Head:
     def task(self) -> str:
         return self.info.task
 
+    @property
+    def needs_depth(self) -> bool:
+        """Whether it scores only frames with depth (its inputs name ``depth``)."""
+        return needs_depth(self.module.inputs)
+
     def score(self, x: np.ndarray) -> np.ndarray:
         """Scores of head inputs already built (tokens, for the paper's kinds)."""
         return self.module.score(x)
@@ -261,6 +275,12 @@ class HeadFile:
 
     def __len__(self) -> int:
         return len(self._heads)
+
+    def needs_depth(self, tasks: Iterable[str] | None = None) -> bool:
+        """Whether the head of any of ``tasks`` (None: every task) needs the frame's
+        depth."""
+        wanted = self.tasks if tasks is None else set(tasks)
+        return any(head.needs_depth for head in self if head.task in wanted)
 
     def head(self, task: str) -> Head:
         """The head of ``task``; a HeadError naming the file and its tasks if it has none."""

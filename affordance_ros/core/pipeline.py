@@ -30,6 +30,7 @@ from . import grasps as gr
 from . import heatmap as hm
 from .backbone import Backbone, Features
 from .default_head import fitted, head_label, load_setting
+from .depth_inputs import DepthInputError, with_depth
 from .geometry import FrameGeometry, Intrinsics, deproject, depth_in_range
 from .head import Head, HeadFile
 from .refine import Guide, frame_guide, refined_heatmap
@@ -189,24 +190,41 @@ class Pipeline:
         """Heatmap, top-K picks and their grasps (3D points and grasps when depth is
         given) for one RGB frame."""
         timings: dict[str, float] = {}
-        features, scores = self.infer(rgb, timings)
+        features, scores = self.infer(rgb, timings, depth_m)
         return self.finish(rgb, features, scores, depth_m, intrinsics, want_overlay, timings)
 
-    def infer(self, rgb: np.ndarray,
-                  timings: dict[str, float]) -> tuple[Features, np.ndarray]:
+    def infer(self, rgb: np.ndarray, timings: dict[str, float],
+              depth_m: np.ndarray | None = None) -> tuple[Features, np.ndarray]:
         """The model stage, all the torch work (see :mod:`.frames`): backbone features and
         the patch scores of the main scorer; its seconds go to ``timings["backbone"]``."""
-        features, scores, _ = self.infer_tasks(rgb, timings, ())
+        features, scores, _ = self.infer_tasks(rgb, timings, (), depth_m)
         return features, scores
 
+    def needs_depth(self, tasks: Iterable[str] = ()) -> bool:
+        """Whether the main head or that of one of ``tasks`` is a depth head: the model
+        stage then needs the frame's depth."""
+        heads = self._heads
+        return heads is not None and heads.needs_depth((heads.first.task, *tasks))
+
     def infer_tasks(self, rgb: np.ndarray, timings: dict[str, float],
-                        tasks: Iterable[str]) -> tuple[Features, np.ndarray,
-                                                       dict[str, np.ndarray]]:
+                    tasks: Iterable[str], depth_m: np.ndarray | None = None
+                    ) -> tuple[Features, np.ndarray, dict[str, np.ndarray]]:
         """:meth:`infer` plus the scores of ``tasks`` (:meth:`score_tasks`), all from
-        one forward and one head file."""
+        one forward and one head file. A depth head among them gets the depth inputs of
+        ``depth_m`` (metres, the frame's size; the features then carry them); a frame
+        without usable depth for it is a one-line :class:`DepthInputError`, never a score
+        on zeros."""
         start = time.perf_counter()
+        tasks = tuple(tasks)
         features = self.backbone.features([rgb])[0]
         heads = self._heads
+        if self.needs_depth(tasks):
+            try:
+                features = with_depth(features, depth_in_range(depth_m, self.depth_min,
+                                                               self.depth_max))
+            except DepthInputError as exc:
+                raise DepthInputError(f"{self.scorer_name()} has a depth head: {exc}, so "
+                                      "the frame is not scored") from None
         scores = score_features(features, None if heads is None else heads.first)
         extra = _score_tasks(features, heads, tasks)
         timings["backbone"] = time.perf_counter() - start
@@ -330,11 +348,12 @@ def comparison_tiles(pipeline: Pipeline, rgb: np.ndarray, result: FrameResult,
     return tiles, titles
 
 
-def heatmap_panel(pipeline: Pipeline, rgb: np.ndarray,
-                  baseline: bool = True) -> tuple[np.ndarray, FrameResult]:
+def heatmap_panel(pipeline: Pipeline, rgb: np.ndarray, baseline: bool = True,
+                  depth_m: np.ndarray | None = None) -> tuple[np.ndarray, FrameResult]:
     """:func:`comparison_tiles` side by side, for people who would rather look than read;
-    with the frame's result (its main task's)."""
+    with the frame's result (its main task's). ``depth_m``: the frame's depth, metres (a
+    depth head needs it)."""
     from .images import panel
 
-    result = pipeline.process(rgb, want_overlay=True)
+    result = pipeline.process(rgb, depth_m, want_overlay=True)
     return panel(*comparison_tiles(pipeline, rgb, result, baseline)), result

@@ -33,7 +33,7 @@ import json
 import math
 import sys
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -42,6 +42,7 @@ from tqdm import tqdm
 
 from ..core.backbone import Features
 from ..core.head import kind_inputs
+from ..core.head_inputs import needs_depth
 from ..core.images import read_rgb
 from ..core.pipeline import GraspSettings, grasp_outputs
 from ..core.refine import Guide, frame_guide
@@ -59,6 +60,7 @@ from .data import (
     read_preferences,
     write_csv_atomic,
 )
+from .depth import data_depth_features
 from .metrics import format_metric as fmt
 from .rater import SimulatedRater, graspable_grids
 from .sampling import build_sampler
@@ -278,13 +280,18 @@ def crossval_images(data: DataDir) -> list[str]:
 
 
 def crossvalidate(data: DataDir, cache: FeatureCache, plan: CrossvalPlan,
-                  settings: GraspSettings, progress: bool = True) -> CrossvalResult:
+                  settings: GraspSettings, progress: bool = True,
+                  warn: Callable[[str], object] | None = None) -> CrossvalResult:
     """Run ``plan`` on the data directory (see the module text); features through
-    ``cache``. Object splits on file are ignored: the folds are the split."""
+    ``cache`` (with each image's depth from the data directory when a kind needs it,
+    :mod:`.depth`; ``warn`` names the images without). Object splits on file are ignored:
+    the folds are the split."""
     images = crossval_images(data)
     object_of = {image: data.object_id(image) for image in images}
     object_folds(object_of.values(), plan.folds, plan.seeds[0])   # enough objects, first
     features = data_features(data, cache, images, progress=progress)
+    if any(needs_depth(kind_inputs(kind)) for kind in plan.kinds):
+        features = data_depth_features(data, features, warn)
     image_keys = {image: cache.key(data.image_file(image)) for image in images}
     labels_sha = file_sha256(data.labels_path)
     answers_dir = cache.directory.parent / "crossval"

@@ -51,6 +51,7 @@ from ..errors import some
 from . import metrics
 from .cache import FeatureCache, data_features
 from .data import SPLITS, DataDir, Preference, category_of, pair_images, parse_object_id
+from .depth import data_depth_features
 from .metrics import format_metric as fmt
 
 SCORER_TITLES = {"baseline": "DINO-norm baseline", "head": "head"}
@@ -200,13 +201,18 @@ class Evaluation:
 def evaluate_data_dir(data: DataDir, cache: FeatureCache, head: Head,
                       preferences_path: str | Path | None = None,
                       raters: set[str] | None = None, progress: bool = True,
-                      settings: GraspSettings | None = None) -> Evaluation:
+                      settings: GraspSettings | None = None,
+                      warn: Callable[[str], object] | None = None) -> Evaluation:
     """Read the data directory, get features through the cache, evaluate ``head``; the
     report's ``checks`` say what would make its numbers mean less (:func:`data_checks`).
-    The pixel metrics pick and grasp with ``settings`` (default: the configured ones)."""
+    The pixel metrics pick and grasp with ``settings`` (default: the configured ones). A
+    depth head gets each image's depth from the data directory (:mod:`.depth`; ``warn``
+    names the images without)."""
     prefs, grids, splits = data_inputs(data, preferences_path, raters)
     images = pair_images(prefs) | set(grids)
     features = data_features(data, cache, images, progress=progress)
+    if head.needs_depth:
+        features = data_depth_features(data, features, warn)
     report, per_image = evaluate(prefs, grids, splits, features, head)
     report["pixel"] = pixel_report(data, splits, features, scorers_for(head), settings or
                                    GraspSettings.from_settings(load_defaults()), progress)

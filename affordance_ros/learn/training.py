@@ -23,10 +23,11 @@ from tqdm import tqdm
 
 from ..core.backbone import Features
 from ..core.head import KINDS, Head, HeadInfo, ScoringHead, bt_loss, kind_inputs
-from ..core.head_inputs import INPUT_WIDTHS, TOKEN_INPUTS, input_dim, patch_inputs
+from ..core.head_inputs import INPUT_WIDTHS, TOKEN_INPUTS, input_dim, needs_depth, patch_inputs
 from ..errors import AffordanceError, some
 from .cache import FeatureCache, data_features
 from .data import DataDir, Preference, pair_images
+from .depth import data_depth_features
 from .metrics import finite_or_none, mean_bt_loss, pairwise_accuracy
 
 
@@ -253,7 +254,8 @@ def _token_dim(inputs: Sequence[str], width: int) -> int:
 def train_data_dir(data: DataDir, cache: FeatureCache, config: TrainConfig | None = None,
                    raters: set[str] | None = None, preferences_path: str | Path | None = None,
                    progress: bool = True, include_eval: bool = False,
-                   task: str | None = None) -> tuple[Head, dict]:
+                   task: str | None = None,
+                   warn: Callable[[str], object] | None = None) -> tuple[Head, dict]:
     """Train the head of ``task`` (:meth:`DataDir.resolve_task`) on a data directory's
     preferences (features through the cache).
 
@@ -261,7 +263,9 @@ def train_data_dir(data: DataDir, cache: FeatureCache, config: TrainConfig | Non
     ``include_eval``: a head trained on them makes the eval metrics no longer held out. The
     summary counts them (``eval_pairs_left_out``, ``eval_objects_left_out``). The head's
     metadata names the backbone settings with the dtype as run, the grid, the raters, and
-    each object trained on with its split, so evaluation can tell what was held out.
+    each object trained on with its split, so evaluation can tell what was held out. A
+    depth kind reads each image's depth from the data directory (:mod:`.depth`; ``warn``
+    names the images without).
     """
     task = data.resolve_task(task)
     source = preferences_path or data.preferences_path
@@ -283,7 +287,10 @@ def train_data_dir(data: DataDir, cache: FeatureCache, config: TrainConfig | Non
                             f"objects ({some(left_objects)}); training on them leaves no "
                             "held-out split (--include-eval-objects does it anyway)")
     features = data_features(data, cache, pair_images(prefs), progress=progress)
-    zi, zj, label = pair_arrays(prefs, features, kind_inputs((config or TrainConfig()).kind))
+    inputs = kind_inputs((config or TrainConfig()).kind)
+    if needs_depth(inputs):
+        features = data_depth_features(data, features, warn)
+    zi, zj, label = pair_arrays(prefs, features, inputs)
     settings = cache.settings
     # "auto" resolves per machine, so the head records what it became here (which loads
     # the backbone when every feature came from the cache).

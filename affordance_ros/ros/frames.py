@@ -53,6 +53,7 @@ class Frame:
     intrinsics: Intrinsics | None = None
     depth_error: str | None = None
     timings: dict[str, float] = field(default_factory=dict)
+    paired: bool = False   # its depth partner looked up (found or not)
 
 
 def decode(image_msg: Any, *, compressed: bool = False, depth_msg: Any = None,
@@ -72,6 +73,7 @@ def attach_depth(frame: Frame, depth_msg: Any, max_pixels: int | None = None) ->
     """Decode the depth message matched to ``frame`` into it; separate from decoding the
     colour so a live caller can match depth late, after the backbone, when a depth frame
     published just after its colour frame has had time to arrive."""
+    frame.paired = True
     if depth_msg is None:
         return frame
     try:
@@ -108,8 +110,10 @@ class FrameOutputs:
 
 
 def infer(pipeline: Pipeline, frame: Frame, tasks: Iterable[str] = ()) -> ModelResult:
-    """The model stage: one forward, the main scorer and ``tasks``' heads."""
-    return ModelResult(*pipeline.infer_tasks(frame.rgb, frame.timings, tasks))
+    """The model stage: one forward, the main scorer and ``tasks``' heads (a depth head
+    with the frame's depth: attached before this stage, :attr:`Frame.paired`)."""
+    return ModelResult(*pipeline.infer_tasks(frame.rgb, frame.timings, tasks,
+                                             frame.depth_m))
 
 
 def finish(pipeline: Pipeline, frame: Frame, model: ModelResult, types: MessageTypes,

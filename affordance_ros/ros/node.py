@@ -42,6 +42,7 @@ from rclpy.parameter import Parameter
 from ..config import NODE_NAME, PARAMETERS
 from ..core.backbone import candidate_dtype, resolve_device
 from ..core.default_head import BASELINE, fitted, load_setting
+from ..core.depth_inputs import DepthInputError
 from ..core.encodings import EncodingError
 from ..core.head import HeadError, HeadFile
 from ..core.pipeline import Pipeline, build_pipeline
@@ -343,7 +344,10 @@ class AffordanceNode(LifecycleNode):
 
     def _on_failed(self, item: Any, exc: Exception) -> None:
         self._forget(item.header)
-        self._frame_failed(exc)
+        if isinstance(exc, DepthInputError):   # a depth head on a frame without depth
+            self._reject(str(exc))
+        else:
+            self._frame_failed(exc)
 
     def _forget(self, header: Any) -> None:
         """A colour frame leaves without being paired: its depth partner need not be kept."""
@@ -398,8 +402,8 @@ class AffordanceNode(LifecycleNode):
         that paid for both could finish after the next one and be dropped as stale."""
         side = self.pipeline.backbone.input_size
         blank = np.zeros((side, side, 3), np.uint8)
-        for _ in range(WARM_UP_FORWARDS):
-            self.pipeline.infer(blank, {})
+        for _ in range(WARM_UP_FORWARDS):   # the backbone alone: a depth head needs depth
+            self.pipeline.backbone.features([blank])
 
     def _reject(self, reason: str) -> None:
         self.stats.on_rejected(reason)
@@ -421,6 +425,7 @@ class AffordanceNode(LifecycleNode):
         the forward pass is done so a depth frame published just after its colour frame is
         not missed."""
         if not self._frame.use_depth:
+            frame.paired = True
             return
         stamp = stamp_seconds(frame.header)
         try:
@@ -455,7 +460,10 @@ class AffordanceNode(LifecycleNode):
         """Features, the main scores and the scores of the tasks subscribed to, from one
         forward."""
         self.forwards += 1
-        return frames.infer(self.pipeline, frame, self.tasks_wanted())
+        tasks = self.tasks_wanted()
+        if self.pipeline.needs_depth(tasks):   # its depth now, not after the forward
+            self._attach_depth(frame)
+        return frames.infer(self.pipeline, frame, tasks)
 
     def tasks_wanted(self) -> list[str]:
         """The tasks whose ``~/<task>/...`` topics (created at configure) someone
@@ -472,7 +480,8 @@ class AffordanceNode(LifecycleNode):
         node is no longer active."""
         output_start = time.monotonic()
         try:
-            self._attach_depth(frame)
+            if not frame.paired:
+                self._attach_depth(frame)
             if self.state != "active":
                 return
             done = frames.finish(self.pipeline, frame, model, self._types,

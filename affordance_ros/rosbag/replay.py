@@ -26,6 +26,7 @@ import numpy as np
 from rosbags.interfaces import Connection
 from rosbags.rosbag2 import Reader
 
+from ..core.depth_inputs import DepthInputError
 from ..core.encodings import DEPTH_ENCODINGS, EncodingError, mask_to_uint8
 from ..core.pipeline import (
     FrameResult,
@@ -222,7 +223,7 @@ class Replayer:
                 self.pipeline, msg, self._types, compressed=self.topics.compressed,
                 depth_msg=self._partner(self.topics.depth, stamp), intrinsics=self._intrinsics,
                 want_overlay=True, want_markers=True, max_pixels=self.options.max_pixels)
-        except EncodingError as exc:
+        except (EncodingError, DepthInputError) as exc:   # the latter: a depth head, no depth
             self.result.rejected.append(f"{self.topics.image} stamp {stamp:.3f}: {exc}")
             return
         frame_result = done.result

@@ -533,8 +533,39 @@ def test_a_version_3_task_with_bad_inputs_is_refused(tmp_path):
     meta = {"backbone": "embedded", "feature_dim": 8, "mode": "full", "input_size": 224,
             "grid": [16, 16], "format_version": 3,
             "tasks": [{"name": "graspable", "kind": "context", "hidden": 0,
-                       "inputs": ["token", "depth"]}]}
+                       "inputs": ["token", "normals"]}]}
     path = _raw_head_file(tmp_path / "h.safetensors", {METADATA_KEY: json.dumps(meta)})
     with pytest.raises(HeadError, match=re.escape(f"{path}: unreadable head metadata (head "
-                                                  "inputs ['token', 'depth']")):
+                                                  "inputs ['token', 'normals']")):
         load_head(path)
+
+
+# -- depth heads ------------------------------------------------------------------------------
+@pytest.mark.parametrize(("kind", "width"), (("depth", 32 + 6), ("neighbour_depth", 3 * 32 + 6)))
+def test_depth_kinds_round_trip_say_they_need_depth_and_score_it(tmp_path, rng, kind, width):
+    from dataclasses import replace
+
+    from affordance_ros.core.head import kind_inputs
+    from affordance_ros.core.head_inputs import InputError, patch_inputs
+
+    torch.manual_seed(4)
+    module = ScoringHead(32, kind).eval()
+    assert module.input_dim == width and "depth" in kind_inputs(kind)
+    info = HeadInfo(backbone="embedded", feature_dim=32, kind=kind)
+    path = save_head(Head(module, info), tmp_path / "h.safetensors")
+    meta = json.loads(safetensors.safe_open(str(path), "pt").metadata()[METADATA_KEY])
+    assert meta["format_version"] == 3 and meta["tasks"][0]["inputs"][-1] == "depth"
+    loaded = load_head(path)
+    assert loaded.info == info and loaded.needs_depth and not make_head().needs_depth
+    heads = load_heads(path)
+    assert heads.needs_depth() and not heads.needs_depth(["cut"])
+    feats = replace(context_features(rng), depth=rng.normal(size=(6, 7, 6)).astype(np.float32))
+    scores = loaded.score_features(feats)
+    np.testing.assert_allclose(scores, module.score(patch_inputs(feats, kind_inputs(kind))),
+                               rtol=1e-5, atol=1e-4)
+    deeper = replace(feats, depth=feats.depth.copy())
+    deeper.depth[3, 4, 1] += 10   # a taller patch scores otherwise, its neighbours not
+    moved = loaded.score_features(deeper) != scores
+    assert moved[3, 4] and moved.sum() == 1
+    with pytest.raises(InputError, match="needs the frame's depth inputs"):
+        loaded.score_features(context_features(rng))

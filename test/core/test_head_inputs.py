@@ -71,7 +71,25 @@ def test_patch_inputs_on_a_frame_without_objectness(rng):
     assert np.isfinite(patch_inputs(feats, CONTEXT_INPUTS)).all()
 
 
-@pytest.mark.parametrize("inputs", ((), ("token", "token"), ("token", "depth")))
+@pytest.mark.parametrize("inputs", ((), ("token", "token"), ("token", "normals")))
 def test_bad_inputs_are_refused(inputs):
     with pytest.raises(InputError, match="head inputs"):
         check_inputs(inputs)
+
+
+def test_depth_inputs_come_from_the_features_depth(rng):
+    from dataclasses import replace
+
+    from affordance_ros.core.head_inputs import DEPTH_INPUTS, needs_depth, projected_inputs
+
+    feats = features_of(rng.normal(size=(3, 4, 5)), rng.random((3, 4)))
+    assert needs_depth(DEPTH_INPUTS) and not needs_depth(CONTEXT_INPUTS)
+    assert input_dim(DEPTH_INPUTS, 5) == 5 + 6
+    with pytest.raises(InputError, match="needs the frame's depth inputs"):
+        patch_inputs(feats, DEPTH_INPUTS)
+    deep = replace(feats, depth=rng.normal(size=(3, 4, 6)).astype(np.float32))
+    built = patch_inputs(deep, DEPTH_INPUTS)
+    np.testing.assert_array_equal(built[..., 5:], deep.depth)
+    weight = rng.normal(size=(2, 11)).astype(np.float32)
+    np.testing.assert_allclose(projected_inputs(deep, DEPTH_INPUTS, weight), built @ weight.T,
+                               rtol=1e-5, atol=1e-5)

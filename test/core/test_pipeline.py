@@ -139,3 +139,71 @@ def test_the_pipeline_scores_a_context_head_from_the_frame_features(tiny_backbon
     np.testing.assert_array_equal(scores["graspable"], load_heads(path).head(
         "graspable").score(result.features.tokens))
     assert result.heatmap.shape == frame.shape[:2] and result.picks
+
+
+# -- depth heads: the model stage gets the frame's depth --------------------------------------
+def test_a_depth_head_scores_the_frame_with_its_depth(tiny_backbone):
+    from depth_heads import depth_heads, metres, scene_frame
+
+    from affordance_ros.core.depth_inputs import with_depth
+    from affordance_ros.core.head_inputs import patch_inputs
+    from affordance_ros.core.pipeline import heatmap_panel
+
+    scene = scene_frame()
+    depth = metres(scene.depth_mm)
+    heads = depth_heads(tiny_backbone.spec, tiny_backbone.feature_dim,
+                        (("graspable", "depth"), ("cut", "neighbour_depth")))
+    pipeline = Pipeline(tiny_backbone, heads, top_k=3)
+    result = pipeline.process(scene.rgb, depth)
+    assert result.features.depth is not None and result.picks
+    features = with_depth(tiny_backbone.features([scene.rgb])[0], depth)
+    head = heads.head("graspable")
+    np.testing.assert_allclose(result.scores, head.module.score(
+        patch_inputs(features, head.module.inputs)), rtol=1e-5, atol=1e-4)
+    flat = pipeline.process(scene.rgb, np.full_like(depth, 0.8))   # the depth matters
+    assert not np.allclose(flat.scores, result.scores)
+    tasks = pipeline.score_tasks(result.features)
+    np.testing.assert_array_equal(tasks["cut"], heads.head("cut").score_features(features))
+    panel, panel_result = heatmap_panel(pipeline, scene.rgb, False, depth)
+    np.testing.assert_array_equal(panel_result.scores, result.scores)
+    assert panel.shape[1] > 3 * scene.rgb.shape[1]   # RGB | graspable | cut
+
+
+@pytest.mark.parametrize(("depth", "reason"), [
+    (None, "the frame has no depth"),
+    (lambda d: np.zeros_like(d), "depth covers 0% of the frame"),
+    (lambda d: d * 100, "depth covers 0% of the frame"),   # beyond depth_max: none
+])
+def test_a_depth_head_refuses_a_frame_without_depth_in_one_line(tiny_backbone, depth, reason):
+    from depth_heads import depth_heads, metres, scene_frame
+
+    from affordance_ros.core.depth_inputs import DepthInputError
+
+    scene = scene_frame()
+    pipeline = Pipeline(tiny_backbone, depth_heads(tiny_backbone.spec,
+                                                   tiny_backbone.feature_dim))
+    given = None if depth is None else depth(metres(scene.depth_mm))
+    with pytest.raises(DepthInputError) as info:
+        pipeline.process(scene.rgb, given)
+    message = str(info.value)
+    assert reason in message and "has a depth head" in message and "\n" not in message
+
+
+def test_a_depth_task_needs_depth_only_when_it_is_asked_for(tiny_backbone):
+    from depth_heads import depth_heads, metres, scene_frame
+
+    from affordance_ros.core.depth_inputs import DepthInputError
+
+    scene = scene_frame()
+    heads = depth_heads(tiny_backbone.spec, tiny_backbone.feature_dim,
+                        (("graspable", "linear"), ("cut", "depth")))
+    pipeline = Pipeline(tiny_backbone, heads)
+    assert not pipeline.needs_depth() and pipeline.needs_depth(["cut"])
+    _, scores, extra = pipeline.infer_tasks(scene.rgb, {}, ())
+    assert extra == {}
+    with pytest.raises(DepthInputError, match="the frame has no depth"):
+        pipeline.infer_tasks(scene.rgb, {}, ["cut"])
+    _, with_depth_scores, extra = pipeline.infer_tasks(scene.rgb, {}, ["cut"],
+                                                       metres(scene.depth_mm))
+    np.testing.assert_array_equal(with_depth_scores, scores)   # the linear main task
+    assert set(extra) == {"cut"}
