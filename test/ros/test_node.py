@@ -1022,3 +1022,88 @@ def test_hot_swap_and_diagnostics_on_every_engine(frame, tiny_dinov2_dir, tmp_pa
             assert values["engine probe"].startswith("int8 probe passed: top-5 ")
         else:
             assert values["engine probe"] == "not run"
+
+
+# -- every head kind, and depth heads with and without depth ----------------------------------
+def _set_on(live, node: str, name: str, value):
+    if not hasattr(live, "clients"):
+        live.clients = {}
+    client = live.clients.setdefault(node, AsyncParameterClient(live.client, node))
+    assert client.wait_for_services(timeout_sec=20)
+    future = client.set_parameters([Parameter(name, value=value)])
+    deadline = time.monotonic() + 20
+    while not future.done() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert future.done(), f"set {name} on {node} got no answer"
+    return future.result().results[0]
+
+
+@pytest.mark.parametrize("kind", ["linear", "mlp", "neighbour", "context", "depth",
+                                  "neighbour_depth"])
+def test_every_head_kind_runs_in_the_node_with_depth(live, tiny_dinov2_dir, tiny_backbone,
+                                                     tmp_path, kind):
+    """A head of each kind, hot-swapped into the RGB-D node: its heatmap over DDS is the
+    pipeline's on the same colour and depth (a depth head's from the depth's geometry)."""
+    from depth_heads import metres, scene_frame, write_depth_heads
+
+    from affordance_ros.core.head import load_heads
+
+    scene = scene_frame(width=W, height=H)
+    path = write_depth_heads(tmp_path / f"{kind}.safetensors", str(tiny_dinov2_dir),
+                             tiny_backbone.feature_dim, (("graspable", kind),), seed=7) \
+        if kind != "mlp" else _mlp_head(tmp_path / "mlp.safetensors", str(tiny_dinov2_dir),
+                                        tiny_backbone.feature_dim)
+    try:
+        result = _set_on(live, "/depthcam/affordance", "head", path)
+        assert result.successful, result.reason
+        got = _send_with_depth(live, scene.rgb, _depth_message(scene.depth_mm))
+        expected = Pipeline(tiny_backbone, load_heads(path)).process(
+            scene.rgb, metres(scene.depth_mm), INTRINSICS)
+        np.testing.assert_allclose(_heat(got["heatmap"]), expected.heatmap, atol=1e-5)
+    finally:
+        assert _set_on(live, "/depthcam/affordance", "head", "").successful
+
+
+def _mlp_head(path, backbone: str, dim: int) -> str:
+    import torch
+
+    torch.manual_seed(8)
+    info = HeadInfo(backbone=backbone, feature_dim=dim, kind="mlp", hidden=8, mode="full",
+                    input_size=224)
+    return str(save_head(Head(ScoringHead(dim, "mlp", 8).eval(), info), path))
+
+
+def test_a_depth_head_refuses_a_frame_without_depth_counted_in_diagnostics(
+        live, tiny_dinov2_dir, tiny_backbone, tmp_path):
+    """No depth frame within the slop: nothing is published for the frame (no score on
+    zeros), and the one-line reason is a rejection in /diagnostics; the next frame with
+    depth is scored again (a file whose main task is a depth head, another task RGB)."""
+    from depth_heads import scene_frame, write_depth_heads
+
+    scene = scene_frame(width=W, height=H)
+    path = write_depth_heads(tmp_path / "tasks.safetensors", str(tiny_dinov2_dir),
+                             tiny_backbone.feature_dim, (("graspable", "depth"),
+                                                         ("cut", "linear")))
+    node, stats = "/depthcam/affordance", live.depthcam.stats
+    image_pub, _, info_pub = _depth_inputs(live)
+    try:
+        assert _set_on(live, node, "head", path).successful
+        before, published = stats.rejected, stats.published
+        _, png = cv2.imencode(".png", scene.rgb[..., ::-1])
+        colour = CompressedImage(format="png", data=png.tobytes())
+        colour.header = header(next(_stamps), 500_000_000)
+        fx, fy, cx, cy = K
+        info_pub.publish(CameraInfo(header=colour.header, height=H, width=W,
+                                    k=[fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]))
+        image_pub.publish(colour)   # and no depth
+        values = live.depth_out.wait_diagnostics(
+            lambda v: int(v["rejected messages"]) > before, "depthcam/affordance: frames")
+        reason = values["last rejection"]
+        assert "has a depth head: the frame has no depth, so the frame is not scored" in \
+            reason and "\n" not in reason
+        assert stats.published == published
+        assert (colour.header.stamp.sec, 500_000_000) not in live.depth_out.by_stamp
+        got = _send_with_depth(live, scene.rgb, _depth_message(scene.depth_mm))
+        assert np.isfinite(_heat(got["heatmap"])).all()
+    finally:
+        assert _set_on(live, node, "head", "").successful
