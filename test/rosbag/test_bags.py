@@ -947,3 +947,43 @@ def test_cli_replay_runs_on_every_engine(tmp_path, scene_frames, capsys, tiny_di
         if backbone.dtype_name == "int8":
             assert not np.allclose(values, on_torch, atol=1e-4)
         np.testing.assert_allclose(values, on_torch, atol=0.05)
+
+
+@pytest.mark.parametrize("kind", ["linear", "mlp", "neighbour", "context", "depth",
+                                  "neighbour_depth"])
+def test_replay_runs_every_head_kind_and_a_depth_head_lists_a_frame_without_depth(
+        tmp_path, scene_frames, tiny_backbone, kind):
+    """Each kind's heatmaps in the replayed bag are the pipeline's on the same colour and
+    depth; frame 1's depth is all holes: an RGB head scores it, a depth head lists it as
+    rejected with the reason and writes nothing for it."""
+    from depth_heads import depth_heads
+
+    from affordance_ros.core.geometry import Intrinsics
+    from affordance_ros.core.head import Head, HeadFile, HeadInfo, ScoringHead
+
+    heads = depth_heads(tiny_backbone.spec, tiny_backbone.feature_dim,
+                        (("graspable", kind),)) if kind != "mlp" else HeadFile([Head(
+                            ScoringHead(tiny_backbone.feature_dim, "mlp", 8).eval(),
+                            HeadInfo(backbone=tiny_backbone.spec, kind="mlp", hidden=8,
+                                     feature_dim=tiny_backbone.feature_dim, mode="full",
+                                     input_size=224))])
+    pipeline = Pipeline(tiny_backbone, heads, top_k=5, min_separation=10.0)
+    holes = np.zeros_like(scene_frames[1].depth_mm)
+    write_scene_bag(tmp_path / "in", scene_frames, replace={(DEPTH, 1): scalar_to_fields(holes)})
+    result = _replay(tmp_path / "in", tmp_path / "out", pipeline)
+    scored = [0, 2] if "depth" in kind else [0, 1, 2]
+    assert [f"stamp {f.stamp:.3f}" for f in result.frames] == [_stamp(i) for i in scored]
+    if "depth" in kind:
+        assert len(result.rejected) == 1, result.rejected
+        assert result.rejected[0].startswith(f"{IMAGE} {_stamp(1)}: ")
+        assert "has a depth head: depth covers 0% of the frame" in result.rejected[0]
+    else:
+        assert not result.rejected
+    heats = read_bag(tmp_path / "out")["/affordance/heatmap"]
+    assert len(heats) == len(scored)
+    for (_, heat), i in zip(heats, scored, strict=True):
+        frame = scene_frames[i]
+        depth = None if i == 1 else frame.depth_mm.astype(np.float32) / 1000.0
+        expected = pipeline.process(frame.rgb, depth, Intrinsics.from_k(frame.camera.k))
+        values = np.frombuffer(heat.data.tobytes(), "<f4").reshape(96, 128)
+        np.testing.assert_allclose(values, expected.heatmap, atol=1e-6)
