@@ -412,3 +412,34 @@ def test_an_extreme_aspect_ratio_is_scored_and_its_panel_bounded(tiny_dinov2_dir
     assert main(argv) == 2
     assert [Path(r["image"]).stem for r in json.loads(report.read_text())["images"]] == \
         ["a", "wide"]
+
+
+def test_a_depth_head_scores_each_image_with_its_depth_and_refuses_one_without(
+        tiny_dinov2_dir, tiny_backbone, tmp_path, capsys):
+    from depth_heads import metres, scene_frame, write_depth_heads
+
+    from affordance_ros.core.head import load_heads
+    from affordance_ros.core.pipeline import Pipeline
+
+    scene = scene_frame()
+    image = write_png(tmp_path / "in" / "scene.png", scene.rgb)
+    depth = tmp_path / "in" / "scene_depth.png"
+    assert cv2.imwrite(str(depth), scene.depth_mm)
+    head = write_depth_heads(tmp_path / "depth.safetensors", str(tiny_dinov2_dir),
+                             tiny_backbone.feature_dim, (("graspable", "depth"),
+                                                         ("cut", "neighbour_depth")))
+    base = ["heatmap", str(image), "--head", head, "--backbone", str(tiny_dinov2_dir),
+            "--mode", "full", "--input-size", "224", "-o", str(tmp_path / "out"), *FAST]
+    npy, report = tmp_path / "npy", tmp_path / "r.json"
+    assert main([*base, "--depth", str(depth), "--npy", str(npy), "--json", str(report)]) == 0
+    capsys.readouterr()
+    expected = Pipeline(tiny_backbone, load_heads(head)).process(scene.rgb,
+                                                                 metres(scene.depth_mm))
+    np.testing.assert_allclose(np.load(npy / "scene_heatmap.npy"), expected.heatmap,
+                               atol=1e-6)
+    assert set(json.loads(report.read_text())["images"][0]["tasks"]) == {"graspable", "cut"}
+    assert main(base) == 2
+    line = error_line(capsys)
+    assert "has a depth head: the frame has no depth, so the frame is not scored" in line
+    assert main([*base, "--depth", str(depth), "--depth", str(depth)]) == 2
+    assert "--depth: given 2 times for 1 image(s)" in error_line(capsys)
