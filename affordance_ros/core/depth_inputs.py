@@ -35,6 +35,7 @@ on zeros.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import replace
 
 import numpy as np
@@ -55,6 +56,7 @@ MIN_PLANE_SHARE = 0.2
 _SAMPLES_PER_PATCH_SIDE = 4
 _PLANE_POINTS = 1500
 _HYPOTHESES = 64
+_SCORED_POINTS = 300
 _TOP_PERCENTILE = 98
 _MIN_TOP_M = 0.01
 #: Heights are clipped to this range (m): below the table (its edge, the floor beyond)
@@ -70,7 +72,9 @@ def inverse_depth_plane(u: np.ndarray, v: np.ndarray, z: np.ndarray
                         ) -> np.ndarray | None:
     """(a, b, c) of the dominant plane 1/z = a u + b v + c through the points (u, v, z) (z
     in metres, all valid), or None when fewer than :data:`MIN_PLANE_SHARE` of them lie within
-    :data:`PLANE_TOLERANCE_M` of any plane tried. Deterministic (a seeded RANSAC)."""
+    :data:`PLANE_TOLERANCE_M` of any plane tried. Deterministic (a seeded RANSAC, its
+    hypotheses scored on a sparser subset, elementwise: a tiny matrix product may wake
+    BLAS threads on busy cores; ``bench/head_cost.py`` times it)."""
     n = len(z)
     if n < 3:
         return None
@@ -84,9 +88,12 @@ def inverse_depth_plane(u: np.ndarray, v: np.ndarray, z: np.ndarray
     if not usable.any():
         return None
     planes = np.linalg.solve(systems[usable], inverse[chosen[usable]][..., None])[..., 0]
-    inliers = [_inliers(design, z, plane) for plane in planes]
-    best = max(range(len(planes)), key=lambda i: inliers[i].sum())
-    plane, keep = planes[best], inliers[best]
+    scored = max(1, -(-len(z) // _SCORED_POINTS))
+    su, sv, sz = u[::scored, None], v[::scored, None], z[::scored, None]
+    predicted = su * planes[:, 0] + sv * planes[:, 1] + planes[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        hits = ((predicted > 0) & (np.abs(1.0 / predicted - sz) < PLANE_TOLERANCE_M)).sum(0)
+    keep = _inliers(design, z, planes[int(np.argmax(hits))])
     for _ in range(2):   # least squares on the inliers, then on the refit's inliers
         if keep.sum() < 3:
             return None
@@ -96,18 +103,24 @@ def inverse_depth_plane(u: np.ndarray, v: np.ndarray, z: np.ndarray
 
 
 def _inliers(design: np.ndarray, z: np.ndarray, plane: np.ndarray) -> np.ndarray:
-    predicted = design @ plane
+    predicted = design[:, 0] * plane[0] + design[:, 1] * plane[1] + plane[2]
     with np.errstate(divide="ignore", invalid="ignore"):
         return (predicted > 0) & (np.abs(1.0 / predicted - z) < PLANE_TOLERANCE_M)
 
 
-def _samples(geometry: FrameGeometry) -> tuple[np.ndarray, np.ndarray]:
+@functools.lru_cache(maxsize=8)
+def _samples(geometry: FrameGeometry) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pixel indices (u, v) sampled about :data:`_SAMPLES_PER_PATCH_SIDE` times across each
-    patch (a 640x480 frame's 307 200 pixels would cost milliseconds for the same means)."""
+    patch (a 640x480 frame's 307 200 pixels would cost milliseconds for the same means),
+    those inside the grid, and each one's cell (row * cols + col); one per frame size."""
     stride = max(1, int(geometry.cell_size // _SAMPLES_PER_PATCH_SIDE))
     first = stride // 2
     vv, uu = np.mgrid[first:geometry.height:stride, first:geometry.width:stride]
-    return uu.ravel(), vv.ravel()
+    row, col, inside = geometry.pixel_to_patch(uu.ravel(), vv.ravel())
+    cell = (row * geometry.grid[1] + col)[inside]
+    for array in (uu, vv, cell):
+        array.flags.writeable = False
+    return uu.ravel()[inside], vv.ravel()[inside], cell
 
 
 def patch_depth(depth_m: np.ndarray | None, geometry: FrameGeometry) -> np.ndarray:
@@ -122,9 +135,7 @@ def patch_depth(depth_m: np.ndarray | None, geometry: FrameGeometry) -> np.ndarr
         raise DepthInputError(f"depth is {depth_m.shape[1]}x{depth_m.shape[0]}, the frame "
                               f"{geometry.width}x{geometry.height}")
     rows, cols = geometry.grid
-    uu, vv = _samples(geometry)
-    row, col, inside = geometry.pixel_to_patch(uu, vv)
-    uu, vv, cell = uu[inside], vv[inside], (row * cols + col)[inside]
+    uu, vv, cell = _samples(geometry)
     z = np.asarray(depth_m[vv, uu], np.float64)
     valid = np.isfinite(z) & (z > 0)
     share = valid.mean() if valid.size else 0.0
@@ -135,10 +146,10 @@ def patch_depth(depth_m: np.ndarray | None, geometry: FrameGeometry) -> np.ndarr
     if plane is None:
         raise DepthInputError(f"no support plane in the depth (fewer than "
                               f"{100 * MIN_PLANE_SHARE:.0f}% of it on one plane)")
+    size = rows * cols
+    total = np.bincount(cell, minlength=size).astype(np.float64)
     uu, vv, cell, z = uu[valid], vv[valid], cell[valid], z[valid]
     height = np.clip(1.0 / (plane[0] * uu + plane[1] * vv + plane[2]) - z, *HEIGHT_RANGE_M)
-    size = rows * cols
-    total = np.bincount((row * cols + col)[inside], minlength=size).astype(np.float64)
     count = np.bincount(cell, minlength=size).astype(np.float64)
     sums = np.bincount(cell, height, minlength=size)
     squares = np.bincount(cell, height * height, minlength=size)
@@ -152,8 +163,9 @@ def patch_depth(depth_m: np.ndarray | None, geometry: FrameGeometry) -> np.ndarr
     weight = seen.reshape(rows, cols).astype(np.float32)
 
     def around(radius: int) -> np.ndarray:
-        weights = box_mean(weight, radius)
-        means = box_mean(mean_grid * weight, radius)
+        """The mean height of the valid patches of each one's neighbourhood."""
+        weights, means = np.moveaxis(box_mean(np.stack([weight, mean_grid * weight], -1),
+                                              radius), -1, 0)
         return np.where(weights > 0, means / np.maximum(weights, 1e-12), 0.0)
 
     centimetres = 100.0 * weight
