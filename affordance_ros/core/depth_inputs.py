@@ -38,6 +38,7 @@ from __future__ import annotations
 import functools
 from dataclasses import replace
 
+import cv2
 import numpy as np
 
 from ..errors import AffordanceError
@@ -127,8 +128,6 @@ def patch_depth(depth_m: np.ndarray | None, geometry: FrameGeometry) -> np.ndarr
     """The (rows, cols, :data:`DEPTH_WIDTH`) float32 depth inputs of a frame's patches from
     its (H, W) depth in metres (0, NaN or inf: none); a :class:`DepthInputError` naming why
     when there are none (see the module text)."""
-    from .head_inputs import box_mean  # head_inputs names these inputs: import it late
-
     if depth_m is None:
         raise DepthInputError("the frame has no depth")
     if depth_m.shape[:2] != (geometry.height, geometry.width):
@@ -163,9 +162,12 @@ def patch_depth(depth_m: np.ndarray | None, geometry: FrameGeometry) -> np.ndarr
     weight = seen.reshape(rows, cols).astype(np.float32)
 
     def around(radius: int) -> np.ndarray:
-        """The mean height of the valid patches of each one's neighbourhood."""
-        weights, means = np.moveaxis(box_mean(np.stack([weight, mean_grid * weight], -1),
-                                              radius), -1, 0)
+        """The mean height of the valid patches of each one's neighbourhood (window sums
+        of two channels of a 16x16 grid: OpenCV's box filter, a tenth of numpy's)."""
+        side = 2 * radius + 1
+        sums = cv2.boxFilter(np.dstack([weight, mean_grid * weight]).astype(np.float32), -1,
+                             (side, side), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        weights, means = sums[..., 0], sums[..., 1]
         return np.where(weights > 0, means / np.maximum(weights, 1e-12), 0.0)
 
     centimetres = 100.0 * weight
