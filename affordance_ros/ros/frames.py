@@ -53,7 +53,7 @@ class Frame:
     intrinsics: Intrinsics | None = None
     depth_error: str | None = None
     timings: dict[str, float] = field(default_factory=dict)
-    paired: bool = False   # its depth partner looked up (found or not)
+    paired: bool = False   # the node looked its depth partner up (found or not)
 
 
 def decode(image_msg: Any, *, compressed: bool = False, depth_msg: Any = None,
@@ -73,7 +73,6 @@ def attach_depth(frame: Frame, depth_msg: Any, max_pixels: int | None = None) ->
     """Decode the depth message matched to ``frame`` into it; separate from decoding the
     colour so a live caller can match depth late, after the backbone, when a depth frame
     published just after its colour frame has had time to arrive."""
-    frame.paired = True
     if depth_msg is None:
         return frame
     try:

@@ -241,6 +241,8 @@ class AffordanceNode(LifecycleNode):
         self._tasks = tuple(parse_tasks(str(settings["tasks"])))
         self.pipeline = self._scheduler.call(build_pipeline, settings, self.get_logger().warning,
                                              self._tasks)
+        if problem := self._depth_problem(self.pipeline.heads):
+            raise NodeError(problem)
         self._scheduler.call(self._warm_up)
         if bfloat16 and self.pipeline.backbone.dtype_name != "bfloat16" and \
                 self.workers.workers > 1:
@@ -405,6 +407,16 @@ class AffordanceNode(LifecycleNode):
         for _ in range(WARM_UP_FORWARDS):   # the backbone alone: a depth head needs depth
             self.pipeline.backbone.features([blank])
 
+    def _depth_problem(self, heads: HeadFile | None) -> str | None:
+        """Why ``heads`` cannot run here: a depth head without ``use_depth`` would refuse
+        every frame, so it is refused at load, as a head of another backbone is."""
+        if heads is None or self._frame is None or self._frame.use_depth or \
+                not heads.needs_depth():
+            return None
+        kinds = sorted({h.info.kind for h in heads if h.needs_depth})
+        return (f"{heads.source}: a {'/'.join(kinds)} head scores from the depth, and "
+                "use_depth is false (start the node with use_depth:=true)")
+
     def _reject(self, reason: str) -> None:
         self.stats.on_rejected(reason)
         self.get_logger().warning(f"rejected message: {reason}",
@@ -423,9 +435,9 @@ class AffordanceNode(LifecycleNode):
     def _attach_depth(self, frame: Frame) -> None:
         """Pair the latest intrinsics and the nearest depth frame by stamp, looked up once
         the forward pass is done so a depth frame published just after its colour frame is
-        not missed."""
+        not missed (before it for a depth head, whose inputs come from the depth)."""
+        frame.paired = True
         if not self._frame.use_depth:
-            frame.paired = True
             return
         stamp = stamp_seconds(frame.header)
         try:
@@ -541,6 +553,8 @@ class AffordanceNode(LifecycleNode):
                 except (HeadError, SchedulerError) as exc:
                     return SetParametersResult(successful=False,
                                                reason=f"head kept: {exc}")
+                if problem := self._depth_problem(head):
+                    return SetParametersResult(successful=False, reason=f"head kept: {problem}")
                 backbone = pipeline.backbone
                 if head is not None and \
                         head.preprocessing_differs(backbone.mode, backbone.input_size):

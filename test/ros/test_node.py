@@ -1107,3 +1107,21 @@ def test_a_depth_head_refuses_a_frame_without_depth_counted_in_diagnostics(
         assert np.isfinite(_heat(got["heatmap"])).all()
     finally:
         assert _set_on(live, node, "head", "").successful
+
+
+def test_a_depth_head_is_refused_by_a_node_without_depth(live, tiny_dinov2_dir, tiny_backbone,
+                                                         tmp_path):
+    """Without use_depth every frame would be refused: the swap is, with the reason, and
+    the running head stays."""
+    from depth_heads import write_depth_heads
+
+    path = write_depth_heads(tmp_path / "depth.safetensors", str(tiny_dinov2_dir),
+                             tiny_backbone.feature_dim, (("graspable", "linear"),
+                                                         ("cut", "neighbour_depth")))
+    before = live.main.pipeline.scorer_name()
+    result = _set(live, "head", path)
+    assert not result.successful
+    assert result.reason == (f"head kept: {path}: a neighbour_depth head scores from the "
+                             "depth, and use_depth is false (start the node with "
+                             "use_depth:=true)")
+    assert live.main.pipeline.scorer_name() == before
