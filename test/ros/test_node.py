@@ -901,9 +901,9 @@ def test_a_task_topic_publishes_only_while_subscribed(tiny_dinov2_dir, tiny_back
         wanted: list[list[str]] = []
         run = node.pipeline.infer_tasks
 
-        def recorded(rgb, timings, tasks):
+        def recorded(rgb, timings, tasks, depth_m=None):
             wanted.append(list(tasks))
-            return run(rgb, timings, tasks)
+            return run(rgb, timings, tasks, depth_m)
 
         node.pipeline.infer_tasks = recorded
         out = Collector(session.client, "/tasks/affordance", outputs=("heatmap",))
