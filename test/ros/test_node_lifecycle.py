@@ -246,3 +246,36 @@ def test_an_error_in_a_transition_releases_everything(tiny_dinov2_dir, monkeypat
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown(context=context)
+
+
+def test_configure_refuses_a_depth_head_without_use_depth(tiny_dinov2_dir, tiny_backbone,
+                                                          tmp_path):
+    """Every frame would be refused: configure fails in one line naming the head and the
+    fix, and nothing is left running; with use_depth it configures."""
+    import rclpy
+    from depth_heads import write_depth_heads
+    from rclpy.lifecycle import TransitionCallbackReturn
+
+    path = write_depth_heads(tmp_path / "depth.safetensors", str(tiny_dinov2_dir),
+                             tiny_backbone.feature_dim)
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=0)
+    nodes = []
+    try:
+        for use_depth in (False, True):
+            nodes.append(AffordanceNode(
+                context=context, namespace=f"/depth{int(use_depth)}",
+                parameter_overrides=overrides(str(tiny_dinov2_dir), autostart=False,
+                                              head=path, use_depth=use_depth)))
+        refused, depth = nodes
+        assert refused.trigger_configure() == TransitionCallbackReturn.FAILURE
+        assert refused.pipeline is None and not _model_threads()
+        assert f"{path}: a depth head scores from the depth, and use_depth is false" in \
+            refused.last_failure and "\n" not in refused.last_failure
+        assert depth.trigger_configure() == TransitionCallbackReturn.SUCCESS
+        assert depth.pipeline.needs_depth()
+        assert depth.trigger_shutdown() == TransitionCallbackReturn.SUCCESS
+    finally:
+        for node in nodes:
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)
