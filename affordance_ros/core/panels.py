@@ -46,9 +46,10 @@ def comparison_tiles(pipeline: Pipeline, rgb: np.ndarray, result: FrameResult,
     return tiles, titles
 
 
-def heatmap_panel(pipeline: Pipeline, rgb: np.ndarray,
-                  baseline: bool = True) -> tuple[np.ndarray, FrameResult]:
+def heatmap_panel(pipeline: Pipeline, rgb: np.ndarray, baseline: bool = True,
+                  depth_m: np.ndarray | None = None) -> tuple[np.ndarray, FrameResult]:
     """:func:`comparison_tiles` side by side, for people who would rather look than read;
-    with the frame's result (its main task's)."""
-    result = pipeline.process(rgb, want_overlay=True)
+    with the frame's result (its main task's). ``depth_m``: the frame's depth, metres (a
+    depth head needs it)."""
+    result = pipeline.process(rgb, depth_m, want_overlay=True)
     return panel(*comparison_tiles(pipeline, rgb, result, baseline)), result

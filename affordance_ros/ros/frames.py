@@ -53,6 +53,7 @@ class Frame:
     intrinsics: Intrinsics | None = None
     depth_error: str | None = None
     timings: dict[str, float] = field(default_factory=dict)
+    paired: bool = False   # the node looked its depth partner up (found or not)
 
 
 def decode(image_msg: Any, *, compressed: bool = False, depth_msg: Any = None,
@@ -108,8 +109,10 @@ class FrameOutputs:
 
 
 def infer(pipeline: Pipeline, frame: Frame, tasks: Iterable[str] = ()) -> ModelResult:
-    """The model stage: one forward, the main scorer and ``tasks``' heads."""
-    return ModelResult(*pipeline.infer_tasks(frame.rgb, frame.timings, tasks))
+    """The model stage: one forward, the main scorer and ``tasks``' heads (a depth head
+    with the frame's depth: attached before this stage, :attr:`Frame.paired`)."""
+    return ModelResult(*pipeline.infer_tasks(frame.rgb, frame.timings, tasks,
+                                             frame.depth_m))
 
 
 def finish(pipeline: Pipeline, frame: Frame, model: ModelResult, types: MessageTypes,

@@ -42,6 +42,7 @@ from rclpy.parameter import Parameter
 from ..config import NODE_NAME, PARAMETERS
 from ..core.backbone import candidate_dtype, resolve_device
 from ..core.default_head import BASELINE, load_setting
+from ..core.depth_inputs import DepthInputError
 from ..core.encodings import EncodingError
 from ..core.head import HeadError, HeadFile
 from ..core.pipeline import Pipeline, build_pipeline, running_head
@@ -241,6 +242,8 @@ class AffordanceNode(LifecycleNode):
         self._tasks = tuple(parse_tasks(str(settings["tasks"])))
         self.pipeline = self._scheduler.call(build_pipeline, settings, self.get_logger().warning,
                                              self._tasks)
+        if problem := self._depth_problem(self.pipeline.heads):
+            raise NodeError(problem)
         self._scheduler.call(self._warm_up)
         if bfloat16 and self.pipeline.backbone.dtype_name != "bfloat16" and \
                 self.workers.workers > 1:
@@ -344,7 +347,10 @@ class AffordanceNode(LifecycleNode):
 
     def _on_failed(self, item: Any, exc: Exception) -> None:
         self._forget(item.header)
-        self._frame_failed(exc)
+        if isinstance(exc, DepthInputError):   # a depth head on a frame without depth
+            self._reject(str(exc))
+        else:
+            self._frame_failed(exc)
 
     def _forget(self, header: Any) -> None:
         """A colour frame leaves without being paired: its depth partner need not be kept."""
@@ -399,8 +405,18 @@ class AffordanceNode(LifecycleNode):
         that paid for both could finish after the next one and be dropped as stale."""
         side = self.pipeline.backbone.input_size
         blank = np.zeros((side, side, 3), np.uint8)
-        for _ in range(WARM_UP_FORWARDS):
-            self.pipeline.infer(blank, {})
+        for _ in range(WARM_UP_FORWARDS):   # the backbone alone: a depth head needs depth
+            self.pipeline.backbone.features([blank])
+
+    def _depth_problem(self, heads: HeadFile | None) -> str | None:
+        """Why ``heads`` cannot run here: a depth head without ``use_depth`` would refuse
+        every frame, so it is refused at load, as a head of another backbone is."""
+        if heads is None or self._frame_settings is None or self._frame_settings.use_depth or \
+                not heads.needs_depth():
+            return None
+        kinds = sorted({h.info.kind for h in heads if h.needs_depth})
+        return (f"{heads.source}: a {'/'.join(kinds)} head scores from the depth, and "
+                "use_depth is false (start the node with use_depth:=true)")
 
     def _reject(self, reason: str) -> None:
         self.stats.on_rejected(reason)
@@ -420,7 +436,8 @@ class AffordanceNode(LifecycleNode):
     def _attach_depth(self, frame: Frame) -> None:
         """Pair the latest intrinsics and the nearest depth frame by stamp, looked up once
         the forward pass is done so a depth frame published just after its colour frame is
-        not missed."""
+        not missed (before it for a depth head, whose inputs come from the depth)."""
+        frame.paired = True
         if not self._frame_settings.use_depth:
             return
         stamp = stamp_seconds(frame.header)
@@ -456,7 +473,10 @@ class AffordanceNode(LifecycleNode):
         """Features, the main scores and the scores of the tasks subscribed to, from one
         forward."""
         self.forwards += 1
-        return frames.infer(self.pipeline, frame, self.tasks_wanted())
+        tasks = self.tasks_wanted()
+        if self.pipeline.needs_depth(tasks):   # its depth now, not after the forward
+            self._attach_depth(frame)
+        return frames.infer(self.pipeline, frame, tasks)
 
     def tasks_wanted(self) -> list[str]:
         """The tasks whose ``~/<task>/...`` topics (created at configure) someone
@@ -473,7 +493,8 @@ class AffordanceNode(LifecycleNode):
         node is no longer active."""
         output_start = time.monotonic()
         try:
-            self._attach_depth(frame)
+            if not frame.paired:
+                self._attach_depth(frame)
             if self.state != "active":
                 return
             done = frames.finish(self.pipeline, frame, model, self._types,
@@ -533,6 +554,8 @@ class AffordanceNode(LifecycleNode):
                 except (HeadError, SchedulerError) as exc:
                     return SetParametersResult(successful=False,
                                                reason=f"head kept: {exc}")
+                if problem := self._depth_problem(head):
+                    return SetParametersResult(successful=False, reason=f"head kept: {problem}")
             changes[param.name] = param.value
         if "head" in changes and pipeline is not None:
             pipeline.set_head(head)

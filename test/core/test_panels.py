@@ -9,7 +9,7 @@ from random_heads import heads_for
 
 from affordance_ros.core.images import panel
 from affordance_ros.core.panels import comparison_tiles, heatmap_panel, scorer_overlay
-from affordance_ros.core.pipeline import Pipeline
+from affordance_ros.core.pipeline import Pipeline, PipelineSettings
 
 
 @pytest.fixture
@@ -20,8 +20,9 @@ def frame(rng) -> np.ndarray:
 def test_a_scorer_overlay_is_the_overlay_the_pipeline_publishes(tiny_backbone, frame):
     """The main scorer's tile is ``~/overlay`` itself: its refined heatmap with the grasps of
     its pixel picks, at the pipeline's overlay weight."""
-    pipeline = Pipeline(tiny_backbone, heads_for(tiny_backbone, ("graspable",)), top_k=3,
-                        min_separation=6.0, overlay_alpha=0.7)
+    pipeline = Pipeline(tiny_backbone, heads_for(tiny_backbone, ("graspable",)),
+                        PipelineSettings.from_settings(
+                            {"top_k": 3, "min_separation": 6.0, "overlay_alpha": 0.7}))
     result = pipeline.process(frame, want_overlay=True)
     assert result.grasps
     tile = scorer_overlay(frame, result.features.geometry, result.scores,
