@@ -259,9 +259,10 @@ class Pipeline:
         features = self.backbone.features([rgb])[0]
         heads = self._heads
         if self.needs_depth(tasks):
+            settings = self.settings
             try:
-                features = with_depth(features, depth_in_range(depth_m, self.depth_min,
-                                                               self.depth_max))
+                features = with_depth(features, depth_in_range(depth_m, settings.depth_min,
+                                                               settings.depth_max))
             except DepthInputError as exc:
                 raise DepthInputError(f"{self.scorer_name()} has a depth head: {exc}, so "
                                       "the frame is not scored") from None

@@ -114,7 +114,7 @@ def test_a_depth_head_scores_the_frame_with_its_depth(tiny_backbone):
 
     from affordance_ros.core.depth_inputs import with_depth
     from affordance_ros.core.head_inputs import patch_inputs
-    from affordance_ros.core.pipeline import heatmap_panel
+    from affordance_ros.core.panels import heatmap_panel
 
     scene = scene_frame()
     depth = metres(scene.depth_mm)
