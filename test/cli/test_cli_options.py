@@ -19,7 +19,10 @@ def _help(capsys, command: str) -> str:
 
 
 def test_train_takes_the_head_kind_as_head_kind_or_kind(capsys):
-    kinds = "{linear,mlp,neighbour,context}"
+    from affordance_ros.core.head import KINDS
+
+    kinds = "{" + ",".join(KINDS) + "}"
+    assert "neighbour_depth" in kinds
     assert f"--head-kind {kinds}, --kind {kinds}" in _help(capsys, "train")
     with pytest.raises(SystemExit) as info:
         main(["train", "data", "--head", "mlp"])
