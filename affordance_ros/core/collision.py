@@ -22,7 +22,10 @@ around its origin that the fingers span, seen face on, taken into its frame; poi
 is
 
 - *colliding* where any point lies within ``COLLISION_MARGIN`` of either finger's swept
-  volume (from ``standoff`` back along the approach to the grasp) or the palm's, where a
+  volume (from ``standoff`` back along the approach to the grasp) or the palm's, or where
+  the solid under a point does: with a support, what stands on it is taken as solid from
+  each seen point down to it (the depth shows the top of a handle, not the side a tilted
+  finger sweeps through), where a
   finger or the palm would pass below the support plane (the table is an obstacle where
   the camera does not see it too), or, unless unknown, where no point of the part lies
   between the fingers beyond the origin (they would close on nothing);
@@ -189,6 +192,7 @@ class _Sample:
 
     points: np.ndarray
     holes: float
+    heights: np.ndarray   # (N,) each point's height above the support (0 without one)
 
 
 def check(depth_m: np.ndarray, intrinsics: Intrinsics, origin: Sequence[float],
@@ -210,7 +214,8 @@ def check(depth_m: np.ndarray, intrinsics: Intrinsics, origin: Sequence[float],
     q = np.einsum("nk,ckj->cjn", sample.points - origin, rotations)[:, None]
     beyond = np.maximum(boxes[:, :, 0, :, None] - q, q - boxes[:, :, 1, :, None])
     inside = (beyond <= _GROWN).all(axis=2)   # (C, 4, N)
-    hit = inside[:, :3].any(axis=(1, 2)) | (lowest < 0)   # the table: an obstacle unseen too
+    hit = (inside[:, :3].any(axis=(1, 2)) | (lowest < 0)   # the table: an obstacle unseen too
+           | _under_surface(q[:, 0], sample.heights, rotations, boxes[:, :3], support))
     unknown = ~hit & (sample.holes > UNKNOWN_SHARE)
     colliding = hit | (~unknown & ~inside[:, 3].any(axis=1))   # or closing on nothing
     outcome = np.where(colliding, COLLIDES, np.where(unknown, UNKNOWN, FREE)).astype(object)
@@ -222,6 +227,25 @@ def check(depth_m: np.ndarray, intrinsics: Intrinsics, origin: Sequence[float],
             gap = math.sqrt(float((out * out).sum(axis=1).min()))
             clearance[c] = min(gap, CLEARANCE_RANGE)
     return Checked(outcome, clearance, tip)
+
+
+def _under_surface(q: np.ndarray, heights: np.ndarray, rotations: np.ndarray,
+                   hand: np.ndarray, support: SupportPlane | None) -> np.ndarray:
+    """(C,) whether the solid below an observed point (the segment from each point
+    ``q`` (C, 3, N, grasp frames) down to the support, ``heights`` (N,) long) crosses a
+    finger's or the palm's swept box (``hand``: (C, 3, 2, 3)), grown by COLLISION_MARGIN:
+    the depth shows a surface, not what is under it, and a part on the table is solid
+    down to it as far as the hand can tell (a tilted finger sweeping under a handle's
+    top meets the handle). No support: nothing below is known, so no test."""
+    if support is None or not q.shape[2]:
+        return np.zeros(len(q), dtype=bool)
+    down = -np.einsum("ckj,k->cj", rotations, np.asarray(support.up, dtype=np.float64))
+    down = np.where(np.abs(down) < 1e-12, 1e-12, down)[:, None, :, None]   # (C, 1, 3, 1)
+    low = (hand[:, :, 0, :, None] - COLLISION_MARGIN - q[:, None]) / down   # (C, 3, 3, N)
+    high = (hand[:, :, 1, :, None] + COLLISION_MARGIN - q[:, None]) / down
+    enter = np.maximum(np.minimum(low, high).max(axis=2), 0.0)              # (C, 3, N)
+    leave = np.minimum(np.maximum(low, high).min(axis=2), heights)
+    return (enter <= leave).any(axis=(1, 2))
 
 
 def _tips(origin: np.ndarray, rotations: np.ndarray, widths: np.ndarray, gripper: Gripper,
@@ -306,7 +330,11 @@ def _window(depth_m: np.ndarray, intrinsics: Intrinsics, origin: np.ndarray,
             max(0, math.ceil(v - dv)), min(height, math.floor(v + dv) + 1))
     points, _ = _points(depth_m, intrinsics, box, SAMPLE_SIDE, support)
     near, holes = _points(depth_m, intrinsics, fine, FINE_SIDE, support)
-    return _Sample(np.concatenate([points, near]), holes)
+    points = np.concatenate([points, near])
+    heights = (np.zeros(len(points)) if support is None else
+               np.einsum("nk,k->n", points, np.asarray(support.up, dtype=np.float64))
+               - support.offset)
+    return _Sample(points, holes, heights)
 
 
 def _points(depth_m: np.ndarray, intrinsics: Intrinsics, box: tuple[int, int, int, int],

@@ -80,6 +80,23 @@ def test_beside_a_tall_box_the_free_side_is_chosen(side):
     assert grasps.rotation_to_quaternion(chosen.rotation) == pytest.approx(chosen.quaternion)
 
 
+def test_a_tilted_finger_meets_the_part_under_its_seen_top():
+    # tilted 30 degrees about the handle's axis at 3 cm open, one finger's inner face
+    # sweeps through the handle's lower corner (x' = 0.866 * 1 cm + 0.5 * 2 cm = 1.87 cm
+    # from the origin, the face at 1.5 cm), which the camera above does not see: the
+    # handle is solid down to the table under its top; one margin wider (2 cm) clears it
+    depth = render(HANDLE)
+    proposal = top_down(depth)
+    c, s = math.cos(math.radians(30)), math.sin(math.radians(30))
+    for sign in (1.0, -1.0):
+        turn = np.array([[c, 0.0, sign * s], [0.0, 1.0, 0.0], [-sign * s, 0.0, c]])
+        rotation = (proposal.rotation @ turn)[None]
+        narrow, wide = (collision.check(depth, K, proposal.position, rotation,
+                                        np.array([width]), GRIPPER, SUPPORT).outcome[0]
+                        for width in (0.03, 0.04))
+        assert narrow == collision.COLLIDES and wide == collision.FREE
+
+
 def test_a_handle_in_a_slot_narrower_than_the_fingers_has_no_free_grasp():
     # walls 4 cm tall, 5 mm from the handle on each side: no finger (8 mm) fits between
     depth = render(HANDLE, (0.015, 0.06, -0.1, 0.1, 0.04), (-0.06, -0.015, -0.1, 0.1, 0.04))
