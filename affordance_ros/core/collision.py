@@ -45,7 +45,6 @@ the proposal itself where it clears its neighbours).
 from __future__ import annotations
 
 import functools
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Any, ClassVar
@@ -186,13 +185,16 @@ _TILT_COS_SIN = (np.cos(np.radians((0.0, *TILTS))), np.sin(np.radians((0.0, *TIL
 
 @dataclass(frozen=True)
 class _Sample:
-    """The surface points (N, 3, camera frame; with a support, only those standing more
-    than SUPPORT_BAND above it) of the window and of the square the fingers span at the
-    grasp, and the share of that square's samples that have no depth."""
+    """Per grasp (P of them) the surface points of its window and of the square the
+    fingers span at it (camera frame; with a support, only those standing more than
+    SUPPORT_BAND above it), NaN-padded to one length: ``points`` (P, N, 3), ``heights``
+    (P, N) above the support (0 without one), and ``holes`` (P,): the share of the
+    square's samples that have no depth."""
 
     points: np.ndarray
-    holes: float
-    heights: np.ndarray   # (N,) each point's height above the support (0 without one)
+    heights: np.ndarray
+    holes: np.ndarray
+    outside: np.ndarray   # (P,) the window holds no pixel of the frame
 
 
 def check(depth_m: np.ndarray, intrinsics: Intrinsics, origin: Sequence[float],
@@ -201,67 +203,84 @@ def check(depth_m: np.ndarray, intrinsics: Intrinsics, origin: Sequence[float],
     """The module text's check of C grasps sharing ``origin`` (camera frame, m):
     ``rotations`` (C, 3, 3), columns x = closing, y, z = approach, and ``widths`` (C,).
     ``support``: the frame's support plane or None."""
-    origin = np.asarray(origin, dtype=np.float64)
-    widths = np.asarray(widths, dtype=np.float64)
-    tip, lowest = _tips(origin, rotations, widths, gripper, support)
-    boxes = gripper.boxes(widths, tip)
-    sample = _window(depth_m, intrinsics, origin, rotations, boxes, support)
-    count = len(widths)
-    if sample is None:
-        return Checked(np.full(count, UNKNOWN, dtype=object), np.full(count, np.nan), tip)
-    # points in each candidate's frame, (C, 3, N) (einsum: no BLAS threads for this), and
-    # how far outside each box (C, 4, 3, N): <= 0 along every axis inside it
-    q = np.einsum("nk,ckj->cjn", sample.points - origin, rotations)[:, None]
-    beyond = np.maximum(boxes[:, :, 0, :, None] - q, q - boxes[:, :, 1, :, None])
-    inside = (beyond <= _GROWN).all(axis=2)   # (C, 4, N)
-    hit = (inside[:, :3].any(axis=(1, 2)) | (lowest < 0)   # the table: an obstacle unseen too
-           | _under_surface(q[:, 0], sample.heights, rotations, boxes[:, :3], support))
-    unknown = ~hit & (sample.holes > UNKNOWN_SHARE)
-    colliding = hit | (~unknown & ~inside[:, 3].any(axis=1))   # or closing on nothing
+    result = _check(depth_m, intrinsics, np.asarray(origin, dtype=np.float64)[None],
+                    np.asarray(rotations, dtype=np.float64)[None],
+                    np.asarray(widths, dtype=np.float64)[None], gripper, support)
+    return Checked(result.outcome[0], result.clearance[0], result.tip[0])
+
+
+def _check(depth_m: np.ndarray, intrinsics: Intrinsics, origins: np.ndarray,
+           rotations: np.ndarray, widths: np.ndarray, gripper: Gripper,
+           support: SupportPlane | None) -> Checked:
+    """:func:`check` of P grasps at once, C candidates each, in one set of numpy calls
+    (the per-call overhead, not the arithmetic, is what a frame's few grasps cost):
+    ``origins`` (P, 3), ``rotations`` (P, C, 3, 3), ``widths`` (P, C); a Checked of
+    (P, C) arrays."""
+    count, per = widths.shape
+    tip, lowest = _tips(origins, rotations, widths, gripper, support)
+    boxes = gripper.boxes(widths.ravel(), tip.ravel()).reshape(count, per, 4, 2, 3)
+    sample = _window(depth_m, intrinsics, origins, rotations, boxes, support)
+    # points in each candidate's frame, (P, C, 3, N) (einsum: no BLAS threads for this),
+    # and how far outside each box (P, C, 4, 3, N): <= 0 along every axis inside it; a
+    # padding point is NaN, inside nothing
+    q = np.einsum("pnk,pckj->pcjn", sample.points - origins[:, None], rotations)
+    beyond = np.maximum(boxes[..., 0, :, None] - q[:, :, None],
+                        q[:, :, None] - boxes[..., 1, :, None])
+    inside = (beyond <= _GROWN).all(axis=3)   # (P, C, 4, N)
+    hit = (inside[:, :, :3].any(axis=(2, 3)) | (lowest < 0)   # the table: unseen too
+           | _under_surface(q, sample.heights, rotations, boxes[:, :, :3], support))
+    unknown = ~hit & (sample.holes > UNKNOWN_SHARE)[:, None]
+    colliding = hit | (~unknown & ~inside[:, :, 3].any(axis=2))   # or closing on nothing
+    # a window wholly outside the frame: nothing seen, nothing known
+    unknown[sample.outside], colliding[sample.outside] = True, False
     outcome = np.where(colliding, COLLIDES, np.where(unknown, UNKNOWN, FREE)).astype(object)
-    clearance = np.where(colliding, 0.0, np.where(unknown, np.nan, CLEARANCE_RANGE))
-    obstacle = np.abs(q[:, 0, 0]) > (widths / 2)[:, None]   # not the part between the planes
-    for c in np.flatnonzero(outcome == FREE):
-        out = np.maximum(beyond[c, :3][:, :, obstacle[c]], 0.0)   # (3 boxes, 3, M)
-        if out.shape[2]:
-            gap = math.sqrt(float((out * out).sum(axis=1).min()))
-            clearance[c] = min(gap, CLEARANCE_RANGE)
+    # clearance: the nearest point outside the part (between the fingers' planes)
+    out = np.maximum(beyond[:, :, :3], 0.0)
+    gap = (out * out).sum(axis=3)   # (P, C, 3, N), NaN for padding
+    part = ~(np.abs(q[:, :, 0]) > (widths / 2)[..., None])   # NaN: not an obstacle either
+    gap = np.where(part[:, :, None], np.inf, gap).min(axis=(2, 3), initial=np.inf)
+    clearance = np.where(colliding, 0.0, np.where(
+        unknown, np.nan, np.minimum(np.sqrt(gap), CLEARANCE_RANGE)))
     return Checked(outcome, clearance, tip)
 
 
 def _under_surface(q: np.ndarray, heights: np.ndarray, rotations: np.ndarray,
                    hand: np.ndarray, support: SupportPlane | None) -> np.ndarray:
-    """(C,) whether the solid below an observed point (the segment from each point
-    ``q`` (C, 3, N, grasp frames) down to the support, ``heights`` (N,) long) crosses a
-    finger's or the palm's swept box (``hand``: (C, 3, 2, 3)), grown by COLLISION_MARGIN:
-    the depth shows a surface, not what is under it, and a part on the table is solid
-    down to it as far as the hand can tell (a tilted finger sweeping under a handle's
-    top meets the handle). No support: nothing below is known, so no test."""
-    if support is None or not q.shape[2]:
-        return np.zeros(len(q), dtype=bool)
-    down = -np.einsum("ckj,k->cj", rotations, np.asarray(support.up, dtype=np.float64))
-    down = np.where(np.abs(down) < 1e-12, 1e-12, down)[:, None, :, None]   # (C, 1, 3, 1)
-    low = (hand[:, :, 0, :, None] - COLLISION_MARGIN - q[:, None]) / down   # (C, 3, 3, N)
-    high = (hand[:, :, 1, :, None] + COLLISION_MARGIN - q[:, None]) / down
-    enter = np.maximum(np.minimum(low, high).max(axis=2), 0.0)              # (C, 3, N)
-    leave = np.minimum(np.maximum(low, high).min(axis=2), heights)
-    return (enter <= leave).any(axis=(1, 2))
+    """(P, C) whether the solid below an observed point (the segment from each point
+    ``q`` (P, C, 3, N, grasp frames) down to the support, ``heights`` (P, N) long) crosses
+    a finger's or the palm's swept box (``hand``: (P, C, 3, 2, 3)), grown by
+    COLLISION_MARGIN: the depth shows a surface, not what is under it, and a part on the
+    table is solid down to it as far as the hand can tell (a tilted finger sweeping under
+    a handle's top meets the handle). No support: nothing below is known, so no test."""
+    if support is None or not q.shape[3]:
+        return np.zeros(q.shape[:2], dtype=bool)
+    down = -np.einsum("pckj,k->pcj", rotations, np.asarray(support.up, dtype=np.float64))
+    down = np.where(np.abs(down) < 1e-12, 1e-12, down)[:, :, None, :, None]
+    low = (hand[..., 0, :, None] - COLLISION_MARGIN - q[:, :, None]) / down   # (P,C,3,3,N)
+    high = (hand[..., 1, :, None] + COLLISION_MARGIN - q[:, :, None]) / down
+    enter = np.maximum(np.minimum(low, high).max(axis=3), 0.0)                # (P, C, 3, N)
+    leave = np.minimum(np.maximum(low, high).min(axis=3), heights[:, None, None])
+    return (enter <= leave).any(axis=(2, 3))
 
 
-def _tips(origin: np.ndarray, rotations: np.ndarray, widths: np.ndarray, gripper: Gripper,
+def _tips(origins: np.ndarray, rotations: np.ndarray, widths: np.ndarray, gripper: Gripper,
           support: SupportPlane | None) -> tuple[np.ndarray, np.ndarray]:
-    """How far beyond the origin each candidate's fingertips reach: ``gripper.depth``, less
-    where a finger or the palm would come nearer than TABLE_CLEARANCE to the support (as
-    the bench's simulated robot, which knows its table, stops); with the lowest height
-    above the support (m) that a finger or the palm passes through on the way in (inf
-    without a support)."""
-    tip = np.full(len(widths), gripper.depth)
+    """How far beyond the origin each candidate's fingertips reach (P, C):
+    ``gripper.depth``, less where a finger or the palm would come nearer than
+    TABLE_CLEARANCE to the support (as the bench's simulated robot, which knows its table,
+    stops); with the lowest height above the support (m) that a finger or the palm passes
+    through on the way in (inf without a support)."""
+    tip = np.full(widths.shape, gripper.depth)
     if support is None:
-        return tip, np.full(len(widths), np.inf)
-    at_origin = _lowest(origin, rotations,
-                        gripper.boxes(widths, np.zeros(len(widths)), swept=False)[:, :3],
-                        support)
-    down = -np.einsum("cj,j->c", rotations[:, :, 2], np.asarray(support.up, dtype=np.float64))
+        return tip, np.full(widths.shape, np.inf)
+    up = np.asarray(support.up, dtype=np.float64)
+    up_in_frame = np.einsum("pcjk,j->pck", rotations, up)   # (P, C, 3)
+    corners = _corners(gripper.boxes(widths.ravel(), np.zeros(widths.size), swept=False)
+                       [:, :3]).reshape(*widths.shape, -1, 3)
+    heights = np.einsum("pk,k->p", origins, up) - support.offset
+    at_origin = (np.einsum("pcnk,pck->pcn", corners, up_in_frame).min(axis=2)
+                 + heights[:, None])
+    down = -up_in_frame[..., 2]
     lowered = down > 1e-9   # how far each metre of reach lowers the hand
     tip[lowered] = np.minimum(gripper.depth,
                               (at_origin[lowered] - TABLE_CLEARANCE) / down[lowered])
@@ -273,7 +292,7 @@ def _tips(origin: np.ndarray, rotations: np.ndarray, widths: np.ndarray, gripper
 
 #: How far each box is grown for the test of what lies inside it: the hand's by
 #: COLLISION_MARGIN, the gap between the fingers not at all.
-_GROWN = np.array([COLLISION_MARGIN] * 3 + [0.0])[None, :, None, None]
+_GROWN = np.array([COLLISION_MARGIN] * 3 + [0.0])[:, None, None]
 #: Which of a box's low (0) and high (1) corners gives each of its 8 corners' coordinates.
 _CORNER_PICK = np.array([[i >> 2 & 1, i >> 1 & 1, i & 1] for i in range(8)])
 
@@ -283,106 +302,115 @@ def _corners(box: np.ndarray) -> np.ndarray:
     return np.where(_CORNER_PICK == 0, box[..., None, 0, :], box[..., None, 1, :])
 
 
-def _lowest(origin: np.ndarray, rotations: np.ndarray, boxes: np.ndarray,
-            support: SupportPlane) -> np.ndarray:
-    """(C,) the lowest height above the support of the corners of each candidate's boxes
-    (C, B, 2, 3), grasp frame."""
-    corners = _corners(boxes).reshape(len(boxes), -1, 3)
-    up = np.asarray(support.up, dtype=np.float64)
-    return (np.einsum("cpk,cjk,j->cp", corners, rotations, up).min(axis=1)
-            + support.height(tuple(float(c) for c in origin)))
-
-
-def _pixel_box(corners: np.ndarray, intrinsics: Intrinsics, shape: tuple[int, ...]
-               ) -> tuple[int, int, int, int]:
-    """(u0, u1, v0, v1): the pixels, in frame, that camera-frame ``corners`` (..., 3) of a
-    convex volume project into (the whole frame where one is at or behind the camera)."""
+def _pixel_boxes(corners: np.ndarray, intrinsics: Intrinsics, shape: tuple[int, ...]
+                 ) -> np.ndarray:
+    """(P, 4) u0, u1, v0, v1: per grasp the pixels, in frame, that its camera-frame
+    ``corners`` (P, M, 3) of convex volumes project into (the whole frame where one is at
+    or behind the camera)."""
     height, width = shape[:2]
     z = corners[..., 2]
-    if not (z > 1e-6).all():
-        return 0, width, 0, height
+    ahead = (z > 1e-6).all(axis=1)
+    z = np.where(ahead[:, None], z, 1.0)
     u = intrinsics.fx * corners[..., 0] / z + intrinsics.cx
     v = intrinsics.fy * corners[..., 1] / z + intrinsics.cy
-    return (max(0, math.floor(u.min())), min(width, math.ceil(u.max()) + 1),
-            max(0, math.floor(v.min())), min(height, math.ceil(v.max()) + 1))
+    box = np.stack([np.maximum(0, np.floor(u.min(axis=1))),
+                    np.minimum(width, np.ceil(u.max(axis=1)) + 1),
+                    np.maximum(0, np.floor(v.min(axis=1))),
+                    np.minimum(height, np.ceil(v.max(axis=1)) + 1)], axis=1)
+    box[~ahead] = (0, width, 0, height)
+    return box.astype(np.int64)
 
 
-def _window(depth_m: np.ndarray, intrinsics: Intrinsics, origin: np.ndarray,
+def _window(depth_m: np.ndarray, intrinsics: Intrinsics, origins: np.ndarray,
             rotations: np.ndarray, boxes: np.ndarray, support: SupportPlane | None
-            ) -> _Sample | None:
-    """The samples of the pixels that the candidates' swept volumes (``boxes``), grown by
-    CLEARANCE_RANGE, project into, every n-th pixel (at most SAMPLE_SIDE across), and of
-    the square around the origin that the fingers at the widest candidate span, seen face
-    on (at most FINE_SIDE across); None where the window holds no pixel."""
-    hand = boxes[:, :3]
-    grown = np.stack([hand[:, :, 0].min(axis=1) - CLEARANCE_RANGE,
-                      hand[:, :, 1].max(axis=1) + CLEARANCE_RANGE], axis=1)
-    corners = origin + np.einsum("cpk,cjk->cpj", _corners(grown), rotations)
-    box = _pixel_box(corners, intrinsics, depth_m.shape)
-    if box[1] <= box[0] or box[3] <= box[2]:
-        return None
-    reach = float(boxes[:, 0, 1, 0].max())   # the outer face of the widest finger
-    u = intrinsics.fx * origin[0] / origin[2] + intrinsics.cx
-    v = intrinsics.fy * origin[1] / origin[2] + intrinsics.cy
-    du, dv = intrinsics.fx * reach / origin[2], intrinsics.fy * reach / origin[2]
+            ) -> _Sample:
+    """Per grasp the samples of the pixels that its candidates' swept volumes (``boxes``
+    (P, C, 4, 2, 3)), grown by CLEARANCE_RANGE, project into, every n-th pixel (at most
+    SAMPLE_SIDE across), and of the square around its origin that the fingers at its
+    widest candidate span, seen face on (at most FINE_SIDE across)."""
+    hand = boxes[:, :, :3]
+    grown = np.stack([hand[:, :, :, 0].min(axis=2) - CLEARANCE_RANGE,
+                      hand[:, :, :, 1].max(axis=2) + CLEARANCE_RANGE], axis=2)
+    corners = origins[:, None, None] + np.einsum("pcnk,pcjk->pcnj", _corners(grown),
+                                                 rotations)
+    wide = _pixel_boxes(corners.reshape(len(origins), -1, 3), intrinsics, depth_m.shape)
+    reach = boxes[:, :, 0, 1, 0].max(axis=1)   # the outer face of the widest finger
+    u = intrinsics.fx * origins[:, 0] / origins[:, 2] + intrinsics.cx
+    v = intrinsics.fy * origins[:, 1] / origins[:, 2] + intrinsics.cy
+    du, dv = intrinsics.fx * reach / origins[:, 2], intrinsics.fy * reach / origins[:, 2]
     height, width = depth_m.shape[:2]
-    fine = (max(0, math.ceil(u - du)), min(width, math.floor(u + du) + 1),
-            max(0, math.ceil(v - dv)), min(height, math.floor(v + dv) + 1))
-    points, _ = _points(depth_m, intrinsics, box, SAMPLE_SIDE, support)
-    near, holes = _points(depth_m, intrinsics, fine, FINE_SIDE, support)
-    points = np.concatenate([points, near])
-    heights = (np.zeros(len(points)) if support is None else
-               np.einsum("nk,k->n", points, np.asarray(support.up, dtype=np.float64))
-               - support.offset)
-    return _Sample(points, holes, heights)
+    fine = np.stack([np.maximum(0, np.ceil(u - du)), np.minimum(width, np.floor(u + du) + 1),
+                     np.maximum(0, np.ceil(v - dv)),
+                     np.minimum(height, np.floor(v + dv) + 1)], axis=1).astype(np.int64)
+    return _points(depth_m, intrinsics, wide, fine, support)
 
 
-def _points(depth_m: np.ndarray, intrinsics: Intrinsics, box: tuple[int, int, int, int],
-            side: int, support: SupportPlane | None) -> tuple[np.ndarray, float]:
-    """The surface points (N, 3) of every n-th pixel of ``box`` (u0, u1, v0, v1), at most
-    ``side`` across, less the support's; and the share of those samples without depth (1
-    for an empty box)."""
-    u0, u1, v0, v1 = box
+def _grid(box: np.ndarray, side: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every n-th pixel's (u, v) of ``box`` (u0, u1, v0, v1), at most ``side`` across,
+    row by row (empty for an empty box)."""
+    u0, u1, v0, v1 = (int(b) for b in box)
     stride = max(1, -(-max(u1 - u0, v1 - v0) // side))
-    z = depth_m[v0:v1:stride, u0:u1:stride]
-    if not z.size:
-        return np.empty((0, 3)), 1.0
+    us, vs = np.arange(u0, u1, stride), np.arange(v0, v1, stride)
+    return np.tile(us, len(vs)), np.repeat(vs, len(us))
+
+
+def _points(depth_m: np.ndarray, intrinsics: Intrinsics, wide: np.ndarray, fine: np.ndarray,
+            support: SupportPlane | None) -> _Sample:
+    """The samples of each grasp's ``wide`` (SAMPLE_SIDE) and ``fine`` (FINE_SIDE) pixel
+    boxes (P, 4), read from the depth in one gather: their surface points less the
+    support's, and the share of each fine box's samples without depth (1 if empty)."""
+    count = len(wide)
+    grids = [_grid(box, side) for boxes, side in ((wide, SAMPLE_SIDE), (fine, FINE_SIDE))
+             for box in boxes]
+    sizes = np.array([len(us) for us, _ in grids])
+    owner = np.repeat(np.tile(np.arange(count), 2), sizes)
+    uu = np.concatenate([us for us, _ in grids])
+    vv = np.concatenate([vs for _, vs in grids])
+    z = depth_m[vv, uu].astype(np.float64)
     valid = (z > 0) & (z < np.inf)   # NaN compares false
-    ray_x = (np.arange(u0, u1, stride) - intrinsics.cx) / intrinsics.fx
-    ray_y = (np.arange(v0, v1, stride) - intrinsics.cy) / intrinsics.fy
+    in_fine = np.repeat(np.arange(2 * count) >= count, sizes)
+    fine_sizes = sizes[count:]
+    seen = np.bincount(owner[in_fine & valid], minlength=count)
+    holes = np.where(fine_sizes > 0, 1.0 - seen / np.maximum(fine_sizes, 1), 1.0)
+    ray_x = (uu - intrinsics.cx) / intrinsics.fx
+    ray_y = (vv - intrinsics.cy) / intrinsics.fy
+    points = np.stack([ray_x * z, ray_y * z, z], axis=1)
     keep = valid
     if support is not None:   # the support itself: the analytic plane, not its points
         up = support.up
-        facing = (ray_x * up[0])[None, :] + (ray_y * up[1] + up[2])[:, None]
-        keep = valid & (z * facing - support.offset > SUPPORT_BAND)
-    vv, uu = np.nonzero(keep)
-    zs = z[vv, uu].astype(np.float64)
-    return (np.stack([ray_x[uu] * zs, ray_y[vv] * zs, zs], axis=1),
-            1.0 - np.count_nonzero(valid) / valid.size)
+        rise = points[:, 0] * up[0] + points[:, 1] * up[1] + points[:, 2] * up[2]
+        heights = rise - support.offset
+        keep = valid & (heights > SUPPORT_BAND)
+    else:
+        heights = np.zeros(len(z))
+    order = np.flatnonzero(keep)
+    order = order[np.argsort(owner[order], kind="stable")]   # grasp by grasp
+    owner, points, heights = owner[order], points[order], heights[order]
+    per = np.bincount(owner, minlength=count)
+    slot = np.arange(len(owner)) - np.repeat(np.cumsum(per) - per, per)
+    padded = np.full((count, int(per.max(initial=0)), 3), np.nan)
+    padded[owner, slot] = points
+    lifted = np.full(padded.shape[:2], np.nan)
+    lifted[owner, slot] = heights
+    return _Sample(padded, lifted, holes, (wide[:, 1] <= wide[:, 0]) | (wide[:, 3] <= wide[:, 2]))
 
 
-def choose(grasp: Grasp, depth_m: np.ndarray, intrinsics: Intrinsics, gripper: Gripper,
-           support: SupportPlane | None, wider: float) -> Grasp:
-    """``grasp`` (with 3D fields) as its best free candidate, with
-    its ``collision``, ``clearance`` and ``depth``; the proposal itself, with its own
-    outcome, where no candidate is free. The proposal is checked first and kept without
-    trying the others where it clears everything by CLEARANCE_SCALE (it would win)."""
-    origin = np.array(grasp.position)
-    rotation = grasp.rotation
-    result = check(depth_m, intrinsics, origin, rotation[None], np.array([grasp.width]),
-                   gripper, support)
-    rotations, widths = rotation[None], np.array([grasp.width])
-    if not (result.outcome[0] == FREE and result.clearance[0] >= CLEARANCE_SCALE):
-        rotations, widths = candidates(rotation, float(grasp.width), gripper, wider)
-        result = check(depth_m, intrinsics, origin, rotations, widths, gripper, support)
-    tips = result.tip
-    free = np.flatnonzero(result.outcome == FREE)
+def _chosen(grasp: Grasp, rotations: np.ndarray, widths: np.ndarray, result: Checked,
+            row: int) -> Grasp:
+    """``grasp`` as the best free of its candidates (``rotations`` (C, 3, 3), ``widths``
+    (C,), checked in ``result``'s ``row``), with its ``collision``, ``clearance`` and
+    ``depth``; the proposal itself (candidate 0), with its own outcome, where none is
+    free. Best: the pick's heatmap score times ``min(1, clearance / CLEARANCE_SCALE)``
+    (ties: the first)."""
+    outcome, clearance, tips = (a[row, :len(widths)] for a in
+                                (result.outcome, result.clearance, result.tip))
+    free = np.flatnonzero(outcome == FREE)
     if not free.size:
-        return replace(grasp, collision=str(result.outcome[0]),
-                       clearance=float(result.clearance[0]), depth=float(tips[0]))
-    scores = grasp.score * np.minimum(1.0, result.clearance[free] / CLEARANCE_SCALE)
+        return replace(grasp, collision=str(outcome[0]), clearance=float(clearance[0]),
+                       depth=float(tips[0]))
+    scores = grasp.score * np.minimum(1.0, clearance[free] / CLEARANCE_SCALE)
     best = int(free[int(np.argmax(scores))])
-    common = {"collision": FREE, "clearance": float(result.clearance[best]),
+    common = {"collision": FREE, "clearance": float(clearance[best]),
               "depth": float(tips[best])}
     if best == 0:
         return replace(grasp, **common)
@@ -393,10 +421,34 @@ def choose(grasp: Grasp, depth_m: np.ndarray, intrinsics: Intrinsics, gripper: G
                    **common)
 
 
+def choose(grasp: Grasp, depth_m: np.ndarray, intrinsics: Intrinsics, gripper: Gripper,
+           support: SupportPlane | None, wider: float) -> Grasp:
+    """``grasp`` (with 3D fields) as :func:`check_grasps` makes it."""
+    return check_grasps([grasp], depth_m, intrinsics, gripper, support, wider)[0]
+
+
 def check_grasps(grasps: list[Grasp], depth_m: np.ndarray, intrinsics: Intrinsics,
                  gripper: Gripper, support: SupportPlane | None, wider: float) -> list[Grasp]:
-    """Each 3D grasp of a frame as :func:`choose` makes it (2D ones unchanged): ``support``
-    the frame's support plane or None, ``wider`` (m) the wider candidates' extra opening
-    (the node's ``grasp_margin``)."""
-    return [choose(g, depth_m, intrinsics, gripper, support, wider) if g.has_3d else g
-            for g in grasps]
+    """Each 3D grasp of a frame (2D ones unchanged) as its best free candidate, with its
+    ``collision``, ``clearance`` and ``depth`` (the proposal, with its own outcome, where
+    none is free): ``support`` the frame's support plane or None, ``wider`` (m) the wider
+    candidates' extra opening (the node's ``grasp_margin``). The proposals are checked
+    first, all in one call, and each kept without trying its other candidates where it
+    clears everything by CLEARANCE_SCALE (it would win)."""
+    index = [i for i, g in enumerate(grasps) if g.has_3d]
+    out = list(grasps)
+    if not index:
+        return out
+    origins = np.array([grasps[i].position for i in index], dtype=np.float64)
+    frames = np.stack([grasps[i].rotation for i in index])
+    widths = np.array([[grasps[i].width] for i in index], dtype=np.float64)
+    first = _check(depth_m, intrinsics, origins, frames[:, None], widths, gripper, support)
+    for row, i in enumerate(index):
+        if first.outcome[row, 0] == FREE and first.clearance[row, 0] >= CLEARANCE_SCALE:
+            out[i] = _chosen(grasps[i], frames[row:row + 1], widths[row], first, row)
+            continue
+        rotations, opened = candidates(frames[row], float(widths[row, 0]), gripper, wider)
+        result = _check(depth_m, intrinsics, origins[row:row + 1], rotations[None],
+                        opened[None], gripper, support)
+        out[i] = _chosen(grasps[i], rotations, opened, result, 0)
+    return out

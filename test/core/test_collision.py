@@ -143,6 +143,26 @@ def test_the_table_is_an_obstacle_where_the_camera_does_not_see_it():
                            SUPPORT).outcome[0] == collision.COLLIDES
 
 
+def test_a_frame_s_grasps_checked_together_are_each_checked_alone():
+    # check_grasps checks every proposal of a frame in one vectorised call (their windows
+    # of different sizes padded to one): the same outcome, clearance, depth and chosen
+    # frame as each grasp checked on its own, a 2D grasp passed through unchanged
+    depth = render(HANDLE, (0.03, 0.12, -0.1, 0.1, 0.10), (-0.09, -0.05, -0.1, 0.0, 0.03))
+    base = top_down(depth)
+    found = []
+    for u, v, width in ((160, 120, 0.03), (150, 100, 0.05), (170, 140, 0.022),
+                        (120, 110, 0.03)):
+        z = float(depth[v, u])
+        position = ((u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z)
+        found.append(grasps.Grasp(base.pick, u, v, 0.0, 10.0, 4.0, 0.8 - u / 1000, position,
+                                  base.approach, base.closing, base.quaternion, width))
+    found.insert(2, grasps.Grasp(base.pick, 10.0, 10.0, 0.0, 10.0, 4.0, 0.5))
+    together = collision.check_grasps(found, depth, K, GRIPPER, SUPPORT, 0.01)
+    alone = [choose(depth, g) if g.has_3d else g for g in found]
+    assert together == alone
+    assert {g.collision for g in together} >= {collision.FREE, collision.COLLIDES, ""}
+
+
 def test_candidates_turn_about_the_part_axis_and_open_one_margin_wider():
     rotation = top_down(render(HANDLE)).rotation
     rotations, widths = collision.candidates(rotation, 0.03, GRIPPER, 0.01)
