@@ -17,7 +17,7 @@ printed: median and fastest per frame, in milliseconds:
   alone (the candidates and the check, the support plane given);
 - for scale, ``patch top-K``: ``heatmap.top_k``, the patch-centre picks.
 
-Run: ``python bench/grasp_cost.py [--repeats 300] [--k 5]``.
+Run: ``python bench/grasp_cost.py [--repeats 300] [--k 5] [--clock wall|process]``.
 """
 
 from __future__ import annotations
@@ -51,16 +51,17 @@ def frame_inputs(seed: int = 0):
     return frame.rgb, depth, Intrinsics.from_k(frame.camera.k), geo, scores
 
 
-def timed(stages: dict[str, Callable[[], object]], repeats: int) -> dict[str, list[float]]:
-    """Seconds per call of each stage, the stages taking turns each round."""
+def timed(stages: dict[str, Callable[[], object]], repeats: int,
+          clock: Callable[[], float] = time.perf_counter) -> dict[str, list[float]]:
+    """Seconds per call of each stage, the stages taking turns each round, by ``clock``."""
     times: dict[str, list[float]] = {name: [] for name in stages}
     for stage in stages.values():
         stage()   # warm up (first-call allocations, OpenCV's thread pool)
     for _ in range(repeats):
         for name, stage in stages.items():
-            start = time.perf_counter()
+            start = clock()
             stage()
-            times[name].append(time.perf_counter() - start)
+            times[name].append(clock() - start)
     return times
 
 
@@ -68,6 +69,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeats", type=int, default=300)
     parser.add_argument("--k", type=int, default=5, help="picks per frame (default: 5)")
+    parser.add_argument("--clock", choices=("wall", "process"), default="wall",
+                        help="wall time, or this process's CPU time (all its threads: "
+                             "on a machine shared with others' jobs their time slices do not "
+                             "count; default: %(default)s)")
     args = parser.parse_args(argv)
     defaults = load_defaults()
     separation, radius = float(defaults["min_separation"]), float(defaults["refine_radius"])
@@ -97,11 +102,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         "unrefined": lambda: hm.heatmap(scores, geo),
         "patch top-K": lambda: hm.top_k(scores, geo, args.k, separation),
     }
-    times = timed(stages, args.repeats)
+    times = timed(stages, args.repeats,
+                  time.process_time if args.clock == "process" else time.perf_counter)
     found = checked()
     print(f"{WIDTH}x{HEIGHT}, refine radius {radius:g} cells, {len(picks)} picks "
           f"{separation:g} px apart, {sum(g.has_3d for g in found)} with 3D, "
-          f"{sum(g.collision_free for g in found)} free of the depth; {args.repeats} rounds")
+          f"{sum(g.collision_free for g in found)} free of the depth; {args.repeats} rounds, "
+          f"{args.clock} clock")
     print(f"  {'stage':<16} {'median ms':>10} {'fastest ms':>11}")
     for name, values in times.items():
         print(f"  {name:<16} {1e3 * statistics.median(values):>10.3f} "

@@ -223,10 +223,14 @@ def _check(depth_m: np.ndarray, intrinsics: Intrinsics, origins: np.ndarray,
     # points in each candidate's frame, (P, C, 3, N) (einsum: no BLAS threads for this),
     # and how far outside each box (P, C, 4, 3, N): <= 0 along every axis inside it; a
     # padding point is NaN, inside nothing
-    q = np.einsum("pnk,pckj->pcjn", sample.points - origins[:, None], rotations)
-    beyond = np.maximum(boxes[..., 0, :, None] - q[:, :, None],
-                        q[:, :, None] - boxes[..., 1, :, None])
-    inside = (beyond <= _GROWN).all(axis=3)   # (P, C, 4, N)
+    # points in each candidate's frame, axis by axis (3, P, C, 1, N; einsum: no BLAS
+    # threads for this), and how far outside each box (P, C, 4, N) along each axis: <= 0
+    # inside; elementwise per axis, not reductions over a short middle axis (slow in
+    # numpy); a padding point is NaN, inside nothing
+    q = np.einsum("pnk,pckj->jpcn", sample.points - origins[:, None], rotations)[:, :, :, None]
+    beyond = [np.maximum(boxes[..., 0, a, None] - q[a], q[a] - boxes[..., 1, a, None])
+              for a in range(3)]
+    inside = (beyond[0] <= _GROWN) & (beyond[1] <= _GROWN) & (beyond[2] <= _GROWN)
     hit = (inside[:, :, :3].any(axis=(2, 3)) | (lowest < 0)   # the table: unseen too
            | _under_surface(q, sample.heights, rotations, boxes[:, :, :3], support))
     unknown = ~hit & (sample.holes > UNKNOWN_SHARE)[:, None]
@@ -235,10 +239,10 @@ def _check(depth_m: np.ndarray, intrinsics: Intrinsics, origins: np.ndarray,
     unknown[sample.outside], colliding[sample.outside] = True, False
     outcome = np.where(colliding, COLLIDES, np.where(unknown, UNKNOWN, FREE)).astype(object)
     # clearance: the nearest point outside the part (between the fingers' planes)
-    out = np.maximum(beyond[:, :, :3], 0.0)
-    gap = (out * out).sum(axis=3)   # (P, C, 3, N), NaN for padding
-    part = ~(np.abs(q[:, :, 0]) > (widths / 2)[..., None])   # NaN: not an obstacle either
-    gap = np.where(part[:, :, None], np.inf, gap).min(axis=(2, 3), initial=np.inf)
+    out = [np.maximum(b[:, :, :3], 0.0) for b in beyond]
+    gap = out[0] * out[0] + out[1] * out[1] + out[2] * out[2]   # (P, C, 3, N), NaN: padding
+    part = ~(np.abs(q[0]) > (widths / 2)[..., None, None])   # NaN: not an obstacle either
+    gap = np.where(part, np.inf, gap).min(axis=(2, 3), initial=np.inf)
     clearance = np.where(colliding, 0.0, np.where(
         unknown, np.nan, np.minimum(np.sqrt(gap), CLEARANCE_RANGE)))
     return Checked(outcome, clearance, tip)
@@ -247,19 +251,22 @@ def _check(depth_m: np.ndarray, intrinsics: Intrinsics, origins: np.ndarray,
 def _under_surface(q: np.ndarray, heights: np.ndarray, rotations: np.ndarray,
                    hand: np.ndarray, support: SupportPlane | None) -> np.ndarray:
     """(P, C) whether the solid below an observed point (the segment from each point
-    ``q`` (P, C, 3, N, grasp frames) down to the support, ``heights`` (P, N) long) crosses
-    a finger's or the palm's swept box (``hand``: (P, C, 3, 2, 3)), grown by
+    ``q`` (3, P, C, 1, N), grasp frames, down to the support, ``heights`` (P, N) long)
+    crosses a finger's or the palm's swept box (``hand``: (P, C, 3, 2, 3)), grown by
     COLLISION_MARGIN: the depth shows a surface, not what is under it, and a part on the
     table is solid down to it as far as the hand can tell (a tilted finger sweeping under
-    a handle's top meets the handle). No support: nothing below is known, so no test."""
-    if support is None or not q.shape[3]:
-        return np.zeros(q.shape[:2], dtype=bool)
-    down = -np.einsum("pckj,k->pcj", rotations, np.asarray(support.up, dtype=np.float64))
-    down = np.where(np.abs(down) < 1e-12, 1e-12, down)[:, :, None, :, None]
-    low = (hand[..., 0, :, None] - COLLISION_MARGIN - q[:, :, None]) / down   # (P,C,3,3,N)
-    high = (hand[..., 1, :, None] + COLLISION_MARGIN - q[:, :, None]) / down
-    enter = np.maximum(np.minimum(low, high).max(axis=3), 0.0)                # (P, C, 3, N)
-    leave = np.minimum(np.maximum(low, high).min(axis=3), heights[:, None, None])
+    a handle's top meets the handle). No support: nothing below is known, so no test. A
+    slab test: the stretch of the segment within each axis' slab, intersected."""
+    if support is None or not q.shape[4]:
+        return np.zeros(q.shape[1:3], dtype=bool)
+    down = -np.einsum("pckj,k->jpc", rotations, np.asarray(support.up, dtype=np.float64))
+    down = np.where(np.abs(down) < 1e-12, 1e-12, down)[..., None, None]   # (3, P, C, 1, 1)
+    enter, leave = 0.0, heights[:, None, None]
+    for a in range(3):
+        low = (hand[..., 0, a, None] - COLLISION_MARGIN - q[a]) / down[a]   # (P, C, 3, N)
+        high = (hand[..., 1, a, None] + COLLISION_MARGIN - q[a]) / down[a]
+        enter = np.maximum(enter, np.minimum(low, high))
+        leave = np.minimum(leave, np.maximum(low, high))
     return (enter <= leave).any(axis=(2, 3))
 
 
@@ -292,7 +299,7 @@ def _tips(origins: np.ndarray, rotations: np.ndarray, widths: np.ndarray, grippe
 
 #: How far each box is grown for the test of what lies inside it: the hand's by
 #: COLLISION_MARGIN, the gap between the fingers not at all.
-_GROWN = np.array([COLLISION_MARGIN] * 3 + [0.0])[:, None, None]
+_GROWN = np.array([COLLISION_MARGIN] * 3 + [0.0])[:, None]
 #: Which of a box's low (0) and high (1) corners gives each of its 8 corners' coordinates.
 _CORNER_PICK = np.array([[i >> 2 & 1, i >> 1 & 1, i & 1] for i in range(8)])
 
@@ -360,36 +367,35 @@ def _points(depth_m: np.ndarray, intrinsics: Intrinsics, wide: np.ndarray, fine:
     boxes (P, 4), read from the depth in one gather: their surface points less the
     support's, and the share of each fine box's samples without depth (1 if empty)."""
     count = len(wide)
-    grids = [_grid(box, side) for boxes, side in ((wide, SAMPLE_SIDE), (fine, FINE_SIDE))
-             for box in boxes]
+    grids = [_grid(box, side) for pair in zip(wide, fine, strict=True)
+             for box, side in zip(pair, (SAMPLE_SIDE, FINE_SIDE), strict=True)]
     sizes = np.array([len(us) for us, _ in grids])
-    owner = np.repeat(np.tile(np.arange(count), 2), sizes)
+    owner = np.repeat(np.arange(count), sizes[0::2] + sizes[1::2])   # grasp by grasp
     uu = np.concatenate([us for us, _ in grids])
     vv = np.concatenate([vs for _, vs in grids])
     z = depth_m[vv, uu].astype(np.float64)
     valid = (z > 0) & (z < np.inf)   # NaN compares false
-    in_fine = np.repeat(np.arange(2 * count) >= count, sizes)
-    fine_sizes = sizes[count:]
-    seen = np.bincount(owner[in_fine & valid], minlength=count)
+    fine_sizes = sizes[1::2]
+    seen = np.bincount(owner[valid & np.repeat(np.tile([False, True], count), sizes)],
+                       minlength=count)
     holes = np.where(fine_sizes > 0, 1.0 - seen / np.maximum(fine_sizes, 1), 1.0)
     ray_x = (uu - intrinsics.cx) / intrinsics.fx
     ray_y = (vv - intrinsics.cy) / intrinsics.fy
-    points = np.stack([ray_x * z, ray_y * z, z], axis=1)
-    keep = valid
     if support is not None:   # the support itself: the analytic plane, not its points
         up = support.up
-        rise = points[:, 0] * up[0] + points[:, 1] * up[1] + points[:, 2] * up[2]
-        heights = rise - support.offset
-        keep = valid & (heights > SUPPORT_BAND)
+        heights = z * (ray_x * up[0] + ray_y * up[1] + up[2]) - support.offset
+        keep = np.flatnonzero(valid & (heights > SUPPORT_BAND))
+        heights = heights[keep]
     else:
-        heights = np.zeros(len(z))
-    order = np.flatnonzero(keep)
-    order = order[np.argsort(owner[order], kind="stable")]   # grasp by grasp
-    owner, points, heights = owner[order], points[order], heights[order]
+        keep = np.flatnonzero(valid)
+        heights = np.zeros(len(keep))
+    owner, z = owner[keep], z[keep]
     per = np.bincount(owner, minlength=count)
     slot = np.arange(len(owner)) - np.repeat(np.cumsum(per) - per, per)
     padded = np.full((count, int(per.max(initial=0)), 3), np.nan)
-    padded[owner, slot] = points
+    padded[owner, slot, 0] = ray_x[keep] * z
+    padded[owner, slot, 1] = ray_y[keep] * z
+    padded[owner, slot, 2] = z
     lifted = np.full(padded.shape[:2], np.nan)
     lifted[owner, slot] = heights
     return _Sample(padded, lifted, holes, (wide[:, 1] <= wide[:, 0]) | (wide[:, 3] <= wide[:, 2]))
