@@ -223,11 +223,14 @@ def _check(depth_m: np.ndarray, intrinsics: Intrinsics, origins: np.ndarray,
     # points in each candidate's frame, (P, C, 3, N) (einsum: no BLAS threads for this),
     # and how far outside each box (P, C, 4, 3, N): <= 0 along every axis inside it; a
     # padding point is NaN, inside nothing
-    # points in each candidate's frame, axis by axis (3, P, C, 1, N; einsum: no BLAS
-    # threads for this), and how far outside each box (P, C, 4, N) along each axis: <= 0
-    # inside; elementwise per axis, not reductions over a short middle axis (slow in
-    # numpy); a padding point is NaN, inside nothing
-    q = np.einsum("pnk,pckj->jpcn", sample.points - origins[:, None], rotations)[:, :, :, None]
+    # points in each candidate's frame, axis by axis (3, P, C, 1, N; plain products: no
+    # BLAS threads, and cheaper than einsum for 3 x 3), and how far outside each box (P, C,
+    # 4, N) along each axis: <= 0 inside; elementwise per axis, not reductions over a short
+    # middle axis (slow in numpy); a padding point is NaN, inside nothing
+    d = [(sample.points[:, :, k] - origins[:, k, None])[:, None, None] for k in range(3)]
+    turn = rotations[..., None, None]   # (P, C, 3, 3, 1, 1)
+    q = [d[0] * turn[:, :, 0, j] + d[1] * turn[:, :, 1, j] + d[2] * turn[:, :, 2, j]
+         for j in range(3)]
     beyond = [np.maximum(boxes[..., 0, a, None] - q[a], q[a] - boxes[..., 1, a, None])
               for a in range(3)]
     inside = (beyond[0] <= _GROWN) & (beyond[1] <= _GROWN) & (beyond[2] <= _GROWN)
@@ -251,14 +254,14 @@ def _check(depth_m: np.ndarray, intrinsics: Intrinsics, origins: np.ndarray,
 def _under_surface(q: np.ndarray, heights: np.ndarray, rotations: np.ndarray,
                    hand: np.ndarray, support: SupportPlane | None) -> np.ndarray:
     """(P, C) whether the solid below an observed point (the segment from each point
-    ``q`` (3, P, C, 1, N), grasp frames, down to the support, ``heights`` (P, N) long)
+    ``q`` (3 of (P, C, 1, N), grasp frames), down to the support, ``heights`` (P, N) long)
     crosses a finger's or the palm's swept box (``hand``: (P, C, 3, 2, 3)), grown by
     COLLISION_MARGIN: the depth shows a surface, not what is under it, and a part on the
     table is solid down to it as far as the hand can tell (a tilted finger sweeping under
     a handle's top meets the handle). No support: nothing below is known, so no test. A
     slab test: the stretch of the segment within each axis' slab, intersected."""
-    if support is None or not q.shape[4]:
-        return np.zeros(q.shape[1:3], dtype=bool)
+    if support is None or not q[0].shape[3]:
+        return np.zeros(q[0].shape[:2], dtype=bool)
     down = -np.einsum("pckj,k->jpc", rotations, np.asarray(support.up, dtype=np.float64))
     down = np.where(np.abs(down) < 1e-12, 1e-12, down)[..., None, None]   # (3, P, C, 1, 1)
     enter, leave = 0.0, heights[:, None, None]
@@ -352,13 +355,19 @@ def _window(depth_m: np.ndarray, intrinsics: Intrinsics, origins: np.ndarray,
     return _points(depth_m, intrinsics, wide, fine, support)
 
 
-def _grid(box: np.ndarray, side: int) -> tuple[np.ndarray, np.ndarray]:
-    """Every n-th pixel's (u, v) of ``box`` (u0, u1, v0, v1), at most ``side`` across,
-    row by row (empty for an empty box)."""
-    u0, u1, v0, v1 = (int(b) for b in box)
-    stride = max(1, -(-max(u1 - u0, v1 - v0) // side))
-    us, vs = np.arange(u0, u1, stride), np.arange(v0, v1, stride)
-    return np.tile(us, len(vs)), np.repeat(vs, len(us))
+def _grids(boxes: np.ndarray, sides: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every n-th pixel's u and v of each of ``boxes`` (B, 4: u0, u1, v0, v1), at most
+    ``sides`` (B,) across, box after box and row by row in each, in one set of calls; with
+    each box's sample count (0 for an empty box)."""
+    u0, u1, v0, v1 = boxes.T
+    stride = np.maximum(1, -(-np.maximum(u1 - u0, v1 - v0) // sides))
+    across = np.maximum(0, -(-(u1 - u0) // stride))
+    down = np.maximum(0, -(-(v1 - v0) // stride))
+    sizes = across * down
+    box = np.repeat(np.arange(len(boxes)), sizes)
+    at = np.arange(int(sizes.sum())) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+    row, col = np.divmod(at, np.maximum(across, 1)[box])
+    return u0[box] + col * stride[box], v0[box] + row * stride[box], sizes
 
 
 def _points(depth_m: np.ndarray, intrinsics: Intrinsics, wide: np.ndarray, fine: np.ndarray,
@@ -367,12 +376,9 @@ def _points(depth_m: np.ndarray, intrinsics: Intrinsics, wide: np.ndarray, fine:
     boxes (P, 4), read from the depth in one gather: their surface points less the
     support's, and the share of each fine box's samples without depth (1 if empty)."""
     count = len(wide)
-    grids = [_grid(box, side) for pair in zip(wide, fine, strict=True)
-             for box, side in zip(pair, (SAMPLE_SIDE, FINE_SIDE), strict=True)]
-    sizes = np.array([len(us) for us, _ in grids])
+    uu, vv, sizes = _grids(np.stack([wide, fine], axis=1).reshape(-1, 4),
+                           np.tile([SAMPLE_SIDE, FINE_SIDE], count))
     owner = np.repeat(np.arange(count), sizes[0::2] + sizes[1::2])   # grasp by grasp
-    uu = np.concatenate([us for us, _ in grids])
-    vv = np.concatenate([vs for _, vs in grids])
     z = depth_m[vv, uu].astype(np.float64)
     valid = (z > 0) & (z < np.inf)   # NaN compares false
     fine_sizes = sizes[1::2]
@@ -451,7 +457,8 @@ def check_grasps(grasps: list[Grasp], depth_m: np.ndarray, intrinsics: Intrinsic
     first = _check(depth_m, intrinsics, origins, frames[:, None], widths, gripper, support)
     for row, i in enumerate(index):
         if first.outcome[row, 0] == FREE and first.clearance[row, 0] >= CLEARANCE_SCALE:
-            out[i] = _chosen(grasps[i], frames[row:row + 1], widths[row], first, row)
+            out[i] = replace(grasps[i], collision=FREE, clearance=float(first.clearance[row, 0]),
+                             depth=float(first.tip[row, 0]))
             continue
         rotations, opened = candidates(frames[row], float(widths[row, 0]), gripper, wider)
         result = _check(depth_m, intrinsics, origins[row:row + 1], rotations[None],
