@@ -452,7 +452,11 @@ def check_grasps(grasps: list[Grasp], depth_m: np.ndarray, intrinsics: Intrinsic
     if not index:
         return out
     origins = np.array([grasps[i].position for i in index], dtype=np.float64)
-    frames = np.stack([grasps[i].rotation for i in index])
+    # the frames from their unit columns, all at once (Grasp.rotation re-orthonormalises
+    # each in plain Python: a fifth of the check's time for 5 picks)
+    closing = np.array([grasps[i].closing for i in index], dtype=np.float64)
+    approach = np.array([grasps[i].approach for i in index], dtype=np.float64)
+    frames = np.stack([closing, np.cross(approach, closing), approach], axis=2)
     widths = np.array([[grasps[i].width] for i in index], dtype=np.float64)
     first = _check(depth_m, intrinsics, origins, frames[:, None], widths, gripper, support)
     for row, i in enumerate(index):
