@@ -49,7 +49,9 @@ def test_replay_throughput_compares_replay_with_the_backbone_alone():
 
 
 def test_grasp_cost_times_every_stage():
-    out = _run("grasp_cost.py", "--repeats", "3")
+    # timed by the process's CPU time (a shared machine's other jobs do not count)
+    out = _run("grasp_cost.py", "--repeats", "3", "--clock", "process")
+    assert re.search(r"; 3 rounds, process clock$", out, re.MULTILINE), out
     names = ["heatmap", "pixel picks", "grasps 2D", "grasps 3D", "unrefined", "patch top-K"]
     stages = re.findall(rf"^  ({'|'.join(names)})\s+([\d.]+)\s+([\d.]+)$", out, re.MULTILINE)
     assert [name for name, _, _ in stages] == names, out
