@@ -45,7 +45,7 @@ the proposal itself where it clears its neighbours).
 from __future__ import annotations
 
 import functools
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Any, ClassVar
 
@@ -408,29 +408,34 @@ def _points(depth_m: np.ndarray, intrinsics: Intrinsics, wide: np.ndarray, fine:
 
 
 def _chosen(grasp: Grasp, rotations: np.ndarray, widths: np.ndarray, result: Checked,
-            row: int) -> Grasp:
+            alone: Callable[[int], Checked]) -> Grasp:
     """``grasp`` as the best free of its candidates (``rotations`` (C, 3, 3), ``widths``
-    (C,), checked in ``result``'s ``row``), with its ``collision``, ``clearance`` and
-    ``depth``; the proposal itself (candidate 0), with its own outcome, where none is
-    free. Best: the pick's heatmap score times ``min(1, clearance / CLEARANCE_SCALE)``
-    (ties: the first)."""
-    outcome, clearance, tips = (a[row, :len(widths)] for a in
-                                (result.outcome, result.clearance, result.tip))
+    (C,), checked together in ``result``'s first row), with its ``collision``,
+    ``clearance`` and ``depth``. Best: the pick's heatmap score times ``min(1, clearance /
+    CLEARANCE_SCALE)`` (ties: the first). The free ones are taken best first and each is
+    checked again alone (``alone(c)``: in its own window, sampled as finely as its own
+    volume asks, where the candidates' shared window can be too coarse for a thin part);
+    the first still free wins, with its own clearance and depth. Where none is, the
+    proposal (candidate 0), with its own outcome."""
+    outcome, clearance = result.outcome[0], result.clearance[0]
     free = np.flatnonzero(outcome == FREE)
-    if not free.size:
-        return replace(grasp, collision=str(outcome[0]), clearance=float(clearance[0]),
-                       depth=float(tips[0]))
     scores = grasp.score * np.minimum(1.0, clearance[free] / CLEARANCE_SCALE)
-    best = int(free[int(np.argmax(scores))])
-    common = {"collision": FREE, "clearance": float(clearance[best]),
-              "depth": float(tips[best])}
-    if best == 0:
-        return replace(grasp, **common)
-    frame = rotations[best]
-    return replace(grasp, approach=tuple(float(c) for c in frame[:, 2]),
-                   closing=tuple(float(c) for c in frame[:, 0]),
-                   quaternion=rotation_to_quaternion(frame), width=float(widths[best]),
-                   **common)
+    for best in free[np.argsort(-scores, kind="stable")]:
+        mine = alone(int(best))
+        if mine.outcome[0, 0] != FREE:
+            continue
+        common = {"collision": FREE, "clearance": float(mine.clearance[0, 0]),
+                  "depth": float(mine.tip[0, 0])}
+        if best == 0:
+            return replace(grasp, **common)
+        frame = rotations[best]
+        return replace(grasp, approach=tuple(float(c) for c in frame[:, 2]),
+                       closing=tuple(float(c) for c in frame[:, 0]),
+                       quaternion=rotation_to_quaternion(frame), width=float(widths[best]),
+                       **common)
+    mine = alone(0)
+    return replace(grasp, collision=str(mine.outcome[0, 0]),
+                   clearance=float(mine.clearance[0, 0]), depth=float(mine.tip[0, 0]))
 
 
 def choose(grasp: Grasp, depth_m: np.ndarray, intrinsics: Intrinsics, gripper: Gripper,
@@ -465,7 +470,17 @@ def check_grasps(grasps: list[Grasp], depth_m: np.ndarray, intrinsics: Intrinsic
                              depth=float(first.tip[row, 0]))
             continue
         rotations, opened = candidates(frames[row], float(widths[row, 0]), gripper, wider)
-        result = _check(depth_m, intrinsics, origins[row:row + 1], rotations[None],
-                        opened[None], gripper, support)
-        out[i] = _chosen(grasps[i], rotations, opened, result, 0)
+        origin = origins[row:row + 1]
+        result = _check(depth_m, intrinsics, origin, rotations[None], opened[None], gripper,
+                        support)
+
+        def alone(c: int, row: int = row, origin: np.ndarray = origin,
+                  rotations: np.ndarray = rotations, opened: np.ndarray = opened) -> Checked:
+            if c == 0:   # the proposal: checked alone already
+                return Checked(*(a[row:row + 1] for a in
+                                 (first.outcome, first.clearance, first.tip)))
+            return _check(depth_m, intrinsics, origin, rotations[None, c:c + 1],
+                          opened[None, c:c + 1], gripper, support)
+
+        out[i] = _chosen(grasps[i], rotations, opened, result, alone)
     return out

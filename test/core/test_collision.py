@@ -163,6 +163,30 @@ def test_a_frame_s_grasps_checked_together_are_each_checked_alone():
     assert {g.collision for g in together} >= {collision.FREE, collision.COLLIDES, ""}
 
 
+def test_a_chosen_candidate_is_free_checked_alone():
+    # a coarse 64x48 frame: a handle 3 px (2.2 cm) wide, 2 cm high, and 5 px off it a box
+    # 15 cm tall. The candidates share one window, sampled every 2nd pixel, which steps over
+    # the handle's edge; a tilted one that looks free there collides in its own window,
+    # sampled as finely as it asks. What is chosen is free alone too (here: nothing is)
+    coarse = Intrinsics(80.0, 90.0, 30.0, 22.0)
+    depth = np.full((48, 64), TABLE, np.float32)
+    depth[:, 32:35], depth[:, 38:50] = TABLE - 0.02, TABLE - 0.15
+    origin = ((33 - 30.0) / 80.0 * 0.58, (23 - 22.0) / 90.0 * 0.58, 0.58)
+    rows = grasps._frame_rows((0.0, 0.0, 1.0), (1.0, 0.0, 0.0))
+    proposal = grasps.Grasp(GraspPoint(0.8, 1.0, 0, 0, 33, 23), 33.0, 23.0, 0.0, 3.0, 4.0,
+                            0.8, origin, (0.0, 0.0, 1.0), (1.0, 0.0, 0.0),
+                            grasps._quaternion(rows), 0.03175)
+    support = grasps.support_plane(depth, coarse)
+    rotations, widths = collision.candidates(proposal.rotation, proposal.width, GRIPPER, 0.01)
+    together = collision.check(depth, coarse, origin, rotations, widths, GRIPPER, support)
+    looks_free = np.flatnonzero(together.outcome == collision.FREE)
+    assert looks_free.size and all(
+        collision.check(depth, coarse, origin, rotations[c:c + 1], widths[c:c + 1], GRIPPER,
+                        support).outcome[0] == collision.COLLIDES for c in looks_free)
+    chosen = collision.choose(proposal, depth, coarse, GRIPPER, support, 0.01)
+    assert chosen.collision == collision.COLLIDES
+
+
 def test_candidates_turn_about_the_part_axis_and_open_one_margin_wider():
     rotation = top_down(render(HANDLE)).rotation
     rotations, widths = collision.candidates(rotation, 0.03, GRIPPER, 0.01)

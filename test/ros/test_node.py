@@ -414,15 +414,15 @@ def test_grasps_carry_only_grasps_free_of_a_neighbour(live):
     (clearance 0) and /diagnostics counts them."""
     support = grasps.support_plane(_handle_depth(), INTRINSICS)
     gripper = collision.Gripper.from_settings(load_defaults())
-    beside = _handle_depth((slice(38, 50),))
+    beside = _handle_depth((slice(39, 50),))   # its near face 4 px (2.9 cm) from the handle
     got = _send_with_depth(live, _disc(), _depth_message(beside), ready=_finite)
     cloud, poses = _cloud(got["top_k"]), got["grasps"].poses
     assert len(poses) == len(cloud) == 3
     assert (cloud[:, CLOUD_FIELDS.index("clearance")] > 0).all()
-    for pose in poses:
+    for pose, row in zip(poses, cloud, strict=True):   # all free: the same order
         origin, rotation = _pose_frame(pose)
         assert rotation[0, 2] > 0.3   # the hand comes in from the side away from the box
-        width = np.array([cloud[0, CLOUD_FIELDS.index("width")]])
+        width = np.array([row[CLOUD_FIELDS.index("width")]])   # its own (a wider candidate)
         checked = collision.check(beside, INTRINSICS, origin, rotation[None], width, gripper,
                                   support)
         assert checked.outcome[0] == collision.FREE
