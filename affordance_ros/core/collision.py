@@ -39,7 +39,8 @@ is
 tilted about the part's axis, the grasp frame's y, by ``TILTS`` up to a side approach, each
 at the proposed width and one ``margin`` wider) and keeps the free one of the best score,
 the pick's heatmap score times ``min(1, clearance / CLEARANCE_SCALE)`` (ties: the first, so
-the proposal itself where it clears its neighbours).
+the proposal itself where it clears its neighbours), checked again alone before it is kept
+(the candidates' shared window is sampled more coarsely than each one's own).
 """
 
 from __future__ import annotations
