@@ -22,7 +22,10 @@ around its origin that the fingers span, seen face on, taken into its frame; poi
 is
 
 - *colliding* where any point lies within ``COLLISION_MARGIN`` of either finger's swept
-  volume (from ``standoff`` back along the approach to the grasp) or the palm's, where a
+  volume (from ``standoff`` back along the approach to the grasp) or the palm's, or where
+  the solid under a point does: with a support, what stands on it is taken as solid from
+  each seen point down to it (the depth shows the top of a handle, not the side a tilted
+  finger sweeps through), where a
   finger or the palm would pass below the support plane (the table is an obstacle where
   the camera does not see it too), or, unless unknown, where no point of the part lies
   between the fingers beyond the origin (they would close on nothing);
@@ -36,14 +39,14 @@ is
 tilted about the part's axis, the grasp frame's y, by ``TILTS`` up to a side approach, each
 at the proposed width and one ``margin`` wider) and keeps the free one of the best score,
 the pick's heatmap score times ``min(1, clearance / CLEARANCE_SCALE)`` (ties: the first, so
-the proposal itself where it clears its neighbours).
+the proposal itself where it clears its neighbours), checked again alone before it is kept
+(the candidates' shared window is sampled more coarsely than each one's own).
 """
 
 from __future__ import annotations
 
 import functools
-import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Any, ClassVar
 
@@ -185,12 +188,16 @@ _TILT_COS_SIN = (np.cos(np.radians((0.0, *TILTS))), np.sin(np.radians((0.0, *TIL
 
 @dataclass(frozen=True)
 class _Sample:
-    """The surface points (N, 3, camera frame; with a support, only those standing more
-    than SUPPORT_BAND above it) of the window and of the square the fingers span at the
-    grasp, and the share of that square's samples that have no depth."""
+    """Per grasp (P of them) the surface points of its window and of the square the
+    fingers span at it (camera frame; with a support, only those standing more than
+    SUPPORT_BAND above it), NaN-padded to one length: ``points`` (P, N, 3), ``heights``
+    (P, N) above the support (0 without one), and ``holes`` (P,): the share of the
+    square's samples that have no depth."""
 
     points: np.ndarray
-    holes: float
+    heights: np.ndarray
+    holes: np.ndarray
+    outside: np.ndarray   # (P,) the window holds no pixel of the frame
 
 
 def check(depth_m: np.ndarray, intrinsics: Intrinsics, origin: Sequence[float],
@@ -199,47 +206,94 @@ def check(depth_m: np.ndarray, intrinsics: Intrinsics, origin: Sequence[float],
     """The module text's check of C grasps sharing ``origin`` (camera frame, m):
     ``rotations`` (C, 3, 3), columns x = closing, y, z = approach, and ``widths`` (C,).
     ``support``: the frame's support plane or None."""
-    origin = np.asarray(origin, dtype=np.float64)
-    widths = np.asarray(widths, dtype=np.float64)
-    tip, lowest = _tips(origin, rotations, widths, gripper, support)
-    boxes = gripper.boxes(widths, tip)
-    sample = _window(depth_m, intrinsics, origin, rotations, boxes, support)
-    count = len(widths)
-    if sample is None:
-        return Checked(np.full(count, UNKNOWN, dtype=object), np.full(count, np.nan), tip)
-    # points in each candidate's frame, (C, 3, N) (einsum: no BLAS threads for this), and
-    # how far outside each box (C, 4, 3, N): <= 0 along every axis inside it
-    q = np.einsum("nk,ckj->cjn", sample.points - origin, rotations)[:, None]
-    beyond = np.maximum(boxes[:, :, 0, :, None] - q, q - boxes[:, :, 1, :, None])
-    inside = (beyond <= _GROWN).all(axis=2)   # (C, 4, N)
-    hit = inside[:, :3].any(axis=(1, 2)) | (lowest < 0)   # the table: an obstacle unseen too
-    unknown = ~hit & (sample.holes > UNKNOWN_SHARE)
-    colliding = hit | (~unknown & ~inside[:, 3].any(axis=1))   # or closing on nothing
+    result = _check(depth_m, intrinsics, np.asarray(origin, dtype=np.float64)[None],
+                    np.asarray(rotations, dtype=np.float64)[None],
+                    np.asarray(widths, dtype=np.float64)[None], gripper, support)
+    return Checked(result.outcome[0], result.clearance[0], result.tip[0])
+
+
+def _check(depth_m: np.ndarray, intrinsics: Intrinsics, origins: np.ndarray,
+           rotations: np.ndarray, widths: np.ndarray, gripper: Gripper,
+           support: SupportPlane | None) -> Checked:
+    """:func:`check` of P grasps at once, C candidates each, in one set of numpy calls
+    (the per-call overhead, not the arithmetic, is what a frame's few grasps cost):
+    ``origins`` (P, 3), ``rotations`` (P, C, 3, 3), ``widths`` (P, C); a Checked of
+    (P, C) arrays."""
+    count, per = widths.shape
+    tip, lowest = _tips(origins, rotations, widths, gripper, support)
+    boxes = gripper.boxes(widths.ravel(), tip.ravel()).reshape(count, per, 4, 2, 3)
+    sample = _window(depth_m, intrinsics, origins, rotations, boxes, support)
+    # points in each candidate's frame, (P, C, 3, N) (einsum: no BLAS threads for this),
+    # and how far outside each box (P, C, 4, 3, N): <= 0 along every axis inside it; a
+    # padding point is NaN, inside nothing
+    # points in each candidate's frame, axis by axis (3, P, C, 1, N; plain products: no
+    # BLAS threads, and cheaper than einsum for 3 x 3), and how far outside each box (P, C,
+    # 4, N) along each axis: <= 0 inside; elementwise per axis, not reductions over a short
+    # middle axis (slow in numpy); a padding point is NaN, inside nothing
+    d = [(sample.points[:, :, k] - origins[:, k, None])[:, None, None] for k in range(3)]
+    turn = rotations[..., None, None]   # (P, C, 3, 3, 1, 1)
+    q = [d[0] * turn[:, :, 0, j] + d[1] * turn[:, :, 1, j] + d[2] * turn[:, :, 2, j]
+         for j in range(3)]
+    beyond = [np.maximum(boxes[..., 0, a, None] - q[a], q[a] - boxes[..., 1, a, None])
+              for a in range(3)]
+    inside = (beyond[0] <= _GROWN) & (beyond[1] <= _GROWN) & (beyond[2] <= _GROWN)
+    hit = (inside[:, :, :3].any(axis=(2, 3)) | (lowest < 0)   # the table: unseen too
+           | _under_surface(q, sample.heights, rotations, boxes[:, :, :3], support))
+    unknown = ~hit & (sample.holes > UNKNOWN_SHARE)[:, None]
+    colliding = hit | (~unknown & ~inside[:, :, 3].any(axis=2))   # or closing on nothing
+    # a window wholly outside the frame: nothing seen, nothing known
+    unknown[sample.outside], colliding[sample.outside] = True, False
     outcome = np.where(colliding, COLLIDES, np.where(unknown, UNKNOWN, FREE)).astype(object)
-    clearance = np.where(colliding, 0.0, np.where(unknown, np.nan, CLEARANCE_RANGE))
-    obstacle = np.abs(q[:, 0, 0]) > (widths / 2)[:, None]   # not the part between the planes
-    for c in np.flatnonzero(outcome == FREE):
-        out = np.maximum(beyond[c, :3][:, :, obstacle[c]], 0.0)   # (3 boxes, 3, M)
-        if out.shape[2]:
-            gap = math.sqrt(float((out * out).sum(axis=1).min()))
-            clearance[c] = min(gap, CLEARANCE_RANGE)
+    # clearance: the nearest point outside the part (between the fingers' planes)
+    out = [np.maximum(b[:, :, :3], 0.0) for b in beyond]
+    gap = out[0] * out[0] + out[1] * out[1] + out[2] * out[2]   # (P, C, 3, N), NaN: padding
+    part = ~(np.abs(q[0]) > (widths / 2)[..., None, None])   # NaN: not an obstacle either
+    gap = np.where(part, np.inf, gap).min(axis=(2, 3), initial=np.inf)
+    clearance = np.where(colliding, 0.0, np.where(
+        unknown, np.nan, np.minimum(np.sqrt(gap), CLEARANCE_RANGE)))
     return Checked(outcome, clearance, tip)
 
 
-def _tips(origin: np.ndarray, rotations: np.ndarray, widths: np.ndarray, gripper: Gripper,
+def _under_surface(q: np.ndarray, heights: np.ndarray, rotations: np.ndarray,
+                   hand: np.ndarray, support: SupportPlane | None) -> np.ndarray:
+    """(P, C) whether the solid below an observed point (the segment from each point
+    ``q`` (3 of (P, C, 1, N), grasp frames), down to the support, ``heights`` (P, N) long)
+    crosses a finger's or the palm's swept box (``hand``: (P, C, 3, 2, 3)), grown by
+    COLLISION_MARGIN: the depth shows a surface, not what is under it, and a part on the
+    table is solid down to it as far as the hand can tell (a tilted finger sweeping under
+    a handle's top meets the handle). No support: nothing below is known, so no test. A
+    slab test: the stretch of the segment within each axis' slab, intersected."""
+    if support is None or not q[0].shape[3]:
+        return np.zeros(q[0].shape[:2], dtype=bool)
+    down = -np.einsum("pckj,k->jpc", rotations, np.asarray(support.up, dtype=np.float64))
+    down = np.where(np.abs(down) < 1e-12, 1e-12, down)[..., None, None]   # (3, P, C, 1, 1)
+    enter, leave = 0.0, heights[:, None, None]
+    for a in range(3):
+        low = (hand[..., 0, a, None] - COLLISION_MARGIN - q[a]) / down[a]   # (P, C, 3, N)
+        high = (hand[..., 1, a, None] + COLLISION_MARGIN - q[a]) / down[a]
+        enter = np.maximum(enter, np.minimum(low, high))
+        leave = np.minimum(leave, np.maximum(low, high))
+    return (enter <= leave).any(axis=(2, 3))
+
+
+def _tips(origins: np.ndarray, rotations: np.ndarray, widths: np.ndarray, gripper: Gripper,
           support: SupportPlane | None) -> tuple[np.ndarray, np.ndarray]:
-    """How far beyond the origin each candidate's fingertips reach: ``gripper.depth``, less
-    where a finger or the palm would come nearer than TABLE_CLEARANCE to the support (as
-    the bench's simulated robot, which knows its table, stops); with the lowest height
-    above the support (m) that a finger or the palm passes through on the way in (inf
-    without a support)."""
-    tip = np.full(len(widths), gripper.depth)
+    """How far beyond the origin each candidate's fingertips reach (P, C):
+    ``gripper.depth``, less where a finger or the palm would come nearer than
+    TABLE_CLEARANCE to the support (as the bench's simulated robot, which knows its table,
+    stops); with the lowest height above the support (m) that a finger or the palm passes
+    through on the way in (inf without a support)."""
+    tip = np.full(widths.shape, gripper.depth)
     if support is None:
-        return tip, np.full(len(widths), np.inf)
-    at_origin = _lowest(origin, rotations,
-                        gripper.boxes(widths, np.zeros(len(widths)), swept=False)[:, :3],
-                        support)
-    down = -np.einsum("cj,j->c", rotations[:, :, 2], np.asarray(support.up, dtype=np.float64))
+        return tip, np.full(widths.shape, np.inf)
+    up = np.asarray(support.up, dtype=np.float64)
+    up_in_frame = np.einsum("pcjk,j->pck", rotations, up)   # (P, C, 3)
+    corners = _corners(gripper.boxes(widths.ravel(), np.zeros(widths.size), swept=False)
+                       [:, :3]).reshape(*widths.shape, -1, 3)
+    heights = np.einsum("pk,k->p", origins, up) - support.offset
+    at_origin = (np.einsum("pcnk,pck->pcn", corners, up_in_frame).min(axis=2)
+                 + heights[:, None])
+    down = -up_in_frame[..., 2]
     lowered = down > 1e-9   # how far each metre of reach lowers the hand
     tip[lowered] = np.minimum(gripper.depth,
                               (at_origin[lowered] - TABLE_CLEARANCE) / down[lowered])
@@ -251,7 +305,7 @@ def _tips(origin: np.ndarray, rotations: np.ndarray, widths: np.ndarray, gripper
 
 #: How far each box is grown for the test of what lies inside it: the hand's by
 #: COLLISION_MARGIN, the gap between the fingers not at all.
-_GROWN = np.array([COLLISION_MARGIN] * 3 + [0.0])[None, :, None, None]
+_GROWN = np.array([COLLISION_MARGIN] * 3 + [0.0])[:, None]
 #: Which of a box's low (0) and high (1) corners gives each of its 8 corners' coordinates.
 _CORNER_PICK = np.array([[i >> 2 & 1, i >> 1 & 1, i & 1] for i in range(8)])
 
@@ -261,116 +315,175 @@ def _corners(box: np.ndarray) -> np.ndarray:
     return np.where(_CORNER_PICK == 0, box[..., None, 0, :], box[..., None, 1, :])
 
 
-def _lowest(origin: np.ndarray, rotations: np.ndarray, boxes: np.ndarray,
-            support: SupportPlane) -> np.ndarray:
-    """(C,) the lowest height above the support of the corners of each candidate's boxes
-    (C, B, 2, 3), grasp frame."""
-    corners = _corners(boxes).reshape(len(boxes), -1, 3)
-    up = np.asarray(support.up, dtype=np.float64)
-    return (np.einsum("cpk,cjk,j->cp", corners, rotations, up).min(axis=1)
-            + support.height(tuple(float(c) for c in origin)))
-
-
-def _pixel_box(corners: np.ndarray, intrinsics: Intrinsics, shape: tuple[int, ...]
-               ) -> tuple[int, int, int, int]:
-    """(u0, u1, v0, v1): the pixels, in frame, that camera-frame ``corners`` (..., 3) of a
-    convex volume project into (the whole frame where one is at or behind the camera)."""
+def _pixel_boxes(corners: np.ndarray, intrinsics: Intrinsics, shape: tuple[int, ...]
+                 ) -> np.ndarray:
+    """(P, 4) u0, u1, v0, v1: per grasp the pixels, in frame, that its camera-frame
+    ``corners`` (P, M, 3) of convex volumes project into (the whole frame where one is at
+    or behind the camera)."""
     height, width = shape[:2]
     z = corners[..., 2]
-    if not (z > 1e-6).all():
-        return 0, width, 0, height
+    ahead = (z > 1e-6).all(axis=1)
+    z = np.where(ahead[:, None], z, 1.0)
     u = intrinsics.fx * corners[..., 0] / z + intrinsics.cx
     v = intrinsics.fy * corners[..., 1] / z + intrinsics.cy
-    return (max(0, math.floor(u.min())), min(width, math.ceil(u.max()) + 1),
-            max(0, math.floor(v.min())), min(height, math.ceil(v.max()) + 1))
+    box = np.stack([np.maximum(0, np.floor(u.min(axis=1))),
+                    np.minimum(width, np.ceil(u.max(axis=1)) + 1),
+                    np.maximum(0, np.floor(v.min(axis=1))),
+                    np.minimum(height, np.ceil(v.max(axis=1)) + 1)], axis=1)
+    box[~ahead] = (0, width, 0, height)
+    return box.astype(np.int64)
 
 
-def _window(depth_m: np.ndarray, intrinsics: Intrinsics, origin: np.ndarray,
+def _window(depth_m: np.ndarray, intrinsics: Intrinsics, origins: np.ndarray,
             rotations: np.ndarray, boxes: np.ndarray, support: SupportPlane | None
-            ) -> _Sample | None:
-    """The samples of the pixels that the candidates' swept volumes (``boxes``), grown by
-    CLEARANCE_RANGE, project into, every n-th pixel (at most SAMPLE_SIDE across), and of
-    the square around the origin that the fingers at the widest candidate span, seen face
-    on (at most FINE_SIDE across); None where the window holds no pixel."""
-    hand = boxes[:, :3]
-    grown = np.stack([hand[:, :, 0].min(axis=1) - CLEARANCE_RANGE,
-                      hand[:, :, 1].max(axis=1) + CLEARANCE_RANGE], axis=1)
-    corners = origin + np.einsum("cpk,cjk->cpj", _corners(grown), rotations)
-    box = _pixel_box(corners, intrinsics, depth_m.shape)
-    if box[1] <= box[0] or box[3] <= box[2]:
-        return None
-    reach = float(boxes[:, 0, 1, 0].max())   # the outer face of the widest finger
-    u = intrinsics.fx * origin[0] / origin[2] + intrinsics.cx
-    v = intrinsics.fy * origin[1] / origin[2] + intrinsics.cy
-    du, dv = intrinsics.fx * reach / origin[2], intrinsics.fy * reach / origin[2]
+            ) -> _Sample:
+    """Per grasp the samples of the pixels that its candidates' swept volumes (``boxes``
+    (P, C, 4, 2, 3)), grown by CLEARANCE_RANGE, project into, every n-th pixel (at most
+    SAMPLE_SIDE across), and of the square around its origin that the fingers at its
+    widest candidate span, seen face on (at most FINE_SIDE across)."""
+    hand = boxes[:, :, :3]
+    grown = np.stack([hand[:, :, :, 0].min(axis=2) - CLEARANCE_RANGE,
+                      hand[:, :, :, 1].max(axis=2) + CLEARANCE_RANGE], axis=2)
+    corners = origins[:, None, None] + np.einsum("pcnk,pcjk->pcnj", _corners(grown),
+                                                 rotations)
+    wide = _pixel_boxes(corners.reshape(len(origins), -1, 3), intrinsics, depth_m.shape)
+    reach = boxes[:, :, 0, 1, 0].max(axis=1)   # the outer face of the widest finger
+    u = intrinsics.fx * origins[:, 0] / origins[:, 2] + intrinsics.cx
+    v = intrinsics.fy * origins[:, 1] / origins[:, 2] + intrinsics.cy
+    du, dv = intrinsics.fx * reach / origins[:, 2], intrinsics.fy * reach / origins[:, 2]
     height, width = depth_m.shape[:2]
-    fine = (max(0, math.ceil(u - du)), min(width, math.floor(u + du) + 1),
-            max(0, math.ceil(v - dv)), min(height, math.floor(v + dv) + 1))
-    points, _ = _points(depth_m, intrinsics, box, SAMPLE_SIDE, support)
-    near, holes = _points(depth_m, intrinsics, fine, FINE_SIDE, support)
-    return _Sample(np.concatenate([points, near]), holes)
+    fine = np.stack([np.maximum(0, np.ceil(u - du)), np.minimum(width, np.floor(u + du) + 1),
+                     np.maximum(0, np.ceil(v - dv)),
+                     np.minimum(height, np.floor(v + dv) + 1)], axis=1).astype(np.int64)
+    return _points(depth_m, intrinsics, wide, fine, support)
 
 
-def _points(depth_m: np.ndarray, intrinsics: Intrinsics, box: tuple[int, int, int, int],
-            side: int, support: SupportPlane | None) -> tuple[np.ndarray, float]:
-    """The surface points (N, 3) of every n-th pixel of ``box`` (u0, u1, v0, v1), at most
-    ``side`` across, less the support's; and the share of those samples without depth (1
-    for an empty box)."""
-    u0, u1, v0, v1 = box
-    stride = max(1, -(-max(u1 - u0, v1 - v0) // side))
-    z = depth_m[v0:v1:stride, u0:u1:stride]
-    if not z.size:
-        return np.empty((0, 3)), 1.0
+def _grids(boxes: np.ndarray, sides: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every n-th pixel's u and v of each of ``boxes`` (B, 4: u0, u1, v0, v1), at most
+    ``sides`` (B,) across, box after box and row by row in each, in one set of calls; with
+    each box's sample count (0 for an empty box)."""
+    u0, u1, v0, v1 = boxes.T
+    stride = np.maximum(1, -(-np.maximum(u1 - u0, v1 - v0) // sides))
+    across = np.maximum(0, -(-(u1 - u0) // stride))
+    down = np.maximum(0, -(-(v1 - v0) // stride))
+    sizes = across * down
+    box = np.repeat(np.arange(len(boxes)), sizes)
+    at = np.arange(int(sizes.sum())) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+    row, col = np.divmod(at, np.maximum(across, 1)[box])
+    return u0[box] + col * stride[box], v0[box] + row * stride[box], sizes
+
+
+def _points(depth_m: np.ndarray, intrinsics: Intrinsics, wide: np.ndarray, fine: np.ndarray,
+            support: SupportPlane | None) -> _Sample:
+    """The samples of each grasp's ``wide`` (SAMPLE_SIDE) and ``fine`` (FINE_SIDE) pixel
+    boxes (P, 4), read from the depth in one gather: their surface points less the
+    support's, and the share of each fine box's samples without depth (1 if empty)."""
+    count = len(wide)
+    uu, vv, sizes = _grids(np.stack([wide, fine], axis=1).reshape(-1, 4),
+                           np.tile([SAMPLE_SIDE, FINE_SIDE], count))
+    owner = np.repeat(np.arange(count), sizes[0::2] + sizes[1::2])   # grasp by grasp
+    z = depth_m[vv, uu].astype(np.float64)
     valid = (z > 0) & (z < np.inf)   # NaN compares false
-    ray_x = (np.arange(u0, u1, stride) - intrinsics.cx) / intrinsics.fx
-    ray_y = (np.arange(v0, v1, stride) - intrinsics.cy) / intrinsics.fy
-    keep = valid
+    fine_sizes = sizes[1::2]
+    seen = np.bincount(owner[valid & np.repeat(np.tile([False, True], count), sizes)],
+                       minlength=count)
+    holes = np.where(fine_sizes > 0, 1.0 - seen / np.maximum(fine_sizes, 1), 1.0)
+    ray_x = (uu - intrinsics.cx) / intrinsics.fx
+    ray_y = (vv - intrinsics.cy) / intrinsics.fy
     if support is not None:   # the support itself: the analytic plane, not its points
         up = support.up
-        facing = (ray_x * up[0])[None, :] + (ray_y * up[1] + up[2])[:, None]
-        keep = valid & (z * facing - support.offset > SUPPORT_BAND)
-    vv, uu = np.nonzero(keep)
-    zs = z[vv, uu].astype(np.float64)
-    return (np.stack([ray_x[uu] * zs, ray_y[vv] * zs, zs], axis=1),
-            1.0 - np.count_nonzero(valid) / valid.size)
+        heights = z * (ray_x * up[0] + ray_y * up[1] + up[2]) - support.offset
+        keep = np.flatnonzero(valid & (heights > SUPPORT_BAND))
+        heights = heights[keep]
+    else:
+        keep = np.flatnonzero(valid)
+        heights = np.zeros(len(keep))
+    owner, z = owner[keep], z[keep]
+    per = np.bincount(owner, minlength=count)
+    slot = np.arange(len(owner)) - np.repeat(np.cumsum(per) - per, per)
+    padded = np.full((count, int(per.max(initial=0)), 3), np.nan)
+    padded[owner, slot, 0] = ray_x[keep] * z
+    padded[owner, slot, 1] = ray_y[keep] * z
+    padded[owner, slot, 2] = z
+    lifted = np.full(padded.shape[:2], np.nan)
+    lifted[owner, slot] = heights
+    return _Sample(padded, lifted, holes, (wide[:, 1] <= wide[:, 0]) | (wide[:, 3] <= wide[:, 2]))
+
+
+def _chosen(grasp: Grasp, rotations: np.ndarray, widths: np.ndarray, result: Checked,
+            alone: Callable[[int], Checked]) -> Grasp:
+    """``grasp`` as the best free of its candidates (``rotations`` (C, 3, 3), ``widths``
+    (C,), checked together in ``result``'s first row), with its ``collision``,
+    ``clearance`` and ``depth``. Best: the pick's heatmap score times ``min(1, clearance /
+    CLEARANCE_SCALE)`` (ties: the first). The free ones are taken best first and each is
+    checked again alone (``alone(c)``: in its own window, sampled as finely as its own
+    volume asks, where the candidates' shared window can be too coarse for a thin part);
+    the first still free wins, with its own clearance and depth. Where none is, the
+    proposal (candidate 0), with its own outcome."""
+    outcome, clearance = result.outcome[0], result.clearance[0]
+    free = np.flatnonzero(outcome == FREE)
+    scores = grasp.score * np.minimum(1.0, clearance[free] / CLEARANCE_SCALE)
+    for best in free[np.argsort(-scores, kind="stable")]:
+        mine = alone(int(best))
+        if mine.outcome[0, 0] != FREE:
+            continue
+        common = {"collision": FREE, "clearance": float(mine.clearance[0, 0]),
+                  "depth": float(mine.tip[0, 0])}
+        if best == 0:
+            return replace(grasp, **common)
+        frame = rotations[best]
+        return replace(grasp, approach=tuple(float(c) for c in frame[:, 2]),
+                       closing=tuple(float(c) for c in frame[:, 0]),
+                       quaternion=rotation_to_quaternion(frame), width=float(widths[best]),
+                       **common)
+    mine = alone(0)
+    return replace(grasp, collision=str(mine.outcome[0, 0]),
+                   clearance=float(mine.clearance[0, 0]), depth=float(mine.tip[0, 0]))
 
 
 def choose(grasp: Grasp, depth_m: np.ndarray, intrinsics: Intrinsics, gripper: Gripper,
            support: SupportPlane | None, wider: float) -> Grasp:
-    """``grasp`` (with 3D fields) as its best free candidate, with
-    its ``collision``, ``clearance`` and ``depth``; the proposal itself, with its own
-    outcome, where no candidate is free. The proposal is checked first and kept without
-    trying the others where it clears everything by CLEARANCE_SCALE (it would win)."""
-    origin = np.array(grasp.position)
-    rotation = grasp.rotation
-    result = check(depth_m, intrinsics, origin, rotation[None], np.array([grasp.width]),
-                   gripper, support)
-    rotations, widths = rotation[None], np.array([grasp.width])
-    if not (result.outcome[0] == FREE and result.clearance[0] >= CLEARANCE_SCALE):
-        rotations, widths = candidates(rotation, float(grasp.width), gripper, wider)
-        result = check(depth_m, intrinsics, origin, rotations, widths, gripper, support)
-    tips = result.tip
-    free = np.flatnonzero(result.outcome == FREE)
-    if not free.size:
-        return replace(grasp, collision=str(result.outcome[0]),
-                       clearance=float(result.clearance[0]), depth=float(tips[0]))
-    scores = grasp.score * np.minimum(1.0, result.clearance[free] / CLEARANCE_SCALE)
-    best = int(free[int(np.argmax(scores))])
-    common = {"collision": FREE, "clearance": float(result.clearance[best]),
-              "depth": float(tips[best])}
-    if best == 0:
-        return replace(grasp, **common)
-    frame = rotations[best]
-    return replace(grasp, approach=tuple(float(c) for c in frame[:, 2]),
-                   closing=tuple(float(c) for c in frame[:, 0]),
-                   quaternion=rotation_to_quaternion(frame), width=float(widths[best]),
-                   **common)
+    """``grasp`` (with 3D fields) as :func:`check_grasps` makes it."""
+    return check_grasps([grasp], depth_m, intrinsics, gripper, support, wider)[0]
 
 
 def check_grasps(grasps: list[Grasp], depth_m: np.ndarray, intrinsics: Intrinsics,
                  gripper: Gripper, support: SupportPlane | None, wider: float) -> list[Grasp]:
-    """Each 3D grasp of a frame as :func:`choose` makes it (2D ones unchanged): ``support``
-    the frame's support plane or None, ``wider`` (m) the wider candidates' extra opening
-    (the node's ``grasp_margin``)."""
-    return [choose(g, depth_m, intrinsics, gripper, support, wider) if g.has_3d else g
-            for g in grasps]
+    """Each 3D grasp of a frame (2D ones unchanged) as its best free candidate, with its
+    ``collision``, ``clearance`` and ``depth`` (the proposal, with its own outcome, where
+    none is free): ``support`` the frame's support plane or None, ``wider`` (m) the wider
+    candidates' extra opening (the node's ``grasp_margin``). The proposals are checked
+    first, all in one call, and each kept without trying its other candidates where it
+    clears everything by CLEARANCE_SCALE (it would win)."""
+    index = [i for i, g in enumerate(grasps) if g.has_3d]
+    out = list(grasps)
+    if not index:
+        return out
+    origins = np.array([grasps[i].position for i in index], dtype=np.float64)
+    # the frames from their unit columns, all at once (Grasp.rotation re-orthonormalises
+    # each in plain Python: a fifth of the check's time for 5 picks)
+    closing = np.array([grasps[i].closing for i in index], dtype=np.float64)
+    approach = np.array([grasps[i].approach for i in index], dtype=np.float64)
+    frames = np.stack([closing, np.cross(approach, closing), approach], axis=2)
+    widths = np.array([[grasps[i].width] for i in index], dtype=np.float64)
+    first = _check(depth_m, intrinsics, origins, frames[:, None], widths, gripper, support)
+    for row, i in enumerate(index):
+        if first.outcome[row, 0] == FREE and first.clearance[row, 0] >= CLEARANCE_SCALE:
+            out[i] = replace(grasps[i], collision=FREE, clearance=float(first.clearance[row, 0]),
+                             depth=float(first.tip[row, 0]))
+            continue
+        rotations, opened = candidates(frames[row], float(widths[row, 0]), gripper, wider)
+        origin = origins[row:row + 1]
+        result = _check(depth_m, intrinsics, origin, rotations[None], opened[None], gripper,
+                        support)
+
+        def alone(c: int, row: int = row, origin: np.ndarray = origin,
+                  rotations: np.ndarray = rotations, opened: np.ndarray = opened) -> Checked:
+            if c == 0:   # the proposal: checked alone already
+                return Checked(*(a[row:row + 1] for a in
+                                 (first.outcome, first.clearance, first.tip)))
+            return _check(depth_m, intrinsics, origin, rotations[None, c:c + 1],
+                          opened[None, c:c + 1], gripper, support)
+
+        out[i] = _chosen(grasps[i], rotations, opened, result, alone)
+    return out

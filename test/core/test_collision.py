@@ -82,6 +82,23 @@ def test_beside_a_tall_box_the_free_side_is_chosen(side):
     assert rotation_to_quaternion(chosen.rotation) == pytest.approx(chosen.quaternion)
 
 
+def test_a_tilted_finger_meets_the_part_under_its_seen_top():
+    # tilted 30 degrees about the handle's axis at 3 cm open, one finger's inner face
+    # sweeps through the handle's lower corner (x' = 0.866 * 1 cm + 0.5 * 2 cm = 1.87 cm
+    # from the origin, the face at 1.5 cm), which the camera above does not see: the
+    # handle is solid down to the table under its top; one margin wider (2 cm) clears it
+    depth = render(HANDLE)
+    proposal = top_down(depth)
+    c, s = math.cos(math.radians(30)), math.sin(math.radians(30))
+    for sign in (1.0, -1.0):
+        turn = np.array([[c, 0.0, sign * s], [0.0, 1.0, 0.0], [-sign * s, 0.0, c]])
+        rotation = (proposal.rotation @ turn)[None]
+        narrow, wide = (collision.check(depth, K, proposal.position, rotation,
+                                        np.array([width]), GRIPPER, SUPPORT).outcome[0]
+                        for width in (0.03, 0.04))
+        assert narrow == collision.COLLIDES and wide == collision.FREE
+
+
 def test_a_handle_in_a_slot_narrower_than_the_fingers_has_no_free_grasp():
     # walls 4 cm tall, 5 mm from the handle on each side: no finger (8 mm) fits between
     depth = render(HANDLE, (0.015, 0.06, -0.1, 0.1, 0.04), (-0.06, -0.015, -0.1, 0.1, 0.04))
@@ -126,6 +143,50 @@ def test_the_table_is_an_obstacle_where_the_camera_does_not_see_it():
     depth[depth > TABLE - 0.004] = np.nan   # the same where the camera sees no table
     assert collision.check(depth, K, origin, rotation[None], np.array([0.03]), GRIPPER,
                            SUPPORT).outcome[0] == collision.COLLIDES
+
+
+def test_a_frame_s_grasps_checked_together_are_each_checked_alone():
+    # check_grasps checks every proposal of a frame in one vectorised call (their windows
+    # of different sizes padded to one): the same outcome, clearance, depth and chosen
+    # frame as each grasp checked on its own, a 2D grasp passed through unchanged
+    depth = render(HANDLE, (0.03, 0.12, -0.1, 0.1, 0.10), (-0.09, -0.05, -0.1, 0.0, 0.03))
+    base = top_down(depth)
+    found = []
+    for u, v, width in ((160, 120, 0.03), (150, 100, 0.05), (170, 140, 0.022),
+                        (120, 110, 0.03)):
+        z = float(depth[v, u])
+        position = ((u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z)
+        found.append(grasps.Grasp(base.pick, u, v, 0.0, 10.0, 4.0, 0.8 - u / 1000, position,
+                                  base.approach, base.closing, base.quaternion, width))
+    found.insert(2, grasps.Grasp(base.pick, 10.0, 10.0, 0.0, 10.0, 4.0, 0.5))
+    together = collision.check_grasps(found, depth, K, GRIPPER, SUPPORT, 0.01)
+    alone = [choose(depth, g) if g.has_3d else g for g in found]
+    assert together == alone
+    assert {g.collision for g in together} >= {collision.FREE, collision.COLLIDES, ""}
+
+
+def test_a_chosen_candidate_is_free_checked_alone():
+    # a coarse 64x48 frame: a handle 3 px (2.2 cm) wide, 2 cm high, and 5 px off it a box
+    # 15 cm tall. The candidates share one window, sampled every 2nd pixel, which steps over
+    # the handle's edge; a tilted one that looks free there collides in its own window,
+    # sampled as finely as it asks. What is chosen is free alone too (here: nothing is)
+    coarse = Intrinsics(80.0, 90.0, 30.0, 22.0)
+    depth = np.full((48, 64), TABLE, np.float32)
+    depth[:, 32:35], depth[:, 38:50] = TABLE - 0.02, TABLE - 0.15
+    origin = ((33 - 30.0) / 80.0 * 0.58, (23 - 22.0) / 90.0 * 0.58, 0.58)
+    rows = grasps._frame_rows((0.0, 0.0, 1.0), (1.0, 0.0, 0.0))
+    proposal = grasps.Grasp(GraspPoint(0.8, 1.0, 0, 0, 33, 23), 33.0, 23.0, 0.0, 3.0, 4.0,
+                            0.8, origin, (0.0, 0.0, 1.0), (1.0, 0.0, 0.0),
+                            grasps._quaternion(rows), 0.03175)
+    support = grasps.support_plane(depth, coarse)
+    rotations, widths = collision.candidates(proposal.rotation, proposal.width, GRIPPER, 0.01)
+    together = collision.check(depth, coarse, origin, rotations, widths, GRIPPER, support)
+    looks_free = np.flatnonzero(together.outcome == collision.FREE)
+    assert looks_free.size and all(
+        collision.check(depth, coarse, origin, rotations[c:c + 1], widths[c:c + 1], GRIPPER,
+                        support).outcome[0] == collision.COLLIDES for c in looks_free)
+    chosen = collision.choose(proposal, depth, coarse, GRIPPER, support, 0.01)
+    assert chosen.collision == collision.COLLIDES
 
 
 def test_candidates_turn_about_the_part_axis_and_open_one_margin_wider():
