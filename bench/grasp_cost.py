@@ -120,7 +120,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"heatmap + pixel picks + grasps 3D: {1e3 * total:.3f} ms per frame (medians), "
           f"against {1e3 * before:.3f} ms for the unrefined heatmap and patch top-K")
     extra = (statistics.median(times["grasps 3D+check"]) - statistics.median(times["grasps 3D"]))
-    print(f"the check and its candidates: +{1e3 * extra:.3f} ms over today's grasps 3D "
+    print(f"the check and its candidates: {1e3 * extra:+.3f} ms over today's grasps 3D "
           f"(medians; goal <= 1.5 ms for 5 picks)")
     return 0
 
