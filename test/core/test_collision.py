@@ -12,7 +12,7 @@ from affordance_ros.core import collision, grasps
 from affordance_ros.core.geometry import Intrinsics
 from affordance_ros.core.picks import GraspPoint
 from affordance_ros.core.rotation import frame_rows, rotation_to_quaternion, rows_to_quaternion
-from affordance_ros.core.support import SupportPlane
+from affordance_ros.core.support import SupportPlane, support_plane
 
 WIDTH, HEIGHT, FOCAL = 320, 240, 300.0
 K = Intrinsics(FOCAL, FOCAL, WIDTH / 2, HEIGHT / 2)
@@ -174,11 +174,11 @@ def test_a_chosen_candidate_is_free_checked_alone():
     depth = np.full((48, 64), TABLE, np.float32)
     depth[:, 32:35], depth[:, 38:50] = TABLE - 0.02, TABLE - 0.15
     origin = ((33 - 30.0) / 80.0 * 0.58, (23 - 22.0) / 90.0 * 0.58, 0.58)
-    rows = grasps._frame_rows((0.0, 0.0, 1.0), (1.0, 0.0, 0.0))
+    rows = frame_rows((0.0, 0.0, 1.0), (1.0, 0.0, 0.0))
     proposal = grasps.Grasp(GraspPoint(0.8, 1.0, 0, 0, 33, 23), 33.0, 23.0, 0.0, 3.0, 4.0,
                             0.8, origin, (0.0, 0.0, 1.0), (1.0, 0.0, 0.0),
-                            grasps._quaternion(rows), 0.03175)
-    support = grasps.support_plane(depth, coarse)
+                            rows_to_quaternion(rows), 0.03175)
+    support = support_plane(depth, coarse)
     rotations, widths = collision.candidates(proposal.rotation, proposal.width, GRIPPER, 0.01)
     together = collision.check(depth, coarse, origin, rotations, widths, GRIPPER, support)
     looks_free = np.flatnonzero(together.outcome == collision.FREE)
