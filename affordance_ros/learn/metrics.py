@@ -287,9 +287,6 @@ class Rod:
         t = float((np.asarray(point, float) - a) @ along / (along @ along))
         return a + min(max(t, 0.0), 1.0) * along, t
 
-    def nearest_axis_point(self, point: ArrayLike) -> np.ndarray:
-        return self._foot(point)[0]
-
     def _taper(self) -> float:
         """Radius gained per metre along the axis."""
         if self.radius_b is None:
