@@ -3,7 +3,8 @@
 write it, read into the patch geometry of :mod:`..core.depth_inputs`.
 
 Training, the cross-validation and ``evaluate`` of a depth head read it here. An image
-whose depth is missing or unusable (no file, too little depth, no support plane) enters
+whose depth is missing or unusable (no file, a file that is not 16-bit millimetres, too
+little depth in the node's ``depth_min``..``depth_max`` range, no support plane) enters
 with :func:`no_depth` inputs, whose ``valid`` share is 0 everywhere: explicitly no depth,
 named in one warning, so a data directory with one such frame still trains and every image
 stays in the comparison with the RGB kinds. (The node refuses such a frame instead: a
@@ -19,8 +20,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..config import configured
 from ..core.backbone import Features
 from ..core.depth_inputs import DEPTH_WIDTH, DepthInputError, with_depth
+from ..core.geometry import depth_in_range
 from ..errors import AffordanceError, some
 from .datadir import DataDir
 
@@ -60,15 +63,18 @@ def data_depth_features(data: DataDir, features: Mapping[str, Features],
                         warn: Callable[[str], object] | None = None
                         ) -> dict[str, Features]:
     """Each image's features carrying its depth inputs from the data directory, those
-    without usable depth as :func:`no_depth` (one warning names them and why)."""
+    without usable depth as :func:`no_depth` (one warning names them and why). Depths
+    outside the configured range count as none, as the node's pipeline reads a frame's, so
+    a head is trained on the inputs it will be scored on."""
     out, missing = {}, []
+    low, high = float(configured("depth_min")), float(configured("depth_max"))
     for image, found in features.items():
         path = depth_file(data, image)
         try:
             if not path.is_file():
                 raise DepthInputError("no depth file")
-            out[image] = with_depth(found, read_depth_m(path))
-        except DepthInputError as exc:
+            out[image] = with_depth(found, depth_in_range(read_depth_m(path), low, high))
+        except (DepthInputError, DepthFileError) as exc:
             out[image] = no_depth(found)
             missing.append(f"{image} ({exc})")
     if missing and warn is not None:

@@ -86,6 +86,29 @@ def test_each_image_gets_its_depth_and_one_without_is_no_depth_named_once(tmp_pa
     assert "no depth file" in warnings[0] and "\n" not in warnings[0]
 
 
+def test_data_depth_is_read_in_the_node_range_and_a_corrupt_file_is_no_depth(tmp_path, rng):
+    """Training reads a frame's depth as the node does (a driver's 'invalid' 65.535 m is no
+    depth, not a far table), and a file that is not 16-bit millimetres enters as no depth,
+    named, instead of stopping the run."""
+    data, images = depth_data(tmp_path / "data", n_objects=3)
+    geometry = plan_geometry(SIZE, SIZE, "full", 224)
+    features = {image: Features(rng.normal(size=(16, 16, 4)).astype(np.float32),
+                                np.ones((16, 16), np.float32), np.ones((16, 16), np.float32),
+                                geometry) for image in images}
+    raw = cv2.imread(str(depth_file(data, images[0])), cv2.IMREAD_UNCHANGED)
+    raw[: SIZE // 2] = 65535
+    cv2.imwrite(str(depth_file(data, images[0])), raw)
+    depth_file(data, images[1]).write_text("not a png")
+    warnings: list[str] = []
+    out = data_depth_features(data, features, warnings.append)
+    ranged = read_depth_m(depth_file(data, images[0]))
+    ranged[ranged > 10.0] = np.nan
+    np.testing.assert_array_equal(out[images[0]].depth, patch_depth(ranged, geometry))
+    assert not out[images[1]].depth.any()
+    assert len(warnings) == 1 and images[1] in warnings[0] and "not a readable image" in \
+        warnings[0]
+
+
 def test_train_evaluate_and_crossval_a_depth_head_from_a_data_dir(tmp_path, tiny_dinov2_dir,
                                                                   capsys):
     """``train --head-kind depth`` reads the data directory's depth (naming the image
