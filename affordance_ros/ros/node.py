@@ -348,7 +348,8 @@ class AffordanceNode(LifecycleNode):
     def _on_failed(self, item: Any, exc: Exception) -> None:
         self._forget(item.header)
         if isinstance(exc, DepthInputError):   # a depth head on a frame without depth
-            self._reject(str(exc))
+            if not getattr(item, "depth_error", None):   # else its depth's reason counted
+                self._reject(str(exc))
         else:
             self._frame_failed(exc)
 

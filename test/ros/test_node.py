@@ -1104,6 +1104,20 @@ def test_a_depth_head_refuses_a_frame_without_depth_counted_in_diagnostics(
             reason and "\n" not in reason
         assert stats.published == published
         assert (colour.header.stamp.sec, 500_000_000) not in live.depth_out.by_stamp
+        # A depth message the node cannot use: one rejection, naming the depth, not two.
+        before = stats.rejected
+        _, depth_pub, _ = _depth_inputs(live)
+        bad = _depth_message(scene.depth_mm[::2, ::2])
+        bad.header = colour.header = header(next(_stamps), 500_000_000)
+        info_pub.publish(CameraInfo(header=colour.header, height=H, width=W,
+                                    k=[fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]))
+        depth_pub.publish(bad)
+        time.sleep(0.05)
+        image_pub.publish(colour)
+        values = live.depth_out.wait_diagnostics(
+            lambda v: int(v["rejected messages"]) > before, "depthcam/affordance: frames")
+        assert values["last rejection"].startswith("depth:"), values["last rejection"]
+        assert stats.rejected == before + 1
         got = _send_with_depth(live, scene.rgb, _depth_message(scene.depth_mm))
         assert np.isfinite(_heat(got["heatmap"])).all()
     finally:
