@@ -223,9 +223,6 @@ def _check(depth_m: np.ndarray, intrinsics: Intrinsics, origins: np.ndarray,
     tip, lowest = _tips(origins, rotations, widths, gripper, support)
     boxes = gripper.boxes(widths.ravel(), tip.ravel()).reshape(count, per, 4, 2, 3)
     sample = _window(depth_m, intrinsics, origins, rotations, boxes, support)
-    # points in each candidate's frame, (P, C, 3, N) (einsum: no BLAS threads for this),
-    # and how far outside each box (P, C, 4, 3, N): <= 0 along every axis inside it; a
-    # padding point is NaN, inside nothing
     # points in each candidate's frame, axis by axis (3, P, C, 1, N; plain products: no
     # BLAS threads, and cheaper than einsum for 3 x 3), and how far outside each box (P, C,
     # 4, N) along each axis: <= 0 inside; elementwise per axis, not reductions over a short
@@ -439,12 +436,6 @@ def _chosen(grasp: Grasp, rotations: np.ndarray, widths: np.ndarray, result: Che
     mine = alone(0)
     return replace(grasp, collision=str(mine.outcome[0, 0]),
                    clearance=float(mine.clearance[0, 0]), depth=float(mine.tip[0, 0]))
-
-
-def choose(grasp: Grasp, depth_m: np.ndarray, intrinsics: Intrinsics, gripper: Gripper,
-           support: SupportPlane | None, wider: float) -> Grasp:
-    """``grasp`` (with 3D fields) as :func:`check_grasps` makes it."""
-    return check_grasps([grasp], depth_m, intrinsics, gripper, support, wider)[0]
 
 
 def check_grasps(grasps: list[Grasp], depth_m: np.ndarray, intrinsics: Intrinsics,

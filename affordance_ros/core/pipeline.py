@@ -5,8 +5,8 @@ overlay).
 Doors only translate messages or files into an RGB frame (plus optional depth and
 intrinsics) and the :class:`FrameResult` back out; everything in between happens here, so
 live and replayed frames take exactly one code path. The node and the bag replay run the
-two stages through :mod:`.frames` (the node on different threads); a single image takes
-:meth:`Pipeline.process`, the two in one call.
+two stages through :mod:`affordance_ros.ros.frames` (the node on different threads); a
+single image takes :meth:`Pipeline.process`, the two in one call.
 
 A head file may hold several task heads (:class:`~.head.HeadFile`); one backbone forward
 feeds them all. The first task is the main one: :meth:`Pipeline.infer` and
@@ -235,8 +235,9 @@ class Pipeline:
 
     def infer(self, rgb: np.ndarray, timings: dict[str, float],
               depth_m: np.ndarray | None = None) -> tuple[Features, np.ndarray]:
-        """The model stage, all the torch work (see :mod:`.frames`): backbone features and
-        the patch scores of the main scorer; its seconds go to ``timings["backbone"]``."""
+        """The model stage, all the torch work (see :mod:`affordance_ros.ros.frames`):
+        backbone features and the patch scores of the main scorer; its seconds go to
+        ``timings["backbone"]``."""
         features, scores, _ = self.infer_tasks(rgb, timings, (), depth_m)
         return features, scores
 

@@ -226,7 +226,7 @@ class CollectOptions:
 
 def check_rater_id(rater_id: str, simulated: bool) -> str:
     """Simulated raters are ``sim_*``; humans may not use that prefix; no control characters
-    (:func:`~.data.rater_problem`)."""
+    (:func:`~.csvfiles.rater_problem`)."""
     if problem := rater_problem(rater_id):
         raise CollectError(problem)
     if simulated:

@@ -380,9 +380,9 @@ def write_panels(data: DataDir, splits: Mapping[str, str], features: Mapping[str
                  progress: bool = True) -> list[Path]:
     """RGB | norm baseline | head panels under ``out_dir/<split>/`` and one composite
     figure ``out_dir/composite.png`` (the first images of each split); each scorer drawn as
-    the node draws it (:func:`.panels.scorer_overlay`: its refined heatmap and the grasps of
-    its pixel picks) under ``settings`` and overlay weight ``alpha`` (default: the
-    configured ones, which the CLI passes)."""
+    the node draws it (:func:`~affordance_ros.core.panels.scorer_overlay`: its refined
+    heatmap and the grasps of its pixel picks) under ``settings`` and overlay weight
+    ``alpha`` (default: the configured ones, which the CLI passes)."""
     out_dir = Path(out_dir)
     if settings is None or alpha is None:
         defaults = load_defaults()

@@ -501,7 +501,7 @@ Sampler = RandomSampler | ActiveSampler | OverlapSampler
 
 def _cell_pair_codes(cell_i: np.ndarray, cell_j: np.ndarray) -> np.ndarray:
     """One int64 per pair of (row, col) cells of one image, the same whichever comes first
-    (the cells sorted by (row, col), as :func:`data.unordered_pair` sorts them)."""
+    (the cells sorted by (row, col), as :func:`.records.unordered_pair` sorts them)."""
     code_i = cell_i[:, 0].astype(np.int64) * CELL_CODE + cell_i[:, 1]
     code_j = cell_j[:, 0].astype(np.int64) * CELL_CODE + cell_j[:, 1]
     return np.minimum(code_i, code_j) * CELL_CODE ** 2 + np.maximum(code_i, code_j)

@@ -37,9 +37,10 @@ import numpy as np
 from ..core.collision import Gripper
 from . import scenes, textures
 
-#: Widest opening of the gripper (m): a Franka Hand's 80 mm, as ``grasps.GRIPPER_MAX_WIDTH``.
+#: Widest opening of the gripper (m): a Franka Hand's 80 mm, as the node parameter
+#: ``gripper_max_width``.
 GRIPPER_MAX_WIDTH = 0.08
-#: Added to a part's width (m) so the open fingers clear it, as ``grasps.WIDTH_MARGIN``.
+#: Added to a part's width (m) so the open fingers clear it, as the node parameter ``grasp_margin``.
 WIDTH_MARGIN = 0.01
 #: Pads (m): thickness along the closing axis, width across it, length along the approach.
 PAD = (0.008, 0.022, 0.045)

@@ -48,7 +48,7 @@ def top_down(depth: np.ndarray, width: float = 0.03) -> grasps.Grasp:
 
 
 def choose(depth: np.ndarray, grasp: grasps.Grasp | None = None) -> grasps.Grasp:
-    return collision.choose(grasp or top_down(depth), depth, K, GRIPPER, SUPPORT, 0.01)
+    return collision.check_grasps([grasp or top_down(depth)], depth, K, GRIPPER, SUPPORT, 0.01)[0]
 
 
 def test_a_handle_alone_keeps_its_proposal_with_the_tips_kept_off_the_table():
@@ -185,7 +185,7 @@ def test_a_chosen_candidate_is_free_checked_alone():
     assert looks_free.size and all(
         collision.check(depth, coarse, origin, rotations[c:c + 1], widths[c:c + 1], GRIPPER,
                         support).outcome[0] == collision.COLLIDES for c in looks_free)
-    chosen = collision.choose(proposal, depth, coarse, GRIPPER, support, 0.01)
+    chosen = collision.check_grasps([proposal], depth, coarse, GRIPPER, support, 0.01)[0]
     assert chosen.collision == collision.COLLIDES
 
 
