@@ -56,7 +56,7 @@ from .frames import (
     intrinsics_from_info,
     stamp_seconds,
 )
-from .messages import OUTPUT_TYPES, TASK_OUTPUTS, MessageTypes
+from .messages import OUTPUT_TYPES, TASK_OUTPUTS, MessageTypes, output_type
 from .params import (
     FrameSettings,
     NodeError,
@@ -263,7 +263,7 @@ class AffordanceNode(LifecycleNode):
         names = [*OUTPUT_TYPES, *(f"{task}/{name}" for task in self.pipeline.tasks
                                   for name in TASK_OUTPUTS)]
         for name in names:
-            kind = _OUTPUT_CLASSES[OUTPUT_TYPES[name.rpartition("/")[2]]]
+            kind = _OUTPUT_CLASSES[output_type(name)]
             self._publishers_by_output[name] = self.create_lifecycle_publisher(
                 kind, f"~/{name}", output_qos(), qos_overriding_options=overriding(),
                 event_callbacks=PublisherEventCallbacks(
@@ -297,7 +297,7 @@ class AffordanceNode(LifecycleNode):
 
     # -- what activate creates and deactivate releases ---------------------------------------
     def _make_subscriptions(self) -> Subscriptions:
-        image = "image/compressed" if self._frame_settings.compressed else "image"
+        image = self._image_topic
         inputs = [Input(image, sensor_msgs.msg.CompressedImage if self._frame_settings.compressed
                         else sensor_msgs.msg.Image, self._on_image)]
         if self._frame_settings.use_depth:

@@ -22,10 +22,7 @@ from ..core.tasks import check_task
 from ..errors import AffordanceError
 from ..learn.dataimport import check_object_id
 from ..learn.records import DataError
-
-#: Parameters rclpy declares itself when an entity is created with QoSOverridingOptions
-#: (REP-2003): given before the entity exists, they are not unknown.
-QOS_OVERRIDES_PREFIX = "qos_overrides."
+from .transport import QOS_OVERRIDES_PREFIX
 
 
 class NodeError(AffordanceError, ValueError):

@@ -31,6 +31,10 @@ from rclpy.qos_overriding_options import QoSOverridingOptions
 
 from ..config import config_file
 
+#: Parameters rclpy declares itself when an entity is created with QoSOverridingOptions
+#: (REP-2003): given before the entity exists, they are not unknown.
+QOS_OVERRIDES_PREFIX = "qos_overrides."
+
 OUTPUT_DEPTH = 2
 #: Input queue depth. The node's own scheduler keeps only the newest frame (and counts what
 #: it drops); a depth of 1 let the middleware replace a frame unseen and uncounted whenever
@@ -96,7 +100,7 @@ def overriding(reliability: bool = True) -> QoSOverridingOptions:
 def override_name(topic: str, entity: str, policy: str) -> str:
     """The parameter that overrides ``policy`` of a ``subscription`` or ``publisher`` on the
     fully qualified ``topic``."""
-    return f"qos_overrides.{topic}.{entity}.{policy}"
+    return f"{QOS_OVERRIDES_PREFIX}{topic}.{entity}.{policy}"
 
 
 def unmatched_overrides(given: Iterable[str], subscriptions: Iterable[str],
@@ -109,8 +113,8 @@ def unmatched_overrides(given: Iterable[str], subscriptions: Iterable[str],
     policies = [policy.name.lower() for policy in OVERRIDABLE]
     known = [override_name(*entity, policy) for entity in entities for policy in policies]
     problems = []
-    for name in sorted(n for n in given if n.startswith("qos_overrides.") and n not in known):
-        entity, _, policy = name.removeprefix("qos_overrides.").rpartition(".")
+    for name in sorted(n for n in given if n.startswith(QOS_OVERRIDES_PREFIX) and n not in known):
+        entity, _, policy = name.removeprefix(QOS_OVERRIDES_PREFIX).rpartition(".")
         topic, _, kind = entity.rpartition(".")  # ROS topic names hold no dots
         if (topic, kind) in entities:
             problems.append(f"{name}: {policy} cannot be overridden, ignored (only "
