@@ -55,14 +55,12 @@ import numpy as np
 from .geometry import Intrinsics
 from .grasps import Grasp
 from .rotation import rotation_to_quaternion
-from .support import SupportPlane
+from .support import SUPPORT_BAND, SupportPlane
 
 #: Grasp check outcomes (``Grasp.collision``); "" is a grasp without 3D fields.
 FREE, COLLIDES, UNKNOWN = "free", "collides", "unknown"
 #: The fingertips and the palm stop this far (m) above the support plane.
 TABLE_CLEARANCE = 0.003
-#: Points within this height (m) of the support plane are the support (not in clearance).
-SUPPORT_BAND = 0.004
 #: Clearance is measured up to this distance (m); the window reaches this far beyond the hand.
 CLEARANCE_RANGE = 0.02
 #: A free candidate with at least this clearance (m) scores its pick's full heatmap score.

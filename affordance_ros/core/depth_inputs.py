@@ -119,9 +119,10 @@ def _samples(geometry: FrameGeometry) -> tuple[np.ndarray, np.ndarray, np.ndarra
     vv, uu = np.mgrid[first:geometry.height:stride, first:geometry.width:stride]
     row, col, inside = geometry.pixel_to_patch(uu.ravel(), vv.ravel())
     cell = (row * geometry.grid[1] + col)[inside]
-    for array in (uu, vv, cell):
+    u, v = uu.ravel()[inside], vv.ravel()[inside]
+    for array in (u, v, cell):   # shared by every frame of this size
         array.flags.writeable = False
-    return uu.ravel()[inside], vv.ravel()[inside], cell
+    return u, v, cell
 
 
 def patch_depth(depth_m: np.ndarray | None, geometry: FrameGeometry) -> np.ndarray:

@@ -256,12 +256,17 @@ def _spearman(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return (ra * rb).sum(-1) / np.sqrt((ra * ra).sum(-1) * (rb * rb).sum(-1))
 
 
-def reference_scores(reference: np.ndarray, tokens: np.ndarray) -> np.ndarray:
-    """(images, heads, N) score maps of ``tokens`` (images, N, D) under the reference heads
-    taken from ``reference``'s tokens: the norm baseline and its principal directions."""
+def reference_directions(reference: np.ndarray) -> np.ndarray:
+    """The first :data:`PROBE_DIRECTIONS` principal directions of ``reference``'s tokens
+    (images, N, D): the reference heads beside the norm baseline."""
     flat = reference.reshape(-1, reference.shape[-1]).astype(np.float64)
     _, _, vt = np.linalg.svd(flat - flat.mean(0), full_matrices=False)
-    directions = vt[:PROBE_DIRECTIONS]
+    return vt[:PROBE_DIRECTIONS]
+
+
+def reference_scores(directions: np.ndarray, tokens: np.ndarray) -> np.ndarray:
+    """(images, heads, N) score maps of ``tokens`` (images, N, D) under the reference heads:
+    the norm baseline and ``directions`` (:func:`reference_directions`)."""
     tokens = tokens.astype(np.float64)
     return np.concatenate([np.linalg.norm(tokens, axis=-1)[:, None],
                            np.einsum("ind,hd->ihn", tokens, directions)], axis=1)
@@ -270,8 +275,9 @@ def reference_scores(reference: np.ndarray, tokens: np.ndarray) -> np.ndarray:
 def fidelity(precision: str, reference: np.ndarray, candidate: np.ndarray) -> Fidelity:
     """How well ``candidate`` tokens (images, N, D) keep the reference heads' picks on the
     ``reference`` (float32) tokens."""
-    ref = reference_scores(reference, reference)
-    cand = reference_scores(reference, candidate)
+    directions = reference_directions(reference)   # one SVD for both score sets
+    ref = reference_scores(directions, reference)
+    cand = reference_scores(directions, candidate)
     k = min(PROBE_TOP_K, ref.shape[-1])
     top_ref = np.argsort(-ref, axis=-1)[..., :k]
     top_cand = np.argsort(-cand, axis=-1)[..., :k]

@@ -64,7 +64,14 @@ from .rotation import (
     sub,
     unit,
 )
-from .support import MIN_RAY_COSINE, SupportPlane, camera_xy, depth_plane, support_plane
+from .support import (
+    MIN_RAY_COSINE,
+    SUPPORT_BAND,
+    SupportPlane,
+    camera_xy,
+    depth_plane,
+    support_plane,
+)
 
 #: Half-side of the square window around a pick whose region is measured, in patch cells.
 WINDOW_CELLS = 1.5
@@ -90,11 +97,10 @@ _UPRIGHT_COSINE = math.cos(math.radians(20))
 _LYING_SINE = math.sin(math.radians(20))
 _MIN_SLOPE_ELONGATION = 1.5
 #: From above, the fingers straddle the points within this distance (m) of the grasp centre
-#: along the part (about a pad's half width); points this close to the support (m) are the
-#: support, not the part; the part's top is the mean of the points within _TOP_BAND (m) of
-#: its highest. Pixels across the window they are read from, at most.
+#: along the part (about a pad's half width); points within ``support.SUPPORT_BAND`` of the
+#: support are the support, not the part; the part's top is the mean of the points within
+#: _TOP_BAND (m) of its highest. Pixels across the window they are read from, at most.
 _STRIP = 0.01
-_SUPPORT_BAND = 0.004
 _TOP_BAND = 0.003
 _TOP_SIDE = 16
 #: A pick on an edge or a hole grows its surface from the front-most surface pixel within
@@ -205,12 +211,12 @@ Ground = tuple[Intrinsics, "SupportPlane"]
 
 def _standing(z: np.ndarray, us: np.ndarray, vs: np.ndarray, ground: Ground) -> np.ndarray:
     """Where the depths ``z`` at pixel coordinates ``us``, ``vs`` (broadcast) stand more than
-    _SUPPORT_BAND above the support plane (NaN: not)."""
+    SUPPORT_BAND above the support plane (NaN: not)."""
     intrinsics, support = ground
     up = support.up
     facing = (up[0] * (us - intrinsics.cx) / intrinsics.fx
               + up[1] * (vs - intrinsics.cy) / intrinsics.fy + up[2])
-    return z * facing - support.offset > _SUPPORT_BAND
+    return z * facing - support.offset > SUPPORT_BAND
 
 
 def _smooth(depth_m: np.ndarray, rows: slice, cols: slice, stride: int, u: int, v: int,
@@ -523,7 +529,7 @@ def _top(depth_m: np.ndarray, intrinsics: Intrinsics, window: tuple[int, int, in
     keep = ((np.abs(across) <= max(reach, _STRIP))
             & (np.abs(dx * axis[0] + dy * axis[1] + dz * axis[2]) <= _STRIP)
             & (dx * up[0] + dy * up[1] + dz * up[2]
-               > _SUPPORT_BAND - support.height(position)))
+               > SUPPORT_BAND - support.height(position)))
     if not keep.any():
         return position
     top = float(rise[keep].max())

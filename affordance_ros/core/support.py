@@ -16,6 +16,9 @@ from .rotation import Vec3, dot
 #: A ray meeting the fitted plane at a smaller cosine than this is grazing: lifted at the
 #: read depth instead.
 MIN_RAY_COSINE = 0.15
+#: Points within this height (m) of the support plane are the support itself, not a part
+#: on it (the grasp proposal and the collision check alike).
+SUPPORT_BAND = 0.004
 #: Support plane: pixels sampled across the frame's shorter side, points its hypotheses are
 #: scored on, hypotheses (three points each, from a fixed seed: the same frame gives the
 #: same plane), inlier distance (m) and the fewest inliers, as a share of the valid samples,
