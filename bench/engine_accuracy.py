@@ -20,7 +20,6 @@ Run: ``python bench/engine_accuracy.py [--splits 5] [--pairs 400]``.
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import tempfile
 from dataclasses import replace
@@ -31,22 +30,19 @@ from reproduce_tables import UMD_DEV, eval_metrics, fit, log, prepare, simulate
 
 from affordance_ros.config import load_defaults
 from affordance_ros.learn.cache import BackboneSettings, FeatureCache, data_features
+from affordance_ros.learn.crossval import mean_interval
 from affordance_ros.learn.training import TrainConfig
 
-#: Two-sided 95% Student t quantiles by degrees of freedom.
-T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306,
-       9: 2.262, 10: 2.228}
 RUNS = ("float32", "float32 head on int8", "int8 head on int8")
 
 
 def interval(values: list[float], signed: bool = True) -> str:
-    """The mean and its 95% t-interval over the splits."""
+    """The mean and its 95% t-interval over the splits (:func:`crossval.mean_interval`)."""
     form = "+.3f" if signed else ".3f"
-    mean = statistics.fmean(values)
-    if len(values) < 2:
-        return f"{mean:{form}}"
-    half = T95.get(len(values) - 1, 1.96) * statistics.stdev(values) / len(values) ** 0.5
-    return f"{mean:{form}} [{mean - half:{form}}, {mean + half:{form}}]"
+    m = mean_interval(values)
+    if m["n"] < 2:
+        return f"{m['mean']:{form}}"
+    return f"{m['mean']:{form}} [{m['low']:{form}}, {m['high']:{form}}]"
 
 
 def main() -> int:

@@ -247,8 +247,9 @@ def main(argv: list[str] | None = None) -> int:
           f"top-5 {head_row['top5']:.3f} AUROC {head_row['auroc']:.3f}; baseline top-1 "
           f"{base_row['top1_hit']:.3f} top-5 {base_row['top5']:.3f} AUROC "
           f"{base_row['auroc']:.3f}")
-    if args.output.exists() and args.output.read_bytes() != fresh:
-        old = sha256(args.output.read_bytes())
+    kept = args.output.read_bytes() if args.output.exists() else None
+    if kept is not None and kept != fresh:
+        old = sha256(kept)
         if not args.replace:
             print(f"{args.output}: NOT replaced: this run's head differs (sha256 "
                   f"{record['sha256']}, the file's {old}); --replace writes it", file=sys.stderr)
