@@ -13,6 +13,7 @@ from .options import (
     OptionError,
     add_backbone_options,
     add_cache_option,
+    backbone_settings,
     check_writable,
     data_preprocessing,
     warn,
@@ -95,7 +96,7 @@ def add_collect(parser: argparse.ArgumentParser, defaults: dict) -> None:
 def run_collect(args: argparse.Namespace, defaults: dict) -> int:
     from ..core.head import load_head
     from ..learn import collect
-    from ..learn.cache import BackboneSettings, FeatureCache, default_cache_dir
+    from ..learn.cache import FeatureCache, default_cache_dir
     from ..learn.csvfiles import read_labels
     from ..learn.simulated_rater import SimulatedRater, graspable_grids
 
@@ -119,8 +120,7 @@ def run_collect(args: argparse.Namespace, defaults: dict) -> int:
         from ..gui import check_interactive
 
         check_interactive()   # before the features are computed
-    cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
-        args.backbone, args.dtype, args.mode, args.input_size, args.device, args.engine))
+    cache = FeatureCache(args.cache_dir or default_cache_dir(data), backbone_settings(args))
     initial = load_head(args.head) if args.head else None
     session = collect.start_session(data, cache, args.rater_id, options, initial, rater)
     if session.summary.resumed_from:
@@ -182,7 +182,7 @@ def run_serve(args: argparse.Namespace, defaults: dict) -> int:
     from ..core.head import load_head
     from ..gui import web, web_sessions
     from ..learn import collect
-    from ..learn.cache import BackboneSettings, FeatureCache, default_cache_dir
+    from ..learn.cache import FeatureCache, default_cache_dir
     from ..learn.overlap import check_counts
     from ..learn.sampling import check_cross_share
 
@@ -192,8 +192,7 @@ def run_serve(args: argparse.Namespace, defaults: dict) -> int:
     check_counts(args.target, args.overlap)   # before tokens are written for the raters
     check_cross_share(args.cross_image)
     data = data_preprocessing(args, defaults)
-    cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
-        args.backbone, args.dtype, args.mode, args.input_size, args.device, args.engine))
+    cache = FeatureCache(args.cache_dir or default_cache_dir(data), backbone_settings(args))
     initial = load_head(args.head) if args.head else None
     options = collect.CollectOptions(args.sampler, args.split, seed=args.seed,
                                      cross_share=args.cross_image)
@@ -312,7 +311,7 @@ def add_train(parser: argparse.ArgumentParser, defaults: dict) -> None:
 def run_train(args: argparse.Namespace, defaults: dict) -> int:
     from ..core.head import add_task, load_heads
     from ..errors import some
-    from ..learn.cache import BackboneSettings, FeatureCache, default_cache_dir
+    from ..learn.cache import FeatureCache, default_cache_dir
     from ..learn.training import pairs_to_hold_out, train_data_dir
 
     config = train_config(kind=args.kind, hidden=args.hidden, epochs=args.epochs, lr=args.lr,
@@ -321,8 +320,7 @@ def run_train(args: argparse.Namespace, defaults: dict) -> int:
     data = data_preprocessing(args, defaults)
     task = data.resolve_task(args.task)
     check_writable("-o", args.output)
-    settings = BackboneSettings(args.backbone, args.dtype, args.mode, args.input_size,
-                                args.device, args.engine)
+    settings = backbone_settings(args)
     if args.output.exists():   # a file the task cannot join fails before the work
         load_heads(args.output).check_fits(task, backbone=settings.spec, mode=args.mode,
                                            input_size=args.input_size, grid=data.grid)
@@ -505,7 +503,7 @@ def add_crossval(parser: argparse.ArgumentParser, defaults: dict) -> None:
 def run_crossval(args: argparse.Namespace, defaults: dict) -> int:
     from ..core.pipeline import PipelineSettings
     from ..learn import crossval
-    from ..learn.cache import BackboneSettings, FeatureCache, default_cache_dir
+    from ..learn.cache import FeatureCache, default_cache_dir
     from ..learn.collect import CollectOptions
     from ..learn.evaluation import write_json
     from ..learn.sampling import check_cross_share
@@ -523,8 +521,7 @@ def run_crossval(args: argparse.Namespace, defaults: dict) -> int:
         args.folds, tuple(range(args.seed, args.seed + args.seeds)), args.pairs, args.flip,
         tuple(args.kind or ("linear",)), collect, train)
     data = data_preprocessing(args, defaults)
-    cache = FeatureCache(args.cache_dir or default_cache_dir(data), BackboneSettings(
-        args.backbone, args.dtype, args.mode, args.input_size, args.device))
+    cache = FeatureCache(args.cache_dir or default_cache_dir(data), backbone_settings(args))
     result = crossval.crossvalidate(data, cache, plan,
                                     PipelineSettings.from_settings(defaults).grasp, warn=warn)
     print(crossval.format_crossval(result))

@@ -12,6 +12,7 @@ from ..config import PARAMETERS
 from ..errors import AffordanceError
 
 if TYPE_CHECKING:
+    from ..learn.cache import BackboneSettings
     from ..learn.datadir import DataDir
     from ..learn.dataimport import ImportReport
 
@@ -46,6 +47,15 @@ def add_backbone_options(group: argparse._ActionsContainer, defaults: dict,
                        default=None if preprocessing_from_data else defaults["input_size"],
                        help="model input side, multiple of 14" +
                        recorded % defaults["input_size"])
+
+
+def backbone_settings(args: argparse.Namespace) -> BackboneSettings:
+    """What the backbone options (:func:`add_backbone_options`) make of the features: the
+    feature cache's key, built in one place so no command drops an option."""
+    from ..learn.cache import BackboneSettings
+
+    return BackboneSettings(args.backbone, args.dtype, args.mode, args.input_size, args.device,
+                            args.engine)
 
 
 def data_preprocessing(args: argparse.Namespace, defaults: dict) -> DataDir:

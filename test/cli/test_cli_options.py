@@ -106,3 +106,27 @@ def test_backbone_prepare_exports_the_engine_graphs_once(tiny_dinov2_dir, onnx_c
                  "--engine", "torch", "--dtype", "int8"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "dtype int8 runs on engine onnxruntime" in err
+
+
+@pytest.mark.parametrize("command", ["train", "crossval"])
+def test_the_backbone_options_reach_the_feature_cache(command, tmp_path, monkeypatch):
+    """Every command that computes features keys its cache with all the backbone options
+    (crossval dropped ``--engine``: ``--engine onnxruntime --dtype float32`` ran torch)."""
+    from affordance_ros.learn import cache
+
+    made: list = []
+
+    class Stop(Exception):
+        pass
+
+    def record(directory, settings=None, *rest, **kwargs):
+        made.append(settings)
+        raise Stop
+
+    monkeypatch.setattr(cache, "FeatureCache", record)
+    argv = [command, str(tmp_path), "--engine", "onnxruntime", "--dtype", "float32",
+            "--mode", "full", "--input-size", "224"]
+    argv += {"train": ["-o", str(tmp_path / "h.safetensors")], "crossval": []}[command]
+    with pytest.raises(Stop):
+        main(argv)
+    assert made and made[0].engine == "onnxruntime" and made[0].dtype == "float32"
