@@ -47,6 +47,7 @@ from ..core.head import Head
 from ..core.images import panel, read_rgb, write_png
 from ..core.panels import scorer_overlay
 from ..core.pipeline import GraspSettings, PipelineSettings, grasp_outputs, score_features
+from ..core.refine import frame_guide
 from ..errors import some
 from . import metrics
 from .cache import FeatureCache, data_features
@@ -125,9 +126,11 @@ def pixel_report(data: DataDir, splits: Mapping[str, str], features: Mapping[str
             continue
         rgb = read_rgb(data.image_file(image))
         region = data.region(image, rgb.shape[:2])
+        geo = features[image].geometry
+        guide = frame_guide(rgb, geo, settings.refine_radius)   # one per image, every scorer
         for name, scorer in scorers.items():
-            heat, picks, found = grasp_outputs(rgb, features[image].geometry,
-                                               scorer(features[image]), settings)
+            heat, picks, found = grasp_outputs(rgb, geo, scorer(features[image]), settings,
+                                               guide=guide)
             per_image[name][image] = metrics.pixel_pick_metrics(
                 heat, [(p.u, p.v) for p in picks], found[0].angle if found else math.nan,
                 region)
