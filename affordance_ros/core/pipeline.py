@@ -37,7 +37,7 @@ from .head import Head, HeadFile
 from .heatmap import no_picks_reason
 from .picks import GraspPoint, pixel_picks
 from .refine import Guide, frame_guide, refined_heatmap
-from .support import support_plane
+from .support import SupportPlane, support_plane
 
 
 @dataclass
@@ -58,6 +58,10 @@ class FrameResult:
     guide: Guide | None = None      # the refinement's guide of this frame, for its other maps
     gripper: collision.Gripper = field(default_factory=collision.Gripper)  # the model the
     #                                 grasps were checked with (and ~/grasp_markers draw)
+    depth_m: np.ndarray | None = None   # the frame's depth as its grasps read it (depths
+    #                                 out of range NaN), for its other tasks
+    support: SupportPlane | None = None  # the frame's support plane (None: none found, or
+    #                                 no usable depth), for its other tasks
 
 
 @dataclass(frozen=True)
@@ -76,18 +80,21 @@ class GraspSettings:
 
 def grasp_outputs(rgb: np.ndarray, geo: FrameGeometry, scores: np.ndarray,
                   settings: GraspSettings, depth_m: np.ndarray | None = None,
-                  intrinsics: Intrinsics | None = None, guide: Guide | None = None
+                  intrinsics: Intrinsics | None = None, guide: Guide | None = None,
+                  support: SupportPlane | bool | None = True
                   ) -> tuple[np.ndarray, list[GraspPoint], list[gr.Grasp]]:
     """A scorer's grid as the frame's heatmap (refined by the frame, on ``guide`` when
     given), its top-K pixel picks and one grasp per pick; with depth, each 3D grasp checked
-    against it with ``settings.gripper`` (:func:`.collision.check_grasps`)."""
+    against it with ``settings.gripper`` (:func:`.collision.check_grasps`). ``support``: the
+    frame's :func:`.support.support_plane` where the caller has it already (True: found
+    here, when there are picks to lift)."""
     heat = refined_heatmap(scores, rgb, geo, settings.refine_radius, guide=guide)
     if no_picks_reason(scores):   # a broken or constant scorer: nothing for a planner
         return heat, [], []
     picks = pixel_picks(heat, scores, geo, settings.top_k, settings.min_separation)
-    usable = (depth_m is not None and intrinsics is not None
-              and depth_m.shape[:2] == heat.shape)
-    support = support_plane(depth_m, intrinsics) if usable and picks else None
+    usable = _depth_usable(depth_m, intrinsics, heat.shape)
+    if support is True:
+        support = support_plane(depth_m, intrinsics) if usable and picks else None
     found = gr.propose(heat, picks, geo, depth_m, intrinsics,
                        gripper_max_width=settings.gripper_max_width,
                        margin=settings.grasp_margin, support=support)
@@ -95,6 +102,12 @@ def grasp_outputs(rgb: np.ndarray, geo: FrameGeometry, scores: np.ndarray,
         found = collision.check_grasps(found, depth_m, intrinsics, settings.gripper, support,
                                        settings.grasp_margin)
     return heat, picks, found
+
+
+def _depth_usable(depth_m: np.ndarray | None, intrinsics: Intrinsics | None,
+                  size: tuple[int, ...]) -> bool:
+    """Whether a frame of ``size`` (rows, cols) has depth its grasps can be lifted with."""
+    return depth_m is not None and intrinsics is not None and depth_m.shape[:2] == size
 
 
 def planner_grasps(grasps: Sequence[gr.Grasp]) -> list[gr.Grasp]:
@@ -293,14 +306,29 @@ class Pipeline:
                guide: Guide | None = None) -> FrameResult:
         """Everything after the model (numpy and OpenCV only); split out so batched callers
         and the node's output thread share it. ``guide``: the ``guide`` of another result of
-        the same frame (another task's), whose refinement then costs less."""
+        the same frame (another task's), whose refinement then costs less (its other tasks
+        take :meth:`finish_tasks`, which shares its depth and support plane too)."""
         start = time.perf_counter()
         settings = self.settings   # one value for the whole frame
         depth_m = depth_in_range(depth_m, settings.depth_min, settings.depth_max)
         if guide is None:
             guide = frame_guide(rgb, features.geometry, settings.refine_radius)
+        # found once for every task of the frame (finish_tasks)
+        support = support_plane(depth_m, intrinsics) \
+            if _depth_usable(depth_m, intrinsics, rgb.shape[:2]) else None
+        return self._finish(settings, rgb, features, scores, depth_m, intrinsics, guide,
+                            support, want_overlay, timings, start)
+
+    def _finish(self, settings: PipelineSettings, rgb: np.ndarray, features: Features,
+                scores: np.ndarray, depth_m: np.ndarray | None,
+                intrinsics: Intrinsics | None, guide: Guide | None,
+                support: SupportPlane | None,
+                want_overlay: bool, timings: dict[str, float] | None,
+                start: float) -> FrameResult:
+        """:meth:`finish` from the frame's depth already in range, its guide and its
+        support plane."""
         heat, picks, found = grasp_outputs(rgb, features.geometry, scores, settings.grasp,
-                                           depth_m, intrinsics, guide)
+                                           depth_m, intrinsics, guide, support)
         points = deproject(np.array([p.u for p in picks], dtype=int),
                            np.array([p.v for p in picks], dtype=int),
                            depth_m, intrinsics, rgb.shape[:2])
@@ -310,18 +338,20 @@ class Pipeline:
         timings["post"] = time.perf_counter() - start
         return FrameResult(heat, scores, picks, points, features, image, timings, found,
                            "" if picks else no_picks_reason(scores), guide,
-                           settings.gripper)
-
+                           settings.gripper, depth_m, support)
 
     def finish_tasks(self, rgb: np.ndarray, main: FrameResult,
                      task_scores: Mapping[str, np.ndarray],
-                     depth_m: np.ndarray | None = None,
                      intrinsics: Intrinsics | None = None) -> dict[str, FrameResult]:
         """Each task's result for the frame whose main result is ``main`` (in the order of
-        ``task_scores``): the main task reuses ``main``, the others share its guide."""
+        ``task_scores``; ``intrinsics``: those ``main`` was made with): the main task reuses
+        ``main``, the others its guide, its depth in range and its support plane, so a frame
+        filters its depth and fits its plane once whatever the number of tasks."""
         main_task = next(iter(self.tasks), None)
-        return {task: main if task == main_task else self.finish(
-                    rgb, main.features, scores, depth_m, intrinsics, guide=main.guide)
+        settings = self.settings
+        return {task: main if task == main_task else self._finish(
+                    settings, rgb, main.features, scores, main.depth_m, intrinsics,
+                    main.guide, main.support, False, None, time.perf_counter())
                 for task, scores in task_scores.items()}
 
 

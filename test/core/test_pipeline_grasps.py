@@ -7,10 +7,13 @@ import dataclasses
 
 import numpy as np
 import pytest
+from random_heads import heads_for
 
 from affordance_ros.config import load_defaults
 from affordance_ros.core import collision, grasps
 from affordance_ros.core import heatmap as hm
+from affordance_ros.core import pipeline as pl
+from affordance_ros.core.backbone import Features
 from affordance_ros.core.draw import overlay
 from affordance_ros.core.geometry import Intrinsics
 from affordance_ros.core.head import Head, HeadFile, HeadInfo, ScoringHead
@@ -91,6 +94,56 @@ def test_depth_outside_depth_min_max_counts_as_none(tiny_backbone, frame, far):
     wide = Pipeline(tiny_backbone, settings=settings(top_k=3, depth_max=100.0))
     assert all(g.has_3d for g in wide.process(frame.rgb, np.full_like(depth, 65.535),
                                               intrinsics).grasps)
+
+
+def _task_frame(backbone, frame: scenes.SceneFrame
+                ) -> tuple[Pipeline, np.ndarray, Intrinsics, Features, np.ndarray,
+                           dict[str, np.ndarray]]:
+    """A pipeline of three task heads and one RGB-D frame's model stage, with a strip of
+    depth out of range (so the range filter has something to do)."""
+    pipeline = Pipeline(backbone, heads_for(backbone, ("graspable", "cut", "scoop")),
+                        settings(top_k=3))
+    depth, intrinsics = _depth(frame)
+    depth[:, :10] = 65.535
+    features, scores, extra = pipeline.infer_tasks(frame.rgb, {}, ("cut", "scoop"))
+    return pipeline, depth, intrinsics, features, scores, extra
+
+
+def test_a_frames_other_tasks_are_what_finish_gives_each_of_them(tiny_backbone, frame):
+    pipeline, depth, intrinsics, features, scores, extra = _task_frame(tiny_backbone, frame)
+    main = pipeline.finish(frame.rgb, features, scores, depth, intrinsics)
+    tasks = pipeline.finish_tasks(frame.rgb, main, {"graspable": scores, **extra}, intrinsics)
+    assert list(tasks) == ["graspable", "cut", "scoop"] and tasks["graspable"] is main
+    for task, task_scores in extra.items():
+        alone = pipeline.finish(frame.rgb, features, task_scores, depth, intrinsics)
+        together = tasks[task]
+        np.testing.assert_array_equal(together.heatmap, alone.heatmap)
+        np.testing.assert_array_equal(together.points, alone.points)
+        assert together.picks == alone.picks and together.no_picks == alone.no_picks
+        assert together.grasps == alone.grasps and any(g.has_3d for g in together.grasps)
+        assert together.support == alone.support is not None
+
+
+def test_a_frame_filters_its_depth_and_fits_its_support_once_for_every_task(
+        tiny_backbone, frame, monkeypatch):
+    pipeline, depth, intrinsics, features, scores, extra = _task_frame(tiny_backbone, frame)
+    calls = {"support_plane": 0, "depth_in_range": 0}
+
+    def counted(module, name):
+        real = getattr(module, name)
+
+        def count(*args, **kwargs):
+            calls[name] += 1
+            return real(*args, **kwargs)
+        monkeypatch.setattr(module, name, count)
+
+    counted(pl, "support_plane")
+    counted(grasps, "support_plane")
+    counted(pl, "depth_in_range")
+    main = pipeline.finish(frame.rgb, features, scores, depth, intrinsics)
+    tasks = pipeline.finish_tasks(frame.rgb, main, {"graspable": scores, **extra}, intrinsics)
+    assert calls == {"support_plane": 1, "depth_in_range": 1}
+    assert all(any(g.has_3d for g in r.grasps) for r in tasks.values())
 
 
 def test_without_depth_the_grasps_are_2d_and_radius_0_leaves_the_heatmap_unrefined(
