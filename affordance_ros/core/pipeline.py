@@ -365,13 +365,18 @@ def _score_tasks(features: Features, heads: HeadFile | None,
 
 
 def build_pipeline(settings: Mapping[str, Any], warn: Callable[[str], object] | None = None,
-                   tasks: Sequence[str] | None = None) -> Pipeline:
+                   tasks: Sequence[str] | None = None,
+                   check_heads: Callable[[HeadFile | None], object] | None = None
+                   ) -> Pipeline:
     """A pipeline from parameter settings (the keys of ``config/affordance.yaml``), running
     ``tasks`` of the head file in that order (None or empty: all of them). The ``head``
     setting as :func:`.default_head.load_setting` reads it: empty is the shipped head, which
     on a backbone it does not fit gives way to the baseline with one warning. The head file
-    comes before the backbone: a bad file or task fails before the slow load."""
+    comes before the backbone: a bad file or task, or one ``check_heads`` raises for (a
+    door's own rule), fails before the slow load."""
     head = load_setting(settings.get("head") or "", tasks or ())
+    if check_heads is not None:
+        check_heads(head)
     backbone = Backbone(settings["backbone"], settings["device"], settings["dtype"],
                         settings["mode"], int(settings["input_size"]),
                         engine=settings.get("engine", configured("engine")))

@@ -241,9 +241,7 @@ class AffordanceNode(LifecycleNode):
         self._scheduler.start()  # the pipeline is built on a model worker: torch stays there
         self._tasks = tuple(parse_tasks(str(settings["tasks"])))
         self.pipeline = self._scheduler.call(build_pipeline, settings, self.get_logger().warning,
-                                             self._tasks)
-        if problem := self._depth_problem(self.pipeline.heads):
-            raise NodeError(problem)
+                                             self._tasks, self._refuse_depth_head)
         self._scheduler.call(self._warm_up)
         if bfloat16 and self.pipeline.backbone.dtype_name != "bfloat16" and \
                 self.workers.workers > 1:
@@ -418,6 +416,11 @@ class AffordanceNode(LifecycleNode):
         kinds = sorted({h.info.kind for h in heads if h.needs_depth})
         return (f"{heads.source}: a {'/'.join(kinds)} head scores from the depth, and "
                 "use_depth is false (start the node with use_depth:=true)")
+
+    def _refuse_depth_head(self, heads: HeadFile | None) -> None:
+        """:meth:`_depth_problem` at configure, as a NodeError before the backbone loads."""
+        if problem := self._depth_problem(heads):
+            raise NodeError(problem)
 
     def _reject(self, reason: str) -> None:
         self.stats.on_rejected(reason)

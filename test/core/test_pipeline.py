@@ -174,3 +174,26 @@ def test_a_depth_task_needs_depth_only_when_it_is_asked_for(tiny_backbone):
                                                        metres(scene.depth_mm))
     np.testing.assert_array_equal(with_depth_scores, scores)   # the linear main task
     assert set(extra) == {"cut"}
+
+
+def test_build_pipeline_checks_the_head_file_before_the_backbone_loads(tiny_backbone,
+                                                                       tmp_path, monkeypatch):
+    """A door's own rule (the node's: no depth head without use_depth) refuses before the
+    slow load."""
+    import affordance_ros.core.pipeline as pipeline_module
+
+    path = save_heads(heads_for(tiny_backbone, ("graspable", "cut")),
+                      tmp_path / "tasks.safetensors")
+    settings = dict(load_defaults(), backbone=tiny_backbone.spec, head=str(path),
+                    device="cpu", dtype="float32")
+    monkeypatch.setattr(pipeline_module, "Backbone",
+                        lambda *args, **kwargs: pytest.fail("the backbone was loaded"))
+    seen = []
+
+    def refuse(heads: HeadFile | None) -> None:
+        seen.append(heads.tasks)
+        raise HeadError("refused")
+
+    with pytest.raises(HeadError, match=r"^refused$"):
+        build_pipeline(settings, tasks=["cut"], check_heads=refuse)
+    assert seen == [("cut",)]

@@ -249,12 +249,15 @@ def test_an_error_in_a_transition_releases_everything(tiny_dinov2_dir, monkeypat
 
 
 def test_configure_refuses_a_depth_head_without_use_depth(tiny_dinov2_dir, tiny_backbone,
-                                                          tmp_path):
+                                                          tmp_path, monkeypatch):
     """Every frame would be refused: configure fails in one line naming the head and the
-    fix, and nothing is left running; with use_depth it configures."""
+    fix, before the (slow) backbone load, and nothing is left running; with use_depth it
+    configures."""
     import rclpy
     from depth_heads import write_depth_heads
     from rclpy.lifecycle import TransitionCallbackReturn
+
+    from affordance_ros.core import pipeline as pipeline_module
 
     path = write_depth_heads(tmp_path / "depth.safetensors", str(tiny_dinov2_dir),
                              tiny_backbone.feature_dim)
@@ -268,7 +271,12 @@ def test_configure_refuses_a_depth_head_without_use_depth(tiny_dinov2_dir, tiny_
                 parameter_overrides=overrides(str(tiny_dinov2_dir), autostart=False,
                                               head=path, use_depth=use_depth)))
         refused, depth = nodes
+        loads: list[tuple] = []
+        monkeypatch.setattr(pipeline_module, "Backbone",
+                            lambda *args, **kwargs: loads.append(args) or tiny_backbone)
         assert refused.trigger_configure() == TransitionCallbackReturn.FAILURE
+        assert loads == []   # refused before the backbone would load
+        monkeypatch.undo()
         assert refused.pipeline is None and not _model_threads()
         assert f"{path}: a depth head scores from the depth, and use_depth is false" in \
             refused.last_failure and "\n" not in refused.last_failure
