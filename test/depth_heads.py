@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from affordance_ros.core.encodings import millimetres_to_metres
 from affordance_ros.core.head import Head, HeadFile, HeadInfo, ScoringHead, save_heads
 from affordance_ros.synthetic import scenes
 
@@ -38,4 +39,4 @@ def write_depth_heads(path: Path, backbone: str, dim: int,
 
 
 def metres(depth_mm: np.ndarray) -> np.ndarray:
-    return depth_mm.astype(np.float32) / 1000.0
+    return millimetres_to_metres(depth_mm)

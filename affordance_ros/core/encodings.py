@@ -30,6 +30,7 @@ __all__ = [
     "declared_size",
     "depth_to_metres",
     "image_to_rgb",
+    "millimetres_to_metres",
     "rgb_to_fields",
     "scalar_to_fields",
 ]
@@ -241,11 +242,17 @@ def depth_to_metres(msg: object, max_pixels: int | None = None) -> np.ndarray:
     pixels, _ = _pixels(msg, encoding, _DEPTH_LAYOUT[encoding], max_pixels)
     values = pixels[..., 0]
     if encoding == "16UC1":
-        metres = values.astype(np.float32) / np.float32(1000.0)
+        metres = millimetres_to_metres(values)
     else:
         metres = values.astype(np.float32)  # always a copy, in native byte order
     metres[~(np.isfinite(metres) & (metres > 0))] = np.nan
     return metres
+
+
+def millimetres_to_metres(millimetres: np.ndarray) -> np.ndarray:
+    """float32 metres of 16-bit millimetres (16UC1, the data directory's depth PNGs): the one
+    conversion, so a head is trained on the very metres the node scores it on."""
+    return millimetres.astype(np.float32) / np.float32(1000.0)
 
 
 def mask_to_uint8(msg: object, max_pixels: int | None = None) -> np.ndarray:

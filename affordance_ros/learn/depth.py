@@ -23,12 +23,12 @@ import numpy as np
 from ..config import configured
 from ..core.backbone import Features
 from ..core.depth_inputs import DEPTH_WIDTH, DepthInputError, with_depth
+from ..core.encodings import millimetres_to_metres
 from ..core.geometry import depth_in_range
 from ..errors import AffordanceError, some
 from .datadir import DataDir
 
 DEPTH_DIR = "depth"
-MILLIMETRE = 1e-3
 
 
 class DepthFileError(AffordanceError, ValueError):
@@ -41,15 +41,15 @@ def depth_file(data: DataDir, image_path: str) -> Path:
 
 
 def read_depth_m(path: str | Path) -> np.ndarray:
-    """A 16-bit millimetre depth PNG as (H, W) float32 metres, 0 where there is none; a
-    DepthFileError naming the file when it is not one."""
+    """A 16-bit millimetre depth PNG as (H, W) float32 metres, 0 where there is none (as
+    the node converts 16UC1); a DepthFileError naming the file when it is not one."""
     depth = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if depth is None:
         raise DepthFileError(f"{path}: not a readable image")
     if depth.ndim != 2 or depth.dtype != np.uint16:
         raise DepthFileError(f"{path}: depth must be one 16-bit channel of millimetres, got "
                              f"{depth.dtype} x {1 if depth.ndim == 2 else depth.shape[2]}")
-    return depth.astype(np.float32) * np.float32(MILLIMETRE)
+    return millimetres_to_metres(depth)
 
 
 def no_depth(features: Features) -> Features:

@@ -13,6 +13,7 @@ from annotation_data import graspable_block, image_names, make_data_dir
 from affordance_ros.cli import main
 from affordance_ros.core.backbone import Features
 from affordance_ros.core.depth_inputs import DEPTH_NAMES, DEPTH_WIDTH, patch_depth
+from affordance_ros.core.encodings import depth_to_metres, scalar_to_fields
 from affordance_ros.core.geometry import plan_geometry
 from affordance_ros.core.head import load_head
 from affordance_ros.learn.depth import (
@@ -64,6 +65,19 @@ def test_read_depth_is_metres_and_a_bad_file_is_named(tmp_path):
     (tmp_path / "t.png").write_text("text")
     with pytest.raises(DepthFileError, match="not a readable image"):
         read_depth_m(tmp_path / "t.png")
+
+
+def test_a_data_dirs_depth_is_the_very_metres_the_node_reads_from_16uc1(tmp_path):
+    """Training (a depth PNG) and the node (a 16UC1 message) turn the same millimetres into
+    bit-identical metres, every one of the 65535 non-zero values (0 is none to both: 0 here,
+    NaN there)."""
+    millimetres = np.arange(1, 65536, dtype=np.uint16).reshape(255, 257)
+    path = tmp_path / "every.png"
+    assert cv2.imwrite(str(path), millimetres)
+    trained = read_depth_m(path)
+    node = depth_to_metres(scalar_to_fields(millimetres))
+    assert trained.dtype == node.dtype == np.float32
+    np.testing.assert_array_equal(trained.view(np.uint32), node.view(np.uint32))
 
 
 def test_each_image_gets_its_depth_and_one_without_is_no_depth_named_once(tmp_path, rng):
