@@ -39,7 +39,7 @@ from ..core.geometry import Intrinsics, patch_labels
 from ..core.head import Head, load_heads, save_head
 from ..core.images import panel, read_rgb, write_png
 from ..core.panels import heatmap_panel
-from ..core.pipeline import Pipeline, PipelineSettings
+from ..core.pipeline import FrameResult, Pipeline, PipelineSettings
 from ..learn import collect
 from ..learn.cache import FeatureCache, default_cache_dir
 from ..learn.csvfiles import LABEL_COLUMNS, SPLIT_COLUMNS, write_csv_atomic
@@ -171,17 +171,26 @@ def run(output: Path, pairs: int = PAIRS, progress: bool = True) -> ReplayResult
         pipeline, rgb, f"demo bag frame {GRASP_FRAME}", "synthetic-scene head", depth,
         intrinsics))
     log(f"grasps of the scenes' head on demo bag frame {GRASP_FRAME} -> {path}")
-    shipped = Pipeline(backbone, load_heads(SHIPPED_HEAD), pipeline.settings)
-    for photo in PHOTOS:
-        image, _ = heatmap_panel(shipped, read_rgb(photo))
-        log(f"real photo {photo.name}, shipped head -> "
-            f"{write_png(output / 'photos' / photo.name, image)}")
-    path = write_png(output / "grasps" / f"{PHOTOS[0].stem}.png",
-                     grasp_picture(shipped, read_rgb(PHOTOS[0]), f"{PHOTOS[0].name} (CC0)",
-                                   "shipped head"))
-    log(f"grasps of the shipped head on {PHOTOS[0].name} -> {path}")
+    photo_pictures(output, Pipeline(backbone, load_heads(SHIPPED_HEAD), pipeline.settings))
     _print_summary(result, time.perf_counter() - t0)
     return result
+
+
+def photo_pictures(output: Path, shipped: Pipeline) -> None:
+    """Step 6: each real photo's heatmap panel, and the first photo's grasps drawn from the
+    same result (one forward a photo)."""
+    first: tuple[np.ndarray, FrameResult] | None = None
+    for photo in PHOTOS:
+        rgb = read_rgb(photo)
+        image, found = heatmap_panel(shipped, rgb)
+        first = first or (rgb, found)
+        log(f"real photo {photo.name}, shipped head -> "
+            f"{write_png(output / 'photos' / photo.name, image)}")
+    rgb, found = first
+    path = write_png(output / "grasps" / f"{PHOTOS[0].stem}.png",
+                     grasp_picture(shipped, rgb, f"{PHOTOS[0].name} (CC0)", "shipped head",
+                                   result=found))
+    log(f"grasps of the shipped head on {PHOTOS[0].name} -> {path}")
 
 
 def demo_bag_frame(index: int) -> tuple[np.ndarray, np.ndarray | None, Intrinsics | None]:
@@ -204,12 +213,14 @@ def demo_bag_frame(index: int) -> tuple[np.ndarray, np.ndarray | None, Intrinsic
 
 
 def grasp_picture(pipeline: Pipeline, rgb: np.ndarray, what: str, scorer: str,
-                  depth: np.ndarray | None = None,
-                  intrinsics: Intrinsics | None = None) -> np.ndarray:
+                  depth: np.ndarray | None = None, intrinsics: Intrinsics | None = None,
+                  result: FrameResult | None = None) -> np.ndarray:
     """The pipeline's grasps drawn as grippers on the frame, beside its heatmap with them,
     both drawn at 480 pixels high; titled with the head (``scorer``: which of the demo's two
-    heads) and the best grasp (its width and approach with depth)."""
-    result = pipeline.process(rgb, depth, intrinsics)
+    heads) and the best grasp (its width and approach with depth). ``result``: the frame's,
+    where the caller has it already (None: processed here, with ``depth``)."""
+    if result is None:
+        result = pipeline.process(rgb, depth, intrinsics)
     best = result.grasps[0]
     detail = (f"best: {100 * best.width:.1f} cm wide, approach "
               f"({best.approach[0]:+.2f}, {best.approach[1]:+.2f}, {best.approach[2]:+.2f})"
