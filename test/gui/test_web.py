@@ -16,7 +16,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from annotation_data import make_data_dir
 from starlette.testclient import TestClient
 from web_harness import serving
 
@@ -24,28 +23,12 @@ from affordance_ros import cli
 from affordance_ros.cli import learning as cli_learning
 from affordance_ros.core.geometry import plan_geometry
 from affordance_ros.gui import pair_boxes, patch_box, web, web_sessions
-from affordance_ros.learn.cache import FeatureCache
 from affordance_ros.learn.collect import CollectError, CollectOptions
 from affordance_ros.learn.csvfiles import read_preferences
 from affordance_ros.learn.datadir import DataDir
 from affordance_ros.learn.sampling import DEFAULT_CROSS_SHARE
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture
-def data(tmp_path) -> DataDir:
-    return make_data_dir(tmp_path / "data", labels=False)
-
-
-@pytest.fixture(scope="module")
-def cache_dir(tmp_path_factory) -> Path:
-    return tmp_path_factory.mktemp("features")
-
-
-@pytest.fixture
-def cache(cache_dir, tiny_backbone) -> FeatureCache:
-    return FeatureCache(cache_dir, backbone=tiny_backbone)
 
 
 @pytest.fixture

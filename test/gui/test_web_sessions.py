@@ -5,16 +5,12 @@ images a rater may fetch, and the painter's state and saves."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import cv2
 import numpy as np
 import pytest
-from annotation_data import make_data_dir
 
 from affordance_ros.gui import web_sessions
 from affordance_ros.gui.painter import painted_grid
-from affordance_ros.learn.cache import FeatureCache
 from affordance_ros.learn.collect import CollectOptions
 from affordance_ros.learn.csvfiles import read_preferences
 from affordance_ros.learn.datadir import DataDir
@@ -25,23 +21,12 @@ TOKENS = {"alice": "a" * 22, "bob": "b" * 22}
 
 
 @pytest.fixture
-def data(tmp_path) -> DataDir:
-    return make_data_dir(tmp_path / "data", labels=False)
-
-
-@pytest.fixture(scope="module")
-def cache_dir(tmp_path_factory) -> Path:
-    return tmp_path_factory.mktemp("features")
-
-
-@pytest.fixture
-def collection(data, cache_dir, tiny_backbone):
+def collection(data, cache):
     """collection(tokens, options, **open_collection's) -> an open Collection, closed at
-    the end (closing twice is harmless)."""
+    the end (closing twice is harmless); ``data`` and ``cache``: conftest.py's."""
     opened: list[web_sessions.Collection] = []
 
     def open_(tokens=TOKENS, options: CollectOptions | None = None, **kwargs):
-        cache = FeatureCache(cache_dir, backbone=tiny_backbone)
         opened.append(web_sessions.open_collection(data, cache, tokens,
                                                    options or CollectOptions(), **kwargs))
         return opened[-1]
