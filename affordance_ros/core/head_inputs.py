@@ -28,6 +28,7 @@ tokens first (a box mean commutes with a linear map), so it never builds the
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import numpy as np
@@ -86,23 +87,37 @@ def box_mean(grid: np.ndarray, radius: int) -> np.ndarray:
     """The mean of each cell's (2 radius + 1)^2 neighbourhood of a (rows, cols[, D]) grid,
     over the cells inside the grid: shifted sums along each axis in turn, in float32
     (an integral image's cumulative sums, or banded matrix products that wake BLAS
-    threads, cost ten times more on a 16x16x384 grid on busy cores)."""
+    threads, cost ten times more on a 16x16x384 grid on busy cores), over the count of
+    those cells, the same for every grid of a shape (so computed once per shape)."""
     values = np.asarray(grid, np.float32)
     values3 = values if values.ndim == 3 else values[..., None]
     rows, cols = values3.shape[:2]
-
-    def window_sums(array: np.ndarray) -> np.ndarray:
-        padded = np.pad(array, ((radius, radius), (radius, radius), (0, 0)))
-        down = padded[:rows].copy()
-        for shift in range(1, 2 * radius + 1):
-            down += padded[shift:shift + rows]
-        out = down[:, :cols].copy()
-        for shift in range(1, 2 * radius + 1):
-            out += down[:, shift:shift + cols]
-        return out
-
-    mean = window_sums(values3) / window_sums(np.ones((rows, cols, 1), np.float32))
+    mean = _window_sums(values3, radius) / _window_counts(rows, cols, radius)
     return mean if values.ndim == 3 else mean[..., 0]
+
+
+def _window_sums(values: np.ndarray, radius: int) -> np.ndarray:
+    """Each cell's (2 radius + 1)^2 window sum of a (rows, cols, D) float32 grid, zero
+    beyond its edge (a zeroed buffer, not ``np.pad``, whose set-up costs more than the
+    sums on a scoring frame's 16x16 grid of projected values)."""
+    rows, cols, depth = values.shape
+    padded = np.zeros((rows + 2 * radius, cols + 2 * radius, depth), np.float32)
+    padded[radius:radius + rows, radius:radius + cols] = values
+    down = padded[:rows].copy()
+    for shift in range(1, 2 * radius + 1):
+        down += padded[shift:shift + rows]
+    out = down[:, :cols].copy()
+    for shift in range(1, 2 * radius + 1):
+        out += down[:, shift:shift + cols]
+    return out
+
+
+@functools.lru_cache(maxsize=16)
+def _window_counts(rows: int, cols: int, radius: int) -> np.ndarray:
+    """The (rows, cols, 1) count of each window's cells inside the grid; shared, so frozen."""
+    counts = _window_sums(np.ones((rows, cols, 1), np.float32), radius)
+    counts.flags.writeable = False
+    return counts
 
 
 def object_token(tokens: np.ndarray, objectness: np.ndarray) -> np.ndarray:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 
@@ -36,6 +38,35 @@ def test_box_mean_is_the_mean_of_the_cells_inside_the_grid(rng):
                 np.testing.assert_allclose(got[r, c], window.reshape(-1, 3).mean(0),
                                            rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(box_mean(grid[..., 0], 1), box_mean(grid, 1)[..., 0])
+
+
+def reference_box_mean(grid: np.ndarray, radius: int) -> np.ndarray:
+    """Each cell's window summed plainly in float32, down each of its columns and then
+    those column sums left to right (box_mean's order, the grid's edge as zeros), over the
+    count of its cells inside the grid."""
+    values = np.asarray(grid, np.float32)
+    rows, cols = values.shape[:2]
+    side = 2 * radius + 1
+    padded = np.zeros((rows + 2 * radius, cols + 2 * radius, *values.shape[2:]), np.float32)
+    padded[radius:radius + rows, radius:radius + cols] = values
+    out = np.empty_like(values)
+    for r in range(rows):
+        for c in range(cols):
+            columns = [functools.reduce(np.add, padded[r:r + side, c + dc])
+                       for dc in range(side)]
+            inside = ((min(r + radius, rows - 1) - max(r - radius, 0) + 1)
+                      * (min(c + radius, cols - 1) - max(c - radius, 0) + 1))
+            out[r, c] = functools.reduce(np.add, columns) / np.float32(inside)
+    return out
+
+
+def test_box_mean_sums_in_a_fixed_order_to_the_bit(rng):
+    for shape in ((16, 16, 384), (16, 16, 1), (5, 7, 3), (1, 1, 2), (2, 9, 1)):
+        grid = rng.normal(size=shape).astype(np.float32)
+        for radius in (1, 2):
+            expected = reference_box_mean(grid, radius)
+            assert box_mean(grid, radius).tobytes() == expected.tobytes(), (shape, radius)
+            assert box_mean(grid[..., 0], radius).tobytes() == expected[..., 0].tobytes()
 
 
 def test_object_token_weights_by_objectness():
