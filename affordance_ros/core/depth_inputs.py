@@ -36,7 +36,7 @@ on zeros.
 from __future__ import annotations
 
 import functools
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -58,6 +58,8 @@ _SAMPLES_PER_PATCH_SIDE = 4
 _PLANE_POINTS = 1500
 _HYPOTHESES = 64
 _SCORED_POINTS = 300
+#: The RANSAC's seed, its entropy mixed once (``default_rng(0)`` mixes it on every call).
+_SEED = np.random.SeedSequence(0)
 _TOP_PERCENTILE = 98
 _MIN_TOP_M = 0.01
 #: Heights are clipped to this range (m): below the table (its edge, the floor beyond)
@@ -83,46 +85,96 @@ def inverse_depth_plane(u: np.ndarray, v: np.ndarray, z: np.ndarray
     u, v, z = (np.asarray(x, np.float64)[::step] for x in (u, v, z))
     design = np.stack([u, v, np.ones_like(u)], axis=1)
     inverse = 1.0 / z
-    chosen = np.random.default_rng(0).integers(0, len(z), (_HYPOTHESES, 3))
+    chosen = np.random.Generator(np.random.PCG64(_SEED)).integers(0, len(z), (_HYPOTHESES, 3))
     systems = design[chosen]
     usable = np.abs(np.linalg.det(systems)) > 1e-9
     if not usable.any():
         return None
     planes = np.linalg.solve(systems[usable], inverse[chosen[usable]][..., None])[..., 0]
     scored = max(1, -(-len(z) // _SCORED_POINTS))
-    su, sv, sz = u[::scored, None], v[::scored, None], z[::scored, None]
-    predicted = su * planes[:, 0] + sv * planes[:, 1] + planes[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        hits = ((predicted > 0) & (np.abs(1.0 / predicted - sz) < PLANE_TOLERANCE_M)).sum(0)
-    keep = _inliers(design, z, planes[int(np.argmax(hits))])
+    hits = _inliers(u[::scored], v[::scored], z[::scored], planes).sum(1)
+    keep = _inliers(u, v, z, planes[int(np.argmax(hits))])
     for _ in range(2):   # least squares on the inliers, then on the refit's inliers
-        if keep.sum() < 3:
+        if np.count_nonzero(keep) < 3:
             return None
-        plane = np.linalg.lstsq(design[keep], inverse[keep], rcond=None)[0]
-        keep = _inliers(design, z, plane)
-    return plane if keep.mean() >= MIN_PLANE_SHARE else None
+        # np.compress: a third of design[keep]'s cost on the rows of a 2-D array
+        plane = np.linalg.lstsq(np.compress(keep, design, axis=0), inverse[keep],
+                                rcond=None)[0]
+        keep = _inliers(u, v, z, plane)
+    return plane if np.count_nonzero(keep) / len(keep) >= MIN_PLANE_SHARE else None
 
 
-def _inliers(design: np.ndarray, z: np.ndarray, plane: np.ndarray) -> np.ndarray:
-    predicted = design[:, 0] * plane[0] + design[:, 1] * plane[1] + plane[2]
+def _inliers(u: np.ndarray, v: np.ndarray, z: np.ndarray, planes: np.ndarray) -> np.ndarray:
+    """Whether each point (u, v, z) lies within :data:`PLANE_TOLERANCE_M` of each plane: (n,)
+    for one plane (a, b, c), (planes, n) for a (planes, 3) array (the hypotheses), in one
+    buffer reused in place rather than a temporary per step."""
+    a, b, c = (planes[..., i, None] for i in range(3))
+    predicted = a * u
+    predicted += b * v
+    predicted += c
+    ahead = predicted > 0
     with np.errstate(divide="ignore", invalid="ignore"):
-        return (predicted > 0) & (np.abs(1.0 / predicted - z) < PLANE_TOLERANCE_M)
+        np.divide(1.0, predicted, out=predicted)
+    predicted -= z
+    np.abs(predicted, out=predicted)
+    return np.logical_and(ahead, predicted < PLANE_TOLERANCE_M, out=ahead)
+
+
+@dataclass(frozen=True)
+class _Samples:
+    """The pixels sampled about :data:`_SAMPLES_PER_PATCH_SIDE` times across each patch of
+    one frame size (a 640x480 frame's 307 200 pixels would cost milliseconds for the same
+    means): a strided grid of the frame, kept where it falls inside the patch grid.
+    Computed once per frame size and shared by its frames, so frozen."""
+
+    rows: slice
+    cols: slice
+    #: which of the strided grid's samples (row-major) fall inside the patch grid; None: all
+    inside: np.ndarray | None
+    u: np.ndarray        # float64 pixel column of each kept sample
+    v: np.ndarray        # float64 pixel row
+    cell: np.ndarray     # its patch, row * cols + col
+    #: float64 samples per patch (rows * cols,)
+    total: np.ndarray
+
+    def depth(self, depth_m: np.ndarray) -> np.ndarray:
+        """The depth at each sample, float64 (a strided view and a mask, not a gather)."""
+        z = np.asarray(depth_m[self.rows, self.cols], np.float64).ravel()
+        return z if self.inside is None else z[self.inside]
 
 
 @functools.lru_cache(maxsize=8)
-def _samples(geometry: FrameGeometry) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Pixel indices (u, v) sampled about :data:`_SAMPLES_PER_PATCH_SIDE` times across each
-    patch (a 640x480 frame's 307 200 pixels would cost milliseconds for the same means),
-    those inside the grid, and each one's cell (row * cols + col); one per frame size."""
+def _samples(geometry: FrameGeometry) -> _Samples:
+    """The :class:`_Samples` of frames of this geometry."""
     stride = max(1, int(geometry.cell_size // _SAMPLES_PER_PATCH_SIDE))
     first = stride // 2
-    vv, uu = np.mgrid[first:geometry.height:stride, first:geometry.width:stride]
+    rows, cols = slice(first, geometry.height, stride), slice(first, geometry.width, stride)
+    vv, uu = np.mgrid[rows, cols]
     row, col, inside = geometry.pixel_to_patch(uu.ravel(), vv.ravel())
     cell = (row * geometry.grid[1] + col)[inside]
-    u, v = uu.ravel()[inside], vv.ravel()[inside]
-    for array in (u, v, cell):   # shared by every frame of this size
+    total = np.bincount(cell, minlength=geometry.grid[0] * geometry.grid[1]
+                        ).astype(np.float64)
+    arrays = [inside, uu.ravel()[inside].astype(np.float64),
+              vv.ravel()[inside].astype(np.float64), cell, total]
+    for array in arrays:
         array.flags.writeable = False
-    return u, v, cell
+    return _Samples(rows, cols, None if inside.all() else arrays[0], *arrays[1:])
+
+
+def _percentile(values: np.ndarray, q: float) -> float:
+    """``np.percentile(values, q)`` of finite values, to the bit (numpy's default linear
+    interpolation, the same operations in the same order), from one partition at the two
+    order statistics it needs (numpy's own call, which also checks for NaN, costs several
+    times this on a frame's 5 000 heights)."""
+    position = (len(values) - 1) * (q / 100)
+    low = int(position)
+    high = min(low + 1, len(values) - 1)
+    ordered = np.partition(values, (low, high))
+    below, above = ordered[low], ordered[high]
+    gamma = position - low
+    if gamma >= 0.5:
+        return float(above - (above - below) * (1 - gamma))
+    return float(below + (above - below) * gamma)
 
 
 def patch_depth(depth_m: np.ndarray | None, geometry: FrameGeometry) -> np.ndarray:
@@ -135,39 +187,44 @@ def patch_depth(depth_m: np.ndarray | None, geometry: FrameGeometry) -> np.ndarr
         raise DepthInputError(f"depth is {depth_m.shape[1]}x{depth_m.shape[0]}, the frame "
                               f"{geometry.width}x{geometry.height}")
     rows, cols = geometry.grid
-    uu, vv, cell = _samples(geometry)
-    z = np.asarray(depth_m[vv, uu], np.float64)
+    samples = _samples(geometry)
+    z = samples.depth(depth_m)
     valid = np.isfinite(z) & (z > 0)
-    share = valid.mean() if valid.size else 0.0
+    share = np.count_nonzero(valid) / valid.size if valid.size else 0.0
     if share < MIN_DEPTH_SHARE:
         raise DepthInputError(f"depth covers {100 * share:.0f}% of the frame (a depth head "
                               f"needs {100 * MIN_DEPTH_SHARE:.0f}%)")
-    plane = inverse_depth_plane(uu[valid], vv[valid], z[valid])
+    uu, vv, cell, z = samples.u[valid], samples.v[valid], samples.cell[valid], z[valid]
+    plane = inverse_depth_plane(uu, vv, z)
     if plane is None:
         raise DepthInputError(f"no support plane in the depth (fewer than "
                               f"{100 * MIN_PLANE_SHARE:.0f}% of it on one plane)")
     size = rows * cols
-    total = np.bincount(cell, minlength=size).astype(np.float64)
-    uu, vv, cell, z = uu[valid], vv[valid], cell[valid], z[valid]
-    height = np.clip(1.0 / (plane[0] * uu + plane[1] * vv + plane[2]) - z, *HEIGHT_RANGE_M)
+    height = plane[0] * uu
+    height += plane[1] * vv
+    height += plane[2]
+    np.divide(1.0, height, out=height)
+    height -= z
+    np.clip(height, *HEIGHT_RANGE_M, out=height)
+    # a patch without valid samples has zero sums, so its mean and spread come out 0
     count = np.bincount(cell, minlength=size).astype(np.float64)
-    sums = np.bincount(cell, height, minlength=size)
-    squares = np.bincount(cell, height * height, minlength=size)
-    seen = count > 0
-    mean = np.where(seen, sums / np.maximum(count, 1), 0.0)
-    spread = np.sqrt(np.clip(np.where(seen, squares / np.maximum(count, 1), 0.0) - mean ** 2,
-                             0, None))
-    top = max(float(np.percentile(height, _TOP_PERCENTILE)), _MIN_TOP_M)
-    have = np.where(total > 0, count / np.maximum(total, 1), 0.0).reshape(rows, cols)
+    per_sample = np.maximum(count, 1)
+    mean = np.bincount(cell, height, minlength=size) / per_sample
+    squares = np.bincount(cell, height * height, minlength=size) / per_sample
+    spread = np.sqrt(np.clip(squares - mean ** 2, 0, None))
+    top = max(_percentile(height, _TOP_PERCENTILE), _MIN_TOP_M)
+    have = (count / np.maximum(samples.total, 1)).reshape(rows, cols)
     mean_grid = mean.reshape(rows, cols)
-    weight = seen.reshape(rows, cols).astype(np.float32)
+    weight = (count > 0).reshape(rows, cols).astype(np.float32)
+    # the valid patches' weights and weighted heights, as two channels of one grid
+    channels = np.dstack([weight, mean_grid * weight]).astype(np.float32)
 
     def around(radius: int) -> np.ndarray:
         """The mean height of the valid patches of each one's neighbourhood (window sums
-        of two channels of a 16x16 grid: OpenCV's box filter, a tenth of numpy's)."""
+        of the two channels: OpenCV's box filter, a tenth of numpy's)."""
         side = 2 * radius + 1
-        sums = cv2.boxFilter(np.dstack([weight, mean_grid * weight]).astype(np.float32), -1,
-                             (side, side), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        sums = cv2.boxFilter(channels, -1, (side, side), normalize=False,
+                             borderType=cv2.BORDER_CONSTANT)
         weights, means = sums[..., 0], sums[..., 1]
         return np.where(weights > 0, means / np.maximum(weights, 1e-12), 0.0)
 

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
+from affordance_ros.core import depth_inputs
 from affordance_ros.core.depth_inputs import (
     DEPTH_NAMES,
     DEPTH_WIDTH,
@@ -119,3 +121,92 @@ def test_a_frame_without_usable_depth_is_an_error_naming_why(change, reason):
     depth, _ = tilted_scene()
     with pytest.raises(DepthInputError, match=reason):
         patch_depth(change(depth), geometry())
+
+
+def reference_plane(u: np.ndarray, v: np.ndarray, z: np.ndarray) -> np.ndarray | None:
+    """The RANSAC of :func:`inverse_depth_plane` written plainly (a fresh generator, the
+    hypotheses scored in one expression, every inlier test spelled out): the fast one must
+    give the same plane to the bit."""
+    step = max(1, -(-len(z) // depth_inputs._PLANE_POINTS))
+    u, v, z = (np.asarray(x, np.float64)[::step] for x in (u, v, z))
+    design = np.stack([u, v, np.ones_like(u)], axis=1)
+    chosen = np.random.default_rng(0).integers(0, len(z), (depth_inputs._HYPOTHESES, 3))
+    usable = np.abs(np.linalg.det(design[chosen])) > 1e-9
+    planes = np.linalg.solve(design[chosen][usable], (1.0 / z)[chosen[usable]][..., None])[..., 0]
+    scored = max(1, -(-len(z) // depth_inputs._SCORED_POINTS))
+
+    def on(plane, u, v, z):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            predicted = u * plane[0] + v * plane[1] + plane[2]
+            return (predicted > 0) & (np.abs(1.0 / predicted - z) < 0.006)
+
+    hits = [on(plane, u[::scored], v[::scored], z[::scored]).sum() for plane in planes]
+    keep = on(planes[int(np.argmax(hits))], u, v, z)
+    for _ in range(2):
+        plane = np.linalg.lstsq(design[keep], 1.0 / z[keep], rcond=None)[0]
+        keep = on(plane, u, v, z)
+    return plane if keep.mean() >= 0.2 else None
+
+
+def reference_patch_depth(depth_m: np.ndarray, geo) -> np.ndarray:
+    """:func:`patch_depth` written plainly (every sampled pixel gathered by index, numpy's
+    percentile, masked means), for a frame with depth and a plane."""
+    rows, cols = geo.grid
+    stride = max(1, int(geo.cell_size // 4))
+    vv, uu = np.mgrid[stride // 2:geo.height:stride, stride // 2:geo.width:stride]
+    row, col, inside = geo.pixel_to_patch(uu.ravel(), vv.ravel())
+    uu, vv, cell = uu.ravel()[inside], vv.ravel()[inside], (row * cols + col)[inside]
+    total = np.bincount(cell, minlength=rows * cols)
+    z = depth_m[vv, uu].astype(np.float64)
+    valid = np.isfinite(z) & (z > 0)
+    uu, vv, cell, z = uu[valid], vv[valid], cell[valid], z[valid]
+    a, b, c = reference_plane(uu, vv, z)
+    height = np.clip(1.0 / (a * uu + b * vv + c) - z, -0.02, 0.3)
+    count = np.bincount(cell, minlength=rows * cols).astype(np.float64)
+    seen = count > 0
+    mean = np.where(seen, np.bincount(cell, height, rows * cols) / np.maximum(count, 1), 0)
+    squares = np.where(seen, np.bincount(cell, height ** 2, rows * cols)
+                       / np.maximum(count, 1), 0)
+    spread = np.sqrt(np.clip(squares - mean ** 2, 0, None)).reshape(rows, cols)
+    top = max(float(np.percentile(height, 98)), 0.01)
+    mean = mean.reshape(rows, cols)
+    weight = seen.reshape(rows, cols).astype(np.float32)
+
+    def relative(side: int) -> np.ndarray:
+        sums = cv2.boxFilter(np.dstack([weight, mean * weight]).astype(np.float32), -1,
+                             (side, side), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        around = np.where(sums[..., 0] > 0, sums[..., 1] / np.maximum(sums[..., 0], 1e-12), 0)
+        return 100.0 * weight * (mean - around)
+
+    have = np.where(total > 0, count / np.maximum(total, 1), 0).reshape(rows, cols)
+    return np.stack([have, 100.0 * mean, mean / top, 100.0 * spread, relative(5),
+                     relative(3)], axis=-1).astype(np.float32)
+
+
+def scenes_for_the_reference():
+    """Frames whose depth inputs the plain reference must match bit for bit: the tilted
+    table, with sensor noise, with holes and NaN / inf, as float64 and Fortran-ordered."""
+    depth, _ = tilted_scene()
+    rng = np.random.default_rng(5)
+    noisy = depth + rng.normal(0, 0.003, depth.shape).astype(np.float32)
+    holes = noisy.copy()
+    holes[rng.random(depth.shape) < 0.3] = 0
+    holes[rng.random(depth.shape) < 0.05] = np.nan
+    holes[rng.random(depth.shape) < 0.01] = np.inf
+    return {"clean": depth, "noisy": noisy, "holes": holes,
+            "float64": noisy.astype(np.float64), "fortran": np.asfortranarray(holes)}
+
+
+@pytest.mark.parametrize("mode, size", [("full", 448), ("full", 224), ("crop", 224)])
+def test_the_depth_inputs_equal_a_plain_reference_bit_for_bit(mode, size):
+    geo = plan_geometry(HEIGHT, WIDTH, mode, size)
+    for name, depth in scenes_for_the_reference().items():
+        got = patch_depth(depth, geo)
+        assert got.tobytes() == reference_patch_depth(depth, geo).tobytes(), name
+
+
+def test_the_percentile_is_numpys_to_the_bit(rng):
+    for n in (1, 2, 3, 50, 51, 99, 4787, 10_001):
+        values = rng.normal(size=n) * rng.choice([1e-3, 1.0, 1e3], n)
+        for q in (0, 1, 50, 98, 99.9, 100):
+            assert depth_inputs._percentile(values.copy(), q) == np.percentile(values, q), (n, q)
