@@ -34,15 +34,50 @@ def add_cross_image(parser: argparse.ArgumentParser) -> None:
                         "%(default)s)")
 
 
-def add_collect(parser: argparse.ArgumentParser, defaults: dict) -> None:
+def add_active_sampler(parser: argparse.ArgumentParser) -> argparse._ArgumentGroup:
+    """The active sampler's options, of ``collect`` and ``crossval`` (so a cross-validation
+    can rank the settings a collection would run with); :func:`active_sampler_options`
+    reads them."""
     from ..learn.sampling import (
         DEFAULT_OBJECTNESS_RATIO,
         DEFAULT_ONLINE_LR,
         DEFAULT_ONLINE_STEPS,
         DEFAULT_POOL_SIZE,
         DEFAULT_REGIME_WEIGHTS,
-        SAMPLERS,
     )
+
+    act = parser.add_argument_group("active sampler")
+    act.add_argument("--pool-size", type=int, default=DEFAULT_POOL_SIZE,
+                     help="candidate pairs per query (default: %(default)s)")
+    act.add_argument("--regimes", default=",".join(f"{w:g}" for w in DEFAULT_REGIME_WEIGHTS),
+                     metavar="HH,HM,HB", help="weights of the high-vs-high, high-vs-mid and "
+                     "high-vs-background regimes (default: %(default)s)")
+    act.add_argument("--objectness-ratio", type=float, default=DEFAULT_OBJECTNESS_RATIO,
+                     help="object patches: attention above this x the image mean "
+                          "(default: %(default)s)")
+    act.add_argument("--online-steps", type=int, default=DEFAULT_ONLINE_STEPS,
+                     help="online head Adam steps per answer (default: %(default)s)")
+    act.add_argument("--online-lr", type=float, default=DEFAULT_ONLINE_LR,
+                     help="online head learning rate (default: %(default)s)")
+    return act
+
+
+def active_sampler_options(args: argparse.Namespace) -> dict:
+    """The :class:`~..learn.collect.CollectOptions` fields of :func:`add_active_sampler`'s
+    options; ``--regimes`` that are not three numbers are a CollectError."""
+    from ..learn.collect import CollectError
+
+    try:
+        weights = tuple(float(w) for w in args.regimes.split(","))
+    except ValueError:
+        raise CollectError(f"--regimes {args.regimes!r} is not HH,HM,HB numbers") from None
+    return {"pool_size": args.pool_size, "weights": weights,
+            "objectness_ratio": args.objectness_ratio, "online_steps": args.online_steps,
+            "online_lr": args.online_lr}
+
+
+def add_collect(parser: argparse.ArgumentParser, defaults: dict) -> None:
+    from ..learn.sampling import SAMPLERS
 
     parser.description = (
         "Show pairs of patches and append each answer to "
@@ -72,19 +107,7 @@ def add_collect(parser: argparse.ArgumentParser, defaults: dict) -> None:
                               "--pairs N answers (without --pairs: first)")
     overlap.add_argument("--overlap", type=int, default=100, metavar="N",
                          help="how many of --overlap-from's pairs (default: %(default)s)")
-    act = parser.add_argument_group("active sampler")
-    act.add_argument("--pool-size", type=int, default=DEFAULT_POOL_SIZE,
-                     help="candidate pairs per query (default: %(default)s)")
-    act.add_argument("--regimes", default=",".join(f"{w:g}" for w in DEFAULT_REGIME_WEIGHTS),
-                     metavar="HH,HM,HB", help="weights of the high-vs-high, high-vs-mid and "
-                     "high-vs-background regimes (default: %(default)s)")
-    act.add_argument("--objectness-ratio", type=float, default=DEFAULT_OBJECTNESS_RATIO,
-                     help="object patches: attention above this x the image mean "
-                          "(default: %(default)s)")
-    act.add_argument("--online-steps", type=int, default=DEFAULT_ONLINE_STEPS,
-                     help="online head Adam steps per answer (default: %(default)s)")
-    act.add_argument("--online-lr", type=float, default=DEFAULT_ONLINE_LR,
-                     help="online head learning rate (default: %(default)s)")
+    act = add_active_sampler(parser)
     act.add_argument("--head", help="start the online head from this head file (default: a "
                                     "fresh linear head)")
     backbone = parser.add_argument_group("backbone")
@@ -100,16 +123,11 @@ def run_collect(args: argparse.Namespace, defaults: dict) -> int:
     from ..learn.csvfiles import read_labels
     from ..learn.simulated_rater import SimulatedRater, graspable_grids
 
-    try:
-        weights = tuple(float(w) for w in args.regimes.split(","))
-    except ValueError:
-        raise collect.CollectError(f"--regimes {args.regimes!r} is not HH,HM,HB numbers"
-                                   ) from None
+    sampler = active_sampler_options(args)
     data = data_preprocessing(args, defaults)
     options = collect.CollectOptions(args.sampler, args.split, args.pairs, args.seed,
-                                     args.pool_size, weights, args.objectness_ratio,
-                                     args.online_steps, args.online_lr, args.overlap_from,
-                                     args.overlap, args.cross_image)
+                                     overlap_from=args.overlap_from, overlap=args.overlap,
+                                     cross_share=args.cross_image, **sampler)
     rater = None
     if args.simulate_from:
         if not args.pairs:
@@ -492,6 +510,7 @@ def add_crossval(parser: argparse.ArgumentParser, defaults: dict) -> None:
     parser.add_argument("--sampler", choices=("active", "random"), default="active",
                         help="the collection's sampler (default: %(default)s)")
     add_cross_image(parser)
+    add_active_sampler(parser)
     parser.add_argument("--json", type=Path, metavar="OUT.json",
                         help="write the summary, each fold and every image's metrics")
     backbone = parser.add_argument_group("backbone")
@@ -516,7 +535,8 @@ def run_crossval(args: argparse.Namespace, defaults: dict) -> int:
     if not 0 <= args.flip <= 1:
         raise RaterError(f"--flip {args.flip}: must be in [0, 1]")
     train = train_config(hidden=args.hidden, weight_decay=args.weight_decay)
-    collect = CollectOptions(sampler=args.sampler, cross_share=args.cross_image)
+    collect = CollectOptions(sampler=args.sampler, cross_share=args.cross_image,
+                             **active_sampler_options(args))
     plan = crossval.CrossvalPlan(
         args.folds, tuple(range(args.seed, args.seed + args.seeds)), args.pairs, args.flip,
         tuple(args.kind or ("linear",)), collect, train)

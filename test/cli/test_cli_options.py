@@ -130,3 +130,34 @@ def test_the_backbone_options_reach_the_feature_cache(command, tmp_path, monkeyp
     with pytest.raises(Stop):
         main(argv)
     assert made and made[0].engine == "onnxruntime" and made[0].dtype == "float32"
+
+
+def test_crossval_collects_with_the_active_sampler_options_collect_takes(tmp_path, monkeypatch):
+    """crossval ranks sampler settings: its folds' collection takes collect's active-sampler
+    options (it took the defaults whatever was asked)."""
+    from affordance_ros.learn import crossval
+
+    plans: list = []
+
+    class Stop(Exception):
+        pass
+
+    def record(data, cache, plan, *rest, **kwargs):
+        plans.append(plan)
+        raise Stop
+
+    monkeypatch.setattr(crossval, "crossvalidate", record)
+    with pytest.raises(Stop):
+        main(["crossval", str(tmp_path), "--mode", "full", "--input-size", "224",
+              "--pool-size", "1000", "--regimes", "0.4,0.2,0.4", "--objectness-ratio", "1.5",
+              "--online-steps", "7", "--online-lr", "0.002"])
+    collect = plans[0].collect
+    assert (collect.pool_size, collect.weights, collect.objectness_ratio,
+            collect.online_steps, collect.online_lr) == (1000, (0.4, 0.2, 0.4), 1.5, 7, 0.002)
+
+
+def test_bad_regimes_are_one_line_in_crossval_too(tmp_path, capsys):
+    assert main(["crossval", str(tmp_path), "--mode", "full", "--input-size", "224",
+                 "--regimes", "a,b,c"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--regimes 'a,b,c' is not HH,HM,HB numbers" in err
