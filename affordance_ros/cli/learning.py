@@ -64,7 +64,8 @@ def add_active_sampler(parser: argparse.ArgumentParser) -> argparse._ArgumentGro
 
 def active_sampler_options(args: argparse.Namespace) -> dict:
     """The :class:`~..learn.collect.CollectOptions` fields of :func:`add_active_sampler`'s
-    options; ``--regimes`` that are not three numbers are a CollectError."""
+    options (which that class checks when made); ``--regimes`` that are not numbers are a
+    CollectError."""
     from ..learn.collect import CollectError
 
     try:
@@ -525,11 +526,9 @@ def run_crossval(args: argparse.Namespace, defaults: dict) -> int:
     from ..learn.cache import FeatureCache, default_cache_dir
     from ..learn.collect import CollectOptions
     from ..learn.evaluation import write_json
-    from ..learn.sampling import check_cross_share
     from ..learn.simulated_rater import RaterError
 
     check_writable("--json", args.json)
-    check_cross_share(args.cross_image)
     if args.seeds < 1:
         raise OptionError(f"--seeds {args.seeds}: must be at least 1")
     if not 0 <= args.flip <= 1:

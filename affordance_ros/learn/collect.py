@@ -37,6 +37,11 @@ from .sampling import (
     RandomSampler,
     Sampler,
     build_sampler,
+    check_cross_share,
+    check_online,
+    check_pool_size,
+    check_ratio,
+    check_weights,
 )
 from .simulated_rater import SIM_PREFIX, SimulatedRater, check_sim_rater_id
 
@@ -212,6 +217,15 @@ class CollectOptions:
     overlap_from: str | None = None
     overlap: int = 100
     cross_share: float = DEFAULT_CROSS_SHARE
+
+    def __post_init__(self) -> None:
+        """Checked once, when made: a bad sampler setting is a one-line SamplingError
+        before any feature is computed, not at the first query."""
+        check_pool_size(self.pool_size)
+        self.weights = check_weights(self.weights)
+        check_ratio(self.objectness_ratio)
+        check_online(self.online_steps, self.online_lr)
+        check_cross_share(self.cross_share)
 
     def new_sampler(self, feature_dim: int, initial: Head | None = None,
                     seed: int | None = None) -> ActiveSampler | RandomSampler:

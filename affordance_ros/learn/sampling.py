@@ -116,6 +116,18 @@ def check_ratio(ratio: float) -> float:
     return float(ratio)
 
 
+def check_pool_size(pool_size: int) -> int:
+    if pool_size < 1:
+        raise SamplingError(f"pool size must be at least 1, got {pool_size}")
+    return int(pool_size)
+
+
+def check_online(steps: int, lr: float) -> None:
+    """The online head's settings: at least one step per answer, a positive rate."""
+    if steps < 1 or not (math.isfinite(lr) and lr > 0):
+        raise SamplingError(f"online head needs steps >= 1 and lr > 0, got {steps}, {lr}")
+
+
 def check_high_fraction(high_fraction: float) -> float:
     if not 0 < high_fraction <= 1:
         raise SamplingError(f"high fraction must be in (0, 1], got {high_fraction}")
@@ -180,8 +192,7 @@ def draw_pool(sets: Mapping[str, np.ndarray], regime: int, size: int,
     """``size`` candidate pairs of one regime (index into REGIMES) as flat patch indices,
     shape (size, 2): patch i from ``high``, patch j another high patch (hh), a mid one (hm)
     or a background one (hb)."""
-    if size < 1:
-        raise SamplingError(f"pool size must be at least 1, got {size}")
+    check_pool_size(size)
     high = sets["high"]
     pick_i = rng.integers(0, high.size, size)
     if REGIMES[regime] == "hh":
@@ -205,8 +216,7 @@ class OnlineHead:
         from ..core.head import ScoringHead
         from .training import make_optimizer
 
-        if steps < 1 or not lr > 0:
-            raise SamplingError(f"online head needs steps >= 1 and lr > 0, got {steps}, {lr}")
+        check_online(steps, lr)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             self.module = ScoringHead(feature_dim, kind, hidden)
@@ -376,10 +386,8 @@ class ActiveSampler(_Sampler):
                  high_fraction: float = DEFAULT_HIGH_FRACTION, seed: int = 0,
                  cross_share: float = 0.0) -> None:
         super().__init__(seed, cross_share)
-        if pool_size < 1:
-            raise SamplingError(f"pool size must be at least 1, got {pool_size}")
         self.head = head
-        self.pool_size = pool_size
+        self.pool_size = check_pool_size(pool_size)
         self.weights = check_weights(weights)
         self.objectness_ratio = check_ratio(objectness_ratio)
         self.high_fraction = check_high_fraction(high_fraction)

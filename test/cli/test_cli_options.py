@@ -161,3 +161,25 @@ def test_bad_regimes_are_one_line_in_crossval_too(tmp_path, capsys):
                  "--regimes", "a,b,c"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--regimes 'a,b,c' is not HH,HM,HB numbers" in err
+
+
+@pytest.mark.parametrize("option, message", [
+    (["--pool-size", "0"], "pool size must be at least 1, got 0"),
+    (["--regimes", "1,2"], "regime weights must be 3 non-negative numbers"),
+    (["--objectness-ratio", "-1"], "objectness ratio must be a positive number, got -1.0"),
+    (["--online-lr", "0"], "online head needs steps >= 1 and lr > 0, got 5, 0.0"),
+    (["--cross-image", "2"], "cross-image share must be in [0, 1], got 2.0")])
+def test_crossval_refuses_bad_sampler_options_before_any_feature(option, message, tmp_path,
+                                                                 monkeypatch, capsys):
+    """Checked when the collection's options are made (they failed at the first fold's
+    first query, after every image's features)."""
+    from affordance_ros.learn import cache
+
+    def no_features(*args, **kwargs):
+        raise AssertionError("features computed before the options were checked")
+
+    monkeypatch.setattr(cache, "FeatureCache", no_features)
+    assert main(["crossval", str(tmp_path), "--mode", "full", "--input-size", "224",
+                 *option]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err

@@ -19,7 +19,7 @@ from affordance_ros.learn.cache import FeatureCache, data_features
 from affordance_ros.learn.collect import CollectError, CollectOptions, Session, start_session
 from affordance_ros.learn.csvfiles import next_query_index, read_labels
 from affordance_ros.learn.datadir import DataDir
-from affordance_ros.learn.sampling import RandomSampler
+from affordance_ros.learn.sampling import RandomSampler, SamplingError
 from affordance_ros.learn.simulated_rater import RaterError, SimulatedRater, graspable_grids
 
 
@@ -361,3 +361,12 @@ def test_cli_collect_simulated_cross_image_pairs_end_to_end(data, tiny_dinov2_di
     assert cli.main([*argv[:-10], "--cross-image", "1.5", *argv[-8:]]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "cross-image share must be in [0, 1]" in err
+
+
+@pytest.mark.parametrize("field, value", [("pool_size", 0), ("weights", (1.0, 2.0)),
+                                          ("objectness_ratio", 0.0), ("online_steps", 0),
+                                          ("online_lr", float("nan")), ("cross_share", 1.5)])
+def test_collect_options_are_checked_when_made(field, value):
+    with pytest.raises(SamplingError):
+        CollectOptions(**{field: value})
+    assert CollectOptions(weights=[1, 1, 2]).weights == (1.0, 1.0, 2.0)
