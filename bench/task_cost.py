@@ -65,14 +65,14 @@ def head_file(backbone: Backbone, tasks: Sequence[str], kind: str) -> HeadFile:
 
 def extra_ms(pipeline: Pipeline, rgb: np.ndarray, features: Features, extra: Sequence[str],
              repeats: int) -> tuple[float, float]:
-    """Median and 90th percentile ms per task of scoring ``extra`` and finishing each, as
-    the node does after the main task's result (whose refinement guide they share)."""
-    guide = pipeline.finish(rgb, features, pipeline.score(features)).guide
+    """Median and 90th percentile ms per task of scoring ``extra`` and finishing them, as
+    the node does after the main task's result (``Pipeline.finish_tasks``: they share its
+    refinement guide, depth and support plane)."""
+    main = pipeline.finish(rgb, features, pipeline.score(features))
 
     def once() -> float:
         start = time.perf_counter()
-        for scores in pipeline.score_tasks(features, extra).values():
-            pipeline.finish(rgb, features, scores, guide=guide)
+        pipeline.finish_tasks(rgb, main, pipeline.score_tasks(features, extra))
         return (time.perf_counter() - start) / len(extra)
 
     for _ in range(max(5, repeats // 10)):

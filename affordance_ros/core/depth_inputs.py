@@ -97,7 +97,7 @@ def inverse_depth_plane(u: np.ndarray, v: np.ndarray, z: np.ndarray
     for _ in range(2):   # least squares on the inliers, then on the refit's inliers
         if np.count_nonzero(keep) < 3:
             return None
-        # np.compress: a third of design[keep]'s cost on the rows of a 2-D array
+        # np.compress picks the rows without a boolean-index copy (bench/head_cost.py)
         plane = np.linalg.lstsq(np.compress(keep, design, axis=0), inverse[keep],
                                 rcond=None)[0]
         keep = _inliers(u, v, z, plane)
@@ -123,8 +123,9 @@ def _inliers(u: np.ndarray, v: np.ndarray, z: np.ndarray, planes: np.ndarray) ->
 @dataclass(frozen=True)
 class _Samples:
     """The pixels sampled about :data:`_SAMPLES_PER_PATCH_SIDE` times across each patch of
-    one frame size (a 640x480 frame's 307 200 pixels would cost milliseconds for the same
-    means): a strided grid of the frame, kept where it falls inside the patch grid.
+    one frame size (every pixel would cost far more for the same means,
+    ``bench/head_cost.py``): a strided grid of the frame, kept where it falls inside the
+    patch grid.
     Computed once per frame size and shared by its frames, so frozen."""
 
     rows: slice
@@ -164,8 +165,8 @@ def _samples(geometry: FrameGeometry) -> _Samples:
 def _percentile(values: np.ndarray, q: float) -> float:
     """``np.percentile(values, q)`` of finite values, to the bit (numpy's default linear
     interpolation, the same operations in the same order), from one partition at the two
-    order statistics it needs (numpy's own call, which also checks for NaN, costs several
-    times this on a frame's 5 000 heights)."""
+    order statistics it needs (numpy's own call also checks for NaN and sorts more;
+    ``bench/head_cost.py`` times the depth inputs)."""
     position = (len(values) - 1) * (q / 100)
     low = int(position)
     high = min(low + 1, len(values) - 1)

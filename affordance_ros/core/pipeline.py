@@ -62,6 +62,8 @@ class FrameResult:
     #                                 out of range NaN), for its other tasks
     support: SupportPlane | None = None  # the frame's support plane (None: none found, or
     #                                 no usable depth), for its other tasks
+    settings: PipelineSettings | None = None  # what the frame was finished with, and
+    intrinsics: Intrinsics | None = None      # its camera: its other tasks take the same
 
 
 @dataclass(frozen=True)
@@ -338,19 +340,19 @@ class Pipeline:
         timings["post"] = time.perf_counter() - start
         return FrameResult(heat, scores, picks, points, features, image, timings, found,
                            "" if picks else no_picks_reason(scores), guide,
-                           settings.gripper, depth_m, support)
+                           settings.gripper, depth_m, support, settings, intrinsics)
 
     def finish_tasks(self, rgb: np.ndarray, main: FrameResult,
-                     task_scores: Mapping[str, np.ndarray],
-                     intrinsics: Intrinsics | None = None) -> dict[str, FrameResult]:
+                     task_scores: Mapping[str, np.ndarray]) -> dict[str, FrameResult]:
         """Each task's result for the frame whose main result is ``main`` (in the order of
-        ``task_scores``; ``intrinsics``: those ``main`` was made with): the main task reuses
-        ``main``, the others its guide, its depth in range and its support plane, so a frame
-        filters its depth and fits its plane once whatever the number of tasks."""
+        ``task_scores``): the main task reuses ``main``, the others its settings, camera,
+        guide, depth in range and support plane, so a frame filters its depth and fits its
+        plane once whatever the number of tasks, and a settings change while it is in
+        flight reaches none of its tasks or all of them."""
         main_task = next(iter(self.tasks), None)
-        settings = self.settings
+        settings = main.settings or self.settings
         return {task: main if task == main_task else self._finish(
-                    settings, rgb, main.features, scores, main.depth_m, intrinsics,
+                    settings, rgb, main.features, scores, main.depth_m, main.intrinsics,
                     main.guide, main.support, False, None, time.perf_counter())
                 for task, scores in task_scores.items()}
 

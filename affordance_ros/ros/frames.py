@@ -121,7 +121,7 @@ def finish(pipeline: Pipeline, frame: Frame, model: ModelResult, types: MessageT
     task's heatmap and top-K (``model.tasks``)."""
     result = pipeline.finish(frame.rgb, model.features, model.scores, frame.depth_m,
                              frame.intrinsics, want_overlay, frame.timings)
-    tasks = pipeline.finish_tasks(frame.rgb, result, model.tasks, frame.intrinsics)
+    tasks = pipeline.finish_tasks(frame.rgb, result, model.tasks)
     start = time.perf_counter()
     outputs = build_outputs(result, frame.header, types, want_markers, tasks)
     result.timings["messages"] = time.perf_counter() - start

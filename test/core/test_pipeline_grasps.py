@@ -112,7 +112,7 @@ def _task_frame(backbone, frame: scenes.SceneFrame
 def test_a_frames_other_tasks_are_what_finish_gives_each_of_them(tiny_backbone, frame):
     pipeline, depth, intrinsics, features, scores, extra = _task_frame(tiny_backbone, frame)
     main = pipeline.finish(frame.rgb, features, scores, depth, intrinsics)
-    tasks = pipeline.finish_tasks(frame.rgb, main, {"graspable": scores, **extra}, intrinsics)
+    tasks = pipeline.finish_tasks(frame.rgb, main, {"graspable": scores, **extra})
     assert list(tasks) == ["graspable", "cut", "scoop"] and tasks["graspable"] is main
     for task, task_scores in extra.items():
         alone = pipeline.finish(frame.rgb, features, task_scores, depth, intrinsics)
@@ -122,6 +122,19 @@ def test_a_frames_other_tasks_are_what_finish_gives_each_of_them(tiny_backbone, 
         assert together.picks == alone.picks and together.no_picks == alone.no_picks
         assert together.grasps == alone.grasps and any(g.has_3d for g in together.grasps)
         assert together.support == alone.support is not None
+
+
+def test_a_settings_change_while_a_frame_is_in_flight_reaches_none_of_its_tasks(
+        tiny_backbone, frame):
+    """The node swaps ``pipeline.settings`` from its parameter callback while output
+    workers finish frames: a frame's other tasks keep the settings its main result had."""
+    pipeline, depth, intrinsics, features, scores, extra = _task_frame(tiny_backbone, frame)
+    main = pipeline.finish(frame.rgb, features, scores, depth, intrinsics)
+    pipeline.settings = pipeline.settings.changed({"top_k": 1, "depth_max": 1.0, "depth_min": 1.0})
+    tasks = pipeline.finish_tasks(frame.rgb, main, {"graspable": scores, **extra})
+    for task in extra:
+        assert tasks[task].settings is main.settings and len(tasks[task].picks) == 3
+        assert any(g.has_3d for g in tasks[task].grasps)   # main's depth range, not 1 m only
 
 
 def test_a_frame_filters_its_depth_and_fits_its_support_once_for_every_task(
@@ -141,7 +154,7 @@ def test_a_frame_filters_its_depth_and_fits_its_support_once_for_every_task(
     counted(grasps, "support_plane")
     counted(pl, "depth_in_range")
     main = pipeline.finish(frame.rgb, features, scores, depth, intrinsics)
-    tasks = pipeline.finish_tasks(frame.rgb, main, {"graspable": scores, **extra}, intrinsics)
+    tasks = pipeline.finish_tasks(frame.rgb, main, {"graspable": scores, **extra})
     assert calls == {"support_plane": 1, "depth_in_range": 1}
     assert all(any(g.has_3d for g in r.grasps) for r in tasks.values())
 

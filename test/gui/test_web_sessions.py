@@ -131,8 +131,10 @@ def test_a_rater_gets_the_images_of_its_current_pair_only(collection, data):
     decoded = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
     assert decoded.shape == (224, 224, 3)
     assert opened.jpeg(images[0]) is jpeg   # encoded once, then cached
-    (data.root / "secret.png").write_bytes(data.image_file(images[0]).read_bytes())
-    assert opened.jpeg("../secret.png") is None
+    readable = data.image_file(images[0]).read_bytes()
+    for outside in ("secret.png", "../secret.png"):   # the data root (its CSVs), above it
+        (data.root / outside).write_bytes(readable)   # readable images: only the check
+        assert opened.jpeg(outside) is None           # refuses them
 
 
 def test_the_painter_resumes_at_the_first_unpainted_image_and_saves_a_raters_marks(data):
