@@ -393,33 +393,36 @@ def _cell(stats: Mapping[str, float]) -> str:
 
 def format_crossval(result: CrossvalResult) -> str:
     """The interval table per kind, each seed's means, the differences from the first kind
-    and the per-category table."""
+    and the per-category table; the kind column as wide as its longest name, so every
+    table's columns line up."""
     plan, summary = result.plan, result.summary
     n_images = len({row["image"] for row in result.rows})
     n_objects = len({row["object"] for row in result.rows})
+    width = max(12, *map(len, plan.kinds))
     lines = [f"Object-level {plan.folds}-fold cross-validation, seeds "
              f"{', '.join(map(str, plan.seeds))}: {n_images} images of {n_objects} objects, "
              f"{plan.pairs} simulated answers per fold (flip {plan.flip:g}, {plan.collect.sampler}"
              f" sampler) on the other folds' images only.",
              "Mean over the images (each the mean of its seeds) [95% interval]:",
-             f"  {'kind':<12} " + " ".join(f"{m:>20}" for m in METRICS)]
+             f"  {'kind':<{width}} " + " ".join(f"{m:>20}" for m in METRICS)]
     for kind, stats in summary["kinds"].items():
-        lines.append(f"  {kind:<12} " + " ".join(f"{_cell(stats[m]):>20}" for m in METRICS))
+        lines.append(f"  {kind:<{width}} "
+                     + " ".join(f"{_cell(stats[m]):>20}" for m in METRICS))
     lines += ["", "Each seed's mean over the images:"]
     for kind, stats in summary["kinds"].items():
-        lines.append(f"  {kind:<12} " + " ".join(
+        lines.append(f"  {kind:<{width}} " + " ".join(
             f"{' '.join(fmt(v, 2) for v in stats[m]['seed_means']):>20}" for m in METRICS))
     if summary["differences"]:
         base = plan.kinds[0]
         lines += ["", f"Difference from {base}, per image (paired) [95% interval]:"]
         for kind, stats in summary["differences"].items():
-            lines.append(f"  {kind:<12} " + " ".join(f"{_cell(stats[m]):>20}"
-                                                     for m in METRICS))
+            lines.append(f"  {kind:<{width}} " + " ".join(f"{_cell(stats[m]):>20}"
+                                                          for m in METRICS))
     lines += ["", "Per category (mean over its images and seeds):",
-              f"  {'category':<12} {'n':>3} {'kind':<12} "
+              f"  {'category':<12} {'n':>3} {'kind':<{width}} "
               + " ".join(f"{m:>11}" for m in CATEGORY_METRICS)]
     for kind, categories in summary["categories"].items():
         for name, stats in categories.items():
-            lines.append(f"  {name:<12} {stats['n_images']:>3} {kind:<12} "
+            lines.append(f"  {name:<12} {stats['n_images']:>3} {kind:<{width}} "
                          + " ".join(f"{fmt(stats[m]):>11}" for m in CATEGORY_METRICS))
     return "\n".join(lines)

@@ -78,6 +78,24 @@ def test_summary_averages_seeds_per_image_first_and_pairs_the_kinds():
     assert summary["categories"]["context"]["knife"]["n_images"] == 1
 
 
+
+def test_the_tables_line_up_for_a_kind_name_longer_than_the_column():
+    kinds = ("linear", "neighbour_depth")
+    rows = [{"seed": 0, "kind": kind, "image": f"images/{name}_view0.jpg",
+             "object": name, "category": name.split("_")[0],
+             **{m: value for m in crossval.METRICS}}
+            for kind in kinds for name, value in (("mug_01", 1.0), ("knife_01", 0.5))]
+    plan = crossval.CrossvalPlan(folds=2, seeds=(0,), kinds=kinds)
+    result = crossval.CrossvalResult(plan, rows, [],
+                                     crossval.summarize(rows, kinds, (0,)))
+    lines = crossval.format_crossval(result).splitlines()
+    for title in ("Mean over the images", "Each seed's mean", "Difference from linear",
+                  "Per category"):
+        start = next(k for k, line in enumerate(lines) if line.startswith(title))
+        table = lines[start + 1:]
+        table = table[:table.index("")] if "" in table else table
+        # every row of a table is as long as its first: the columns are at one place
+        assert len({len(line) for line in table}) == 1, (title, table)
 def test_a_plan_refuses_bad_settings_before_any_work():
     with pytest.raises(crossval.CrossvalError, match="folds 1"):
         crossval.CrossvalPlan(folds=1)
