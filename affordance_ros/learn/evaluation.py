@@ -180,9 +180,15 @@ def evaluate(preferences: Sequence[Preference], label_grids: Mapping[str, np.nda
 def data_inputs(data: DataDir, preferences_path: str | Path | None = None,
                 raters: set[str] | None = None
                 ) -> tuple[list[Preference], dict[str, np.ndarray], dict[str, str]]:
-    """Preferences, label grids and image splits of a data directory (each may be empty)."""
-    prefs_file = Path(preferences_path) if preferences_path else data.preferences_path
-    prefs = data.preferences(raters, path=prefs_file) if prefs_file.is_file() else []
+    """Preferences, label grids and image splits of a data directory (each may be empty:
+    a directory without its preferences file has none; a ``preferences_path`` asked for
+    that is missing is the reader's one-line error, never an empty table)."""
+    if preferences_path:
+        prefs = data.preferences(raters, path=preferences_path)
+    elif data.preferences_path.is_file():
+        prefs = data.preferences(raters)
+    else:
+        prefs = []
     grids: dict[str, np.ndarray] = {}
     splits: dict[str, str] = {}
     if data.labels_path.is_file():

@@ -260,6 +260,12 @@ def test_train_and_evaluate_commands(tmp_path, rng, tiny_dinov2_dir, capsys):
                for k in ("baseline", "head"))
     assert "Pixel picks against the graspable regions" in out
     assert 0 <= report["pairwise"]["head"]["accuracy"] <= 1
+    # A --prefs that is not there is an error, not an evaluation without preferences.
+    assert main(["evaluate", str(data.root), "--head", str(head_path), "--device", "cpu",
+                 "--prefs", str(tmp_path / "typo.csv")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("affordance evaluate: error: ") and "typo.csv: no such file" in err \
+        and err.count("\n") == 1
     assert len(list((vis / "train").glob("*.png"))) == 4 and (vis / "composite.png").is_file()
     cached = len(list((data.root / ".cache" / "features").rglob("*.npz")))
     assert cached == 6   # train cached 4, evaluate added only the 2 eval images
