@@ -51,7 +51,7 @@ _log = logging.getLogger(__name__)
 
 
 # -- reading ---------------------------------------------------------------------------------
-def _decode(path: Path, data: bytes) -> str:
+def decode_csv(path: Path, data: bytes) -> str:
     """A CSV file's text: UTF-8, after the byte order mark that spreadsheet programs write
     (which would otherwise become part of the first column's name). Bytes that are not
     UTF-8 are a DataError naming the line and the bytes."""
@@ -71,7 +71,7 @@ def _rows(path: Path, columns: tuple[str, ...], optional: tuple[str, ...] = ()
     ``optional`` columns come all or none, an empty cell for each in a file without them."""
     if not path.is_file():
         raise error_at(path, None, "no such file")
-    with io.StringIO(_decode(path, path.read_bytes()), newline="") as handle:
+    with io.StringIO(decode_csv(path, path.read_bytes()), newline="") as handle:
         reader = csv.DictReader(handle)
         header = reader.fieldnames
         if not header:
@@ -358,7 +358,7 @@ class CsvAppender:
             cut = data.rfind(b"\n") + 1
             tail = data[cut:]   # empty when the file ends with a newline
             # The whole lines must be UTF-8; a tail cut by a crash may end inside a character.
-            first = _decode(self.path, data[:cut] if cut else tail).split("\n", 1)[0]
+            first = decode_csv(self.path, data[:cut] if cut else tail).split("\n", 1)[0]
             header = tuple(h.strip() for h in next(csv.reader([first]), []))
             allowed = (self.columns, self.columns + self.optional)
             if header not in allowed:
@@ -378,7 +378,7 @@ class CsvAppender:
         columns, empty in every row so far. The old file stays open until the new one is in
         place, so a rewrite that fails (a full disk) leaves the appender writing rows that
         do not need the columns, to the file as it was."""
-        text = _decode(self.path, self.path.read_bytes())
+        text = decode_csv(self.path, self.path.read_bytes())
         with atomic_open(self.path, "w", newline="", encoding="utf-8") as handle:
             writer = csv.writer(handle, lineterminator="\n")
             rows = csv.reader(io.StringIO(text, newline=""))

@@ -43,7 +43,7 @@ import numpy as np
 from ..core.atomic import BusyError, exclusive, write_bytes, write_text
 from ..core.geometry import plan_geometry
 from ..core.tasks import DEFAULT_TASK
-from .csvfiles import LABEL_COLUMNS, SPLIT_COLUMNS, whole_lines
+from .csvfiles import LABEL_COLUMNS, SPLIT_COLUMNS, decode_csv, whole_lines
 from .datadir import LABELS_FILE, PREPROCESSING_FILE, SPLIT_FILE, TASK_FILE, DataDir, grid_for
 from .records import SPLITS, DataError, parse_object_id, parse_view
 
@@ -123,11 +123,13 @@ def _read_csv(path: Path, columns: tuple[str, ...], *, adding: bool = False
               ) -> tuple[list[str] | None, list[dict[str, str]]]:
     """(header, rows) of a CSV file that has ``columns``; (None, []) where there is none.
     ``adding``: the file is about to be rewritten with more rows, so a torn last line is
-    dropped (:func:`~.csvfiles.whole_lines`) rather than kept as a whole row."""
+    dropped (:func:`~.csvfiles.whole_lines`) rather than kept as a whole row. Decoded as
+    every reader decodes (:func:`~.csvfiles.decode_csv`: a spreadsheet's byte order mark
+    skipped, bytes that are not UTF-8 a DataError naming the line)."""
     if not path.is_file() or path.stat().st_size == 0:
         return None, []
     data = path.read_bytes()
-    with io.StringIO((whole_lines(path, data) if adding else data).decode("utf-8"),
+    with io.StringIO(decode_csv(path, whole_lines(path, data) if adding else data),
                      newline="") as handle:
         reader = csv.DictReader(handle)
         header = list(reader.fieldnames or [])

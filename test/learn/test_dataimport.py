@@ -122,3 +122,22 @@ def test_an_import_drops_a_torn_last_line_of_a_csv_it_adds_to(tmp_path, caplog):
     assert rows(imports) == [{"source": "cam@1", "image_path": "images/mug_02_view0.png"},
                              {"source": "cam@3", "image_path": "images/mug_02_view1.png"}]
     assert f"{imports}:3: dropped an incomplete last line (22 bytes" in caplog.text
+
+
+def test_an_import_reads_the_csvs_it_adds_to_as_every_reader_does(tmp_path):
+    """A byte order mark (a spreadsheet's save of object_split.csv) is skipped, as DataDir
+    reads it; bytes that are not UTF-8 are one DataError naming the file and line, and the
+    directory is left as it was."""
+    root = tmp_path / "data"
+    _import_new(root, "bin_01", 1)
+    split = root / "object_split.csv"
+    split.write_bytes(b"\xef\xbb\xbf" + split.read_bytes())
+    assert DataDir(root).splits() == {"bin_01": "train"}
+    _import_new(root, "bin_02", 1)
+    assert DataDir(root).splits() == {"bin_01": "train", "bin_02": "train"}
+    imports = root / "imports.csv"
+    imports.write_bytes(imports.read_bytes() + b"caf\xf6,images/x.png\n")
+    before = directory_contents(root)
+    with pytest.raises(DataError, match=r"imports\.csv:4: bytes b'\\xf6' are not UTF-8"):
+        _import_new(root, "bin_03", 1)
+    assert directory_contents(root) == before
