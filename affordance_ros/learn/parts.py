@@ -55,22 +55,32 @@ def write_parts(path: str | Path, frame_id: str,
     return write_text(path, text + "\n")
 
 
+def _finite(value: object) -> bool:
+    """Whether a JSON value is a finite number (an integer too large for a float is not)."""
+    if not isinstance(value, (int, float)) or isinstance(value, bool):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:
+        return False
+
+
 def _vector(value: object, where: str) -> tuple[float, float, float]:
-    if not (isinstance(value, list) and len(value) == 3
-            and all(isinstance(v, (int, float)) and math.isfinite(v) for v in value)):
+    if not (isinstance(value, list) and len(value) == 3 and all(map(_finite, value))):
         raise DataError(f"{where}: expected [x, y, z] in metres, got {value!r}")
     return float(value[0]), float(value[1]), float(value[2])
 
 
 def _length(value: object, where: str) -> float:
-    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+    if not (_finite(value) and value > 0):
         raise DataError(f"{where}: expected a positive radius in metres, got {value!r}")
     return float(value)
 
 
 def read_parts(path: str | Path) -> dict[int, list[Rod]]:
     """Stamp (ns) -> that frame's rods; a DataError naming the file and the entry when it
-    is unreadable or malformed."""
+    is unreadable or malformed, or repeats an earlier entry's stamp (one frame, two sets
+    of parts: which to measure against is not the reader's to choose)."""
     path = Path(path)
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
@@ -80,6 +90,7 @@ def read_parts(path: str | Path) -> dict[int, list[Rod]]:
             not isinstance(data.get("frames"), list):
         raise DataError(f"{path}: not an {FORMAT} file (format and frames expected)")
     out: dict[int, list[Rod]] = {}
+    first: dict[int, int] = {}   # stamp -> the entry that gave it
     for index, frame in enumerate(data["frames"]):
         where = f"{path}: frames[{index}]"
         try:
@@ -91,6 +102,10 @@ def read_parts(path: str | Path) -> dict[int, list[Rod]]:
         if not (isinstance(sec, int) and isinstance(nanosec, int) and 0 <= nanosec < 10 ** 9
                 and isinstance(parts, list)):
             raise DataError(f"{where}: expected integer sec and nanosec and a list of parts")
+        ns = sec * 1_000_000_000 + nanosec
+        if ns in first:
+            raise DataError(f"{where}: stamp {sec}.{nanosec:09d} repeats frames[{first[ns]}]")
+        first[ns] = index
         rods = []
         for number, part in enumerate(parts):
             spot = f"{where}.parts[{number}]"
@@ -103,5 +118,5 @@ def read_parts(path: str | Path) -> dict[int, list[Rod]]:
             rods.append(Rod(a, b, _length(part.get("radius"), f"{spot}.radius"),
                             None if radius_b is None else _length(radius_b,
                                                                   f"{spot}.radius_b")))
-        out[sec * 1_000_000_000 + nanosec] = rods
+        out[ns] = rods
     return out

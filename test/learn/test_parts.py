@@ -41,6 +41,17 @@ def test_rods_round_trip_by_stamp(tmp_path):
     ('{"format": "affordance-parts/1", "frames": [{"stamp": {"sec": 1, "nanosec": 0}, '
      '"parts": [{"a": [0, 0, 1], "b": [0, 1, 1], "radius": -1}]}]}',
      r"parts\[0\].radius: expected a positive radius"),
+    ('{"format": "affordance-parts/1", "frames": [{"stamp": {"sec": 1, "nanosec": 0}, '
+     '"parts": [{"a": [0, 0, 1' + '0' * 400 + '], "b": [0, 1, 1], "radius": 0.01}]}]}',
+     r"parts\[0\].a: expected \[x, y, z\]"),
+    ('{"format": "affordance-parts/1", "frames": [{"stamp": {"sec": 1, "nanosec": 0}, '
+     '"parts": [{"a": [0, 0, 1], "b": [0, 1, 1], "radius": true}]}]}',
+     r"parts\[0\].radius: expected a positive radius"),
+    ('{"format": "affordance-parts/1", "frames": [{"stamp": {"sec": 1, "nanosec": 5}, '
+     '"parts": [{"a": [0, 0, 1], "b": [0, 1, 1], "radius": 0.01}]}, '
+     '{"stamp": {"sec": 2, "nanosec": 0}, "parts": []}, '
+     '{"stamp": {"sec": 1, "nanosec": 5}, "parts": []}]}',
+     r"frames\[2\]: stamp 1\.000000005 repeats frames\[0\]"),
 ])
 def test_a_bad_parts_file_is_one_line_naming_the_entry(tmp_path, content, message):
     path = tmp_path / "parts.json"
