@@ -4,8 +4,11 @@ Each image's patch tokens, objectness and norms are stored as one ``.npz`` file 
 cache directory (default ``DATA_DIR/.cache/features``). The file name is a hash of the
 image's CONTENT (sha256 of its bytes) and of the backbone settings: spec, engine and dtype
 as requested, mode, input size. A renamed or re-copied image therefore still hits; a changed
-image or setting misses. The backbone is only loaded when something misses, so a fully
-cached re-run never loads it. Files are written atomically (temp + rename).
+image or setting misses. A backbone given as a local model directory is keyed by its files
+as well (name, size, modification time): a directory retrained or overwritten in place
+misses, where its path alone would hand back the old model's features. The backbone is
+only loaded when something misses, so a fully cached re-run never loads it. Files are
+written atomically (temp + rename).
 
 Note: the engine and dtype in the key are the ones asked for (``auto`` stays ``auto``), so
 lookups need no backbone; ``auto`` resolves the same way on the same machine (its probes are
@@ -51,10 +54,13 @@ class BackboneSettings:
 
     def key_text(self) -> str:
         # The device is not part of the key: CPU and GPU features agree to float tolerance.
-        return json.dumps({"version": CACHE_VERSION, "spec": self.spec, "dtype": self.dtype,
-                           "engine": engine_for(self.engine, self.dtype),
-                           "mode": self.mode, "input_size": int(self.input_size)},
-                          sort_keys=True)
+        key = {"version": CACHE_VERSION, "spec": self.spec, "dtype": self.dtype,
+               "engine": engine_for(self.engine, self.dtype),
+               "mode": self.mode, "input_size": int(self.input_size)}
+        files = model_files(self.spec)
+        if files is not None:
+            key["files"] = files
+        return json.dumps(key, sort_keys=True)
 
     @classmethod
     def of(cls, backbone: Backbone) -> BackboneSettings:
@@ -64,6 +70,21 @@ class BackboneSettings:
     def load(self) -> Backbone:
         return Backbone(self.spec, self.device, self.dtype, self.mode, self.input_size,
                         engine=self.engine)
+
+
+def model_files(spec: str) -> list[list] | None:
+    """[name, size, mtime_ns] of every file of a local model directory ``spec``, sorted;
+    None for a spec that is not a directory (``embedded``, a hub id). Stat calls only:
+    hashing a large model's weights on every command would cost seconds."""
+    root = Path(spec)
+    if not root.is_dir():
+        return None
+    out = []
+    for path in sorted(root.rglob("*")):
+        if path.is_file():
+            stat = path.stat()
+            out.append([path.relative_to(root).as_posix(), stat.st_size, stat.st_mtime_ns])
+    return out
 
 
 def file_sha256(path: str | Path) -> str:

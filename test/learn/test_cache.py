@@ -77,6 +77,31 @@ def test_key_covers_content_and_settings(tmp_path, rng, tiny_backbone):
     assert cache.key(files[0]) != base
 
 
+def test_a_model_directory_overwritten_in_place_misses(tmp_path, rng):
+    """A retrained local model saved over the old one, under the same path: its features
+    are computed again, not the old model's read back."""
+    import torch
+    from transformers import Dinov2Config, Dinov2Model
+
+    model_dir = tmp_path / "model"
+    config = Dinov2Config(hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
+                          intermediate_size=64, patch_size=14, image_size=224)
+    settings = BackboneSettings(str(model_dir), "float32", "full", 224, "cpu", "torch")
+    files = images(tmp_path, rng, 2)
+    tokens = []
+    for seed in (0, 1):
+        torch.manual_seed(seed)
+        Dinov2Model(config).eval().save_pretrained(model_dir)
+        cache = FeatureCache(tmp_path / "cache", settings=settings)
+        tokens.append(cache.features(files, progress=False)[0].tokens)
+        assert cache.computed == 2, seed
+    assert not np.allclose(tokens[0], tokens[1])
+    again = FeatureCache(tmp_path / "cache", settings=settings)   # unchanged: hits
+    np.testing.assert_array_equal(again.features(files, progress=False)[0].tokens, tokens[1])
+    assert again.computed == 0
+    assert BackboneSettings().key_text() == BackboneSettings().key_text()   # embedded
+
+
 def test_corrupt_entry_is_recomputed(tmp_path, rng, tiny_backbone):
     files = images(tmp_path, rng, 1)
     counting = Counting(tiny_backbone)
