@@ -139,8 +139,9 @@ def reindex(path: str | Path) -> dict[str, int]:
     """Rebuild the bag directory ``path`` from its storage file, as ``ros2 bag reindex``
     does, for a recording whose writer was killed (no metadata.yaml; an MCAP file without
     its summary) or a bag whose metadata.yaml was lost: what :func:`salvage` reads goes into
-    a new bag of the same storage, uncompressed, which replaces the old one once finished.
-    Returns the message count per topic."""
+    a new bag of the same storage, uncompressed, which replaces the old one once finished
+    (interrupted, it is dropped and the old one stays as it was). Returns the message count
+    per topic."""
     path = Path(path)
     if not path.is_dir():
         raise BagError(f"{path}: no such bag directory")
@@ -152,7 +153,8 @@ def reindex(path: str | Path) -> dict[str, int]:
         raise BagError(f"{path}: expected one .mcap or .db3 file, found "
                        f"{', '.join(f.name for f in files) or 'none'}")
     connections, stream = salvage(files[0])
-    with BagWriter(path, SUFFIXES[files[0].suffix], overwrite=True) as writer:
+    with BagWriter(path, SUFFIXES[files[0].suffix], overwrite=True,
+                   finish_on_interrupt=False) as writer:
         for conn, log_time, raw in stream:
             writer.write(writer.connection(conn.topic, conn.msgtype, conn), log_time, raw)
         for conn in connections:  # topics that had no message yet

@@ -34,7 +34,7 @@ from rosbags.rosbag2 import (
 from rosbags.rosbag2.storage_mcap import (
     McapWriter,
 )
-from rosbags.typesys import Stores, get_typestore
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 try:  # the zstd rosbags decompresses with: stdlib from Python 3.14, else the backport
     from compression import zstd
@@ -152,13 +152,29 @@ def check_output(path: Path, overwrite: bool = False, hint: str = "") -> None:
                        f"{some(foreign, 3)}); only a bag is overwritten")
 
 
+def _rihs01(msgdef: str, msgtype: str, topic: str) -> str:
+    """The RIHS01 hash of a ``.msg`` definition (its dependencies after it, as rosbag2 stores
+    them), for a type the typestore lacks: an MCAP file keeps the definition but not the
+    hash, which only metadata.yaml held, so a bag rebuilt without one needs it computed."""
+    store = get_typestore(Stores.ROS2_JAZZY)   # a fresh copy: its standard types resolve
+    try:
+        store.register(get_types_from_msg(msgdef, msgtype))
+        return store.hash_rihs01(msgtype)
+    except Exception as exc:   # rosbags' parser raises its own and plain errors alike
+        raise BagError(f"topic {topic}: the definition of {msgtype} in the bag does not "
+                       f"parse ({exc})") from None
+
+
 class BagWriter:
     """A rosbag2 writer that never leaves a half-written bag unnoticed.
 
     By default it writes into ``.<name>.partial-*/<name>`` beside the target (so the storage
     file inside carries the final name) and renames it into place on close, over the old bag
     with ``overwrite``, which is kept until then. Leaving the ``with`` block normally or by
-    KeyboardInterrupt finishes the bag; any other exception removes it.
+    KeyboardInterrupt finishes the bag (a replay stopped with Ctrl-C keeps what it wrote);
+    any other exception removes it, and so does KeyboardInterrupt with
+    ``finish_on_interrupt`` False (a rebuild, whose partial copy must never replace the
+    bag it is rebuilding).
 
     ``incremental`` (for recording) writes at ``path`` itself, :meth:`flush` hands what was
     written to the storage file, and an exception after the first message finishes the bag
@@ -166,8 +182,10 @@ class BagWriter:
     """
 
     def __init__(self, path: str | Path, storage: str = "mcap", compress: bool = False, *,
-                 overwrite: bool = False, incremental: bool = False) -> None:
+                 overwrite: bool = False, incremental: bool = False,
+                 finish_on_interrupt: bool = True) -> None:
         self.path = Path(path)
+        self.finish_on_interrupt = finish_on_interrupt
         self.compress = compress
         if storage not in STORAGES:
             raise BagError(f"storage {storage!r}: expected one of {', '.join(STORAGES)}")
@@ -214,8 +232,12 @@ class BagWriter:
         key = (topic, msgtype)
         if key not in self._connections:
             assert self._writer is not None
-            if msgdef is None and like is not None and like.msgdef.data and like.digest:
-                msgdef, rihs01 = like.msgdef.data, like.digest
+            if msgdef is None and like is not None and like.msgdef.data:
+                if like.digest:
+                    msgdef, rihs01 = like.msgdef.data, like.digest
+                elif msgtype not in TYPESTORE.types:   # an MCAP schema without its hash
+                    msgdef, rihs01 = like.msgdef.data, _rihs01(like.msgdef.data, msgtype,
+                                                               topic)
             kwargs: dict[str, Any] = {"msgdef": msgdef, "rihs01": rihs01}
             if msgdef is None or rihs01 is None:
                 if msgtype not in TYPESTORE.types:
@@ -258,7 +280,8 @@ class BagWriter:
         self._unflushed = 0
 
     def __exit__(self, exc_type, exc, tb) -> bool:
-        if exc_type is None or issubclass(exc_type, KeyboardInterrupt) or (
+        interrupted = exc_type is not None and issubclass(exc_type, KeyboardInterrupt)
+        if exc_type is None or (interrupted and self.finish_on_interrupt) or (
                 self.incremental and any(self.counts.values())):
             self.close()
         else:

@@ -803,6 +803,37 @@ def test_bag_reindex_keeps_topics_without_messages_and_rebuilds_a_whole_bag(tmp_
         assert bag_storage.topic_types(reader) == {IMAGE: "sensor_msgs/msg/Image"}
 
 
+def test_an_interrupted_bag_reindex_leaves_the_bag_as_it_was(tmp_path, monkeypatch):
+    """Ctrl-C in the middle of a rebuild: the partial copy is dropped, never renamed over the
+    bag it was rebuilt from (whose storage file would then be lost)."""
+    bag = tmp_path / "bag"
+    write_scene_bag(bag, list(scenes.sequence(1, n_scenes=1, frames_per_scene=3, width=32,
+                                              height=24)), "mcap")
+    messages = read_raw(bag)
+    (bag / "metadata.yaml").unlink()   # as a killed recorder leaves it
+    before = {p.name: p.read_bytes() for p in bag.iterdir()}
+    salvage = bag_reindex.salvage
+
+    def interrupted(path):
+        connections, stream = salvage(path)
+
+        def cut():
+            yield next(stream)
+            raise KeyboardInterrupt
+        return connections, cut()
+
+    monkeypatch.setattr(bag_reindex, "salvage", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        bag_reindex.reindex(bag)
+    assert {p.name: p.read_bytes() for p in bag.iterdir()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bag"]   # no partial left
+    monkeypatch.setattr(bag_reindex, "salvage", salvage)
+    # The whole rebuild: every message back, the custom type's too (an MCAP file holds its
+    # definition but not its hash, which is computed)
+    assert bag_reindex.reindex(bag) == {t: len(v) for t, v in messages.items()}
+    assert read_raw(bag) == messages and "/custom" in messages
+
+
 def test_bag_reindex_errors_are_one_line_exit_2(tmp_path, capsys):
     (tmp_path / "two").mkdir()
     for name in ("a.mcap", "b.db3"):
