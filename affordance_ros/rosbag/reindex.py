@@ -130,7 +130,7 @@ def _salvage_mcap(path: Path, connections: list[Connection]
                 return
             try:  # a record that does not parse is damage: what follows is not trusted
                 found = list(parse(opcode, body))
-            except (*BAG_FAILURES, RuntimeError):  # lz4 raises RuntimeErrors
+            except BAG_FAILURES:
                 return
             yield from found
 

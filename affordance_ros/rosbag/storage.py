@@ -53,9 +53,11 @@ _BAG_ENTRY = re.compile(r"metadata\.yaml|.+\.(mcap|db3|db3-journal|db3-wal|db3-s
 IMAGE_TYPE = "sensor_msgs/msg/Image"
 COMPRESSED_TYPE = "sensor_msgs/msg/CompressedImage"
 CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
-#: What rosbags raises on damaged files (its sqlite3 storage reads through apsw).
+#: What rosbags raises on damaged files (its sqlite3 storage reads through apsw; a record
+#: length that damage made huge overflows or fails to allocate; lz4 raises RuntimeErrors).
 BAG_FAILURES = (ReaderError, WriterError, zstd.ZstdError, apsw.Error, sqlite3.Error, OSError,
-                 struct.error, EOFError, KeyError, IndexError, ValueError, AssertionError)
+                 struct.error, EOFError, KeyError, IndexError, ValueError, AssertionError,
+                 ArithmeticError, MemoryError, RuntimeError)
 
 
 

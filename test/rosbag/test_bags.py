@@ -577,6 +577,13 @@ def _zero_middle(path: Path) -> None:
     path.write_bytes(data[:middle] + bytes(4096) + data[middle + 4096:])
 
 
+def _huge_first_length(path: Path) -> None:
+    """The first record's length (after the 8-byte magic and its opcode) made 2^64 - 1 (an
+    OverflowError inside rosbags)."""
+    data = path.read_bytes()
+    path.write_bytes(data[:9] + b"\xff" * 8 + data[17:])
+
+
 def _truncate(path: Path, keep: float) -> None:
     data = path.read_bytes()
     path.write_bytes(data[: int(len(data) * keep)])
@@ -590,7 +597,8 @@ def test_truncated_and_corrupt_bags_are_one_line_exit_2(tmp_path, scene_frames, 
     src = tmp_path / "in"
     write_scene_bag(src, scene_frames, storage, compress)
     damages = [("truncated", lambda p: _truncate(p, 0.5)),
-               ("garbage", lambda p: p.write_bytes(b"\x13\x37" * 5000))]
+               ("garbage", lambda p: p.write_bytes(b"\x13\x37" * 5000)),
+               ("huge_length", _huge_first_length)]
     if compress:  # zeroed pixels in an uncompressed mcap are not detectably damaged
         damages.append(("zeroed", _zero_middle))
     for name, damage in damages:
