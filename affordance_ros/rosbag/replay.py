@@ -100,10 +100,16 @@ def replay_topics(reader: Reader, path: str | Path, image: str | None = None,
     would be every frame rejected)."""
     topics = choose_topics(topic_types(reader), image, depth, camera_info, labels)
     connections = [c for c in reader.connections if c.topic == topics.image]
-    if sum(c.msgcount for c in connections) == 0:
+    counted = sum(c.msgcount for c in connections)
+    if counted == 0:
         raise BagError(f"{path}: image topic {topics.image} has no messages")
     with closing(messages(reader, path, connections)) as stream:
-        conn, _, raw = next(stream)
+        item = next(stream, None)
+    if item is None:   # metadata.yaml counts messages the storage file does not hold
+        raise BagError(f"{path}: image topic {topics.image} has no readable messages "
+                       f"(metadata.yaml counts {counted}); bag-reindex rebuilds it from "
+                       f"the storage file")
+    conn, _, raw = item
     first = deserialize(raw, conn.msgtype, conn.topic)
     encoding = first.format if topics.compressed else first.encoding
     if is_depth_encoding(encoding):

@@ -617,6 +617,22 @@ def test_truncated_and_corrupt_bags_are_one_line_exit_2(tmp_path, scene_frames, 
         assert not (tmp_path / f"{name}_out").exists()
 
 
+def test_a_bag_whose_metadata_counts_images_its_storage_lacks(tmp_path, scene_frames, capsys):
+    """metadata.yaml says the image topic has messages, the .db3 has none of them (rows
+    deleted, a file swapped): a one-line error naming the topic, not a StopIteration."""
+    import sqlite3
+
+    bag = tmp_path / "in"
+    write_scene_bag(bag, scene_frames[:2], "sqlite3")
+    with sqlite3.connect(bag / "in.db3") as db:
+        db.execute("DELETE FROM messages WHERE topic_id = (SELECT id FROM topics WHERE "
+                   "name = ?)", (IMAGE,))
+    code, err = _cli(capsys, "replay", bag, "-o", tmp_path / "out", "--image-topic", IMAGE)
+    assert code == 2 and len(err.splitlines()) == 1, err
+    assert f"image topic {IMAGE} has no readable messages (metadata.yaml counts 2)" in err
+    assert not (tmp_path / "out").exists()
+
+
 def test_missing_and_malformed_bags(tmp_path, capsys):
     code, err = _cli(capsys, "replay", tmp_path / "nope", "-o", tmp_path / "out")
     assert code == 2 and err.endswith("no such bag")
