@@ -355,6 +355,11 @@ class DataImport:
         Returns the image path (``images/...``)."""
         assert self._staging is not None, "add_view outside the with block"
         self.check_new(object_id, source)
+        try:   # imports.csv is UTF-8: a file name that is not (kept as surrogates) cannot go in
+            source.encode("utf-8")
+        except UnicodeEncodeError:
+            raise DataError(f"{source.encode('utf-8', 'backslashreplace').decode()}: the file "
+                            "name is not UTF-8; rename it") from None
         if source in self.imported:
             raise DataError(f"{source}: already imported as {self.imported[source]}")
         if view in self._views[object_id]:

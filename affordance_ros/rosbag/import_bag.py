@@ -283,7 +283,8 @@ def _write(reader: Reader, bag: Path, batch: DataImport, object_id: str, topics:
                 if any(p not in held for p in frame.parts.values()):
                     continue  # staged when its last part arrives
                 stamp = frame.header.stamp
-                source = f"{bag}:{topics.image}@{stamp.sec}.{stamp.nanosec:09d}"
+                # the bag's absolute path: the same bag by another path is the same source
+                source = f"{bag.resolve()}:{topics.image}@{stamp.sec}.{stamp.nanosec:09d}"
                 _stage_frame(batch, object_id, frame,
                              {role: held[p] for role, p in frame.parts.items()}, topics,
                              source, max_pixels)

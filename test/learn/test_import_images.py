@@ -3,6 +3,8 @@ on frames of any size."""
 
 from __future__ import annotations
 
+import os
+
 import matplotlib
 
 matplotlib.use("Agg")
@@ -139,6 +141,11 @@ def test_bad_photo_folders_answer_one_line_exit_2(tmp_path, capsys):
         capsys, ["import-images", str(named), str(data_dir), "--category", "mug"])
     assert "no such directory" in fail(capsys, ["import-images", str(tmp_path / "nope"),
                                                 str(data_dir)])
+    odd = tmp_path / "odd" / "mug_01"   # a file name that is not UTF-8 (Latin-1 'café')
+    photo(odd / "a.png", pattern(8, 8, 2))
+    os.rename(os.fsencode(odd / "a.png"), os.fsencode(odd) + b"/caf\xe9.png")
+    assert "caf\\udce9.png: the file name is not UTF-8; rename it" in fail(
+        capsys, ["import-images", str(odd.parent), str(data_dir)])
     assert not data_dir.exists()
 
 

@@ -244,6 +244,10 @@ def test_bad_bag_input_answers_one_line_exit_2(tmp_path, frames, scene_bag, caps
         in err   # overlapping ranges would put one frame in two objects (train and eval)
     assert "end 0 s: must be after start" in fail(
         capsys, bag_args(scene_bag, data_dir, "--object-id", "bench_02", "--end", "0"))
+    elsewhere = tmp_path / "link"   # the same bag by another path is the same source
+    elsewhere.symlink_to(scene_bag)
+    assert "already imported as images/bench_01_view0.png" in fail(
+        capsys, bag_args(elsewhere, data_dir, "--object-id", "bench_03", "--split", "eval"))
     assert directory_contents(data_dir) == before
 
 
