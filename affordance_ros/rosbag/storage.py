@@ -77,6 +77,9 @@ def open_bag(path: str | Path) -> Iterator[Reader]:
         raise BagError(f"{path}: an unfinished bag, {storage_files(path)[0].name} without "
                        f"metadata.yaml (a killed recorder leaves one); run affordance "
                        f"bag-reindex {path} to rebuild it")
+    for storage_file in [path] if path.is_file() else storage_files(path):
+        if storage_file.suffix == ".db3" and (short := sqlite_shortfall(storage_file)):
+            raise BagError(f"{path}: corrupt or truncated bag ({storage_file.name}: {short})")
     try:
         reader = Reader(path)
         reader.open()
@@ -87,6 +90,28 @@ def open_bag(path: str | Path) -> Iterator[Reader]:
     finally:
         with suppress(Exception):
             reader.close()
+
+
+def sqlite_shortfall(db: Path) -> str | None:
+    """Why a .db3 file is shorter than its header says (page size x page count), or None:
+    a truncated copy, whose missing pages SQLite reads as zeros with its integrity check
+    passing, so damaged messages would come back as data. None too while a -wal file
+    holds pages the file does not have yet, or where the header's count is not current."""
+    try:
+        with db.open("rb") as handle:
+            header = handle.read(100)
+            size = os.fstat(handle.fileno()).st_size
+    except OSError as exc:
+        return f"cannot read ({exc})"
+    if len(header) < 100 or not header.startswith(b"SQLite format 3\0") or \
+            db.with_name(db.name + "-wal").exists():
+        return None   # not SQLite (the reader says so), or pages still in the write-ahead log
+    page_size = int.from_bytes(header[16:18], "big")
+    page_size = 65536 if page_size == 1 else page_size
+    pages, changes, valid_for = (int.from_bytes(header[k:k + 4], "big") for k in (28, 24, 92))
+    if pages and changes == valid_for and size < pages * page_size:
+        return f"{size} bytes, its header says {pages} pages of {page_size}"
+    return None
 
 
 def topic_types(reader: Reader) -> dict[str, str]:

@@ -590,7 +590,8 @@ def _truncate(path: Path, keep: float) -> None:
 
 
 @pytest.mark.parametrize("storage,suffix,compress", [
-    ("mcap", "mcap", False), ("mcap", "mcap", True), ("sqlite3", "db3", True)])
+    ("mcap", "mcap", False), ("mcap", "mcap", True), ("sqlite3", "db3", False),
+    ("sqlite3", "db3", True)])
 def test_truncated_and_corrupt_bags_are_one_line_exit_2(tmp_path, scene_frames, capsys,
                                                         tiny_dinov2_dir, storage, suffix,
                                                         compress):
@@ -598,7 +599,8 @@ def test_truncated_and_corrupt_bags_are_one_line_exit_2(tmp_path, scene_frames, 
     write_scene_bag(src, scene_frames, storage, compress)
     damages = [("truncated", lambda p: _truncate(p, 0.5)),
                ("garbage", lambda p: p.write_bytes(b"\x13\x37" * 5000)),
-               ("huge_length", _huge_first_length)]
+               ("huge_length", _huge_first_length),
+               ("last_bytes_cut", lambda p: p.write_bytes(p.read_bytes()[:-31]))]
     if compress:  # zeroed pixels in an uncompressed mcap are not detectably damaged
         damages.append(("zeroed", _zero_middle))
     for name, damage in damages:
