@@ -78,6 +78,7 @@ def active_sampler_options(args: argparse.Namespace) -> dict:
 
 
 def add_collect(parser: argparse.ArgumentParser, defaults: dict) -> None:
+    from ..learn.collect import DEFAULT_OVERLAP
     from ..learn.sampling import SAMPLERS
 
     parser.description = (
@@ -99,15 +100,14 @@ def add_collect(parser: argparse.ArgumentParser, defaults: dict) -> None:
     sim = parser.add_argument_group("simulated rater")
     sim.add_argument("--simulate-from", type=Path, metavar="LABELS_CSV",
                      help="answer from these patch labels instead of opening the GUI")
-    sim.add_argument("--flip", type=float, default=0.0, metavar="P",
-                     help="flip each simulated answer with probability P "
-                          "(default: %(default)s)")
+    sim.add_argument("--flip", type=float, metavar="P",
+                     help="flip each simulated answer with probability P (default: 0)")
     overlap = parser.add_argument_group("inter-rater overlap")
     overlap.add_argument("--overlap-from", metavar="RATER",
                          help="also show pairs this rater answered, spread evenly over the "
                               "--pairs N answers (without --pairs: first)")
-    overlap.add_argument("--overlap", type=int, default=100, metavar="N",
-                         help="how many of --overlap-from's pairs (default: %(default)s)")
+    overlap.add_argument("--overlap", type=int, metavar="N",
+                         help=f"how many of --overlap-from's pairs (default: {DEFAULT_OVERLAP})")
     act = add_active_sampler(parser)
     act.add_argument("--head", help="start the online head from this head file (default: a "
                                     "fresh linear head)")
@@ -124,17 +124,23 @@ def run_collect(args: argparse.Namespace, defaults: dict) -> int:
     from ..learn.csvfiles import read_labels
     from ..learn.simulated_rater import SimulatedRater, graspable_grids
 
+    # an option of a mode not asked for would be ignored: said, before any work
+    if args.flip is not None and not args.simulate_from:
+        raise collect.CollectError("--flip flips simulated answers: it needs --simulate-from")
+    if args.overlap is not None and not args.overlap_from:
+        raise collect.CollectError("--overlap N needs --overlap-from RATER")
     sampler = active_sampler_options(args)
     data = data_preprocessing(args, defaults)
-    options = collect.CollectOptions(args.sampler, args.split, args.pairs, args.seed,
-                                     overlap_from=args.overlap_from, overlap=args.overlap,
-                                     cross_share=args.cross_image, **sampler)
+    options = collect.CollectOptions(
+        args.sampler, args.split, args.pairs, args.seed, overlap_from=args.overlap_from,
+        overlap=collect.DEFAULT_OVERLAP if args.overlap is None else args.overlap,
+        cross_share=args.cross_image, **sampler)
     rater = None
     if args.simulate_from:
         if not args.pairs:
             raise collect.CollectError("--simulate-from needs --pairs N")
         labels = read_labels(args.simulate_from, data.grid, set(data.image_paths()))
-        rater = SimulatedRater(graspable_grids(labels, data.grid), args.flip, args.seed)
+        rater = SimulatedRater(graspable_grids(labels, data.grid), args.flip or 0.0, args.seed)
     else:
         from ..gui import check_interactive
 

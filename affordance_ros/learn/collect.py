@@ -46,6 +46,8 @@ from .sampling import (
 from .simulated_rater import SIM_PREFIX, SimulatedRater, check_sim_rater_id
 
 ANSWERS = (1, 2, "skip", "quit")
+#: How many of the other rater's pairs an overlap session shows, when not told.
+DEFAULT_OVERLAP = 100
 #: A simulated session gives up after this many queries per wanted answer (all ties).
 MAX_QUERIES_PER_ANSWER = 50
 
@@ -215,7 +217,7 @@ class CollectOptions:
     online_steps: int = DEFAULT_ONLINE_STEPS
     online_lr: float = DEFAULT_ONLINE_LR
     overlap_from: str | None = None
-    overlap: int = 100
+    overlap: int = DEFAULT_OVERLAP
     cross_share: float = DEFAULT_CROSS_SHARE
 
     def __post_init__(self) -> None:

@@ -183,3 +183,16 @@ def test_crossval_refuses_bad_sampler_options_before_any_feature(option, message
                  *option]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and message in err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--flip", "0.1"], "--flip flips simulated answers: it needs --simulate-from"),
+    (["--overlap", "5"], "--overlap N needs --overlap-from RATER"),
+])
+def test_collect_refuses_an_option_of_a_mode_it_was_not_asked_for(capsys, tmp_path, argv,
+                                                                  message):
+    """Each was accepted and ignored: a GUI session without any flip, a session without any
+    overlap."""
+    assert main(["collect", str(tmp_path / "data"), "--rater-id", "alice", *argv]) == 2
+    err = capsys.readouterr().err
+    assert err == f"affordance collect: error: {message}\n"
