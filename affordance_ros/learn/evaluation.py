@@ -54,7 +54,7 @@ from .cache import FeatureCache, data_features
 from .datadir import DataDir
 from .depth import data_depth_features
 from .metrics import format_metric as fmt
-from .records import SPLITS, Preference, category_of, pair_images, parse_object_id
+from .records import SPLITS, DataError, Preference, category_of, pair_images, parse_object_id
 
 SCORER_TITLES = {"baseline": "DINO-norm baseline", "head": "head"}
 PATCH_METRICS = ("score_gap", "top5", "top10", "auroc")
@@ -182,13 +182,17 @@ def data_inputs(data: DataDir, preferences_path: str | Path | None = None,
                 ) -> tuple[list[Preference], dict[str, np.ndarray], dict[str, str]]:
     """Preferences, label grids and image splits of a data directory (each may be empty:
     a directory without its preferences file has none; a ``preferences_path`` asked for
-    that is missing is the reader's one-line error, never an empty table)."""
+    that is missing is the reader's one-line error, never an empty table, and so are
+    ``raters`` of whom it has no answer, as in training)."""
     if preferences_path:
         prefs = data.preferences(raters, path=preferences_path)
     elif data.preferences_path.is_file():
         prefs = data.preferences(raters)
     else:
         prefs = []
+    if raters and not prefs:
+        raise DataError(f"{preferences_path or data.preferences_path}: no preferences of "
+                        f"rater(s) {', '.join(sorted(raters))}")
     grids: dict[str, np.ndarray] = {}
     splits: dict[str, str] = {}
     if data.labels_path.is_file():

@@ -266,6 +266,11 @@ def test_train_and_evaluate_commands(tmp_path, rng, tiny_dinov2_dir, capsys):
     err = capsys.readouterr().err
     assert err.startswith("affordance evaluate: error: ") and "typo.csv: no such file" in err \
         and err.count("\n") == 1
+    # So is --raters of whom there is no answer (it gave an empty pairwise table)
+    assert main(["evaluate", str(data.root), "--head", str(head_path), "--device", "cpu",
+                 "--raters", "nobody"]) == 2
+    assert "preferences_train.csv: no preferences of rater(s) nobody" in \
+        capsys.readouterr().err
     assert len(list((vis / "train").glob("*.png"))) == 4 and (vis / "composite.png").is_file()
     cached = len(list((data.root / ".cache" / "features").rglob("*.npz")))
     assert cached == 6   # train cached 4, evaluate added only the 2 eval images
