@@ -73,17 +73,25 @@ class BackboneSettings:
 
 
 def model_files(spec: str) -> list[list] | None:
-    """[name, size, mtime_ns] of every file of a local model directory ``spec``, sorted;
-    None for a spec that is not a directory (``embedded``, a hub id). Stat calls only:
-    hashing a large model's weights on every command would cost seconds."""
-    root = Path(spec)
-    if not root.is_dir():
+    """[name, size, mtime_ns] of every file of a local model directory ``spec`` (``~``
+    expanded, as the backbone loads it), sorted; None for ``embedded`` or a spec that is
+    not a directory (a hub id). Hidden entries (``.git``, a downloader's ``.cache``) are
+    bookkeeping that changes without the model changing, so they are left out. Stat calls
+    only: hashing a large model's weights on every command would cost seconds."""
+    root = Path(spec).expanduser()
+    if spec == "embedded" or not root.is_dir():
         return None
     out = []
     for path in sorted(root.rglob("*")):
-        if path.is_file():
+        relative = path.relative_to(root)
+        if any(part.startswith(".") for part in relative.parts):
+            continue
+        try:
             stat = path.stat()
-            out.append([path.relative_to(root).as_posix(), stat.st_size, stat.st_mtime_ns])
+        except OSError:   # removed while listed
+            continue
+        if path.is_file():
+            out.append([relative.as_posix(), stat.st_size, stat.st_mtime_ns])
     return out
 
 

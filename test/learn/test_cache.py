@@ -2,11 +2,19 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
 from affordance_ros.core.images import read_rgb, write_png
-from affordance_ros.learn.cache import BackboneSettings, FeatureCache, data_features, named_images
+from affordance_ros.learn.cache import (
+    BackboneSettings,
+    FeatureCache,
+    data_features,
+    model_files,
+    named_images,
+)
 from affordance_ros.learn.csvfiles import LABEL_COLUMNS, write_csv_atomic
 from affordance_ros.learn.datadir import DataDir
 from affordance_ros.learn.records import DataError
@@ -77,7 +85,7 @@ def test_key_covers_content_and_settings(tmp_path, rng, tiny_backbone):
     assert cache.key(files[0]) != base
 
 
-def test_a_model_directory_overwritten_in_place_misses(tmp_path, rng):
+def test_a_model_directory_overwritten_in_place_misses(tmp_path, rng, monkeypatch):
     """A retrained local model saved over the old one, under the same path: its features
     are computed again, not the old model's read back."""
     import torch
@@ -99,7 +107,19 @@ def test_a_model_directory_overwritten_in_place_misses(tmp_path, rng):
     again = FeatureCache(tmp_path / "cache", settings=settings)   # unchanged: hits
     np.testing.assert_array_equal(again.features(files, progress=False)[0].tokens, tokens[1])
     assert again.computed == 0
-    assert BackboneSettings().key_text() == BackboneSettings().key_text()   # embedded
+    (model_dir / ".git").mkdir()   # bookkeeping that changes without the model: still hits
+    (model_dir / ".git" / "FETCH_HEAD").write_text("x")
+    assert FeatureCache(tmp_path / "cache", settings=settings).key(files[0]) == \
+        again.key(files[0])
+    home = tmp_path / "home"   # a ~ path is keyed by its files as the backbone loads it
+    monkeypatch.setenv("HOME", str(home))
+    (home / "m").mkdir(parents=True)
+    (home / "m" / "config.json").write_text("{}")
+    assert model_files("~/m") == model_files(str(home / "m")) != []
+    monkeypatch.chdir(tmp_path)   # a directory named embedded is not the embedded backbone
+    (tmp_path / "embedded").mkdir()
+    (tmp_path / "embedded" / "config.json").write_text("{}")
+    assert "files" not in json.loads(BackboneSettings().key_text())
 
 
 def test_corrupt_entry_is_recomputed(tmp_path, rng, tiny_backbone):
