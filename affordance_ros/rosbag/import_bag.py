@@ -283,8 +283,11 @@ def _write(reader: Reader, bag: Path, batch: DataImport, object_id: str, topics:
                 if any(p not in held for p in frame.parts.values()):
                     continue  # staged when its last part arrives
                 stamp = frame.header.stamp
-                # the bag's absolute path: the same bag by another path is the same source
-                source = f"{bag.resolve()}:{topics.image}@{stamp.sec}.{stamp.nanosec:09d}"
+                at = f"{topics.image}@{stamp.sec}.{stamp.nanosec:09d}"
+                source = f"{bag_identity(bag)}:{at}"
+                typed = f"{bag}:{at}"   # how imports.csv named it before bag_identity
+                if typed != source and typed in batch.imported:
+                    raise DataError(f"{typed}: already imported as {batch.imported[typed]}")
                 _stage_frame(batch, object_id, frame,
                              {role: held[p] for role, p in frame.parts.items()}, topics,
                              source, max_pixels)
@@ -293,6 +296,16 @@ def _write(reader: Reader, bag: Path, batch: DataImport, object_id: str, topics:
                     left[p] -= 1
                     if not left[p]:
                         del held[p]
+
+
+def bag_identity(bag: Path) -> Path:
+    """One name for one bag, however it was given: its absolute path with links resolved,
+    and the bag directory for its storage file (a bag opens as either), so the same frames
+    are never imported twice by another path."""
+    path = bag.resolve()
+    if path.is_file() and (path.parent / "metadata.yaml").is_file():
+        return path.parent
+    return path
 
 
 def import_bag(bag: str | Path, destination: str | Path, object_id: str,

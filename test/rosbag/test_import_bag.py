@@ -246,8 +246,10 @@ def test_bad_bag_input_answers_one_line_exit_2(tmp_path, frames, scene_bag, caps
         capsys, bag_args(scene_bag, data_dir, "--object-id", "bench_02", "--end", "0"))
     elsewhere = tmp_path / "link"   # the same bag by another path is the same source
     elsewhere.symlink_to(scene_bag)
-    assert "already imported as images/bench_01_view0.png" in fail(
-        capsys, bag_args(elsewhere, data_dir, "--object-id", "bench_03", "--split", "eval"))
+    storage_file = next(p for p in scene_bag.iterdir() if p.suffix in (".mcap", ".db3"))
+    for same in (elsewhere, storage_file):
+        assert "already imported as images/bench_01_view0.png" in fail(
+            capsys, bag_args(same, data_dir, "--object-id", "bench_03", "--split", "eval"))
     assert directory_contents(data_dir) == before
 
 
@@ -427,3 +429,19 @@ def test_demo_bag_to_a_trained_head_and_its_replay(tmp_path, tiny_dinov2_dir, ca
     prefs = rows(data / "preferences_train.csv")
     assert len(prefs) == 80 and {p["object_id"] for p in prefs} <= {"tabletop_00",
                                                                    "tabletop_01"}
+
+
+def test_a_frame_imported_under_the_old_source_name_is_still_refused(tmp_path, scene_bag,
+                                                                     capsys, monkeypatch):
+    """imports.csv of an older import names a bag as it was typed (a relative path): the
+    same bag typed the same way is refused, not imported again under the resolved name."""
+    monkeypatch.chdir(scene_bag.parent)
+    data_dir = tmp_path / "data"
+    assert cli.main(bag_args(Path("scene"), data_dir, "--object-id", "bench_01", "--end",
+                             "0.5")) == 0
+    capsys.readouterr()
+    imports = data_dir / "imports.csv"
+    imports.write_text(imports.read_text().replace(f"{scene_bag.resolve()}:", "scene:"))
+    assert f"scene:{IMAGE}@1700000000.000000000: already imported as " \
+           "images/bench_01_view0.png" in fail(
+               capsys, bag_args(Path("scene"), data_dir, "--object-id", "bench_02"))
