@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import stat
 import sys
 import zipfile
 from collections.abc import Callable, Iterable
@@ -87,11 +88,11 @@ def model_files(spec: str) -> list[list] | None:
         if any(part.startswith(".") for part in relative.parts):
             continue
         try:
-            stat = path.stat()
+            info = path.stat()
         except OSError:   # removed while listed
             continue
-        if path.is_file():
-            out.append([relative.as_posix(), stat.st_size, stat.st_mtime_ns])
+        if stat.S_ISREG(info.st_mode):
+            out.append([relative.as_posix(), info.st_size, info.st_mtime_ns])
     return out
 
 

@@ -184,12 +184,8 @@ def data_inputs(data: DataDir, preferences_path: str | Path | None = None,
     a directory without its preferences file has none; a ``preferences_path`` asked for
     that is missing is the reader's one-line error, never an empty table, and so are
     ``raters`` of whom it has no answer, as in training)."""
-    if preferences_path:
-        prefs = data.preferences(raters, path=preferences_path)
-    elif data.preferences_path.is_file():
-        prefs = data.preferences(raters)
-    else:
-        prefs = []
+    prefs = data.preferences(raters, path=preferences_path) \
+        if preferences_path or data.preferences_path.is_file() else []
     if raters and not prefs:
         raise DataError(f"{preferences_path or data.preferences_path}: no preferences of "
                         f"rater(s) {', '.join(sorted(raters))}")

@@ -272,6 +272,7 @@ def _write(reader: Reader, bag: Path, batch: DataImport, object_id: str, topics:
             users[part].append(frame)
     left = {part: len(frames) for part, frames in users.items()}
     held: dict[tuple[str, int], Any] = {}
+    identity = bag_identity(bag)
     with tqdm(total=len(chosen), desc="import-bag: write", unit="frame", file=sys.stderr,
               disable=not progress) as bar:
         for conn, _, raw, index in _indexed(reader, bag, {topic for topic, _ in users}):
@@ -284,7 +285,7 @@ def _write(reader: Reader, bag: Path, batch: DataImport, object_id: str, topics:
                     continue  # staged when its last part arrives
                 stamp = frame.header.stamp
                 at = f"{topics.image}@{stamp.sec}.{stamp.nanosec:09d}"
-                source = f"{bag_identity(bag)}:{at}"
+                source = f"{identity}:{at}"
                 typed = f"{bag}:{at}"   # how imports.csv named it before bag_identity
                 if typed != source and typed in batch.imported:
                     raise DataError(f"{typed}: already imported as {batch.imported[typed]}")
